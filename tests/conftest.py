@@ -1,0 +1,26 @@
+"""Shared test fixtures: the real WOMD record beside the checkout, tiny scenes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
+WOMD_RECORD = SHARED_DIR / "womd" / "motion_data_one_scenario.tfrecord"
+
+
+@pytest.fixture(scope="session")
+def womd_record_path() -> Path:
+    """Path of the real WOMD record in ../shared/womd; skips when a clone has no ../shared."""
+    if not WOMD_RECORD.is_file():
+        pytest.skip(f"real WOMD record not found at {WOMD_RECORD} (../shared is absent)")
+    return WOMD_RECORD
+
+
+@pytest.fixture(scope="session")
+def womd_scenario(womd_record_path):
+    """The decoded real WOMD scenario (637f20cafde22ff8)."""
+    from scenarios.womd import read_scenarios
+
+    return read_scenarios(womd_record_path)[0]
