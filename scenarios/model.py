@@ -207,7 +207,7 @@ class Tracks:
         return np.hypot(self.vel_mps[..., 0], self.vel_mps[..., 1])
 
     def box_size_m(self, step: int) -> np.ndarray:
-        """(A, 2) float64 [m], (length, width) at ``step`` where valid, else at the agent's first valid step."""
+        """(A, 2) float64 [m], (length, width) at ``step``, or at the first valid step where invalid."""
         first_valid = np.where(self.valid.any(axis=1), self.valid.argmax(axis=1), 0)
         use = np.where(self.valid[:, step], step, first_valid)
         rows = np.arange(self.num_agents)
@@ -492,7 +492,8 @@ class TrafficSignals:
         bad = ~np.isin(state, [int(v) for v in SignalState])
         if bad.any():
             step, col = (int(v) for v in np.argwhere(bad)[0])
-            raise ValueError(f"signal of lane {int(ids[col])} step {step}: unknown state {int(state[step, col])}")
+            raise ValueError(f"signal of lane {int(ids[col])} step {step}: "
+                             f"unknown state {int(state[step, col])}")
 
     @property
     def num_steps(self) -> int:

@@ -311,7 +311,7 @@ _STATE_DTYPE = np.dtype([("t_x", "u1"), ("x", "<f8"), ("t_y", "u1"), ("y", "<f8"
                          ("t_width", "u1"), ("width", "<f4"), ("t_height", "u1"), ("height", "<f4"),
                          ("t_heading", "u1"), ("heading", "<f4"), ("t_vx", "u1"), ("vx", "<f4"),
                          ("t_vy", "u1"), ("vy", "<f4"), ("t_valid", "u1"), ("valid", "u1")])
-assert _STATE_DTYPE.itemsize == _STATE_SIZE  # noqa: S101 - a layout fact, not input validation
+assert _STATE_DTYPE.itemsize == _STATE_SIZE
 _STATE_FIELDS = ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy", "valid")
 
 
@@ -879,13 +879,14 @@ def iter_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[st
         paths = [paths]
     wanted = set(scenario_ids) if scenario_ids is not None else None
     report = report if report is not None else ReadReport()
-    try:
-        files = tfrecord.expand_paths(paths)
-    except tfrecord.RecordError as error:
-        if on_error == "raise":
-            raise
-        report.skipped.append(error)
-        return
+    files: list[Path] = []
+    for raw_path in paths:
+        try:
+            files += tfrecord.expand_paths([raw_path])
+        except tfrecord.RecordError as error:
+            if on_error == "raise":
+                raise
+            report.skipped.append(error)
     for path in files:
         errors: list[tfrecord.RecordError] = []
         records = (tfrecord.iter_records(path, check_crc) if on_error == "raise"

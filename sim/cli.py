@@ -1,0 +1,181 @@
+"""The ``riskmap`` command line. Library code raises; this module maps errors to messages and exit codes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import runpy
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+Command = Callable[[argparse.Namespace], int]
+
+
+class CliError(Exception):
+    """An error to print as one line, without a traceback."""
+
+
+def _print_json(value: object) -> None:
+    sys.stdout.write(json.dumps(value, indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def _read_report_line(report) -> None:  # type: ignore[no-untyped-def]
+    if report.skipped:
+        sys.stderr.write(f"riskmap: {report.summary()}\n")
+        for error in report.skipped:
+            sys.stderr.write(f"  skipped {error}\n")
+
+
+# --------------------------------------------------------------------------------------------
+# inspect / render
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from scenarios.summary import summarize
+    from scenarios.womd import ReadReport, iter_scenarios
+
+    report = ReadReport()
+    summaries = [summarize(s) for s in iter_scenarios(args.paths, on_error=args.on_error, report=report)]
+    if args.json:
+        _print_json(summaries)
+    else:
+        for s in summaries:
+            tracks = ", ".join(f"{k} {v}" for k, v in s["tracks_by_type"].items() if v)
+            features = ", ".join(f"{k} {v}" for k, v in s["map_features_by_type"].items() if v)
+            sys.stdout.write(
+                f"{s['scenario_id']}: {s['num_steps']} steps, {s['num_tracks']} tracks ({tracks or 'none'}), "
+                f"sdc {s['sdc_index']}, {s['num_signal_lanes']} signal lanes, "
+                f"intersection {'yes' if s['has_intersection'] else 'no'}\n    map: {features or 'empty'}\n")
+        sys.stdout.write(f"{len(summaries)} scenario(s)\n")
+    _read_report_line(report)
+    return EXIT_OK
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from scenarios.render import render_scenario
+    from scenarios.womd import iter_scenarios
+
+    wanted = [args.scenario] if args.scenario else None
+    scenario = next(iter(iter_scenarios(args.path, scenario_ids=wanted)), None)
+    if scenario is None:
+        raise CliError(f"{args.path}: no scenario" + (f" with id {args.scenario!r}" if args.scenario else ""))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    render_scenario(scenario, args.out, step=args.step)
+    sys.stderr.write(f"wrote {args.out} ({scenario.scenario_id})\n")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
+# scenes
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_scenes_map(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from scenarios import synthetic
+    from scenarios.womd import write_scenarios
+
+    if args.family not in synthetic.FAMILIES:
+        raise CliError(f"unknown family {args.family!r}; known: {', '.join(synthetic.FAMILIES)}")
+    if args.n < 1:
+        raise CliError("--n must be at least 1")
+    scenes = tqdm(synthetic.build_maps(args.family, args.n, args.seed), total=args.n,
+                  desc=f"{args.family} maps", unit="scene", file=sys.stderr, disable=args.quiet)
+    count = write_scenarios(args.out, scenes)
+    sys.stderr.write(f"wrote {count} {args.family} scene(s) to {args.out}\n")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
+# bench: scripts in the checkout's bench/ folder
+# --------------------------------------------------------------------------------------------
+
+BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _bench_scripts() -> dict[str, Path]:
+    if not BENCH_DIR.is_dir():
+        return {}
+    return {p.stem.removeprefix("bench_").replace("_", "-"): p for p in sorted(BENCH_DIR.glob("bench_*.py"))}
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    scripts = _bench_scripts()
+    if args.name not in scripts:
+        known = ", ".join(scripts) or f"none (no bench/ folder at {BENCH_DIR})"
+        raise CliError(f"unknown benchmark {args.name!r}; known: {known}")
+    namespace = runpy.run_path(str(scripts[args.name]), run_name="riskmap_bench")
+    result = namespace["main"](list(args.bench_args))
+    return int(result or 0)
+
+
+# --------------------------------------------------------------------------------------------
+# parser
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="riskmap",
+        description="Occlusion-aware unified risk maps: WOMD scenes, SUMO networks, planners, results.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    inspect = commands.add_parser("inspect", help="summarise the scenarios of WOMD TFRecord shards")
+    inspect.add_argument("paths", nargs="+", metavar="PATH", help="files, directories or glob patterns")
+    inspect.add_argument("--json", action="store_true", help="print one JSON list on stdout")
+    inspect.add_argument("--on-error", choices=("raise", "skip"), default="raise",
+                         help="stop at the first bad record (default) or skip bad records and report them")
+    inspect.set_defaults(handler=_cmd_inspect)
+
+    render = commands.add_parser("render", help="draw one scenario to a PNG")
+    render.add_argument("path", metavar="PATH")
+    render.add_argument("--scenario", help="scenario id (default: the first)")
+    render.add_argument("--step", type=int, help="time step to draw (default: the current index)")
+    render.add_argument("--out", required=True, help="output .png")
+    render.set_defaults(handler=_cmd_render)
+
+    scenes = commands.add_parser("scenes", help="build synthetic WOMD-style scenes")
+    scene_commands = scenes.add_subparsers(dest="scenes_command", metavar="SUBCOMMAND", required=True)
+    scene_map = scene_commands.add_parser("map", help="synthetic maps of a scene family as a TFRecord shard")
+    scene_map.add_argument("--family", required=True, help="left_turn, t_junction, narrow_road, consecutive")
+    scene_map.add_argument("--n", type=int, default=10, help="number of scenes")
+    scene_map.add_argument("--seed", type=int, default=0)
+    scene_map.add_argument("--out", required=True, help="output .tfrecord (.gz to compress)")
+    scene_map.add_argument("--quiet", action="store_true", help="no progress bar")
+    scene_map.set_defaults(handler=_cmd_scenes_map)
+
+    bench = commands.add_parser("bench", help="run a benchmark from bench/ (medians, ratio to a baseline)")
+    bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))
+    bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
+    bench.set_defaults(handler=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "handler", None) is None:
+        parser.print_help()
+        return EXIT_USAGE
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="riskmap: %(message)s")
+    warnings.showwarning = lambda message, category, *_: sys.stderr.write(
+        f"riskmap: {category.__name__}: {message}\n")
+    try:
+        return args.handler(args)
+    except KeyboardInterrupt:
+        sys.stderr.write("riskmap: interrupted\n")
+        return 130
+    except (CliError, ValueError, OSError) as error:
+        sys.stderr.write(f"riskmap: error: {error}\n")
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

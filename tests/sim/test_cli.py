@@ -1,0 +1,79 @@
+"""The riskmap command line: inspect, render, bad input without tracebacks."""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import sys
+
+import pytest
+
+from scenarios import womd
+from sim.cli import main
+from tests.scenarios.tiny import tiny_scenario
+
+
+def test_help_lists_the_subcommands(capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    for command in ("inspect", "render", "scenes", "bench"):
+        assert command in out
+
+
+def test_inspect_json_prints_one_json_list_and_nothing_else(tmp_path, capsys) -> None:
+    path = tmp_path / "two.tfrecord"
+    womd.write_scenarios(path, [tiny_scenario("a"), tiny_scenario("b")])
+    assert main(["inspect", str(path), "--json"]) == 0
+    summaries = json.loads(capsys.readouterr().out)
+    assert [s["scenario_id"] for s in summaries] == ["a", "b"]
+    first = summaries[0]
+    assert first["num_steps"] == 11 and first["num_tracks"] == 2 and first["sdc_index"] == 0
+    assert first["tracks_by_type"] == {"vehicle": 1, "pedestrian": 1, "cyclist": 0, "other": 0, "unset": 0}
+    assert first["map_features_by_type"] == {"lane": 3, "road_line": 1, "road_edge": 2, "stop_sign": 1,
+                                             "crosswalk": 1, "speed_bump": 1, "driveway": 1, "occluder": 1}
+    assert first["num_signal_lanes"] == 1 and first["has_intersection"] is False
+
+
+@pytest.mark.shared
+def test_inspect_real_record(womd_record_path, capsys) -> None:
+    assert main(["inspect", str(womd_record_path), "--json"]) == 0
+    (summary,) = json.loads(capsys.readouterr().out)
+    assert summary["scenario_id"] == "637f20cafde22ff8"
+    assert summary["tracks_by_type"]["vehicle"] == 70 and summary["has_intersection"] is True
+    assert summary["num_signal_lanes"] == 12
+
+
+def test_bad_input_is_one_line_without_traceback(tmp_path) -> None:
+    path = tmp_path / "cut.tfrecord"
+    womd.write_scenarios(path, [tiny_scenario("a"), tiny_scenario("b")])
+    data = path.read_bytes()
+    (length,) = struct.unpack_from("<Q", data, 0)
+    path.write_bytes(data[: 16 + length + 50])
+    result = subprocess.run([sys.executable, "-m", "sim.cli", "inspect", str(path)],
+                            capture_output=True, text=True, check=False)
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr
+    assert f"{path}: record 1: truncated" in result.stderr
+
+
+def test_on_error_skip_reports_what_was_skipped(tmp_path, capsys) -> None:
+    good = tmp_path / "good.tfrecord"
+    womd.write_scenarios(good, [tiny_scenario("a")])
+    (tmp_path / "empty.tfrecord").write_bytes(b"")
+    code = main(["inspect", str(good), str(tmp_path / "empty.tfrecord"), "--json", "--on-error", "skip"])
+    captured = capsys.readouterr()
+    assert code == 0
+    assert [s["scenario_id"] for s in json.loads(captured.out)] == ["a"]
+    assert "skipped 1" in captured.err and "file is empty" in captured.err
+
+
+def test_render_writes_a_png(tmp_path) -> None:
+    path = tmp_path / "one.tfrecord"
+    womd.write_scenarios(path, [tiny_scenario("a")])
+    out = tmp_path / "fig.png"
+    assert main(["render", str(path), "--scenario", "a", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["render", str(path), "--scenario", "zzz", "--out", str(out)]) == 1
