@@ -34,7 +34,8 @@ def _array(obj: Any, name: str, dtype: Any, shape: tuple[int | None, ...]) -> np
         raise ValueError(f"EpisodeLog.{name}: cannot convert to {np.dtype(dtype).name}: {error}") from None
     if np.dtype(dtype) == np.bool_ and np.asarray(value).dtype.kind not in "bui":
         raise ValueError(f"EpisodeLog.{name}: expected a bool array, got dtype {np.asarray(value).dtype}")
-    if array.ndim != len(shape) or any(w is not None and w != s for w, s in zip(shape, array.shape, strict=True)):
+    if array.ndim != len(shape) or any(
+            want is not None and want != got for want, got in zip(shape, array.shape, strict=True)):
         want = "(" + ", ".join("?" if w is None else str(w) for w in shape) + ")"
         raise ValueError(f"EpisodeLog.{name}: expected shape {want}, got {array.shape}")
     array.setflags(write=False)

@@ -1,0 +1,213 @@
+"""The results store: one Parquet file per episode (episode row + step rows) and a run manifest.
+
+Layout of a run directory::
+
+    RUN_DIR/manifest.json              code version, config and its hash, scenario hashes, seeds, versions
+    RUN_DIR/episodes/<key>.parquet     one row per (scenario, method, protocol, seed)
+    RUN_DIR/steps/<key>.parquet        one row per step of that episode
+
+Files are written under a name starting with "." and renamed when complete, so a killed writer
+never leaves a half file that a directory read would trip over (pyarrow skips dot-files), and a
+resumed run knows exactly which episodes are done: those with an episode file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import re
+import subprocess
+import uuid
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MANIFEST_NAME = "manifest.json"
+EPISODE_KEY_COLUMNS = ("scenario_id", "method", "protocol", "seed")
+_LIBRARIES = ("riskmap", "numpy", "scipy", "pandas", "pyarrow", "casadi", "osqp", "eclipse-sumo", "libsumo",
+              "torch", "ray")
+
+
+def canonical_json(value: Any) -> str:
+    """JSON with sorted keys and no whitespace: the text a hash is taken of."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """sha256 (first 16 hex digits) of the canonical JSON of ``config``."""
+    return hashlib.sha256(canonical_json(config).encode()).hexdigest()[:16]
+
+
+def code_version(repo_dir: str | os.PathLike[str] | None = None) -> str:
+    """``<package version>+g<commit>[.dirty]`` when run from a git checkout, else the package version."""
+    try:
+        version = metadata.version("riskmap")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    repo = Path(repo_dir) if repo_dir else Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short=12", "HEAD"],
+                                capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return version
+    return f"{version}+g{commit}" + (".dirty" if dirty else "")
+
+
+def library_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in _LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+@dataclass(frozen=True)
+class RunManifest:
+    """What a run was: enough to trace every row to its code, config, scenes and seeds."""
+
+    run_id: str
+    created_utc: str
+    code_version: str
+    config: dict[str, Any]
+    config_hash: str
+    scenario_hashes: dict[str, str]
+    seeds: tuple[int, ...]
+    library_versions: dict[str, str] = field(default_factory=dict)
+
+    @staticmethod
+    def create(config: Mapping[str, Any], scenario_hashes: Mapping[str, str],
+               seeds: Iterable[int]) -> RunManifest:
+        return RunManifest(run_id=uuid.uuid4().hex[:12], created_utc=datetime.now(UTC).isoformat(),
+                           code_version=code_version(), config=dict(config),
+                           config_hash=config_hash(config), scenario_hashes=dict(scenario_hashes),
+                           seeds=tuple(int(s) for s in seeds), library_versions=library_versions())
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2, sort_keys=True, default=str)
+
+    @staticmethod
+    def from_json(text: str) -> RunManifest:
+        raw = json.loads(text)
+        raw["seeds"] = tuple(raw.get("seeds", ()))
+        return RunManifest(**raw)
+
+
+def episode_key(scenario_id: str, method: str, protocol: str, seed: int) -> str:
+    """A file-name-safe key for one episode."""
+    raw = f"{scenario_id}__{method}__{protocol}__s{seed}"
+    return re.sub(r"[^A-Za-z0-9._-]", "_", raw)
+
+
+def _write_parquet_atomic(frame: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    frame.to_parquet(temporary, index=False)
+    os.replace(temporary, path)
+
+
+def _scalar(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class ResultStore:
+    """Append-only store of episode results under one run directory."""
+
+    def __init__(self, run_dir: str | os.PathLike[str]) -> None:
+        self.run_dir = Path(run_dir)
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.run_dir / MANIFEST_NAME
+
+    def open(self, manifest: RunManifest) -> RunManifest:
+        """Start or resume a run; returns the manifest in force.
+
+        Resuming a directory whose manifest has another config hash raises ``ValueError``: rows of
+        two configurations must not mix. The scenario hashes must agree where both name a scene.
+        """
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.manifest_path.exists():
+            existing = RunManifest.from_json(self.manifest_path.read_text())
+            if existing.config_hash != manifest.config_hash:
+                raise ValueError(f"{self.manifest_path}: run was made with config {existing.config_hash}, "
+                                 f"this one is {manifest.config_hash}; use another --out directory")
+            clashes = [sid for sid, h in manifest.scenario_hashes.items()
+                       if existing.scenario_hashes.get(sid, h) != h]
+            if clashes:
+                raise ValueError(f"{self.manifest_path}: scenario(s) {clashes[:3]} changed "
+                                 "since the run began")
+            merged = dict(existing.scenario_hashes) | dict(manifest.scenario_hashes)
+            seeds = tuple(sorted(set(existing.seeds) | set(manifest.seeds)))
+            manifest = RunManifest(**{**asdict(existing), "scenario_hashes": merged, "seeds": seeds})
+        temporary = self.run_dir / f".{MANIFEST_NAME}.tmp"
+        temporary.write_text(manifest.to_json())
+        os.replace(temporary, self.manifest_path)
+        return manifest
+
+    def manifest(self) -> RunManifest:
+        if not self.manifest_path.exists():
+            raise ValueError(f"{self.run_dir}: not a run directory (no {MANIFEST_NAME})")
+        return RunManifest.from_json(self.manifest_path.read_text())
+
+    def completed_keys(self) -> set[str]:
+        folder = self.run_dir / "episodes"
+        if not folder.is_dir():
+            return set()
+        return {p.stem for p in folder.glob("*.parquet") if not p.name.startswith((".", "_"))}
+
+    def write_episode(self, row: Mapping[str, Any], steps: Mapping[str, np.ndarray] | None = None) -> str:
+        """Write one episode row (and its step rows); returns the episode key. Idempotent per key."""
+        import pandas as pd
+
+        missing = [c for c in EPISODE_KEY_COLUMNS if c not in row]
+        if missing:
+            raise ValueError(f"episode row lacks key column(s) {missing}")
+        key = episode_key(*(row[c] for c in EPISODE_KEY_COLUMNS))
+        if steps is not None:
+            step_frame = pd.DataFrame({k: np.asarray(v) for k, v in steps.items()})
+            for position, column in enumerate(EPISODE_KEY_COLUMNS):
+                if column not in step_frame:
+                    step_frame.insert(position, column, row[column])
+            _write_parquet_atomic(step_frame, self.run_dir / "steps" / f"{key}.parquet")
+        # The episode file is written last: its presence means the episode is complete.
+        _write_parquet_atomic(pd.DataFrame([{k: _scalar(v) for k, v in row.items()}]),
+                              self.run_dir / "episodes" / f"{key}.parquet")
+        return key
+
+
+def _read_folder(folder: Path) -> Any:
+    import pandas as pd
+
+    files = sorted(p for p in folder.glob("*.parquet") if not p.name.startswith((".", "_")))
+    if not files:
+        return pd.DataFrame()
+    return pd.concat([pd.read_parquet(p) for p in files], ignore_index=True)
+
+
+def load(run_dir: str | os.PathLike[str]) -> Any:
+    """Episode rows of a run as a pandas DataFrame, one row per (scenario, method, protocol, seed)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / MANIFEST_NAME).exists():
+        raise ValueError(f"{run_dir}: not a run directory (no {MANIFEST_NAME})")
+    frame = _read_folder(run_dir / "episodes")
+    if len(frame):
+        frame = frame.sort_values(list(EPISODE_KEY_COLUMNS), kind="stable").reset_index(drop=True)
+    return frame
+
+
+def load_steps(run_dir: str | os.PathLike[str]) -> Any:
+    """Step rows of a run as a pandas DataFrame (keyed by the episode key columns and ``t_s``)."""
+    return _read_folder(Path(run_dir) / "steps")
