@@ -1,0 +1,116 @@
+"""Reader throughput: a synthetic multi-record shard decoded into Scenario objects, on one core.
+
+Builds a shard of >= 200 WOMD-format records (synthetic maps of every family plus WOMD-like traffic:
+64 agents x 91 steps moving along lanes), then measures in one process:
+
+- baseline: TFRecord framing with CRC-32C checks only (bytes -> records), the floor of any reader;
+- reader: framing + decoding into ``Scenario`` objects (``scenarios.womd.iter_scenarios``).
+
+Prints JSON with medians over repeats: MB/s, scenarios/s, and the reader/baseline time ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _with_traffic(scenario, rng: np.random.Generator, num_agents: int = 64):  # type: ignore[no-untyped-def]
+    from scenarios.model import Tracks
+
+    lanes = [lane for lane in scenario.road_map.lanes if lane.xyz_m.shape[0] > 20]
+    steps = scenario.num_steps
+    xy = np.zeros((num_agents, steps, 2))
+    yaw = np.zeros((num_agents, steps))
+    vel = np.zeros((num_agents, steps, 2))
+    valid = np.zeros((num_agents, steps), bool)
+    for a in range(num_agents):
+        lane = lanes[rng.integers(len(lanes))]
+        points = lane.xy_m
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+        speed = rng.uniform(0.0, 12.0)
+        s = np.clip(rng.uniform(0, arc[-1] / 2) + speed * 0.1 * np.arange(steps), 0, arc[-1])
+        xy[a, :, 0] = np.interp(s, arc, points[:, 0])
+        xy[a, :, 1] = np.interp(s, arc, points[:, 1])
+        heading = np.gradient(xy[a], axis=0)
+        yaw[a] = np.arctan2(heading[:, 1], heading[:, 0])
+        vel[a] = heading / 0.1
+        start, stop = sorted(rng.integers(0, steps, 2))
+        valid[a, start:stop + 1] = True
+    xy = np.where(valid[..., None], xy, 0.0)
+    tracks = Tracks(ids=np.arange(num_agents), object_type=np.ones(num_agents, np.int8), xy_m=xy,
+                    z_m=np.zeros((num_agents, steps)),
+                    yaw_rad=np.where(valid, yaw, 0.0).astype(np.float32).astype(np.float64),
+                    vel_mps=np.where(valid[..., None], vel, 0.0).astype(np.float32).astype(np.float64),
+                    length_m=np.where(valid, 4.5, 0.0), width_m=np.where(valid, 2.0, 0.0),
+                    height_m=np.where(valid, 1.6, 0.0), valid=valid)
+    return scenario.replace(tracks=tracks, sdc_index=0)
+
+
+def build_shard(path: Path, num_records: int, seed: int = 0) -> None:
+    from scenarios import synthetic
+    from scenarios.womd import write_scenarios
+
+    rng = np.random.default_rng(seed)
+
+    def scenes():  # type: ignore[no-untyped-def]
+        for i in range(num_records):
+            family = synthetic.FAMILIES[i % len(synthetic.FAMILIES)]
+            yield _with_traffic(synthetic.build_map(family, seed, i), rng)
+
+    write_scenarios(path, scenes())
+
+
+def _time(fn, repeats: int) -> list[float]:  # type: ignore[no-untyped-def]
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="riskmap bench reader", description=__doc__.splitlines()[0])
+    parser.add_argument("--records", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--shard", help="measure this shard instead of building a synthetic one")
+    parser.add_argument("--json", action="store_true", help="print only the JSON result")
+    args = parser.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
+
+    from scenarios import tfrecord
+    from scenarios.womd import iter_scenarios
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(args.shard) if args.shard else Path(folder) / "bench.tfrecord"
+        if not args.shard:
+            build_shard(path, args.records)
+        size_mb = path.stat().st_size / 1e6
+        count = sum(1 for _ in tfrecord.iter_records(path))
+        baseline = _time(lambda: sum(len(r.data) for r in tfrecord.iter_records(path)), args.repeats)
+        reader = _time(lambda: sum(1 for _ in iter_scenarios(path)), args.repeats)
+    base_s, read_s = statistics.median(baseline), statistics.median(reader)
+    result = {
+        "records": count, "shard_mb": round(size_mb, 2), "repeats": args.repeats,
+        "median_s": round(read_s, 4), "mb_per_s": round(size_mb / read_s, 1),
+        "scenarios_per_s": round(count / read_s, 1),
+        "baseline": "TFRecord framing + CRC only",
+        "baseline_median_s": round(base_s, 4), "baseline_mb_per_s": round(size_mb / base_s, 1),
+        "ratio_to_baseline": round(read_s / base_s, 2),
+    }
+    sys.stdout.write(json.dumps(result, indent=None if args.json else 2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
