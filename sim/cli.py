@@ -94,6 +94,49 @@ def _cmd_scenes_map(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# run
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from results.tables import format_table_one, table_one
+    from scenarios.womd import ReadReport
+    from sim import runner
+    from sim.config import load_config
+    from sim.planning import PLANNERS
+
+    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
+    changes: dict[str, object] = {}
+    if args.protocol:
+        if args.protocol not in runner.PROTOCOL_NAMES:
+            raise CliError(f"unknown protocol {args.protocol!r}; known: open")
+        changes["protocol"] = runner.PROTOCOL_NAMES[args.protocol]
+    if args.method:
+        unknown = [m for m in args.method if m.lower() not in PLANNERS]
+        if unknown:
+            raise CliError(f"unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+        changes["methods"] = tuple(m.lower() for m in args.method)
+    if args.seeds:
+        changes["seeds"] = tuple(args.seeds)
+    config = dataclasses.replace(config, **changes)
+    report = ReadReport()
+    episodes = runner.run(args.scenes, args.out, config, progress=not args.quiet, report=report)
+    _read_report_line(report)
+    if len(episodes) == 0:
+        raise CliError(f"no episodes in {args.out}: no readable scenes in {' '.join(args.scenes)}")
+    failed = episodes[episodes["status"] != "ok"]
+    for _, row in failed.iterrows():
+        sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
+                         f"{row['error']}\n")
+    sys.stdout.write(format_table_one(table_one(episodes, config.ttc_cap_s), config.ttc_cap_s) + "\n")
+    sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed; results in {args.out} "
+                     "(pandas: results.load(RUN_DIR))\n")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # bench: scripts in the checkout's bench/ folder
 # --------------------------------------------------------------------------------------------
 
@@ -150,6 +193,16 @@ def build_parser() -> argparse.ArgumentParser:
     scene_map.add_argument("--out", required=True, help="output .tfrecord (.gz to compress)")
     scene_map.add_argument("--quiet", action="store_true", help="no progress bar")
     scene_map.set_defaults(handler=_cmd_scenes_map)
+
+    run = commands.add_parser("run", help="run methods on scenes under a protocol into a results directory")
+    run.add_argument("--protocol", default="open", help="open: the paper's open-loop log replay")
+    run.add_argument("--method", nargs="+", help="method name(s), e.g. noap")
+    run.add_argument("--scenes", nargs="+", required=True, metavar="PATH", help="WOMD TFRecord shards")
+    run.add_argument("--out", required=True, metavar="RUN_DIR", help="results directory (resumes if it exists)")
+    run.add_argument("--seeds", nargs="+", type=int, help="episode seeds (default 0)")
+    run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(handler=_cmd_run)
 
     bench = commands.add_parser("bench", help="run a benchmark from bench/ (medians, ratio to a baseline)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))

@@ -1,0 +1,119 @@
+"""Run episodes over scenes, methods and seeds into a results store; a failing episode becomes a row.
+
+Each episode is a pure function of (scene, method, seed, config): it returns an episode row (identity,
+status, error, metrics, provenance) and its step table; nothing is printed. The store writes one
+file per episode and skips episodes already written, so an interrupted run resumes without losing
+or duplicating a row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+import traceback
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from results.metrics import DEFAULT_TTC_CAP_S, compute_metrics, step_table
+from results.store import ResultStore, RunManifest, config_hash, episode_key
+from scenarios.model import Scenario
+from scenarios.womd import ReadReport, encode_scenario, iter_scenarios
+from sim.open_loop import OpenLoopConfig, run_open_loop
+from sim.optimizer import OptimizerConfig
+from sim.planning import make_planner
+
+PROTOCOL_NAMES = {"open": "open_loop", "open_loop": "open_loop"}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that determines a run's numbers (hashed into the manifest and every row)."""
+
+    protocol: str = "open_loop"
+    methods: tuple[str, ...] = ("noap",)
+    seeds: tuple[int, ...] = (0,)
+    ttc_cap_s: float = DEFAULT_TTC_CAP_S
+    open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOL_NAMES.values():
+            raise ValueError(f"unknown protocol {self.protocol!r}; known: open (the paper's log replay)")
+        if not self.methods or not self.seeds:
+            raise ValueError("RunConfig: give at least one method and one seed")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def hash(self) -> str:
+        return config_hash(self.to_dict())
+
+
+def scenario_hash(scenario: Scenario) -> str:
+    """sha256 (16 hex digits) of the scenario's WOMD encoding: a row's scene, exactly."""
+    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
+
+
+def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig,
+                code_version: str = "", scene_hash: str = "") -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """One episode as (row, steps); an error becomes ``status="failed"`` with the error and traceback."""
+    row: dict[str, Any] = {"scenario_id": scenario.scenario_id, "method": method, "protocol": config.protocol,
+                           "seed": int(seed), "status": "ok", "error": None, "traceback": None,
+                           "config_hash": config.hash, "code_version": code_version,
+                           "scenario_hash": scene_hash or scenario_hash(scenario), "ttc_cap_s": config.ttc_cap_s}
+    start = time.perf_counter()
+    steps = None
+    try:
+        planner = make_planner(method, config.optimizer)
+        log, ego = run_open_loop(scenario, planner, seed=seed, config=config.open_loop)
+        row.update(ego_id=int(scenario.tracks.ids[ego.ego_index]), ego_reason=ego.reason,
+                   hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))
+        row.update(compute_metrics(log, ttc_cap_s=config.ttc_cap_s))
+        steps = step_table(log)
+    except Exception as error:  # a sweep never dies because of one episode
+        row.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc())
+    row["wall_time_s"] = time.perf_counter() - start
+    return row, steps
+
+
+def _episodes(scenes: Iterable[Scenario], config: RunConfig) -> Iterator[tuple[Scenario, str, int]]:
+    for scenario in scenes:
+        for method in config.methods:
+            for seed in config.seeds:
+                yield scenario, method, seed
+
+
+def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
+        report: ReadReport | None = None, on_error: str = "skip") -> Any:
+    """Run every (scene, method, seed) of ``scene_paths`` into ``out_dir``; returns the episode rows.
+
+    Unreadable records are skipped and listed in ``report`` (``on_error="skip"``); episodes already in
+    the store are not re-run.
+    """
+    from tqdm import tqdm
+
+    import results
+
+    for method in config.methods:
+        make_planner(method)  # unknown method names fail before any work
+    report = report if report is not None else ReadReport()
+    scenes = list(iter_scenarios(scene_paths, on_error=on_error, report=report))
+    hashes = {s.scenario_id: scenario_hash(s) for s in scenes}
+    store = ResultStore(out_dir)
+    manifest = store.open(RunManifest.create(config.to_dict(), hashes, config.seeds))
+    done = store.completed_keys()
+    todo = [(s, m, seed) for s, m, seed in _episodes(scenes, config)
+            if episode_key(s.scenario_id, m, config.protocol, seed) not in done]
+    bar = tqdm(todo, desc=f"{config.protocol} episodes", unit="ep", disable=not progress)
+    for scenario, method, seed in bar:
+        row, steps = run_episode(scenario, method, seed, config, manifest.code_version,
+                                 hashes[scenario.scenario_id])
+        store.write_episode(row, steps)
+        bar.set_postfix_str(f"{scenario.scenario_id} {method}: {row['status']}")
+    return results.load(out_dir)

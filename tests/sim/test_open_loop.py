@@ -1,0 +1,95 @@
+"""The open-loop protocol with NOAP on tiny hand-built scenes, and on the real WOMD record."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from results.metrics import compute_metrics
+from scenarios.model import Lane, Occluder, RoadMap, Scenario, Tracks, TrafficSignals
+from sim.open_loop import OpenLoopConfig, run_open_loop
+from sim.planning import make_planner
+from sim.runner import RunConfig, run_episode
+
+STEPS = 91
+DT = 0.1
+
+
+def _track(x0: float, y0: float, vx: float, vy: float, steps: int = STEPS) -> dict:
+    t = np.arange(steps) * DT
+    xy = np.column_stack([x0 + vx * t, y0 + vy * t])
+    return {"xy": xy, "yaw": np.full(steps, np.arctan2(vy, vx) if (vx or vy) else 0.0),
+            "vel": np.tile([vx, vy], (steps, 1))}
+
+
+def _scene(agents: list[dict], occluders: tuple[Occluder, ...] = (), scenario_id: str = "hand") -> Scenario:
+    n = len(agents)
+    lane = np.column_stack([np.arange(0.0, 200.5, 0.5), np.zeros(401), np.zeros(401)])
+    tracks = Tracks(ids=np.arange(n), object_type=np.ones(n, np.int8),
+                    xy_m=np.stack([a["xy"] for a in agents]), z_m=np.zeros((n, STEPS)),
+                    yaw_rad=np.stack([a["yaw"] for a in agents]), vel_mps=np.stack([a["vel"] for a in agents]),
+                    length_m=np.full((n, STEPS), 4.5), width_m=np.full((n, STEPS), 2.0),
+                    height_m=np.full((n, STEPS), 1.6), valid=np.ones((n, STEPS), bool))
+    return Scenario(scenario_id=scenario_id, timestamps_s=np.arange(STEPS) * DT, current_index=10, tracks=tracks,
+                    sdc_index=0, road_map=RoadMap(lanes=(Lane(1, lane, speed_limit_mph=25.0),), occluders=occluders),
+                    signals=TrafficSignals.empty(STEPS))
+
+
+def test_noap_stops_behind_a_stopped_vehicle() -> None:
+    ego = _track(0.0, 0.0, 10.0, 0.0)
+    stopped = _track(45.0, 0.0, 0.0, 0.0)
+    log, setup = run_open_loop(_scene([ego, stopped]), make_planner("noap"), ego_index=0)
+    assert setup.ego_index == 0
+    metrics = compute_metrics(log)
+    assert metrics["collision"] == 0
+    assert metrics["min_distance_m"] > 0.5
+    assert np.linalg.norm(log.ego_vel_mps[-1]) < 0.5  # came to a stop
+    assert log.ego_s_m[-1] < 45.0 - 4.5
+
+
+def test_noap_drives_on_a_free_road_towards_the_speed_limit() -> None:
+    ego = _track(0.0, 0.0, 8.0, 0.0)  # logged path 72 m, extended by 30 m
+    log, _ = run_open_loop(_scene([ego]), make_planner("noap"), ego_index=0)
+    speed = np.linalg.norm(log.ego_vel_mps, axis=1)
+    assert speed.max() > 10.5  # 25 mph = 11.2 m/s desired
+    assert log.ego_s_m[-1] <= 102.0 + 1e-6  # never past the end of its path
+    assert np.all(np.diff(speed) <= 2.5 * DT + 1e-6)  # acceleration bound
+    assert log.planner_ok[:-1].all()
+
+
+def test_perception_comes_from_the_replanned_pose() -> None:
+    """A crossing car hidden behind a building is seen only once the ego's own position opens the view."""
+    ego = _track(0.0, 0.0, 8.0, 0.0)
+    crossing = _track(40.0, -30.0, 0.0, 6.0)  # northbound, crosses the ego's lane at x = 40
+    building = Occluder(9, np.array([[20.0, -40.0], [36.0, -40.0], [36.0, -4.0], [20.0, -4.0]]))
+    log, _ = run_open_loop(_scene([ego, crossing], (building,)), make_planner("noap"), ego_index=0)
+    seen = log.agent_visible[0]
+    assert not seen[0] and seen.any()
+    first = int(np.argmax(seen))
+    # The line of sight from the ego to the car clears the building's corner only near it.
+    assert log.ego_xy_m[first, 0] > 5.0
+
+
+def test_episode_errors_become_rows() -> None:
+    scene = _scene([_track(0.0, 0.0, 0.0, 0.0)])  # the only vehicle never moves: no ego
+    row, steps = run_episode(scene, "noap", 0, RunConfig())
+    assert row["status"] == "failed" and steps is None
+    assert "no vehicle moves far enough" in row["error"] and "Traceback" in row["traceback"]
+
+
+def test_same_config_and_seed_give_the_same_numbers() -> None:
+    scene = _scene([_track(0.0, 0.0, 10.0, 0.0), _track(60.0, 0.0, 2.0, 0.0)])
+    config = RunConfig(open_loop=OpenLoopConfig(plan_steps=30))
+    first, _ = run_episode(scene, "noap", 0, config)
+    second, _ = run_episode(scene, "noap", 0, config)
+    keys = [k for k in first if k not in ("wall_time_s", "solve_time_median_ms")]
+    assert {k: first[k] for k in keys} == {k: second[k] for k in keys}
+
+
+@pytest.mark.shared
+def test_real_record_open_loop_episode(womd_scenario) -> None:
+    row, steps = run_episode(womd_scenario, "noap", 0, RunConfig(open_loop=OpenLoopConfig(plan_steps=40)))
+    assert row["status"] == "ok", row["error"]
+    assert row["collision"] == 0 and row["num_steps"] == 41
+    assert row["ttc_min_s"] > 0 and row["progress_m"] > 20.0
+    assert len(steps["t_s"]) == 41
