@@ -136,6 +136,42 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_figure(args: argparse.Namespace) -> int:
+    from results.plots import episode_figure
+    from risk.labels import scene_risk_field
+    from scenarios.womd import iter_scenarios
+    from sim import runner
+    from sim.config import load_config
+    from sim.open_loop import run_open_loop
+    from sim.planning import make_planner
+
+    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
+    wanted = [args.scenario] if args.scenario else None
+    scenario = next(iter(iter_scenarios(args.scenes, scenario_ids=wanted)), None)
+    if scenario is None:
+        raise CliError("no scenario" + (f" with id {args.scenario!r}" if args.scenario else "") + " in the scenes")
+    logs, setup = [], None
+    for method in args.method:
+        try:
+            planner = make_planner(method, config.optimizer)
+        except KeyError as error:
+            raise CliError(str(error.args[0])) from None
+        log, setup = run_open_loop(scenario, planner, seed=args.seed, config=config.open_loop)
+        logs.append(log)
+    steps = slice(config.open_loop.start_step, config.open_loop.start_step + logs[0].t_s.shape[0])
+    field = scene_risk_field(scenario, setup.ego_index, steps, config.open_loop.risk)
+    grid = field.grid
+    extent = (grid.origin_xy_m[0], grid.origin_xy_m[0] + grid.width * grid.resolution_m,
+              grid.origin_xy_m[1], grid.origin_xy_m[1] + grid.height * grid.resolution_m)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    episode_figure(logs, args.out, field.values, extent, [lane.xy_m for lane in scenario.road_map.lanes],
+                   [o.polygon_m for o in scenario.road_map.occluders],
+                   title=f"{scenario.scenario_id}: ego track {int(scenario.tracks.ids[setup.ego_index])} "
+                         f"({setup.reason})")
+    sys.stderr.write(f"wrote {args.out}\n")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------------------------
 # bench: scripts in the checkout's bench/ folder
 # --------------------------------------------------------------------------------------------
@@ -203,6 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
+
+    figure = commands.add_parser("figure", help="velocity-distance profile and risk field of one open-loop episode")
+    figure.add_argument("--scenes", nargs="+", required=True, metavar="PATH")
+    figure.add_argument("--scenario", help="scenario id (default: the first)")
+    figure.add_argument("--method", nargs="+", default=["noap"], help="methods to overlay")
+    figure.add_argument("--seed", type=int, default=0)
+    figure.add_argument("--config", help="TOML file of RunConfig fields")
+    figure.add_argument("--out", required=True, help="output .png")
+    figure.set_defaults(handler=_cmd_figure)
 
     bench = commands.add_parser("bench", help="run a benchmark from bench/ (medians, ratio to a baseline)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))

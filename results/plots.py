@@ -1,0 +1,92 @@
+"""Figures of one episode: the velocity-distance profile (paper Fig. 3d) and the risk field (paper Fig. 4)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import numpy as np
+
+from results.episode import EpisodeLog
+
+
+def first_hidden_visible_step(log: EpisodeLog) -> int | None:
+    """First step at which any hidden agent of interest is visible to the ego (None: never)."""
+    hidden = np.flatnonzero(log.agent_hidden)
+    if hidden.size == 0:
+        return None
+    seen = log.agent_visible[hidden].any(axis=0)
+    return int(np.argmax(seen)) if seen.any() else None
+
+
+def episode_figure(logs: Sequence[EpisodeLog], out_path: str | os.PathLike[str], risk_values: np.ndarray | None = None,
+                   risk_extent_m: tuple[float, float, float, float] | None = None,
+                   lanes_xy_m: Sequence[np.ndarray] = (), occluders_xy_m: Sequence[np.ndarray] = (),
+                   title: str = "") -> None:
+    """Write a PNG: left, speed over distance of each method with the moment the hidden agent appears;
+    right, the scene's ground-truth risk field with lanes, occluders, ego paths and hidden agents.
+
+    Args:
+        logs: one episode per method, all of the same scene.
+        risk_values: (H, W) float64 in [0, 1], row 0 at the bottom (y = ymin).
+        risk_extent_m: (xmin, xmax, ymin, ymax) [m] of ``risk_values``.
+        lanes_xy_m: lane centre lines, each (P, 2).
+        occluders_xy_m: occluder polygons, each (P, 2).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    if not logs:
+        raise ValueError("episode_figure: no episode to draw")
+    fig, (ax_v, ax_map) = plt.subplots(1, 2, figsize=(14, 6), gridspec_kw={"width_ratios": [1, 1.1]})
+    try:
+        colours = plt.get_cmap("tab10")
+        for i, log in enumerate(logs):
+            speed = np.linalg.norm(log.ego_vel_mps, axis=1)
+            ax_v.plot(log.ego_s_m, speed, color=colours(i), label=log.method)
+            step = first_hidden_visible_step(log)
+            if step is not None:
+                ax_v.axvline(log.ego_s_m[step], color=colours(i), linestyle=":", linewidth=1)
+                ax_v.plot(log.ego_s_m[step], speed[step], marker="o", color=colours(i))
+                ax_v.annotate(f"hidden agent visible\nt = {log.t_s[step]:.1f} s", (log.ego_s_m[step], speed[step]),
+                              textcoords="offset points", xytext=(6, 8), fontsize=8, color=colours(i))
+        ax_v.set_xlabel("distance along the reference path [m]")
+        ax_v.set_ylabel("ego speed [m/s]")
+        ax_v.set_title("velocity-distance profile")
+        ax_v.grid(alpha=0.3)
+        ax_v.legend()
+
+        if risk_values is not None and risk_extent_m is not None:
+            image = ax_map.imshow(risk_values, origin="lower", extent=risk_extent_m, cmap="inferno", vmin=0, vmax=1,
+                                  interpolation="nearest", zorder=0)
+            fig.colorbar(image, ax=ax_map, label="ground-truth risk [0, 1]", shrink=0.8)
+        for lane in lanes_xy_m:
+            ax_map.plot(lane[:, 0], lane[:, 1], color="#9a9a9a", linewidth=0.5, zorder=1)
+        for polygon in occluders_xy_m:
+            ax_map.add_patch(Polygon(polygon, closed=True, facecolor="#8c564b", alpha=0.7, zorder=2))
+        reference = logs[0]
+        for i, log in enumerate(logs):
+            ax_map.plot(log.ego_xy_m[:, 0], log.ego_xy_m[:, 1], color=colours(i), linewidth=2, zorder=3,
+                        label=f"ego ({log.method})")
+        for a in np.flatnonzero(reference.agent_hidden):
+            valid = reference.agent_valid[a]
+            ax_map.plot(reference.agent_xy_m[a, valid, 0], reference.agent_xy_m[a, valid, 1], color="#17becf",
+                        linewidth=2, linestyle="--", zorder=3, label=f"hidden agent {int(reference.agent_ids[a])}")
+        ax_map.plot(*reference.ego_xy_m[0], marker="s", color="white", markeredgecolor="black", zorder=4)
+        ax_map.set_aspect("equal")
+        if risk_extent_m is not None:
+            ax_map.set_xlim(risk_extent_m[0], risk_extent_m[1])
+            ax_map.set_ylim(risk_extent_m[2], risk_extent_m[3])
+        ax_map.set_xlabel("x [m]")
+        ax_map.set_ylabel("y [m]")
+        ax_map.set_title("unified risk field of the scene")
+        ax_map.legend(loc="upper right", fontsize=7)
+        if title:
+            fig.suptitle(title)
+        fig.tight_layout()
+        fig.savefig(out_path, dpi=140)
+    finally:
+        plt.close(fig)
