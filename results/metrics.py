@@ -351,6 +351,19 @@ def _ttc_avg_s(ctx: MetricContext) -> float:
     return float(cap_ttc_s(pairs.ttc_s[pairs.valid], ctx.ttc_cap_s).mean())
 
 
+@register_metric("ttc_avg_conflict_s", unit="s", higher_is_better=True)
+def _ttc_avg_conflict_s(ctx: MetricContext) -> float:
+    """Mean TTC over the steps and valid pairs on a collision course within the cap (NaN if none).
+
+    ``ttc_avg_s`` counts never-meeting pairs at the cap, so it mostly measures how many pairs never
+    meet; this one averages only real conflicts, the reading closer to the paper's TTC_avg magnitudes.
+    """
+    pairs = ctx.pairs
+    ttc = pairs.ttc_s[pairs.valid]
+    conflict = ttc[ttc < ctx.ttc_cap_s]
+    return float(conflict.mean()) if conflict.size else np.nan
+
+
 @register_metric("critical_moments", unit="count", higher_is_better=False)
 def _critical_moments(ctx: MetricContext) -> float:
     """Number of steps whose minimum TTC over agents is below CRITICAL_TTC_S (3 s)."""
