@@ -1,0 +1,341 @@
+"""How faithful a converted SUMO network is to its WOMD map, read back from the ``.net.xml``.
+
+Measured (``measure``):
+
+1. Lane shape deviation: every WOMD centre line (resampled every 0.5 m) against the SUMO lanes it
+   became (an ordinary lane's SUMO lane; a connector's internal lanes), mean and max [m].
+2. Links preserved: the share of WOMD successor links that a SUMO connection realises (directly,
+   or as part of a connection through a chain of connectors).
+3. Tracks matched: each moving vehicle track's valid positions are matched to the nearest SUMO
+   lane (within ``match_radius_m``) whose direction agrees with the vehicle's heading; the track
+   counts when most positions match and its sequence of edges is a connected SUMO route.
+4. Acceptance against ``FidelityThresholds``; each failed threshold is a reason.
+
+sumolib is imported here (lazily) and in ``networks.convert`` only.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from networks import geometry
+from networks.frames import NetFrame
+from networks.lanemap import LaneMap, LaneRef
+from scenarios.model import ObjectType, Scenario
+
+
+@dataclass(frozen=True)
+class FidelityThresholds:
+    """When a conversion is accepted, and how tracks are matched.
+
+    Attributes:
+        max_dev_mean_m: [m] most mean centre-line deviation.
+        max_dev_max_m: [m] most maximum centre-line deviation.
+        min_links_preserved_frac: least share of WOMD successor links kept as connections.
+        min_tracks_matched_frac: least share of moving vehicle tracks on a connected SUMO route
+            (only checked where there are such tracks).
+        match_radius_m: [m] furthest a box centre may be from the lane it is matched to.
+        match_heading_tol_deg: [deg] largest heading difference to the matched lane.
+        match_min_frac: least share of a track's positions that must match a lane.
+        moving_min_displacement_m: [m] a track is moving when it gets this far from its start.
+        max_route_gap_edges: matched edges may skip this many unobserved edges in between.
+    """
+
+    max_dev_mean_m: float = 0.25
+    max_dev_max_m: float = 1.0
+    min_links_preserved_frac: float = 0.95
+    min_tracks_matched_frac: float = 0.8
+    match_radius_m: float = 3.0
+    match_heading_tol_deg: float = 60.0
+    match_min_frac: float = 0.8
+    moving_min_displacement_m: float = 5.0
+    max_route_gap_edges: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("max_dev_mean_m", "max_dev_max_m", "match_radius_m", "match_heading_tol_deg",
+                     "moving_min_displacement_m"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"FidelityThresholds.{name} must be finite and > 0, got {value}")
+        for name in ("min_links_preserved_frac", "min_tracks_matched_frac", "match_min_frac"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"FidelityThresholds.{name} must lie in [0, 1], got {value}")
+        if self.max_route_gap_edges < 0:
+            raise ValueError("FidelityThresholds.max_route_gap_edges must be >= 0")
+
+
+@dataclass(frozen=True)
+class FidelityReport:
+    """The fidelity of one conversion. Deviations are NaN and fractions 1.0 where nothing was measured;
+    ``tracks_matched_frac`` is NaN when the scene has no moving vehicle track."""
+
+    scenario_id: str
+    accepted: bool
+    reasons: tuple[str, ...]
+    num_womd_lanes: int
+    num_lanes_converted: int
+    lanes_dropped: tuple[dict[str, Any], ...]
+    num_edges: int
+    num_junctions: int
+    num_traffic_lights: int
+    lane_shape_dev_mean_m: float
+    lane_shape_dev_max_m: float
+    num_links: int
+    num_links_preserved: int
+    links_preserved_frac: float
+    num_tracks: int
+    num_tracks_matched: int
+    tracks_matched_frac: float
+    signal_program_source: str
+    netconvert_options: tuple[str, ...]
+    warnings: tuple[str, ...] = ()
+    thresholds: Mapping[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (NaN -> None)."""
+        def clean(value: Any) -> Any:
+            if isinstance(value, float) and not math.isfinite(value):
+                return None
+            if isinstance(value, tuple | list):
+                return [clean(v) for v in value]
+            if isinstance(value, Mapping):
+                return {k: clean(v) for k, v in value.items()}
+            return value
+        return {name: clean(getattr(self, name)) for name in self.__dataclass_fields__}
+
+
+@dataclass
+class _SumoView:
+    """What the metrics need from the ``.net.xml`` (WOMD frame)."""
+
+    lane_shapes: dict[str, np.ndarray]  # SUMO lane id -> (P, 2) [m]
+    lane_lengths: dict[str, float]
+    lane_allows_cars: dict[str, bool]
+    connections: dict[tuple[str, str], list[str]]  # (from lane id, to lane id) -> internal lane chain
+    successors: dict[str, set[str]]  # normal edge id -> normal edge ids reachable by one connection
+    internal_pair: dict[str, tuple[str, str]]  # internal lane id -> (from edge, to edge)
+    num_edges: int
+    node_ids: set[str]
+    num_traffic_lights: int
+
+
+def read_net(net_path: str, frame: NetFrame) -> _SumoView:
+    """Read a ``.net.xml`` with sumolib (internal lanes included) into a plain view."""
+    import sumolib
+
+    net = sumolib.net.readNet(str(net_path), withInternal=True)
+    shapes, lengths, allows = {}, {}, {}
+    for edge in net.getEdges(withInternal=True):
+        for lane in edge.getLanes():
+            shapes[lane.getID()] = frame.sumo_to_womd_xy(np.array(lane.getShape(), dtype=np.float64)[:, :2])
+            lengths[lane.getID()] = float(lane.getLength())
+            allows[lane.getID()] = bool(lane.allows("passenger"))
+    connections: dict[tuple[str, str], list[str]] = {}
+    successors: dict[str, set[str]] = {}
+    internal_pair: dict[str, tuple[str, str]] = {}
+    normal_edges = [e for e in net.getEdges(withInternal=False)]
+    for edge in normal_edges:
+        successors[edge.getID()] = {e.getID() for e in edge.getOutgoing()}
+        for lane in edge.getLanes():
+            for conn in lane.getOutgoing():
+                chain = []
+                via = conn.getViaLaneID()
+                while via and len(chain) < 8:
+                    chain.append(via)
+                    internal_pair[via] = (edge.getID(), conn.getTo().getID())
+                    nxt = [c for c in net.getLane(via).getOutgoing()]
+                    via = nxt[0].getViaLaneID() if nxt else ""
+                connections[(lane.getID(), conn.getToLane().getID())] = chain
+    return _SumoView(shapes, lengths, allows, connections, successors, internal_pair, len(normal_edges),
+                     {n.getID() for n in net.getNodes()}, len(net.getTrafficLights()))
+
+
+def build_lane_map(scenario: Scenario, build: Mapping[str, Any], view: _SumoView) -> LaneMap:
+    """WOMD lane -> SUMO lane refs (offsets from projecting the WOMD lane's first point)."""
+    lanes = scenario.road_map.lane_by_id
+    refs: dict[int, list[LaneRef]] = {}
+
+    def ref(lane_id: str, point: np.ndarray) -> tuple[LaneRef, float]:
+        shape = view.lane_shapes[lane_id]
+        dist, s, _ = geometry.project(point[None], shape)
+        scale = view.lane_lengths[lane_id] / max(geometry.polyline_length(shape), 1e-9)
+        edge_id, index = lane_id.rsplit("_", 1)
+        return LaneRef(edge_id, int(index), round(float(s[0]) * scale, 3)), float(dist[0])
+
+    for womd_id, (edge_id, index) in build["lane_to_edge"].items():
+        lane_id = f"{edge_id}_{index}"
+        if lane_id in view.lane_shapes:
+            refs[int(womd_id)] = [ref(lane_id, lanes[int(womd_id)].xy_m[0])[0]]
+    for conn in build["connections"]:
+        chain = view.connections.get((f"{conn['from_edge']}_{conn['from_lane']}",
+                                      f"{conn['to_edge']}_{conn['to_lane']}"))
+        if not chain:
+            continue
+        for womd_id in conn["path"][1:-1]:
+            start = lanes[womd_id].xy_m[0]
+            best = min((ref(lane_id, start) for lane_id in chain), key=lambda pair: pair[1])[0]
+            if best not in refs.setdefault(womd_id, []):
+                refs[womd_id].append(best)
+    return LaneMap({k: tuple(v) for k, v in refs.items()})
+
+
+def _shape_deviation(scenario: Scenario, lane_map: LaneMap, build: Mapping[str, Any],
+                     view: _SumoView) -> tuple[float, float]:
+    lanes = scenario.road_map.lane_by_id
+    chains: dict[int, set[str]] = {}
+    for conn in build["connections"]:
+        chain = view.connections.get((f"{conn['from_edge']}_{conn['from_lane']}",
+                                      f"{conn['to_edge']}_{conn['to_lane']}"))
+        for womd_id in conn["path"][1:-1]:
+            chains.setdefault(womd_id, set()).update(chain or ())
+    distances = []
+    for womd_id, refs in lane_map.womd_to_sumo.items():
+        sumo_lanes = chains.get(womd_id) or {r.lane_id for r in refs}
+        points = geometry.resample(lanes[womd_id].xy_m, 0.5)
+        distances.append(geometry.distance_to_polylines(points, [view.lane_shapes[i] for i in sumo_lanes]))
+    if not distances:
+        return math.nan, math.nan
+    all_d = np.concatenate(distances)
+    return float(all_d.mean()), float(all_d.max())
+
+
+def _links_preserved(build: Mapping[str, Any], view: _SumoView) -> tuple[int, int]:
+    links = {tuple(link) for link in build["links"]}
+    realised: set[tuple[int, int]] = set()
+    for conn in build["connections"]:
+        key = (f"{conn['from_edge']}_{conn['from_lane']}", f"{conn['to_edge']}_{conn['to_lane']}")
+        if key in view.connections:
+            path = conn["path"]
+            realised.update(itertools.pairwise(path))
+    return len(links), len(links & realised)
+
+
+def _match_tracks(scenario: Scenario, view: _SumoView, t: FidelityThresholds) -> tuple[int, int]:
+    from scipy.spatial import cKDTree
+
+    tracks = scenario.tracks
+    ids, points, headings = [], [], []
+    lane_ids = [i for i in view.lane_shapes if view.lane_allows_cars[i]]
+    for k, lane_id in enumerate(lane_ids):
+        shape = view.lane_shapes[lane_id]
+        if len(shape) < 2:
+            continue
+        dense = geometry.resample(shape, 0.5)
+        if len(dense) < 2:
+            continue
+        tangent = np.gradient(dense, axis=0)  # (Q, 2)
+        points.append(dense)
+        headings.append(np.arctan2(tangent[:, 1], tangent[:, 0]))
+        ids.append(np.full(len(dense), k))
+    if not points:
+        return 0, 0
+    tree = cKDTree(np.concatenate(points))
+    point_lane = np.concatenate(ids)
+    point_heading = np.concatenate(headings)
+    cos_tol = math.cos(math.radians(t.match_heading_tol_deg))
+    num = matched = 0
+    for a in range(tracks.num_agents):
+        if int(tracks.object_type[a]) != int(ObjectType.VEHICLE):
+            continue
+        valid = tracks.valid[a]
+        xy = tracks.xy_m[a][valid]
+        if len(xy) < 2 or np.linalg.norm(xy - xy[0], axis=1).max() < t.moving_min_displacement_m:
+            continue
+        num += 1
+        yaw = tracks.yaw_rad[a][valid]
+        dist, idx = tree.query(xy, k=24, distance_upper_bound=t.match_radius_m)  # (N, 24)
+        sequence: list[str] = []
+        hits = 0
+        for row in range(len(xy)):
+            ok = np.isfinite(dist[row])
+            cand = idx[row][ok]
+            if not len(cand):
+                continue
+            agree = np.cos(point_heading[cand] - yaw[row]) >= cos_tol
+            if not agree.any():
+                continue
+            hits += 1
+            lane_id = lane_ids[point_lane[cand[agree][0]]]
+            edge = view.internal_pair.get(lane_id)
+            sequence.append(edge[0] if edge else lane_id.rsplit("_", 1)[0])
+        if hits < t.match_min_frac * len(xy):
+            continue
+        matched += _connected(sequence, view.successors, t.max_route_gap_edges)
+    return num, matched
+
+
+def _connected(sequence: list[str], successors: Mapping[str, set[str]], max_gap: int) -> bool:
+    """Whether a per-position edge sequence is a SUMO route (short blips of other edges dropped)."""
+    runs: list[list[Any]] = []
+    for edge in sequence:
+        if runs and runs[-1][0] == edge:
+            runs[-1][1] += 1
+        else:
+            runs.append([edge, 1])
+    kept = [r for k, r in enumerate(runs) if r[1] >= 3 or k in (0, len(runs) - 1)]
+    edges = [r[0] for k, r in enumerate(kept) if k == 0 or r[0] != kept[k - 1][0]]
+    for a, b in itertools.pairwise(edges):
+        frontier, seen = {a}, {a}
+        for _ in range(max_gap + 1):
+            frontier = {n for e in frontier for n in successors.get(e, ())} - seen
+            seen |= frontier
+            if b in frontier:
+                break
+        else:
+            return False
+    return True
+
+
+def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_map: LaneMap,
+            thresholds: FidelityThresholds) -> FidelityReport:
+    """The fidelity report of a built network (see the module docstring)."""
+    dev_mean, dev_max = _shape_deviation(scenario, lane_map, build, view)
+    num_links, num_kept = _links_preserved(build, view)
+    num_tracks, num_matched = _match_tracks(scenario, view, thresholds)
+    links_frac = num_kept / num_links if num_links else 1.0
+    tracks_frac = num_matched / num_tracks if num_tracks else math.nan
+    reasons = []
+    if not len(lane_map):
+        reasons.append("no WOMD lane became a SUMO lane")
+    if not dev_mean <= thresholds.max_dev_mean_m:
+        reasons.append(f"lane_shape_dev_mean_m {dev_mean:.3f} > {thresholds.max_dev_mean_m}")
+    if not dev_max <= thresholds.max_dev_max_m:
+        reasons.append(f"lane_shape_dev_max_m {dev_max:.3f} > {thresholds.max_dev_max_m}")
+    if links_frac < thresholds.min_links_preserved_frac:
+        reasons.append(f"links_preserved_frac {links_frac:.3f} < {thresholds.min_links_preserved_frac}")
+    if num_tracks and tracks_frac < thresholds.min_tracks_matched_frac:
+        reasons.append(f"tracks_matched_frac {tracks_frac:.3f} < {thresholds.min_tracks_matched_frac}")
+    junctions = [j for j in build["junction_ids"] if j in view.node_ids]
+    return FidelityReport(
+        scenario_id=scenario.scenario_id, accepted=not reasons, reasons=tuple(reasons),
+        num_womd_lanes=len(scenario.road_map.lanes), num_lanes_converted=len(lane_map),
+        lanes_dropped=tuple(build["dropped"]), num_edges=view.num_edges, num_junctions=len(junctions),
+        num_traffic_lights=view.num_traffic_lights, lane_shape_dev_mean_m=dev_mean,
+        lane_shape_dev_max_m=dev_max, num_links=num_links, num_links_preserved=num_kept,
+        links_preserved_frac=links_frac, num_tracks=num_tracks, num_tracks_matched=num_matched,
+        tracks_matched_frac=tracks_frac, signal_program_source=build["signal_program_source"],
+        netconvert_options=tuple(build["netconvert_options"]), warnings=tuple(build["warnings"]),
+        thresholds={k: getattr(thresholds, k) for k in thresholds.__dataclass_fields__})
+
+
+def empty_report(scenario: Scenario, build: Mapping[str, Any], reason: str,
+                 thresholds: FidelityThresholds) -> FidelityReport:
+    """The report of a map that yields no network at all (rejected, nothing built)."""
+    num_links = len(build["links"])
+    return FidelityReport(
+        scenario_id=scenario.scenario_id, accepted=False, reasons=(reason,),
+        num_womd_lanes=len(scenario.road_map.lanes), num_lanes_converted=0,
+        lanes_dropped=tuple(build["dropped"]), num_edges=0, num_junctions=0, num_traffic_lights=0,
+        lane_shape_dev_mean_m=math.nan, lane_shape_dev_max_m=math.nan, num_links=num_links,
+        num_links_preserved=0, links_preserved_frac=0.0 if num_links else 1.0, num_tracks=0,
+        num_tracks_matched=0, tracks_matched_frac=math.nan,
+        signal_program_source=build["signal_program_source"],
+        netconvert_options=tuple(build["netconvert_options"]), warnings=tuple(build["warnings"]),
+        thresholds={k: getattr(thresholds, k) for k in thresholds.__dataclass_fields__})

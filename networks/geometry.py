@@ -1,0 +1,157 @@
+"""Polyline geometry for the converter (pure numpy): lengths, projection, distances, crossings."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def dedupe_points(xy_m: np.ndarray, min_step_m: float = 0.01) -> np.ndarray:
+    """(P, D) -> (P', D) without consecutive points closer than ``min_step_m`` (last point kept)."""
+    if len(xy_m) < 2:
+        return xy_m
+    keep = [0]
+    for i in range(1, len(xy_m)):
+        if np.linalg.norm(xy_m[i, :2] - xy_m[keep[-1], :2]) >= min_step_m:
+            keep.append(i)
+    if keep[-1] != len(xy_m) - 1:
+        keep[-1] = len(xy_m) - 1
+    return xy_m[keep]
+
+
+def arc_length(xy_m: np.ndarray) -> np.ndarray:
+    """(P, 2) -> (P,) [m] cumulative arc length, starting at 0."""
+    steps = np.linalg.norm(np.diff(xy_m[:, :2], axis=0), axis=1)  # (P-1,)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def polyline_length(xy_m: np.ndarray) -> float:
+    return float(arc_length(xy_m)[-1]) if len(xy_m) > 1 else 0.0
+
+
+def point_at(xy_m: np.ndarray, s_m: float) -> np.ndarray:
+    """(2,) the point at arc length ``s_m`` (clamped to the polyline)."""
+    s = arc_length(xy_m)
+    return np.array([np.interp(s_m, s, xy_m[:, 0]), np.interp(s_m, s, xy_m[:, 1])])
+
+
+def resample(xy_m: np.ndarray, step_m: float) -> np.ndarray:
+    """(P, 2) -> (Q, 2) points at most ``step_m`` apart along the polyline, ends kept."""
+    s = arc_length(xy_m)
+    if s[-1] <= 0:
+        return xy_m[:1, :2].copy()
+    num = max(2, int(np.ceil(s[-1] / step_m)) + 1)
+    t = np.linspace(0.0, s[-1], num)
+    return np.column_stack([np.interp(t, s, xy_m[:, 0]), np.interp(t, s, xy_m[:, 1])])
+
+
+def project(points_m: np.ndarray, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest points of a polyline.
+
+    Args:
+        points_m: (N, 2) query points.
+        xy_m: (P, 2) polyline, P >= 1.
+
+    Returns:
+        distance (N,) [m], arc length of the foot point (N,) [m], signed lateral offset (N,) [m]
+        (positive left of the polyline direction).
+    """
+    pts = np.asarray(points_m, dtype=np.float64)[:, :2]
+    line = np.asarray(xy_m, dtype=np.float64)[:, :2]
+    if len(line) == 1:
+        d = np.linalg.norm(pts - line[0], axis=1)
+        return d, np.zeros(len(pts)), np.zeros(len(pts))
+    a, b = line[:-1], line[1:]  # (S, 2)
+    ab = b - a
+    len2 = np.maximum((ab**2).sum(axis=1), 1e-12)  # (S,)
+    ap = pts[:, None, :] - a[None, :, :]  # (N, S, 2)
+    t = np.clip((ap * ab[None]).sum(axis=2) / len2[None], 0.0, 1.0)  # (N, S)
+    foot = a[None] + t[..., None] * ab[None]  # (N, S, 2)
+    dist = np.linalg.norm(pts[:, None, :] - foot, axis=2)  # (N, S)
+    best = dist.argmin(axis=1)  # (N,)
+    rows = np.arange(len(pts))
+    seg_len = np.sqrt(len2)
+    s0 = np.concatenate([[0.0], np.cumsum(seg_len)])[:-1]
+    s_foot = s0[best] + t[rows, best] * seg_len[best]
+    cross = ab[best, 0] * ap[rows, best, 1] - ab[best, 1] * ap[rows, best, 0]
+    lateral = np.sign(cross) * dist[rows, best]
+    return dist[rows, best], s_foot, lateral
+
+
+def distance_to_polylines(points_m: np.ndarray, polylines: list[np.ndarray]) -> np.ndarray:
+    """(N,) [m] distance of each point to the nearest of several polylines (inf when none)."""
+    best = np.full(len(points_m), np.inf)
+    for line in polylines:
+        if len(line):
+            best = np.minimum(best, project(points_m, line)[0])
+    return best
+
+
+def decimate(xy_m: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keep points about ``step_m`` apart (ends kept). Returns the points and their indices."""
+    s = arc_length(xy_m)
+    keep = [0]
+    for i in range(1, len(xy_m) - 1):
+        if s[i] - s[keep[-1]] >= step_m:
+            keep.append(i)
+    if len(xy_m) > 1:
+        keep.append(len(xy_m) - 1)
+    index = np.asarray(keep)
+    return xy_m[index], index
+
+
+def crossings(a_m: np.ndarray, b_m: np.ndarray) -> list[tuple[np.ndarray, float, float]]:
+    """Proper crossings of two polylines.
+
+    Args:
+        a_m: (P, 2) polyline.
+        b_m: (Q, 2) polyline.
+
+    Returns:
+        (point (2,), fractional segment index along a, fractional segment index along b) per crossing.
+    """
+    if len(a_m) < 2 or len(b_m) < 2:
+        return []
+    p, r = a_m[:-1, None, :2], (a_m[1:] - a_m[:-1])[:, None, :2]  # (Sa, 1, 2)
+    q, s = b_m[None, :-1, :2], (b_m[1:] - b_m[:-1])[None, :, :2]  # (1, Sb, 2)
+    denom = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]  # (Sa, Sb)
+    qp = q - p  # (Sa, Sb, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]) / denom
+        u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / denom
+    hit = (np.abs(denom) > 1e-12) & (t >= 0) & (t < 1) & (u >= 0) & (u < 1)
+    out = []
+    for i, j in np.argwhere(hit):
+        point = a_m[i, :2] + t[i, j] * (a_m[i + 1, :2] - a_m[i, :2])
+        out.append((point, float(i + t[i, j]), float(j + u[i, j])))
+    return out
+
+
+def convex_hull(points_m: np.ndarray) -> np.ndarray:
+    """(N, 2) -> (H, 2) counter-clockwise hull (Andrew's monotone chain); may have < 3 points."""
+    pts = np.unique(np.round(np.asarray(points_m, dtype=np.float64)[:, :2], 3), axis=0)
+    if len(pts) < 3:
+        return pts
+
+    def cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+        return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+    lower: list[np.ndarray] = []
+    for point in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], point) <= 0:
+            lower.pop()
+        lower.append(point)
+    upper: list[np.ndarray] = []
+    for point in pts[::-1]:
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], point) <= 0:
+            upper.pop()
+        upper.append(point)
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def heading_change_rad(xy_m: np.ndarray) -> float:
+    """Signed change of direction from the first to the last segment, in (-pi, pi] (left positive)."""
+    if len(xy_m) < 3:
+        return 0.0
+    d0 = xy_m[1, :2] - xy_m[0, :2]
+    d1 = xy_m[-1, :2] - xy_m[-2, :2]
+    return float(np.arctan2(d0[0] * d1[1] - d0[1] * d1[0], d0 @ d1))
