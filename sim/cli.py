@@ -94,6 +94,38 @@ def _cmd_scenes_map(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# convert
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from networks.convert import ConversionError, convert_to_dir
+    from scenarios.womd import iter_scenarios
+
+    wanted = [args.scenario] if args.scenario else None
+    scenario = next(iter(iter_scenarios(args.path, scenario_ids=wanted)), None)
+    if scenario is None:
+        raise CliError(f"{args.path}: no scenario" + (f" with id {args.scenario!r}" if args.scenario else ""))
+    try:
+        report = convert_to_dir(scenario, args.out, cache_dir=args.cache_dir)
+    except ConversionError as error:
+        raise CliError(f"scenario {scenario.scenario_id}: {error}") from None
+    if args.json:
+        _print_json(report)
+    else:
+        verdict = "accepted" if report["accepted"] else "REJECTED: " + "; ".join(report["reasons"])
+        matched = report["tracks_matched_frac"]
+        matched_text = "n/a (no moving tracks)" if matched is None else f"{matched:.3f}"
+        sys.stdout.write(
+            f"{scenario.scenario_id} -> {args.out}: {verdict}\n"
+            f"  lane shape deviation mean {report['lane_shape_dev_mean_m']:.3f} m, "
+            f"max {report['lane_shape_dev_max_m']:.3f} m; links preserved {report['links_preserved_frac']:.3f}; "
+            f"tracks matched {matched_text}; junctions {report['num_junctions']}; "
+            f"lanes dropped {len(report['lanes_dropped'])}\n")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # run
 # --------------------------------------------------------------------------------------------
 
@@ -229,6 +261,14 @@ def build_parser() -> argparse.ArgumentParser:
     scene_map.add_argument("--out", required=True, help="output .tfrecord (.gz to compress)")
     scene_map.add_argument("--quiet", action="store_true", help="no progress bar")
     scene_map.set_defaults(handler=_cmd_scenes_map)
+
+    convert = commands.add_parser("convert", help="convert a scenario's map to a SUMO network with a fidelity report")
+    convert.add_argument("path", metavar="PATH")
+    convert.add_argument("--scenario", help="scenario id (default: the first)")
+    convert.add_argument("--out", required=True, metavar="DIR", help="writes .net.xml, .sumocfg, lane map, report.json")
+    convert.add_argument("--cache-dir", help="network cache (default $RISKMAP_CACHE_DIR or ~/.cache/riskmap/networks)")
+    convert.add_argument("--json", action="store_true", help="print the fidelity report as JSON")
+    convert.set_defaults(handler=_cmd_convert)
 
     run = commands.add_parser("run", help="run methods on scenes under a protocol into a results directory")
     run.add_argument("--protocol", default="open", help="open: the paper's open-loop log replay")

@@ -77,3 +77,17 @@ def test_render_writes_a_png(tmp_path) -> None:
     assert main(["render", str(path), "--scenario", "a", "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["render", str(path), "--scenario", "zzz", "--out", str(out)]) == 1
+
+
+@pytest.mark.sumo
+@pytest.mark.shared
+def test_convert_real_record_prints_the_fidelity_report(womd_record_path, tmp_path, capsys) -> None:
+    out = tmp_path / "net"
+    assert main(["convert", str(womd_record_path), "--out", str(out), "--json",
+                 "--cache-dir", str(tmp_path / "cache")]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["accepted"] is True
+    assert report["lane_shape_dev_mean_m"] <= 0.25 and report["lane_shape_dev_max_m"] <= 1.0
+    assert report["links_preserved_frac"] >= 0.95
+    for name in ("net.net.xml", "net.sumocfg", "lane_map.json", "report.json"):
+        assert (out / name).is_file()
