@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +32,7 @@ class ReferencePath:
         object.__setattr__(self, "s_m", s)
 
     @staticmethod
-    def from_points(xy_m: np.ndarray, min_spacing_m: float = 0.2, extend_m: float = 0.0) -> ReferencePath:
+    def from_points(xy_m: np.ndarray, min_spacing_m: float = 0.5, extend_m: float = 0.0) -> ReferencePath:
         """A path through ``xy_m`` (N, 2), dropping points closer than ``min_spacing_m`` to the last kept.
 
         ``extend_m`` extends the path straight past its last point (so a planner can keep driving
@@ -43,6 +45,8 @@ class ReferencePath:
         for p in points[1:]:
             if np.hypot(*(p - kept[-1])) >= min_spacing_m:
                 kept.append(p)
+        if len(kept) >= 2 and kept[-1] is not points[-1]:
+            kept[-1] = points[-1]  # end exactly where the points end
         if len(kept) < 2:
             raise ValueError(f"reference path: the points span less than {min_spacing_m} m")
         xy = np.array(kept)
@@ -65,31 +69,50 @@ class ReferencePath:
         delta = end - start
         return start + fraction * delta, np.arctan2(delta[..., 1], delta[..., 0])
 
-    def project(self, points_xy_m: np.ndarray, s_window_m: tuple[float, float] | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+    @cached_property
+    def _vertex_tree(self) -> Any:
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.xy_m)
+
+    def project(self, points_xy_m: np.ndarray, s_window_m: tuple[float, float] | None = None,
+                neighbours: int = 12) -> tuple[np.ndarray, np.ndarray]:
         """Arc length (N,) [m] and signed lateral offset (N,) [m, left positive] of each point.
 
-        ``s_window_m`` restricts the search to segments overlapping that arc-length window (faster,
-        and avoids matching a far part of a path that loops back).
+        Each point is projected onto the segments around its ``neighbours`` nearest path vertices
+        (a KD-tree query), keeping the closest foot. ``s_window_m`` keeps only vertices in that
+        arc-length window (so a path that loops back is not matched on its far part); a point none of
+        whose nearest vertices lies in the window is far from it: s NaN, lateral inf.
         """
         points = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
-        first, last = 0, len(self.s_m) - 1
+        if points.shape[0] == 0:
+            return np.zeros(0), np.zeros(0)
+        k = min(neighbours, len(self.s_m))
+        _, vertex = self._vertex_tree.query(points, k=k)  # (N, k)
+        vertex = vertex.reshape(points.shape[0], k)
+        fallback = np.zeros(points.shape[0], bool)
         if s_window_m is not None:
-            first = max(int(np.searchsorted(self.s_m, s_window_m[0], side="right")) - 1, 0)
-            last = min(int(np.searchsorted(self.s_m, s_window_m[1], side="left")) + 1, len(self.s_m) - 1)
-            last = max(last, first + 1)
-        start = self.xy_m[first:last]  # (G, 2)
-        delta = self.xy_m[first + 1:last + 1] - start  # (G, 2)
-        length2 = np.einsum("gd,gd->g", delta, delta)  # (G,)
-        rel = points[:, None, :] - start[None, :, :]  # (N, G, 2)
-        t = np.clip(np.einsum("ngd,gd->ng", rel, delta) / length2, 0.0, 1.0)  # (N, G)
-        foot = start[None] + t[..., None] * delta[None]  # (N, G, 2)
-        distance2 = np.sum((points[:, None, :] - foot) ** 2, axis=-1)  # (N, G)
+            inside = (self.s_m[vertex] >= s_window_m[0]) & (self.s_m[vertex] <= s_window_m[1])  # (N, k)
+            fallback = ~inside.any(axis=1)
+            vertex = np.where(inside, vertex, -1)
+        # Candidate segments: the one starting and the one ending at each vertex.
+        last = len(self.s_m) - 2
+        seg = np.concatenate([vertex, vertex - 1], axis=1)  # (N, 2k)
+        usable = (seg >= 0) & (seg <= last) & (np.concatenate([vertex, vertex], axis=1) >= 0)
+        seg = np.clip(seg, 0, last)
+        start = self.xy_m[seg]  # (N, 2k, 2)
+        delta = self.xy_m[seg + 1] - start  # (N, 2k, 2)
+        rel = points[:, None, :] - start  # (N, 2k, 2)
+        length2 = np.einsum("nkd,nkd->nk", delta, delta)  # (N, 2k)
+        t = np.clip(np.einsum("nkd,nkd->nk", rel, delta) / length2, 0.0, 1.0)  # (N, 2k)
+        offset = rel - t[..., None] * delta  # (N, 2k, 2) foot -> point
+        distance2 = np.where(usable, np.einsum("nkd,nkd->nk", offset, offset), np.inf)  # (N, 2k)
         best = np.argmin(distance2, axis=1)  # (N,)
         rows = np.arange(points.shape[0])
-        seg = best + first
-        s = self.s_m[seg] + t[rows, best] * np.sqrt(length2[best])
-        d = delta[best]
+        chosen = seg[rows, best]
+        s = self.s_m[chosen] + t[rows, best] * np.sqrt(length2[rows, best])
+        d = delta[rows, best]
         cross = d[:, 0] * rel[rows, best, 1] - d[:, 1] * rel[rows, best, 0]
         lateral = np.sign(cross) * np.sqrt(distance2[rows, best])
+        s[fallback], lateral[fallback] = np.nan, np.inf
         return s, lateral

@@ -132,8 +132,15 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
         agents.xy_m[:, :, None, 0] + cos[..., None] * local[:, None, :, 0] - sin[..., None] * local[:, None, :, 1],
         agents.xy_m[:, :, None, 1] + sin[..., None] * local[:, None, :, 0] + cos[..., None] * local[:, None, :, 1],
     ], axis=-1)  # (O, K, 4, 2)
-    s, lateral = path.project(corners.reshape(-1, 2), (s_now_m - ego_length_m, s_now_m + lookahead_m))
-    s, lateral = s.reshape(o, k, 4), lateral.reshape(o, k, 4)
+    # Centres first: only agents whose centre passes within reach of the path need their corners.
+    window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
+    _, centre_lateral = path.project(agents.xy_m.reshape(-1, 2), window)
+    near_path = np.abs(centre_lateral.reshape(o, k)) <= ego_width_m / 2 + lateral_margin_m + np.hypot(*half.T)[:, None]
+    s = np.full((o, k, 4), np.nan)
+    lateral = np.full((o, k, 4), np.inf)
+    if near_path.any():
+        s_near, lateral_near = path.project(corners[near_path].reshape(-1, 2), window)
+        s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
     reach = ego_width_m / 2 + lateral_margin_m
     near = np.abs(lateral) <= reach  # (O, K, 4)
     straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
