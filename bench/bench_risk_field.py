@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--baseline-repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")
     args = parser.parse_args(argv)
     problem = make_problem(args.seed)
     config = RiskFieldConfig()

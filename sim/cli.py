@@ -224,7 +224,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         raise CliError(f"unknown benchmark {args.name!r}; known: {known}")
     namespace = runpy.run_path(str(scripts[args.name]), run_name="riskmap_bench")
     result = namespace["main"](list(args.bench_args))
-    return int(result or 0)
+    return result if isinstance(result, int) else EXIT_OK
 
 
 # --------------------------------------------------------------------------------------------

@@ -8,8 +8,11 @@ forkserver workers, never threads). Positions and headings cross the boundary th
 
 from __future__ import annotations
 
+import itertools
+import math
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
@@ -30,6 +33,101 @@ def _libsumo() -> Any:
     import libsumo
 
     return libsumo
+
+
+def sumo_version() -> str:
+    """The version string of the libsumo in use, e.g. ``SUMO 1.28.0``."""
+    return str(_libsumo().getVersion()[1])
+
+
+def libsumo_errors() -> tuple[type[BaseException], ...]:
+    """The exception types libsumo raises (for callers that must not import libsumo themselves)."""
+    libsumo = _libsumo()
+    return tuple(e for e in (getattr(libsumo, "TraCIException", None), getattr(libsumo, "FatalTraCIError", None))
+                 if isinstance(e, type))
+
+
+STRAIGHT_LIMIT_DEG = 40.0  # [deg] |heading change| below this through a junction is a straight movement
+
+
+@dataclass(frozen=True)
+class SumoRoute:
+    """A route of the network from a source edge to a sink edge.
+
+    Attributes:
+        edges: SUMO edge ids, first to last (no internal edges).
+        turns: one of ``left``, ``straight``, ``right`` per junction passed (len(edges) - 1).
+    """
+
+    edges: tuple[str, ...]
+    turns: tuple[str, ...]
+
+    @property
+    def kind(self) -> str:
+        """``left`` if the route turns left anywhere, else ``right`` if it turns right, else ``straight``."""
+        for kind in ("left", "right"):
+            if kind in self.turns:
+                return kind
+        return "straight"
+
+
+@dataclass(frozen=True)
+class VehicleTypeSpec:
+    """A SUMO vehicle type (Krauss car-following) with its driver imperfection.
+
+    Attributes:
+        type_id: SUMO vType id.
+        length_m, width_m, height_m: [m] body size.
+        sigma: Krauss driver imperfection in [0, 1].
+        speed_factor: mean of the per-vehicle factor on the lane speed limit.
+        speed_dev: standard deviation of that factor (SUMO samples it per vehicle with its seed).
+        impatience: [0, 1], willingness to force right of way after waiting.
+        tau_s: [s] desired time headway.
+        min_gap_m: [m] standstill gap.
+        accel_mps2, decel_mps2: [m/s^2] comfortable acceleration and deceleration.
+    """
+
+    type_id: str
+    length_m: float = 4.5
+    width_m: float = 1.8
+    height_m: float = 1.5
+    sigma: float = 0.5
+    speed_factor: float = 1.0
+    speed_dev: float = 0.1
+    impatience: float = 0.0
+    tau_s: float = 1.0
+    min_gap_m: float = 2.5
+    accel_mps2: float = 2.6
+    decel_mps2: float = 4.5
+
+    def __post_init__(self) -> None:
+        if not self.type_id:
+            raise ValueError("VehicleTypeSpec.type_id must be non-empty")
+        for name in ("length_m", "width_m", "height_m", "speed_factor", "tau_s", "accel_mps2", "decel_mps2"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"vehicle type {self.type_id}: {name} must be > 0, got {value}")
+        for name in ("sigma", "impatience"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or not 0 <= value <= 1:
+                raise ValueError(f"vehicle type {self.type_id}: {name} must be in [0, 1], got {value}")
+        for name in ("speed_dev", "min_gap_m"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"vehicle type {self.type_id}: {name} must be >= 0, got {value}")
+
+
+def _heading_deg(shape: Sequence[tuple[float, float]], at_end: bool) -> float:
+    """[deg] CCW from +x of a lane shape's last (``at_end``) or first segment."""
+    (x0, y0), (x1, y1) = (shape[-2], shape[-1]) if at_end else (shape[0], shape[1])
+    return math.degrees(math.atan2(y1 - y0, x1 - x0))
+
+
+def _turn_name(delta_deg: float) -> str:
+    delta = (delta_deg + 180.0) % 360.0 - 180.0
+    if abs(delta) < STRAIGHT_LIMIT_DEG:
+        return "straight"
+    return "left" if delta > 0 else "right"
 
 
 def _sumo_home() -> str:
@@ -69,6 +167,7 @@ class SumoSimulation:
                       "--seed", str(int(seed)), "--no-step-log", "true", "--no-warnings", "true",
                       "--collision.action", "warn", "--time-to-teleport", "-1", *extra_args]
         self._open = False
+        self._subscribing = False
         self.start()
 
     def start(self) -> None:
@@ -113,8 +212,12 @@ class SumoSimulation:
         return float(self._check_open().simulation.getTime())
 
     def step(self) -> None:
-        """Advance one step."""
-        self._check_open().simulationStep()
+        """Advance one step (and subscribe the vehicles that departed, after ``subscribe_vehicles``)."""
+        libsumo = self._check_open()
+        libsumo.simulationStep()
+        if self._subscribing:
+            for vehicle_id in libsumo.simulation.getDepartedIDList():
+                libsumo.vehicle.subscribe(vehicle_id, list(_state_vars(libsumo).values()))
 
     def add_vehicle(self, vehicle_id: str, route_edges: Sequence[str], depart_lane: int = 0,
                     depart_pos_m: float = 0.0, depart_speed_mps: float = 0.0,
@@ -170,3 +273,184 @@ class SumoSimulation:
                 "vel_mps": sumo_velocity_to_womd(speed, angle).reshape(-1, 2), "speed_mps": speed,
                 "length_m": length, "width_m": width,
                 "lane_ids": np.array([v.getLaneID(i) for i in ids], dtype=object)}
+
+    # ----------------------------------------------------------------------------------------
+    # Demand, signals and bulk state reads (the scene corpus)
+    # ----------------------------------------------------------------------------------------
+
+    def enumerate_routes(self) -> tuple[SumoRoute, ...]:
+        """Every route from a source edge (no incoming connection) to a sink edge (no outgoing one).
+
+        Routes come from SUMO's own router (``simulation.findRoute``); turns are classified from the
+        heading change between consecutive edges' lane shapes (SUMO's link direction letters are
+        unreliable on converted junction shapes). Order: by source, then sink, in network file order.
+        """
+        libsumo = self._check_open()
+        edges = [e for e in libsumo.edge.getIDList() if not e.startswith(":")]
+        successors: dict[str, set[str]] = {e: set() for e in edges}
+        has_incoming: set[str] = set()
+        for edge in edges:
+            for index in range(libsumo.edge.getLaneNumber(edge)):
+                for link in libsumo.lane.getLinks(f"{edge}_{index}"):
+                    target = libsumo.lane.getEdgeID(link[0])
+                    successors[edge].add(target)
+                    has_incoming.add(target)
+        sources = [e for e in edges if e not in has_incoming and successors[e]]
+        sinks = [e for e in edges if not successors[e] and e in has_incoming]
+        shape_end = {e: _heading_deg(libsumo.lane.getShape(f"{e}_0"), True) for e in edges}
+        shape_start = {e: _heading_deg(libsumo.lane.getShape(f"{e}_0"), False) for e in edges}
+        routes = []
+        for source in sources:
+            for sink in sinks:
+                try:
+                    found = tuple(libsumo.simulation.findRoute(source, sink).edges)
+                except libsumo.TraCIException:
+                    continue
+                if len(found) < 2:
+                    continue
+                turns = tuple(_turn_name(shape_start[b] - shape_end[a]) for a, b in itertools.pairwise(found))
+                routes.append(SumoRoute(found, turns))
+        return tuple(routes)
+
+    def edge_lane_count(self, edge_id: str) -> int:
+        libsumo = self._check_open()
+        try:
+            return int(libsumo.edge.getLaneNumber(edge_id))
+        except libsumo.TraCIException as error:
+            raise SumoError(f"edge {edge_id}: {error}") from error
+
+    def add_vehicle_type(self, spec: VehicleTypeSpec) -> None:
+        """Define a vehicle type (a copy of SUMO's default passenger car with ``spec``'s values)."""
+        libsumo = self._check_open()
+        vt = libsumo.vehicletype
+        try:
+            vt.copy("DEFAULT_VEHTYPE", spec.type_id)
+            vt.setLength(spec.type_id, spec.length_m)
+            vt.setWidth(spec.type_id, spec.width_m)
+            vt.setHeight(spec.type_id, spec.height_m)
+            vt.setImperfection(spec.type_id, spec.sigma)
+            vt.setSpeedFactor(spec.type_id, spec.speed_factor)
+            vt.setSpeedDeviation(spec.type_id, spec.speed_dev)
+            vt.setImpatience(spec.type_id, spec.impatience)
+            vt.setTau(spec.type_id, spec.tau_s)
+            vt.setMinGap(spec.type_id, spec.min_gap_m)
+            vt.setAccel(spec.type_id, spec.accel_mps2)
+            vt.setDecel(spec.type_id, spec.decel_mps2)
+        except libsumo.TraCIException as error:
+            raise SumoError(f"vehicle type {spec.type_id}: {error}") from error
+
+    def add_route(self, route_id: str, route_edges: Sequence[str]) -> None:
+        libsumo = self._check_open()
+        try:
+            libsumo.route.add(route_id, list(route_edges))
+        except libsumo.TraCIException as error:
+            raise SumoError(f"route {route_id}: {error}") from error
+
+    def schedule_vehicle(self, vehicle_id: str, route_id: str, depart_s: float, vtype: str,
+                         depart_lane: str = "best", depart_speed: str = "max") -> None:
+        """Queue a vehicle on a route added with ``add_route`` for insertion at ``depart_s`` (or later).
+
+        SUMO inserts it when there is room (delaying it otherwise); lane and speed use SUMO's
+        departure keywords (``best``: the lane with the longest continuation of the route).
+        """
+        libsumo = self._check_open()
+        if not math.isfinite(depart_s) or depart_s < 0:
+            raise ValueError(f"vehicle {vehicle_id}: depart_s must be >= 0, got {depart_s}")
+        try:
+            libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart=f"{depart_s:.1f}",
+                                departLane=depart_lane, departSpeed=depart_speed)
+        except libsumo.TraCIException as error:
+            raise SumoError(f"vehicle {vehicle_id}: SUMO refused it: {error}") from error
+
+    def subscribe_vehicles(self) -> None:
+        """Subscribe every vehicle in the network to its state, and from now on each one as it departs."""
+        libsumo = self._check_open()
+        for vehicle_id in libsumo.vehicle.getIDList():
+            libsumo.vehicle.subscribe(vehicle_id, list(_state_vars(libsumo).values()))
+        self._subscribing = True
+
+    def subscribed_states(self) -> dict[str, np.ndarray]:
+        """``vehicle_states`` (plus ``height_m``) from the subscriptions of ``subscribe_vehicles``.
+
+        One bulk read per step instead of seven getters per vehicle; vehicles in the network that
+        were never subscribed are missing, so call ``subscribe_vehicles`` first.
+        """
+        libsumo = self._check_open()
+        results = libsumo.vehicle.getAllSubscriptionResults()
+        var = _state_vars(libsumo)
+        ids = sorted(results)
+        rows = [results[i] for i in ids]
+        front = np.array([r[var["position"]] for r in rows], dtype=np.float64).reshape(-1, 2)  # (V, 2)
+        angle = np.array([r[var["angle"]] for r in rows], dtype=np.float64)
+        speed = np.array([r[var["speed"]] for r in rows], dtype=np.float64)
+        length = np.array([r[var["length"]] for r in rows], dtype=np.float64)
+        width = np.array([r[var["width"]] for r in rows], dtype=np.float64)
+        height = np.array([r[var["height"]] for r in rows], dtype=np.float64)
+        centre, yaw = self.frame.sumo_pose_to_womd_box(front, angle, length)
+        return {"ids": np.array(ids, dtype=object), "xy_m": centre.reshape(-1, 2), "yaw_rad": yaw,
+                "vel_mps": sumo_velocity_to_womd(speed, angle).reshape(-1, 2), "speed_mps": speed,
+                "length_m": length, "width_m": width, "height_m": height,
+                "lane_ids": np.array([r[var["lane"]] for r in rows], dtype=object)}
+
+    def traffic_light_ids(self) -> tuple[str, ...]:
+        return tuple(self._check_open().trafficlight.getIDList())
+
+    def controlled_links(self, tl_id: str) -> tuple[tuple[tuple[str, str, str], ...], ...]:
+        """Per link index of ``tl_id``'s state string: its (from lane, to lane, via internal lane) triples."""
+        libsumo = self._check_open()
+        try:
+            return tuple(tuple(tuple(link) for link in links)
+                         for links in libsumo.trafficlight.getControlledLinks(tl_id))
+        except libsumo.TraCIException as error:
+            raise SumoError(f"traffic light {tl_id}: {error}") from error
+
+    def signal_state(self, tl_id: str) -> str:
+        """The current link states of ``tl_id`` (one of ``GgyYrRusoO`` per link index)."""
+        return str(self._check_open().trafficlight.getRedYellowGreenState(tl_id))
+
+    def signal_program_states(self, tl_id: str) -> tuple[str, ...]:
+        """The state strings of the phases of ``tl_id``'s current program."""
+        libsumo = self._check_open()
+        current = libsumo.trafficlight.getProgram(tl_id)
+        for logic in libsumo.trafficlight.getAllProgramLogics(tl_id):
+            if logic.programID == current:
+                return tuple(phase.state for phase in logic.phases)
+        return ()
+
+    def set_signal_program(self, tl_id: str, phases: Sequence[tuple[float, str]],
+                           program_id: str = "riskmap") -> None:
+        """Replace ``tl_id``'s program by a static cycle of (duration [s], state) phases, from its first.
+
+        Raises:
+            ValueError: no phase, a non-positive duration or a state of the wrong length.
+            SumoError: SUMO refused the program.
+        """
+        libsumo = self._check_open()
+        if not phases:
+            raise ValueError(f"traffic light {tl_id}: a program needs at least one phase")
+        num_links = len(libsumo.trafficlight.getRedYellowGreenState(tl_id))
+        for duration_s, state in phases:
+            if not math.isfinite(duration_s) or duration_s <= 0:
+                raise ValueError(f"traffic light {tl_id}: phase duration must be > 0, got {duration_s}")
+            if len(state) != num_links:
+                raise ValueError(f"traffic light {tl_id}: phase state {state!r} has {len(state)} links, "
+                                 f"the light controls {num_links}")
+        try:
+            logic = libsumo.trafficlight.Logic(
+                program_id, 0, 0, [libsumo.trafficlight.Phase(float(d), s) for d, s in phases])
+            libsumo.trafficlight.setProgramLogic(tl_id, logic)
+            libsumo.trafficlight.setProgram(tl_id, program_id)
+        except libsumo.TraCIException as error:
+            raise SumoError(f"traffic light {tl_id}: SUMO refused the program: {error}") from error
+
+    def collision_count(self) -> int:
+        """Vehicles involved in a collision in the last step."""
+        return int(self._check_open().simulation.getCollidingVehiclesNumber())
+
+
+
+def _state_vars(libsumo: Any) -> dict[str, int]:
+    """libsumo's variable ids of the subscribed vehicle state."""
+    return {"position": libsumo.VAR_POSITION, "angle": libsumo.VAR_ANGLE, "speed": libsumo.VAR_SPEED,
+            "length": libsumo.VAR_LENGTH, "width": libsumo.VAR_WIDTH, "height": libsumo.VAR_HEIGHT,
+            "lane": libsumo.VAR_LANE_ID}
