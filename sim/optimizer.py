@@ -1,0 +1,716 @@
+"""Risk-aware speed optimizer along a fixed reference path (paper, Method, "Driving Strategy").
+
+The planner owns the geometry; this module sees only numbers along the path's arc length ``s``.
+Over K steps of ``dt_s`` it chooses the speeds ``v_1..v_K`` minimising the paper's cost
+
+    C = w1 * sum_i (v_i - v_{i-1})^2          C_smooth (v_0 is the current speed)
+      + w2 * sum_i (s_i - s_des_i)^2          C_reach: (d_i - d_desired)^2
+      + w3 * sum_i R(s_i) * v_i^2             C_risk: occlusion risk along the path
+      + w4 * sum_i exp(-d_i / L)              C_collision: d_i = obstacle_s_i - s_i - margin, nearest
+                                              visible obstacle ahead at step i (none: no term)
+
+subject to 0 <= v_i <= min(v_max, speed limit_i), a_min <= (v_i - v_{i-1}) / dt <= a_max and
+s_i <= min(path end, stop line_i). Positions follow the trapezoidal rule
+``s_i = s_{i-1} + dt (v_{i-1} + v_i) / 2`` (exact for piecewise-constant acceleration), so the problem in
+x = [v_1..v_K, s_1..s_K] is a sparse QP except for R(s) and exp(-d). Those are handled by sequential
+convexification: each SQP iteration evaluates R_i at the previous iterate's positions and replaces
+exp(-d) by its second-order expansion there (convex, since exp is convex), then solves the QP with OSQP.
+Its fixed point treats R as given at the plan's positions (the slope dR/ds is not optimised over).
+
+The QP structure (sparsity of P and A, and how their numbers follow from a parameter vector) is built
+once with CasADi; one ``osqp.OSQP`` object is set up once; each solve only evaluates the numbers into
+preallocated buffers, updates OSQP and solves warm-started from the previous plan shifted by one step.
+casadi and osqp are imported lazily, inside :class:`SpeedOptimizer`, so ``import sim`` stays light.
+
+Reach target (d_desired): with ``desired_speed_mps``, ``s_des_i`` is where the ego would be if it went
+from its current speed to the desired speed at ``reach_accel_mps2`` / ``reach_decel_mps2``, never above
+the speed bound; any target is capped at the hard position bound (path end, stop line).
+
+Obstacles are yielded to: the convex collision term keeps the ego behind an obstacle's arc length; it
+cannot choose to pass ahead of a crossing one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PRESETS", "STATUSES", "OptimizerConfig", "QpData", "SpeedOptimizer", "SpeedProblem",
+           "SpeedSolution", "braking_speeds"]
+
+SOLVED = "solved"
+SOLVED_INACCURATE = "solved_inaccurate"
+FALLBACK_INFEASIBLE = "fallback_infeasible"
+FALLBACK_FAILED = "fallback_failed"
+FALLBACK_NONFINITE = "fallback_nonfinite"
+FALLBACK_BOUNDS = "fallback_bounds"
+STATUSES = (SOLVED, SOLVED_INACCURATE, FALLBACK_INFEASIBLE, FALLBACK_FAILED, FALLBACK_NONFINITE,
+            FALLBACK_BOUNDS)
+
+_FAR_M = 1.0e9  # [m] stand-in arc length for "no obstacle": exp(-d) underflows to exactly 0
+_INF = 1.0e30  # OSQP_INFTY
+_BRAKE_SLACK_M = 1.0e-3  # [m] room left past the hard-braking position when a bound is relaxed to it
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """Speed optimizer settings: horizon, vehicle limits, cost weights (paper w1..w4), OSQP tolerances.
+
+    Attributes:
+        horizon_steps: K, number of planned steps after now [-].
+        dt_s: step length [s].
+        v_max_mps: speed cap on top of the problem's speed limit [m/s].
+        a_min_mps2: hardest braking, < 0 [m/s^2].
+        a_max_mps2: strongest acceleration, > 0 [m/s^2].
+        a_comfort_mps2: comfortable braking of the fallback profile, in [a_min, 0) [m/s^2].
+        reach_accel_mps2: acceleration that builds the reach target from a desired speed, > 0 [m/s^2].
+        reach_decel_mps2: deceleration that builds the reach target from a desired speed, < 0 [m/s^2].
+        w_smooth: w1, weight of sum (v_{i+1} - v_i)^2 [1/(m/s)^2].
+        w_reach: w2, weight of sum (d_i - d_desired)^2 [1/m^2].
+        w_risk: w3, weight of sum R_i v_i^2 [1/(m/s)^2].
+        w_collision: w4, weight of sum exp(-d_t / collision_scale_m) [-].
+        collision_scale_m: L, the length that d is measured in: exp(-d / L) [m].
+        collision_exponent_max: cap on -d / L where the SQP expands exp(-d / L); beyond it the expansion
+            at the cap is used, which keeps the QP well scaled far past an obstacle [-].
+        safety_margin_m: margin subtracted from an obstacle's arc length before d is measured [m].
+        sqp_iterations: maximum number of convexify-and-solve iterations per warm-started solve [-].
+        sqp_iterations_cold: the same for a solve with no previous plan to start from, whose first
+            linearisation point (constant speed) is usually far from the answer [-].
+        sqp_tol_m: stop iterating once no position moved more than this between iterations [m].
+        eps_abs: OSQP absolute tolerance [-].
+        eps_rel: OSQP relative tolerance [-].
+        max_iter: OSQP iteration cap per QP [-].
+        adaptive_rho_interval: OSQP iterations between step-size updates; fixed (not OSQP's timing-based
+            0) so that solves are deterministic [-].
+        check_dualgap: OSQP 1.x's extra duality-gap termination test; off, as in OSQP 0.6, it stops
+            degenerate QPs (stopped at a bound) in about half the iterations [-].
+        bound_tol_mps: speed-bound violation accepted after a solve [m/s].
+        bound_tol_mps2: acceleration-bound violation accepted after a solve [m/s^2].
+        bound_tol_m: position-bound violation accepted after a solve [m].
+        warm_start: start each solve from the previous plan shifted by one step [-].
+    """
+
+    horizon_steps: int = 40
+    dt_s: float = 0.1
+    v_max_mps: float = 25.0
+    a_min_mps2: float = -6.0
+    a_max_mps2: float = 2.5
+    a_comfort_mps2: float = -3.0
+    reach_accel_mps2: float = 1.5
+    reach_decel_mps2: float = -2.0
+    w_smooth: float = 50.0
+    w_reach: float = 0.1
+    w_risk: float = 0.5
+    w_collision: float = 50.0
+    collision_scale_m: float = 1.0
+    collision_exponent_max: float = 5.0
+    safety_margin_m: float = 2.0
+    sqp_iterations: int = 3
+    sqp_iterations_cold: int = 10
+    sqp_tol_m: float = 1e-3
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 4000
+    adaptive_rho_interval: int = 25
+    check_dualgap: bool = False
+    bound_tol_mps: float = 0.05
+    bound_tol_mps2: float = 0.2
+    bound_tol_m: float = 0.05
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("horizon_steps", "sqp_iterations", "sqp_iterations_cold", "max_iter",
+                     "adaptive_rho_interval"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"OptimizerConfig.{name}: must be an integer >= 1, got {value!r}")
+        positive = ("dt_s", "v_max_mps", "a_max_mps2", "reach_accel_mps2", "collision_scale_m", "sqp_tol_m",
+                    "eps_abs", "eps_rel", "bound_tol_mps", "bound_tol_mps2", "bound_tol_m")
+        non_negative = ("w_smooth", "w_reach", "w_risk", "w_collision", "safety_margin_m",
+                        "collision_exponent_max")
+        negative = ("a_min_mps2", "a_comfort_mps2", "reach_decel_mps2")
+        checks = ((positive, lambda x: x > 0, "> 0"), (non_negative, lambda x: x >= 0, ">= 0"),
+                  (negative, lambda x: x < 0, "< 0"))
+        for names, test, wanted in checks:
+            for name in names:
+                value = getattr(self, name)
+                number = isinstance(value, int | float | np.number) and not isinstance(value, bool)
+                if not number or not np.isfinite(value) or not test(value):
+                    raise ValueError(f"OptimizerConfig.{name}: must be finite and {wanted}, got {value!r}")
+        if self.a_comfort_mps2 < self.a_min_mps2:
+            raise ValueError(f"OptimizerConfig.a_comfort_mps2 ({self.a_comfort_mps2}) is harder than "
+                             f"a_min_mps2 ({self.a_min_mps2})")
+
+    @staticmethod
+    def preset(name: str) -> OptimizerConfig:
+        """A named configuration (see :data:`PRESETS`); unknown names raise ValueError."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown OptimizerConfig preset {name!r}; known: {sorted(PRESETS)}")
+        return PRESETS[name]
+
+
+PRESETS: dict[str, OptimizerConfig] = {
+    "default": OptimizerConfig(),
+    "long_horizon": OptimizerConfig(horizon_steps=80),
+    "no_risk": OptimizerConfig(w_risk=0.0),
+    "cautious": OptimizerConfig(w_risk=1.5, safety_margin_m=3.0, a_max_mps2=1.5),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class SpeedProblem:
+    """One planning instant along the reference path, as numbers (the planner builds it).
+
+    Horizon step k = 1..K is at time ``t_k = k * dt_s`` after now; array column ``k - 1`` belongs to it.
+    Exactly one of ``desired_speed_mps`` and ``s_desired_m`` gives the reach target.
+
+    Attributes:
+        s0_m: ego arc length now [m].
+        v0_mps: ego speed now, >= 0 [m/s].
+        path_length_m: arc length where the reference path ends; the ego never plans past it [m].
+        desired_speed_mps: cruise speed that builds the reach target, >= 0 [m/s], or None.
+        s_desired_m: (K,) float64 [m] absolute reach target d_desired per step, or None.
+        speed_limit_mps: () or (K,) float64 [m/s] hard speed limit per step (inf: none), >= 0.
+        risk_s_m: (M,) float64 [m] strictly increasing arc lengths where the risk is sampled.
+        risk_values: (M,) float64 [-] risk R(s) >= 0 at ``risk_s_m``; linearly interpolated, held constant
+            outside; M = 0 means no risk.
+        obstacle_s_m: (O, K) float64 [m] nearest arc length obstacle o occupies on the path at step k
+            (NaN: not on the path), or None. Entries behind the ego's current arc length are ignored; per
+            step the nearest remaining one enters the collision term.
+        stop_s_m: (K,) float64 [m] hard do-not-pass arc length per step (NaN: none), or None.
+    """
+
+    s0_m: float
+    v0_mps: float
+    path_length_m: float
+    desired_speed_mps: float | None = None
+    s_desired_m: np.ndarray | None = None
+    speed_limit_mps: np.ndarray | float = np.inf
+    risk_s_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    risk_values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_s_m: np.ndarray | None = None
+    stop_s_m: np.ndarray | None = None
+    _horizon_steps: int | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("s0_m", "v0_mps", "path_length_m"):
+            value = _scalar(getattr(self, name), f"SpeedProblem.{name}")
+            object.__setattr__(self, name, value)
+        if self.v0_mps < 0:
+            raise ValueError(f"SpeedProblem.v0_mps: must be >= 0, got {self.v0_mps}")
+        if (self.desired_speed_mps is None) == (self.s_desired_m is None):
+            raise ValueError("SpeedProblem: give exactly one of desired_speed_mps and s_desired_m")
+        if self.desired_speed_mps is not None:
+            value = _scalar(self.desired_speed_mps, "SpeedProblem.desired_speed_mps")
+            if value < 0:
+                raise ValueError(f"SpeedProblem.desired_speed_mps: must be >= 0, got {value}")
+            object.__setattr__(self, "desired_speed_mps", value)
+        lengths = {}
+        if self.s_desired_m is not None:
+            lengths["s_desired_m"] = _array(self, "s_desired_m", 1).shape[0]
+        limit = _array(self, "speed_limit_mps", None, allow_inf=True)
+        if limit.ndim > 1:
+            raise ValueError(f"SpeedProblem.speed_limit_mps: expected a scalar or shape (K,), "
+                             f"got {limit.shape}")
+        if limit.ndim == 1:
+            lengths["speed_limit_mps"] = limit.shape[0]
+        if np.any(np.isnan(limit)) or np.any(limit < 0):
+            raise ValueError("SpeedProblem.speed_limit_mps: must be >= 0 (inf for none), got NaN or < 0")
+        risk_s = _array(self, "risk_s_m", 1)
+        risk_values = _array(self, "risk_values", 1)
+        if risk_s.shape != risk_values.shape:
+            raise ValueError(f"SpeedProblem.risk_values: shape {risk_values.shape} differs from risk_s_m "
+                             f"shape {risk_s.shape}")
+        if risk_s.size > 1 and np.any(np.diff(risk_s) <= 0):
+            raise ValueError("SpeedProblem.risk_s_m: must be strictly increasing")
+        if np.any(risk_values < 0):
+            raise ValueError("SpeedProblem.risk_values: must be >= 0")
+        if self.obstacle_s_m is not None:
+            obstacles = _array(self, "obstacle_s_m", 2, allow_nan=True)
+            lengths["obstacle_s_m"] = obstacles.shape[1]
+        if self.stop_s_m is not None:
+            lengths["stop_s_m"] = _array(self, "stop_s_m", 1, allow_nan=True).shape[0]
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"SpeedProblem: horizon lengths disagree: {lengths}")
+        object.__setattr__(self, "_horizon_steps", int(next(iter(lengths.values()))) if lengths else None)
+
+    def horizon_steps(self) -> int | None:
+        """K implied by the per-step arrays, or None when every per-step input is a scalar."""
+        return self._horizon_steps
+
+
+@dataclass(frozen=True, eq=False)
+class SpeedSolution:
+    """A planned speed profile over the horizon, or the fallback braking profile.
+
+    Attributes:
+        t_s: (K,) float64 [s] time of each step after now, ``k * dt_s``.
+        s_m: (K,) float64 [m] absolute arc length at each step.
+        v_mps: (K,) float64 [m/s] speed at each step, >= 0.
+        a_mps2: (K,) float64 [m/s^2] acceleration over the step ending at ``t_s`` (v_k - v_{k-1}) / dt.
+        status: one of :data:`STATUSES`; "fallback_*" means the braking profile was returned.
+        ok: True when the profile is an optimizer solution that satisfies every bound.
+        solve_time_s: wall time of the whole ``solve`` call [s].
+        iterations: SQP iterations whose QP solution was accepted [-].
+        admm_iterations: OSQP iterations summed over the SQP iterations [-].
+        cost: the paper's cost C of the returned profile, with the exact exp term [-].
+    """
+
+    t_s: np.ndarray
+    s_m: np.ndarray
+    v_mps: np.ndarray
+    a_mps2: np.ndarray
+    status: str
+    ok: bool
+    solve_time_s: float
+    iterations: int
+    admm_iterations: int
+    cost: float
+
+    def __post_init__(self) -> None:
+        shape = np.shape(self.t_s)
+        for name in ("s_m", "v_mps", "a_mps2"):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"SpeedSolution.{name}: shape {np.shape(getattr(self, name))} differs from "
+                                 f"t_s shape {shape}")
+        if self.status not in STATUSES:
+            raise ValueError(f"SpeedSolution.status: unknown status {self.status!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class QpData:
+    """The numbers of one QP ``min 0.5 x'Px + q'x  s.t.  l <= Ax <= u`` with x = [v_1..v_K, s_1..s_K - s0].
+
+    Attributes:
+        P: (2K, 2K) scipy.sparse.csc_matrix, upper triangle, fixed sparsity.
+        q: (2K,) float64.
+        A: (4K, 2K) scipy.sparse.csc_matrix, fixed sparsity; rows: dynamics, acceleration, speed, position.
+        l: (4K,) float64 (-1e30 for none).
+        u: (4K,) float64 (1e30 for none).
+    """
+
+    P: Any
+    q: np.ndarray
+    A: Any
+    l: np.ndarray  # noqa: E741 (OSQP's name)
+    u: np.ndarray
+
+
+class SpeedOptimizer:
+    """The paper's risk-aware speed QP: structure built once with CasADi, solved with one OSQP object.
+
+    Not thread-safe: it keeps the previous solution for warm starts. ``reset()`` forgets it.
+    """
+
+    def __init__(self, config: OptimizerConfig | None = None) -> None:
+        self.config = OptimizerConfig() if config is None else config
+        self._structure_builds = 0
+        self._osqp_setups = 0
+        self._build_structure()
+        self._setup_osqp()
+        self.reset()
+
+    @property
+    def structure_builds(self) -> int:
+        """How many times the CasADi QP structure was built (1 for the optimizer's lifetime)."""
+        return self._structure_builds
+
+    @property
+    def osqp_setups(self) -> int:
+        """How many times an OSQP solver was set up (1 for the optimizer's lifetime)."""
+        return self._osqp_setups
+
+    def reset(self) -> None:
+        """Forget the previous solution: the next solve starts cold."""
+        self._prev_x: np.ndarray | None = None
+        self._prev_y: np.ndarray | None = None
+        self._prev_s0_m = 0.0
+
+    # ----------------------------------------------------------------------------------------------------
+    # Structure, built once.
+
+    def _build_structure(self) -> None:
+        """Symbolic QP in x = [v; s - s0] and three CasADi Functions that fill preallocated buffers.
+
+        ``problem``: raw parameters -> reach target and position bound (once per solve);
+        ``qp``: parameters -> the numbers of P, q, A, l, u (once per SQP iteration);
+        ``profile``: candidate speeds -> clipped profile, bound checks and the exact cost (per iterate).
+        """
+        import casadi as ca
+        import scipy.sparse as sp
+
+        cfg = self.config
+        k, dt, scale = cfg.horizon_steps, cfg.dt_s, cfg.collision_scale_m
+        t = ca.DM(dt * np.arange(1, k + 1))  # (K,) [s]
+        # Raw parameters, filled by _prepare and per iteration.
+        v0, v_des, explicit, s0 = (ca.SX.sym(name) for name in ("v0", "v_des", "explicit", "s0"))
+        s_des_given = ca.SX.sym("s_des_given", k)  # (K,) [m] relative reach target when explicit = 1
+        risk = ca.SX.sym("risk", k)  # (K,) [-] R at the linearisation point (at the iterate in profile)
+        s_bar = ca.SX.sym("s_bar", k)  # (K,) [m] relative linearisation point
+        obstacle = ca.SX.sym("obstacle", k)  # (K,) [-] o' = (nearest obstacle_s - s0 - margin) / L
+        v_up = ca.SX.sym("v_up", k)  # (K,) [m/s] speed bound
+        s_up_given = ca.SX.sym("s_up_given", k)  # (K,) [m] relative: path end, stop line
+        p = ca.vertcat(v0, v_des, explicit, s0, s_des_given, risk, s_bar, obstacle, v_up, s_up_given)
+        # Derived per problem by the ``problem`` Function.
+        s_des = ca.SX.sym("s_des", k)  # (K,) [m] relative reach target
+        s_up = ca.SX.sym("s_up", k)  # (K,) [m] relative position bound
+        derived = ca.vertcat(s_des, s_up)
+
+        def trapezoid(speeds: Any) -> Any:
+            """Relative positions of speeds (K,) after v0: s_i = s_{i-1} + dt (v_{i-1} + v_i) / 2."""
+            return ca.cumsum(0.5 * dt * (ca.vertcat(v0, speeds[:-1]) + speeds))
+
+        # Step 1: the reach target. From a desired speed: ramp from v0 at reach_accel / reach_decel, never
+        # above the speed bound; either way never beyond the given position bound.
+        # v_des clipped to [v0 + reach_decel t, v0 + reach_accel t] is that ramp, up or down.
+        v_ref = ca.fmin(ca.fmin(ca.fmax(v_des, v0 + cfg.reach_decel_mps2 * t), v0 + cfg.reach_accel_mps2 * t), v_up)
+        target = ca.fmin(ca.if_else(explicit, s_des_given, trapezoid(v_ref)), s_up_given)
+        # Step 2: a position bound that even the hardest braking misses by at most bound_tol_m (numerics,
+        # an ego stopped on the line) would leave the QP infeasible by a sliver that OSQP can neither solve
+        # nor certify; it moves to just past the hard-braking position.
+        shortfall = trapezoid(ca.fmax(v0 + cfg.a_min_mps2 * t, 0)) + _BRAKE_SLACK_M - s_up_given
+        near = (shortfall > 0) * (shortfall <= cfg.bound_tol_m + _BRAKE_SLACK_M)
+        bound = s_up_given + near * shortfall
+        problem_out = ca.vertcat(target, bound)
+
+        # Step 3: paper cost C_total = w1 C_smooth + w2 C_reach + w3 C_risk + w4 C_collision, with R_i at
+        # the iterate and C_collision = sum_t exp(-d_t / L), d_t = o_t - s_t - margin to the nearest obstacle,
+        # replaced by its second-order expansion at s_bar (convex). With e = (s - o)/L = -d/L clipped to
+        # e_c = min(e, collision_exponent_max) at s_c = o + e_c L:
+        # exp(e_c) [1 + (s - s_c)/L + (s - s_c)^2 / (2 L^2)] = exp(e_c) [s^2/(2 L^2) + (1 - o' - e_c) s/L] + c.
+        v = ca.SX.sym("v", k)  # (K,) [m/s]
+        s = ca.SX.sym("s", k)  # (K,) [m] relative to s0
+        x = ca.vertcat(v, s)  # (2K,)
+        v_prev = ca.vertcat(v0, v[:-1])  # (K,) v_{i-1}
+        s_prev = ca.vertcat(0, s[:-1])  # (K,) s_{i-1}
+        e_c = ca.fmin(s_bar / scale - obstacle, cfg.collision_exponent_max)
+        f = ca.exp(e_c)
+        cost = (cfg.w_smooth * ca.sumsqr(v - v_prev)
+                + cfg.w_reach * ca.sumsqr(s - s_des)
+                + cfg.w_risk * ca.dot(risk, v * v)
+                + cfg.w_collision * (ca.dot(f, s * s) / (2 * scale**2) + ca.dot(f * (1 - obstacle - e_c), s) / scale))
+        hessian, gradient = ca.hessian(cost, x)
+        zeros_x = ca.DM.zeros(2 * k)
+        q = ca.substitute(gradient, x, zeros_x)  # the cost is quadratic: its gradient at 0 is q
+        p_upper = ca.triu(hessian)  # OSQP takes the upper triangle
+        # Step 4: constraints g(x) in [lb, ub]: trapezoidal dynamics, acceleration, speed, position.
+        g = ca.vertcat(s - s_prev - 0.5 * dt * (v_prev + v), v - v_prev, v, s)  # (4K,)
+        ones = ca.DM.ones(k)
+        lb = ca.vertcat(0 * ones, cfg.a_min_mps2 * dt * ones, 0 * ones, -_INF * ones)
+        ub = ca.vertcat(0 * ones, cfg.a_max_mps2 * dt * ones, v_up, s_up)
+        a_mat = ca.jacobian(g, x)  # (4K, 2K)
+        if ca.depends_on(a_mat, ca.vertcat(p, derived)):
+            raise RuntimeError("speed QP: the constraint matrix must not depend on parameters")
+        g0 = ca.substitute(g, x, zeros_x)  # g(x) = A x + g0
+        p_nz = ca.vertcat(*p_upper.nonzeros())  # CCS order, as scipy's CSC
+        qp_out = ca.vertcat(p_nz, q, lb - g0, ub - g0)
+
+        # Step 5: the profile of candidate speeds (K,): clipped to [0, v_up] (clip = 1) or at 0 only,
+        # positions, accelerations, flags "finite" and "within every bound (with tolerance)", exact cost.
+        clip = ca.SX.sym("clip")
+        v_out = ca.fmin(ca.fmax(v, 0), v_up + (1 - clip) * _INF)
+        dv_out = v_out - ca.vertcat(v0, v_out[:-1])
+        a_out = dv_out / dt
+        s_out = trapezoid(v_out)
+        finite = ca.sum1(v) * 0 == 0  # NaN and inf make it 0; fmax above would hide NaN
+        within = ((ca.mmax(-v) <= cfg.bound_tol_mps) * (ca.mmax(v - v_up) <= cfg.bound_tol_mps)
+                  * (ca.mmin(a_out) >= cfg.a_min_mps2 - cfg.bound_tol_mps2)
+                  * (ca.mmax(a_out) <= cfg.a_max_mps2 + cfg.bound_tol_mps2)
+                  * (ca.mmax(s_out - s_up) <= cfg.bound_tol_m))
+        exact_cost = (cfg.w_smooth * ca.sumsqr(dv_out) + cfg.w_reach * ca.sumsqr(s_out - s_des)
+                      + cfg.w_risk * ca.dot(risk, v_out * v_out)
+                      + cfg.w_collision * ca.sum1(ca.exp(ca.fmin(s_out / scale - obstacle, 600))))
+        profile_out = ca.vertcat(v_out, s0 + s_out, a_out, finite, within, exact_cost)
+
+        # Functions writing into preallocated buffers (no allocation or conversion per solve).
+        self._p_buf = np.zeros(p.shape[0])
+        self._derived_buf = np.zeros(2 * k)
+        self._qp_buf = np.zeros(qp_out.shape[0])
+        self._v_in = np.zeros(k)
+        self._clip_in = np.ones(1)
+        self._profile_buf = np.zeros(profile_out.shape[0])
+        functions = (("speed_problem", [p], problem_out, [self._p_buf], self._derived_buf),
+                     ("speed_qp", [p, derived], qp_out, [self._p_buf, self._derived_buf], self._qp_buf),
+                     ("speed_profile", [v, clip, p, derived], profile_out,
+                      [self._v_in, self._clip_in, self._p_buf, self._derived_buf], self._profile_buf))
+        self._functions, self._buffers, evaluators = {}, [], []
+        for name, inputs, output, arrays, result in functions:
+            function = ca.Function(name, inputs, [ca.cse(output)])  # common subexpressions once
+            buffer, evaluate = function.buffer()
+            for index, array in enumerate(arrays):
+                buffer.set_arg(index, memoryview(array))
+            buffer.set_res(0, memoryview(result))
+            self._functions[name] = function
+            self._buffers.append(buffer)  # keeps the buffer (and its memory views) alive
+            evaluators.append(evaluate)
+        self._evaluate_problem, self._evaluate_qp, self._evaluate_profile = evaluators
+
+        # Views into the buffers.
+        buf = self._p_buf
+        self._p_v0, self._p_v_des, self._p_explicit, self._p_s0 = (buf[i:i + 1] for i in range(4))
+        (self._p_s_des, self._p_risk, self._p_s_bar, self._p_obstacle, self._p_v_up,
+         self._p_s_up) = np.split(buf[4:], 6)
+        n_p, n_x, n_g = p_nz.shape[0], 2 * k, g.shape[0]
+        bounds = np.cumsum([0, n_p, n_x, n_g, n_g])
+        self._px, self._q, self._l, self._u = (self._qp_buf[a:b] for a, b in itertools.pairwise(bounds))
+        self._p_dynamic = bool(ca.depends_on(p_nz, ca.vertcat(p, derived)))
+
+        p_colind, p_row = p_upper.sparsity().get_ccs()
+        a_colind, a_row = a_mat.sparsity().get_ccs()
+        self._p_pattern = (np.asarray(p_row, np.int64), np.asarray(p_colind, np.int64), (n_x, n_x))
+        self._a_pattern = (np.asarray(a_row, np.int64), np.asarray(a_colind, np.int64), (n_g, n_x))
+        self._ax = np.asarray(ca.evalf(ca.vertcat(*a_mat.nonzeros())), dtype=np.float64).ravel()
+        self._sparse = sp
+        self._structure_builds += 1
+
+    def _csc(self, values: np.ndarray, pattern: tuple) -> Any:
+        row, colind, shape = pattern
+        return self._sparse.csc_matrix((values.copy(), row, colind), shape=shape)
+
+    def _setup_osqp(self) -> None:
+        """One OSQP solver with the structure's sparsity, set up on a typical problem."""
+        import osqp
+
+        cfg, k = self.config, self.config.horizon_steps
+        self._t_s = cfg.dt_s * np.arange(1, k + 1)  # (K,) [s]
+        self._t_s.setflags(write=False)
+        # OSQP scales the data once, at setup: set it up on a typical problem (cruising at half the speed
+        # cap, no risk, no obstacle). Structural nonzeros stay in the pattern even where they are 0 here.
+        self._p_buf[:] = 0.0
+        self._p_v0[0] = self._p_v_des[0] = 0.5 * cfg.v_max_mps
+        self._p_v_up[:] = cfg.v_max_mps
+        self._p_s_up[:] = cfg.v_max_mps * self._t_s[-1]
+        self._p_obstacle[:] = _FAR_M
+        self._evaluate_problem()
+        self._evaluate_qp()
+        self._osqp = osqp.OSQP()
+        self._osqp.setup(self._csc(self._px, self._p_pattern), self._q.copy(),
+                         self._csc(self._ax, self._a_pattern), self._l.copy(), self._u.copy(),
+                         eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
+                         adaptive_rho_interval=cfg.adaptive_rho_interval, check_dualgap=cfg.check_dualgap,
+                         polishing=False, warm_starting=True, verbose=False)
+        self._status_map = {
+            int(osqp.SolverStatus.OSQP_SOLVED): SOLVED,
+            int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE): SOLVED_INACCURATE,
+            int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE): FALLBACK_INFEASIBLE,
+            int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE): FALLBACK_INFEASIBLE,
+        }
+        self._rho0 = float(self._osqp.settings.rho)
+        self._p_static_loaded = False  # whether OSQP holds the P of a problem without risk or obstacles
+        self._rho_adapted = False
+        self._zeros_x = np.zeros(2 * k)
+        self._zeros_y = np.zeros(4 * k)
+        # Shift by one step: index i takes i + 1, the last one repeats (per block of K rows).
+        base = np.minimum(np.arange(1, k + 1), k - 1)
+        self._shift_x = np.concatenate([base, base + k])
+        self._shift_y = np.concatenate([base + j * k for j in range(4)])
+        self._osqp_setups += 1
+
+    # ----------------------------------------------------------------------------------------------------
+    # Per solve: numbers only.
+
+    def qp_data(self) -> QpData:
+        """Copies of the numbers of the QP evaluated last (before any solve: the setup data)."""
+        return QpData(P=self._csc(self._px, self._p_pattern), q=self._q.copy(),
+                      A=self._csc(self._ax, self._a_pattern), l=self._l.copy(), u=self._u.copy())
+
+    def solve(self, problem: SpeedProblem) -> SpeedSolution:
+        """Plan the speed profile for ``problem``; never raises for numerical trouble.
+
+        Raises:
+            ValueError: when ``problem`` does not match the configured horizon.
+        """
+        start = time.perf_counter()
+        cfg, k = self.config, self.config.horizon_steps
+        steps = problem.horizon_steps()
+        if steps is not None and steps != k:
+            raise ValueError(f"SpeedProblem has {steps} horizon steps, the optimizer {k}")
+        s0 = problem.s0_m
+        collision = self._prepare(problem)
+        risk = problem.risk_values.size > 0 and cfg.w_risk > 0
+        solver, p_risk, profile_buf = self._osqp, self._p_risk, self._profile_buf
+
+        # Step 1: the first linearisation point: the previous plan shifted by one step, or constant speed.
+        warm = cfg.warm_start and self._prev_x is not None
+        if warm:
+            x_ws = self._prev_x[self._shift_x]
+            x_ws[2 * k - 1] += x_ws[k - 1] * cfg.dt_s  # extend the last position by one step
+            x_ws[k:] += self._prev_s0_m - s0  # positions relative to the new s0
+            y_ws = self._prev_y[self._shift_y]
+            s_bar = x_ws[k:]
+        else:
+            x_ws, y_ws = self._zeros_x, self._zeros_y
+            s_bar = np.minimum(problem.v0_mps * self._t_s, self._p_s_up)
+            if self._rho_adapted:  # OSQP adapts its step size rho: a cold solve starts from the initial one
+                solver.update_settings(rho=self._rho0)
+                self._rho_adapted = False
+        if risk:
+            p_risk[:] = np.interp(s_bar + s0, problem.risk_s_m, problem.risk_values)
+
+        best: tuple[np.ndarray, np.ndarray, str] | None = None
+        profile_is_best = False
+        failure = FALLBACK_FAILED
+        iterations = admm_iterations = 0
+        self._clip_in[0] = 1.0
+        max_iterations = (cfg.sqp_iterations if warm else cfg.sqp_iterations_cold) if risk or collision else 1
+        for it in range(max_iterations):
+            # Step 2: convexify at s_bar (R_i at the iterate, exp(-d/L) to second order), update, solve.
+            self._p_s_bar[:] = s_bar
+            self._evaluate_qp()
+            # P changes only with R and the collision expansion; without either it is the same as after the
+            # last such update, and OSQP need not refactorise.
+            p_static = not (risk or collision)
+            if self._p_dynamic and not (p_static and self._p_static_loaded):
+                solver.update(Px=self._px, q=self._q, l=self._l, u=self._u)
+                self._p_static_loaded = p_static
+            else:
+                solver.update(q=self._q, l=self._l, u=self._u)
+            if it == 0:
+                solver.warm_start(x=x_ws, y=y_ws)
+            result = solver.solve(raise_error=False)
+            self._rho_adapted = True
+            info = result.info
+            admm_iterations += info.iter
+            status = self._status_map.get(int(info.status_val), FALLBACK_FAILED)
+            if status not in (SOLVED, SOLVED_INACCURATE):
+                failure = status
+                break
+            # Step 3: R at the new iterate (its cost now, the next linearisation); accept the iterate only
+            # if its profile is finite and within every bound.
+            x = np.array(result.x)
+            s_new = x[k:]
+            if risk:
+                p_risk[:] = np.interp(s_new + s0, problem.risk_s_m, problem.risk_values)
+            self._v_in[:] = x[:k]
+            self._evaluate_profile()
+            profile_is_best = False
+            if profile_buf[3 * k] != 1.0:
+                failure = FALLBACK_NONFINITE
+                break
+            if profile_buf[3 * k + 1] != 1.0:
+                failure = FALLBACK_BOUNDS
+                break
+            best = (x, np.array(result.y), status)
+            profile_is_best = True
+            iterations += 1
+            if it + 1 < max_iterations and np.abs(s_new - s_bar).max() <= cfg.sqp_tol_m:
+                break
+            s_bar = s_new
+
+        # Step 4: the accepted plan, or the braking fallback.
+        if best is None:
+            self.reset()
+            self._v_in[:] = braking_speeds(problem, cfg)
+            self._clip_in[0] = 0.0
+            ok, status = False, failure
+        else:
+            x, y, status = best
+            self._prev_x, self._prev_y, self._prev_s0_m = x, y, s0
+            self._v_in[:] = x[:k]
+            ok = True
+        if not profile_is_best:  # rare: fallback, or an iteration failed after an accepted one
+            self._evaluate_profile()
+            if risk:
+                p_risk[:] = np.interp(profile_buf[k:2 * k], problem.risk_s_m, problem.risk_values)
+                self._evaluate_profile()
+        profile = profile_buf.copy()  # (3K + 3,): v, s, a, finite, within, cost
+        profile.setflags(write=False)
+        return SpeedSolution(t_s=self._t_s, s_m=profile[k:2 * k], v_mps=profile[:k],
+                             a_mps2=profile[2 * k:3 * k], status=status, ok=ok,
+                             solve_time_s=time.perf_counter() - start, iterations=iterations,
+                             admm_iterations=int(admm_iterations), cost=float(profile[-1]))
+
+    def _prepare(self, problem: SpeedProblem) -> bool:
+        """Fill the per-problem parameters and derive the reach target and position bound.
+
+        Returns whether a collision term is active. The obstacle parameter is, per step, the nearest
+        obstacle ahead of the ego as o' = (obstacle_s - s0 - margin) / L (where d = 0, in units of L);
+        steps without one get o' far ahead, where exp(-d/L) underflows to exactly 0.
+        """
+        cfg = self.config
+        s0 = problem.s0_m
+        self._p_v0[0] = problem.v0_mps
+        self._p_s0[0] = s0
+        np.minimum(problem.speed_limit_mps, cfg.v_max_mps, out=self._p_v_up)
+        self._p_s_up.fill(problem.path_length_m - s0)
+        if problem.stop_s_m is not None:
+            np.fmin(self._p_s_up, problem.stop_s_m - s0, out=self._p_s_up)  # fmin skips NaN (no line)
+        if problem.s_desired_m is None:
+            self._p_explicit[0] = 0.0
+            self._p_v_des[0] = problem.desired_speed_mps
+        else:
+            self._p_explicit[0] = 1.0
+            np.subtract(problem.s_desired_m, s0, out=self._p_s_des)
+        if problem.risk_values.size == 0 or cfg.w_risk == 0:
+            self._p_risk.fill(0.0)
+        obstacles = problem.obstacle_s_m
+        collision = obstacles is not None and obstacles.size > 0 and cfg.w_collision > 0
+        if collision:
+            nearest = obstacles.min(axis=0, initial=_FAR_M, where=obstacles >= s0)  # (K,); NaN >= s0: False
+            collision = bool((nearest < _FAR_M).any())
+        if collision:
+            np.subtract(nearest, s0 + cfg.safety_margin_m, out=self._p_obstacle)
+            self._p_obstacle /= cfg.collision_scale_m
+        else:
+            self._p_obstacle.fill(_FAR_M)
+        self._evaluate_problem()
+        return collision
+
+
+def braking_speeds(problem: SpeedProblem, config: OptimizerConfig) -> np.ndarray:
+    """The safe fallback profile: brake to a stop, never below zero speed; (K,) float64 [m/s].
+
+    The deceleration is the comfortable one (``a_comfort_mps2``) unless stopping before the nearest hard
+    position (path end, stop line, obstacle minus margin) or getting under the speed limit in time needs
+    more; then it is what that needs, capped at the hardest braking ``a_min_mps2``.
+    """
+    k, dt = config.horizon_steps, config.dt_s
+    t = dt * np.arange(1, k + 1)  # (K,) [s]
+    v0, s0 = problem.v0_mps, problem.s0_m
+    nearest_m = problem.path_length_m - s0
+    if problem.stop_s_m is not None and np.any(np.isfinite(problem.stop_s_m)):
+        nearest_m = min(nearest_m, float(np.nanmin(problem.stop_s_m)) - s0)
+    if problem.obstacle_s_m is not None:
+        ahead = problem.obstacle_s_m[problem.obstacle_s_m >= s0]  # NaN compares False
+        if ahead.size:
+            nearest_m = min(nearest_m, float(ahead.min()) - s0 - config.safety_margin_m)
+    needed = np.inf if nearest_m <= 0 else v0 * v0 / (2.0 * nearest_m)
+    cap = np.minimum(np.broadcast_to(problem.speed_limit_mps, (k,)), config.v_max_mps)  # (K,)
+    needed = max(needed, float(np.max((v0 - cap) / t)))
+    decel = float(np.clip(needed, -config.a_comfort_mps2, -config.a_min_mps2))
+    return np.maximum(v0 - decel * t, 0.0)
+
+
+
+
+def _scalar(value: Any, where: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: expected a number, got {value!r}") from None
+    if not np.isfinite(number):
+        raise ValueError(f"{where}: must be finite, got {number}")
+    return number
+
+
+def _array(obj: Any, name: str, ndim: int | None, allow_nan: bool = False,
+           allow_inf: bool = False) -> np.ndarray:
+    """Freeze field ``name`` as a read-only float64 array of ``ndim`` dimensions (None: any)."""
+    where = f"{type(obj).__name__}.{name}"
+    try:
+        array = np.array(getattr(obj, name), dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{where}: cannot be read as float64: {error}") from None
+    if ndim is not None and array.ndim != ndim:
+        raise ValueError(f"{where}: expected {ndim} dimension(s), got shape {array.shape}")
+    if not allow_nan and np.any(np.isnan(array)):
+        raise ValueError(f"{where}: holds NaN")
+    if not allow_inf and np.any(np.isinf(array)):
+        raise ValueError(f"{where}: holds infinite values")
+    array.setflags(write=False)
+    object.__setattr__(obj, name, array)
+    return array

@@ -1,0 +1,355 @@
+"""Behaviour of the speed optimizer: closed-loop drives along a straight path, with tolerances."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.optimizer import (
+    FALLBACK_INFEASIBLE,
+    OptimizerConfig,
+    SpeedOptimizer,
+    SpeedProblem,
+    SpeedSolution,
+    braking_speeds,
+)
+
+CONFIG = OptimizerConfig()
+K = CONFIG.horizon_steps
+TOL_MPS = CONFIG.bound_tol_mps
+TOL_MPS2 = CONFIG.bound_tol_mps2
+TOL_M = CONFIG.bound_tol_m
+RISK_S_M = np.arange(0.0, 301.0)  # (M,) [m]
+RISK_BUMP = 0.8 * np.exp(-0.5 * ((RISK_S_M - 60.0) / 10.0) ** 2)  # (M,) [-], peak at 60 m
+
+
+def drive(optimizer: SpeedOptimizer, make_problem, steps: int, s0_m: float = 0.0, v0_mps: float = 10.0):
+    """Closed loop: the ego follows each plan's first step. Returns positions, speeds, solutions, problems."""
+    s_m, v_mps = s0_m, v0_mps
+    positions, speeds, solutions, problems = [], [], [], []
+    for step in range(steps):
+        problem = make_problem(s_m, v_mps, step)
+        solution = optimizer.solve(problem)
+        s_m, v_mps = float(solution.s_m[0]), float(solution.v_mps[0])
+        positions.append(s_m)
+        speeds.append(v_mps)
+        solutions.append(solution)
+        problems.append(problem)
+    return np.array(positions), np.array(speeds), solutions, problems
+
+
+def assert_within_bounds(solution: SpeedSolution, problem: SpeedProblem, config: OptimizerConfig = CONFIG):
+    v_up = np.minimum(np.broadcast_to(problem.speed_limit_mps, (config.horizon_steps,)), config.v_max_mps)
+    assert np.all(solution.v_mps >= 0.0)
+    assert np.all(solution.v_mps <= v_up + config.bound_tol_mps)
+    assert np.all(solution.a_mps2 >= config.a_min_mps2 - config.bound_tol_mps2)
+    assert np.all(solution.a_mps2 <= config.a_max_mps2 + config.bound_tol_mps2)
+    assert np.all(solution.s_m <= problem.path_length_m + config.bound_tol_m)
+    if problem.stop_s_m is not None:
+        stop = np.where(np.isnan(problem.stop_s_m), np.inf, problem.stop_s_m)
+        assert np.all(solution.s_m <= stop + config.bound_tol_m)
+    # The profile is self-consistent: trapezoidal positions and finite-difference accelerations.
+    v_prev = np.concatenate(([problem.v0_mps], solution.v_mps[:-1]))
+    np.testing.assert_allclose(solution.a_mps2, (solution.v_mps - v_prev) / config.dt_s, atol=1e-9)
+    np.testing.assert_allclose(solution.s_m, problem.s0_m + np.cumsum(0.5 * config.dt_s * (v_prev + solution.v_mps)),
+                               atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def optimizer() -> SpeedOptimizer:
+    return SpeedOptimizer(CONFIG)
+
+
+def test_free_road_accelerates_to_desired_speed_within_bounds(optimizer):
+    def free(s_m, v_mps, step):
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                            speed_limit_mps=15.0)
+
+    optimizer.reset()
+    first = optimizer.solve(free(0.0, 5.0, 0))
+    assert first.ok and first.status == "solved"
+    assert first.v_mps[-1] > 7.0  # speeds up over the horizon
+    assert np.all(np.diff(first.v_mps) >= -1e-3)  # never slows down on a free road
+    _, speeds, solutions, problems = drive(optimizer, free, steps=100, v0_mps=5.0)
+    assert all(solution.ok for solution in solutions)
+    np.testing.assert_allclose(speeds[-1], 12.0, atol=0.3)
+    assert speeds.max() <= 15.0 + TOL_MPS
+    for solution, problem in zip(solutions, problems, strict=True):
+        assert_within_bounds(solution, problem)
+
+
+def test_stops_before_stationary_obstacle(optimizer):
+    obstacle_m = 50.0
+
+    def blocked(s_m, v_mps, step):
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                            obstacle_s_m=np.full((1, K), obstacle_m))
+
+    optimizer.reset()
+    positions, speeds, solutions, _ = drive(optimizer, blocked, steps=150)
+    assert all(solution.ok for solution in solutions)
+    assert positions.max() < obstacle_m - CONFIG.safety_margin_m
+    assert positions[-1] > obstacle_m - CONFIG.safety_margin_m - 8.0  # stops near it, not far away
+    np.testing.assert_allclose(speeds[-1], 0.0, atol=0.05)
+
+
+def test_yields_to_obstacle_crossing_the_path(optimizer):
+    crossing_m, t_in_s, t_out_s = 40.0, 2.0, 5.0
+
+    def crossing(s_m, v_mps, step):
+        t_s = (step + np.arange(1, K + 1)) * CONFIG.dt_s
+        obstacle = np.where((t_s >= t_in_s) & (t_s <= t_out_s), crossing_m, np.nan)[None, :]  # (1, K)
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                            speed_limit_mps=13.0, obstacle_s_m=obstacle)
+
+    optimizer.reset()
+    positions, speeds, _, _ = drive(optimizer, crossing, steps=100)
+    t_s = CONFIG.dt_s * np.arange(1, 101)
+    on_path = (t_s >= t_in_s) & (t_s <= t_out_s)
+    assert positions[on_path].max() < crossing_m - CONFIG.safety_margin_m
+    assert positions[-1] > crossing_m + 20.0  # and drives on once it has passed
+    assert speeds[-1] > 9.0
+
+
+def test_slows_down_in_high_risk_region():
+    def risky(s_m, v_mps, step):
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                            speed_limit_mps=12.0, risk_s_m=RISK_S_M, risk_values=RISK_BUMP)
+
+    with_risk = SpeedOptimizer(CONFIG)
+    without_risk = SpeedOptimizer(replace(CONFIG, w_risk=0.0))
+    positions, speeds, _, _ = drive(with_risk, risky, steps=100)
+    positions_0, speeds_0, _, _ = drive(without_risk, risky, steps=100)
+    in_bump = (positions > 50.0) & (positions < 70.0)
+    in_bump_0 = (positions_0 > 50.0) & (positions_0 < 70.0)
+    assert in_bump.any() and in_bump_0.any()
+    np.testing.assert_allclose(speeds_0[in_bump_0], 12.0, atol=0.1)
+    assert speeds[in_bump].mean() < speeds_0[in_bump_0].mean() - 2.0
+    assert speeds[-1] > speeds[in_bump].min() + 1.0  # speeds up again past the bump
+
+
+def test_bounds_hold_on_varied_problems(optimizer):
+    rng = np.random.default_rng(7)
+    for _ in range(25):
+        s0 = float(rng.uniform(0.0, 100.0))
+        limit = np.full(K, float(rng.uniform(8.0, 20.0)))
+        limit[int(rng.integers(10, K)):] = float(rng.uniform(5.0, 8.0))  # a lower limit ahead
+        obstacle = np.full((2, K), np.nan)
+        obstacle[0, int(rng.integers(0, K)):] = s0 + float(rng.uniform(15.0, 60.0))
+        problem = SpeedProblem(s0_m=s0, v0_mps=float(rng.uniform(0.0, 8.0)), path_length_m=s0 + 45.0,
+                               desired_speed_mps=float(rng.uniform(5.0, 20.0)), speed_limit_mps=limit,
+                               risk_s_m=RISK_S_M + s0 - 40.0, risk_values=RISK_BUMP, obstacle_s_m=obstacle)
+        optimizer.reset()
+        solution = optimizer.solve(problem)
+        assert solution.ok, solution.status
+        assert_within_bounds(solution, problem)
+
+
+def test_respects_hard_stop_line(optimizer):
+    stop_m = 40.0
+
+    def stop_line(s_m, v_mps, step):
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                            stop_s_m=np.full(K, stop_m))
+
+    optimizer.reset()
+    positions, speeds, solutions, problems = drive(optimizer, stop_line, steps=150)
+    assert all(solution.ok for solution in solutions)
+    assert positions.max() <= stop_m + TOL_M
+    for solution, problem in zip(solutions, problems, strict=True):
+        assert_within_bounds(solution, problem)
+    assert positions[-1] > stop_m - 0.5
+    np.testing.assert_allclose(speeds[-1], 0.0, atol=1e-3)
+
+
+def test_stops_at_path_end(optimizer):
+    def short_path(s_m, v_mps, step):
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=25.0, desired_speed_mps=12.0)
+
+    optimizer.reset()
+    positions, speeds, solutions, problems = drive(optimizer, short_path, steps=100, v0_mps=8.0)
+    assert all(solution.ok for solution in solutions)
+    for solution, problem in zip(solutions, problems, strict=True):
+        assert_within_bounds(solution, problem)
+    np.testing.assert_allclose(positions[-1], 25.0, atol=TOL_M)
+    np.testing.assert_allclose(speeds[-1], 0.0, atol=1e-3)
+
+
+def test_impossible_problem_falls_back_to_braking(optimizer):
+    problem = SpeedProblem(s0_m=0.0, v0_mps=20.0, path_length_m=1000.0, desired_speed_mps=10.0,
+                           speed_limit_mps=5.0)
+    optimizer.reset()
+    solution = optimizer.solve(problem)
+    assert not solution.ok
+    assert solution.status == FALLBACK_INFEASIBLE
+    assert solution.iterations == 0
+    assert np.all(solution.v_mps >= 0.0)
+    assert np.all(np.diff(np.concatenate(([20.0], solution.v_mps))) <= 0.0)
+    # Getting under the limit needs more than comfortable braking: the fallback brakes hardest, to a stop.
+    np.testing.assert_allclose(solution.a_mps2[:5], CONFIG.a_min_mps2)
+    np.testing.assert_allclose(solution.v_mps[-1], 0.0, atol=1e-12)
+    assert np.all(solution.a_mps2 >= CONFIG.a_min_mps2 - 1e-9)
+    assert np.isfinite(solution.cost)
+    # The failure does not poison the next solve.
+    recovered = optimizer.solve(replace(problem, v0_mps=4.0))
+    assert recovered.ok
+
+
+def test_braking_profile_is_comfortable_when_there_is_room():
+    roomy = SpeedProblem(s0_m=0.0, v0_mps=10.0, path_length_m=1000.0, desired_speed_mps=10.0)
+    speeds = braking_speeds(roomy, CONFIG)
+    np.testing.assert_allclose(np.diff(np.concatenate(([10.0], speeds)))[:10] / CONFIG.dt_s,
+                               CONFIG.a_comfort_mps2)
+    tight = replace(roomy, stop_s_m=np.full(K, 10.0))  # 10 m to stop from 10 m/s: 5 m/s^2 needed
+    speeds = braking_speeds(tight, CONFIG)
+    np.testing.assert_allclose(np.diff(np.concatenate(([10.0], speeds)))[:10] / CONFIG.dt_s, -5.0)
+
+
+def test_explicit_reach_target_is_followed(optimizer):
+    t_s = CONFIG.dt_s * np.arange(1, K + 1)
+    problem = SpeedProblem(s0_m=5.0, v0_mps=8.0, path_length_m=1000.0, s_desired_m=5.0 + 8.0 * t_s)
+    optimizer.reset()
+    solution = optimizer.solve(problem)
+    assert solution.ok
+    np.testing.assert_allclose(solution.v_mps, 8.0, atol=0.05)
+    np.testing.assert_allclose(solution.s_m, 5.0 + 8.0 * t_s, atol=0.05)
+
+
+def crossing_drive_problem(s_m: float, v_mps: float, step: int) -> SpeedProblem:
+    t_s = (step + np.arange(1, K + 1)) * CONFIG.dt_s
+    obstacle = np.where((t_s >= 3.0) & (t_s <= 6.0), 60.0, np.nan)[None, :]  # (1, K)
+    return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                        speed_limit_mps=14.0, risk_s_m=RISK_S_M, risk_values=RISK_BUMP, obstacle_s_m=obstacle)
+
+
+def test_warm_start_gives_the_same_answer_as_a_cold_start():
+    warm = SpeedOptimizer(CONFIG)
+    positions, speeds, solutions, _ = drive(warm, crossing_drive_problem, steps=25)
+    assert solutions[-1].ok
+    problem = crossing_drive_problem(positions[-1], speeds[-1], 25)
+    warm_solution = warm.solve(problem)
+    cold_solution = SpeedOptimizer(CONFIG).solve(problem)
+    assert warm_solution.ok and cold_solution.ok
+    np.testing.assert_allclose(warm_solution.v_mps, cold_solution.v_mps, atol=0.05)
+    np.testing.assert_allclose(warm_solution.s_m, cold_solution.s_m, atol=0.1)
+    np.testing.assert_allclose(warm_solution.cost, cold_solution.cost, rtol=1e-3)
+
+
+def test_structure_is_built_once():
+    optimizer = SpeedOptimizer(CONFIG)
+    assert optimizer.structure_builds == 1 and optimizer.osqp_setups == 1
+    drive(optimizer, crossing_drive_problem, steps=20)
+    optimizer.reset()
+    optimizer.solve(crossing_drive_problem(0.0, 30.0, 0))
+    assert optimizer.structure_builds == 1 and optimizer.osqp_setups == 1
+
+
+def test_deterministic():
+    runs = []
+    for _ in range(2):
+        runs.append(drive(SpeedOptimizer(CONFIG), crossing_drive_problem, steps=15)[2])
+    for first, second in zip(*runs, strict=True):
+        np.testing.assert_array_equal(first.v_mps, second.v_mps)
+        np.testing.assert_array_equal(first.s_m, second.s_m)
+        assert first.status == second.status and first.admm_iterations == second.admm_iterations
+    optimizer = SpeedOptimizer(CONFIG)
+    problem = crossing_drive_problem(10.0, 9.0, 12)
+    once = optimizer.solve(problem)
+    optimizer.reset()  # forgets the plan and OSQP's adapted step size; refactorisation may round differently
+    np.testing.assert_allclose(optimizer.solve(problem).v_mps, once.v_mps, rtol=1e-9, atol=1e-9)
+
+
+def test_cost_is_the_paper_cost_of_the_returned_profile(optimizer):
+    problem = crossing_drive_problem(20.0, 11.0, 20)
+    optimizer.reset()
+    solution = optimizer.solve(problem)
+    assert solution.ok
+    v_prev = np.concatenate(([problem.v0_mps], solution.v_mps[:-1]))
+    t_s = CONFIG.dt_s * np.arange(1, K + 1)
+    ramp = np.minimum(problem.v0_mps + CONFIG.reach_accel_mps2 * t_s, 12.0)  # desired 12 <= limit 14
+    s_desired = problem.s0_m + np.cumsum(0.5 * CONFIG.dt_s * (np.concatenate(([problem.v0_mps], ramp[:-1])) + ramp))
+    risk = np.interp(solution.s_m, RISK_S_M, RISK_BUMP)
+    d_m = problem.obstacle_s_m[0] - solution.s_m - CONFIG.safety_margin_m  # NaN: no obstacle at that step
+    expected = (CONFIG.w_smooth * np.sum((solution.v_mps - v_prev) ** 2)
+                + CONFIG.w_reach * np.sum((solution.s_m - s_desired) ** 2)
+                + CONFIG.w_risk * np.sum(risk * solution.v_mps**2)
+                + CONFIG.w_collision * np.nansum(np.exp(-d_m / CONFIG.collision_scale_m)))
+    np.testing.assert_allclose(solution.cost, expected, rtol=1e-3)
+
+
+def test_qp_data_is_the_qp_that_was_solved():
+    import osqp
+
+    config = replace(CONFIG, sqp_iterations=1, sqp_iterations_cold=1, eps_abs=1e-9, eps_rel=1e-9,
+                     max_iter=100000)
+    optimizer = SpeedOptimizer(config)
+    solution = optimizer.solve(crossing_drive_problem(30.0, 10.0, 25))
+    qp = optimizer.qp_data()
+    assert qp.P.shape == (2 * K, 2 * K) and qp.A.shape == (4 * K, 2 * K)
+    solver = osqp.OSQP()
+    solver.setup(qp.P, qp.q, qp.A, qp.l, qp.u, eps_abs=1e-9, eps_rel=1e-9, max_iter=100000, verbose=False)
+    result = solver.solve(raise_error=False)
+    assert result.info.status == "solved"
+    np.testing.assert_allclose(solution.v_mps, np.maximum(result.x[:K], 0.0), atol=1e-5)
+
+
+def test_horizon_mismatch_and_malformed_inputs_raise():
+    optimizer = SpeedOptimizer(replace(CONFIG, horizon_steps=10))
+    with pytest.raises(ValueError, match="horizon steps"):
+        optimizer.solve(SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0,
+                                     stop_s_m=np.full(12, 30.0)))
+    with pytest.raises(ValueError, match="v0_mps"):
+        SpeedProblem(s0_m=0.0, v0_mps=-1.0, path_length_m=50.0, desired_speed_mps=5.0)
+    with pytest.raises(ValueError, match="exactly one"):
+        SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0)
+    with pytest.raises(ValueError, match="exactly one"):
+        SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0, s_desired_m=np.ones(10))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0,
+                     risk_s_m=np.array([0.0, 2.0, 1.0]), risk_values=np.zeros(3))
+    with pytest.raises(ValueError, match="horizon lengths disagree"):
+        SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0,
+                     stop_s_m=np.full(10, 30.0), obstacle_s_m=np.full((1, 11), np.nan))
+    with pytest.raises(ValueError, match="s0_m"):
+        SpeedProblem(s0_m=np.nan, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0)
+    with pytest.raises(ValueError, match="a_min_mps2"):
+        OptimizerConfig(a_min_mps2=1.0)
+    with pytest.raises(ValueError, match="horizon_steps"):
+        OptimizerConfig(horizon_steps=0)
+    with pytest.raises(ValueError, match="unknown OptimizerConfig preset"):
+        OptimizerConfig.preset("nope")
+    assert OptimizerConfig.preset("long_horizon").horizon_steps == 80
+
+
+def test_importing_the_module_does_not_import_casadi_or_osqp():
+    code = "import sys, sim.optimizer; sys.exit(int('casadi' in sys.modules or 'osqp' in sys.modules))"
+    root = Path(__file__).resolve().parents[2]
+    assert subprocess.run([sys.executable, "-c", code], cwd=root, check=False).returncode == 0
+
+
+def test_problem_without_risk_after_one_with_risk_matches_a_fresh_optimizer():
+    free = SpeedProblem(s0_m=0.0, v0_mps=6.0, path_length_m=1000.0, desired_speed_mps=12.0, speed_limit_mps=14.0)
+    used = SpeedOptimizer(CONFIG)
+    used.solve(SpeedProblem(s0_m=0.0, v0_mps=6.0, path_length_m=1000.0, desired_speed_mps=12.0,
+                            risk_s_m=RISK_S_M, risk_values=RISK_BUMP + 0.5))
+    used.reset()
+    np.testing.assert_allclose(used.solve(free).v_mps, SpeedOptimizer(CONFIG).solve(free).v_mps, atol=1e-6)
+
+
+def test_obstacles_behind_the_ego_or_off_the_path_are_ignored(optimizer):
+    base = SpeedProblem(s0_m=20.0, v0_mps=8.0, path_length_m=1000.0, desired_speed_mps=12.0)
+    obstacles = np.full((2, K), np.nan)
+    obstacles[0, :] = 15.0  # behind the ego
+    optimizer.reset()
+    plain = optimizer.solve(base)
+    optimizer.reset()
+    ignored = optimizer.solve(replace(base, obstacle_s_m=obstacles))
+    np.testing.assert_allclose(ignored.v_mps, plain.v_mps, atol=1e-9)
+    obstacles[1, 20:] = 45.0  # on the path ahead from step 21: now it matters
+    optimizer.reset()
+    assert optimizer.solve(replace(base, obstacle_s_m=obstacles)).v_mps[-1] < plain.v_mps[-1] - 1.0
