@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from networks import frames
 from results.metrics import DEFAULT_TTC_CAP_S, ttc_oriented_boxes
 
 STEP_S = 0.1  # [s] SUMO step length
@@ -162,15 +163,15 @@ def run_simulation(net: Path, routes: Path, ssm_file: Path) -> dict[int, dict[st
             now: dict[str, VehicleState] = {}
             for vid in libsumo.vehicle.getIDList():
                 front = libsumo.vehicle.getPosition(vid)
-                # SUMO: front bumper, compass degrees clockwise from north -> centre, CCW rad from +x.
-                yaw = np.radians(90.0 - libsumo.vehicle.getAngle(vid))
+                angle = libsumo.vehicle.getAngle(vid)
+                # The project's one SUMO <-> WOMD conversion (network offset 0: netconvert's own net).
+                yaw = float(frames.sumo_angle_deg_to_womd_yaw(angle))
                 length, width = libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid)
-                heading = (np.cos(yaw), np.sin(yaw))
-                speed = libsumo.vehicle.getSpeed(vid)
-                now[vid] = VehicleState(
-                    centre_m=(front[0] - 0.5 * length * heading[0], front[1] - 0.5 * length * heading[1]),
-                    yaw_rad=float(yaw), vel_mps=(speed * heading[0], speed * heading[1]),
-                    size_m=(length, width), front_m=(front[0], front[1]))
+                centre = frames.front_bumper_to_centre(np.asarray(front), yaw, length)
+                velocity = frames.sumo_velocity_to_womd(libsumo.vehicle.getSpeed(vid), angle)
+                now[vid] = VehicleState(centre_m=(float(centre[0]), float(centre[1])), yaw_rad=yaw,
+                                        vel_mps=(float(velocity[0]), float(velocity[1])),
+                                        size_m=(length, width), front_m=(front[0], front[1]))
             states[step] = now
     finally:
         libsumo.close()
