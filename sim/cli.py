@@ -31,6 +31,17 @@ def _read_report_line(report) -> None:  # type: ignore[no-untyped-def]
             sys.stderr.write(f"  skipped {error}\n")
 
 
+def _one_scenario(paths, scenario_id: str | None):  # type: ignore[no-untyped-def]
+    """The scenario ``scenario_id`` of ``paths`` (default: the first one)."""
+    from scenarios.womd import iter_scenarios
+
+    scenario = next(iter(iter_scenarios(paths, scenario_ids=[scenario_id] if scenario_id else None)), None)
+    if scenario is None:
+        where = paths if isinstance(paths, str) else " ".join(paths)
+        raise CliError(f"{where}: no scenario" + (f" with id {scenario_id!r}" if scenario_id else ""))
+    return scenario
+
+
 # --------------------------------------------------------------------------------------------
 # inspect / render
 # --------------------------------------------------------------------------------------------
@@ -59,12 +70,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 def _cmd_render(args: argparse.Namespace) -> int:
     from scenarios.render import render_scenario
-    from scenarios.womd import iter_scenarios
 
-    wanted = [args.scenario] if args.scenario else None
-    scenario = next(iter(iter_scenarios(args.path, scenario_ids=wanted)), None)
-    if scenario is None:
-        raise CliError(f"{args.path}: no scenario" + (f" with id {args.scenario!r}" if args.scenario else ""))
+    scenario = _one_scenario(args.path, args.scenario)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     render_scenario(scenario, args.out, step=args.step)
     sys.stderr.write(f"wrote {args.out} ({scenario.scenario_id})\n")
@@ -100,12 +107,8 @@ def _cmd_scenes_map(args: argparse.Namespace) -> int:
 
 def _cmd_convert(args: argparse.Namespace) -> int:
     from networks.convert import ConversionError, convert_to_dir
-    from scenarios.womd import iter_scenarios
 
-    wanted = [args.scenario] if args.scenario else None
-    scenario = next(iter(iter_scenarios(args.path, scenario_ids=wanted)), None)
-    if scenario is None:
-        raise CliError(f"{args.path}: no scenario" + (f" with id {args.scenario!r}" if args.scenario else ""))
+    scenario = _one_scenario(args.path, args.scenario)
     try:
         report = convert_to_dir(scenario, args.out, cache_dir=args.cache_dir)
     except ConversionError as error:
@@ -171,17 +174,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_figure(args: argparse.Namespace) -> int:
     from results.plots import episode_figure
     from risk.labels import scene_risk_field
-    from scenarios.womd import iter_scenarios
     from sim import runner
     from sim.config import load_config
     from sim.open_loop import run_open_loop
     from sim.planning import make_planner
 
     config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
-    wanted = [args.scenario] if args.scenario else None
-    scenario = next(iter(iter_scenarios(args.scenes, scenario_ids=wanted)), None)
-    if scenario is None:
-        raise CliError("no scenario" + (f" with id {args.scenario!r}" if args.scenario else "") + " in the scenes")
+    scenario = _one_scenario(args.scenes, args.scenario)
     logs, setup = [], None
     for method in args.method:
         try:
