@@ -408,8 +408,23 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, track_fields: list[Field],
 # --------------------------------------------------------------------------------------------
 
 
+def _varint_only(buf: bytes, pos: int, end: int) -> dict[int, int] | None:
+    """Field number -> value of a message made only of one-byte-tag varint fields, else None."""
+    values: dict[int, int] = {}
+    while pos < end:
+        tag = buf[pos]
+        if tag & 7 or tag >= 0x80:
+            return None
+        values[tag >> 3], pos = _varint(buf, pos + 1)
+    return values if pos == end else None
+
+
 def _boundary(buf: bytes, f: Field, message: str) -> BoundarySegment:
     _expect(f, _LEN, message, "boundaries")
+    fast = _varint_only(buf, f[2], f[3])
+    if fast is not None:
+        return BoundarySegment(_signed(fast.get(1, 0)), _signed(fast.get(2, 0)), _signed(fast.get(3, 0)),
+                               _signed(fast.get(4, 0)))
     values = {1: 0, 2: 0, 3: 0, 4: 0}
     for number, wire, value, _ in _fields(buf, f[2], f[3]):
         if number in values:
