@@ -112,6 +112,7 @@ def path_conflicts(scenario: Scenario, ego_index: int, config: SelectionConfig) 
     ego_yaw = tracks.yaw_rad[ego_index, :steps]
     max_lag = round(config.max_time_gap_s / dt_s)
     lag = np.abs(np.arange(steps)[:, None] - np.arange(steps)[None, :])  # (T, T)
+    speeds = tracks.speed_mps[:, :steps]  # (A, T)
     conflicts = []
     for other in range(tracks.num_agents):
         if other == ego_index or tracks.object_type[other] != ObjectType.VEHICLE:
@@ -122,7 +123,7 @@ def path_conflicts(scenario: Scenario, ego_index: int, config: SelectionConfig) 
         other_xy = tracks.xy_m[other, :steps]
         distance = np.linalg.norm(ego_xy[:, None, :] - other_xy[None, :, :], axis=-1)  # (T, T)
         heading_gap = np.abs(np.angle(np.exp(1j * (ego_yaw[:, None] - tracks.yaw_rad[other, :steps][None, :]))))
-        speed = tracks.speed_mps[other, :steps]
+        speed = speeds[other]
         usable = (valid[None, :] & (lag <= max_lag) & (heading_gap >= config.min_heading_difference_rad)
                   & (speed[None, :] >= config.min_other_speed_mps))
         distance = np.where(usable, distance, np.inf)

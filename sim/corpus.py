@@ -1,0 +1,988 @@
+"""The SUMO-recorded scene corpus: synthetic maps + seeded SUMO traffic -> WOMD-format scenes.
+
+``build_corpus`` turns maps of ``scenarios.synthetic`` into scenes with real traffic:
+
+1. Map ``m`` of the corpus is ``build_map(family(m), seed, m)``; it is converted once
+   (``networks.convert``, content-hash cache) and reused for ``scenes_per_map`` scene slots.
+2. Slot ``j`` of map ``m`` tries traffic seeds ``j * max_attempts + a`` (``a = 0, 1, ...``) until one
+   gives a scene with an occluded interaction; the slot is otherwise a rejection with the reasons.
+3. A scene (``build_scene``): start SUMO (libsumo, through ``sim.sumo``), replace the compressed
+   log-derived signal programs by the synthetic map's full fixed-time cycle at a seeded phase,
+   define seeded vehicle types (driver imperfection ``sigma``, speed-factor spread, impatience),
+   schedule Poisson arrivals on every source edge split over through and turning routes (left turns
+   at permissive greens conflict with oncoming through traffic), warm up, then record 91 steps at
+   10 Hz of every vehicle (box centre, CCW yaw, velocity, size, validity by presence) and of the
+   signal states on the WOMD connector lanes (G/g -> GO, y -> CAUTION, r -> STOP).
+4. The ego is the paper's selection (``scenarios.selection.choose_ego``, computed faster by
+   ``choose_scene_ego``): the vehicle with the most conflicts with vehicles it cannot see for part
+   of the approach; it becomes ``sdc_index`` and ``tracks_to_predict``, the hidden partners go to
+   ``objects_of_interest``.
+5. Workers (forkserver processes, one libsumo simulation each at a time) build whole maps; the parent
+   writes TFRecord shards and the JSON-lines index in (map, slot) order whatever the completion
+   order, keeps the first ``n`` accepted scenes, and adds maps while fewer than ``n`` are accepted.
+   A worker that dies breaks the pool: it is rebuilt and the unfinished maps resubmitted (a map
+   whose worker died is re-run alone; if it kills that worker too, its slots are rejections).
+
+The same config gives the same bytes (shards, index, manifest) for any number of workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+import traceback
+import zlib
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_scenario
+from scenarios import tfrecord
+from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
+from scenarios.selection import EgoChoice, SelectionConfig, occluded_interactions
+from scenarios.synthetic import FAMILIES, SignalProgram, build_map
+from scenarios.womd import encode_scenario
+
+GENERATOR = "riskmap.corpus/1"
+NUM_STEPS = 91  # recorded steps: WOMD's 11 past + 80 future
+CURRENT_INDEX = 10
+DT_S = 0.1  # [s] SUMO step and recording interval
+INDEX_NAME = "index.jsonl"
+MANIFEST_NAME = "manifest.json"
+SHARD_STEM = "scenes"
+
+# Rejection kinds
+NO_OCCLUSION = "no_occluded_interaction"
+NO_TRAFFIC = "no_traffic"
+MAP_FAILED = "map"
+CONVERSION = "conversion"
+SUMO_ERROR = "sumo_error"
+ERROR = "error"
+WORKER_DIED = "worker_died"
+
+_SUMO_TO_WOMD_SIGNAL = {"G": SignalState.GO, "g": SignalState.GO, "y": SignalState.CAUTION,
+                        "Y": SignalState.CAUTION, "r": SignalState.STOP, "R": SignalState.STOP,
+                        "u": SignalState.STOP, "s": SignalState.FLASHING_STOP,
+                        "o": SignalState.FLASHING_CAUTION}
+_WOMD_TO_SUMO_SIGNAL = {int(SignalState.GO): "G", int(SignalState.CAUTION): "y", int(SignalState.STOP): "r"}
+
+
+def _check_range(name: str, value: tuple[float, float], lo: float, hi: float = math.inf) -> None:
+    if (len(value) != 2 or not all(math.isfinite(v) for v in value) or not lo <= value[0] <= value[1] <= hi):
+        raise ValueError(f"{name} must be a (low, high) pair with {lo} <= low <= high <= {hi}, got {value}")
+
+
+@dataclass(frozen=True)
+class DemandConfig:
+    """Seeded traffic demand of one scene (ranges are sampled per scene from its traffic seed).
+
+    Attributes:
+        flow_vph_per_lane: [veh/h] per lane of a source edge, (low, high), sampled per source edge.
+        turn_weights: relative weights of (left, straight, right) movements at each junction passed;
+            a route's weight is the product over its turns, normalised per source edge.
+        num_vehicle_types: vehicle types per scene (sizes and drivers sampled per type).
+        sigma: Krauss driver imperfection, (low, high) per type.
+        speed_factor: mean factor on the speed limit, (low, high) per type.
+        speed_dev: spread (standard deviation) of the per-vehicle speed factor.
+        impatience: (low, high) per type, willingness to force right of way after waiting.
+        tau_s: [s] desired headway, (low, high) per type.
+        length_m, width_m, height_m: [m] body size ranges per type.
+        max_depart_delay_s: [s] a vehicle SUMO could not insert for this long is dropped.
+    """
+
+    flow_vph_per_lane: tuple[float, float] = (500.0, 1000.0)
+    turn_weights: tuple[float, float, float] = (0.4, 0.35, 0.25)
+    num_vehicle_types: int = 4
+    sigma: tuple[float, float] = (0.2, 0.8)
+    speed_factor: tuple[float, float] = (0.9, 1.1)
+    speed_dev: float = 0.1
+    impatience: tuple[float, float] = (0.0, 0.5)
+    tau_s: tuple[float, float] = (0.8, 1.4)
+    length_m: tuple[float, float] = (4.2, 5.4)
+    width_m: tuple[float, float] = (1.75, 2.0)
+    height_m: tuple[float, float] = (1.4, 2.0)
+    max_depart_delay_s: float = 20.0
+
+    def __post_init__(self) -> None:
+        _check_range("DemandConfig.flow_vph_per_lane", self.flow_vph_per_lane, 0.0, 3600.0)
+        if (len(self.turn_weights) != 3 or not all(math.isfinite(w) and w >= 0 for w in self.turn_weights)
+                or sum(self.turn_weights) <= 0):
+            raise ValueError(f"DemandConfig.turn_weights must be 3 weights >= 0 with a positive sum, "
+                             f"got {self.turn_weights}")
+        if isinstance(self.num_vehicle_types, bool) or not 1 <= self.num_vehicle_types <= 64:
+            raise ValueError(f"DemandConfig.num_vehicle_types must be in 1..64, got {self.num_vehicle_types}")
+        _check_range("DemandConfig.sigma", self.sigma, 0.0, 1.0)
+        _check_range("DemandConfig.impatience", self.impatience, 0.0, 1.0)
+        for name in ("speed_factor", "tau_s", "length_m", "width_m", "height_m"):
+            _check_range(f"DemandConfig.{name}", getattr(self, name), 1e-3)
+        if not math.isfinite(self.speed_dev) or self.speed_dev < 0:
+            raise ValueError(f"DemandConfig.speed_dev must be >= 0, got {self.speed_dev}")
+        if not math.isfinite(self.max_depart_delay_s) or self.max_depart_delay_s <= 0:
+            raise ValueError(f"DemandConfig.max_depart_delay_s must be > 0, got {self.max_depart_delay_s}")
+
+
+@dataclass(frozen=True)
+class CorpusConfig:
+    """What corpus to build (everything here but ``workers`` determines its bytes).
+
+    Attributes:
+        family: one of ``scenarios.synthetic.FAMILIES``, or ``all`` (map m is family m mod 4).
+        n: scenes to write (the first n accepted slots in map order).
+        seed: the corpus seed (maps and traffic).
+        scenes_per_map: scene slots per map; they share one converted network.
+        max_attempts: traffic seeds tried per slot before it is a rejection.
+        warmup_s: [s] simulated before recording, so traffic fills the network.
+        max_maps: maps tried at most (default: twice the maps ``n`` needs, plus 2).
+        demand: traffic demand.
+        selection: the occluded-interaction test of the ego choice.
+        convert: the map conversion options.
+        workers: worker processes (0: build in the calling process).
+        shard_size: scenes per TFRecord shard.
+        compress: gzip the shards (``.tfrecord.gz``).
+    """
+
+    family: str = "all"
+    n: int = 1000
+    seed: int = 0
+    scenes_per_map: int = 10
+    max_attempts: int = 6
+    warmup_s: float = 30.0
+    max_maps: int | None = None
+    demand: DemandConfig = field(default_factory=DemandConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    convert: ConvertOptions = field(default_factory=ConvertOptions)
+    workers: int = 2
+    shard_size: int = 100
+    compress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.family != "all" and self.family not in FAMILIES:
+            raise ValueError(f"CorpusConfig.family {self.family!r} is not 'all' or one of {', '.join(FAMILIES)}")
+        for name, low in (("n", 1), ("seed", 0), ("scenes_per_map", 1), ("max_attempts", 1), ("workers", 0),
+                          ("shard_size", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+                raise ValueError(f"CorpusConfig.{name} must be an int >= {low}, got {value!r}")
+        if self.max_maps is not None and (isinstance(self.max_maps, bool) or self.max_maps < 1):
+            raise ValueError(f"CorpusConfig.max_maps must be an int >= 1 or None, got {self.max_maps!r}")
+        if not math.isfinite(self.warmup_s) or self.warmup_s < 0:
+            raise ValueError(f"CorpusConfig.warmup_s must be finite and >= 0, got {self.warmup_s}")
+        if abs(round(self.warmup_s / DT_S) * DT_S - self.warmup_s) > 1e-9:
+            raise ValueError(f"CorpusConfig.warmup_s must be a multiple of {DT_S} s, got {self.warmup_s}")
+
+    @property
+    def map_limit(self) -> int:
+        """Maps tried at most."""
+        if self.max_maps is not None:
+            return int(self.max_maps)
+        return 2 * math.ceil(self.n / self.scenes_per_map) + 2
+
+    def family_of(self, map_index: int) -> str:
+        return FAMILIES[map_index % len(FAMILIES)] if self.family == "all" else self.family
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as JSON-ready data, without ``workers`` (it does not change the output)."""
+        data = dataclasses.asdict(self)
+        data.pop("workers")
+        return data
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A scene attempt that gave no scene.
+
+    Attributes:
+        scene_id: the scene it would have been.
+        traffic_seed: its traffic seed (-1 for map-level failures).
+        kind: one of the module's rejection kinds (``no_occluded_interaction``, ``sumo_error``, ...).
+        reason: one line.
+        detail: a traceback for unexpected errors, else empty.
+    """
+
+    scene_id: str
+    traffic_seed: int
+    kind: str
+    reason: str
+    detail: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {"scene_id": self.scene_id, "traffic_seed": self.traffic_seed, "kind": self.kind, "reason": self.reason}
+        if self.detail:
+            out["detail"] = self.detail
+        return out
+
+
+@dataclass(frozen=True)
+class SlotResult:
+    """What a worker returns for one scene slot: the encoded scene (None when rejected) and its index row."""
+
+    map_index: int
+    slot: int
+    data: bytes | None
+    row: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class CorpusSummary:
+    """The outcome of ``build_corpus``.
+
+    Attributes:
+        out_dir: where the corpus lies.
+        num_scenes: scenes written.
+        num_rejected: slots rejected (within the written prefix of slots).
+        rejection_counts: kind -> count of those slots.
+        rejected: (scene id, kind, reason) per rejected slot.
+        shards: the shard files, in order.
+        index_path: the JSON-lines index.
+        maps_built: maps processed (including any beyond the written prefix).
+        attempts: scene simulations run for the written prefix.
+        wall_time_s: [s].
+        scenes_per_min: written scenes per minute of wall time.
+        pool_restarts: times the worker pool was rebuilt after a worker died.
+    """
+
+    out_dir: Path
+    num_scenes: int
+    num_rejected: int
+    rejection_counts: dict[str, int]
+    rejected: tuple[tuple[str, str, str], ...]
+    shards: tuple[Path, ...]
+    index_path: Path
+    maps_built: int
+    attempts: int
+    wall_time_s: float
+    scenes_per_min: float
+    pool_restarts: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["out_dir"] = str(self.out_dir)
+        data["index_path"] = str(self.index_path)
+        data["shards"] = [str(p) for p in self.shards]
+        data["rejected"] = [list(r) for r in self.rejected]
+        return data
+
+
+MapBuilder = Callable[[CorpusConfig, int], Scenario]
+
+
+def synthetic_map(config: CorpusConfig, map_index: int) -> Scenario:
+    """Map ``map_index`` of the corpus: ``build_map(config.family_of(map_index), config.seed, map_index)``."""
+    return build_map(config.family_of(map_index), config.seed, map_index)
+
+
+def scene_id(map_scenario: Scenario, traffic_seed: int) -> str:
+    return f"{map_scenario.scenario_id}-t{traffic_seed}"
+
+
+# --------------------------------------------------------------------------------------------
+# Signals: the synthetic map's full fixed-time cycle as SUMO programs, recorded states back to WOMD
+# --------------------------------------------------------------------------------------------
+
+
+def _junction_programs(map_scenario: Scenario) -> dict[int, tuple[SignalProgram, int]]:
+    """WOMD connector lane id -> (its junction's fixed-time program, its signal group) for synthetic maps.
+
+    ``networks.signals`` can only build programs from the 9.1 s signal log, which compresses the
+    cycle into 9.1 s; the synthetic map's metadata holds the real program. A lane's group is the one
+    whose states over the logged steps equal the log (the groups differ within any 9.1 s window).
+    """
+    metadata = map_scenario.metadata
+    params, layout = metadata.get("params", {}), metadata.get("layout", {})
+    junctions = layout.get("junctions", [])
+    raw = params.get("signals")
+    if raw is None and "signal" in params:
+        raw = [params["signal"]]
+    if not isinstance(raw, list) or len(raw) != len(junctions):
+        return {}
+    signals = map_scenario.signals
+    column = {int(lane_id): k for k, lane_id in enumerate(signals.lane_ids.tolist())}
+    t_s = map_scenario.timestamps_s
+    out: dict[int, tuple[SignalProgram, int]] = {}
+    for junction, spec in zip(junctions, raw, strict=True):
+        if not spec or not junction.get("signalised"):
+            continue
+        program = SignalProgram(green_s=tuple(spec["green_s"]), yellow_s=spec["yellow_s"],
+                                all_red_s=spec["all_red_s"], offset_s=spec["offset_s"])
+        by_group = [program.states(group, t_s) for group in (0, 1)]
+        for lane_id in junction["lane_ids"]:
+            if int(lane_id) not in column:
+                continue
+            logged = signals.state[:, column[int(lane_id)]]
+            for group in (0, 1):
+                if np.array_equal(by_group[group], logged):
+                    out[int(lane_id)] = (program, group)
+                    break
+    return out
+
+
+def _cycle_s(program: SignalProgram) -> float:
+    return program.green_s[0] + program.green_s[1] + 2.0 * (program.yellow_s + program.all_red_s)
+
+
+def _link_lanes(net: SumoNet, links: tuple[tuple[tuple[str, str, str], ...], ...],
+                wanted: set[int]) -> list[int | None]:
+    """Per link index: the WOMD lane (from ``wanted``) of its internal (via) lane, or None."""
+    out: list[int | None] = []
+    for triples in links:
+        found = None
+        for _, _, via in triples:
+            for womd_id, _ in net.lane_map.to_womd(via):
+                if womd_id in wanted:
+                    found = womd_id
+                    break
+            if found is not None:
+                break
+        out.append(found)
+    return out
+
+
+def _full_cycle_phases(program: SignalProgram, groups: list[int], permissive: list[bool],
+                       phase_offset_s: float) -> list[tuple[float, str]]:
+    """(duration [s], state) phases of one cycle from program time ``phase_offset_s`` on, in 0.1 s steps."""
+    steps = max(1, round(_cycle_s(program) / DT_S))
+    t_s = phase_offset_s + (np.arange(steps) + 0.5) * DT_S  # mid-step samples: boundaries fall between
+    by_group = [program.states(group, t_s) for group in (0, 1)]  # (2, steps)
+    chars = []
+    for group, minor in zip(groups, permissive, strict=True):
+        column = [_WOMD_TO_SUMO_SIGNAL[int(v)] for v in by_group[group]]
+        chars.append(["g" if minor and c == "G" else c for c in column])
+    phases: list[list[Any]] = []
+    for k in range(steps):
+        state = "".join(column[k] for column in chars)
+        if phases and phases[-1][1] == state:
+            phases[-1][0] += 1
+        else:
+            phases.append([1, state])
+    return [(round(count * DT_S, 1), state) for count, state in phases]
+
+
+def install_signal_programs(sim: Any, net: SumoNet, map_scenario: Scenario,
+                            rng: np.random.Generator) -> dict[str, Any]:
+    """Give every traffic light of a synthetic map its full fixed-time cycle, at a phase drawn from ``rng``.
+
+    Lights whose links do not all map to connector lanes of one synthetic junction program (WOMD
+    maps, say) keep the network's program.
+
+    Args:
+        sim: a running ``sim.sumo.SumoSimulation`` of ``net``, before its first step.
+        net: the converted ``map_scenario``.
+        map_scenario: the map, with its synthetic metadata and signal log.
+        rng: draws each light's phase offset [s] into its cycle.
+
+    Returns:
+        Per light id: ``source`` (``synthetic_program`` or ``network``) and, where installed,
+        ``phase_offset_s`` (program time at SUMO time 0) and ``cycle_s``. After the step that ends
+        at SUMO time t, the light shows ``program.states(group, phase_offset_s + t - dt / 2)``: the
+        program's state in the middle of that step.
+    """
+    lanes = _junction_programs(map_scenario)
+    installed: dict[str, Any] = {}
+    for tl_id in sim.traffic_light_ids():
+        link_lanes = _link_lanes(net, sim.controlled_links(tl_id), set(lanes))
+        programs = {id(lanes[lane][0]) for lane in link_lanes if lane is not None}
+        if not link_lanes or None in link_lanes or len(programs) != 1:
+            installed[tl_id] = {"source": "network"}
+            continue
+        program = lanes[link_lanes[0]][0]
+        original = sim.signal_program_states(tl_id)
+        permissive = [any(state[i] == "g" for state in original) for i in range(len(link_lanes))]
+        phase_offset_s = round(float(rng.uniform(0.0, _cycle_s(program))), 1)
+        groups = [lanes[lane][1] for lane in link_lanes]
+        sim.set_signal_program(tl_id, _full_cycle_phases(program, groups, permissive, phase_offset_s))
+        installed[tl_id] = {"source": "synthetic_program", "phase_offset_s": phase_offset_s,
+                            "cycle_s": round(_cycle_s(program), 3)}
+    return installed
+
+
+class SignalRecorder:
+    """Reads SUMO's link states into WOMD states of the map's signal-controlled (connector) lanes.
+
+    A lane takes the state of the traffic-light link whose internal lane it maps to: G/g -> GO,
+    y -> CAUTION, r -> STOP (s -> FLASHING_STOP, o -> FLASHING_CAUTION); lanes no link maps to stay
+    UNKNOWN. Columns follow ``map_scenario.signals.lane_ids``.
+    """
+
+    def __init__(self, sim: Any, net: SumoNet, map_scenario: Scenario) -> None:
+        self.sim = sim
+        self.lane_ids = map_scenario.signals.lane_ids
+        column = {int(lane_id): k for k, lane_id in enumerate(self.lane_ids.tolist())}
+        self._lights: list[tuple[str, list[tuple[int, int]]]] = []
+        for tl_id in sim.traffic_light_ids():
+            link_lanes = _link_lanes(net, sim.controlled_links(tl_id), set(column))
+            pairs = [(i, column[lane]) for i, lane in enumerate(link_lanes) if lane is not None]
+            if pairs:
+                self._lights.append((tl_id, pairs))
+
+    def record(self) -> np.ndarray:
+        """(S,) int8 ``SignalState`` of every signal lane now."""
+        row = np.full(self.lane_ids.shape[0], int(SignalState.UNKNOWN), np.int8)
+        for tl_id, pairs in self._lights:
+            state = self.sim.signal_state(tl_id)
+            for link, col in pairs:
+                row[col] = int(_SUMO_TO_WOMD_SIGNAL.get(state[link], SignalState.UNKNOWN))
+        return row
+
+
+# --------------------------------------------------------------------------------------------
+# Demand
+# --------------------------------------------------------------------------------------------
+
+
+def _vehicle_types(demand: DemandConfig, rng: np.random.Generator) -> list[Any]:
+    from sim.sumo import VehicleTypeSpec
+
+    def pick(bounds: tuple[float, float], digits: int = 3) -> float:
+        return round(float(rng.uniform(*bounds)), digits)
+
+    return [VehicleTypeSpec(type_id=f"car{k}", length_m=pick(demand.length_m), width_m=pick(demand.width_m),
+                            height_m=pick(demand.height_m), sigma=pick(demand.sigma),
+                            speed_factor=pick(demand.speed_factor), speed_dev=demand.speed_dev,
+                            impatience=pick(demand.impatience), tau_s=pick(demand.tau_s))
+            for k in range(demand.num_vehicle_types)]
+
+
+def _schedule(routes: tuple[Any, ...], lane_counts: dict[str, int], demand: DemandConfig, horizon_s: float,
+              rng: np.random.Generator) -> tuple[list[tuple[float, int, int]], dict[str, float]]:
+    """Poisson arrivals per source edge over [0, horizon_s): (depart [s], route index, type index) sorted.
+
+    Returns the departures and the sampled flow [veh/h] per source edge.
+    """
+    weights_by_turn = dict(zip(("left", "straight", "right"), demand.turn_weights, strict=True))
+    sources = list(dict.fromkeys(route.edges[0] for route in routes))
+    departures: list[tuple[float, int, int]] = []
+    flows: dict[str, float] = {}
+    for source in sources:
+        members = [k for k, route in enumerate(routes) if route.edges[0] == source]
+        weights = np.array([math.prod(weights_by_turn[t] for t in routes[k].turns) for k in members])
+        flow_vph = round(float(rng.uniform(*demand.flow_vph_per_lane)) * lane_counts[source], 1)
+        flows[source] = flow_vph
+        if weights.sum() <= 0 or flow_vph <= 0:
+            continue
+        weights = weights / weights.sum()
+        t = 0.0
+        rate = flow_vph / 3600.0  # [veh/s]
+        while True:
+            t += float(rng.exponential(1.0 / rate))
+            if t >= horizon_s:
+                break
+            route = members[int(rng.choice(len(members), p=weights))]
+            departures.append((round(t, 1), route, int(rng.integers(demand.num_vehicle_types))))
+    departures.sort(key=lambda d: (d[0], d[1]))
+    return departures, flows
+
+
+# --------------------------------------------------------------------------------------------
+# One scene
+# --------------------------------------------------------------------------------------------
+
+
+def _tracks(states: list[dict[str, np.ndarray]]) -> Tracks:
+    """Tracks of every vehicle present in any of the T recorded states; id = the number in ``v<n>``."""
+    ids = sorted({int(v[1:]) for step in states for v in step["ids"]})
+    row = {track_id: a for a, track_id in enumerate(ids)}
+    a, t = len(ids), len(states)
+    xy = np.zeros((a, t, 2))
+    yaw, length, width, height = (np.zeros((a, t)) for _ in range(4))
+    vel = np.zeros((a, t, 2))
+    valid = np.zeros((a, t), bool)
+    for step, s in enumerate(states):
+        rows = np.array([row[int(v[1:])] for v in s["ids"]], dtype=np.int64)
+        if not rows.size:
+            continue
+        xy[rows, step] = s["xy_m"]
+        yaw[rows, step] = s["yaw_rad"]
+        vel[rows, step] = s["vel_mps"]
+        length[rows, step], width[rows, step], height[rows, step] = s["length_m"], s["width_m"], s["height_m"]
+        valid[rows, step] = True
+    f32 = np.float32  # WOMD stores box sizes, heading and velocity as float32
+    return Tracks(ids=np.array(ids, np.int64), object_type=np.full(a, int(ObjectType.VEHICLE), np.int8),
+                  xy_m=xy, z_m=np.zeros((a, t)), yaw_rad=yaw.astype(f32).astype(np.float64),
+                  vel_mps=vel.astype(f32).astype(np.float64), length_m=length.astype(f32).astype(np.float64),
+                  width_m=width.astype(f32).astype(np.float64), height_m=height.astype(f32).astype(np.float64),
+                  valid=valid)
+
+
+def _interaction_dict(interaction: Any) -> dict[str, Any]:
+    return {"other_id": interaction.other_id, "ego_step": interaction.ego_step,
+            "other_step": interaction.other_step, "gap_m": round(interaction.gap_m, 3),
+            "time_gap_s": round(interaction.time_gap_s, 3), "hidden_steps": interaction.hidden_steps,
+            "first_visible_step": interaction.first_visible_step}
+
+
+def _path_length_m(xy_m: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(xy_m, axis=0), axis=1).sum()) if len(xy_m) > 1 else 0.0
+
+
+def _may_conflict(scene: Scenario, candidates: list[int], config: SelectionConfig) -> list[int]:
+    """The candidates that ``path_conflicts`` could find a conflict for (a k-d tree test, slightly loose).
+
+    Same masks as ``scenarios.selection.path_conflicts`` (valid moving vehicles, time gap, heading
+    difference, distance) over all (agent, step) points at once, with thresholds widened by float
+    tolerances, so it never drops a candidate that has a conflict.
+    """
+    from scipy.spatial import cKDTree
+
+    tracks = scene.tracks
+    if not candidates:
+        return []
+    steps = min(config.horizon_steps, tracks.num_steps)
+    xy = tracks.xy_m[:, :steps]  # (A, T, 2)
+    yaw = tracks.yaw_rad[:, :steps]  # (A, T)
+    other_ok = (tracks.valid[:, :steps] & (tracks.speed_mps[:, :steps] >= config.min_other_speed_mps - 1e-9)
+                & (tracks.object_type == ObjectType.VEHICLE)[:, None])  # (A, T)
+    agent, step = np.nonzero(other_ok)  # (M,) usable other points
+    if not agent.size:
+        return []
+    tree = cKDTree(xy[agent, step])
+    ego = np.repeat(np.asarray(candidates), steps)  # (C * T,)
+    ego_step = np.tile(np.arange(steps), len(candidates))
+    neighbours = tree.query_ball_point(xy[ego, ego_step], config.conflict_distance_m + 1e-6)
+    counts = np.array([len(n) for n in neighbours])
+    if not counts.sum():
+        return []
+    rows = np.repeat(np.arange(ego.size), counts)  # (K,) pairs: ego point, other point
+    cols = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if n])
+    max_lag = round(config.max_time_gap_s / scene.dt_s)
+    gap = np.abs(np.mod(yaw[ego[rows], ego_step[rows]] - yaw[agent[cols], step[cols]] + np.pi, 2.0 * np.pi) - np.pi)
+    keep = ((agent[cols] != ego[rows]) & (np.abs(ego_step[rows] - step[cols]) <= max_lag)
+            & (gap >= config.min_heading_difference_rad - 1e-6))
+    found = set(ego[rows[keep]].tolist())
+    return [c for c in candidates if c in found]
+
+
+def choose_scene_ego(scene: Scenario, config: SelectionConfig) -> EgoChoice | None:
+    """``scenarios.selection.choose_ego(scene, config)`` for a scene without an SDC, computed faster.
+
+    The same candidates, interactions and scoring, but candidates without any path conflict are
+    dropped by a vectorised test first, and visibility is computed without its (unused) ray cast.
+    """
+    tracks = scene.tracks
+    steps = min(config.horizon_steps, tracks.num_steps)
+    candidates = [a for a in range(tracks.num_agents)
+                  if tracks.object_type[a] == ObjectType.VEHICLE and tracks.valid[a, :steps].all()
+                  and _path_length_m(tracks.xy_m[a, :steps]) >= config.min_ego_path_m]
+    fast = dataclasses.replace(config, fov=dataclasses.replace(config.fov, num_rays=1))  # rays are not used
+    best: tuple[tuple[int, int, int], EgoChoice] | None = None
+    for candidate in _may_conflict(scene, candidates, config):
+        interactions = occluded_interactions(scene, candidate, fast)
+        if not interactions:
+            continue
+        score = (len(interactions), int(candidate == scene.sdc_index), max(i.hidden_steps for i in interactions))
+        if best is None or score > best[0]:
+            reason = (f"{len(interactions)} occluded interaction(s); longest hidden {score[2]} steps"
+                      + ("; the SDC" if candidate == scene.sdc_index else ""))
+            best = (score, EgoChoice(candidate, tuple(interactions), reason))
+    return None if best is None else best[1]
+
+
+def _traffic_rng(config: CorpusConfig, map_scenario: Scenario, traffic_seed: int) -> np.random.Generator:
+    map_code = zlib.crc32(map_scenario.scenario_id.encode())
+    return np.random.default_rng([config.seed, map_code, int(traffic_seed)])
+
+
+def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
+                net: SumoNet) -> Scenario | Rejection:
+    """One scene of SUMO traffic on ``net`` (the converted ``map_scenario``), with its ego chosen.
+
+    Args:
+        map_scenario: the map (its features, occluders, signal layout and metadata are kept).
+        traffic_seed: seeds the demand, the vehicle types, the signal phase and SUMO.
+        config: demand, warm-up and selection settings.
+        net: ``convert_scenario(map_scenario, ...)``.
+
+    Returns:
+        The scene, or a ``Rejection`` when SUMO failed, no vehicle was recorded or no vehicle has an
+        occluded interaction.
+    """
+    from sim.sumo import SumoError, SumoSimulation, libsumo_errors, sumo_version
+
+    sid = scene_id(map_scenario, traffic_seed)
+    rng = _traffic_rng(config, map_scenario, traffic_seed)
+    sumo_seed = int(rng.integers(2**31 - 1))
+    warmup_steps = round(config.warmup_s / DT_S)
+    horizon_s = (warmup_steps + NUM_STEPS) * DT_S
+    states: list[dict[str, np.ndarray]] = []
+    signal_rows: list[np.ndarray] = []
+    num_signal_lanes = int(map_scenario.signals.lane_ids.shape[0])
+    args = ("--max-depart-delay", f"{config.demand.max_depart_delay_s:g}")
+    try:
+        with SumoSimulation(net, step_length_s=DT_S, seed=sumo_seed, extra_args=args) as sim:
+            routes = sim.enumerate_routes()
+            if not routes:
+                return Rejection(sid, traffic_seed, NO_TRAFFIC, "the network has no route from a source to a sink")
+            signal_meta = install_signal_programs(sim, net, map_scenario, rng)
+            types = _vehicle_types(config.demand, rng)
+            for spec in types:
+                sim.add_vehicle_type(spec)
+            lane_counts = {r.edges[0]: sim.edge_lane_count(r.edges[0]) for r in routes}
+            departures, flows = _schedule(routes, lane_counts, config.demand, horizon_s, rng)
+            for k, route in enumerate(routes):
+                sim.add_route(f"r{k}", route.edges)
+            for k, (depart_s, route, vtype) in enumerate(departures):
+                sim.schedule_vehicle(f"v{k}", f"r{route}", depart_s, types[vtype].type_id)
+            for _ in range(warmup_steps):
+                sim.step()
+            sim.subscribe_vehicles()
+            recorder = SignalRecorder(sim, net, map_scenario)
+            collisions = 0
+            for _ in range(NUM_STEPS):
+                sim.step()
+                collisions += sim.collision_count()
+                states.append(sim.subscribed_states())
+                signal_rows.append(recorder.record())
+            version = sumo_version()
+    except (SumoError, *libsumo_errors()) as error:
+        return Rejection(sid, traffic_seed, SUMO_ERROR, f"{type(error).__name__}: {error}".splitlines()[0])
+
+    tracks = _tracks(states)
+    if tracks.num_agents == 0:
+        return Rejection(sid, traffic_seed, NO_TRAFFIC, "no vehicle in the network while recording")
+    state = np.stack(signal_rows) if num_signal_lanes else np.zeros((NUM_STEPS, 0), np.int8)  # (T, S)
+    signals = TrafficSignals(lane_ids=map_scenario.signals.lane_ids, state=state,
+                             reported=state != int(SignalState.UNKNOWN),
+                             stop_point_m=map_scenario.signals.stop_point_m)
+    metadata = map_scenario.metadata
+    metadata["traffic"] = {
+        "generator": GENERATOR, "map_scenario_id": map_scenario.scenario_id, "traffic_seed": int(traffic_seed),
+        "corpus_seed": config.seed, "sumo_seed": sumo_seed, "sumo_version": version, "warmup_s": config.warmup_s,
+        "dt_s": DT_S, "vehicles_scheduled": len(departures), "routes": len(routes),
+        "flow_vph": flows, "vehicle_types": [dataclasses.asdict(t) for t in types],
+        "signals": signal_meta, "collisions": collisions, "demand": dataclasses.asdict(config.demand)}
+    scene = Scenario(scenario_id=sid, timestamps_s=np.round(np.arange(NUM_STEPS) * DT_S, 1),
+                     current_index=CURRENT_INDEX, tracks=tracks, sdc_index=-1, road_map=map_scenario.road_map,
+                     signals=signals, metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
+    choice = choose_scene_ego(scene, config.selection)
+    if choice is None:
+        return Rejection(sid, traffic_seed, NO_OCCLUSION,
+                         f"no vehicle of {tracks.num_agents} has an occluded interaction")
+    hidden = sorted({i.other_id for i in choice.interactions})
+    metadata["selection"] = {"ego_id": int(tracks.ids[choice.ego_index]), "reason": choice.reason,
+                             "interactions": [_interaction_dict(i) for i in choice.interactions]}
+    return scene.replace(sdc_index=choice.ego_index, tracks_to_predict=np.array([choice.ego_index], np.int64),
+                         prediction_difficulty=np.zeros(1, np.int8),
+                         objects_of_interest=np.array(hidden, np.int64),
+                         metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
+
+
+# --------------------------------------------------------------------------------------------
+# One map (the worker's unit of work)
+# --------------------------------------------------------------------------------------------
+
+
+def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
+    selection = scene.metadata["selection"]
+    interactions = selection["interactions"]
+    primary = max(interactions, key=lambda i: (i["hidden_steps"], -i["other_id"]))
+    return {**base, "status": "ok", "scene_id": scene.scenario_id, "ego_id": selection["ego_id"],
+            "ego_index": scene.sdc_index, "hidden_agent_ids": [int(i) for i in scene.objects_of_interest],
+            "num_agents": scene.tracks.num_agents, "num_interactions": len(interactions),
+            "hidden_steps": primary["hidden_steps"], "first_visible_step": primary["first_visible_step"],
+            "gap_m": primary["gap_m"], "time_gap_s": primary["time_gap_s"], "ego_step": primary["ego_step"],
+            "interactions": interactions}
+
+
+def _rejected_row(base: dict[str, Any], attempts: list[Rejection]) -> dict[str, Any]:
+    last = attempts[-1]
+    return {**base, "status": "rejected", "scene_id": last.scene_id, "kind": last.kind,
+            "reason": last.reason if len(attempts) == 1 else f"{last.reason} ({len(attempts)} attempts)"}
+
+
+def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...], cache_dir: str | None = None,
+                    map_builder: MapBuilder | None = None) -> list[SlotResult]:
+    """Build, convert and fill one map's scene slots (the worker's job; also usable in-process).
+
+    Never raises for a bad map or scene: those become rejected slots.
+    """
+    builder = map_builder or synthetic_map
+    family = config.family_of(map_index)
+    base = {"family": family, "seed": config.seed, "map_index": map_index}
+
+    def reject_all(map_id: str, kind: str, reason: str, detail: str = "") -> list[SlotResult]:
+        out = []
+        for slot in slots:
+            rejection = Rejection(f"{map_id}-slot{slot}", -1, kind, reason, detail)
+            row = {**base, "map_id": map_id, "slot": slot, "traffic_seed": -1, "attempts": [rejection.to_dict()]}
+            out.append(SlotResult(map_index, slot, None, _rejected_row(row, [rejection])))
+        return out
+
+    try:
+        map_scenario = builder(config, map_index)
+    except Exception as error:
+        return reject_all(f"{family}-s{config.seed}-{map_index:05d}", MAP_FAILED,
+                          f"{type(error).__name__}: {error}", traceback.format_exc())
+    base["map_id"] = map_scenario.scenario_id
+    work_dir = tempfile.mkdtemp(prefix="riskmap-corpus-")
+    try:
+        try:
+            net = convert_scenario(map_scenario, work_dir, config.convert, cache_dir=cache_dir)
+        except (ConversionError, ValueError, OSError) as error:
+            return reject_all(map_scenario.scenario_id, CONVERSION, f"{type(error).__name__}: {error}")
+        if net.net_path is None or not net.report.accepted:
+            return reject_all(map_scenario.scenario_id, CONVERSION,
+                              "the converter rejected the map: " + "; ".join(net.report.reasons))
+        out = []
+        for slot in slots:
+            attempts: list[Rejection] = []
+            result: Scenario | Rejection | None = None
+            for attempt in range(config.max_attempts):
+                traffic_seed = slot * config.max_attempts + attempt
+                try:
+                    result = build_scene(map_scenario, traffic_seed, config, net)
+                except Exception as error:  # one scene never stops the corpus
+                    result = Rejection(scene_id(map_scenario, traffic_seed), traffic_seed, ERROR,
+                                       f"{type(error).__name__}: {error}".splitlines()[0], traceback.format_exc())
+                if isinstance(result, Scenario):
+                    break
+                attempts.append(result)
+            row = {**base, "slot": slot, "attempts": [a.to_dict() for a in attempts]}
+            if isinstance(result, Scenario):
+                row["traffic_seed"] = int(result.metadata["traffic"]["traffic_seed"])
+                out.append(SlotResult(map_index, slot, encode_scenario(result), _accepted_row(result, row)))
+            else:
+                row["traffic_seed"] = attempts[-1].traffic_seed
+                out.append(SlotResult(map_index, slot, None, _rejected_row(row, attempts)))
+        return out
+    finally:
+        shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def _worker_map_slots(config: CorpusConfig, map_index: int, cache_dir: str | None,
+                      map_builder: MapBuilder | None) -> list[SlotResult]:
+    return build_map_slots(config, map_index, tuple(range(config.scenes_per_map)), cache_dir, map_builder)
+
+
+# --------------------------------------------------------------------------------------------
+# The corpus: scheduling, ordered writing
+# --------------------------------------------------------------------------------------------
+
+
+class _Writer:
+    """Writes accepted scenes into shards and rows into the index, strictly in (map, slot) order."""
+
+    def __init__(self, config: CorpusConfig, out_dir: Path) -> None:
+        self.config, self.out_dir = config, out_dir
+        self.pending: dict[int, list[SlotResult]] = {}
+        self.next_map = 0
+        self.rows: list[dict[str, Any]] = []
+        self.buffer: list[bytes] = []
+        self.shards: list[Path] = []
+        self.shard_counts: list[int] = []
+        self.num_scenes = 0
+
+    @property
+    def done(self) -> bool:
+        return self.num_scenes >= self.config.n
+
+    def add(self, map_index: int, results: list[SlotResult]) -> None:
+        self.pending[map_index] = sorted(results, key=lambda r: r.slot)
+        while self.next_map in self.pending and not self.done:
+            for result in self.pending.pop(self.next_map):
+                if self.done:
+                    break
+                row = dict(result.row)
+                if result.data is not None:
+                    row["shard"] = self._shard_name(len(self.shards))
+                    row["shard_record"] = len(self.buffer)
+                    self.buffer.append(result.data)
+                    self.num_scenes += 1
+                    if len(self.buffer) == self.config.shard_size:
+                        self._flush()
+                self.rows.append(row)
+            self.next_map += 1
+        if self.done:
+            self.pending.clear()
+
+    def accepted_so_far(self) -> int:
+        return self.num_scenes + sum(r.data is not None for rs in self.pending.values() for r in rs)
+
+    def _shard_name(self, k: int) -> str:
+        return f"{SHARD_STEM}-{k:05d}.tfrecord" + (".gz" if self.config.compress else "")
+
+    def _flush(self) -> None:
+        if not self.buffer:
+            return
+        path = self.out_dir / self._shard_name(len(self.shards))
+        tfrecord.write_records(path, self.buffer, compress=self.config.compress)
+        self.shards.append(path)
+        self.shard_counts.append(len(self.buffer))
+        self.buffer = []
+
+    def finish(self, sumo: str) -> Path:
+        self._flush()
+        index = self.out_dir / INDEX_NAME
+        temporary = self.out_dir / f".{INDEX_NAME}.tmp"
+        temporary.write_text("".join(json.dumps(r, sort_keys=True, separators=(",", ":")) + "\n" for r in self.rows))
+        os.replace(temporary, index)
+        manifest = {"generator": GENERATOR, "config": self.config.to_dict(), "sumo_version": sumo,
+                    "num_scenes": self.num_scenes, "num_rejected": sum(r["status"] != "ok" for r in self.rows),
+                    "shards": [{"name": p.name, "scenes": c} for p, c in zip(self.shards, self.shard_counts,
+                                                                             strict=True)]}
+        (self.out_dir / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        return index
+
+
+def _clear_outputs(out_dir: Path) -> None:
+    for pattern in (f"{SHARD_STEM}-*.tfrecord", f"{SHARD_STEM}-*.tfrecord.gz", INDEX_NAME, MANIFEST_NAME):
+        for path in out_dir.glob(pattern):
+            path.unlink()
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["sim.corpus"])
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context)
+
+
+def _map_results(config: CorpusConfig, cache_dir: str | None, map_builder: MapBuilder | None,
+                 want_more: Callable[[int], bool], stats: dict[str, int]) -> Iterator[tuple[int, list[SlotResult]]]:
+    """(map index, slot results) as maps finish; maps are started in order while ``want_more(next)``."""
+    if config.workers == 0:
+        map_index = 0
+        while want_more(map_index):
+            yield map_index, _worker_map_slots(config, map_index, cache_dir, map_builder)
+            map_index += 1
+        return
+    pool = _pool(config.workers)
+    in_flight: dict[Future[list[SlotResult]], int] = {}
+    suspects: list[int] = []  # maps in flight when a worker died: each is re-run alone
+    alone: set[int] = set()  # the suspect running alone (nothing else is submitted meanwhile)
+    next_map = 0
+    try:
+        while True:
+            if suspects and not in_flight:
+                map_index = suspects.pop(0)
+                in_flight[pool.submit(_worker_map_slots, config, map_index, cache_dir, map_builder)] = map_index
+                alone.add(map_index)
+            while (not suspects and not alone and len(in_flight) < 2 * config.workers
+                   and want_more(next_map)):
+                in_flight[pool.submit(_worker_map_slots, config, next_map, cache_dir, map_builder)] = next_map
+                next_map += 1
+            if not in_flight:
+                return
+            finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+            broken = False
+            for future in finished:
+                map_index = in_flight.pop(future)
+                try:
+                    results = future.result()
+                except BrokenProcessPool:
+                    broken = True
+                    if map_index in alone:
+                        alone.discard(map_index)
+                        yield map_index, _died(config, map_index)
+                    else:
+                        suspects.append(map_index)
+                    continue
+                alone.discard(map_index)
+                yield map_index, results
+            if broken:
+                suspects.extend(in_flight.values())
+                in_flight.clear()
+                suspects.sort()
+                pool.shutdown(wait=True, cancel_futures=True)
+                pool = _pool(config.workers)
+                stats["pool_restarts"] += 1
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _died(config: CorpusConfig, map_index: int) -> list[SlotResult]:
+    family = config.family_of(map_index)
+    map_id = f"{family}-s{config.seed}-{map_index:05d}"
+    return [SlotResult(map_index, slot, None, {
+        "family": family, "seed": config.seed, "map_index": map_index, "map_id": map_id, "slot": slot,
+        "traffic_seed": -1, "attempts": [], "status": "rejected", "scene_id": f"{map_id}-slot{slot}",
+        "kind": WORKER_DIED, "reason": "the worker process building this map died (twice)"})
+        for slot in range(config.scenes_per_map)]
+
+
+def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress: bool = True,
+                 cache_dir: str | os.PathLike[str] | None = None,
+                 map_builder: MapBuilder | None = None) -> CorpusSummary:
+    """Build a corpus of ``config.n`` scenes into ``out_dir`` (shards, ``index.jsonl``, ``manifest.json``).
+
+    Args:
+        config: the corpus.
+        out_dir: created if missing; earlier corpus files there are replaced.
+        progress: show a tqdm bar on stderr.
+        cache_dir: the network cache (default ``networks.cache.default_cache_dir()``).
+        map_builder: ``(config, map_index) -> Scenario`` (default ``synthetic_map``); must be picklable
+            (a module-level function) when ``config.workers > 0``.
+
+    Returns:
+        The summary; fewer than ``n`` scenes when ``config.map_limit`` maps did not give enough.
+    """
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _clear_outputs(out)
+    writer = _Writer(config, out)
+    stats = {"pool_restarts": 0, "maps_built": 0}
+
+    def want_more(next_map: int) -> bool:
+        if writer.done or next_map >= config.map_limit:
+            return False
+        in_flight = next_map - stats["maps_built"]
+        done_slots = stats["maps_built"] * config.scenes_per_map
+        rate = writer.accepted_so_far() / done_slots if done_slots else 1.0
+        expected = writer.accepted_so_far() + in_flight * config.scenes_per_map * max(rate, 0.05)
+        return expected < config.n
+
+    cache = None if cache_dir is None else os.fspath(cache_dir)
+    results = _map_results(config, cache, map_builder, want_more, stats)
+    try:
+        with tqdm(total=config.n, desc="scenes", unit="scene", disable=not progress) as bar:
+            for map_index, slot_results in results:
+                stats["maps_built"] += 1
+                before = writer.num_scenes
+                writer.add(map_index, slot_results)
+                bar.update(writer.num_scenes - before)
+                num_rejected = sum(r["status"] != "ok" for r in writer.rows)
+                bar.set_postfix_str(f"maps {stats['maps_built']}, rejected {num_rejected}")
+                if writer.done:
+                    break  # maps still running are not needed
+    finally:
+        results.close()  # shuts the pool down, cancelling maps not yet started
+    index = writer.finish(_sumo_package_version())
+    wall = time.perf_counter() - start
+    rejected = [r for r in writer.rows if r["status"] != "ok"]
+    counts: dict[str, int] = {}
+    for row in rejected:
+        counts[row["kind"]] = counts.get(row["kind"], 0) + 1
+    attempts = sum(len(r["attempts"]) + (r["status"] == "ok") for r in writer.rows)
+    return CorpusSummary(out_dir=out, num_scenes=writer.num_scenes, num_rejected=len(rejected),
+                         rejection_counts=dict(sorted(counts.items())),
+                         rejected=tuple((r["scene_id"], r["kind"], r["reason"]) for r in rejected),
+                         shards=tuple(writer.shards), index_path=index, maps_built=stats["maps_built"],
+                         attempts=attempts, wall_time_s=wall,
+                         scenes_per_min=60.0 * writer.num_scenes / wall if wall > 0 else 0.0,
+                         pool_restarts=stats["pool_restarts"])
+
+
+def _sumo_package_version() -> str:
+    """The installed libsumo package version (read without importing libsumo into the parent)."""
+    try:
+        return f"SUMO {importlib.metadata.version('libsumo')}"
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def read_index(out_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The rows of a corpus index (one per scene slot, accepted or rejected), in corpus order."""
+    path = Path(out_dir) / INDEX_NAME
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
