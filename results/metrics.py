@@ -383,6 +383,24 @@ def _collision(ctx: MetricContext) -> float:
     return float(ctx.pairs.overlap.any())
 
 
+@register_metric("collision_at_fault", unit="bool", higher_is_better=False)
+def _collision_at_fault(ctx: MetricContext) -> float:
+    """1 if the ego touched an agent whose centre, at first contact, was not behind the ego's centre.
+
+    Under log replay the other agents do not react, so a logged follower drives into an ego that
+    brakes earlier than the logged driver did; those rear-end contacts are not the planner's fault.
+    """
+    overlap = ctx.pairs.overlap  # (T, A)
+    if not overlap.any():
+        return 0.0
+    log = ctx.log
+    agent = np.flatnonzero(overlap.any(axis=0))  # (C,) agents ever touched
+    step = np.argmax(overlap[:, agent], axis=0)  # (C,) first contact of each (replayed agents drive on through)
+    offset = log.agent_xy_m[agent, step] - log.ego_xy_m[step]  # (C, 2)
+    forward = offset[:, 0] * np.cos(log.ego_yaw_rad[step]) + offset[:, 1] * np.sin(log.ego_yaw_rad[step])
+    return float((forward >= 0).any())
+
+
 @register_metric("first_collision_s", unit="s", higher_is_better=None)
 def _first_collision_s(ctx: MetricContext) -> float:
     """Time from the first step to the first overlapping step (NaN if no collision)."""

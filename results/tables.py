@@ -56,7 +56,7 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[column] = float(np.mean(values)) if values.size else np.nan
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
-        for column in ("collision", "planner_failures"):
+        for column in ("collision", "collision_at_fault", "planner_failures"):
             if column in ok:
                 row[column] = float(ok[column].astype(float).sum())
         rows.append(row)
@@ -67,15 +67,18 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
     """Table I as text: ours (mean [95% CI]) beside the paper's value for each method."""
     if len(table) == 0:
         return "no episodes"
-    header = f"{'method':<8} {'n':>4} {'fail':>4} " + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS)
-    lines = [header, f"{'':<8} {'':>4} {'':>4} " + " ".join(f"{'ours [95% CI] | paper':>27}" for _ in TABLE_I_COLUMNS)]
+    header = (f"{'method':<8} {'n':>4} {'fail':>4} " + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS)
+              + f" {'collisions':>11}")
+    lines = [header, f"{'':<8} {'':>4} {'':>4} " + " ".join(f"{'ours [95% CI] | paper':>27}" for _ in TABLE_I_COLUMNS)
+             + f" {'(at fault)':>11}"]
     for _, row in table.iterrows():
         cells = []
         for c in TABLE_I_COLUMNS:
             paper = row[f"paper_{c}"]
             paper_text = "-" if np.isnan(paper) else f"{paper:.2f}"
             cells.append(f"{row[c]:6.2f} [{row[f'{c}_ci_low']:5.2f},{row[f'{c}_ci_high']:6.2f}] | {paper_text:>5}")
+        collisions = f"{row.get('collision', np.nan):.0f} ({row.get('collision_at_fault', np.nan):.0f})"
         lines.append(f"{row['method']:<8} {row['episodes']:>4} {row['failed']:>4} "
-                     + " ".join(f"{x:>27}" for x in cells))
+                     + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
     lines.append(f"TTC capped at {ttc_cap_s:g} s before averaging; paper: WOMD, 100 validation scenes.")
     return "\n".join(lines)

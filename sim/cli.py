@@ -100,6 +100,30 @@ def _cmd_scenes_map(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_scenes_build(args: argparse.Namespace) -> int:
+    from sim.corpus import CorpusConfig, build_corpus
+
+    try:
+        config = CorpusConfig(family=args.family, n=args.n, seed=args.seed, scenes_per_map=args.scenes_per_map,
+                              max_attempts=args.max_attempts, warmup_s=args.warmup_s, workers=args.workers,
+                              shard_size=args.shard_size, compress=not args.no_compress)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    summary = build_corpus(config, args.out, progress=not args.quiet, cache_dir=args.cache_dir)
+    report = summary.to_dict()
+    if args.json:
+        _print_json(report)
+    else:
+        sys.stdout.write(f"{summary.num_scenes} scene(s) in {len(summary.shards)} shard(s) at {args.out}; "
+                         f"{summary.num_rejected} slot(s) rejected {dict(summary.rejection_counts)}; "
+                         f"{summary.wall_time_s:.1f} s ({summary.scenes_per_min:.1f} scenes/min)\n"
+                         f"index: {summary.index_path}\n")
+    if summary.num_scenes < args.n:
+        sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had an occluded interaction\n")
+        return EXIT_ERROR
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------------------------
 # convert
 # --------------------------------------------------------------------------------------------
@@ -156,17 +180,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.seeds:
         changes["seeds"] = tuple(args.seeds)
     config = dataclasses.replace(config, **changes)
+    scenes = args.scenes
+    if not scenes:
+        corpus_dir = runner.default_corpus(progress=not args.quiet)
+        scenes = [str(corpus_dir)]
+        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {corpus_dir}\n")
+    out = args.out or str(Path("runs") / f"default-{config.hash}")
     report = ReadReport()
-    episodes = runner.run(args.scenes, args.out, config, progress=not args.quiet, report=report)
+    episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report)
     _read_report_line(report)
     if len(episodes) == 0:
-        raise CliError(f"no episodes in {args.out}: no readable scenes in {' '.join(args.scenes)}")
+        raise CliError(f"no episodes in {out}: no readable scenes in {' '.join(scenes)}")
     failed = episodes[episodes["status"] != "ok"]
     for _, row in failed.iterrows():
         sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
                          f"{row['error']}\n")
     sys.stdout.write(format_table_one(table_one(episodes, config.ttc_cap_s), config.ttc_cap_s) + "\n")
-    sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed; results in {args.out} "
+    sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed; results in {out} "
                      "(pandas: results.load(RUN_DIR))\n")
     return EXIT_OK
 
@@ -260,6 +290,22 @@ def build_parser() -> argparse.ArgumentParser:
     scene_map.add_argument("--out", required=True, help="output .tfrecord (.gz to compress)")
     scene_map.add_argument("--quiet", action="store_true", help="no progress bar")
     scene_map.set_defaults(handler=_cmd_scenes_map)
+    build = scene_commands.add_parser(
+        "build", help="a corpus of WOMD-format scenes with SUMO traffic and an ego with an occluded interaction")
+    build.add_argument("--family", default="all", help="a scene family, or all (the default)")
+    build.add_argument("--n", type=int, default=100, help="number of scenes")
+    build.add_argument("--seed", type=int, default=0)
+    build.add_argument("--out", required=True, metavar="DIR", help="shards, index.jsonl and manifest.json")
+    build.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
+    build.add_argument("--scenes-per-map", type=int, default=10, help="traffic seeds per map (one network each)")
+    build.add_argument("--max-attempts", type=int, default=6, help="traffic seeds tried per scene slot")
+    build.add_argument("--warmup-s", type=float, default=30.0, help="[s] simulated before recording")
+    build.add_argument("--shard-size", type=int, default=100, help="scenes per shard")
+    build.add_argument("--no-compress", action="store_true", help="plain .tfrecord shards instead of gzip")
+    build.add_argument("--cache-dir", help="network cache directory")
+    build.add_argument("--json", action="store_true", help="print the build summary as JSON")
+    build.add_argument("--quiet", action="store_true", help="no progress bar")
+    build.set_defaults(handler=_cmd_scenes_build)
 
     convert = commands.add_parser("convert", help="convert a scenario's map to a SUMO network with a fidelity report")
     convert.add_argument("path", metavar="PATH")
@@ -272,8 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="run methods on scenes under a protocol into a results directory")
     run.add_argument("--protocol", default="open", help="open: the paper's open-loop log replay")
     run.add_argument("--method", nargs="+", help="method name(s), e.g. noap")
-    run.add_argument("--scenes", nargs="+", required=True, metavar="PATH", help="WOMD TFRecord shards")
-    run.add_argument("--out", required=True, metavar="RUN_DIR", help="results directory (resumes if it exists)")
+    run.add_argument("--scenes", nargs="+", metavar="PATH",
+                     help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
+    run.add_argument("--out", metavar="RUN_DIR",
+                     help="results directory, resumed if it exists (default: runs/default-<config hash>)")
     run.add_argument("--seeds", nargs="+", type=int, help="episode seeds (default 0)")
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")

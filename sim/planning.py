@@ -148,7 +148,16 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     occupied = near.any(axis=-1) | straddles
     nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (O, K)
     front = nearest - ego_length_m / 2
-    ahead = occupied & (nearest >= s_now_m - ego_length_m / 2) & np.isfinite(nearest)
+    # Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own body
+    # (a car crossing where the ego is now) is not an obstacle ahead.
+    ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
+    # A follower (behind the ego now, heading the same way) would have to drive through the ego to get
+    # ahead of it under constant velocity: slowing down cannot avoid that, so it is not yielded to.
+    ego_xy, ego_yaw = path.pose_at(s_now_m)
+    heading = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
+    behind = (agents.xy_m[:, 0] - ego_xy) @ heading < 0  # (O,)
+    aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)  # (O,) within 60 degrees
+    ahead &= ~(behind & aligned)[:, None]
     return np.where(ahead, front, np.nan)
 
 

@@ -82,6 +82,29 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig,
     return row, steps
 
 
+DEFAULT_CORPUS_SCENES = 40
+
+
+def default_corpus(progress: bool = True, cache_dir: str | Path | None = None) -> Path:
+    """The built-in scene corpus (all four families, seed 0), built on first use and cached.
+
+    It lives under ``$RISKMAP_CACHE_DIR/corpus/<config hash>`` (default ``~/.cache/riskmap``); a
+    corpus whose manifest is present is complete (the builder writes it last) and is reused.
+    """
+    import os
+
+    from sim.corpus import CorpusConfig, build_corpus
+
+    config = CorpusConfig(family="all", n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=5)
+    root = Path(cache_dir or os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
+    out = root / "corpus" / config_hash(config.to_dict())
+    if not (out / "manifest.json").is_file():
+        summary = build_corpus(config, out, progress=progress)
+        if summary.num_scenes == 0:
+            raise ValueError(f"the built-in corpus at {out} has no scene: {summary.rejection_counts}")
+    return out
+
+
 def _episodes(scenes: Iterable[Scenario], config: RunConfig) -> Iterator[tuple[Scenario, str, int]]:
     for scenario in scenes:
         for method in config.methods:

@@ -398,3 +398,29 @@ def test_episode_log_derived_properties_and_read_only_arrays():
 def test_episode_log_validation_names_the_bad_field(overrides, message):
     with pytest.raises(ValueError, match=message):
         make_log(**overrides)
+
+
+def test_rear_end_by_a_logged_follower_is_not_at_fault() -> None:
+    """The ego stands still; a follower drives into it from behind, another car is hit head-on."""
+    t = np.arange(30) * 0.1
+    follower = np.column_stack([-12.0 + 5.0 * t, np.zeros_like(t)])  # reaches the ego after ~1.5 s
+    ahead_stopped = np.column_stack([np.full_like(t, 30.0), np.zeros_like(t)])
+
+    def log_with(agent_xy: np.ndarray, agent_vx: float) -> EpisodeLog:
+        steps = len(t)
+        return EpisodeLog(
+            scenario_id="rear", method="noap", protocol="open_loop", seed=0, t_s=t,
+            ego_xy_m=np.zeros((steps, 2)), ego_yaw_rad=np.zeros(steps), ego_vel_mps=np.zeros((steps, 2)),
+            ego_s_m=np.zeros(steps), ego_length_m=4.5, ego_width_m=2.0, goal_s_m=50.0,
+            agent_ids=np.array([1]), agent_xy_m=agent_xy[None], agent_yaw_rad=np.zeros((1, steps)),
+            agent_vel_mps=np.tile([agent_vx, 0.0], (1, steps, 1)), agent_length_m=np.array([4.5]),
+            agent_width_m=np.array([2.0]), agent_valid=np.ones((1, steps), bool),
+            agent_visible=np.ones((1, steps), bool), agent_hidden=np.zeros(1, bool),
+            planner_ok=np.ones(steps, bool), solve_time_s=np.zeros(steps), risk_at_ego=np.zeros(steps))
+
+    rear = compute_metrics(log_with(follower, 5.0), names=["collision", "collision_at_fault"])
+    assert rear == {"collision": 1.0, "collision_at_fault": 0.0}
+    front = log_with(np.column_stack([12.0 - 5.0 * t, np.zeros_like(t)]), -5.0)
+    assert compute_metrics(front, names=["collision", "collision_at_fault"]) == {
+        "collision": 1.0, "collision_at_fault": 1.0}
+    assert compute_metrics(log_with(ahead_stopped, 0.0), names=["collision_at_fault"]) == {"collision_at_fault": 0.0}
