@@ -91,3 +91,16 @@ def test_convert_real_record_prints_the_fidelity_report(womd_record_path, tmp_pa
     assert report["links_preserved_frac"] >= 0.95
     for name in ("net.net.xml", "net.sumocfg", "lane_map.json", "report.json"):
         assert (out / name).is_file()
+
+
+@pytest.mark.sumo
+def test_scenes_build_then_run_on_the_corpus(tmp_path, capsys) -> None:
+    corpus = tmp_path / "corpus"
+    assert main(["scenes", "build", "--family", "t_junction", "--n", "2", "--seed", "3", "--out", str(corpus),
+                 "--workers", "0", "--scenes-per-map", "2", "--json", "--quiet",
+                 "--cache-dir", str(tmp_path / "cache")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["num_scenes"] == 2
+    assert main(["run", "--method", "noap", "--scenes", str(corpus), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "noap" in out and "2 episode(s), 0 failed" in out and "3.59" in out  # the paper's row beside ours

@@ -1,0 +1,57 @@
+"""Runs over scenes: every episode a row, resumable without losing or duplicating rows, traceable."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import results
+from results.store import ResultStore
+from scenarios.womd import write_scenarios
+from sim.open_loop import OpenLoopConfig
+from sim.runner import RunConfig, run, scenario_hash
+from tests.sim.test_open_loop import _scene, _track
+
+
+def _shard(tmp_path):
+    scenes = [_scene([_track(0.0, 0.0, 8.0 + i, 0.0), _track(70.0, 0.0, 1.0, 0.0)], scenario_id=f"hand-{i}")
+              for i in range(3)]
+    scenes.append(_scene([_track(0.0, 0.0, 0.0, 0.0)], scenario_id="hand-parked"))  # no ego: a failed row
+    path = tmp_path / "scenes.tfrecord"
+    write_scenarios(path, scenes)
+    return path, scenes
+
+
+def test_every_episode_is_a_traceable_row_and_failures_do_not_stop_the_run(tmp_path) -> None:
+    path, scenes = _shard(tmp_path)
+    config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=20))
+    frame = run([str(path)], tmp_path / "run", config, progress=False)
+    assert len(frame) == 8
+    failed = frame[frame["status"] == "failed"]
+    assert set(failed["scenario_id"]) == {"hand-parked"} and failed["error"].str.contains("no vehicle").all()
+    ok = frame[frame["status"] == "ok"]
+    assert ok["ttc_min_s"].notna().all() and (ok["num_steps"] == 21).all()
+    manifest = ResultStore(tmp_path / "run").manifest()
+    assert (frame["config_hash"] == config.hash).all() and manifest.config_hash == config.hash
+    assert (frame["code_version"] == manifest.code_version).all()
+    hashes = {s.scenario_id: scenario_hash(s) for s in scenes}
+    assert all(frame["scenario_hash"] == frame["scenario_id"].map(hashes))
+    assert manifest.scenario_hashes == hashes and manifest.seeds == (0, 1)
+
+
+def test_a_killed_run_resumes_without_losing_or_duplicating_rows(tmp_path) -> None:
+    path, _ = _shard(tmp_path)
+    config = RunConfig(open_loop=OpenLoopConfig(plan_steps=20))
+    first = run([str(path)], tmp_path / "run", config, progress=False)
+    episodes = tmp_path / "run" / "episodes"
+    # A kill: one episode never finished (its file is missing) and a writer left a half temporary.
+    victim = sorted(episodes.glob("*.parquet"))[1]
+    victim.unlink()
+    (episodes / f".{victim.name}.999.tmp").write_bytes(b"PAR1 cut")
+    resumed = run([str(path)], tmp_path / "run", config, progress=False)
+    assert len(resumed) == len(first) == 4
+    columns = ["scenario_id", "method", "seed", "status", "ttc_min_s", "risk_score", "critical_moments"]
+    a = first[columns].reset_index(drop=True)
+    b = resumed[columns].reset_index(drop=True)
+    assert a.equals(b)
+    assert len(results.load_steps(tmp_path / "run").groupby(["scenario_id", "seed"])) == 3
+    assert np.isfinite(resumed.loc[resumed["status"] == "ok", "risk_score"]).all()
