@@ -77,6 +77,9 @@ class SignalState(enum.IntEnum):
 
 
 MPH_TO_MPS = 0.44704  # [m/s per mph]
+_LANE_TYPES = frozenset(int(v) for v in LaneType)
+_ROAD_LINE_TYPES = frozenset(int(v) for v in RoadLineType)
+_ROAD_EDGE_TYPES = frozenset(int(v) for v in RoadEdgeType)
 
 
 def _as_array(value: Any, dtype: Any, where: str) -> np.ndarray:
@@ -282,7 +285,7 @@ class Lane:
         _check_min_points(xyz, 1, f"{where}.xyz_m")
         _freeze(self, "entry_lanes", self.entry_lanes, np.int64, (None,), where)
         _freeze(self, "exit_lanes", self.exit_lanes, np.int64, (None,), where)
-        if int(self.lane_type) not in {int(v) for v in LaneType}:
+        if int(self.lane_type) not in _LANE_TYPES:
             raise ValueError(f"{where}: unknown lane_type {self.lane_type}")
         if not np.isfinite(self.speed_limit_mph) or self.speed_limit_mph < 0:
             raise ValueError(f"{where}: speed_limit_mph must be finite and >= 0, got {self.speed_limit_mph}")
@@ -320,7 +323,7 @@ class RoadLine:
 
     def __post_init__(self) -> None:
         _polyline(self, "xyz_m", f"road_line {self.id}")
-        if int(self.line_type) not in {int(v) for v in RoadLineType}:
+        if int(self.line_type) not in _ROAD_LINE_TYPES:
             raise ValueError(f"road_line {self.id}: unknown line_type {self.line_type}")
 
 
@@ -334,7 +337,7 @@ class RoadEdge:
 
     def __post_init__(self) -> None:
         _polyline(self, "xyz_m", f"road_edge {self.id}")
-        if int(self.edge_type) not in {int(v) for v in RoadEdgeType}:
+        if int(self.edge_type) not in _ROAD_EDGE_TYPES:
             raise ValueError(f"road_edge {self.id}: unknown edge_type {self.edge_type}")
 
 

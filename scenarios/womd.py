@@ -438,6 +438,22 @@ def _neighbor(buf: bytes, f: Field) -> LaneNeighbor:
     _expect(f, _LEN, "LaneCenter", "neighbors")
     values = {1: 0, 2: 0, 3: 0, 4: 0, 5: 0}
     boundaries = []
+    # Fast path: one-byte varint tags for fields 1-5 and one-byte-length boundaries (field 6).
+    pos, end = f[2], f[3]
+    while pos < end:
+        tag = buf[pos]
+        if tag in (0x08, 0x10, 0x18, 0x20, 0x28):
+            values[tag >> 3], pos = _varint(buf, pos + 1)
+        elif tag == 0x32 and buf[pos + 1] < 0x80:
+            start = pos + 2
+            pos = start + buf[pos + 1]
+            boundaries.append(_boundary(buf, (6, _LEN, start, pos), "LaneNeighbor"))
+        else:
+            break
+    if pos == end:
+        return LaneNeighbor(*(_signed(values[k]) for k in range(1, 6)), tuple(boundaries))
+    values = {1: 0, 2: 0, 3: 0, 4: 0, 5: 0}
+    boundaries = []
     for g in _fields(buf, f[2], f[3]):
         if g[0] in values:
             if g[1] != _VARINT:
