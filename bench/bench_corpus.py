@@ -49,6 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--baseline-n", type=int, default=40)
     parser.add_argument("--profile", action="store_true", help="cProfile the baseline (top 25 to stderr)")
     parser.add_argument("--progress", action="store_true")
+    parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")
     args = parser.parse_args(argv)
 
     config = CorpusConfig(family=args.family, n=args.n, seed=args.seed, scenes_per_map=args.scenes_per_map,

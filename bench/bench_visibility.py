@@ -100,7 +100,12 @@ def compare(origin: np.ndarray, heading: float, boxes: np.ndarray, polygons: lis
             "rays_hit": int(np.count_nonzero(vectorised < config.range_m))}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="riskmap bench visibility", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")
+    parser.parse_args(argv)
     rng = np.random.default_rng(SEED)
     config = FovConfig()
     origin, heading = np.zeros(2), 0.3
@@ -117,6 +122,7 @@ def main() -> None:
         "with_4_hexagon_occluders": with_polygons,
         "visibility_from_pose_median_ms": round(full_visibility, 4),
     }, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
