@@ -2,17 +2,20 @@
 
 The key hashes the map (the scenario re-encoded by ``scenarios.womd.encode_scenario`` with its
 tracks, id and labels stripped; the signal log stays, since it shapes the programs), the
-network-relevant options and ``CONVERTER_VERSION``. Entries are written into a temporary
+network-relevant options and ``converter_fingerprint()`` (the SUMO release and the source of
+``networks/``). Entries are written into a temporary
 directory beside the cache entry and renamed into place, so a reader never sees half an entry.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
 import shutil
 import uuid
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +29,27 @@ COMPLETE_MARKER = "build.json"
 
 
 def default_cache_dir() -> Path:
-    """``$RISKMAP_CACHE_DIR`` if set, else ``~/.cache/riskmap/networks``."""
+    """``$RISKMAP_CACHE_DIR/networks`` if set, else ``~/.cache/riskmap/networks``."""
     env = os.environ.get("RISKMAP_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "riskmap" / "networks"
+    return (Path(env) if env else Path.home() / ".cache" / "riskmap") / "networks"
+
+
+@functools.lru_cache(maxsize=1)
+def converter_fingerprint() -> str:
+    """What else decides a built network: the SUMO release and the converter's own source code.
+
+    A cached network is reused only by the same netconvert and the same conversion code, so an
+    upgrade or an edit of ``networks/`` never serves a stale ``.net.xml``.
+    """
+    digest = hashlib.sha256(CONVERTER_VERSION.encode())
+    try:
+        digest.update(metadata.version("eclipse-sumo").encode())
+    except metadata.PackageNotFoundError:
+        digest.update(b"eclipse-sumo: unknown")
+    for source in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(source.name.encode())
+        digest.update(source.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def map_bytes(scenario: Scenario) -> bytes:
@@ -42,7 +63,7 @@ def map_bytes(scenario: Scenario) -> bytes:
 
 def cache_key(scenario: Scenario, options: dict[str, Any]) -> str:
     digest = hashlib.sha256()
-    digest.update(CONVERTER_VERSION.encode())
+    digest.update(converter_fingerprint().encode())
     digest.update(json.dumps(options, sort_keys=True, default=str).encode())
     digest.update(map_bytes(scenario))
     return digest.hexdigest()[:32]

@@ -148,10 +148,13 @@ def _run_netconvert(plain: Any, net_path: Path, options: ConvertOptions) -> list
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=options.netconvert_timeout_s,
                               env=_sumo_env(), check=False)
-    except subprocess.TimeoutExpired:
-        raise ConversionError(f"netconvert ran longer than {options.netconvert_timeout_s} s") from None
+    except subprocess.TimeoutExpired as error:
+        stderr = error.stderr.decode(errors="replace") if isinstance(error.stderr, bytes) else (error.stderr or "")
+        raise ConversionError(f"{net_path.parent}: netconvert ran longer than {options.netconvert_timeout_s} s:\n"
+                              f"{stderr[-4000:]}") from None
     if done.returncode != 0 or not net_path.is_file():
-        raise ConversionError(f"netconvert failed (exit {done.returncode}):\n{done.stderr.strip()}")
+        raise ConversionError(f"{net_path.parent}: netconvert failed (exit {done.returncode}):\n"
+                              f"{done.stderr.strip()[-4000:]}")
     return [line.strip() for line in done.stderr.splitlines() if line.startswith(("Warning", "Error"))]
 
 

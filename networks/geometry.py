@@ -7,15 +7,20 @@ import numpy as np
 
 def dedupe_points(xy_m: np.ndarray, min_step_m: float = 0.01) -> np.ndarray:
     """(P, D) -> (P', D) without consecutive points closer than ``min_step_m`` (last point kept)."""
+    return xy_m[dedupe_indices(xy_m, min_step_m)]
+
+
+def dedupe_indices(xy_m: np.ndarray, min_step_m: float = 0.01) -> np.ndarray:
+    """(P', ) int64 indices of the points ``dedupe_points`` keeps, increasing."""
     if len(xy_m) < 2:
-        return xy_m
+        return np.arange(len(xy_m))
     keep = [0]
     for i in range(1, len(xy_m)):
         if np.linalg.norm(xy_m[i, :2] - xy_m[keep[-1], :2]) >= min_step_m:
             keep.append(i)
     if keep[-1] != len(xy_m) - 1:
         keep[-1] = len(xy_m) - 1
-    return xy_m[keep]
+    return np.asarray(keep, np.int64)
 
 
 def arc_length(xy_m: np.ndarray) -> np.ndarray:

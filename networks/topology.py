@@ -28,13 +28,14 @@ The steps (each numbered below in ``plan_network``):
 
 from __future__ import annotations
 
+import dataclasses
 from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from networks import geometry
-from scenarios.model import Lane, LaneType, Scenario
+from scenarios.model import BoundarySegment, Lane, LaneNeighbor, LaneType, Scenario
 
 DEFAULT_SPEED_MPS = {  # [m/s] where WOMD gives no speed limit
     int(LaneType.UNDEFINED): 11.176,  # 25 mph
@@ -187,7 +188,8 @@ class _UnionFind:
 def _clean_lanes(lanes: tuple[Lane, ...], opts: PlanOptions, dropped: list[LaneDrop]) -> dict[int, Lane]:
     kept: dict[int, Lane] = {}
     for lane in lanes:
-        xyz = geometry.dedupe_points(lane.xyz_m)
+        kept_index = geometry.dedupe_indices(lane.xyz_m)
+        xyz = lane.xyz_m[kept_index]
         if len(xyz) < 2:
             reason = "single_point" if len(lane.xyz_m) == 1 else "degenerate_polyline (all points coincide)"
             dropped.append(LaneDrop(lane.id, reason))
@@ -195,12 +197,30 @@ def _clean_lanes(lanes: tuple[Lane, ...], opts: PlanOptions, dropped: list[LaneD
         if geometry.polyline_length(xyz) < opts.min_lane_length_m:
             dropped.append(LaneDrop(lane.id, f"too_short (< {opts.min_lane_length_m} m)"))
             continue
-        kept[lane.id] = lane if len(xyz) == len(lane.xyz_m) else Lane(
-            id=lane.id, xyz_m=xyz, lane_type=lane.lane_type, speed_limit_mph=lane.speed_limit_mph,
-            interpolating=lane.interpolating, entry_lanes=lane.entry_lanes, exit_lanes=lane.exit_lanes,
-            left_neighbors=lane.left_neighbors, right_neighbors=lane.right_neighbors,
-            left_boundaries=lane.left_boundaries, right_boundaries=lane.right_boundaries)
+        kept[lane.id] = lane if len(xyz) == len(lane.xyz_m) else _reindexed(lane, kept_index)
     return kept
+
+
+def _reindexed(lane: Lane, kept_index: np.ndarray) -> Lane:
+    """``lane`` with only the points ``kept_index`` and its neighbour/boundary indices moved to match."""
+
+    def remap(index: int) -> int:
+        return int(np.clip(np.searchsorted(kept_index, index, side="right") - 1, 0, len(kept_index) - 1))
+
+    def segment(b: BoundarySegment) -> BoundarySegment:
+        return dataclasses.replace(b, lane_start_index=remap(b.lane_start_index),
+                                   lane_end_index=remap(b.lane_end_index))
+
+    def neighbor(n: LaneNeighbor) -> LaneNeighbor:
+        return dataclasses.replace(n, self_start_index=remap(n.self_start_index),
+                                   self_end_index=remap(n.self_end_index))
+
+    return dataclasses.replace(
+        lane, xyz_m=lane.xyz_m[kept_index],
+        left_neighbors=tuple(neighbor(n) for n in lane.left_neighbors),
+        right_neighbors=tuple(neighbor(n) for n in lane.right_neighbors),
+        left_boundaries=tuple(segment(b) for b in lane.left_boundaries),
+        right_boundaries=tuple(segment(b) for b in lane.right_boundaries))
 
 
 def all_links(scenario: Scenario) -> list[tuple[int, int]]:
@@ -385,7 +405,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
     # 3. Connectors; 4. nodes (repeat while a lane has both ends in one junction).
     connectors = _connector_candidates(kept, succ, pred, signal_lanes, crossing, opts)
     self_loops: set[int] = set()
-    for _ in range(8):
+    for _ in range(len(kept) + 1):  # each round turns at least one lane into a connector
         uf = _UnionFind()
         for lane_id in kept:
             if lane_id in self_loops:

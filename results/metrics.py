@@ -24,6 +24,7 @@ from results.episode import EpisodeLog
 
 DEFAULT_TTC_CAP_S = 100.0  # [s] cap applied to TTC before averaging (TTC_avg); state it in tables
 CRITICAL_TTC_S = 3.0  # [s] a step is a critical moment when min TTC over agents is below this (paper)
+AT_FAULT_MIN_CLOSING_MPS = 0.5  # [m/s] an ego closing slower than this is taken as standing
 AXIS_SPEED_EPS_MPS = 1e-9  # [m/s] relative speed along a box axis treated as exactly zero
 _PAIR_CHUNK = 16384  # pairs per chunk in the box-distance computation (bounds temporary memory)
 
@@ -385,10 +386,11 @@ def _collision(ctx: MetricContext) -> float:
 
 @register_metric("collision_at_fault", unit="bool", higher_is_better=False)
 def _collision_at_fault(ctx: MetricContext) -> float:
-    """1 if the ego touched an agent whose centre, at first contact, was not behind the ego's centre.
+    """1 if, at first contact with some agent, the ego was the one closing in (faster than the agent).
 
-    Under log replay the other agents do not react, so a logged follower drives into an ego that
-    brakes earlier than the logged driver did; those rear-end contacts are not the planner's fault.
+    Under log replay the other agents do not react: a logged follower drives into an ego that brakes
+    earlier than the logged driver did, a replayed crossing car into an ego that waits. Contacts where
+    the ego closed at under AT_FAULT_MIN_CLOSING_MPS, or slower than the agent, are not its fault.
     """
     overlap = ctx.pairs.overlap  # (T, A)
     if not overlap.any():
@@ -397,8 +399,11 @@ def _collision_at_fault(ctx: MetricContext) -> float:
     agent = np.flatnonzero(overlap.any(axis=0))  # (C,) agents ever touched
     step = np.argmax(overlap[:, agent], axis=0)  # (C,) first contact of each (replayed agents drive on through)
     offset = log.agent_xy_m[agent, step] - log.ego_xy_m[step]  # (C, 2)
-    forward = offset[:, 0] * np.cos(log.ego_yaw_rad[step]) + offset[:, 1] * np.sin(log.ego_yaw_rad[step])
-    return float((forward >= 0).any())
+    towards = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)  # (C, 2) ego -> agent
+    ego_closing = np.einsum("cd,cd->c", log.ego_vel_mps[step], towards)  # (C,) [m/s]
+    agent_closing = -np.einsum("cd,cd->c", log.agent_vel_mps[agent, step], towards)  # (C,) [m/s]
+    at_fault = (ego_closing > AT_FAULT_MIN_CLOSING_MPS) & (ego_closing >= agent_closing)
+    return float(at_fault.any())
 
 
 @register_metric("first_collision_s", unit="s", higher_is_better=None)

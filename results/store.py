@@ -106,7 +106,10 @@ class RunManifest:
 def episode_key(scenario_id: str, method: str, protocol: str, seed: int) -> str:
     """A file-name-safe key for one episode."""
     raw = f"{scenario_id}__{method}__{protocol}__s{seed}"
-    return re.sub(r"[^A-Za-z0-9._-]", "_", raw)
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", raw)
+    if safe == raw:
+        return raw
+    return f"{safe}__{hashlib.sha1(raw.encode()).hexdigest()[:8]}"  # two ids that differ only in unsafe characters
 
 
 def _write_parquet_atomic(frame: Any, path: Path) -> None:

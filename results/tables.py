@@ -48,11 +48,15 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
         return pd.DataFrame()
     for method, group in episodes.groupby("method", sort=True):
         ok = group[group["status"] == "ok"]
+        # Seeds of one scene are averaged first: the CI is over scenes, and a deterministic method's
+        # repeated seeds must not narrow it.
+        per_scene = ok.groupby("scenario_id")[[c for c in TABLE_I_COLUMNS if c in ok]].agg(
+            lambda v: float(np.mean(np.minimum(v, ttc_cap_s) if str(v.name).startswith("ttc") else v)))
         row: dict[str, Any] = {"method": method, "episodes": len(group), "failed": int((group["status"] != "ok").sum())}
+        row["scenes"] = len(per_scene)
         for column in TABLE_I_COLUMNS:
-            values = ok[column].to_numpy(np.float64) if column in ok else np.zeros(0)
-            if column.startswith("ttc"):
-                values = np.minimum(values, ttc_cap_s)
+            values = per_scene[column].to_numpy(np.float64) if column in per_scene else np.zeros(0)
+            values = values[np.isfinite(values)]  # an episode without a defined value is left out, not NaN
             row[column] = float(np.mean(values)) if values.size else np.nan
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)

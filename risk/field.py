@@ -517,7 +517,7 @@ def _validate_inputs(agent_xy_m: Any, agent_valid: Any, times_s: Any, ego_xy_m: 
 
 def unified_risk_field(agent_xy_m: Any, agent_valid: Any, times_s: Any, ego_xy_m: Any, grid: GridSpec,
                        config: RiskFieldConfig | None = None, mode_weights: Any = None,
-                       per_time: bool = False) -> RiskField:
+                       per_time: bool = False, ego_valid: Any = None) -> RiskField:
     """The paper's unified risk field R_total from multimodal agent trajectories and the ego's path.
 
     Args:
@@ -530,6 +530,8 @@ def unified_risk_field(agent_xy_m: Any, agent_valid: Any, times_s: Any, ego_xy_m
         mode_weights: (A, S) float64 [-] >= 0, factor of every point of a mode (e.g. its probability);
             None weighs every mode 1, the paper's plain sum over modes.
         per_time: also split by time: one slice per time bin (``config.per_time_bins``).
+        ego_valid: (K,) bool, steps at which the ego's position exists; no collision event is formed
+            at the others (None: all).
 
     Returns:
         A static (H, W) field, or a per-time (K', H, W) field whose slices share one normalisation
@@ -554,6 +556,11 @@ def unified_risk_field(agent_xy_m: Any, agent_valid: Any, times_s: Any, ego_xy_m
         gap = xy - ego  # (A, S, K, 2) [m]
         gap_sq_m2 = gap[..., 0] ** 2 + gap[..., 1] ** 2  # (A, S, K) [m^2]
     event = live & (gap_sq_m2 < config.collision_distance_m ** 2)  # (A, S, K)
+    if ego_valid is not None:
+        ego_present = np.asarray(ego_valid, dtype=bool)
+        if ego_present.shape != (times.shape[0],):
+            raise ValueError(f"ego_valid: expected shape ({times.shape[0]},), got {ego_present.shape}")
+        event &= ego_present[None, None, :]
 
     # 4. Collision points: the midpoint of ego and agent, which lies within delta / 2 of the ego's
     # path, so the planner reading risk along that path sees the hotspot (R_collision).

@@ -27,10 +27,10 @@ def scene_risk_field(scenario: Scenario, ego_index: int, steps: slice | None = N
     if not ego_valid.any():
         raise ValueError(f"scenario {scenario.scenario_id!r}: ego track {int(tracks.ids[ego_index])} "
                          "has no valid step in the window")
-    # Where the ego is not logged, its last known position stands in (no collision events there).
+    # Where the ego is not logged, its last known position stands in; no collision event forms there.
     index = np.maximum.accumulate(np.where(ego_valid, np.arange(len(ego_valid)), 0))
     ego_xy = ego_xy[index]
     grid = GridSpec.around(ego_xy[ego_valid], margin_m=margin_m + 30.0, resolution_m=resolution_m)
     times = scenario.timestamps_s[steps]
     times = times[0] + scenario.dt_s * np.arange(len(times))  # uniform clock (real logs jitter by ~50 us)
-    return unified_risk_field(xy, valid, times, ego_xy, grid, config, per_time=per_time)
+    return unified_risk_field(xy, valid, times, ego_xy, grid, config, per_time=per_time, ego_valid=ego_valid)

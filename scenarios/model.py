@@ -83,10 +83,18 @@ _ROAD_EDGE_TYPES = frozenset(int(v) for v in RoadEdgeType)
 
 
 def _as_array(value: Any, dtype: Any, where: str) -> np.ndarray:
+    kind = np.dtype(dtype)
     try:
+        if kind.kind in "iu":
+            raw = np.asarray(value)
+            if raw.size and raw.dtype.kind in "iu":
+                info = np.iinfo(kind)
+                if raw.min() < info.min or raw.max() > info.max:
+                    bad = raw[(raw < info.min) | (raw > info.max)].ravel()[0]
+                    raise ValueError(f"{where}: value {int(bad)} does not fit {kind.name}")
         array = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{where}: cannot be read as {np.dtype(dtype).name}: {error}") from None
+    except (TypeError, OverflowError) as error:
+        raise ValueError(f"{where}: cannot be read as {kind.name}: {error}") from None
     array.setflags(write=False)
     return array
 
@@ -492,6 +500,9 @@ class TrafficSignals:
         _freeze(self, "stop_point_m", self.stop_point_m, np.float64, (s, 3), "signals")
         if len(np.unique(ids)) != s:
             raise ValueError("signals.lane_ids: a lane appears twice")
+        never = ~self.reported.any(axis=0)
+        if never.any():
+            raise ValueError(f"signals: lane {int(ids[np.argmax(never)])} is never reported (drop the column)")
         bad = ~np.isin(state, [int(v) for v in SignalState])
         if bad.any():
             step, col = (int(v) for v in np.argwhere(bad)[0])

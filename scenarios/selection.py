@@ -113,6 +113,7 @@ def path_conflicts(scenario: Scenario, ego_index: int, config: SelectionConfig) 
     max_lag = round(config.max_time_gap_s / dt_s)
     lag = np.abs(np.arange(steps)[:, None] - np.arange(steps)[None, :])  # (T, T)
     speeds = tracks.speed_mps[:, :steps]  # (A, T)
+    ego_valid = tracks.valid[ego_index, :steps]  # (T,)
     conflicts = []
     for other in range(tracks.num_agents):
         if other == ego_index or tracks.object_type[other] != ObjectType.VEHICLE:
@@ -124,7 +125,8 @@ def path_conflicts(scenario: Scenario, ego_index: int, config: SelectionConfig) 
         distance = np.linalg.norm(ego_xy[:, None, :] - other_xy[None, :, :], axis=-1)  # (T, T)
         heading_gap = np.abs(np.angle(np.exp(1j * (ego_yaw[:, None] - tracks.yaw_rad[other, :steps][None, :]))))
         speed = speeds[other]
-        usable = (valid[None, :] & (lag <= max_lag) & (heading_gap >= config.min_heading_difference_rad)
+        usable = (ego_valid[:, None] & valid[None, :] & (lag <= max_lag)
+                  & (heading_gap >= config.min_heading_difference_rad)
                   & (speed[None, :] >= config.min_other_speed_mps))
         distance = np.where(usable, distance, np.inf)
         i, j = np.unravel_index(np.argmin(distance), distance.shape)

@@ -60,14 +60,15 @@ def expand_paths(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
         text = str(raw)
         path = Path(text)
         if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and ".tfrecord" in p.name)
+            found = sorted(p for p in path.iterdir()
+                           if p.is_file() and ".tfrecord" in p.name and not p.name.startswith("."))
             if not found:
                 raise RecordError(path, None, "directory holds no *.tfrecord* files")
             files += found
         elif path.is_file():
             files.append(path)
         elif glob.has_magic(text):
-            found = sorted(Path(p) for p in glob.glob(text) if Path(p).is_file())
+            found = sorted(Path(p) for p in glob.glob(text) if Path(p).is_file() and not Path(p).name.startswith("."))
             if not found:
                 raise RecordError(text, None, "pattern matches no files")
             files += found

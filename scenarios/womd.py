@@ -397,7 +397,7 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, track_fields: list[Field],
         return Tracks.empty(steps)
     bounds = np.asarray(state_ranges, np.int64).reshape(-1, 2)
     values = _decode_states(buf, arr, bounds[:, 0], bounds[:, 1]).reshape(num_agents, steps, 10)
-    return Tracks(ids=np.asarray(ids, np.int64), object_type=np.asarray(types, np.int8),
+    return Tracks(ids=np.asarray(ids, np.int64), object_type=np.asarray(types, np.int64),
                   xy_m=values[..., 0:2], z_m=values[..., 2], length_m=values[..., 3],
                   width_m=values[..., 4], height_m=values[..., 5], yaw_rad=values[..., 6],
                   vel_mps=values[..., 7:9], valid=values[..., 9] != 0)
@@ -580,7 +580,7 @@ def _signals(buf: bytes, fs: list[Field], num_steps: int) -> TrafficSignals:
                 columns[lane] = len(columns)
                 stop_points.append(stop)
             entries.append((step, columns[lane], state))
-    state_array = np.zeros((num_steps, len(columns)), np.int8)
+    state_array = np.zeros((num_steps, len(columns)), np.int64)  # the model checks the range
     reported = np.zeros((num_steps, len(columns)), bool)
     for step, column, state in entries:
         state_array[step, column] = state
@@ -624,7 +624,9 @@ def decode_scenario(data: bytes) -> Scenario:
             raise DecodeError("no scenario_id (field 5): not a WOMD Scenario record")
         scenario_id = _string(data, top[5][-1], "Scenario", "scenario_id")
         timestamps = _repeated_doubles(data, top.get(1, []), "Scenario", "timestamps_seconds")
-        tracks = _decode_tracks(data, arr, top.get(2, []), len(timestamps) if timestamps else None)
+        if top.get(2) and not timestamps:
+            raise DecodeError("tracks without timestamps_seconds (field 1)")
+        tracks = _decode_tracks(data, arr, top.get(2, []), len(timestamps))
         num_steps = len(timestamps) if timestamps else tracks.num_steps
         batch = _PointBatch(data, arr)
         parts: dict[str, list[Builder]] = {kind + "s": [] for kind in RoadMap.FEATURE_KINDS}
@@ -652,7 +654,7 @@ def decode_scenario(data: bytes) -> Scenario:
             road_map=road_map,
             signals=_signals(data, top.get(7, []), num_steps),
             tracks_to_predict=prediction_array[:, 0],
-            prediction_difficulty=prediction_array[:, 1].astype(np.int8),
+            prediction_difficulty=prediction_array[:, 1],
             objects_of_interest=np.asarray(
                 _repeated_ints(data, top.get(4, []), "Scenario", "objects_of_interest"), np.int64),
             metadata_json=metadata,
@@ -919,25 +921,21 @@ def iter_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[st
                 raise
             report.skipped.append(error)
     for path in files:
-        errors: list[tfrecord.RecordError] = []
         records = (tfrecord.iter_records(path, check_crc) if on_error == "raise"
-                   else tfrecord.iter_records_resuming(path, errors, check_crc))
-        try:
-            for record in records:
-                report.records_read += 1
-                if wanted is not None and peek_scenario_id(record.data) not in wanted:
-                    continue
-                try:
-                    scenario = decode_scenario(record.data)
-                except ValueError as error:
-                    failure = tfrecord.RecordError(path, record.index, f"not a valid Scenario: {error}")
-                    if on_error == "raise":
-                        raise failure from None
-                    report.skipped.append(failure)
-                    continue
-                yield scenario
-        finally:
-            report.skipped += errors
+                   else tfrecord.iter_records_resuming(path, report.skipped, check_crc))
+        for record in records:
+            report.records_read += 1
+            if wanted is not None and peek_scenario_id(record.data) not in wanted:
+                continue
+            try:
+                scenario = decode_scenario(record.data)
+            except ValueError as error:
+                failure = tfrecord.RecordError(path, record.index, f"not a valid Scenario: {error}")
+                if on_error == "raise":
+                    raise failure from None
+                report.skipped.append(failure)
+                continue
+            yield scenario
 
 
 def read_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],

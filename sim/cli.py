@@ -360,6 +360,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CliError, ValueError, OSError) as error:
         sys.stderr.write(f"riskmap: error: {error}\n")
         return EXIT_ERROR
+    except KeyError as error:  # registries name the known entries in their KeyError
+        sys.stderr.write(f"riskmap: error: {error.args[0] if error.args else error}\n")
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

@@ -29,14 +29,37 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str) -> T:
         hint = hints[name]
         if dataclasses.is_dataclass(hint):
             values[name] = from_dict(hint, value, f"{where}.{name}")  # type: ignore[arg-type]
-        elif typing.get_origin(hint) is tuple and isinstance(value, list):
-            values[name] = tuple(value)
         else:
-            values[name] = value
+            values[name] = _coerce(value, hint, f"{where}.{name}")
     try:
         return cls(**values)
     except (TypeError, ValueError) as error:
         raise ValueError(f"{where}: {error}") from None
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """``value`` as the type ``hint`` names (float, int, bool, str, tuple[X, ...]); refuses others.
+
+    TOML integers become floats where a float is meant, so ``100`` and ``100.0`` give one config (and
+    one config hash).
+    """
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        args = typing.get_args(hint)
+        item = args[0] if args else Any
+        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    for kind in (bool, int, str):
+        if hint is kind:
+            if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+                raise ValueError(f"{where}: expected {kind.__name__}, got {type(value).__name__} {value!r}")
+            return value
+    return value
 
 
 def load_config(cls: type[T], path: str | Path) -> T:

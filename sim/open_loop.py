@@ -65,8 +65,7 @@ class EgoSetup:
     desired_speed_mps: float
 
 
-def _desired_speed_mps(scenario: Scenario, path: ReferencePath, ego_speed_mps: np.ndarray,
-                       config: OpenLoopConfig) -> float:
+def _desired_speed_mps(scenario: Scenario, path: ReferencePath, config: OpenLoopConfig) -> float:
     """Speed limit of the lanes the path runs along (median), else the default; never below the floor."""
     limits = []
     probe = path.xy_m[:: max(len(path.xy_m) // 20, 1)]
@@ -99,7 +98,7 @@ def setup_ego(scenario: Scenario, config: OpenLoopConfig, ego_index: int | None 
                          f"not valid at the start step {config.start_step}")
     path = ReferencePath.from_points(tracks.xy_m[ego_index, config.start_step:][valid[config.start_step:]],
                                      extend_m=config.path_extension_m)
-    desired = _desired_speed_mps(scenario, path, tracks.speed_mps[ego_index], config)
+    desired = _desired_speed_mps(scenario, path, config)
     return EgoSetup(ego_index, reason, path, tuple(i.other_index for i in interactions), desired)
 
 
@@ -113,6 +112,9 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     last = min(first + config.plan_steps, scenario.num_steps - 1)
     num_steps = last - first + 1
     dt_s = scenario.dt_s
+    if abs(planner.optimizer.config.dt_s - dt_s) > 1e-6:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: the planner steps {planner.optimizer.config.dt_s} s, "
+                         f"the scene {dt_s:.3f} s; the open loop replans once per scene step")
     others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
     ego_size = tracks.box_size_m(first)[ego.ego_index]
     truth = scene_risk_field(scenario, ego.ego_index, slice(first, last + 1), config.risk)

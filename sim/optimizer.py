@@ -636,6 +636,9 @@ class SpeedOptimizer:
         self._p_v0[0] = problem.v0_mps
         self._p_s0[0] = s0
         np.minimum(problem.speed_limit_mps, cfg.v_max_mps, out=self._p_v_up)
+        # An ego above the limit gets under it at comfortable braking, not at once (which no bound on
+        # the deceleration allows): the bound ramps down from the current speed.
+        np.maximum(self._p_v_up, problem.v0_mps + cfg.a_comfort_mps2 * self._t_s, out=self._p_v_up)
         self._p_s_up.fill(problem.path_length_m - s0)
         if problem.stop_s_m is not None:
             np.fmin(self._p_s_up, problem.stop_s_m - s0, out=self._p_s_up)  # fmin skips NaN (no line)
@@ -680,6 +683,7 @@ def braking_speeds(problem: SpeedProblem, config: OptimizerConfig) -> np.ndarray
             nearest_m = min(nearest_m, float(ahead.min()) - s0 - config.safety_margin_m)
     needed = np.inf if nearest_m <= 0 else v0 * v0 / (2.0 * nearest_m)
     cap = np.minimum(np.broadcast_to(problem.speed_limit_mps, (k,)), config.v_max_mps)  # (K,)
+    cap = np.maximum(cap, v0 + config.a_comfort_mps2 * t)  # the same ramp as the QP's speed bound
     needed = max(needed, float(np.max((v0 - cap) / t)))
     decel = float(np.clip(needed, -config.a_comfort_mps2, -config.a_min_mps2))
     return np.maximum(v0 - decel * t, 0.0)

@@ -45,7 +45,7 @@ class ReferencePath:
         for p in points[1:]:
             if np.hypot(*(p - kept[-1])) >= min_spacing_m:
                 kept.append(p)
-        if len(kept) >= 2 and kept[-1] is not points[-1]:
+        if len(kept) >= 2 and not np.array_equal(kept[-1], points[-1]):
             kept[-1] = points[-1]  # end exactly where the points end
         if len(kept) < 2:
             raise ValueError(f"reference path: the points span less than {min_spacing_m} m")
@@ -113,6 +113,7 @@ class ReferencePath:
         s = self.s_m[chosen] + t[rows, best] * np.sqrt(length2[rows, best])
         d = delta[rows, best]
         cross = d[:, 0] * rel[rows, best, 1] - d[:, 1] * rel[rows, best, 0]
-        lateral = np.sign(cross) * np.sqrt(distance2[rows, best])
+        with np.errstate(invalid="ignore"):  # rows with no vertex in the window are set below
+            lateral = np.sign(cross) * np.sqrt(distance2[rows, best])
         s[fallback], lateral[fallback] = np.nan, np.inf
         return s, lateral

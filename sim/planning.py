@@ -210,11 +210,13 @@ PLANNERS: dict[str, Callable[..., Planner]] = {}
 def register_planner(name: str) -> Callable[[type[Planner]], type[Planner]]:
     """Class decorator: make a planner available under ``name`` (refuses duplicates)."""
 
+    key = name.lower()
+
     def decorator(cls: type[Planner]) -> type[Planner]:
-        if name in PLANNERS:
+        if key in PLANNERS:
             raise ValueError(f"planner {name!r} is registered twice")
-        cls.name = name
-        PLANNERS[name] = cls
+        cls.name = key
+        PLANNERS[key] = cls
         return cls
 
     return decorator

@@ -42,10 +42,22 @@ class RunConfig:
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
 
     def __post_init__(self) -> None:
+        from sim.planning import PLANNERS
+
         if self.protocol not in PROTOCOL_NAMES.values():
             raise ValueError(f"unknown protocol {self.protocol!r}; known: open (the paper's log replay)")
+        if not isinstance(self.methods, tuple) or not all(isinstance(m, str) for m in self.methods):
+            raise ValueError(f"RunConfig.methods: expected a tuple of names, got {self.methods!r}")
+        if not isinstance(self.seeds, tuple) or not all(isinstance(s, int) for s in self.seeds):
+            raise ValueError(f"RunConfig.seeds: expected a tuple of ints, got {self.seeds!r}")
         if not self.methods or not self.seeds:
             raise ValueError("RunConfig: give at least one method and one seed")
+        object.__setattr__(self, "methods", tuple(m.lower() for m in self.methods))
+        unknown = [m for m in self.methods if m not in PLANNERS]
+        if unknown:
+            raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+        if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
+            raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -128,8 +140,12 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     report = report if report is not None else ReadReport()
     scenes = list(iter_scenarios(scene_paths, on_error=on_error, report=report))
     hashes = {s.scenario_id: scenario_hash(s) for s in scenes}
+    duplicates = sorted({s.scenario_id for s in scenes if sum(t.scenario_id == s.scenario_id for t in scenes) > 1})
+    if duplicates:
+        raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
-    manifest = store.open(RunManifest.create(config.to_dict(), hashes, config.seeds))
+    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds)
+    store.open(manifest)  # rows carry this process's code version, also when resuming an older run
     done = store.completed_keys()
     todo = [(s, m, seed) for s, m, seed in _episodes(scenes, config)
             if episode_key(s.scenario_id, m, config.protocol, seed) not in done]

@@ -166,3 +166,20 @@ def test_netconvert_failure_carries_its_stderr(womd_scenario, tmp_path):
     options = ConvertOptions(extra_netconvert_args=("--no-such-option", "1"))
     with pytest.raises(ConversionError, match="no-such-option"):
         convert_scenario(womd_scenario, tmp_path, options, use_cache=False)
+
+
+def test_duplicate_points_keep_neighbour_indices_in_range(tmp_path) -> None:
+    """A lane with a repeated point is cleaned; its neighbour index ranges follow the kept points."""
+    from scenarios.model import Lane, LaneNeighbor, RoadMap, Scenario, Tracks, TrafficSignals
+
+    n = 41
+    left = np.column_stack([np.linspace(0.0, 20.0, n), np.full(n, 3.5), np.zeros(n)])
+    right = np.column_stack([np.linspace(0.0, 20.0, n), np.zeros(n), np.zeros(n)])
+    right = np.insert(right, 10, right[10], axis=0)  # one repeated point: 42 points
+    lanes = (Lane(1, right, right_neighbors=(), left_neighbors=(LaneNeighbor(2, 0, n, 0, n - 1),)),
+             Lane(2, left, right_neighbors=(LaneNeighbor(1, 0, n - 1, 0, n),)))
+    scene = Scenario(scenario_id="dup", timestamps_s=np.arange(3) * 0.1, current_index=0,
+                     tracks=Tracks.empty(3), sdc_index=-1, road_map=RoadMap(lanes=lanes),
+                     signals=TrafficSignals.empty(3))
+    net = convert_scenario(scene, tmp_path / "dup", cache_dir=tmp_path / "cache")
+    assert net.net_path is not None and net.report.lanes_dropped == ()

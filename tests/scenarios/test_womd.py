@@ -144,11 +144,33 @@ def test_same_scenes_give_the_same_bytes_gzip_included(tmp_path) -> None:
         assert (tmp_path / ("1" + name)).read_bytes() == (tmp_path / ("2" + name)).read_bytes()
 
 
-def test_lazy_iteration_reads_one_record_at_a_time(tmp_path) -> None:
-    path = tmp_path / "many.tfrecord"
-    womd.write_scenarios(path, (tiny_scenario(f"s{i}") for i in range(50)))
-    iterator = womd.iter_scenarios(path)
-    assert next(iterator).scenario_id == "s0"  # does not need the whole file decoded
+def test_lazy_iteration_holds_one_record_at_a_time(tmp_path) -> None:
+    """Peak memory while reading a shard does not grow with the number of records in it."""
+    import tracemalloc
+
+    from scenarios.model import Lane
+
+    big = tiny_scenario("big")
+    long_lane = Lane(99, np.column_stack([np.arange(4000) * 0.5, np.full(4000, 50.0), np.zeros(4000)]))
+    big = big.replace(road_map=type(big.road_map)(**{**{k + "s": v for k, v in big.road_map.by_kind().items()},
+                                                    "lanes": (*big.road_map.lanes, long_lane)}))
+
+    def peak_bytes(num_records: int) -> tuple[int, int]:
+        path = tmp_path / f"{num_records}.tfrecord"
+        womd.write_scenarios(path, (big.replace(scenario_id=f"s{i}") for i in range(num_records)))
+        tracemalloc.start()
+        try:
+            count = sum(1 for _ in womd.iter_scenarios(path))
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        assert count == num_records
+        return peak, path.stat().st_size
+
+    small_peak, _ = peak_bytes(10)
+    large_peak, large_size = peak_bytes(150)
+    assert large_peak < 1.5 * small_peak
+    assert large_peak < large_size / 5
 
 
 def test_crc32c_check_value() -> None:
@@ -333,3 +355,21 @@ def test_invalid_content_names_the_element() -> None:
         scenario.replace(sdc_index=9)
     with pytest.raises(ValueError, match=r"lane 9.*expected shape \(\*, 3\)"):
         type(scenario.road_map.lanes[0])(9, np.zeros((3, 2)))
+
+
+def test_out_of_range_enum_is_a_named_error_and_skip_goes_on(tmp_path) -> None:
+    track = vi(1, 5) + vi(2, 300) + ld(3, f64(2, 1.0) + vi(11, 1))
+    bad = f64(1, 0.0) + ld(2, track) + ld(5, b"bad-enum")
+    path = tmp_path / "enum.tfrecord"
+    tfrecord.write_records(path, [bad, womd.encode_scenario(tiny_scenario("fine"))])
+    with pytest.raises(tfrecord.RecordError, match=r"record 0: not a valid Scenario.*300 does not fit int8"):
+        womd.read_scenarios(path)
+    report = womd.ReadReport()
+    assert [s.scenario_id for s in womd.iter_scenarios(path, on_error="skip", report=report)] == ["fine"]
+    assert len(report.skipped) == 1
+
+
+def test_directories_ignore_a_writer_s_hidden_temporaries(tmp_path) -> None:
+    womd.write_scenarios(tmp_path / "a.tfrecord", [tiny_scenario("a")])
+    (tmp_path / ".b.tfrecord.tmp").write_bytes((tmp_path / "a.tfrecord").read_bytes()[:50])
+    assert [s.scenario_id for s in womd.iter_scenarios(tmp_path)] == ["a"]
