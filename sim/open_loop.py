@@ -112,7 +112,7 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     last = min(first + config.plan_steps, scenario.num_steps - 1)
     num_steps = last - first + 1
     dt_s = scenario.dt_s
-    if abs(planner.optimizer.config.dt_s - dt_s) > 1e-6:
+    if abs(planner.optimizer.config.dt_s - dt_s) > 0.01 * dt_s:  # real logs jitter by ~50 us
         raise ValueError(f"scenario {scenario.scenario_id!r}: the planner steps {planner.optimizer.config.dt_s} s, "
                          f"the scene {dt_s:.3f} s; the open loop replans once per scene step")
     others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)

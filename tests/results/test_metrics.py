@@ -400,27 +400,28 @@ def test_episode_log_validation_names_the_bad_field(overrides, message):
         make_log(**overrides)
 
 
-def test_rear_end_by_a_logged_follower_is_not_at_fault() -> None:
-    """The ego stands still; a follower drives into it from behind, another car is hit head-on."""
+def test_contacts_the_ego_did_not_close_in_on_are_not_at_fault() -> None:
+    """Replayed agents drive into a standing ego (from behind, head-on); a moving ego hits a stopped car."""
     t = np.arange(30) * 0.1
-    follower = np.column_stack([-12.0 + 5.0 * t, np.zeros_like(t)])  # reaches the ego after ~1.5 s
-    ahead_stopped = np.column_stack([np.full_like(t, 30.0), np.zeros_like(t)])
+    steps = len(t)
 
-    def log_with(agent_xy: np.ndarray, agent_vx: float) -> EpisodeLog:
-        steps = len(t)
+    def log_with(agent_xy: np.ndarray, agent_vx: float, ego_vx: float = 0.0) -> EpisodeLog:
+        ego_xy = np.column_stack([ego_vx * t, np.zeros(steps)])
         return EpisodeLog(
-            scenario_id="rear", method="noap", protocol="open_loop", seed=0, t_s=t,
-            ego_xy_m=np.zeros((steps, 2)), ego_yaw_rad=np.zeros(steps), ego_vel_mps=np.zeros((steps, 2)),
-            ego_s_m=np.zeros(steps), ego_length_m=4.5, ego_width_m=2.0, goal_s_m=50.0,
+            scenario_id="contact", method="noap", protocol="open_loop", seed=0, t_s=t,
+            ego_xy_m=ego_xy, ego_yaw_rad=np.zeros(steps), ego_vel_mps=np.tile([ego_vx, 0.0], (steps, 1)),
+            ego_s_m=ego_xy[:, 0], ego_length_m=4.5, ego_width_m=2.0, goal_s_m=50.0,
             agent_ids=np.array([1]), agent_xy_m=agent_xy[None], agent_yaw_rad=np.zeros((1, steps)),
             agent_vel_mps=np.tile([agent_vx, 0.0], (1, steps, 1)), agent_length_m=np.array([4.5]),
             agent_width_m=np.array([2.0]), agent_valid=np.ones((1, steps), bool),
             agent_visible=np.ones((1, steps), bool), agent_hidden=np.zeros(1, bool),
             planner_ok=np.ones(steps, bool), solve_time_s=np.zeros(steps), risk_at_ego=np.zeros(steps))
 
-    rear = compute_metrics(log_with(follower, 5.0), names=["collision", "collision_at_fault"])
-    assert rear == {"collision": 1.0, "collision_at_fault": 0.0}
-    front = log_with(np.column_stack([12.0 - 5.0 * t, np.zeros_like(t)]), -5.0)
-    assert compute_metrics(front, names=["collision", "collision_at_fault"]) == {
+    names = ["collision", "collision_at_fault"]
+    follower = np.column_stack([-12.0 + 5.0 * t, np.zeros(steps)])
+    assert compute_metrics(log_with(follower, 5.0), names=names) == {"collision": 1.0, "collision_at_fault": 0.0}
+    oncoming = np.column_stack([12.0 - 5.0 * t, np.zeros(steps)])
+    assert compute_metrics(log_with(oncoming, -5.0), names=names) == {"collision": 1.0, "collision_at_fault": 0.0}
+    stopped_ahead = np.column_stack([np.full(steps, 10.0), np.zeros(steps)])
+    assert compute_metrics(log_with(stopped_ahead, 0.0, ego_vx=5.0), names=names) == {
         "collision": 1.0, "collision_at_fault": 1.0}
-    assert compute_metrics(log_with(ahead_stopped, 0.0), names=["collision_at_fault"]) == {"collision_at_fault": 0.0}

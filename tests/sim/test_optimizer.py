@@ -181,8 +181,9 @@ def test_stops_at_path_end(optimizer):
 
 
 def test_impossible_problem_falls_back_to_braking(optimizer):
+    # 20 m/s with a hard stop line 10 m ahead: even the hardest braking (6 m/s^2) needs 33 m.
     problem = SpeedProblem(s0_m=0.0, v0_mps=20.0, path_length_m=1000.0, desired_speed_mps=10.0,
-                           speed_limit_mps=5.0)
+                           stop_s_m=np.full(CONFIG.horizon_steps, 10.0))
     optimizer.reset()
     solution = optimizer.solve(problem)
     assert not solution.ok
@@ -190,7 +191,7 @@ def test_impossible_problem_falls_back_to_braking(optimizer):
     assert solution.iterations == 0
     assert np.all(solution.v_mps >= 0.0)
     assert np.all(np.diff(np.concatenate(([20.0], solution.v_mps))) <= 0.0)
-    # Getting under the limit needs more than comfortable braking: the fallback brakes hardest, to a stop.
+    # Stopping before the line needs more than comfortable braking: the fallback brakes hardest, to a stop.
     np.testing.assert_allclose(solution.a_mps2[:5], CONFIG.a_min_mps2)
     np.testing.assert_allclose(solution.v_mps[-1], 0.0, atol=1e-12)
     assert np.all(solution.a_mps2 >= CONFIG.a_min_mps2 - 1e-9)
@@ -198,6 +199,18 @@ def test_impossible_problem_falls_back_to_braking(optimizer):
     # The failure does not poison the next solve.
     recovered = optimizer.solve(replace(problem, v0_mps=4.0))
     assert recovered.ok
+
+
+def test_an_ego_above_the_limit_slows_at_comfortable_braking(optimizer):
+    """A speed limit below the current speed is met by braking, not by an infeasible QP."""
+    problem = SpeedProblem(s0_m=0.0, v0_mps=20.0, path_length_m=1000.0, desired_speed_mps=10.0,
+                           speed_limit_mps=5.0)
+    optimizer.reset()
+    solution = optimizer.solve(problem)
+    assert solution.ok
+    t = CONFIG.dt_s * np.arange(1, CONFIG.horizon_steps + 1)
+    assert np.all(solution.v_mps <= np.maximum(5.0, 20.0 + CONFIG.a_comfort_mps2 * t) + 0.06)
+    assert np.all(solution.a_mps2 >= CONFIG.a_min_mps2 - 1e-6)
 
 
 def test_braking_profile_is_comfortable_when_there_is_room():
