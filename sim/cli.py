@@ -187,7 +187,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"riskmap: scenes: the built-in corpus at {corpus_dir}\n")
     out = args.out or str(Path("runs") / f"default-{config.hash}")
     report = ReadReport()
-    episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report)
+    episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
+                          retry_failed=args.retry_failed)
     _read_report_line(report)
     if len(episodes) == 0:
         raise CliError(f"no episodes in {out}: no readable scenes in {' '.join(scenes)}")
@@ -230,6 +231,27 @@ def _cmd_figure(args: argparse.Namespace) -> int:
                    title=f"{scenario.scenario_id}: ego track {int(scenario.tracks.ids[setup.ego_index])} "
                          f"({setup.reason})")
     sys.stderr.write(f"wrote {args.out}\n")
+    return EXIT_OK
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    if args.what == "methods":
+        from sim.planning import PLANNERS
+
+        for name, cls in sorted(PLANNERS.items()):
+            sys.stdout.write(f"{name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}\n")
+    elif args.what == "metrics":
+        from results.metrics import METRICS
+
+        for name, entry in METRICS.items():
+            better = {True: "higher is better", False: "lower is better", None: ""}[entry.higher_is_better]
+            sys.stdout.write(f"{name:<22} [{entry.unit}] {better}\n")
+    elif args.what == "families":
+        from scenarios.synthetic import FAMILIES
+
+        sys.stdout.write("\n".join(FAMILIES) + "\n")
+    else:
+        sys.stdout.write("\n".join(_bench_scripts()) + "\n")
     return EXIT_OK
 
 
@@ -324,8 +346,13 @@ def build_parser() -> argparse.ArgumentParser:
                      help="results directory, resumed if it exists (default: runs/default-<config hash>)")
     run.add_argument("--seeds", nargs="+", type=int, help="episode seeds (default 0)")
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
+    run.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
+
+    listing = commands.add_parser("list", help="what the registries hold: methods, metrics, families, benchmarks")
+    listing.add_argument("what", choices=("methods", "metrics", "families", "benchmarks"))
+    listing.set_defaults(handler=_cmd_list)
 
     figure = commands.add_parser("figure", help="velocity-distance profile and risk field of one open-loop episode")
     figure.add_argument("--scenes", nargs="+", required=True, metavar="PATH")

@@ -125,11 +125,11 @@ def _episodes(scenes: Iterable[Scenario], config: RunConfig) -> Iterator[tuple[S
 
 
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
-        report: ReadReport | None = None, on_error: str = "skip") -> Any:
+        report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False) -> Any:
     """Run every (scene, method, seed) of ``scene_paths`` into ``out_dir``; returns the episode rows.
 
     Unreadable records are skipped and listed in ``report`` (``on_error="skip"``); episodes already in
-    the store are not re-run.
+    the store are not re-run, except failed ones with ``retry_failed`` (their row is replaced).
     """
     from tqdm import tqdm
 
@@ -147,6 +147,10 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     manifest = RunManifest.create(config.to_dict(), hashes, config.seeds)
     store.open(manifest)  # rows carry this process's code version, also when resuming an older run
     done = store.completed_keys()
+    if retry_failed and done:
+        previous = results.load(out_dir)
+        failed = previous[previous["status"] != "ok"]
+        done -= {episode_key(r.scenario_id, r.method, r.protocol, r.seed) for r in failed.itertuples()}
     todo = [(s, m, seed) for s, m, seed in _episodes(scenes, config)
             if episode_key(s.scenario_id, m, config.protocol, seed) not in done]
     bar = tqdm(todo, desc=f"{config.protocol} episodes", unit="ep", disable=not progress)

@@ -104,3 +104,11 @@ def test_scenes_build_then_run_on_the_corpus(tmp_path, capsys) -> None:
     assert main(["run", "--method", "noap", "--scenes", str(corpus), "--out", str(tmp_path / "run"), "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "noap" in out and "2 episode(s), 0 failed" in out and "3.59" in out  # the paper's row beside ours
+
+
+def test_list_shows_the_registries(capsys) -> None:
+    assert main(["list", "methods"]) == 0 and "noap" in capsys.readouterr().out
+    assert main(["list", "metrics"]) == 0
+    out = capsys.readouterr().out
+    assert "ttc_min_s" in out and "risk_score" in out and "critical_moments" in out
+    assert main(["list", "families"]) == 0 and "left_turn" in capsys.readouterr().out

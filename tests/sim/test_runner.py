@@ -55,3 +55,15 @@ def test_a_killed_run_resumes_without_losing_or_duplicating_rows(tmp_path) -> No
     assert a.equals(b)
     assert len(results.load_steps(tmp_path / "run").groupby(["scenario_id", "seed"])) == 3
     assert np.isfinite(resumed.loc[resumed["status"] == "ok", "risk_score"]).all()
+
+
+def test_retry_failed_reruns_only_the_failed_rows(tmp_path) -> None:
+    path, _ = _shard(tmp_path)
+    config = RunConfig(open_loop=OpenLoopConfig(plan_steps=10))
+    first = run([str(path)], tmp_path / "run", config, progress=False)
+    again = run([str(path)], tmp_path / "run", config, progress=False, retry_failed=True)
+    assert len(again) == len(first) == 4
+    before = first.set_index("scenario_id")["wall_time_s"]
+    after = again.set_index("scenario_id")["wall_time_s"]
+    assert (after.drop("hand-parked") == before.drop("hand-parked")).all()  # ok rows untouched
+    assert again.set_index("scenario_id").loc["hand-parked", "status"] == "failed"
