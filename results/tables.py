@@ -60,6 +60,10 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[column] = float(np.mean(values)) if values.size else np.nan
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
+        if "ttc_avg_conflict_s" in ok:
+            conflict = ok["ttc_avg_conflict_s"].to_numpy(np.float64)
+            conflict = conflict[np.isfinite(conflict)]
+            row["ttc_avg_conflict_s"] = float(np.mean(conflict)) if conflict.size else np.nan
         for column in ("collision", "collision_at_fault", "planner_failures"):
             if column in ok:
                 row[column] = float(ok[column].astype(float).sum())
@@ -85,4 +89,7 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
         lines.append(f"{row['method']:<8} {row['episodes']:>4} {row['failed']:>4} "
                      + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
     lines.append(f"TTC capped at {ttc_cap_s:g} s before averaging; paper: WOMD, 100 validation scenes.")
+    if "ttc_avg_conflict_s" in table:
+        conflict = ", ".join(f"{r['method']} {r['ttc_avg_conflict_s']:.2f} s" for _, r in table.iterrows())
+        lines.append(f"TTC_avg over pairs on a collision course only (never-meeting pairs left out): {conflict}.")
     return "\n".join(lines)
