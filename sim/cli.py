@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import runpy
 import sys
 import warnings
@@ -188,7 +189,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = args.out or str(Path("runs") / f"default-{config.hash}")
     report = ReadReport()
     episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
-                          retry_failed=args.retry_failed)
+                          retry_failed=args.retry_failed, workers=args.workers)
     _read_report_line(report)
     if len(episodes) == 0:
         raise CliError(f"no episodes in {out}: no readable scenes in {' '.join(scenes)}")
@@ -347,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seeds", nargs="+", type=int, help="episode seeds (default 0)")
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
+    run.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                     help="worker processes (1: in this process); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
 

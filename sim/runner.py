@@ -12,6 +12,7 @@ import dataclasses
 import hashlib
 import time
 import traceback
+from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,12 +125,78 @@ def _episodes(scenes: Iterable[Scenario], config: RunConfig) -> Iterator[tuple[S
                 yield scenario, method, seed
 
 
+Episode = tuple[bytes, str, int, RunConfig, str, str]  # (encoded scene, method, seed, config, code, hash)
+
+
+def _run_encoded(episode: Episode) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """A worker's episode: the scene travels as its WOMD bytes (exact, and cheap to pickle)."""
+    from scenarios.womd import decode_scenario
+
+    data, method, seed, config, code, scene_hash = episode
+    return run_episode(decode_scenario(data), method, seed, config, code, scene_hash)
+
+
+def _worker_died_row(episode: Episode, scenario_id: str, error: BaseException) -> dict[str, Any]:
+    _, method, seed, config, code, scene_hash = episode
+    return {"scenario_id": scenario_id, "method": method, "protocol": config.protocol, "seed": int(seed),
+            "status": "failed", "error": f"the worker process died running this episode alone ({error!r})",
+            "traceback": None, "config_hash": config.hash, "code_version": code, "scenario_hash": scene_hash,
+            "ttc_cap_s": config.ttc_cap_s}
+
+
+def _run_pooled(work: list[tuple[str, Episode]], workers: int, store: ResultStore, bar: Any,
+                episode_fn: Any = _run_encoded) -> None:
+    """Episodes on ``workers`` forkserver processes (libsumo-safe, never threads); the parent writes rows.
+
+    A worker killed mid-episode breaks the whole pool, and every episode without a row becomes a suspect:
+    suspects then run one at a time in a pool of their own, so an episode that kills its worker there is
+    a failed row and the others go on.
+    """
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    context = multiprocessing.get_context("forkserver")
+    pending = dict(enumerate(work))
+    suspects: set[int] = set()
+
+    def done(index: int, row: dict[str, Any], steps: dict[str, np.ndarray] | None) -> None:
+        store.write_episode(row, steps)
+        scenario_id = pending.pop(index)[0]
+        bar.update(1)
+        bar.set_postfix_str(f"{scenario_id} {row['method']}: {row['status']}")
+
+    while pending:
+        for index in sorted(suspects & set(pending)):
+            with ProcessPoolExecutor(max_workers=1, mp_context=context) as alone:
+                try:
+                    done(index, *alone.submit(episode_fn, pending[index][1]).result())
+                except BrokenProcessPool as error:
+                    scenario_id, episode = pending[index]
+                    done(index, _worker_died_row(episode, scenario_id, error), None)
+        suspects.clear()
+        if not pending:
+            break
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            futures = {pool.submit(episode_fn, episode): index for index, (_, episode) in pending.items()}
+            while futures:
+                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    index = futures.pop(future)
+                    try:
+                        done(index, *future.result())
+                    except BrokenProcessPool:
+                        suspects.add(index)
+
+
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
-        report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False) -> Any:
+        report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False,
+        workers: int = 1) -> Any:
     """Run every (scene, method, seed) of ``scene_paths`` into ``out_dir``; returns the episode rows.
 
     Unreadable records are skipped and listed in ``report`` (``on_error="skip"``); episodes already in
-    the store are not re-run, except failed ones with ``retry_failed`` (their row is replaced).
+    the store are not re-run, except failed ones with ``retry_failed`` (their row is replaced). With
+    ``workers > 1`` episodes run in worker processes; the numbers are the same as in-process.
     """
     from tqdm import tqdm
 
@@ -140,7 +207,8 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     report = report if report is not None else ReadReport()
     scenes = list(iter_scenarios(scene_paths, on_error=on_error, report=report))
     hashes = {s.scenario_id: scenario_hash(s) for s in scenes}
-    duplicates = sorted({s.scenario_id for s in scenes if sum(t.scenario_id == s.scenario_id for t in scenes) > 1})
+    counts = Counter(s.scenario_id for s in scenes)
+    duplicates = sorted(sid for sid, count in counts.items() if count > 1)
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
@@ -153,10 +221,18 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         done -= {episode_key(r.scenario_id, r.method, r.protocol, r.seed) for r in failed.itertuples()}
     todo = [(s, m, seed) for s, m, seed in _episodes(scenes, config)
             if episode_key(s.scenario_id, m, config.protocol, seed) not in done]
-    bar = tqdm(todo, desc=f"{config.protocol} episodes", unit="ep", disable=not progress)
-    for scenario, method, seed in bar:
-        row, steps = run_episode(scenario, method, seed, config, manifest.code_version,
-                                 hashes[scenario.scenario_id])
-        store.write_episode(row, steps)
-        bar.set_postfix_str(f"{scenario.scenario_id} {method}: {row['status']}")
+    bar = tqdm(total=len(todo), desc=f"{config.protocol} episodes", unit="ep", disable=not progress)
+    if workers > 1 and len(todo) > 1:
+        encoded = {s.scenario_id: encode_scenario(s) for s, _, _ in todo}
+        _run_pooled([(s.scenario_id, (encoded[s.scenario_id], m, seed, config, manifest.code_version,
+                                      hashes[s.scenario_id])) for s, m, seed in todo],
+                    min(workers, len(todo)), store, bar)
+    else:
+        for scenario, method, seed in todo:
+            row, steps = run_episode(scenario, method, seed, config, manifest.code_version,
+                                     hashes[scenario.scenario_id])
+            store.write_episode(row, steps)
+            bar.update(1)
+            bar.set_postfix_str(f"{scenario.scenario_id} {method}: {row['status']}")
+    bar.close()
     return results.load(out_dir)

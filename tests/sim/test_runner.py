@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 import results
-from results.store import ResultStore
+from results.store import ResultStore, RunManifest
 from scenarios.womd import write_scenarios
 from sim.open_loop import OpenLoopConfig
 from sim.runner import RunConfig, run, scenario_hash
@@ -67,3 +67,47 @@ def test_retry_failed_reruns_only_the_failed_rows(tmp_path) -> None:
     after = again.set_index("scenario_id")["wall_time_s"]
     assert (after.drop("hand-parked") == before.drop("hand-parked")).all()  # ok rows untouched
     assert again.set_index("scenario_id").loc["hand-parked", "status"] == "failed"
+
+
+def test_worker_processes_give_the_same_rows_as_one_process(tmp_path) -> None:
+    path, _ = _shard(tmp_path)
+    config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=15))
+    alone = run([str(path)], tmp_path / "one", config, progress=False, workers=1)
+    pooled = run([str(path)], tmp_path / "two", config, progress=False, workers=2)
+    columns = [c for c in alone.columns if c not in ("wall_time_s", "solve_time_median_ms", "traceback")]
+    assert alone[columns].equals(pooled[columns])
+    steps_alone = results.load_steps(tmp_path / "one").drop(columns="solve_time_ms")
+    steps_pooled = results.load_steps(tmp_path / "two").drop(columns="solve_time_ms")
+    sort = ["scenario_id", "seed", "t_s"]
+    assert steps_alone.sort_values(sort).reset_index(drop=True).equals(
+        steps_pooled.sort_values(sort).reset_index(drop=True))
+
+
+def _dies_on_hand_1(episode):  # runs in a worker process
+    import os
+
+    from scenarios.womd import peek_scenario_id
+    from sim.runner import _run_encoded
+
+    if peek_scenario_id(episode[0]) == "hand-1":
+        os._exit(3)  # the worker dies as under SIGKILL or a segfault
+    return _run_encoded(episode)
+
+
+def test_a_dying_worker_costs_one_failed_row_and_the_rest_is_written(tmp_path) -> None:
+    from tqdm import tqdm
+
+    from scenarios.womd import encode_scenario
+    from sim.runner import _run_pooled
+
+    _, scenes = _shard(tmp_path)
+    config = RunConfig(open_loop=OpenLoopConfig(plan_steps=10))
+    store = ResultStore(tmp_path / "run")
+    store.open(RunManifest.create(config.to_dict(), {}, (0,)))
+    work = [(s.scenario_id, (encode_scenario(s), "noap", 0, config, "test", "h")) for s in scenes]
+    with tqdm(total=len(work), disable=True) as bar:
+        _run_pooled(work, 2, store, bar, episode_fn=_dies_on_hand_1)
+    frame = results.load(tmp_path / "run").set_index("scenario_id")
+    assert len(frame) == 4
+    assert frame.loc["hand-1", "status"] == "failed" and "died" in frame.loc["hand-1", "error"]
+    assert (frame.drop(["hand-1", "hand-parked"])["status"] == "ok").all()
