@@ -84,6 +84,9 @@ _ROAD_EDGE_TYPES = frozenset(int(v) for v in RoadEdgeType)
 
 def _as_array(value: Any, dtype: Any, where: str) -> np.ndarray:
     kind = np.dtype(dtype)
+    if isinstance(value, np.ndarray) and value.dtype == kind:  # already right: nothing to convert or range-check
+        value.setflags(write=False)
+        return value
     try:
         if kind.kind in "iu":
             raw = np.asarray(value)

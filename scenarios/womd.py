@@ -229,13 +229,18 @@ class _PointBatch:
         """Fields of a message other than ``point_field``, and its points as placeholders."""
         buf = self.buf
         tag = (point_field << 3) | _LEN
+        tag_byte, size_byte = bytes([tag]), bytes([_POINT_SIZE])
         pieces: list[Any] = []  # int: index of a run; ndarray: (1, 3) point decoded here
         others: list[Field] = []
         while pos < end:
             if buf[pos] == tag and buf[pos + 1] == _POINT_SIZE:
                 start = pos
-                while pos + _RUN_STRIDE <= end and buf[pos] == tag and buf[pos + 1] == _POINT_SIZE:
-                    pos += _RUN_STRIDE
+                # Count the run in C: every 29th byte from here is a tag, the byte after it a length.
+                tags = buf[pos:end:_RUN_STRIDE]
+                sizes = buf[pos + 1:end:_RUN_STRIDE]
+                run = min(len(tags) - len(tags.lstrip(tag_byte)), len(sizes) - len(sizes.lstrip(size_byte)),
+                          (end - pos) // _RUN_STRIDE)
+                pos += run * _RUN_STRIDE
                 if pos > start:
                     pieces.append(len(self.run_starts))
                     self.run_starts.append(start)
@@ -617,6 +622,8 @@ def decode_scenario(data: bytes) -> Scenario:
         DecodeError: bytes that are not a Scenario, naming the field that is wrong.
         ValueError: a Scenario whose content is invalid (from the model's checks).
     """
+    if not isinstance(data, bytes):
+        data = bytes(data)  # the bulk paths slice and strip bytes
     arr = np.frombuffer(data, np.uint8)
     try:
         top = _group(_fields(data, 0, len(data)))
