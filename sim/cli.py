@@ -9,20 +9,28 @@ import os
 import runpy
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
-
-Command = Callable[[argparse.Namespace], int]
-
 
 class CliError(Exception):
     """An error to print as one line, without a traceback."""
 
 
+def _json_ready(value: object) -> object:
+    """NaN and infinities become null: stdout must stay strict JSON for other tools."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    return value
+
+
 def _print_json(value: object) -> None:
-    sys.stdout.write(json.dumps(value, indent=2, sort_keys=False, allow_nan=False) + "\n")
+    sys.stdout.write(json.dumps(_json_ready(value), indent=2, allow_nan=False, default=str) + "\n")
 
 
 def _read_report_line(report) -> None:  # type: ignore[no-untyped-def]
