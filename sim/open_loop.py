@@ -132,7 +132,7 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     for i in range(num_steps):
         step = first + i
         # observe: the ego's pose on its path, what it can see from there.
-        xy, yaw = planner_pose = ego.path.pose_at(s_m)
+        xy, yaw = ego.path.pose_at(s_m)
         ego_xy[i], ego_yaw[i], ego_s[i], ego_speed[i] = xy, yaw, s_m, speed_mps
         boxes = agent_boxes(scenario, step)[others]  # (A, 5)
         seen = visibility_from_pose(xy, float(yaw), boxes, tracks.valid[others, step],
@@ -148,7 +148,7 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
         # plan.
         plan = planner.plan(PlannerInput(
             scenario_id=scenario.scenario_id, step=step, t_s=float(scenario.timestamps_s[step]), path=ego.path,
-            s_m=s_m, speed_mps=speed_mps, ego_xy_m=planner_pose[0], ego_yaw_rad=float(yaw),
+            s_m=s_m, speed_mps=speed_mps, ego_xy_m=xy, ego_yaw_rad=float(yaw),
             ego_length_m=float(ego_size[0]), ego_width_m=float(ego_size[1]),
             speed_limit_mps=ego.desired_speed_mps, goal_s_m=ego.path.length_m, visible=predicted,
             fov_angles_rad=seen.angles_rad, fov_distance_m=seen.ray_distance_m, road_map=scenario.road_map))
