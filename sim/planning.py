@@ -236,3 +236,7 @@ class NoapPlanner(Planner):
 
     def _plan(self, planner_input: PlannerInput) -> SpeedPlan:
         return self.optimizer.solve(self.base_problem(planner_input))
+
+
+# The other built-in methods live in modules of their own; importing them registers them.
+from sim import srqp as _srqp  # noqa: E402, F401
