@@ -256,6 +256,19 @@ class MetricContext:
         """(T,) float64 [s], min raw TTC over agents at each step (inf if none)."""
         return self.pairs.ttc_s.min(axis=1, initial=np.inf)
 
+    @cached_property
+    def ahead(self) -> np.ndarray:
+        """(T, A) bool, the agent's centre is not behind the ego's centre along the ego's heading."""
+        log = self.log
+        offset = log.agent_xy_m - log.ego_xy_m[None]  # (A, T, 2)
+        heading = np.stack([np.cos(log.ego_yaw_rad), np.sin(log.ego_yaw_rad)], axis=-1)  # (T, 2)
+        return (np.einsum("atd,td->at", offset, heading) >= 0).T  # (T, A)
+
+    @cached_property
+    def step_ttc_min_ahead_s(self) -> np.ndarray:
+        """(T,) float64 [s], min raw TTC over agents ahead of the ego (see ``ahead``)."""
+        return np.where(self.ahead, self.pairs.ttc_s, np.inf).min(axis=1, initial=np.inf)
+
 
 MetricFn = Callable[[MetricContext], float]
 
@@ -480,6 +493,23 @@ def _hidden_ttc_min_s(ctx: MetricContext) -> float:
     if not ctx.pairs.valid[:, hidden].any():
         return np.nan
     return float(ctx.pairs.ttc_s[:, hidden].min())
+
+
+@register_metric("ttc_min_ahead_s", unit="s", higher_is_better=True)
+def _ttc_min_ahead_s(ctx: MetricContext) -> float:
+    """``ttc_min_s`` over agents ahead of the ego only.
+
+    Under log replay, followers do not react to the ego: an ego that brakes earlier than the logged
+    driver meets small TTCs from behind that say nothing about its own choices. This variant leaves
+    agents behind the ego's centre out, so conservative and aggressive planners can be told apart.
+    """
+    return float(ctx.step_ttc_min_ahead_s.min(initial=np.inf))
+
+
+@register_metric("critical_moments_ahead", unit="count", higher_is_better=False)
+def _critical_moments_ahead(ctx: MetricContext) -> float:
+    """``critical_moments`` over agents ahead of the ego only (see ``ttc_min_ahead_s``)."""
+    return float(np.count_nonzero(ctx.step_ttc_min_ahead_s < CRITICAL_TTC_S))
 
 
 # --------------------------------------------------------------------------------------------

@@ -60,10 +60,12 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[column] = float(np.mean(values)) if values.size else np.nan
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
-        if "ttc_avg_conflict_s" in ok:
-            conflict = ok["ttc_avg_conflict_s"].to_numpy(np.float64)
-            conflict = conflict[np.isfinite(conflict)]
-            row["ttc_avg_conflict_s"] = float(np.mean(conflict)) if conflict.size else np.nan
+        for column in ("ttc_avg_conflict_s", "ttc_min_ahead_s", "critical_moments_ahead"):
+            if column in ok:
+                values = ok[column].to_numpy(np.float64)
+                values = np.minimum(values, ttc_cap_s) if column.startswith("ttc") else values
+                values = values[np.isfinite(values)]
+                row[column] = float(np.mean(values)) if values.size else np.nan
         for column in ("collision", "collision_at_fault", "planner_failures"):
             if column in ok:
                 row[column] = float(ok[column].astype(float).sum())
@@ -92,4 +94,9 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
     if "ttc_avg_conflict_s" in table:
         conflict = ", ".join(f"{r['method']} {r['ttc_avg_conflict_s']:.2f} s" for _, r in table.iterrows())
         lines.append(f"TTC_avg over pairs on a collision course only (never-meeting pairs left out): {conflict}.")
+    if "ttc_min_ahead_s" in table:
+        ahead = ", ".join(f"{r['method']} {r['ttc_min_ahead_s']:.2f} s / {r['critical_moments_ahead']:.2f}"
+                          for _, r in table.iterrows())
+        lines.append(f"TTC_min / Critical Moments over agents ahead of the ego only (log-replay followers left out): "
+                     f"{ahead}.")
     return "\n".join(lines)

@@ -425,3 +425,25 @@ def test_contacts_the_ego_did_not_close_in_on_are_not_at_fault() -> None:
     stopped_ahead = np.column_stack([np.full(steps, 10.0), np.zeros(steps)])
     assert compute_metrics(log_with(stopped_ahead, 0.0, ego_vx=5.0), names=names) == {
         "collision": 1.0, "collision_at_fault": 1.0}
+
+
+def test_ahead_variants_leave_out_a_follower_closing_from_behind() -> None:
+    t = np.arange(30) * 0.1
+    steps = len(t)
+    follower = np.column_stack([-20.0 + 6.0 * t, np.zeros(steps)])  # closes on the standing ego from behind
+    crossing = np.column_stack([np.full(steps, 20.0), -30.0 + 5.0 * t])  # passes 20 m ahead, never meets
+    log = EpisodeLog(
+        scenario_id="ahead", method="noap", protocol="open_loop", seed=0, t_s=t,
+        ego_xy_m=np.zeros((steps, 2)), ego_yaw_rad=np.zeros(steps), ego_vel_mps=np.zeros((steps, 2)),
+        ego_s_m=np.zeros(steps), ego_length_m=4.0, ego_width_m=2.0, goal_s_m=50.0,
+        agent_ids=np.array([1, 2]), agent_xy_m=np.stack([follower, crossing]),
+        agent_yaw_rad=np.stack([np.zeros(steps), np.full(steps, np.pi / 2)]),
+        agent_vel_mps=np.stack([np.tile([6.0, 0.0], (steps, 1)), np.tile([0.0, 5.0], (steps, 1))]),
+        agent_length_m=np.array([4.0, 4.0]), agent_width_m=np.array([2.0, 2.0]),
+        agent_valid=np.ones((2, steps), bool), agent_visible=np.ones((2, steps), bool),
+        agent_hidden=np.zeros(2, bool), planner_ok=np.ones(steps, bool), solve_time_s=np.zeros(steps),
+        risk_at_ego=np.zeros(steps))
+    m = compute_metrics(log, names=["ttc_min_s", "critical_moments", "ttc_min_ahead_s", "critical_moments_ahead"])
+    np.testing.assert_allclose(m["ttc_min_s"], 0.0, atol=1e-9)  # the follower touches the ego at t = 2.7 s
+    assert m["critical_moments"] > 0
+    assert m["ttc_min_ahead_s"] == np.inf and m["critical_moments_ahead"] == 0
