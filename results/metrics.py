@@ -327,7 +327,8 @@ def metric(name: str) -> Metric:
 
 
 def compute_metrics(log: EpisodeLog, names: Iterable[str] | None = None,
-                    ttc_cap_s: float = DEFAULT_TTC_CAP_S, horizon_s: float = np.inf) -> dict[str, float]:
+                    ttc_cap_s: float = DEFAULT_TTC_CAP_S, horizon_s: float = np.inf,
+                    context: MetricContext | None = None) -> dict[str, float]:
     """Evaluates metrics ``names`` (default: all registered) on one episode.
 
     Args:
@@ -335,13 +336,18 @@ def compute_metrics(log: EpisodeLog, names: Iterable[str] | None = None,
         names: metric names; an unknown one raises ``KeyError``.
         ttc_cap_s: [s] cap on TTC for averages (``ttc_avg_s``).
         horizon_s: [s] TTC look-ahead; TTC beyond it counts as inf.
+        context: a ``MetricContext`` of this log to reuse (its pairwise TTC is then computed once for
+            the metrics and ``step_table``); its cap and horizon win over the arguments.
 
     Returns:
         name -> value as float (bools as 0.0 / 1.0, counts as whole floats), in the order asked.
     """
     cap_ttc_s(np.inf, ttc_cap_s)  # validates the cap before any work
     selected = [metric(name) for name in (METRICS if names is None else names)]
-    context = MetricContext(log, ttc_cap_s=float(ttc_cap_s), horizon_s=float(horizon_s))
+    if context is None:
+        context = MetricContext(log, ttc_cap_s=float(ttc_cap_s), horizon_s=float(horizon_s))
+    elif context.log is not log:
+        raise ValueError("compute_metrics: the context belongs to another episode log")
     return {m.name: float(m.fn(context)) for m in selected}
 
 
@@ -517,7 +523,8 @@ def _critical_moments_ahead(ctx: MetricContext) -> float:
 # --------------------------------------------------------------------------------------------
 
 
-def step_table(log: EpisodeLog, horizon_s: float = np.inf) -> dict[str, np.ndarray]:
+def step_table(log: EpisodeLog, horizon_s: float = np.inf,
+               context: MetricContext | None = None) -> dict[str, np.ndarray]:
     """Per-step columns (each (T,), unit-suffixed names) for the Parquet store.
 
     Columns: ``step``, ``t_s``, ``ego_x_m``, ``ego_y_m``, ``ego_yaw_rad``, ``ego_s_m``,
@@ -527,7 +534,7 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf) -> dict[str, np.ndarr
     ``hidden_visible`` (any hidden agent perceived), ``risk_at_ego``, ``planner_ok``,
     ``solve_time_ms``. Identity (scenario, method, protocol, seed) is left to the store.
     """
-    ctx = MetricContext(log, horizon_s=horizon_s)
+    ctx = context if context is not None and context.log is log else MetricContext(log, horizon_s=horizon_s)
     pairs = ctx.pairs
     ttc_min = ctx.step_ttc_min_s
     if log.num_agents:

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from scenarios.model import ObjectType, RoadLineType, Scenario, SignalState
+from scenarios.visibility import box_corners
 
 TRACK_COLOURS = {ObjectType.VEHICLE: "#1f77b4", ObjectType.PEDESTRIAN: "#2ca02c",
                  ObjectType.CYCLIST: "#9467bd", ObjectType.OTHER: "#7f7f7f", ObjectType.UNSET: "#bcbd22"}
@@ -19,12 +20,6 @@ SIGNAL_COLOURS = {SignalState.GO: "#2ca02c", SignalState.ARROW_GO: "#2ca02c",
 _YELLOW_LINES = {RoadLineType.BROKEN_SINGLE_YELLOW, RoadLineType.BROKEN_DOUBLE_YELLOW,
                  RoadLineType.SOLID_SINGLE_YELLOW, RoadLineType.SOLID_DOUBLE_YELLOW,
                  RoadLineType.PASSING_DOUBLE_YELLOW}
-
-
-def _box_polygon(cx: float, cy: float, yaw: float, length: float, width: float) -> np.ndarray:
-    corners = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]]) * [length, width]
-    rotation = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    return corners @ rotation.T + [cx, cy]
 
 
 def draw_scenario(ax: Any, scenario: Scenario, step: int | None = None) -> None:
@@ -65,8 +60,8 @@ def draw_scenario(ax: Any, scenario: Scenario, step: int | None = None) -> None:
         if valid.any():
             ax.plot(*tracks.xy_m[a, valid].T, color=colour, linewidth=0.6, alpha=0.5, zorder=5)
         if step < tracks.num_steps and valid[step]:
-            box = _box_polygon(*tracks.xy_m[a, step], tracks.yaw_rad[a, step],
-                               max(tracks.length_m[a, step], 0.5), max(tracks.width_m[a, step], 0.5))
+            box = box_corners(np.array([[*tracks.xy_m[a, step], tracks.yaw_rad[a, step],
+                                         max(tracks.length_m[a, step], 0.5), max(tracks.width_m[a, step], 0.5)]]))[0]
             is_sdc = a == scenario.sdc_index
             ax.add_patch(Polygon(box, closed=True, facecolor="#ff7f0e" if is_sdc else colour,
                                  edgecolor="black", linewidth=0.5, zorder=8))

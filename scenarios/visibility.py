@@ -30,6 +30,7 @@ import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -297,10 +298,27 @@ def _as_segments(polygons: Sequence[np.ndarray] | PackedSegments | None) -> Pack
 
 def _blocking_occluders(occluders: Sequence[Occluder],
                         config: FovConfig) -> tuple[PackedSegments, np.ndarray]:
-    """Occluders at least ``min_occluder_height_m`` tall, packed, and their indices into ``occluders``."""
-    keep = [j for j, occluder in enumerate(occluders) if occluder.height_m >= config.min_occluder_height_m]
+    """Occluders at least ``min_occluder_height_m`` tall, packed, and their indices into ``occluders``.
+
+    A map's occluders are a tuple of frozen objects, the same at every step of an episode: their packing
+    is cached (about 0.4 ms for 22 parked cars, on every visibility call otherwise).
+    """
+    if isinstance(occluders, tuple):
+        return _packed_occluders(occluders, config.min_occluder_height_m)
+    return _pack_occluders(occluders, config.min_occluder_height_m)
+
+
+@lru_cache(maxsize=16)
+def _packed_occluders(occluders: tuple[Occluder, ...], min_height_m: float) -> tuple[PackedSegments, np.ndarray]:
+    return _pack_occluders(occluders, min_height_m)
+
+
+def _pack_occluders(occluders: Sequence[Occluder], min_height_m: float) -> tuple[PackedSegments, np.ndarray]:
+    keep = [j for j, occluder in enumerate(occluders) if occluder.height_m >= min_height_m]
     packed = pack_polygons([occluders[j].polygon_m for j in keep])
-    return packed, np.asarray(keep, dtype=np.int64)
+    index = np.asarray(keep, dtype=np.int64)
+    index.setflags(write=False)
+    return packed, index
 
 
 # --------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from results.metrics import DEFAULT_TTC_CAP_S, compute_metrics, step_table
+from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, config_hash, episode_key
 from scenarios.model import Scenario
 from scenarios.womd import ReadReport, encode_scenario, iter_scenarios
@@ -87,8 +87,9 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig,
         log, ego = run_open_loop(scenario, planner, seed=seed, config=config.open_loop)
         row.update(ego_id=int(scenario.tracks.ids[ego.ego_index]), ego_reason=ego.reason,
                    hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))
-        row.update(compute_metrics(log, ttc_cap_s=config.ttc_cap_s))
-        steps = step_table(log)
+        context = MetricContext(log, ttc_cap_s=config.ttc_cap_s)  # pairwise TTC once, for both
+        row.update(compute_metrics(log, context=context))
+        steps = step_table(log, context=context)
     except Exception as error:  # a sweep never dies because of one episode
         row.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc())
     row["wall_time_s"] = time.perf_counter() - start
