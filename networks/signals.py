@@ -25,7 +25,7 @@ import numpy as np
 from networks.topology import NetworkPlan, PlannedConnection
 from scenarios.model import SignalState, TrafficSignals
 
-_STATE_CHAR = {
+WOMD_TO_SUMO_STATE = {
     int(SignalState.ARROW_STOP): "r",
     int(SignalState.ARROW_CAUTION): "y",
     int(SignalState.ARROW_GO): "G",
@@ -35,6 +35,15 @@ _STATE_CHAR = {
     int(SignalState.FLASHING_STOP): "s",
     int(SignalState.FLASHING_CAUTION): "o",
 }
+"""WOMD ``SignalState`` -> SUMO link state character (the one table for that direction)."""
+
+SUMO_TO_WOMD_STATE = {
+    "G": SignalState.GO, "g": SignalState.GO, "y": SignalState.CAUTION, "Y": SignalState.CAUTION,
+    "r": SignalState.STOP, "R": SignalState.STOP, "u": SignalState.STOP, "s": SignalState.FLASHING_STOP,
+    "o": SignalState.FLASHING_CAUTION,
+}
+"""SUMO link state character -> WOMD ``SignalState`` (the one table for that direction; 'u', red-yellow,
+reads as STOP; a permissive 'g' as GO: WOMD has no 'yield on green')."""
 
 
 @dataclass(frozen=True)
@@ -96,7 +105,7 @@ def build_programs(plan: NetworkPlan, signals: TrafficSignals, dt_s: float,
                 chars.append(None)
                 continue
             any_known = True
-            row = [_STATE_CHAR[int(v)] for v in filled]
+            row = [WOMD_TO_SUMO_STATE[int(v)] for v in filled]
             if conn.turn == "l":
                 row = ["g" if c == "G" and int(v) == int(SignalState.GO) else c
                        for c, v in zip(row, filled, strict=True)]

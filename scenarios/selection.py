@@ -10,10 +10,12 @@ the conflict.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from scenarios.geometry import wrap_angle_rad
 from scenarios.model import ObjectType, Scenario
 from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
 
@@ -165,20 +167,85 @@ def occluded_interactions(scenario: Scenario, ego_index: int,
     return out
 
 
+def stored_choice(scenario: Scenario) -> EgoChoice | None:
+    """The ego a scene builder stored in the scene's metadata (``selection``), or None.
+
+    The corpus chooses its ego once when it records a scene and stores the choice, so that every
+    method, seed and protocol uses the same ego without choosing again.
+    """
+    selection = scenario.metadata.get("selection")
+    if not selection:
+        return None
+    tracks = scenario.tracks
+    rows = {int(track_id): row for row, track_id in enumerate(tracks.ids)}
+    ego_id = int(selection["ego_id"])
+    if ego_id not in rows:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: stored ego id {ego_id} is not a track")
+    interactions = []
+    for item in selection.get("interactions", ()):
+        other = int(item["other_id"])
+        if other not in rows:
+            raise ValueError(f"scenario {scenario.scenario_id!r}: stored hidden agent id {other} is not a track")
+        interactions.append(OccludedInteraction(rows[other], other, int(item["ego_step"]), int(item["other_step"]),
+                                                float(item["gap_m"]), float(item["time_gap_s"]),
+                                                int(item["hidden_steps"]), int(item["first_visible_step"])))
+    return EgoChoice(rows[ego_id], tuple(interactions), str(selection.get("reason", "stored")))
+
+
+def may_conflict(scenario: Scenario, candidates: list[int], config: SelectionConfig) -> list[int]:
+    """The candidates that ``path_conflicts`` could find a conflict for (a k-d tree test, slightly loose).
+
+    Same masks as ``path_conflicts`` (valid moving vehicles, time gap, heading difference, distance)
+    over all (agent, step) points at once, with thresholds widened by float tolerances, so it never
+    drops a candidate that has a conflict; it only saves the exact test on those that cannot.
+    """
+    from scipy.spatial import cKDTree
+
+    tracks = scenario.tracks
+    if not candidates:
+        return []
+    steps = min(config.horizon_steps, tracks.num_steps)
+    xy = tracks.xy_m[:, :steps]  # (A, T, 2)
+    yaw = tracks.yaw_rad[:, :steps]  # (A, T)
+    other_ok = (tracks.valid[:, :steps] & (tracks.speed_mps[:, :steps] >= config.min_other_speed_mps - 1e-9)
+                & (tracks.object_type == ObjectType.VEHICLE)[:, None])  # (A, T)
+    agent, step = np.nonzero(other_ok)  # (M,) usable other points
+    if not agent.size:
+        return []
+    tree = cKDTree(xy[agent, step])
+    ego = np.repeat(np.asarray(candidates), steps)  # (C * T,)
+    ego_step = np.tile(np.arange(steps), len(candidates))
+    neighbours = tree.query_ball_point(xy[ego, ego_step], config.conflict_distance_m + 1e-6)
+    counts = np.array([len(n) for n in neighbours])
+    if not counts.sum():
+        return []
+    rows = np.repeat(np.arange(ego.size), counts)  # (K,) pairs: ego point, other point
+    cols = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if n])
+    max_lag = round(config.max_time_gap_s / scenario.dt_s)
+    gap = np.abs(wrap_angle_rad(yaw[ego[rows], ego_step[rows]] - yaw[agent[cols], step[cols]]))
+    keep = ((agent[cols] != ego[rows]) & (np.abs(ego_step[rows] - step[cols]) <= max_lag)
+            & (gap >= config.min_heading_difference_rad - 1e-6))
+    found = set(ego[rows[keep]].tolist())
+    return [c for c in candidates if c in found]
+
+
 def choose_ego(scenario: Scenario, config: SelectionConfig | None = None,
                require_occlusion: bool = True) -> EgoChoice | None:
     """The vehicle with the most occluded interactions (the SDC on ties).
 
     Candidates drive at least ``min_ego_path_m`` and are valid over the whole horizon. The SDC is
-    preferred where it qualifies, as the paper evaluates from the SDC's point of view. Where no
-    candidate has an occluded interaction: None, or with ``require_occlusion=False`` the candidate
-    with the longest path (the SDC if it moves), with the reason saying so.
+    preferred where it qualifies, as the paper evaluates from the SDC's point of view. Candidates
+    that ``may_conflict`` rules out are skipped (same answer, less work). Where no candidate has an
+    occluded interaction: None, or with ``require_occlusion=False`` the candidate with the longest
+    path (the SDC if it moves), with the reason saying so.
     """
     config = config or SelectionConfig()
     candidates = _candidates(scenario, config)
+    # The rays are not used to decide visibility of boxes: one ray is enough.
+    fast = dataclasses.replace(config, fov=dataclasses.replace(config.fov, num_rays=1))
     best: tuple[tuple[int, int, int], EgoChoice] | None = None
-    for candidate in candidates:
-        interactions = occluded_interactions(scenario, candidate, config)
+    for candidate in may_conflict(scenario, candidates, config):
+        interactions = occluded_interactions(scenario, candidate, fast)
         if not interactions:
             continue
         score = (len(interactions), int(candidate == scenario.sdc_index),

@@ -97,8 +97,10 @@ class RawRecord:
     data: bytes
 
 
-def _iter_framed(path: Path, check_crc: bool) -> Iterator[RawRecord | RecordError]:
-    """Records and errors as values, in file order; ends after an unrecoverable error."""
+def _iter_framed(path: Path, check_crc: bool, start_offset: int = 0,
+                 start_index: int = 0) -> Iterator[RawRecord | RecordError]:
+    """Records and errors as values, in file order from ``start_offset`` (the header of record
+    ``start_index``); ends after an unrecoverable error."""
     if not path.is_file():
         yield RecordError(path, None, "no such file", recoverable=False)
         return
@@ -106,8 +108,10 @@ def _iter_framed(path: Path, check_crc: bool) -> Iterator[RawRecord | RecordErro
         yield RecordError(path, None, "file is empty", recoverable=False)
         return
     with _open(path) as handle:
-        index = 0
-        offset = 0
+        index = start_index
+        offset = start_offset
+        if offset:
+            handle.seek(offset)  # gzip streams seek by decompressing forward
         while True:
             try:
                 header = handle.read(_HEADER.size)
@@ -154,6 +158,20 @@ def iter_records(path: str | os.PathLike[str], check_crc: bool = True) -> Iterat
         if isinstance(item, RecordError):
             raise item
         yield item
+
+
+def read_record_at(path: str | os.PathLike[str], index: int, offset: int, check_crc: bool = True) -> RawRecord:
+    """Record ``index`` of a shard, whose header starts at byte ``offset`` of the (uncompressed) stream.
+
+    Raises:
+        RecordError: as ``iter_records``, or when the file ends before that record.
+    """
+    for item in _iter_framed(Path(path), check_crc, offset, index):
+        if isinstance(item, RecordError):
+            raise item
+        return item
+    raise RecordError(Path(path), index, f"no record at offset {offset}: the file ends before it",
+                      recoverable=False)
 
 
 def iter_records_resuming(path: str | os.PathLike[str], errors: list[RecordError],

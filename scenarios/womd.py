@@ -899,6 +899,23 @@ class ReadReport:
         return f"read {self.records_read} record(s), skipped {len(self.skipped)}: {why}"
 
 
+@dataclass(frozen=True)
+class SceneRef:
+    """Where a scenario lives: a shard and a record in it (small and picklable, unlike the scene).
+
+    Attributes:
+        path: the shard file.
+        record_index: 0-based record index in the shard.
+        offset: [bytes] offset of the record's header in the uncompressed stream (for a direct seek).
+        scenario_id: the scenario's id.
+    """
+
+    path: str
+    record_index: int
+    offset: int
+    scenario_id: str
+
+
 def iter_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],
                    scenario_ids: Iterable[str] | None = None,
                    on_error: str = "raise",
@@ -913,6 +930,16 @@ def iter_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[st
             file, the record index and what is wrong; ``"skip"`` records it in ``report`` and goes on.
         report: filled with counts and skipped records.
     """
+    for _, scenario in iter_scenes_with_refs(paths, scenario_ids, on_error, report, check_crc):
+        yield scenario
+
+
+def iter_scenes_with_refs(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],
+                          scenario_ids: Iterable[str] | None = None,
+                          on_error: str = "raise",
+                          report: ReadReport | None = None,
+                          check_crc: bool = True) -> Iterator[tuple[SceneRef, Scenario]]:
+    """``iter_scenarios``, each scenario with the ``SceneRef`` that reads it again (``load_scene``)."""
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     if isinstance(paths, str | os.PathLike):
@@ -942,7 +969,20 @@ def iter_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[st
                     raise failure from None
                 report.skipped.append(failure)
                 continue
-            yield scenario
+            yield SceneRef(str(path), record.index, record.offset, scenario.scenario_id), scenario
+
+
+def load_scene(ref: SceneRef) -> Scenario:
+    """The scenario ``ref`` points at, read with one seek; errors name the file and record."""
+    record = tfrecord.read_record_at(ref.path, ref.record_index, ref.offset)
+    try:
+        scenario = decode_scenario(record.data)
+    except ValueError as error:
+        raise tfrecord.RecordError(Path(ref.path), ref.record_index, f"not a valid Scenario: {error}") from None
+    if scenario.scenario_id != ref.scenario_id:
+        raise ValueError(f"{ref.path} record {ref.record_index}: holds scenario {scenario.scenario_id!r}, "
+                         f"expected {ref.scenario_id!r} (was the file rewritten?)")
+    return scenario
 
 
 def read_scenarios(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],

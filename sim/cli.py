@@ -173,14 +173,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from scenarios.womd import ReadReport
     from sim import runner
     from sim.config import load_config
-    from sim.planning import PLANNERS
+    from sim.methods import PLANNERS
+    from sim.protocols import get_protocol
 
     config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
     changes: dict[str, object] = {}
     if args.protocol:
-        if args.protocol not in runner.PROTOCOL_NAMES:
-            raise CliError(f"unknown protocol {args.protocol!r}; known: open")
-        changes["protocol"] = runner.PROTOCOL_NAMES[args.protocol]
+        try:
+            changes["protocols"] = tuple(get_protocol(p).name for p in args.protocol)
+        except ValueError as error:
+            raise CliError(str(error)) from None
     if args.method:
         unknown = [m for m in args.method if m.lower() not in PLANNERS]
         if unknown:
@@ -216,8 +218,8 @@ def _cmd_figure(args: argparse.Namespace) -> int:
     from risk.labels import scene_risk_field
     from sim import runner
     from sim.config import load_config
+    from sim.methods import make_planner
     from sim.open_loop import run_open_loop
-    from sim.planning import make_planner
 
     config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
     scenario = _one_scenario(args.scenes, args.scenario)
@@ -227,7 +229,7 @@ def _cmd_figure(args: argparse.Namespace) -> int:
             planner = make_planner(method, config.optimizer)
         except KeyError as error:
             raise CliError(str(error.args[0])) from None
-        log, setup = run_open_loop(scenario, planner, seed=args.seed, config=config.open_loop)
+        log, setup = run_open_loop(scenario, planner, seed=args.seed, config=config.open_loop, fov=config.fov)
         logs.append(log)
     steps = slice(config.open_loop.start_step, config.open_loop.start_step + logs[0].t_s.shape[0])
     field = scene_risk_field(scenario, setup.ego_index, steps, config.open_loop.risk)
@@ -245,9 +247,22 @@ def _cmd_figure(args: argparse.Namespace) -> int:
 
 def _cmd_list(args: argparse.Namespace) -> int:
     if args.what == "methods":
-        from sim.planning import PLANNERS
+        from sim.methods import PLANNERS
 
-        for name, cls in sorted(PLANNERS.items()):
+        for name, cls in PLANNERS.items():
+            sys.stdout.write(f"{name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}\n")
+    elif args.what == "protocols":
+        from sim.protocols import PROTOCOLS, known_protocols
+
+        known_protocols()  # loads the built-in ones
+        for name, protocol in PROTOCOLS.items():
+            aliases = f" (also: {', '.join(protocol.aliases)})" if protocol.aliases else ""
+            sys.stdout.write(f"{name:<12} {protocol.description}{aliases}\n")
+    elif args.what == "risk-models":
+        from risk.models import RISK_MODELS, make_risk_model
+
+        make_risk_model("none")  # loads the built-in ones
+        for name, cls in RISK_MODELS.items():
             sys.stdout.write(f"{name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}\n")
     elif args.what == "metrics":
         from results.metrics import METRICS
@@ -346,8 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--json", action="store_true", help="print the fidelity report as JSON")
     convert.set_defaults(handler=_cmd_convert)
 
-    run = commands.add_parser("run", help="run methods on scenes under a protocol into a results directory")
-    run.add_argument("--protocol", default="open", help="open: the paper's open-loop log replay")
+    run = commands.add_parser("run", help="run methods on scenes under protocols into a results directory")
+    run.add_argument("--protocol", nargs="+", help="protocol name(s) (default: open, the paper's log replay; "
+                                                   "riskmap list protocols)")
     run.add_argument("--method", nargs="+", help="method name(s), e.g. noap")
     run.add_argument("--scenes", nargs="+", metavar="PATH",
                      help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
@@ -361,8 +377,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
 
-    listing = commands.add_parser("list", help="what the registries hold: methods, metrics, families, benchmarks")
-    listing.add_argument("what", choices=("methods", "metrics", "families", "benchmarks"))
+    listing = commands.add_parser("list", help="what the registries hold: methods, protocols, risk models, metrics, "
+                                               "families, benchmarks")
+    listing.add_argument("what", choices=("methods", "protocols", "risk-models", "metrics", "families", "benchmarks"))
     listing.set_defaults(handler=_cmd_list)
 
     figure = commands.add_parser("figure", help="velocity-distance profile and risk field of one open-loop episode")

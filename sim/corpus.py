@@ -13,11 +13,12 @@
    at permissive greens conflict with oncoming through traffic), warm up, then record 91 steps at
    10 Hz of every vehicle (box centre, CCW yaw, velocity, size, validity by presence) and of the
    signal states on the WOMD connector lanes (G/g -> GO, y -> CAUTION, r -> STOP).
-4. The ego is the paper's selection (``scenarios.selection.choose_ego``, computed faster by
-   ``choose_scene_ego``): the vehicle with the most conflicts with vehicles it cannot see for part
-   of the approach; it becomes ``sdc_index`` and ``tracks_to_predict``, the hidden partners go to
-   ``objects_of_interest``.
-5. Workers (forkserver processes, one libsumo simulation each at a time) build whole maps; the parent
+4. The ego is the paper's selection (``scenarios.selection.choose_ego``): the vehicle with the most
+   conflicts with vehicles it cannot see for part of the approach; it becomes ``sdc_index`` and
+   ``tracks_to_predict``, the hidden partners go to ``objects_of_interest``, and the choice is stored
+   in the scene's metadata (``selection``), which every episode then uses.
+5. Workers (``sim.executor``: forkserver processes, one libsumo simulation each at a time) build
+   whole maps; the parent
    writes TFRecord shards and the JSON-lines index in (map, slot) order whatever the completion
    order, keeps the first ``n`` accepted scenes, and adds maps while fewer than ``n`` are accepted.
    A worker that dies breaks the pool: it is rebuilt and the unfinished maps resubmitted (a map
@@ -29,10 +30,12 @@ The same config gives the same bytes (shards, index, manifest) for any number of
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import importlib.metadata
+import importlib.util
 import json
 import math
-import multiprocessing
 import os
 import shutil
 import tempfile
@@ -40,8 +43,6 @@ import time
 import traceback
 import zlib
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,11 +50,14 @@ from typing import Any
 import numpy as np
 
 from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_scenario
+from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
 from scenarios import tfrecord
 from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
-from scenarios.selection import EgoChoice, SelectionConfig, occluded_interactions
+from scenarios.selection import SelectionConfig, choose_ego
 from scenarios.synthetic import FAMILIES, SignalProgram, build_map
 from scenarios.womd import encode_scenario
+from sim.demand import DemandConfig, schedule_departures, vehicle_types
+from sim.executor import Executor, InlineExecutor, ProcessExecutor, TaskFailure
 
 GENERATOR = "riskmap.corpus/1"
 NUM_STEPS = 91  # recorded steps: WOMD's 11 past + 80 future
@@ -72,65 +76,6 @@ SUMO_ERROR = "sumo_error"
 ERROR = "error"
 WORKER_DIED = "worker_died"
 
-_SUMO_TO_WOMD_SIGNAL = {"G": SignalState.GO, "g": SignalState.GO, "y": SignalState.CAUTION,
-                        "Y": SignalState.CAUTION, "r": SignalState.STOP, "R": SignalState.STOP,
-                        "u": SignalState.STOP, "s": SignalState.FLASHING_STOP,
-                        "o": SignalState.FLASHING_CAUTION}
-_WOMD_TO_SUMO_SIGNAL = {int(SignalState.GO): "G", int(SignalState.CAUTION): "y", int(SignalState.STOP): "r"}
-
-
-def _check_range(name: str, value: tuple[float, float], lo: float, hi: float = math.inf) -> None:
-    if (len(value) != 2 or not all(math.isfinite(v) for v in value) or not lo <= value[0] <= value[1] <= hi):
-        raise ValueError(f"{name} must be a (low, high) pair with {lo} <= low <= high <= {hi}, got {value}")
-
-
-@dataclass(frozen=True)
-class DemandConfig:
-    """Seeded traffic demand of one scene (ranges are sampled per scene from its traffic seed).
-
-    Attributes:
-        flow_vph_per_lane: [veh/h] per lane of a source edge, (low, high), sampled per source edge.
-        turn_weights: relative weights of (left, straight, right) movements at each junction passed;
-            a route's weight is the product over its turns, normalised per source edge.
-        num_vehicle_types: vehicle types per scene (sizes and drivers sampled per type).
-        sigma: Krauss driver imperfection, (low, high) per type.
-        speed_factor: mean factor on the speed limit, (low, high) per type.
-        speed_dev: spread (standard deviation) of the per-vehicle speed factor.
-        impatience: (low, high) per type, willingness to force right of way after waiting.
-        tau_s: [s] desired headway, (low, high) per type.
-        length_m, width_m, height_m: [m] body size ranges per type.
-        max_depart_delay_s: [s] a vehicle SUMO could not insert for this long is dropped.
-    """
-
-    flow_vph_per_lane: tuple[float, float] = (500.0, 1000.0)
-    turn_weights: tuple[float, float, float] = (0.4, 0.35, 0.25)
-    num_vehicle_types: int = 4
-    sigma: tuple[float, float] = (0.2, 0.8)
-    speed_factor: tuple[float, float] = (0.9, 1.1)
-    speed_dev: float = 0.1
-    impatience: tuple[float, float] = (0.0, 0.5)
-    tau_s: tuple[float, float] = (0.8, 1.4)
-    length_m: tuple[float, float] = (4.2, 5.4)
-    width_m: tuple[float, float] = (1.75, 2.0)
-    height_m: tuple[float, float] = (1.4, 2.0)
-    max_depart_delay_s: float = 20.0
-
-    def __post_init__(self) -> None:
-        _check_range("DemandConfig.flow_vph_per_lane", self.flow_vph_per_lane, 0.0, 3600.0)
-        if (len(self.turn_weights) != 3 or not all(math.isfinite(w) and w >= 0 for w in self.turn_weights)
-                or sum(self.turn_weights) <= 0):
-            raise ValueError(f"DemandConfig.turn_weights must be 3 weights >= 0 with a positive sum, "
-                             f"got {self.turn_weights}")
-        if isinstance(self.num_vehicle_types, bool) or not 1 <= self.num_vehicle_types <= 64:
-            raise ValueError(f"DemandConfig.num_vehicle_types must be in 1..64, got {self.num_vehicle_types}")
-        _check_range("DemandConfig.sigma", self.sigma, 0.0, 1.0)
-        _check_range("DemandConfig.impatience", self.impatience, 0.0, 1.0)
-        for name in ("speed_factor", "tau_s", "length_m", "width_m", "height_m"):
-            _check_range(f"DemandConfig.{name}", getattr(self, name), 1e-3)
-        if not math.isfinite(self.speed_dev) or self.speed_dev < 0:
-            raise ValueError(f"DemandConfig.speed_dev must be >= 0, got {self.speed_dev}")
-        if not math.isfinite(self.max_depart_delay_s) or self.max_depart_delay_s <= 0:
-            raise ValueError(f"DemandConfig.max_depart_delay_s must be > 0, got {self.max_depart_delay_s}")
 
 
 @dataclass(frozen=True)
@@ -357,7 +302,7 @@ def _full_cycle_phases(program: SignalProgram, groups: list[int], permissive: li
     by_group = [program.states(group, t_s) for group in (0, 1)]  # (2, steps)
     chars = []
     for group, minor in zip(groups, permissive, strict=True):
-        column = [_WOMD_TO_SUMO_SIGNAL[int(v)] for v in by_group[group]]
+        column = [WOMD_TO_SUMO_STATE[int(v)] for v in by_group[group]]
         chars.append(["g" if minor and c == "G" else c for c in column])
     phases: list[list[Any]] = []
     for k in range(steps):
@@ -432,56 +377,8 @@ class SignalRecorder:
         for tl_id, pairs in self._lights:
             state = self.sim.signal_state(tl_id)
             for link, col in pairs:
-                row[col] = int(_SUMO_TO_WOMD_SIGNAL.get(state[link], SignalState.UNKNOWN))
+                row[col] = int(SUMO_TO_WOMD_STATE.get(state[link], SignalState.UNKNOWN))
         return row
-
-
-# --------------------------------------------------------------------------------------------
-# Demand
-# --------------------------------------------------------------------------------------------
-
-
-def _vehicle_types(demand: DemandConfig, rng: np.random.Generator) -> list[Any]:
-    from sim.sumo import VehicleTypeSpec
-
-    def pick(bounds: tuple[float, float], digits: int = 3) -> float:
-        return round(float(rng.uniform(*bounds)), digits)
-
-    return [VehicleTypeSpec(type_id=f"car{k}", length_m=pick(demand.length_m), width_m=pick(demand.width_m),
-                            height_m=pick(demand.height_m), sigma=pick(demand.sigma),
-                            speed_factor=pick(demand.speed_factor), speed_dev=demand.speed_dev,
-                            impatience=pick(demand.impatience), tau_s=pick(demand.tau_s))
-            for k in range(demand.num_vehicle_types)]
-
-
-def _schedule(routes: tuple[Any, ...], lane_counts: dict[str, int], demand: DemandConfig, horizon_s: float,
-              rng: np.random.Generator) -> tuple[list[tuple[float, int, int]], dict[str, float]]:
-    """Poisson arrivals per source edge over [0, horizon_s): (depart [s], route index, type index) sorted.
-
-    Returns the departures and the sampled flow [veh/h] per source edge.
-    """
-    weights_by_turn = dict(zip(("left", "straight", "right"), demand.turn_weights, strict=True))
-    sources = list(dict.fromkeys(route.edges[0] for route in routes))
-    departures: list[tuple[float, int, int]] = []
-    flows: dict[str, float] = {}
-    for source in sources:
-        members = [k for k, route in enumerate(routes) if route.edges[0] == source]
-        weights = np.array([math.prod(weights_by_turn[t] for t in routes[k].turns) for k in members])
-        flow_vph = round(float(rng.uniform(*demand.flow_vph_per_lane)) * lane_counts[source], 1)
-        flows[source] = flow_vph
-        if weights.sum() <= 0 or flow_vph <= 0:
-            continue
-        weights = weights / weights.sum()
-        t = 0.0
-        rate = flow_vph / 3600.0  # [veh/s]
-        while True:
-            t += float(rng.exponential(1.0 / rate))
-            if t >= horizon_s:
-                break
-            route = members[int(rng.choice(len(members), p=weights))]
-            departures.append((round(t, 1), route, int(rng.integers(demand.num_vehicle_types))))
-    departures.sort(key=lambda d: (d[0], d[1]))
-    return departures, flows
 
 
 # --------------------------------------------------------------------------------------------
@@ -522,72 +419,6 @@ def _interaction_dict(interaction: Any) -> dict[str, Any]:
             "first_visible_step": interaction.first_visible_step}
 
 
-def _path_length_m(xy_m: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(xy_m, axis=0), axis=1).sum()) if len(xy_m) > 1 else 0.0
-
-
-def _may_conflict(scene: Scenario, candidates: list[int], config: SelectionConfig) -> list[int]:
-    """The candidates that ``path_conflicts`` could find a conflict for (a k-d tree test, slightly loose).
-
-    Same masks as ``scenarios.selection.path_conflicts`` (valid moving vehicles, time gap, heading
-    difference, distance) over all (agent, step) points at once, with thresholds widened by float
-    tolerances, so it never drops a candidate that has a conflict.
-    """
-    from scipy.spatial import cKDTree
-
-    tracks = scene.tracks
-    if not candidates:
-        return []
-    steps = min(config.horizon_steps, tracks.num_steps)
-    xy = tracks.xy_m[:, :steps]  # (A, T, 2)
-    yaw = tracks.yaw_rad[:, :steps]  # (A, T)
-    other_ok = (tracks.valid[:, :steps] & (tracks.speed_mps[:, :steps] >= config.min_other_speed_mps - 1e-9)
-                & (tracks.object_type == ObjectType.VEHICLE)[:, None])  # (A, T)
-    agent, step = np.nonzero(other_ok)  # (M,) usable other points
-    if not agent.size:
-        return []
-    tree = cKDTree(xy[agent, step])
-    ego = np.repeat(np.asarray(candidates), steps)  # (C * T,)
-    ego_step = np.tile(np.arange(steps), len(candidates))
-    neighbours = tree.query_ball_point(xy[ego, ego_step], config.conflict_distance_m + 1e-6)
-    counts = np.array([len(n) for n in neighbours])
-    if not counts.sum():
-        return []
-    rows = np.repeat(np.arange(ego.size), counts)  # (K,) pairs: ego point, other point
-    cols = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if n])
-    max_lag = round(config.max_time_gap_s / scene.dt_s)
-    gap = np.abs(np.mod(yaw[ego[rows], ego_step[rows]] - yaw[agent[cols], step[cols]] + np.pi, 2.0 * np.pi) - np.pi)
-    keep = ((agent[cols] != ego[rows]) & (np.abs(ego_step[rows] - step[cols]) <= max_lag)
-            & (gap >= config.min_heading_difference_rad - 1e-6))
-    found = set(ego[rows[keep]].tolist())
-    return [c for c in candidates if c in found]
-
-
-def choose_scene_ego(scene: Scenario, config: SelectionConfig) -> EgoChoice | None:
-    """``scenarios.selection.choose_ego(scene, config)`` for a scene without an SDC, computed faster.
-
-    The same candidates, interactions and scoring, but candidates without any path conflict are
-    dropped by a vectorised test first, and visibility is computed without its (unused) ray cast.
-    """
-    tracks = scene.tracks
-    steps = min(config.horizon_steps, tracks.num_steps)
-    candidates = [a for a in range(tracks.num_agents)
-                  if tracks.object_type[a] == ObjectType.VEHICLE and tracks.valid[a, :steps].all()
-                  and _path_length_m(tracks.xy_m[a, :steps]) >= config.min_ego_path_m]
-    fast = dataclasses.replace(config, fov=dataclasses.replace(config.fov, num_rays=1))  # rays are not used
-    best: tuple[tuple[int, int, int], EgoChoice] | None = None
-    for candidate in _may_conflict(scene, candidates, config):
-        interactions = occluded_interactions(scene, candidate, fast)
-        if not interactions:
-            continue
-        score = (len(interactions), int(candidate == scene.sdc_index), max(i.hidden_steps for i in interactions))
-        if best is None or score > best[0]:
-            reason = (f"{len(interactions)} occluded interaction(s); longest hidden {score[2]} steps"
-                      + ("; the SDC" if candidate == scene.sdc_index else ""))
-            best = (score, EgoChoice(candidate, tuple(interactions), reason))
-    return None if best is None else best[1]
-
-
 def _traffic_rng(config: CorpusConfig, map_scenario: Scenario, traffic_seed: int) -> np.random.Generator:
     map_code = zlib.crc32(map_scenario.scenario_id.encode())
     return np.random.default_rng([config.seed, map_code, int(traffic_seed)])
@@ -624,11 +455,11 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
             if not routes:
                 return Rejection(sid, traffic_seed, NO_TRAFFIC, "the network has no route from a source to a sink")
             signal_meta = install_signal_programs(sim, net, map_scenario, rng)
-            types = _vehicle_types(config.demand, rng)
+            types = vehicle_types(config.demand, rng)
             for spec in types:
                 sim.add_vehicle_type(spec)
             lane_counts = {r.edges[0]: sim.edge_lane_count(r.edges[0]) for r in routes}
-            departures, flows = _schedule(routes, lane_counts, config.demand, horizon_s, rng)
+            departures, flows = schedule_departures(routes, lane_counts, config.demand, horizon_s, rng)
             for k, route in enumerate(routes):
                 sim.add_route(f"r{k}", route.edges)
             for k, (depart_s, route, vtype) in enumerate(departures):
@@ -664,7 +495,7 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
     scene = Scenario(scenario_id=sid, timestamps_s=np.round(np.arange(NUM_STEPS) * DT_S, 1),
                      current_index=CURRENT_INDEX, tracks=tracks, sdc_index=-1, road_map=map_scenario.road_map,
                      signals=signals, metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
-    choice = choose_scene_ego(scene, config.selection)
+    choice = choose_ego(scene, config.selection)
     if choice is None:
         return Rejection(sid, traffic_seed, NO_OCCLUSION,
                          f"no vehicle of {tracks.num_agents} has an occluded interaction")
@@ -840,72 +671,57 @@ def _clear_outputs(out_dir: Path) -> None:
             path.unlink()
 
 
-def _pool(workers: int) -> ProcessPoolExecutor:
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["sim.corpus"])
-    return ProcessPoolExecutor(max_workers=workers, mp_context=context)
+@dataclass(frozen=True)
+class MapTask:
+    """A worker's unit: build map ``map_index`` of ``config`` and fill its scene slots."""
+
+    config: CorpusConfig
+    map_index: int
+    cache_dir: str | None
+    map_builder: MapBuilder | None
+
+
+def _worker_map_slots(task: MapTask) -> list[SlotResult]:
+    return build_map_slots(task.config, task.map_index, tuple(range(task.config.scenes_per_map)), task.cache_dir,
+                           task.map_builder)
 
 
 def _map_results(config: CorpusConfig, cache_dir: str | None, map_builder: MapBuilder | None,
                  want_more: Callable[[int], bool], stats: dict[str, int]) -> Iterator[tuple[int, list[SlotResult]]]:
     """(map index, slot results) as maps finish; maps are started in order while ``want_more(next)``."""
-    if config.workers == 0:
-        map_index = 0
-        while want_more(map_index):
-            yield map_index, _worker_map_slots(config, map_index, cache_dir, map_builder)
-            map_index += 1
-        return
-    pool = _pool(config.workers)
-    in_flight: dict[Future[list[SlotResult]], int] = {}
-    suspects: list[int] = []  # maps in flight when a worker died: each is re-run alone
-    alone: set[int] = set()  # the suspect running alone (nothing else is submitted meanwhile)
+
     next_map = 0
+
+    def feed() -> tuple[int, MapTask] | None:  # asked again after every finished map
+        nonlocal next_map
+        if not want_more(next_map):
+            return None
+        next_map += 1
+        return next_map - 1, MapTask(config, next_map - 1, cache_dir, map_builder)
+
+    executor: Executor = (InlineExecutor() if config.workers == 0
+                          else ProcessExecutor(config.workers, preload=("sim.corpus",)))
+    results = executor.imap(_worker_map_slots, feed)
     try:
-        while True:
-            if suspects and not in_flight:
-                map_index = suspects.pop(0)
-                in_flight[pool.submit(_worker_map_slots, config, map_index, cache_dir, map_builder)] = map_index
-                alone.add(map_index)
-            while (not suspects and not alone and len(in_flight) < 2 * config.workers
-                   and want_more(next_map)):
-                in_flight[pool.submit(_worker_map_slots, config, next_map, cache_dir, map_builder)] = next_map
-                next_map += 1
-            if not in_flight:
-                return
-            finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-            broken = False
-            for future in finished:
-                map_index = in_flight.pop(future)
-                try:
-                    results = future.result()
-                except BrokenProcessPool:
-                    broken = True
-                    if map_index in alone:
-                        alone.discard(map_index)
-                        yield map_index, _died(config, map_index)
-                    else:
-                        suspects.append(map_index)
-                    continue
-                alone.discard(map_index)
-                yield map_index, results
-            if broken:
-                suspects.extend(in_flight.values())
-                in_flight.clear()
-                suspects.sort()
-                pool.shutdown(wait=True, cancel_futures=True)
-                pool = _pool(config.workers)
-                stats["pool_restarts"] += 1
+        for map_index, result in results:
+            if isinstance(result, TaskFailure):
+                yield map_index, _died(config, map_index, result)
+            else:
+                yield map_index, result
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        results.close()  # cancels maps not yet started
+        stats["pool_restarts"] = getattr(executor, "pool_restarts", 0)
 
 
-def _died(config: CorpusConfig, map_index: int) -> list[SlotResult]:
+def _died(config: CorpusConfig, map_index: int, failure: TaskFailure) -> list[SlotResult]:
     family = config.family_of(map_index)
     map_id = f"{family}-s{config.seed}-{map_index:05d}"
     return [SlotResult(map_index, slot, None, {
         "family": family, "seed": config.seed, "map_index": map_index, "map_id": map_id, "slot": slot,
         "traffic_seed": -1, "attempts": [], "status": "rejected", "scene_id": f"{map_id}-slot{slot}",
-        "kind": WORKER_DIED, "reason": "the worker process building this map died (twice)"})
+        "kind": WORKER_DIED if failure.worker_died else ERROR,
+        "reason": ("the worker process building this map died (twice)" if failure.worker_died
+                   else failure.error)})
         for slot in range(config.scenes_per_map)]
 
 
@@ -972,6 +788,30 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
                          attempts=attempts, wall_time_s=wall,
                          scenes_per_min=60.0 * writer.num_scenes / wall if wall > 0 else 0.0,
                          pool_restarts=stats["pool_restarts"])
+
+
+SCENE_BUILDER_MODULES = ("sim.corpus", "sim.demand", "sim.sumo", "scenarios.synthetic", "scenarios.selection",
+                         "scenarios.visibility", "scenarios.geometry", "scenarios.model", "scenarios.womd",
+                         "scenarios.tfrecord")
+"""Modules whose code decides a corpus's bytes (with ``networks/``, which the converter fingerprint covers)."""
+
+
+@functools.lru_cache(maxsize=1)
+def builder_fingerprint() -> str:
+    """sha256 (16 hex digits) of the code that builds scenes: the scene builders' sources, the SUMO
+    release and the network converter's fingerprint. A cached corpus is reused only by the same code."""
+    from networks.cache import converter_fingerprint
+
+    digest = hashlib.sha256(GENERATOR.encode())
+    digest.update(converter_fingerprint().encode())
+    digest.update(_sumo_package_version().encode())
+    for name in SCENE_BUILDER_MODULES:
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.origin is None:
+            raise ValueError(f"builder_fingerprint: cannot find the source of module {name!r}")
+        digest.update(name.encode())
+        digest.update(Path(spec.origin).read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def _sumo_package_version() -> str:

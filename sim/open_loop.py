@@ -1,15 +1,16 @@
 """The paper's open-loop protocol: the ego's planner sets its speed along its logged path; the rest replays.
 
-Per step (every 0.1 s over the first 8 s): observe (field of view from the ego's *replanned* pose,
-against the logged boxes of everyone else and the map's occluders) -> predict the visible agents
-(constant velocity) -> plan (the method) -> act (advance along the path by the plan's first step) ->
-record. Hidden agents enter the planner only through the method's own reasoning, never through
-their logged tracks.
+Per step (every 0.1 s over the first 8 s): observe (``sim.perception.perceive``: field of view from
+the ego's *replanned* pose, against the logged boxes of everyone else and the map's occluders) ->
+estimate risk (the planner's risk model) -> plan (the method) -> act (advance along the path by the
+plan's first step) -> record. Hidden agents enter the planner only through the method's own
+reasoning, never through their logged tracks.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,10 +18,15 @@ from results.episode import EpisodeLog
 from risk.field import RiskFieldConfig
 from risk.labels import scene_risk_field
 from scenarios.model import Scenario
-from scenarios.selection import SelectionConfig, choose_ego, occluded_interactions
-from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
+from scenarios.selection import SelectionConfig, choose_ego, occluded_interactions, stored_choice
+from scenarios.visibility import FovConfig, agent_boxes
+from sim.methods.base import Planner
 from sim.path import ReferencePath
-from sim.planning import Planner, PlannerInput, PredictedAgents
+from sim.perception import EgoState, EgoTask, WorldState, perceive
+from sim.protocols import register_protocol
+
+if TYPE_CHECKING:
+    from sim.runner import RunConfig
 
 PROTOCOL = "open_loop"
 
@@ -35,8 +41,8 @@ class OpenLoopConfig:
         path_extension_m: [m] straight extension of the logged path, so a planner may drive on.
         default_speed_limit_mps: [m/s] desired speed where the map gives no speed limit.
         min_desired_speed_mps: [m/s] floor of the desired speed.
-        fov: the ego's sensor model.
-        selection: the occluded-interaction test that picks the ego and the hidden agents.
+        selection: the occluded-interaction test that picks the ego and the hidden agents of a scene
+            that does not store its ego (real WOMD scenes).
         risk: the ground-truth risk field's parameters (Risk Score).
     """
 
@@ -45,7 +51,6 @@ class OpenLoopConfig:
     path_extension_m: float = 30.0
     default_speed_limit_mps: float = 11.2  # [m/s] 25 mph, a US urban default
     min_desired_speed_mps: float = 5.0
-    fov: FovConfig = field(default_factory=FovConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     risk: RiskFieldConfig = field(default_factory=RiskFieldConfig)
 
@@ -79,10 +84,12 @@ def _desired_speed_mps(scenario: Scenario, path: ReferencePath, config: OpenLoop
 
 
 def setup_ego(scenario: Scenario, config: OpenLoopConfig, ego_index: int | None = None) -> EgoSetup:
-    """Pick the ego (the scene's SDC when it has an occluded interaction, else the best vehicle)."""
+    """The episode's ego: ``ego_index`` if given, else the one the scene stores (the corpus chose it when
+    it recorded the scene), else the paper's selection (the SDC when it has an occluded interaction,
+    else the best vehicle)."""
     tracks = scenario.tracks
     if ego_index is None:
-        choice = choose_ego(scenario, config.selection, require_occlusion=False)
+        choice = stored_choice(scenario) or choose_ego(scenario, config.selection, require_occlusion=False)
         if choice is None:
             raise ValueError(f"scenario {scenario.scenario_id!r}: no vehicle moves far enough over the "
                              "horizon to be the ego")
@@ -103,9 +110,13 @@ def setup_ego(scenario: Scenario, config: OpenLoopConfig, ego_index: int | None 
 
 
 def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: OpenLoopConfig | None = None,
-                  ego_index: int | None = None) -> tuple[EpisodeLog, EgoSetup]:
-    """One open-loop episode of ``planner`` on ``scenario``; returns its log and the ego set-up."""
+                  ego_index: int | None = None, fov: FovConfig | None = None) -> tuple[EpisodeLog, EgoSetup]:
+    """One open-loop episode of ``planner`` on ``scenario``; returns its log and the ego set-up.
+
+    The log replay has no randomness: ``seed`` only labels the episode.
+    """
     config = config or OpenLoopConfig()
+    fov = fov or FovConfig()
     tracks = scenario.tracks
     ego = setup_ego(scenario, config, ego_index)
     first = config.start_step
@@ -118,6 +129,8 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
     ego_size = tracks.box_size_m(first)[ego.ego_index]
     truth = scene_risk_field(scenario, ego.ego_index, slice(first, last + 1), config.risk)
+    task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
+                   goal_s_m=ego.path.length_m, road_map=scenario.road_map)
     planner.reset()
 
     s_m, speed_mps = 0.0, float(tracks.speed_mps[ego.ego_index, first])
@@ -128,30 +141,22 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     visible = np.zeros((len(others), num_steps), bool)
     planner_ok = np.ones(num_steps, bool)
     solve_time_s = np.full(num_steps, np.nan)
-    horizon = planner.horizon_steps
     for i in range(num_steps):
         step = first + i
         # observe: the ego's pose on its path, what it can see from there.
         xy, yaw = ego.path.pose_at(s_m)
         ego_xy[i], ego_yaw[i], ego_s[i], ego_speed[i] = xy, yaw, s_m, speed_mps
-        boxes = agent_boxes(scenario, step)[others]  # (A, 5)
-        seen = visibility_from_pose(xy, float(yaw), boxes, tracks.valid[others, step],
-                                    scenario.road_map.occluders, config.fov)
+        world = WorldState(step=step, t_s=float(scenario.timestamps_s[step]), agent_ids=tracks.ids[others],
+                           boxes=agent_boxes(scenario, step)[others], vel_mps=tracks.vel_mps[others, step],
+                           valid=tracks.valid[others, step])
+        state = EgoState(xy_m=xy, yaw_rad=float(yaw), s_m=s_m, speed_mps=speed_mps,
+                         length_m=float(ego_size[0]), width_m=float(ego_size[1]))
+        planner_input, seen = perceive(world, state, task, fov, planner.horizon_steps, dt_s)
         visible[:, i] = seen.visible
         if i == num_steps - 1:
             break
-        # predict: visible agents keep their velocity.
-        v = np.flatnonzero(seen.visible)
-        predicted = PredictedAgents.constant_velocity(
-            tracks.ids[others[v]], boxes[v, :2], boxes[v, 2], tracks.vel_mps[others[v], step], boxes[v, 3],
-            boxes[v, 4], horizon, dt_s)
-        # plan.
-        plan = planner.plan(PlannerInput(
-            scenario_id=scenario.scenario_id, step=step, t_s=float(scenario.timestamps_s[step]), path=ego.path,
-            s_m=s_m, speed_mps=speed_mps, ego_xy_m=xy, ego_yaw_rad=float(yaw),
-            ego_length_m=float(ego_size[0]), ego_width_m=float(ego_size[1]),
-            speed_limit_mps=ego.desired_speed_mps, goal_s_m=ego.path.length_m, visible=predicted,
-            fov_angles_rad=seen.angles_rad, fov_distance_m=seen.ray_distance_m, road_map=scenario.road_map))
+        # estimate risk, then plan.
+        plan = planner.plan(planner.estimate_risk(planner_input))
         planner_ok[i] = plan.ok
         solve_time_s[i] = plan.solve_time_s
         # act: follow the plan's first step.
@@ -171,3 +176,11 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
         agent_valid=tracks.valid[others, first:last + 1], agent_visible=visible, agent_hidden=hidden,
         planner_ok=planner_ok, solve_time_s=solve_time_s, risk_at_ego=truth.sample(ego_xy))
     return log, ego
+
+
+@register_protocol(PROTOCOL, aliases=("open",), description="the paper's log replay: the ego's speed along "
+                                                            "its logged path, everyone else replays")
+def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: RunConfig) -> tuple[EpisodeLog,
+                                                                                                    EgoSetup]:
+    """A runner episode under the open-loop protocol."""
+    return run_open_loop(scenario, planner, seed=seed, config=config.open_loop, fov=config.fov)

@@ -1,19 +1,20 @@
-"""Run episodes over scenes, methods and seeds into a results store; a failing episode becomes a row.
+"""Run episodes over scenes, protocols, methods and seeds into a results store; a failing episode becomes a row.
 
-Each episode is a pure function of (scene, method, seed, config): it returns an episode row (identity,
-status, error, metrics, provenance) and its step table; nothing is printed. The store writes one
-file per episode and skips episodes already written, so an interrupted run resumes without losing
-or duplicating a row.
+Each episode is a pure function of (scene, protocol, method, seed, config): it returns an episode row
+(identity, status, error, metrics, provenance) and its step table; nothing is printed. Episodes run
+through ``sim.executor`` (in-process, or on forkserver workers that read their scene from a
+``SceneRef``). The store writes one file per episode and skips episodes already written, so an
+interrupted run resumes without losing or duplicating a row.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import time
 import traceback
 from collections import Counter
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,36 +24,44 @@ import numpy as np
 from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, config_hash, episode_key
 from scenarios.model import Scenario
-from scenarios.womd import ReadReport, encode_scenario, iter_scenarios
-from sim.open_loop import OpenLoopConfig, run_open_loop
+from scenarios.visibility import FovConfig
+from scenarios.womd import ReadReport, SceneRef, encode_scenario, iter_scenes_with_refs, load_scene
+from sim.executor import TaskFailure, run_tasks
+from sim.methods import PLANNERS, make_planner
+from sim.open_loop import OpenLoopConfig
 from sim.optimizer import OptimizerConfig
-from sim.planning import make_planner
-
-PROTOCOL_NAMES = {"open": "open_loop", "open_loop": "open_loop"}
+from sim.protocols import get_protocol
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything that determines a run's numbers (hashed into the manifest and every row)."""
+    """Everything that determines a run's numbers (hashed into the manifest and every row).
 
-    protocol: str = "open_loop"
+    Attributes:
+        protocols: registered protocol names or aliases (``sim.protocols``); stored canonical.
+        methods: registered method names (``sim.methods``).
+        seeds: episode seeds.
+        ttc_cap_s: [s] cap on TTC before averaging (stated in the tables).
+        fov: the ego's sensor model, the same for every protocol and method.
+        open_loop: the open-loop protocol's settings.
+        optimizer: the shared speed optimizer's settings.
+    """
+
+    protocols: tuple[str, ...] = ("open_loop",)
     methods: tuple[str, ...] = ("noap",)
     seeds: tuple[int, ...] = (0,)
     ttc_cap_s: float = DEFAULT_TTC_CAP_S
+    fov: FovConfig = field(default_factory=FovConfig)
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
 
     def __post_init__(self) -> None:
-        from sim.planning import PLANNERS
-
-        if self.protocol not in PROTOCOL_NAMES.values():
-            raise ValueError(f"unknown protocol {self.protocol!r}; known: open (the paper's log replay)")
-        if not isinstance(self.methods, tuple) or not all(isinstance(m, str) for m in self.methods):
-            raise ValueError(f"RunConfig.methods: expected a tuple of names, got {self.methods!r}")
-        if not isinstance(self.seeds, tuple) or not all(isinstance(s, int) for s in self.seeds):
-            raise ValueError(f"RunConfig.seeds: expected a tuple of ints, got {self.seeds!r}")
-        if not self.methods or not self.seeds:
-            raise ValueError("RunConfig: give at least one method and one seed")
+        for name, kind in (("protocols", str), ("methods", str), ("seeds", int)):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or not value or not all(
+                    isinstance(v, kind) and not isinstance(v, bool) for v in value):
+                raise ValueError(f"RunConfig.{name}: expected a non-empty tuple of {kind.__name__}, got {value!r}")
+        object.__setattr__(self, "protocols", tuple(dict.fromkeys(get_protocol(p).name for p in self.protocols)))
         object.__setattr__(self, "methods", tuple(m.lower() for m in self.methods))
         unknown = [m for m in self.methods if m not in PLANNERS]
         if unknown:
@@ -73,18 +82,28 @@ def scenario_hash(scenario: Scenario) -> str:
     return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
 
 
-def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig,
-                code_version: str = "", scene_hash: str = "") -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
-    """One episode as (row, steps); an error becomes ``status="failed"`` with the error and traceback."""
-    row: dict[str, Any] = {"scenario_id": scenario.scenario_id, "method": method, "protocol": config.protocol,
-                           "seed": int(seed), "status": "ok", "error": None, "traceback": None,
-                           "config_hash": config.hash, "code_version": code_version,
-                           "scenario_hash": scene_hash or scenario_hash(scenario), "ttc_cap_s": config.ttc_cap_s}
+def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
+              scene_hash: str) -> dict[str, Any]:
+    return {"scenario_id": scenario_id, "method": method, "protocol": protocol, "seed": int(seed), "status": "ok",
+            "error": None, "traceback": None, "config_hash": config.hash, "code_version": code_version,
+            "scenario_hash": scene_hash, "ttc_cap_s": config.ttc_cap_s}
+
+
+def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, code_version: str = "",
+                scene_hash: str = "", protocol: str | None = None,
+                ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """One episode as (row, steps); an error becomes ``status="failed"`` with the error and traceback.
+
+    ``protocol`` defaults to the config's first.
+    """
+    protocol_name = get_protocol(protocol or config.protocols[0]).name
+    row = _identity(scenario.scenario_id, protocol_name, method, seed, config, code_version,
+                    scene_hash or scenario_hash(scenario))
     start = time.perf_counter()
     steps = None
     try:
         planner = make_planner(method, config.optimizer)
-        log, ego = run_open_loop(scenario, planner, seed=seed, config=config.open_loop)
+        log, ego = get_protocol(protocol_name).run(scenario, planner, seed, config)
         row.update(ego_id=int(scenario.tracks.ids[ego.ego_index]), ego_reason=ego.reason,
                    hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))
         context = MetricContext(log, ttc_cap_s=config.ttc_cap_s)  # pairwise TTC once, for both
@@ -102,16 +121,18 @@ DEFAULT_CORPUS_SCENES = 40
 def default_corpus(progress: bool = True, cache_dir: str | Path | None = None) -> Path:
     """The built-in scene corpus (all four families, seed 0), built on first use and cached.
 
-    It lives under ``$RISKMAP_CACHE_DIR/corpus/<config hash>`` (default ``~/.cache/riskmap``); a
-    corpus whose manifest is present is complete (the builder writes it last) and is reused.
+    It lives under ``$RISKMAP_CACHE_DIR/corpus/<config hash>-<builder code hash>`` (default
+    ``~/.cache/riskmap``): a corpus is reused only by the same config and the same scene-building code
+    (``sim.corpus.builder_fingerprint``). One whose manifest is present is complete (the builder writes
+    it last).
     """
     import os
 
-    from sim.corpus import CorpusConfig, build_corpus
+    from sim.corpus import CorpusConfig, build_corpus, builder_fingerprint
 
     config = CorpusConfig(family="all", n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=5)
     root = Path(cache_dir or os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
-    out = root / "corpus" / config_hash(config.to_dict())
+    out = root / "corpus" / f"{config_hash(config.to_dict())}-{builder_fingerprint()}"
     if not (out / "manifest.json").is_file():
         summary = build_corpus(config, out, progress=progress)
         if summary.num_scenes == 0:
@@ -119,96 +140,85 @@ def default_corpus(progress: bool = True, cache_dir: str | Path | None = None) -
     return out
 
 
-def _episodes(scenes: Iterable[Scenario], config: RunConfig) -> Iterator[tuple[Scenario, str, int]]:
-    for scenario in scenes:
-        for method in config.methods:
-            for seed in config.seeds:
-                yield scenario, method, seed
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode as the executor ships it: a reference to the scene, not the scene."""
+
+    scene: SceneRef
+    protocol: str
+    method: str
+    seed: int
+    config: RunConfig
+    code_version: str
+    scene_hash: str
+    method_module: str = ""  # where the method is defined (a worker imports it if not built in)
+
+    @property
+    def key(self) -> str:
+        return episode_key(self.scene.scenario_id, self.method, self.protocol, self.seed)
 
 
-Episode = tuple[bytes, str, int, RunConfig, str, str]  # (encoded scene, method, seed, config, code, hash)
+_SCENES: dict[SceneRef, Scenario] = {}  # this process's scenes (the parent's, or a worker's recent ones)
+_WORKER_SCENES = 16  # scenes a worker keeps (episodes of one scene are submitted together)
 
 
-def _run_encoded(episode: Episode) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
-    """A worker's episode: the scene travels as its WOMD bytes (exact, and cheap to pickle)."""
-    from scenarios.womd import decode_scenario
-
-    data, method, seed, config, code, scene_hash = episode
-    return run_episode(decode_scenario(data), method, seed, config, code, scene_hash)
-
-
-def _worker_died_row(episode: Episode, scenario_id: str, error: BaseException) -> dict[str, Any]:
-    _, method, seed, config, code, scene_hash = episode
-    return {"scenario_id": scenario_id, "method": method, "protocol": config.protocol, "seed": int(seed),
-            "status": "failed", "error": f"the worker process died running this episode alone ({error!r})",
-            "traceback": None, "config_hash": config.hash, "code_version": code, "scenario_hash": scene_hash,
-            "ttc_cap_s": config.ttc_cap_s}
+def _scene(ref: SceneRef) -> Scenario:
+    scenario = _SCENES.get(ref)
+    if scenario is None:
+        scenario = load_scene(ref)
+        while len(_SCENES) >= _WORKER_SCENES:
+            _SCENES.pop(next(iter(_SCENES)))
+        _SCENES[ref] = scenario
+    return scenario
 
 
-def _run_pooled(work: list[tuple[str, Episode]], workers: int, store: ResultStore, bar: Any,
-                episode_fn: Any = _run_encoded) -> None:
-    """Episodes on ``workers`` forkserver processes (libsumo-safe, never threads); the parent writes rows.
+def episode_task(task: EpisodeTask) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """The executor's unit: read the scene (once per process), run the episode."""
+    try:
+        if task.method not in PLANNERS and task.method_module:
+            importlib.import_module(task.method_module)  # a method registered outside sim.methods
+        scenario = _scene(task.scene)
+    except Exception as error:
+        row = _identity(task.scene.scenario_id, task.protocol, task.method, task.seed, task.config,
+                        task.code_version, task.scene_hash)
+        row.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc())
+        return row, None
+    return run_episode(scenario, task.method, task.seed, task.config, task.code_version, task.scene_hash,
+                       protocol=task.protocol)
 
-    A worker killed mid-episode breaks the whole pool, and every episode without a row becomes a suspect:
-    suspects then run one at a time in a pool of their own, so an episode that kills its worker there is
-    a failed row and the others go on.
-    """
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
 
-    context = multiprocessing.get_context("forkserver")
-    pending = dict(enumerate(work))
-    suspects: set[int] = set()
-
-    def done(index: int, row: dict[str, Any], steps: dict[str, np.ndarray] | None) -> None:
-        store.write_episode(row, steps)
-        scenario_id = pending.pop(index)[0]
-        bar.update(1)
-        bar.set_postfix_str(f"{scenario_id} {row['method']}: {row['status']}")
-
-    while pending:
-        for index in sorted(suspects & set(pending)):
-            with ProcessPoolExecutor(max_workers=1, mp_context=context) as alone:
-                try:
-                    done(index, *alone.submit(episode_fn, pending[index][1]).result())
-                except BrokenProcessPool as error:
-                    scenario_id, episode = pending[index]
-                    done(index, _worker_died_row(episode, scenario_id, error), None)
-        suspects.clear()
-        if not pending:
-            break
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            futures = {pool.submit(episode_fn, episode): index for index, (_, episode) in pending.items()}
-            while futures:
-                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    index = futures.pop(future)
-                    try:
-                        done(index, *future.result())
-                    except BrokenProcessPool:
-                        suspects.add(index)
+def _failure_row(task: EpisodeTask, failure: TaskFailure) -> dict[str, Any]:
+    row = _identity(task.scene.scenario_id, task.protocol, task.method, task.seed, task.config,
+                    task.code_version, task.scene_hash)
+    error = failure.error
+    if failure.worker_died:
+        error = f"the worker process died running this episode alone ({failure.error})"
+    row.update(status="failed", error=error, traceback=failure.traceback)
+    return row
 
 
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
         report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False,
         workers: int = 1) -> Any:
-    """Run every (scene, method, seed) of ``scene_paths`` into ``out_dir``; returns the episode rows.
+    """Run every (scene, protocol, method, seed) of ``scene_paths`` into ``out_dir``; returns the episode rows.
 
     Unreadable records are skipped and listed in ``report`` (``on_error="skip"``); episodes already in
     the store are not re-run, except failed ones with ``retry_failed`` (their row is replaced). With
     ``workers > 1`` episodes run in worker processes; the numbers are the same as in-process.
     """
-    from tqdm import tqdm
-
     import results
 
     for method in config.methods:
         make_planner(method)  # unknown method names fail before any work
     report = report if report is not None else ReadReport()
-    scenes = list(iter_scenarios(scene_paths, on_error=on_error, report=report))
-    hashes = {s.scenario_id: scenario_hash(s) for s in scenes}
-    counts = Counter(s.scenario_id for s in scenes)
+    refs: list[SceneRef] = []
+    hashes: dict[str, str] = {}
+    for ref, scenario in iter_scenes_with_refs(scene_paths, on_error=on_error, report=report):
+        refs.append(ref)
+        hashes[scenario.scenario_id] = scenario_hash(scenario)
+        if workers <= 1:
+            _SCENES[ref] = scenario  # in-process episodes need not read it again
+    counts = Counter(ref.scenario_id for ref in refs)
     duplicates = sorted(sid for sid, count in counts.items() if count > 1)
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
@@ -220,20 +230,27 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         previous = results.load(out_dir)
         failed = previous[previous["status"] != "ok"]
         done -= {episode_key(r.scenario_id, r.method, r.protocol, r.seed) for r in failed.itertuples()}
-    todo = [(s, m, seed) for s, m, seed in _episodes(scenes, config)
-            if episode_key(s.scenario_id, m, config.protocol, seed) not in done]
-    bar = tqdm(total=len(todo), desc=f"{config.protocol} episodes", unit="ep", disable=not progress)
-    if workers > 1 and len(todo) > 1:
-        encoded = {s.scenario_id: encode_scenario(s) for s, _, _ in todo}
-        _run_pooled([(s.scenario_id, (encoded[s.scenario_id], m, seed, config, manifest.code_version,
-                                      hashes[s.scenario_id])) for s, m, seed in todo],
-                    min(workers, len(todo)), store, bar)
-    else:
-        for scenario, method, seed in todo:
-            row, steps = run_episode(scenario, method, seed, config, manifest.code_version,
-                                     hashes[scenario.scenario_id])
-            store.write_episode(row, steps)
-            bar.update(1)
-            bar.set_postfix_str(f"{scenario.scenario_id} {method}: {row['status']}")
-    bar.close()
+    modules = {method: PLANNERS[method].__module__ for method in config.methods}
+    tasks = [EpisodeTask(ref, protocol, method, seed, config, manifest.code_version, hashes[ref.scenario_id],
+                         modules[method])
+             for protocol in config.protocols for ref in refs for method in config.methods for seed in config.seeds]
+    todo = {task.key: task for task in tasks if task.key not in done}
+
+    def write(key: str, result: Any) -> None:
+        if isinstance(result, TaskFailure):
+            store.write_episode(_failure_row(todo[key], result), None)
+        else:
+            store.write_episode(*result)
+
+    def postfix(key: str, result: Any) -> str:
+        task = todo[key]
+        status = "failed" if isinstance(result, TaskFailure) else result[0]["status"]
+        return f"{task.scene.scenario_id} {task.protocol} {task.method}: {status}"
+
+    try:
+        run_tasks(episode_task, todo, workers=workers, progress=progress, desc="episodes", unit="ep",
+                  on_result=write, postfix=postfix, preload=("sim.runner",), keep=False)
+    finally:
+        for ref in refs:
+            _SCENES.pop(ref, None)
     return results.load(out_dir)

@@ -28,7 +28,6 @@ from sim.corpus import (
     SignalRecorder,
     build_corpus,
     build_scene,
-    choose_scene_ego,
     install_signal_programs,
     read_index,
     synthetic_map,
@@ -107,14 +106,19 @@ def test_every_scene_has_an_sdc_with_a_real_occluded_interaction(corpus_one, sce
         assert 0.0 <= row["time_gap_s"] <= SMALL.selection.max_time_gap_s
 
 
-def test_the_fast_ego_choice_is_the_papers_selection(scenes):
+def test_the_prefilter_keeps_every_candidate_with_a_conflict_and_the_stored_ego_is_the_choice(scenes):
+    from scenarios.selection import _candidates, may_conflict, path_conflicts, stored_choice
+
     for scene in scenes:
         unlabelled = scene.replace(sdc_index=-1, tracks_to_predict=np.zeros(0, np.int64),
                                    prediction_difficulty=np.zeros(0, np.int8))
-        fast, slow = choose_scene_ego(unlabelled, SMALL.selection), choose_ego(unlabelled, SMALL.selection)
-        assert fast is not None and slow is not None
-        assert (fast.ego_index, fast.interactions, fast.reason) == (slow.ego_index, slow.interactions, slow.reason)
-        assert fast.ego_index == scene.sdc_index
+        candidates = _candidates(unlabelled, SMALL.selection)
+        kept = set(may_conflict(unlabelled, candidates, SMALL.selection))
+        assert {c for c in candidates if path_conflicts(unlabelled, c, SMALL.selection)} <= kept
+        chosen, stored = choose_ego(unlabelled, SMALL.selection), stored_choice(scene)
+        assert chosen is not None and stored is not None
+        assert chosen.ego_index == stored.ego_index == scene.sdc_index
+        assert [i.other_id for i in chosen.interactions] == [i.other_id for i in stored.interactions]
 
 
 def test_boxes_lie_on_the_womd_lanes_and_move_along_their_yaw(scenes):

@@ -7,8 +7,8 @@ import pytest
 
 from results.metrics import compute_metrics
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, Tracks, TrafficSignals
+from sim.methods import make_planner
 from sim.open_loop import OpenLoopConfig, run_open_loop
-from sim.planning import make_planner
 from sim.runner import RunConfig, run_episode
 
 STEPS = 91

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 import results
-from results.store import ResultStore, RunManifest
+from results.store import ResultStore
 from scenarios.womd import write_scenarios
+from sim.methods import register_planner
+from sim.methods.noap import NoapPlanner
 from sim.open_loop import OpenLoopConfig
 from sim.runner import RunConfig, run, scenario_hash
 from tests.sim.test_open_loop import _scene, _track
@@ -83,31 +85,22 @@ def test_worker_processes_give_the_same_rows_as_one_process(tmp_path) -> None:
         steps_pooled.sort_values(sort).reset_index(drop=True))
 
 
-def _dies_on_hand_1(episode):  # runs in a worker process
-    import os
+@register_planner("test-dies-on-hand-1")
+class _DiesOnHand1(NoapPlanner):
+    """NOAP, except that it kills its process on scene hand-1 (as SIGKILL or a segfault would)."""
 
-    from scenarios.womd import peek_scenario_id
-    from sim.runner import _run_encoded
+    def _plan(self, planner_input):
+        if planner_input.scenario_id == "hand-1":
+            import os
 
-    if peek_scenario_id(episode[0]) == "hand-1":
-        os._exit(3)  # the worker dies as under SIGKILL or a segfault
-    return _run_encoded(episode)
+            os._exit(3)
+        return super()._plan(planner_input)
 
 
 def test_a_dying_worker_costs_one_failed_row_and_the_rest_is_written(tmp_path) -> None:
-    from tqdm import tqdm
-
-    from scenarios.womd import encode_scenario
-    from sim.runner import _run_pooled
-
-    _, scenes = _shard(tmp_path)
-    config = RunConfig(open_loop=OpenLoopConfig(plan_steps=10))
-    store = ResultStore(tmp_path / "run")
-    store.open(RunManifest.create(config.to_dict(), {}, (0,)))
-    work = [(s.scenario_id, (encode_scenario(s), "noap", 0, config, "test", "h")) for s in scenes]
-    with tqdm(total=len(work), disable=True) as bar:
-        _run_pooled(work, 2, store, bar, episode_fn=_dies_on_hand_1)
-    frame = results.load(tmp_path / "run").set_index("scenario_id")
+    path, _ = _shard(tmp_path)
+    config = RunConfig(methods=("test-dies-on-hand-1",), open_loop=OpenLoopConfig(plan_steps=10))
+    frame = run([str(path)], tmp_path / "run", config, progress=False, workers=2).set_index("scenario_id")
     assert len(frame) == 4
     assert frame.loc["hand-1", "status"] == "failed" and "died" in frame.loc["hand-1", "error"]
     assert (frame.drop(["hand-1", "hand-parked"])["status"] == "ok").all()

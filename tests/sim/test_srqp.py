@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, TrafficSignals
+from sim.methods import PLANNERS, PlannerInput, make_planner
+from sim.methods.srqp import Phantom, SrqpConfig, SrqpPlanner, earliest_arrival_s
 from sim.open_loop import run_open_loop
-from sim.planning import PLANNERS, PlannerInput, make_planner
 from sim.runner import RunConfig, run_episode
-from sim.srqp import Phantom, SrqpConfig, SrqpPlanner, earliest_arrival_s
 from tests.sim.test_open_loop import STEPS, _scene, _track
 
 # A building on the ego's right before the junction at x = 40 (the crossing lane runs north there).

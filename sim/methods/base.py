@@ -1,10 +1,11 @@
-"""One planner interface for every method, and the registry that names them.
+"""The planner interface every method implements, what it is given, and the registry that names methods.
 
 Every method (NOAP, O-Risk, SRQ-P, OPBP, Ours) is a ``Planner`` whose ``plan(PlannerInput) ->
 SpeedPlan`` sets the ego's speed along its fixed reference path with the shared speed optimizer
 (DESIGN.md section 4). Methods differ only in what they add to the optimizer's problem: a risk
-profile along the path, predicted occluded agents, or a dynamic speed limit. The base class times
-every call and checks its output (nuPlan's habit), so the protocols never need to.
+profile along the path (from the risk model they name), predicted occluded agents, or a dynamic
+speed limit. The base class times every call and checks its output (nuPlan's habit), so the
+protocols never need to.
 """
 
 from __future__ import annotations
@@ -13,16 +14,70 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
+from risk.models import PathRisk, RiskModel, RiskQuery, make_risk_model
+from scenarios.geometry import box_corners, to_frame
 from scenarios.model import RoadMap
+from scenarios.visibility import FovConfig
 from sim.optimizer import OptimizerConfig, SpeedOptimizer, SpeedProblem, SpeedSolution
 from sim.path import ReferencePath
 
 SpeedPlan = SpeedSolution
 """A planner's output: the optimizer's speed profile over the horizon (or its braking fallback)."""
+
+
+def _frozen(value: Any, dtype: Any) -> np.ndarray:
+    array = np.array(value, dtype=dtype)  # a copy: the caller's array stays writeable
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class VisibleAgents:
+    """The agents the ego sees now, with their current states (what its sensors measure).
+
+    Attributes:
+        ids: (V,) int64 track ids.
+        xy_m: (V, 2) float64 [m] box centres.
+        yaw_rad: (V,) float64 [rad] headings, CCW from +x.
+        vel_mps: (V, 2) float64 [m/s] velocity vectors.
+        length_m: (V,) float64 [m]; ``width_m`` (V,) float64 [m].
+    """
+
+    ids: np.ndarray
+    xy_m: np.ndarray
+    yaw_rad: np.ndarray
+    vel_mps: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        v = np.shape(self.ids)[0] if np.ndim(self.ids) == 1 else -1
+        for name, dtype, shape in (("ids", np.int64, (v,)), ("xy_m", np.float64, (v, 2)),
+                                   ("yaw_rad", np.float64, (v,)), ("vel_mps", np.float64, (v, 2)),
+                                   ("length_m", np.float64, (v,)), ("width_m", np.float64, (v,))):
+            array = _frozen(getattr(self, name), dtype)
+            if v < 0 or array.shape != shape:
+                raise ValueError(f"VisibleAgents.{name}: expected {shape}, got {array.shape}")
+            object.__setattr__(self, name, array)
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(V, 5) float64 [cx_m, cy_m, yaw_rad, length_m, width_m], the visibility code's box layout."""
+        return np.column_stack([self.xy_m, self.yaw_rad, self.length_m, self.width_m]).reshape(-1, 5)
+
+    @staticmethod
+    def empty() -> VisibleAgents:
+        return VisibleAgents(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)),
+                             np.zeros(0), np.zeros(0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,14 +123,89 @@ class PredictedAgents:
                                length_m=np.asarray(length_m, np.float64), width_m=np.asarray(width_m, np.float64))
 
     @staticmethod
+    def from_visible(visible: VisibleAgents, horizon_steps: int, dt_s: float) -> PredictedAgents:
+        """The visible agents under constant velocity (the shared prediction of every method)."""
+        return PredictedAgents.constant_velocity(visible.ids, visible.xy_m, visible.yaw_rad, visible.vel_mps,
+                                                 visible.length_m, visible.width_m, horizon_steps, dt_s)
+
+    @staticmethod
     def empty(horizon_steps: int) -> PredictedAgents:
         return PredictedAgents(np.zeros(0, np.int64), np.zeros((0, horizon_steps, 2)), np.zeros((0, horizon_steps)),
                                np.zeros(0), np.zeros(0))
 
 
 @dataclass(frozen=True, eq=False)
+class FieldOfView:
+    """The ego's sensor reading at one pose: the rays and the region they cover.
+
+    Attributes:
+        config: the sensor model (range, sector, ray count), the same for every method.
+        origin_xy_m: (2,) float64 [m] sensor origin (the ego's box centre).
+        heading_rad: [rad] sensor heading.
+        angles_rad: (R,) float64 [rad] absolute ray angles, CCW from +x, increasing.
+        distance_m: (R,) float64 [m] first-hit distance per ray (``config.range_m`` where none).
+    """
+
+    config: FovConfig
+    origin_xy_m: np.ndarray
+    heading_rad: float
+    angles_rad: np.ndarray
+    distance_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("origin_xy_m", "angles_rad", "distance_m"):
+            object.__setattr__(self, name, _frozen(getattr(self, name), np.float64))
+        if self.origin_xy_m.shape != (2,) or self.angles_rad.shape != self.distance_m.shape:
+            raise ValueError(f"FieldOfView: origin {self.origin_xy_m.shape}, angles {self.angles_rad.shape} "
+                             f"and distances {self.distance_m.shape} do not fit")
+
+    @cached_property
+    def polygon_m(self) -> np.ndarray:
+        """(R, 2) or (R + 1, 2) float64 [m]: the seen region, ray ends in order (the origin closes a sector)."""
+        ends = self.origin_xy_m + self.distance_m[:, None] * np.stack([np.cos(self.angles_rad),
+                                                                       np.sin(self.angles_rad)], axis=1)
+        if not self.config.full_circle:
+            ends = np.vstack([self.origin_xy_m[None], ends])
+        return ends
+
+
+@dataclass(frozen=True, eq=False)
+class EgoFrameMap:
+    """The static map in the ego's frame (x forward, y left, metres), for learned models.
+
+    Attributes:
+        lane_ids: (L,) int64 WOMD lane ids.
+        lane_types: (L,) int64 WOMD lane types.
+        lanes_xy_m: L arrays (P_l, 2) float64 [m], lane centre lines.
+        road_edges_xy_m: arrays (P, 2) float64 [m], road edges.
+        occluders_xy_m: arrays (P, 2) float64 [m], static occluder polygons.
+    """
+
+    lane_ids: np.ndarray
+    lane_types: np.ndarray
+    lanes_xy_m: tuple[np.ndarray, ...]
+    road_edges_xy_m: tuple[np.ndarray, ...]
+    occluders_xy_m: tuple[np.ndarray, ...]
+
+    @staticmethod
+    def from_map(road_map: RoadMap, origin_xy_m: np.ndarray, heading_rad: float) -> EgoFrameMap:
+        def frame(xy: np.ndarray) -> np.ndarray:
+            return to_frame(np.asarray(xy)[:, :2], origin_xy_m, heading_rad)
+
+        return EgoFrameMap(
+            lane_ids=np.array([lane.id for lane in road_map.lanes], np.int64),
+            lane_types=np.array([int(lane.lane_type) for lane in road_map.lanes], np.int64),
+            lanes_xy_m=tuple(frame(lane.xy_m) for lane in road_map.lanes),
+            road_edges_xy_m=tuple(frame(edge.xy_m) for edge in road_map.road_edges),
+            occluders_xy_m=tuple(frame(o.polygon_m) for o in road_map.occluders))
+
+
+@dataclass(frozen=True, eq=False)
 class PlannerInput:
     """What a planner knows at one planning instant (nothing of hidden agents' true tracks).
+
+    Built by ``sim.perception.perceive`` for every protocol; ``risk`` is filled by the planner's risk
+    model after perception.
 
     Attributes:
         scenario_id: scene id (for logs and error messages).
@@ -88,10 +218,12 @@ class PlannerInput:
         ego_length_m, ego_width_m: [m] ego box.
         speed_limit_mps: [m/s] legal / desired cruise speed along the path here.
         goal_s_m: [m] arc length the ego tries to reach.
-        visible: visible agents and their predicted boxes over the horizon.
-        fov_angles_rad: (R,) float64 [rad] ray angles of the ego's sensor.
-        fov_distance_m: (R,) float64 [m] first-hit distance per ray (the risk network's input).
-        road_map: the static map (lanes, occluders) the ego is assumed to know.
+        fov: the sensor reading (rays, covered polygon, and the sensor model, once for every method).
+        visible: the agents seen now, with current states.
+        predicted: the visible agents' predicted boxes over the horizon (constant velocity).
+        road_map: the static map (lanes, occluders) the ego is assumed to know, world frame;
+            ``ego_frame_map`` is the same in the ego frame.
+        risk: ``R(s, t)`` on the planning horizon from the planner's risk model, or None.
     """
 
     scenario_id: str
@@ -106,10 +238,23 @@ class PlannerInput:
     ego_width_m: float
     speed_limit_mps: float
     goal_s_m: float
-    visible: PredictedAgents
-    fov_angles_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    fov_distance_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fov: FieldOfView
+    visible: VisibleAgents
+    predicted: PredictedAgents
     road_map: RoadMap = field(default_factory=RoadMap)
+    risk: PathRisk | None = None
+
+    @cached_property
+    def ego_frame_map(self) -> EgoFrameMap:
+        return EgoFrameMap.from_map(self.road_map, self.ego_xy_m, self.ego_yaw_rad)
+
+    def risk_query(self, horizon_t_s: np.ndarray) -> RiskQuery:
+        """What the planner's risk model is given (see ``risk.models.RiskQuery``)."""
+        return RiskQuery(scenario_id=self.scenario_id, t_s=self.t_s, path_xy_m=self.path.xy_m,
+                         path_s_m=self.path.s_m, s_now_m=self.s_m, speed_mps=self.speed_mps,
+                         ego_xy_m=self.ego_xy_m, ego_yaw_rad=self.ego_yaw_rad, horizon_t_s=horizon_t_s,
+                         fov_angles_rad=self.fov.angles_rad, fov_distance_m=self.fov.distance_m,
+                         road_map=self.road_map)
 
 
 def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: float, ego_length_m: float,
@@ -125,13 +270,8 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     if o == 0:
         return np.zeros((0, agents.xy_m.shape[1]))
     half = np.stack([agents.length_m, agents.width_m], axis=1) / 2  # (O, 2)
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)  # (4, 2)
-    cos, sin = np.cos(agents.yaw_rad), np.sin(agents.yaw_rad)  # (O, K)
-    local = signs[None, :, :] * half[:, None, :]  # (O, 4, 2)
-    corners = np.stack([
-        agents.xy_m[:, :, None, 0] + cos[..., None] * local[:, None, :, 0] - sin[..., None] * local[:, None, :, 1],
-        agents.xy_m[:, :, None, 1] + sin[..., None] * local[:, None, :, 0] + cos[..., None] * local[:, None, :, 1],
-    ], axis=-1)  # (O, K, 4, 2)
+    corners = box_corners(agents.xy_m, agents.yaw_rad, agents.length_m[:, None],
+                          agents.width_m[:, None])  # (O, K, 4, 2)
     # Centres first: only agents whose centre passes within reach of the path need their corners.
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
     _, centre_lateral = path.project(agents.xy_m.reshape(-1, 2), window)
@@ -162,20 +302,46 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
 
 
 class Planner(ABC):
-    """A method. Subclasses implement ``_plan``; ``plan`` times it and checks the output."""
+    """A method. Subclasses implement ``_plan``; ``plan`` times it and checks the output.
+
+    Class attributes:
+        name: the registry key (set by ``register_planner``).
+        risk_model_name: the risk model (``risk.models``) whose ``R(s, t)`` the protocols put into
+            ``PlannerInput.risk`` before ``plan``.
+    """
 
     name: str = ""
+    risk_model_name: str = "none"
 
     def __init__(self, optimizer_config: OptimizerConfig | None = None) -> None:
         self.optimizer = SpeedOptimizer(optimizer_config or OptimizerConfig())
+        self.risk_model: RiskModel = make_risk_model(self.risk_model_name)
 
     @property
     def horizon_steps(self) -> int:
         return self.optimizer.config.horizon_steps
 
+    @property
+    def horizon_t_s(self) -> np.ndarray:
+        """(K,) float64 [s] times of the horizon steps after now."""
+        return self.optimizer.config.dt_s * np.arange(1, self.horizon_steps + 1)
+
     def reset(self) -> None:
         """Forget the previous episode (warm starts, internal state)."""
         self.optimizer.reset()
+        self.risk_model.reset()
+
+    def estimate_risk(self, planner_input: PlannerInput) -> PlannerInput:
+        """The input with ``risk`` filled by this planner's risk model (unchanged for ``none``)."""
+        risk = self.risk_model.predict(planner_input.risk_query(self.horizon_t_s))
+        if risk is None:
+            return planner_input
+        if risk.num_steps != self.horizon_steps:
+            raise ValueError(f"risk model {self.risk_model.name}: {risk.num_steps} horizon steps, the planner "
+                             f"plans {self.horizon_steps}")
+        import dataclasses
+
+        return dataclasses.replace(planner_input, risk=risk)
 
     def plan(self, planner_input: PlannerInput) -> SpeedPlan:
         start = time.perf_counter()
@@ -192,14 +358,17 @@ class Planner(ABC):
     def _plan(self, planner_input: PlannerInput) -> SpeedPlan: ...
 
     def base_problem(self, planner_input: PlannerInput, **changes: Any) -> SpeedProblem:
-        """The shared problem: reach the desired speed, keep off visible agents, stay on the path."""
-        obstacles = path_occupancy_s(planner_input.path, planner_input.visible, planner_input.s_m,
+        """The shared problem: reach the desired speed, keep off visible agents, stay on the path, and
+        weigh the risk model's ``R(s, t)`` where there is one."""
+        obstacles = path_occupancy_s(planner_input.path, planner_input.predicted, planner_input.s_m,
                                      planner_input.ego_length_m, planner_input.ego_width_m)
         fields: dict[str, Any] = dict(
             s0_m=planner_input.s_m, v0_mps=max(planner_input.speed_mps, 0.0),
             path_length_m=planner_input.path.length_m, desired_speed_mps=planner_input.speed_limit_mps,
             speed_limit_mps=planner_input.speed_limit_mps * 1.1,
             obstacle_s_m=obstacles if obstacles.shape[0] else None)
+        if planner_input.risk is not None:
+            fields.update(risk_s_m=planner_input.risk.s_m, risk_values=planner_input.risk.values)
         fields.update(changes)
         return SpeedProblem(**fields)
 
@@ -222,21 +391,14 @@ def register_planner(name: str) -> Callable[[type[Planner]], type[Planner]]:
     return decorator
 
 
+def unregister_planner(name: str) -> None:
+    """Remove ``name`` from the registry (for methods defined in tests or notebooks)."""
+    PLANNERS.pop(name.lower(), None)
+
+
 def make_planner(name: str, optimizer_config: OptimizerConfig | None = None) -> Planner:
     """A new planner of method ``name``; unknown names raise KeyError listing the known ones."""
     key = name.lower()
     if key not in PLANNERS:
         raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(PLANNERS))}")
     return PLANNERS[key](optimizer_config)
-
-
-@register_planner("noap")
-class NoapPlanner(Planner):
-    """Non-Occlusion-Aware Planning: the shared optimizer with visible agents only, no risk term."""
-
-    def _plan(self, planner_input: PlannerInput) -> SpeedPlan:
-        return self.optimizer.solve(self.base_problem(planner_input))
-
-
-# The other built-in methods live in modules of their own; importing them registers them.
-from sim import srqp as _srqp  # noqa: E402, F401

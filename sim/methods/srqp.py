@@ -19,7 +19,7 @@ Steps (numbered as in the code):
    along the lanes; each with its distance ``d`` to the conflict point.
 2. Occlusion boundary (per plan): of the conflicts ahead of the ego (within ``lookahead_m``), the
    upstream points are classified by line of sight from the ego's pose against the map's occluders and
-   the visible agents' current boxes (backed out of their constant-velocity prediction). The phantom
+   the visible agents' current boxes (``PlannerInput.visible``). The phantom
    sits at the occluded upstream point nearest the conflict point; a conflict with no occluded
    upstream point has no phantom (points beyond the sensor range count as seen unless
    ``phantoms_out_of_view``), nor one with a visible vehicle on its lanes between the phantom and the
@@ -48,22 +48,23 @@ Steps (numbered as in the code):
 Simplifications against the original: phantoms follow lane centre lines only (no pedestrians, no
 lateral reachable set); one phantom per conflict (the nearest occluded point); the speed limit is
 evaluated at predicted positions (a time-indexed bound, the optimizer takes no state-dependent one);
-the visibility model is the project's ray model with its own ``FovConfig`` (keep it equal to the
-protocol's).
+the visibility model is the project's ray model with the protocol's ``FovConfig`` (the one every
+method is given in ``PlannerInput.fov``).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
-from scenarios.visibility import POINT_OCCLUDED, POINT_OUT_OF_VIEW, FovConfig, point_visibility
+from scenarios.visibility import POINT_OCCLUDED, POINT_OUT_OF_VIEW, point_visibility
+from sim.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
 from sim.optimizer import OptimizerConfig, SpeedProblem
 from sim.path import ReferencePath
-from sim.planning import Planner, PlannerInput, SpeedPlan, register_planner
 
 __all__ = ["Conflict", "Phantom", "SrqpConfig", "SrqpPlanner", "earliest_arrival_s", "find_conflicts"]
 
@@ -82,7 +83,6 @@ class SrqpConfig:
             is on that lane and shields the phantoms behind it [m].
         lookahead_m: step 2, conflicts are considered up to this far ahead of the ego centre [m].
         phantoms_out_of_view: step 2, lane points beyond the sensor range/sector may hide a phantom too.
-        fov: step 2, the ego's sensor model used for the occlusion boundary.
         phantom_speed_mps: step 3, phantom speed at the boundary where the lane gives no limit [m/s].
         use_lane_speed_limit: step 3, start the phantom at its lane's speed limit where there is one.
         phantom_max_speed_mps: step 3, the phantom's top speed (never below its start speed) [m/s].
@@ -99,7 +99,6 @@ class SrqpConfig:
     lane_half_width_m: float = 1.75
     lookahead_m: float = 60.0
     phantoms_out_of_view: bool = False
-    fov: FovConfig = field(default_factory=FovConfig)
     phantom_speed_mps: float = 11.2  # [m/s] 25 mph
     use_lane_speed_limit: bool = True
     phantom_max_speed_mps: float = 13.4  # [m/s] 30 mph
@@ -123,8 +122,6 @@ class SrqpConfig:
         angle = self.min_conflict_angle_rad
         if isinstance(angle, bool) or not isinstance(angle, int | float | np.number) or not 0 <= angle < math.pi / 2:
             raise ValueError(f"SrqpConfig.min_conflict_angle_rad: must be in [0, pi/2), got {angle!r}")
-        if not isinstance(self.fov, FovConfig):
-            raise ValueError(f"SrqpConfig.fov: expected a FovConfig, got {type(self.fov).__name__}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +180,7 @@ def earliest_arrival_s(distance_m: float, speed_mps: float, accel_mps2: float, m
 
 
 def _lane_arc_m(lane: Lane) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(lane.xy_m, axis=0).T))])  # (P,)
+    return arc_length_m(lane.xy_m)  # (P,)
 
 
 def _upstream(road_map: RoadMap, lane: Lane, index: int, max_upstream_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -300,15 +297,12 @@ class SrqpPlanner(Planner):
                  if s0 - half_length < c.s_m + cfg.zone_half_length_m and c.s_m <= s0 + cfg.lookahead_m]
         if not ahead:
             return []
-        # Blockers: the visible agents' current boxes, backed out of their constant-velocity prediction.
-        visible = planner_input.visible
-        xy = visible.xy_m[:, 0]  # (O, 2) at horizon step 1
-        if visible.xy_m.shape[1] >= 2:
-            xy = 2.0 * xy - visible.xy_m[:, 1]  # one step back: now
-        blockers = np.column_stack([xy, visible.yaw_rad[:, 0], visible.length_m, visible.width_m])  # (O, 5)
+        # Blockers: the visible agents' current boxes.
+        blockers = planner_input.visible.boxes  # (O, 5)
+        xy = blockers[:, :2]  # (O, 2)
         points = np.concatenate([c.upstream_xy_m for c in ahead])  # (P, 2)
         codes = point_visibility(planner_input.ego_xy_m, planner_input.ego_yaw_rad, points, blockers,
-                                 planner_input.road_map.occluders, cfg.fov)
+                                 planner_input.road_map.occluders, planner_input.fov.config)
         hidden = (codes == POINT_OCCLUDED) | (cfg.phantoms_out_of_view & (codes == POINT_OUT_OF_VIEW))
         bounds = np.cumsum([0] + [c.upstream_d_m.shape[0] for c in ahead])
         phantoms = []

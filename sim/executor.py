@@ -1,0 +1,194 @@
+"""Run keyed tasks in-process or on worker processes, surviving dead workers; one scheduler for every job.
+
+A task is a small picklable reference (a shard path and record index, a map index, a scenario id),
+never a big payload built in the parent; ``fn`` is a module-level function that turns one task into
+a result. Results come back as ``(key, result)`` in completion order; an exception raised by ``fn``
+comes back as a ``TaskFailure`` value with its traceback, so one bad task never stops the others.
+
+Workers are ``forkserver`` processes (never threads, never ``fork``: libsumo runs one simulation
+per process, and a forked copy of a parent's simulation can be stepped by mistake; DESIGN.md
+section 7). A worker killed mid-task (SIGKILL, a crash in native code) breaks the whole
+``ProcessPoolExecutor``: the pool is rebuilt, every task that was in flight becomes a suspect and
+runs alone, and a task that kills its worker when alone is a ``TaskFailure`` with ``worker_died``.
+
+``Executor`` is the interface a later Ray backend implements (``imap`` over keyed tasks); callers use
+``make_executor`` / ``run_tasks`` and never see which backend runs them.
+"""
+
+from __future__ import annotations
+
+import traceback
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TaskFailure:
+    """A task that gave no result: the error (``Type: message``), its traceback, whether the worker died."""
+
+    key: Any
+    error: str
+    traceback: str | None = None
+    worker_died: bool = False
+
+
+def call_task(fn: Callable[[Any], Any], key: Any, task: Any) -> tuple[Any, Any]:
+    """Run one task, turning an exception into a ``TaskFailure`` (runs in the worker)."""
+    try:
+        return key, fn(task)
+    except Exception as error:  # one task never stops the others
+        return key, TaskFailure(key, f"{type(error).__name__}: {error}", traceback.format_exc())
+
+
+TaskFeed = Callable[[], "tuple[Hashable, Any] | None"]
+"""A source polled for the next task whenever a worker is free; None means "nothing now" (the feed is
+asked again after the next result, and the run ends when it says None with nothing in flight)."""
+
+
+def _as_feed(tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> TaskFeed:
+    if callable(tasks):
+        return tasks
+    iterator = iter(tasks)
+    return lambda: next(iterator, None)
+
+
+class Executor(ABC):
+    """Runs ``fn`` over keyed tasks; results in completion order."""
+
+    @abstractmethod
+    def imap(self, fn: Callable[[Any], Any],
+             tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> Iterator[tuple[Any, Any]]:
+        """``(key, result or TaskFailure)`` per task. ``tasks`` (pairs, or a ``TaskFeed``) is pulled
+        lazily, so a caller may decide what to submit next from the results it has seen; closing the
+        iterator cancels what has not started."""
+
+
+class InlineExecutor(Executor):
+    """Every task in this process, in order (the reference the pools must agree with)."""
+
+    def imap(self, fn: Callable[[Any], Any],
+             tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> Iterator[tuple[Any, Any]]:
+        feed = _as_feed(tasks)
+        while (item := feed()) is not None:
+            yield call_task(fn, *item)
+
+
+class ProcessExecutor(Executor):
+    """Tasks on ``workers`` forkserver processes, at most ``max_in_flight`` submitted at a time.
+
+    Args:
+        workers: number of worker processes (>= 1).
+        preload: modules the forkserver imports once, so each worker starts with them loaded.
+        max_in_flight: tasks submitted ahead of results (default ``2 * workers``).
+    """
+
+    def __init__(self, workers: int, preload: Sequence[str] = (), max_in_flight: int | None = None) -> None:
+        if workers < 1:
+            raise ValueError(f"ProcessExecutor: workers must be >= 1, got {workers}")
+        self.workers = workers
+        self.preload = tuple(preload)
+        self.max_in_flight = max_in_flight or 2 * workers
+        self.pool_restarts = 0
+
+    def _pool(self, workers: int) -> Any:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        context = multiprocessing.get_context("forkserver")
+        if self.preload:
+            context.set_forkserver_preload(list(self.preload))
+        return ProcessPoolExecutor(max_workers=workers, mp_context=context)
+
+    def _alone(self, fn: Callable[[Any], Any], key: Any, task: Any) -> tuple[Any, Any]:
+        """A suspect on a pool of its own: its result, or a failure if it kills that worker too."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        with self._pool(1) as pool:
+            try:
+                return pool.submit(call_task, fn, key, task).result()
+            except BrokenProcessPool as error:
+                self.pool_restarts += 1
+                return key, TaskFailure(key, f"the worker process died running this task alone ({error!r})",
+                                        None, worker_died=True)
+
+    def imap(self, fn: Callable[[Any], Any],
+             tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> Iterator[tuple[Any, Any]]:
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        feed = _as_feed(tasks)
+        pool = self._pool(self.workers)
+        in_flight: dict[Any, tuple[Any, Any]] = {}  # future -> (key, task)
+        try:
+            while True:
+                while len(in_flight) < self.max_in_flight and (item := feed()) is not None:
+                    key, task = item
+                    in_flight[pool.submit(call_task, fn, key, task)] = (key, task)
+                if not in_flight:
+                    return
+                finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                suspects: list[tuple[Any, Any]] = []
+                for future in finished:
+                    key, task = in_flight.pop(future)
+                    try:
+                        yield future.result()
+                    except BrokenProcessPool:
+                        suspects.append((key, task))
+                if suspects:
+                    # Which task killed the worker is unknown: everything in flight is a suspect.
+                    suspects += list(in_flight.values())
+                    in_flight.clear()
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    self.pool_restarts += 1
+                    for key, task in suspects:
+                        yield self._alone(fn, key, task)
+                    pool = self._pool(self.workers)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[str] = ()) -> Executor:
+    """The executor for ``workers``: in-process for 1, forkserver processes for more.
+
+    ``backend`` names where the workers run; ``local`` (this machine) is the one there is today.
+    """
+    if backend != "local":
+        raise ValueError(f"unknown executor backend {backend!r}; known: local")
+    if workers <= 1:
+        return InlineExecutor()
+    return ProcessExecutor(workers, preload)
+
+
+def run_tasks(fn: Callable[[Any], Any], tasks: Mapping[Hashable, Any] | Iterable[tuple[Hashable, Any]], *,
+              workers: int = 1, progress: bool = True, desc: str = "tasks", unit: str = "task",
+              total: int | None = None, on_result: Callable[[Any, Any], None] | None = None,
+              preload: Sequence[str] = (), postfix: Callable[[Any, Any], str] | None = None,
+              keep: bool = True) -> dict[Any, Any]:
+    """Run every task with a progress bar; returns ``{key: result or TaskFailure}``.
+
+    Args:
+        fn: module-level function of one task (picklable for ``workers > 1``).
+        tasks: ``{key: task}`` or ``(key, task)`` pairs.
+        workers: 1 runs in this process; more runs on forkserver workers.
+        on_result: called in this process with ``(key, result)`` as each task finishes (e.g. to write it).
+        postfix: text for the bar after each result.
+        keep: return the results (False: ``on_result`` consumes them; the dict stays empty).
+    """
+    from tqdm import tqdm
+
+    items = list(tasks.items()) if isinstance(tasks, Mapping) else list(tasks)
+    executor = make_executor(min(workers, max(len(items), 1)), preload=preload)
+    out: dict[Any, Any] = {}
+    with tqdm(total=total if total is not None else len(items), desc=desc, unit=unit,
+              disable=not progress) as bar:
+        for key, result in executor.imap(fn, items):
+            if keep:
+                out[key] = result
+            if on_result is not None:
+                on_result(key, result)
+            bar.update(1)
+            if postfix is not None:
+                bar.set_postfix_str(postfix(key, result))
+    return out

@@ -1,0 +1,35 @@
+"""The planning methods, one module each, behind one registry.
+
+Importing this package (or anything in it) registers every built-in method. To add a method, write
+a module here with a ``Planner`` subclass decorated ``@register_planner("name")`` and add the module
+to ``BUILTIN_METHODS``; no protocol, loop or other method changes. A method defined elsewhere (a
+notebook, a test) registers the same way and runs through the runner and the CLI.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from sim.methods.base import (
+    PLANNERS,
+    EgoFrameMap,
+    FieldOfView,
+    Planner,
+    PlannerInput,
+    PredictedAgents,
+    SpeedPlan,
+    VisibleAgents,
+    make_planner,
+    path_occupancy_s,
+    register_planner,
+    unregister_planner,
+)
+
+BUILTIN_METHODS = ("noap", "srqp")  # modules of sim.methods, in listing order
+
+for _module in BUILTIN_METHODS:
+    importlib.import_module(f"sim.methods.{_module}")
+
+__all__ = ["BUILTIN_METHODS", "PLANNERS", "EgoFrameMap", "FieldOfView", "Planner", "PlannerInput",
+           "PredictedAgents", "SpeedPlan", "VisibleAgents", "make_planner", "path_occupancy_s", "register_planner",
+           "unregister_planner"]

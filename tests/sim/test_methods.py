@@ -1,0 +1,81 @@
+"""A method added from outside ``sim.methods`` registers and runs through the runner and the CLI, in every
+protocol, without touching any other file; the fair-input contract every method gets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import results
+from scenarios.womd import write_scenarios
+from sim.cli import main
+from sim.methods import PLANNERS, PlannerInput, make_planner, register_planner
+from sim.methods.base import Planner
+from sim.open_loop import OpenLoopConfig
+from sim.protocols import PROTOCOLS, get_protocol, known_protocols
+from sim.runner import RunConfig, run
+from tests.sim.test_open_loop import _scene, _track
+
+SEEN: list[PlannerInput] = []
+
+
+@register_planner("test-crawl")
+class CrawlPlanner(Planner):
+    """A toy method: creeps at 2 m/s whatever it sees."""
+
+    def _plan(self, planner_input: PlannerInput):
+        SEEN.append(planner_input)
+        return self.optimizer.solve(self.base_problem(planner_input, desired_speed_mps=2.0))
+
+
+def _shard(tmp_path):
+    scenes = [_scene([_track(0.0, 0.0, 8.0, 0.0), _track(30.0, 3.0, 0.0, 0.0)], scenario_id="toy-0"),
+              _scene([_track(0.0, 0.0, 6.0, 0.0)], scenario_id="toy-1")]
+    path = tmp_path / "toy.tfrecord"
+    write_scenarios(path, scenes)
+    return path
+
+
+def test_a_toy_method_runs_through_the_runner_in_every_protocol(tmp_path) -> None:
+    SEEN.clear()
+    config = RunConfig(protocols=tuple(PROTOCOLS) or ("open",), methods=("noap", "test-crawl"),
+                       open_loop=OpenLoopConfig(plan_steps=20))
+    frame = run([str(_shard(tmp_path))], tmp_path / "run", config, progress=False)
+    assert (frame["status"] == "ok").all(), frame["error"].tolist()
+    assert len(frame) == 2 * 2 * len(config.protocols)
+    progress = frame.set_index(["scenario_id", "method"])["progress_m"]
+    assert progress["toy-1", "test-crawl"] < progress["toy-1", "noap"]  # it really drove the ego
+    # What the method was handed: current states of what it sees, the FOV, the map, once.
+    first = SEEN[0]
+    assert first.fov.config == config.fov and first.fov.angles_rad.shape == (config.fov.num_rays,)
+    assert first.fov.polygon_m.shape[1] == 2 and first.risk is None
+    with_agent = next(p for p in SEEN if p.scenario_id == "toy-0")
+    assert with_agent.visible.num_agents == 1
+    np.testing.assert_allclose(with_agent.visible.xy_m[0], [30.0, 3.0])
+    assert with_agent.ego_frame_map.lanes_xy_m[0].shape[1] == 2
+
+
+def test_a_toy_method_runs_through_the_cli(tmp_path, capsys) -> None:
+    out = tmp_path / "cli"
+    assert main(["run", "--scenes", str(_shard(tmp_path)), "--method", "test-crawl", "--out", str(out),
+                 "--workers", "1", "--quiet"]) == 0
+    assert "test-crawl" in capsys.readouterr().out
+    assert set(results.load(out)["method"]) == {"test-crawl"}
+    assert main(["list", "methods"]) == 0
+    assert "test-crawl" in capsys.readouterr().out
+
+
+def test_protocols_by_name_and_unknown_ones_are_refused_with_the_known_list() -> None:
+    assert get_protocol("open").name == get_protocol("open_loop").name == "open_loop"
+    assert RunConfig(protocols=("open",)).protocols == ("open_loop",)
+    with pytest.raises(ValueError, match=r"known: .*open_loop"):
+        RunConfig(protocols=("teleport",))
+    assert "open" in known_protocols()
+
+
+def test_methods_register_once_and_unknown_names_list_the_known() -> None:
+    assert {"noap", "srq-p"} <= set(PLANNERS)
+    with pytest.raises(ValueError, match="registered twice"):
+        register_planner("noap")(CrawlPlanner)
+    with pytest.raises(KeyError, match=r"known: .*noap"):
+        make_planner("nope")
