@@ -21,6 +21,7 @@ from functools import cached_property
 import numpy as np
 
 from results.episode import EpisodeLog
+from scenarios.geometry import box_corners
 
 DEFAULT_TTC_CAP_S = 100.0  # [s] cap applied to TTC before averaging (TTC_avg); state it in tables
 CRITICAL_TTC_S = 3.0  # [s] a step is a critical moment when min TTC over agents is below this (paper)
@@ -117,11 +118,7 @@ def ttc_oriented_boxes(d0_m: np.ndarray, rel_vel_mps: np.ndarray, yaw_a_rad: np.
 
 def _box_corners(centre_m: np.ndarray, yaw_rad: np.ndarray, size_m: np.ndarray) -> np.ndarray:
     """(N, 4, 2) [m] corners, counter-clockwise, of N boxes with centres (N, 2), yaw (N,), size (N, 2)."""
-    heading, normal = _unit_axes(yaw_rad)  # (N, 2) each
-    signs = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) (along, across)
-    along = 0.5 * size_m[:, None, 0:1] * signs[None, :, 0:1] * heading[:, None, :]  # (N, 4, 2)
-    across = 0.5 * size_m[:, None, 1:2] * signs[None, :, 1:2] * normal[:, None, :]  # (N, 4, 2)
-    return centre_m[:, None, :] + along + across
+    return box_corners(centre_m, yaw_rad, size_m[:, 0], size_m[:, 1])
 
 
 def _corner_to_edge_distance_m(corners: np.ndarray, polygon: np.ndarray) -> np.ndarray:

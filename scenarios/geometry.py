@@ -23,13 +23,13 @@ def arc_length_m(xy_m: np.ndarray) -> np.ndarray:
     xy = np.asarray(xy_m, np.float64)
     if xy.shape[0] == 0:
         return np.zeros(0)
-    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy[:, :2], axis=0).T))])
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy[:, :2], axis=0), axis=1))])
 
 
 def polyline_length_m(xy_m: np.ndarray) -> float:
     """[m] total length of a (P, 2) polyline (0 for fewer than two points)."""
     xy = np.asarray(xy_m, np.float64)
-    return float(np.hypot(*np.diff(xy[:, :2], axis=0).T).sum()) if xy.shape[0] > 1 else 0.0
+    return float(np.linalg.norm(np.diff(xy[:, :2], axis=0), axis=1).sum()) if xy.shape[0] > 1 else 0.0
 
 
 def wrap_angle_rad(angle_rad: np.ndarray | float) -> np.ndarray | float:

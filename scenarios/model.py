@@ -83,8 +83,12 @@ _ROAD_EDGE_TYPES = frozenset(int(v) for v in RoadEdgeType)
 
 
 def _as_array(value: Any, dtype: Any, where: str) -> np.ndarray:
+    """``value`` as a read-only array of ``dtype``. The caller's array is never frozen: a writeable one is
+    copied, a read-only one (another model's field, say) is shared, since nobody can change it."""
     kind = np.dtype(dtype)
     if isinstance(value, np.ndarray) and value.dtype == kind:  # already right: nothing to convert or range-check
+        if value.flags.writeable:
+            value = value.copy()
         value.setflags(write=False)
         return value
     try:
@@ -95,7 +99,7 @@ def _as_array(value: Any, dtype: Any, where: str) -> np.ndarray:
                 if raw.min() < info.min or raw.max() > info.max:
                     bad = raw[(raw < info.min) | (raw > info.max)].ravel()[0]
                     raise ValueError(f"{where}: value {int(bad)} does not fit {kind.name}")
-        array = np.asarray(value, dtype=dtype)
+        array = np.array(value, dtype=dtype)  # a copy, so the caller's data stays the caller's
     except (TypeError, OverflowError) as error:
         raise ValueError(f"{where}: cannot be read as {kind.name}: {error}") from None
     array.setflags(write=False)

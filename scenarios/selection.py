@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenarios.geometry import wrap_angle_rad
+from scenarios.geometry import polyline_length_m, wrap_angle_rad
 from scenarios.model import ObjectType, Scenario
 from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
 
@@ -89,8 +89,7 @@ class EgoChoice:
 
 
 def _path_length_m(xy: np.ndarray, valid: np.ndarray) -> float:
-    points = xy[valid]
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
+    return polyline_length_m(xy[valid])
 
 
 def _candidates(scenario: Scenario, config: SelectionConfig) -> list[int]:

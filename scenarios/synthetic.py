@@ -36,6 +36,8 @@ from functools import cached_property
 
 import numpy as np
 
+from scenarios import geometry
+from scenarios.geometry import arc_length_m, wrap_angle_rad
 from scenarios.model import (
     BoundarySegment,
     Crosswalk,
@@ -62,7 +64,7 @@ NUM_STEPS = 91  # WOMD motion set: 11 past + 80 future steps
 CURRENT_INDEX = 10
 DT_S = 0.1  # [s]
 POINT_SPACING_M = 0.5  # [m], WOMD polyline sampling
-STRAIGHT_LIMIT_RAD = math.radians(40.0)  # |turn angle| below this is a straight movement
+STRAIGHT_LIMIT_RAD = geometry.STRAIGHT_LIMIT_RAD  # |turn angle| below this is a straight movement
 OPEN_SECTOR_RAD = math.radians(150.0)  # sectors wider than this get a straight kerb, no corner
 PARKED_GAP_M = 0.4  # [m], parked car to the outer lane edge
 
@@ -89,7 +91,7 @@ def _unit(angle_rad: float) -> np.ndarray:
 
 def _wrap(angle_rad: float) -> float:
     """Angle in [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+    return float(wrap_angle_rad(angle_rad))
 
 
 def _xyz(xy: np.ndarray) -> np.ndarray:
@@ -123,7 +125,7 @@ def _curve(p0: np.ndarray, t0: np.ndarray, p1: np.ndarray, t1: np.ndarray, corne
     h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
     arc = h00 * q0 + h10 * scale * t0 + h01 * q1 + h11 * scale * t1  # (1025, 2)
     dense = np.concatenate([p0[None], arc, p1[None]])
-    length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    length = arc_length_m(dense)
     n = max(1, round(length[-1] / spacing_m))
     target = np.linspace(0.0, length[-1], n + 1)
     points = np.column_stack([np.interp(target, length, dense[:, k]) for k in range(2)])

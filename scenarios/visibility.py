@@ -35,6 +35,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from scenarios import geometry
+from scenarios.geometry import arc_length_m, wrap_angle_rad
 from scenarios.model import Occluder, RoadMap, Scenario
 
 SAMPLE_POINTS_PER_BOX = 9  # centre, 4 corners, 4 edge midpoints
@@ -226,8 +228,7 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
         rear-right, front-right.
     """
     boxes = _check_boxes(boxes)
-    local = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])  # (4, 2) of (l, w)
-    return _box_points(boxes, local)
+    return geometry.box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4])
 
 
 def box_sample_points(boxes: np.ndarray) -> np.ndarray:
@@ -522,7 +523,7 @@ def _in_view(origin: np.ndarray, heading: float, points: np.ndarray, config: Fov
     in_range = np.hypot(rel[:, 0], rel[:, 1]) <= config.range_m
     if config.full_circle:
         return in_range
-    offset = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - heading + math.pi, 2.0 * math.pi) - math.pi
+    offset = wrap_angle_rad(np.arctan2(rel[:, 1], rel[:, 0]) - heading)
     return in_range & (np.abs(offset) <= 0.5 * config.fov_rad + _ANGLE_TOL_RAD)
 
 
@@ -706,7 +707,7 @@ def _packed_lanes(road_map: RoadMap) -> _PackedLanes:
     packed = _PACKED_LANES.get(road_map)
     if packed is None:
         xys = [lane.xy_m for lane in road_map.lanes]
-        arcs = [np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]) for xy in xys]
+        arcs = [arc_length_m(xy) for xy in xys]
         counts = [xy.shape[0] for xy in xys]
         packed = _PackedLanes(
             lane_ids=np.array([lane.id for lane in road_map.lanes], np.int64),

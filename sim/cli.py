@@ -6,7 +6,6 @@ import argparse
 import json
 import logging
 import os
-import runpy
 import sys
 import warnings
 from collections.abc import Sequence
@@ -280,25 +279,28 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# bench: scripts in the checkout's bench/ folder
+# bench: the modules of sim.bench (installed with the package)
 # --------------------------------------------------------------------------------------------
 
-BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
 
+def _bench_scripts() -> dict[str, str]:
+    """Benchmark name -> module: every ``sim.bench.bench_<name>`` module."""
+    import pkgutil
 
-def _bench_scripts() -> dict[str, Path]:
-    if not BENCH_DIR.is_dir():
-        return {}
-    return {p.stem.removeprefix("bench_").replace("_", "-"): p for p in sorted(BENCH_DIR.glob("bench_*.py"))}
+    import sim.bench
+
+    return {info.name.removeprefix("bench_").replace("_", "-"): f"sim.bench.{info.name}"
+            for info in sorted(pkgutil.iter_modules(sim.bench.__path__), key=lambda i: i.name)
+            if info.name.startswith("bench_")}
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import importlib
+
     scripts = _bench_scripts()
     if args.name not in scripts:
-        known = ", ".join(scripts) or f"none (no bench/ folder at {BENCH_DIR})"
-        raise CliError(f"unknown benchmark {args.name!r}; known: {known}")
-    namespace = runpy.run_path(str(scripts[args.name]), run_name="riskmap_bench")
-    result = namespace["main"](list(args.bench_args))
+        raise CliError(f"unknown benchmark {args.name!r}; known: {', '.join(scripts) or 'none'}")
+    result = importlib.import_module(scripts[args.name]).main(list(args.bench_args))
     return result if isinstance(result, int) else EXIT_OK
 
 
@@ -391,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     figure.add_argument("--out", required=True, help="output .png")
     figure.set_defaults(handler=_cmd_figure)
 
-    bench = commands.add_parser("bench", help="run a benchmark from bench/ (medians, ratio to a baseline)")
+    bench = commands.add_parser("bench", help="run a benchmark (medians, ratio to a baseline in the same process)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))
     bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
     bench.set_defaults(handler=_cmd_bench)

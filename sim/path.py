@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from scenarios.geometry import arc_length_m
+
 
 @dataclass(frozen=True, eq=False)
 class ReferencePath:
@@ -53,7 +55,7 @@ class ReferencePath:
         if extend_m > 0:
             direction = xy[-1] - xy[-2]
             xy = np.vstack([xy, xy[-1] + direction / np.linalg.norm(direction) * extend_m])
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        s = arc_length_m(xy)
         return ReferencePath(xy, s)
 
     @property

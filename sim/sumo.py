@@ -20,6 +20,7 @@ import numpy as np
 
 from networks.convert import SumoNet
 from networks.frames import NetFrame, sumo_velocity_to_womd
+from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_UTURN, classify_turn, wrap_angle_rad
 
 _RUNNING: list[SumoSimulation] = []
 
@@ -47,7 +48,6 @@ def libsumo_errors() -> tuple[type[BaseException], ...]:
                  if isinstance(e, type))
 
 
-STRAIGHT_LIMIT_DEG = 40.0  # [deg] |heading change| below this through a junction is a straight movement
 
 
 @dataclass(frozen=True)
@@ -124,10 +124,11 @@ def _heading_deg(shape: Sequence[tuple[float, float]], at_end: bool) -> float:
 
 
 def _turn_name(delta_deg: float) -> str:
-    delta = (delta_deg + 180.0) % 360.0 - 180.0
-    if abs(delta) < STRAIGHT_LIMIT_DEG:
-        return "straight"
-    return "left" if delta > 0 else "right"
+    """``straight``, ``left`` or ``right`` (a U-turn counts as its side): ``scenarios.geometry``'s threshold."""
+    turn = classify_turn(float(wrap_angle_rad(math.radians(delta_deg))))
+    if turn == TURN_UTURN:
+        return TURN_LEFT if wrap_angle_rad(math.radians(delta_deg)) > 0 else TURN_RIGHT
+    return turn
 
 
 def _sumo_home() -> str:

@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from bench.bench_risk_field import make_problem, naive_unified_risk_field
 from risk.field import (
     GridSpec,
     RiskField,
@@ -17,6 +16,7 @@ from risk.field import (
     splat_points,
     unified_risk_field,
 )
+from risk.reference import make_problem, naive_unified_risk_field
 
 DT_S = 0.1  # [s] 10 Hz, as WOMD
 

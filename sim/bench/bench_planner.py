@@ -6,7 +6,7 @@ same settings and setup data and, per step, only updates the recorded numbers, w
 previous solution shifted by one step (as the optimizer does) and solves. Both run in this process,
 interleaved over several rounds; medians are over all rounds.
 
-    .venv/bin/python bench/bench_planner.py [--json] [--steps 300] [--rounds 3] [--horizons 40 80]
+    riskmap bench planner [--json] [--steps 300] [--rounds 3] [--horizons 40 80]
 """
 
 from __future__ import annotations
@@ -14,15 +14,10 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
-
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sim.optimizer import OptimizerConfig, QpData, SpeedOptimizer, SpeedProblem
 

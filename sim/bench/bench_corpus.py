@@ -7,7 +7,7 @@ prints one JSON object: scenes/min, wall time and rejections of both, their rati
 baseline's scenes are byte-identical to the first scenes of the pooled corpus. ``--profile`` adds
 the top functions of a cProfile of the baseline (stderr).
 
-    .venv/bin/python bench/bench_corpus.py --n 1000
+    riskmap bench corpus --n 1000
 """
 
 from __future__ import annotations

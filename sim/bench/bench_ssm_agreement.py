@@ -9,7 +9,7 @@ and after the run computes ``ttc_oriented_boxes`` for each (ego, foe, time) samp
 TTC. SSM's trajectory output is stamped one step earlier than the state libsumo reports after
 ``simulationStep()``; the script checks that from the logged positions and aligns the steps.
 
-Run (about 2 s): ``.venv/bin/python bench/ssm_agreement.py [--keep DIR]``
+Run (about 2 s): ``riskmap bench ssm-agreement [--keep DIR]``
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Runs 360 rays against 50 random boxes (and a variant with 4 occluder polygons), 
 over many repeats of the vectorised cast and over fewer repeats of the baseline (each baseline call
 takes tens of ms), checks both give the same distances, and prints one JSON object.
 
-    .venv/bin/python bench/bench_visibility.py
+    riskmap bench visibility
 """
 
 from __future__ import annotations
