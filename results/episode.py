@@ -91,7 +91,10 @@ class EpisodeLog:
         agent_hidden: (A,) bool, the occluded agent(s) of interest (logged or generated hidden agents).
         planner_ok: (T,) bool, the planner returned a feasible plan at that step.
         solve_time_s: (T,) float64 [s], planner wall time per step (>= 0; NaN where not measured).
-        risk_at_ego: (T,) float64 [-], ground-truth unified risk at the ego position, in [0, 1].
+        risk_at_ego: (T,) float64 [-], ground-truth unified risk at the ego position in the field's
+            time slice of that step (``risk.labels.ground_truth_risk``), in [0, 1].
+        risk_static_at_ego: None, or (T,) float64 [-], the static ground-truth field (one (H, W) map
+            over the horizon) at the ego position, in [0, 1]; the secondary Risk Score reads it.
     """
 
     scenario_id: str
@@ -118,6 +121,7 @@ class EpisodeLog:
     planner_ok: np.ndarray
     solve_time_s: np.ndarray
     risk_at_ego: np.ndarray
+    risk_static_at_ego: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name in ("scenario_id", "method", "protocol"):
@@ -196,12 +200,15 @@ class EpisodeLog:
             step = int(np.flatnonzero(bad)[0])
             raise ValueError(f"EpisodeLog.solve_time_s: step {step}: expected >= 0 or NaN, "
                              f"got {solve_time_s[step]}")
-        risk = _array(self, "risk_at_ego", np.float64, (num_steps,))
-        bad = ~(np.isfinite(risk) & (risk >= 0) & (risk <= 1))
-        if bad.any():
-            step = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"EpisodeLog.risk_at_ego: step {step}: expected a value in [0, 1], "
-                             f"got {risk[step]}")
+        for name in ("risk_at_ego", "risk_static_at_ego"):
+            if getattr(self, name) is None and name == "risk_static_at_ego":
+                continue
+            risk = _array(self, name, np.float64, (num_steps,))
+            bad = ~(np.isfinite(risk) & (risk >= 0) & (risk <= 1))
+            if bad.any():
+                step = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"EpisodeLog.{name}: step {step}: expected a value in [0, 1], "
+                                 f"got {risk[step]}")
 
     @property
     def num_steps(self) -> int:

@@ -3,8 +3,10 @@
 TTC between the ego and another agent is the time until their oriented boxes first overlap when
 both keep their current velocity vectors (so it covers crossing conflicts, not only car following).
 It is computed in closed form with the separating-axis theorem (``ttc_oriented_boxes``). Raw TTC is
-stored (``inf`` = never on a collision course); averages cap it at ``ttc_cap_s`` (default
-``DEFAULT_TTC_CAP_S``), and tables must state the cap.
+stored (``inf`` = never on a collision course). TTC_avg (``ttc_avg_s``) is the paper's: the mean of
+the finite TTCs at or below ``ttc_cap_s`` (default ``DEFAULT_TTC_CAP_S``), reported with the share of
+pairs that had one (``ttc_pair_fraction``); the cap-substituted mean is ``ttc_avg_capped_s``. Tables
+state the cap and the rule for episodes without a finite TTC.
 
 Episode metrics live in a registry (``METRICS``) keyed by name: ``register_metric`` refuses a
 duplicate name, ``metric`` raises ``KeyError`` listing the known names. ``compute_metrics`` evaluates
@@ -252,6 +254,13 @@ class MetricContext:
         return pairwise_ttc(self.log, horizon_s=self.horizon_s)
 
     @cached_property
+    def conflict_ttc_s(self) -> np.ndarray:
+        """(C,) float64 [s], every finite TTC at or below ``ttc_cap_s`` over steps and valid pairs."""
+        pairs = self.pairs
+        ttc = pairs.ttc_s[pairs.valid]
+        return ttc[ttc <= self.ttc_cap_s]
+
+    @cached_property
     def step_ttc_min_s(self) -> np.ndarray:
         """(T,) float64 [s], min raw TTC over agents at each step (inf if none)."""
         return self.pairs.ttc_s.min(axis=1, initial=np.inf)
@@ -358,13 +367,47 @@ def compute_metrics(log: EpisodeLog, names: Iterable[str] | None = None,
 
 @register_metric("ttc_min_s", unit="s", higher_is_better=True)
 def _ttc_min_s(ctx: MetricContext) -> float:
-    """Minimum raw TTC over steps and agents (inf if never on a collision course; 0 on contact)."""
+    """Minimum finite TTC over steps and agents (inf if never on a collision course; 0 on contact).
+
+    Paper, Evaluation Metrics: "the minimum time to a collision between the ego vehicle and any other
+    traffic participant across all timesteps". An episode with no finite TTC keeps inf here; the
+    table counts such episodes and states the rule it applies to them (``results.tables``).
+    """
     return float(ctx.step_ttc_min_s.min())
 
 
 @register_metric("ttc_avg_s", unit="s", higher_is_better=True)
 def _ttc_avg_s(ctx: MetricContext) -> float:
-    """Mean over all steps and valid ego-agent pairs of TTC capped at ttc_cap_s (NaN if no pair)."""
+    """Mean of all finite TTCs at or below ttc_cap_s, pooled over steps and valid pairs (NaN if none).
+
+    Paper, Evaluation Metrics: "the average time to a collision across all timesteps and all agent
+    pairs". Only a pair on a collision course has a time to collision, so pairs that never meet are
+    left out (see ``ttc_pair_fraction`` for how many had one) rather than counted at the cap, which
+    would make the mean the cap itself (``ttc_avg_capped_s``). DESIGN.md section 6.
+    """
+    ttc = ctx.conflict_ttc_s
+    return float(ttc.mean()) if ttc.size else np.nan
+
+
+@register_metric("ttc_pair_fraction", unit="fraction", higher_is_better=None)
+def _ttc_pair_fraction(ctx: MetricContext) -> float:
+    """Fraction of the valid (step, agent) pairs whose TTC is finite and at most ttc_cap_s (NaN if no pair).
+
+    The share of pairs that ``ttc_avg_s`` averages over; state it beside TTC_avg.
+    """
+    pairs = ctx.pairs
+    count = int(np.count_nonzero(pairs.valid))
+    return float(ctx.conflict_ttc_s.size / count) if count else np.nan
+
+
+@register_metric("ttc_avg_capped_s", unit="s", higher_is_better=True)
+def _ttc_avg_capped_s(ctx: MetricContext) -> float:
+    """Mean over all steps and valid pairs of TTC capped at ttc_cap_s (NaN if no pair); secondary.
+
+    Never-meeting pairs enter at the cap. Since only a few % of pairs are ever on a collision course,
+    this is close to the cap on any data set; kept for comparison with earlier runs (it was
+    ``ttc_avg_s`` before the paper's definition replaced it).
+    """
     pairs = ctx.pairs
     if not pairs.valid.any():
         return np.nan
@@ -373,10 +416,10 @@ def _ttc_avg_s(ctx: MetricContext) -> float:
 
 @register_metric("ttc_avg_conflict_s", unit="s", higher_is_better=True)
 def _ttc_avg_conflict_s(ctx: MetricContext) -> float:
-    """Mean TTC over the steps and valid pairs on a collision course within the cap (NaN if none).
+    """Mean TTC over the steps and valid pairs strictly below ttc_cap_s (NaN if none); earlier column.
 
-    ``ttc_avg_s`` counts never-meeting pairs at the cap, so it mostly measures how many pairs never
-    meet; this one averages only real conflicts, the reading closer to the paper's TTC_avg magnitudes.
+    ``ttc_avg_s`` with the cap excluded instead of included; the two differ only where a TTC equals
+    the cap exactly. Kept so earlier runs' columns stay readable.
     """
     pairs = ctx.pairs
     ttc = pairs.ttc_s[pairs.valid]
@@ -392,9 +435,25 @@ def _critical_moments(ctx: MetricContext) -> float:
 
 @register_metric("risk_score", unit="m", higher_is_better=False)
 def _risk_score(ctx: MetricContext) -> float:
-    """Paper eq. (Evaluation Metrics): sum_{i=0}^{N-1} risk(t_i) * v(t_i) * dt, ground-truth risk."""
+    """Paper eq. (Evaluation Metrics): sum_{i=0}^{N-1} risk(t_i) * v(t_i) * dt, ground-truth risk.
+
+    ``risk_at_ego[i]`` is the ground-truth field's time slice at step i sampled at the ego's position
+    (``risk.labels.ground_truth_risk``), so risk(t_i) is the risk where and when the ego is.
+    """
     log = ctx.log
     return float(np.sum(log.risk_at_ego * log.speed_mps) * log.dt_s)
+
+
+@register_metric("risk_score_static", unit="m", higher_is_better=False)
+def _risk_score_static(ctx: MetricContext) -> float:
+    """``risk_score`` under the static ground-truth field (summed over the horizon); secondary, NaN if not logged.
+
+    The Risk Score of earlier runs: one (H, W) field of the logged futures, whatever the step's time.
+    """
+    log = ctx.log
+    if log.risk_static_at_ego is None:
+        return np.nan
+    return float(np.sum(log.risk_static_at_ego * log.speed_mps) * log.dt_s)
 
 
 @register_metric("collision", unit="bool", higher_is_better=False)
@@ -531,7 +590,8 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf,
     ``ego_speed_mps``, ``ego_accel_mps2``, ``ego_jerk_mps3``, ``ttc_min_s`` (raw, inf allowed),
     ``ttc_min_agent_id`` (-1 if no finite TTC), ``hidden_ttc_min_s``, ``min_distance_m``,
     ``collision`` (any overlap), ``critical`` (ttc_min_s < 3 s), ``num_valid``, ``num_visible``,
-    ``hidden_visible`` (any hidden agent perceived), ``risk_at_ego``, ``planner_ok``,
+    ``hidden_visible`` (any hidden agent perceived), ``risk_at_ego`` (time-indexed ground truth),
+    ``risk_static_at_ego`` (static ground truth, NaN if not logged), ``planner_ok``,
     ``solve_time_ms``. Identity (scenario, method, protocol, seed) is left to the store.
     """
     ctx = context if context is not None and context.log is log else MetricContext(log, horizon_s=horizon_s)
@@ -563,6 +623,8 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf,
         "num_visible": log.agent_visible.sum(axis=0).astype(np.int64),
         "hidden_visible": log.agent_visible[hidden].any(axis=0),
         "risk_at_ego": log.risk_at_ego.copy(),
+        "risk_static_at_ego": (log.risk_static_at_ego.copy() if log.risk_static_at_ego is not None
+                               else np.full(log.num_steps, np.nan)),
         "planner_ok": log.planner_ok.copy(),
         "solve_time_ms": log.solve_time_s * 1e3,
     }

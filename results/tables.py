@@ -1,4 +1,21 @@
-"""The paper's tables from a run's episode rows, with the paper's own numbers beside ours."""
+"""The paper's tables from a run's episode rows, with the paper's own numbers beside ours.
+
+Table I (``table_one``) follows the paper's Evaluation Metrics, with the rules the paper leaves open
+stated where the table is printed (``format_table_one``):
+
+- Every value is first averaged over the seeds of a scene, then over scenes; the 95 % CI is a
+  percentile bootstrap over scenes (a deterministic method's repeated seeds must not narrow it).
+- TTC_min: per episode the minimum finite TTC. An episode with no finite TTC at all (never on a
+  collision course) enters at the cap ``ttc_cap_s``, as does one whose minimum lies above it; the
+  table counts them (``ttc_min_none``) and also gives the mean over the others (``ttc_min_finite_s``).
+- TTC_avg: per episode the mean of the finite TTCs at or below the cap, pooled over steps and pairs
+  (``results.metrics``). An episode with none is left out and counted (``ttc_avg_none``), not
+  averaged in at the cap; the share of pairs that had one is ``ttc_pair_fraction``. The
+  cap-substituted mean stays as ``ttc_avg_capped_s``.
+- Risk Score: the time-indexed ground truth (``risk_score``); the static field's is ``risk_score_static``.
+
+Failed episodes are counted, not averaged. Only numpy (and pandas, imported where a table is built).
+"""
 
 from __future__ import annotations
 
@@ -17,11 +34,23 @@ PAPER_TABLE_I: dict[str, dict[str, float]] = {
 TABLE_I_COLUMNS = ("ttc_min_s", "ttc_avg_s", "risk_score", "critical_moments")
 TABLE_I_HEADERS = {"ttc_min_s": "TTC_min [s]", "ttc_avg_s": "TTC_avg [s]", "risk_score": "Risk Score",
                    "critical_moments": "Critical Moments"}
+CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "ttc_avg_capped_s")
+"""Episode columns in which the cap replaces a TTC above it (inf included) before any averaging."""
+SECONDARY_COLUMNS = ("ttc_min_finite_s", "ttc_pair_fraction", "ttc_avg_capped_s", "ttc_avg_conflict_s",
+                     "risk_score_static", "ttc_min_ahead_s", "critical_moments_ahead")
+"""Footer columns of Table I: per-scene means like the headline ones, without a CI."""
 
 
 def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
                  seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap confidence interval of the mean (seeded, so tables are reproducible)."""
+    """Percentile bootstrap confidence interval of the mean (seeded, so tables are reproducible).
+
+    Non-finite values are dropped first. Draws ``resamples`` resamples of the n values with
+    ``np.random.default_rng(seed).integers(0, n, (resamples, n))`` and returns the ``(1 - level) / 2``
+    and ``(1 + level) / 2`` quantiles (linear interpolation) of their means: the same draws and
+    quantiles as ``scipy.stats.bootstrap(..., method="percentile", rng=default_rng(seed))``.
+    One value gives a zero-width interval, none gives (NaN, NaN).
+    """
     values = np.asarray(values, np.float64)
     values = values[np.isfinite(values)]
     if values.size == 0:
@@ -29,43 +58,96 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
     if values.size == 1:
         return (float(values[0]), float(values[0]))
     rng = np.random.default_rng(seed)
-    means = values[rng.integers(0, values.size, (resamples, values.size))].mean(axis=1)
+    means = values[rng.integers(0, values.size, (resamples, values.size))].mean(axis=1)  # (resamples,)
     tail = (1 - level) / 2
     return float(np.quantile(means, tail)), float(np.quantile(means, 1 - tail))
 
 
-def table_one(episodes: Any, ttc_cap_s: float) -> Any:
-    """Table I: per method, the mean of each metric over successful episodes with a 95% CI.
+def episode_values(episodes: Any, column: str, ttc_cap_s: float) -> np.ndarray:
+    """(E,) float64 values of ``column`` per episode row, with the cap rule applied to ``CAPPED_COLUMNS``.
 
-    TTC values are capped at ``ttc_cap_s`` before averaging (an episode with no conflict would
-    otherwise have an infinite TTC_min); the cap is part of the table's meaning and is printed.
-    Failed episodes are counted, not averaged.
+    ``ttc_min_finite_s`` is ``ttc_min_s`` where finite and NaN elsewhere. A missing column gives NaN.
+    """
+    source = "ttc_min_s" if column == "ttc_min_finite_s" else column
+    if source not in episodes:
+        return np.full(len(episodes), np.nan)
+    values = episodes[source].to_numpy(np.float64).copy()
+    if column == "ttc_min_finite_s":
+        values[~np.isfinite(values)] = np.nan
+    elif column in CAPPED_COLUMNS:
+        values = np.where(np.isnan(values), np.nan, np.minimum(values, ttc_cap_s))
+    return values
+
+
+def scene_means(episodes: Any, column: str, ttc_cap_s: float) -> Any:
+    """Per scenario id, the mean over its episodes (seeds) of ``episode_values``, NaN values skipped.
+
+    A scene whose every episode is NaN gets NaN (tables then leave it out and count it).
     """
     import pandas as pd
 
-    rows = []
+    values = pd.Series(episode_values(episodes, column, ttc_cap_s), index=episodes.index)
+    return values.groupby(episodes["scenario_id"], sort=True).mean()  # pandas' mean skips NaN
+
+
+def upgrade_legacy_columns(episodes: Any) -> Any:
+    """Episode rows of a run made before the paper's TTC_avg and the time-indexed Risk Score, renamed.
+
+    Such runs have no ``ttc_pair_fraction`` column; their ``ttc_avg_s`` was the cap-substituted mean
+    (now ``ttc_avg_capped_s``), their ``ttc_avg_conflict_s`` is the paper's TTC_avg up to TTCs equal
+    to the cap, and their ``risk_score`` was the static field's (now ``risk_score_static``; the
+    time-indexed one is NaN). Newer rows are returned unchanged.
+    """
+    if "ttc_pair_fraction" in episodes or "ttc_avg_s" not in episodes:
+        return episodes
+    upgraded = episodes.copy()
+    upgraded["ttc_avg_capped_s"] = episodes["ttc_avg_s"]
+    upgraded["ttc_avg_s"] = episodes.get("ttc_avg_conflict_s", np.nan)
+    if "risk_score" in episodes:
+        upgraded["risk_score_static"] = episodes["risk_score"]
+        upgraded["risk_score"] = np.nan
+    return upgraded
+
+
+def table_one(episodes: Any, ttc_cap_s: float) -> Any:
+    """Table I: per method, the mean over scenes of each metric (seeds averaged first), with a 95 % CI.
+
+    Columns per method row: ``episodes``, ``failed``, ``scenes``; per headline metric its mean,
+    ``<metric>_ci_low`` / ``_ci_high``, ``paper_<metric>`` and ``<metric>_scenes`` (scenes with a
+    value); ``ttc_min_none`` / ``ttc_min_capped`` (episodes without a finite TTC_min / entering at
+    the cap), ``ttc_avg_none`` (episodes without a finite TTC at or below the cap); the
+    ``SECONDARY_COLUMNS``; and the counts ``collision``, ``collision_at_fault``, ``planner_failures``.
+    Rows of older runs are read through ``upgrade_legacy_columns``.
+    """
+    import pandas as pd
+
     if len(episodes) == 0:
         return pd.DataFrame()
+    cap = float(ttc_cap_s)
+    if not np.isfinite(cap) or cap <= 0:
+        raise ValueError(f"ttc_cap_s: expected a finite positive cap, got {ttc_cap_s}")
+    episodes = upgrade_legacy_columns(episodes)
+    rows = []
     for method, group in episodes.groupby("method", sort=True):
         ok = group[group["status"] == "ok"]
-        # Seeds of one scene are averaged first: the CI is over scenes, and a deterministic method's
-        # repeated seeds must not narrow it.
-        per_scene = ok.groupby("scenario_id")[[c for c in TABLE_I_COLUMNS if c in ok]].agg(
-            lambda v: float(np.mean(np.minimum(v, ttc_cap_s) if str(v.name).startswith("ttc") else v)))
-        row: dict[str, Any] = {"method": method, "episodes": len(group), "failed": int((group["status"] != "ok").sum())}
-        row["scenes"] = len(per_scene)
+        row: dict[str, Any] = {"method": method, "episodes": len(group),
+                               "failed": int((group["status"] != "ok").sum()),
+                               "scenes": int(ok["scenario_id"].nunique())}
         for column in TABLE_I_COLUMNS:
-            values = per_scene[column].to_numpy(np.float64) if column in per_scene else np.zeros(0)
-            values = values[np.isfinite(values)]  # an episode without a defined value is left out, not NaN
+            values = scene_means(ok, column, cap).to_numpy(np.float64)
+            values = values[np.isfinite(values)]  # a scene without a defined value is left out, not NaN
             row[column] = float(np.mean(values)) if values.size else np.nan
+            row[f"{column}_scenes"] = int(values.size)
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
-        for column in ("ttc_avg_conflict_s", "ttc_min_ahead_s", "critical_moments_ahead"):
-            if column in ok:
-                values = ok[column].to_numpy(np.float64)
-                values = np.minimum(values, ttc_cap_s) if column.startswith("ttc") else values
-                values = values[np.isfinite(values)]
-                row[column] = float(np.mean(values)) if values.size else np.nan
+        raw_min = episode_values(ok, "ttc_min_finite_s", cap)
+        row["ttc_min_none"] = int(np.count_nonzero(np.isnan(raw_min))) if "ttc_min_s" in ok else 0
+        row["ttc_min_capped"] = int(np.count_nonzero(np.isnan(raw_min) | (raw_min > cap))) if "ttc_min_s" in ok else 0
+        row["ttc_avg_none"] = int(np.count_nonzero(np.isnan(episode_values(ok, "ttc_avg_s", cap))))
+        for column in SECONDARY_COLUMNS:
+            values = scene_means(ok, column, cap).to_numpy(np.float64)
+            values = values[np.isfinite(values)]
+            row[column] = float(np.mean(values)) if values.size else np.nan
         for column in ("collision", "collision_at_fault", "planner_failures"):
             if column in ok:
                 row[column] = float(ok[column].astype(float).sum())
@@ -73,8 +155,12 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
     return pd.DataFrame(rows)
 
 
+def _per_method(table: Any, text: Any) -> str:
+    return ", ".join(f"{row['method']} {text(row)}" for _, row in table.iterrows())
+
+
 def format_table_one(table: Any, ttc_cap_s: float) -> str:
-    """Table I as text: ours (mean [95% CI]) beside the paper's value for each method."""
+    """Table I as text: ours (mean [95% CI]) beside the paper's value, and a footer stating every rule."""
     if len(table) == 0:
         return "no episodes"
     header = (f"{'method':<8} {'n':>4} {'fail':>4} " + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS)
@@ -90,13 +176,27 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
         collisions = f"{row.get('collision', np.nan):.0f} ({row.get('collision_at_fault', np.nan):.0f})"
         lines.append(f"{row['method']:<8} {row['episodes']:>4} {row['failed']:>4} "
                      + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
-    lines.append(f"TTC capped at {ttc_cap_s:g} s before averaging; paper: WOMD, 100 validation scenes.")
-    if "ttc_avg_conflict_s" in table:
-        conflict = ", ".join(f"{r['method']} {r['ttc_avg_conflict_s']:.2f} s" for _, r in table.iterrows())
-        lines.append(f"TTC_avg over pairs on a collision course only (never-meeting pairs left out): {conflict}.")
-    if "ttc_min_ahead_s" in table:
-        ahead = ", ".join(f"{r['method']} {r['ttc_min_ahead_s']:.2f} s / {r['critical_moments_ahead']:.2f}"
-                          for _, r in table.iterrows())
-        lines.append(f"TTC_min / Critical Moments over agents ahead of the ego only (log-replay followers left out): "
-                     f"{ahead}.")
+    cap = f"{ttc_cap_s:g} s"
+    lines.append("Means over scenes (seeds of a scene averaged first), 95% CI: percentile bootstrap over scenes; "
+                 "paper: WOMD, 100 validation scenes.")
+    ok = table["episodes"] - table["failed"]
+    lines.append(
+        "TTC_min: per episode the minimum finite TTC over steps and agents. Cap rule: an episode with no finite "
+        f"TTC (or a minimum above the cap) enters at the cap {cap}; no finite TTC: "
+        + _per_method(table, lambda r: f"{r['ttc_min_none']} of {ok[r.name]}")
+        + "; mean over episodes with a finite TTC only: "
+        + _per_method(table, lambda r: f"{r['ttc_min_finite_s']:.2f} s") + ".")
+    lines.append(
+        f"TTC_avg (paper): per episode the mean of the finite TTCs <= {cap}, pooled over steps and ego-agent pairs; "
+        "share of pairs with one: " + _per_method(table, lambda r: f"{100 * r['ttc_pair_fraction']:.1f} %")
+        + "; episodes with none, left out: " + _per_method(table, lambda r: f"{r['ttc_avg_none']}")
+        + f". Cap-substituted mean (never-meeting pairs at {cap}): "
+        + _per_method(table, lambda r: f"{r['ttc_avg_capped_s']:.2f} s") + ".")
+    lines.append(
+        "Risk Score: sum_i risk(t_i) v(t_i) dt with risk(t_i) from the time slice of the ground-truth field at "
+        "step i (weighted futures of every agent); static field (logged futures summed over the horizon): "
+        + _per_method(table, lambda r: f"{r['risk_score_static']:.2f}") + ".")
+    lines.append("TTC_min / Critical Moments over agents ahead of the ego only (log-replay followers left out): "
+                 + _per_method(table, lambda r: f"{r['ttc_min_ahead_s']:.2f} s / {r['critical_moments_ahead']:.2f}")
+                 + ".")
     return "\n".join(lines)

@@ -186,6 +186,11 @@ class RiskFieldConfig:
             1 m = 2 cells smooths the footprint rims without blurring across a lane.
         per_time_bins: [-] number of time slices of the per-time field (8 = 1 s slices over the
             paper's 8 s horizon at 10 Hz). Clipped to the number of time steps.
+        time_sigma_s: [s] standard deviation of a Gaussian filter across the time slices of a per-time
+            field (0, the default, filters in space only). With one slice per 0.1 s step an agent's
+            point marks only its own instant; 0.5 s spreads it over about +-1 s, the time a car at
+            urban speed needs to cover one or two car lengths. Slices beyond the first and last are
+            taken equal to them (``mode="nearest"``). Ignored by a static field.
     """
 
     v_min_mps: float = 0.5
@@ -196,9 +201,11 @@ class RiskFieldConfig:
     beta: float = 2.0
     gaussian_sigma_m: float = 1.0
     per_time_bins: int = 8
+    time_sigma_s: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("v_min_mps", "decay_per_m", "splat_radius_m", "alpha", "beta", "gaussian_sigma_m"):
+        for name in ("v_min_mps", "decay_per_m", "splat_radius_m", "alpha", "beta", "gaussian_sigma_m",
+                     "time_sigma_s"):
             _check_number(getattr(self, name), f"RiskFieldConfig.{name}")
         _check_number(self.collision_distance_m, "RiskFieldConfig.collision_distance_m", strict=True)
         if 0 < self.decay_per_m < _MIN_DECAY_PER_M or self.decay_per_m > _MAX_DECAY_PER_M:
@@ -586,11 +593,15 @@ def unified_risk_field(agent_xy_m: Any, agent_valid: Any, times_s: Any, ego_xy_m
     total = _splat_float32(points, np.concatenate([flow_w, event_w]), big, config.decay_per_m,
                            config.splat_radius_m, bins, num_bins)  # (K', H+, W+) float32
 
-    # 6. Gaussian filtering in space (sigma in cells, none across time slices), crop, max-normalise.
-    # float32 throughout (relative error ~1e-7); the result is float64.
-    if sigma_cells > 0:
-        total = gaussian_filter(total, sigma=(0.0, sigma_cells, sigma_cells), mode="constant",
-                                truncate=GAUSSIAN_TRUNCATE_SIGMAS)
+    # 6. Gaussian filtering in space (sigma in cells) and, for a per-time field, across its slices
+    # (sigma in slices, config.time_sigma_s); crop; max-normalise. float32 throughout (relative error
+    # ~1e-7); the result is float64.
+    sigma_slices = 0.0
+    if per_time and num_bins > 1 and config.time_sigma_s > 0:
+        sigma_slices = config.time_sigma_s / float(np.mean(np.diff(slice_times_s)))  # [slices]
+    if sigma_cells > 0 or sigma_slices > 0:
+        total = gaussian_filter(total, sigma=(sigma_slices, sigma_cells, sigma_cells),
+                                mode=("nearest", "constant", "constant"), truncate=GAUSSIAN_TRUNCATE_SIGMAS)
     total = total[:, grow:grow + grid.height, grow:grow + grid.width]  # (K', H, W) view
     # The filter's weights are positive, so total >= 0 and total / peak lies in [0, 1] exactly.
     peak = float(total.max())

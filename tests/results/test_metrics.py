@@ -252,8 +252,13 @@ def test_episode_metrics_known_answers():
     assert list(values) == list(METRICS)
     ttc_leader = leader_ttc_s(log)
     np.testing.assert_allclose(values["ttc_min_s"], 0.605, rtol=1e-9)  # 4.605 s - 4.0 s
-    expected_avg = (ttc_leader.sum() + DEFAULT_TTC_CAP_S * (41 + 10)) / (41 + 41 + 10)
-    np.testing.assert_allclose(values["ttc_avg_s"], expected_avg, rtol=1e-12)
+    # Paper TTC_avg: only the leader is ever on a collision course; never-meeting pairs are left out.
+    np.testing.assert_allclose(values["ttc_avg_s"], ttc_leader.mean(), rtol=1e-12)
+    np.testing.assert_allclose(values["ttc_pair_fraction"], 41 / (41 + 41 + 10), rtol=1e-12)
+    expected_capped = (ttc_leader.sum() + DEFAULT_TTC_CAP_S * (41 + 10)) / (41 + 41 + 10)
+    np.testing.assert_allclose(values["ttc_avg_capped_s"], expected_capped, rtol=1e-12)
+    np.testing.assert_allclose(values["ttc_avg_conflict_s"], ttc_leader.mean(), rtol=1e-12)
+    assert np.isnan(values["risk_score_static"])  # not logged
     # TTC = 4.605 - t < 3 s for elapsed t > 1.605 s: steps 1.7 ... 4.0 s.
     assert values["critical_moments"] == 24.0
     expected_risk = sum(r * 10.0 * DT_S for r in np.linspace(0.0, 1.0, 41))
@@ -272,10 +277,19 @@ def test_episode_metrics_known_answers():
 
 def test_ttc_cap_is_a_parameter():
     log = make_log()
-    capped = compute_metrics(log, ["ttc_avg_s"], ttc_cap_s=2.0)["ttc_avg_s"]
+    capped = compute_metrics(log, ["ttc_avg_capped_s"], ttc_cap_s=2.0)["ttc_avg_capped_s"]
     expected = (np.minimum(leader_ttc_s(log), 2.0).sum() + 2.0 * (41 + 10)) / (41 + 41 + 10)
     np.testing.assert_allclose(capped, expected, rtol=1e-12)
-    np.testing.assert_allclose(metric("ttc_avg_s")(log, ttc_cap_s=2.0), expected, rtol=1e-12)
+    np.testing.assert_allclose(metric("ttc_avg_capped_s")(log, ttc_cap_s=2.0), expected, rtol=1e-12)
+    # The paper's TTC_avg keeps the TTCs at or below the cap and leaves the rest out.
+    ttc = leader_ttc_s(log)
+    kept = ttc[ttc <= 2.0]
+    paper = compute_metrics(log, ["ttc_avg_s", "ttc_pair_fraction"], ttc_cap_s=2.0)
+    np.testing.assert_allclose(paper["ttc_avg_s"], kept.mean(), rtol=1e-12)
+    np.testing.assert_allclose(paper["ttc_pair_fraction"], kept.size / (41 + 41 + 10), rtol=1e-12)
+    at_cap = compute_metrics(log, ["ttc_avg_s", "ttc_avg_conflict_s"], ttc_cap_s=float(ttc[30]))
+    np.testing.assert_allclose(at_cap["ttc_avg_s"], ttc[30:].mean(), rtol=1e-12)  # at the cap: kept
+    np.testing.assert_allclose(at_cap["ttc_avg_conflict_s"], ttc[31:].mean(), rtol=1e-12)
     with pytest.raises(ValueError, match="ttc_cap_s"):
         compute_metrics(log, ttc_cap_s=np.inf)
 
@@ -447,3 +461,25 @@ def test_ahead_variants_leave_out_a_follower_closing_from_behind() -> None:
     np.testing.assert_allclose(m["ttc_min_s"], 0.0, atol=1e-9)  # the follower touches the ego at t = 2.7 s
     assert m["critical_moments"] > 0
     assert m["ttc_min_ahead_s"] == np.inf and m["critical_moments_ahead"] == 0
+
+
+def test_ttc_avg_of_an_episode_without_a_conflict_is_nan_not_the_cap() -> None:
+    base = make_log()
+    agent_xy = base.agent_xy_m.copy()
+    agent_xy[0, :, 1] = 10.0  # the stopped car now stands beside the road: nobody is on a collision course
+    values = compute_metrics(dataclasses.replace(base, agent_xy_m=agent_xy),
+                             ["ttc_min_s", "ttc_avg_s", "ttc_pair_fraction", "ttc_avg_capped_s"])
+    assert np.isinf(values["ttc_min_s"]) and np.isnan(values["ttc_avg_s"])
+    assert values["ttc_pair_fraction"] == 0.0 and values["ttc_avg_capped_s"] == DEFAULT_TTC_CAP_S
+
+
+def test_static_risk_score_reads_its_own_column() -> None:
+    static = np.full(41, 0.25)
+    log = make_log(risk_static_at_ego=static)
+    values = compute_metrics(log, ["risk_score", "risk_score_static"])
+    np.testing.assert_allclose(values["risk_score_static"], 0.25 * 10.0 * 41 * DT_S, rtol=1e-12)
+    np.testing.assert_allclose(values["risk_score"], sum(np.linspace(0.0, 1.0, 41)) * 10.0 * DT_S, rtol=1e-12)
+    np.testing.assert_array_equal(step_table(log)["risk_static_at_ego"], static)
+    assert np.isnan(step_table(make_log())["risk_static_at_ego"]).all()
+    with pytest.raises(ValueError, match="risk_static_at_ego: step 3"):
+        make_log(risk_static_at_ego=np.where(np.arange(41) == 3, 1.5, 0.0))
