@@ -230,7 +230,7 @@ def _cmd_figure(args: argparse.Namespace) -> int:
         log, setup = run_open_loop(scenario, planner, seed=args.seed, config=config.open_loop)
         logs.append(log)
     steps = slice(config.open_loop.start_step, config.open_loop.start_step + logs[0].t_s.shape[0])
-    field = scene_risk_field(scenario, setup.ego_index, steps, config.open_loop.risk)
+    field = scene_risk_field(scenario, setup.ego_index, steps, config.open_loop.risk.field)
     grid = field.grid
     extent = (grid.origin_xy_m[0], grid.origin_xy_m[0] + grid.width * grid.resolution_m,
               grid.origin_xy_m[1], grid.origin_xy_m[1] + grid.height * grid.resolution_m)

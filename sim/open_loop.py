@@ -14,8 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from results.episode import EpisodeLog
-from risk.field import RiskFieldConfig
-from risk.labels import scene_risk_field
+from risk.labels import LabelConfig, ground_truth_risk
 from scenarios.model import Scenario
 from scenarios.selection import SelectionConfig, choose_ego, occluded_interactions
 from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
@@ -37,7 +36,7 @@ class OpenLoopConfig:
         min_desired_speed_mps: [m/s] floor of the desired speed.
         fov: the ego's sensor model.
         selection: the occluded-interaction test that picks the ego and the hidden agents.
-        risk: the ground-truth risk field's parameters (Risk Score).
+        risk: how the ground-truth risk labels of the Risk Score are built (``risk.labels.LabelConfig``).
     """
 
     plan_steps: int = 80
@@ -47,7 +46,7 @@ class OpenLoopConfig:
     min_desired_speed_mps: float = 5.0
     fov: FovConfig = field(default_factory=FovConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
-    risk: RiskFieldConfig = field(default_factory=RiskFieldConfig)
+    risk: LabelConfig = field(default_factory=LabelConfig)
 
     def __post_init__(self) -> None:
         if self.plan_steps < 1 or self.start_step < 0:
@@ -117,7 +116,7 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
                          f"the scene {dt_s:.3f} s; the open loop replans once per scene step")
     others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
     ego_size = tracks.box_size_m(first)[ego.ego_index]
-    truth = scene_risk_field(scenario, ego.ego_index, slice(first, last + 1), config.risk)
+    truth = ground_truth_risk(scenario, ego.ego_index, slice(first, last + 1), config.risk)
     planner.reset()
 
     s_m, speed_mps = 0.0, float(tracks.speed_mps[ego.ego_index, first])
@@ -169,5 +168,6 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
         agent_yaw_rad=tracks.yaw_rad[others, first:last + 1], agent_vel_mps=tracks.vel_mps[others, first:last + 1],
         agent_length_m=np.maximum(sizes[:, 0], 0.1), agent_width_m=np.maximum(sizes[:, 1], 0.1),
         agent_valid=tracks.valid[others, first:last + 1], agent_visible=visible, agent_hidden=hidden,
-        planner_ok=planner_ok, solve_time_s=solve_time_s, risk_at_ego=truth.sample(ego_xy))
+        planner_ok=planner_ok, solve_time_s=solve_time_s,
+        risk_at_ego=truth.risk_at(ego_xy, dt_s * np.arange(num_steps)), risk_static_at_ego=truth.static_at(ego_xy))
     return log, ego
