@@ -104,7 +104,7 @@ class WeightedFutures:
         off = (total > 0) & (np.abs(total - 1.0) > 1e-9)
         if off.any():
             agent = int(np.flatnonzero(off)[0])
-            raise ValueError(f"WeightedFutures.weights: agent {agent}: weights sum to {total[agent]}, "
+            raise ValueError(f"WeightedFutures.weights: agent {agent}: weights sum to {total[agent]:.6g}, "
                              "expected 1 (or all 0)")
         object.__setattr__(self, "xy_m", _frozen(np.where(valid[..., None], xy, np.nan)))
         object.__setattr__(self, "valid", _frozen(valid))

@@ -411,3 +411,22 @@ def test_vectorised_matches_naive_reference(config):
         assert fast.values.shape == slow.shape
         np.testing.assert_allclose(fast.values, slow, rtol=1e-5, atol=1e-6)
         assert np.count_nonzero(slow) > 100
+
+
+def test_time_sigma_spreads_an_agent_over_neighbouring_slices_only_when_asked():
+    # An agent driving +x at 5 m/s, one slice per 0.1 s step: without the time filter, the slice at
+    # step 40 (x = 22 m) holds nothing 10 m behind the agent; with sigma = 0.5 s it holds a trace there.
+    scene = _scene([_line((2.0, 10.1), (5.0, 0.0), 80)])
+    grid = _grid(40, 100)
+    sharp = unified_risk_field(grid=grid, per_time=True, config=RiskFieldConfig(per_time_bins=80), **scene)
+    smooth = unified_risk_field(grid=grid, per_time=True,
+                                config=RiskFieldConfig(per_time_bins=80, time_sigma_s=0.5), **scene)
+    behind = np.array([[17.25, 10.25]])  # where the agent was 1 s before step 40
+    assert sharp.sample_at_time(behind, 4.0)[0] == 0.0
+    assert smooth.sample_at_time(behind, 4.0)[0] > 0.01
+    assert smooth.values.max() == pytest.approx(1.0) and smooth.values.min() >= 0.0
+    # A static field ignores it.
+    np.testing.assert_array_equal(unified_risk_field(grid=grid, config=RiskFieldConfig(time_sigma_s=0.5),
+                                                     **scene).values, unified_risk_field(grid=grid, **scene).values)
+    with pytest.raises(ValueError, match="time_sigma_s"):
+        RiskFieldConfig(time_sigma_s=-1.0)
