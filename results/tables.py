@@ -7,7 +7,8 @@ stated where the table is printed (``format_table_one``):
   percentile bootstrap over scenes (a deterministic method's repeated seeds must not narrow it).
 - TTC_min: per episode the minimum finite TTC. An episode with no finite TTC at all (never on a
   collision course) enters at the cap ``ttc_cap_s``, as does one whose minimum lies above it; the
-  table counts them (``ttc_min_none``) and also gives the mean over the others (``ttc_min_finite_s``).
+  table counts them (``ttc_min_none``, ``ttc_min_capped``) and also gives the mean over the episodes
+  with a finite TTC only (``ttc_min_finite_s``).
 - TTC_avg: per episode the mean of the finite TTCs at or below the cap, pooled over steps and pairs
   (``results.metrics``). An episode with none is left out and counted (``ttc_avg_none``), not
   averaged in at the cap; the share of pairs that had one is ``ttc_pair_fraction``. The
@@ -66,14 +67,15 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
 def episode_values(episodes: Any, column: str, ttc_cap_s: float) -> np.ndarray:
     """(E,) float64 values of ``column`` per episode row, with the cap rule applied to ``CAPPED_COLUMNS``.
 
-    ``ttc_min_finite_s`` is ``ttc_min_s`` where finite and NaN elsewhere. A missing column gives NaN.
+    ``ttc_min_finite_s`` is ``ttc_min_s`` where finite (capped like it) and NaN where infinite, so its
+    mean leaves out the episodes without a finite TTC. A missing column gives NaN.
     """
     source = "ttc_min_s" if column == "ttc_min_finite_s" else column
     if source not in episodes:
         return np.full(len(episodes), np.nan)
     values = episodes[source].to_numpy(np.float64).copy()
     if column == "ttc_min_finite_s":
-        values[~np.isfinite(values)] = np.nan
+        values = np.where(np.isfinite(values), np.minimum(values, ttc_cap_s), np.nan)
     elif column in CAPPED_COLUMNS:
         values = np.where(np.isnan(values), np.nan, np.minimum(values, ttc_cap_s))
     return values
@@ -140,9 +142,9 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[f"{column}_scenes"] = int(values.size)
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
-        raw_min = episode_values(ok, "ttc_min_finite_s", cap)
-        row["ttc_min_none"] = int(np.count_nonzero(np.isnan(raw_min))) if "ttc_min_s" in ok else 0
-        row["ttc_min_capped"] = int(np.count_nonzero(np.isnan(raw_min) | (raw_min > cap))) if "ttc_min_s" in ok else 0
+        raw_min = ok["ttc_min_s"].to_numpy(np.float64) if "ttc_min_s" in ok else np.zeros(0)
+        row["ttc_min_none"] = int(np.count_nonzero(np.isposinf(raw_min)))
+        row["ttc_min_capped"] = int(np.count_nonzero(raw_min > cap))
         row["ttc_avg_none"] = int(np.count_nonzero(np.isnan(episode_values(ok, "ttc_avg_s", cap))))
         for column in SECONDARY_COLUMNS:
             values = scene_means(ok, column, cap).to_numpy(np.float64)
