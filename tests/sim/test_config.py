@@ -1,0 +1,110 @@
+"""The TOML config loader: nested frozen dataclasses, unknown keys refused, values coerced or refused."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from risk.field import RiskFieldConfig
+from risk.labels import FutureConfig, LabelConfig
+from sim.config import from_dict, load_config
+from sim.runner import RunConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    gain: float = 1.0
+    steps: int = 3
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"Inner.steps: expected >= 1, got {self.steps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Outer:
+    name: str = "x"
+    flag: bool = False
+    sizes: tuple[float, ...] = (1.0,)
+    inner: Inner = dataclasses.field(default_factory=Inner)
+
+
+def test_nested_tables_build_nested_dataclasses() -> None:
+    config = from_dict(Outer, {"name": "y", "flag": True, "sizes": [1, 2.5], "inner": {"gain": 2}}, "cfg")
+    assert config == Outer(name="y", flag=True, sizes=(1.0, 2.5), inner=Inner(gain=2.0))
+    # TOML integers become floats where a float is meant: 2 and 2.0 give one config.
+    assert isinstance(config.inner.gain, float) and all(isinstance(v, float) for v in config.sizes)
+    assert from_dict(Outer, {}, "cfg") == Outer()
+
+
+def test_unknown_keys_are_refused_with_where_and_the_known_ones() -> None:
+    with pytest.raises(ValueError, match=r"cfg\.inner: unknown key\(s\) \['gian'\]; known: \['gain', 'steps'\]"):
+        from_dict(Outer, {"inner": {"gian": 2.0}}, "cfg")
+    with pytest.raises(ValueError, match=r"cfg: unknown key\(s\) \['extra'\]"):
+        from_dict(Outer, {"extra": 1}, "cfg")
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"flag": 1}, r"cfg\.flag: expected bool, got int 1"),
+    ({"name": 3}, r"cfg\.name: expected str, got int 3"),
+    ({"inner": {"steps": True}}, r"cfg\.inner\.steps: expected int, got bool True"),
+    ({"inner": {"steps": 2.0}}, r"cfg\.inner\.steps: expected int, got float 2\.0"),
+    ({"inner": {"gain": "fast"}}, r"cfg\.inner\.gain: expected a number, got str 'fast'"),
+    ({"inner": {"gain": True}}, r"cfg\.inner\.gain: expected a number, got bool True"),
+    ({"sizes": 1.0}, r"cfg\.sizes: expected a list, got float 1\.0"),
+    ({"sizes": [1.0, "a"]}, r"cfg\.sizes\[1\]: expected a number"),
+    ({"inner": 3}, r"cfg\.inner: expected a table, got int"),
+    ({"inner": {"steps": 0}}, r"cfg\.inner: Inner\.steps: expected >= 1, got 0"),
+])
+def test_wrong_values_are_refused_naming_the_key(data: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        from_dict(Outer, data, "cfg")
+
+
+def test_a_run_config_file_round_trips_into_the_real_dataclasses(tmp_path) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text(
+        'methods = ["NOAP", "srq-p"]\n'
+        "seeds = [0, 1]\n"
+        "ttc_cap_s = 50\n"
+        "[open_loop]\n"
+        "plan_steps = 40\n"
+        "[open_loop.risk]\n"
+        "grid_margin_m = 15\n"
+        'static_modes = ["log"]\n'
+        "[open_loop.risk.field]\n"
+        "decay_per_m = 0.5\n"
+        "time_sigma_s = 0.25\n"
+        "[open_loop.risk.futures]\n"
+        'modes = ["log", "constant_velocity"]\n'
+        "mode_weights = [2, 1]\n")
+    config = load_config(RunConfig, path)
+    assert config.methods == ("noap", "srq-p") and config.seeds == (0, 1) and config.ttc_cap_s == 50.0
+    assert config.open_loop.plan_steps == 40
+    risk = config.open_loop.risk
+    assert isinstance(risk, LabelConfig) and risk.grid_margin_m == 15.0
+    assert risk.field == RiskFieldConfig(decay_per_m=0.5, time_sigma_s=0.25)
+    assert risk.futures == FutureConfig(modes=("log", "constant_velocity"), mode_weights=(2.0, 1.0))
+    # The same values written as floats give the same config hash.
+    floats = path.read_text().replace("ttc_cap_s = 50", "ttc_cap_s = 50.0").replace("[2, 1]", "[2.0, 1.0]")
+    other = tmp_path / "floats.toml"
+    other.write_text(floats)
+    assert load_config(RunConfig, other).hash == config.hash
+
+
+def test_load_config_reports_unreadable_files_and_refused_values(tmp_path) -> None:
+    with pytest.raises(ValueError, match="cannot read config"):
+        load_config(RunConfig, tmp_path / "missing.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("methods = [\n")
+    with pytest.raises(ValueError, match=r"broken\.toml: cannot read config"):
+        load_config(RunConfig, broken)
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[open_loop.risk.field]\nlamda = 1.0\n")
+    with pytest.raises(ValueError, match=r"typo\.toml\.open_loop\.risk\.field: unknown key\(s\) \['lamda'\]"):
+        load_config(RunConfig, typo)
+    refused = tmp_path / "refused.toml"
+    refused.write_text('methods = ["nope"]\n')
+    with pytest.raises(ValueError, match=r"refused\.toml: RunConfig\.methods: unknown method\(s\) \['nope'\]"):
+        load_config(RunConfig, refused)
