@@ -15,8 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from results.episode import EpisodeLog
-from risk.field import RiskFieldConfig
-from risk.labels import scene_risk_field
+from risk.labels import LabelConfig, ground_truth_risk
 from scenarios.model import Scenario
 from scenarios.selection import SelectionConfig, choose_ego, occluded_interactions, stored_choice
 from scenarios.visibility import FovConfig, agent_boxes
@@ -43,7 +42,7 @@ class OpenLoopConfig:
         min_desired_speed_mps: [m/s] floor of the desired speed.
         selection: the occluded-interaction test that picks the ego and the hidden agents of a scene
             that does not store its ego (real WOMD scenes).
-        risk: the ground-truth risk field's parameters (Risk Score).
+        risk: how the ground-truth risk labels of the Risk Score are built (``risk.labels.LabelConfig``).
     """
 
     plan_steps: int = 80
@@ -52,7 +51,7 @@ class OpenLoopConfig:
     default_speed_limit_mps: float = 11.2  # [m/s] 25 mph, a US urban default
     min_desired_speed_mps: float = 5.0
     selection: SelectionConfig = field(default_factory=SelectionConfig)
-    risk: RiskFieldConfig = field(default_factory=RiskFieldConfig)
+    risk: LabelConfig = field(default_factory=LabelConfig)
 
     def __post_init__(self) -> None:
         if self.plan_steps < 1 or self.start_step < 0:
@@ -128,7 +127,7 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
                          f"the scene {dt_s:.3f} s; the open loop replans once per scene step")
     others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
     ego_size = tracks.box_size_m(first)[ego.ego_index]
-    truth = scene_risk_field(scenario, ego.ego_index, slice(first, last + 1), config.risk)
+    truth = ground_truth_risk(scenario, ego.ego_index, slice(first, last + 1), config.risk)
     task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
                    goal_s_m=ego.path.length_m, road_map=scenario.road_map)
     planner.reset()
@@ -174,7 +173,8 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
         agent_yaw_rad=tracks.yaw_rad[others, first:last + 1], agent_vel_mps=tracks.vel_mps[others, first:last + 1],
         agent_length_m=np.maximum(sizes[:, 0], 0.1), agent_width_m=np.maximum(sizes[:, 1], 0.1),
         agent_valid=tracks.valid[others, first:last + 1], agent_visible=visible, agent_hidden=hidden,
-        planner_ok=planner_ok, solve_time_s=solve_time_s, risk_at_ego=truth.sample(ego_xy))
+        planner_ok=planner_ok, solve_time_s=solve_time_s,
+        risk_at_ego=truth.risk_at(ego_xy, dt_s * np.arange(num_steps)), risk_static_at_ego=truth.static_at(ego_xy))
     return log, ego
 
 
