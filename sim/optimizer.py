@@ -5,17 +5,27 @@ Over K steps of ``dt_s`` it chooses the speeds ``v_1..v_K`` minimising the paper
 
     C = w1 * sum_i (v_i - v_{i-1})^2          C_smooth (v_0 is the current speed)
       + w2 * sum_i (s_i - s_des_i)^2          C_reach: (d_i - d_desired)^2
-      + w3 * sum_i R(s_i) * v_i^2             C_risk: occlusion risk along the path
+      + w3 * sum_i R(s_i, t_i) * v_i^2        C_risk: occlusion risk along the path at step time t_i
       + w4 * sum_i exp(-d_i / L)              C_collision: d_i = obstacle_s_i - s_i - margin, nearest
                                               visible obstacle ahead at step i (none: no term)
 
 subject to 0 <= v_i <= min(v_max, speed limit_i), a_min <= (v_i - v_{i-1}) / dt <= a_max and
 s_i <= min(path end, stop line_i). Positions follow the trapezoidal rule
 ``s_i = s_{i-1} + dt (v_{i-1} + v_i) / 2`` (exact for piecewise-constant acceleration), so the problem in
-x = [v_1..v_K, s_1..s_K] is a sparse QP except for R(s) and exp(-d). Those are handled by sequential
-convexification: each SQP iteration evaluates R_i at the previous iterate's positions and replaces
-exp(-d) by its second-order expansion there (convex, since exp is convex), then solves the QP with OSQP.
-Its fixed point treats R as given at the plan's positions (the slope dR/ds is not optimised over).
+x = [v_1..v_K, s_1..s_K] is a sparse QP except for R(s, t) and exp(-d). Those are handled by sequential
+convexification: each SQP iteration evaluates R_i = R(s_i, t_i) at the linearisation point's positions
+and replaces exp(-d) by its second-order expansion there (convex, since exp is convex), then solves the
+QP with OSQP. Its fixed point treats R as given at the plan's positions (the slope dR/ds is not optimised
+over).
+
+Freezing R at the linearisation point can make plain SQP oscillate: a plan that stops short of a risky
+stretch sees no risk at its positions, so the next QP drives through it, which sees the risk again, and
+so on. With risk in the cost the loop is therefore safeguarded by a trust region on the positions
+(|s_i - s_bar_i| <= Delta, written into the position rows' bounds, so the QP's structure is unchanged):
+an iterate whose exact cost C (R at its own positions, exact exp) is not below the best so far is
+rejected and Delta shrinks; an accepted one becomes the new linearisation point. The returned plan is
+the iterate of lowest exact cost, and in a warm-started solve that includes the previous plan shifted by
+one step when it is still within every bound. Without risk the loop is plain SQP, as it always was.
 
 The QP structure (sparsity of P and A, and how their numbers follow from a parameter vector) is built
 once with CasADi; one ``osqp.OSQP`` object is set up once; each solve only evaluates the numbers into
@@ -60,6 +70,23 @@ _BRAKE_SLACK_M = 1.0e-3  # [m] room left past the hard-braking position when a b
 class OptimizerConfig:
     """Speed optimizer settings: horizon, vehicle limits, cost weights (paper w1..w4), OSQP tolerances.
 
+    The paper gives no weights. The defaults make every term of C dimensionless and put them on one
+    scale at urban magnitudes (v about 10 m/s, dt = 0.1 s, K = 40 steps); per horizon step:
+
+    - ``w_smooth`` = 50 /(m/s)^2: a speed change dv = a dt costs 50 (a dt)^2 = 0.5 a^2, so accelerating
+      at 2 m/s^2 costs 2 a step and hard braking at 6 m/s^2 costs 18; smooth profiles are cheap and
+      abrupt ones are not, without making braking for a real hazard too costly.
+    - ``w_reach`` = 0.1 /m^2: lagging the reach target by 5 m costs 2.5 a step and by 20 m costs 40. It
+      is the weakest term, so progress gives way to risk and obstacles, yet it is strong enough that,
+      when nothing else costs, the ego gets within a few tenths of a metre of the target.
+    - ``w_risk`` = 0.5 /(m/s)^2: full risk (R = 1) at 10 m/s costs 50 a step, as much as lagging the
+      target by about 22 m; R = 0.2 at 10 m/s costs 10, as much as a 4.5 m/s^2 deceleration. A risk near
+      1 therefore slows the ego to walking pace, a moderate one takes off a few m/s, and R < 0.05 barely
+      matters (R is in [0, 1], the label normalisation).
+    - ``w_collision`` = 50 (with L = 1 m and a 2 m margin): at the margin (d = 0) it costs 50 a step, as
+      much as full risk at 10 m/s, and it grows by e per metre inside it, so no reach or comfort gain
+      pays for closing in; 4 m outside the margin it costs under 1, so far obstacles do not slow the ego.
+
     Attributes:
         horizon_steps: K, number of planned steps after now [-].
         dt_s: step length [s].
@@ -80,7 +107,14 @@ class OptimizerConfig:
         sqp_iterations: maximum number of convexify-and-solve iterations per warm-started solve [-].
         sqp_iterations_cold: the same for a solve with no previous plan to start from, whose first
             linearisation point (constant speed) is usually far from the answer [-].
-        sqp_tol_m: stop iterating once no position moved more than this between iterations [m].
+        sqp_tol_m: stop iterating once no position moved more than this between iterations, or once
+            the trust region is smaller than this [m].
+        trust_region_m: trust-region radius Delta on |s_i - s_bar_i| for problems with risk, from the
+            second QP of a solve on: about what the ego covers in 1 s at 10 m/s, and of the size of the
+            features of a risk profile along the path (a 0.5 m-cell map smoothed over metres) [m].
+        trust_region_shrink: after a rejected iterate Delta becomes this times the smaller of Delta and
+            the rejected step, in (0, 1); 0.25 settled the band and bump cases in the fewest iterations
+            of {0.25, 0.5} [-].
         eps_abs: OSQP absolute tolerance [-].
         eps_rel: OSQP relative tolerance [-].
         max_iter: OSQP iteration cap per QP [-].
@@ -112,6 +146,8 @@ class OptimizerConfig:
     sqp_iterations: int = 3
     sqp_iterations_cold: int = 10
     sqp_tol_m: float = 1e-3
+    trust_region_m: float = 10.0
+    trust_region_shrink: float = 0.25
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     max_iter: int = 4000
@@ -129,7 +165,7 @@ class OptimizerConfig:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"OptimizerConfig.{name}: must be an integer >= 1, got {value!r}")
         positive = ("dt_s", "v_max_mps", "a_max_mps2", "reach_accel_mps2", "collision_scale_m", "sqp_tol_m",
-                    "eps_abs", "eps_rel", "bound_tol_mps", "bound_tol_mps2", "bound_tol_m")
+                    "trust_region_m", "eps_abs", "eps_rel", "bound_tol_mps", "bound_tol_mps2", "bound_tol_m")
         non_negative = ("w_smooth", "w_reach", "w_risk", "w_collision", "safety_margin_m",
                         "collision_exponent_max")
         negative = ("a_min_mps2", "a_comfort_mps2", "reach_decel_mps2")
@@ -141,6 +177,9 @@ class OptimizerConfig:
                 number = isinstance(value, int | float | np.number) and not isinstance(value, bool)
                 if not number or not np.isfinite(value) or not test(value):
                     raise ValueError(f"OptimizerConfig.{name}: must be finite and {wanted}, got {value!r}")
+        if not 0 < self.trust_region_shrink < 1:
+            raise ValueError(f"OptimizerConfig.trust_region_shrink: must be in (0, 1), got "
+                             f"{self.trust_region_shrink!r}")
         if self.a_comfort_mps2 < self.a_min_mps2:
             raise ValueError(f"OptimizerConfig.a_comfort_mps2 ({self.a_comfort_mps2}) is harder than "
                              f"a_min_mps2 ({self.a_min_mps2})")
@@ -176,8 +215,9 @@ class SpeedProblem:
         s_desired_m: (K,) float64 [m] absolute reach target d_desired per step, or None.
         speed_limit_mps: () or (K,) float64 [m/s] hard speed limit per step (inf: none), >= 0.
         risk_s_m: (M,) float64 [m] strictly increasing arc lengths where the risk is sampled.
-        risk_values: (M,) float64 [-] risk R(s) >= 0 at ``risk_s_m``; linearly interpolated, held constant
-            outside; M = 0 means no risk.
+        risk_values: (M,) or (K, M) float64 [-] risk >= 0 at ``risk_s_m``: (M,) is R(s), the same at every
+            step; (K, M) is time-indexed, row k - 1 being R(s, t_k) at horizon step k. Linearly
+            interpolated in s, held constant outside; M = 0 means no risk.
         obstacle_s_m: (O, K) float64 [m] nearest arc length obstacle o occupies on the path at step k
             (NaN: not on the path), or None. Entries behind the ego's current arc length are ignored; per
             step the nearest remaining one enters the collision term.
@@ -221,14 +261,20 @@ class SpeedProblem:
         if np.any(np.isnan(limit)) or np.any(limit < 0):
             raise ValueError("SpeedProblem.speed_limit_mps: must be >= 0 (inf for none), got NaN or < 0")
         risk_s = _array(self, "risk_s_m", 1)
-        risk_values = _array(self, "risk_values", 1)
-        if risk_s.shape != risk_values.shape:
-            raise ValueError(f"SpeedProblem.risk_values: shape {risk_values.shape} differs from risk_s_m "
-                             f"shape {risk_s.shape}")
+        risk_values = _array(self, "risk_values", None)
+        if risk_values.ndim not in (1, 2) or risk_values.shape[-1] != risk_s.shape[0]:
+            raise ValueError(f"SpeedProblem.risk_values: expected shape (M,) or (K, M) with M = "
+                             f"{risk_s.shape[0]} (the length of risk_s_m), got {risk_values.shape}")
+        if risk_values.ndim == 2:
+            lengths["risk_values"] = risk_values.shape[0]
         if risk_s.size > 1 and np.any(np.diff(risk_s) <= 0):
-            raise ValueError("SpeedProblem.risk_s_m: must be strictly increasing")
+            bad = int(np.argmax(np.diff(risk_s) <= 0))
+            raise ValueError(f"SpeedProblem.risk_s_m: must be strictly increasing, but element {bad + 1} "
+                             f"({risk_s[bad + 1]}) follows {risk_s[bad]}")
         if np.any(risk_values < 0):
-            raise ValueError("SpeedProblem.risk_values: must be >= 0")
+            bad = np.unravel_index(int(np.argmin(risk_values)), risk_values.shape)
+            raise ValueError(f"SpeedProblem.risk_values: must be >= 0, got {risk_values[bad]} at index "
+                             f"{tuple(int(i) for i in bad)}")
         if self.obstacle_s_m is not None:
             obstacles = _array(self, "obstacle_s_m", 2, allow_nan=True)
             lengths["obstacle_s_m"] = obstacles.shape[1]
@@ -241,6 +287,28 @@ class SpeedProblem:
     def horizon_steps(self) -> int | None:
         """K implied by the per-step arrays, or None when every per-step input is a scalar."""
         return self._horizon_steps
+
+    def risk_at(self, s_m: np.ndarray) -> np.ndarray:
+        """R(s_k, t_k) at absolute arc lengths ``s_m`` (K,) [m], one per horizon step; (K,) float64 [-].
+
+        With (M,) risk values every step reads the same R(s) (then ``s_m`` may have any shape); with
+        (K, M) step k reads row k - 1. Zeros when there is no risk.
+        """
+        values, grid = self.risk_values, self.risk_s_m
+        if values.ndim == 1:
+            return np.interp(s_m, grid, values) if grid.size else np.zeros(np.shape(s_m))
+        if np.shape(s_m) != (values.shape[0],):
+            raise ValueError(f"SpeedProblem.risk_at: expected s_m of shape ({values.shape[0]},), got "
+                             f"{np.shape(s_m)}")
+        if grid.size < 2:
+            return values[:, 0].copy() if grid.size else np.zeros(values.shape[0])
+        # Linear interpolation per row, held constant outside the grid (as np.interp).
+        j = np.clip(np.searchsorted(grid, s_m, side="right") - 1, 0, grid.size - 2)  # (K,) left node
+        x_left = grid[j]
+        w = np.clip((s_m - x_left) / (grid[j + 1] - x_left), 0.0, 1.0)  # (K,) in [0, 1]
+        rows = np.arange(values.shape[0])
+        left = values[rows, j]
+        return left + w * (values[rows, j + 1] - left)
 
 
 @dataclass(frozen=True, eq=False)
@@ -258,6 +326,13 @@ class SpeedSolution:
         iterations: SQP iterations whose QP solution was accepted [-].
         admm_iterations: OSQP iterations summed over the SQP iterations [-].
         cost: the paper's cost C of the returned profile, with the exact exp term [-].
+        iterate_costs: (iterations,) float64 [-] exact cost C of each QP iterate within every bound, in
+            order, accepted or rejected by the trust region.
+        best_iteration: which plan was returned: 1..iterations a QP iterate, 0 the previous plan shifted
+            by one step (a warm-started solve with risk, when no iterate beat it), -1 the braking
+            fallback [-].
+        rejected_iterations: iterates the trust region rejected for not lowering the exact cost [-].
+        trust_region_m: the trust-region radius when the loop ended; inf without risk [m].
     """
 
     t_s: np.ndarray
@@ -270,6 +345,10 @@ class SpeedSolution:
     iterations: int
     admm_iterations: int
     cost: float
+    iterate_costs: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    best_iteration: int = -1
+    rejected_iterations: int = 0
+    trust_region_m: float = np.inf
 
     def __post_init__(self) -> None:
         shape = np.shape(self.t_s)
@@ -549,7 +628,7 @@ class SpeedOptimizer:
                 solver.update_settings(rho=self._rho0)
                 self._rho_adapted = False
         if risk:
-            p_risk[:] = np.interp(s_bar + s0, problem.risk_s_m, problem.risk_values)
+            p_risk[:] = problem.risk_at(s_bar + s0)
 
         best: tuple[np.ndarray, np.ndarray, str] | None = None
         profile_is_best = False
@@ -557,10 +636,30 @@ class SpeedOptimizer:
         iterations = admm_iterations = 0
         self._clip_in[0] = 1.0
         max_iterations = (cfg.sqp_iterations if warm else cfg.sqp_iterations_cold) if risk or collision else 1
+        # The trust region (risk only): radius, exact costs, and the best plan's profile and R.
+        radius = cfg.trust_region_m if risk else np.inf
+        costs: list[float] = []
+        best_cost, best_iteration, rejected = np.inf, -1, 0
+        best_profile = best_risk = None
+        if risk and warm:
+            best = self._shifted_plan(problem, x_ws, y_ws)
+            if best is not None:
+                best_profile, best_cost, best_iteration = profile_buf.copy(), float(profile_buf[-1]), 0
+                best_risk = p_risk.copy()
+                s_bar = best[0][k:]
+                profile_is_best = True
         for it in range(max_iterations):
             # Step 2: convexify at s_bar (R_i at the iterate, exp(-d/L) to second order), update, solve.
             self._p_s_bar[:] = s_bar
             self._evaluate_qp()
+            # Step 2b (risk, after the first QP, which is plain SQP's): the trust region
+            # |s_i - s_bar_i| <= radius around the best plan, in the position rows' bounds. That plan is
+            # within every bound, so the QP stays feasible; lower <= upper even at a bound's tolerance.
+            if risk and it > 0 and best is not None:
+                lower, upper = self._l[3 * k:], self._u[3 * k:]
+                np.maximum(lower, s_bar - radius, out=lower)
+                np.minimum(lower, upper, out=lower)
+                np.minimum(upper, s_bar + radius, out=upper)
             # P changes only with R and the collision expansion; without either it is the same as after the
             # last such update, and OSQP need not refactorise.
             p_static = not (risk or collision)
@@ -583,9 +682,10 @@ class SpeedOptimizer:
             # if its profile is finite and within every bound.
             x = np.array(result.x)
             s_new = x[k:]
-            if risk:
-                p_risk[:] = np.interp(s_new + s0, problem.risk_s_m, problem.risk_values)
             self._v_in[:] = x[:k]
+            if risk:  # R at the profile's own positions, so that the cost below is exact
+                self._evaluate_profile()
+                p_risk[:] = problem.risk_at(profile_buf[k:2 * k])
             self._evaluate_profile()
             profile_is_best = False
             if profile_buf[3 * k] != 1.0:
@@ -594,35 +694,79 @@ class SpeedOptimizer:
             if profile_buf[3 * k + 1] != 1.0:
                 failure = FALLBACK_BOUNDS
                 break
-            best = (x, np.array(result.y), status)
-            profile_is_best = True
             iterations += 1
-            if it + 1 < max_iterations and np.abs(s_new - s_bar).max() <= cfg.sqp_tol_m:
-                break
-            s_bar = s_new
+            if not risk:  # plain SQP: the iterate is the plan
+                best = (x, np.array(result.y), status)
+                profile_is_best = True
+                best_iteration = iterations
+                if it + 1 < max_iterations and np.abs(s_new - s_bar).max() <= cfg.sqp_tol_m:
+                    break
+                s_bar = s_new
+                continue
+            # Step 4 (risk): keep the iterate only if its exact cost C is below the best plan's, eq. C_total.
+            cost = float(profile_buf[-1])
+            costs.append(cost)
+            moved_m = float(np.abs(s_new - s_bar).max())
+            if cost < best_cost:
+                best = (x, np.array(result.y), status)
+                best_profile, best_cost, best_iteration = profile_buf.copy(), cost, iterations
+                best_risk = p_risk.copy()
+                profile_is_best = True
+                if moved_m <= cfg.sqp_tol_m:
+                    break
+                s_bar = s_new
+            else:  # the region shrinks below the rejected step (the first QP's step is unbounded)
+                rejected += 1
+                radius = cfg.trust_region_shrink * min(radius, moved_m)
+                if best is None or radius <= cfg.sqp_tol_m:
+                    break
+                p_risk[:] = best_risk  # linearise at the best plan again, in a smaller region
 
-        # Step 4: the accepted plan, or the braking fallback.
+        # Step 5: the best plan, or the braking fallback.
         if best is None:
             self.reset()
             self._v_in[:] = braking_speeds(problem, cfg)
             self._clip_in[0] = 0.0
             ok, status = False, failure
+            best_iteration = -1
         else:
             x, y, status = best
             self._prev_x, self._prev_y, self._prev_s0_m = x, y, s0
             self._v_in[:] = x[:k]
             ok = True
-        if not profile_is_best:  # rare: fallback, or an iteration failed after an accepted one
-            self._evaluate_profile()
-            if risk:
-                p_risk[:] = np.interp(profile_buf[k:2 * k], problem.risk_s_m, problem.risk_values)
+        if best_profile is not None:
+            profile = best_profile
+        else:
+            if not profile_is_best:  # rare: fallback, or an iteration failed after an accepted one
                 self._evaluate_profile()
-        profile = profile_buf.copy()  # (3K + 3,): v, s, a, finite, within, cost
+                if risk:
+                    p_risk[:] = problem.risk_at(profile_buf[k:2 * k])
+                    self._evaluate_profile()
+            profile = profile_buf.copy()  # (3K + 3,): v, s, a, finite, within, cost
         profile.setflags(write=False)
         return SpeedSolution(t_s=self._t_s, s_m=profile[k:2 * k], v_mps=profile[:k],
                              a_mps2=profile[2 * k:3 * k], status=status, ok=ok,
                              solve_time_s=time.perf_counter() - start, iterations=iterations,
-                             admm_iterations=int(admm_iterations), cost=float(profile[-1]))
+                             admm_iterations=int(admm_iterations), cost=float(profile[-1]),
+                             iterate_costs=np.array(costs), best_iteration=best_iteration,
+                             rejected_iterations=rejected, trust_region_m=float(radius))
+
+    def _shifted_plan(self, problem: SpeedProblem, x_ws: np.ndarray,
+                      y_ws: np.ndarray) -> tuple[np.ndarray, np.ndarray, str] | None:
+        """The previous plan shifted by one step as a candidate, if still within every bound.
+
+        Evaluates its profile (with R at its positions) into the profile buffer. Returns (x, y, status)
+        in the form of an accepted iterate, with x's positions those of the profile, or None.
+        """
+        k = self.config.horizon_steps
+        self._v_in[:] = x_ws[:k]
+        self._evaluate_profile()
+        self._p_risk[:] = problem.risk_at(self._profile_buf[k:2 * k])
+        self._evaluate_profile()
+        if self._profile_buf[3 * k] != 1.0 or self._profile_buf[3 * k + 1] != 1.0:
+            return None
+        x = np.concatenate([self._profile_buf[:k], self._profile_buf[k:2 * k] - problem.s0_m])
+        return x, y_ws.copy(), SOLVED
 
     def _prepare(self, problem: SpeedProblem) -> bool:
         """Fill the per-problem parameters and derive the reach target and position bound.

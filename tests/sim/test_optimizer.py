@@ -240,7 +240,27 @@ def crossing_drive_problem(s_m: float, v_mps: float, step: int) -> SpeedProblem:
                         speed_limit_mps=14.0, risk_s_m=RISK_S_M, risk_values=RISK_BUMP, obstacle_s_m=obstacle)
 
 
+def no_risk_crossing_drive_problem(s_m: float, v_mps: float, step: int) -> SpeedProblem:
+    return replace(crossing_drive_problem(s_m, v_mps, step), risk_s_m=np.zeros(0), risk_values=np.zeros(0))
+
+
 def test_warm_start_gives_the_same_answer_as_a_cold_start():
+    # Without risk the loop is plain SQP, whose fixed point does not depend on where it starts.
+    warm = SpeedOptimizer(CONFIG)
+    positions, speeds, solutions, _ = drive(warm, no_risk_crossing_drive_problem, steps=25)
+    assert solutions[-1].ok
+    problem = no_risk_crossing_drive_problem(positions[-1], speeds[-1], 25)
+    warm_solution = warm.solve(problem)
+    cold_solution = SpeedOptimizer(CONFIG).solve(problem)
+    assert warm_solution.ok and cold_solution.ok
+    np.testing.assert_allclose(warm_solution.v_mps, cold_solution.v_mps, atol=0.05)
+    np.testing.assert_allclose(warm_solution.s_m, cold_solution.s_m, atol=0.1)
+    np.testing.assert_allclose(warm_solution.cost, cold_solution.cost, rtol=1e-3)
+
+
+def test_warm_start_with_risk_is_never_worse_than_a_cold_start():
+    # With risk the trust region keeps only plans that lower the exact cost, so a warm-started chain may
+    # end below the cold solve's SQP fixed point (which freezes R), but it must not end above it.
     warm = SpeedOptimizer(CONFIG)
     positions, speeds, solutions, _ = drive(warm, crossing_drive_problem, steps=25)
     assert solutions[-1].ok
@@ -248,9 +268,8 @@ def test_warm_start_gives_the_same_answer_as_a_cold_start():
     warm_solution = warm.solve(problem)
     cold_solution = SpeedOptimizer(CONFIG).solve(problem)
     assert warm_solution.ok and cold_solution.ok
-    np.testing.assert_allclose(warm_solution.v_mps, cold_solution.v_mps, atol=0.05)
-    np.testing.assert_allclose(warm_solution.s_m, cold_solution.s_m, atol=0.1)
-    np.testing.assert_allclose(warm_solution.cost, cold_solution.cost, rtol=1e-3)
+    assert warm_solution.cost <= cold_solution.cost * (1.0 + 1e-3)
+    np.testing.assert_allclose(warm_solution.v_mps, cold_solution.v_mps, atol=0.5)
 
 
 def test_structure_is_built_once():
