@@ -4,7 +4,9 @@ A representative closed-loop drive (risk bumps ahead, obstacles crossing the pat
 planned step by step; every step's QP is recorded. The baseline sets one ``osqp.OSQP`` up once with the
 same settings and setup data and, per step, only updates the recorded numbers, warm-starts from its
 previous solution shifted by one step (as the optimizer does) and solves. Both run in this process,
-interleaved over several rounds; medians are over all rounds.
+interleaved over several rounds; medians are over all rounds. The full SQP solve is also timed on the
+same problems without their risk (obstacles and speed limit only, as the methods without a risk term
+plan), where the loop is plain SQP with no trust region.
 
     .venv/bin/python bench/bench_planner.py [--json] [--steps 300] [--rounds 3] [--horizons 40 80]
 """
@@ -127,7 +129,8 @@ def bench_horizon(horizon_steps: int, steps: int, rounds: int) -> dict[str, floa
     default = OptimizerConfig()
     full = SpeedOptimizer(replace(config, sqp_iterations=default.sqp_iterations,
                                   sqp_iterations_cold=default.sqp_iterations_cold))
-    ours, theirs, full_times = [], [], []
+    no_risk = [replace(problem, risk_s_m=np.zeros(0), risk_values=np.zeros(0)) for problem in problems]
+    ours, theirs, full_times, no_risk_times = [], [], [], []
     ours_iter, theirs_iter = [], []
     gc.collect()
     gc.disable()
@@ -140,6 +143,7 @@ def bench_horizon(horizon_steps: int, steps: int, rounds: int) -> dict[str, floa
             theirs += times
             theirs_iter += iterations
             full_times += time_optimizer(full, problems)[0]
+            no_risk_times += time_optimizer(full, no_risk)[0]
     finally:
         gc.enable()
     median_us = 1e6 * float(np.median(ours))
@@ -151,6 +155,7 @@ def bench_horizon(horizon_steps: int, steps: int, rounds: int) -> dict[str, floa
         "p90_us": 1e6 * float(np.percentile(ours, 90)),
         "baseline_p90_us": 1e6 * float(np.percentile(theirs, 90)),
         "sqp_median_us": 1e6 * float(np.median(full_times)),
+        "sqp_no_risk_median_us": 1e6 * float(np.median(no_risk_times)),
         "sqp_iterations": full.config.sqp_iterations,
         "admm_iterations_median": float(np.median(ours_iter)),
         "baseline_admm_iterations_median": float(np.median(theirs_iter)),

@@ -109,6 +109,9 @@ class OptimizerConfig:
             linearisation point (constant speed) is usually far from the answer [-].
         sqp_tol_m: stop iterating once no position moved more than this between iterations, or once
             the trust region is smaller than this [m].
+        sqp_cost_rtol: with risk, stop iterating once an iterate changes the exact cost by no more than
+            this fraction of the best one: OSQP's relative tolerance, below which cost differences are
+            solver noise [-].
         trust_region_m: trust-region radius Delta on |s_i - s_bar_i| for problems with risk, from the
             second QP of a solve on: about what the ego covers in 1 s at 10 m/s, and of the size of the
             features of a risk profile along the path (a 0.5 m-cell map smoothed over metres) [m].
@@ -146,6 +149,7 @@ class OptimizerConfig:
     sqp_iterations: int = 3
     sqp_iterations_cold: int = 10
     sqp_tol_m: float = 1e-3
+    sqp_cost_rtol: float = 1e-4
     trust_region_m: float = 10.0
     trust_region_shrink: float = 0.25
     eps_abs: float = 1e-4
@@ -165,7 +169,8 @@ class OptimizerConfig:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"OptimizerConfig.{name}: must be an integer >= 1, got {value!r}")
         positive = ("dt_s", "v_max_mps", "a_max_mps2", "reach_accel_mps2", "collision_scale_m", "sqp_tol_m",
-                    "trust_region_m", "eps_abs", "eps_rel", "bound_tol_mps", "bound_tol_mps2", "bound_tol_m")
+                    "sqp_cost_rtol", "trust_region_m", "eps_abs", "eps_rel", "bound_tol_mps", "bound_tol_mps2",
+                    "bound_tol_m")
         non_negative = ("w_smooth", "w_reach", "w_risk", "w_collision", "safety_margin_m",
                         "collision_exponent_max")
         negative = ("a_min_mps2", "a_comfort_mps2", "reach_decel_mps2")
@@ -707,18 +712,20 @@ class SpeedOptimizer:
             cost = float(profile_buf[-1])
             costs.append(cost)
             moved_m = float(np.abs(s_new - s_bar).max())
+            # A change in C below sqp_cost_rtol is at the QP's own accuracy: the loop has settled.
+            settled = best is not None and abs(cost - best_cost) <= cfg.sqp_cost_rtol * abs(best_cost)
             if cost < best_cost:
                 best = (x, np.array(result.y), status)
                 best_profile, best_cost, best_iteration = profile_buf.copy(), cost, iterations
                 best_risk = p_risk.copy()
                 profile_is_best = True
-                if moved_m <= cfg.sqp_tol_m:
+                if settled or moved_m <= cfg.sqp_tol_m:
                     break
                 s_bar = s_new
             else:  # the region shrinks below the rejected step (the first QP's step is unbounded)
                 rejected += 1
                 radius = cfg.trust_region_shrink * min(radius, moved_m)
-                if best is None or radius <= cfg.sqp_tol_m:
+                if best is None or settled or radius <= cfg.sqp_tol_m:
                     break
                 p_risk[:] = best_risk  # linearise at the best plan again, in a smaller region
 
