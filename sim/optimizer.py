@@ -328,7 +328,8 @@ class SpeedSolution:
         status: one of :data:`STATUSES`; "fallback_*" means the braking profile was returned.
         ok: True when the profile is an optimizer solution that satisfies every bound.
         solve_time_s: wall time of the whole ``solve`` call [s].
-        iterations: SQP iterations whose QP solution was accepted [-].
+        iterations: SQP iterations whose QP solution was finite and within every bound (with risk, the
+            trust region may then still reject it) [-].
         admm_iterations: OSQP iterations summed over the SQP iterations [-].
         cost: the paper's cost C of the returned profile, with the exact exp term [-].
         iterate_costs: (iterations,) float64 [-] exact cost C of each QP iterate within every bound, in

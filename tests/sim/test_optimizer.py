@@ -385,3 +385,190 @@ def test_obstacles_behind_the_ego_or_off_the_path_are_ignored(optimizer):
     obstacles[1, 20:] = 45.0  # on the path ahead from step 21: now it matters
     optimizer.reset()
     assert optimizer.solve(replace(base, obstacle_s_m=obstacles)).v_mps[-1] < plain.v_mps[-1] - 1.0
+
+
+# ------------------------------------------------------------------------------------------------------
+# The safeguarded SQP (trust region, lowest exact cost) and the time-indexed risk R(s, t).
+
+FINE_S_M = np.round(np.arange(0.0, 300.01, 0.1), 6)  # (M,) [m] a 0.1 m grid, so a band has sharp edges
+RISK_CASES = {
+    "band": ((FINE_S_M >= 30.0) & (FINE_S_M <= 45.0)).astype(float),  # (M,) [-] R = 1 on [30, 45] m
+    "bump": np.exp(-0.5 * ((FINE_S_M - 37.5) / 4.0) ** 2),  # (M,) [-] Gaussian, sigma 4 m
+}
+# Issue 8's cases: w_risk = 5, v0 = 10 m/s, cold start. Plain SQP alternated there between about 500-600
+# and 9,200 (band) and ended at 1,039 against 459 at 3 iterations (bump), returning its last iterate.
+RISK_CASE_CONFIG = replace(CONFIG, w_risk=5.0)
+
+
+def risk_case_problem(values: np.ndarray) -> SpeedProblem:
+    return SpeedProblem(s0_m=0.0, v0_mps=10.0, path_length_m=1000.0, desired_speed_mps=12.0,
+                        risk_s_m=FINE_S_M, risk_values=values)
+
+
+@pytest.mark.parametrize("case", sorted(RISK_CASES))
+def test_risk_case_returns_its_lowest_cost_iterate_and_settles(case):
+    problem = risk_case_problem(RISK_CASES[case])
+    solution = SpeedOptimizer(RISK_CASE_CONFIG).solve(problem)  # cold: sqp_iterations_cold = 10
+    assert solution.ok and solution.iterations >= 2
+    costs = solution.iterate_costs
+    assert costs.shape == (solution.iterations,)
+    assert np.all(solution.cost <= costs)  # never above any iterate, the best one included
+    assert solution.best_iteration == int(np.argmin(costs)) + 1
+    assert solution.cost == costs[solution.best_iteration - 1]
+    assert solution.cost < 0.8 * costs[0]  # and the loop improved on plain SQP's first plan
+    # The exact cost of the returned profile (R at its own positions).
+    v_prev = np.concatenate(([problem.v0_mps], solution.v_mps[:-1]))
+    assert_within_bounds(solution, problem, RISK_CASE_CONFIG)
+    risk_cost = RISK_CASE_CONFIG.w_risk * np.sum(problem.risk_at(solution.s_m) * solution.v_mps**2)
+    assert risk_cost <= solution.cost
+    assert RISK_CASE_CONFIG.w_smooth * np.sum((solution.v_mps - v_prev) ** 2) <= solution.cost
+    # Settled within the budget: a six times larger budget stops by itself and gains under 1 %.
+    long = SpeedOptimizer(replace(RISK_CASE_CONFIG, sqp_iterations_cold=60)).solve(problem)
+    assert long.iterations < 60
+    assert long.cost <= solution.cost
+    assert solution.cost <= 1.01 * long.cost
+    # The accepted iterates' costs only go down (no oscillation).
+    accepted = [costs[0]]
+    for cost in long.iterate_costs[1:]:
+        if cost < accepted[-1]:
+            accepted.append(cost)
+    assert long.cost == accepted[-1]
+
+
+def test_band_is_approached_not_driven_through():
+    solution = SpeedOptimizer(RISK_CASE_CONFIG).solve(risk_case_problem(RISK_CASES["band"]))
+    in_band = (solution.s_m >= 30.0) & (solution.s_m <= 45.0)
+    assert not np.any(in_band & (solution.v_mps > 2.0))  # plain SQP's last iterate crossed at ~12 m/s
+
+
+def test_warm_started_drive_with_risk_never_returns_worse_than_its_iterates():
+    optimizer = SpeedOptimizer(CONFIG)
+    _, _, solutions, _ = drive(optimizer, crossing_drive_problem, steps=40)
+    for solution in solutions:
+        assert solution.ok
+        assert np.all(solution.cost <= solution.iterate_costs)
+        assert 0 <= solution.best_iteration <= solution.iterations
+        assert solution.rejected_iterations <= solution.iterations
+
+
+def test_time_indexed_risk_only_late_in_the_horizon_slows_the_ego_less_early():
+    # Risk on [5, 25] m, which the ego passes in the first 2 s at 10 m/s.
+    near = ((FINE_S_M >= 5.0) & (FINE_S_M <= 25.0)).astype(float)  # (M,) [-]
+    t_s = CONFIG.dt_s * np.arange(1, K + 1)  # (K,) [s]
+    always = np.tile(near, (K, 1))  # (K, M)
+    late = np.where((t_s >= 3.0)[:, None], near[None, :], 0.0)  # (K, M): only from t = 3 s, when passed
+
+    def plan(values):
+        problem = SpeedProblem(s0_m=0.0, v0_mps=10.0, path_length_m=1000.0, desired_speed_mps=10.0,
+                               risk_s_m=FINE_S_M, risk_values=values)
+        solution = SpeedOptimizer(CONFIG).solve(problem)
+        assert solution.ok
+        return solution
+
+    no_risk, with_always, with_late = plan(np.zeros_like(near)), plan(always), plan(late)
+    early = t_s <= 2.0
+    assert with_always.v_mps[early].mean() < no_risk.v_mps[early].mean() - 1.0  # the risk slows it
+    assert with_late.v_mps[early].mean() > with_always.v_mps[early].mean() + 1.0
+    np.testing.assert_allclose(with_late.v_mps, no_risk.v_mps, atol=0.1)  # passed before the risk is there
+
+
+def test_identical_rows_match_the_one_dimensional_risk():
+    problem = crossing_drive_problem(20.0, 11.0, 20)
+    tiled = replace(problem, risk_values=np.tile(RISK_BUMP, (K, 1)))
+    s_m = np.linspace(-5.0, 320.0, K)  # (K,) [m], past both ends of the grid
+    np.testing.assert_allclose(tiled.risk_at(s_m), problem.risk_at(s_m), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(problem.risk_at(s_m), np.interp(s_m, RISK_S_M, RISK_BUMP))
+    one_d, two_d = SpeedOptimizer(CONFIG).solve(problem), SpeedOptimizer(CONFIG).solve(tiled)
+    np.testing.assert_allclose(two_d.v_mps, one_d.v_mps, atol=1e-6)
+    np.testing.assert_allclose(two_d.cost, one_d.cost, rtol=1e-9)
+
+
+def test_time_indexed_risk_reads_one_row_per_step():
+    rows = np.arange(K, dtype=float)[:, None] * np.array([[1.0, 2.0]])  # (K, 2): row k - 1 is [k-1, 2(k-1)]
+    problem = SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0,
+                           risk_s_m=np.array([0.0, 10.0]), risk_values=rows)
+    assert problem.horizon_steps() == K
+    np.testing.assert_allclose(problem.risk_at(np.full(K, 5.0)), 1.5 * np.arange(K))
+    with pytest.raises(ValueError, match=r"risk_at: expected s_m of shape \(40,\)"):
+        problem.risk_at(np.zeros(3))
+
+
+def test_risk_shapes_are_validated():
+    base = {"s0_m": 0.0, "v0_mps": 1.0, "path_length_m": 50.0, "desired_speed_mps": 5.0}
+    grid = np.array([0.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"risk_values: expected shape \(M,\) or \(K, M\) with M = 3"):
+        SpeedProblem(**base, risk_s_m=grid, risk_values=np.zeros(4))
+    with pytest.raises(ValueError, match=r"got \(10, 4\)"):
+        SpeedProblem(**base, risk_s_m=grid, risk_values=np.zeros((10, 4)))
+    with pytest.raises(ValueError, match=r"got \(2, 10, 3\)"):
+        SpeedProblem(**base, risk_s_m=grid, risk_values=np.zeros((2, 10, 3)))
+    with pytest.raises(ValueError, match="horizon lengths disagree"):
+        SpeedProblem(**base, risk_s_m=grid, risk_values=np.zeros((12, 3)), stop_s_m=np.full(10, 30.0))
+    with pytest.raises(ValueError, match=r"must be >= 0, got -0.5 at index \(4, 2\)"):
+        values = np.zeros((10, 3))
+        values[4, 2] = -0.5
+        SpeedProblem(**base, risk_s_m=grid, risk_values=values)
+    with pytest.raises(ValueError, match=r"risk_values: holds NaN"):
+        SpeedProblem(**base, risk_s_m=grid, risk_values=np.full((10, 3), np.nan))
+    with pytest.raises(ValueError, match=r"element 2 \(1.0\) follows 2.0"):
+        SpeedProblem(**base, risk_s_m=np.array([0.0, 2.0, 1.0]), risk_values=np.zeros(3))
+    with pytest.raises(ValueError, match="12 horizon steps, the optimizer 10"):
+        SpeedOptimizer(replace(CONFIG, horizon_steps=10)).solve(
+            SpeedProblem(**base, risk_s_m=grid, risk_values=np.zeros((12, 3))))
+    with pytest.raises(ValueError, match="trust_region_shrink"):
+        OptimizerConfig(trust_region_shrink=1.0)
+    with pytest.raises(ValueError, match="trust_region_m"):
+        OptimizerConfig(trust_region_m=0.0)
+
+
+# Stored run of the optimizer before the trust region and R(s, t) (commit 47ab574): without risk the
+# loop must give the same plans. (cost, v_1, v_K, s_K, SQP iterations, ADMM iterations), cold solves.
+NO_RISK_BEFORE = {
+    "free": (23.614649384300446, 5.1764016136308095, 8.148619919675173, 28.85159711198543, 1, 75),
+    "blocked": (126.22817065954868, 10.038555561568254, 7.713939743681012, 46.54338785923213, 7, 250),
+    "crossing": (126.2281702552608, 10.038555563998633, 7.7139397309164925, 36.543387861649, 7, 250),
+    "stop_line": (91.75973238042465, 11.865657157277864, 6.124451146549732, 34.99881243773399, 1, 475),
+    "warm_drive": (172.53701646075945, 11.051294197620107, 6.933635101584915, 56.683809657743765, 3, 75),
+}
+
+
+def no_risk_problems() -> dict[str, SpeedProblem]:
+    t_s = CONFIG.dt_s * np.arange(1, K + 1)  # (K,) [s]
+    crossing = np.where((t_s >= 2.0) & (t_s <= 5.0), 40.0, np.nan)[None, :]  # (1, K)
+    return {
+        "free": SpeedProblem(s0_m=0.0, v0_mps=5.0, path_length_m=1000.0, desired_speed_mps=12.0,
+                             speed_limit_mps=15.0),
+        "blocked": SpeedProblem(s0_m=10.0, v0_mps=10.0, path_length_m=1000.0, desired_speed_mps=12.0,
+                                obstacle_s_m=np.full((1, K), 50.0)),
+        "crossing": SpeedProblem(s0_m=0.0, v0_mps=10.0, path_length_m=1000.0, desired_speed_mps=12.0,
+                                 speed_limit_mps=13.0, obstacle_s_m=crossing),
+        "stop_line": SpeedProblem(s0_m=0.0, v0_mps=12.0, path_length_m=1000.0, desired_speed_mps=12.0,
+                                  stop_s_m=np.full(K, 35.0)),
+    }
+
+
+def warm_drive_last_solution() -> SpeedSolution:
+    """The 20th warm-started plan of the crossing drive without risk."""
+    return drive(SpeedOptimizer(CONFIG), no_risk_crossing_drive_problem, steps=20)[2][-1]
+
+
+def test_without_risk_the_plans_are_those_of_the_optimizer_before_the_trust_region():
+    optimizer = SpeedOptimizer(CONFIG)
+    solutions = {}
+    for name, problem in no_risk_problems().items():
+        optimizer.reset()
+        solutions[name] = optimizer.solve(problem)
+    solutions["warm_drive"] = warm_drive_last_solution()
+    for name, solution in solutions.items():
+        cost, v_first, v_last, s_last, iterations, admm = NO_RISK_BEFORE[name]
+        got = (solution.cost, solution.v_mps[0], solution.v_mps[-1], solution.s_m[-1])
+        np.testing.assert_allclose(got, (cost, v_first, v_last, s_last), rtol=1e-12, atol=0, err_msg=name)
+        assert (solution.iterations, solution.admm_iterations) == (iterations, admm), name
+        assert solution.best_iteration == solution.iterations and solution.rejected_iterations == 0
+        assert solution.trust_region_m == np.inf and solution.iterate_costs.size == 0
+
+
+def test_solution_still_builds_from_its_original_fields():
+    t_s = np.arange(1, 4) * 0.1
+    solution = SpeedSolution(t_s, t_s, t_s, t_s, "solved", True, 0.0, 1, 10, 1.0)
+    assert solution.best_iteration == -1 and solution.iterate_costs.size == 0
