@@ -654,6 +654,8 @@ class SpeedOptimizer:
                 best_risk = p_risk.copy()
                 s_bar = best[0][k:]
                 profile_is_best = True
+            else:  # not within the bounds now: the first QP linearises at its positions, as without risk
+                p_risk[:] = problem.risk_at(s_bar + s0)
         for it in range(max_iterations):
             # Step 2: convexify at s_bar (R_i at the iterate, exp(-d/L) to second order), update, solve.
             self._p_s_bar[:] = s_bar
