@@ -10,6 +10,7 @@ protocols never need to.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -339,8 +340,6 @@ class Planner(ABC):
         if risk.num_steps != self.horizon_steps:
             raise ValueError(f"risk model {self.risk_model.name}: {risk.num_steps} horizon steps, the planner "
                              f"plans {self.horizon_steps}")
-        import dataclasses
-
         return dataclasses.replace(planner_input, risk=risk)
 
     def plan(self, planner_input: PlannerInput) -> SpeedPlan:
@@ -351,8 +350,7 @@ class Planner(ABC):
         if np.shape(plan.v_mps) != (k,) or not np.all(np.isfinite(plan.v_mps)) or np.any(plan.v_mps < -1e-6):
             raise ValueError(f"planner {self.name}: invalid plan at step {planner_input.step} of "
                              f"{planner_input.scenario_id} (shape {np.shape(plan.v_mps)}, K={k})")
-        return SpeedSolution(plan.t_s, plan.s_m, plan.v_mps, plan.a_mps2, plan.status, plan.ok, elapsed,
-                             plan.iterations, plan.admm_iterations, plan.cost)
+        return dataclasses.replace(plan, solve_time_s=elapsed)  # the whole method's time, not the solver's
 
     @abstractmethod
     def _plan(self, planner_input: PlannerInput) -> SpeedPlan: ...
