@@ -112,3 +112,14 @@ def test_list_shows_the_registries(capsys) -> None:
     out = capsys.readouterr().out
     assert "ttc_min_s" in out and "risk_score" in out and "critical_moments" in out
     assert main(["list", "families"]) == 0 and "left_turn" in capsys.readouterr().out
+
+
+def test_benchmarks_come_from_the_installed_package(capsys) -> None:
+    from sim.cli import _bench_scripts
+
+    scripts = _bench_scripts()
+    assert {"planner", "reader", "risk-field", "visibility", "corpus"} <= set(scripts)
+    assert all(module.startswith("sim.bench.bench_") for module in scripts.values())  # no checkout paths
+    assert main(["list", "benchmarks"]) == 0
+    assert "planner" in capsys.readouterr().out
+    assert main(["bench", "no-such-bench"]) != 0
