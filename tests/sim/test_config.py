@@ -65,7 +65,7 @@ def test_wrong_values_are_refused_naming_the_key(data: dict, message: str) -> No
 def test_a_run_config_file_round_trips_into_the_real_dataclasses(tmp_path) -> None:
     path = tmp_path / "run.toml"
     path.write_text(
-        'methods = ["NOAP", "srq-p"]\n'
+        'methods = ["NOAP", "wc-phantom"]\n'
         "seeds = [0, 1]\n"
         "ttc_cap_s = 50\n"
         "[open_loop]\n"
@@ -80,7 +80,7 @@ def test_a_run_config_file_round_trips_into_the_real_dataclasses(tmp_path) -> No
         'modes = ["log", "constant_velocity"]\n'
         "mode_weights = [2, 1]\n")
     config = load_config(RunConfig, path)
-    assert config.methods == ("noap", "srq-p") and config.seeds == (0, 1) and config.ttc_cap_s == 50.0
+    assert config.methods == ("noap", "wc-phantom") and config.seeds == (0, 1) and config.ttc_cap_s == 50.0
     assert config.open_loop.plan_steps == 40
     risk = config.open_loop.risk
     assert isinstance(risk, LabelConfig) and risk.grid_margin_m == 15.0

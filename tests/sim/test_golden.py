@@ -1,6 +1,7 @@
 """The built-in corpus's Table I rows and step tables are the same as before the make-room refactor.
 
-The golden files (``tests/sim/golden/``) were written from ``riskmap run --method noap srq-p`` on the
+The golden files (``tests/sim/golden/``) were written from ``riskmap run --method noap srq-p`` (the
+worst-case phantom method, now registered as ``wc-phantom``) on the
 built-in corpus before the methods, protocols and executor were reorganised; a change that moves a
 number here is a change of results and must say so (regenerate the files in the same commit, with the
 reason in its message).
@@ -27,7 +28,7 @@ pytestmark = pytest.mark.sumo
 def golden_run(tmp_path_factory):
     corpus = default_corpus(progress=False, cache_dir=tmp_path_factory.mktemp("cache"))
     out = tmp_path_factory.mktemp("golden") / "run"
-    run([str(corpus)], out, RunConfig(methods=("noap", "srq-p")), progress=False, workers=2)
+    run([str(corpus)], out, RunConfig(methods=("noap", "wc-phantom")), progress=False, workers=2)
     return out
 
 

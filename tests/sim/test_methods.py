@@ -74,7 +74,7 @@ def test_protocols_by_name_and_unknown_ones_are_refused_with_the_known_list() ->
 
 
 def test_methods_register_once_and_unknown_names_list_the_known() -> None:
-    assert {"noap", "srq-p"} <= set(PLANNERS)
+    assert {"noap", "wc-phantom"} <= set(PLANNERS)
     with pytest.raises(ValueError, match="registered twice"):
         register_planner("noap")(CrawlPlanner)
     with pytest.raises(KeyError, match=r"known: .*noap"):

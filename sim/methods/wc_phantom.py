@@ -1,11 +1,12 @@
-"""SRQ-P: phantom agents at occlusion boundaries -> dynamic speed limit and stop line (hard constraints).
+"""WC-phantom: worst-case phantom vehicles at occlusion boundaries -> dynamic speed limit and stop line.
 
-The baseline of Park et al. (RA-L 2023, "Simplified Reachability Quantification"), the paper's
-Baseline2 (DESIGN.md section 4). A phantom vehicle is assumed at the occlusion boundary of every lane
-that conflicts with the ego's path; a simplified reachability analysis gives the earliest time it could
-reach the conflict point, and the ego is kept able to stop before that point (a speed limit along the
-path) and is forbidden to pass it (a stop line) while the phantom could be there. There is no risk
-term; the visible-agent collision term of the shared optimizer stays.
+A worst-case phantom method close to Orzechowski et al. (ITSC 2018, "Tackling Occlusions & Limited
+Sensor Range with Set-based Safety Verification"): one phantom vehicle is assumed at the occlusion
+boundary of every lane that conflicts with the ego's path, driving at the lane limit and accelerating
+to a top speed; its earliest arrival at the conflict point gives a stopping-distance speed limit and a
+stop line (hard constraints). There is no risk term; the visible-agent collision term of the shared
+optimizer stays. (It was registered as ``srq-p`` before; it is not Park et al.'s simplified
+reachability quantification, which is ``sim.methods.srqp``.)
 
 Steps (numbered as in the code):
 
@@ -66,13 +67,13 @@ from sim.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
 from sim.optimizer import OptimizerConfig, SpeedProblem
 from sim.path import ReferencePath
 
-__all__ = ["Conflict", "Phantom", "SrqpConfig", "SrqpPlanner", "earliest_arrival_s", "find_conflicts"]
+__all__ = ["Conflict", "Phantom", "WcPhantomConfig", "WcPhantomPlanner", "earliest_arrival_s", "find_conflicts"]
 
 
 
 @dataclass(frozen=True)
-class SrqpConfig:
-    """SRQ-P settings (see the module docstring for the steps they belong to).
+class WcPhantomConfig:
+    """WC-phantom settings (see the module docstring for the steps they belong to).
 
     Attributes:
         conflict_distance_m: step 1, a lane point this close to the ego path is in its corridor [m].
@@ -118,10 +119,10 @@ class SrqpConfig:
                 value = getattr(self, name)
                 number = isinstance(value, int | float | np.number) and not isinstance(value, bool)
                 if not number or not math.isfinite(value) or not test(value):
-                    raise ValueError(f"SrqpConfig.{name}: must be finite and {wanted}, got {value!r}")
+                    raise ValueError(f"WcPhantomConfig.{name}: must be finite and {wanted}, got {value!r}")
         angle = self.min_conflict_angle_rad
         if isinstance(angle, bool) or not isinstance(angle, int | float | np.number) or not 0 <= angle < math.pi / 2:
-            raise ValueError(f"SrqpConfig.min_conflict_angle_rad: must be in [0, pi/2), got {angle!r}")
+            raise ValueError(f"WcPhantomConfig.min_conflict_angle_rad: must be in [0, pi/2), got {angle!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,7 +215,7 @@ def _upstream(road_map: RoadMap, lane: Lane, index: int, max_upstream_m: float) 
     return np.concatenate(points), np.concatenate(distances)
 
 
-def find_conflicts(path: ReferencePath, road_map: RoadMap, config: SrqpConfig) -> list[Conflict]:
+def find_conflicts(path: ReferencePath, road_map: RoadMap, config: WcPhantomConfig) -> list[Conflict]:
     """Step 1: every lane entering the ego path's corridor at an angle, with its upstream points."""
     if not road_map.lanes:
         return []
@@ -246,15 +247,15 @@ def find_conflicts(path: ReferencePath, road_map: RoadMap, config: SrqpConfig) -
     return conflicts
 
 
-@register_planner("srq-p")
-class SrqpPlanner(Planner):
-    """SRQ-P (Park et al., RA-L 2023): the shared optimizer plus phantom-derived hard constraints."""
+@register_planner("wc-phantom")
+class WcPhantomPlanner(Planner):
+    """Worst-case phantoms (after Orzechowski et al. 2018): the shared optimizer plus phantom hard constraints."""
 
-    def __init__(self, optimizer_config: OptimizerConfig | None = None, config: SrqpConfig | None = None) -> None:
+    def __init__(self, optimizer_config: OptimizerConfig | None = None, config: WcPhantomConfig | None = None) -> None:
         super().__init__(optimizer_config)
-        self.config = config or SrqpConfig()
-        if not isinstance(self.config, SrqpConfig):
-            raise ValueError(f"SrqpPlanner: config must be an SrqpConfig, got {type(self.config).__name__}")
+        self.config = config or WcPhantomConfig()
+        if not isinstance(self.config, WcPhantomConfig):
+            raise ValueError(f"WcPhantomPlanner: config must be a WcPhantomConfig, got {type(self.config).__name__}")
         self._conflict_key: tuple[ReferencePath, RoadMap] | None = None
         self._conflicts: list[Conflict] = []
         self._previous_s_m: np.ndarray | None = None

@@ -1,4 +1,4 @@
-"""SRQ-P on tiny hand-built junctions (hidden, visible, none) against NOAP, and on the real WOMD record."""
+"""WC-phantom on tiny hand-built junctions (hidden, visible, none) against NOAP, and on the real WOMD record."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, TrafficSignals
 from sim.methods import PLANNERS, PlannerInput, make_planner
-from sim.methods.srqp import Phantom, SrqpConfig, SrqpPlanner, earliest_arrival_s
+from sim.methods.wc_phantom import Phantom, WcPhantomConfig, WcPhantomPlanner, earliest_arrival_s
 from sim.open_loop import run_open_loop
 from sim.runner import RunConfig, run_episode
 from tests.sim.test_open_loop import STEPS, _scene, _track
@@ -28,16 +28,16 @@ def _junction(occluders: tuple[Occluder, ...]) -> Scenario:
                     tracks=base.tracks, sdc_index=0, road_map=road_map, signals=TrafficSignals.empty(STEPS))
 
 
-def _speeds(scene: Scenario, method: str) -> tuple[np.ndarray, np.ndarray, SrqpPlanner | None]:
+def _speeds(scene: Scenario, method: str) -> tuple[np.ndarray, np.ndarray, WcPhantomPlanner | None]:
     planner = make_planner(method)
     log, _ = run_open_loop(scene, planner, ego_index=0)
     assert log.planner_ok[:-1].all()  # never an infeasible or failed plan
-    return np.linalg.norm(log.ego_vel_mps, axis=1), log.ego_s_m, planner if method == "srq-p" else None
+    return np.linalg.norm(log.ego_vel_mps, axis=1), log.ego_s_m, planner if method == "wc-phantom" else None
 
 
-def test_registry_knows_srqp() -> None:
-    assert PLANNERS["srq-p"] is SrqpPlanner
-    assert isinstance(make_planner("SRQ-P"), SrqpPlanner)
+def test_registry_knows_wc_phantom() -> None:
+    assert PLANNERS["wc-phantom"] is WcPhantomPlanner
+    assert isinstance(make_planner("WC-Phantom"), WcPhantomPlanner)
 
 
 def test_earliest_arrival_accelerates_up_to_the_top_speed() -> None:
@@ -51,18 +51,18 @@ def test_earliest_arrival_accelerates_up_to_the_top_speed() -> None:
 
 def test_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="brake_mps2"):
-        SrqpConfig(brake_mps2=3.0)
+        WcPhantomConfig(brake_mps2=3.0)
     with pytest.raises(ValueError, match="conflict_distance_m"):
-        SrqpConfig(conflict_distance_m=float("nan"))
+        WcPhantomConfig(conflict_distance_m=float("nan"))
     with pytest.raises(ValueError, match="min_conflict_angle_rad"):
-        SrqpConfig(min_conflict_angle_rad=2.0)
+        WcPhantomConfig(min_conflict_angle_rad=2.0)
 
 
 def test_hidden_crossing_lane_slows_the_ego_before_the_junction() -> None:
     scene = _junction((BUILDING,))
     noap, noap_s, _ = _speeds(scene, "noap")
-    srqp, srqp_s, planner = _speeds(scene, "srq-p")
-    # NOAP sees nothing to yield to and drives through; SRQ-P keeps able to stop before the crossing lane.
+    srqp, srqp_s, planner = _speeds(scene, "wc-phantom")
+    # NOAP sees nothing to yield to and drives through; WC-phantom keeps able to stop before the crossing lane.
     assert noap_s[-1] > 60.0
     stop_s = 40.0 - 2.5 - 4.5 / 2
     assert srqp_s.max() <= stop_s + 0.05
@@ -78,7 +78,7 @@ def test_hidden_crossing_lane_slows_the_ego_before_the_junction() -> None:
 def test_visible_empty_crossing_lane_adds_no_constraint() -> None:
     scene = _junction(())
     noap, _, _ = _speeds(scene, "noap")
-    srqp, _, planner = _speeds(scene, "srq-p")
+    srqp, _, planner = _speeds(scene, "wc-phantom")
     np.testing.assert_allclose(srqp, noap, atol=1e-3)
     assert planner is not None and planner._conflicts and planner._conflicts[0].lane_id == 2  # found, not hidden
 
@@ -86,7 +86,7 @@ def test_visible_empty_crossing_lane_adds_no_constraint() -> None:
 def test_free_road_behaves_like_noap() -> None:
     scene = _scene([_track(0.0, 0.0, 8.0, 0.0)], (BUILDING,))  # occluded space but no conflicting lane
     noap, _, _ = _speeds(scene, "noap")
-    srqp, _, planner = _speeds(scene, "srq-p")
+    srqp, _, planner = _speeds(scene, "wc-phantom")
     np.testing.assert_allclose(srqp, noap, atol=1e-3)
     assert planner is not None and not planner._conflicts
 
@@ -94,14 +94,14 @@ def test_free_road_behaves_like_noap() -> None:
 def test_a_committed_ego_is_not_given_an_infeasible_stop_line() -> None:
     """Seen only 8 m ahead, the phantom appears when the ego can no longer stop at a_min: it proceeds."""
 
-    class Recording(SrqpPlanner):
+    class Recording(WcPhantomPlanner):
         def phantoms(self, planner_input: PlannerInput) -> list[Phantom]:
             found = super().phantoms(planner_input)
             seen.extend(found)
             return found
 
     seen: list[Phantom] = []
-    log, _ = run_open_loop(_junction((BUILDING,)), Recording(config=SrqpConfig(lookahead_m=8.0)), ego_index=0)
+    log, _ = run_open_loop(_junction((BUILDING,)), Recording(config=WcPhantomConfig(lookahead_m=8.0)), ego_index=0)
     assert log.planner_ok[:-1].all()
     assert log.ego_s_m[-1] > 60.0  # drove through
     assert seen and not any(p.constrained for p in seen)  # the phantoms were found, and were too late
@@ -110,7 +110,7 @@ def test_a_committed_ego_is_not_given_an_infeasible_stop_line() -> None:
 def test_runs_on_the_womd_record(womd_scenario: Scenario) -> None:
     from sim.open_loop import OpenLoopConfig
 
-    config = RunConfig(methods=("srq-p",), open_loop=OpenLoopConfig(plan_steps=40))
-    row, steps = run_episode(womd_scenario, "srq-p", 0, config)
+    config = RunConfig(methods=("wc-phantom",), open_loop=OpenLoopConfig(plan_steps=40))
+    row, steps = run_episode(womd_scenario, "wc-phantom", 0, config)
     assert row["status"] == "ok", row["traceback"]
     assert steps is not None and row["num_steps"] == 41
