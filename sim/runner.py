@@ -45,6 +45,9 @@ class RunConfig:
         fov: the ego's sensor model, the same for every protocol and method.
         open_loop: the open-loop protocol's settings.
         optimizer: the shared speed optimizer's settings.
+        method_configs: each method's own free parameters, as ``(name, config)`` pairs (a mapping of
+            name -> config or -> table of its fields is accepted); a method of ``methods`` with a
+            ``config_class`` that is not given runs on, and records, its defaults. Stored sorted by name.
     """
 
     protocols: tuple[str, ...] = ("open_loop",)
@@ -54,6 +57,7 @@ class RunConfig:
     fov: FovConfig = field(default_factory=FovConfig)
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    method_configs: Any = ()
 
     def __post_init__(self) -> None:
         for name, kind in (("protocols", str), ("methods", str), ("seeds", int)):
@@ -68,13 +72,51 @@ class RunConfig:
             raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
         if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
             raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
+        object.__setattr__(self, "method_configs", _method_configs(self.method_configs, self.methods))
+
+    def method_config(self, method: str) -> Any:
+        """The config ``method`` runs with (None for a method without one)."""
+        return dict(self.method_configs).get(method.lower())
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        data = {f.name: dataclasses.asdict(getattr(self, f.name)) if dataclasses.is_dataclass(getattr(self, f.name))
+                else getattr(self, f.name) for f in dataclasses.fields(self)}
+        # Each method's free parameters; left out when no method has any, so such configs hash as before.
+        data.pop("method_configs")
+        if self.method_configs:
+            data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
+        return data
 
     @property
     def hash(self) -> str:
         return config_hash(self.to_dict())
+
+
+def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
+    """``RunConfig.method_configs`` as sorted ``(name, config)`` pairs, defaults filled for ``methods``."""
+    from sim.config import from_dict
+
+    pairs = value.items() if isinstance(value, dict) else value
+    if not isinstance(pairs, tuple | list) and not isinstance(value, dict):
+        raise ValueError(f"RunConfig.method_configs: expected a table or (name, config) pairs, got {value!r}")
+    configs: dict[str, Any] = {}
+    for pair in pairs:
+        if not isinstance(pair, tuple | list) or len(pair) != 2 or not isinstance(pair[0], str):
+            raise ValueError(f"RunConfig.method_configs: expected (name, config) pairs, got {pair!r}")
+        name = pair[0].lower()
+        if name not in PLANNERS:
+            raise ValueError(f"RunConfig.method_configs: unknown method {pair[0]!r}; "
+                             f"known: {', '.join(sorted(PLANNERS))}")
+        cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
+        if cls is None:
+            raise ValueError(f"RunConfig.method_configs: method {name!r} has no config")
+        config = from_dict(cls, pair[1], f"method_configs.{name}") if isinstance(pair[1], dict) else pair[1]
+        configs[name] = PLANNERS[name].checked_config(config)  # type: ignore[attr-defined]
+    for name in methods:
+        cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
+        if cls is not None and name not in configs:
+            configs[name] = cls()
+    return tuple(sorted(configs.items()))
 
 
 def scenario_hash(scenario: Scenario) -> str:
@@ -102,7 +144,7 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
     start = time.perf_counter()
     steps = None
     try:
-        planner = make_planner(method, config.optimizer)
+        planner = make_planner(method, config.optimizer, config.method_config(method))
         log, ego = get_protocol(protocol_name).run(scenario, planner, seed, config)
         row.update(ego_id=int(scenario.tracks.ids[ego.ego_index]), ego_reason=ego.reason,
                    hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))

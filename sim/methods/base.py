@@ -309,14 +309,32 @@ class Planner(ABC):
         name: the registry key (set by ``register_planner``).
         risk_model_name: the risk model (``risk.models``) whose ``R(s, t)`` the protocols put into
             ``PlannerInput.risk`` before ``plan``.
+        config_class: the frozen dataclass of the method's own free parameters (None: it has none);
+            the runner records the one in use in the run manifest (``RunConfig.method_configs``).
     """
 
     name: str = ""
     risk_model_name: str = "none"
+    config_class: type | None = None
 
-    def __init__(self, optimizer_config: OptimizerConfig | None = None) -> None:
+    def __init__(self, optimizer_config: OptimizerConfig | None = None, config: Any = None) -> None:
         self.optimizer = SpeedOptimizer(optimizer_config or OptimizerConfig())
         self.risk_model: RiskModel = make_risk_model(self.risk_model_name)
+        self.config = self.checked_config(config)
+
+    @classmethod
+    def checked_config(cls, config: Any) -> Any:
+        """``config``, or the default ``config_class()``; a config of another class raises ValueError."""
+        if cls.config_class is None:
+            if config is not None:
+                raise ValueError(f"planner {cls.name or cls.__name__}: takes no config, got {type(config).__name__}")
+            return None
+        if config is None:
+            return cls.config_class()
+        if not isinstance(config, cls.config_class):
+            raise ValueError(f"planner {cls.name or cls.__name__}: config must be a {cls.config_class.__name__}, "
+                             f"got {type(config).__name__}")
+        return config
 
     @property
     def horizon_steps(self) -> int:
@@ -394,9 +412,12 @@ def unregister_planner(name: str) -> None:
     PLANNERS.pop(name.lower(), None)
 
 
-def make_planner(name: str, optimizer_config: OptimizerConfig | None = None) -> Planner:
-    """A new planner of method ``name``; unknown names raise KeyError listing the known ones."""
+def make_planner(name: str, optimizer_config: OptimizerConfig | None = None, config: Any = None) -> Planner:
+    """A new planner of method ``name`` (with its own ``config``, default its defaults); unknown names raise
+    KeyError listing the known ones."""
     key = name.lower()
     if key not in PLANNERS:
         raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(PLANNERS))}")
-    return PLANNERS[key](optimizer_config)
+    if config is None:
+        return PLANNERS[key](optimizer_config)
+    return PLANNERS[key](optimizer_config, config=config)

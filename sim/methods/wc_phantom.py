@@ -251,11 +251,11 @@ def find_conflicts(path: ReferencePath, road_map: RoadMap, config: WcPhantomConf
 class WcPhantomPlanner(Planner):
     """Worst-case phantoms (after Orzechowski et al. 2018): the shared optimizer plus phantom hard constraints."""
 
+    config_class = WcPhantomConfig
+    config: WcPhantomConfig
+
     def __init__(self, optimizer_config: OptimizerConfig | None = None, config: WcPhantomConfig | None = None) -> None:
-        super().__init__(optimizer_config)
-        self.config = config or WcPhantomConfig()
-        if not isinstance(self.config, WcPhantomConfig):
-            raise ValueError(f"WcPhantomPlanner: config must be a WcPhantomConfig, got {type(self.config).__name__}")
+        super().__init__(optimizer_config, config)
         self._conflict_key: tuple[ReferencePath, RoadMap] | None = None
         self._conflicts: list[Conflict] = []
         self._previous_s_m: np.ndarray | None = None
