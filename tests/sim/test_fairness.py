@@ -1,0 +1,125 @@
+"""Fairness: every registered method gets the same sensor, optimizer, weights, distance and replanning.
+
+DESIGN.md section 4 / issue 13 item 3: the methods differ only in what they add to the shared speed
+optimizer's problem. This runs every registered method under every registered protocol on a tiny
+junction and inspects what each hands the optimizer, field by field, against NOAP's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from scenarios.model import Scenario
+from scenarios.visibility import FovConfig
+from sim.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
+from sim.open_loop import OpenLoopConfig
+from sim.optimizer import OptimizerConfig, SpeedProblem
+from sim.protocols import PROTOCOLS, get_protocol
+from sim.runner import RunConfig
+from tests.sim.test_open_loop import _track
+from tests.sim.test_wc_phantom import BUILDING, _junction
+
+# What a method may add to NOAP's problem (DESIGN.md section 4). A method not listed may add only a
+# risk term, and only if it names a risk model.
+ALLOWED_CHANGES = {
+    "noap": set(),
+    "srq-p": {"speed_limit_mps"},  # the dynamic speed limit (hard bound)
+    "wc-phantom": {"speed_limit_mps", "stop_s_m"},  # phantom speed limit and stop line
+    "opbp": {"obstacle_s_m"},  # predicted occluded agents join the collision term, after the visible rows
+}
+RISK_FIELDS = {"risk_s_m", "risk_values"}
+STEPS = 12
+
+
+def _scene() -> Scenario:
+    """The hidden-crossing junction with a visible car ahead of the ego, so the collision term is used."""
+    scene = _junction((BUILDING,))
+    lead = _track(25.0, 0.0, 5.0, 0.0)
+    tracks = scene.tracks
+    stack = {name: np.concatenate([getattr(tracks, name), value[None]])
+             for name, value in (("xy_m", lead["xy"]), ("yaw_rad", lead["yaw"]), ("vel_mps", lead["vel"]))}
+    more = {name: np.concatenate([getattr(tracks, name), getattr(tracks, name)[:1]])
+            for name in ("z_m", "length_m", "width_m", "height_m", "valid", "object_type")}
+    tracks = dataclasses.replace(tracks, ids=np.arange(tracks.num_agents + 1), **stack, **more)
+    return dataclasses.replace(scene, tracks=tracks)
+
+
+class Inspected:
+    """A planner whose optimizer calls and inputs are recorded (its public solve, wrapped)."""
+
+    def __init__(self, planner: Planner) -> None:
+        self.planner = planner
+        self.problems: list[SpeedProblem] = []
+        self.inputs: list[PlannerInput] = []
+        solve, plan = planner.optimizer.solve, planner.plan
+
+        def recording_solve(problem: SpeedProblem):  # type: ignore[no-untyped-def]
+            self.problems.append(problem)
+            return solve(problem)
+
+        def recording_plan(planner_input: PlannerInput):  # type: ignore[no-untyped-def]
+            self.inputs.append(planner_input)
+            return plan(planner_input)
+
+        planner.optimizer.solve = recording_solve  # type: ignore[method-assign]
+        planner.plan = recording_plan  # type: ignore[method-assign]
+
+
+def _config(protocol: str) -> RunConfig:
+    return RunConfig(protocols=(protocol,), methods=tuple(PLANNERS), fov=FovConfig(num_rays=180, range_m=45.0),
+                     open_loop=OpenLoopConfig(plan_steps=STEPS))
+
+
+@pytest.mark.parametrize("protocol", sorted(PROTOCOLS) or ["open_loop"])
+def test_every_method_runs_in_every_protocol_with_the_shared_sensor_and_optimizer(protocol: str) -> None:
+    config = _config(get_protocol(protocol).name)
+    scene = _scene()
+    for method in PLANNERS:
+        inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
+        log, _ = get_protocol(protocol).run(scene, inspected.planner, 0, config)
+        assert log.planner_ok[:-1].all(), method
+        assert len(inspected.inputs) == log.t_s.shape[0] - 1 >= STEPS - 1, method  # one plan per 0.1 s step
+        np.testing.assert_allclose(np.diff(log.t_s), 0.1, err_msg=method)
+        assert inspected.planner.optimizer.config == config.optimizer == OptimizerConfig(), method
+        assert inspected.planner.optimizer.config.dt_s == 0.1
+        assert all(i.fov.config == config.fov for i in inspected.inputs), method  # the run's sensor, unchanged
+        assert len(inspected.problems) >= len(inspected.inputs), method
+
+
+def test_every_method_hands_the_optimizer_noaps_problem_plus_only_its_own_term() -> None:
+    """The same planning instant to every method: its problem differs from NOAP's only where allowed."""
+    config = _config("open_loop")
+    scene = _scene()
+    reference = Inspected(make_planner("noap", config.optimizer))
+    get_protocol("open_loop").run(scene, reference.planner, 0, config)
+    for step in (0, STEPS // 2):
+        planner_input = reference.inputs[step]
+        assert planner_input.visible.num_agents >= 1  # the lead car is seen: the collision term is in use
+        noap_problem = reference.problems[[p.s0_m for p in reference.problems].index(planner_input.s_m)]
+        # The distance definition: NOAP's obstacles are the shared path-occupancy of the visible agents.
+        expected = path_occupancy_s(planner_input.path, planner_input.predicted, planner_input.s_m,
+                                    planner_input.ego_length_m, planner_input.ego_width_m)
+        np.testing.assert_array_equal(noap_problem.obstacle_s_m, expected)
+        for method in PLANNERS:
+            inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
+            inspected.planner.plan(inspected.planner.estimate_risk(planner_input))
+            problem = inspected.problems[0]
+            allowed = ALLOWED_CHANGES.get(method, RISK_FIELDS if inspected.planner.risk_model_name != "none"
+                                          else set())
+            for f in dataclasses.fields(SpeedProblem):
+                if f.name.startswith("_") or f.name in allowed:
+                    continue
+                a, b = getattr(problem, f.name), getattr(noap_problem, f.name)
+                if a is None or b is None:
+                    assert a is b, (method, f.name)
+                else:
+                    np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"{method}: {f.name}")
+            if "obstacle_s_m" in allowed and problem.obstacle_s_m is not None:
+                visible = noap_problem.obstacle_s_m.shape[0]
+                np.testing.assert_array_equal(problem.obstacle_s_m[:visible], noap_problem.obstacle_s_m,
+                                              err_msg=f"{method}: the visible agents' rows")
+            if "speed_limit_mps" in allowed:  # a limit may only tighten NOAP's
+                assert np.all(np.asarray(problem.speed_limit_mps) <= noap_problem.speed_limit_mps + 1e-12), method
