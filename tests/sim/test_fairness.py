@@ -34,6 +34,11 @@ RISK_FIELDS = {"risk_s_m", "risk_values"}
 STEPS = 12
 
 
+def _methods() -> list[str]:
+    """The registered methods of the package (tests may register their own, which need not be fair)."""
+    return [name for name, cls in PLANNERS.items() if cls.__module__.startswith("sim.methods.")]
+
+
 def _scene() -> Scenario:
     """The hidden-crossing junction with a visible car ahead of the ego, so the collision term is used."""
     scene = _junction((BUILDING,))
@@ -69,7 +74,7 @@ class Inspected:
 
 
 def _config(protocol: str) -> RunConfig:
-    return RunConfig(protocols=(protocol,), methods=tuple(PLANNERS), fov=FovConfig(num_rays=180, range_m=45.0),
+    return RunConfig(protocols=(protocol,), methods=tuple(_methods()), fov=FovConfig(num_rays=180, range_m=45.0),
                      open_loop=OpenLoopConfig(plan_steps=STEPS))
 
 
@@ -77,7 +82,7 @@ def _config(protocol: str) -> RunConfig:
 def test_every_method_runs_in_every_protocol_with_the_shared_sensor_and_optimizer(protocol: str) -> None:
     config = _config(get_protocol(protocol).name)
     scene = _scene()
-    for method in PLANNERS:
+    for method in _methods():
         inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
         log, _ = get_protocol(protocol).run(scene, inspected.planner, 0, config)
         assert log.planner_ok[:-1].all(), method
@@ -103,7 +108,7 @@ def test_every_method_hands_the_optimizer_noaps_problem_plus_only_its_own_term()
         expected = path_occupancy_s(planner_input.path, planner_input.predicted, planner_input.s_m,
                                     planner_input.ego_length_m, planner_input.ego_width_m)
         np.testing.assert_array_equal(noap_problem.obstacle_s_m, expected)
-        for method in PLANNERS:
+        for method in _methods():
             inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
             inspected.planner.plan(inspected.planner.estimate_risk(planner_input))
             problem = inspected.problems[0]
