@@ -1,4 +1,4 @@
-"""SRQ-P on tiny hand-built junctions (hidden, visible, none) against NOAP, and on the real WOMD record."""
+"""SRQ-P (reachable mass -> speed limit) on tiny hand-built junctions, in the runner, and on the WOMD record."""
 
 from __future__ import annotations
 
@@ -7,109 +7,125 @@ import math
 import numpy as np
 import pytest
 
-from scenarios.model import Lane, Occluder, RoadMap, Scenario, TrafficSignals
-from sim.methods import PLANNERS, PlannerInput, make_planner
-from sim.methods.srqp import Phantom, SrqpConfig, SrqpPlanner, earliest_arrival_s
-from sim.open_loop import run_open_loop
+from risk.srq import SrqConfig
+from scenarios.model import Occluder, Scenario
+from sim.methods import PLANNERS, make_planner
+from sim.methods.srqp import SrqpPlanner, SrqpState
+from sim.open_loop import OpenLoopConfig, run_open_loop
 from sim.runner import RunConfig, run_episode
-from tests.sim.test_open_loop import STEPS, _scene, _track
-
-# A building on the ego's right before the junction at x = 40 (the crossing lane runs north there).
-BUILDING = Occluder(9, np.array([[20.0, -40.0], [36.0, -40.0], [36.0, -4.0], [20.0, -4.0]]))
+from tests.sim.test_open_loop import _track
+from tests.sim.test_wc_phantom import _junction
 
 
-def _junction(occluders: tuple[Occluder, ...]) -> Scenario:
-    """The ego drives east at 8 m/s along y = 0; an empty northbound lane crosses at x = 40."""
-    base = _scene([_track(0.0, 0.0, 8.0, 0.0)], occluders, scenario_id="junction")
-    y = np.arange(-60.0, 60.5, 0.5)
-    crossing = Lane(2, np.column_stack([np.full(y.shape, 40.0), y, np.zeros(y.shape)]), speed_limit_mph=25.0)
-    road_map = RoadMap(lanes=(*base.road_map.lanes, crossing), occluders=occluders)
-    return Scenario(scenario_id=base.scenario_id, timestamps_s=base.timestamps_s, current_index=base.current_index,
-                    tracks=base.tracks, sdc_index=0, road_map=road_map, signals=TrafficSignals.empty(STEPS))
+class Recording(SrqpPlanner):
+    """SRQ-P that keeps every decision's state."""
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.states: list[SrqpState] = []
+
+    def assess(self, planner_input):  # type: ignore[no-untyped-def]
+        state = super().assess(planner_input)
+        self.states.append(state)
+        return state
 
 
-def _speeds(scene: Scenario, method: str) -> tuple[np.ndarray, np.ndarray, SrqpPlanner | None]:
-    planner = make_planner(method)
-    log, _ = run_open_loop(scene, planner, ego_index=0)
-    assert log.planner_ok[:-1].all()  # never an infeasible or failed plan
-    return np.linalg.norm(log.ego_vel_mps, axis=1), log.ego_s_m, planner if method == "srq-p" else None
+def _building(top_y_m: float) -> Occluder:
+    """A building on the ego's right before the crossing at x = 40, its north face at ``top_y_m``."""
+    return Occluder(9, np.array([[20.0, -40.0], [36.0, -40.0], [36.0, top_y_m], [20.0, top_y_m]]))
 
 
-def test_registry_knows_srqp() -> None:
-    assert PLANNERS["srq-p"] is SrqpPlanner
-    assert isinstance(make_planner("SRQ-P"), SrqpPlanner)
-
-
-def test_earliest_arrival_accelerates_up_to_the_top_speed() -> None:
-    # 2 m/s^2 from 10 to 14 m/s takes 2 s and 24 m; the remaining 76 m at 14 m/s take 76 / 14 s.
-    np.testing.assert_allclose(earliest_arrival_s(100.0, 10.0, 2.0, 14.0), 2.0 + 76.0 / 14.0)
-    np.testing.assert_allclose(earliest_arrival_s(21.0, 10.0, 2.0, 14.0), (math.sqrt(184.0) - 10.0) / 2.0)
-    np.testing.assert_allclose(earliest_arrival_s(30.0, 15.0, 2.0, 14.0), 2.0)  # already above the top speed
-    assert earliest_arrival_s(0.0, 0.0, 0.0, 14.0) == 0.0
-    assert earliest_arrival_s(5.0, 0.0, 0.0, 14.0) == math.inf
-
-
-def test_config_rejects_bad_values() -> None:
-    with pytest.raises(ValueError, match="brake_mps2"):
-        SrqpConfig(brake_mps2=3.0)
-    with pytest.raises(ValueError, match="conflict_distance_m"):
-        SrqpConfig(conflict_distance_m=float("nan"))
-    with pytest.raises(ValueError, match="min_conflict_angle_rad"):
-        SrqpConfig(min_conflict_angle_rad=2.0)
-
-
-def test_hidden_crossing_lane_slows_the_ego_before_the_junction() -> None:
-    scene = _junction((BUILDING,))
-    noap, noap_s, _ = _speeds(scene, "noap")
-    srqp, srqp_s, planner = _speeds(scene, "srq-p")
-    # NOAP sees nothing to yield to and drives through; SRQ-P keeps able to stop before the crossing lane.
-    assert noap_s[-1] > 60.0
-    stop_s = 40.0 - 2.5 - 4.5 / 2
-    assert srqp_s.max() <= stop_s + 0.05
-    assert np.all(srqp <= noap + 0.05)  # a stop line reshapes the first steps slightly
-    assert srqp.mean() < noap.mean() - 2.0
-    # From 10 m before the line the ego is at most as fast as it could stop from at 3 m/s^2.
-    near = srqp_s > stop_s - 10.0
-    assert near.any()
-    assert np.all(srqp[near] <= np.sqrt(2 * 3.0 * np.maximum(stop_s - srqp_s[near], 0.0)) + 0.6)
-    assert planner is not None and planner.last_phantoms and planner.last_phantoms[0].lane_id == 2
-
-
-def test_visible_empty_crossing_lane_adds_no_constraint() -> None:
-    scene = _junction(())
-    noap, _, _ = _speeds(scene, "noap")
-    srqp, _, planner = _speeds(scene, "srq-p")
-    np.testing.assert_allclose(srqp, noap, atol=1e-3)
-    assert planner is not None and planner._conflicts and planner._conflicts[0].lane_id == 2  # found, not hidden
-
-
-def test_free_road_behaves_like_noap() -> None:
-    scene = _scene([_track(0.0, 0.0, 8.0, 0.0)], (BUILDING,))  # occluded space but no conflicting lane
-    noap, _, _ = _speeds(scene, "noap")
-    srqp, _, planner = _speeds(scene, "srq-p")
-    np.testing.assert_allclose(srqp, noap, atol=1e-3)
-    assert planner is not None and not planner._conflicts
-
-
-def test_a_committed_ego_is_not_given_an_infeasible_stop_line() -> None:
-    """Seen only 8 m ahead, the phantom appears when the ego can no longer stop at a_min: it proceeds."""
-
-    class Recording(SrqpPlanner):
-        def phantoms(self, planner_input: PlannerInput) -> list[Phantom]:
-            found = super().phantoms(planner_input)
-            seen.extend(found)
-            return found
-
-    seen: list[Phantom] = []
-    log, _ = run_open_loop(_junction((BUILDING,)), Recording(config=SrqpConfig(lookahead_m=8.0)), ego_index=0)
+def _drive(scene: Scenario, steps: int = 80) -> tuple[Recording, np.ndarray, np.ndarray]:
+    planner = Recording()
+    log, _ = run_open_loop(scene, planner, ego_index=0, config=OpenLoopConfig(plan_steps=steps))
     assert log.planner_ok[:-1].all()
-    assert log.ego_s_m[-1] > 60.0  # drove through
-    assert seen and not any(p.constrained for p in seen)  # the phantoms were found, and were too late
+    return planner, np.linalg.norm(log.ego_vel_mps, axis=1), log.ego_s_m
+
+
+def test_registered_with_its_config() -> None:
+    assert PLANNERS["srq-p"] is SrqpPlanner
+    planner = make_planner("SRQ-P", config=SrqConfig(horizon_s=3.0))
+    assert isinstance(planner, SrqpPlanner) and planner.config.horizon_s == 3.0
+    with pytest.raises(ValueError, match="SrqConfig"):
+        make_planner("srq-p", config=OpenLoopConfig())
+
+
+def test_speed_limit_falls_as_the_occlusion_boundary_nears_the_conflict_point() -> None:
+    risks, limits, boundaries = [], [], []
+    for top in (-22.0, -16.0, -12.0, -8.0, -4.0):  # the building's face, ever nearer the ego's path
+        planner, _, _ = _drive(_junction((_building(top),)), steps=1)
+        state = planner.states[0]
+        (interval,) = state.intervals[2]  # one unseen interval on the crossing lane, ending at the boundary
+        risks.append(state.risk)
+        limits.append(state.speed_limit_mps)
+        boundaries.append(interval[1])
+    assert np.all(np.diff(boundaries) > 0)  # the boundary moves towards the conflict point (u = 0) ...
+    assert np.all(np.diff(risks) > 0)  # ... the reachable mass grows ...
+    assert np.all(np.diff(limits) < 0)  # ... and the limit falls
+    assert limits[0] < 6.0 and limits[-1] == 1.0
+
+
+def test_phantoms_vanish_when_the_view_clears() -> None:
+    # No occluder: the crossing lane's far upstream end is beyond the 50 m range at first (unseen, so
+    # phantoms); driving on brings all of it into view and the phantoms, the risk and the limit go.
+    planner, srqp, _ = _drive(_junction(()))
+    risks = np.array([s.risk for s in planner.states])
+    assert risks[0] > 0.2 and math.isfinite(planner.states[0].speed_limit_mps)
+    cleared = int(np.argmax(risks == 0.0))
+    assert cleared > 0 and np.all(risks[cleared:] == 0.0)
+    assert all(not s.intervals and s.speed_limit_mps == math.inf for s in planner.states[cleared:])
+    # Starting where all of it is in view, SRQ-P plans exactly as NOAP.
+    scene = _junction(())
+    near = _drive(_scene_from(scene, x0_m=25.0))[1]
+    noap, _ = _noap(_scene_from(scene, x0_m=25.0))
+    np.testing.assert_allclose(near, noap, atol=1e-9)
+    assert srqp[0] == noap[0]
+
+
+def _scene_from(scene: Scenario, x0_m: float) -> Scenario:
+    import dataclasses
+
+    track = _track(x0_m, 0.0, 8.0, 0.0)
+    tracks = dataclasses.replace(scene.tracks, xy_m=track["xy"][None], yaw_rad=track["yaw"][None],
+                                 vel_mps=track["vel"][None])
+    return dataclasses.replace(scene, tracks=tracks)
+
+
+def _noap(scene: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    log, _ = run_open_loop(scene, make_planner("noap"), ego_index=0)
+    return np.linalg.norm(log.ego_vel_mps, axis=1), log.ego_s_m
+
+
+def test_hidden_crossing_lane_holds_the_ego_to_the_limit_with_comfortable_braking() -> None:
+    planner, srqp, _ = _drive(_junction((_building(-4.0),)))
+    noap, _ = _noap(_junction((_building(-4.0),)))
+    limits = np.array([s.speed_limit_mps for s in planner.states])
+    assert np.all(limits == 1.0)  # risk above the high threshold throughout
+    assert np.all(srqp <= noap + 1e-6) and srqp[-1] <= 1.0 + 1e-6
+    # The bound ramps down from the current speed at a_comfort (3 m/s^2): never a harder stop than that.
+    assert np.all(np.diff(srqp) >= -3.0 * 0.1 - 5e-3)  # within the solver tolerance
+
+
+def test_run_config_records_the_config_and_the_runner_uses_it() -> None:
+    config = RunConfig(methods=("noap", "srq-p"))
+    recorded = config.to_dict()["method_configs"]
+    assert set(recorded) == {"srq-p"}
+    assert recorded["srq-p"]["phantom_max_speed_mps"] == 10.0 and recorded["srq-p"]["risk_high"] == 50.0
+    assert "method_configs" not in RunConfig(methods=("noap",)).to_dict()  # old configs hash as before
+    custom = RunConfig(methods=("srq-p",), method_configs={"srq-p": {"speed_min_mps": 2.0}},
+                       open_loop=OpenLoopConfig(plan_steps=40))
+    assert custom.method_config("srq-p") == SrqConfig(speed_min_mps=2.0) and custom.hash != RunConfig(
+        methods=("srq-p",), open_loop=OpenLoopConfig(plan_steps=40)).hash
+    with pytest.raises(ValueError, match="unknown key"):
+        RunConfig(methods=("srq-p",), method_configs={"srq-p": {"no_such_field": 1.0}})
+    with pytest.raises(ValueError, match="has no config"):
+        RunConfig(methods=("noap",), method_configs={"noap": {}})
+    row, _ = run_episode(_junction((_building(-4.0),)), "srq-p", 0, custom)
+    assert row["status"] == "ok", row["traceback"]
+    assert row["max_decel_mps2"] <= 3.0 + 0.05
 
 
 def test_runs_on_the_womd_record(womd_scenario: Scenario) -> None:
-    from sim.open_loop import OpenLoopConfig
-
     config = RunConfig(methods=("srq-p",), open_loop=OpenLoopConfig(plan_steps=40))
     row, steps = run_episode(womd_scenario, "srq-p", 0, config)
     assert row["status"] == "ok", row["traceback"]
