@@ -197,7 +197,7 @@ class EgoFrameMap:
             lane_ids=np.array([lane.id for lane in road_map.lanes], np.int64),
             lane_types=np.array([int(lane.lane_type) for lane in road_map.lanes], np.int64),
             lanes_xy_m=tuple(frame(lane.xy_m) for lane in road_map.lanes),
-            road_edges_xy_m=tuple(frame(edge.xy_m) for edge in road_map.road_edges),
+            road_edges_xy_m=tuple(frame(edge.xyz_m) for edge in road_map.road_edges),
             occluders_xy_m=tuple(frame(o.polygon_m) for o in road_map.occluders))
 
 

@@ -52,7 +52,10 @@ def test_a_toy_method_runs_through_the_runner_in_every_protocol(tmp_path) -> Non
     with_agent = next(p for p in SEEN if p.scenario_id == "toy-0")
     assert with_agent.visible.num_agents == 1
     np.testing.assert_allclose(with_agent.visible.xy_m[0], [30.0, 3.0])
-    assert with_agent.ego_frame_map.lanes_xy_m[0].shape[1] == 2
+    ego_map = with_agent.ego_frame_map
+    assert ego_map.lanes_xy_m[0].shape[1] == 2
+    assert len(ego_map.road_edges_xy_m) == len(with_agent.road_map.road_edges)
+    assert len(ego_map.occluders_xy_m) == len(with_agent.road_map.occluders)
 
 
 def test_a_toy_method_runs_through_the_cli(tmp_path, capsys) -> None:
@@ -79,3 +82,19 @@ def test_methods_register_once_and_unknown_names_list_the_known() -> None:
         register_planner("noap")(CrawlPlanner)
     with pytest.raises(KeyError, match=r"known: .*noap"):
         make_planner("nope")
+
+
+def test_the_ego_frame_map_puts_what_lies_ahead_on_plus_x() -> None:
+    import math
+
+    from scenarios.model import Lane, Occluder, RoadEdge, RoadMap
+    from sim.methods import EgoFrameMap
+
+    road_map = RoadMap(lanes=(Lane(1, np.array([[0.0, 10.0, 0.0], [0.0, 20.0, 0.0]])),),
+                       road_edges=(RoadEdge(2, np.array([[3.0, 10.0, 0.0], [3.0, 20.0, 0.0]])),),
+                       occluders=(Occluder(3, np.array([[-1.0, 5.0], [1.0, 5.0], [1.0, 7.0], [-1.0, 7.0]])),))
+    ego_map = EgoFrameMap.from_map(road_map, np.zeros(2), math.pi / 2)  # the ego looks north
+    np.testing.assert_allclose(ego_map.lanes_xy_m[0], [[10.0, 0.0], [20.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(ego_map.road_edges_xy_m[0], [[10.0, -3.0], [20.0, -3.0]], atol=1e-12)
+    assert ego_map.occluders_xy_m[0][:, 0].min() == pytest.approx(5.0)
+    assert ego_map.lane_ids.tolist() == [1]
