@@ -1,0 +1,481 @@
+"""The risk predictor's training set: lane anchors along the ego's path with multi-step risk labels.
+
+Paper, Implementation Details (Risk Prediction Network Training): "The training set is constructed by
+uniformly sampling 20 anchor points along the ego vehicle trajectories ... and caching the
+corresponding risk values derived from the risk modeling at these anchors."
+
+Per scene and ego step t (the first ``plan_steps`` steps, where the ego is logged):
+
+1. the ego's pose, speed and arc length along its logged path (the open loop's reference path);
+2. its FOV rays from that pose against the other agents' logged boxes and the map's occluders;
+3. the map chunks near it, in its frame (``risk.features``);
+4. ``num_anchors`` anchors uniform along its path ahead;
+5. labels: the time-indexed ground-truth field (``risk.labels.ground_truth_risk``, one slice per
+   scene step) sampled at each anchor in the slices of steps ``t + h`` for the horizon steps ``h`` of
+   ``FeatureConfig.future_steps``; masked where ``t + h`` lies beyond the scene.
+
+Two kinds of data (``DATA_KINDS``):
+
+- ``raw``: each logged agent's logged future only (S = 1), no hidden agents. Trains O-Risk.
+- ``augmented``: each logged agent's weighted futures (logged, constant velocity, lane following;
+  ``risk.labels.FutureConfig``) plus hidden agents sampled in the lanes the ego cannot see, with
+  their generated futures. Trains Ours.
+
+A dataset is cached under a content hash of its scenes, the hidden-agent generator (name and
+checkpoint digest), the label and feature configs and the feature code version; train and validation
+are split by scene, never by step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
+from risk.labels import FutureConfig, HiddenAgents, LabelConfig, ground_truth_risk, model_futures
+from scenarios.geometry import arc_length_m
+from scenarios.model import LaneType, ObjectType, Scenario
+from scenarios.selection import choose_ego, stored_choice
+from scenarios.visibility import FovConfig, agent_boxes, occluded_lane_segments, visibility_from_pose
+
+DATA_KINDS = ("raw", "augmented")
+DATASET_FORMAT = 1
+
+RAW_LABELS = LabelConfig(futures=FutureConfig(modes=("log",), mode_weights=(1.0,)))
+"""The raw labels: logged futures only (what a risk model learns from the logs alone)."""
+
+
+def label_config_for(kind: str) -> LabelConfig:
+    """The label config of a data kind (``raw``: logged futures; ``augmented``: the default several futures)."""
+    if kind == "raw":
+        return RAW_LABELS
+    if kind == "augmented":
+        return LabelConfig()
+    raise ValueError(f"data kind {kind!r}: expected one of {DATA_KINDS}")
+
+
+# --------------------------------------------------------------------------------------------
+# Hidden agents of the augmented data
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HiddenConfig:
+    """How hidden agents are sampled for the augmented labels.
+
+    Attributes:
+        generator: ``occluded_lane`` (built in: vehicles on occluded lane segments with
+            constant-velocity and lane-following futures) or a name of ``scenarios.generators``
+            (``rule``, ``diffusion``) when that module is present.
+        sample_steps: scene steps at which hidden agents are sampled from the ego's view then (each
+            agent exists from its step on).
+        per_step: hidden agents sampled per sample step (at most; fewer where little is occluded).
+        min_segment_m: [m] occluded lane runs shorter than this hold no hidden agent.
+        speed_fraction: (low, high) of the lane's speed limit, the hidden agent's speed drawn uniformly.
+        default_speed_mps: [m/s] speed limit where the lane gives none.
+        checkpoint: path of the generator's checkpoint (its digest enters the dataset hash), or "".
+    """
+
+    generator: str = "occluded_lane"
+    sample_steps: tuple[int, ...] = (0, 30)
+    per_step: int = 4
+    min_segment_m: float = 5.0
+    speed_fraction: tuple[float, float] = (0.5, 1.0)
+    default_speed_mps: float = 11.2
+    checkpoint: str = ""
+
+    def __post_init__(self) -> None:
+        if self.per_step < 0 or any(s < 0 for s in self.sample_steps):
+            raise ValueError(f"HiddenConfig: per_step and sample_steps must be >= 0, got {self}")
+        low, high = self.speed_fraction
+        if not 0 <= low <= high:
+            raise ValueError(f"HiddenConfig.speed_fraction: expected 0 <= low <= high, got {self.speed_fraction}")
+
+
+def _lane_direction(xy: np.ndarray, index: int) -> float:
+    a, b = (index, index + 1) if index + 1 < len(xy) else (index - 1, index)
+    delta = xy[b] - xy[a]
+    return float(math.atan2(delta[1], delta[0]))
+
+
+def occluded_lane_agents(scenario: Scenario, ego_index: int, config: HiddenConfig, rng: np.random.Generator,
+                         fov: FovConfig, num_steps: int) -> HiddenAgents | None:
+    """Hidden vehicles on the lanes the ego cannot see, with model futures over ``num_steps`` scene steps.
+
+    Paper, Initial State Generation: occluded agents are sampled "within occluded lane segments". At
+    each ``sample_steps`` step: the occluded runs of vehicle lanes seen from the ego's logged pose;
+    ``per_step`` of them (long enough) drawn without replacement; a point drawn uniformly along each;
+    heading along the lane, speed a fraction of its speed limit; futures from
+    ``risk.labels.model_futures`` (constant velocity, lane following), invalid before their step.
+    """
+    tracks = scenario.tracks
+    others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)
+    lanes = scenario.road_map.lane_by_id
+    xy_all, yaw_all, speed_all, futures_xy, futures_valid, futures_w = [], [], [], [], [], []
+    model_config = FutureConfig(modes=("constant_velocity", "lane_following"), mode_weights=(0.5, 0.5))
+    for step in config.sample_steps:
+        if step >= num_steps or not tracks.valid[ego_index, step]:
+            continue
+        boxes = agent_boxes(scenario, step)[others]
+        blockers = boxes[tracks.valid[others, step]]
+        segments = [seg for seg in occluded_lane_segments(scenario.road_map, tracks.xy_m[ego_index, step],
+                                                          float(tracks.yaw_rad[ego_index, step]), blockers, fov)
+                    if seg.length_m >= config.min_segment_m
+                    and int(lanes[seg.lane_id].lane_type) != int(LaneType.BIKE_LANE)]
+        if not segments:
+            continue
+        chosen = rng.choice(len(segments), size=min(config.per_step, len(segments)), replace=False)
+        for j in np.sort(chosen):
+            seg = segments[int(j)]
+            lane = lanes[seg.lane_id]
+            index = int(rng.integers(seg.start_index, seg.end_index + 1))
+            yaw = _lane_direction(lane.xy_m, index)
+            limit = lane.speed_limit_mps or config.default_speed_mps
+            speed = float(rng.uniform(*config.speed_fraction)) * limit
+            xy = lane.xy_m[index]
+            elapsed = scenario.dt_s * np.arange(num_steps - step)
+            model = model_futures(xy[None], np.array([yaw]), speed * np.array([[math.cos(yaw), math.sin(yaw)]]),
+                                  np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config)
+            padded_xy = np.full((1, model.num_futures, num_steps, 2), np.nan)
+            padded_valid = np.zeros((1, model.num_futures, num_steps), bool)
+            padded_xy[:, :, step:] = model.xy_m
+            padded_valid[:, :, step:] = model.valid
+            xy_all.append(xy)
+            yaw_all.append(yaw)
+            speed_all.append(speed)
+            futures_xy.append(padded_xy)
+            futures_valid.append(padded_valid)
+            futures_w.append(model.weights)
+    if not xy_all:
+        return None
+    from risk.labels import WeightedFutures
+
+    futures = WeightedFutures(np.concatenate(futures_xy), np.concatenate(futures_valid), np.concatenate(futures_w))
+    return HiddenAgents(np.array(xy_all), np.array(yaw_all), np.array(speed_all), futures, source="occluded_lane")
+
+
+HiddenSampler = Callable[[Scenario, int, HiddenConfig, np.random.Generator, FovConfig, int], "HiddenAgents | None"]
+
+
+def _generator_sampler(name: str) -> HiddenSampler:
+    """A sampler from ``scenarios.generators`` (the rule-based and diffusion generators)."""
+    try:
+        from scenarios import generators  # type: ignore[attr-defined]
+        from risk.labels import hidden_agents_from_generated  # type: ignore[attr-defined]
+    except ImportError as error:
+        raise ValueError(f"hidden-agent generator {name!r} needs scenarios.generators, which this checkout "
+                         f"lacks ({error}); use 'occluded_lane'") from None
+
+    def sample(scenario: Scenario, ego_index: int, config: HiddenConfig, rng: np.random.Generator,
+               fov: FovConfig, num_steps: int) -> HiddenAgents | None:
+        generator = generators.make_generator(name)
+        generated = generator.generate(scenario, ego_index, rng=rng)
+        return hidden_agents_from_generated(generated, num_steps) if generated else None
+
+    return sample
+
+
+def hidden_sampler(name: str) -> HiddenSampler:
+    """The hidden-agent sampler ``name``; unknown names raise ValueError."""
+    if name == "occluded_lane":
+        return occluded_lane_agents
+    if name in ("rule", "diffusion"):
+        return _generator_sampler(name)
+    raise ValueError(f"unknown hidden-agent generator {name!r}; known: occluded_lane, rule, diffusion")
+
+
+# --------------------------------------------------------------------------------------------
+# Config and hash
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What a risk dataset holds.
+
+    Attributes:
+        kind: ``raw`` or ``augmented`` (``DATA_KINDS``).
+        features: the predictor's inputs and outputs.
+        hidden: hidden-agent sampling (``augmented`` only).
+        fov: the sensor model of the rays (ray count and range must match ``features``).
+        plan_steps: ego steps per scene (the open loop's 80).
+        path_extension_m: [m] the reference path's straight extension (the open loop's 30 m).
+        val_fraction: share of scenes held out for validation (by scene).
+        seed: seeds the hidden agents and the split.
+    """
+
+    kind: str = "raw"
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    hidden: HiddenConfig = field(default_factory=HiddenConfig)
+    fov: FovConfig = field(default_factory=FovConfig)
+    plan_steps: int = 80
+    path_extension_m: float = 30.0
+    val_fraction: float = 0.2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in DATA_KINDS:
+            raise ValueError(f"DatasetConfig.kind: expected one of {DATA_KINDS}, got {self.kind!r}")
+        if self.fov.num_rays != self.features.num_rays or abs(self.fov.range_m - self.features.fov_range_m) > 1e-9:
+            raise ValueError(f"DatasetConfig: the FOV has {self.fov.num_rays} rays of {self.fov.range_m} m, the "
+                             f"features expect {self.features.num_rays} of {self.features.fov_range_m} m")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"DatasetConfig.val_fraction: expected [0, 1), got {self.val_fraction}")
+        if self.plan_steps < 1:
+            raise ValueError(f"DatasetConfig.plan_steps: expected >= 1, got {self.plan_steps}")
+
+    @property
+    def labels(self) -> LabelConfig:
+        return label_config_for(self.kind)
+
+    def describe(self) -> dict[str, Any]:
+        """Everything that changes the data, as JSON-ready values (hashed)."""
+        hidden = dataclasses.asdict(self.hidden) if self.kind == "augmented" else None
+        if hidden is not None and self.hidden.checkpoint:
+            hidden["checkpoint"] = _file_digest(self.hidden.checkpoint)
+        return {"format": DATASET_FORMAT, "features_version": FEATURES_VERSION, "kind": self.kind,
+                "features": self.features.to_dict(), "hidden": hidden, "fov": dataclasses.asdict(self.fov),
+                "labels": repr(self.labels), "plan_steps": self.plan_steps,
+                "path_extension_m": self.path_extension_m, "val_fraction": self.val_fraction, "seed": self.seed}
+
+
+def _file_digest(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def scene_digest(scenario: Scenario) -> str:
+    """sha256 (16 hex) of the scenario's WOMD encoding."""
+    from scenarios.womd import encode_scenario
+
+    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
+
+
+def dataset_hash(scene_digests: Sequence[str], config: DatasetConfig) -> str:
+    """The cache key: the scenes (in order), the generator and every config that changes the data."""
+    text = json.dumps({"scenes": list(scene_digests), "config": config.describe()}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------------
+# Building
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class RiskDataset:
+    """Samples (one per scene and ego step) with inputs and masked multi-step anchor labels.
+
+    Attributes:
+        fov: (B, R) float32 scaled ray distances.
+        polylines: (B, L, P, POINT_DIM) float32; polyline_kind (B, L) int64; polyline_mask (B, L) bool.
+        anchors: (B, N, ANCHOR_DIM) float32.
+        labels: (B, N, F) float32 [-] risk in [0, 1]; label_mask (B, N, F) bool.
+        scene: (B,) int64 index into ``scene_ids``; step (B,) int64 scene step.
+        scene_ids: the scenes, in order; ``val_scenes`` (V,) int64 the held-out scene indices.
+        config: what built it; ``hash`` its cache key.
+    """
+
+    fov: np.ndarray
+    polylines: np.ndarray
+    polyline_kind: np.ndarray
+    polyline_mask: np.ndarray
+    anchors: np.ndarray
+    labels: np.ndarray
+    label_mask: np.ndarray
+    scene: np.ndarray
+    step: np.ndarray
+    scene_ids: tuple[str, ...]
+    val_scenes: np.ndarray
+    config: DatasetConfig
+    hash: str
+
+    ARRAYS = ("fov", "polylines", "polyline_kind", "polyline_mask", "anchors", "labels", "label_mask", "scene",
+              "step", "val_scenes")
+
+    def __post_init__(self) -> None:
+        b = self.fov.shape[0]
+        for name in self.ARRAYS[1:-1]:
+            if getattr(self, name).shape[0] != b:
+                raise ValueError(f"RiskDataset.{name}: {getattr(self, name).shape[0]} samples, fov has {b}")
+        if self.labels.shape != self.label_mask.shape:
+            raise ValueError(f"RiskDataset: labels {self.labels.shape} and mask {self.label_mask.shape} differ")
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.fov.shape[0])
+
+    def split_indices(self) -> tuple[np.ndarray, np.ndarray]:
+        """(train, validation) sample indices; a scene's samples are all on one side."""
+        val = np.isin(self.scene, self.val_scenes)
+        return np.flatnonzero(~val), np.flatnonzero(val)
+
+    def save(self, directory: str | os.PathLike[str]) -> Path:
+        """``<dir>/risk-<kind>-<hash>.npz`` plus its ``.json`` description (written last, atomically)."""
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"risk-{self.config.kind}-{self.hash}.npz"
+        tmp = out / f".{path.name}.tmp.npz"
+        np.savez_compressed(tmp, **{name: getattr(self, name) for name in self.ARRAYS})
+        os.replace(tmp, path)
+        meta = {"hash": self.hash, "scene_ids": list(self.scene_ids), "config": self.config.describe(),
+                "num_samples": self.num_samples, "num_val_scenes": int(self.val_scenes.size)}
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=str))
+        return path
+
+    @staticmethod
+    def load(path: str | os.PathLike[str], config: DatasetConfig) -> RiskDataset:
+        path = Path(path)
+        meta = json.loads(path.with_suffix(".json").read_text())
+        with np.load(path) as data:
+            arrays = {name: data[name] for name in RiskDataset.ARRAYS}
+        return RiskDataset(**arrays, scene_ids=tuple(meta["scene_ids"]), config=config, hash=meta["hash"])
+
+
+def ego_path(scenario: Scenario, ego_index: int, extend_m: float, min_spacing_m: float = 0.5,
+             start_step: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The open loop's reference path: logged ego points >= ``min_spacing_m`` apart, extended straight.
+
+    Same construction as ``sim.path.ReferencePath.from_points``. Returns xy (M, 2) and arc length (M,).
+    """
+    tracks = scenario.tracks
+    valid = tracks.valid[ego_index, start_step:]
+    points = tracks.xy_m[ego_index, start_step:][valid]
+    kept = [points[0]]
+    for p in points[1:]:
+        if np.hypot(*(p - kept[-1])) >= min_spacing_m:
+            kept.append(p)
+    if len(kept) >= 2 and not np.array_equal(kept[-1], points[-1]):
+        kept[-1] = points[-1]
+    if len(kept) < 2:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: the ego's path spans less than {min_spacing_m} m")
+    xy = np.array(kept)
+    if extend_m > 0:
+        direction = xy[-1] - xy[-2]
+        xy = np.vstack([xy, xy[-1] + direction / np.linalg.norm(direction) * extend_m])
+    return xy, arc_length_m(xy)
+
+
+def _project_s(path_xy: np.ndarray, path_s: np.ndarray, point: np.ndarray, s_hint: float) -> float:
+    """Arc length of the path point nearest ``point`` among segments within 20 m of ``s_hint``."""
+    near = np.flatnonzero(np.abs(path_s - s_hint) <= 20.0)
+    if near.size < 2:
+        near = np.arange(len(path_s))
+    a = path_xy[near[:-1]]
+    b = path_xy[near[1:]]
+    delta = b - a  # (Q, 2)
+    length2 = np.maximum((delta ** 2).sum(axis=1), 1e-12)
+    u = np.clip(((point - a) * delta).sum(axis=1) / length2, 0.0, 1.0)
+    gap = np.linalg.norm(a + u[:, None] * delta - point, axis=1)
+    j = int(np.argmin(gap))
+    return float(path_s[near[j]] + u[j] * (path_s[near[j] + 1] - path_s[near[j]]))
+
+
+def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Generator,
+                  ego_index: int | None = None) -> dict[str, np.ndarray]:
+    """The samples of one scene (arrays with a leading sample axis; see ``RiskDataset``)."""
+    tracks = scenario.tracks
+    if ego_index is None:
+        choice = stored_choice(scenario) or choose_ego(scenario, require_occlusion=False)
+        if choice is None:
+            raise ValueError(f"scenario {scenario.scenario_id!r}: no vehicle can be the ego")
+        ego_index = choice.ego_index
+    features = config.features
+    num_steps = scenario.num_steps
+    hidden = None
+    if config.kind == "augmented":
+        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, config.hidden, rng, config.fov,
+                                                          num_steps)
+    truth = ground_truth_risk(scenario, ego_index, slice(0, num_steps), config.labels, hidden).time_indexed
+    path_xy, path_s = ego_path(scenario, ego_index, config.path_extension_m)
+    chunks = map_chunks(scenario.road_map, features)
+    others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)
+    horizon = np.asarray(features.future_steps, np.int64)  # (F,)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("fov", "polylines", "polyline_kind", "polyline_mask",
+                                                          "anchors", "labels", "label_mask", "step")}
+    s_now = 0.0
+    for step in range(min(config.plan_steps, num_steps - 1)):
+        if not tracks.valid[ego_index, step]:
+            continue
+        xy, yaw = tracks.xy_m[ego_index, step], float(tracks.yaw_rad[ego_index, step])
+        s_now = _project_s(path_xy, path_s, xy, s_now)
+        seen = visibility_from_pose(xy, yaw, agent_boxes(scenario, step)[others], tracks.valid[others, step],
+                                    scenario.road_map.occluders, config.fov)
+        sample = step_features(chunks, seen.ray_distance_m, path_xy, path_s, s_now,
+                               float(tracks.speed_mps[ego_index, step]), xy, yaw, features)
+        target = step + horizon  # (F,) scene steps of the labels
+        valid = target < num_steps
+        labels = np.zeros((features.num_anchors, horizon.size), np.float32)
+        for f in np.flatnonzero(valid):
+            labels[:, f] = truth.sample_at_time(sample.anchor_xy_m, float(truth.times_s[target[f]]))
+        for name in ("fov", "polylines", "polyline_kind", "polyline_mask", "anchors"):
+            rows[name].append(getattr(sample, name))
+        rows["labels"].append(labels)
+        rows["label_mask"].append(np.broadcast_to(valid[None, :], labels.shape).copy())
+        rows["step"].append(np.int64(step))
+    return {name: np.stack(values) if values else np.zeros((0,)) for name, values in rows.items()}
+
+
+def _val_scenes(scene_ids: Sequence[str], fraction: float, seed: int) -> np.ndarray:
+    """Indices of the held-out scenes: the first ``round(fraction * n)`` by a seeded hash of their ids."""
+    n = len(scene_ids)
+    count = min(max(int(round(fraction * n)), 1 if fraction > 0 and n >= 2 else 0), max(n - 1, 0))
+    order = sorted(range(n), key=lambda i: hashlib.sha256(f"{seed}:{scene_ids[i]}".encode()).hexdigest())
+    return np.sort(np.array(order[:count], np.int64))
+
+
+def build_dataset(scenarios: Iterable[Scenario], config: DatasetConfig, progress: bool = False,
+                  cache_dir: str | os.PathLike[str] | None = None) -> RiskDataset:
+    """The dataset of ``scenarios`` (loaded from ``cache_dir`` when it holds one of the same hash).
+
+    A scene whose ego cannot be set up raises ValueError naming it.
+    """
+    scenes = list(scenarios)
+    if not scenes:
+        raise ValueError("build_dataset: no scenes")
+    digests = [scene_digest(s) for s in scenes]
+    key = dataset_hash(digests, config)
+    if cache_dir is not None:
+        cached = Path(cache_dir) / f"risk-{config.kind}-{key}.npz"
+        if cached.is_file() and cached.with_suffix(".json").is_file():
+            return RiskDataset.load(cached, config)
+    parts: list[dict[str, np.ndarray]] = []
+    iterator: Iterable[Scenario] = scenes
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(scenes, desc=f"risk dataset ({config.kind})", unit="scene")
+    for index, scenario in enumerate(iterator):
+        rng = np.random.default_rng([config.seed, index])
+        try:
+            part = scene_samples(scenario, config, rng)
+        except ValueError as error:
+            raise ValueError(f"scenario {scenario.scenario_id!r}: {error}") from None
+        part["scene"] = np.full(part["step"].shape[0], index, np.int64)
+        parts.append(part)
+    parts = [p for p in parts if p["step"].shape[0]]
+    arrays = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+    ids = tuple(s.scenario_id for s in scenes)
+    dataset = RiskDataset(**arrays, scene_ids=ids, val_scenes=_val_scenes(ids, config.val_fraction, config.seed),
+                          config=config, hash=key)
+    if cache_dir is not None:
+        dataset.save(cache_dir)
+    return dataset
+
+
+def default_cache_dir() -> Path:
+    """``$RISKMAP_CACHE_DIR/risk-datasets`` (default ``~/.cache/riskmap/risk-datasets``)."""
+    root = Path(os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
+    return root / "risk-datasets"
