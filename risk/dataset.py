@@ -169,8 +169,8 @@ HiddenSampler = Callable[[Scenario, int, HiddenConfig, np.random.Generator, FovC
 def _generator_sampler(name: str) -> HiddenSampler:
     """A sampler from ``scenarios.generators`` (the rule-based and diffusion generators)."""
     try:
-        from scenarios import generators  # type: ignore[attr-defined]
         from risk.labels import hidden_agents_from_generated  # type: ignore[attr-defined]
+        from scenarios import generators  # type: ignore[attr-defined]
     except ImportError as error:
         raise ValueError(f"hidden-agent generator {name!r} needs scenarios.generators, which this checkout "
                          f"lacks ({error}); use 'occluded_lane'") from None
@@ -208,6 +208,7 @@ class DatasetConfig:
         hidden: hidden-agent sampling (``augmented`` only).
         fov: the sensor model of the rays (ray count and range must match ``features``).
         plan_steps: ego steps per scene (the open loop's 80).
+        step_stride: every this many of them becomes a sample (consecutive steps are near copies).
         path_extension_m: [m] the reference path's straight extension (the open loop's 30 m).
         val_fraction: share of scenes held out for validation (by scene).
         seed: seeds the hidden agents and the split.
@@ -218,6 +219,7 @@ class DatasetConfig:
     hidden: HiddenConfig = field(default_factory=HiddenConfig)
     fov: FovConfig = field(default_factory=FovConfig)
     plan_steps: int = 80
+    step_stride: int = 2
     path_extension_m: float = 30.0
     val_fraction: float = 0.2
     seed: int = 0
@@ -225,13 +227,15 @@ class DatasetConfig:
     def __post_init__(self) -> None:
         if self.kind not in DATA_KINDS:
             raise ValueError(f"DatasetConfig.kind: expected one of {DATA_KINDS}, got {self.kind!r}")
-        if self.fov.num_rays != self.features.num_rays or abs(self.fov.range_m - self.features.fov_range_m) > 1e-9:
+        if (self.fov.num_rays != self.features.num_rays or abs(self.fov.range_m - self.features.fov_range_m) > 1e-9
+                or abs(self.fov.fov_rad - self.features.fov_rad) > 1e-9):
             raise ValueError(f"DatasetConfig: the FOV has {self.fov.num_rays} rays of {self.fov.range_m} m, the "
                              f"features expect {self.features.num_rays} of {self.features.fov_range_m} m")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"DatasetConfig.val_fraction: expected [0, 1), got {self.val_fraction}")
-        if self.plan_steps < 1:
-            raise ValueError(f"DatasetConfig.plan_steps: expected >= 1, got {self.plan_steps}")
+        if self.plan_steps < 1 or self.step_stride < 1:
+            raise ValueError(f"DatasetConfig: plan_steps and step_stride must be >= 1, got {self.plan_steps}, "
+                             f"{self.step_stride}")
 
     @property
     def labels(self) -> LabelConfig:
@@ -244,7 +248,7 @@ class DatasetConfig:
             hidden["checkpoint"] = _file_digest(self.hidden.checkpoint)
         return {"format": DATASET_FORMAT, "features_version": FEATURES_VERSION, "kind": self.kind,
                 "features": self.features.to_dict(), "hidden": hidden, "fov": dataclasses.asdict(self.fov),
-                "labels": repr(self.labels), "plan_steps": self.plan_steps,
+                "labels": repr(self.labels), "plan_steps": self.plan_steps, "step_stride": self.step_stride,
                 "path_extension_m": self.path_extension_m, "val_fraction": self.val_fraction, "seed": self.seed}
 
 
@@ -411,6 +415,8 @@ def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Gene
             continue
         xy, yaw = tracks.xy_m[ego_index, step], float(tracks.yaw_rad[ego_index, step])
         s_now = _project_s(path_xy, path_s, xy, s_now)
+        if step % config.step_stride:
+            continue
         seen = visibility_from_pose(xy, yaw, agent_boxes(scenario, step)[others], tracks.valid[others, step],
                                     scenario.road_map.occluders, config.fov)
         sample = step_features(chunks, seen.ray_distance_m, path_xy, path_s, s_now,
@@ -431,7 +437,7 @@ def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Gene
 def _val_scenes(scene_ids: Sequence[str], fraction: float, seed: int) -> np.ndarray:
     """Indices of the held-out scenes: the first ``round(fraction * n)`` by a seeded hash of their ids."""
     n = len(scene_ids)
-    count = min(max(int(round(fraction * n)), 1 if fraction > 0 and n >= 2 else 0), max(n - 1, 0))
+    count = min(max(round(fraction * n), 1 if fraction > 0 and n >= 2 else 0), max(n - 1, 0))
     order = sorted(range(n), key=lambda i: hashlib.sha256(f"{seed}:{scene_ids[i]}".encode()).hexdigest())
     return np.sort(np.array(order[:count], np.int64))
 

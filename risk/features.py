@@ -16,6 +16,7 @@ F future (label) steps.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass
 
@@ -51,6 +52,7 @@ class FeatureConfig:
         dt_s: [s] the scene / planner step.
         num_rays: R, FOV rays (``scenarios.visibility.FovConfig.num_rays``).
         fov_range_m: [m] the sensor range the ray distances are divided by.
+        fov_rad: [rad] the sensor's sector (``FovConfig.fov_rad``): the rays' angles follow from it.
         map_radius_m: [m] polylines whose nearest point lies farther from the ego are cropped.
         max_polylines: L, the nearest polylines kept (the rest are dropped).
         polyline_points: P, points per polyline chunk.
@@ -65,6 +67,7 @@ class FeatureConfig:
     dt_s: float = 0.1
     num_rays: int = 360
     fov_range_m: float = 50.0
+    fov_rad: float = 2.0 * math.pi
     map_radius_m: float = 60.0
     max_polylines: int = 96
     polyline_points: int = 8
@@ -77,14 +80,14 @@ class FeatureConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < (2 if name != "num_rays" else 1):
                 raise ValueError(f"FeatureConfig.{name}: expected an int >= 2 (rays >= 1), got {value!r}")
-        for name in ("anchor_span_m", "dt_s", "fov_range_m", "map_radius_m", "polyline_length_m",
+        for name in ("anchor_span_m", "dt_s", "fov_range_m", "fov_rad", "map_radius_m", "polyline_length_m",
                      "position_scale_m", "speed_scale_mps"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"FeatureConfig.{name}: expected a finite number > 0, got {value!r}")
         steps = tuple(self.future_steps)
         if (not steps or any(isinstance(k, bool) or not isinstance(k, int) for k in steps)
-                or steps[0] < 1 or any(b <= a for a, b in zip(steps, steps[1:], strict=False))):
+                or steps[0] < 1 or any(b <= a for a, b in itertools.pairwise(steps))):
             raise ValueError(f"FeatureConfig.future_steps: expected increasing ints >= 1, got {self.future_steps!r}")
         object.__setattr__(self, "future_steps", steps)
 
@@ -135,10 +138,10 @@ def _resample_chunks(xy: np.ndarray, chunk_m: float, points: int, closed: bool =
     total = float(s[-1])
     if total < 1e-6:
         return [np.repeat(xy[:1], points, axis=0)]
-    count = max(int(math.ceil(total / chunk_m)), 1)
+    count = max(math.ceil(total / chunk_m), 1)
     edges = np.linspace(0.0, total, count + 1)
     chunks = []
-    for a, b in zip(edges[:-1], edges[1:], strict=True):
+    for a, b in itertools.pairwise(edges):
         t = np.linspace(a, b, points)
         chunks.append(np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1))
     return chunks

@@ -104,7 +104,7 @@ class RiskModel(ABC):
 
 
 RISK_MODELS: dict[str, Callable[[], RiskModel]] = {}
-BUILTIN_RISK_MODELS: tuple[str, ...] = ()  # modules of risk/ that register learned or baseline models
+BUILTIN_RISK_MODELS: tuple[str, ...] = ("risk.learned",)  # modules of risk/ that register learned or baseline models
 
 
 def register_risk_model(name: str) -> Callable[[type[RiskModel]], type[RiskModel]]:

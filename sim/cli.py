@@ -279,6 +279,101 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# dataset / train: the learned risk predictor
+# --------------------------------------------------------------------------------------------
+
+
+def _risk_scenes(paths: list[str] | None, quiet: bool) -> list:  # type: ignore[type-arg]
+    from scenarios.womd import read_scenarios
+    from sim import runner
+
+    if not paths:
+        paths = [str(runner.default_corpus(progress=not quiet))]
+        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {paths[0]}\n")
+    scenes = read_scenarios(paths)
+    if not scenes:
+        raise CliError(f"no scenario in {' '.join(paths)}")
+    return scenes
+
+
+def _dataset_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    from risk.dataset import DatasetConfig, HiddenConfig
+
+    hidden = HiddenConfig(generator=args.generator, checkpoint=args.generator_checkpoint or "")
+    config = DatasetConfig(kind=args.data, hidden=hidden)
+    if args.step_stride:
+        config = dataclasses.replace(config, step_stride=args.step_stride)
+    return config
+
+
+def _cmd_dataset_risk(args: argparse.Namespace) -> int:
+    from risk.dataset import build_dataset, default_cache_dir
+
+    config = _dataset_config(args)
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    out = Path(args.out) if args.out else default_cache_dir()
+    dataset = build_dataset(scenes, config, progress=not args.quiet, cache_dir=out)
+    train, val = dataset.split_indices()
+    labelled = dataset.labels[dataset.label_mask]
+    summary = {"path": str(out / f"risk-{config.kind}-{dataset.hash}.npz"), "hash": dataset.hash,
+               "kind": config.kind, "scenes": len(dataset.scene_ids), "val_scenes": int(dataset.val_scenes.size),
+               "samples": dataset.num_samples, "train_samples": int(train.size), "val_samples": int(val.size),
+               "label_mean": float(labelled.mean()), "label_max": float(labelled.max())}
+    _print_json(summary)
+    return EXIT_OK
+
+
+def _cmd_train_risk(args: argparse.Namespace) -> int:
+    import dataclasses
+    import shutil
+
+    import torch
+
+    from risk.dataset import build_dataset, default_cache_dir
+    from risk.learned import CHECKPOINT_DIR
+    from risk.training import evaluate_mse, loss_curve_png, save_checkpoint, train, train_preset
+
+    torch.set_num_threads(args.threads)
+    config = train_preset(args.preset)
+    changes = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr), ("batch_size", args.batch_size),
+                                 ("seed", args.seed), ("patience", args.patience)) if v is not None}
+    config = dataclasses.replace(config, **changes)
+    dataset_config = _dataset_config(args)
+    dataset = build_dataset(_risk_scenes(args.scenes, args.quiet), dataset_config, progress=not args.quiet,
+                            cache_dir=args.dataset_dir or default_cache_dir())
+    train_scenes = len(dataset.scene_ids) - int(dataset.val_scenes.size)
+    if config.max_train_scenes and train_scenes < config.max_train_scenes:
+        sys.stderr.write(f"riskmap: preset {args.preset} asks for {config.max_train_scenes} training scenes; "
+                         f"the data has {train_scenes}\n")
+    result = train(dataset, config, progress=not args.quiet)
+    name = f"learned-{dataset_config.kind}"
+    out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
+    checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset)
+    curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
+    _, val = dataset.split_indices()
+    summary = {"checkpoint": str(checkpoint), "loss_curve": str(curve), "data_hash": dataset.hash,
+               "train_samples": result.num_train_samples, "val_samples": result.num_val_samples,
+               "epochs_run": len(result.train_mse), "best_epoch": result.best_epoch + 1,
+               "val_mse": result.val_mse, "train_mse_last": result.train_mse[-1], "seconds": result.seconds,
+               "size_bytes": checkpoint.stat().st_size}
+    if val.size:
+        from risk.training import dataset_tensors
+
+        zero = dataset_tensors(dataset, val)
+        summary["val_mse_zero_predictor"] = float((zero["labels"] ** 2 * zero["label_mask"]).sum()
+                                                  / zero["label_mask"].sum())
+        summary["val_mse_recomputed"] = evaluate_mse(result.model, zero)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if args.install:
+        shutil.copyfile(checkpoint, CHECKPOINT_DIR / checkpoint.name)
+        summary["installed"] = str(CHECKPOINT_DIR / checkpoint.name)
+    _print_json(summary)
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # bench: the modules of sim.bench (installed with the package)
 # --------------------------------------------------------------------------------------------
 
@@ -392,6 +487,44 @@ def build_parser() -> argparse.ArgumentParser:
     figure.add_argument("--config", help="TOML file of RunConfig fields")
     figure.add_argument("--out", required=True, help="output .png")
     figure.set_defaults(handler=_cmd_figure)
+
+    def risk_data_arguments(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("--data", choices=("raw", "augmented"), required=True,
+                         help="raw: logged futures only (O-Risk); augmented: several futures + hidden agents (Ours)")
+        sub.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the built-in "
+                                                                     "corpus)")
+        sub.add_argument("--generator", default="occluded_lane",
+                         help="hidden-agent generator of the augmented data: occluded_lane, rule, diffusion")
+        sub.add_argument("--generator-checkpoint", help="the generator's checkpoint (its digest keys the cache)")
+        sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
+        sub.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    dataset = commands.add_parser("dataset", help="build training data")
+    dataset_commands = dataset.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND", required=True)
+    dataset_risk = dataset_commands.add_parser("risk", help="anchor risk labels for the risk predictor (cached)")
+    risk_data_arguments(dataset_risk)
+    dataset_risk.add_argument("--out", metavar="DIR",
+                              help="dataset directory (default $RISKMAP_CACHE_DIR/risk-datasets)")
+    dataset_risk.set_defaults(handler=_cmd_dataset_risk)
+
+    training = commands.add_parser("train", help="train a learned model")
+    train_commands = training.add_subparsers(dest="train_command", metavar="SUBCOMMAND", required=True)
+    train_risk = train_commands.add_parser("risk", help="train the risk predictor on CPU (checkpoint, loss curve)")
+    risk_data_arguments(train_risk)
+    train_risk.add_argument("--preset", choices=("default", "paper"), default="default",
+                            help="default: small model, minutes; paper: lr 1e-5, batch 4, 100 epochs, paper-sized")
+    train_risk.add_argument("--epochs", type=int)
+    train_risk.add_argument("--lr", type=float)
+    train_risk.add_argument("--batch-size", type=int)
+    train_risk.add_argument("--patience", type=int, help="early-stopping patience in epochs (0: none)")
+    train_risk.add_argument("--seed", type=int)
+    train_risk.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    train_risk.add_argument("--dataset-dir", metavar="DIR", help="dataset cache directory")
+    train_risk.add_argument("--out", metavar="DIR", help="checkpoint, loss.png, summary.json "
+                                                         "(default runs/train-risk-<data>-<preset>)")
+    train_risk.add_argument("--install", action="store_true",
+                            help="also copy the checkpoint over the shipped one in risk/checkpoints/")
+    train_risk.set_defaults(handler=_cmd_train_risk)
 
     bench = commands.add_parser("bench", help="run a benchmark (medians, ratio to a baseline in the same process)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))
