@@ -657,3 +657,59 @@ def scene_risk_field(scenario: Scenario, ego_index: int, steps: slice | None = N
         return unified_risk_field(futures.xy_m, futures.valid, elapsed, ego_xy, grid, config,
                                   mode_weights=futures.weights, per_time=True, ego_valid=ego_valid)
     return label_field(futures, elapsed, ego_xy, grid, config, ego_valid=ego_valid)
+
+
+def hidden_agents_from_generated(agents: Any, window_start_step: int, num_steps: int) -> HiddenAgents | None:
+    """``scenarios.hidden.HiddenAgent`` s (any generator) -> the ``HiddenAgents`` of a label window.
+
+    Future s of an agent is at ``xy_m[s, k]`` at scenario step ``start_step + k``; it lands at window index
+    ``start_step + k - window_start_step`` where that is in ``0..num_steps - 1`` (and nowhere else). Agents
+    with fewer futures than the most are padded with empty futures of weight 0. The initial state is the
+    sampled one, or for a logged agent its first valid state in the window.
+
+    Args:
+        agents: sequence of ``scenarios.hidden.HiddenAgent``.
+        window_start_step: scenario step of the window's first slice.
+        num_steps: K, slices of the window.
+
+    Returns:
+        ``HiddenAgents`` with ``source`` the agents' generator (``+``-joined where several), or None where
+        ``agents`` is empty.
+    """
+    from scenarios.hidden import HiddenAgent
+
+    agents = list(agents)
+    if not agents:
+        return None
+    if isinstance(num_steps, bool) or not isinstance(num_steps, int | np.integer) or num_steps < 1:
+        raise ValueError(f"num_steps: expected an int >= 1, got {num_steps!r}")
+    for i, agent in enumerate(agents):
+        if not isinstance(agent, HiddenAgent):
+            raise ValueError(f"agents[{i}]: expected a scenarios.hidden.HiddenAgent, got {type(agent).__name__}")
+    n, s, k = len(agents), max(a.num_samples for a in agents), int(num_steps)
+    xy = np.full((n, s, k, 2), np.nan)
+    valid = np.zeros((n, s, k), bool)
+    weights = np.zeros((n, s))
+    initial_xy, initial_yaw, initial_speed = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+    for i, agent in enumerate(agents):
+        index = agent.start_step + np.arange(agent.num_steps) - window_start_step  # (T,) window index per step
+        inside = (index >= 0) & (index < k)
+        agent_valid = agent.valid & inside[None, :]  # (S, T)
+        for j in range(agent.num_samples):
+            keep = np.flatnonzero(agent_valid[j])
+            xy[i, j, index[keep]] = agent.xy_m[j, keep]
+            valid[i, j, index[keep]] = True
+        present = valid[i, :agent.num_samples].any(axis=1)  # (S,)
+        raw = np.where(present, agent.weights, 0.0)
+        if raw.sum() > 0:
+            weights[i, :agent.num_samples] = raw / raw.sum()
+        if agent.initial is not None:
+            initial_xy[i], initial_yaw[i], initial_speed[i] = agent.initial.xy_m, agent.initial.yaw_rad, \
+                agent.initial.speed_mps
+        else:
+            j, t = (int(v) for v in np.argwhere(agent.valid)[0]) if agent.valid.any() else (0, 0)
+            initial_xy[i], initial_yaw[i] = agent.xy_m[j, t], agent.yaw_rad[j, t]
+            initial_speed[i] = float(np.hypot(*agent.vel_mps[j, t]))
+    sources = sorted({a.source for a in agents})
+    return HiddenAgents(initial_xy_m=initial_xy, initial_yaw_rad=initial_yaw, initial_speed_mps=initial_speed,
+                        futures=WeightedFutures(xy, valid, weights), source="+".join(sources))

@@ -250,3 +250,28 @@ def test_label_and_future_configs_refuse_bad_values() -> None:
         LabelConfig(static_modes=())
     assert LabelConfig().static_futures.modes == ("log",)
     assert LabelConfig(static_modes=("log", "constant_velocity")).static_futures.mode_weights == (0.5, 0.25)
+
+
+def test_generated_hidden_agents_convert_into_the_label_window() -> None:
+    from risk.labels import hidden_agents_from_generated
+    from scenarios.generators import make_generator
+    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
+    from tests.scenarios.crossroads import crossroads_scenario
+
+    scenario = crossroads_scenario(with_hidden_car=False)
+    states = sample_initial_states(scenario, 0, 10, HiddenAgentConfig(agents_per_scene=3), np.random.default_rng(2))
+    agents = make_generator("rule").generate(scenario, 0, states, 1, np.random.default_rng(0))
+    assert hidden_agents_from_generated([], 0, 5) is None
+    # Window from step 5, 50 slices: the agents start at window index 5 and run to the window's end.
+    hidden = hidden_agents_from_generated(agents, 5, 50)
+    assert hidden.num_agents == 3 and hidden.source == "rule"
+    assert not hidden.futures.valid[:, 0, :5].any() and hidden.futures.valid[:, 0, 5:].all()
+    np.testing.assert_allclose(hidden.futures.xy_m[:, 0, 5 + 7], np.stack([a.xy_m[0, 7] for a in agents]))
+    np.testing.assert_allclose(hidden.initial_xy_m, np.stack([s.xy_m for s in states]))
+    np.testing.assert_allclose(hidden.futures.weights, 1.0)
+    # They add risk to the ground-truth field where they drive.
+    plain = ground_truth_risk(scenario, 0, slice(5, 55))
+    with_hidden = ground_truth_risk(scenario, 0, slice(5, 55), hidden=hidden)
+    where = hidden.futures.xy_m[:, 0, 20]  # (3, 2) their positions at window slice 20
+    times = np.full(3, 20 * scenario.dt_s)
+    assert np.all(with_hidden.risk_at(where, times) > plain.risk_at(where, times))

@@ -1,0 +1,562 @@
+"""Occluded-agent initial states in the ego's blind zones, and the hidden-agent type every generator returns.
+
+Paper, Occlusion Interaction Data Generation / Initial State Generation: "based on map topology and the
+ego vehicle's field of view, we sample start/end positions [s_s, s_e] and speeds [v_min, v_max] from a
+uniform distribution ... within occluded lane segments". Here, from the ego's pose at a step:
+
+1. Blind zones: ``scenarios.visibility.occluded_lane_segments`` from the ego's pose, with every valid
+   agent but the ego as a blocker (plus the map's occluders), on vehicle lanes (not bike lanes),
+   keeping runs at least ``min_segment_m`` long.
+2. Conflicts: a lane point *conflicts* with the ego's path when it lies within ``conflict_distance_m``
+   of a point of the path and its lane direction differs from the path's by at least
+   ``min_conflict_heading_rad`` (crossing or merging, not following in one lane; the threshold of
+   ``scenarios.selection.SelectionConfig``). The *distance to conflict* from a lane position is the
+   shortest arc length along the lane and its successor chains (``exit_lanes``, any branch) to a
+   conflicting point ahead of it.
+3. Sampling (seeded by the caller's ``rng``): a segment with probability proportional to its length,
+   a position uniform over it, a speed uniform on ``speed_range_mps``, the heading of the lane there.
+   A sample is kept only where (a) its distance to conflict is at most ``speed * horizon_s`` (it
+   reaches the conflict within the horizon), (b) its box overlaps no valid agent, no occluder and no
+   earlier sample, and (c) no point of its box is visible from the ego (the exact line-of-sight test
+   of ``visibility_from_pose``: centre, corners and edge midpoints). At most ``max_attempts_per_agent``
+   draws per wanted agent; a scene with fewer blind zones gives fewer agents.
+
+Every ``InitialState`` records its lane, its segment and why it was kept (``reason``).
+
+Dimension letters (DESIGN.md section 3): S samples (futures), T time steps, N points.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scenarios import geometry
+from scenarios.geometry import arc_length_m, wrap_angle_rad
+from scenarios.model import LaneType, RoadMap, Scenario
+from scenarios.visibility import (
+    POINT_VISIBLE,
+    FovConfig,
+    OccludedSegment,
+    agent_boxes,
+    box_sample_points,
+    occluded_lane_segments,
+    point_visibility,
+)
+
+HIDDEN_SOURCES = ("log", "rule", "diffusion")
+"""Generators a ``HiddenAgent`` may come from."""
+
+_MAX_CHAIN_LANES = 32  # lanes a successor search may walk through (guards against lane-graph cycles)
+
+
+def _positive(value: object, where: str, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{where}: expected a finite number, got {value!r}")
+    if value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{where}: expected a number {'>=' if allow_zero else '>'} 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class HiddenAgentConfig:
+    """How hidden agents are placed in the ego's blind zones.
+
+    Attributes:
+        agents_per_scene: wanted agents per scene (paper, Table II: interacting agents rise from 24.99
+            with the log to 37.42 with sampled agents, about 12 more per scene).
+        speed_range_mps: [m/s] (v_min, v_max) of the uniform speed (paper: uniform on [v_min, v_max],
+            values not given). 2-12 m/s spans crawling to the 25 mph (11.2 m/s) urban limit.
+        min_segment_m: [m] occluded runs shorter than this are not sampled from (a one-point run is
+            a sliver of shadow, too short to hide a car's length).
+        horizon_s: [s] a sample must reach a conflict within this time at its speed (the paper's 8 s).
+        length_m: [m] box length of a sampled vehicle (WOMD's median passenger car, about 4.5 m).
+        width_m: [m] box width (about 2.0 m).
+        conflict_distance_m: [m] a lane point this close to the ego's path conflicts with it (about a
+            lane's half width plus a margin; ``SelectionConfig.conflict_distance_m`` is 3 m between
+            box centres).
+        min_conflict_heading_rad: [rad] ... when its direction differs by at least this (0.35 rad, as
+            ``SelectionConfig.min_heading_difference_rad``: crossing or merging, not car following).
+        max_attempts_per_agent: draws per wanted agent before giving up (rejection sampling).
+        fov: the ego's sensor model.
+    """
+
+    agents_per_scene: int = 12
+    speed_range_mps: tuple[float, float] = (2.0, 12.0)
+    min_segment_m: float = 2.0
+    horizon_s: float = 8.0
+    length_m: float = 4.5
+    width_m: float = 2.0
+    conflict_distance_m: float = 2.5
+    min_conflict_heading_rad: float = 0.35
+    max_attempts_per_agent: int = 30
+    fov: FovConfig = field(default_factory=FovConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("agents_per_scene", "max_attempts_per_agent"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+                raise ValueError(f"HiddenAgentConfig.{name}: expected an int >= 0, got {value!r}")
+        speeds = self.speed_range_mps
+        if (not isinstance(speeds, tuple) or len(speeds) != 2
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in speeds)
+                or not 0 <= speeds[0] <= speeds[1]):
+            raise ValueError(f"HiddenAgentConfig.speed_range_mps: expected (v_min, v_max) with 0 <= v_min <= v_max, "
+                             f"got {speeds!r}")
+        for name in ("horizon_s", "length_m", "width_m", "conflict_distance_m"):
+            _positive(getattr(self, name), f"HiddenAgentConfig.{name}")
+        for name in ("min_segment_m", "min_conflict_heading_rad"):
+            _positive(getattr(self, name), f"HiddenAgentConfig.{name}", allow_zero=True)
+        if not isinstance(self.fov, FovConfig):
+            raise ValueError(f"HiddenAgentConfig.fov: expected a FovConfig, got {type(self.fov).__name__}")
+
+
+@dataclass(frozen=True, eq=False)
+class InitialState:
+    """One sampled hidden vehicle at the step it is placed.
+
+    Attributes:
+        lane_id: WOMD lane id it stands on.
+        segment: the occluded run of that lane it was drawn from.
+        lane_s_m: [m] arc length along the lane.
+        xy_m: (2,) float64 [m] box centre.
+        yaw_rad: [rad] heading (the lane's direction there), CCW from +x.
+        speed_mps: [m/s] speed along the heading (>= 0).
+        length_m: [m] box length.
+        width_m: [m] box width.
+        step: scenario step it is placed at.
+        reason: why it was kept (segment, conflict, distance and time to it), for the record.
+        distance_to_conflict_m: [m] arc length along the lanes to the first conflict with the ego's path.
+        conflict_lane_id: lane holding that conflict point.
+    """
+
+    lane_id: int
+    segment: OccludedSegment
+    lane_s_m: float
+    xy_m: np.ndarray
+    yaw_rad: float
+    speed_mps: float
+    length_m: float
+    width_m: float
+    step: int
+    reason: str
+    distance_to_conflict_m: float = math.nan
+    conflict_lane_id: int = -1
+
+    def __post_init__(self) -> None:
+        xy = np.array(self.xy_m, dtype=np.float64)
+        if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+            raise ValueError(f"InitialState on lane {self.lane_id}: xy_m must be 2 finite values, got {self.xy_m!r}")
+        xy.setflags(write=False)
+        object.__setattr__(self, "xy_m", xy)
+        for name in ("speed_mps", "length_m", "width_m"):
+            _positive(getattr(self, name), f"InitialState on lane {self.lane_id}: {name}", allow_zero=True)
+        if not math.isfinite(self.yaw_rad):
+            raise ValueError(f"InitialState on lane {self.lane_id}: yaw_rad must be finite, got {self.yaw_rad!r}")
+
+    @property
+    def box(self) -> np.ndarray:
+        """(5,) float64 [cx_m, cy_m, yaw_rad, length_m, width_m]."""
+        return np.array([self.xy_m[0], self.xy_m[1], self.yaw_rad, self.length_m, self.width_m])
+
+    @property
+    def vel_mps(self) -> np.ndarray:
+        """(2,) float64 [m/s] velocity vector."""
+        return self.speed_mps * np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad)])
+
+
+@dataclass(frozen=True, eq=False)
+class HiddenAgent:
+    """S weighted futures of one agent the ego cannot see at first, from one generator.
+
+    Attributes:
+        agent_id: id of the agent (a logged track id, or a fresh id above the scene's for samples).
+        initial: its sampled initial state; None for a logged agent (``log`` generator).
+        t_s: (T,) float64 [s] times since ``start_step`` (0 first, strictly increasing).
+        xy_m: (S, T, 2) float64 [m] box centre of future s at time t.
+        yaw_rad: (S, T) float64 [rad] heading.
+        vel_mps: (S, T, 2) float64 [m/s] velocity vector.
+        weights: (S,) float64 probabilities of the futures, >= 0, summing to 1.
+        source: the generator (``HIDDEN_SOURCES``).
+        first_visible_step: (S,) int64 scenario step at which the ego (on its logged poses) first sees
+            future s, -1 if never within the horizon.
+        start_step: scenario step of ``t_s = 0``.
+        length_m: [m] box length.
+        width_m: [m] box width.
+        valid: (S, T) bool, where the state exists (None: everywhere).
+    """
+
+    agent_id: int
+    initial: InitialState | None
+    t_s: np.ndarray
+    xy_m: np.ndarray
+    yaw_rad: np.ndarray
+    vel_mps: np.ndarray
+    weights: np.ndarray
+    source: str
+    first_visible_step: np.ndarray
+    start_step: int = 0
+    length_m: float = 4.5
+    width_m: float = 2.0
+    valid: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        where = f"HiddenAgent {self.agent_id}"
+        if self.source not in HIDDEN_SOURCES:
+            raise ValueError(f"{where}: source must be one of {HIDDEN_SOURCES}, got {self.source!r}")
+        t = np.array(self.t_s, dtype=np.float64)
+        if t.ndim != 1 or t.size == 0 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise ValueError(f"{where}: t_s must be (T,) finite and strictly increasing, got shape {t.shape}")
+        xy = np.array(self.xy_m, dtype=np.float64)
+        if xy.ndim != 3 or xy.shape[1:] != (t.size, 2) or xy.shape[0] < 1:
+            raise ValueError(f"{where}: xy_m must be (S, {t.size}, 2) with S >= 1, got {xy.shape}")
+        s = xy.shape[0]
+        valid = np.ones((s, t.size), bool) if self.valid is None else np.array(self.valid, dtype=bool)
+        if valid.shape != (s, t.size):
+            raise ValueError(f"{where}: valid must be {(s, t.size)}, got {valid.shape}")
+        yaw = np.array(self.yaw_rad, dtype=np.float64)
+        vel = np.array(self.vel_mps, dtype=np.float64)
+        if yaw.shape != (s, t.size) or vel.shape != (s, t.size, 2):
+            raise ValueError(f"{where}: yaw_rad must be {(s, t.size)} and vel_mps {(s, t.size, 2)}, "
+                             f"got {yaw.shape} and {vel.shape}")
+        finite = np.isfinite(xy).all(-1) & np.isfinite(yaw) & np.isfinite(vel).all(-1)
+        if np.any(valid & ~finite):
+            sample, step = (int(v) for v in np.argwhere(valid & ~finite)[0])
+            raise ValueError(f"{where}: future {sample} step {step} is not finite where valid")
+        weights = np.array(self.weights, dtype=np.float64)
+        if weights.shape != (s,) or not np.all(np.isfinite(weights)) or np.any(weights < 0) \
+                or abs(float(weights.sum()) - 1.0) > 1e-9:
+            raise ValueError(f"{where}: weights must be (S,) = ({s},) >= 0 summing to 1, got {weights.tolist()}")
+        first = np.array(self.first_visible_step, dtype=np.int64)
+        if first.shape != (s,) or np.any(first < -1):
+            raise ValueError(f"{where}: first_visible_step must be (S,) = ({s},) ints >= -1, got {first.tolist()}")
+        for name in ("length_m", "width_m"):
+            _positive(getattr(self, name), f"{where}: {name}")
+        for name, array in (("t_s", t), ("xy_m", xy), ("yaw_rad", yaw), ("vel_mps", vel), ("weights", weights),
+                            ("first_visible_step", first), ("valid", valid)):
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.xy_m.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+# --------------------------------------------------------------------------------------------
+# Lane geometry: headings, successor chains, conflicts with the ego's path
+# --------------------------------------------------------------------------------------------
+
+
+def _lane_headings(xy: np.ndarray) -> np.ndarray:
+    """(P,) [rad] direction of a (P, 2) polyline at each point (forward difference, last repeats)."""
+    if xy.shape[0] < 2:
+        return np.zeros(xy.shape[0])
+    delta = np.diff(xy, axis=0)  # (P-1, 2)
+    heading = np.arctan2(delta[:, 1], delta[:, 0])
+    return np.concatenate([heading, heading[-1:]])
+
+
+def _path_headings(xy: np.ndarray) -> np.ndarray:
+    """(N,) [rad] direction of travel along a (N, 2) path, holding the last one over stops."""
+    if xy.shape[0] < 2:
+        return np.zeros(xy.shape[0])
+    delta = np.diff(xy, axis=0)
+    moving = np.hypot(delta[:, 0], delta[:, 1]) > 1e-3
+    heading = np.arctan2(delta[:, 1], delta[:, 0])
+    if not moving.any():
+        return np.zeros(xy.shape[0])
+    index = np.where(moving, np.arange(moving.size), -1)
+    index = np.maximum.accumulate(index)
+    index = np.where(index < 0, int(np.argmax(moving)), index)
+    heading = heading[index]
+    return np.concatenate([heading, heading[-1:]])
+
+
+@dataclass(frozen=True)
+class _LaneConflicts:
+    """Per lane: sorted arc lengths of its own conflict points, and the shortest distance from its end on."""
+
+    own_s_m: dict[int, np.ndarray]
+    downstream: dict[int, tuple[float, int]]  # lane id -> (distance from the lane's end [m], conflict lane id)
+
+
+def _lane_conflicts(road_map: RoadMap, path_xy: np.ndarray, config: HiddenAgentConfig,
+                    reach_m: float) -> _LaneConflicts:
+    """Where each lane conflicts with the path (step 2 of the module docstring)."""
+    path_heading = _path_headings(path_xy)  # (N,)
+    lo, hi = path_xy.min(axis=0) - config.conflict_distance_m, path_xy.max(axis=0) + config.conflict_distance_m
+    own: dict[int, np.ndarray] = {}
+    for lane in road_map.lanes:
+        xy = lane.xy_m
+        near = np.all((xy >= lo) & (xy <= hi), axis=1)
+        if not near.any() or path_xy.shape[0] == 0:
+            own[lane.id] = np.zeros(0)
+            continue
+        s = arc_length_m(xy)
+        heading = _lane_headings(xy)
+        points = np.flatnonzero(near)
+        distance = np.linalg.norm(xy[points, None, :] - path_xy[None, :, :], axis=-1)  # (n, N)
+        gap = np.abs(wrap_angle_rad(heading[points, None] - path_heading[None, :]))  # (n, N)
+        hit = ((distance <= config.conflict_distance_m) & (gap >= config.min_conflict_heading_rad)).any(axis=1)
+        own[lane.id] = s[points[hit]]
+    by_id = road_map.lane_by_id
+    memo: dict[int, tuple[float, int]] = {}
+
+    def downstream(lane_id: int, budget_m: float, depth: int) -> tuple[float, int]:
+        """Shortest distance from the end of ``lane_id`` to a conflict over its exits, within budget."""
+        if lane_id in memo:
+            return memo[lane_id]
+        best = (math.inf, -1)
+        lane = by_id[lane_id]
+        if depth < _MAX_CHAIN_LANES and budget_m > 0:
+            for exit_id in (int(i) for i in lane.exit_lanes):
+                if exit_id not in by_id:
+                    continue
+                conflicts = own[exit_id]
+                if conflicts.size:
+                    candidate = (float(conflicts[0]), exit_id)
+                else:
+                    rest, where = downstream(exit_id, budget_m - by_id[exit_id].length_m, depth + 1)
+                    candidate = (by_id[exit_id].length_m + rest, where)
+                if candidate[0] < best[0]:
+                    best = candidate
+        memo[lane_id] = best
+        return best
+
+    result = {lane.id: downstream(lane.id, reach_m, 0) for lane in road_map.lanes}
+    return _LaneConflicts(own_s_m=own, downstream=result)
+
+
+def _distance_to_conflict(conflicts: _LaneConflicts, lane_id: int, lane_length_m: float,
+                          s_m: float) -> tuple[float, int]:
+    """Arc length from ``s_m`` on a lane to the first conflict ahead, and the lane holding it."""
+    own = conflicts.own_s_m[lane_id]
+    ahead = own[own >= s_m]
+    if ahead.size:
+        return float(ahead[0] - s_m), lane_id
+    rest, where = conflicts.downstream[lane_id]
+    return lane_length_m - s_m + rest, where
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling
+# --------------------------------------------------------------------------------------------
+
+
+def _ego_pose_and_path(scenario: Scenario, ego_index: int, step: int, config: HiddenAgentConfig,
+                       ego_xy_m: np.ndarray | None, ego_yaw_rad: float | None,
+                       ego_path_xy_m: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray]:
+    tracks = scenario.tracks
+    if isinstance(step, bool) or not isinstance(step, int | np.integer) or not 0 <= step < tracks.num_steps:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: step {step!r} outside 0..{tracks.num_steps - 1}")
+    if not 0 <= ego_index < tracks.num_agents:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: ego_index {ego_index} outside the "
+                         f"{tracks.num_agents} tracks")
+    logged = bool(tracks.valid[ego_index, step])
+    if (ego_xy_m is None or ego_yaw_rad is None) and not logged:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: ego track {int(tracks.ids[ego_index])} is invalid "
+                         f"at step {step}; pass ego_xy_m and ego_yaw_rad")
+    xy = tracks.xy_m[ego_index, step] if ego_xy_m is None else np.asarray(ego_xy_m, np.float64)
+    yaw = float(tracks.yaw_rad[ego_index, step]) if ego_yaw_rad is None else float(ego_yaw_rad)
+    if xy.shape != (2,) or not np.all(np.isfinite(xy)) or not math.isfinite(yaw):
+        raise ValueError(f"ego pose: expected finite xy (2,) and yaw, got {ego_xy_m!r}, {ego_yaw_rad!r}")
+    if ego_path_xy_m is None:
+        steps = round(config.horizon_s / scenario.dt_s)
+        window = slice(step, min(step + steps + 1, tracks.num_steps))
+        path = tracks.xy_m[ego_index, window][tracks.valid[ego_index, window]]
+    else:
+        path = np.asarray(ego_path_xy_m, np.float64)
+        if path.ndim != 2 or path.shape[1] != 2 or not np.all(np.isfinite(path)):
+            raise ValueError(f"ego_path_xy_m: expected finite (N, 2) points, got shape {path.shape}")
+    return xy, yaw, path
+
+
+def _boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """(M,) bool, whether box (5,) overlaps each of ``others`` (M, 5) (separating axis test)."""
+    overlap = np.zeros(others.shape[0], bool)
+    reach = 0.5 * (math.hypot(box[3], box[4]) + np.hypot(others[:, 3], others[:, 4]))  # (M,) circumscribed
+    near = np.flatnonzero(np.hypot(others[:, 0] - box[0], others[:, 1] - box[1]) <= reach)
+    if near.size == 0:
+        return overlap
+    overlap[near] = _boxes_overlap_exact(box, others[near])
+    return overlap
+
+
+def _boxes_overlap_exact(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    a = geometry.box_corners(box[None, :2], box[None, 2], box[None, 3], box[None, 4])[0]  # (4, 2)
+    b = geometry.box_corners(others[:, :2], others[:, 2], others[:, 3], others[:, 4])  # (M, 4, 2)
+    overlap = np.ones(others.shape[0], bool)
+    for yaw in (box[2], box[2] + math.pi / 2):
+        axis = np.array([math.cos(yaw), math.sin(yaw)])
+        pa = a @ axis  # (4,)
+        pb = b @ axis  # (M, 4)
+        overlap &= (pb.max(axis=1) >= pa.min()) & (pb.min(axis=1) <= pa.max())
+    for m in range(others.shape[0]):
+        if not overlap[m]:
+            continue
+        for yaw in (others[m, 2], others[m, 2] + math.pi / 2):
+            axis = np.array([math.cos(yaw), math.sin(yaw)])
+            pa, pb = a @ axis, b[m] @ axis
+            if pb.max() < pa.min() or pb.min() > pa.max():
+                overlap[m] = False
+                break
+    return overlap
+
+
+def _hits_occluder(box: np.ndarray, road_map: RoadMap) -> bool:
+    corners = box_sample_points(box[None])[0]  # (9, 2)
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    for occluder in road_map.occluders:
+        polygon = occluder.polygon_m
+        if np.any(polygon.min(axis=0) > hi) or np.any(polygon.max(axis=0) < lo):
+            continue
+        if geometry.points_in_polygon(corners, occluder.polygon_m).any():
+            return True
+        if geometry.points_in_polygon(occluder.polygon_m, geometry.box_corners(box[:2], box[2], box[3], box[4])).any():
+            return True
+    return False
+
+
+def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config: HiddenAgentConfig,
+                          rng: np.random.Generator, fov: FovConfig | None = None,
+                          ego_xy_m: np.ndarray | None = None, ego_yaw_rad: float | None = None,
+                          ego_path_xy_m: np.ndarray | None = None) -> tuple[InitialState, ...]:
+    """Hidden vehicles in the ego's blind zones at ``step`` that can reach its path (module docstring).
+
+    Args:
+        scenario: the scene.
+        ego_index: the ego's track index.
+        step: the scenario step the agents are placed at.
+        config: sampling parameters.
+        rng: the random generator (the only source of randomness: same seed, same samples).
+        fov: the sensor model (default ``config.fov``).
+        ego_xy_m: (2,) [m] the ego's position (default: logged at ``step``).
+        ego_yaw_rad: [rad] its heading (default: logged at ``step``).
+        ego_path_xy_m: (N, 2) [m] its path (default: its logged positions over ``horizon_s`` from ``step``).
+
+    Returns:
+        Up to ``config.agents_per_scene`` initial states, in the order drawn.
+    """
+    if not isinstance(config, HiddenAgentConfig):
+        raise ValueError(f"config: expected a HiddenAgentConfig, got {type(config).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
+    fov = config.fov if fov is None else fov
+    origin, heading, path = _ego_pose_and_path(scenario, ego_index, step, config, ego_xy_m, ego_yaw_rad,
+                                               ego_path_xy_m)
+    tracks = scenario.tracks
+    road_map = scenario.road_map
+    boxes = agent_boxes(scenario, step)  # (A, 5)
+    valid = tracks.valid[:, step].copy()
+    valid[ego_index] = False
+    blockers = boxes[valid]  # (N, 5)
+
+    # 1. Blind zones on vehicle lanes.
+    segments = [seg for seg in occluded_lane_segments(road_map, origin, heading, blockers, fov)
+                if seg.length_m >= config.min_segment_m
+                and road_map.lane_by_id[seg.lane_id].lane_type != LaneType.BIKE_LANE]
+    if not segments or config.agents_per_scene == 0 or path.shape[0] == 0:
+        return ()
+    # 2. Conflicts of every lane with the ego's path.
+    reach_m = config.speed_range_mps[1] * config.horizon_s
+    conflicts = _lane_conflicts(road_map, path, config, reach_m)
+    segments = [seg for seg in segments
+                if _distance_to_conflict(conflicts, seg.lane_id, road_map.lane_by_id[seg.lane_id].length_m,
+                                         seg.end_s_m)[0] <= reach_m + seg.length_m]
+    if not segments:
+        return ()
+    lengths = np.array([seg.length_m for seg in segments])
+    probability = lengths / lengths.sum()
+    lane_arc = {seg.lane_id: arc_length_m(road_map.lane_by_id[seg.lane_id].xy_m) for seg in segments}
+
+    # 3. Rejection sampling.
+    placed: list[InitialState] = []
+    placed_boxes = np.zeros((0, 5))
+    v_min, v_max = config.speed_range_mps
+    for _ in range(config.agents_per_scene * config.max_attempts_per_agent):
+        if len(placed) == config.agents_per_scene:
+            break
+        k = int(rng.choice(len(segments), p=probability))
+        seg = segments[k]
+        s_m = float(rng.uniform(seg.start_s_m, seg.end_s_m))
+        speed = float(rng.uniform(v_min, v_max))
+        lane = road_map.lane_by_id[seg.lane_id]
+        arc, xy = lane_arc[seg.lane_id], lane.xy_m
+        position = np.array([np.interp(s_m, arc, xy[:, 0]), np.interp(s_m, arc, xy[:, 1])])
+        index = int(np.clip(np.searchsorted(arc, s_m, side="right") - 1, 0, max(xy.shape[0] - 2, 0)))
+        yaw = float(_lane_headings(xy)[index])
+        distance, conflict_lane = _distance_to_conflict(conflicts, seg.lane_id, lane.length_m, s_m)
+        if not distance <= speed * config.horizon_s:  # (a) reaches the conflict within the horizon
+            continue
+        box = np.array([position[0], position[1], yaw, config.length_m, config.width_m])
+        if _boxes_overlap(box, blockers).any() or _boxes_overlap(box, placed_boxes).any() \
+                or _hits_occluder(box, road_map):  # (b) free space
+            continue
+        codes = point_visibility(origin, heading, box_sample_points(box[None])[0], blockers, road_map.occluders, fov)
+        if np.any(codes == POINT_VISIBLE):  # (c) hidden
+            continue
+        reason = (f"occluded run {seg.start_s_m:.1f}-{seg.end_s_m:.1f} m of lane {seg.lane_id} "
+                  f"(points {seg.start_index}-{seg.end_index}) seen from the ego at step {step}; reaches the "
+                  f"ego's path on lane {conflict_lane} after {distance:.1f} m "
+                  f"({distance / max(speed, 1e-9):.1f} s at {speed:.1f} m/s <= {config.horizon_s:g} s); "
+                  "every box point hidden")
+        placed.append(InitialState(lane_id=seg.lane_id, segment=seg, lane_s_m=s_m, xy_m=position, yaw_rad=yaw,
+                                   speed_mps=speed, length_m=config.length_m, width_m=config.width_m, step=int(step),
+                                   reason=reason, distance_to_conflict_m=distance, conflict_lane_id=conflict_lane))
+        placed_boxes = np.concatenate([placed_boxes, box[None]])
+    return tuple(placed)
+
+
+def first_visible_steps(scenario: Scenario, ego_index: int, start_step: int, xy_m: np.ndarray, yaw_rad: np.ndarray,
+                        length_m: float, width_m: float, valid: np.ndarray | None = None,
+                        fov: FovConfig | None = None, exclude: Sequence[int] = ()) -> np.ndarray:
+    """(S,) int64, the first scenario step at which the logged ego sees each future of one agent (-1: never).
+
+    Future s is at ``xy_m[s, k]`` at step ``start_step + k``; steps past the scene's end or where the ego is not
+    logged are skipped. The agent is seen when a point of its box is visible (``point_visibility``) with every
+    other valid logged agent (but the ego and the track indices in ``exclude``) and the occluders as blockers.
+
+    Args:
+        xy_m: (S, T, 2) [m]; yaw_rad: (S, T) [rad]; valid: (S, T) bool (None: all).
+    """
+    fov = FovConfig() if fov is None else fov
+    xy = np.asarray(xy_m, np.float64)
+    yaw = np.asarray(yaw_rad, np.float64)
+    s, t = yaw.shape
+    valid = np.ones((s, t), bool) if valid is None else np.asarray(valid, bool)
+    tracks = scenario.tracks
+    first = np.full(s, -1, np.int64)
+    keep = np.ones(tracks.num_agents, bool)
+    keep[ego_index] = False
+    keep[list(exclude)] = False
+    for k in range(t):
+        step = start_step + k
+        if step >= tracks.num_steps:
+            break
+        pending = (first < 0) & valid[:, k]
+        if not pending.any() or not tracks.valid[ego_index, step]:
+            continue
+        boxes = agent_boxes(scenario, step)
+        blockers = boxes[keep & tracks.valid[:, step]]
+        rows = np.flatnonzero(pending)
+        agent = np.column_stack([xy[rows, k], yaw[rows, k], np.full(rows.size, length_m),
+                                 np.full(rows.size, width_m)])  # (n, 5)
+        points = box_sample_points(agent).reshape(-1, 2)  # (n * 9, 2)
+        codes = point_visibility(boxes[ego_index, :2], float(boxes[ego_index, 2]), points, blockers,
+                                 scenario.road_map.occluders, fov).reshape(rows.size, -1)
+        seen = (codes == POINT_VISIBLE).any(axis=1)
+        first[rows[seen]] = step
+    return first
+
+
+def fresh_agent_ids(scenario: Scenario, count: int) -> np.ndarray:
+    """(count,) int64 track ids above every id of the scene, for sampled agents."""
+    start = int(scenario.tracks.ids.max(initial=0)) + 1
+    return np.arange(start, start + count, dtype=np.int64)
