@@ -83,6 +83,7 @@ class HiddenConfig:
         speed_fraction: (low, high) of the lane's speed limit, the hidden agent's speed drawn uniformly.
         default_speed_mps: [m/s] speed limit where the lane gives none.
         checkpoint: path of the generator's checkpoint (its digest enters the dataset hash), or "".
+        futures: futures per hidden agent asked of a ``scenarios.generators`` generator.
     """
 
     generator: str = "occluded_lane"
@@ -92,6 +93,7 @@ class HiddenConfig:
     speed_fraction: tuple[float, float] = (0.5, 1.0)
     default_speed_mps: float = 11.2
     checkpoint: str = ""
+    futures: int = 3
 
     def __post_init__(self) -> None:
         if self.per_step < 0 or any(s < 0 for s in self.sample_steps):
@@ -167,19 +169,30 @@ HiddenSampler = Callable[[Scenario, int, HiddenConfig, np.random.Generator, FovC
 
 
 def _generator_sampler(name: str) -> HiddenSampler:
-    """A sampler from ``scenarios.generators`` (the rule-based and diffusion generators)."""
-    try:
-        from risk.labels import hidden_agents_from_generated  # type: ignore[attr-defined]
-        from scenarios import generators  # type: ignore[attr-defined]
-    except ImportError as error:
-        raise ValueError(f"hidden-agent generator {name!r} needs scenarios.generators, which this checkout "
-                         f"lacks ({error}); use 'occluded_lane'") from None
+    """A sampler from ``scenarios.generators`` (``rule``: constant velocity; ``diffusion`` when present).
+
+    At each sample step: blind-zone initial states (``scenarios.hidden.sample_initial_states``), then
+    ``futures`` futures each from the generator, converted to label agents over the scene's window.
+    """
+    from risk.labels import hidden_agents_from_generated
+    from scenarios.generators import make_generator
+    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
 
     def sample(scenario: Scenario, ego_index: int, config: HiddenConfig, rng: np.random.Generator,
                fov: FovConfig, num_steps: int) -> HiddenAgents | None:
-        generator = generators.make_generator(name)
-        generated = generator.generate(scenario, ego_index, rng=rng)
-        return hidden_agents_from_generated(generated, num_steps) if generated else None
+        options: dict[str, Any] = {"fov": fov}
+        if config.checkpoint:
+            options["checkpoint"] = config.checkpoint
+        generator = make_generator(name, **options)
+        agents = []
+        for step in config.sample_steps:
+            if step >= num_steps or not scenario.tracks.valid[ego_index, step]:
+                continue
+            states = sample_initial_states(scenario, ego_index, step, HiddenAgentConfig(), rng, fov=fov)
+            states = states[: config.per_step]
+            if states:
+                agents += generator.generate(scenario, ego_index, states, config.futures, rng)
+        return hidden_agents_from_generated(agents, 0, num_steps)
 
     return sample
 

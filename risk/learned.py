@@ -111,6 +111,18 @@ class LearnedRiskModel(RiskModel):
         self.checkpoint = path
         self._chunks: tuple[RoadMap, MapChunks] | None = None
 
+    @classmethod
+    def from_predictor(cls, predictor: Any, meta: dict[str, Any] | None = None,
+                       config: LearnedConfig | None = None) -> LearnedRiskModel:
+        """A risk model around an in-memory ``risk.predictor.RiskPredictor`` (tests, benchmarks, notebooks)."""
+        model = cls.__new__(cls)
+        model.config = config or LearnedConfig()
+        model.model, model.meta = predictor.eval(), dict(meta or {})
+        model.features = predictor.features
+        model.checkpoint = None
+        model._chunks = None
+        return model
+
     def reset(self) -> None:
         self._chunks = None
 

@@ -236,7 +236,7 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
         "val_history": result.val_history,
         "train_seconds": result.seconds,
         "code_version": code_version(),
-        "torch_version": torch.__version__,
+        "torch_version": str(torch.__version__),
         "state_dict": result.model.state_dict(),
     }
     tmp = path.with_name(f".{path.name}.tmp")
@@ -253,7 +253,10 @@ def load_checkpoint(path: str | os.PathLike[str], expect_kind: str | None = None
         ValueError: unreadable format, ``data_kind`` other than ``expect_kind``, or a feature config
             other than ``features`` (naming the fields that differ).
     """
-    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    from torch.torch_version import TorchVersion
+
+    with torch.serialization.safe_globals([TorchVersion]):  # checkpoints of the first format stored one
+        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path}: not a risk-predictor checkpoint of format {CHECKPOINT_FORMAT}")
     kind = payload["data_kind"]

@@ -1,0 +1,169 @@
+"""The learned risk predictor: dataset shapes and masks, overfitting, checkpoints, refusals, hidden-agent risk."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from risk.dataset import DatasetConfig, HiddenConfig, build_dataset, scene_samples
+from risk.features import FeatureConfig, map_chunks, polyline_features
+from tests.scenarios.crossroads import crossroads_scenario
+
+torch = pytest.importorskip("torch")
+pytestmark = pytest.mark.torch
+
+TINY_FEATURES = FeatureConfig(future_steps=(5, 20, 40), max_polylines=48)
+TINY_DATA = DatasetConfig(kind="raw", features=TINY_FEATURES, plan_steps=80, step_stride=8, val_fraction=0.0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return crossroads_scenario()
+
+
+@pytest.fixture(scope="module")
+def raw_data(scene):
+    return build_dataset([scene], TINY_DATA)
+
+
+def _tiny_model(features: FeatureConfig = TINY_FEATURES, seed: int = 0):
+    from risk.predictor import PredictorConfig, RiskPredictor
+
+    torch.manual_seed(seed)
+    return RiskPredictor(PredictorConfig(d_model=16, num_heads=2, fov_group=30), features)
+
+
+def _inputs(data, rows=slice(None)):
+    return [torch.from_numpy(np.ascontiguousarray(getattr(data, name)[rows]))
+            for name in ("fov", "polylines", "polyline_kind", "polyline_mask", "anchors")]
+
+
+def test_dataset_shapes_and_label_mask(raw_data, scene):
+    b = raw_data.num_samples
+    assert b == 10  # steps 0, 8, ..., 72
+    assert raw_data.fov.shape == (b, 360)
+    assert raw_data.polylines.shape == (b, 48, 8, 4)
+    assert raw_data.anchors.shape == (b, 20, 6)
+    assert raw_data.labels.shape == raw_data.label_mask.shape == (b, 20, 3)
+    # A label exists where step + h lies inside the scene's 91 steps.
+    expected = (raw_data.step[:, None] + np.array([5, 20, 40])[None]) < scene.num_steps  # (B, F)
+    np.testing.assert_array_equal(raw_data.label_mask, np.broadcast_to(expected[:, None], raw_data.labels.shape))
+    assert np.all(raw_data.labels[~raw_data.label_mask] == 0)
+    assert raw_data.labels.min() >= 0 and raw_data.labels.max() <= 1
+    # The crossroads has few chunks: some slots are padding, and padding is zero.
+    chunks = map_chunks(scene.road_map, TINY_FEATURES)
+    _, _, mask = polyline_features(chunks, scene.tracks.xy_m[0, 0], 0.0, TINY_FEATURES)
+    assert 0 < mask.sum() < mask.size
+    assert np.all(raw_data.polylines[~raw_data.polyline_mask] == 0)
+    # Ray distances are scaled by the range: the building cuts some rays short.
+    assert raw_data.fov.max() == pytest.approx(1.0) and raw_data.fov.min() < 0.5
+
+
+def test_masked_polylines_do_not_change_the_prediction(raw_data):
+    model = _tiny_model().eval()
+    inputs = _inputs(raw_data, slice(0, 2))
+    with torch.inference_mode():
+        before = model(*inputs)
+        polylines = inputs[1].clone()
+        polylines[~inputs[3]] = 123.0  # garbage in the padding slots
+        after = model(inputs[0], polylines, inputs[2], inputs[3], inputs[4])
+        empty = model(inputs[0], polylines, inputs[2], torch.zeros_like(inputs[3]), inputs[4])
+    torch.testing.assert_close(before, after)
+    assert before.shape == (2, 20, 3) and torch.isfinite(empty).all()  # an empty map still predicts
+
+
+def test_dataset_cache_key_follows_labels_and_generator(scene, tmp_path):
+    first = build_dataset([scene], TINY_DATA, cache_dir=tmp_path)
+    again = build_dataset([scene], TINY_DATA, cache_dir=tmp_path)
+    assert again.hash == first.hash
+    np.testing.assert_array_equal(again.labels, first.labels)
+    augmented = dataclasses.replace(TINY_DATA, kind="augmented")
+    other_generator = dataclasses.replace(augmented, hidden=HiddenConfig(generator="rule"))
+    hashes = {build_dataset([scene], c, cache_dir=tmp_path).hash for c in (augmented, other_generator)}
+    assert first.hash not in hashes and len(hashes) == 2
+
+
+def test_augmented_labels_add_risk_where_hidden_agents_can_come_from(scene):
+    # Without the logged hidden car, raw labels see nothing on the crossing lane; augmented ones do.
+    empty = crossroads_scenario(with_hidden_car=False)
+    raw = scene_samples(empty, TINY_DATA, np.random.default_rng(0), ego_index=0)
+    augmented = scene_samples(empty, dataclasses.replace(TINY_DATA, kind="augmented"), np.random.default_rng(0),
+                              ego_index=0)
+    assert raw["labels"].max() == 0
+    assert augmented["labels"].max() > 0.1
+
+
+def test_tiny_model_overfits_a_tiny_set(raw_data):
+    from risk.predictor import masked_mse
+
+    model = _tiny_model()
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    inputs = _inputs(raw_data)
+    labels, mask = torch.from_numpy(raw_data.labels), torch.from_numpy(raw_data.label_mask)
+    losses = []
+    for _ in range(120):
+        loss = masked_mse(model(*inputs), labels, mask)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.1 * losses[0]
+    assert losses[-1] < 2e-3
+
+
+def _train_tiny(data, seed: int):
+    from risk.predictor import PredictorConfig
+    from risk.training import TrainConfig, train
+
+    config = TrainConfig(epochs=3, batch_size=4, seed=seed, model=PredictorConfig(d_model=16, fov_group=30))
+    return train(data, config), config
+
+
+def test_checkpoint_round_trip_and_seeded_determinism(raw_data, tmp_path):
+    from risk.training import load_checkpoint, save_checkpoint
+
+    first, config = _train_tiny(raw_data, seed=3)
+    second, _ = _train_tiny(raw_data, seed=3)
+    for name, value in first.model.state_dict().items():
+        torch.testing.assert_close(value, second.model.state_dict()[name], rtol=0, atol=0)
+    path = save_checkpoint(tmp_path / "learned-raw.pt", first, raw_data, config)
+    model, meta = load_checkpoint(path, expect_kind="raw", features=TINY_FEATURES)
+    assert meta["data_hash"] == raw_data.hash and meta["seed"] == 3 and meta["epochs_run"] == 3
+    assert meta["code_version"] and meta["feature_config"]["future_steps"] == [5, 20, 40]
+    with torch.inference_mode():
+        torch.testing.assert_close(model(*_inputs(raw_data)), first.model(*_inputs(raw_data)))
+
+
+def test_registry_refuses_a_checkpoint_trained_for_another_config(raw_data, tmp_path, monkeypatch):
+    from risk.learned import CHECKPOINT_ENV, LearnedRiskModel
+    from risk.models import make_risk_model
+    from risk.training import load_checkpoint, save_checkpoint
+
+    result, config = _train_tiny(raw_data, seed=0)
+    save_checkpoint(tmp_path / "learned-augmented.pt", result, raw_data, config)  # raw data, wrong name
+    save_checkpoint(tmp_path / "learned-raw.pt", result, raw_data, config)
+    monkeypatch.setenv(CHECKPOINT_ENV, str(tmp_path))
+    with pytest.raises(ValueError, match="trained on 'raw' data, expected 'augmented'"):
+        make_risk_model("learned-augmented")
+    model = make_risk_model("learned-raw")
+    assert isinstance(model, LearnedRiskModel) and model.checkpoint == tmp_path / "learned-raw.pt"
+    with pytest.raises(ValueError, match="another feature config"):
+        load_checkpoint(tmp_path / "learned-raw.pt", features=FeatureConfig())
+    # A sensor with another ray count than the checkpoint's is refused at the first query.
+    other_rays = dataclasses.replace(TINY_FEATURES, num_rays=90)
+    from risk.features import step_features
+
+    with pytest.raises(ValueError, match="trained on 360 rays"):
+        step_features(model._map_chunks(crossroads_scenario().road_map), np.full(90, 50.0), np.array(
+            [[0.0, 0.0], [10.0, 0.0]]), np.array([0.0, 10.0]), 0.0, 5.0, np.zeros(2), 0.0, model.features)
+    assert other_rays != model.features
