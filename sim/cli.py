@@ -244,6 +244,48 @@ def _cmd_figure(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_figure_risk(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from risk.dataset import label_config_for
+    from risk.figures import risk_figure
+    from risk.labels import ground_truth_risk
+    from risk.models import make_risk_model
+    from scenarios.visibility import FovConfig, agent_boxes
+    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim.perception import EgoState, EgoTask, WorldState, perceive
+
+    scenario = _one_scenario(args.scenes, args.scenario)
+    model = make_risk_model(args.model)
+    ego = setup_ego(scenario, OpenLoopConfig())
+    tracks, step = scenario.tracks, args.step
+    others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
+    s_m = float(np.clip(ego.path.project(tracks.xy_m[ego.ego_index, step][None])[0][0], 0, ego.path.length_m))
+    xy, yaw = ego.path.pose_at(s_m)
+    size = tracks.box_size_m(step)[ego.ego_index]
+    task = EgoTask(scenario.scenario_id, ego.path, ego.desired_speed_mps, ego.path.length_m, scenario.road_map)
+    world = WorldState(step, float(scenario.timestamps_s[step]), tracks.ids[others],
+                       agent_boxes(scenario, step)[others], tracks.vel_mps[others, step], tracks.valid[others, step])
+    planner_input, _ = perceive(world, EgoState(xy, float(yaw), s_m, float(tracks.speed_mps[ego.ego_index, step]),
+                                                float(size[0]), float(size[1])), task, FovConfig(), 40, 0.1)
+    query = planner_input.risk_query(0.1 * np.arange(1, 41))
+    path_risk = model.predict(query)
+    anchor_risk, sample = model.anchor_risk(query)  # (F, N)
+    f = min(args.horizon_index, anchor_risk.shape[0] - 1)
+    horizon_s = float(model.features.future_t_s[f])
+    kind = "augmented" if args.model.endswith("augmented") else "raw"
+    truth = ground_truth_risk(scenario, ego.ego_index, slice(0, scenario.num_steps),
+                              label_config_for(kind)).time_indexed
+    target = min(step + int(model.features.future_steps[f]), truth.values.shape[0] - 1)
+    hidden = np.array([tracks.xy_m[i, step] for i in ego.hidden_indices if tracks.valid[i, step]]).reshape(-1, 2)
+    out = risk_figure(args.out, path_risk.s_m, path_risk.t_s, path_risk.values, truth, target,
+                      sample.anchor_xy_m, anchor_risk[f], xy, [lane.xy_m for lane in scenario.road_map.lanes],
+                      [o.polygon_m for o in scenario.road_map.occluders], hidden,
+                      title=f"{scenario.scenario_id} step {step}: {args.model} (labels: {kind})", horizon_s=horizon_s)
+    sys.stderr.write(f"wrote {out}\n")
+    return EXIT_OK
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     if args.what == "methods":
         from sim.methods import PLANNERS
@@ -478,6 +520,16 @@ def build_parser() -> argparse.ArgumentParser:
                                                "families, benchmarks")
     listing.add_argument("what", choices=("methods", "protocols", "risk-models", "metrics", "families", "benchmarks"))
     listing.set_defaults(handler=_cmd_list)
+
+    figure_risk = commands.add_parser("figure-risk", help="predicted risk along the path over time, predicted vs "
+                                                          "ground-truth field (paper Fig. 5) at one scene step")
+    figure_risk.add_argument("--scenes", nargs="+", required=True, metavar="PATH")
+    figure_risk.add_argument("--scenario", help="scenario id (default: the first)")
+    figure_risk.add_argument("--step", type=int, default=10, help="scene step")
+    figure_risk.add_argument("--model", default="learned-augmented", help="learned-raw or learned-augmented")
+    figure_risk.add_argument("--horizon-index", type=int, default=3, help="which predicted step the fields show")
+    figure_risk.add_argument("--out", required=True, help="output .png")
+    figure_risk.set_defaults(handler=_cmd_figure_risk)
 
     figure = commands.add_parser("figure", help="velocity-distance profile and risk field of one open-loop episode")
     figure.add_argument("--scenes", nargs="+", required=True, metavar="PATH")

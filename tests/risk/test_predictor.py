@@ -167,3 +167,56 @@ def test_registry_refuses_a_checkpoint_trained_for_another_config(raw_data, tmp_
         step_features(model._map_chunks(crossroads_scenario().road_map), np.full(90, 50.0), np.array(
             [[0.0, 0.0], [10.0, 0.0]]), np.array([0.0, 10.0]), 0.0, 5.0, np.zeros(2), 0.0, model.features)
     assert other_rays != model.features
+
+
+# --------------------------------------------------------------------------------------------
+# The shipped checkpoints in planning
+# --------------------------------------------------------------------------------------------
+
+
+def _risk_in_hidden_path(model_name: str, scene) -> float:
+    """Mean predicted risk at the anchors within 6 m of where the hidden car crosses (x = 20 m), first 2 s."""
+    from risk.models import make_risk_model
+    from scenarios.visibility import FovConfig, agent_boxes
+    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim.perception import EgoState, EgoTask, WorldState, perceive
+
+    model = make_risk_model(model_name)
+    ego = setup_ego(scene, OpenLoopConfig(), ego_index=0)
+    task = EgoTask(scene.scenario_id, ego.path, ego.desired_speed_mps, ego.path.length_m, scene.road_map)
+    values = []
+    for step in range(0, 20, 4):
+        s_m = 8.0 * 0.1 * step
+        xy, yaw = ego.path.pose_at(s_m)
+        world = WorldState(step, 0.1 * step, scene.tracks.ids[1:], agent_boxes(scene, step)[1:],
+                           scene.tracks.vel_mps[1:, step], scene.tracks.valid[1:, step])
+        planner_input, seen = perceive(world, EgoState(xy, float(yaw), s_m, 8.0, 4.5, 2.0), task, FovConfig(), 40,
+                                       0.1)
+        assert not seen.visible[0]  # the car is hidden behind the building
+        risk, sample = model.anchor_risk(planner_input.risk_query(0.1 * np.arange(1, 41)))  # (F, N)
+        near = np.abs(sample.anchor_xy_m[:, 0] - 20.0) <= 6.0
+        values.append(risk[:, near].mean())
+    return float(np.mean(values))
+
+
+def test_ours_predicts_more_risk_than_o_risk_in_the_hidden_agents_path():
+    scene = crossroads_scenario()
+    ours, o_risk = _risk_in_hidden_path("learned-augmented", scene), _risk_in_hidden_path("learned-raw", scene)
+    assert ours > o_risk
+
+
+def test_learned_methods_plan_with_risk_in_every_protocol():
+    from sim.methods import make_planner
+    from sim.protocols import PROTOCOLS, known_protocols
+    from sim.runner import RunConfig
+
+    known_protocols()
+    config = dataclasses.replace(RunConfig(), open_loop=dataclasses.replace(RunConfig().open_loop, plan_steps=6))
+    scene = crossroads_scenario()
+    for name in PROTOCOLS:
+        for method in ("o-risk", "ours"):
+            planner = make_planner(method, config.optimizer)
+            log, _ = PROTOCOLS[name].run(scene, planner, 0, config)
+            assert log.planner_ok[:-1].all() and log.t_s.shape == (7,)
+    planner = make_planner("ours")
+    assert planner.risk_model.name == "learned-augmented" and make_planner("o-risk").risk_model.name == "learned-raw"
