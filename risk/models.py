@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scenarios.model import RoadMap
+from scenarios.visibility import FovConfig
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +75,7 @@ class RiskQuery:
         horizon_t_s: (K,) float64 [s] horizon times the risk is wanted at.
         fov_angles_rad: (R,) float64 [rad] absolute ray angles; ``fov_distance_m`` (R,) first hits.
         road_map: the static map.
+        fov_config: the sensor model the rays come from (a learned model refuses one it was not trained for).
     """
 
     scenario_id: str
@@ -88,6 +90,7 @@ class RiskQuery:
     fov_angles_rad: np.ndarray
     fov_distance_m: np.ndarray
     road_map: RoadMap
+    fov_config: FovConfig | None = None
 
 
 class RiskModel(ABC):
@@ -104,7 +107,7 @@ class RiskModel(ABC):
 
 
 RISK_MODELS: dict[str, Callable[[], RiskModel]] = {}
-BUILTIN_RISK_MODELS: tuple[str, ...] = ()  # modules of risk/ that register learned or baseline models
+BUILTIN_RISK_MODELS: tuple[str, ...] = ("risk.learned",)  # modules of risk/ that register learned or baseline models
 
 
 def register_risk_model(name: str) -> Callable[[type[RiskModel]], type[RiskModel]]:

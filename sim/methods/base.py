@@ -255,7 +255,7 @@ class PlannerInput:
                          path_s_m=self.path.s_m, s_now_m=self.s_m, speed_mps=self.speed_mps,
                          ego_xy_m=self.ego_xy_m, ego_yaw_rad=self.ego_yaw_rad, horizon_t_s=horizon_t_s,
                          fov_angles_rad=self.fov.angles_rad, fov_distance_m=self.fov.distance_m,
-                         road_map=self.road_map)
+                         road_map=self.road_map, fov_config=self.fov.config)
 
 
 def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: float, ego_length_m: float,

@@ -74,7 +74,10 @@ class Inspected:
 
 
 def _config(protocol: str) -> RunConfig:
-    return RunConfig(protocols=(protocol,), methods=tuple(_methods()), fov=FovConfig(num_rays=180, range_m=45.0),
+    # Not the default sensor (so a method using its own would show), but one the shipped learned models
+    # were trained for: their ray count and range are fixed by their checkpoints.
+    fov = FovConfig(min_occluder_height_m=0.5)
+    return RunConfig(protocols=(protocol,), methods=tuple(_methods()), fov=fov,
                      open_loop=OpenLoopConfig(plan_steps=STEPS))
 
 
