@@ -397,6 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))
     bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
     bench.set_defaults(handler=_cmd_bench)
+
+    from sim.generation_cli import add_commands as add_generation_commands
+
+    add_generation_commands(commands)  # generate, report generation (and train/bench generator in phase 3)
     return parser
 
 

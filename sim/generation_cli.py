@@ -1,0 +1,138 @@
+"""``riskmap generate`` and ``riskmap report generation``: hidden agents for scenes, and Table II.
+
+Kept apart from ``sim.cli`` (which only registers these commands) so that the generator code and its
+options sit together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+GENERATOR_ORDER = ("log", "rule", "diffusion")
+
+
+def _progress(items: Any, total: int | None, desc: str, quiet: bool) -> Any:
+    if quiet:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, total=total, desc=desc, unit="scene", file=sys.stderr)
+
+
+def _scene_paths(args: argparse.Namespace) -> list[str]:
+    if args.scenes:
+        return list(args.scenes)
+    from sim.runner import default_corpus
+
+    return [str(default_corpus(progress=not args.quiet))]
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from scenarios.generated_scenes import generate_hidden, with_hidden_tracks, without_generated_tracks
+    from scenarios.generators import make_generator
+    from scenarios.hidden import HiddenAgentConfig
+    from scenarios.womd import iter_scenarios, write_scenarios
+
+    if args.samples < 1:
+        raise ValueError(f"--samples must be >= 1, got {args.samples}")
+    generator = make_generator(args.generator)
+    config = HiddenAgentConfig(agents_per_scene=args.agents)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    written, skipped, agents, tracks = [], [], 0, 0
+    for scenario in _progress(iter_scenarios(_scene_paths(args)), None, f"generate {args.generator}", args.quiet):
+        scenario = without_generated_tracks(scenario)
+        hidden = generate_hidden(scenario, generator, args.samples, args.seed, config, step=args.step)
+        if hidden is None:
+            skipped.append(scenario.scenario_id)
+            continue
+        agents += len(hidden.agents)
+        tracks += sum(a.num_samples for a in hidden.agents)
+        written.append(with_hidden_tracks(scenario, hidden, args.generator, args.seed))
+    path = out / f"scenes-{args.generator}-s{args.seed}.tfrecord.gz"
+    count = write_scenarios(path, written)
+    sys.stdout.write(f"wrote {count} scene(s) with {agents} {args.generator} hidden agent(s) "
+                     f"({tracks} track(s)) to {path}" + (f"; skipped {len(skipped)} without an ego" if skipped else "")
+                     + "\n")
+    return 0
+
+
+def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_samples: int, seed: int,
+                     step: int = 0, agents_per_scene: int = 12, quiet: bool = True) -> dict[str, dict[str, Any]]:
+    """Table II rows keyed by generator, computed on the same scenes and initial states."""
+    from results.generation import GenerationStats
+    from scenarios.drivable import build_drivable_area
+    from scenarios.generated_scenes import generate_hidden, pick_ego, without_generated_tracks
+    from scenarios.generators import make_generator
+    from scenarios.hidden import HiddenAgentConfig
+    from scenarios.womd import iter_scenarios
+
+    config = HiddenAgentConfig(agents_per_scene=agents_per_scene)
+    rows: dict[str, dict[str, Any]] = {}
+    made: dict[str, Any] = {}
+    for name in generators:
+        try:
+            made[name] = make_generator(name)
+        except (ImportError, ValueError, OSError) as error:
+            rows[name] = {"error": str(error)}
+    stats = {name: GenerationStats() for name in made}
+    for scenario in _progress(iter_scenarios(scene_paths), None, "table II", quiet):
+        scenario = without_generated_tracks(scenario)
+        ego = pick_ego(scenario)
+        if ego is None:
+            continue
+        drivable = build_drivable_area(scenario.road_map)
+        for name, generator in made.items():
+            hidden = generate_hidden(scenario, generator, num_samples, seed, config, step=step, ego_index=ego)
+            stats[name].add_scene(scenario, ego, hidden.agents, drivable, add_to_logged=name != "log")
+    return {name: stats[name].summary() if name in stats else rows[name] for name in generators}
+
+
+def _cmd_report_generation(args: argparse.Namespace) -> int:
+    from results.generation import format_table_two
+    from sim.cli import _print_json
+
+    rows = generation_table(_scene_paths(args), tuple(args.generator), args.samples, args.seed, args.step,
+                            args.agents, args.quiet)
+    if args.json:
+        _print_json(rows)
+    else:
+        sys.stdout.write(format_table_two(rows) + "\n")
+    return 0
+
+
+def add_commands(commands: Any) -> None:
+    """Register ``generate`` and ``report generation`` on the ``riskmap`` subparsers."""
+    from scenarios.generators import known_generators
+
+    generate = commands.add_parser("generate", help="add generated hidden agents to scenes as flagged WOMD tracks")
+    generate.add_argument("--generator", required=True, choices=known_generators())
+    generate.add_argument("--scenes", nargs="+", metavar="PATH",
+                          help="WOMD TFRecord shards (default: the built-in corpus)")
+    generate.add_argument("--out", required=True, metavar="DIR", help="writes scenes-<generator>-s<seed>.tfrecord.gz")
+    generate.add_argument("--samples", type=int, default=1, help="futures per hidden agent (S; rule and log give 1)")
+    generate.add_argument("--seed", type=int, default=0)
+    generate.add_argument("--step", type=int, default=0, help="scene step the hidden agents start at")
+    generate.add_argument("--agents", type=int, default=12, help="hidden agents wanted per scene")
+    generate.add_argument("--quiet", action="store_true", help="no progress bar")
+    generate.set_defaults(handler=_cmd_generate)
+
+    report = commands.add_parser("report", help="result tables")
+    report_commands = report.add_subparsers(dest="report_command", metavar="TABLE", required=True)
+    generation = report_commands.add_parser(
+        "generation", help="Table II: TTC, OnRoad, OffRoad distance, interacting agents per generator")
+    generation.add_argument("--scenes", nargs="+", metavar="PATH",
+                            help="WOMD TFRecord shards (default: the built-in corpus)")
+    generation.add_argument("--generator", nargs="+", default=list(GENERATOR_ORDER), choices=known_generators())
+    generation.add_argument("--samples", type=int, default=4, help="futures per hidden agent")
+    generation.add_argument("--seed", type=int, default=0)
+    generation.add_argument("--step", type=int, default=0)
+    generation.add_argument("--agents", type=int, default=12, help="hidden agents wanted per scene")
+    generation.add_argument("--json", action="store_true",
+                            help="a dict keyed by generator: ttc_s, onroad_rate_pct, offroad_dist_m, "
+                                 "interacting_agents")
+    generation.add_argument("--quiet", action="store_true", help="no progress bar")
+    generation.set_defaults(handler=_cmd_report_generation)
