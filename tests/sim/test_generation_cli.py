@@ -29,7 +29,7 @@ def test_generate_writes_flagged_tracks_that_plain_readers_read(tmp_path, capsys
                  "--seed", "3", "--agents", "4", "--quiet"]) == 0
     assert "wrote 1 scene(s) with 4 rule hidden agent(s)" in capsys.readouterr().out
     scene = read_scenarios(tmp_path / "out" / "scenes-rule-s3.tfrecord.gz")[0]
-    original = crossroads_scenario()
+    original = read_scenarios(shard)[0]  # as stored (WOMD keeps sizes, yaw and velocity as float32)
     assert scene.tracks.num_agents == original.tracks.num_agents + 4
     flags = generated_track_flags(scene)
     assert [f["sample_index"] for f in flags] == [0, 0, 0, 0] and all(f["generated"] for f in flags)
