@@ -104,8 +104,36 @@ def _cmd_report_generation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_generator(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import torch
+
+    from scenarios.diffusion import DEFAULT_CHECKPOINT, PRESETS, provenance_json, save_checkpoint, train
+    from scenarios.womd import read_scenarios
+
+    torch.set_num_threads(args.threads)
+    config = PRESETS[args.preset]
+    if args.epochs is not None:
+        config = dataclasses.replace(config, epochs=args.epochs)
+    config = dataclasses.replace(config, seed=args.seed)
+    scenes = read_scenarios(_scene_paths(args))
+    out = Path(args.out) if args.out else DEFAULT_CHECKPOINT
+    png = out.with_suffix(".loss.png") if args.loss_png is None else Path(args.loss_png)
+    model, provenance = train(scenes, config, progress=not args.quiet, out_png=png)
+    provenance["preset"] = args.preset
+    save_checkpoint(out, model, provenance)
+    size_mb = out.stat().st_size / 2**20
+    sys.stdout.write(f"wrote {out} ({size_mb:.2f} MB), loss curve {png}\n"
+                     f"final train loss {provenance['train_loss'][-1]:.4f}, "
+                     f"validation loss {provenance['val_loss'][-1]:.4f}\n")
+    if args.json:
+        sys.stdout.write(provenance_json(provenance) + "\n")
+    return 0
+
+
 def add_commands(commands: Any) -> None:
-    """Register ``generate`` and ``report generation`` on the ``riskmap`` subparsers."""
+    """Register ``generate``, ``report generation`` and ``train generator`` on the ``riskmap`` subparsers."""
     from scenarios.generators import known_generators
 
     generate = commands.add_parser("generate", help="add generated hidden agents to scenes as flagged WOMD tracks")
@@ -136,3 +164,19 @@ def add_commands(commands: Any) -> None:
                                  "interacting_agents")
     generation.add_argument("--quiet", action="store_true", help="no progress bar")
     generation.set_defaults(handler=_cmd_report_generation)
+
+    train = commands.add_parser("train", help="train a learned model")
+    train_commands = train.add_subparsers(dest="train_command", metavar="MODEL", required=True)
+    generator = train_commands.add_parser("generator", help="the diffusion generator of hidden agents (torch)")
+    generator.add_argument("--preset", choices=("default", "paper"), default="default",
+                           help="default: CPU minutes; paper: lr 2e-4, batch 6, 16 epochs, MSE")
+    generator.add_argument("--scenes", nargs="+", metavar="PATH",
+                           help="WOMD TFRecord shards (default: the built-in corpus)")
+    generator.add_argument("--epochs", type=int, help="override the preset's epochs")
+    generator.add_argument("--seed", type=int, default=0)
+    generator.add_argument("--out", help="checkpoint path (default: the shipped scenarios/checkpoints/diffusion_default.pt)")
+    generator.add_argument("--loss-png", help="loss-curve PNG (default: beside the checkpoint)")
+    generator.add_argument("--threads", type=int, default=1, help="torch threads")
+    generator.add_argument("--json", action="store_true", help="print the provenance as JSON")
+    generator.add_argument("--quiet", action="store_true", help="no progress bar")
+    generator.set_defaults(handler=_cmd_train_generator)
