@@ -127,10 +127,10 @@ class GuidanceConfig:
         max_grad_norm: per-sample gradient norm cap (normalised control units).
     """
 
-    step_size: float = 0.6
+    step_size: float = 1.0
     adversarial_weight: float = 1.0
     other_agents_weight: float = 0.0
-    road_weight: float = 4.0
+    road_weight: float = 10.0
     road_margin_m: float = 0.5
     softmin_temperature_m: float = 1.0
     max_grad_norm: float = 4.0

@@ -174,7 +174,8 @@ def add_commands(commands: Any) -> None:
                            help="WOMD TFRecord shards (default: the built-in corpus)")
     generator.add_argument("--epochs", type=int, help="override the preset's epochs")
     generator.add_argument("--seed", type=int, default=0)
-    generator.add_argument("--out", help="checkpoint path (default: the shipped scenarios/checkpoints/diffusion_default.pt)")
+    generator.add_argument("--out", help="checkpoint path (default: the shipped "
+                                         "scenarios/checkpoints/diffusion_default.pt)")
     generator.add_argument("--loss-png", help="loss-curve PNG (default: beside the checkpoint)")
     generator.add_argument("--threads", type=int, default=1, help="torch threads")
     generator.add_argument("--json", action="store_true", help="print the provenance as JSON")
