@@ -639,13 +639,14 @@ class DiffusionGenerator(Generator):
         checkpoint: a checkpoint path (default: the shipped ``diffusion_default.pt``).
         guidance: guidance weights (recorded in ``last_record``).
         model: an already loaded model (tests), instead of a checkpoint.
+        threads: torch threads while sampling (1: no oversubscription beside worker processes; None: torch's).
     """
 
     name = "diffusion"
 
     def __init__(self, checkpoint: str | Path | None = None, guidance: GuidanceConfig | None = None,
                  horizon_s: float = 8.0, fov: FovConfig | None = None, model: ControlDiffusion | None = None,
-                 threads: int | None = None) -> None:
+                 threads: int | None = 1) -> None:
         super().__init__(horizon_s, fov)
         if model is None:
             model, self.provenance = load_checkpoint(checkpoint)

@@ -18,7 +18,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--n", type=int, default=20, help="scenes timed")
     parser.add_argument("--samples", type=int, default=4, help="futures per hidden agent")
     parser.add_argument("--generator", nargs="+", default=["rule", "diffusion"])
-    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: no oversubscription)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
@@ -34,7 +34,7 @@ def main(argv: list[str]) -> int:
     scenes = [s for _, s in zip(range(args.n), iter_scenarios(paths), strict=False)]
     out = {"scenes": len(scenes), "samples": args.samples, "threads": args.threads, "generators": {}}
     for name in args.generator:
-        generator = make_generator(name)
+        generator = make_generator(name, threads=args.threads) if name == "diffusion" else make_generator(name)
         start = time.perf_counter()
         trajectories = agents = 0
         for scenario in scenes:

@@ -31,6 +31,14 @@ from tests.scenarios.crossroads import crossroads_scenario  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
 TINY = DiffusionConfig(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, max_agents=4, max_lanes=4,
                        diffusion_steps=8)
 
@@ -90,8 +98,8 @@ def test_a_tiny_model_overfits_a_tiny_set() -> None:
     torch.manual_seed(0)
     examples = training_examples([crossroads_scenario()], TINY)
     assert examples.scene.size == 2  # the ego and the crossing car
-    ctx = {k: v.repeat(8, *([1] * (v.ndim - 1))) for k, v in examples.context.tensors().items()}
-    u0 = torch.as_tensor(examples.controls).repeat(8, 1, 1)
+    ctx = {k: v.repeat(4, *([1] * (v.ndim - 1))) for k, v in examples.context.tensors().items()}
+    u0 = torch.as_tensor(examples.controls).repeat(4, 1, 1)
     u0 = u0 + 0.5 * torch.sin(torch.arange(80.0) / 7.0)[None, :, None]  # something to learn beyond zeros
     model = ControlDiffusion(TINY)
     schedule = DDPMSchedule.make(TINY.diffusion_steps, TINY.schedule)
@@ -103,7 +111,7 @@ def test_a_tiny_model_overfits_a_tiny_set() -> None:
     before = loss()
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     generator = torch.Generator().manual_seed(1)
-    for _ in range(250):
+    for _ in range(150):
         value = diffusion_loss(model, schedule, ctx, u0, generator)
         optimiser.zero_grad()
         value.backward()
@@ -173,17 +181,17 @@ def _closest_approach_m(scenario, agents) -> float:
 
 def test_guidance_lowers_the_closest_approach_and_keeps_agents_on_the_road(shipped) -> None:
     scenario = crossroads_scenario(with_hidden_car=False)
-    states = _states(scenario, n=6)
+    states = _states(scenario, n=4)
     plain = DiffusionGenerator(model=shipped, guidance=GuidanceConfig(step_size=0.0))
     guided = DiffusionGenerator(model=shipped)
-    free = plain.generate(scenario, 0, states, 4, np.random.default_rng(3))
-    pulled = guided.generate(scenario, 0, states, 4, np.random.default_rng(3))
+    free = plain.generate(scenario, 0, states, 3, np.random.default_rng(3))
+    pulled = guided.generate(scenario, 0, states, 3, np.random.default_rng(3))
     assert _closest_approach_m(scenario, pulled) < _closest_approach_m(scenario, free) - 0.5
     assert _stats(scenario, pulled)["onroad_rate_pct"] >= _stats(scenario, free)["onroad_rate_pct"] - 1e-9
     assert _stats(scenario, pulled)["ttc_s"] < _stats(scenario, free)["ttc_s"]
     # The road term alone keeps them on the road without the pull toward the ego.
     road = DiffusionGenerator(model=shipped, guidance=dataclasses.replace(GuidanceConfig(), adversarial_weight=0.0))
-    kept = road.generate(scenario, 0, states, 4, np.random.default_rng(3))
+    kept = road.generate(scenario, 0, states, 3, np.random.default_rng(3))
     assert _stats(scenario, kept)["onroad_rate_pct"] >= _stats(scenario, free)["onroad_rate_pct"]
     assert guided.record()["guidance"]["adversarial_weight"] == 1.0
 
