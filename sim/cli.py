@@ -582,6 +582,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))
     bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
     bench.set_defaults(handler=_cmd_bench)
+
+    report = commands.add_parser("report", help="result tables (riskmap report generation: Table II)")
+    report_commands = report.add_subparsers(dest="report_command", metavar="TABLE", required=True)
+
+    from sim.generation_cli import add_commands as add_generation_commands
+
+    add_generation_commands(commands, report_commands, train_commands)  # generate, report/train generator
     return parser
 
 

@@ -24,3 +24,18 @@ def womd_scenario(womd_record_path):
     from scenarios.womd import read_scenarios
 
     return read_scenarios(womd_record_path)[0]
+
+
+@pytest.fixture(scope="session")
+def builtin_corpus(tmp_path_factory) -> Path:
+    """The built-in scene corpus (``sim.runner.default_corpus``), built once per session.
+
+    It is reused from ``$RISKMAP_CACHE_DIR`` when set (its key includes the builder code, so a cached
+    one is never stale), else built in a temporary cache.
+    """
+    import os
+
+    from sim.runner import default_corpus
+
+    root = os.environ.get("RISKMAP_CACHE_DIR") or tmp_path_factory.mktemp("riskmap-cache")
+    return default_corpus(progress=False, cache_dir=root)

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import glob
 import math
-import os
 
 import numpy as np
 import pytest
@@ -154,15 +152,11 @@ def test_hidden_agent_validates_its_arrays() -> None:
         HiddenAgent(**{**good, "xy_m": np.zeros((2, 4, 2))})
 
 
-CORPUS = sorted(glob.glob(os.path.join(os.environ.get("RISKMAP_CACHE_DIR", "/nonexistent"), "corpus", "*",
-                                       "scenes-*.tfrecord*")))
-
-
-@pytest.mark.skipif(not CORPUS, reason="no cached built-in corpus under $RISKMAP_CACHE_DIR")
-def test_corpus_samples_are_hidden_from_the_ego() -> None:
+@pytest.mark.sumo
+def test_corpus_samples_are_hidden_from_the_ego(builtin_corpus) -> None:
     from scenarios.womd import iter_scenarios
 
-    scenes = [s for _, s in zip(range(4), iter_scenarios(CORPUS[-1]), strict=False)]
+    scenes = [s for _, s in zip(range(4), iter_scenarios(builtin_corpus), strict=False)]
     total = 0
     for scenario in scenes:
         choice = stored_choice(scenario)

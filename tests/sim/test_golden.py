@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 import results
-from sim.runner import RunConfig, default_corpus, run
+from sim.runner import RunConfig, run
 
 GOLDEN = Path(__file__).parent / "golden"
 KEYS = ["scenario_id", "method", "seed"]
@@ -25,10 +25,9 @@ pytestmark = pytest.mark.sumo
 
 
 @pytest.fixture(scope="module")
-def golden_run(tmp_path_factory):
-    corpus = default_corpus(progress=False, cache_dir=tmp_path_factory.mktemp("cache"))
+def golden_run(tmp_path_factory, builtin_corpus):
     out = tmp_path_factory.mktemp("golden") / "run"
-    run([str(corpus)], out, RunConfig(methods=("noap", "wc-phantom")), progress=False, workers=2)
+    run([str(builtin_corpus)], out, RunConfig(methods=("noap", "wc-phantom")), progress=False, workers=2)
     return out
 
 
