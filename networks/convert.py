@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 from dataclasses import dataclass, field
@@ -158,8 +159,31 @@ def _run_netconvert(plain: Any, net_path: Path, options: ConvertOptions) -> list
     return [line.strip() for line in done.stderr.splitlines() if line.startswith(("Warning", "Error"))]
 
 
+_CUT_SHAPE = re.compile(r"(?:Custom shape has distance [0-9.]+ to (?:incoming|outgoing) lane|"
+                        r"Could not use custom shape) for connection (\S+?)_(\d+)->(\S+?)_(\d+)\.")
+
+
+def cut_shape_junctions(messages: list[str], connections: tuple[Any, ...]) -> set[str]:
+    """The junctions where netconvert cut or dropped the WOMD shape of a connection, from its messages."""
+    node_of = {(c.from_edge, c.from_lane, c.to_edge, c.to_lane): c.node_id for c in connections}
+    found = set()
+    for message in messages:
+        match = _CUT_SHAPE.search(message)
+        if match:
+            key = (match[1], int(match[2]), match[3], int(match[4]))
+            if key in node_of:
+                found.add(node_of[key])
+    return found
+
+
 def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[str, Any]:
-    """Plan, write plain XML, run netconvert into ``staging``; returns the build record."""
+    """Plan, write plain XML, run netconvert into ``staging``; returns the build record.
+
+    Junction outlines come from netconvert (``--junctions.endpoint-shape``); where netconvert
+    reports that its outline cut the WOMD shape of a connection (a U-turn or loop that turns back
+    across the junction border), those junctions are given a tiny outline of their own and
+    netconvert runs once more (``plainxml.write_plain_xml``).
+    """
     plan = plan_network(scenario, options.plan)
     connections, programs = build_programs(plan, scenario.signals, scenario.dt_s, options.default_signal_state)
     record: dict[str, Any] = {
@@ -176,9 +200,20 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
         "netconvert_options": list(options.netconvert_args()),
         "has_network": bool(plan.edges),
     }
+    record["tiny_outline_junctions"] = []
     if plan.edges:
         plain = write_plain_xml(plan, connections, programs, staging, NET_STEM)
         messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
+        retry = cut_shape_junctions(messages, connections)
+        if retry:
+            plain = write_plain_xml(plan, connections, programs, staging, NET_STEM,
+                                    tiny_junction_outlines=frozenset(retry))
+            messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
+            record["tiny_outline_junctions"] = sorted(retry)
+            still = cut_shape_junctions(messages, connections)
+            for node_id in sorted(still):
+                record["warnings"].append(f"junction {node_id}: netconvert cut a WOMD connection shape "
+                                          "even with a tiny outline (see the per-lane deviations)")
         record["warnings"] += [f"netconvert: {m}" for m in messages[:20]]
         if len(messages) > 20:
             record["warnings"].append(f"netconvert: {len(messages) - 20} more messages")

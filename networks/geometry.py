@@ -11,15 +11,23 @@ def dedupe_points(xy_m: np.ndarray, min_step_m: float = 0.01) -> np.ndarray:
 
 
 def dedupe_indices(xy_m: np.ndarray, min_step_m: float = 0.01) -> np.ndarray:
-    """(P', ) int64 indices of the points ``dedupe_points`` keeps, increasing."""
+    """(P', ) int64 indices of the points ``dedupe_points`` keeps, increasing.
+
+    A point is kept when it lies at least ``min_step_m`` from the last kept point; the last point
+    is always kept (in place of the last kept one when that lies too close).
+    """
     if len(xy_m) < 2:
         return np.arange(len(xy_m))
+    xy = np.asarray(xy_m, dtype=np.float64)[:, :2]
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)  # (P-1,)
+    if steps.min() >= min_step_m:
+        return np.arange(len(xy), dtype=np.int64)
     keep = [0]
-    for i in range(1, len(xy_m)):
-        if np.linalg.norm(xy_m[i, :2] - xy_m[keep[-1], :2]) >= min_step_m:
+    for i in range(1, len(xy)):
+        if np.hypot(*(xy[i] - xy[keep[-1]])) >= min_step_m:
             keep.append(i)
-    if keep[-1] != len(xy_m) - 1:
-        keep[-1] = len(xy_m) - 1
+    if keep[-1] != len(xy) - 1:
+        keep[-1] = len(xy) - 1
     return np.asarray(keep, np.int64)
 
 
@@ -84,10 +92,28 @@ def project(points_m: np.ndarray, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def distance_to_polylines(points_m: np.ndarray, polylines: list[np.ndarray]) -> np.ndarray:
     """(N,) [m] distance of each point to the nearest of several polylines (inf when none)."""
-    best = np.full(len(points_m), np.inf)
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+    starts, ends = [], []
     for line in polylines:
-        if len(line):
-            best = np.minimum(best, project(points_m, line)[0])
+        line = np.asarray(line, dtype=np.float64)
+        if len(line) == 1:
+            starts.append(line[:, :2])
+            ends.append(line[:, :2])
+        elif len(line):
+            starts.append(line[:-1, :2])
+            ends.append(line[1:, :2])
+    if not starts:
+        return np.full(len(pts), np.inf)
+    a = np.concatenate(starts)  # (S, 2)
+    ab = np.concatenate(ends) - a  # (S, 2)
+    len2 = np.maximum((ab**2).sum(axis=1), 1e-12)  # (S,)
+    best = np.empty(len(pts))
+    chunk = max(1, 2_000_000 // len(a))
+    for lo in range(0, len(pts), chunk):
+        ap = pts[lo:lo + chunk, None, :] - a[None]  # (n, S, 2)
+        t = np.clip((ap * ab[None]).sum(axis=2) / len2[None], 0.0, 1.0)  # (n, S)
+        gap = ap - t[..., None] * ab[None]  # (n, S, 2)
+        best[lo:lo + chunk] = np.sqrt((gap**2).sum(axis=2).min(axis=1))
     return best
 
 
@@ -160,3 +186,43 @@ def heading_change_rad(xy_m: np.ndarray) -> float:
     d0 = xy_m[1, :2] - xy_m[0, :2]
     d1 = xy_m[-1, :2] - xy_m[-2, :2]
     return float(np.arctan2(d0[0] * d1[1] - d0[1] * d1[0], d0 @ d1))
+
+
+def extended(xy_m: np.ndarray, extension_m: float) -> np.ndarray:
+    """(P, 2) -> (P + 2, 2): the polyline with its first and last segments prolonged by ``extension_m``."""
+    line = np.asarray(xy_m, dtype=np.float64)[:, :2]
+    if len(line) < 2:
+        return line.copy()
+    head = line[0] - line[1]
+    tail = line[-1] - line[-2]
+    head = head / max(float(np.linalg.norm(head)), 1e-9)
+    tail = tail / max(float(np.linalg.norm(tail)), 1e-9)
+    return np.vstack([line[0] + extension_m * head, line, line[-1] + extension_m * tail])
+
+
+
+def clear_point(preferred_m: np.ndarray, polylines: list[np.ndarray], clearance_m: float,
+                search_radius_m: float = 12.0) -> np.ndarray | None:
+    """(2,) ``preferred_m`` if it lies ``clearance_m`` from every polyline, else the nearest such point
+    on rings of candidates around it; None when the search finds none."""
+    base = np.asarray(preferred_m, dtype=np.float64)[:2]
+    lines = [line for line in polylines if len(line)]
+    if not lines or distance_to_polylines(base[None], lines)[0] >= clearance_m:
+        return base.copy()
+    radii = np.arange(0.5, search_radius_m + 1e-9, 0.5)  # [m]
+    angles = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+    ring = np.column_stack([np.cos(angles), np.sin(angles)])  # (16, 2)
+    points = (base[None, None, :] + radii[:, None, None] * ring[None]).reshape(-1, 2)  # (R * 16, 2)
+    ok = distance_to_polylines(points, lines) >= clearance_m  # (R * 16,)
+    return points[int(np.argmax(ok))].copy() if ok.any() else None
+
+
+def trimmed(xy_m: np.ndarray, start_m: float, stop_m: float) -> np.ndarray:
+    """(Q, 2) the part of a polyline between arc lengths ``start_m`` and ``stop_m`` ((0, 2) if empty)."""
+    line = np.asarray(xy_m, dtype=np.float64)[:, :2]
+    s = arc_length(line)
+    start, stop = max(start_m, 0.0), min(stop_m, float(s[-1]))
+    if stop <= start:
+        return np.zeros((0, 2))
+    inner = line[(s > start) & (s < stop)]
+    return np.vstack([point_at(line, start), inner, point_at(line, stop)])

@@ -13,10 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
+from networks import geometry
 from networks.signals import SignalProgram
-from networks.topology import NetworkPlan, PlannedConnection
+from networks.topology import NetworkPlan, PlannedConnection, PlannedNode
 
 _TINY_SQUARE_M = np.array([[-0.05, -0.05], [0.05, -0.05], [0.05, 0.05], [-0.05, 0.05]])  # (4, 2) [m]
+_NETCONVERT_EXTENSION_M = 100.0  # [m] netconvert prolongs a lane by this much when it cuts it at a node
+_LANE_END_MARGIN_M = 0.3  # [m] a lane may touch the outline this close to its own end at the node
+_OUTLINE_CLEARANCE_M = 0.25  # [m] of the tiny outline's centre from every other part of those lanes
 
 
 @dataclass(frozen=True)
@@ -36,10 +40,43 @@ def _write(root: ET.Element, path: Path) -> None:
     ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
 
 
+def _forbidden_parts(xy_m: np.ndarray, ends_here: bool) -> list[np.ndarray]:
+    """The parts of a lane (prolonged as netconvert does) that a tiny node outline must not touch:
+    everything but the last (``ends_here``) or first ``_LANE_END_MARGIN_M`` of the lane and of its
+    prolongation beyond that end."""
+    ext = _NETCONVERT_EXTENSION_M
+    length = geometry.polyline_length(xy_m)
+    line = geometry.extended(xy_m, ext)
+    end_s = ext + length if ends_here else ext  # arc length of the node's end on the prolonged line
+    return [geometry.trimmed(line, 0.0, end_s - _LANE_END_MARGIN_M),
+            geometry.trimmed(line, end_s + _LANE_END_MARGIN_M, 2.0 * ext + length)]
+
+
+def tiny_outline_centre(node: PlannedNode, plan: NetworkPlan) -> np.ndarray:
+    """(2,) [m] where a node's 10 cm outline goes: its position, or the nearest point clear of its lanes.
+
+    netconvert cuts every lane of the node where it meets the outline and prolongs a lane whose
+    straight prolongation meets it, so the outline must lie off every lane of the node and off
+    their prolongations, except right at a lane's own end at this node.
+    """
+    parts: list[np.ndarray] = []
+    for edge in plan.edges:
+        if node.node_id not in (edge.from_node, edge.to_node):
+            continue
+        for lane in edge.lanes:
+            if edge.to_node == node.node_id:
+                parts += _forbidden_parts(lane.xy_m, ends_here=True)
+            if edge.from_node == node.node_id:
+                parts += _forbidden_parts(lane.xy_m, ends_here=False)
+    found = geometry.clear_point(node.xy_m, parts, _OUTLINE_CLEARANCE_M)
+    return node.xy_m if found is None else found
+
+
 def write_plain_xml(plan: NetworkPlan, connections: tuple[PlannedConnection, ...],
                     programs: tuple[SignalProgram, ...], out_dir: str | os.PathLike[str],
                     stem: str = "net", write_node_shapes: bool = False,
-                    tiny_plain_node_shapes: bool = True) -> PlainFiles:
+                    tiny_plain_node_shapes: bool = True,
+                    tiny_junction_outlines: frozenset[str] = frozenset()) -> PlainFiles:
     """Write ``<stem>.nod.xml``, ``.edg.xml``, ``.con.xml`` and ``.tll.xml`` into ``out_dir``.
 
     ``write_node_shapes`` gives junctions the convex hull of their connectors as a custom shape;
@@ -48,6 +85,10 @@ def write_plain_xml(plan: NetworkPlan, connections: tuple[PlannedConnection, ...
     ``tiny_plain_node_shapes`` gives nodes without connectors (lane continuations, splits and merges
     of ordinary lanes, dead ends) a 10 cm square outline, so netconvert does not cut lanes that
     overlap there (a fan of short lanes leaving one point would otherwise be cut to nothing).
+    ``tiny_junction_outlines`` names junctions that get such an outline too: netconvert then keeps
+    the WOMD shapes of their connections, which its own junction border would cut where a shape
+    turns back across it (U-turns, loops). A tiny outline lies off every lane of its node
+    (``tiny_outline_centre``).
     """
     out = Path(out_dir)
     files = PlainFiles(out / f"{stem}.nod.xml", out / f"{stem}.edg.xml", out / f"{stem}.con.xml",
@@ -55,15 +96,17 @@ def write_plain_xml(plan: NetworkPlan, connections: tuple[PlannedConnection, ...
 
     nodes = ET.Element("nodes")
     for node in plan.nodes:
-        attrs = {"id": node.node_id, "x": f"{node.xy_m[0]:.3f}", "y": f"{node.xy_m[1]:.3f}"}
+        tiny = (not node.connector_ids and tiny_plain_node_shapes) or node.node_id in tiny_junction_outlines
+        xy = tiny_outline_centre(node, plan) if tiny else node.xy_m
+        attrs = {"id": node.node_id, "x": f"{xy[0]:.3f}", "y": f"{xy[1]:.3f}"}
         if node.node_type:
             attrs["type"] = node.node_type
         if node.node_type == "traffic_light":
             attrs["tl"] = node.node_id
-        if write_node_shapes and len(node.shape_m) >= 3:
+        if tiny:
+            attrs["shape"] = _shape(xy + _TINY_SQUARE_M)
+        elif write_node_shapes and len(node.shape_m) >= 3:
             attrs["shape"] = _shape(node.shape_m)
-        elif not node.connector_ids and tiny_plain_node_shapes:
-            attrs["shape"] = _shape(node.xy_m + _TINY_SQUARE_M)
         ET.SubElement(nodes, "node", attrs)
     _write(nodes, files.nodes)
 
