@@ -27,7 +27,8 @@ import numpy as np
 from networks import geometry
 from networks.frames import NetFrame
 from networks.lanemap import LaneMap, LaneRef
-from scenarios.model import ObjectType, Scenario
+from networks.trackmatch import TrackMatch, match_tracks
+from scenarios.model import Scenario
 
 
 @dataclass(frozen=True)
@@ -217,80 +218,9 @@ def _links_preserved(build: Mapping[str, Any], view: _SumoView) -> tuple[int, in
     return len(links), len(links & realised)
 
 
-def _match_tracks(scenario: Scenario, view: _SumoView, t: FidelityThresholds) -> tuple[int, int]:
-    from scipy.spatial import cKDTree
-
-    tracks = scenario.tracks
-    ids, points, headings = [], [], []
-    lane_ids = [i for i in view.lane_shapes if view.lane_allows_cars[i]]
-    for k, lane_id in enumerate(lane_ids):
-        shape = view.lane_shapes[lane_id]
-        if len(shape) < 2:
-            continue
-        dense = geometry.resample(shape, 0.5)
-        if len(dense) < 2:
-            continue
-        tangent = np.gradient(dense, axis=0)  # (Q, 2)
-        points.append(dense)
-        headings.append(np.arctan2(tangent[:, 1], tangent[:, 0]))
-        ids.append(np.full(len(dense), k))
-    if not points:
-        return 0, 0
-    tree = cKDTree(np.concatenate(points))
-    point_lane = np.concatenate(ids)
-    point_heading = np.concatenate(headings)
-    cos_tol = math.cos(math.radians(t.match_heading_tol_deg))
-    num = matched = 0
-    for a in range(tracks.num_agents):
-        if int(tracks.object_type[a]) != int(ObjectType.VEHICLE):
-            continue
-        valid = tracks.valid[a]
-        xy = tracks.xy_m[a][valid]
-        if len(xy) < 2 or np.linalg.norm(xy - xy[0], axis=1).max() < t.moving_min_displacement_m:
-            continue
-        num += 1
-        yaw = tracks.yaw_rad[a][valid]
-        dist, idx = tree.query(xy, k=24, distance_upper_bound=t.match_radius_m)  # (N, 24)
-        sequence: list[str] = []
-        hits = 0
-        for row in range(len(xy)):
-            ok = np.isfinite(dist[row])
-            cand = idx[row][ok]
-            if not len(cand):
-                continue
-            agree = np.cos(point_heading[cand] - yaw[row]) >= cos_tol
-            if not agree.any():
-                continue
-            hits += 1
-            lane_id = lane_ids[point_lane[cand[agree][0]]]
-            edge = view.internal_pair.get(lane_id)
-            sequence.append(edge[0] if edge else lane_id.rsplit("_", 1)[0])
-        if hits < t.match_min_frac * len(xy):
-            continue
-        matched += _connected(sequence, view.successors, t.max_route_gap_edges)
-    return num, matched
-
-
-def _connected(sequence: list[str], successors: Mapping[str, set[str]], max_gap: int) -> bool:
-    """Whether a per-position edge sequence is a SUMO route (short blips of other edges dropped)."""
-    runs: list[list[Any]] = []
-    for edge in sequence:
-        if runs and runs[-1][0] == edge:
-            runs[-1][1] += 1
-        else:
-            runs.append([edge, 1])
-    kept = [r for k, r in enumerate(runs) if r[1] >= 3 or k in (0, len(runs) - 1)]
-    edges = [r[0] for k, r in enumerate(kept) if k == 0 or r[0] != kept[k - 1][0]]
-    for a, b in itertools.pairwise(edges):
-        frontier, seen = {a}, {a}
-        for _ in range(max_gap + 1):
-            frontier = {n for e in frontier for n in successors.get(e, ())} - seen
-            seen |= frontier
-            if b in frontier:
-                break
-        else:
-            return False
-    return True
+def _match_tracks(scenario: Scenario, view: _SumoView, t: FidelityThresholds) -> list[TrackMatch]:
+    return match_tracks(scenario, view.lane_shapes, view.lane_allows_cars, view.internal_pair,
+                        view.successors, t)
 
 
 def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_map: LaneMap,
@@ -298,7 +228,9 @@ def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_
     """The fidelity report of a built network (see the module docstring)."""
     dev_mean, dev_max = _shape_deviation(scenario, lane_map, build, view)
     num_links, num_kept = _links_preserved(build, view)
-    num_tracks, num_matched = _match_tracks(scenario, view, thresholds)
+    matches = _match_tracks(scenario, view, thresholds)
+    num_tracks = sum(m.status != "off_map" for m in matches)
+    num_matched = sum(m.status == "matched" for m in matches)
     links_frac = num_kept / num_links if num_links else 1.0
     tracks_frac = num_matched / num_tracks if num_tracks else math.nan
     reasons = []

@@ -104,6 +104,8 @@ def distance_to_polylines(points_m: np.ndarray, polylines: list[np.ndarray]) -> 
             ends.append(line[1:, :2])
     if not starts:
         return np.full(len(pts), np.inf)
+    if len(pts) * sum(len(x) for x in starts) > 40_000:
+        return near_distance_to_polylines(pts, polylines)
     a = np.concatenate(starts)  # (S, 2)
     ab = np.concatenate(ends) - a  # (S, 2)
     len2 = np.maximum((ab**2).sum(axis=1), 1e-12)  # (S,)
@@ -115,6 +117,50 @@ def distance_to_polylines(points_m: np.ndarray, polylines: list[np.ndarray]) -> 
         gap = ap - t[..., None] * ab[None]  # (n, S, 2)
         best[lo:lo + chunk] = np.sqrt((gap**2).sum(axis=2).min(axis=1))
     return best
+
+
+def densified(xy_m: np.ndarray, max_step_m: float) -> np.ndarray:
+    """(P, 2) -> (Q, 2) the same curve with points inserted so that no segment exceeds ``max_step_m``."""
+    line = np.asarray(xy_m, dtype=np.float64)[:, :2]
+    if len(line) < 2:
+        return line.copy()
+    steps = np.linalg.norm(np.diff(line, axis=0), axis=1)  # (P-1,)
+    pieces = np.maximum(1, np.ceil(steps / max_step_m).astype(np.int64))  # (P-1,)
+    if pieces.max() == 1:
+        return line.copy()
+    t = np.concatenate([np.arange(n) / n for n in pieces])  # (Q-1,)
+    seg = np.repeat(np.arange(len(steps)), pieces)  # (Q-1,)
+    inner = line[seg] + t[:, None] * (line[seg + 1] - line[seg])
+    return np.vstack([inner, line[-1:]])
+
+
+def near_distance_to_polylines(points_m: np.ndarray, polylines: list[np.ndarray], k: int = 8) -> np.ndarray:
+    """(N,) [m] like ``distance_to_polylines``, checking only the segments at the ``k`` vertices nearest
+    to each point (after densifying to 1 m segments): exact wherever the nearest point of the
+    polylines lies within reach of those vertices, which holds for the lane-sized curves here, and
+    much faster than the all-pairs distances for long polylines."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
+    lines = [densified(line, 1.0) for line in polylines if len(line)]
+    if not lines:
+        return np.full(len(pts), np.inf)
+    vertices = np.concatenate(lines)  # (V, 2)
+    first = np.concatenate([[0], np.cumsum([len(line) for line in lines])[:-1]])  # (Lines,)
+    owner_first = np.repeat(first, [len(line) for line in lines])  # (V,) first vertex of the owner
+    owner_last = owner_first + np.repeat([len(line) - 1 for line in lines], [len(line) for line in lines])
+    k = min(k, len(vertices))
+    _, near = cKDTree(vertices).query(pts, k=k)  # (N, k)
+    near = near.reshape(len(pts), k)
+    a = np.concatenate([np.maximum(near - 1, owner_first[near]), near], axis=1)  # (N, 2k) segment starts
+    b = np.concatenate([near, np.minimum(near + 1, owner_last[near])], axis=1)  # (N, 2k) segment ends
+    pa, pb = vertices[a], vertices[b]  # (N, 2k, 2)
+    ab = pb - pa
+    len2 = np.maximum((ab**2).sum(axis=2), 1e-12)  # (N, 2k)
+    ap = pts[:, None, :] - pa
+    t = np.clip((ap * ab).sum(axis=2) / len2, 0.0, 1.0)  # (N, 2k)
+    gap = ap - t[..., None] * ab
+    return np.sqrt((gap**2).sum(axis=2).min(axis=1))
 
 
 def decimate(xy_m: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:

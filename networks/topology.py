@@ -63,7 +63,7 @@ class PlanOptions:
         max_path_connectors: longest chain of connectors one connection may follow.
     """
 
-    min_lane_length_m: float = 0.5
+    min_lane_length_m: float = 0.1
     link_tolerance_m: float = 1.0
     grade_separation_m: float = 2.5
     side_by_side_lateral_m: float = 6.0
@@ -72,7 +72,7 @@ class PlanOptions:
     default_lane_width_m: float = 3.5
     min_lane_width_m: float = 2.5
     max_lane_width_m: float = 5.0
-    max_path_connectors: int = 4
+    max_path_connectors: int = 6
 
     def __post_init__(self) -> None:
         for name in ("min_lane_length_m", "link_tolerance_m", "grade_separation_m", "side_by_side_lateral_m",
@@ -244,7 +244,7 @@ def _lane_width(lane: Lane, kept: dict[int, Lane], edge_tree: object, opts: Plan
         lo, hi = sorted((neighbor.self_start_index, neighbor.self_end_index))
         hi = min(hi, len(xy) - 1)
         lo = min(lo, hi)
-        d = geometry.project(xy[lo:hi + 1], other.xyz_m[:, :2])[0]
+        d = geometry.project(xy[lo:hi + 1:4], other.xyz_m[:, :2])[0]  # every 2 m is enough for a median
         if len(d):
             spacings.append(float(np.median(d)))
     bike = int(lane.lane_type) == int(LaneType.BIKE_LANE)
@@ -514,7 +514,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         last = path[-1]
         if last not in connectors or last in self_loops:
             return [path]
-        if len(path) - 1 >= opts.max_path_connectors:
+        if len(path) - 1 > opts.max_path_connectors:
             return []
         out = []
         for nxt in succ[last]:
