@@ -75,7 +75,19 @@ class FidelityThresholds:
 @dataclass(frozen=True)
 class FidelityReport:
     """The fidelity of one conversion. Deviations are NaN and fractions 1.0 where nothing was measured;
-    ``tracks_matched_frac`` is NaN when the scene has no moving vehicle track."""
+    ``tracks_matched_frac`` is NaN when the scene has no moving vehicle track on the WOMD lane map.
+
+    The per-item lists (worst first where ordered):
+
+    - ``lanes``: one row per converted WOMD lane: ``womd_id``, ``kind`` (``lane`` or ``connector``),
+      ``sumo_lanes``, ``dev_max_m`` (largest distance either way between the WOMD centre line and
+      its SUMO lanes), ``dev_mean_m`` (mean distance of the WOMD points to the SUMO lanes),
+      ``womd_to_sumo_max_m`` and ``sumo_to_womd_max_m``; sorted by ``dev_max_m``, largest first.
+    - ``links_lost``: each WOMD link no SUMO connection realises, with its reason.
+    - ``tracks_unmatched``: each moving vehicle track that did not match a SUMO route, with its
+      status (``unmatched``, or ``off_map`` where the WOMD lanes do not cover its path) and reason.
+    - ``track_routes``: track id -> the SUMO edges of its matched route (for the replay check).
+    """
 
     scenario_id: str
     accepted: bool
@@ -98,6 +110,12 @@ class FidelityReport:
     netconvert_options: tuple[str, ...]
     warnings: tuple[str, ...] = ()
     thresholds: Mapping[str, float] = field(default_factory=dict)
+    num_tracks_off_map: int = 0
+    lanes: tuple[dict[str, Any], ...] = ()
+    links_lost: tuple[dict[str, Any], ...] = ()
+    tracks_unmatched: tuple[dict[str, Any], ...] = ()
+    track_routes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    tiny_outline_junctions: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
@@ -187,35 +205,93 @@ def build_lane_map(scenario: Scenario, build: Mapping[str, Any], view: _SumoView
     return LaneMap({k: tuple(v) for k, v in refs.items()})
 
 
-def _shape_deviation(scenario: Scenario, lane_map: LaneMap, build: Mapping[str, Any],
-                     view: _SumoView) -> tuple[float, float]:
-    lanes = scenario.road_map.lane_by_id
-    chains: dict[int, set[str]] = {}
+def _chains(build: Mapping[str, Any], view: _SumoView) -> list[tuple[list[int], list[str]]]:
+    """(WOMD path, SUMO internal lane chain) of every planned connection that netconvert built."""
+    out = []
     for conn in build["connections"]:
         chain = view.connections.get((f"{conn['from_edge']}_{conn['from_lane']}",
                                       f"{conn['to_edge']}_{conn['to_lane']}"))
-        for womd_id in conn["path"][1:-1]:
-            chains.setdefault(womd_id, set()).update(chain or ())
-    distances = []
+        if chain is not None:
+            out.append((list(conn["path"]), list(chain)))
+    return out
+
+
+def _lane_rows(scenario: Scenario, lane_map: LaneMap, build: Mapping[str, Any],
+               view: _SumoView) -> tuple[list[dict[str, Any]], float, float]:
+    """Per-lane deviations both ways, worst first, and the overall mean and max [m].
+
+    WOMD -> SUMO: each WOMD centre line, resampled every 0.5 m, against the SUMO lanes it became
+    (an ordinary lane's lane; a connector's internal lanes). SUMO -> WOMD: each SUMO lane,
+    resampled likewise, against the WOMD lanes it stands for (an internal lane: the whole WOMD
+    chain of its connection, from lane and to lane included, since its ends reach into them); an
+    internal lane's figure counts for every connector of the chain, and for the from lane of a
+    direct link between ordinary lanes.
+    """
+    lanes = scenario.road_map.lane_by_id
+    connectors = set(build["connector_ids"])
+    internal_of: dict[int, set[str]] = {}
+    back: dict[int, float] = {}
+    for path, chain in _chains(build, view):
+        inner = path[1:-1]
+        for womd_id in inner:
+            internal_of.setdefault(womd_id, set()).update(chain)
+        if not chain:
+            continue
+        reference = [lanes[i].xy_m for i in path]
+        points = np.concatenate([geometry.resample(view.lane_shapes[i], 0.5) for i in chain])
+        worst = float(geometry.distance_to_polylines(points, reference).max())
+        for womd_id in inner or path[:1]:
+            back[womd_id] = max(back.get(womd_id, 0.0), worst)
+    rows, forward_all = [], []
     for womd_id, refs in lane_map.womd_to_sumo.items():
-        sumo_lanes = chains.get(womd_id) or {r.lane_id for r in refs}
-        points = geometry.resample(lanes[womd_id].xy_m, 0.5)
-        distances.append(geometry.distance_to_polylines(points, [view.lane_shapes[i] for i in sumo_lanes]))
-    if not distances:
-        return math.nan, math.nan
-    all_d = np.concatenate(distances)
-    return float(all_d.mean()), float(all_d.max())
+        is_connector = womd_id in connectors
+        sumo_lanes = sorted(internal_of.get(womd_id) or {r.lane_id for r in refs})
+        shapes = [view.lane_shapes[i] for i in sumo_lanes]
+        womd_xy = lanes[womd_id].xy_m
+        forward = geometry.distance_to_polylines(geometry.resample(womd_xy, 0.5), shapes)
+        forward_all.append(forward)
+        reverse = back.get(womd_id, 0.0)
+        if not is_connector:
+            points = np.concatenate([geometry.resample(shape, 0.5) for shape in shapes])
+            reverse = max(reverse, float(geometry.distance_to_polylines(points, [womd_xy]).max()))
+        rows.append({"womd_id": int(womd_id), "kind": "connector" if is_connector else "lane",
+                     "sumo_lanes": sumo_lanes, "dev_max_m": round(max(float(forward.max()), reverse), 4),
+                     "dev_mean_m": round(float(forward.mean()), 4),
+                     "womd_to_sumo_max_m": round(float(forward.max()), 4), "sumo_to_womd_max_m": round(reverse, 4)})
+    rows.sort(key=lambda row: (-row["dev_max_m"], row["womd_id"]))
+    if not rows:
+        return rows, math.nan, math.nan
+    return rows, float(np.concatenate(forward_all).mean()), float(rows[0]["dev_max_m"])
 
 
-def _links_preserved(build: Mapping[str, Any], view: _SumoView) -> tuple[int, int]:
-    links = {tuple(link) for link in build["links"]}
+def _links(build: Mapping[str, Any], view: _SumoView) -> tuple[int, int, list[dict[str, Any]]]:
+    """(number of WOMD links, number realised by a SUMO connection, the lost ones with reasons)."""
+    links = sorted({tuple(link) for link in build["links"]})
     realised: set[tuple[int, int]] = set()
+    planned: set[tuple[int, int]] = set()
     for conn in build["connections"]:
+        pairs = set(itertools.pairwise(conn["path"]))
+        planned |= pairs
         key = (f"{conn['from_edge']}_{conn['from_lane']}", f"{conn['to_edge']}_{conn['to_lane']}")
         if key in view.connections:
-            path = conn["path"]
-            realised.update(itertools.pairwise(path))
-    return len(links), len(links & realised)
+            realised |= pairs
+    dropped = {int(d["lane_id"]): d["reason"] for d in build["dropped"]}
+    known = {(int(a), int(b)): reason for a, b, reason in build.get("link_losses", [])}
+    lost = []
+    for a, b in links:
+        if (a, b) in realised:
+            continue
+        if a in dropped or b in dropped:
+            which = a if a in dropped else b
+            reason = f"lane {which} not converted: {dropped[which]}"
+        elif (a, b) in known:
+            reason = known[(a, b)]
+        elif (a, b) in planned:
+            reason = "netconvert did not build the planned connection"
+        else:
+            reason = "on no planned connection"
+        lost.append({"from": a, "to": b, "reason": reason})
+    return len(links), len(links) - len(lost), lost
 
 
 def _match_tracks(scenario: Scenario, view: _SumoView, t: FidelityThresholds) -> list[TrackMatch]:
@@ -226,8 +302,8 @@ def _match_tracks(scenario: Scenario, view: _SumoView, t: FidelityThresholds) ->
 def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_map: LaneMap,
             thresholds: FidelityThresholds) -> FidelityReport:
     """The fidelity report of a built network (see the module docstring)."""
-    dev_mean, dev_max = _shape_deviation(scenario, lane_map, build, view)
-    num_links, num_kept = _links_preserved(build, view)
+    lane_rows, dev_mean, dev_max = _lane_rows(scenario, lane_map, build, view)
+    num_links, num_kept, lost_links = _links(build, view)
     matches = _match_tracks(scenario, view, thresholds)
     num_tracks = sum(m.status != "off_map" for m in matches)
     num_matched = sum(m.status == "matched" for m in matches)
@@ -254,7 +330,12 @@ def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_
         links_preserved_frac=links_frac, num_tracks=num_tracks, num_tracks_matched=num_matched,
         tracks_matched_frac=tracks_frac, signal_program_source=build["signal_program_source"],
         netconvert_options=tuple(build["netconvert_options"]), warnings=tuple(build["warnings"]),
-        thresholds={k: getattr(thresholds, k) for k in thresholds.__dataclass_fields__})
+        thresholds={k: getattr(thresholds, k) for k in thresholds.__dataclass_fields__},
+        num_tracks_off_map=sum(m.status == "off_map" for m in matches), lanes=tuple(lane_rows),
+        links_lost=tuple(lost_links),
+        tracks_unmatched=tuple(m.to_dict() for m in matches if m.status != "matched"),
+        track_routes={str(m.track_id): m.route for m in matches if m.status == "matched"},
+        tiny_outline_junctions=tuple(build.get("tiny_outline_junctions", ())))
 
 
 def empty_report(scenario: Scenario, build: Mapping[str, Any], reason: str,

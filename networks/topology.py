@@ -29,6 +29,7 @@ The steps (each numbered below in ``plan_network``):
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -151,6 +152,9 @@ class NetworkPlan:
 
     Attributes:
         links: every WOMD successor link (from id, to id) between lanes present in the map.
+        link_losses: (from id, to id, reason) of links the plan knows it cannot keep (endpoints
+            apart, a second chain between the same two SUMO lanes); links into dropped lanes are
+            not repeated here.
         lane_to_edge: WOMD id of every ordinary lane -> (edge id, lane index).
         connector_ids: WOMD ids of the lanes that became internal lanes.
     """
@@ -164,6 +168,7 @@ class NetworkPlan:
     dropped: tuple[LaneDrop, ...]
     warnings: tuple[str, ...]
     stop_controlled_edges: frozenset[str] = field(default_factory=frozenset)
+    link_losses: tuple[tuple[int, int, str], ...] = ()
 
 
 class _UnionFind:
@@ -379,6 +384,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
     road_map = scenario.road_map
     dropped: list[LaneDrop] = []
     warnings: list[str] = []
+    link_losses: list[tuple[int, int, str]] = []
 
     # 1. Usable lanes and links.
     kept = _clean_lanes(road_map.lanes, opts, dropped)
@@ -391,6 +397,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         gap = float(np.linalg.norm(kept[a].xyz_m[-1, :2] - kept[b].xyz_m[0, :2]))
         if gap > opts.link_tolerance_m:
             warnings.append(f"link {a}->{b}: endpoints {gap:.2f} m apart, link not kept")
+            link_losses.append((a, b, f"endpoints {gap:.2f} m apart (> link_tolerance_m {opts.link_tolerance_m})"))
             continue
         succ[a].append(b)
         pred[b].append(a)
@@ -536,6 +543,9 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
                 if key in seen_pairs:
                     warnings.append(f"link chain {path}: SUMO keeps one connection per lane pair, "
                                     "an earlier chain already joins these lanes")
+                    link_losses += [(x, y, f"on chain {list(path)}: SUMO keeps one connection per lane pair "
+                                     "and an earlier chain joins the same two lanes")
+                                    for x, y in itertools.pairwise(path)]
                     continue
                 seen_pairs.add(key)
                 inner = path[1:-1]
@@ -596,4 +606,4 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         nodes=tuple(nodes), edges=tuple(edges), connections=tuple(connections), links=tuple(links),
         lane_to_edge=lane_to_edge, connector_ids=frozenset(c for c in connectors if c not in unreached),
         dropped=tuple(sorted(dropped, key=lambda d: d.lane_id)), warnings=tuple(warnings),
-        stop_controlled_edges=stop_controlled)
+        stop_controlled_edges=stop_controlled, link_losses=tuple(link_losses))
