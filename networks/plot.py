@@ -52,7 +52,10 @@ def plot_conversion(scenario: Scenario, net_path: str | os.PathLike[str] | None,
     dropped = {int(d["lane_id"]) for d in report.lanes_dropped}
     limit_m = float(report.thresholds.get("max_dev_max_m", 1.0)) or 1.0
 
-    fig, ax = plt.subplots(figsize=(12, 12))
+    extent = np.concatenate(womd_lines) if womd_lines else np.zeros((1, 2))
+    width_m, height_m = np.ptp(extent, axis=0) + 10.0
+    aspect = float(np.clip(height_m / width_m, 0.4, 2.5))
+    fig, ax = plt.subplots(figsize=(12.0, 12.0 * aspect) if aspect <= 1 else (12.0 / aspect + 2.0, 12.0))
     ax.add_collection(LineCollection([lane.xy_m for lane in scenario.road_map.lanes
                                       if len(lane.xy_m) >= 2 and lane.id not in dropped],
                                      colors="0.6", linewidths=0.6, zorder=1))
@@ -66,17 +69,16 @@ def plot_conversion(scenario: Scenario, net_path: str | os.PathLike[str] | None,
     mappable: Any = None
     if net_path is not None:
         view = read_net(str(net_path), NetFrame.from_net_file(net_path))
-        segments, values = [], []
+        pieces = []
         for shape in view.lane_shapes.values():
             dense = geometry.resample(shape, 0.5) if len(shape) >= 2 else shape
-            if len(dense) < 2:
-                continue
-            mids = 0.5 * (dense[1:] + dense[:-1])  # (Q-1, 2)
-            values.append(geometry.distance_to_polylines(mids, womd_lines))
-            segments += list(np.stack([dense[:-1], dense[1:]], axis=1))  # (Q-1, 2, 2)
-        if segments:
-            collection = LineCollection(segments, cmap="plasma", linewidths=1.6, zorder=3)
-            collection.set_array(np.concatenate(values))
+            if len(dense) >= 2:
+                pieces.append(np.stack([dense[:-1], dense[1:]], axis=1))  # (Q-1, 2, 2)
+        if pieces:
+            segments = np.concatenate(pieces)  # (S, 2, 2)
+            values = geometry.near_distance_to_polylines(segments.mean(axis=1), womd_lines)  # (S,)
+            collection = LineCollection(list(segments), cmap="plasma", linewidths=1.6, zorder=3)
+            collection.set_array(values)
             collection.set_clim(0.0, limit_m)
             ax.add_collection(collection)
             mappable = collection

@@ -8,9 +8,12 @@ import logging
 import os
 import runpy
 import sys
+import traceback
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 
@@ -138,27 +141,79 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def _cmd_convert(args: argparse.Namespace) -> int:
-    from networks.convert import ConversionError, convert_to_dir
+@dataclass(frozen=True)
+class _TaskFailure:
+    """A task that gave no result (the shape of ``sim.executor.TaskFailure``)."""
 
-    scenario = _one_scenario(args.path, args.scenario)
-    try:
-        report = convert_to_dir(scenario, args.out, cache_dir=args.cache_dir)
-    except ConversionError as error:
-        raise CliError(f"scenario {scenario.scenario_id}: {error}") from None
+    key: Any
+    error: str
+    traceback: str | None = None
+
+
+def _run_tasks_in_process(fn: Callable[[Any], Any], tasks: Mapping[str, Any], *, workers: int = 1,
+                          progress: bool = True, desc: str = "",
+                          on_result: Callable[[str, Any], None] | None = None) -> dict[str, Any]:
+    """The signature of ``sim.executor.run_tasks``, run in this process with a progress bar.
+
+    ``workers`` is accepted and ignored here; swapping in the shared executor changes only the
+    call in ``_cmd_convert``.
+    """
+    from tqdm import tqdm
+
+    del workers
+    results: dict[str, Any] = {}
+    for key in tqdm(list(tasks), desc=desc, disable=not progress, unit="scene", file=sys.stderr):
+        try:
+            result = fn(tasks[key])
+        except Exception as error:  # one scene never stops the shard
+            result = _TaskFailure(key, f"{type(error).__name__}: {error}", traceback.format_exc())
+        results[key] = result
+        if on_result is not None:
+            on_result(key, result)
+    return results
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from networks import batch
+
+    out = Path(args.out)
+    tasks, failures = batch.list_tasks(args.paths, out, scenario_ids=args.scenario, cache_dir=args.cache_dir,
+                                       plot_path=args.plot, replay=args.replay)
+    results = _run_tasks_in_process(batch.convert_task, tasks, workers=args.workers,
+                                    progress=not (args.quiet or args.json), desc="convert")
+    rows = list(failures)
+    for key, result in results.items():
+        if isinstance(result, dict):
+            rows.append(result)
+        else:
+            task = tasks[key]
+            rows.append(batch.failure_row(key, task.source, result.error, task.scenario_id, result.traceback))
+    if not rows:
+        raise CliError(" ".join(args.paths) + ": no scenario" + (" with the ids given" if args.scenario else ""))
+    summary = batch.summary_rows(rows)
+    summary_path = batch.write_summary(summary, out / "summary.parquet")
     if args.json:
-        _print_json(report)
+        _print_json(rows)
     else:
-        verdict = "accepted" if report["accepted"] else "REJECTED: " + "; ".join(report["reasons"])
-        matched = report["tracks_matched_frac"]
-        matched_text = "n/a (no moving tracks)" if matched is None else f"{matched:.3f}"
-        sys.stdout.write(
-            f"{scenario.scenario_id} -> {args.out}: {verdict}\n"
-            f"  lane shape deviation mean {report['lane_shape_dev_mean_m']:.3f} m, "
-            f"max {report['lane_shape_dev_max_m']:.3f} m; links preserved {report['links_preserved_frac']:.3f}; "
-            f"tracks matched {matched_text}; junctions {report['num_junctions']}; "
-            f"lanes dropped {len(report['lanes_dropped'])}\n")
-    return EXIT_OK
+        sys.stdout.write(_summary_table(summary))
+        sys.stdout.write(f"summary: {summary_path}\n")
+    return EXIT_ERROR if any(row["status"] == "failed" for row in summary) else EXIT_OK
+
+
+def _summary_table(summary: list[dict[str, Any]]) -> str:
+    def num(value: Any, digits: int) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    lines = [f"{'scenario':<18} {'status':<9} {'dev mean':>8} {'dev max':>8} {'links':>6} {'tracks':>6}  reasons"]
+    for row in summary:
+        why = row["error"] if row["status"] == "failed" else row["reasons"]
+        lines.append(f"{row['scenario_id'] or '?':<18} {row['status']:<9} {num(row['lane_shape_dev_mean_m'], 3):>8} "
+                     f"{num(row['lane_shape_dev_max_m'], 3):>8} {num(row['links_preserved_frac'], 3):>6} "
+                     f"{num(row['tracks_matched_frac'], 3):>6}  {why or ''}"
+                     + (f" [{row['source']}]" if row["status"] == "failed" and row["source"] else ""))
+    counts = {status: sum(r["status"] == status for r in summary) for status in ("accepted", "rejected", "failed")}
+    lines.append(f"{len(summary)} scene(s): " + ", ".join(f"{n} {status}" for status, n in counts.items()))
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------------------------
@@ -338,12 +393,21 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(handler=_cmd_scenes_build)
 
-    convert = commands.add_parser("convert", help="convert a scenario's map to a SUMO network with a fidelity report")
-    convert.add_argument("path", metavar="PATH")
-    convert.add_argument("--scenario", help="scenario id (default: the first)")
-    convert.add_argument("--out", required=True, metavar="DIR", help="writes .net.xml, .sumocfg, lane map, report.json")
+    convert = commands.add_parser(
+        "convert", help="convert every scenario of WOMD shards to SUMO networks with fidelity reports")
+    convert.add_argument("paths", nargs="+", metavar="PATH", help="TFRecord files (gzip or not), directories, globs")
+    convert.add_argument("--scenario", nargs="+", help="only these scenario ids (default: every record)")
+    convert.add_argument("--out", required=True, metavar="DIR",
+                         help="writes DIR/<scenario_id>/ (.net.xml, .sumocfg, lane map, report.json) and "
+                              "DIR/summary.parquet")
     convert.add_argument("--cache-dir", help="network cache (default $RISKMAP_CACHE_DIR or ~/.cache/riskmap/networks)")
-    convert.add_argument("--json", action="store_true", help="print the fidelity report as JSON")
+    convert.add_argument("--plot", metavar="FILE.png",
+                         help="picture of WOMD and SUMO lanes coloured by deviation (several scenes: FILE-<id>.png)")
+    convert.add_argument("--replay", action="store_true",
+                         help="also replay the logged vehicles on their matched routes in SUMO and report it")
+    convert.add_argument("--workers", type=int, default=1, help="worker processes")
+    convert.add_argument("--json", action="store_true", help="print a JSON list of the reports (one per scene)")
+    convert.add_argument("--quiet", action="store_true", help="no progress bar")
     convert.set_defaults(handler=_cmd_convert)
 
     run = commands.add_parser("run", help="run methods on scenes under a protocol into a results directory")
