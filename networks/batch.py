@@ -211,6 +211,7 @@ def summary_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "links_preserved_frac": row.get("links_preserved_frac"),
             "tracks_matched_frac": row.get("tracks_matched_frac"),
             "num_tracks": row.get("num_tracks"), "num_tracks_off_map": row.get("num_tracks_off_map"),
+            "replay_vehicles": replay.get("num_vehicles"),
             "replay_insertion_failures": replay.get("num_insertion_failures"),
             "replay_teleports": replay.get("num_teleports"), "replay_collisions": replay.get("num_collisions"),
             "replay_pos_err_median_m": replay.get("pos_err_median_m"),

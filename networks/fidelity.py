@@ -86,7 +86,8 @@ class FidelityReport:
     - ``links_lost``: each WOMD link no SUMO connection realises, with its reason.
     - ``tracks_unmatched``: each moving vehicle track that did not match a SUMO route, with its
       status (``unmatched``, or ``off_map`` where the WOMD lanes do not cover its path) and reason.
-    - ``track_routes``: track id -> the SUMO edges of its matched route (for the replay check).
+    - ``track_routes``: track id -> the SUMO edges of its matched route (for the replay check);
+      ``track_spans``: track id -> (first, last) log step its route explains.
     """
 
     scenario_id: str
@@ -115,6 +116,7 @@ class FidelityReport:
     links_lost: tuple[dict[str, Any], ...] = ()
     tracks_unmatched: tuple[dict[str, Any], ...] = ()
     track_routes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    track_spans: Mapping[str, tuple[int, int]] = field(default_factory=dict)
     tiny_outline_junctions: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
@@ -335,6 +337,7 @@ def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_
         links_lost=tuple(lost_links),
         tracks_unmatched=tuple(m.to_dict() for m in matches if m.status != "matched"),
         track_routes={str(m.track_id): m.route for m in matches if m.status == "matched"},
+        track_spans={str(m.track_id): (m.first_step, m.last_step) for m in matches if m.status == "matched"},
         tiny_outline_junctions=tuple(build.get("tiny_outline_junctions", ())))
 
 

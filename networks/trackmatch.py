@@ -50,6 +50,8 @@ class TrackMatch:
         num_positions: valid positions of the track.
         num_on_map: positions on a WOMD lane in the vehicle's heading.
         num_explained: on-map positions the route explains.
+        first_step: log step of the first position the route explains (-1 unless matched).
+        last_step: log step of the last one (-1 unless matched).
     """
 
     track_id: int
@@ -60,11 +62,14 @@ class TrackMatch:
     num_positions: int
     num_on_map: int
     num_explained: int
+    first_step: int = -1
+    last_step: int = -1
 
     def to_dict(self) -> dict[str, Any]:
         return {"track_id": self.track_id, "status": self.status, "reason": self.reason,
                 "route": list(self.route), "num_positions": self.num_positions,
-                "num_on_map": self.num_on_map, "num_explained": self.num_explained}
+                "num_on_map": self.num_on_map, "num_explained": self.num_explained,
+                "first_step": self.first_step, "last_step": self.last_step}
 
 
 class _Hops:
@@ -205,9 +210,8 @@ def _viterbi(candidates: list[dict[State, float]], hops: _Hops, max_gap: int,
 
 def _route(states: list[State | None], hops: _Hops) -> list[str]:
     edges: list[str] = []
-    for s in states:
-        if s is None:
-            continue
+    distinct = [s for k, s in enumerate(states) if s is not None and (k == 0 or s != states[k - 1])]
+    for s in distinct:
         for edge in (s if isinstance(s, tuple) else (s,)):
             if not edges or edges[-1] != edge:
                 edges.append(edge)
@@ -272,6 +276,7 @@ def match_tracks(scenario: Scenario, lane_shapes: Mapping[str, np.ndarray], lane
                                   "it drives where the map has no lane (parking lot, driveway, unmapped road)",
                                   (), len(xy), int(on_map.sum()), 0))
             continue
+        steps_on = np.flatnonzero(valid)[on_map]  # (N_on,) log steps of the on-map positions
         candidates: list[dict[State, float]] = []
         for found in sumo.query(xy_on, yaw_on, t.match_radius_m, cos_tol):
             by_state: dict[State, float] = {}
@@ -280,12 +285,14 @@ def match_tracks(scenario: Scenario, lane_shapes: Mapping[str, np.ndarray], lane
                 by_state[s] = min(d, by_state.get(s, math.inf))
             candidates.append(by_state)
         observed = [c for c in candidates if c]
+        observed_steps = steps_on[[k for k, c in enumerate(candidates) if c]]
         states, explained, cost = _viterbi(observed, hops, t.max_route_gap_edges, t.match_radius_m)
         num_explained = int(sum(explained))
         needed = t.match_min_frac * len(xy_on)
         if math.isfinite(cost) and num_explained >= needed:
+            explained_steps = observed_steps[np.asarray(explained, dtype=bool)]
             out.append(TrackMatch(track_id, a, "matched", "", tuple(_route(states, hops)), len(xy),
-                                  len(xy_on), num_explained))
+                                  len(xy_on), num_explained, int(explained_steps[0]), int(explained_steps[-1])))
             continue
         if len(observed) < needed:
             missing = [k for k, c in enumerate(candidates) if not c]

@@ -211,6 +211,13 @@ def _summary_table(summary: list[dict[str, Any]]) -> str:
                      f"{num(row['lane_shape_dev_max_m'], 3):>8} {num(row['links_preserved_frac'], 3):>6} "
                      f"{num(row['tracks_matched_frac'], 3):>6}  {why or ''}"
                      + (f" [{row['source']}]" if row["status"] == "failed" and row["source"] else ""))
+    replayed = [r for r in summary if r["replay_pos_err_median_m"] is not None or r["replay_collisions"] is not None]
+    if replayed:
+        lines.append(f"{'replay':<18} {'inserted':>8} {'failed':>6} {'teleports':>9} {'collisions':>10} {'err median':>10}")
+        for row in replayed:
+            lines.append(f"{row['scenario_id']:<18} {row['replay_vehicles'] - row['replay_insertion_failures']:>8} "
+                         f"{row['replay_insertion_failures']:>6} {row['replay_teleports']:>9} "
+                         f"{row['replay_collisions']:>10} {num(row['replay_pos_err_median_m'], 2):>9}m")
     counts = {status: sum(r["status"] == status for r in summary) for status in ("accepted", "rejected", "failed")}
     lines.append(f"{len(summary)} scene(s): " + ", ".join(f"{n} {status}" for status, n in counts.items()))
     return "\n".join(lines) + "\n"
