@@ -51,6 +51,9 @@ class ConvertOptions:
         default_signal_state: SUMO state of signalised links the log never reports.
         netconvert_timeout_s: [s].
         extra_netconvert_args: appended to the explicit options.
+        tiny_outline_where_cut: where netconvert reports that its junction outline cut the WOMD
+            shape of a connection, give those junctions a tiny outline of their own and run it again
+            (False keeps netconvert's outlines and its cut shapes, for comparison).
     """
 
     plan: PlanOptions = field(default_factory=PlanOptions)
@@ -59,6 +62,7 @@ class ConvertOptions:
     default_signal_state: str = "g"
     netconvert_timeout_s: float = 120.0
     extra_netconvert_args: tuple[str, ...] = ()
+    tiny_outline_where_cut: bool = True
 
     def __post_init__(self) -> None:
         if self.default_signal_state not in ("g", "G", "r", "o", "O", "s"):
@@ -85,7 +89,8 @@ class ConvertOptions:
 
     def cache_options(self) -> dict[str, Any]:
         return {"plan": dataclasses.asdict(self.plan), "netconvert": list(self.netconvert_args()),
-                "default_signal_state": self.default_signal_state}
+                "default_signal_state": self.default_signal_state,
+                "tiny_outline_where_cut": self.tiny_outline_where_cut}
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,7 +210,7 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
     if plan.edges:
         plain = write_plain_xml(plan, connections, programs, staging, NET_STEM)
         messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
-        retry = cut_shape_junctions(messages, connections)
+        retry = cut_shape_junctions(messages, connections) if options.tiny_outline_where_cut else set()
         if retry:
             plain = write_plain_xml(plan, connections, programs, staging, NET_STEM,
                                     tiny_junction_outlines=frozenset(retry))
