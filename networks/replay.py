@@ -204,7 +204,7 @@ def replay_check(scenario: Any, net: Any, seed: int = 0, follow_rules: bool = Fa
             sumo_front = frame.womd_to_sumo_xy(front)
             place[vid] = (float(sumo_front[0]), float(sumo_front[1]),
                           float(womd_yaw_to_sumo_angle_deg(tracks.yaw_rad[a, t0])))
-        pos = float(np.clip(pos, min(length + 0.1, lane_length), lane_length))
+        pos = float(np.clip(pos, 0.0, lane_length))
         ET.SubElement(vtypes, "vType", {
             "id": f"womd_{vid}", "length": f"{length:.2f}", "width": f"{max(float(tracks.width_m[a, t0]), 0.3):.2f}",
             "minGap": "0.5", "accel": "10", "decel": "10", "emergencyDecel": "20", "sigma": "0",

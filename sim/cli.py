@@ -213,7 +213,8 @@ def _summary_table(summary: list[dict[str, Any]]) -> str:
                      + (f" [{row['source']}]" if row["status"] == "failed" and row["source"] else ""))
     replayed = [r for r in summary if r["replay_pos_err_median_m"] is not None or r["replay_collisions"] is not None]
     if replayed:
-        lines.append(f"{'replay':<18} {'inserted':>8} {'failed':>6} {'teleports':>9} {'collisions':>10} {'err median':>10}")
+        lines.append(f"{'replay':<18} {'inserted':>8} {'failed':>6} {'teleports':>9} {'collisions':>10} "
+                     f"{'err median':>10}")
         for row in replayed:
             lines.append(f"{row['scenario_id']:<18} {row['replay_vehicles'] - row['replay_insertion_failures']:>8} "
                          f"{row['replay_insertion_failures']:>6} {row['replay_teleports']:>9} "

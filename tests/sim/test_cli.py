@@ -85,12 +85,15 @@ def test_convert_real_record_prints_the_fidelity_report(womd_record_path, tmp_pa
     out = tmp_path / "net"
     assert main(["convert", str(womd_record_path), "--out", str(out), "--json",
                  "--cache-dir", str(tmp_path / "cache")]) == 0
-    report = json.loads(capsys.readouterr().out)
+    reports = json.loads(capsys.readouterr().out)
+    assert isinstance(reports, list) and len(reports) == 1  # a list even for one scene
+    report = reports[0]
     assert report["accepted"] is True
     assert report["lane_shape_dev_mean_m"] <= 0.25 and report["lane_shape_dev_max_m"] <= 1.0
     assert report["links_preserved_frac"] >= 0.95
     for name in ("net.net.xml", "net.sumocfg", "lane_map.json", "report.json"):
-        assert (out / name).is_file()
+        assert (out / report["scenario_id"] / name).is_file()
+    assert (out / "summary.parquet").is_file()
 
 
 @pytest.mark.sumo
