@@ -4,9 +4,12 @@ Builds a shard of >= 200 WOMD-format records (synthetic maps of every family plu
 64 agents x 91 steps moving along lanes), then measures in one process:
 
 - baseline: TFRecord framing with CRC-32C checks only (bytes -> records), the floor of any reader;
-- reader: framing + decoding into ``Scenario`` objects (``scenarios.womd.iter_scenarios``).
+- reader: framing + decoding into ``Scenario`` objects (``scenarios.womd.iter_scenarios``);
+- protobuf: framing + decoding into the same ``Scenario`` objects through the ``protobuf`` package
+  (upb) and ``scenarios/womd_scenario.proto`` (``scenarios.womd_pb``), when protobuf is installed.
 
-Prints JSON with medians over repeats: MB/s, scenarios/s, and the reader/baseline time ratio.
+Prints JSON with medians over repeats: MB/s, scenarios/s, the reader/baseline time ratio and the
+protobuf/reader time ratio (above 1: the project's reader is faster).
 """
 
 from __future__ import annotations
@@ -82,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="riskmap bench reader", description=__doc__.splitlines()[0])
     parser.add_argument("--records", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--shard", help="measure this shard instead of building a synthetic one")
+    parser.add_argument("--shard", nargs="+", help="measure these shards instead of building a synthetic one")
     parser.add_argument("--json", action="store_true", help="print only the JSON result")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
@@ -92,13 +95,22 @@ def main(argv: list[str] | None = None) -> int:
     from scenarios.womd import iter_scenarios
 
     with tempfile.TemporaryDirectory() as folder:
-        path = Path(args.shard) if args.shard else Path(folder) / "bench.tfrecord"
+        paths = [Path(p) for p in args.shard] if args.shard else [Path(folder) / "bench.tfrecord"]
         if not args.shard:
-            build_shard(path, args.records)
-        size_mb = path.stat().st_size / 1e6
-        count = sum(1 for _ in tfrecord.iter_records(path))
-        baseline = _time(lambda: sum(len(r.data) for r in tfrecord.iter_records(path)), args.repeats)
-        reader = _time(lambda: sum(1 for _ in iter_scenarios(path)), args.repeats)
+            build_shard(paths[0], args.records)
+        size_mb = sum(p.stat().st_size for p in paths) / 1e6
+        count = sum(1 for p in paths for _ in tfrecord.iter_records(p))
+        baseline = _time(lambda: sum(len(r.data) for p in paths for r in tfrecord.iter_records(p)), args.repeats)
+        reader = _time(lambda: sum(1 for _ in iter_scenarios(paths)), args.repeats)
+        protobuf = None
+        try:
+            from scenarios.womd_pb import decode_scenario_pb, load_messages
+
+            load_messages()  # build the classes once, outside the timing
+            protobuf = _time(lambda: sum(1 for p in paths for r in tfrecord.iter_records(p)
+                                         if decode_scenario_pb(r.data) is not None), args.repeats)
+        except ImportError:
+            pass
     base_s, read_s = statistics.median(baseline), statistics.median(reader)
     result = {
         "records": count, "shard_mb": round(size_mb, 2), "repeats": args.repeats,
@@ -108,6 +120,12 @@ def main(argv: list[str] | None = None) -> int:
         "baseline_median_s": round(base_s, 4), "baseline_mb_per_s": round(size_mb / base_s, 1),
         "ratio_to_baseline": round(read_s / base_s, 2),
     }
+    if protobuf is not None:
+        pb_s = statistics.median(protobuf)
+        result.update({"protobuf_median_s": round(pb_s, 4), "protobuf_mb_per_s": round(size_mb / pb_s, 1),
+                       "protobuf_to_reader_ratio": round(pb_s / read_s, 2)})
+    else:
+        result["protobuf"] = "not installed (pip install protobuf)"
     sys.stdout.write(json.dumps(result, indent=None if args.json else 2) + "\n")
     return 0
 
