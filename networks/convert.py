@@ -208,12 +208,14 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
     }
     record["tiny_outline_junctions"] = []
     if plan.edges:
-        plain = write_plain_xml(plan, connections, programs, staging, NET_STEM)
+        outlines: dict[str, np.ndarray] = {}
+        plain = write_plain_xml(plan, connections, programs, staging, NET_STEM, outline_cache=outlines)
         messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
         retry = cut_shape_junctions(messages, connections) if options.tiny_outline_where_cut else set()
         if retry:
             plain = write_plain_xml(plan, connections, programs, staging, NET_STEM,
-                                    tiny_junction_outlines=frozenset(retry))
+                                    tiny_junction_outlines=frozenset(retry), nodes_only=True,
+                                    outline_cache=outlines)
             messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
             record["tiny_outline_junctions"] = sorted(retry)
             still = cut_shape_junctions(messages, connections)

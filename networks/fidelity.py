@@ -11,7 +11,7 @@ Measured (``measure``):
    counts when most positions match and its sequence of edges is a connected SUMO route.
 4. Acceptance against ``FidelityThresholds``; each failed threshold is a reason.
 
-sumolib is imported here (lazily) and in ``networks.convert`` only.
+The ``.net.xml`` is read back with ElementTree (``read_net``).
 """
 
 from __future__ import annotations
@@ -147,35 +147,77 @@ class _SumoView:
     num_traffic_lights: int
 
 
-def read_net(net_path: str, frame: NetFrame) -> _SumoView:
-    """Read a ``.net.xml`` with sumolib (internal lanes included) into a plain view."""
-    import sumolib
+def _allows_cars(element: Any) -> bool:
+    allow, disallow = element.get("allow"), element.get("disallow")
+    if allow is not None and not ({"passenger", "all"} & set(allow.split())):
+        return False
+    return not (disallow is not None and ({"passenger", "all"} & set(disallow.split())))
 
-    net = sumolib.net.readNet(str(net_path), withInternal=True)
-    shapes, lengths, allows = {}, {}, {}
-    for edge in net.getEdges(withInternal=True):
-        for lane in edge.getLanes():
-            shapes[lane.getID()] = frame.sumo_to_womd_xy(np.array(lane.getShape(), dtype=np.float64)[:, :2])
-            lengths[lane.getID()] = float(lane.getLength())
-            allows[lane.getID()] = bool(lane.allows("passenger"))
+
+def read_net(net_path: str, frame: NetFrame) -> _SumoView:
+    """Read what the metrics need from a ``.net.xml`` (internal lanes included) into a plain view.
+
+    The file is read with ElementTree rather than sumolib's reader: the metrics need lanes,
+    connections and junction ids only, and sumolib took a fifth of a conversion building its
+    full object graph.
+    """
+    import xml.etree.ElementTree as ET
+
+    shapes: dict[str, np.ndarray] = {}
+    lengths: dict[str, float] = {}
+    allows: dict[str, bool] = {}
+    outgoing: dict[str, list[tuple[str, str, str]]] = {}  # from lane id -> (to edge, to lane id, via)
+    normal_edges: list[str] = []
+    node_ids: set[str] = set()
+    lights: set[str] = set()
+    try:
+        for _, element in ET.iterparse(str(net_path), events=("end",)):
+            tag = element.tag
+            if tag == "lane":
+                lane_id = element.get("id", "")
+                points = [tuple(float(v) for v in point.split(",")[:2]) for point in element.get("shape", "").split()]
+                shapes[lane_id] = frame.sumo_to_womd_xy(np.asarray(points, np.float64).reshape(-1, 2))
+                lengths[lane_id] = float(element.get("length", "0"))
+                allows[lane_id] = _allows_cars(element)
+            elif tag == "edge":
+                if element.get("function", "normal") == "normal":
+                    normal_edges.append(element.get("id", ""))
+                element.clear()
+            elif tag == "connection":
+                source = f"{element.get('from')}_{element.get('fromLane')}"
+                target = element.get("to", "")
+                outgoing.setdefault(source, []).append(
+                    (target, f"{target}_{element.get('toLane')}", element.get("via", "")))
+            elif tag == "junction":
+                if element.get("type") != "internal":
+                    node_ids.add(element.get("id", ""))
+                element.clear()
+            elif tag == "tlLogic":
+                lights.add(element.get("id", ""))
+                element.clear()
+    except (ET.ParseError, ValueError) as error:
+        raise ValueError(f"{net_path}: not a readable .net.xml: {error}") from None
+    normal = set(normal_edges)
     connections: dict[tuple[str, str], list[str]] = {}
-    successors: dict[str, set[str]] = {}
+    successors: dict[str, set[str]] = {edge: set() for edge in normal_edges}
     internal_pair: dict[str, tuple[str, str]] = {}
-    normal_edges = [e for e in net.getEdges(withInternal=False)]
-    for edge in normal_edges:
-        successors[edge.getID()] = {e.getID() for e in edge.getOutgoing()}
-        for lane in edge.getLanes():
-            for conn in lane.getOutgoing():
-                chain = []
-                via = conn.getViaLaneID()
-                while via and len(chain) < 8:
-                    chain.append(via)
-                    internal_pair[via] = (edge.getID(), conn.getTo().getID())
-                    nxt = [c for c in net.getLane(via).getOutgoing()]
-                    via = nxt[0].getViaLaneID() if nxt else ""
-                connections[(lane.getID(), conn.getToLane().getID())] = chain
+    for source, targets in outgoing.items():
+        from_edge = source.rsplit("_", 1)[0]
+        if from_edge not in normal:
+            continue
+        for to_edge, to_lane, via in targets:
+            if to_edge not in normal:
+                continue
+            successors[from_edge].add(to_edge)
+            chain: list[str] = []
+            while via and len(chain) < 8:
+                chain.append(via)
+                internal_pair[via] = (from_edge, to_edge)
+                nxt = outgoing.get(via, [])
+                via = nxt[0][2] if nxt else ""
+            connections[(source, to_lane)] = chain
     return _SumoView(shapes, lengths, allows, connections, successors, internal_pair, len(normal_edges),
-                     {n.getID() for n in net.getNodes()}, len(net.getTrafficLights()))
+                     node_ids, len(lights))
 
 
 def build_lane_map(scenario: Scenario, build: Mapping[str, Any], view: _SumoView) -> LaneMap:
@@ -218,6 +260,19 @@ def _chains(build: Mapping[str, Any], view: _SumoView) -> list[tuple[list[int], 
     return out
 
 
+_SAME_SHAPE_M = 0.01  # [m] a SUMO lane whose points all lie this close to the WOMD lane's has its shape
+
+
+def _vertex_gap_m(womd_xy: np.ndarray, sumo_xy: np.ndarray) -> float | None:
+    """[m] largest distance between corresponding points of two polylines with equally many points
+    (after dropping repeated WOMD points), else None. Every point of one polyline then lies within
+    this distance of the other (each segment of one is within it of its counterpart)."""
+    womd = geometry.dedupe_points(np.asarray(womd_xy)[:, :2])
+    if len(womd) != len(sumo_xy):
+        return None
+    return float(np.max(np.linalg.norm(womd - sumo_xy, axis=1)))
+
+
 def _lane_rows(scenario: Scenario, lane_map: LaneMap, build: Mapping[str, Any],
                view: _SumoView) -> tuple[list[dict[str, Any]], float, float]:
     """Per-lane deviations both ways, worst first, and the overall mean and max [m].
@@ -227,7 +282,8 @@ def _lane_rows(scenario: Scenario, lane_map: LaneMap, build: Mapping[str, Any],
     resampled likewise, against the WOMD lanes it stands for (an internal lane: the whole WOMD
     chain of its connection, from lane and to lane included, since its ends reach into them); an
     internal lane's figure counts for every connector of the chain, and for the from lane of a
-    direct link between ordinary lanes.
+    direct link between ordinary lanes. An ordinary lane whose SUMO lane has its WOMD points (within
+    1 cm each) takes the largest point gap as its deviation both ways (an upper bound).
     """
     lanes = scenario.road_map.lane_by_id
     connectors = set(build["connector_ids"])
@@ -250,12 +306,18 @@ def _lane_rows(scenario: Scenario, lane_map: LaneMap, build: Mapping[str, Any],
         sumo_lanes = sorted(internal_of.get(womd_id) or {r.lane_id for r in refs})
         shapes = [view.lane_shapes[i] for i in sumo_lanes]
         womd_xy = lanes[womd_id].xy_m
-        forward = geometry.distance_to_polylines(geometry.resample(womd_xy, 0.5), shapes)
+        same = None if is_connector or len(shapes) != 1 else _vertex_gap_m(womd_xy, shapes[0])
+        if same is not None and same <= _SAME_SHAPE_M:
+            # the SUMO lane has the WOMD lane's points: its largest point gap bounds both directions
+            forward = np.full(len(geometry.resample(womd_xy, 0.5)), same)
+            reverse = max(back.get(womd_id, 0.0), same)
+        else:
+            forward = geometry.distance_to_polylines(geometry.resample(womd_xy, 0.5), shapes)
+            reverse = back.get(womd_id, 0.0)
+            if not is_connector:
+                points = np.concatenate([geometry.resample(shape, 0.5) for shape in shapes])
+                reverse = max(reverse, float(geometry.distance_to_polylines(points, [womd_xy]).max()))
         forward_all.append(forward)
-        reverse = back.get(womd_id, 0.0)
-        if not is_connector:
-            points = np.concatenate([geometry.resample(shape, 0.5) for shape in shapes])
-            reverse = max(reverse, float(geometry.distance_to_polylines(points, [womd_xy]).max()))
         rows.append({"womd_id": int(womd_id), "kind": "connector" if is_connector else "lane",
                      "sumo_lanes": sumo_lanes, "dev_max_m": round(max(float(forward.max()), reverse), 4),
                      "dev_mean_m": round(float(forward.mean()), 4),

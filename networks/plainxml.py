@@ -52,22 +52,25 @@ def _forbidden_parts(xy_m: np.ndarray, ends_here: bool) -> list[np.ndarray]:
             geometry.trimmed(line, end_s + _LANE_END_MARGIN_M, 2.0 * ext + length)]
 
 
-def tiny_outline_centre(node: PlannedNode, plan: NetworkPlan) -> np.ndarray:
+def _lanes_at_nodes(plan: NetworkPlan) -> dict[str, list[tuple[np.ndarray, bool]]]:
+    """Node id -> (lane shape, whether the lane ends there) of every lane of its edges."""
+    out: dict[str, list[tuple[np.ndarray, bool]]] = {}
+    for edge in plan.edges:
+        for lane in edge.lanes:
+            out.setdefault(edge.to_node, []).append((lane.xy_m, True))
+            out.setdefault(edge.from_node, []).append((lane.xy_m, False))
+    return out
+
+
+def tiny_outline_centre(node: PlannedNode, lanes: list[tuple[np.ndarray, bool]]) -> np.ndarray:
     """(2,) [m] where a node's 10 cm outline goes: its position, or the nearest point clear of its lanes.
 
     netconvert cuts every lane of the node where it meets the outline and prolongs a lane whose
-    straight prolongation meets it, so the outline must lie off every lane of the node and off
-    their prolongations, except right at a lane's own end at this node.
+    straight prolongation meets it, so the outline must lie off every lane of the node (``lanes``:
+    shape and whether it ends at the node) and off their prolongations, except right at a lane's
+    own end at this node.
     """
-    parts: list[np.ndarray] = []
-    for edge in plan.edges:
-        if node.node_id not in (edge.from_node, edge.to_node):
-            continue
-        for lane in edge.lanes:
-            if edge.to_node == node.node_id:
-                parts += _forbidden_parts(lane.xy_m, ends_here=True)
-            if edge.from_node == node.node_id:
-                parts += _forbidden_parts(lane.xy_m, ends_here=False)
+    parts = [part for xy, ends_here in lanes for part in _forbidden_parts(xy, ends_here)]
     found = geometry.clear_point(node.xy_m, parts, _OUTLINE_CLEARANCE_M)
     return node.xy_m if found is None else found
 
@@ -76,7 +79,8 @@ def write_plain_xml(plan: NetworkPlan, connections: tuple[PlannedConnection, ...
                     programs: tuple[SignalProgram, ...], out_dir: str | os.PathLike[str],
                     stem: str = "net", write_node_shapes: bool = False,
                     tiny_plain_node_shapes: bool = True,
-                    tiny_junction_outlines: frozenset[str] = frozenset()) -> PlainFiles:
+                    tiny_junction_outlines: frozenset[str] = frozenset(), nodes_only: bool = False,
+                    outline_cache: dict[str, np.ndarray] | None = None) -> PlainFiles:
     """Write ``<stem>.nod.xml``, ``.edg.xml``, ``.con.xml`` and ``.tll.xml`` into ``out_dir``.
 
     ``write_node_shapes`` gives junctions the convex hull of their connectors as a custom shape;
@@ -88,16 +92,21 @@ def write_plain_xml(plan: NetworkPlan, connections: tuple[PlannedConnection, ...
     ``tiny_junction_outlines`` names junctions that get such an outline too: netconvert then keeps
     the WOMD shapes of their connections, which its own junction border would cut where a shape
     turns back across it (U-turns, loops). A tiny outline lies off every lane of its node
-    (``tiny_outline_centre``).
+    (``tiny_outline_centre``; ``outline_cache`` keeps those points between calls).
+    ``nodes_only`` rewrites only the node file (the others do not depend on the outlines).
     """
     out = Path(out_dir)
     files = PlainFiles(out / f"{stem}.nod.xml", out / f"{stem}.edg.xml", out / f"{stem}.con.xml",
                        out / f"{stem}.tll.xml")
 
+    cache = outline_cache if outline_cache is not None else {}
+    lanes_at = _lanes_at_nodes(plan)
     nodes = ET.Element("nodes")
     for node in plan.nodes:
         tiny = (not node.connector_ids and tiny_plain_node_shapes) or node.node_id in tiny_junction_outlines
-        xy = tiny_outline_centre(node, plan) if tiny else node.xy_m
+        if tiny and node.node_id not in cache:
+            cache[node.node_id] = tiny_outline_centre(node, lanes_at.get(node.node_id, []))
+        xy = cache[node.node_id] if tiny else node.xy_m
         attrs = {"id": node.node_id, "x": f"{xy[0]:.3f}", "y": f"{xy[1]:.3f}"}
         if node.node_type:
             attrs["type"] = node.node_type
@@ -109,6 +118,8 @@ def write_plain_xml(plan: NetworkPlan, connections: tuple[PlannedConnection, ...
             attrs["shape"] = _shape(node.shape_m)
         ET.SubElement(nodes, "node", attrs)
     _write(nodes, files.nodes)
+    if nodes_only:
+        return files
 
     edges = ET.Element("edges")
     for edge in plan.edges:

@@ -159,17 +159,32 @@ class _LaneIndex:
         k = min(k, len(self.owner))
         dist, idx = self.tree.query(xy_m, k=k, distance_upper_bound=radius_m)  # (N, k)
         dist, idx = dist.reshape(len(xy_m), -1), idx.reshape(len(xy_m), -1)
-        out = []
+        found_any = np.isfinite(dist)  # (N, k)
+        safe = np.where(found_any, idx, 0)
+        agree = found_any & (np.cos(self.heading[safe] - np.asarray(yaw_rad)[:, None]) >= cos_tol)  # (N, k)
+        owners = self.owner[safe]  # (N, k)
+        out: list[dict[int, float]] = []
         for row in range(len(xy_m)):
-            ok = np.isfinite(dist[row])
-            cand, d = idx[row][ok], dist[row][ok]
-            agree = np.cos(self.heading[cand] - yaw_rad[row]) >= cos_tol
             found: dict[int, float] = {}
-            for owner, value in zip(self.owner[cand[agree]].tolist(), d[agree].tolist(), strict=True):
-                if value < found.get(owner, math.inf):
-                    found[owner] = value
+            ok = agree[row]
+            if ok.any():
+                # nearest first: the first distance seen for an owner is its smallest
+                for owner, value in zip(owners[row][ok].tolist(), dist[row][ok].tolist(), strict=True):
+                    found.setdefault(owner, value)
             out.append(found)
         return out
+
+    def any_agreeing(self, xy_m: np.ndarray, yaw_rad: np.ndarray, radius_m: float, cos_tol: float,
+                     k: int = 16) -> np.ndarray:
+        """(N,) bool: some point within ``radius_m`` agrees with the heading."""
+        if self.empty:
+            return np.zeros(len(xy_m), bool)
+        k = min(k, len(self.owner))
+        dist, idx = self.tree.query(xy_m, k=k, distance_upper_bound=radius_m)
+        dist, idx = dist.reshape(len(xy_m), -1), idx.reshape(len(xy_m), -1)
+        found = np.isfinite(dist)
+        safe = np.where(found, idx, 0)
+        return (found & (np.cos(self.heading[safe] - np.asarray(yaw_rad)[:, None]) >= cos_tol)).any(axis=1)
 
 
 def _viterbi(candidates: list[dict[State, float]], hops: _Hops, max_gap: int,
@@ -268,7 +283,7 @@ def match_tracks(scenario: Scenario, lane_shapes: Mapping[str, np.ndarray], lane
             continue
         yaw = tracks.yaw_rad[a][valid]
         track_id = int(tracks.ids[a])
-        on_map = np.array([bool(c) for c in womd.query(xy, yaw, t.match_radius_m, cos_tol)])
+        on_map = womd.any_agreeing(xy, yaw, t.match_radius_m, cos_tol)
         xy_on, yaw_on = xy[on_map], yaw[on_map]
         if len(xy_on) < 2 or np.linalg.norm(xy_on - xy_on[0], axis=1).max() < t.moving_min_displacement_m:
             out.append(TrackMatch(track_id, a, "off_map",
