@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from networks import cache
+from networks import cache, geometry
 from networks.fidelity import FidelityReport, FidelityThresholds, build_lane_map, empty_report, measure, read_net
 from networks.frames import NetFrame
 from networks.lanemap import LaneMap
@@ -181,13 +181,25 @@ def cut_shape_junctions(messages: list[str], connections: tuple[Any, ...]) -> se
     return found
 
 
+TURN_BACK_REACH_M = 25.0  # [m] sideways reach of a junction border across a road (both directions)
+
+
+def turning_back_junctions(connections: tuple[Any, ...]) -> set[str]:
+    """Junctions with a connection whose WOMD shape turns back across the cross-section at its start
+    or end (U-turns, loops): netconvert's junction border there would cut it, so they get a tiny
+    outline from the start."""
+    return {c.node_id for c in connections
+            if len(c.shape_m) >= 3 and geometry.turns_back_across_an_end(c.shape_m, TURN_BACK_REACH_M)}
+
+
 def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[str, Any]:
     """Plan, write plain XML, run netconvert into ``staging``; returns the build record.
 
-    Junction outlines come from netconvert (``--junctions.endpoint-shape``); where netconvert
-    reports that its outline cut the WOMD shape of a connection (a U-turn or loop that turns back
-    across the junction border), those junctions are given a tiny outline of their own and
-    netconvert runs once more (``plainxml.write_plain_xml``).
+    Junction outlines come from netconvert (``--junctions.endpoint-shape``), except at junctions
+    with a connection that turns back across its own start or end (a U-turn, a loop): netconvert's
+    border along that cross-section would cut its WOMD shape, so those junctions get a tiny outline
+    of their own (``plainxml.write_plain_xml``). Where netconvert still reports a cut shape, those
+    junctions get one too and netconvert runs once more.
     """
     plan = plan_network(scenario, options.plan)
     connections, programs = build_programs(plan, scenario.signals, scenario.dt_s, options.default_signal_state)
@@ -209,15 +221,19 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
     record["tiny_outline_junctions"] = []
     if plan.edges:
         outlines: dict[str, np.ndarray] = {}
-        plain = write_plain_xml(plan, connections, programs, staging, NET_STEM, outline_cache=outlines)
+        tiny = turning_back_junctions(connections) if options.tiny_outline_where_cut else set()
+        plain = write_plain_xml(plan, connections, programs, staging, NET_STEM, outline_cache=outlines,
+                                tiny_junction_outlines=frozenset(tiny))
         messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
-        retry = cut_shape_junctions(messages, connections) if options.tiny_outline_where_cut else set()
+        retry = cut_shape_junctions(messages, connections) - tiny if options.tiny_outline_where_cut else set()
         if retry:
+            tiny |= retry
             plain = write_plain_xml(plan, connections, programs, staging, NET_STEM,
-                                    tiny_junction_outlines=frozenset(retry), nodes_only=True,
+                                    tiny_junction_outlines=frozenset(tiny), nodes_only=True,
                                     outline_cache=outlines)
             messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
-            record["tiny_outline_junctions"] = sorted(retry)
+        record["tiny_outline_junctions"] = sorted(tiny)
+        if retry:
             still = cut_shape_junctions(messages, connections)
             for node_id in sorted(still):
                 record["warnings"].append(f"junction {node_id}: netconvert cut a WOMD connection shape "

@@ -272,3 +272,31 @@ def trimmed(xy_m: np.ndarray, start_m: float, stop_m: float) -> np.ndarray:
         return np.zeros((0, 2))
     inner = line[(s > start) & (s < stop)]
     return np.vstack([point_at(line, start), inner, point_at(line, stop)])
+
+
+def turns_back_across_an_end(xy_m: np.ndarray, reach_m: float, margin_m: float = 0.5,
+                             skip_m: float = 2.0) -> bool:
+    """Whether a polyline comes back to the cross-section line at its start or at its end.
+
+    The cross-section at the start is the line through the first point, normal to the first
+    segment; the polyline comes back to it when a point more than ``skip_m`` along the polyline
+    lies less than ``margin_m`` ahead of that line (or behind it), within ``reach_m`` of the first
+    point sideways. The same, mirrored, at the end. U-turns and loops do this; a junction border
+    drawn along that line would cut them.
+    """
+    line = np.asarray(xy_m, dtype=np.float64)[:, :2]
+    if len(line) < 3:
+        return False
+    s = arc_length(line)
+    ends = ((line[0], line[1] - line[0], s > skip_m), (line[-1], line[-2] - line[-1], s < s[-1] - skip_m))
+    for origin, ahead, far in ends:
+        norm = float(np.linalg.norm(ahead))
+        if norm < 1e-9 or not far.any():
+            continue
+        tangent = ahead / norm  # into the polyline, at either end
+        rel = line[far] - origin  # (Q, 2)
+        along = rel @ tangent  # (Q,) [m] how far inside the polyline's side of the cross-section
+        side = np.abs(rel[:, 0] * tangent[1] - rel[:, 1] * tangent[0])  # (Q,) [m]
+        if np.any((along < margin_m) & (side <= reach_m)):
+            return True
+    return False

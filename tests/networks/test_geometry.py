@@ -50,3 +50,14 @@ def test_trimmed_part_of_a_polyline():
     line = np.array([[0.0, 0.0], [10.0, 0.0]])
     np.testing.assert_allclose(geometry.trimmed(line, 2.0, 5.0), [[2.0, 0.0], [5.0, 0.0]])
     assert geometry.trimmed(line, 6.0, 5.0).shape == (0, 2)
+
+
+def test_turning_back_across_an_end():
+    from tests.networks.synthetic_maps import arc, line, u_turn_lanes
+
+    u_turn = u_turn_lanes()[2].xy_m
+    assert geometry.turns_back_across_an_end(u_turn, 25.0)
+    left_turn = arc((0.0, 10.0), 10.0, -np.pi / 2, 0.0)[:, :2]  # a quarter circle
+    assert not geometry.turns_back_across_an_end(left_turn, 25.0)
+    assert not geometry.turns_back_across_an_end(line((0, 0), (20, 0))[:, :2], 25.0)
+    assert not geometry.turns_back_across_an_end(u_turn, 1.0)  # it comes back 3.5 m to the side

@@ -20,7 +20,7 @@ def test_u_turn_shape_is_cut_by_netconverts_outline_and_kept_with_a_tiny_one(tmp
     assert any("Custom shape has distance" in w for w in plain.report.warnings)
     assert not plain.report.accepted
 
-    fixed = convert_scenario(scene(u_turn_lanes()), tmp_path / "fixed", use_cache=False)
+    fixed = convert_scenario(scene(u_turn_lanes()), tmp_path / "fixed", use_cache=False)  # predicted: one pass
     rows = {r["womd_id"]: r for r in fixed.report.lanes}
     assert fixed.report.tiny_outline_junctions == ("J0",)
     assert rows[3]["kind"] == "connector" and rows[3]["sumo_lanes"][0].startswith(":J0")
@@ -29,6 +29,15 @@ def test_u_turn_shape_is_cut_by_netconverts_outline_and_kept_with_a_tiny_one(tmp
     assert fixed.report.accepted, fixed.report.reasons
     assert not any("Custom shape" in w for w in fixed.report.warnings)
     assert fixed.report.links_preserved_frac == 1.0
+
+
+def test_a_cut_that_was_not_predicted_is_fixed_by_a_second_pass(tmp_path, monkeypatch):
+    from networks import convert
+
+    monkeypatch.setattr(convert, "turning_back_junctions", lambda connections: set())
+    net = convert_scenario(scene(u_turn_lanes()), tmp_path, use_cache=False)
+    assert net.report.tiny_outline_junctions == ("J0",)
+    assert net.report.lane_shape_dev_max_m <= 0.01
 
 
 def test_a_tiny_node_outline_lies_off_a_lane_that_passes_its_centre(tmp_path):
