@@ -236,15 +236,38 @@ def _route(states: list[State | None], hops: _Hops) -> list[str]:
     return full
 
 
+def _name(s: State) -> str:
+    return f"junction link {s[0]}->{s[1]}" if isinstance(s, tuple) else f"edge {s}"
+
+
+def _unexplained_run(candidates: list[dict[State, float]], states: list[State | None], explained: list[bool],
+                     max_gap: int) -> str:
+    """Where the best route stops explaining the track: its state there and the lanes the track is on."""
+    runs, start = [], None
+    for k, ok in enumerate([*explained, True]):
+        if not ok and start is None:
+            start = k
+        elif ok and start is not None:
+            runs.append((start, k))
+            start = None
+    if not runs:
+        return "no SUMO route explains its positions"
+    lo, hi = max(runs, key=lambda run: run[1] - run[0])
+    on = sorted({_name(s) for c in candidates[lo:hi] for s in c}, key=str)
+    held = states[lo - 1] if lo > 0 else states[hi] if hi < len(states) else None
+    where = f"after {_name(held)}" if held is not None and lo > 0 else f"before {_name(held)}" if held else ""
+    return (f"{where} {hi - lo} positions lie on {', '.join(on[:4])}, which no SUMO route from there reaches "
+            f"within {max_gap} unobserved edges (a lane change between lanes SUMO keeps on different edges, or a "
+            "movement the map does not link)").strip()
+
+
 def _broken_step(candidates: list[dict[State, float]], hops: _Hops, max_gap: int) -> str:
     """A readable account of the first place where the nearest states do not form a route."""
     nearest = [min(c, key=c.get) for c in candidates if c]  # type: ignore[arg-type]
     runs = [s for k, s in enumerate(nearest) if k == 0 or s != nearest[k - 1]]
     for a, b in itertools.pairwise(runs):
         if math.isinf(_step_cost(a, b, hops, max_gap)):
-            def name(s: State) -> str:
-                return f"junction link {s[0]}->{s[1]}" if isinstance(s, tuple) else f"edge {s}"
-            return f"no SUMO route from {name(a)} to {name(b)} within {max_gap} unobserved edges"
+            return f"no SUMO route from {_name(a)} to {_name(b)} within {max_gap} unobserved edges"
     return "no SUMO route explains its positions"
 
 
@@ -318,7 +341,8 @@ def match_tracks(scenario: Scenario, lane_shapes: Mapping[str, np.ndarray], lane
         elif not math.isfinite(cost):
             reason = _broken_step(observed, hops, t.max_route_gap_edges)
         else:
+            where = _unexplained_run(observed, states, explained, t.max_route_gap_edges)
             reason = (f"the best SUMO route explains {num_explained} of {len(xy_on)} on-map positions "
-                      f"(< {t.match_min_frac:.0%}); {_broken_step(observed, hops, t.max_route_gap_edges)}")
+                      f"(< {t.match_min_frac:.0%}); {where}")
         out.append(TrackMatch(track_id, a, "unmatched", reason, (), len(xy), len(xy_on), num_explained))
     return out
