@@ -16,6 +16,7 @@ The work is split so that any executor can run it:
 from __future__ import annotations
 
 import gzip
+import json
 import os
 import struct
 import time
@@ -184,12 +185,18 @@ def convert_task(task: SceneTask) -> dict[str, Any]:
     if task.replay and net.net_path is not None:
         from networks.replay import replay_check
 
-        row["replay"] = replay_check(scenario, net).to_dict()
+        try:
+            row["replay"] = replay_check(scenario, net).to_dict()
+        except Exception as error:  # the network stands; only its replay failed
+            row["replay"] = {"error": f"{type(error).__name__}: {error}"}
     if task.plot_path:
         from networks.plot import plot_conversion
 
-        plot_conversion(scenario, net.net_path, net.report, task.plot_path)
-        row["plot"] = task.plot_path
+        try:
+            plot_conversion(scenario, net.net_path, net.report, task.plot_path)
+            row["plot"] = task.plot_path
+        except Exception as error:  # a picture that failed does not fail the conversion
+            row["plot_error"] = f"{type(error).__name__}: {error}"
     row.update({"source": task.source, "key": task.scenario_id, "error": None, "traceback": None,
                 "out_dir": str(out)})
     return row
@@ -206,6 +213,8 @@ def summary_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "reasons": "; ".join(r for r in row.get("reasons") or [] if not str(r).startswith("error: ")),
             "error": row.get("error"), "source": row.get("source"),
             "num_womd_lanes": row.get("num_womd_lanes"), "num_lanes_dropped": len(row.get("lanes_dropped") or []),
+            "num_links_lost": len(row.get("links_lost") or []),
+            "losses": json.dumps(row.get("loss_counts") or {}, sort_keys=True),
             "lane_shape_dev_mean_m": row.get("lane_shape_dev_mean_m"),
             "lane_shape_dev_max_m": row.get("lane_shape_dev_max_m"),
             "links_preserved_frac": row.get("links_preserved_frac"),
@@ -215,6 +224,7 @@ def summary_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
             "replay_insertion_failures": replay.get("num_insertion_failures"),
             "replay_teleports": replay.get("num_teleports"), "replay_collisions": replay.get("num_collisions"),
             "replay_pos_err_median_m": replay.get("pos_err_median_m"),
+            "replay_error": replay.get("error"),
             "seconds": row.get("seconds"),
         })
     return out

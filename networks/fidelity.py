@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -86,6 +87,8 @@ class FidelityReport:
     - ``links_lost``: each WOMD link no SUMO connection realises, with its reason.
     - ``tracks_unmatched``: each moving vehicle track that did not match a SUMO route, with its
       status (``unmatched``, or ``off_map`` where the WOMD lanes do not cover its path) and reason.
+    - ``loss_counts``: what could not be represented, counted by reason: ``lanes_dropped``,
+      ``links_lost`` and ``tracks`` (``off_map``, ``unmatched``).
     - ``track_routes``: track id -> the SUMO edges of its matched route (for the replay check);
       ``track_spans``: track id -> (first, last) log step its route explains.
     """
@@ -118,6 +121,7 @@ class FidelityReport:
     track_routes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     track_spans: Mapping[str, tuple[int, int]] = field(default_factory=dict)
     tiny_outline_junctions: tuple[str, ...] = ()
+    loss_counts: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
@@ -400,7 +404,31 @@ def measure(scenario: Scenario, build: Mapping[str, Any], view: _SumoView, lane_
         tracks_unmatched=tuple(m.to_dict() for m in matches if m.status != "matched"),
         track_routes={str(m.track_id): m.route for m in matches if m.status == "matched"},
         track_spans={str(m.track_id): (m.first_step, m.last_step) for m in matches if m.status == "matched"},
-        tiny_outline_junctions=tuple(build.get("tiny_outline_junctions", ())))
+        tiny_outline_junctions=tuple(build.get("tiny_outline_junctions", ())),
+        loss_counts=_loss_counts(build, lost_links, matches))
+
+
+def _reason_kind(reason: str) -> str:
+    """The kind of a reason, for counting: its text up to the first colon or bracket, digits dropped."""
+    head = re.split(r"[:(]", reason, maxsplit=1)[0]
+    return re.sub(r"\s+", " ", re.sub(r"-?\d+(\.\d+)?", "N", head)).strip()
+
+
+def _loss_counts(build: Mapping[str, Any], lost_links: list[dict[str, Any]],
+                 matches: list[TrackMatch]) -> dict[str, dict[str, int]]:
+    counts: dict[str, dict[str, int]] = {"lanes_dropped": {}, "links_lost": {}, "tracks": {}}
+    for drop in build["dropped"]:
+        key = _reason_kind(drop["reason"])
+        counts["lanes_dropped"][key] = counts["lanes_dropped"].get(key, 0) + 1
+    for link in lost_links:
+        reason = link["reason"]
+        key = reason.split(": ", 1)[1] if reason.startswith("lane ") and ": " in reason else reason
+        key = _reason_kind(key)
+        counts["links_lost"][key] = counts["links_lost"].get(key, 0) + 1
+    for m in matches:
+        if m.status != "matched":
+            counts["tracks"][m.status] = counts["tracks"].get(m.status, 0) + 1
+    return counts
 
 
 def empty_report(scenario: Scenario, build: Mapping[str, Any], reason: str,
@@ -416,4 +444,7 @@ def empty_report(scenario: Scenario, build: Mapping[str, Any], reason: str,
         num_tracks_matched=0, tracks_matched_frac=math.nan,
         signal_program_source=build["signal_program_source"],
         netconvert_options=tuple(build["netconvert_options"]), warnings=tuple(build["warnings"]),
-        thresholds={k: getattr(thresholds, k) for k in thresholds.__dataclass_fields__})
+        thresholds={k: getattr(thresholds, k) for k in thresholds.__dataclass_fields__},
+        links_lost=tuple({"from": int(x), "to": int(y), "reason": "the map has no lane SUMO can use"}
+                         for x, y in build["links"]),
+        loss_counts=_loss_counts(build, [], []))

@@ -84,3 +84,12 @@ def test_replay_check_on_a_real_scene(real_nets):
     assert replay.pos_err_max_m <= 6.0
     assert (net.net_path.parent / "replay.rou.xml").is_file()  # to replay it in sumo-gui
     assert replay.to_dict()["num_insertion_failures"] == 0
+
+
+def test_losses_are_counted_by_reason(real_nets):
+    for _, net in real_nets.values():
+        counts = net.report.loss_counts
+        assert sum(counts["lanes_dropped"].values()) == len(net.report.lanes_dropped)
+        assert sum(counts["links_lost"].values()) == len(net.report.links_lost)
+        assert sum(counts["tracks"].values()) == len(net.report.tracks_unmatched)
+    assert real_nets["2a1e44d405a6833f"][1].report.loss_counts["tracks"] == {"off_map": 4}
