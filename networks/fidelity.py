@@ -2,13 +2,14 @@
 
 Measured (``measure``):
 
-1. Lane shape deviation: every WOMD centre line (resampled every 0.5 m) against the SUMO lanes it
-   became (an ordinary lane's SUMO lane; a connector's internal lanes), mean and max [m].
+1. Lane shape deviation, per lane and both ways: every WOMD centre line (resampled every 0.5 m)
+   against the SUMO lanes it became (an ordinary lane's SUMO lane; a connector's internal lanes),
+   and every SUMO lane against the WOMD lanes it stands for; mean (WOMD points) and max [m].
 2. Links preserved: the share of WOMD successor links that a SUMO connection realises (directly,
-   or as part of a connection through a chain of connectors).
-3. Tracks matched: each moving vehicle track's valid positions are matched to the nearest SUMO
-   lane (within ``match_radius_m``) whose direction agrees with the vehicle's heading; the track
-   counts when most positions match and its sequence of edges is a connected SUMO route.
+   or as part of a connection through a chain of connectors); each lost link with its reason.
+3. Tracks matched: each moving vehicle track is map-matched to a SUMO route
+   (``networks.trackmatch``); tracks that drive where the WOMD map has no lane (parking lots,
+   driveways) are listed apart and not counted; each unmatched track with its reason.
 4. Acceptance against ``FidelityThresholds``; each failed threshold is a reason.
 
 The ``.net.xml`` is read back with ElementTree (``read_net``).
@@ -40,11 +41,11 @@ class FidelityThresholds:
         max_dev_mean_m: [m] most mean centre-line deviation.
         max_dev_max_m: [m] most maximum centre-line deviation.
         min_links_preserved_frac: least share of WOMD successor links kept as connections.
-        min_tracks_matched_frac: least share of moving vehicle tracks on a connected SUMO route
-            (only checked where there are such tracks).
+        min_tracks_matched_frac: least share of moving vehicle tracks on the WOMD lane map that
+            follow a SUMO route (only checked where there are such tracks).
         match_radius_m: [m] furthest a box centre may be from the lane it is matched to.
         match_heading_tol_deg: [deg] largest heading difference to the matched lane.
-        match_min_frac: least share of a track's positions that must match a lane.
+        match_min_frac: least share of a track's on-map positions its SUMO route must explain.
         moving_min_displacement_m: [m] a track is moving when it gets this far from its start.
         max_route_gap_edges: matched edges may skip this many unobserved edges in between.
     """
