@@ -413,7 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="picture of WOMD and SUMO lanes coloured by deviation (several scenes: FILE-<id>.png)")
     convert.add_argument("--replay", action="store_true",
                          help="also replay the logged vehicles on their matched routes in SUMO and report it")
-    convert.add_argument("--workers", type=int, default=1, help="worker processes")
+    convert.add_argument("--workers", type=int, default=1,
+                         help="worker processes (taken by the shared executor; the in-process runner uses one)")
     convert.add_argument("--json", action="store_true", help="print a JSON list of the reports (one per scene)")
     convert.add_argument("--quiet", action="store_true", help="no progress bar")
     convert.set_defaults(handler=_cmd_convert)
