@@ -12,7 +12,7 @@ from tests.networks.synthetic_maps import line, scene, vehicle_tracks
 pytestmark = pytest.mark.sumo
 
 
-def _crossing_lanes() -> tuple[Lane, ...]:
+def crossing_lanes() -> tuple[Lane, ...]:
     """West->east (1, 2, 3) and south->north (4, 5, 6) roads crossing at the origin; 2 and 5 are connectors."""
     return (Lane(1, line((-50, 0), (-10, 0)), exit_lanes=np.array([2])),
             Lane(2, line((-10, 0), (10, 0)), entry_lanes=np.array([1]), exit_lanes=np.array([3])),
@@ -27,7 +27,7 @@ def test_tracks_match_routes_or_say_why_not(tmp_path):
     parking = line((-40, 30), (-20, 30))  # 30 m from every lane
     turn = np.vstack([line((-48, 0), (0, 0)), line((0, 0), (0, 48))[1:]])  # a left turn the map does not have
     tracks = vehicle_tracks([through, parking, turn], speed_mps=11.0)
-    net = convert_scenario(scene(_crossing_lanes(), tracks), tmp_path, use_cache=False)
+    net = convert_scenario(scene(crossing_lanes(), tracks), tmp_path, use_cache=False)
     report = net.report
     assert report.num_tracks == 2 and report.num_tracks_off_map == 1 and report.num_tracks_matched == 1
     assert report.track_routes == {"100": ("e1", "e3")}
@@ -38,32 +38,3 @@ def test_tracks_match_routes_or_say_why_not(tmp_path):
     assert by_id[102]["status"] == "unmatched"
     assert "no SUMO route" in by_id[102]["reason"] and "e4->e6" in by_id[102]["reason"]
     assert not report.accepted and any("tracks_matched_frac 0.500" in r for r in report.reasons)
-
-
-def test_replay_of_a_matched_track_follows_the_log(tmp_path):
-    from networks.replay import replay_check
-
-    tracks = vehicle_tracks([line((-48, 0), (48, 0)), line((0, -48), (0, 48))], speed_mps=9.0,
-                            start_steps=[0, 60])  # the second crosses after the first has left
-    sc = scene(_crossing_lanes(), tracks)
-    net = convert_scenario(sc, tmp_path, use_cache=False)
-    assert net.report.num_tracks_matched == 2
-    replay = replay_check(sc, net)
-    assert replay.num_vehicles == 2 and replay.num_inserted == 2 and replay.num_insertion_failures == 0
-    assert replay.num_collisions == 0 and replay.num_teleports == 0 and replay.num_blocked == 0
-    assert replay.pos_err_max_m <= 0.3
-    ruled = replay_check(sc, net, follow_rules=True)
-    assert ruled.follow_rules and ruled.pos_err_max_m <= 0.5
-
-
-def test_replay_reports_a_collision_the_log_does_not_have(tmp_path):
-    from networks.replay import replay_check
-
-    # both vehicles reach the crossing at the same moment: in the log they pass (these are points);
-    # in SUMO their boxes meet, and with the rules off nothing stops them
-    tracks = vehicle_tracks([line((-48, 0), (48, 0)), line((0, -48), (0, 48))], speed_mps=9.0)
-    sc = scene(_crossing_lanes(), tracks)
-    net = convert_scenario(sc, tmp_path, use_cache=False)
-    replay = replay_check(sc, net)
-    assert replay.num_collisions >= 1
-    assert {replay.collisions[0]["collider"], replay.collisions[0]["victim"]} == {100, 101}
