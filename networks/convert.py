@@ -213,6 +213,7 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
         "dropped": [{"lane_id": d.lane_id, "reason": d.reason} for d in plan.dropped],
         "warnings": list(plan.warnings),
         "link_losses": [list(x) for x in plan.link_losses],
+        "bridges": [list(x) for x in plan.bridges],
         "signal_programs": {p.node_id: p.source for p in programs},
         "signal_program_source": program_source(programs),
         "netconvert_options": list(options.netconvert_args()),

@@ -344,6 +344,9 @@ def _links(build: Mapping[str, Any], view: _SumoView) -> tuple[int, int, list[di
         key = (f"{conn['from_edge']}_{conn['from_lane']}", f"{conn['to_edge']}_{conn['to_lane']}")
         if key in view.connections:
             realised |= pairs
+    for bridge in build.get("bridges", []):  # a -> b joined across dropped lanes: the links through them
+        if (bridge[0], bridge[-1]) in realised:
+            realised |= set(itertools.pairwise(bridge))
     dropped = {int(d["lane_id"]): d["reason"] for d in build["dropped"]}
     known = {(int(a), int(b)): reason for a, b, reason in build.get("link_losses", [])}
     lost = []

@@ -3,7 +3,8 @@
 The steps (each numbered below in ``plan_network``):
 
 1. Keep the lanes SUMO can use (>= 2 distinct points, some length); list the others with a reason.
-   Keep the successor links whose endpoints meet (WOMD links are point-exact).
+   Keep the successor links whose endpoints meet (WOMD links are point-exact), and join the lanes
+   before and after dropped lanes (up to three in a row) whose ends meet.
 2. Find the crossings of lanes; lanes that cross at different heights (overpasses) are kept
    apart and listed.
 3. Connector lanes (the lanes inside an intersection): siblings at a split or merge
@@ -155,6 +156,7 @@ class NetworkPlan:
         link_losses: (from id, to id, reason) of links the plan knows it cannot keep (endpoints
             apart, a second chain between the same two SUMO lanes); links into dropped lanes are
             not repeated here.
+        bridges: WOMD paths (a, dropped lanes..., b) that the plan joins directly a -> b.
         lane_to_edge: WOMD id of every ordinary lane -> (edge id, lane index).
         connector_ids: WOMD ids of the lanes that became internal lanes.
     """
@@ -169,6 +171,7 @@ class NetworkPlan:
     warnings: tuple[str, ...]
     stop_controlled_edges: frozenset[str] = field(default_factory=frozenset)
     link_losses: tuple[tuple[int, int, str], ...] = ()
+    bridges: tuple[tuple[int, ...], ...] = ()
 
 
 class _UnionFind:
@@ -226,6 +229,34 @@ def _reindexed(lane: Lane, kept_index: np.ndarray) -> Lane:
         right_neighbors=tuple(neighbor(n) for n in lane.right_neighbors),
         left_boundaries=tuple(segment(b) for b in lane.left_boundaries),
         right_boundaries=tuple(segment(b) for b in lane.right_boundaries))
+
+
+def _bridge_dropped(kept: dict[int, Lane], links: list[tuple[int, int]], succ: dict[int, list[int]],
+                    pred: dict[int, list[int]], opts: PlanOptions) -> tuple[tuple[int, ...], ...]:
+    """Links across dropped lanes (single points, degenerate or too short ones, up to three in a row):
+    a kept lane a whose successor chain through dropped lanes reaches a kept lane b whose start meets
+    a's end gets the successor b. Returns each bridge as its WOMD path (a, dropped..., b)."""
+    out_of: dict[int, list[int]] = {}
+    for a, b in links:
+        out_of.setdefault(a, []).append(b)
+    bridges = []
+    for a in kept:
+        frontier = [(a, x) for x in out_of.get(a, []) if x not in kept]
+        for _ in range(3):
+            nxt = []
+            for path in frontier:
+                for b in out_of.get(path[-1], []):
+                    if b in path:
+                        continue
+                    if b not in kept:
+                        nxt.append((*path, b))
+                    elif float(np.linalg.norm(kept[a].xyz_m[-1, :2] - kept[b].xyz_m[0, :2])) <= opts.link_tolerance_m:
+                        bridges.append((*path, b))
+                        if b not in succ[a]:
+                            succ[a].append(b)
+                            pred[b].append(a)
+            frontier = nxt
+    return tuple(sorted(set(bridges)))
 
 
 def all_links(scenario: Scenario) -> list[tuple[int, int]]:
@@ -401,6 +432,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
             continue
         succ[a].append(b)
         pred[b].append(a)
+    bridges = _bridge_dropped(kept, links, succ, pred, opts)
 
     # 2. Crossings.
     crossing, separated = _find_crossings(kept, opts)
@@ -606,4 +638,4 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         nodes=tuple(nodes), edges=tuple(edges), connections=tuple(connections), links=tuple(links),
         lane_to_edge=lane_to_edge, connector_ids=frozenset(c for c in connectors if c not in unreached),
         dropped=tuple(sorted(dropped, key=lambda d: d.lane_id)), warnings=tuple(warnings),
-        stop_controlled_edges=stop_controlled, link_losses=tuple(link_losses))
+        stop_controlled_edges=stop_controlled, link_losses=tuple(link_losses), bridges=bridges)

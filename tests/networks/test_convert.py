@@ -183,3 +183,13 @@ def test_duplicate_points_keep_neighbour_indices_in_range(tmp_path) -> None:
                      signals=TrafficSignals.empty(3))
     net = convert_scenario(scene, tmp_path / "dup", cache_dir=tmp_path / "cache")
     assert net.net_path is not None and net.report.lanes_dropped == ()
+
+
+def test_a_single_point_lane_between_two_lanes_is_bridged(tmp_path):
+    lanes = (Lane(1, _line((0, 0), (40, 0)), exit_lanes=np.array([2])),
+             Lane(2, np.array([[40.0, 0.0, 0.0]]), entry_lanes=np.array([1]), exit_lanes=np.array([3])),
+             Lane(3, _line((40, 0), (80, 0)), entry_lanes=np.array([2])))
+    net = convert_scenario(_scene(lanes), tmp_path, use_cache=False)
+    assert {"lane_id": 2, "reason": "single_point"} in net.report.lanes_dropped
+    assert net.report.links_preserved_frac == 1.0 and net.report.links_lost == ()
+    assert net.report.accepted, net.report.reasons
