@@ -402,7 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     build.set_defaults(handler=_cmd_scenes_build)
 
     convert = commands.add_parser(
-        "convert", help="convert every scenario of WOMD shards to SUMO networks with fidelity reports")
+        "convert", help="convert every scenario of WOMD shards to SUMO networks with fidelity reports "
+                        "(exit status 1 when a scene could not be converted; rejected scenes are results)")
     convert.add_argument("paths", nargs="+", metavar="PATH", help="TFRecord files (gzip or not), directories, globs")
     convert.add_argument("--scenario", nargs="+", help="only these scenario ids (default: every record)")
     convert.add_argument("--out", required=True, metavar="DIR",
