@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 from dataclasses import dataclass, field
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from networks import cache
+from networks import cache, geometry
 from networks.fidelity import FidelityReport, FidelityThresholds, build_lane_map, empty_report, measure, read_net
 from networks.frames import NetFrame
 from networks.lanemap import LaneMap
@@ -50,6 +51,9 @@ class ConvertOptions:
         default_signal_state: SUMO state of signalised links the log never reports.
         netconvert_timeout_s: [s].
         extra_netconvert_args: appended to the explicit options.
+        tiny_outline_where_cut: where netconvert reports that its junction outline cut the WOMD
+            shape of a connection, give those junctions a tiny outline of their own and run it again
+            (False keeps netconvert's outlines and its cut shapes, for comparison).
     """
 
     plan: PlanOptions = field(default_factory=PlanOptions)
@@ -58,6 +62,7 @@ class ConvertOptions:
     default_signal_state: str = "g"
     netconvert_timeout_s: float = 120.0
     extra_netconvert_args: tuple[str, ...] = ()
+    tiny_outline_where_cut: bool = True
 
     def __post_init__(self) -> None:
         if self.default_signal_state not in ("g", "G", "r", "o", "O", "s"):
@@ -84,7 +89,8 @@ class ConvertOptions:
 
     def cache_options(self) -> dict[str, Any]:
         return {"plan": dataclasses.asdict(self.plan), "netconvert": list(self.netconvert_args()),
-                "default_signal_state": self.default_signal_state}
+                "default_signal_state": self.default_signal_state,
+                "tiny_outline_where_cut": self.tiny_outline_where_cut}
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,8 +164,43 @@ def _run_netconvert(plain: Any, net_path: Path, options: ConvertOptions) -> list
     return [line.strip() for line in done.stderr.splitlines() if line.startswith(("Warning", "Error"))]
 
 
+_CUT_SHAPE = re.compile(r"(?:Custom shape has distance [0-9.]+ to (?:incoming|outgoing) lane|"
+                        r"Could not use custom shape) for connection (\S+?)_(\d+)->(\S+?)_(\d+)\.")
+
+
+def cut_shape_junctions(messages: list[str], connections: tuple[Any, ...]) -> set[str]:
+    """The junctions where netconvert cut or dropped the WOMD shape of a connection, from its messages."""
+    node_of = {(c.from_edge, c.from_lane, c.to_edge, c.to_lane): c.node_id for c in connections}
+    found = set()
+    for message in messages:
+        match = _CUT_SHAPE.search(message)
+        if match:
+            key = (match[1], int(match[2]), match[3], int(match[4]))
+            if key in node_of:
+                found.add(node_of[key])
+    return found
+
+
+TURN_BACK_REACH_M = 25.0  # [m] sideways reach of a junction border across a road (both directions)
+
+
+def turning_back_junctions(connections: tuple[Any, ...]) -> set[str]:
+    """Junctions with a connection whose WOMD shape turns back across the cross-section at its start
+    or end (U-turns, loops): netconvert's junction border there would cut it, so they get a tiny
+    outline from the start."""
+    return {c.node_id for c in connections
+            if len(c.shape_m) >= 3 and geometry.turns_back_across_an_end(c.shape_m, TURN_BACK_REACH_M)}
+
+
 def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[str, Any]:
-    """Plan, write plain XML, run netconvert into ``staging``; returns the build record."""
+    """Plan, write plain XML, run netconvert into ``staging``; returns the build record.
+
+    Junction outlines come from netconvert (``--junctions.endpoint-shape``), except at junctions
+    with a connection that turns back across its own start or end (a U-turn, a loop): netconvert's
+    border along that cross-section would cut its WOMD shape, so those junctions get a tiny outline
+    of their own (``plainxml.write_plain_xml``). Where netconvert still reports a cut shape, those
+    junctions get one too and netconvert runs once more.
+    """
     plan = plan_network(scenario, options.plan)
     connections, programs = build_programs(plan, scenario.signals, scenario.dt_s, options.default_signal_state)
     record: dict[str, Any] = {
@@ -171,14 +212,33 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
         "junction_ids": [n.node_id for n in plan.nodes if n.connector_ids],
         "dropped": [{"lane_id": d.lane_id, "reason": d.reason} for d in plan.dropped],
         "warnings": list(plan.warnings),
+        "link_losses": [list(x) for x in plan.link_losses],
+        "bridges": [list(x) for x in plan.bridges],
         "signal_programs": {p.node_id: p.source for p in programs},
         "signal_program_source": program_source(programs),
         "netconvert_options": list(options.netconvert_args()),
         "has_network": bool(plan.edges),
     }
+    record["tiny_outline_junctions"] = []
     if plan.edges:
-        plain = write_plain_xml(plan, connections, programs, staging, NET_STEM)
+        outlines: dict[str, np.ndarray] = {}
+        tiny = turning_back_junctions(connections) if options.tiny_outline_where_cut else set()
+        plain = write_plain_xml(plan, connections, programs, staging, NET_STEM, outline_cache=outlines,
+                                tiny_junction_outlines=frozenset(tiny))
         messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
+        retry = cut_shape_junctions(messages, connections) - tiny if options.tiny_outline_where_cut else set()
+        if retry:
+            tiny |= retry
+            plain = write_plain_xml(plan, connections, programs, staging, NET_STEM,
+                                    tiny_junction_outlines=frozenset(tiny), nodes_only=True,
+                                    outline_cache=outlines)
+            messages = _run_netconvert(plain, staging / f"{NET_STEM}.net.xml", options)
+        record["tiny_outline_junctions"] = sorted(tiny)
+        if retry:
+            still = cut_shape_junctions(messages, connections)
+            for node_id in sorted(still):
+                record["warnings"].append(f"junction {node_id}: netconvert cut a WOMD connection shape "
+                                          "even with a tiny outline (see the per-lane deviations)")
         record["warnings"] += [f"netconvert: {m}" for m in messages[:20]]
         if len(messages) > 20:
             record["warnings"].append(f"netconvert: {len(messages) - 20} more messages")

@@ -3,7 +3,8 @@
 The steps (each numbered below in ``plan_network``):
 
 1. Keep the lanes SUMO can use (>= 2 distinct points, some length); list the others with a reason.
-   Keep the successor links whose endpoints meet (WOMD links are point-exact).
+   Keep the successor links whose endpoints meet (WOMD links are point-exact), and join the lanes
+   before and after dropped lanes (up to three in a row) whose ends meet.
 2. Find the crossings of lanes; lanes that cross at different heights (overpasses) are kept
    apart and listed.
 3. Connector lanes (the lanes inside an intersection): siblings at a split or merge
@@ -29,12 +30,14 @@ The steps (each numbered below in ``plan_network``):
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from networks import geometry
+from scenarios.geometry import TURN_STRAIGHT, classify_turn
 from scenarios.model import BoundarySegment, Lane, LaneNeighbor, LaneType, Scenario
 
 DEFAULT_SPEED_MPS = {  # [m/s] where WOMD gives no speed limit
@@ -63,7 +66,7 @@ class PlanOptions:
         max_path_connectors: longest chain of connectors one connection may follow.
     """
 
-    min_lane_length_m: float = 0.5
+    min_lane_length_m: float = 0.1
     link_tolerance_m: float = 1.0
     grade_separation_m: float = 2.5
     side_by_side_lateral_m: float = 6.0
@@ -72,7 +75,7 @@ class PlanOptions:
     default_lane_width_m: float = 3.5
     min_lane_width_m: float = 2.5
     max_lane_width_m: float = 5.0
-    max_path_connectors: int = 4
+    max_path_connectors: int = 6
 
     def __post_init__(self) -> None:
         for name in ("min_lane_length_m", "link_tolerance_m", "grade_separation_m", "side_by_side_lateral_m",
@@ -151,6 +154,10 @@ class NetworkPlan:
 
     Attributes:
         links: every WOMD successor link (from id, to id) between lanes present in the map.
+        link_losses: (from id, to id, reason) of links the plan knows it cannot keep (endpoints
+            apart, a second chain between the same two SUMO lanes); links into dropped lanes are
+            not repeated here.
+        bridges: WOMD paths (a, dropped lanes..., b) that the plan joins directly a -> b.
         lane_to_edge: WOMD id of every ordinary lane -> (edge id, lane index).
         connector_ids: WOMD ids of the lanes that became internal lanes.
     """
@@ -164,6 +171,8 @@ class NetworkPlan:
     dropped: tuple[LaneDrop, ...]
     warnings: tuple[str, ...]
     stop_controlled_edges: frozenset[str] = field(default_factory=frozenset)
+    link_losses: tuple[tuple[int, int, str], ...] = ()
+    bridges: tuple[tuple[int, ...], ...] = ()
 
 
 class _UnionFind:
@@ -223,6 +232,34 @@ def _reindexed(lane: Lane, kept_index: np.ndarray) -> Lane:
         right_boundaries=tuple(segment(b) for b in lane.right_boundaries))
 
 
+def _bridge_dropped(kept: dict[int, Lane], links: list[tuple[int, int]], succ: dict[int, list[int]],
+                    pred: dict[int, list[int]], opts: PlanOptions) -> tuple[tuple[int, ...], ...]:
+    """Links across dropped lanes (single points, degenerate or too short ones, up to three in a row):
+    a kept lane a whose successor chain through dropped lanes reaches a kept lane b whose start meets
+    a's end gets the successor b. Returns each bridge as its WOMD path (a, dropped..., b)."""
+    out_of: dict[int, list[int]] = {}
+    for a, b in links:
+        out_of.setdefault(a, []).append(b)
+    bridges = []
+    for a in kept:
+        frontier = [(a, x) for x in out_of.get(a, []) if x not in kept]
+        for _ in range(3):
+            nxt = []
+            for path in frontier:
+                for b in out_of.get(path[-1], []):
+                    if b in path:
+                        continue
+                    if b not in kept:
+                        nxt.append((*path, b))
+                    elif float(np.linalg.norm(kept[a].xyz_m[-1, :2] - kept[b].xyz_m[0, :2])) <= opts.link_tolerance_m:
+                        bridges.append((*path, b))
+                        if b not in succ[a]:
+                            succ[a].append(b)
+                            pred[b].append(a)
+            frontier = nxt
+    return tuple(sorted(set(bridges)))
+
+
 def all_links(scenario: Scenario) -> list[tuple[int, int]]:
     """Every WOMD successor link between lanes present in the map (exit and entry lists merged)."""
     by_id = scenario.road_map.lane_by_id
@@ -244,7 +281,7 @@ def _lane_width(lane: Lane, kept: dict[int, Lane], edge_tree: object, opts: Plan
         lo, hi = sorted((neighbor.self_start_index, neighbor.self_end_index))
         hi = min(hi, len(xy) - 1)
         lo = min(lo, hi)
-        d = geometry.project(xy[lo:hi + 1], other.xyz_m[:, :2])[0]
+        d = geometry.project(xy[lo:hi + 1:4], other.xyz_m[:, :2])[0]  # every 2 m is enough for a median
         if len(d):
             spacings.append(float(np.median(d)))
     bike = int(lane.lane_type) == int(LaneType.BIKE_LANE)
@@ -365,13 +402,13 @@ def _lateral_order(lanes: list[Lane]) -> list[Lane]:
 
 
 def _turn(shape: np.ndarray) -> str:
+    """``l``, ``r`` or ``s`` with the project's one turn threshold (``scenarios.geometry.classify_turn``);
+    a U-turn counts as its side."""
     coarse, _ = geometry.decimate(shape, 2.0)
     change = geometry.heading_change_rad(coarse)
-    if change > np.radians(30):
-        return "l"
-    if change < -np.radians(30):
-        return "r"
-    return "s"
+    if classify_turn(change) == TURN_STRAIGHT:
+        return "s"
+    return "l" if change > 0 else "r"
 
 
 def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> NetworkPlan:
@@ -379,6 +416,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
     road_map = scenario.road_map
     dropped: list[LaneDrop] = []
     warnings: list[str] = []
+    link_losses: list[tuple[int, int, str]] = []
 
     # 1. Usable lanes and links.
     kept = _clean_lanes(road_map.lanes, opts, dropped)
@@ -391,9 +429,11 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         gap = float(np.linalg.norm(kept[a].xyz_m[-1, :2] - kept[b].xyz_m[0, :2]))
         if gap > opts.link_tolerance_m:
             warnings.append(f"link {a}->{b}: endpoints {gap:.2f} m apart, link not kept")
+            link_losses.append((a, b, f"endpoints {gap:.2f} m apart (> link_tolerance_m {opts.link_tolerance_m})"))
             continue
         succ[a].append(b)
         pred[b].append(a)
+    bridges = _bridge_dropped(kept, links, succ, pred, opts)
 
     # 2. Crossings.
     crossing, separated = _find_crossings(kept, opts)
@@ -514,7 +554,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         last = path[-1]
         if last not in connectors or last in self_loops:
             return [path]
-        if len(path) - 1 >= opts.max_path_connectors:
+        if len(path) - 1 > opts.max_path_connectors:
             return []
         out = []
         for nxt in succ[last]:
@@ -536,6 +576,9 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
                 if key in seen_pairs:
                     warnings.append(f"link chain {path}: SUMO keeps one connection per lane pair, "
                                     "an earlier chain already joins these lanes")
+                    link_losses += [(x, y, f"on chain {list(path)}: SUMO keeps one connection per lane pair "
+                                     "and an earlier chain joins the same two lanes")
+                                    for x, y in itertools.pairwise(path)]
                     continue
                 seen_pairs.add(key)
                 inner = path[1:-1]
@@ -596,4 +639,4 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         nodes=tuple(nodes), edges=tuple(edges), connections=tuple(connections), links=tuple(links),
         lane_to_edge=lane_to_edge, connector_ids=frozenset(c for c in connectors if c not in unreached),
         dropped=tuple(sorted(dropped, key=lambda d: d.lane_id)), warnings=tuple(warnings),
-        stop_controlled_edges=stop_controlled)
+        stop_controlled_edges=stop_controlled, link_losses=tuple(link_losses), bridges=bridges)

@@ -117,7 +117,8 @@ def segment_distance_m(a0_m: np.ndarray, a1_m: np.ndarray, b0_m: np.ndarray, b1_
 
 
 def convex_hull(points_m: np.ndarray) -> np.ndarray:
-    """(H, 2) counter-clockwise convex hull of (N, 2) points (scipy's Qhull); fewer than 3 points if degenerate."""
+    """(H, 2) counter-clockwise convex hull of (N, 2) points (scipy's Qhull), starting at the
+    lexicographically smallest vertex; fewer than 3 points if degenerate. Collinear points are left out."""
     from scipy.spatial import ConvexHull, QhullError
 
     points = np.unique(np.asarray(points_m, np.float64)[:, :2], axis=0)
@@ -128,7 +129,9 @@ def convex_hull(points_m: np.ndarray) -> np.ndarray:
     except QhullError:  # all points on a line
         order = np.lexsort((points[:, 1], points[:, 0]))
         return points[order[[0, -1]]]
-    return points[hull.vertices]  # counter-clockwise for 2-D input
+    vertices = points[hull.vertices]  # counter-clockwise for 2-D input
+    first = int(np.lexsort((vertices[:, 1], vertices[:, 0]))[0])
+    return np.roll(vertices, -first, axis=0)
 
 
 def heading_change_rad(start_heading_rad: float, end_heading_rad: float) -> float:

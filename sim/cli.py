@@ -10,6 +10,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 
@@ -138,26 +139,56 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    from networks.convert import ConversionError, convert_to_dir
+    from networks import batch
 
-    scenario = _one_scenario(args.path, args.scenario)
-    try:
-        report = convert_to_dir(scenario, args.out, cache_dir=args.cache_dir)
-    except ConversionError as error:
-        raise CliError(f"scenario {scenario.scenario_id}: {error}") from None
+    out = Path(args.out)
+    tasks, failures = batch.list_tasks(args.paths, out, scenario_ids=args.scenario, cache_dir=args.cache_dir,
+                                       plot_path=args.plot, replay=args.replay)
+    from sim.executor import run_tasks
+
+    results = run_tasks(batch.convert_task, tasks, workers=args.workers, progress=not (args.quiet or args.json),
+                        desc="convert", unit="scene", preload=("networks.batch",))
+    rows = list(failures)
+    for key, result in results.items():
+        if isinstance(result, dict):
+            rows.append(result)
+        else:
+            task = tasks[key]
+            rows.append(batch.failure_row(key, task.source, result.error, task.scenario_id, result.traceback))
+    if not rows:
+        raise CliError(" ".join(args.paths) + ": no scenario" + (" with the ids given" if args.scenario else ""))
+    summary = batch.summary_rows(rows)
+    summary_path = batch.write_summary(summary, out / "summary.parquet")
     if args.json:
-        _print_json(report)
+        _print_json(rows)
     else:
-        verdict = "accepted" if report["accepted"] else "REJECTED: " + "; ".join(report["reasons"])
-        matched = report["tracks_matched_frac"]
-        matched_text = "n/a (no moving tracks)" if matched is None else f"{matched:.3f}"
-        sys.stdout.write(
-            f"{scenario.scenario_id} -> {args.out}: {verdict}\n"
-            f"  lane shape deviation mean {report['lane_shape_dev_mean_m']:.3f} m, "
-            f"max {report['lane_shape_dev_max_m']:.3f} m; links preserved {report['links_preserved_frac']:.3f}; "
-            f"tracks matched {matched_text}; junctions {report['num_junctions']}; "
-            f"lanes dropped {len(report['lanes_dropped'])}\n")
-    return EXIT_OK
+        sys.stdout.write(_summary_table(summary))
+        sys.stdout.write(f"summary: {summary_path}\n")
+    return EXIT_ERROR if any(row["status"] == "failed" for row in summary) else EXIT_OK
+
+
+def _summary_table(summary: list[dict[str, Any]]) -> str:
+    def num(value: Any, digits: int) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    lines = [f"{'scenario':<18} {'status':<9} {'dev mean':>8} {'dev max':>8} {'links':>6} {'tracks':>6}  reasons"]
+    for row in summary:
+        why = row["error"] if row["status"] == "failed" else row["reasons"]
+        lines.append(f"{row['scenario_id'] or '?':<18} {row['status']:<9} {num(row['lane_shape_dev_mean_m'], 3):>8} "
+                     f"{num(row['lane_shape_dev_max_m'], 3):>8} {num(row['links_preserved_frac'], 3):>6} "
+                     f"{num(row['tracks_matched_frac'], 3):>6}  {why or ''}"
+                     + (f" [{row['source']}]" if row["status"] == "failed" and row["source"] else ""))
+    replayed = [r for r in summary if r["replay_pos_err_median_m"] is not None or r["replay_collisions"] is not None]
+    if replayed:
+        lines.append(f"{'replay':<18} {'inserted':>8} {'failed':>6} {'teleports':>9} {'collisions':>10} "
+                     f"{'err median':>10}")
+        for row in replayed:
+            lines.append(f"{row['scenario_id']:<18} {row['replay_vehicles'] - row['replay_insertion_failures']:>8} "
+                         f"{row['replay_insertion_failures']:>6} {row['replay_teleports']:>9} "
+                         f"{row['replay_collisions']:>10} {num(row['replay_pos_err_median_m'], 2):>9}m")
+    counts = {status: sum(r["status"] == status for r in summary) for status in ("accepted", "rejected", "failed")}
+    lines.append(f"{len(summary)} scene(s): " + ", ".join(f"{n} {status}" for status, n in counts.items()))
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------------------------
@@ -492,12 +523,23 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(handler=_cmd_scenes_build)
 
-    convert = commands.add_parser("convert", help="convert a scenario's map to a SUMO network with a fidelity report")
-    convert.add_argument("path", metavar="PATH")
-    convert.add_argument("--scenario", help="scenario id (default: the first)")
-    convert.add_argument("--out", required=True, metavar="DIR", help="writes .net.xml, .sumocfg, lane map, report.json")
+    convert = commands.add_parser(
+        "convert", help="convert every scenario of WOMD shards to SUMO networks with fidelity reports "
+                        "(exit status 1 when a scene could not be converted; rejected scenes are results)")
+    convert.add_argument("paths", nargs="+", metavar="PATH", help="TFRecord files (gzip or not), directories, globs")
+    convert.add_argument("--scenario", nargs="+", help="only these scenario ids (default: every record)")
+    convert.add_argument("--out", required=True, metavar="DIR",
+                         help="writes DIR/<scenario_id>/ (.net.xml, .sumocfg, lane map, report.json) and "
+                              "DIR/summary.parquet")
     convert.add_argument("--cache-dir", help="network cache (default $RISKMAP_CACHE_DIR or ~/.cache/riskmap/networks)")
-    convert.add_argument("--json", action="store_true", help="print the fidelity report as JSON")
+    convert.add_argument("--plot", metavar="FILE.png",
+                         help="picture of WOMD and SUMO lanes coloured by deviation (several scenes: FILE-<id>.png)")
+    convert.add_argument("--replay", action="store_true",
+                         help="also replay the logged vehicles on their matched routes in SUMO and report it")
+    convert.add_argument("--workers", type=int, default=1,
+                         help="worker processes (1: in this process); every scene converts the same either way")
+    convert.add_argument("--json", action="store_true", help="print a JSON list of the reports (one per scene)")
+    convert.add_argument("--quiet", action="store_true", help="no progress bar")
     convert.set_defaults(handler=_cmd_convert)
 
     run = commands.add_parser("run", help="run methods on scenes under protocols into a results directory")
