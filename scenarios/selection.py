@@ -6,6 +6,13 @@ come within ``conflict_distance_m`` of the same place within ``max_time_gap_s`` 
 crossing or merging headings) such that the other vehicle was hidden from the ego (within sensing
 range and the FOV sector, but out of line of sight) for at least ``min_hidden_steps`` steps before
 the conflict.
+
+Every conflict gets a type from the two paths' geometry (``classify_interaction``): ``crossing``,
+``merging``, ``oncoming_left_turn``, ``following``, or ``passing`` for paths that come close but
+neither cross nor join (traffic in the adjacent or the opposite lane). The default selection keeps
+the paper's kinds of scene only (``CONFLICT_TYPES``: an unprotected left turn across oncoming
+traffic, a car from a side road crossing or joining the ego's road); car following and passing are
+recorded by ``path_conflicts`` but are not occluded *conflicts*.
 """
 
 from __future__ import annotations
@@ -15,9 +22,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenarios.geometry import polyline_length_m, wrap_angle_rad
+from scenarios.geometry import (
+    STRAIGHT_LIMIT_RAD,
+    TURN_LEFT,
+    arc_length_m,
+    classify_turn,
+    heading_change_rad,
+    point_segment_distance_m,
+    polyline_length_m,
+    segment_distance_m,
+    wrap_angle_rad,
+)
 from scenarios.model import ObjectType, Scenario
 from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
+
+CROSSING, MERGING, ONCOMING_LEFT_TURN, FOLLOWING, PASSING = (
+    "crossing", "merging", "oncoming_left_turn", "following", "passing")
+INTERACTION_TYPES: tuple[str, ...] = (CROSSING, MERGING, ONCOMING_LEFT_TURN, FOLLOWING, PASSING)
+CONFLICT_TYPES: tuple[str, ...] = (CROSSING, MERGING, ONCOMING_LEFT_TURN)
+"""The interaction types the default selection takes: the two paths cross or join."""
 
 
 @dataclass(frozen=True)
@@ -32,6 +55,14 @@ class SelectionConfig:
         max_time_gap_s: [s], ... when both reach the conflict within this time of each other.
         min_heading_difference_rad: [rad], crossing or merging, not car following in one lane.
         min_hidden_steps: hidden at least this many steps before the conflict.
+        interaction_types: the interaction types (``INTERACTION_TYPES``) that count as occluded
+            interactions; the default ``CONFLICT_TYPES`` leaves out ``following`` and ``passing``.
+        same_path_distance_m: [m] a path point this close to the other path (and heading along it)
+            lies on it: less than half of the narrowest lane width (2.7 m), so adjacent lanes never do.
+        same_path_heading_rad: [rad] ... with at most this heading difference to the nearest point.
+        path_piece_m: [m] (near, far) arc-length window before and after each conflict point whose
+            points decide whether the paths were one before it and are one after it; the 3 m near
+            the conflict are left out, where any two conflicting paths are close.
         fov: the sensor model.
     """
 
@@ -42,6 +73,10 @@ class SelectionConfig:
     max_time_gap_s: float = 4.0
     min_heading_difference_rad: float = 0.35
     min_hidden_steps: int = 5
+    interaction_types: tuple[str, ...] = CONFLICT_TYPES
+    same_path_distance_m: float = 1.0
+    same_path_heading_rad: float = 0.5
+    path_piece_m: tuple[float, float] = (3.0, 12.0)
     fov: FovConfig = field(default_factory=FovConfig)
 
     def __post_init__(self) -> None:
@@ -49,9 +84,17 @@ class SelectionConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"SelectionConfig.{name} must be >= 1")
         for name in ("min_ego_path_m", "min_other_speed_mps", "conflict_distance_m", "max_time_gap_s",
-                     "min_heading_difference_rad"):
+                     "min_heading_difference_rad", "same_path_distance_m", "same_path_heading_rad"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
                 raise ValueError(f"SelectionConfig.{name} must be finite and >= 0")
+        types = self.interaction_types
+        if not isinstance(types, tuple) or not types or any(t not in INTERACTION_TYPES for t in types):
+            raise ValueError(f"SelectionConfig.interaction_types must be a non-empty tuple of "
+                             f"{', '.join(INTERACTION_TYPES)}, got {types!r}")
+        near, far = self.path_piece_m
+        if not (np.isfinite(near) and np.isfinite(far) and 0 <= near < far):
+            raise ValueError(f"SelectionConfig.path_piece_m must be (near, far) with 0 <= near < far, "
+                             f"got {self.path_piece_m!r}")
 
 
 @dataclass(frozen=True)
@@ -63,6 +106,7 @@ class Conflict:
     other_step: int  # step at which the other vehicle is there
     gap_m: float  # [m] distance between the two positions
     time_gap_s: float  # [s] |t_other - t_ego|
+    interaction_type: str  # one of INTERACTION_TYPES (classify_interaction)
 
 
 @dataclass(frozen=True)
@@ -77,6 +121,7 @@ class OccludedInteraction:
     time_gap_s: float
     hidden_steps: int  # steps before the conflict with the other in view but out of line of sight
     first_visible_step: int  # first step the ego sees it (-1: never before the conflict)
+    interaction_type: str  # one of INTERACTION_TYPES (classify_interaction)
 
 
 @dataclass(frozen=True)
@@ -104,8 +149,117 @@ def _candidates(scenario: Scenario, config: SelectionConfig) -> list[int]:
     return out
 
 
+def _on_path(points_xy_m: np.ndarray, points_yaw_rad: np.ndarray, path_xy_m: np.ndarray, path_yaw_rad: np.ndarray,
+             config: SelectionConfig) -> np.ndarray:
+    """(N,) bool: which points lie on the (P, 2) path, near it and heading along it (same direction)."""
+    if path_xy_m.shape[0] < 2 or points_xy_m.shape[0] == 0:
+        return np.zeros(points_xy_m.shape[0], bool)
+    distance = point_segment_distance_m(points_xy_m, path_xy_m[:-1], path_xy_m[1:])  # (N, P - 1)
+    nearest = np.argmin(distance, axis=1)  # (N,)
+    heading = np.abs(wrap_angle_rad(points_yaw_rad - path_yaw_rad[nearest]))
+    return (distance[np.arange(nearest.size), nearest] <= config.same_path_distance_m) & (
+        heading <= config.same_path_heading_rad)
+
+
+def _piece(s_m: np.ndarray, conflict_s_m: float, sign: float, config: SelectionConfig) -> np.ndarray:
+    """(P,) bool: the path points ``near..far`` metres before (sign -1) or after (sign +1) the conflict."""
+    near, far = config.path_piece_m
+    offset = sign * (s_m - conflict_s_m)
+    return (offset >= near) & (offset <= far)
+
+
+def _shared(a_xy: np.ndarray, a_yaw: np.ndarray, a_mask: np.ndarray, b_xy: np.ndarray, b_yaw: np.ndarray,
+            config: SelectionConfig) -> bool | None:
+    """Whether most of path a's piece ``a_mask`` lies on path b; None where the piece has under 2 points."""
+    if np.count_nonzero(a_mask) < 2:
+        return None
+    return bool(np.mean(_on_path(a_xy[a_mask], a_yaw[a_mask], b_xy, b_yaw, config)) >= 0.5)
+
+
+def classify_interaction(ego_xy_m: np.ndarray, ego_yaw_rad: np.ndarray, ego_point: int, other_xy_m: np.ndarray,
+                         other_yaw_rad: np.ndarray, other_point: int,
+                         config: SelectionConfig | None = None) -> str:
+    """The type of a conflict between two paths (one of ``INTERACTION_TYPES``), from their geometry.
+
+    Args:
+        ego_xy_m, other_xy_m: (P, 2) / (Q, 2) the two vehicles' box-centre paths, in time order.
+        ego_yaw_rad, other_yaw_rad: (P,) / (Q,) their headings (CCW from +x).
+        ego_point, other_point: indices of the conflict point on each path (the closest approach).
+        config: the same-path thresholds (``same_path_distance_m``, ``same_path_heading_rad``,
+            ``path_piece_m``).
+
+    Steps:
+        1. A piece of a path lies *on* the other path where at least half of its points are within
+           ``same_path_distance_m`` of it and head along it within ``same_path_heading_rad``. The
+           paths are *one before* the conflict where the piece ``path_piece_m`` before the conflict
+           point of either path lies on the other path, and *one after* likewise.
+        2. One before: ``following`` (the same lane, whether or not one turns off later).
+        3. One after only: ``merging`` (they join).
+        4. Neither: where the paths come no closer than ``same_path_distance_m`` within ``far``
+           metres of the conflict points they never cross: ``passing`` (adjacent or opposite lane).
+        5. Else they cross: ``oncoming_left_turn`` where the ego's path is a left turn
+           (``scenarios.geometry.classify_turn`` of its first-to-last heading change) and the other
+           starts heading against the ego's start (within ``STRAIGHT_LIMIT_RAD`` of opposite),
+           otherwise ``crossing``.
+    """
+    config = config or SelectionConfig()
+    ego_xy, other_xy = np.asarray(ego_xy_m, np.float64), np.asarray(other_xy_m, np.float64)
+    ego_yaw, other_yaw = np.asarray(ego_yaw_rad, np.float64), np.asarray(other_yaw_rad, np.float64)
+    for name, xy, yaw, point in (("ego", ego_xy, ego_yaw, ego_point), ("other", other_xy, other_yaw, other_point)):
+        if xy.ndim != 2 or xy.shape[1] != 2 or yaw.shape != (xy.shape[0],) or xy.shape[0] == 0:
+            raise ValueError(f"classify_interaction: {name} path must be (P, 2) with (P,) headings, "
+                             f"got {xy.shape} and {yaw.shape}")
+        if not 0 <= int(point) < xy.shape[0]:
+            raise ValueError(f"classify_interaction: {name}_point {point} is not a point of its "
+                             f"{xy.shape[0]}-point path")
+    ego_s, other_s = arc_length_m(ego_xy), arc_length_m(other_xy)
+    ego_c, other_c = float(ego_s[ego_point]), float(other_s[other_point])
+    # 1.-2. one before / one after, either way round
+    one = {}
+    for sign in (-1.0, 1.0):
+        votes = (_shared(ego_xy, ego_yaw, _piece(ego_s, ego_c, sign, config), other_xy, other_yaw, config),
+                 _shared(other_xy, other_yaw, _piece(other_s, other_c, sign, config), ego_xy, ego_yaw, config))
+        one[sign] = any(v for v in votes if v is not None)
+    if one[-1.0]:
+        return FOLLOWING
+    if one[1.0]:  # 3.
+        return MERGING
+    # 4. do the paths cross near the conflict?
+    far = config.path_piece_m[1]
+    ego_near = ego_xy[np.abs(ego_s - ego_c) <= far]
+    other_near = other_xy[np.abs(other_s - other_c) <= far]
+    if ego_near.shape[0] >= 2 and other_near.shape[0] >= 2:
+        closest = segment_distance_m(ego_near[:-1, None], ego_near[1:, None], other_near[None, :-1],
+                                     other_near[None, 1:])  # (P - 1, Q - 1), 0 where two segments cross
+        if float(closest.min()) > config.same_path_distance_m:
+            return PASSING
+    # 5. an unprotected left turn across oncoming traffic?
+    ego_turn = classify_turn(heading_change_rad(float(ego_yaw[0]), float(ego_yaw[-1])))
+    oncoming = abs(wrap_angle_rad(float(other_yaw[0]) - float(ego_yaw[0]))) >= np.pi - STRAIGHT_LIMIT_RAD
+    return ONCOMING_LEFT_TURN if ego_turn == TURN_LEFT and oncoming else CROSSING
+
+
+def interaction_type(scenario: Scenario, ego_index: int, other_index: int, ego_step: int, other_step: int,
+                     config: SelectionConfig | None = None) -> str:
+    """``classify_interaction`` of two tracks' valid paths over the whole scene, at a conflict (steps)."""
+    tracks = scenario.tracks
+    paths = []
+    for agent, step in ((ego_index, ego_step), (other_index, other_step)):
+        valid = tracks.valid[agent]
+        if not valid[step]:
+            raise ValueError(f"interaction_type: agent {agent} is not valid at its conflict step {step}")
+        paths.append((tracks.xy_m[agent, valid], tracks.yaw_rad[agent, valid],
+                      int(np.count_nonzero(valid[:step]))))
+    (ego_xy, ego_yaw, ego_point), (other_xy, other_yaw, other_point) = paths
+    return classify_interaction(ego_xy, ego_yaw, ego_point, other_xy, other_yaw, other_point, config)
+
+
 def path_conflicts(scenario: Scenario, ego_index: int, config: SelectionConfig) -> list[Conflict]:
-    """Every other moving vehicle whose path conflicts with the ego's (closest approach each)."""
+    """Every other moving vehicle whose path conflicts with the ego's (closest approach each), typed.
+
+    All types are returned (``following`` and ``passing`` too); ``occluded_interactions`` keeps
+    those of ``config.interaction_types``.
+    """
     tracks = scenario.tracks
     steps = min(config.horizon_steps, tracks.num_steps)
     dt_s = scenario.dt_s
@@ -132,15 +286,19 @@ def path_conflicts(scenario: Scenario, ego_index: int, config: SelectionConfig) 
         distance = np.where(usable, distance, np.inf)
         i, j = np.unravel_index(np.argmin(distance), distance.shape)
         if distance[i, j] < config.conflict_distance_m:
-            conflicts.append(Conflict(other, int(i), int(j), float(distance[i, j]), abs(int(i) - int(j)) * dt_s))
+            kind = interaction_type(scenario, ego_index, other, int(i), int(j), config)
+            conflicts.append(Conflict(other, int(i), int(j), float(distance[i, j]), abs(int(i) - int(j)) * dt_s,
+                                      kind))
     return conflicts
 
 
 def occluded_interactions(scenario: Scenario, ego_index: int,
                           config: SelectionConfig | None = None) -> list[OccludedInteraction]:
-    """The ego's conflicts with vehicles it could not see for part of their approach."""
+    """The ego's conflicts of ``config.interaction_types`` with vehicles it could not see for part of
+    their approach."""
     config = config or SelectionConfig()
-    conflicts = path_conflicts(scenario, ego_index, config)
+    conflicts = [c for c in path_conflicts(scenario, ego_index, config)
+                 if c.interaction_type in config.interaction_types]
     if not conflicts:
         return []
     tracks = scenario.tracks
@@ -162,7 +320,7 @@ def occluded_interactions(scenario: Scenario, ego_index: int,
         seen_steps = np.flatnonzero(visible[window, c.other_index])
         out.append(OccludedInteraction(c.other_index, int(tracks.ids[c.other_index]), c.ego_step,
                                        c.other_step, c.gap_m, c.time_gap_s, hidden,
-                                       int(seen_steps[0]) if seen_steps.size else -1))
+                                       int(seen_steps[0]) if seen_steps.size else -1, c.interaction_type))
     return out
 
 
@@ -185,9 +343,15 @@ def stored_choice(scenario: Scenario) -> EgoChoice | None:
         other = int(item["other_id"])
         if other not in rows:
             raise ValueError(f"scenario {scenario.scenario_id!r}: stored hidden agent id {other} is not a track")
+        kind = item.get("type")
+        if kind is None:  # a corpus from before interactions were typed
+            kind = interaction_type(scenario, rows[ego_id], rows[other], int(item["ego_step"]), int(item["other_step"]))
+        elif kind not in INTERACTION_TYPES:
+            raise ValueError(f"scenario {scenario.scenario_id!r}: stored interaction type {kind!r} is not one of "
+                             f"{', '.join(INTERACTION_TYPES)}")
         interactions.append(OccludedInteraction(rows[other], other, int(item["ego_step"]), int(item["other_step"]),
                                                 float(item["gap_m"]), float(item["time_gap_s"]),
-                                                int(item["hidden_steps"]), int(item["first_visible_step"])))
+                                                int(item["hidden_steps"]), int(item["first_visible_step"]), kind))
     return EgoChoice(rows[ego_id], tuple(interactions), str(selection.get("reason", "stored")))
 
 
@@ -229,29 +393,37 @@ def may_conflict(scenario: Scenario, candidates: list[int], config: SelectionCon
 
 
 def choose_ego(scenario: Scenario, config: SelectionConfig | None = None,
-               require_occlusion: bool = True) -> EgoChoice | None:
+               require_occlusion: bool = True, preferred_types: tuple[str, ...] = ()) -> EgoChoice | None:
     """The vehicle with the most occluded interactions (the SDC on ties).
 
-    Candidates drive at least ``min_ego_path_m`` and are valid over the whole horizon. The SDC is
-    preferred where it qualifies, as the paper evaluates from the SDC's point of view. Candidates
-    that ``may_conflict`` rules out are skipped (same answer, less work). Where no candidate has an
-    occluded interaction: None, or with ``require_occlusion=False`` the candidate with the longest
-    path (the SDC if it moves), with the reason saying so.
+    Candidates drive at least ``min_ego_path_m`` and are valid over the whole horizon. A candidate
+    with an interaction of ``preferred_types`` (a scene family's own kind, say ``oncoming_left_turn``
+    in the left-turn family) beats one without; then the count of occluded interactions decides,
+    then the SDC is preferred where it qualifies, as the paper evaluates from the SDC's point of
+    view, then the longest hidden approach. Candidates that ``may_conflict`` rules out are skipped
+    (same answer, less work). Where no candidate has an occluded interaction: None, or with
+    ``require_occlusion=False`` the candidate with the longest path (the SDC if it moves), with the
+    reason saying so.
     """
     config = config or SelectionConfig()
+    unknown = [t for t in preferred_types if t not in INTERACTION_TYPES]
+    if unknown:
+        raise ValueError(f"choose_ego: preferred interaction type(s) {unknown} are not {', '.join(INTERACTION_TYPES)}")
     candidates = _candidates(scenario, config)
     # The rays are not used to decide visibility of boxes: one ray is enough.
     fast = dataclasses.replace(config, fov=dataclasses.replace(config.fov, num_rays=1))
-    best: tuple[tuple[int, int, int], EgoChoice] | None = None
+    best: tuple[tuple[int, int, int, int], EgoChoice] | None = None
     for candidate in may_conflict(scenario, candidates, config):
         interactions = occluded_interactions(scenario, candidate, fast)
         if not interactions:
             continue
-        score = (len(interactions), int(candidate == scenario.sdc_index),
+        preferred = sum(i.interaction_type in preferred_types for i in interactions)
+        score = (int(preferred > 0), len(interactions), int(candidate == scenario.sdc_index),
                  max(i.hidden_steps for i in interactions))
         if best is None or score > best[0]:
-            reason = (f"{len(interactions)} occluded interaction(s); longest hidden "
-                      f"{score[2]} steps" + ("; the SDC" if candidate == scenario.sdc_index else ""))
+            kinds = ", ".join(sorted({i.interaction_type for i in interactions}))
+            reason = (f"{len(interactions)} occluded interaction(s) ({kinds}); longest hidden "
+                      f"{score[3]} steps" + ("; the SDC" if candidate == scenario.sdc_index else ""))
             best = (score, EgoChoice(candidate, tuple(interactions), reason))
     if best is not None:
         return best[1]

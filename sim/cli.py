@@ -109,7 +109,7 @@ def _cmd_scenes_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenes_build(args: argparse.Namespace) -> int:
-    from sim.corpus import CorpusConfig, build_corpus
+    from sim.corpus import CorpusConfig, build_corpus, format_type_mix
 
     try:
         config = CorpusConfig(family=args.family, n=args.n, seed=args.seed, scenes_per_map=args.scenes_per_map,
@@ -126,6 +126,7 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
                          f"{summary.num_rejected} slot(s) rejected {dict(summary.rejection_counts)}; "
                          f"{summary.wall_time_s:.1f} s ({summary.scenes_per_min:.1f} scenes/min)\n"
                          f"index: {summary.index_path}\n")
+        sys.stdout.write(format_type_mix(summary.type_mix))
     if summary.num_scenes < args.n:
         sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had an occluded interaction\n")
         return EXIT_ERROR

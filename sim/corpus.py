@@ -6,6 +6,9 @@
    (``networks.convert``, content-hash cache) and reused for ``scenes_per_map`` scene slots.
 2. Slot ``j`` of map ``m`` tries traffic seeds ``j * max_attempts + a`` (``a = 0, 1, ...``) until one
    gives a scene with an occluded interaction; the slot is otherwise a rejection with the reasons.
+   In a family with a preferred interaction type (``FAMILY_INTERACTION_TYPES``: the left-turn
+   family's ego turns left across oncoming traffic) the first ``preferred_attempts`` seeds are tried
+   for a scene with one; where none has it, the first of them with any occluded interaction is taken.
 3. A scene (``build_scene``): start SUMO (libsumo, through ``sim.sumo``), replace the compressed
    log-derived signal programs by the synthetic map's full fixed-time cycle at a seeded phase,
    define seeded vehicle types (driver imperfection ``sigma``, speed-factor spread, impatience),
@@ -53,7 +56,7 @@ from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_s
 from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
 from scenarios import tfrecord
 from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
-from scenarios.selection import SelectionConfig, choose_ego
+from scenarios.selection import INTERACTION_TYPES, ONCOMING_LEFT_TURN, SelectionConfig, choose_ego
 from scenarios.synthetic import FAMILIES, SignalProgram, build_map
 from scenarios.womd import encode_scenario
 from sim.demand import DemandConfig, schedule_departures, vehicle_types
@@ -69,6 +72,7 @@ SHARD_STEM = "scenes"
 
 # Rejection kinds
 NO_OCCLUSION = "no_occluded_interaction"
+NOT_PREFERRED = "no_preferred_interaction"  # a scene, kept as the slot's fallback
 NO_TRAFFIC = "no_traffic"
 MAP_FAILED = "map"
 CONVERSION = "conversion"
@@ -76,6 +80,12 @@ SUMO_ERROR = "sumo_error"
 ERROR = "error"
 WORKER_DIED = "worker_died"
 
+FAMILY_INTERACTION_TYPES: dict[str, tuple[str, ...]] = {"left_turn": (ONCOMING_LEFT_TURN,)}
+"""Per scene family, the interaction types of its paper scene, preferred in the ego choice
+(``choose_ego(preferred_types=...)``): in the left-turn family an ego that turns left across
+hidden oncoming traffic beats one with more interactions of other types. The other families'
+scenes (a hidden car from a side road, a hidden car pulling out) are any of the selection's
+conflict types."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +98,9 @@ class CorpusConfig:
         seed: the corpus seed (maps and traffic).
         scenes_per_map: scene slots per map; they share one converted network.
         max_attempts: traffic seeds tried per slot before it is a rejection.
+        preferred_attempts: in a family with a preferred interaction type, seeds tried per slot for
+            a scene with one before the first scene with any occluded interaction is taken (1: none
+            is retried); at most ``max_attempts``.
         warmup_s: [s] simulated before recording, so traffic fills the network.
         max_maps: maps tried at most (default: twice the maps ``n`` needs, plus 2).
         demand: traffic demand.
@@ -103,6 +116,7 @@ class CorpusConfig:
     seed: int = 0
     scenes_per_map: int = 10
     max_attempts: int = 6
+    preferred_attempts: int = 3
     warmup_s: float = 30.0
     max_maps: int | None = None
     demand: DemandConfig = field(default_factory=DemandConfig)
@@ -115,11 +129,14 @@ class CorpusConfig:
     def __post_init__(self) -> None:
         if self.family != "all" and self.family not in FAMILIES:
             raise ValueError(f"CorpusConfig.family {self.family!r} is not 'all' or one of {', '.join(FAMILIES)}")
-        for name, low in (("n", 1), ("seed", 0), ("scenes_per_map", 1), ("max_attempts", 1), ("workers", 0),
-                          ("shard_size", 1)):
+        for name, low in (("n", 1), ("seed", 0), ("scenes_per_map", 1), ("max_attempts", 1),
+                          ("preferred_attempts", 1), ("workers", 0), ("shard_size", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
                 raise ValueError(f"CorpusConfig.{name} must be an int >= {low}, got {value!r}")
+        if self.preferred_attempts > self.max_attempts:
+            raise ValueError(f"CorpusConfig.preferred_attempts must be <= max_attempts ({self.max_attempts}), "
+                             f"got {self.preferred_attempts}")
         if self.max_maps is not None and (isinstance(self.max_maps, bool) or self.max_maps < 1):
             raise ValueError(f"CorpusConfig.max_maps must be an int >= 1 or None, got {self.max_maps!r}")
         if not math.isfinite(self.warmup_s) or self.warmup_s < 0:
@@ -196,6 +213,7 @@ class CorpusSummary:
         wall_time_s: [s].
         scenes_per_min: written scenes per minute of wall time.
         pool_restarts: times the worker pool was rebuilt after a worker died.
+        type_mix: the interaction types of the written scenes (``type_mix``).
     """
 
     out_dir: Path
@@ -210,6 +228,7 @@ class CorpusSummary:
     wall_time_s: float
     scenes_per_min: float
     pool_restarts: int = 0
+    type_mix: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
@@ -416,7 +435,7 @@ def _interaction_dict(interaction: Any) -> dict[str, Any]:
     return {"other_id": interaction.other_id, "ego_step": interaction.ego_step,
             "other_step": interaction.other_step, "gap_m": round(interaction.gap_m, 3),
             "time_gap_s": round(interaction.time_gap_s, 3), "hidden_steps": interaction.hidden_steps,
-            "first_visible_step": interaction.first_visible_step}
+            "first_visible_step": interaction.first_visible_step, "type": interaction.interaction_type}
 
 
 def _traffic_rng(config: CorpusConfig, map_scenario: Scenario, traffic_seed: int) -> np.random.Generator:
@@ -495,12 +514,14 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
     scene = Scenario(scenario_id=sid, timestamps_s=np.round(np.arange(NUM_STEPS) * DT_S, 1),
                      current_index=CURRENT_INDEX, tracks=tracks, sdc_index=-1, road_map=map_scenario.road_map,
                      signals=signals, metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
-    choice = choose_ego(scene, config.selection)
+    preferred = FAMILY_INTERACTION_TYPES.get(str(metadata.get("family", "")), ())
+    choice = choose_ego(scene, config.selection, preferred_types=preferred)
     if choice is None:
         return Rejection(sid, traffic_seed, NO_OCCLUSION,
                          f"no vehicle of {tracks.num_agents} has an occluded interaction")
     hidden = sorted({i.other_id for i in choice.interactions})
     metadata["selection"] = {"ego_id": int(tracks.ids[choice.ego_index]), "reason": choice.reason,
+                             "preferred_types": list(preferred),
                              "interactions": [_interaction_dict(i) for i in choice.interactions]}
     return scene.replace(sdc_index=choice.ego_index, tracks_to_predict=np.array([choice.ego_index], np.int64),
                          prediction_difficulty=np.zeros(1, np.int8),
@@ -516,13 +537,27 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
 def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
     selection = scene.metadata["selection"]
     interactions = selection["interactions"]
-    primary = max(interactions, key=lambda i: (i["hidden_steps"], -i["other_id"]))
+    preferred = set(selection.get("preferred_types", ()))
+    primary = max(interactions, key=lambda i: (i["type"] in preferred, i["hidden_steps"], -i["other_id"]))
     return {**base, "status": "ok", "scene_id": scene.scenario_id, "ego_id": selection["ego_id"],
             "ego_index": scene.sdc_index, "hidden_agent_ids": [int(i) for i in scene.objects_of_interest],
             "num_agents": scene.tracks.num_agents, "num_interactions": len(interactions),
             "hidden_steps": primary["hidden_steps"], "first_visible_step": primary["first_visible_step"],
             "gap_m": primary["gap_m"], "time_gap_s": primary["time_gap_s"], "ego_step": primary["ego_step"],
-            "interactions": interactions}
+            "interaction_type": primary["type"], "interactions": interactions}
+
+
+def _has_type(scene: Scenario, types: tuple[str, ...]) -> bool:
+    return any(i["type"] in types for i in scene.metadata["selection"]["interactions"])
+
+
+def _not_preferred(scene: Scenario, preferred: tuple[str, ...], first: bool) -> Rejection:
+    """The attempt record of a scene without a preferred interaction type (``first``: the slot's fallback)."""
+    kinds = sorted({i["type"] for i in scene.metadata["selection"]["interactions"]})
+    note = "kept as the fallback" if first else "the fallback is an earlier seed"
+    seed = int(scene.metadata["traffic"]["traffic_seed"])
+    return Rejection(scene.scenario_id, seed, NOT_PREFERRED,
+                     f"occluded interactions ({', '.join(kinds)}) but none of {', '.join(preferred)}; {note}")
 
 
 def _rejected_row(base: dict[str, Any], attempts: list[Rejection]) -> dict[str, Any]:
@@ -564,10 +599,12 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
         if net.net_path is None or not net.report.accepted:
             return reject_all(map_scenario.scenario_id, CONVERSION,
                               "the converter rejected the map: " + "; ".join(net.report.reasons))
+        preferred = FAMILY_INTERACTION_TYPES.get(str(map_scenario.metadata.get("family", "")), ())
         out = []
         for slot in slots:
             attempts: list[Rejection] = []
             result: Scenario | Rejection | None = None
+            fallback: tuple[Scenario, Rejection] | None = None  # the first scene without a preferred type
             for attempt in range(config.max_attempts):
                 traffic_seed = slot * config.max_attempts + attempt
                 try:
@@ -576,8 +613,15 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
                     result = Rejection(scene_id(map_scenario, traffic_seed), traffic_seed, ERROR,
                                        f"{type(error).__name__}: {error}".splitlines()[0], traceback.format_exc())
                 if isinstance(result, Scenario):
-                    break
+                    if not preferred or _has_type(result, preferred):
+                        break
+                    scene, result = result, _not_preferred(result, preferred, fallback is None)
+                    fallback = fallback or (scene, result)
                 attempts.append(result)
+                if fallback is not None and attempt + 1 >= config.preferred_attempts:
+                    result = fallback[0]
+                    attempts.remove(fallback[1])
+                    break
             row = {**base, "slot": slot, "attempts": [a.to_dict() for a in attempts]}
             if isinstance(result, Scenario):
                 row["traffic_seed"] = int(result.metadata["traffic"]["traffic_seed"])
@@ -787,7 +831,7 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
                          shards=tuple(writer.shards), index_path=index, maps_built=stats["maps_built"],
                          attempts=attempts, wall_time_s=wall,
                          scenes_per_min=60.0 * writer.num_scenes / wall if wall > 0 else 0.0,
-                         pool_restarts=stats["pool_restarts"])
+                         pool_restarts=stats["pool_restarts"], type_mix=type_mix(writer.rows))
 
 
 SCENE_BUILDER_MODULES = ("sim.corpus", "sim.demand", "sim.sumo", "scenarios.synthetic", "scenarios.selection",
@@ -820,6 +864,47 @@ def _sumo_package_version() -> str:
         return f"SUMO {importlib.metadata.version('libsumo')}"
     except importlib.metadata.PackageNotFoundError:
         return "unknown"
+
+
+def type_mix(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The interaction types of a corpus's accepted index rows.
+
+    Returns:
+        ``interactions``: type -> count over every stored interaction; ``scenes``: type -> scenes
+        whose primary interaction (the index row's ``interaction_type``) has it; ``by_family``:
+        family -> type -> scenes likewise; ``scenes_with``: type -> scenes with at least one
+        interaction of it. Every type of ``scenarios.selection.INTERACTION_TYPES`` is listed (0 if absent).
+    """
+    def zeros() -> dict[str, int]:
+        return dict.fromkeys(INTERACTION_TYPES, 0)
+
+    interactions, scenes, scenes_with = zeros(), zeros(), zeros()
+    by_family: dict[str, dict[str, int]] = {}
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        kinds = [i.get("type", "untyped") for i in row["interactions"]]
+        for kind in kinds:
+            interactions[kind] = interactions.get(kind, 0) + 1
+        for kind in set(kinds):
+            scenes_with[kind] = scenes_with.get(kind, 0) + 1
+        primary = row.get("interaction_type", "untyped")
+        scenes[primary] = scenes.get(primary, 0) + 1
+        family = by_family.setdefault(str(row["family"]), zeros())
+        family[primary] = family.get(primary, 0) + 1
+    return {"interactions": interactions, "scenes": scenes, "scenes_with": scenes_with,
+            "by_family": dict(sorted(by_family.items()))}
+
+
+def format_type_mix(mix: dict[str, Any]) -> str:
+    """``type_mix`` as text: one line per count table, types in ``INTERACTION_TYPES`` order."""
+    def counts(table: dict[str, int]) -> str:
+        return ", ".join(f"{kind} {n}" for kind, n in table.items() if n) or "none"
+
+    lines = [f"interaction types: {counts(mix.get('interactions', {}))}",
+             f"scenes by primary interaction: {counts(mix.get('scenes', {}))}"]
+    lines += [f"  {family}: {counts(table)}" for family, table in mix.get("by_family", {}).items()]
+    return "".join(line + "\n" for line in lines)
 
 
 def read_index(out_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
