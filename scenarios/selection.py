@@ -176,6 +176,19 @@ def _shared(a_xy: np.ndarray, a_yaw: np.ndarray, a_mask: np.ndarray, b_xy: np.nd
     return bool(np.mean(_on_path(a_xy[a_mask], a_yaw[a_mask], b_xy, b_yaw, config)) >= 0.5)
 
 
+def _with_approach(xy: np.ndarray, yaw: np.ndarray, point: int,
+                   length_m: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """The path with straight points (0.5 m apart) put before its start along its first heading, so that
+    at least ``length_m`` of path lies before ``point``; the conflict point's new index."""
+    missing = length_m - polyline_length_m(xy[: point + 1])
+    if missing <= 0:
+        return xy, yaw, point
+    back = np.arange(np.ceil(missing / 0.5), 0, -1) * 0.5  # (E,) [m] behind the first point, far to near
+    direction = np.array([np.cos(yaw[0]), np.sin(yaw[0])])
+    extra = xy[0] - back[:, None] * direction  # (E, 2)
+    return np.concatenate([extra, xy]), np.concatenate([np.full(back.size, yaw[0]), yaw]), point + back.size
+
+
 def classify_interaction(ego_xy_m: np.ndarray, ego_yaw_rad: np.ndarray, ego_point: int, other_xy_m: np.ndarray,
                          other_yaw_rad: np.ndarray, other_point: int,
                          config: SelectionConfig | None = None) -> str:
@@ -189,6 +202,9 @@ def classify_interaction(ego_xy_m: np.ndarray, ego_yaw_rad: np.ndarray, ego_poin
             ``path_piece_m``).
 
     Steps:
+        0. A path that starts less than ``far`` metres before its conflict point (a vehicle that was
+           already there when the recording began) is extended backwards along its first heading,
+           so that a leader ahead of the ego in its lane still shows the lane they shared.
         1. A piece of a path lies *on* the other path where at least half of its points are within
            ``same_path_distance_m`` of it and head along it within ``same_path_heading_rad``. The
            paths are *one before* the conflict where the piece ``path_piece_m`` before the conflict
@@ -212,6 +228,11 @@ def classify_interaction(ego_xy_m: np.ndarray, ego_yaw_rad: np.ndarray, ego_poin
         if not 0 <= int(point) < xy.shape[0]:
             raise ValueError(f"classify_interaction: {name}_point {point} is not a point of its "
                              f"{xy.shape[0]}-point path")
+    ego_turn = classify_turn(heading_change_rad(float(ego_yaw[0]), float(ego_yaw[-1])))
+    oncoming = abs(wrap_angle_rad(float(other_yaw[0]) - float(ego_yaw[0]))) >= np.pi - STRAIGHT_LIMIT_RAD
+    far = config.path_piece_m[1]
+    ego_xy, ego_yaw, ego_point = _with_approach(ego_xy, ego_yaw, int(ego_point), far)
+    other_xy, other_yaw, other_point = _with_approach(other_xy, other_yaw, int(other_point), far)
     ego_s, other_s = arc_length_m(ego_xy), arc_length_m(other_xy)
     ego_c, other_c = float(ego_s[ego_point]), float(other_s[other_point])
     # 1.-2. one before / one after, either way round
@@ -225,7 +246,6 @@ def classify_interaction(ego_xy_m: np.ndarray, ego_yaw_rad: np.ndarray, ego_poin
     if one[1.0]:  # 3.
         return MERGING
     # 4. do the paths cross near the conflict?
-    far = config.path_piece_m[1]
     ego_near = ego_xy[np.abs(ego_s - ego_c) <= far]
     other_near = other_xy[np.abs(other_s - other_c) <= far]
     if ego_near.shape[0] >= 2 and other_near.shape[0] >= 2:
@@ -234,8 +254,6 @@ def classify_interaction(ego_xy_m: np.ndarray, ego_yaw_rad: np.ndarray, ego_poin
         if float(closest.min()) > config.same_path_distance_m:
             return PASSING
     # 5. an unprotected left turn across oncoming traffic?
-    ego_turn = classify_turn(heading_change_rad(float(ego_yaw[0]), float(ego_yaw[-1])))
-    oncoming = abs(wrap_angle_rad(float(other_yaw[0]) - float(ego_yaw[0]))) >= np.pi - STRAIGHT_LIMIT_RAD
     return ONCOMING_LEFT_TURN if ego_turn == TURN_LEFT and oncoming else CROSSING
 
 

@@ -113,7 +113,8 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
 
     try:
         config = CorpusConfig(family=args.family, n=args.n, seed=args.seed, scenes_per_map=args.scenes_per_map,
-                              max_attempts=args.max_attempts, warmup_s=args.warmup_s, workers=args.workers,
+                              max_attempts=args.max_attempts, preferred_attempts=args.preferred_attempts,
+                              warmup_s=args.warmup_s, workers=args.workers,
                               shard_size=args.shard_size, compress=not args.no_compress)
     except ValueError as error:
         raise CliError(str(error)) from None
@@ -348,6 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
     build.add_argument("--scenes-per-map", type=int, default=10, help="traffic seeds per map (one network each)")
     build.add_argument("--max-attempts", type=int, default=6, help="traffic seeds tried per scene slot")
+    build.add_argument("--preferred-attempts", type=int, default=3,
+                       help="seeds tried per slot for the family's own interaction type (left_turn: "
+                            "oncoming_left_turn) before any occluded interaction is taken")
     build.add_argument("--warmup-s", type=float, default=30.0, help="[s] simulated before recording")
     build.add_argument("--shard-size", type=int, default=100, help="scenes per shard")
     build.add_argument("--no-compress", action="store_true", help="plain .tfrecord shards instead of gzip")
