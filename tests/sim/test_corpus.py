@@ -15,11 +15,12 @@ import pytest
 from networks import geometry
 from networks.convert import convert_scenario
 from scenarios.model import Lane, ObjectType, RoadMap, Scenario, SignalState, Tracks, TrafficSignals
-from scenarios.selection import choose_ego, occluded_interactions
+from scenarios.selection import CONFLICT_TYPES, INTERACTION_TYPES, choose_ego, occluded_interactions
 from scenarios.synthetic import SignalProgram, junction_lane_ids
 from scenarios.womd import read_scenarios
 from sim.corpus import (
     CONVERSION,
+    FAMILY_INTERACTION_TYPES,
     NUM_STEPS,
     SUMO_ERROR,
     WORKER_DIED,
@@ -101,9 +102,27 @@ def test_every_scene_has_an_sdc_with_a_real_occluded_interaction(corpus_one, sce
         found = occluded_interactions(scene, sdc, SMALL.selection)  # re-checked on the decoded scene
         assert found, scene.scenario_id
         assert sorted({i.other_id for i in found}) == scene.objects_of_interest.tolist() == row["hidden_agent_ids"]
-        assert row["hidden_steps"] == max(i.hidden_steps for i in found) >= SMALL.selection.min_hidden_steps
+        assert min(i.hidden_steps for i in found) >= SMALL.selection.min_hidden_steps
         assert row["gap_m"] < SMALL.selection.conflict_distance_m
         assert 0.0 <= row["time_gap_s"] <= SMALL.selection.max_time_gap_s
+        # every interaction is typed, the same way on the decoded scene, and none is following or passing
+        assert [i["type"] for i in row["interactions"]] == [i.interaction_type for i in found]
+        assert {i["type"] for i in row["interactions"]} <= set(CONFLICT_TYPES)
+        preferred = FAMILY_INTERACTION_TYPES.get(row["family"], ())
+        primary = max(row["interactions"], key=lambda i: (i["type"] in preferred, i["hidden_steps"], -i["other_id"]))
+        assert (row["interaction_type"], row["hidden_steps"]) == (primary["type"], primary["hidden_steps"])
+
+
+def test_the_summary_counts_the_interaction_types_of_the_written_scenes(corpus_one):
+    out, summary = corpus_one
+    rows = [r for r in read_index(out) if r["status"] == "ok"]
+    mix = summary.type_mix
+    assert set(mix["interactions"]) == set(INTERACTION_TYPES)
+    assert sum(mix["interactions"].values()) == sum(len(r["interactions"]) for r in rows)
+    assert sum(mix["scenes"].values()) == summary.num_scenes == sum(sum(f.values()) for f in mix["by_family"].values())
+    assert mix["interactions"]["following"] == mix["interactions"]["passing"] == 0
+    for kind in CONFLICT_TYPES:
+        assert mix["scenes_with"][kind] == sum(any(i["type"] == kind for i in r["interactions"]) for r in rows)
 
 
 def test_the_prefilter_keeps_every_candidate_with_a_conflict_and_the_stored_ego_is_the_choice(scenes):
@@ -115,10 +134,12 @@ def test_the_prefilter_keeps_every_candidate_with_a_conflict_and_the_stored_ego_
         candidates = _candidates(unlabelled, SMALL.selection)
         kept = set(may_conflict(unlabelled, candidates, SMALL.selection))
         assert {c for c in candidates if path_conflicts(unlabelled, c, SMALL.selection)} <= kept
-        chosen, stored = choose_ego(unlabelled, SMALL.selection), stored_choice(scene)
+        preferred = FAMILY_INTERACTION_TYPES.get(scene.metadata["family"], ())
+        chosen, stored = choose_ego(unlabelled, SMALL.selection, preferred_types=preferred), stored_choice(scene)
         assert chosen is not None and stored is not None
         assert chosen.ego_index == stored.ego_index == scene.sdc_index
-        assert [i.other_id for i in chosen.interactions] == [i.other_id for i in stored.interactions]
+        assert [(i.other_id, i.interaction_type) for i in chosen.interactions] == [
+            (i.other_id, i.interaction_type) for i in stored.interactions]
 
 
 def test_boxes_lie_on_the_womd_lanes_and_move_along_their_yaw(scenes):
@@ -287,3 +308,24 @@ def test_config_rejects_bad_values():
         CorpusConfig(warmup_s=20.05)
     with pytest.raises(ValueError, match="flow_vph_per_lane"):
         dataclasses.replace(SMALL.demand, flow_vph_per_lane=(900.0, 100.0))
+
+
+def test_a_left_turn_slot_retries_seeds_for_an_oncoming_left_turn_and_falls_back_to_the_first_scene(cache_dir):
+    from scenarios.selection import ONCOMING_LEFT_TURN
+    from sim.corpus import NOT_PREFERRED, build_map_slots
+
+    config = CorpusConfig(family="left_turn", n=1, seed=0, warmup_s=30.0, workers=0)
+    assert FAMILY_INTERACTION_TYPES["left_turn"] == (ONCOMING_LEFT_TURN,)
+    once, retried = (build_map_slots(dataclasses.replace(config, preferred_attempts=k), 0, (4,), str(cache_dir))[0]
+                     for k in (1, 3))
+    assert once.data is not None and retried.data is not None
+    assert once.row["interaction_type"] != ONCOMING_LEFT_TURN  # this slot's first scene is another conflict
+    skipped = [a for a in retried.row["attempts"] if a["kind"] == NOT_PREFERRED]
+    assert skipped, "the retry never found a second scene"
+    assert all(a["traffic_seed"] > once.row["traffic_seed"] for a in skipped)
+    if retried.row["interaction_type"] == ONCOMING_LEFT_TURN:
+        assert retried.row["traffic_seed"] > once.row["traffic_seed"]
+    else:  # none of the seeds had one: the first scene is kept, byte for byte
+        assert retried.row["traffic_seed"] == once.row["traffic_seed"] and retried.data == once.data
+    tried = sorted([a["traffic_seed"] for a in retried.row["attempts"]] + [retried.row["traffic_seed"]])
+    assert tried == list(range(4 * config.max_attempts, 4 * config.max_attempts + len(tried)))  # each seed once
