@@ -55,6 +55,7 @@ import numpy as np
 from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_scenario
 from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
 from scenarios import tfrecord
+from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, TURN_UTURN, classify_turn, heading_change_rad
 from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
 from scenarios.selection import INTERACTION_TYPES, ONCOMING_LEFT_TURN, SelectionConfig, choose_ego
 from scenarios.synthetic import FAMILIES, SignalProgram, build_map
@@ -539,7 +540,10 @@ def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
     interactions = selection["interactions"]
     preferred = set(selection.get("preferred_types", ()))
     primary = max(interactions, key=lambda i: (i["type"] in preferred, i["hidden_steps"], -i["other_id"]))
-    return {**base, "status": "ok", "scene_id": scene.scenario_id, "ego_id": selection["ego_id"],
+    ego = scene.sdc_index
+    yaw = scene.tracks.yaw_rad[ego, scene.tracks.valid[ego]]
+    ego_turn = classify_turn(heading_change_rad(float(yaw[0]), float(yaw[-1])))
+    return {**base, "status": "ok", "scene_id": scene.scenario_id, "ego_id": selection["ego_id"], "ego_turn": ego_turn,
             "ego_index": scene.sdc_index, "hidden_agent_ids": [int(i) for i in scene.objects_of_interest],
             "num_agents": scene.tracks.num_agents, "num_interactions": len(interactions),
             "hidden_steps": primary["hidden_steps"], "first_visible_step": primary["first_visible_step"],
@@ -866,6 +870,9 @@ def _sumo_package_version() -> str:
         return "unknown"
 
 
+TURNS = (TURN_LEFT, TURN_STRAIGHT, TURN_RIGHT, TURN_UTURN)
+
+
 def type_mix(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The interaction types of a corpus's accepted index rows.
 
@@ -873,13 +880,16 @@ def type_mix(rows: list[dict[str, Any]]) -> dict[str, Any]:
         ``interactions``: type -> count over every stored interaction; ``scenes``: type -> scenes
         whose primary interaction (the index row's ``interaction_type``) has it; ``by_family``:
         family -> type -> scenes likewise; ``scenes_with``: type -> scenes with at least one
-        interaction of it. Every type of ``scenarios.selection.INTERACTION_TYPES`` is listed (0 if absent).
+        interaction of it; ``ego_turns``: family -> the ego's turn over the scene (``classify_turn``
+        of its first-to-last heading change) -> scenes. Every type of
+        ``scenarios.selection.INTERACTION_TYPES`` is listed (0 if absent).
     """
     def zeros() -> dict[str, int]:
         return dict.fromkeys(INTERACTION_TYPES, 0)
 
     interactions, scenes, scenes_with = zeros(), zeros(), zeros()
     by_family: dict[str, dict[str, int]] = {}
+    turns: dict[str, dict[str, int]] = {}
     for row in rows:
         if row.get("status") != "ok":
             continue
@@ -892,8 +902,11 @@ def type_mix(rows: list[dict[str, Any]]) -> dict[str, Any]:
         scenes[primary] = scenes.get(primary, 0) + 1
         family = by_family.setdefault(str(row["family"]), zeros())
         family[primary] = family.get(primary, 0) + 1
+        turn = turns.setdefault(str(row["family"]), dict.fromkeys(TURNS, 0))
+        kind = str(row.get("ego_turn", "unknown"))
+        turn[kind] = turn.get(kind, 0) + 1
     return {"interactions": interactions, "scenes": scenes, "scenes_with": scenes_with,
-            "by_family": dict(sorted(by_family.items()))}
+            "by_family": dict(sorted(by_family.items())), "ego_turns": dict(sorted(turns.items()))}
 
 
 def format_type_mix(mix: dict[str, Any]) -> str:
@@ -904,6 +917,8 @@ def format_type_mix(mix: dict[str, Any]) -> str:
     lines = [f"interaction types: {counts(mix.get('interactions', {}))}",
              f"scenes by primary interaction: {counts(mix.get('scenes', {}))}"]
     lines += [f"  {family}: {counts(table)}" for family, table in mix.get("by_family", {}).items()]
+    lines.append("ego turns: " + "; ".join(f"{family} {counts(table)}"
+                                           for family, table in mix.get("ego_turns", {}).items()))
     return "".join(line + "\n" for line in lines)
 
 

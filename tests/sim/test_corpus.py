@@ -121,6 +121,9 @@ def test_the_summary_counts_the_interaction_types_of_the_written_scenes(corpus_o
     assert sum(mix["interactions"].values()) == sum(len(r["interactions"]) for r in rows)
     assert sum(mix["scenes"].values()) == summary.num_scenes == sum(sum(f.values()) for f in mix["by_family"].values())
     assert mix["interactions"]["following"] == mix["interactions"]["passing"] == 0
+    assert {f: sum(t.values()) for f, t in mix["ego_turns"].items()} == {
+        f: sum(t.values()) for f, t in mix["by_family"].items()}
+    assert all(r["ego_turn"] in ("left", "straight", "right", "uturn") for r in rows)
     for kind in CONFLICT_TYPES:
         assert mix["scenes_with"][kind] == sum(any(i["type"] == kind for i in r["interactions"]) for r in rows)
 
