@@ -315,7 +315,8 @@ def _full_cycle_phases(program: SignalProgram, groups: list[int], permissive: li
 
 
 def install_signal_programs(sim: Any, net: SumoNet, map_scenario: Scenario,
-                            rng: np.random.Generator) -> dict[str, Any]:
+                            rng: np.random.Generator | None,
+                            phase_offsets_s: dict[str, float] | None = None) -> dict[str, Any]:
     """Give every traffic light of a synthetic map its full fixed-time cycle, at a phase drawn from ``rng``.
 
     Lights whose links do not all map to connector lanes of one synthetic junction program (WOMD
@@ -325,7 +326,9 @@ def install_signal_programs(sim: Any, net: SumoNet, map_scenario: Scenario,
         sim: a running ``sim.sumo.SumoSimulation`` of ``net``, before its first step.
         net: the converted ``map_scenario``.
         map_scenario: the map, with its synthetic metadata and signal log.
-        rng: draws each light's phase offset [s] into its cycle.
+        rng: draws each light's phase offset [s] into its cycle (not used for lights in ``phase_offsets_s``).
+        phase_offsets_s: light id -> the phase offset [s] to install instead of a drawn one (the
+            closed loop replays a recorded scene's signal phase this way).
 
     Returns:
         Per light id: ``source`` (``synthetic_program`` or ``network``) and, where installed,
@@ -344,7 +347,12 @@ def install_signal_programs(sim: Any, net: SumoNet, map_scenario: Scenario,
         program = lanes[link_lanes[0]][0]
         original = sim.signal_program_states(tl_id)
         permissive = [any(state[i] == "g" for state in original) for i in range(len(link_lanes))]
-        phase_offset_s = round(float(rng.uniform(0.0, _cycle_s(program))), 1)
+        if phase_offsets_s is not None and tl_id in phase_offsets_s:
+            phase_offset_s = round(float(phase_offsets_s[tl_id]) % _cycle_s(program), 1)
+        elif rng is not None:
+            phase_offset_s = round(float(rng.uniform(0.0, _cycle_s(program))), 1)
+        else:
+            raise ValueError(f"traffic light {tl_id}: no phase offset given and no generator to draw one")
         groups = [lanes[lane][1] for lane in link_lanes]
         sim.set_signal_program(tl_id, _full_cycle_phases(program, groups, permissive, phase_offset_s))
         installed[tl_id] = {"source": "synthetic_program", "phase_offset_s": phase_offset_s,

@@ -9,8 +9,10 @@ reasoning, never through their logged tracks.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -19,6 +21,7 @@ from risk.labels import LabelConfig, ground_truth_risk
 from scenarios.model import Scenario
 from scenarios.selection import SelectionConfig, choose_ego, occluded_interactions, stored_choice
 from scenarios.visibility import FovConfig, agent_boxes
+from sim.hidden_agents import choose_hidden_agents, first_visible_s, seed_drives, with_hidden_tracks
 from sim.methods.base import Planner
 from sim.path import ReferencePath
 from sim.perception import EgoState, EgoTask, WorldState, perceive
@@ -109,15 +112,17 @@ def setup_ego(scenario: Scenario, config: OpenLoopConfig, ego_index: int | None 
 
 
 def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: OpenLoopConfig | None = None,
-                  ego_index: int | None = None, fov: FovConfig | None = None) -> tuple[EpisodeLog, EgoSetup]:
+                  ego_index: int | None = None, fov: FovConfig | None = None,
+                  ego: EgoSetup | None = None) -> tuple[EpisodeLog, EgoSetup]:
     """One open-loop episode of ``planner`` on ``scenario``; returns its log and the ego set-up.
 
-    The log replay has no randomness: ``seed`` only labels the episode.
+    The log replay has no randomness: ``seed`` only labels the episode (the runner's episode draws
+    generated hidden agents from it and adds them to the scene first). ``ego`` overrides the set-up.
     """
     config = config or OpenLoopConfig()
     fov = fov or FovConfig()
     tracks = scenario.tracks
-    ego = setup_ego(scenario, config, ego_index)
+    ego = ego or setup_ego(scenario, config, ego_index)
     first = config.start_step
     last = min(first + config.plan_steps, scenario.num_steps - 1)
     num_steps = last - first + 1
@@ -178,9 +183,30 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     return log, ego
 
 
+def _open_loop_seed_drives(config: RunConfig) -> tuple[str, ...]:
+    return seed_drives(config.hidden)
+
+
 @register_protocol(PROTOCOL, aliases=("open",), description="the paper's log replay: the ego's speed along "
-                                                            "its logged path, everyone else replays")
-def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: RunConfig) -> tuple[EpisodeLog,
-                                                                                                    EgoSetup]:
-    """A runner episode under the open-loop protocol."""
-    return run_open_loop(scenario, planner, seed=seed, config=config.open_loop, fov=config.fov)
+                                                            "its logged path, everyone else replays",
+                   seed_drives=_open_loop_seed_drives)
+def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: RunConfig
+                      ) -> tuple[EpisodeLog, EgoSetup, dict[str, Any]]:
+    """A runner episode under the open-loop protocol.
+
+    The episode's generated hidden agents (``sim.hidden_agents.choose_hidden_agents``, the closed
+    loop's too) replay as extra agents of the scene; they count among the ego's hidden agents.
+    """
+    ego = setup_ego(scenario, config.open_loop)
+    first = config.open_loop.start_step
+    choice = choose_hidden_agents(scenario, ego, seed, config.hidden, first, config.open_loop.plan_steps + 1)
+    scene = with_hidden_tracks(scenario, choice, first)
+    added = tuple(range(scenario.tracks.num_agents, scene.tracks.num_agents))
+    ego = dataclasses.replace(ego, hidden_indices=ego.hidden_indices + added)
+    log, ego = run_open_loop(scene, planner, seed=seed, config=config.open_loop, fov=config.fov, ego=ego)
+    extras = {"end_reason": "time_limit", "hidden_generator": choice.generator,
+              "hidden_agents_inserted": len(added),
+              "hidden_agents_json": json.dumps([{"id": int(scene.tracks.ids[a]), "kind": "hidden" if a in added
+                                                 else "log", "status": "replayed"} for a in ego.hidden_indices]),
+              "hidden_first_visible_json": json.dumps(first_visible_s(log), sort_keys=True)}
+    return log, ego, extras

@@ -1,9 +1,14 @@
-"""The protocols an episode can run under, by name (``open_loop`` today; ``closed_loop`` next).
+"""The protocols an episode can run under, by name (``open_loop``, ``closed_loop``).
 
 A protocol is a function ``(scenario, planner, seed, config) -> (EpisodeLog, EgoSetup)`` registered
 with ``@register_protocol``; the runner knows protocols only through this registry. Every protocol
 observes through ``sim.perception.perceive``, so methods see the same thing under each. To add one:
 write its module, register its function, and add the module to ``BUILTIN_PROTOCOLS``.
+
+A protocol also says what an episode seed drives under a run config (``seed_drives``): a run with
+several seeds is refused for a protocol where the seed drives nothing, since its episodes would
+repeat identical work. A protocol that ``writes_outputs`` receives a per-episode directory
+(``out_dir``) for files a person can look at (SUMO output, replay configs).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-BUILTIN_PROTOCOLS = ("sim.open_loop",)
+BUILTIN_PROTOCOLS = ("sim.open_loop", "sim.closed_loop")
 
 ProtocolFn = Callable[..., Any]  # (scenario, planner, seed, run_config) -> (EpisodeLog, EgoSetup)
 
@@ -26,21 +31,32 @@ class Protocol:
     aliases: tuple[str, ...]
     run: ProtocolFn
     description: str
+    seed_drives: Callable[[Any], tuple[str, ...]] | None = None
+    writes_outputs: bool = False
+
+    def seeded_by(self, config: Any) -> tuple[str, ...]:
+        """What an episode seed drives under run config ``config`` (empty: nothing)."""
+        return tuple(self.seed_drives(config)) if self.seed_drives is not None else ()
 
 
 PROTOCOLS: dict[str, Protocol] = {}
 
 
-def register_protocol(name: str, aliases: tuple[str, ...] = (), description: str = "") -> Callable[[ProtocolFn],
-                                                                                                   ProtocolFn]:
-    """Function decorator: run episodes of protocol ``name`` (also reachable by ``aliases``)."""
+def register_protocol(name: str, aliases: tuple[str, ...] = (), description: str = "",
+                      seed_drives: Callable[[Any], tuple[str, ...]] | None = None,
+                      writes_outputs: bool = False) -> Callable[[ProtocolFn], ProtocolFn]:
+    """Function decorator: run episodes of protocol ``name`` (also reachable by ``aliases``).
+
+    ``seed_drives(run_config)`` names what the seed drives; ``writes_outputs`` passes ``out_dir``.
+    """
 
     def decorator(fn: ProtocolFn) -> ProtocolFn:
         taken = {n for p in PROTOCOLS.values() for n in (p.name, *p.aliases)}
         clash = sorted(taken & {name, *aliases})
         if clash:
             raise ValueError(f"protocol name(s) {clash} registered twice")
-        PROTOCOLS[name] = Protocol(name, tuple(aliases), fn, description or (fn.__doc__ or "").strip().split("\n")[0])
+        PROTOCOLS[name] = Protocol(name, tuple(aliases), fn, description or (fn.__doc__ or "").strip().split("\n")[0],
+                                   seed_drives, writes_outputs)
         return fn
 
     return decorator

@@ -26,7 +26,9 @@ from results.store import ResultStore, RunManifest, config_hash, episode_key
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
 from scenarios.womd import ReadReport, SceneRef, encode_scenario, iter_scenes_with_refs, load_scene
+from sim.closed_loop import ClosedLoopConfig
 from sim.executor import TaskFailure, run_tasks
+from sim.hidden_agents import HiddenAgentsConfig
 from sim.methods import PLANNERS, make_planner
 from sim.open_loop import OpenLoopConfig
 from sim.optimizer import OptimizerConfig
@@ -40,11 +42,14 @@ class RunConfig:
     Attributes:
         protocols: registered protocol names or aliases (``sim.protocols``); stored canonical.
         methods: registered method names (``sim.methods``).
-        seeds: episode seeds.
+        seeds: episode seeds. Several seeds are refused for a protocol where the seed drives nothing
+            (``sim.protocols.Protocol.seeded_by``): they would repeat identical work.
         ttc_cap_s: [s] cap on TTC before averaging (stated in the tables).
         fov: the ego's sensor model, the same for every protocol and method.
         open_loop: the open-loop protocol's settings.
         optimizer: the shared speed optimizer's settings.
+        hidden: the generated hidden agents of every episode (the same in every protocol).
+        closed_loop: the closed-loop protocol's settings.
     """
 
     protocols: tuple[str, ...] = ("open_loop",)
@@ -54,6 +59,8 @@ class RunConfig:
     fov: FovConfig = field(default_factory=FovConfig)
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    hidden: HiddenAgentsConfig = field(default_factory=HiddenAgentsConfig)
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
 
     def __post_init__(self) -> None:
         for name, kind in (("protocols", str), ("methods", str), ("seeds", int)):
@@ -68,6 +75,15 @@ class RunConfig:
             raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
         if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
             raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"RunConfig.seeds: repeated seed(s) in {self.seeds}")
+        if len(self.seeds) > 1:
+            idle = [p for p in self.protocols if not get_protocol(p).seeded_by(self)]
+            if idle:
+                raise ValueError(
+                    f"RunConfig.seeds: {len(self.seeds)} seeds, but under protocol(s) {', '.join(idle)} the seed "
+                    "drives nothing with this config (log replay without generated hidden agents), so every seed "
+                    "would repeat the same episode; give one seed, or set hidden.generator (e.g. 'rule')")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -90,11 +106,12 @@ def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: R
 
 
 def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, code_version: str = "",
-                scene_hash: str = "", protocol: str | None = None,
+                scene_hash: str = "", protocol: str | None = None, out_dir: str | Path | None = None,
                 ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """One episode as (row, steps); an error becomes ``status="failed"`` with the error and traceback.
 
-    ``protocol`` defaults to the config's first.
+    ``protocol`` defaults to the config's first; ``out_dir`` receives the files of a protocol that
+    writes some (``Protocol.writes_outputs``).
     """
     protocol_name = get_protocol(protocol or config.protocols[0]).name
     row = _identity(scenario.scenario_id, protocol_name, method, seed, config, code_version,
@@ -103,9 +120,16 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
     steps = None
     try:
         planner = make_planner(method, config.optimizer)
-        log, ego = get_protocol(protocol_name).run(scenario, planner, seed, config)
+        spec = get_protocol(protocol_name)
+        if spec.writes_outputs and out_dir is not None:
+            result = spec.run(scenario, planner, seed, config, out_dir=out_dir)
+        else:
+            result = spec.run(scenario, planner, seed, config)
+        log, ego, *extra = result
         row.update(ego_id=int(scenario.tracks.ids[ego.ego_index]), ego_reason=ego.reason,
                    hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))
+        if extra:
+            row.update(extra[0])  # the protocol's own columns (hidden agents, SUMO collisions, ...)
         context = MetricContext(log, ttc_cap_s=config.ttc_cap_s)  # pairwise TTC once, for both
         row.update(compute_metrics(log, context=context))
         steps = step_table(log, context=context)
@@ -152,6 +176,7 @@ class EpisodeTask:
     code_version: str
     scene_hash: str
     method_module: str = ""  # where the method is defined (a worker imports it if not built in)
+    run_dir: str = ""  # the run's directory: a protocol's files go to run_dir/<protocol dir>/<episode key>
 
     @property
     def key(self) -> str:
@@ -183,8 +208,11 @@ def episode_task(task: EpisodeTask) -> tuple[dict[str, Any], dict[str, np.ndarra
                         task.code_version, task.scene_hash)
         row.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc())
         return row, None
+    out_dir = None
+    if task.run_dir and get_protocol(task.protocol).writes_outputs:
+        out_dir = Path(task.run_dir) / "sumo" / task.key
     return run_episode(scenario, task.method, task.seed, task.config, task.code_version, task.scene_hash,
-                       protocol=task.protocol)
+                       protocol=task.protocol, out_dir=out_dir)
 
 
 def _failure_row(task: EpisodeTask, failure: TaskFailure) -> dict[str, Any]:
@@ -232,7 +260,7 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         done -= {episode_key(r.scenario_id, r.method, r.protocol, r.seed) for r in failed.itertuples()}
     modules = {method: PLANNERS[method].__module__ for method in config.methods}
     tasks = [EpisodeTask(ref, protocol, method, seed, config, manifest.code_version, hashes[ref.scenario_id],
-                         modules[method])
+                         modules[method], str(out_dir))
              for protocol in config.protocols for ref in refs for method in config.methods for seed in config.seeds]
     todo = {task.key: task for task in tasks if task.key not in done}
 

@@ -448,6 +448,142 @@ class SumoSimulation:
         """Vehicles involved in a collision in the last step."""
         return int(self._check_open().simulation.getCollidingVehiclesNumber())
 
+    # ----------------------------------------------------------------------------------------
+    # The closed loop: vehicles placed at WOMD poses, the ego under external speed control
+    # ----------------------------------------------------------------------------------------
+
+    def road_at(self, centre_xy_m: np.ndarray, yaw_rad: float, length_m: float) -> tuple[str, float, int]:
+        """(edge id, front-bumper position along its lane [m], lane index) nearest a WOMD box pose.
+
+        The edge may be internal (``:``, inside a junction); SUMO picks the nearest lane for a
+        passenger car, whatever its heading: callers check the heading themselves.
+        """
+        libsumo = self._check_open()
+        front, _ = self.frame.womd_box_to_sumo_pose(np.asarray(centre_xy_m, np.float64), float(yaw_rad),
+                                                    float(length_m))
+        try:
+            edge, pos, lane = libsumo.simulation.convertRoad(float(front[0]), float(front[1]), False, "passenger")
+        except libsumo.TraCIException as error:
+            raise SumoError(f"no lane near {np.round(centre_xy_m, 2).tolist()}: {error}") from error
+        return str(edge), float(pos), int(lane)
+
+    def lane_heading_rad(self, lane_id: str, pos_m: float) -> float:
+        """[rad] CCW from +x: the heading of SUMO lane ``lane_id`` at position ``pos_m`` along it."""
+        libsumo = self._check_open()
+        shape = np.asarray(libsumo.lane.getShape(lane_id), np.float64).reshape(-1, 2)  # (P, 2)
+        seg = np.diff(shape, axis=0)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+        k = int(np.clip(np.searchsorted(cum, pos_m, side="right") - 1, 0, len(seg) - 1))
+        return float(math.atan2(seg[k, 1], seg[k, 0]))
+
+    def internal_lane_links(self) -> dict[str, tuple[str, str]]:
+        """Internal (junction) lane id -> (incoming normal lane id, outgoing normal lane id).
+
+        Multi-part internal chains map every via lane SUMO reports for the connection.
+        """
+        libsumo = self._check_open()
+        out: dict[str, tuple[str, str]] = {}
+        for edge in libsumo.edge.getIDList():
+            if edge.startswith(":"):
+                continue
+            for index in range(libsumo.edge.getLaneNumber(edge)):
+                lane = f"{edge}_{index}"
+                for link in libsumo.lane.getLinks(lane):
+                    to_lane, via = str(link[0]), str(link[4]) if len(link) > 4 else ""
+                    while via.startswith(":") and via not in out:  # walk the connection's internal lanes
+                        out[via] = (lane, to_lane)
+                        following = [str(v[0]) for v in libsumo.lane.getLinks(via)]
+                        via = following[0] if following else ""
+        return out
+
+    def place_vehicle(self, vehicle_id: str, route_edges: Sequence[str], centre_xy_m: np.ndarray, yaw_rad: float,
+                      speed_mps: float, length_m: float, width_m: float, vtype: str = "DEFAULT_VEHTYPE", *,
+                      keep_lane: bool = False, external_control: bool = False) -> None:
+        """Insert a vehicle on ``route_edges`` at a WOMD box pose; it appears there after the next ``step``.
+
+        The vehicle departs on the route's first edge and is moved to the pose with ``moveToXY``
+        (``keepRoute=1``: onto the route, internal junction lanes included). SUMO may still pick the
+        wrong internal lane (sumo issue 15282): check the result with ``vehicle_pose`` after the step.
+        ``external_control`` turns off every SUMO speed rule for it (safe speed, right of way,
+        acceleration bounds: ``setSpeedMode(0)``), so ``set_speed`` is obeyed exactly.
+        """
+        libsumo = self._check_open()
+        if not route_edges:
+            raise ValueError(f"vehicle {vehicle_id}: empty route")
+        front, angle = self.frame.womd_box_to_sumo_pose(np.asarray(centre_xy_m, np.float64), float(yaw_rad),
+                                                        float(length_m))
+        route_id = f"route_{vehicle_id}"
+        try:
+            libsumo.route.add(route_id, list(route_edges))
+            libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart="now", departLane="free",
+                                departPos="base", departSpeed=f"{max(float(speed_mps), 0.0):.4f}")
+            libsumo.vehicle.setLength(vehicle_id, float(length_m))
+            libsumo.vehicle.setWidth(vehicle_id, float(width_m))
+            libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), 1)
+            if keep_lane or external_control:
+                libsumo.vehicle.setLaneChangeMode(vehicle_id, 0)
+            if external_control:
+                libsumo.vehicle.setSpeedMode(vehicle_id, 0)
+                libsumo.vehicle.setSpeed(vehicle_id, max(float(speed_mps), 0.0))
+        except libsumo.TraCIException as error:
+            raise SumoError(f"vehicle {vehicle_id}: SUMO refused the insertion: {error}") from error
+
+    def move_vehicle(self, vehicle_id: str, centre_xy_m: np.ndarray, yaw_rad: float, length_m: float,
+                     speed_mps: float, keep_route: int = 1) -> None:
+        """Put a vehicle at a WOMD box pose and speed for the next step (``moveToXY``, then ``setSpeed``)."""
+        libsumo = self._check_open()
+        front, angle = self.frame.womd_box_to_sumo_pose(np.asarray(centre_xy_m, np.float64), float(yaw_rad),
+                                                        float(length_m))
+        try:
+            libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), keep_route)
+            libsumo.vehicle.setSpeed(vehicle_id, max(float(speed_mps), 0.0))
+        except libsumo.TraCIException as error:
+            raise SumoError(f"vehicle {vehicle_id}: {error}") from error
+
+    def release_vehicle(self, vehicle_id: str) -> None:
+        """Hand a vehicle back to SUMO's car-following and right-of-way (speed mode 31, no fixed speed)."""
+        libsumo = self._check_open()
+        try:
+            libsumo.vehicle.setSpeedMode(vehicle_id, 31)
+            libsumo.vehicle.setSpeed(vehicle_id, -1.0)
+        except libsumo.TraCIException as error:
+            raise SumoError(f"vehicle {vehicle_id}: {error}") from error
+
+    def remove_vehicle(self, vehicle_id: str) -> None:
+        libsumo = self._check_open()
+        try:
+            libsumo.vehicle.remove(vehicle_id)
+        except libsumo.TraCIException as error:
+            raise SumoError(f"vehicle {vehicle_id}: {error}") from error
+
+    def has_vehicle(self, vehicle_id: str) -> bool:
+        return vehicle_id in self._check_open().vehicle.getIDList()
+
+    def odometer_m(self, vehicle_id: str) -> float:
+        """[m] distance a vehicle has driven since it departed (SUMO's ``getDistance``)."""
+        return float(self._check_open().vehicle.getDistance(vehicle_id))
+
+    def vehicle_lane(self, vehicle_id: str) -> tuple[str, float]:
+        """(SUMO lane id, front-bumper position along it [m]) of a vehicle in the network."""
+        libsumo = self._check_open()
+        return str(libsumo.vehicle.getLaneID(vehicle_id)), float(libsumo.vehicle.getLanePosition(vehicle_id))
+
+    def collisions(self) -> list[tuple[str, str, str]]:
+        """The collisions SUMO detected in the last step: (collider id, victim id, type) each."""
+        return [(str(c.collider), str(c.victim), str(c.type)) for c in self._check_open().simulation.getCollisions()]
+
+    def teleported_ids(self) -> tuple[str, ...]:
+        """Vehicles SUMO started teleporting in the last step (none while teleports are off)."""
+        return tuple(self._check_open().simulation.getStartingTeleportIDList())
+
+    def find_route(self, from_edge: str, to_edge: str) -> tuple[str, ...]:
+        """SUMO's shortest route between two normal edges (empty when none)."""
+        libsumo = self._check_open()
+        try:
+            return tuple(libsumo.simulation.findRoute(from_edge, to_edge).edges)
+        except libsumo.TraCIException:
+            return ()
+
 
 
 def _state_vars(libsumo: Any) -> dict[str, int]:

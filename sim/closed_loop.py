@@ -1,0 +1,698 @@
+"""The closed loop in SUMO: reactive traffic, hidden agents inserted unseen, the planner driving the ego.
+
+One episode (``run_closed_loop``), DESIGN.md section 5:
+
+1. Network: the scene's map converted by ``networks.convert.convert_scenario`` (content-hash cache).
+   A scene of the built-in corpus is converted from its synthetic map (the network it was recorded
+   on), and its lights get the map's full fixed-time cycle at the recorded phase
+   (``sim.corpus.install_signal_programs``); other scenes keep the lights their conversion built.
+2. SUMO (``sim.sumo``, libsumo, one simulation per process) with a seed derived from the episode
+   seed, a 0.1 s step, collision checks on (junctions included, ``warn``: nobody is removed) and
+   teleports off.
+3. Traffic: ``log`` inserts every logged vehicle at its logged state on the route its logged
+   trajectory matches (at the first step it is valid), then SUMO drives it (Krauss car following,
+   junction right of way; SUMO's seed drives the drivers' imperfection); ``demand`` runs SUMO demand
+   (``sim.demand``) through a warm-up instead.
+4. The ego: a SUMO vehicle on the route of its reference path, at its logged start state; its speed
+   is set every step from the planner, with every SUMO speed rule off for it alone (speed mode 0) and
+   no lane changes.
+5. Hidden agents (``sim.hidden_agents.choose_hidden_agents``, the open loop's too): each is inserted
+   at a step and pose the ego cannot see (checked with ``scenarios.visibility`` at insertion, the
+   insertion slides along its trajectory until it is unseen), then follows its generated trajectory
+   or is handed to SUMO (``ClosedLoopConfig.hidden_motion``).
+6. Every inserted vehicle's lane and heading are checked after the step that places it
+   (``moveToXY`` may pick a wrong internal lane, sumo issue 15282): a vehicle off its pose is
+   re-placed once, then removed, and the outcome recorded.
+7. The loop (``_drive``): observe -> estimate risk -> plan -> act -> step -> record, until the ego
+   collides (SUMO's report or box overlap), reaches its goal, leaves its route or the time limit.
+
+Per episode it writes (when given a directory) SUMO's FCD output, a ``.sumocfg`` replaying it in
+sumo-gui (SUMO's ``fcd-replay`` device) and ``episode.npz`` for ``riskmap animate``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import tempfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from networks.convert import ConvertOptions, SumoNet, convert_scenario
+from results.episode import EpisodeLog
+from risk.labels import ground_truth_risk
+from scenarios.model import ObjectType, Scenario, Tracks, TrafficSignals
+from scenarios.visibility import FovConfig, visibility_from_pose
+from sim.demand import DemandConfig
+from sim.hidden_agents import HIDDEN_ID_BASE, GeneratedAgent, HiddenChoice, choose_hidden_agents, first_visible_s
+from sim.methods.base import Planner
+from sim.open_loop import EgoSetup, setup_ego
+from sim.perception import EgoState, EgoTask, WorldState, perceive
+from sim.protocols import register_protocol
+
+if TYPE_CHECKING:
+    from sim.runner import RunConfig
+    from sim.sumo import SumoSimulation
+
+PROTOCOL = "closed_loop"
+TRAFFIC_SOURCES = ("log", "demand")
+HIDDEN_MOTIONS = ("trajectory", "sumo")
+DT_S = 0.1  # [s] SUMO step = planner step
+EGO_ID = "ego"
+DEMAND_ID_BASE = 1_000_000
+"""Demand vehicle k gets agent id ``DEMAND_ID_BASE + k`` in the log."""
+
+# How an episode ended.
+END_COLLISION = "collision"
+END_GOAL = "goal"
+END_TIME = "time_limit"
+END_ROUTE = "route_end"
+INSERTED = ("placed", "replaced", "released")
+"""Statuses of a vehicle that is (or was) in the simulation."""
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Settings of the closed-loop protocol (the ego's set-up is the open loop's: ``OpenLoopConfig``).
+
+    Attributes:
+        max_steps: time limit in 0.1 s steps (80 = the open loop's 8 s, so pairs cover the same time).
+        traffic: ``log`` (logged vehicles at their logged states, then SUMO-driven) or ``demand``.
+        demand: SUMO demand when ``traffic="demand"``.
+        demand_warmup_s: [s] demand simulated before the ego enters.
+        hidden_motion: ``trajectory`` (generated agents follow their trajectory) or ``sumo``.
+        sigma: Krauss driver imperfection of logged vehicles (SUMO's seed drives it).
+        speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed).
+        placement_tolerance_m: [m] a placed vehicle's box centre may be this far off its pose.
+        heading_tolerance_deg: [deg] and its heading this far off.
+        end_on_collision: stop the episode at the ego's first collision.
+        write_outputs: write FCD, the replay ``.sumocfg`` and ``episode.npz`` when given a directory.
+    """
+
+    max_steps: int = 80
+    traffic: str = "log"
+    demand: DemandConfig = field(default_factory=DemandConfig)
+    demand_warmup_s: float = 20.0
+    hidden_motion: str = "trajectory"
+    sigma: float = 0.5
+    speed_dev: float = 0.1
+    placement_tolerance_m: float = 1.5
+    heading_tolerance_deg: float = 30.0
+    end_on_collision: bool = True
+    write_outputs: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"ClosedLoopConfig.max_steps: expected an int >= 1, got {self.max_steps!r}")
+        if self.traffic not in TRAFFIC_SOURCES:
+            raise ValueError(f"ClosedLoopConfig.traffic: {self.traffic!r} is not one of {TRAFFIC_SOURCES}")
+        if self.hidden_motion not in HIDDEN_MOTIONS:
+            raise ValueError(f"ClosedLoopConfig.hidden_motion: {self.hidden_motion!r} is not one of {HIDDEN_MOTIONS}")
+        if not math.isfinite(self.demand_warmup_s) or self.demand_warmup_s < 0:
+            raise ValueError(f"ClosedLoopConfig.demand_warmup_s: must be >= 0, got {self.demand_warmup_s}")
+        if not 0 <= self.sigma <= 1 or not 0 <= self.speed_dev:
+            raise ValueError(f"ClosedLoopConfig: sigma must be in [0, 1] and speed_dev >= 0, got "
+                             f"{self.sigma}, {self.speed_dev}")
+        for name in ("placement_tolerance_m", "heading_tolerance_deg"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ClosedLoopConfig.{name}: must be > 0, got {getattr(self, name)}")
+
+
+def sumo_seed(scenario_id: str, seed: int) -> int:
+    """SUMO's ``--seed`` of an episode: a function of the episode seed and the scene (never 0 by accident)."""
+    return int(np.random.default_rng([int(seed), zlib.crc32(scenario_id.encode())]).integers(1, 2**31 - 1))
+
+
+# --------------------------------------------------------------------------------------------
+# Network and signals
+# --------------------------------------------------------------------------------------------
+
+
+def _recorded_map(scenario: Scenario) -> tuple[Scenario, dict[str, float]] | None:
+    """(synthetic map, light id -> phase offset at this scene's step 0) for a scene of the built-in corpus."""
+    from sim.corpus import GENERATOR
+
+    metadata = scenario.metadata
+    traffic = metadata.get("traffic", {})
+    if traffic.get("generator") != GENERATOR or "family" not in metadata:
+        return None
+    from scenarios.synthetic import build_map
+
+    map_scenario = build_map(str(metadata["family"]), int(metadata["seed"]), int(metadata["index"]))
+    if map_scenario.scenario_id != traffic.get("map_scenario_id"):
+        return None
+    # The recording's step 0 followed the step ending at SUMO time warmup + dt.
+    shift_s = float(traffic.get("warmup_s", 0.0))
+    offsets = {tl: float(info["phase_offset_s"]) + shift_s for tl, info in traffic.get("signals", {}).items()
+               if info.get("source") == "synthetic_program"}
+    return map_scenario, offsets
+
+
+def scene_network(scenario: Scenario, work_dir: Path, cache_dir: str | None = None
+                  ) -> tuple[SumoNet, Scenario, dict[str, float]]:
+    """The SUMO network of a scene, the map its lights come from and their recorded phase offsets.
+
+    Raises:
+        ValueError: the converter rejected the map (its reasons in the message).
+    """
+    recorded = _recorded_map(scenario)
+    map_scenario, offsets = recorded if recorded is not None else (scenario, {})
+    net = convert_scenario(map_scenario, work_dir, ConvertOptions(), cache_dir=cache_dir)
+    if net.net_path is None or not net.report.accepted:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: netconvert/fidelity rejected the network: "
+                         + "; ".join(net.report.reasons))
+    return net, map_scenario, offsets
+
+
+# --------------------------------------------------------------------------------------------
+# Routes from trajectories
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _RouteMatcher:
+    """Matches a WOMD trajectory to a SUMO route: the normal edges under it, extended to a sink."""
+
+    sim: SumoSimulation
+    heading_tolerance_rad: float
+
+    def __post_init__(self) -> None:
+        self.internal = self.sim.internal_lane_links()
+        self.full_routes = [r.edges for r in self.sim.enumerate_routes()]
+
+    def edges_under(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> list[str]:
+        """Normal edges along a trajectory ((N, 2) centres, (N,) yaw), in order, heading-checked."""
+        edges: list[str] = []
+        for p, h in zip(xy, yaw, strict=True):
+            try:
+                edge, pos, lane = self.sim.road_at(p, float(h), length_m)
+            except Exception:  # off every lane
+                continue
+            lane_id = f"{edge}_{lane}"
+            lane_heading = self.sim.lane_heading_rad(lane_id, pos)
+            if abs(math.remainder(lane_heading - float(h), 2 * math.pi)) > self.heading_tolerance_rad:
+                continue
+            if edge.startswith(":"):
+                link = self.internal.get(lane_id)
+                if link is None:
+                    continue
+                names = [link[0].rsplit("_", 1)[0], link[1].rsplit("_", 1)[0]]
+            else:
+                names = [edge]
+            for name in names:
+                if not edges or edges[-1] != name:
+                    edges.append(name)
+        return edges
+
+    def route(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> tuple[str, ...]:
+        """The route of a trajectory: its edges joined by SUMO's router, continued to a sink.
+
+        Empty when no lane lies under it along its heading.
+        """
+        edges = self.edges_under(xy, yaw, length_m)
+        if not edges:
+            return ()
+        joined: list[str] = [edges[0]]
+        for edge in edges[1:]:
+            if edge == joined[-1]:
+                continue
+            path = self.sim.find_route(joined[-1], edge)
+            if len(path) < 2:
+                continue  # a mismatch (e.g. an edge of the other direction): skip it
+            joined.extend(path[1:])
+        n = len(joined)
+        for full in self.full_routes:  # continue along a source-to-sink route holding the match
+            for k in range(len(full) - n + 1):
+                if tuple(full[k:k + n]) == tuple(joined):
+                    return tuple(full[k:])
+        return tuple(joined)
+
+
+# --------------------------------------------------------------------------------------------
+# The episode
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Vehicle:
+    """A vehicle the episode put into SUMO (not the ego), with what happened at its insertion."""
+
+    sumo_id: str
+    agent_id: int
+    kind: str  # log | demand | hidden
+    length_m: float
+    width_m: float
+    insert_step: int = -1
+    status: str = "pending"  # pending | placed | replaced | rejected | inserted (demand)
+    reason: str = ""
+    trajectory: GeneratedAgent | None = None
+    target: tuple[np.ndarray, float] | None = None  # the pose it was placed at
+    hidden: bool = False
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """What ``run_closed_loop`` returns besides the log: the row's closed-loop columns, for the runner."""
+
+    row: dict[str, Any]
+
+
+def _placement_error(sim: SumoSimulation, states: dict[str, np.ndarray], index: dict[str, int],
+                     vehicle_id: str, xy: np.ndarray, yaw: float) -> tuple[float, float] | None:
+    """(position error [m], heading error [rad]) of a placed vehicle against its pose; None if absent."""
+    i = index.get(vehicle_id)
+    if i is None:
+        return None
+    return (float(np.linalg.norm(states["xy_m"][i] - xy)),
+            abs(math.remainder(float(states["yaw_rad"][i]) - yaw, 2 * math.pi)))
+
+
+def _ego_route_trajectory(scenario: Scenario, ego: EgoSetup, first: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) points and (N,) headings along the ego's reference path (logged part and extension)."""
+    path = ego.path
+    s = np.arange(0.0, path.length_m, 2.0)
+    poses = [path.pose_at(float(v)) for v in s]
+    return np.array([p[0] for p in poses]), np.array([p[1] for p in poses])
+
+
+def _recorded_scene(scenario: Scenario, first: int, t: int, ego_xy: np.ndarray, ego_yaw: np.ndarray,
+                    ego_vel: np.ndarray, ego_size: np.ndarray, agent_ids: np.ndarray, xy: np.ndarray, yaw: np.ndarray,
+                    vel: np.ndarray, length: np.ndarray, width: np.ndarray, valid: np.ndarray) -> Scenario:
+    """The closed-loop episode as a scene (ego first, then the agents), for the ground-truth risk labels."""
+    a = agent_ids.shape[0] + 1
+    tracks = Tracks(
+        ids=np.concatenate([[-1], agent_ids]).astype(np.int64), object_type=np.full(a, int(ObjectType.VEHICLE), np.int8),
+        xy_m=np.concatenate([ego_xy[None], xy]), z_m=np.zeros((a, t)),
+        yaw_rad=np.concatenate([ego_yaw[None], yaw]), vel_mps=np.concatenate([ego_vel[None], vel]),
+        length_m=np.repeat(np.concatenate([[ego_size[0]], length])[:, None], t, axis=1),
+        width_m=np.repeat(np.concatenate([[ego_size[1]], width])[:, None], t, axis=1),
+        height_m=np.full((a, t), 1.5), valid=np.concatenate([np.ones((1, t), bool), valid]))
+    signals = scenario.signals
+    rows = np.clip(first + np.arange(t), 0, max(signals.state.shape[0] - 1, 0))
+    recorded = TrafficSignals(lane_ids=signals.lane_ids, state=signals.state[rows] if signals.state.shape[0] else
+                              np.zeros((t, 0), np.int8),
+                              reported=signals.reported[rows] if signals.state.shape[0] else np.zeros((t, 0), bool),
+                              stop_point_m=signals.stop_point_m)
+    return Scenario(scenario_id=f"{scenario.scenario_id}-closed", timestamps_s=np.round(DT_S * np.arange(t), 3),
+                    current_index=0, tracks=tracks, sdc_index=0, road_map=scenario.road_map, signals=recorded)
+
+
+def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: RunConfig,
+                    out_dir: str | Path | None = None) -> tuple[EpisodeLog, EgoSetup, ClosedLoopResult]:
+    """One closed-loop episode of ``planner`` on ``scenario`` (module docstring); returns log, ego, row columns.
+
+    Raises:
+        ValueError: the network was rejected, the ego has no route, or the planner's step is not 0.1 s.
+        SumoError: SUMO failed (start, the ego's insertion, a step).
+    """
+    from sim.sumo import SumoError, SumoSimulation, VehicleTypeSpec
+
+    closed: ClosedLoopConfig = config.closed_loop
+    if abs(planner.optimizer.config.dt_s - DT_S) > 1e-9:
+        raise ValueError(f"the closed loop steps {DT_S} s, the planner {planner.optimizer.config.dt_s} s")
+    ego = setup_ego(scenario, config.open_loop)
+    first = config.open_loop.start_step
+    num_steps = closed.max_steps + 1
+    choice = choose_hidden_agents(scenario, ego, seed, config.hidden, first, num_steps)
+    work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="riskmap-closed-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        net, map_scenario, offsets = scene_network(scenario, work / "net")
+        rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 1])
+        warmup_steps = round(closed.demand_warmup_s / DT_S) if closed.traffic == "demand" else 0
+        # The lights show at episode step i what they showed at scene step first + i (see _recorded_map).
+        shift_s = first * DT_S - warmup_steps * DT_S
+        offsets = {tl: v + shift_s for tl, v in offsets.items()}
+        fcd = work / "fcd.xml"
+        args = ["--collision.check-junctions", "true", "--collision.mingap-factor", "0"]
+        if closed.write_outputs and out_dir is not None:
+            args += ["--fcd-output", str(fcd), "--fcd-output.geo", "false"]
+        with SumoSimulation(net, step_length_s=DT_S, seed=sumo_seed(scenario.scenario_id, seed),
+                            extra_args=args) as sim:
+            from sim.corpus import install_signal_programs
+
+            signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
+            log, extras = _drive(sim, scenario, planner, seed, config, ego, choice, first, num_steps, warmup_steps,
+                                 rng, VehicleTypeSpec, SumoError)
+        extras["signals"] = json.dumps(signal_info, sort_keys=True)
+        if closed.write_outputs and out_dir is not None:
+            _write_replay(work, net, fcd, num_steps + warmup_steps)
+    finally:
+        if out_dir is None:
+            shutil.rmtree(work, ignore_errors=True)
+    return log, ego, ClosedLoopResult(extras)
+
+
+def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, config: RunConfig, ego: EgoSetup,
+           choice: HiddenChoice, first: int, num_steps: int, warmup_steps: int, rng: np.random.Generator,
+           vehicle_type: Any, sumo_error: type[Exception]) -> tuple[EpisodeLog, dict[str, Any]]:
+    """Set up traffic, ego and hidden agents in a running simulation; then the loop. Returns log and row columns."""
+    closed: ClosedLoopConfig = config.closed_loop
+    fov: FovConfig = config.fov
+    tracks = scenario.tracks
+    matcher = _RouteMatcher(sim, math.radians(60.0))
+    tolerance_rad = math.radians(closed.heading_tolerance_deg)
+    sim.add_vehicle_type(vehicle_type("logged", sigma=closed.sigma, speed_dev=closed.speed_dev))
+    sim.add_vehicle_type(vehicle_type("ego", sigma=0.0, speed_dev=0.0))
+    vehicles: dict[str, _Vehicle] = {}
+
+    # 1. Background traffic.
+    last_step = min(first + num_steps, scenario.num_steps)
+    if closed.traffic == "log":
+        for a in range(tracks.num_agents):
+            if a == ego.ego_index or tracks.object_type[a] != int(ObjectType.VEHICLE):
+                continue
+            valid = np.flatnonzero(tracks.valid[a, first:last_step])
+            if not valid.size:
+                continue
+            vid = f"v{int(tracks.ids[a])}"
+            vehicles[vid] = _Vehicle(vid, int(tracks.ids[a]), "log", float(max(tracks.length_m[a, first + valid[0]], 1.0)),
+                                     float(max(tracks.width_m[a, first + valid[0]], 0.5)), insert_step=int(valid[0]),
+                                     hidden=a in ego.hidden_indices)
+    else:
+        from sim.demand import schedule_departures, vehicle_types
+
+        routes = sim.enumerate_routes()
+        types = vehicle_types(closed.demand, rng)
+        for spec in types:
+            sim.add_vehicle_type(spec)
+        lane_counts = {r.edges[0]: sim.edge_lane_count(r.edges[0]) for r in routes}
+        departures, _ = schedule_departures(routes, lane_counts, closed.demand, (warmup_steps + num_steps) * DT_S, rng)
+        for k, route in enumerate(routes):
+            sim.add_route(f"r{k}", route.edges)
+        for k, (depart_s, route, vtype) in enumerate(departures):
+            sim.schedule_vehicle(f"d{k}", f"r{route}", depart_s, types[vtype].type_id)
+            vehicles[f"d{k}"] = _Vehicle(f"d{k}", DEMAND_ID_BASE + k, "demand", types[vtype].length_m,
+                                         types[vtype].width_m, status="inserted")
+        for _ in range(warmup_steps):
+            sim.step()
+    for agent in choice.agents:
+        vid = f"h{agent.agent_id - HIDDEN_ID_BASE}"
+        vehicles[vid] = _Vehicle(vid, agent.agent_id, "hidden", agent.length_m, agent.width_m,
+                                 insert_step=agent.first_step, trajectory=agent, hidden=True)
+
+    # 2. The ego at its logged start state, on the route of its reference path.
+    ego_xy0, ego_yaw0 = ego.path.pose_at(0.0)
+    ego_size = tracks.box_size_m(first)[ego.ego_index]
+    ego_route = matcher.route(*_ego_route_trajectory(scenario, ego, first), float(ego_size[0]))
+    if not ego_route:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: no SUMO route under the ego's path")
+    if closed.traffic == "demand":  # clear the ego's start from demand vehicles
+        states = sim.vehicle_states()
+        near = np.linalg.norm(states["xy_m"] - ego_xy0, axis=1) < float(ego_size[0]) + 6.0
+        for vid in states["ids"][near]:
+            sim.remove_vehicle(str(vid))
+            vehicles[str(vid)].status, vehicles[str(vid)].reason = "removed", "at the ego's start"
+    sim.place_vehicle(EGO_ID, ego_route, ego_xy0, float(ego_yaw0), float(tracks.speed_mps[ego.ego_index, first]),
+                      float(ego_size[0]), float(ego_size[1]), "ego", external_control=True)
+
+    def insert_logged(vehicle: _Vehicle, window_step: int) -> None:
+        a = int(np.flatnonzero(tracks.ids == vehicle.agent_id)[0])
+        steps = np.arange(first + window_step, last_step)
+        steps = steps[tracks.valid[a, steps]]
+        route = matcher.route(tracks.xy_m[a, steps], tracks.yaw_rad[a, steps], vehicle.length_m)
+        if not route:
+            vehicle.status, vehicle.reason = "rejected", "no lane under its logged trajectory along its heading"
+            return
+        step = first + window_step
+        vehicle.target = (tracks.xy_m[a, step].copy(), float(tracks.yaw_rad[a, step]))
+        try:
+            sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
+                              float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m, "logged")
+            vehicle.status = "placed"
+        except sumo_error as error:
+            vehicle.status, vehicle.reason = "rejected", str(error)
+
+    def insert_hidden(vehicle: _Vehicle, window_step: int, ego_pose: tuple[np.ndarray, float],
+                      world: WorldState) -> None:
+        """Place a hidden agent at the first step from ``window_step`` on where the ego cannot see it."""
+        agent = vehicle.trajectory
+        if agent is None:
+            return
+        for k in range(window_step, agent.valid.shape[0]):
+            if not agent.valid[k]:
+                continue
+            box = np.array([[*agent.xy_m[k], agent.yaw_rad[k], agent.length_m, agent.width_m]])
+            boxes = np.concatenate([world.boxes, box])
+            seen = visibility_from_pose(ego_pose[0], ego_pose[1], boxes, np.concatenate([world.valid, [True]]),
+                                        scenario.road_map.occluders, fov)
+            if seen.visible[-1]:
+                continue
+            route = matcher.route(agent.xy_m[k:][agent.valid[k:]], agent.yaw_rad[k:][agent.valid[k:]], agent.length_m)
+            if not route:
+                vehicle.status, vehicle.reason = "rejected", "no lane under its trajectory along its heading"
+                return
+            speed = float(np.linalg.norm(agent.vel_mps[k]))
+            try:
+                sim.place_vehicle(vehicle.sumo_id, route, agent.xy_m[k], float(agent.yaw_rad[k]), speed,
+                                  agent.length_m, agent.width_m, "logged",
+                                  external_control=closed.hidden_motion == "trajectory")
+            except sumo_error as error:
+                vehicle.status, vehicle.reason = "rejected", str(error)
+                return
+            vehicle.status, vehicle.insert_step = "placed", k
+            vehicle.target = (agent.xy_m[k].copy(), float(agent.yaw_rad[k]))
+            return
+        vehicle.status, vehicle.reason = "rejected", "visible from the ego at every step of its trajectory"
+
+    def check_placements(step: int, states: dict[str, np.ndarray], index: dict[str, int]) -> None:
+        """Step 6: a vehicle placed this step is on its pose, else re-placed once, else removed."""
+        for vehicle in vehicles.values():
+            if vehicle.insert_step != step or vehicle.status not in ("placed", "replaced") or vehicle.target is None:
+                continue
+            error = _placement_error(sim, states, index, vehicle.sumo_id, *vehicle.target)
+            if error is not None and error[0] <= closed.placement_tolerance_m and error[1] <= tolerance_rad:
+                continue
+            what = "not inserted" if error is None else f"{error[0]:.2f} m, {math.degrees(error[1]):.0f} deg off"
+            if vehicle.status == "placed" and error is not None:
+                sim.move_vehicle(vehicle.sumo_id, vehicle.target[0], vehicle.target[1], vehicle.length_m,
+                                 float(states["speed_mps"][index[vehicle.sumo_id]]))
+                vehicle.status, vehicle.reason, vehicle.insert_step = "replaced", f"first placement {what}", step + 1
+                continue
+            if error is not None:
+                sim.remove_vehicle(vehicle.sumo_id)
+            vehicle.status, vehicle.reason = "rejected", f"{vehicle.reason}; {what}".lstrip("; ")
+
+    for vehicle in vehicles.values():
+        if vehicle.kind == "log" and vehicle.insert_step == 0:
+            insert_logged(vehicle, 0)
+    sim.subscribe_vehicles()
+    sim.step()
+    return _loop(sim, scenario, planner, seed, config, ego, choice, first, num_steps, vehicles, insert_logged,
+                 insert_hidden, check_placements, ego_route)
+
+
+def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, config: RunConfig, ego: EgoSetup,
+          choice: HiddenChoice, first: int, num_steps: int, vehicles: dict[str, _Vehicle], insert_logged: Any,
+          insert_hidden: Any, check_placements: Any, ego_route: tuple[str, ...]) -> tuple[EpisodeLog, dict[str, Any]]:
+    """The closed loop proper: observe -> estimate risk -> plan -> act -> step -> record."""
+    from results.metrics import ttc_oriented_boxes
+
+    closed: ClosedLoopConfig = config.closed_loop
+    tracks = scenario.tracks
+    ego_size = tracks.box_size_m(first)[ego.ego_index]
+    ego_length, ego_width = float(ego_size[0]), float(ego_size[1])
+    task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
+                   goal_s_m=ego.path.length_m - config.open_loop.path_extension_m, road_map=scenario.road_map)
+    planner.reset()
+    order = list(vehicles)  # agent rows of the log
+    row_of = {vid: r for r, vid in enumerate(order)}
+    a = len(order)
+    xy = np.zeros((a, num_steps, 2))
+    yaw = np.zeros((a, num_steps))
+    vel = np.zeros((a, num_steps, 2))
+    valid = np.zeros((a, num_steps), bool)
+    visible = np.zeros((a, num_steps), bool)
+    ego_xy = np.zeros((num_steps, 2))
+    ego_yaw = np.zeros(num_steps)
+    ego_vel = np.zeros((num_steps, 2))
+    ego_s = np.zeros(num_steps)
+    planner_ok = np.ones(num_steps, bool)
+    solve_time_s = np.full(num_steps, np.nan)
+    fov_distance = np.zeros((num_steps, config.fov.num_rays))
+    sumo_collisions: list[dict[str, Any]] = []
+    teleports: list[str] = []
+    odometer0 = sim.odometer_m(EGO_ID) if sim.has_vehicle(EGO_ID) else 0.0
+    end, t = END_TIME, num_steps
+    check_placements(0, *_states(sim))
+    for i in range(num_steps):
+        # observe: every vehicle's box from SUMO (front bumper -> centre in sim.sumo), what the ego sees.
+        states, index = _states(sim)
+        if EGO_ID not in index:
+            if i == 0:
+                raise ValueError(f"scenario {scenario.scenario_id!r}: SUMO did not insert the ego")
+            end, t = END_ROUTE, i
+            break
+        e = index[EGO_ID]
+        ego_xy[i], ego_yaw[i], ego_vel[i] = states["xy_m"][e], states["yaw_rad"][e], states["vel_mps"][e]
+        ego_s[i] = sim.odometer_m(EGO_ID) - odometer0
+        others = [vid for vid in states["ids"] if vid in row_of]
+        rows = np.array([row_of[v] for v in others], np.int64)
+        cols = np.array([index[v] for v in others], np.int64)
+        xy[rows, i], yaw[rows, i], vel[rows, i] = states["xy_m"][cols], states["yaw_rad"][cols], states["vel_mps"][cols]
+        valid[rows, i] = True
+        boxes = np.column_stack([states["xy_m"][cols], states["yaw_rad"][cols], states["length_m"][cols],
+                                 states["width_m"][cols]]).reshape(-1, 5)
+        world = WorldState(step=i, t_s=i * DT_S, agent_ids=np.array([vehicles[v].agent_id for v in others], np.int64),
+                           boxes=boxes, vel_mps=states["vel_mps"][cols].reshape(-1, 2), valid=np.ones(len(others), bool))
+        state = EgoState(xy_m=ego_xy[i], yaw_rad=float(ego_yaw[i]), s_m=float(ego_s[i]),
+                         speed_mps=float(states["speed_mps"][e]), length_m=ego_length, width_m=ego_width)
+        planner_input, seen = perceive(world, state, task, config.fov, planner.horizon_steps, DT_S)
+        visible[rows, i] = seen.visible
+        fov_distance[i] = seen.ray_distance_m
+        # end conditions: a collision (SUMO's or box overlap), the goal, the time limit.
+        _, touching = ttc_oriented_boxes(boxes[:, :2] - ego_xy[i], np.zeros((len(others), 2)),
+                                         np.full(len(others), ego_yaw[i]), boxes[:, 2],
+                                         np.broadcast_to([ego_length, ego_width], (len(others), 2)), boxes[:, 3:5])
+        overlap = bool(np.any(touching))
+        ego_hit = any(EGO_ID in (c["collider"], c["victim"]) for c in sumo_collisions if c["step"] == i)
+        if closed.end_on_collision and (overlap or ego_hit):
+            end, t = END_COLLISION, i + 1
+            break
+        if ego_s[i] >= task.goal_s_m:
+            end, t = END_GOAL, i + 1
+            break
+        if i == num_steps - 1:
+            break
+        # estimate risk, then plan.
+        plan = planner.plan(planner.estimate_risk(planner_input))
+        planner_ok[i], solve_time_s[i] = plan.ok, plan.solve_time_s
+        # act: the ego's speed for the next step; hidden agents and logged arrivals enter unseen.
+        sim.set_speed(EGO_ID, float(max(plan.v_mps[0], 0.0)))
+        for vehicle in vehicles.values():
+            if vehicle.status != "pending" or vehicle.insert_step > i + 1:
+                continue
+            if vehicle.kind == "log":
+                insert_logged(vehicle, i + 1)
+            elif vehicle.kind == "hidden":
+                insert_hidden(vehicle, i + 1, (ego_xy[i], float(ego_yaw[i])), world)
+        _follow_trajectories(sim, vehicles, index, i + 1, closed.hidden_motion)
+        # step.
+        sim.step()
+        # record what SUMO reports about the step.
+        sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in sim.collisions()]
+        teleports += list(sim.teleported_ids())
+        check_placements(i + 1, *_states(sim))
+
+    t = max(t, 2)
+    sl = slice(0, t)
+    hidden_rows = np.array([vehicles[v].hidden for v in order], bool)
+    sizes = np.array([[vehicles[v].length_m, vehicles[v].width_m] for v in order]).reshape(-1, 2)
+    ids = np.array([vehicles[v].agent_id for v in order], np.int64)
+    recorded = _recorded_scene(scenario, first, t, ego_xy[sl], ego_yaw[sl], ego_vel[sl], np.array([ego_length, ego_width]),
+                               ids, xy[:, sl], yaw[:, sl], vel[:, sl], sizes[:, 0], sizes[:, 1], valid[:, sl])
+    truth = ground_truth_risk(recorded, 0, None, config.open_loop.risk)
+    elapsed = DT_S * np.arange(t)
+    log = EpisodeLog(
+        scenario_id=scenario.scenario_id, method=planner.name, protocol=PROTOCOL, seed=seed, t_s=elapsed,
+        ego_xy_m=ego_xy[sl], ego_yaw_rad=ego_yaw[sl], ego_vel_mps=ego_vel[sl], ego_s_m=ego_s[sl],
+        ego_length_m=ego_length, ego_width_m=ego_width, goal_s_m=task.goal_s_m, agent_ids=ids,
+        agent_xy_m=np.where(valid[:, sl, None], xy[:, sl], 0.0), agent_yaw_rad=yaw[:, sl],
+        agent_vel_mps=vel[:, sl], agent_length_m=sizes[:, 0], agent_width_m=sizes[:, 1], agent_valid=valid[:, sl],
+        agent_visible=visible[:, sl], agent_hidden=hidden_rows, planner_ok=planner_ok[sl],
+        solve_time_s=solve_time_s[sl], risk_at_ego=truth.risk_at(ego_xy[sl], elapsed),
+        risk_static_at_ego=truth.static_at(ego_xy[sl]))
+    first_visible = first_visible_s(log)
+    ego_collisions = [c for c in sumo_collisions if EGO_ID in (c["collider"], c["victim"])]
+    placements = [{"id": v.agent_id, "kind": v.kind, "status": v.status, "reason": v.reason,
+                   "insert_step": v.insert_step} for v in vehicles.values() if v.status not in ("pending", "inserted")]
+    extras = {
+        "end_reason": end, "sumo_seed": sumo_seed(scenario.scenario_id, seed), "traffic": closed.traffic,
+        "hidden_generator": choice.generator,
+        "hidden_agents_inserted": int(sum(v.hidden and v.status in INSERTED for v in vehicles.values())),
+        "hidden_agents_json": json.dumps([{"id": v.agent_id, "kind": v.kind, "status": v.status,
+                                           "insert_t_s": round(v.insert_step * DT_S, 3), "reason": v.reason}
+                                          for v in vehicles.values() if v.hidden]),
+        "hidden_first_visible_json": json.dumps(first_visible, sort_keys=True),
+        "sumo_collisions": len(ego_collisions), "sumo_collisions_all": len(sumo_collisions),
+        "sumo_collisions_json": json.dumps(ego_collisions), "teleports": len(teleports),
+        "vehicles_rejected": int(sum(v.status == "rejected" for v in vehicles.values())),
+        "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
+        "placements_json": json.dumps(placements), "ego_route": " ".join(ego_route),
+        "_fov_distance_m": fov_distance[sl], "_truth": truth,
+    }
+    return log, extras
+
+
+def _states(sim: SumoSimulation) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    states = sim.subscribed_states()
+    return states, {str(v): k for k, v in enumerate(states["ids"])}
+
+
+def _follow_trajectories(sim: SumoSimulation, vehicles: dict[str, _Vehicle], index: dict[str, int], step: int,
+                         motion: str) -> None:
+    """Generated agents in ``trajectory`` motion: put each on its pose of ``step``; past its end, hand it to SUMO."""
+    if motion != "trajectory":
+        return
+    for vehicle in vehicles.values():
+        agent = vehicle.trajectory
+        if agent is None or vehicle.status not in INSERTED or vehicle.sumo_id not in index:
+            continue
+        if vehicle.insert_step >= step:
+            continue  # placed this step already
+        if step < agent.valid.shape[0] and agent.valid[step]:
+            sim.move_vehicle(vehicle.sumo_id, agent.xy_m[step], float(agent.yaw_rad[step]), agent.length_m,
+                             float(np.linalg.norm(agent.vel_mps[step])))
+        elif vehicle.status != "released":
+            sim.release_vehicle(vehicle.sumo_id)
+            vehicle.status = "released"
+
+
+def _write_replay(work: Path, net: SumoNet, fcd: Path, num_steps: int) -> None:
+    """A ``.sumocfg`` that replays the episode's FCD in sumo-gui (SUMO's ``fcd-replay`` device)."""
+    if not fcd.is_file() or net.net_path is None:
+        return
+    net_file = Path("net") / net.net_path.name
+    (work / "replay.sumocfg").write_text(
+        '<?xml version="1.0" encoding="UTF-8"?>\n<configuration>\n'
+        f'    <input>\n        <net-file value="{net_file}"/>\n    </input>\n'
+        f'    <time>\n        <step-length value="{DT_S:g}"/>\n        <end value="{num_steps * DT_S + 1:g}"/>\n'
+        '    </time>\n'
+        f'    <fcd_replay_device>\n        <device.fcd-replay.files value="{fcd.name}"/>\n'
+        '    </fcd_replay_device>\n</configuration>\n')
+
+
+def write_episode_arrays(path: Path, log: EpisodeLog, extras: dict[str, Any], fov: FovConfig) -> None:
+    """``episode.npz``: the log, the FOV ray distances and the ground-truth field, for ``riskmap animate``."""
+    truth = extras.get("_truth")
+    arrays: dict[str, Any] = {name: getattr(log, name) for name in (
+        "t_s", "ego_xy_m", "ego_yaw_rad", "ego_s_m", "agent_ids", "agent_xy_m", "agent_yaw_rad", "agent_length_m",
+        "agent_width_m", "agent_valid", "agent_visible", "agent_hidden", "risk_at_ego")}
+    arrays.update(ego_size_m=np.array([log.ego_length_m, log.ego_width_m]),
+                  fov_distance_m=extras["_fov_distance_m"], fov_range_m=np.array(fov.range_m),
+                  fov_rad=np.array(fov.fov_rad),
+                  fov_num_rays=np.array(fov.num_rays), protocol=np.array(log.protocol), method=np.array(log.method))
+    if truth is not None:
+        field = truth.time_indexed
+        arrays.update(risk_field_u8=np.round(np.clip(field.values, 0, 1) * 255).astype(np.uint8),
+                      risk_times_s=field.times_s,
+                      risk_grid=np.array([field.grid.origin_xy_m[0], field.grid.origin_xy_m[1], field.grid.resolution_m]))
+    np.savez_compressed(path, **arrays)
+
+
+def closed_loop_seed_drives(config: RunConfig) -> tuple[str, ...]:
+    """What a seed drives in the closed loop: SUMO's traffic (always), and any generated hidden agents."""
+    from sim.hidden_agents import seed_drives
+
+    closed: ClosedLoopConfig = config.closed_loop
+    random_traffic = closed.traffic == "demand" or closed.sigma > 0 or closed.speed_dev > 0
+    return (*(("SUMO traffic (--seed)",) if random_traffic else ()), *seed_drives(config.hidden))
+
+
+@register_protocol(PROTOCOL, aliases=("closed",), description="SUMO closed loop (libsumo): reactive traffic, hidden "
+                                                                "agents inserted unseen, the method drives the ego",
+                   seed_drives=closed_loop_seed_drives, writes_outputs=True)
+def closed_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: RunConfig,
+                        out_dir: str | Path | None = None) -> tuple[EpisodeLog, EgoSetup, dict[str, Any]]:
+    """A runner episode under the closed-loop protocol; ``out_dir`` receives FCD, replay config and arrays."""
+    log, ego, result = run_closed_loop(scenario, planner, seed, config, out_dir)
+    row = dict(result.row)
+    if out_dir is not None and config.closed_loop.write_outputs:
+        write_episode_arrays(Path(out_dir) / "episode.npz", log, row, config.fov)
+    return log, ego, {k: v for k, v in row.items() if not k.startswith("_")}
+

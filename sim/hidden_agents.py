@@ -1,0 +1,162 @@
+"""Which hidden agents an episode gets: ONE seeded choice that both protocols use.
+
+``choose_hidden_agents(scenario, ego, seed, config)`` draws the episode's generated hidden agents
+(occluded initial states and their futures, from a generator of ``scenarios.generators``) from
+``seed``. The open loop replays them as extra agents (``with_hidden_tracks``); the closed loop
+inserts them into SUMO where the ego cannot see them. Because both call this one function with the
+same (scene, ego, seed, config), an open and a closed episode of one key share their hidden agents.
+
+With ``generator="none"`` no agent is generated: the scene's logged occluded agents (the ego
+set-up's ``hidden_indices``) are the hidden agents, and in the log replay the seed then drives
+nothing (``seed_drives``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from scenarios.model import ObjectType, Scenario, Tracks
+
+if TYPE_CHECKING:
+    from sim.open_loop import EgoSetup
+
+NO_GENERATOR = "none"
+HIDDEN_ID_BASE = 2_000_000
+"""Generated hidden agent k gets track id ``HIDDEN_ID_BASE + k`` (WOMD ids are far below)."""
+
+
+@dataclass(frozen=True)
+class HiddenAgentsConfig:
+    """The generated hidden agents of every episode (shared by all protocols).
+
+    Attributes:
+        generator: a generator of ``scenarios.generators`` (``rule``, ``log``, ``diffusion``...) or
+            ``none`` (only the scene's logged hidden agents).
+        num_agents: agents drawn per episode (fewer when the scene has fewer occluded lane segments).
+    """
+
+    generator: str = NO_GENERATOR
+    num_agents: int = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.generator, str) or not self.generator:
+            raise ValueError(f"HiddenAgentsConfig.generator: expected a name, got {self.generator!r}")
+        if isinstance(self.num_agents, bool) or not isinstance(self.num_agents, int) or self.num_agents < 1:
+            raise ValueError(f"HiddenAgentsConfig.num_agents: expected an int >= 1, got {self.num_agents!r}")
+
+    @property
+    def generates(self) -> bool:
+        return self.generator != NO_GENERATOR
+
+
+@dataclass(frozen=True, eq=False)
+class GeneratedAgent:
+    """One generated hidden agent over the episode window (T steps of the scene from its first step).
+
+    Attributes:
+        agent_id: int, its track id (``HIDDEN_ID_BASE + k``).
+        source: the generator's name.
+        xy_m: (T, 2) float64 [m] box centre; ``yaw_rad`` (T,) [rad] CCW; ``vel_mps`` (T, 2) [m/s].
+        valid: (T,) bool, where the trajectory is defined (from its first step on).
+        length_m, width_m: [m] its box.
+    """
+
+    agent_id: int
+    source: str
+    xy_m: np.ndarray
+    yaw_rad: np.ndarray
+    vel_mps: np.ndarray
+    valid: np.ndarray
+    length_m: float = 4.5
+    width_m: float = 1.9
+
+    def __post_init__(self) -> None:
+        t = np.shape(self.valid)[0]
+        for name, shape in (("xy_m", (t, 2)), ("yaw_rad", (t,)), ("vel_mps", (t, 2))):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"hidden agent {self.agent_id}: {name} expected {shape}, "
+                                 f"got {np.shape(getattr(self, name))}")
+        if not np.any(self.valid):
+            raise ValueError(f"hidden agent {self.agent_id}: no valid step")
+        if not (self.length_m > 0 and self.width_m > 0):
+            raise ValueError(f"hidden agent {self.agent_id}: box {self.length_m} x {self.width_m} m")
+
+    @property
+    def first_step(self) -> int:
+        """Index into the window of its first valid step."""
+        return int(np.flatnonzero(self.valid)[0])
+
+
+@dataclass(frozen=True)
+class HiddenChoice:
+    """An episode's hidden agents: the generated ones and what drew them."""
+
+    generator: str
+    seed: int
+    agents: tuple[GeneratedAgent, ...] = field(default_factory=tuple)
+
+
+def seed_drives(config: HiddenAgentsConfig) -> tuple[str, ...]:
+    """What an episode seed drives through the hidden-agent choice (empty: nothing)."""
+    return (f"hidden-agent samples ({config.generator})",) if config.generates else ()
+
+
+def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: HiddenAgentsConfig,
+                         first_step: int, num_steps: int) -> HiddenChoice:
+    """The episode's generated hidden agents, drawn from ``seed`` (the same in every protocol).
+
+    Args:
+        scenario: the scene.
+        ego: its ego set-up (the agents are hidden from this ego).
+        seed: the episode seed; the draw is ``np.random.default_rng([seed, crc32(scene id)])``.
+        config: generator and number of agents.
+        first_step: scene step the episode window starts at.
+        num_steps: T, steps of the window.
+    """
+    if not config.generates:
+        return HiddenChoice(NO_GENERATOR, int(seed))
+    from sim.hidden_generation import generate_hidden_agents
+
+    agents = generate_hidden_agents(scenario, ego, seed, config, first_step, num_steps)
+    return HiddenChoice(config.generator, int(seed), tuple(agents))
+
+
+def with_hidden_tracks(scenario: Scenario, choice: HiddenChoice, first_step: int) -> Scenario:
+    """The scene with the generated agents appended as vehicle tracks (their window placed from ``first_step``)."""
+    if not choice.agents:
+        return scenario
+    tracks = scenario.tracks
+    t = tracks.num_steps
+    n = len(choice.agents)
+    xy = np.zeros((n, t, 2))
+    yaw = np.zeros((n, t))
+    vel = np.zeros((n, t, 2))
+    valid = np.zeros((n, t), bool)
+    length = np.zeros((n, t))
+    width = np.zeros((n, t))
+    for k, agent in enumerate(choice.agents):
+        window = min(agent.valid.shape[0], t - first_step)
+        sl = slice(first_step, first_step + window)
+        xy[k, sl], yaw[k, sl], vel[k, sl] = agent.xy_m[:window], agent.yaw_rad[:window], agent.vel_mps[:window]
+        valid[k, sl] = agent.valid[:window]
+        length[k], width[k] = agent.length_m, agent.width_m
+    extra = Tracks(ids=np.array([a.agent_id for a in choice.agents], np.int64),
+                   object_type=np.full(n, int(ObjectType.VEHICLE), np.int8), xy_m=xy, z_m=np.zeros((n, t)),
+                   yaw_rad=yaw, vel_mps=vel, length_m=length, width_m=width, height_m=np.full((n, t), 1.5),
+                   valid=valid)
+    merged = Tracks(**{name: np.concatenate([getattr(tracks, name), getattr(extra, name)])
+                       for name in ("ids", "object_type", "xy_m", "z_m", "yaw_rad", "vel_mps", "length_m",
+                                    "width_m", "height_m", "valid")})
+    return scenario.replace(tracks=merged)
+
+
+def first_visible_s(log: Any) -> dict[str, float | None]:
+    """Per hidden agent of an ``EpisodeLog`` (by id): [s] the first step time the ego saw it, None if never."""
+    out: dict[str, float | None] = {}
+    for row in np.flatnonzero(log.agent_hidden):
+        seen = np.flatnonzero(log.agent_visible[row])
+        out[str(int(log.agent_ids[row]))] = round(float(log.t_s[seen[0]] - log.t_s[0]), 3) if seen.size else None
+    return out
