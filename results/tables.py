@@ -112,9 +112,10 @@ def upgrade_legacy_columns(episodes: Any) -> Any:
 
 
 def table_one(episodes: Any, ttc_cap_s: float) -> Any:
-    """Table I: per method, the mean over scenes of each metric (seeds averaged first), with a 95 % CI.
+    """Table I: per (protocol, method), the mean over scenes of each metric (seeds averaged first), with a 95 % CI.
 
-    Columns per method row: ``episodes``, ``failed``, ``scenes``; per headline metric its mean,
+    Rows are sorted by protocol, then method (rows without a protocol column count as ``open_loop``).
+    Columns per row: ``protocol``, ``method``, ``episodes``, ``failed``, ``scenes``; per headline metric its mean,
     ``<metric>_ci_low`` / ``_ci_high``, ``paper_<metric>`` and ``<metric>_scenes`` (scenes with a
     value); ``ttc_min_none`` / ``ttc_min_capped`` (episodes without a finite TTC_min / entering at
     the cap), ``ttc_avg_none`` (episodes without a finite TTC at or below the cap); the
@@ -130,9 +131,11 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
         raise ValueError(f"ttc_cap_s: expected a finite positive cap, got {ttc_cap_s}")
     episodes = upgrade_legacy_columns(episodes)
     rows = []
-    for method, group in episodes.groupby("method", sort=True):
+    if "protocol" not in episodes:
+        episodes = episodes.assign(protocol="open_loop")
+    for (protocol, method), group in episodes.groupby(["protocol", "method"], sort=True):
         ok = group[group["status"] == "ok"]
-        row: dict[str, Any] = {"method": method, "episodes": len(group),
+        row: dict[str, Any] = {"protocol": protocol, "method": method, "episodes": len(group),
                                "failed": int((group["status"] != "ok").sum()),
                                "scenes": int(ok["scenario_id"].nunique())}
         for column in TABLE_I_COLUMNS:
@@ -157,18 +160,25 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
     return pd.DataFrame(rows)
 
 
+def _short_protocol(protocol: Any) -> str:
+    return str(protocol).removesuffix("_loop")
+
+
 def _per_method(table: Any, text: Any) -> str:
-    return ", ".join(f"{row['method']} {text(row)}" for _, row in table.iterrows())
+    """``method value, ...``; ``method/protocol value`` when the table holds several protocols."""
+    several = "protocol" in table and table["protocol"].nunique() > 1
+    return ", ".join(f"{row['method']}{'/' + _short_protocol(row['protocol']) if several else ''} {text(row)}"
+                     for _, row in table.iterrows())
 
 
 def format_table_one(table: Any, ttc_cap_s: float) -> str:
     """Table I as text: ours (mean [95% CI]) beside the paper's value, and a footer stating every rule."""
     if len(table) == 0:
         return "no episodes"
-    header = (f"{'method':<8} {'n':>4} {'fail':>4} " + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS)
-              + f" {'collisions':>11}")
-    lines = [header, f"{'':<8} {'':>4} {'':>4} " + " ".join(f"{'ours [95% CI] | paper':>27}" for _ in TABLE_I_COLUMNS)
-             + f" {'(at fault)':>11}"]
+    header = (f"{'protocol':<8} {'method':<8} {'n':>4} {'fail':>4} "
+              + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS) + f" {'collisions':>11}")
+    lines = [header, f"{'':<8} {'':<8} {'':>4} {'':>4} "
+             + " ".join(f"{'ours [95% CI] | paper':>27}" for _ in TABLE_I_COLUMNS) + f" {'(at fault)':>11}"]
     for _, row in table.iterrows():
         cells = []
         for c in TABLE_I_COLUMNS:
@@ -176,11 +186,12 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
             paper_text = "-" if np.isnan(paper) else f"{paper:.2f}"
             cells.append(f"{row[c]:6.2f} [{row[f'{c}_ci_low']:5.2f},{row[f'{c}_ci_high']:6.2f}] | {paper_text:>5}")
         collisions = f"{row.get('collision', np.nan):.0f} ({row.get('collision_at_fault', np.nan):.0f})"
-        lines.append(f"{row['method']:<8} {row['episodes']:>4} {row['failed']:>4} "
+        protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
+        lines.append(f"{protocol:<8} {row['method']:<8} {row['episodes']:>4} {row['failed']:>4} "
                      + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
     cap = f"{ttc_cap_s:g} s"
     lines.append("Means over scenes (seeds of a scene averaged first), 95% CI: percentile bootstrap over scenes; "
-                 "paper: WOMD, 100 validation scenes.")
+                 "paper: WOMD, 100 validation scenes, open loop (its numbers stand beside both protocols' rows).")
     ok = table["episodes"] - table["failed"]
     lines.append(
         "TTC_min: per episode the minimum finite TTC over steps and agents. Cap rule: an episode with no finite "

@@ -201,7 +201,8 @@ class _RouteMatcher:
                 link = self.internal.get(lane_id)
                 if link is None:
                     continue
-                names = [link[0].rsplit("_", 1)[0], link[1].rsplit("_", 1)[0]]
+                incoming, outgoing = link[0].rsplit("_", 1)[0], link[1].rsplit("_", 1)[0]
+                names = [outgoing] if edges and edges[-1] == outgoing else [incoming, outgoing]
             else:
                 names = [edge]
             for name in names:
@@ -330,6 +331,8 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
         offsets = {tl: v + shift_s for tl, v in offsets.items()}
         fcd = work / "fcd.xml"
         args = ["--collision.check-junctions", "true", "--collision.mingap-factor", "0"]
+        if closed.traffic == "log":  # logged queues stand closer than SUMO's insertion gaps
+            args += ["--insertion-checks", "none"]
         if closed.write_outputs and out_dir is not None:
             args += ["--fcd-output", str(fcd), "--fcd-output.geo", "false"]
         with SumoSimulation(net, step_length_s=DT_S, seed=sumo_seed(scenario.scenario_id, seed),
@@ -341,7 +344,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
                                  rng, VehicleTypeSpec, SumoError)
         extras["signals"] = json.dumps(signal_info, sort_keys=True)
         if closed.write_outputs and out_dir is not None:
-            _write_replay(work, net, fcd, num_steps + warmup_steps)
+            _write_replay(work, net, fcd, num_steps + warmup_steps, extras["_sizes"])
     finally:
         if out_dir is None:
             shutil.rmtree(work, ignore_errors=True)
@@ -474,8 +477,10 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
                                  float(states["speed_mps"][index[vehicle.sumo_id]]))
                 vehicle.status, vehicle.reason, vehicle.insert_step = "replaced", f"first placement {what}", step + 1
                 continue
-            if error is not None:
-                sim.remove_vehicle(vehicle.sumo_id)
+            try:
+                sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
+            except sumo_error:
+                pass  # it left already
             vehicle.status, vehicle.reason = "rejected", f"{vehicle.reason}; {what}".lstrip("; ")
 
     for vehicle in vehicles.values():
@@ -615,6 +620,7 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
         "placements_json": json.dumps(placements), "ego_route": " ".join(ego_route),
         "_fov_distance_m": fov_distance[sl], "_truth": truth,
+        "_sizes": {EGO_ID: (ego_length, ego_width), **{v.sumo_id: (v.length_m, v.width_m) for v in vehicles.values()}},
     }
     return log, extras
 
@@ -643,14 +649,28 @@ def _follow_trajectories(sim: SumoSimulation, vehicles: dict[str, _Vehicle], ind
             vehicle.status = "released"
 
 
-def _write_replay(work: Path, net: SumoNet, fcd: Path, num_steps: int) -> None:
-    """A ``.sumocfg`` that replays the episode's FCD in sumo-gui (SUMO's ``fcd-replay`` device)."""
+def _write_replay(work: Path, net: SumoNet, fcd: Path, num_steps: int, sizes: dict[str, tuple[float, float]]) -> None:
+    """A ``.sumocfg`` that replays the episode's FCD in sumo-gui (SUMO's ``fcd-replay`` device).
+
+    The FCD names each vehicle's type (``<type>@<vehicle>`` where a vehicle got its own size);
+    ``vtypes.add.xml`` defines them all with the sizes the episode gave.
+    """
+    import re
+
     if not fcd.is_file() or net.net_path is None:
         return
+    types = sorted(set(re.findall(r' type="([^"]+)"', fcd.read_text())))
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<additional>"]
+    for type_id in types:
+        vehicle = type_id.split("@", 1)[1] if "@" in type_id else ""
+        length, width = sizes.get(vehicle, (4.5, 1.8))
+        lines.append(f'    <vType id="{type_id}" length="{length:.3f}" width="{width:.3f}"/>')
+    (work / "vtypes.add.xml").write_text("\n".join([*lines, "</additional>", ""]))
     net_file = Path("net") / net.net_path.name
     (work / "replay.sumocfg").write_text(
         '<?xml version="1.0" encoding="UTF-8"?>\n<configuration>\n'
-        f'    <input>\n        <net-file value="{net_file}"/>\n    </input>\n'
+        f'    <input>\n        <net-file value="{net_file}"/>\n'
+        '        <additional-files value="vtypes.add.xml"/>\n    </input>\n'
         f'    <time>\n        <step-length value="{DT_S:g}"/>\n        <end value="{num_steps * DT_S + 1:g}"/>\n'
         '    </time>\n'
         f'    <fcd_replay_device>\n        <device.fcd-replay.files value="{fcd.name}"/>\n'

@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import zlib
+
 import numpy as np
 
 from scenarios.model import ObjectType, Scenario, Tracks
@@ -24,6 +26,8 @@ if TYPE_CHECKING:
     from sim.open_loop import EgoSetup
 
 NO_GENERATOR = "none"
+LOGGED_ONLY = (NO_GENERATOR, "log")
+"""Generator names that add no agent: the logged occluded agents are in the scene already."""
 HIDDEN_ID_BASE = 2_000_000
 """Generated hidden agent k gets track id ``HIDDEN_ID_BASE + k`` (WOMD ids are far below)."""
 
@@ -33,23 +37,30 @@ class HiddenAgentsConfig:
     """The generated hidden agents of every episode (shared by all protocols).
 
     Attributes:
-        generator: a generator of ``scenarios.generators`` (``rule``, ``log``, ``diffusion``...) or
-            ``none`` (only the scene's logged hidden agents).
-        num_agents: agents drawn per episode (fewer when the scene has fewer occluded lane segments).
+        generator: a generator of ``scenarios.generators`` (``rule``, ``diffusion``, ...), or ``none``
+            / ``log`` (only the scene's logged hidden agents, which it holds already).
+        num_agents: agents drawn per episode (fewer when the blind zones give fewer).
+        speed_range_mps: [m/s] (v_min, v_max) of the sampled initial speeds
+            (``scenarios.hidden.HiddenAgentConfig``).
     """
 
     generator: str = NO_GENERATOR
     num_agents: int = 1
+    speed_range_mps: tuple[float, float] = (2.0, 12.0)
 
     def __post_init__(self) -> None:
         if not isinstance(self.generator, str) or not self.generator:
             raise ValueError(f"HiddenAgentsConfig.generator: expected a name, got {self.generator!r}")
         if isinstance(self.num_agents, bool) or not isinstance(self.num_agents, int) or self.num_agents < 1:
             raise ValueError(f"HiddenAgentsConfig.num_agents: expected an int >= 1, got {self.num_agents!r}")
+        low, high = self.speed_range_mps
+        if not 0 <= low <= high:
+            raise ValueError(f"HiddenAgentsConfig.speed_range_mps: expected 0 <= v_min <= v_max, got "
+                             f"{self.speed_range_mps!r}")
 
     @property
     def generates(self) -> bool:
-        return self.generator != NO_GENERATOR
+        return self.generator not in LOGGED_ONLY
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,10 +128,32 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
         num_steps: T, steps of the window.
     """
     if not config.generates:
-        return HiddenChoice(NO_GENERATOR, int(seed))
-    from sim.hidden_generation import generate_hidden_agents
+        return HiddenChoice(config.generator, int(seed))
+    from scenarios.generators import make_generator
+    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
 
-    agents = generate_hidden_agents(scenario, ego, seed, config, first_step, num_steps)
+    # 1. Initial states in the ego's blind zones at the window's first step (its logged pose and path).
+    rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 7])
+    horizon_s = (num_steps - 1) * scenario.dt_s
+    sampling = HiddenAgentConfig(agents_per_scene=config.num_agents, speed_range_mps=config.speed_range_mps,
+                                 horizon_s=horizon_s)
+    states = sample_initial_states(scenario, ego.ego_index, first_step, sampling, rng)
+    # 2. Their futures from the generator; one future per agent, drawn by the futures' weights.
+    generator = make_generator(config.generator, horizon_s=horizon_s)
+    agents = []
+    for k, hidden in enumerate(generator.generate(scenario, ego.ego_index, states, 1, rng)):
+        s = int(rng.choice(hidden.num_samples, p=hidden.weights)) if hidden.num_samples > 1 else 0
+        t = num_steps
+        offset = hidden.start_step - first_step
+        xy, yaw, vel, valid = np.zeros((t, 2)), np.zeros(t), np.zeros((t, 2)), np.zeros(t, bool)
+        n = max(0, min(hidden.num_steps, t - offset))
+        xy[offset:offset + n] = hidden.xy_m[s, :n]
+        yaw[offset:offset + n] = hidden.yaw_rad[s, :n]
+        vel[offset:offset + n] = hidden.vel_mps[s, :n]
+        valid[offset:offset + n] = hidden.valid[s, :n]
+        if valid.any():
+            agents.append(GeneratedAgent(HIDDEN_ID_BASE + k, hidden.source, xy, yaw, vel, valid, hidden.length_m,
+                                         hidden.width_m))
     return HiddenChoice(config.generator, int(seed), tuple(agents))
 
 

@@ -169,6 +169,7 @@ class SumoSimulation:
                       "--collision.action", "warn", "--time-to-teleport", "-1", *extra_args]
         self._open = False
         self._subscribing = False
+        self._internal_links: dict[str, tuple[str, str]] | None = None
         self.start()
 
     def start(self) -> None:
@@ -215,7 +216,10 @@ class SumoSimulation:
     def step(self) -> None:
         """Advance one step (and subscribe the vehicles that departed, after ``subscribe_vehicles``)."""
         libsumo = self._check_open()
-        libsumo.simulationStep()
+        try:
+            libsumo.simulationStep()
+        except libsumo.TraCIException as error:
+            raise SumoError(f"SUMO failed a step at {libsumo.simulation.getTime():.1f} s: {error}") from error
         if self._subscribing:
             for vehicle_id in libsumo.simulation.getDepartedIDList():
                 libsumo.vehicle.subscribe(vehicle_id, list(_state_vars(libsumo).values()))
@@ -479,10 +483,13 @@ class SumoSimulation:
     def internal_lane_links(self) -> dict[str, tuple[str, str]]:
         """Internal (junction) lane id -> (incoming normal lane id, outgoing normal lane id).
 
-        Multi-part internal chains map every via lane SUMO reports for the connection.
+        Multi-part internal chains map every via lane SUMO reports for the connection. Read once.
         """
         libsumo = self._check_open()
+        if getattr(self, "_internal_links", None) is not None:
+            return self._internal_links
         out: dict[str, tuple[str, str]] = {}
+        self._internal_links = out
         for edge in libsumo.edge.getIDList():
             if edge.startswith(":"):
                 continue
@@ -513,13 +520,29 @@ class SumoSimulation:
         front, angle = self.frame.womd_box_to_sumo_pose(np.asarray(centre_xy_m, np.float64), float(yaw_rad),
                                                         float(length_m))
         route_id = f"route_{vehicle_id}"
+        speed = max(float(speed_mps), 0.0)
         try:
+            edge, pos, lane = libsumo.simulation.convertRoad(float(front[0]), float(front[1]), False, "passenger")
+            on_first_edge = edge == route_edges[0] and pos >= float(length_m)
+            depart_lane = lane
+            if not on_first_edge:  # inside a junction: depart on the lane its internal lane comes from
+                incoming = self.internal_lane_links().get(f"{edge}_{lane}", (f"{route_edges[0]}_0", ""))[0]
+                depart_lane = int(incoming.rsplit("_", 1)[1]) if incoming.startswith(route_edges[0] + "_") else 0
+            lane_id = f"{route_edges[0]}_{depart_lane}"
+            limit = float(libsumo.lane.getMaxSpeed(lane_id)) * float(libsumo.vehicletype.getSpeedFactor(vtype))
             libsumo.route.add(route_id, list(route_edges))
-            libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart="now", departLane="free",
-                                departPos="base", departSpeed=f"{max(float(speed_mps), 0.0):.4f}")
+            # On a normal edge: depart exactly there; inside a junction: depart on the route's first
+            # edge and move onto the internal lane (moveToXY, keepRoute=1) before the step.
+            libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart="now",
+                                departLane=str(depart_lane),
+                                departPos=f"{pos:.3f}" if on_first_edge else "base",
+                                departSpeed=f"{min(speed, limit) if limit > 0 else speed:.4f}")
+            if speed > limit > 0 or external_control:  # let it keep its speed above the limit
+                libsumo.vehicle.setSpeedFactor(vehicle_id, max(2.0, 1.05 * speed / limit) if limit > 0 else 2.0)
             libsumo.vehicle.setLength(vehicle_id, float(length_m))
             libsumo.vehicle.setWidth(vehicle_id, float(width_m))
-            libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), 1)
+            if not on_first_edge:
+                libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), 1)
             if keep_lane or external_control:
                 libsumo.vehicle.setLaneChangeMode(vehicle_id, 0)
             if external_control:
@@ -550,8 +573,11 @@ class SumoSimulation:
             raise SumoError(f"vehicle {vehicle_id}: {error}") from error
 
     def remove_vehicle(self, vehicle_id: str) -> None:
+        """Take a vehicle out of the network, or out of the insertion queue if it is still waiting."""
         libsumo = self._check_open()
         try:
+            if self._subscribing:  # a removed vehicle that stays subscribed breaks the next step
+                libsumo.vehicle.unsubscribe(vehicle_id)
             libsumo.vehicle.remove(vehicle_id)
         except libsumo.TraCIException as error:
             raise SumoError(f"vehicle {vehicle_id}: {error}") from error
