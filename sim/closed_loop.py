@@ -72,6 +72,7 @@ END_COLLISION = "collision"
 END_GOAL = "goal"
 END_TIME = "time_limit"
 END_ROUTE = "route_end"
+STATIONARY_M = 0.5  # [m] a logged vehicle moving less than this over the window is held still
 INSERTED = ("placed", "replaced", "released")
 """Statuses of a vehicle that is (or was) in the simulation."""
 
@@ -90,6 +91,8 @@ class ClosedLoopConfig:
         speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed).
         placement_tolerance_m: [m] a placed vehicle's box centre may be this far off its pose.
         heading_tolerance_deg: [deg] and its heading this far off.
+        hold_stationary: a logged vehicle that does not move over the window (parked, waiting) is
+            held still in SUMO instead of being driven away by its car-following model.
         end_on_collision: stop the episode at the ego's first collision.
         write_outputs: write FCD, the replay ``.sumocfg`` and ``episode.npz`` when given a directory.
     """
@@ -103,6 +106,7 @@ class ClosedLoopConfig:
     speed_dev: float = 0.1
     placement_tolerance_m: float = 1.5
     heading_tolerance_deg: float = 30.0
+    hold_stationary: bool = True
     end_on_collision: bool = True
     write_outputs: bool = True
 
@@ -188,7 +192,8 @@ class _RouteMatcher:
     def edges_under(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> list[str]:
         """Normal edges along a trajectory ((N, 2) centres, (N,) yaw), in order, heading-checked."""
         edges: list[str] = []
-        for p, h in zip(xy, yaw, strict=True):
+        probe = np.unique(np.r_[np.arange(0, len(xy), 5), len(xy) - 1])  # every 0.5 s and the last point
+        for p, h in zip(xy[probe], yaw[probe], strict=True):
             try:
                 edge, pos, lane = self.sim.road_at(p, float(h), length_m)
             except Exception:  # off every lane
@@ -424,9 +429,12 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             return
         step = first + window_step
         vehicle.target = (tracks.xy_m[a, step].copy(), float(tracks.yaw_rad[a, step]))
+        moved_m = float(np.linalg.norm(tracks.xy_m[a, steps[-1]] - tracks.xy_m[a, steps[0]]))
+        held = closed.hold_stationary and moved_m < STATIONARY_M and len(steps) > 1
         try:
             sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
-                              float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m, "logged")
+                              0.0 if held else float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m,
+                              "logged", external_control=held)
             vehicle.status = "placed"
         except sumo_error as error:
             vehicle.status, vehicle.reason = "rejected", str(error)

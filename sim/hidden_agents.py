@@ -51,6 +51,12 @@ class HiddenAgentsConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.generator, str) or not self.generator:
             raise ValueError(f"HiddenAgentsConfig.generator: expected a name, got {self.generator!r}")
+        if self.generator not in LOGGED_ONLY:
+            from scenarios.generators import known_generators
+
+            if self.generator not in known_generators():
+                raise ValueError(f"HiddenAgentsConfig.generator: unknown generator {self.generator!r}; known: "
+                                 f"{', '.join([*LOGGED_ONLY, *known_generators()])}")
         if isinstance(self.num_agents, bool) or not isinstance(self.num_agents, int) or self.num_agents < 1:
             raise ValueError(f"HiddenAgentsConfig.num_agents: expected an int >= 1, got {self.num_agents!r}")
         low, high = self.speed_range_mps

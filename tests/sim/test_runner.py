@@ -7,6 +7,7 @@ import numpy as np
 import results
 from results.store import ResultStore
 from scenarios.womd import write_scenarios
+from sim.hidden_agents import HiddenAgentsConfig
 from sim.methods import register_planner
 from sim.methods.noap import NoapPlanner
 from sim.open_loop import OpenLoopConfig
@@ -73,7 +74,8 @@ def test_retry_failed_reruns_only_the_failed_rows(tmp_path) -> None:
 
 def test_worker_processes_give_the_same_rows_as_one_process(tmp_path) -> None:
     path, _ = _shard(tmp_path)
-    config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=15))
+    config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=15),
+                       hidden=HiddenAgentsConfig(generator="rule"))  # the seed draws hidden agents
     alone = run([str(path)], tmp_path / "one", config, progress=False, workers=1)
     pooled = run([str(path)], tmp_path / "two", config, progress=False, workers=2)
     columns = [c for c in alone.columns if c not in ("wall_time_s", "solve_time_median_ms", "traceback")]

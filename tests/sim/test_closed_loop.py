@@ -1,0 +1,180 @@
+"""The closed loop in SUMO on tiny scenes: stopping, hidden agents, right of way, determinism, faults, pairing."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from results.metrics import compute_metrics
+from scenarios.model import Lane, RoadMap, Scenario, Tracks, TrafficSignals
+from scenarios.womd import write_scenarios
+from sim.closed_loop import ClosedLoopConfig, run_closed_loop
+from sim.hidden_agents import HiddenAgentsConfig
+from sim.methods import make_planner
+from sim.open_loop import OpenLoopConfig
+from sim.runner import RunConfig, run, run_episode
+
+pytestmark = pytest.mark.sumo
+
+STEPS = 91
+DT = 0.1
+
+
+def _straight_scene(agents: list[tuple[float, float]], scenario_id: str = "road", lanes: bool = True) -> Scenario:
+    """A 200 m straight one-lane road along +x; agents as (x0 [m], speed [m/s]) on it, the first the ego."""
+    n = len(agents)
+    t = np.arange(STEPS) * DT
+    xy = np.stack([np.column_stack([x0 + v * t, np.zeros(STEPS)]) for x0, v in agents])
+    vel = np.stack([np.tile([v, 0.0], (STEPS, 1)) for _, v in agents])
+    tracks = Tracks(ids=np.arange(n), object_type=np.ones(n, np.int8), xy_m=xy, z_m=np.zeros((n, STEPS)),
+                    yaw_rad=np.zeros((n, STEPS)), vel_mps=vel, length_m=np.full((n, STEPS), 4.5),
+                    width_m=np.full((n, STEPS), 2.0), height_m=np.full((n, STEPS), 1.6),
+                    valid=np.ones((n, STEPS), bool))
+    lane = np.column_stack([np.arange(-20.0, 200.5, 0.5), np.zeros(441), np.zeros(441)])
+    road = RoadMap(lanes=(Lane(1, lane, speed_limit_mph=25.0),) if lanes else ())
+    return Scenario(scenario_id=scenario_id, timestamps_s=t, current_index=10, tracks=tracks, sdc_index=0,
+                    road_map=road, signals=TrafficSignals.empty(STEPS))
+
+
+@pytest.fixture(scope="module")
+def junction_scene() -> Scenario:
+    """A T-junction of the built-in corpus's map set with recorded SUMO traffic (the corpus scene t14)."""
+    import tempfile
+
+    from networks.convert import convert_scenario
+    from sim.corpus import CorpusConfig, build_scene
+    from sim.runner import DEFAULT_CORPUS_SCENES
+    from scenarios.synthetic import build_map
+
+    config = CorpusConfig(family="all", n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=5)
+    map_scenario = build_map("t_junction", 0, 1)
+    net = convert_scenario(map_scenario, tempfile.mkdtemp(prefix="riskmap-test-"))
+    scene = build_scene(map_scenario, 14, config, net)
+    assert isinstance(scene, Scenario), scene
+    return scene
+
+
+def test_an_ego_that_must_stop_for_a_visible_stopped_vehicle_stops() -> None:
+    scene = _straight_scene([(0.0, 10.0), (60.0, 0.0)])
+    log, ego, result = run_closed_loop(scene, make_planner("noap"), 0, RunConfig(protocols=("closed",)))
+    metrics = compute_metrics(log)
+    assert ego.ego_index == 0 and result.row["vehicles_rejected"] == 0
+    assert metrics["collision"] == 0 and result.row["sumo_collisions"] == 0
+    assert log.agent_visible[0, 20:].all()  # in range from 50 m on, nothing hides it
+    assert np.linalg.norm(log.ego_vel_mps[-1]) < 0.5  # came to a stop
+    assert 0.3 < metrics["min_distance_m"] < 15.0  # behind it, not short of it by a block
+    np.testing.assert_allclose(log.agent_xy_m[0, -1], [60.0, 0.0], atol=0.3)  # held where it stands
+
+
+def test_a_hidden_agent_is_unseen_at_insertion_and_seen_later(junction_scene) -> None:
+    config = RunConfig(protocols=("closed",), hidden=HiddenAgentsConfig(generator="rule", num_agents=3))
+    log, _, result = run_closed_loop(junction_scene, make_planner("noap"), 0, config)
+    hidden = [h for h in json.loads(result.row["hidden_agents_json"]) if h["kind"] == "hidden"]
+    inserted = [h for h in hidden if h["status"] in ("placed", "replaced", "released")]
+    assert inserted, hidden
+    first_visible = json.loads(result.row["hidden_first_visible_json"])
+    seen_later = 0
+    for agent in inserted:
+        row = int(np.flatnonzero(log.agent_ids == agent["id"])[0])
+        at = round(agent["insert_t_s"] / DT)
+        assert not log.agent_visible[row, at]  # the ego could not see it where it entered
+        if log.agent_visible[row].any():
+            seen_later += 1
+            assert first_visible[str(agent["id"])] > agent["insert_t_s"]
+    assert seen_later >= 1
+
+
+def test_sumo_yields_at_a_junction_as_its_network_says(junction_scene) -> None:
+    """On the T-junction, the vehicle whose link has no priority waits for the one whose link has it."""
+    import tempfile
+
+    from networks.convert import convert_scenario
+    from scenarios.synthetic import build_map
+    from sim.sumo import SumoSimulation, _libsumo
+
+    net = convert_scenario(build_map("t_junction", 0, 1), tempfile.mkdtemp(prefix="riskmap-test-"))
+    libsumo = _libsumo()
+    with SumoSimulation(net, step_length_s=DT, seed=1, extra_args=("--collision.check-junctions", "true")) as sim:
+        routes = sim.enumerate_routes()
+        priority: dict[tuple[str, str], bool] = {}
+        for route in routes:
+            lane = f"{route.edges[0]}_0"
+            for link in libsumo.lane.getLinks(lane):
+                if libsumo.lane.getEdgeID(link[0]) == route.edges[1]:
+                    priority[route.edges[:2]] = bool(link[1])
+        minor = next(r for r in routes if priority.get(r.edges[:2]) is False)
+        junction = libsumo.edge.getToJunction(minor.edges[0])
+        major = next(r for r in routes if priority.get(r.edges[:2]) is True and r.kind == "straight"
+                     and libsumo.edge.getToJunction(r.edges[0]) == junction)
+        for name, route in (("minor", minor), ("major", major)):
+            length = libsumo.lane.getLength(f"{route.edges[0]}_0")
+            sim.add_vehicle(name, route.edges, depart_pos_m=max(length - 30.0, 0.0), depart_speed_mps=8.0)
+        entered: dict[str, float] = {}
+        for _ in range(200):
+            sim.step()
+            for name in ("minor", "major"):
+                if name in libsumo.vehicle.getIDList() and libsumo.vehicle.getLaneID(name).startswith(":"):
+                    entered.setdefault(name, sim.time_s)
+        assert "minor" in entered and "major" in entered
+        assert entered["major"] < entered["minor"]
+
+
+def test_same_seed_same_numbers_and_seeds_drive_the_traffic(junction_scene) -> None:
+    config = RunConfig(protocols=("closed",), closed_loop=ClosedLoopConfig(max_steps=30, write_outputs=False))
+    rows = [run_episode(junction_scene, "noap", seed, config, protocol="closed")[0] for seed in (0, 0, 1)]
+    assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows]
+    keys = [k for k in rows[0] if k not in ("wall_time_s", "solve_time_median_ms", "traceback")]
+    assert {k: rows[0][k] for k in keys} == {k: rows[1][k] for k in keys}
+    assert rows[0]["sumo_seed"] != rows[2]["sumo_seed"]
+
+
+@pytest.mark.slow
+def test_workers_give_the_same_rows_and_a_sumo_failure_is_a_row(tmp_path) -> None:
+    scenes = [_straight_scene([(0.0, 8.0), (40.0, 6.0)], "road-a"), _straight_scene([(0.0, 8.0)], "no-map", False),
+              _straight_scene([(0.0, 9.0), (50.0, 5.0)], "road-b")]
+    path = tmp_path / "scenes.tfrecord"
+    write_scenarios(path, scenes)
+    config = RunConfig(protocols=("closed",), seeds=(0, 1), closed_loop=ClosedLoopConfig(max_steps=20),
+                       open_loop=OpenLoopConfig(plan_steps=20))
+    alone = run([str(path)], tmp_path / "one", config, progress=False, workers=1).set_index("scenario_id")
+    pooled = run([str(path)], tmp_path / "two", config, progress=False, workers=2).set_index("scenario_id")
+    assert (alone.loc["no-map", "status"] == "failed").all()
+    assert alone.loc["no-map", "error"].str.contains("network").all()
+    assert (alone.drop("no-map")["status"] == "ok").all()
+    columns = [c for c in alone.columns if c not in ("wall_time_s", "solve_time_median_ms", "traceback")]
+    assert alone[columns].equals(pooled[columns])
+    assert (tmp_path / "one" / "sumo" / "road-a__noap__closed_loop__s0" / "replay.sumocfg").is_file()
+    assert (tmp_path / "one" / "sumo" / "road-a__noap__closed_loop__s0" / "fcd.xml").is_file()
+
+
+def test_paired_open_and_closed_rows_share_scene_seed_ego_and_hidden_agents(junction_scene) -> None:
+    config = RunConfig(protocols=("open", "closed"), seeds=(3,),
+                       hidden=HiddenAgentsConfig(generator="rule", num_agents=2))
+    open_row, _ = run_episode(junction_scene, "noap", 3, config, protocol="open")
+    closed_row, _ = run_episode(junction_scene, "noap", 3, config, protocol="closed")
+    assert open_row["status"] == closed_row["status"] == "ok", (open_row["error"], closed_row["error"])
+    for key in ("scenario_id", "seed", "ego_id", "scenario_hash", "config_hash", "hidden_generator"):
+        assert open_row[key] == closed_row[key]
+    ids = [sorted(h["id"] for h in json.loads(r["hidden_agents_json"])) for r in (open_row, closed_row)]
+    assert ids[0] == ids[1] and len(ids[0]) >= 2
+    other_seed, _ = run_episode(junction_scene, "noap", 4, config, protocol="open")
+    assert other_seed["hidden_first_visible_json"] != open_row["hidden_first_visible_json"] or \
+        other_seed["ttc_min_s"] != open_row["ttc_min_s"]
+
+
+def test_a_seed_that_drives_nothing_is_refused() -> None:
+    with pytest.raises(ValueError, match="drives nothing"):
+        RunConfig(protocols=("open",), seeds=(0, 1, 2))
+    with pytest.raises(ValueError, match="open_loop"):
+        RunConfig(protocols=("open", "closed"), seeds=(0, 1))
+    RunConfig(protocols=("open", "closed"), seeds=(0, 1), hidden=HiddenAgentsConfig(generator="rule"))
+    RunConfig(protocols=("closed",), seeds=(0, 1))  # SUMO's drivers are random
+    quiet = ClosedLoopConfig(sigma=0.0, speed_dev=0.0)
+    with pytest.raises(ValueError, match="closed_loop"):
+        RunConfig(protocols=("closed",), seeds=(0, 1), closed_loop=quiet)
+    with pytest.raises(ValueError, match="unknown generator"):
+        HiddenAgentsConfig(generator="nope")
+    assert dataclasses.replace(RunConfig(), seeds=(5,)).seeds == (5,)
