@@ -36,6 +36,7 @@ import json
 import math
 import shutil
 import tempfile
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -533,7 +534,9 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
     odometer0 = sim.odometer_m(EGO_ID) if sim.has_vehicle(EGO_ID) else 0.0
     end, t = END_TIME, num_steps
     check_placements(0, *_states(sim))
+    step_wall_s: list[float] = []
     for i in range(num_steps):
+        tick = time.perf_counter()
         # observe: every vehicle's box from SUMO (front bumper -> centre in sim.sumo), what the ego sees.
         states, index = _states(sim)
         if EGO_ID not in index:
@@ -591,6 +594,7 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in sim.collisions()]
         teleports += list(sim.teleported_ids())
         check_placements(i + 1, *_states(sim))
+        step_wall_s.append(time.perf_counter() - tick)
 
     t = max(t, 2)
     sl = slice(0, t)
@@ -627,7 +631,8 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         "vehicles_rejected": int(sum(v.status == "rejected" for v in vehicles.values())),
         "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
         "placements_json": json.dumps(placements), "ego_route": " ".join(ego_route),
-        "_fov_distance_m": fov_distance[sl], "_truth": truth,
+        "_fov_distance_m": fov_distance[sl], "_truth": truth, "_step_wall_s": np.array(step_wall_s),
+        "step_median_ms": float(np.median(step_wall_s) * 1e3) if step_wall_s else float("nan"),
         "_sizes": {EGO_ID: (ego_length, ego_width), **{v.sumo_id: (v.length_m, v.width_m) for v in vehicles.values()}},
     }
     return log, extras
