@@ -212,6 +212,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_animate(args: argparse.Namespace) -> int:
+    from sim.animate import animate_episode
+
+    try:
+        out = animate_episode(args.run_dir, args.episode, args.out, fps=args.fps, every=args.every)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    sys.stdout.write(f"{out}\n")
+    return EXIT_OK
+
+
 def _cmd_figure(args: argparse.Namespace) -> int:
     from results.plots import episode_figure
     from risk.labels import scene_risk_field
@@ -378,6 +389,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="worker processes (1: in this process); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
+
+    animate = commands.add_parser("animate", help="a closed-loop episode frame by frame (ego, traffic, hidden agents, "
+                                                  "field of view, risk) as a GIF or MP4")
+    animate.add_argument("run_dir", metavar="RUN_DIR")
+    animate.add_argument("--episode", required=True, metavar="KEY",
+                         help="episode key, e.g. SCENE__noap__closed_loop__s0 (the folder under RUN_DIR/sumo)")
+    animate.add_argument("--out", required=True, metavar="FILE", help=".gif (pillow) or .mp4 (ffmpeg)")
+    animate.add_argument("--fps", type=int, default=10)
+    animate.add_argument("--every", type=int, default=1, help="draw every n-th step")
+    animate.set_defaults(handler=_cmd_animate)
 
     listing = commands.add_parser("list", help="what the registries hold: methods, protocols, risk models, metrics, "
                                                "families, benchmarks")

@@ -32,6 +32,7 @@ sumo-gui (SUMO's ``fcd-replay`` device) and ``episode.npz`` for ``riskmap animat
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -120,7 +121,7 @@ class ClosedLoopConfig:
             raise ValueError(f"ClosedLoopConfig.hidden_motion: {self.hidden_motion!r} is not one of {HIDDEN_MOTIONS}")
         if not math.isfinite(self.demand_warmup_s) or self.demand_warmup_s < 0:
             raise ValueError(f"ClosedLoopConfig.demand_warmup_s: must be >= 0, got {self.demand_warmup_s}")
-        if not 0 <= self.sigma <= 1 or not 0 <= self.speed_dev:
+        if not 0 <= self.sigma <= 1 or not self.speed_dev >= 0:
             raise ValueError(f"ClosedLoopConfig: sigma must be in [0, 1] and speed_dev >= 0, got "
                              f"{self.sigma}, {self.speed_dev}")
         for name in ("placement_tolerance_m", "heading_tolerance_deg"):
@@ -293,7 +294,8 @@ def _recorded_scene(scenario: Scenario, first: int, t: int, ego_xy: np.ndarray, 
     """The closed-loop episode as a scene (ego first, then the agents), for the ground-truth risk labels."""
     a = agent_ids.shape[0] + 1
     tracks = Tracks(
-        ids=np.concatenate([[-1], agent_ids]).astype(np.int64), object_type=np.full(a, int(ObjectType.VEHICLE), np.int8),
+        ids=np.concatenate([[-1], agent_ids]).astype(np.int64),
+        object_type=np.full(a, int(ObjectType.VEHICLE), np.int8),
         xy_m=np.concatenate([ego_xy[None], xy]), z_m=np.zeros((a, t)),
         yaw_rad=np.concatenate([ego_yaw[None], yaw]), vel_mps=np.concatenate([ego_vel[None], vel]),
         length_m=np.repeat(np.concatenate([[ego_size[0]], length])[:, None], t, axis=1),
@@ -380,7 +382,8 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             if not valid.size:
                 continue
             vid = f"v{int(tracks.ids[a])}"
-            vehicles[vid] = _Vehicle(vid, int(tracks.ids[a]), "log", float(max(tracks.length_m[a, first + valid[0]], 1.0)),
+            vehicles[vid] = _Vehicle(vid, int(tracks.ids[a]), "log",
+                                     float(max(tracks.length_m[a, first + valid[0]], 1.0)),
                                      float(max(tracks.width_m[a, first + valid[0]], 0.5)), insert_step=int(valid[0]),
                                      hidden=a in ego.hidden_indices)
     else:
@@ -486,10 +489,8 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
                                  float(states["speed_mps"][index[vehicle.sumo_id]]))
                 vehicle.status, vehicle.reason, vehicle.insert_step = "replaced", f"first placement {what}", step + 1
                 continue
-            try:
+            with contextlib.suppress(sumo_error):  # it may have left already
                 sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
-            except sumo_error:
-                pass  # it left already
             vehicle.status, vehicle.reason = "rejected", f"{vehicle.reason}; {what}".lstrip("; ")
 
     for vehicle in vehicles.values():
@@ -555,7 +556,8 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         boxes = np.column_stack([states["xy_m"][cols], states["yaw_rad"][cols], states["length_m"][cols],
                                  states["width_m"][cols]]).reshape(-1, 5)
         world = WorldState(step=i, t_s=i * DT_S, agent_ids=np.array([vehicles[v].agent_id for v in others], np.int64),
-                           boxes=boxes, vel_mps=states["vel_mps"][cols].reshape(-1, 2), valid=np.ones(len(others), bool))
+                           boxes=boxes, vel_mps=states["vel_mps"][cols].reshape(-1, 2),
+                           valid=np.ones(len(others), bool))
         state = EgoState(xy_m=ego_xy[i], yaw_rad=float(ego_yaw[i]), s_m=float(ego_s[i]),
                          speed_mps=float(states["speed_mps"][e]), length_m=ego_length, width_m=ego_width)
         planner_input, seen = perceive(world, state, task, config.fov, planner.horizon_steps, DT_S)
@@ -601,7 +603,8 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
     hidden_rows = np.array([vehicles[v].hidden for v in order], bool)
     sizes = np.array([[vehicles[v].length_m, vehicles[v].width_m] for v in order]).reshape(-1, 2)
     ids = np.array([vehicles[v].agent_id for v in order], np.int64)
-    recorded = _recorded_scene(scenario, first, t, ego_xy[sl], ego_yaw[sl], ego_vel[sl], np.array([ego_length, ego_width]),
+    recorded = _recorded_scene(scenario, first, t, ego_xy[sl], ego_yaw[sl], ego_vel[sl],
+                               np.array([ego_length, ego_width]),
                                ids, xy[:, sl], yaw[:, sl], vel[:, sl], sizes[:, 0], sizes[:, 1], valid[:, sl])
     truth = ground_truth_risk(recorded, 0, None, config.open_loop.risk)
     elapsed = DT_S * np.arange(t)
@@ -704,7 +707,7 @@ def write_episode_arrays(path: Path, log: EpisodeLog, extras: dict[str, Any], fo
         field = truth.time_indexed
         arrays.update(risk_field_u8=np.round(np.clip(field.values, 0, 1) * 255).astype(np.uint8),
                       risk_times_s=field.times_s,
-                      risk_grid=np.array([field.grid.origin_xy_m[0], field.grid.origin_xy_m[1], field.grid.resolution_m]))
+                      risk_grid=np.array([*field.grid.origin_xy_m, field.grid.resolution_m]))
     np.savez_compressed(path, **arrays)
 
 

@@ -13,10 +13,9 @@ nothing (``seed_drives``).
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
-
-import zlib
 
 import numpy as np
 

@@ -45,9 +45,9 @@ def junction_scene() -> Scenario:
     import tempfile
 
     from networks.convert import convert_scenario
+    from scenarios.synthetic import build_map
     from sim.corpus import CorpusConfig, build_scene
     from sim.runner import DEFAULT_CORPUS_SCENES
-    from scenarios.synthetic import build_map
 
     config = CorpusConfig(family="all", n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=5)
     map_scenario = build_map("t_junction", 0, 1)

@@ -26,7 +26,8 @@ def _shard(tmp_path):
 
 def test_every_episode_is_a_traceable_row_and_failures_do_not_stop_the_run(tmp_path) -> None:
     path, scenes = _shard(tmp_path)
-    config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=20), hidden=HiddenAgentsConfig(generator="rule"))
+    config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=20),
+                       hidden=HiddenAgentsConfig(generator="rule"))
     frame = run([str(path)], tmp_path / "run", config, progress=False)
     assert len(frame) == 8
     failed = frame[frame["status"] == "failed"]
