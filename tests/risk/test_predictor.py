@@ -211,12 +211,14 @@ def test_learned_methods_plan_with_risk_in_every_protocol():
     from sim.runner import RunConfig
 
     known_protocols()
-    config = dataclasses.replace(RunConfig(), open_loop=dataclasses.replace(RunConfig().open_loop, plan_steps=6))
+    base = RunConfig()
+    config = dataclasses.replace(base, open_loop=dataclasses.replace(base.open_loop, plan_steps=6),
+                                 closed_loop=dataclasses.replace(base.closed_loop, max_steps=6, write_outputs=False))
     scene = crossroads_scenario()
     for name in PROTOCOLS:
         for method in ("o-risk", "ours"):
             planner = make_planner(method, config.optimizer)
-            log, _ = PROTOCOLS[name].run(scene, planner, 0, config)
-            assert log.planner_ok[:-1].all() and log.t_s.shape == (7,)
+            log, *_ = PROTOCOLS[name].run(scene, planner, 0, config)
+            assert log.planner_ok[:-1].all() and 2 <= log.t_s.shape[0] <= 7, (name, method)
     planner = make_planner("ours")
     assert planner.risk_model.name == "learned-augmented" and make_planner("o-risk").risk_model.name == "learned-raw"

@@ -68,6 +68,8 @@ def test_a_run_config_file_round_trips_into_the_real_dataclasses(tmp_path) -> No
         'methods = ["NOAP", "wc-phantom"]\n'
         "seeds = [0, 1]\n"
         "ttc_cap_s = 50\n"
+        "[hidden]\n"
+        'generator = "rule"\n'
         "[open_loop]\n"
         "plan_steps = 40\n"
         "[open_loop.risk]\n"

@@ -87,7 +87,7 @@ def test_every_method_runs_in_every_protocol_with_the_shared_sensor_and_optimize
     scene = _scene()
     for method in _methods():
         inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
-        log, _ = get_protocol(protocol).run(scene, inspected.planner, 0, config)
+        log, *_ = get_protocol(protocol).run(scene, inspected.planner, 0, config)
         assert log.planner_ok[:-1].all(), method
         assert len(inspected.inputs) == log.t_s.shape[0] - 1 >= STEPS - 1, method  # one plan per 0.1 s step
         np.testing.assert_allclose(np.diff(log.t_s), 0.1, err_msg=method)

@@ -43,8 +43,9 @@ def test_a_toy_method_runs_through_the_runner_in_every_protocol(tmp_path) -> Non
     frame = run([str(_shard(tmp_path))], tmp_path / "run", config, progress=False)
     assert (frame["status"] == "ok").all(), frame["error"].tolist()
     assert len(frame) == 2 * 2 * len(config.protocols)
-    progress = frame.set_index(["scenario_id", "method"])["progress_m"]
-    assert progress["toy-1", "test-crawl"] < progress["toy-1", "noap"]  # it really drove the ego
+    progress = frame.set_index(["protocol", "scenario_id", "method"])["progress_m"]
+    for protocol in config.protocols:  # it really drove the ego, in every protocol
+        assert progress[protocol, "toy-1", "test-crawl"] < progress[protocol, "toy-1", "noap"], protocol
     # What the method was handed: current states of what it sees, the FOV, the map, once.
     first = SEEN[0]
     assert first.fov.config == config.fov and first.fov.angles_rad.shape == (config.fov.num_rays,)
