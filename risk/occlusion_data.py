@@ -367,11 +367,12 @@ def anchor_labels(features: SceneFeatures, origin_xy_m: np.ndarray, heading_rad:
 
 
 def anchor_to_ego_frame(features: SceneFeatures, anchor_frame_xy_m: np.ndarray) -> np.ndarray:
-    """(N, ..., 2) positions in each anchor's lane frame -> the ego frame (inverse of step 5's target frame)."""
-    c = np.cos(features.anchor_heading_rad).reshape((-1,) + (1,) * (anchor_frame_xy_m.ndim - 2))
-    s = np.sin(features.anchor_heading_rad).reshape(c.shape)
+    """(N', ..., 2) positions in the lane frames of the first N' anchors -> the ego frame (inverse of step 5)."""
+    n, extra = anchor_frame_xy_m.shape[0], (1,) * (anchor_frame_xy_m.ndim - 2)
+    c = np.cos(features.anchor_heading_rad[:n]).reshape((n,) + extra)
+    s = np.sin(features.anchor_heading_rad[:n]).reshape(c.shape)
     x, y = anchor_frame_xy_m[..., 0], anchor_frame_xy_m[..., 1]
-    base = features.anchor_xy_m.reshape((-1,) + (1,) * (anchor_frame_xy_m.ndim - 2) + (2,))
+    base = features.anchor_xy_m[:n].reshape((n,) + extra + (2,))
     return np.stack([c * x - s * y, s * x + c * y], axis=-1) + base
 
 

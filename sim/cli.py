@@ -279,6 +279,53 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# train
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from risk.occlusion_data import DatasetConfig
+    from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, TrainConfig, train_and_save
+    from scenarios.womd import iter_scenarios
+    from sim import runner
+
+    if args.model != "opbp":
+        raise CliError(f"unknown model {args.model!r}; known: opbp")
+    scenes = args.scenes
+    if not scenes:
+        scenes = [str(runner.default_corpus(progress=not args.quiet))]
+        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {scenes[0]}\n")
+    scenarios = list(iter_scenarios(scenes))
+    train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
+                                                                           ("seed", args.seed)) if v is not None})
+    dataset_config = DatasetConfig()
+    cache = args.cache_dir or str(Path(os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
+                                  / "occlusion_data")
+    out = args.out or str(DEFAULT_CHECKPOINT)
+    path, _, provenance = train_and_save(
+        scenarios, out, dataset_config, ModelConfig(features=dataset_config.features), train_config,
+        cache_dir=cache, progress=not args.quiet, corpus=" ".join(scenes))
+    report = {"checkpoint": str(path), "size_bytes": path.stat().st_size, "val": provenance["val"],
+              "train": provenance["train"], "data_hash": provenance["data_hash"],
+              "wall_time_s": provenance["wall_time_s"], "epochs": provenance["epochs"]}
+    if args.json:
+        _print_json(report)
+    else:
+        sys.stdout.write(f"wrote {path} ({report['size_bytes'] / 1e6:.2f} MB, {provenance['epochs']} epochs, "
+                         f"{provenance['wall_time_s']:.0f} s)\n")
+        for split in ("train", "val"):
+            ev = provenance[split]
+            if ev:
+                sys.stdout.write(f"  {split}: occupancy AUROC {ev['auroc']:.3f} (base rate {ev['positive_rate']:.3f}), "
+                                 f"minADE {ev['min_ade_m']:.2f} m, minFDE {ev['min_fde_m']:.2f} m over "
+                                 f"{ev['num_occupied']} occupied of {ev['num_anchors']} anchors, "
+                                 f"{ev['num_samples']} samples, {ev['num_scenes']} scenes\n")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # bench: the modules of sim.bench (installed with the package)
 # --------------------------------------------------------------------------------------------
 
@@ -392,6 +439,19 @@ def build_parser() -> argparse.ArgumentParser:
     figure.add_argument("--config", help="TOML file of RunConfig fields")
     figure.add_argument("--out", required=True, help="output .png")
     figure.set_defaults(handler=_cmd_figure)
+
+    training = commands.add_parser("train", help="train a shipped model (opbp: the Scene-Informer-style "
+                                                 "occluded-agent predictor of the OPBP baseline)")
+    training.add_argument("model", help="opbp")
+    training.add_argument("--scenes", nargs="+", metavar="PATH",
+                          help="WOMD TFRecord shards (default: the built-in corpus)")
+    training.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
+    training.add_argument("--epochs", type=int, help="training epochs (default 60)")
+    training.add_argument("--seed", type=int, help="seed (default 0)")
+    training.add_argument("--cache-dir", help="dataset cache (default $RISKMAP_CACHE_DIR/occlusion_data)")
+    training.add_argument("--json", action="store_true", help="print the evaluation as JSON")
+    training.add_argument("--quiet", action="store_true", help="no progress bar")
+    training.set_defaults(handler=_cmd_train)
 
     bench = commands.add_parser("bench", help="run a benchmark (medians, ratio to a baseline in the same process)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))

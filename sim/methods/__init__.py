@@ -25,7 +25,7 @@ from sim.methods.base import (
     unregister_planner,
 )
 
-BUILTIN_METHODS = ("noap", "srqp", "wc_phantom")  # modules of sim.methods, in listing order
+BUILTIN_METHODS = ("noap", "srqp", "wc_phantom", "opbp")  # modules of sim.methods, in listing order
 
 for _module in BUILTIN_METHODS:
     importlib.import_module(f"sim.methods.{_module}")
