@@ -7,7 +7,9 @@ cross-entropy plus a winner-take-all mixture loss. This is that shape at CPU siz
 labels are ``risk.occlusion_data``):
 
 1. Encoders: agents: an MLP over each agent's flattened H-step history; polylines: a point-wise MLP,
-   max-pooled over the points (PointNet / VectorNet style); anchors: an MLP over their features.
+   max-pooled over the points (PointNet / VectorNet style); anchors: an MLP over their features. Map
+   points and anchors also get sin/cos features of their position (a Fourier encoding), so that
+   neighbouring anchors 2.5 m apart are told apart.
 2. Decoder: ``num_layers`` blocks of anchor -> scene cross-attention, anchor self-attention and a
    feed-forward layer (pre-norm residual).
 3. Heads per anchor: occupancy logit (1), mode logits (S), trajectories (S, F, 2) in the anchor's lane
@@ -60,6 +62,7 @@ class ModelConfig:
         num_layers: decoder blocks.
         num_modes: S, trajectories per anchor (WOMD / Scene Informer: 6).
         dropout: in attention and feed-forward layers.
+        fourier_bands: sin/cos bands of anchor and map positions (down to a 100 m / 2^(bands-1) wavelength).
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -68,6 +71,7 @@ class ModelConfig:
     num_layers: int = 2
     num_modes: int = 6
     dropout: float = 0.0
+    fourier_bands: int = 6
 
     def __post_init__(self) -> None:
         if self.d_model % self.num_heads:
@@ -107,6 +111,12 @@ def _model_class() -> type:
     def mlp(d_in: int, d: int) -> nn.Module:
         return nn.Sequential(nn.Linear(d_in, d), nn.ReLU(), nn.Linear(d, d))
 
+    def fourier(xy, bands: int):  # type: ignore[no-untyped-def]
+        """(..., 2) scaled positions -> (..., 4 bands): sin and cos at 2^k pi, k < bands (fine positions)."""
+        freq = math.pi * 2.0 ** torch.arange(bands, dtype=xy.dtype, device=xy.device)  # (bands,)
+        angle = (xy[..., None] * freq).flatten(-2)  # (..., 2 bands)
+        return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
+
     class Block(nn.Module):
         def __init__(self, d: int, heads: int, dropout: float) -> None:
             super().__init__()
@@ -128,9 +138,9 @@ def _model_class() -> type:
             f, d = config.features, config.d_model
             self.config = config
             self.agent_enc = mlp(f.history_steps * AGENT_FEATURES, d)
-            self.point_enc = mlp(POLYLINE_FEATURES, d)
+            self.point_enc = mlp(POLYLINE_FEATURES + 4 * config.fourier_bands, d)
             self.poly_out = mlp(d, d)
-            self.anchor_enc = mlp(ANCHOR_FEATURES, d)
+            self.anchor_enc = mlp(ANCHOR_FEATURES + 4 * config.fourier_bands, d)
             self.type_emb = nn.Parameter(torch.zeros(2, d))  # agent / polyline token type
             self.blocks = nn.ModuleList([Block(d, config.num_heads, config.dropout) for _ in range(config.num_layers)])
             self.norm = nn.LayerNorm(d)
@@ -144,13 +154,14 @@ def _model_class() -> type:
             f = self.config.features
             # Step 1: encoders.
             a = self.agent_enc(agents.flatten(2)) + self.type_emb[0]  # (B, A, D)
-            p = self.point_enc(polylines)  # (B, L, P, D)
+            bands = self.config.fourier_bands
+            p = self.point_enc(torch.cat([polylines, fourier(polylines[..., :2], bands)], dim=-1))  # (B, L, P, D)
             point_real = polylines.abs().sum(-1, keepdim=True) > 0  # (B, L, P, 1) padded points are zeros
             p = torch.where(point_real, p, torch.full_like(p, -1e4)).amax(dim=2)  # (B, L, D)
             p = self.poly_out(torch.where(polyline_mask[..., None], p, torch.zeros_like(p))) + self.type_emb[1]
             scene = torch.cat([a, p], dim=1)  # (B, A + L, D)
             scene_pad = ~torch.cat([agent_mask, polyline_mask], dim=1)  # (B, A + L) True = ignore
-            q = self.anchor_enc(anchors)  # (B, N, D)
+            q = self.anchor_enc(torch.cat([anchors, fourier(anchors[..., :2], bands)], dim=-1))  # (B, N, D)
             anchor_pad = ~anchor_mask
             anchor_pad = anchor_pad & anchor_mask.any(dim=1, keepdim=True)  # a sample without anchors: attend all
             # Step 2: decoder.
