@@ -16,8 +16,9 @@ Steps (numbered as in the code):
 2. Shadows: a point is in a shadow when it lies inside the sensor's range and sector and farther than
    the first hit of its ray (``scenarios.visibility`` rays, the same sensor every method gets) by more
    than ``shadow_margin_m``.
-3. Anchors: the cells of an ego-aligned grid (pitch ``anchor_spacing_m``) within ``lane_reach_m`` of
-   the region and in a shadow, nearest the ego first, at most ``max_anchors``.
+3. Anchors: the cells of a world-fixed grid (pitch ``anchor_spacing_m``; fixed so that anchors do not
+   flicker on and off a lane as the ego moves) within ``lane_reach_m`` of the region and in a shadow,
+   nearest the ego first, at most ``max_anchors``.
 4. Inputs, in the ego frame (x forward, y left): the ego and the agents it sees now with their last
    ``history_steps`` states; lane polylines (chunks of ``polyline_points`` points every
    ``polyline_spacing_m``) with a per-point shadow flag; the anchors with their lane heading and depth
@@ -49,7 +50,7 @@ POLYLINE_FEATURES = 5  # [x, y, dx, dy, in shadow] per polyline point
 ANCHOR_FEATURES = 6  # [x, y, cos lane, sin lane, shadow depth, 1]
 VELOCITY_SCALE_MPS = 10.0  # [m/s] input scaling
 DEPTH_SCALE_M = 10.0  # [m] input scaling
-DATASET_VERSION = "occlusion-data/1"  # bump when features or labels change (invalidates the cache)
+DATASET_VERSION = "occlusion-data/2"  # bump when features or labels change (invalidates the cache)
 
 
 @dataclass(frozen=True)
@@ -314,11 +315,13 @@ def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHi
     anchor_xy = np.zeros((n, 2))
     anchor_heading = np.zeros(n)
     if region.xy_m.shape[0]:
-        half = config.anchor_spacing_m * math.floor(fov.range_m / config.anchor_spacing_m)
-        ticks = np.arange(-half, half + 1e-9, config.anchor_spacing_m)
-        gx, gy = np.meshgrid(ticks, ticks, indexing="ij")
-        grid_local = np.column_stack([gx.ravel(), gy.ravel()])  # (G, 2) ego frame
-        grid_world = origin + grid_local @ np.array([[c, s], [-s, c]])  # (G, 2)
+        # A world-fixed lattice (multiples of the pitch): anchors stay put while the ego moves.
+        pitch = config.anchor_spacing_m
+        lo = np.ceil((origin - fov.range_m) / pitch) * pitch
+        gx, gy = np.meshgrid(np.arange(lo[0], origin[0] + fov.range_m, pitch),
+                             np.arange(lo[1], origin[1] + fov.range_m, pitch), indexing="ij")
+        grid_world = np.column_stack([gx.ravel(), gy.ravel()])  # (G, 2) world frame
+        grid_local = to_frame(grid_world, origin, heading_rad)  # (G, 2) ego frame
         gap, nearest = cKDTree(region.xy_m).query(grid_world, distance_upper_bound=config.lane_reach_m)
         on_region = np.isfinite(gap)
         shadow, depth = in_shadow(grid_world, origin, heading_rad, angles_rad, distance_m, fov,

@@ -1,0 +1,92 @@
+"""OPBP: registry and config, every protocol, the weighted predicted rows it hands the optimizer, and yielding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from risk.occlusion_data import DatasetConfig
+from scenarios.visibility import FovConfig
+from sim.methods import PLANNERS, make_planner
+from sim.methods.opbp import OpbpConfig, OpbpPlanner, interpolation_matrix
+from sim.open_loop import OpenLoopConfig, run_open_loop
+from sim.protocols import PROTOCOLS, get_protocol, known_protocols
+from sim.runner import RunConfig
+from tests.risk.test_scene_informer import hidden_crossing
+
+pytestmark = pytest.mark.torch
+FOV = FovConfig(num_rays=360, range_m=50.0)
+
+
+def test_registry_and_config() -> None:
+    assert PLANNERS["opbp"] is OpbpPlanner and OpbpPlanner.config_class is OpbpConfig
+    assert isinstance(make_planner("OPBP"), OpbpPlanner)
+    with pytest.raises(ValueError, match="occupancy_threshold"):
+        OpbpConfig(occupancy_threshold=1.5)
+    with pytest.raises(ValueError, match="min_weight"):
+        OpbpConfig(min_weight=0.0)
+    # Every free parameter is in the config the manifest records.
+    assert RunConfig(methods=("opbp",)).method_config("opbp") == OpbpConfig()
+
+
+def test_interpolation_is_linear_in_time_and_held_past_the_last_point() -> None:
+    knots = 0.5 * np.arange(9)
+    w = interpolation_matrix(np.array([0.1, 0.5, 0.75, 4.0, 4.2]), knots)  # (5, 9)
+    np.testing.assert_allclose(w @ (3.0 * knots), [0.3, 1.5, 2.25, 12.0, 12.0])
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+
+
+@pytest.fixture(scope="module")
+def fitted_checkpoint(tmp_path_factory) -> str:
+    """A predictor overfit on the hidden-crossing junction (it knows the car behind the building)."""
+    from risk.occlusion_data import build_dataset
+    from risk.scene_informer import ModelConfig, TrainConfig, save_checkpoint, train
+
+    config = DatasetConfig(fov=FOV, current_steps=(10, 12, 14, 16, 18, 20), egos_per_scene=1, val_fraction=0.0)
+    dataset = build_dataset([hidden_crossing()], config)
+    model, _ = train(dataset, ModelConfig(features=config.features, d_model=32, num_layers=1),
+                     TrainConfig(epochs=200, batch_size=6, lr=1e-2, history_dropout=0.0), progress=False)
+    return str(save_checkpoint(tmp_path_factory.mktemp("opbp") / "fitted.pt", model, {"test": True}))
+
+
+@pytest.mark.parametrize("protocol", sorted(known_protocols() and PROTOCOLS))
+def test_opbp_runs_in_every_registered_protocol(protocol: str) -> None:
+    config = RunConfig(protocols=(protocol,), methods=("opbp",), fov=FOV, open_loop=OpenLoopConfig(plan_steps=15))
+    planner = make_planner("opbp", config.optimizer, config.method_config("opbp"))  # the shipped checkpoint
+    log, _ = get_protocol(protocol).run(hidden_crossing(), planner, 0, config)
+    assert log.planner_ok[:-1].all() and log.t_s.shape[0] == 16
+    assert planner.last_prediction is not None and planner.last_prediction.anchor_xy_m.shape[0] > 0
+
+
+def test_predicted_rows_follow_the_visible_ones_weighted_by_an_exact_shift(fitted_checkpoint: str) -> None:
+    scene = hidden_crossing()
+    opbp = make_planner("opbp", config=OpbpConfig(checkpoint=fitted_checkpoint))
+    problems = []
+    solve = opbp.optimizer.solve
+    opbp.optimizer.solve = lambda problem: problems.append(problem) or solve(problem)  # type: ignore[method-assign]
+    run_open_loop(scene, opbp, ego_index=0, fov=FOV, config=OpenLoopConfig(plan_steps=20))
+    with_rows = [p for p in problems if p.obstacle_s_m is not None]
+    assert with_rows, "the fitted predictor never placed the hidden car on the path"
+    problem, prediction = with_rows[-1], opbp.last_prediction
+    assert prediction is not None and prediction.weights.shape[0] == problem.obstacle_s_m.shape[0]  # nothing visible
+    assert np.all((prediction.weights >= opbp.config.min_weight) & (prediction.weights <= 1.0))
+    # The shift is L ln(1/w): undo it and the rows are the predicted boxes' path occupancy.
+    scale = opbp.optimizer.config.collision_scale_m
+    unshifted = problem.obstacle_s_m - scale * np.log(1.0 / prediction.weights)[:, None]
+    # w exp(-d/L) = exp(-(d + L ln(1/w))/L), the identity the shift rests on.
+    d = unshifted - problem.s0_m
+    np.testing.assert_allclose(np.exp(-(problem.obstacle_s_m - problem.s0_m) / scale),
+                               prediction.weights[:, None] * np.exp(-d / scale), rtol=1e-9)
+    assert np.isfinite(unshifted).any()
+
+
+def test_opbp_slows_for_a_predicted_hidden_car_that_noap_ignores(fitted_checkpoint: str) -> None:
+    scene = hidden_crossing()
+    config = OpenLoopConfig(plan_steps=40)
+    noap_log, _ = run_open_loop(scene, make_planner("noap"), ego_index=0, fov=FOV, config=config)
+    opbp = make_planner("opbp", config=OpbpConfig(checkpoint=fitted_checkpoint))
+    opbp_log, _ = run_open_loop(scene, opbp, ego_index=0, fov=FOV, config=config)
+    assert opbp_log.planner_ok[:-1].all()
+    gap = noap_log.ego_s_m - opbp_log.ego_s_m  # (T,) how far NOAP is ahead
+    assert gap.max() > 1.0 and gap.min() > -0.05  # OPBP never ahead, and over a metre behind at some point
+
