@@ -460,6 +460,51 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# train opbp: the Scene-Informer-style predictor of the OPBP baseline
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_train_opbp(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from risk.occlusion_data import DatasetConfig
+    from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, TrainConfig, train_and_save
+    from scenarios.womd import iter_scenarios
+    from sim import runner
+
+    scenes = args.scenes
+    if not scenes:
+        scenes = [str(runner.default_corpus(progress=not args.quiet))]
+        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {scenes[0]}\n")
+    scenarios = list(iter_scenarios(scenes))
+    train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
+                                                                           ("seed", args.seed)) if v is not None})
+    dataset_config = DatasetConfig()
+    cache = args.cache_dir or str(Path(os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
+                                  / "occlusion_data")
+    out = args.out or str(DEFAULT_CHECKPOINT)
+    path, _, provenance = train_and_save(
+        scenarios, out, dataset_config, ModelConfig(features=dataset_config.features), train_config,
+        cache_dir=cache, progress=not args.quiet, corpus=" ".join(scenes))
+    report = {"checkpoint": str(path), "size_bytes": path.stat().st_size, "val": provenance["val"],
+              "train": provenance["train"], "data_hash": provenance["data_hash"],
+              "wall_time_s": provenance["wall_time_s"], "epochs": provenance["epochs"]}
+    if args.json:
+        _print_json(report)
+    else:
+        sys.stdout.write(f"wrote {path} ({report['size_bytes'] / 1e6:.2f} MB, {provenance['epochs']} epochs, "
+                         f"{provenance['wall_time_s']:.0f} s)\n")
+        for split in ("train", "val"):
+            ev = provenance[split]
+            if ev:
+                sys.stdout.write(f"  {split}: occupancy AUROC {ev['auroc']:.3f} (base rate {ev['positive_rate']:.3f}), "
+                                 f"minADE {ev['min_ade_m']:.2f} m, minFDE {ev['min_fde_m']:.2f} m over "
+                                 f"{ev['num_occupied']} occupied of {ev['num_anchors']} anchors, "
+                                 f"{ev['num_samples']} samples, {ev['num_scenes']} scenes\n")
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
 # bench: the modules of sim.bench (installed with the package)
 # --------------------------------------------------------------------------------------------
 
@@ -645,6 +690,17 @@ def build_parser() -> argparse.ArgumentParser:
     train_risk.add_argument("--install", action="store_true",
                             help="also copy the checkpoint over the shipped one in risk/checkpoints/")
     train_risk.set_defaults(handler=_cmd_train_risk)
+    train_opbp = train_commands.add_parser("opbp", help="the Scene-Informer-style occluded-agent predictor of the "
+                                                        "OPBP baseline (checkpoint, AUROC, minADE/minFDE)")
+    train_opbp.add_argument("--scenes", nargs="+", metavar="PATH",
+                            help="WOMD TFRecord shards (default: the built-in corpus)")
+    train_opbp.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
+    train_opbp.add_argument("--epochs", type=int, help="training epochs (default 60)")
+    train_opbp.add_argument("--seed", type=int, help="seed (default 0)")
+    train_opbp.add_argument("--cache-dir", help="dataset cache (default $RISKMAP_CACHE_DIR/occlusion_data)")
+    train_opbp.add_argument("--json", action="store_true", help="print the evaluation as JSON")
+    train_opbp.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_opbp.set_defaults(handler=_cmd_train_opbp)
 
     bench = commands.add_parser("bench", help="run a benchmark (medians, ratio to a baseline in the same process)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(_bench_scripts()))

@@ -1,7 +1,7 @@
 """The protocols an episode can run under, by name (``open_loop``, ``closed_loop``).
 
-A protocol is a function ``(scenario, planner, seed, config) -> (EpisodeLog, EgoSetup)`` registered
-with ``@register_protocol``; the runner knows protocols only through this registry. Every protocol
+A protocol is a function ``(scenario, planner, seed, config) -> (EpisodeLog, EgoSetup, extra row columns)``
+registered with ``@register_protocol``; the runner knows protocols only through this registry. Every protocol
 observes through ``sim.perception.perceive``, so methods see the same thing under each. To add one:
 write its module, register its function, and add the module to ``BUILTIN_PROTOCOLS``.
 
@@ -20,7 +20,7 @@ from typing import Any
 
 BUILTIN_PROTOCOLS = ("sim.open_loop", "sim.closed_loop")
 
-ProtocolFn = Callable[..., Any]  # (scenario, planner, seed, run_config) -> (EpisodeLog, EgoSetup)
+ProtocolFn = Callable[..., Any]  # (scenario, planner, seed, run_config) -> (EpisodeLog, EgoSetup, dict)
 
 
 @dataclass(frozen=True)

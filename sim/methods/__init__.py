@@ -25,7 +25,7 @@ from sim.methods.base import (
     unregister_planner,
 )
 
-BUILTIN_METHODS = ("noap", "orisk", "srqp", "ours", "wc_phantom")  # modules of sim.methods, paper order
+BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom")  # modules of sim.methods, paper order
 
 for _module in BUILTIN_METHODS:
     importlib.import_module(f"sim.methods.{_module}")
