@@ -205,10 +205,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from scenarios.womd import ReadReport
     from sim import runner
     from sim.config import load_config
-    from sim.methods import PLANNERS
+    from sim.methods import PAPER_METHODS, PLANNERS
     from sim.protocols import get_protocol
 
-    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
+    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=PAPER_METHODS)
     changes: dict[str, object] = {}
     if args.protocol:
         try:
@@ -606,7 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="run methods on scenes under protocols into a results directory")
     run.add_argument("--protocol", nargs="+", help="protocol name(s) (default: open, the paper's log replay; "
                                                    "riskmap list protocols)")
-    run.add_argument("--method", nargs="+", help="method name(s), e.g. noap")
+    run.add_argument("--method", nargs="+", help="method name(s) (default: the paper's five, noap o-risk srq-p opbp "
+                                                 "ours; riskmap list methods)")
     run.add_argument("--scenes", nargs="+", metavar="PATH",
                      help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
     run.add_argument("--out", metavar="RUN_DIR",

@@ -27,9 +27,11 @@ from sim.methods.base import (
 
 BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom")  # modules of sim.methods, paper order
 
+PAPER_METHODS = ("noap", "o-risk", "srq-p", "opbp", "ours")  # the five methods of the paper's Table I
+
 for _module in BUILTIN_METHODS:
     importlib.import_module(f"sim.methods.{_module}")
 
-__all__ = ["BUILTIN_METHODS", "PLANNERS", "EgoFrameMap", "FieldOfView", "Planner", "PlannerInput",
+__all__ = ["BUILTIN_METHODS", "PAPER_METHODS", "PLANNERS", "EgoFrameMap", "FieldOfView", "Planner", "PlannerInput",
            "PredictedAgents", "SpeedPlan", "VisibleAgents", "make_planner", "path_occupancy_s", "register_planner",
            "unregister_planner"]
