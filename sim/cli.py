@@ -585,7 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from sim.generation_cli import add_commands as add_generation_commands
 
-    add_generation_commands(commands)  # generate, report generation (and train/bench generator in phase 3)
+    add_generation_commands(commands, train_commands)  # generate, report generation, train generator
     return parser
 
 

@@ -132,8 +132,12 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_commands(commands: Any) -> None:
-    """Register ``generate``, ``report generation`` and ``train generator`` on the ``riskmap`` subparsers."""
+def add_commands(commands: Any, train_commands: Any = None) -> Any:
+    """Register ``generate``, ``report generation`` and ``train generator`` on the ``riskmap`` subparsers.
+
+    ``train_commands`` is the ``train`` group's subparsers where the caller already made that group
+    (the risk predictor's ``train risk``); returns the ``report`` group's subparsers for other reports.
+    """
     from scenarios.generators import known_generators
 
     generate = commands.add_parser("generate", help="add generated hidden agents to scenes as flagged WOMD tracks")
@@ -165,8 +169,9 @@ def add_commands(commands: Any) -> None:
     generation.add_argument("--quiet", action="store_true", help="no progress bar")
     generation.set_defaults(handler=_cmd_report_generation)
 
-    train = commands.add_parser("train", help="train a learned model")
-    train_commands = train.add_subparsers(dest="train_command", metavar="MODEL", required=True)
+    if train_commands is None:
+        train = commands.add_parser("train", help="train a learned model")
+        train_commands = train.add_subparsers(dest="train_command", metavar="MODEL", required=True)
     generator = train_commands.add_parser("generator", help="the diffusion generator of hidden agents (torch)")
     generator.add_argument("--preset", choices=("default", "paper"), default="default",
                            help="default: CPU minutes; paper: lr 2e-4, batch 6, 16 epochs, MSE")
@@ -181,3 +186,4 @@ def add_commands(commands: Any) -> None:
     generator.add_argument("--json", action="store_true", help="print the provenance as JSON")
     generator.add_argument("--quiet", action="store_true", help="no progress bar")
     generator.set_defaults(handler=_cmd_train_generator)
+    return report_commands
