@@ -6,9 +6,11 @@ point risk outputs are interpolated to reconstruct complete inference risk field
 
 Per planning step (``LearnedRiskModel.predict``):
 
+0. the sensor is checked against the checkpoint's (``check_sensor``: ray count, range, sector);
 1. inputs from what the ego perceives (``risk.features``): its FOV rays, the map chunks near it (the
    scene's map is cut into chunks once per map and cached), the anchors along its path;
-2. the predictor's risk per anchor and predicted step, (F, N), one forward pass in inference mode;
+2. the predictor's risk per anchor and predicted step, (F, N), one forward pass in inference mode
+   (a frozen TorchScript trace of the network, built at the first step);
 3. linear interpolation along the path onto a 1 m grid of arc lengths and in time onto the planner's
    horizon times (held before the first and after the last predicted step);
 4. a Gaussian filter along s and t (``LearnedConfig``) -> ``PathRisk`` (K, M).
@@ -24,6 +26,7 @@ does for every planner) does not import torch: a learned model imports it when i
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,6 +52,9 @@ class LearnedConfig:
         sigma_s_m: [m] Gaussian filter along the path (the anchors are 2.6 m apart).
         sigma_t_s: [s] Gaussian filter across horizon steps.
         threads: torch threads at inference (1: the planner's budget is one CPU thread).
+        trace: run the network as a frozen TorchScript trace (built at the first step, checked
+            against the eager network on that step's inputs; eager where tracing fails). It removes
+            the per-module Python overhead that dominates a small model's forward pass on one thread.
     """
 
     grid_step_m: float = 1.0
@@ -56,6 +62,7 @@ class LearnedConfig:
     sigma_s_m: float = 2.0
     sigma_t_s: float = 0.2
     threads: int = 1
+    trace: bool = True
 
 
 def checkpoint_path(name: str) -> Path:
@@ -64,6 +71,25 @@ def checkpoint_path(name: str) -> Path:
     if override and (Path(override) / f"{name}.pt").is_file():
         return Path(override) / f"{name}.pt"
     return CHECKPOINT_DIR / f"{name}.pt"
+
+
+def _interp_matrix(x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
+    """(Q, X) weights W such that ``W @ y`` equals ``np.interp(x_new, x, y)`` for any y (X,).
+
+    ``x`` (X,) increasing; values outside its range are held at the ends, as ``np.interp`` holds them.
+    """
+    weights = np.zeros((x_new.size, x.size))
+    if x.size == 1:
+        weights[:, 0] = 1.0
+        return weights
+    clipped = np.clip(x_new, x[0], x[-1])  # (Q,)
+    right = np.clip(np.searchsorted(x, clipped, side="right"), 1, x.size - 1)  # (Q,)
+    left = right - 1
+    u = (clipped - x[left]) / (x[right] - x[left])  # (Q,) in [0, 1]
+    rows = np.arange(x_new.size)
+    weights[rows, left] = 1.0 - u
+    weights[rows, right] += u
+    return weights
 
 
 def anchors_to_path_risk(risk_fn: np.ndarray, anchor_s_m: np.ndarray, future_t_s: np.ndarray, s_now_m: float,
@@ -82,8 +108,8 @@ def anchors_to_path_risk(risk_fn: np.ndarray, anchor_s_m: np.ndarray, future_t_s
     start = s_now_m - config.behind_m
     end = max(float(s_anchor[-1]), s_now_m + config.grid_step_m)
     s_grid = np.arange(start, end + 0.5 * config.grid_step_m, config.grid_step_m)  # (M,)
-    along = np.stack([np.interp(s_grid, s_anchor, row) for row in values])  # (F, M)
-    in_time = np.stack([np.interp(horizon_t_s, future_t_s, along[:, m]) for m in range(s_grid.size)], axis=1)  # (K, M)
+    along = values @ _interp_matrix(s_anchor, s_grid).T  # (F, N') @ (N', M) -> (F, M)
+    in_time = _interp_matrix(np.asarray(future_t_s, np.float64), np.asarray(horizon_t_s, np.float64)) @ along  # (K, M)
     if config.sigma_s_m > 0:
         in_time = gaussian_filter1d(in_time, config.sigma_s_m / config.grid_step_m, axis=1, mode="nearest")
     dt = float(horizon_t_s[1] - horizon_t_s[0]) if horizon_t_s.size > 1 else 0.0
@@ -110,6 +136,7 @@ class LearnedRiskModel(RiskModel):
         self.features: FeatureConfig = self.model.features
         self.checkpoint = path
         self._chunks: tuple[RoadMap, MapChunks] | None = None
+        self._network: Any = None
 
     @classmethod
     def from_predictor(cls, predictor: Any, meta: dict[str, Any] | None = None,
@@ -121,10 +148,29 @@ class LearnedRiskModel(RiskModel):
         model.features = predictor.features
         model.checkpoint = None
         model._chunks = None
+        model._network = None
         return model
 
     def reset(self) -> None:
+        """Forget the episode's map (its chunks); the traced network is kept (it depends on no scene)."""
         self._chunks = None
+
+    def _forward(self, inputs: tuple[Any, ...]) -> Any:
+        """The network on batch-1 tensors: traced (``LearnedConfig.trace``) or eager; (1, N, F)."""
+        import torch
+
+        if self._network is None:
+            self._network = self.model
+            if self.config.trace:
+                try:
+                    with warnings.catch_warnings():  # torch >= 2.9 marks TorchScript deprecated
+                        warnings.simplefilter("ignore", DeprecationWarning)
+                        traced = torch.jit.freeze(torch.jit.trace(self.model, inputs, check_trace=False))
+                    if torch.allclose(traced(*inputs), self.model(*inputs), atol=1e-5):
+                        self._network = traced
+                except (RuntimeError, torch.jit.Error):  # an op torch cannot trace: stay eager
+                    self._network = self.model
+        return self._network(*inputs)
 
     def _map_chunks(self, road_map: RoadMap) -> MapChunks:
         """The map cut into chunks once per map (the static map of an episode)."""
@@ -132,8 +178,28 @@ class LearnedRiskModel(RiskModel):
             self._chunks = (road_map, map_chunks(road_map, self.features))
         return self._chunks[1]
 
+    def check_sensor(self, query: RiskQuery) -> None:
+        """Refuse rays from a sensor the checkpoint was not trained for (ray count, range, sector).
+
+        Raises:
+            ValueError: naming the checkpoint, the field that differs and both values.
+        """
+        fov = query.fov_config
+        if fov is None:
+            return
+        trained = self.features
+        for field_name, got, want in (("num_rays", fov.num_rays, trained.num_rays),
+                                      ("range_m", fov.range_m, trained.fov_range_m),
+                                      ("fov_rad", fov.fov_rad, trained.fov_rad)):
+            if abs(float(got) - float(want)) > 1e-9:
+                raise ValueError(f"risk model {self.name or self.checkpoint_name} ({self.checkpoint or 'in memory'}): "
+                                 f"trained for a sensor with FovConfig.{field_name} = {want}, the run's has {got} "
+                                 f"(scenario {query.scenario_id!r}); retrain with that sensor or run with the "
+                                 "trained one")
+
     def anchor_risk(self, query: RiskQuery) -> tuple[np.ndarray, Any]:
-        """Steps 1-2: (F, N) predicted anchor risk and the step's features."""
+        """Steps 1-2: (F, N) predicted anchor risk and the step's features (the sensor checked first)."""
+        self.check_sensor(query)
         sample = step_features(self._map_chunks(query.road_map), query.fov_distance_m, query.path_xy_m,
                                query.path_s_m, query.s_now_m, query.speed_mps, query.ego_xy_m, query.ego_yaw_rad,
                                self.features)
@@ -142,11 +208,10 @@ class LearnedRiskModel(RiskModel):
         previous = torch.get_num_threads()
         torch.set_num_threads(self.config.threads)
         try:
+            inputs = tuple(torch.from_numpy(a)[None] for a in (sample.fov, sample.polylines, sample.polyline_kind,
+                                                               sample.polyline_mask, sample.anchors))
             with torch.inference_mode():
-                risk = self.model(torch.from_numpy(sample.fov)[None], torch.from_numpy(sample.polylines)[None],
-                                  torch.from_numpy(sample.polyline_kind)[None],
-                                  torch.from_numpy(sample.polyline_mask)[None],
-                                  torch.from_numpy(sample.anchors)[None])  # (1, N, F)
+                risk = self._forward(inputs)  # (1, N, F)
         finally:
             torch.set_num_threads(previous)
         return risk[0].numpy().astype(np.float64).T, sample  # (F, N)

@@ -7,6 +7,10 @@ encoding, fusion, decoder) in inference mode, and the interpolation and Gaussian
 (``ray_casting_ms``). The queries are real: the open loop's perception at every 4th step of the
 first scenes of the built-in corpus (or ``--scenes``).
 
+The network runs as a frozen TorchScript trace (``risk.learned.LearnedConfig.trace``); the same
+checkpoint run eager (``trace=False``) is timed in the same process, interleaved, as the baseline
+(``eager_median_ms``, ``speedup_vs_eager``).
+
 A paper-sized network (``risk.predictor.PREDICTOR_PRESETS['paper']``) is timed the same way, with
 its validation MSE when ``--paper-checkpoint`` names one trained on the same data; the paper
 reports 6.67 ms per inference on an RTX 4090.
@@ -77,7 +81,7 @@ def _time_model(model, queries: list, repeats: int) -> dict[str, float]:  # type
                                                            sample.polyline_mask, sample.anchors)]
             start = time.perf_counter()
             with torch.inference_mode():
-                model.model(*tensors)
+                model._forward(tuple(tensors))
             network.append(1e3 * (time.perf_counter() - start))
     return {"median_ms": statistics.median(full), "p90_ms": float(np.percentile(full, 90)),
             "network_median_ms": statistics.median(network), "samples": len(full)}
@@ -104,7 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     if not isinstance(model, LearnedRiskModel):
         raise ValueError(f"risk model {args.model!r} is not a learned model")
     queries, ray_ms = _queries(args.scenes, args.num_scenes)
+    import dataclasses
+
+    eager = LearnedRiskModel.from_predictor(model.model, model.meta,
+                                            config=dataclasses.replace(model.config, trace=False))
     ours = _time_model(model, queries, args.repeats)
+    eager_times = _time_model(eager, queries, args.repeats)
     paper_val = None
     if args.paper_checkpoint:
         paper_model = LearnedRiskModel(args.paper_checkpoint)
@@ -117,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "median_ms": ours["median_ms"], "threads": 1, "val_mse": val, "model": args.model,
         "p90_ms": ours["p90_ms"], "network_median_ms": ours["network_median_ms"],
+        "traced": type(model._network).__name__ != type(model.model).__name__,
+        "eager_median_ms": eager_times["median_ms"],
+        "speedup_vs_eager": eager_times["median_ms"] / ours["median_ms"],
         "ray_casting_median_ms": statistics.median(ray_ms), "samples": ours["samples"],
         "target_ms": 6.67, "meets_latency_target": ours["median_ms"] <= 6.67,
         "model_config": model.model.config.to_dict(), "checkpoint": str(model.checkpoint),
@@ -128,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"{args.model}: median {ours['median_ms']:.2f} ms (network {ours['network_median_ms']:.2f} ms), "
+        print(f"{args.model}: median {ours['median_ms']:.2f} ms (network {ours['network_median_ms']:.2f} ms, eager "
+              f"{eager_times['median_ms']:.2f} ms), "
               f"1 thread, val MSE {val:.5f}; ray casting {result['ray_casting_median_ms']:.2f} ms")
         print(f"paper-sized: median {paper['median_ms']:.2f} ms, val MSE "
               f"{'not trained' if paper_val is None else f'{paper_val:.5f}'}")

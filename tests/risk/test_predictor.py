@@ -169,6 +169,43 @@ def test_registry_refuses_a_checkpoint_trained_for_another_config(raw_data, tmp_
     assert other_rays != model.features
 
 
+@pytest.mark.parametrize("change", [{"num_rays": 180}, {"range_m": 80.0}, {"fov_rad": 3.0}])
+def test_learned_model_refuses_a_sensor_it_was_not_trained_for(change):
+    from risk.models import make_risk_model
+    from scenarios.visibility import FovConfig, agent_boxes
+    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim.perception import EgoState, EgoTask, WorldState, perceive
+
+    scene = crossroads_scenario()
+    model = make_risk_model("learned-raw")
+    ego = setup_ego(scene, OpenLoopConfig(), ego_index=0)
+    task = EgoTask(scene.scenario_id, ego.path, ego.desired_speed_mps, ego.path.length_m, scene.road_map)
+    xy, yaw = ego.path.pose_at(0.0)
+    world = WorldState(0, 0.0, scene.tracks.ids[1:], agent_boxes(scene, 0)[1:], scene.tracks.vel_mps[1:, 0],
+                       scene.tracks.valid[1:, 0])
+    state = EgoState(xy, float(yaw), 0.0, 8.0, 4.5, 2.0)
+    trained, _ = perceive(world, state, task, FovConfig(), 40, 0.1)
+    assert model.predict(trained.risk_query(0.1 * np.arange(1, 41))).values.shape[0] == 40
+    other, _ = perceive(world, state, task, dataclasses.replace(FovConfig(), **change), 40, 0.1)
+    field_name = next(iter(change))
+    with pytest.raises(ValueError, match=f"FovConfig.{field_name}"):
+        model.predict(other.risk_query(0.1 * np.arange(1, 41)))
+
+
+def test_traced_network_matches_eager(raw_data):
+    from risk.learned import LearnedConfig, LearnedRawRisk
+
+    predictor = _tiny_model().eval()
+    traced = LearnedRawRisk.from_predictor(predictor)
+    eager = LearnedRawRisk.from_predictor(predictor, config=LearnedConfig(trace=False))
+    for row in range(3):  # masks differ between samples: the trace must not bake one in
+        inputs = tuple(t[None] for t in (torch.from_numpy(getattr(raw_data, name)[row]) for name in
+                                          ("fov", "polylines", "polyline_kind", "polyline_mask", "anchors")))
+        with torch.inference_mode():
+            torch.testing.assert_close(traced._forward(inputs), eager._forward(inputs), atol=1e-5, rtol=1e-5)
+    assert isinstance(traced._network, torch.jit.ScriptModule) and eager._network is predictor
+
+
 # --------------------------------------------------------------------------------------------
 # The shipped checkpoints in planning
 # --------------------------------------------------------------------------------------------
