@@ -49,6 +49,9 @@ from scenarios.visibility import FovConfig, agent_boxes, occluded_lane_segments,
 
 DATA_KINDS = ("raw", "augmented")
 DATASET_FORMAT = 1
+DEFAULT_DIFFUSION_CHECKPOINT = (Path(__file__).resolve().parents[1] / "scenarios" / "checkpoints"
+                                / "diffusion_default.pt")
+"""The shipped generator checkpoint (``scenarios.diffusion.DEFAULT_CHECKPOINT``, without importing torch)."""
 
 RAW_LABELS = LabelConfig(futures=FutureConfig(modes=("log",), mode_weights=(1.0,)))
 """The raw labels: logged futures only (what a risk model learns from the logs alone)."""
@@ -73,11 +76,14 @@ class HiddenConfig:
     """How hidden agents are sampled for the augmented labels.
 
     Attributes:
-        generator: ``occluded_lane`` (built in: vehicles on occluded lane segments with
-            constant-velocity and lane-following futures) or a name of ``scenarios.generators``
-            (``rule``, ``diffusion``) when that module is present.
+        generator: ``diffusion`` (the paper's: blind-zone initial states and the guided diffusion
+            generator's futures, ``scenarios.diffusion``), ``rule`` (the same states, constant
+            velocity) or ``occluded_lane`` (built in: vehicles on occluded lane segments with
+            constant-velocity and lane-following futures).
         sample_steps: scene steps at which hidden agents are sampled from the ego's view then (each
-            agent exists from its step on).
+            agent exists from its step on). Every 20 steps over the open loop's 80: the ego's view,
+            and so its blind zones, change as it drives, and an agent sampled from the first view
+            says little about what the ego cannot see 4 s later.
         per_step: hidden agents sampled per sample step (at most; fewer where little is occluded).
         min_segment_m: [m] occluded lane runs shorter than this hold no hidden agent.
         speed_fraction: (low, high) of the lane's speed limit, the hidden agent's speed drawn uniformly.
@@ -86,8 +92,8 @@ class HiddenConfig:
         futures: futures per hidden agent asked of a ``scenarios.generators`` generator.
     """
 
-    generator: str = "occluded_lane"
-    sample_steps: tuple[int, ...] = (0, 30)
+    generator: str = "diffusion"
+    sample_steps: tuple[int, ...] = (0, 20, 40, 60)
     per_step: int = 4
     min_segment_m: float = 5.0
     speed_fraction: tuple[float, float] = (0.5, 1.0)
@@ -259,6 +265,8 @@ class DatasetConfig:
         hidden = dataclasses.asdict(self.hidden) if self.kind == "augmented" else None
         if hidden is not None and self.hidden.checkpoint:
             hidden["checkpoint"] = _file_digest(self.hidden.checkpoint)
+        elif hidden is not None and self.hidden.generator == "diffusion" and DEFAULT_DIFFUSION_CHECKPOINT.is_file():
+            hidden["checkpoint"] = _file_digest(str(DEFAULT_DIFFUSION_CHECKPOINT))  # the shipped generator
         return {"format": DATASET_FORMAT, "features_version": FEATURES_VERSION, "kind": self.kind,
                 "features": self.features.to_dict(), "hidden": hidden, "fov": dataclasses.asdict(self.fov),
                 "labels": repr(self.labels), "plan_steps": self.plan_steps, "step_stride": self.step_stride,

@@ -125,6 +125,20 @@ def evaluate_mse(model: RiskPredictor, tensors: dict[str, torch.Tensor], batch_s
     return total / max(count, 1.0)
 
 
+@torch.inference_mode()
+def predict_dataset(model: RiskPredictor, dataset: RiskDataset, indices: np.ndarray,
+                    batch_size: int = 256) -> np.ndarray:
+    """(B', N, F) float32 predictions of ``model`` for the samples ``indices`` of ``dataset``."""
+    model.eval()
+    out = []
+    for start in range(0, indices.size, batch_size):
+        batch = dataset_tensors(dataset, indices[start:start + batch_size])
+        out.append(model(*(batch[k] for k in INPUTS)).numpy())
+    if not out:
+        return np.zeros((0, dataset.config.features.num_anchors, dataset.config.features.num_future), np.float32)
+    return np.concatenate(out)
+
+
 @dataclass
 class TrainResult:
     """A trained model, its best validation MSE and the loss history per epoch."""

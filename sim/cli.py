@@ -415,6 +415,61 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_report_risk_model(args: argparse.Namespace) -> int:
+    """Calibration of the learned risk models on held-out scenes (``risk.calibration``)."""
+    import numpy as np
+    import torch
+
+    from risk.calibration import calibration_summary, reliability_png
+    from risk.dataset import build_dataset, default_cache_dir
+    from risk.learned import checkpoint_path
+    from risk.training import load_checkpoint, predict_dataset
+
+    torch.set_num_threads(args.threads)
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    report: dict[str, object] = {}
+    curves = {}
+    for kind in args.data:
+        args.data = kind  # _dataset_config reads one kind
+        dataset = build_dataset(scenes, _dataset_config(args), progress=not args.quiet,
+                                cache_dir=args.dataset_dir or default_cache_dir())
+        path = Path(args.checkpoint_dir) / f"learned-{kind}.pt" if args.checkpoint_dir else checkpoint_path(
+            f"learned-{kind}")
+        model, meta = load_checkpoint(path, expect_kind=kind, features=dataset.config.features)
+        _, val_idx = dataset.split_indices()
+        indices = val_idx if args.split == "val" else np.arange(dataset.num_samples)
+        if indices.size == 0:
+            raise CliError(f"report risk-model: no {args.split} sample in the {kind} data")
+        predicted = predict_dataset(model, dataset, indices)
+        summary, bins = calibration_summary(predicted, dataset, indices, scenes, hit_radius_m=args.hit_radius)
+        summary.update(checkpoint=str(path), data_hash=dataset.hash, split=args.split,
+                       checkpoint_data_hash=meta.get("data_hash"), checkpoint_val_mse=meta.get("val_mse"))
+        report[f"learned-{kind}"] = summary
+        curves[f"learned-{kind} ({kind} labels)"] = bins
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        report["reliability_png"] = str(reliability_png(curves, out / "reliability.png",
+                                                        title=f"risk predictor calibration ({args.split} samples)"))
+        (out / "calibration.json").write_text(json.dumps(report, indent=1, default=float))
+    if args.json:
+        _print_json(report)
+    else:
+        for name, r in report.items():
+            if not isinstance(r, dict):
+                continue
+            hits = r.get("hidden_hits", {})
+            nan = float("nan")
+            sys.stdout.write(
+                f"{name}: {r['samples']} samples, Spearman {r['spearman']:.3f}, MSE {r['mse']:.5f} (constant "
+                f"{r['mse_constant']:.5f}), ECE {r['ece']:.4f}, predicted mean {r['predicted_mean']:.3f} / label "
+                f"{r['label_mean']:.3f}; hidden-agent hits {hits.get('hit_entries', 0)}: predicted "
+                f"{hits.get('predicted_mean_hit', nan):.3f} vs {hits.get('predicted_mean_other', nan):.3f}"
+                f" elsewhere, AUROC {hits.get('auroc_predicted', nan):.3f} (labels' "
+                f"{hits.get('auroc_label', nan):.3f})\n")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------------------------
 # bench: the modules of sim.bench (installed with the package)
 # --------------------------------------------------------------------------------------------
@@ -545,8 +600,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="raw: logged futures only (O-Risk); augmented: several futures + hidden agents (Ours)")
         sub.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the built-in "
                                                                      "corpus)")
-        sub.add_argument("--generator", default="occluded_lane",
-                         help="hidden-agent generator of the augmented data: occluded_lane, rule, diffusion")
+        sub.add_argument("--generator", default="diffusion",
+                         help="hidden-agent generator of the augmented data: diffusion (default), rule, occluded_lane")
         sub.add_argument("--generator-checkpoint", help="the generator's checkpoint (its digest keys the cache)")
         sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
         sub.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -585,7 +640,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     from sim.generation_cli import add_commands as add_generation_commands
 
-    add_generation_commands(commands, train_commands)  # generate, report generation, train generator
+    report_commands = add_generation_commands(commands, train_commands)  # generate, report generation, train
+    risk_report = report_commands.add_parser(
+        "risk-model", help="calibration of the learned risk models: reliability, Spearman, hidden-agent hits")
+    risk_data_arguments(risk_report)
+    risk_report.set_defaults(data=["raw", "augmented"])
+    for action in risk_report._actions:
+        if action.dest == "data":  # one or both kinds here
+            action.nargs, action.required, action.default = "+", False, ["raw", "augmented"]
+    risk_report.add_argument("--checkpoint-dir", metavar="DIR", help="learned-<data>.pt there (default: the "
+                                                                      "shipped or $RISKMAP_RISK_CHECKPOINT_DIR)")
+    risk_report.add_argument("--split", choices=("val", "all"), default="val",
+                             help="val: the held-out scenes of the data's split; all: every sample (unseen scenes)")
+    risk_report.add_argument("--hit-radius", type=float, default=4.0, help="[m] anchor-to-hidden-agent hit distance")
+    risk_report.add_argument("--dataset-dir", metavar="DIR", help="dataset cache directory")
+    risk_report.add_argument("--threads", type=int, default=1)
+    risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
+    risk_report.add_argument("--json", action="store_true")
+    risk_report.set_defaults(handler=_cmd_report_risk_model)
     return parser
 
 

@@ -1,0 +1,203 @@
+"""Calibration of a risk predictor on held-out scenes: reliability, rank correlation, hidden-agent hits.
+
+Issue 11, Training: "do high predicted risks coincide with where hidden agents actually appeared? Use a
+reliability plot and the rank correlation with held-out labels." Three views of the same predictions
+(the validation scenes of a ``risk.dataset.RiskDataset``, each labelled entry (sample, anchor, step)
+once):
+
+1. reliability: labelled entries binned by predicted risk; per bin the mean prediction against the
+   mean label (a calibrated model lies on the diagonal);
+2. Spearman's rank correlation between prediction and label;
+3. hidden-agent hits: an entry is a *hit* when an occluded-interaction agent of the scene
+   (``scenarios.selection.stored_choice``; the logged vehicle the ego could not see on its approach)
+   is, at the entry's future time ``step + h``, within ``hit_radius_m`` of the anchor, and was not
+   visible from the ego at the sample's step. The predicted risk of hits against the others (means
+   and the AUROC of the prediction as a hit detector: 0.5 is chance) says whether the model puts
+   risk where hidden agents really came from.
+
+numpy and scipy only; the predictions come from ``risk.training.predict_dataset``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk.dataset import RiskDataset
+from scenarios.model import Scenario
+
+
+@dataclass(frozen=True, eq=False)
+class Reliability:
+    """Predicted vs label risk per bin of predicted risk.
+
+    Attributes:
+        edges: (Q + 1,) float64 [-] bin edges of the prediction in [0, 1].
+        mean_predicted: (Q,) float64 [-] mean prediction per bin (NaN where empty).
+        mean_label: (Q,) float64 [-] mean label per bin (NaN where empty).
+        count: (Q,) int64 labelled entries per bin.
+    """
+
+    edges: np.ndarray
+    mean_predicted: np.ndarray
+    mean_label: np.ndarray
+    count: np.ndarray
+
+    def expected_calibration_error(self) -> float:
+        """Count-weighted mean |mean prediction - mean label| over the non-empty bins."""
+        full = self.count > 0
+        if not full.any():
+            return float("nan")
+        gap = np.abs(self.mean_predicted[full] - self.mean_label[full])
+        return float(np.sum(gap * self.count[full]) / np.sum(self.count[full]))
+
+
+def reliability(predicted: np.ndarray, label: np.ndarray, num_bins: int = 10,
+                max_risk: float | None = None) -> Reliability:
+    """Bins of equal width over [0, ``max_risk``] (default: the largest prediction, at least 0.05)."""
+    p = np.asarray(predicted, np.float64).ravel()
+    y = np.asarray(label, np.float64).ravel()
+    if p.shape != y.shape:
+        raise ValueError(f"reliability: {p.shape} predictions, {y.shape} labels")
+    if num_bins < 1:
+        raise ValueError(f"reliability: num_bins must be >= 1, got {num_bins}")
+    top = float(max_risk) if max_risk is not None else max(float(p.max(initial=0.0)), 0.05)
+    edges = np.linspace(0.0, top, num_bins + 1)
+    index = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, num_bins - 1)  # (E,)
+    count = np.bincount(index, minlength=num_bins)
+    with np.errstate(invalid="ignore"):
+        mean_p = np.bincount(index, weights=p, minlength=num_bins) / count
+        mean_y = np.bincount(index, weights=y, minlength=num_bins) / count
+    return Reliability(edges, mean_p, mean_y, count.astype(np.int64))
+
+
+def auroc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``score`` for ``positive`` (Mann-Whitney U, ties averaged); NaN if one class."""
+    from scipy.stats import rankdata
+
+    s = np.asarray(score, np.float64).ravel()
+    pos = np.asarray(positive, bool).ravel()
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(s)
+    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def hidden_agent_hits(dataset: RiskDataset, scenes: list[Scenario], indices: np.ndarray,
+                      hit_radius_m: float = 4.0) -> np.ndarray:
+    """(B', N, F) bool: for the samples ``indices``, whether a hidden interaction agent is at the anchor then.
+
+    ``scenes`` are the dataset's scenes in its order (``dataset.scene_ids``). The anchors' world
+    positions follow from their ego-frame features and the ego's logged pose at the sample's step.
+    """
+    from scenarios.selection import choose_ego, stored_choice
+    from scenarios.visibility import agent_boxes, visibility_from_pose
+
+    by_id = {s.scenario_id: s for s in scenes}
+    missing = [i for i in dataset.scene_ids if i not in by_id]
+    if missing:
+        raise ValueError(f"hidden_agent_hits: the dataset's scenes {missing[:3]} are not among the given scenes")
+    features = dataset.config.features
+    horizon = np.asarray(features.future_steps, np.int64)  # (F,)
+    hits = np.zeros((indices.size, features.num_anchors, horizon.size), bool)
+    cache: dict[int, tuple[Scenario, int, np.ndarray]] = {}
+    for row, sample in enumerate(indices):
+        scene_index = int(dataset.scene[sample])
+        if scene_index not in cache:
+            scenario = by_id[dataset.scene_ids[scene_index]]
+            choice = stored_choice(scenario) or choose_ego(scenario, require_occlusion=False)
+            others = np.array(sorted({c.other_index for c in (choice.interactions if choice else ())}), np.int64)
+            cache[scene_index] = (scenario, choice.ego_index if choice else -1, others)
+        scenario, ego, hidden = cache[scene_index]
+        if ego < 0 or hidden.size == 0:
+            continue
+        tracks = scenario.tracks
+        step = int(dataset.step[sample])
+        xy, yaw = tracks.xy_m[ego, step], float(tracks.yaw_rad[ego, step])
+        rest = np.array([a for a in range(tracks.num_agents) if a != ego], np.int64)
+        seen = visibility_from_pose(xy, yaw, agent_boxes(scenario, step)[rest], tracks.valid[rest, step],
+                                    scenario.road_map.occluders, dataset.config.fov)
+        visible = dict(zip(rest.tolist(), np.asarray(seen.visible).tolist(), strict=True))
+        unseen = np.array([a for a in hidden if not visible.get(int(a), False)], np.int64)
+        if unseen.size == 0:
+            continue
+        local = dataset.anchors[sample, :, :2].astype(np.float64) * features.position_scale_m  # (N, 2) ego frame
+        c, s = np.cos(yaw), np.sin(yaw)
+        anchor_xy = xy + local @ np.array([[c, s], [-s, c]])  # (N, 2) world
+        for f, h in enumerate(horizon):
+            t = step + int(h)
+            if t >= scenario.num_steps:
+                continue
+            ok = tracks.valid[unseen, t]
+            if not ok.any():
+                continue
+            gap = np.linalg.norm(anchor_xy[:, None] - tracks.xy_m[unseen[ok], t][None], axis=-1)  # (N, A')
+            hits[row, :, f] = (gap <= hit_radius_m).any(axis=1)
+    return hits
+
+
+def calibration_summary(predicted: np.ndarray, dataset: RiskDataset, indices: np.ndarray,
+                        scenes: list[Scenario] | None = None, num_bins: int = 10,
+                        hit_radius_m: float = 4.0) -> tuple[dict[str, Any], Reliability]:
+    """Numbers of the three views for predictions (B', N, F) of the samples ``indices``.
+
+    Returns a JSON-ready dict (``spearman``, ``mse``, ``mse_constant``, ``ece``, ``reliability``, and
+    with ``scenes`` the ``hidden_hits`` block) and the reliability bins.
+    """
+    from scipy.stats import spearmanr
+
+    mask = dataset.label_mask[indices]
+    labels = dataset.labels[indices]
+    p, y = predicted[mask].astype(np.float64), labels[mask].astype(np.float64)
+    bins = reliability(p, y, num_bins)
+    summary: dict[str, Any] = {
+        "entries": int(p.size), "samples": int(indices.size),
+        "spearman": float(spearmanr(p, y)[0]) if p.size > 1 else float("nan"),
+        "mse": float(np.mean((p - y) ** 2)), "mse_constant": float(np.mean((y - y.mean()) ** 2)),
+        "predicted_mean": float(p.mean()), "label_mean": float(y.mean()),
+        "predicted_p99": float(np.quantile(p, 0.99)), "label_p99": float(np.quantile(y, 0.99)),
+        "ece": bins.expected_calibration_error(),
+        "reliability": {"edges": bins.edges.tolist(), "mean_predicted": bins.mean_predicted.tolist(),
+                        "mean_label": bins.mean_label.tolist(), "count": bins.count.tolist()},
+    }
+    if scenes is not None:
+        hits = hidden_agent_hits(dataset, scenes, indices, hit_radius_m)[mask]
+        summary["hidden_hits"] = {
+            "radius_m": hit_radius_m, "hit_entries": int(hits.sum()),
+            "predicted_mean_hit": float(p[hits].mean()) if hits.any() else float("nan"),
+            "predicted_mean_other": float(p[~hits].mean()) if (~hits).any() else float("nan"),
+            "label_mean_hit": float(y[hits].mean()) if hits.any() else float("nan"),
+            "label_mean_other": float(y[~hits].mean()) if (~hits).any() else float("nan"),
+            "auroc_predicted": auroc(p, hits), "auroc_label": auroc(y, hits),
+        }
+    return summary, bins
+
+
+def reliability_png(curves: dict[str, Reliability], path: str | os.PathLike[str], title: str = "") -> Path:
+    """Reliability diagram: mean label against mean prediction per bin, one line per model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.2, 4.0))
+    top = max(float(np.nanmax(np.r_[c.mean_predicted, c.mean_label, c.edges[-1]])) for c in curves.values())
+    ax.plot([0, top], [0, top], color="grey", ls=":", label="calibrated")
+    for name, c in curves.items():
+        full = c.count > 0
+        ax.plot(c.mean_predicted[full], c.mean_label[full], marker="o", ms=3, label=name)
+    ax.set_xlabel("mean predicted risk (bin)")
+    ax.set_ylabel("mean held-out label risk")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
