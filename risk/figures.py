@@ -52,17 +52,21 @@ def risk_figure(out: str | Path, s_m: np.ndarray, t_s: np.ndarray, path_risk: np
     axes[0].set_title("predicted R(s, t) along the ego path")
     fig.colorbar(image, ax=axes[0])
     predicted = predicted_field(anchor_xy_m, anchor_risk, truth)
-    vmax = max(float(truth.values[truth_slice].max()), float(predicted.max()), 1e-6)
+    # Each field on its own colour scale (a learned model's risks may be an order of magnitude below the
+    # label's peak, and a shared scale would hide them); the peaks are in the titles.
     for ax, field, name in ((axes[1], predicted, f"predicted field at +{horizon_s:.1f} s"),
                             (axes[2], truth.values[truth_slice], f"ground truth at +{horizon_s:.1f} s")):
-        ax.imshow(field, origin="lower", extent=extent, cmap="hot_r", vmin=0, vmax=vmax)
+        vmax = max(float(field.max()), 1e-6)
+        shown = ax.imshow(field, origin="lower", extent=extent, cmap="hot_r", vmin=0, vmax=vmax)
+        fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
+        name = f"{name} (peak {vmax:.3f})"
         for lane in lanes_xy_m:
             ax.plot(lane[:, 0], lane[:, 1], color="0.6", lw=0.5)
         for polygon in occluders_xy_m:
             closed = np.vstack([polygon, polygon[:1]])
             ax.fill(closed[:, 0], closed[:, 1], color="0.3", alpha=0.6)
         ax.scatter(anchor_xy_m[:, 0], anchor_xy_m[:, 1], c=anchor_risk, cmap="YlOrRd", s=14, edgecolors="k",
-                   linewidths=0.3, vmin=0, vmax=vmax)
+                   linewidths=0.3, vmin=0, vmax=max(float(anchor_risk.max()), 1e-6))
         ax.plot(*ego_xy_m, "s", color="red", ms=7, label="ego")
         if hidden_xy_m.size:
             ax.plot(hidden_xy_m[:, 0], hidden_xy_m[:, 1], "^", color="blue", ms=6, label="hidden (logged)")

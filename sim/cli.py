@@ -247,15 +247,17 @@ def _cmd_figure(args: argparse.Namespace) -> int:
 def _cmd_figure_risk(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from risk.dataset import label_config_for
+    from risk.dataset import DatasetConfig, hidden_sampler, label_config_for
     from risk.figures import risk_figure
     from risk.labels import ground_truth_risk
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
+    from sim import runner
     from sim.open_loop import OpenLoopConfig, setup_ego
     from sim.perception import EgoState, EgoTask, WorldState, perceive
 
-    scenario = _one_scenario(args.scenes, args.scenario)
+    paths = args.scenes or [str(runner.default_corpus(progress=False))]
+    scenario = _one_scenario(paths, args.scenario)
     model = make_risk_model(args.model)
     ego = setup_ego(scenario, OpenLoopConfig())
     tracks, step = scenario.tracks, args.step
@@ -274,8 +276,14 @@ def _cmd_figure_risk(args: argparse.Namespace) -> int:
     f = min(args.horizon_index, anchor_risk.shape[0] - 1)
     horizon_s = float(model.features.future_t_s[f])
     kind = "augmented" if args.model.endswith("augmented") else "raw"
-    truth = ground_truth_risk(scenario, ego.ego_index, slice(0, scenario.num_steps),
-                              label_config_for(kind)).time_indexed
+    hidden_agents = None
+    if kind == "augmented":  # the augmented labels' hidden agents, sampled as the training data samples them
+        data_config = DatasetConfig(kind="augmented")
+        hidden_agents = hidden_sampler(data_config.hidden.generator)(
+            scenario, ego.ego_index, data_config.hidden, np.random.default_rng(args.seed), data_config.fov,
+            scenario.num_steps)
+    truth = ground_truth_risk(scenario, ego.ego_index, slice(0, scenario.num_steps), label_config_for(kind),
+                              hidden_agents).time_indexed
     target = min(step + int(model.features.future_steps[f]), truth.values.shape[0] - 1)
     hidden = np.array([tracks.xy_m[i, step] for i in ego.hidden_indices if tracks.valid[i, step]]).reshape(-1, 2)
     out = risk_figure(args.out, path_risk.s_m, path_risk.t_s, path_risk.values, truth, target,
@@ -578,7 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     figure_risk = commands.add_parser("figure-risk", help="predicted risk along the path over time, predicted vs "
                                                           "ground-truth field (paper Fig. 5) at one scene step")
-    figure_risk.add_argument("--scenes", nargs="+", required=True, metavar="PATH")
+    figure_risk.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the "
+                                                                        "built-in corpus)")
+    figure_risk.add_argument("--seed", type=int, default=0, help="seeds the ground truth's hidden agents (augmented)")
     figure_risk.add_argument("--scenario", help="scenario id (default: the first)")
     figure_risk.add_argument("--step", type=int, default=10, help="scene step")
     figure_risk.add_argument("--model", default="learned-augmented", help="learned-raw or learned-augmented")
