@@ -163,8 +163,10 @@ class LearnedRiskModel(RiskModel):
             self._network = self.model
             if self.config.trace:
                 try:
-                    with warnings.catch_warnings():  # torch >= 2.9 marks TorchScript deprecated
+                    with warnings.catch_warnings():  # torch >= 2.9 marks TorchScript deprecated; the
+                        # tracer's shape branches are safe: every input shape is fixed by the feature config
                         warnings.simplefilter("ignore", DeprecationWarning)
+                        warnings.simplefilter("ignore", torch.jit.TracerWarning)
                         traced = torch.jit.freeze(torch.jit.trace(self.model, inputs, check_trace=False))
                     if torch.allclose(traced(*inputs), self.model(*inputs), atol=1e-5):
                         self._network = traced
