@@ -202,3 +202,53 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
                  + _per_method(table, lambda r: f"{r['ttc_min_ahead_s']:.2f} s / {r['critical_moments_ahead']:.2f}")
                  + ".")
     return "\n".join(lines)
+
+
+PAIRED_COLUMNS = ("ttc_min_s", "critical_moments", "risk_score", "ttc_avg_s", "ttc_min_ahead_s",
+                  "critical_moments_ahead")
+
+
+def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: float,
+                       columns: tuple[str, ...] = PAIRED_COLUMNS) -> Any:
+    """Per-scene paired differences ``method - baseline`` of each column, with a 95 % bootstrap CI.
+
+    Per scene, each method's seeds are averaged first (``scene_means``, the cap rule of Table I); only
+    scenes where both methods have a value enter. Columns per row: ``method``, ``baseline``, ``metric``,
+    ``scenes``, ``mean_diff``, ``ci_low``, ``ci_high``, ``median_diff``, ``higher`` / ``equal`` /
+    ``lower`` (scenes where the method's value is above / equal to (within 1e-9) / below the
+    baseline's). Failed episodes are left out. Unknown methods raise ValueError.
+    """
+    import pandas as pd
+
+    episodes = upgrade_legacy_columns(episodes)
+    ok = episodes[episodes["status"] == "ok"]
+    known = set(ok["method"])
+    rows = []
+    for method, baseline in pairs:
+        for name in (method, baseline):
+            if name not in known:
+                raise ValueError(f"paired_differences: no finished episode of method {name!r}; known: {sorted(known)}")
+        for column in columns:
+            a = scene_means(ok[ok["method"] == method], column, ttc_cap_s)
+            b = scene_means(ok[ok["method"] == baseline], column, ttc_cap_s)
+            both = pd.concat([a, b], axis=1, keys=["a", "b"]).dropna()
+            diff = (both["a"] - both["b"]).to_numpy(np.float64)
+            low, high = bootstrap_ci(diff)
+            rows.append({"method": method, "baseline": baseline, "metric": column, "scenes": int(diff.size),
+                         "mean_diff": float(diff.mean()) if diff.size else np.nan, "ci_low": low, "ci_high": high,
+                         "median_diff": float(np.median(diff)) if diff.size else np.nan,
+                         "higher": int(np.sum(diff > 1e-9)), "equal": int(np.sum(np.abs(diff) <= 1e-9)),
+                         "lower": int(np.sum(diff < -1e-9))})
+    return pd.DataFrame(rows)
+
+
+def format_paired(table: Any, ttc_cap_s: float) -> str:
+    """``paired_differences`` as text, one line per (pair, metric)."""
+    lines = [f"Per-scene paired differences (method - baseline; seeds averaged per scene; TTC cap {ttc_cap_s:g} s; "
+             "95% CI: percentile bootstrap over scenes; scenes higher / equal / lower)"]
+    for _, r in table.iterrows():
+        lines.append(f"{r['method']:>8} - {r['baseline']:<8} {r['metric']:<24} {r['mean_diff']:+9.3f} "
+                     f"[{r['ci_low']:+8.3f}, {r['ci_high']:+8.3f}]  median {r['median_diff']:+8.3f}  "
+                     f"n={r['scenes']:<3} "
+                     f"{r['higher']}/{r['equal']}/{r['lower']}")
+    return "\n".join(lines)

@@ -478,6 +478,30 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_report_paired(args: argparse.Namespace) -> int:
+    """Per-scene paired differences of a run's methods (``results.tables.paired_differences``)."""
+    import results
+    from results.tables import format_paired, paired_differences
+
+    episodes = results.load(args.run)
+    cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
+    pairs = []
+    for text in args.pairs:
+        method, _, baseline = text.partition(":")
+        if not method or not baseline:
+            raise CliError(f"--pairs: expected METHOD:BASELINE, got {text!r}")
+        pairs.append((method, baseline))
+    try:
+        table = paired_differences(episodes, pairs, cap)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    if args.json:
+        _print_json(table.to_dict(orient="records"))
+    else:
+        sys.stdout.write(format_paired(table, cap) + "\n")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------------------------
 # bench: the modules of sim.bench (installed with the package)
 # --------------------------------------------------------------------------------------------
@@ -668,6 +692,13 @@ def build_parser() -> argparse.ArgumentParser:
     risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
     risk_report.add_argument("--json", action="store_true")
     risk_report.set_defaults(handler=_cmd_report_risk_model)
+    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs")
+    paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
+    paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
+                        default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap"])
+    paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
+    paired.add_argument("--json", action="store_true")
+    paired.set_defaults(handler=_cmd_report_paired)
     return parser
 
 

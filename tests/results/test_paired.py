@@ -1,0 +1,39 @@
+"""Per-scene paired differences of a run's methods."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from results.tables import paired_differences
+
+
+def _episodes() -> pd.DataFrame:
+    rows = []
+    for scene, (a, b) in enumerate([(3.0, 1.0), (2.0, 2.0), (1.0, 4.0), (np.inf, 5.0)]):
+        for seed in (0, 1):  # two seeds per scene, averaged first
+            rows.append({"scenario_id": f"s{scene}", "method": "ours", "seed": seed, "status": "ok",
+                         "ttc_min_s": a, "critical_moments": 1.0 + seed, "ttc_pair_fraction": 0.1})
+            rows.append({"scenario_id": f"s{scene}", "method": "noap", "seed": seed, "status": "ok",
+                         "ttc_min_s": b, "critical_moments": 1.0, "ttc_pair_fraction": 0.1})
+    rows.append({"scenario_id": "s9", "method": "ours", "seed": 0, "status": "failed", "ttc_min_s": 0.0,
+                 "critical_moments": 99.0, "ttc_pair_fraction": 0.1})
+    return pd.DataFrame(rows)
+
+
+def test_paired_differences_per_scene_with_the_cap():
+    table = paired_differences(_episodes(), [("ours", "noap")], ttc_cap_s=10.0,
+                               columns=("ttc_min_s", "critical_moments"))
+    ttc = table[table.metric == "ttc_min_s"].iloc[0]
+    # differences +2, 0, -3 and (cap 10) - 5 = +5; the failed episode's scene has no pair.
+    assert ttc.scenes == 4 and (ttc.higher, ttc.equal, ttc.lower) == (2, 1, 1)
+    assert ttc.mean_diff == pytest.approx(1.0) and ttc.median_diff == pytest.approx(1.0)
+    assert ttc.ci_low <= ttc.mean_diff <= ttc.ci_high
+    cm = table[table.metric == "critical_moments"].iloc[0]
+    assert cm.mean_diff == pytest.approx(0.5) and cm.higher == 4
+
+
+def test_paired_differences_refuses_an_unknown_method():
+    with pytest.raises(ValueError, match="'opbp'"):
+        paired_differences(_episodes(), [("opbp", "noap")], ttc_cap_s=10.0)
