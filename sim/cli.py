@@ -291,15 +291,17 @@ def _cmd_figure(args: argparse.Namespace) -> int:
 def _cmd_figure_risk(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from risk.dataset import label_config_for
+    from risk.dataset import DatasetConfig, hidden_sampler, label_config_for
     from risk.figures import risk_figure
     from risk.labels import ground_truth_risk
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
+    from sim import runner
     from sim.open_loop import OpenLoopConfig, setup_ego
     from sim.perception import EgoState, EgoTask, WorldState, perceive
 
-    scenario = _one_scenario(args.scenes, args.scenario)
+    paths = args.scenes or [str(runner.default_corpus(progress=False))]
+    scenario = _one_scenario(paths, args.scenario)
     model = make_risk_model(args.model)
     ego = setup_ego(scenario, OpenLoopConfig())
     tracks, step = scenario.tracks, args.step
@@ -318,8 +320,14 @@ def _cmd_figure_risk(args: argparse.Namespace) -> int:
     f = min(args.horizon_index, anchor_risk.shape[0] - 1)
     horizon_s = float(model.features.future_t_s[f])
     kind = "augmented" if args.model.endswith("augmented") else "raw"
-    truth = ground_truth_risk(scenario, ego.ego_index, slice(0, scenario.num_steps),
-                              label_config_for(kind)).time_indexed
+    hidden_agents = None
+    if kind == "augmented":  # the augmented labels' hidden agents, sampled as the training data samples them
+        data_config = DatasetConfig(kind="augmented")
+        hidden_agents = hidden_sampler(data_config.hidden.generator)(
+            scenario, ego.ego_index, data_config.hidden, np.random.default_rng(args.seed), data_config.fov,
+            scenario.num_steps)
+    truth = ground_truth_risk(scenario, ego.ego_index, slice(0, scenario.num_steps), label_config_for(kind),
+                              hidden_agents).time_indexed
     target = min(step + int(model.features.future_steps[f]), truth.values.shape[0] - 1)
     hidden = np.array([tracks.xy_m[i, step] for i in ego.hidden_indices if tracks.valid[i, step]]).reshape(-1, 2)
     out = risk_figure(args.out, path_risk.s_m, path_risk.t_s, path_risk.values, truth, target,
@@ -456,6 +464,85 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
         shutil.copyfile(checkpoint, CHECKPOINT_DIR / checkpoint.name)
         summary["installed"] = str(CHECKPOINT_DIR / checkpoint.name)
     _print_json(summary)
+    return EXIT_OK
+
+
+def _cmd_report_risk_model(args: argparse.Namespace) -> int:
+    """Calibration of the learned risk models on held-out scenes (``risk.calibration``)."""
+    import numpy as np
+    import torch
+
+    from risk.calibration import calibration_summary, reliability_png
+    from risk.dataset import build_dataset, default_cache_dir
+    from risk.learned import checkpoint_path
+    from risk.training import load_checkpoint, predict_dataset
+
+    torch.set_num_threads(args.threads)
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    report: dict[str, object] = {}
+    curves = {}
+    for kind in args.data:
+        args.data = kind  # _dataset_config reads one kind
+        dataset = build_dataset(scenes, _dataset_config(args), progress=not args.quiet,
+                                cache_dir=args.dataset_dir or default_cache_dir())
+        path = Path(args.checkpoint_dir) / f"learned-{kind}.pt" if args.checkpoint_dir else checkpoint_path(
+            f"learned-{kind}")
+        model, meta = load_checkpoint(path, expect_kind=kind, features=dataset.config.features)
+        _, val_idx = dataset.split_indices()
+        indices = val_idx if args.split == "val" else np.arange(dataset.num_samples)
+        if indices.size == 0:
+            raise CliError(f"report risk-model: no {args.split} sample in the {kind} data")
+        predicted = predict_dataset(model, dataset, indices)
+        summary, bins = calibration_summary(predicted, dataset, indices, scenes, hit_radius_m=args.hit_radius)
+        summary.update(checkpoint=str(path), data_hash=dataset.hash, split=args.split,
+                       checkpoint_data_hash=meta.get("data_hash"), checkpoint_val_mse=meta.get("val_mse"))
+        report[f"learned-{kind}"] = summary
+        curves[f"learned-{kind} ({kind} labels)"] = bins
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        report["reliability_png"] = str(reliability_png(curves, out / "reliability.png",
+                                                        title=f"risk predictor calibration ({args.split} samples)"))
+        (out / "calibration.json").write_text(json.dumps(report, indent=1, default=float))
+    if args.json:
+        _print_json(report)
+    else:
+        for name, r in report.items():
+            if not isinstance(r, dict):
+                continue
+            hits = r.get("hidden_hits", {})
+            nan = float("nan")
+            sys.stdout.write(
+                f"{name}: {r['samples']} samples, Spearman {r['spearman']:.3f}, MSE {r['mse']:.5f} (constant "
+                f"{r['mse_constant']:.5f}), ECE {r['ece']:.4f}, predicted mean {r['predicted_mean']:.3f} / label "
+                f"{r['label_mean']:.3f}; hidden-agent hits {hits.get('hit_entries', 0)}: predicted "
+                f"{hits.get('predicted_mean_hit', nan):.3f} vs {hits.get('predicted_mean_other', nan):.3f}"
+                f" elsewhere, AUROC {hits.get('auroc_predicted', nan):.3f} (labels' "
+                f"{hits.get('auroc_label', nan):.3f})\n")
+    return EXIT_OK
+
+
+def _cmd_report_paired(args: argparse.Namespace) -> int:
+    """Per-scene paired differences of a run's methods (``results.tables.paired_differences``)."""
+    import results
+    from results.tables import format_paired, paired_differences
+
+    episodes = results.load(args.run)
+    cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
+    pairs = []
+    for text in args.pairs:
+        method, _, baseline = text.partition(":")
+        if not method or not baseline:
+            raise CliError(f"--pairs: expected METHOD:BASELINE, got {text!r}")
+        pairs.append((method, baseline))
+    try:
+        table = paired_differences(episodes, pairs, cap)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    if args.json:
+        _print_json(table.to_dict(orient="records"))
+    else:
+        sys.stdout.write(format_paired(table, cap) + "\n")
     return EXIT_OK
 
 
@@ -637,7 +724,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     figure_risk = commands.add_parser("figure-risk", help="predicted risk along the path over time, predicted vs "
                                                           "ground-truth field (paper Fig. 5) at one scene step")
-    figure_risk.add_argument("--scenes", nargs="+", required=True, metavar="PATH")
+    figure_risk.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the "
+                                                                        "built-in corpus)")
+    figure_risk.add_argument("--seed", type=int, default=0, help="seeds the ground truth's hidden agents (augmented)")
     figure_risk.add_argument("--scenario", help="scenario id (default: the first)")
     figure_risk.add_argument("--step", type=int, default=10, help="scene step")
     figure_risk.add_argument("--model", default="learned-augmented", help="learned-raw or learned-augmented")
@@ -659,8 +748,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="raw: logged futures only (O-Risk); augmented: several futures + hidden agents (Ours)")
         sub.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the built-in "
                                                                      "corpus)")
-        sub.add_argument("--generator", default="occluded_lane",
-                         help="hidden-agent generator of the augmented data: occluded_lane, rule, diffusion")
+        sub.add_argument("--generator", default="diffusion",
+                         help="hidden-agent generator of the augmented data: diffusion (default), rule, occluded_lane")
         sub.add_argument("--generator-checkpoint", help="the generator's checkpoint (its digest keys the cache)")
         sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
         sub.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -714,6 +803,30 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.generation_cli import add_commands as add_generation_commands
 
     add_generation_commands(commands, report_commands, train_commands)  # generate, report/train generator
+    risk_report = report_commands.add_parser(
+        "risk-model", help="calibration of the learned risk models: reliability, Spearman, hidden-agent hits")
+    risk_data_arguments(risk_report)
+    risk_report.set_defaults(data=["raw", "augmented"])
+    for action in risk_report._actions:
+        if action.dest == "data":  # one or both kinds here
+            action.nargs, action.required, action.default = "+", False, ["raw", "augmented"]
+    risk_report.add_argument("--checkpoint-dir", metavar="DIR", help="learned-<data>.pt there (default: the "
+                                                                      "shipped or $RISKMAP_RISK_CHECKPOINT_DIR)")
+    risk_report.add_argument("--split", choices=("val", "all"), default="val",
+                             help="val: the held-out scenes of the data's split; all: every sample (unseen scenes)")
+    risk_report.add_argument("--hit-radius", type=float, default=4.0, help="[m] anchor-to-hidden-agent hit distance")
+    risk_report.add_argument("--dataset-dir", metavar="DIR", help="dataset cache directory")
+    risk_report.add_argument("--threads", type=int, default=1)
+    risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
+    risk_report.add_argument("--json", action="store_true")
+    risk_report.set_defaults(handler=_cmd_report_risk_model)
+    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs")
+    paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
+    paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
+                        default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap"])
+    paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
+    paired.add_argument("--json", action="store_true")
+    paired.set_defaults(handler=_cmd_report_paired)
     return parser
 
 
