@@ -72,6 +72,21 @@ class ReferencePath:
         return start + fraction * delta, np.arctan2(delta[..., 1], delta[..., 0])
 
     @cached_property
+    def segment_bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounding boxes of the path's segments: lower and upper corners, (M - 1, 2) float64 [m] each."""
+        start, end = self.xy_m[:-1], self.xy_m[1:]
+        return np.minimum(start, end), np.maximum(start, end)
+
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, ...]:
+        """(M - 1,) float64 each: segment start x, y [m], its delta x, y [m] and squared length [m^2]."""
+        start = self.xy_m[:-1]
+        delta = self.xy_m[1:] - start
+        return (np.ascontiguousarray(start[:, 0]), np.ascontiguousarray(start[:, 1]),
+                np.ascontiguousarray(delta[:, 0]), np.ascontiguousarray(delta[:, 1]),
+                delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1])
+
+    @cached_property
     def _vertex_tree(self) -> Any:
         from scipy.spatial import cKDTree
 
@@ -102,20 +117,18 @@ class ReferencePath:
         seg = np.concatenate([vertex, vertex - 1], axis=1)  # (N, 2k)
         usable = (seg >= 0) & (seg <= last) & (np.concatenate([vertex, vertex], axis=1) >= 0)
         seg = np.clip(seg, 0, last)
-        start = self.xy_m[seg]  # (N, 2k, 2)
-        delta = self.xy_m[seg + 1] - start  # (N, 2k, 2)
-        rel = points[:, None, :] - start  # (N, 2k, 2)
-        length2 = np.einsum("nkd,nkd->nk", delta, delta)  # (N, 2k)
-        t = np.clip(np.einsum("nkd,nkd->nk", rel, delta) / length2, 0.0, 1.0)  # (N, 2k)
-        offset = rel - t[..., None] * delta  # (N, 2k, 2) foot -> point
-        distance2 = np.where(usable, np.einsum("nkd,nkd->nk", offset, offset), np.inf)  # (N, 2k)
-        best = np.argmin(distance2, axis=1)  # (N,)
-        rows = np.arange(points.shape[0])
-        chosen = seg[rows, best]
-        s = self.s_m[chosen] + t[rows, best] * np.sqrt(length2[rows, best])
-        d = delta[rows, best]
-        cross = d[:, 0] * rel[rows, best, 1] - d[:, 1] * rel[rows, best, 0]
+        # Foot of each point on each candidate segment, x and y apart (gathers from (M - 1,) arrays).
+        start_x, start_y, delta_x, delta_y, length2_all = self._segments
+        delta_x, delta_y, length2 = delta_x[seg], delta_y[seg], length2_all[seg]  # (N, 2k)
+        rel_x, rel_y = points[:, :1] - start_x[seg], points[:, 1:] - start_y[seg]  # (N, 2k) start -> point
+        t = np.minimum(np.maximum((rel_x * delta_x + rel_y * delta_y) / length2, 0.0), 1.0)  # (N, 2k) clipped
+        offset_x, offset_y = rel_x - t * delta_x, rel_y - t * delta_y  # (N, 2k) foot -> point
+        distance2 = np.where(usable, offset_x * offset_x + offset_y * offset_y, np.inf)  # (N, 2k)
+        best = np.argmin(distance2, axis=1) + np.arange(0, distance2.size, distance2.shape[1])  # (N,) flat
+        t, delta_x, delta_y, rel_x, rel_y = (a.ravel()[best] for a in (t, delta_x, delta_y, rel_x, rel_y))
+        s = self.s_m[seg.ravel()[best]] + t * np.sqrt(length2.ravel()[best])
+        cross = delta_x * rel_y - delta_y * rel_x
         with np.errstate(invalid="ignore"):  # rows with no vertex in the window are set below
-            lateral = np.sign(cross) * np.sqrt(distance2[rows, best])
+            lateral = np.sign(cross) * np.sqrt(distance2.ravel()[best])
         s[fallback], lateral[fallback] = np.nan, np.inf
         return s, lateral

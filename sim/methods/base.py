@@ -271,17 +271,18 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     if o == 0:
         return np.zeros((0, agents.xy_m.shape[1]))
     half = np.stack([agents.length_m, agents.width_m], axis=1) / 2  # (O, 2)
-    corners = box_corners(agents.xy_m, agents.yaw_rad, agents.length_m[:, None],
-                          agents.width_m[:, None])  # (O, K, 4, 2)
-    # Centres first: only agents whose centre passes within reach of the path need their corners.
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
-    _, centre_lateral = path.project(agents.xy_m.reshape(-1, 2), window)
-    near_path = np.abs(centre_lateral.reshape(o, k)) <= ego_width_m / 2 + lateral_margin_m + np.hypot(*half.T)[:, None]
+    # 1. Arc length and lateral offset of every predicted corner (NaN, inf where off the path). A
+    #    stationary agent's K boxes are one box: it is projected once and repeated over the horizon.
     s = np.full((o, k, 4), np.nan)
     lateral = np.full((o, k, 4), np.inf)
-    if near_path.any():
-        s_near, lateral_near = path.project(corners[near_path].reshape(-1, 2), window)
-        s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
+    stationary = np.all(agents.xy_m == agents.xy_m[:, :1], axis=(1, 2)) & np.all(
+        agents.yaw_rad == agents.yaw_rad[:, :1], axis=1)  # (O,)
+    for rows, steps in ((np.flatnonzero(~stationary), k), (np.flatnonzero(stationary), 1)):
+        if rows.size:
+            s[rows], lateral[rows] = _corners_on_path(
+                path, window, agents.xy_m[rows, :steps], agents.yaw_rad[rows, :steps], agents.length_m[rows],
+                agents.width_m[rows], ego_width_m / 2 + lateral_margin_m)
     reach = ego_width_m / 2 + lateral_margin_m
     near = np.abs(lateral) <= reach  # (O, K, 4)
     straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
@@ -301,6 +302,59 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     ahead &= ~(behind & aligned)[:, None]
     return np.where(ahead, front, np.nan)
 
+
+def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], xy_m: np.ndarray, yaw_rad: np.ndarray,
+                     length_m: np.ndarray, width_m: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length and signed lateral offset, (A, K, 4) float64 [m] each, of the corners of boxes at
+    ``xy_m`` (A, K, 2) [m], ``yaw_rad`` (A, K), sized ``length_m``, ``width_m`` (A,) [m]; NaN and inf
+    where the box's centre is farther than ``reach_m`` plus its half diagonal from the path.
+    """
+    a, k = xy_m.shape[:2]
+    s = np.full((a, k, 4), np.nan)
+    lateral = np.full((a, k, 4), np.inf)
+    # 1. Centres within this of the path need their corners projected.
+    centre_reach = np.broadcast_to((reach_m + np.hypot(length_m / 2, width_m / 2))[:, None], (a, k))  # (A, K)
+    # 2. Cheap pruning first: a centre farther from every path segment ``project`` may match in the
+    #    window than the bounding boxes of runs of those segments allow cannot pass the test of step 3,
+    #    so it is left out of the projections (the same result from fewer points).
+    may_reach = _may_reach_path(path, s_window_m, xy_m.reshape(-1, 2), centre_reach.reshape(-1)).reshape(a, k)
+    if not may_reach.any():
+        return s, lateral
+    # 3. Centres first: only boxes whose centre passes within reach of the path need their corners.
+    _, centre_lateral = path.project(xy_m[may_reach], s_window_m)
+    near_path = np.zeros((a, k), bool)
+    near_path[may_reach] = np.abs(centre_lateral) <= centre_reach[may_reach]
+    if near_path.any():
+        corners = box_corners(xy_m[near_path], yaw_rad[near_path], np.broadcast_to(length_m[:, None], (a, k))[near_path],
+                              np.broadcast_to(width_m[:, None], (a, k))[near_path])  # (N, 4, 2)
+        s_near, lateral_near = path.project(corners.reshape(-1, 2), s_window_m)
+        s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
+    return s, lateral
+
+
+def _may_reach_path(path: ReferencePath, s_window_m: tuple[float, float], points_xy_m: np.ndarray,
+                    reach_m: np.ndarray, run: int = 8) -> np.ndarray:
+    """(N,) bool: False where point n of ``points_xy_m`` (N, 2) [m] lies farther than ``reach_m[n]``
+    [m] from every segment that ``ReferencePath.project`` may match in ``s_window_m``.
+
+    A conservative test on bounding boxes: ``project`` measures a point's offset to a segment next to
+    one of its nearest vertices inside the window (or returns inf), and no such offset can be shorter
+    than the gap between the point and the bounding box of a run of ``run`` consecutive segments
+    holding that one. A slack of 1 um keeps rounding from pruning a point ``project`` would find
+    within reach.
+    """
+    inside = np.flatnonzero((path.s_m >= s_window_m[0]) & (path.s_m <= s_window_m[1]))
+    if inside.size == 0:
+        return np.zeros(points_xy_m.shape[0], bool)  # no vertex in the window: every projection is off the path
+    # Segments that start or end at a vertex inside the window.
+    first, last = max(int(inside[0]) - 1, 0), min(int(inside[-1]), len(path.s_m) - 2)
+    seg_min, seg_max = path.segment_bounds_m  # (M - 1, 2) each
+    starts = np.arange(0, last - first + 1, run)
+    low = np.minimum.reduceat(seg_min[first:last + 1], starts, axis=0)  # (B, 2) per run of segments
+    high = np.maximum.reduceat(seg_max[first:last + 1], starts, axis=0)
+    gap = np.maximum(np.maximum(low[None] - points_xy_m[:, None], points_xy_m[:, None] - high[None]), 0.0)  # (N, B, 2)
+    distance = np.sqrt(np.min(np.einsum("nbd,nbd->nb", gap, gap), axis=1))  # (N,)
+    return distance <= reach_m + 1e-6
 
 class Planner(ABC):
     """A method. Subclasses implement ``_plan``; ``plan`` times it and checks the output.

@@ -48,3 +48,45 @@ def test_registry_refuses_unknown_names() -> None:
     assert "noap" in PLANNERS and make_planner("NOAP").name == "noap"
     with pytest.raises(KeyError, match="known: noap"):
         make_planner("bogus")
+
+
+def _occupancy_reference(path: ReferencePath, agents: PredictedAgents, s_now_m: float) -> np.ndarray:
+    """``path_occupancy_s`` without its shortcuts: every box projected, no pruning, no stationary reuse."""
+    from scenarios.geometry import box_corners
+
+    o, k = agents.xy_m.shape[:2]
+    half = np.stack([agents.length_m, agents.width_m], axis=1) / 2
+    window = (s_now_m - EGO_LENGTH, s_now_m + 80.0)
+    _, centre_lateral = path.project(agents.xy_m.reshape(-1, 2), window)
+    near_path = np.abs(centre_lateral.reshape(o, k)) <= EGO_WIDTH / 2 + 0.3 + np.hypot(*half.T)[:, None]
+    corners = box_corners(agents.xy_m, agents.yaw_rad, agents.length_m[:, None], agents.width_m[:, None])
+    s, lateral = (a.reshape(o, k, 4) for a in path.project(corners.reshape(-1, 2), window))
+    s, lateral = np.where(near_path[..., None], s, np.nan), np.where(near_path[..., None], lateral, np.inf)
+    reach = EGO_WIDTH / 2 + 0.3
+    near = np.abs(lateral) <= reach
+    straddles = (lateral.max(-1) > 0) & (lateral.min(-1) < 0) & (np.abs(lateral).min(-1) <= reach + np.max(half))
+    nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)
+    ahead = (near.any(-1) | straddles) & (nearest > s_now_m + EGO_LENGTH / 2) & np.isfinite(nearest)
+    ego_xy, ego_yaw = path.pose_at(s_now_m)
+    behind = (agents.xy_m[:, 0] - ego_xy) @ np.array([np.cos(ego_yaw), np.sin(ego_yaw)]) < 0
+    aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)
+    ahead &= ~(behind & aligned)[:, None]
+    return np.where(ahead, nearest - EGO_LENGTH / 2, np.nan)
+
+
+def test_occupancy_shortcuts_change_nothing() -> None:
+    # A bent path, many cars near and far, some parked (projected once for the whole horizon).
+    angle = np.linspace(0.0, np.pi / 2, 60)
+    bend = np.column_stack([60.0 + 25.0 * np.sin(angle), 25.0 - 25.0 * np.cos(angle)])
+    path = ReferencePath.from_points(np.vstack([np.column_stack([np.linspace(0.0, 59.0, 60), np.zeros(60)]), bend,
+                                                np.column_stack([np.full(40, 85.0), np.linspace(26.0, 65.0, 40)])]))
+    rng = np.random.default_rng(3)
+    n = 60
+    xy = rng.uniform([-10.0, -30.0], [110.0, 70.0], (n, 2))
+    vel = rng.uniform(-12.0, 12.0, (n, 2)) * (rng.uniform(size=(n, 1)) > 0.3)  # 30% parked
+    agents = PredictedAgents.constant_velocity(np.arange(n), xy, rng.uniform(-np.pi, np.pi, n), vel,
+                                               rng.uniform(3.5, 12.0, n), rng.uniform(1.6, 2.6, n), 40, 0.1)
+    for s_now in (0.0, 30.0, 70.0, 110.0):
+        expected = _occupancy_reference(path, agents, s_now)
+        assert np.isfinite(expected).any()
+        np.testing.assert_array_equal(path_occupancy_s(path, agents, s_now, EGO_LENGTH, EGO_WIDTH), expected)
