@@ -325,8 +325,8 @@ def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], xy_m:
     near_path = np.zeros((a, k), bool)
     near_path[may_reach] = np.abs(centre_lateral) <= centre_reach[may_reach]
     if near_path.any():
-        corners = box_corners(xy_m[near_path], yaw_rad[near_path], np.broadcast_to(length_m[:, None], (a, k))[near_path],
-                              np.broadcast_to(width_m[:, None], (a, k))[near_path])  # (N, 4, 2)
+        size = np.broadcast_to(np.stack([length_m, width_m], axis=1)[:, None], (a, k, 2))[near_path]  # (N, 2)
+        corners = box_corners(xy_m[near_path], yaw_rad[near_path], size[:, 0], size[:, 1])  # (N, 4, 2)
         s_near, lateral_near = path.project(corners.reshape(-1, 2), s_window_m)
         s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
     return s, lateral
