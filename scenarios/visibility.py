@@ -421,6 +421,57 @@ def _edge_crossing(frames: _EdgeFrames, dir_x: np.ndarray, dir_y: np.ndarray) ->
     return t
 
 
+def _first_edge_crossings(frames: _EdgeFrames, angles: np.ndarray, dir_x: np.ndarray,
+                          dir_y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First edge each ray of a full circle crosses: (R,) float64 t [m] (inf: none) and (R,) int64 edge (-1).
+
+    The same numbers as ``_edge_crossing`` over all (ray, edge) pairs followed by an argmin over the
+    edges (the first edge in order among equal t), computed only for the pairs that can cross:
+
+    1. the arc an edge covers as seen from the origin (endpoint directions, width below pi), widened
+       by one ray spacing on each side (rounding), or every ray for an edge passing close by;
+    2. the rays in that arc (the R rays are equally spaced around the circle, ``angles`` increasing);
+    3. ``_edge_crossing``'s arithmetic on those pairs; 4. per ray the smallest t, then the first edge.
+    """
+    r, m = dir_x.shape[0], frames.edge_x.shape[0]
+    spacing = 2.0 * math.pi / r
+    # 1. Arc [low, low + width] between the endpoint directions (w and w + e from the origin).
+    start = np.arctan2(frames.w_y, frames.w_x)  # (M,)
+    end = np.arctan2(frames.w_y + frames.edge_y, frames.w_x + frames.edge_x)
+    sweep = np.mod(end - start + math.pi, 2.0 * math.pi) - math.pi  # (M,) in [-pi, pi)
+    low, width = start + np.minimum(sweep, 0.0), np.abs(sweep)
+    # 2. Ray index range (modulo R) from one spacing before the arc to one after it.
+    position = np.mod(low - angles[0], 2.0 * math.pi) / spacing  # (M,) in ray spacings past ray 0
+    first = np.floor(position).astype(np.int64) - 1
+    count = np.ceil(position + width / spacing).astype(np.int64) + 1 - first + 1
+    wide = width > math.pi - 0.05  # the origin lies close to the edge's line: every ray
+    first[wide], count[wide] = 0, r
+    count = np.minimum(count, r)
+    edge = np.repeat(np.arange(m), count)  # (P,)
+    within = np.arange(edge.shape[0]) - np.repeat(np.cumsum(count) - count, count)
+    ray = np.mod(np.repeat(first, count) + within, r)  # (P,)
+    # 3. As ``_edge_crossing``: t = (w x e) / (d x e), u = (w x d) / (d x e), t >= 0, u in [0, 1].
+    d_x, d_y = dir_x[ray], dir_y[ray]
+    denom = d_x * frames.edge_y[edge]
+    denom -= d_y * frames.edge_x[edge]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.divide(frames.w_cross_e[edge], denom)
+        u = d_y * frames.w_x[edge]
+        u -= d_x * frames.w_y[edge]
+        u /= denom
+    crossed = (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+    t = np.where(crossed, t, np.inf)
+    # 4. Per ray: smallest t, ties to the first edge.
+    order = np.lexsort((edge, t, ray))
+    ray, t, edge = ray[order], t[order], edge[order]
+    head = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]])) if ray.size else np.zeros(0, np.int64)
+    distance = np.full(r, np.inf)
+    first_edge = np.full(r, -1, np.int64)
+    hit = np.isfinite(t[head])
+    distance[ray[head[hit]]], first_edge[ray[head[hit]]] = t[head[hit]], edge[head[hit]]
+    return distance, first_edge
+
+
 def _boxes_within(origin: np.ndarray, boxes: np.ndarray, range_m: float) -> np.ndarray:
     """(N,) bool, boxes whose circumscribed circle reaches within ``range_m`` of the origin."""
     centre_dist = np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1])
@@ -503,13 +554,18 @@ def cast_rays(origin_xy_m: np.ndarray, heading_rad: float, boxes: np.ndarray,
             first = np.argmin(t, axis=1)  # (R',)
             distance[part] = t[index, first]
             hit[part] = np.where(np.isfinite(distance[part]), box_index[first], NO_HIT)
-        if edge_frames is not None:
+        if edge_frames is not None and not config.full_circle:
             t = _edge_crossing(edge_frames, ray_cos[part], ray_sin[part])  # (R', M')
             first = np.argmin(t, axis=1)  # (R',)
             edge_distance = t[index, first]
             closer = edge_distance < distance[part]
             distance[part] = np.where(closer, edge_distance, distance[part])
             hit[part] = np.where(closer, num_boxes + segments.owner[near_edges[first]], hit[part])
+    if edge_frames is not None and config.full_circle:
+        edge_distance, first = _first_edge_crossings(edge_frames, angles, ray_cos, ray_sin)  # (R,) each
+        closer = edge_distance < distance
+        distance = np.where(closer, edge_distance, distance)
+        hit = np.where(closer, num_boxes + segments.owner[near_edges[np.maximum(first, 0)]], hit)
 
     beyond = distance > config.range_m
     distance[beyond] = config.range_m

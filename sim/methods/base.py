@@ -274,15 +274,12 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
     # 1. Arc length and lateral offset of every predicted corner (NaN, inf where off the path). A
     #    stationary agent's K boxes are one box: it is projected once and repeated over the horizon.
-    s = np.full((o, k, 4), np.nan)
-    lateral = np.full((o, k, 4), np.inf)
     stationary = np.all(agents.xy_m == agents.xy_m[:, :1], axis=(1, 2)) & np.all(
         agents.yaw_rad == agents.yaw_rad[:, :1], axis=1)  # (O,)
-    for rows, steps in ((np.flatnonzero(~stationary), k), (np.flatnonzero(stationary), 1)):
-        if rows.size:
-            s[rows], lateral[rows] = _corners_on_path(
-                path, window, agents.xy_m[rows, :steps], agents.yaw_rad[rows, :steps], agents.length_m[rows],
-                agents.width_m[rows], ego_width_m / 2 + lateral_margin_m)
+    distinct = np.ones((o, k), bool)
+    distinct[stationary, 1:] = False
+    s, lateral = _corners_on_path(path, window, agents, distinct, ego_width_m / 2 + lateral_margin_m)
+    s[stationary], lateral[stationary] = s[stationary, :1], lateral[stationary, :1]
     reach = ego_width_m / 2 + lateral_margin_m
     near = np.abs(lateral) <= reach  # (O, K, 4)
     straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
@@ -303,30 +300,34 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     return np.where(ahead, front, np.nan)
 
 
-def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], xy_m: np.ndarray, yaw_rad: np.ndarray,
-                     length_m: np.ndarray, width_m: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length and signed lateral offset, (A, K, 4) float64 [m] each, of the corners of boxes at
-    ``xy_m`` (A, K, 2) [m], ``yaw_rad`` (A, K), sized ``length_m``, ``width_m`` (A,) [m]; NaN and inf
-    where the box's centre is farther than ``reach_m`` plus its half diagonal from the path.
+def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agents: PredictedAgents,
+                     boxes: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length and signed lateral offset, (O, K, 4) float64 [m] each, of the corners of the predicted
+    boxes selected by ``boxes`` (O, K) bool; NaN and inf elsewhere and where the box's centre is
+    farther than ``reach_m`` [m] plus the box's half diagonal from the path.
     """
-    a, k = xy_m.shape[:2]
-    s = np.full((a, k, 4), np.nan)
-    lateral = np.full((a, k, 4), np.inf)
+    o, k = boxes.shape
+    s = np.full((o, k, 4), np.nan)
+    lateral = np.full((o, k, 4), np.inf)
     # 1. Centres within this of the path need their corners projected.
-    centre_reach = np.broadcast_to((reach_m + np.hypot(length_m / 2, width_m / 2))[:, None], (a, k))  # (A, K)
+    centre_reach = np.broadcast_to((reach_m + np.hypot(agents.length_m / 2, agents.width_m / 2))[:, None],
+                                   (o, k))[boxes]  # (B,)
+    centres = agents.xy_m[boxes]  # (B, 2)
     # 2. Cheap pruning first: a centre farther from every path segment ``project`` may match in the
     #    window than the bounding boxes of runs of those segments allow cannot pass the test of step 3,
     #    so it is left out of the projections (the same result from fewer points).
-    may_reach = _may_reach_path(path, s_window_m, xy_m.reshape(-1, 2), centre_reach.reshape(-1)).reshape(a, k)
+    may_reach = _may_reach_path(path, s_window_m, centres, centre_reach)  # (B,)
     if not may_reach.any():
         return s, lateral
     # 3. Centres first: only boxes whose centre passes within reach of the path need their corners.
-    _, centre_lateral = path.project(xy_m[may_reach], s_window_m)
-    near_path = np.zeros((a, k), bool)
-    near_path[may_reach] = np.abs(centre_lateral) <= centre_reach[may_reach]
-    if near_path.any():
-        size = np.broadcast_to(np.stack([length_m, width_m], axis=1)[:, None], (a, k, 2))[near_path]  # (N, 2)
-        corners = box_corners(xy_m[near_path], yaw_rad[near_path], size[:, 0], size[:, 1])  # (N, 4, 2)
+    _, centre_lateral = path.project(centres[may_reach], s_window_m)
+    near = np.zeros(centres.shape[0], bool)
+    near[may_reach] = np.abs(centre_lateral) <= centre_reach[may_reach]
+    if near.any():
+        near_path = np.zeros((o, k), bool)
+        near_path[boxes] = near
+        size = np.broadcast_to(np.stack([agents.length_m, agents.width_m], axis=1)[:, None], (o, k, 2))[near_path]
+        corners = box_corners(agents.xy_m[near_path], agents.yaw_rad[near_path], size[:, 0], size[:, 1])  # (N, 4, 2)
         s_near, lateral_near = path.project(corners.reshape(-1, 2), s_window_m)
         s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
     return s, lateral

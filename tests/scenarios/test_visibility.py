@@ -375,3 +375,31 @@ def test_womd_scene_has_visible_and_hidden_agents(womd_scenario):
         assert segment.end_s_m >= segment.start_s_m
     assert sum(int(np.sum(c == POINT_OCCLUDED)) for c in codes.values()) == sum(
         s.end_index - s.start_index + 1 for s in segments)
+
+
+def test_full_circle_rays_meet_the_same_first_edges_as_every_ray_against_every_edge():
+    # Edges of every kind around the origin: far, near, through it, pointing at it, degenerate, and
+    # a polygon the origin stands in; the arc-restricted search must give the dense search's numbers.
+    from scenarios.visibility import _edge_crossing, _edge_frames, _first_edge_crossings, pack_polygons
+
+    rng = np.random.default_rng(7)
+    polygons = [rng.uniform(-40.0, 40.0, (1, 2)) + rng.uniform(-3.0, 3.0, (4, 2)) for _ in range(60)]
+    polygons += [np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]),  # holds the origin
+                 np.array([[0.0, 5.0], [0.0, 20.0], [0.0, 20.0]]),  # points at it, a zero-length edge
+                 np.array([[-10.0, 0.0], [10.0, 0.0], [10.0, 1e-9]])]  # through it
+    segments = pack_polygons(polygons)
+    kinds = set()
+    for num_rays, heading in ((360, 0.3), (7, -2.0), (1000, 3.1)):
+        config = FovConfig(num_rays=num_rays)
+        angles = heading + config.ray_offsets_rad()
+        for origin in (np.zeros(2), np.array([3.0, -2.5]), rng.uniform(-30.0, 30.0, 2)):
+            frames = _edge_frames(origin, segments)
+            dense = _edge_crossing(frames, np.cos(angles), np.sin(angles))  # (R, M)
+            first = np.argmin(dense, axis=1)
+            expected = dense[np.arange(num_rays), first]
+            distance, edge = _first_edge_crossings(frames, angles, np.cos(angles), np.sin(angles))
+            kinds |= {bool(np.isfinite(e)) for e in expected}
+            np.testing.assert_array_equal(distance, expected)
+            np.testing.assert_array_equal(edge[np.isfinite(expected)], first[np.isfinite(expected)])
+            assert np.all(edge[np.isinf(expected)] == -1)
+    assert kinds == {True, False}  # rays that cross an edge and rays that cross none
