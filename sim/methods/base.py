@@ -272,14 +272,24 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
         return np.zeros((0, agents.xy_m.shape[1]))
     half = np.stack([agents.length_m, agents.width_m], axis=1) / 2  # (O, 2)
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
-    # 1. Arc length and lateral offset of every predicted corner (NaN, inf where off the path). A
-    #    stationary agent's K boxes are one box: it is projected once and repeated over the horizon.
+    # 1. A follower (behind the ego now, heading the same way) would have to drive through the ego to
+    #    get ahead of it under constant velocity: slowing down cannot avoid that, so it is not yielded
+    #    to (and not projected).
+    ego_xy, ego_yaw = path.pose_at(s_now_m)
+    heading = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
+    behind = (agents.xy_m[:, 0] - ego_xy) @ heading < 0  # (O,)
+    aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)  # (O,) within 60 degrees
+    follower = behind & aligned
+    # 2. Arc length and lateral offset of every other predicted corner (NaN, inf where off the path).
+    #    A stationary agent's K boxes are one box: it is projected once and repeated over the horizon.
     stationary = np.all(agents.xy_m == agents.xy_m[:, :1], axis=(1, 2)) & np.all(
         agents.yaw_rad == agents.yaw_rad[:, :1], axis=1)  # (O,)
     distinct = np.ones((o, k), bool)
     distinct[stationary, 1:] = False
+    distinct[follower] = False
     s, lateral = _corners_on_path(path, window, agents, distinct, ego_width_m / 2 + lateral_margin_m)
     s[stationary], lateral[stationary] = s[stationary, :1], lateral[stationary, :1]
+    # 3. Occupied where a corner comes within reach or the corners straddle the path.
     reach = ego_width_m / 2 + lateral_margin_m
     near = np.abs(lateral) <= reach  # (O, K, 4)
     straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
@@ -287,16 +297,10 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     occupied = near.any(axis=-1) | straddles
     nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (O, K)
     front = nearest - ego_length_m / 2
-    # Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own body
-    # (a car crossing where the ego is now) is not an obstacle ahead.
+    # 4. Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own body
+    #    (a car crossing where the ego is now) is not an obstacle ahead.
     ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
-    # A follower (behind the ego now, heading the same way) would have to drive through the ego to get
-    # ahead of it under constant velocity: slowing down cannot avoid that, so it is not yielded to.
-    ego_xy, ego_yaw = path.pose_at(s_now_m)
-    heading = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
-    behind = (agents.xy_m[:, 0] - ego_xy) @ heading < 0  # (O,)
-    aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)  # (O,) within 60 degrees
-    ahead &= ~(behind & aligned)[:, None]
+    ahead &= ~follower[:, None]
     return np.where(ahead, front, np.nan)
 
 
