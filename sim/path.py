@@ -107,16 +107,17 @@ class ReferencePath:
         k = min(neighbours, len(self.s_m))
         _, vertex = self._vertex_tree.query(points, k=k)  # (N, k)
         vertex = vertex.reshape(points.shape[0], k)
-        fallback = np.zeros(points.shape[0], bool)
+        fallback = None
         if s_window_m is not None:
-            inside = (self.s_m[vertex] >= s_window_m[0]) & (self.s_m[vertex] <= s_window_m[1])  # (N, k)
+            s_vertex = self.s_m[vertex]
+            inside = (s_vertex >= s_window_m[0]) & (s_vertex <= s_window_m[1])  # (N, k)
             fallback = ~inside.any(axis=1)
             vertex = np.where(inside, vertex, -1)
-        # Candidate segments: the one starting and the one ending at each vertex.
-        last = len(self.s_m) - 2
+        # Candidate segments: the one starting and the one ending at each vertex (a vertex out of the
+        # window is -1: neither of its segments is usable).
         seg = np.concatenate([vertex, vertex - 1], axis=1)  # (N, 2k)
-        usable = (seg >= 0) & (seg <= last) & (np.concatenate([vertex, vertex], axis=1) >= 0)
-        seg = np.clip(seg, 0, last)
+        usable = (seg >= 0) & (seg <= len(self.s_m) - 2)
+        seg = np.where(usable, seg, 0)
         # Foot of each point on each candidate segment, x and y apart (gathers from (M - 1,) arrays).
         start_x, start_y, delta_x, delta_y, length2_all = self._segments
         delta_x, delta_y, length2 = delta_x[seg], delta_y[seg], length2_all[seg]  # (N, 2k)
@@ -130,5 +131,6 @@ class ReferencePath:
         cross = delta_x * rel_y - delta_y * rel_x
         with np.errstate(invalid="ignore"):  # rows with no vertex in the window are set below
             lateral = np.sign(cross) * np.sqrt(distance2.ravel()[best])
-        s[fallback], lateral[fallback] = np.nan, np.inf
+        if fallback is not None:
+            s[fallback], lateral[fallback] = np.nan, np.inf
         return s, lateral

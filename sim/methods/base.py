@@ -323,17 +323,17 @@ def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agent
     may_reach = _may_reach_path(path, s_window_m, centres, centre_reach)  # (B,)
     if not may_reach.any():
         return s, lateral
-    # 3. Centres first: only boxes whose centre passes within reach of the path need their corners.
-    _, centre_lateral = path.project(centres[may_reach], s_window_m)
-    near = np.zeros(centres.shape[0], bool)
-    near[may_reach] = np.abs(centre_lateral) <= centre_reach[may_reach]
-    if near.any():
-        near_path = np.zeros((o, k), bool)
-        near_path[boxes] = near
-        size = np.broadcast_to(np.stack([agents.length_m, agents.width_m], axis=1)[:, None], (o, k, 2))[near_path]
-        corners = box_corners(agents.xy_m[near_path], agents.yaw_rad[near_path], size[:, 0], size[:, 1])  # (N, 4, 2)
-        s_near, lateral_near = path.project(corners.reshape(-1, 2), s_window_m)
-        s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
+    # 3. Centres and corners of those in one projection; only boxes whose centre passes within reach
+    #    of the path keep their corners' numbers.
+    rows = np.flatnonzero(boxes)[may_reach]  # (C,) flat (o, k) indices
+    size = np.stack([agents.length_m, agents.width_m], axis=1)[rows // k]  # (C, 2)
+    xy, yaw = agents.xy_m.reshape(-1, 2)[rows], agents.yaw_rad.reshape(-1)[rows]
+    corners = box_corners(xy, yaw, size[:, 0], size[:, 1])  # (C, 4, 2)
+    s_all, lateral_all = path.project(np.concatenate([xy, corners.reshape(-1, 2)]), s_window_m)
+    c = rows.shape[0]
+    near = np.abs(lateral_all[:c]) <= centre_reach[may_reach]  # (C,)
+    s.reshape(-1, 4)[rows[near]] = s_all[c:].reshape(-1, 4)[near]
+    lateral.reshape(-1, 4)[rows[near]] = lateral_all[c:].reshape(-1, 4)[near]
     return s, lateral
 
 
