@@ -475,8 +475,11 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             return
         vehicle.status, vehicle.reason = "rejected", "visible from the ego at every step of its trajectory"
 
-    def check_placements(step: int, states: dict[str, np.ndarray], index: dict[str, int]) -> None:
-        """Step 6: a vehicle placed this step is on its pose, else re-placed once, else removed."""
+    def check_placements(step: int, states: dict[str, np.ndarray], index: dict[str, int]) -> bool:
+        """Step 6: a vehicle placed this step is on its pose, else re-placed once, else removed.
+
+        Returns whether it moved or removed a vehicle (the states read before are then out of date)."""
+        touched = False
         for vehicle in vehicles.values():
             if vehicle.insert_step != step or vehicle.status not in ("placed", "replaced") or vehicle.target is None:
                 continue
@@ -484,6 +487,7 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             if error is not None and error[0] <= closed.placement_tolerance_m and error[1] <= tolerance_rad:
                 continue
             what = "not inserted" if error is None else f"{error[0]:.2f} m, {math.degrees(error[1]):.0f} deg off"
+            touched = True
             if vehicle.status == "placed" and error is not None:
                 sim.move_vehicle(vehicle.sumo_id, vehicle.target[0], vehicle.target[1], vehicle.length_m,
                                  float(states["speed_mps"][index[vehicle.sumo_id]]))
@@ -492,6 +496,7 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             with contextlib.suppress(sumo_error):  # it may have left already
                 sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
             vehicle.status, vehicle.reason = "rejected", f"{vehicle.reason}; {what}".lstrip("; ")
+        return touched
 
     for vehicle in vehicles.values():
         if vehicle.kind == "log" and vehicle.insert_step == 0:
@@ -534,12 +539,14 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
     teleports: list[str] = []
     odometer0 = sim.odometer_m(EGO_ID) if sim.has_vehicle(EGO_ID) else 0.0
     end, t = END_TIME, num_steps
-    check_placements(0, *_states(sim))
+    read = _states(sim)
+    fresh = not check_placements(0, *read)  # the read still holds: SUMO has not changed since
     step_wall_s: list[float] = []
     for i in range(num_steps):
         tick = time.perf_counter()
-        # observe: every vehicle's box from SUMO (front bumper -> centre in sim.sumo), what the ego sees.
-        states, index = _states(sim)
+        # observe: every vehicle's box from SUMO (front bumper -> centre in sim.sumo), what the ego sees
+        # (the read after the last step, unless a placement check moved or removed a vehicle since).
+        states, index = read if fresh else _states(sim)
         if EGO_ID not in index:
             if i == 0:
                 raise ValueError(f"scenario {scenario.scenario_id!r}: SUMO did not insert the ego")
@@ -564,9 +571,13 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         visible[rows, i] = seen.visible
         fov_distance[i] = seen.ray_distance_m
         # end conditions: a collision (SUMO's or box overlap), the goal, the time limit.
-        _, touching = ttc_oriented_boxes(boxes[:, :2] - ego_xy[i], np.zeros((len(others), 2)),
-                                         np.full(len(others), ego_yaw[i]), boxes[:, 2],
-                                         np.broadcast_to([ego_length, ego_width], (len(others), 2)), boxes[:, 3:5])
+        # Only boxes whose circumscribed circles meet the ego's can overlap it (1 um slack for rounding).
+        offset = boxes[:, :2] - ego_xy[i]
+        close = np.flatnonzero(np.hypot(offset[:, 0], offset[:, 1]) <= 0.5 * (
+            math.hypot(ego_length, ego_width) + np.hypot(boxes[:, 3], boxes[:, 4])) + 1e-6)
+        _, touching = ttc_oriented_boxes(offset[close], np.zeros((close.size, 2)), np.full(close.size, ego_yaw[i]),
+                                         boxes[close, 2], np.broadcast_to([ego_length, ego_width], (close.size, 2)),
+                                         boxes[close, 3:5])
         overlap = bool(np.any(touching))
         ego_hit = any(EGO_ID in (c["collider"], c["victim"]) for c in sumo_collisions if c["step"] == i)
         if closed.end_on_collision and (overlap or ego_hit):
@@ -595,7 +606,8 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         # record what SUMO reports about the step.
         sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in sim.collisions()]
         teleports += list(sim.teleported_ids())
-        check_placements(i + 1, *_states(sim))
+        read = _states(sim)
+        fresh = not check_placements(i + 1, *read)
         step_wall_s.append(time.perf_counter() - tick)
 
     t = max(t, 2)
