@@ -528,6 +528,19 @@ def cast_rays(origin_xy_m: np.ndarray, heading_rad: float, boxes: np.ndarray,
     valid = None if box_valid is None else np.asarray(box_valid, dtype=bool)
     boxes = _check_boxes(boxes, rows=valid)
     segments = _as_segments(polygons)
+    return _cast_rays(origin, heading, boxes, segments, config, valid, _near_edges(origin, segments, config.range_m))
+
+
+def _near_edges(origin: np.ndarray, segments: PackedSegments, range_m: float) -> np.ndarray:
+    """(M',) int64 indices of the edges of ``segments`` that reach within ``range_m`` of the origin."""
+    if not segments.num_segments:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(_segments_within(origin, segments, range_m))
+
+
+def _cast_rays(origin: np.ndarray, heading: float, boxes: np.ndarray, segments: PackedSegments, config: FovConfig,
+               valid: np.ndarray | None, near_edges: np.ndarray) -> RayCast:
+    """``cast_rays`` on checked inputs, with the edges within range (``_near_edges``) given."""
     num_boxes = boxes.shape[0]
     usable = _boxes_within(origin, boxes, config.range_m)
     if valid is not None:
@@ -541,9 +554,6 @@ def cast_rays(origin_xy_m: np.ndarray, heading_rad: float, boxes: np.ndarray,
     # Blockers within range only: boxes by a slab test in each box frame (unit directions, so t is
     # in metres), polygon edges by ray/segment intersection; the nearer first hit wins per ray.
     box_frames = _box_frames(origin, boxes[box_index]) if box_index.size else None
-    near_edges = np.zeros(0, np.int64)
-    if segments.num_segments:
-        near_edges = np.flatnonzero(_segments_within(origin, segments, config.range_m))  # (M',)
     edge_frames = _edge_frames(origin, _subset(segments, near_edges)) if near_edges.size else None
     rows = _chunk_rows(max(box_index.size, near_edges.size))
     for lo in range(0, config.num_rays, rows):
@@ -683,7 +693,8 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
         valid[ego_index] = False
     segments, occluder_index = _blocking_occluders(occluders, config)
 
-    rays = cast_rays(origin, heading, boxes, segments, config, box_valid=valid)
+    near_edges = _near_edges(origin, segments, config.range_m)  # (M',) edges within range
+    rays = _cast_rays(origin, heading, boxes, segments, config, valid, near_edges)
     ray_hit = rays.hit.copy()
     on_occluder = ray_hit >= num_agents
     ray_hit[on_occluder] = num_agents + occluder_index[ray_hit[on_occluder] - num_agents]
@@ -694,7 +705,7 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
     candidates = np.flatnonzero(point_in_view)  # (S,)
     blocker_ids = np.flatnonzero(valid & _boxes_within(origin, boxes, config.range_m))  # (N,)
     blocked = _line_of_sight_blocked(origin, points[candidates], boxes[blocker_ids],
-                                     _near_segments(origin, segments, config.range_m),
+                                     _subset(segments, near_edges),
                                      target_owner=candidates // SAMPLE_POINTS_PER_BOX, box_ids=blocker_ids)
     point_visible = np.zeros(points.shape[0], bool)
     point_visible[candidates] = ~blocked

@@ -575,10 +575,12 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         offset = boxes[:, :2] - ego_xy[i]
         close = np.flatnonzero(np.hypot(offset[:, 0], offset[:, 1]) <= 0.5 * (
             math.hypot(ego_length, ego_width) + np.hypot(boxes[:, 3], boxes[:, 4])) + 1e-6)
-        _, touching = ttc_oriented_boxes(offset[close], np.zeros((close.size, 2)), np.full(close.size, ego_yaw[i]),
-                                         boxes[close, 2], np.broadcast_to([ego_length, ego_width], (close.size, 2)),
-                                         boxes[close, 3:5])
-        overlap = bool(np.any(touching))
+        overlap = False
+        if close.size:
+            _, touching = ttc_oriented_boxes(offset[close], np.zeros((close.size, 2)), np.full(close.size, ego_yaw[i]),
+                                             boxes[close, 2], np.broadcast_to([ego_length, ego_width], (close.size, 2)),
+                                             boxes[close, 3:5])
+            overlap = bool(np.any(touching))
         ego_hit = any(EGO_ID in (c["collider"], c["victim"]) for c in sumo_collisions if c["step"] == i)
         if closed.end_on_collision and (overlap or ego_hit):
             end, t = END_COLLISION, i + 1
