@@ -280,39 +280,40 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     behind = (agents.xy_m[:, 0] - ego_xy) @ heading < 0  # (O,)
     aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)  # (O,) within 60 degrees
     follower = behind & aligned
-    # 2. Arc length and lateral offset of every other predicted corner (NaN, inf where off the path).
-    #    A stationary agent's K boxes are one box: it is projected once and repeated over the horizon.
+    # 2. Arc length and lateral offset of the corners of every other predicted box whose centre comes
+    #    near the path (the others cannot occupy it). A stationary agent's K boxes are one box: it is
+    #    projected once and its numbers repeated over the horizon.
     stationary = np.all(agents.xy_m == agents.xy_m[:, :1], axis=(1, 2)) & np.all(
         agents.yaw_rad == agents.yaw_rad[:, :1], axis=1)  # (O,)
     distinct = np.ones((o, k), bool)
     distinct[stationary, 1:] = False
     distinct[follower] = False
-    s, lateral = _corners_on_path(path, window, agents, distinct, ego_width_m / 2 + lateral_margin_m)
-    s[stationary], lateral[stationary] = s[stationary, :1], lateral[stationary, :1]
-    # 3. Occupied where a corner comes within reach or the corners straddle the path.
     reach = ego_width_m / 2 + lateral_margin_m
-    near = np.abs(lateral) <= reach  # (O, K, 4)
-    straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
-        np.abs(lateral).min(axis=-1) <= reach + np.max(half))  # (O, K)
-    occupied = near.any(axis=-1) | straddles
-    nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (O, K)
-    front = nearest - ego_length_m / 2
-    # 4. Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own body
-    #    (a car crossing where the ego is now) is not an obstacle ahead.
-    ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
-    ahead &= ~follower[:, None]
-    return np.where(ahead, front, np.nan)
+    rows, s, lateral = _corners_on_path(path, window, agents, distinct, reach)  # (N,) flat (O, K) indices, (N, 4)
+    occupancy = np.full((o, k), np.nan)
+    if rows.size:
+        # 3. Occupied where a corner comes within reach or the corners straddle the path.
+        near = np.abs(lateral) <= reach  # (N, 4)
+        straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
+            np.abs(lateral).min(axis=-1) <= reach + np.max(half))  # (N,)
+        occupied = near.any(axis=-1) | straddles
+        nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (N,)
+        front = nearest - ego_length_m / 2
+        # 4. Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own
+        #    body (a car crossing where the ego is now) is not an obstacle ahead.
+        ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
+        occupancy.reshape(-1)[rows[ahead]] = front[ahead]
+    occupancy[stationary] = occupancy[stationary, :1]
+    return occupancy
 
 
 def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agents: PredictedAgents,
-                     boxes: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length and signed lateral offset, (O, K, 4) float64 [m] each, of the corners of the predicted
-    boxes selected by ``boxes`` (O, K) bool; NaN and inf elsewhere and where the box's centre is
-    farther than ``reach_m`` [m] plus the box's half diagonal from the path.
+                     boxes: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The predicted boxes selected by ``boxes`` (O, K) bool whose centre comes within ``reach_m`` [m]
+    plus the box's half diagonal of the path: (N,) int64 flat indices into (O, K), and the arc length
+    and signed lateral offset of their corners, (N, 4) float64 [m] each (NaN, inf where off the path).
     """
     o, k = boxes.shape
-    s = np.full((o, k, 4), np.nan)
-    lateral = np.full((o, k, 4), np.inf)
     # 1. Centres within this of the path need their corners projected.
     centre_reach = np.broadcast_to((reach_m + np.hypot(agents.length_m / 2, agents.width_m / 2))[:, None],
                                    (o, k))[boxes]  # (B,)
@@ -322,9 +323,9 @@ def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agent
     #    so it is left out of the projections (the same result from fewer points).
     may_reach = _may_reach_path(path, s_window_m, centres, centre_reach)  # (B,)
     if not may_reach.any():
-        return s, lateral
+        return np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros((0, 4))
     # 3. Centres and corners of those in one projection; only boxes whose centre passes within reach
-    #    of the path keep their corners' numbers.
+    #    of the path are kept.
     rows = np.flatnonzero(boxes)[may_reach]  # (C,) flat (o, k) indices
     size = np.stack([agents.length_m, agents.width_m], axis=1)[rows // k]  # (C, 2)
     xy, yaw = agents.xy_m.reshape(-1, 2)[rows], agents.yaw_rad.reshape(-1)[rows]
@@ -332,9 +333,7 @@ def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agent
     s_all, lateral_all = path.project(np.concatenate([xy, corners.reshape(-1, 2)]), s_window_m)
     c = rows.shape[0]
     near = np.abs(lateral_all[:c]) <= centre_reach[may_reach]  # (C,)
-    s.reshape(-1, 4)[rows[near]] = s_all[c:].reshape(-1, 4)[near]
-    lateral.reshape(-1, 4)[rows[near]] = lateral_all[c:].reshape(-1, 4)[near]
-    return s, lateral
+    return rows[near], s_all[c:].reshape(-1, 4)[near], lateral_all[c:].reshape(-1, 4)[near]
 
 
 def _may_reach_path(path: ReferencePath, s_window_m: tuple[float, float], points_xy_m: np.ndarray,
