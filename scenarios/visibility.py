@@ -421,6 +421,57 @@ def _edge_crossing(frames: _EdgeFrames, dir_x: np.ndarray, dir_y: np.ndarray) ->
     return t
 
 
+def _first_edge_crossings(frames: _EdgeFrames, angles: np.ndarray, dir_x: np.ndarray,
+                          dir_y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First edge each ray of a full circle crosses: (R,) float64 t [m] (inf: none) and (R,) int64 edge (-1).
+
+    The same numbers as ``_edge_crossing`` over all (ray, edge) pairs followed by an argmin over the
+    edges (the first edge in order among equal t), computed only for the pairs that can cross:
+
+    1. the arc an edge covers as seen from the origin (endpoint directions, width below pi), widened
+       by one ray spacing on each side (rounding), or every ray for an edge passing close by;
+    2. the rays in that arc (the R rays are equally spaced around the circle, ``angles`` increasing);
+    3. ``_edge_crossing``'s arithmetic on those pairs; 4. per ray the smallest t, then the first edge.
+    """
+    r, m = dir_x.shape[0], frames.edge_x.shape[0]
+    spacing = 2.0 * math.pi / r
+    # 1. Arc [low, low + width] between the endpoint directions (w and w + e from the origin).
+    start = np.arctan2(frames.w_y, frames.w_x)  # (M,)
+    end = np.arctan2(frames.w_y + frames.edge_y, frames.w_x + frames.edge_x)
+    sweep = np.mod(end - start + math.pi, 2.0 * math.pi) - math.pi  # (M,) in [-pi, pi)
+    low, width = start + np.minimum(sweep, 0.0), np.abs(sweep)
+    # 2. Ray index range (modulo R) from one spacing before the arc to one after it.
+    position = np.mod(low - angles[0], 2.0 * math.pi) / spacing  # (M,) in ray spacings past ray 0
+    first = np.floor(position).astype(np.int64) - 1
+    count = np.ceil(position + width / spacing).astype(np.int64) + 1 - first + 1
+    wide = width > math.pi - 0.05  # the origin lies close to the edge's line: every ray
+    first[wide], count[wide] = 0, r
+    count = np.minimum(count, r)
+    edge = np.repeat(np.arange(m), count)  # (P,)
+    within = np.arange(edge.shape[0]) - np.repeat(np.cumsum(count) - count, count)
+    ray = np.mod(np.repeat(first, count) + within, r)  # (P,)
+    # 3. As ``_edge_crossing``: t = (w x e) / (d x e), u = (w x d) / (d x e), t >= 0, u in [0, 1].
+    d_x, d_y = dir_x[ray], dir_y[ray]
+    denom = d_x * frames.edge_y[edge]
+    denom -= d_y * frames.edge_x[edge]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.divide(frames.w_cross_e[edge], denom)
+        u = d_y * frames.w_x[edge]
+        u -= d_x * frames.w_y[edge]
+        u /= denom
+    crossed = (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+    t = np.where(crossed, t, np.inf)
+    # 4. Per ray: smallest t, ties to the first edge.
+    order = np.lexsort((edge, t, ray))
+    ray, t, edge = ray[order], t[order], edge[order]
+    head = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]])) if ray.size else np.zeros(0, np.int64)
+    distance = np.full(r, np.inf)
+    first_edge = np.full(r, -1, np.int64)
+    hit = np.isfinite(t[head])
+    distance[ray[head[hit]]], first_edge[ray[head[hit]]] = t[head[hit]], edge[head[hit]]
+    return distance, first_edge
+
+
 def _boxes_within(origin: np.ndarray, boxes: np.ndarray, range_m: float) -> np.ndarray:
     """(N,) bool, boxes whose circumscribed circle reaches within ``range_m`` of the origin."""
     centre_dist = np.hypot(boxes[:, 0] - origin[0], boxes[:, 1] - origin[1])
@@ -477,6 +528,19 @@ def cast_rays(origin_xy_m: np.ndarray, heading_rad: float, boxes: np.ndarray,
     valid = None if box_valid is None else np.asarray(box_valid, dtype=bool)
     boxes = _check_boxes(boxes, rows=valid)
     segments = _as_segments(polygons)
+    return _cast_rays(origin, heading, boxes, segments, config, valid, _near_edges(origin, segments, config.range_m))
+
+
+def _near_edges(origin: np.ndarray, segments: PackedSegments, range_m: float) -> np.ndarray:
+    """(M',) int64 indices of the edges of ``segments`` that reach within ``range_m`` of the origin."""
+    if not segments.num_segments:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(_segments_within(origin, segments, range_m))
+
+
+def _cast_rays(origin: np.ndarray, heading: float, boxes: np.ndarray, segments: PackedSegments, config: FovConfig,
+               valid: np.ndarray | None, near_edges: np.ndarray) -> RayCast:
+    """``cast_rays`` on checked inputs, with the edges within range (``_near_edges``) given."""
     num_boxes = boxes.shape[0]
     usable = _boxes_within(origin, boxes, config.range_m)
     if valid is not None:
@@ -490,9 +554,6 @@ def cast_rays(origin_xy_m: np.ndarray, heading_rad: float, boxes: np.ndarray,
     # Blockers within range only: boxes by a slab test in each box frame (unit directions, so t is
     # in metres), polygon edges by ray/segment intersection; the nearer first hit wins per ray.
     box_frames = _box_frames(origin, boxes[box_index]) if box_index.size else None
-    near_edges = np.zeros(0, np.int64)
-    if segments.num_segments:
-        near_edges = np.flatnonzero(_segments_within(origin, segments, config.range_m))  # (M',)
     edge_frames = _edge_frames(origin, _subset(segments, near_edges)) if near_edges.size else None
     rows = _chunk_rows(max(box_index.size, near_edges.size))
     for lo in range(0, config.num_rays, rows):
@@ -503,13 +564,18 @@ def cast_rays(origin_xy_m: np.ndarray, heading_rad: float, boxes: np.ndarray,
             first = np.argmin(t, axis=1)  # (R',)
             distance[part] = t[index, first]
             hit[part] = np.where(np.isfinite(distance[part]), box_index[first], NO_HIT)
-        if edge_frames is not None:
+        if edge_frames is not None and not config.full_circle:
             t = _edge_crossing(edge_frames, ray_cos[part], ray_sin[part])  # (R', M')
             first = np.argmin(t, axis=1)  # (R',)
             edge_distance = t[index, first]
             closer = edge_distance < distance[part]
             distance[part] = np.where(closer, edge_distance, distance[part])
             hit[part] = np.where(closer, num_boxes + segments.owner[near_edges[first]], hit[part])
+    if edge_frames is not None and config.full_circle:
+        edge_distance, first = _first_edge_crossings(edge_frames, angles, ray_cos, ray_sin)  # (R,) each
+        closer = edge_distance < distance
+        distance = np.where(closer, edge_distance, distance)
+        hit = np.where(closer, num_boxes + segments.owner[near_edges[np.maximum(first, 0)]], hit)
 
     beyond = distance > config.range_m
     distance[beyond] = config.range_m
@@ -627,7 +693,8 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
         valid[ego_index] = False
     segments, occluder_index = _blocking_occluders(occluders, config)
 
-    rays = cast_rays(origin, heading, boxes, segments, config, box_valid=valid)
+    near_edges = _near_edges(origin, segments, config.range_m)  # (M',) edges within range
+    rays = _cast_rays(origin, heading, boxes, segments, config, valid, near_edges)
     ray_hit = rays.hit.copy()
     on_occluder = ray_hit >= num_agents
     ray_hit[on_occluder] = num_agents + occluder_index[ray_hit[on_occluder] - num_agents]
@@ -638,7 +705,7 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
     candidates = np.flatnonzero(point_in_view)  # (S,)
     blocker_ids = np.flatnonzero(valid & _boxes_within(origin, boxes, config.range_m))  # (N,)
     blocked = _line_of_sight_blocked(origin, points[candidates], boxes[blocker_ids],
-                                     _near_segments(origin, segments, config.range_m),
+                                     _subset(segments, near_edges),
                                      target_owner=candidates // SAMPLE_POINTS_PER_BOX, box_ids=blocker_ids)
     point_visible = np.zeros(points.shape[0], bool)
     point_visible[candidates] = ~blocked

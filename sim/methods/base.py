@@ -271,36 +271,94 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     if o == 0:
         return np.zeros((0, agents.xy_m.shape[1]))
     half = np.stack([agents.length_m, agents.width_m], axis=1) / 2  # (O, 2)
-    corners = box_corners(agents.xy_m, agents.yaw_rad, agents.length_m[:, None],
-                          agents.width_m[:, None])  # (O, K, 4, 2)
-    # Centres first: only agents whose centre passes within reach of the path need their corners.
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
-    _, centre_lateral = path.project(agents.xy_m.reshape(-1, 2), window)
-    near_path = np.abs(centre_lateral.reshape(o, k)) <= ego_width_m / 2 + lateral_margin_m + np.hypot(*half.T)[:, None]
-    s = np.full((o, k, 4), np.nan)
-    lateral = np.full((o, k, 4), np.inf)
-    if near_path.any():
-        s_near, lateral_near = path.project(corners[near_path].reshape(-1, 2), window)
-        s[near_path], lateral[near_path] = s_near.reshape(-1, 4), lateral_near.reshape(-1, 4)
-    reach = ego_width_m / 2 + lateral_margin_m
-    near = np.abs(lateral) <= reach  # (O, K, 4)
-    straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
-        np.abs(lateral).min(axis=-1) <= reach + np.max(half))  # (O, K)
-    occupied = near.any(axis=-1) | straddles
-    nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (O, K)
-    front = nearest - ego_length_m / 2
-    # Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own body
-    # (a car crossing where the ego is now) is not an obstacle ahead.
-    ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
-    # A follower (behind the ego now, heading the same way) would have to drive through the ego to get
-    # ahead of it under constant velocity: slowing down cannot avoid that, so it is not yielded to.
+    # 1. A follower (behind the ego now, heading the same way) would have to drive through the ego to
+    #    get ahead of it under constant velocity: slowing down cannot avoid that, so it is not yielded
+    #    to (and not projected).
     ego_xy, ego_yaw = path.pose_at(s_now_m)
     heading = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
     behind = (agents.xy_m[:, 0] - ego_xy) @ heading < 0  # (O,)
     aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)  # (O,) within 60 degrees
-    ahead &= ~(behind & aligned)[:, None]
-    return np.where(ahead, front, np.nan)
+    follower = behind & aligned
+    # 2. Arc length and lateral offset of the corners of every other predicted box whose centre comes
+    #    near the path (the others cannot occupy it). A stationary agent's K boxes are one box: it is
+    #    projected once and its numbers repeated over the horizon.
+    stationary = np.all(agents.xy_m == agents.xy_m[:, :1], axis=(1, 2)) & np.all(
+        agents.yaw_rad == agents.yaw_rad[:, :1], axis=1)  # (O,)
+    distinct = np.ones((o, k), bool)
+    distinct[stationary, 1:] = False
+    distinct[follower] = False
+    reach = ego_width_m / 2 + lateral_margin_m
+    rows, s, lateral = _corners_on_path(path, window, agents, distinct, reach)  # (N,) flat (O, K) indices, (N, 4)
+    occupancy = np.full((o, k), np.nan)
+    if rows.size:
+        # 3. Occupied where a corner comes within reach or the corners straddle the path.
+        near = np.abs(lateral) <= reach  # (N, 4)
+        straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
+            np.abs(lateral).min(axis=-1) <= reach + np.max(half))  # (N,)
+        occupied = near.any(axis=-1) | straddles
+        nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (N,)
+        front = nearest - ego_length_m / 2
+        # 4. Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own
+        #    body (a car crossing where the ego is now) is not an obstacle ahead.
+        ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
+        occupancy.reshape(-1)[rows[ahead]] = front[ahead]
+    occupancy[stationary] = occupancy[stationary, :1]
+    return occupancy
 
+
+def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agents: PredictedAgents,
+                     boxes: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The predicted boxes selected by ``boxes`` (O, K) bool whose centre comes within ``reach_m`` [m]
+    plus the box's half diagonal of the path: (N,) int64 flat indices into (O, K), and the arc length
+    and signed lateral offset of their corners, (N, 4) float64 [m] each (NaN, inf where off the path).
+    """
+    o, k = boxes.shape
+    # 1. Centres within this of the path need their corners projected.
+    centre_reach = np.broadcast_to((reach_m + np.hypot(agents.length_m / 2, agents.width_m / 2))[:, None],
+                                   (o, k))[boxes]  # (B,)
+    centres = agents.xy_m[boxes]  # (B, 2)
+    # 2. Cheap pruning first: a centre farther from every path segment ``project`` may match in the
+    #    window than the bounding boxes of runs of those segments allow cannot pass the test of step 3,
+    #    so it is left out of the projections (the same result from fewer points).
+    may_reach = _may_reach_path(path, s_window_m, centres, centre_reach)  # (B,)
+    if not may_reach.any():
+        return np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros((0, 4))
+    # 3. Centres and corners of those in one projection; only boxes whose centre passes within reach
+    #    of the path are kept.
+    rows = np.flatnonzero(boxes)[may_reach]  # (C,) flat (o, k) indices
+    size = np.stack([agents.length_m, agents.width_m], axis=1)[rows // k]  # (C, 2)
+    xy, yaw = agents.xy_m.reshape(-1, 2)[rows], agents.yaw_rad.reshape(-1)[rows]
+    corners = box_corners(xy, yaw, size[:, 0], size[:, 1])  # (C, 4, 2)
+    s_all, lateral_all = path.project(np.concatenate([xy, corners.reshape(-1, 2)]), s_window_m)
+    c = rows.shape[0]
+    near = np.abs(lateral_all[:c]) <= centre_reach[may_reach]  # (C,)
+    return rows[near], s_all[c:].reshape(-1, 4)[near], lateral_all[c:].reshape(-1, 4)[near]
+
+
+def _may_reach_path(path: ReferencePath, s_window_m: tuple[float, float], points_xy_m: np.ndarray,
+                    reach_m: np.ndarray, run: int = 8) -> np.ndarray:
+    """(N,) bool: False where point n of ``points_xy_m`` (N, 2) [m] lies farther than ``reach_m[n]``
+    [m] from every segment that ``ReferencePath.project`` may match in ``s_window_m``.
+
+    A conservative test on bounding boxes: ``project`` measures a point's offset to a segment next to
+    one of its nearest vertices inside the window (or returns inf), and no such offset can be shorter
+    than the gap between the point and the bounding box of a run of ``run`` consecutive segments
+    holding that one. A slack of 1 um keeps rounding from pruning a point ``project`` would find
+    within reach.
+    """
+    inside = np.flatnonzero((path.s_m >= s_window_m[0]) & (path.s_m <= s_window_m[1]))
+    if inside.size == 0:
+        return np.zeros(points_xy_m.shape[0], bool)  # no vertex in the window: every projection is off the path
+    # Segments that start or end at a vertex inside the window.
+    first, last = max(int(inside[0]) - 1, 0), min(int(inside[-1]), len(path.s_m) - 2)
+    seg_min, seg_max = path.segment_bounds_m  # (M - 1, 2) each
+    starts = np.arange(0, last - first + 1, run)
+    low = np.minimum.reduceat(seg_min[first:last + 1], starts, axis=0)  # (B, 2) per run of segments
+    high = np.maximum.reduceat(seg_max[first:last + 1], starts, axis=0)
+    gap = np.maximum(np.maximum(low[None] - points_xy_m[:, None], points_xy_m[:, None] - high[None]), 0.0)  # (N, B, 2)
+    distance = np.sqrt(np.min(np.einsum("nbd,nbd->nb", gap, gap), axis=1))  # (N,)
+    return distance <= reach_m + 1e-6
 
 class Planner(ABC):
     """A method. Subclasses implement ``_plan``; ``plan`` times it and checks the output.
