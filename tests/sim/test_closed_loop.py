@@ -149,8 +149,9 @@ def test_workers_give_the_same_rows_and_a_sumo_failure_is_a_row(tmp_path) -> Non
     assert (alone.loc["no-map", "status"] == "failed").all()
     assert alone.loc["no-map", "error"].str.contains("network").all()
     assert (alone.drop("no-map")["status"] == "ok").all()
-    columns = [c for c in alone.columns if c not in ("wall_time_s", "solve_time_median_ms", "traceback")]
-    assert alone[columns].equals(pooled[columns])
+    timings = ("wall_time_s", "solve_time_median_ms", "step_median_ms", "traceback")
+    columns = [c for c in alone.columns if c not in timings]
+    assert alone[columns].sort_values(["method", "seed"]).equals(pooled[columns].sort_values(["method", "seed"]))
     assert (tmp_path / "one" / "sumo" / "road-a__noap__closed_loop__s0" / "replay.sumocfg").is_file()
     assert (tmp_path / "one" / "sumo" / "road-a__noap__closed_loop__s0" / "fcd.xml").is_file()
 
