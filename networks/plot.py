@@ -25,6 +25,7 @@ from networks import geometry
 from networks.fidelity import FidelityReport, read_net
 from networks.frames import NetFrame
 from scenarios.model import Scenario
+from scenarios.render import save_figure
 
 
 def plot_conversion(scenario: Scenario, net_path: str | os.PathLike[str] | None, report: FidelityReport,
@@ -118,7 +119,4 @@ def plot_conversion(scenario: Scenario, net_path: str | os.PathLike[str] | None,
     ax.autoscale_view()
     ax.set_xlabel("x [m] (WOMD frame)")
     ax.set_ylabel("y [m]")
-    fig.tight_layout()
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=dpi)

@@ -29,6 +29,7 @@ import numpy as np
 
 from risk.dataset import RiskDataset
 from scenarios.model import Scenario
+from scenarios.render import save_figure
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,9 +196,4 @@ def reliability_png(curves: dict[str, Reliability], path: str | os.PathLike[str]
     ax.set_ylabel("mean held-out label risk")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

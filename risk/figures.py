@@ -15,6 +15,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from risk.field import RiskField
+from scenarios.render import save_figure
 
 
 def predicted_field(anchor_xy_m: np.ndarray, anchor_risk: np.ndarray, like: RiskField, sigma_m: float = 2.0
@@ -76,9 +77,4 @@ def risk_figure(out: str | Path, s_m: np.ndarray, t_s: np.ndarray, path_risk: np
         ax.set_title(name)
         ax.legend(fontsize=7, loc="upper right")
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)

@@ -23,6 +23,7 @@ import torch
 from risk.dataset import DATA_KINDS, RiskDataset
 from risk.features import FeatureConfig
 from risk.predictor import PREDICTOR_PRESETS, PredictorConfig, RiskPredictor, masked_mse
+from scenarios.render import save_figure
 
 CHECKPOINT_FORMAT = 1
 
@@ -305,9 +306,4 @@ def loss_curve_png(result: TrainResult, path: str | os.PathLike[str], title: str
     ax.set_ylabel("MSE")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -45,6 +45,7 @@ from scenarios.generators import Generator, register_generator
 from scenarios.geometry import wrap_angle_rad
 from scenarios.hidden import HiddenAgent, InitialState, first_visible_steps, fresh_agent_ids
 from scenarios.model import ObjectType, Scenario
+from scenarios.render import save_figure
 from scenarios.visibility import FovConfig
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
@@ -926,12 +927,7 @@ def plot_losses(history: dict[str, list[float]], path: str | Path) -> Path:
     ax.set_ylabel("MSE of clean controls (normalised)")
     ax.set_yscale("log")
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def provenance_json(provenance: dict[str, Any]) -> str:
