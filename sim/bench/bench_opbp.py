@@ -11,10 +11,11 @@ optimizer); NOAP's ``plan`` on the same scenes is the baseline. torch runs on on
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
+
+from sim.bench import print_report
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,11 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         "torch_threads": torch.get_num_threads(),
         "checkpoint_sha256": opbp.predictor.sha256[:16],
     }
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for key, value in report.items():
-            print(f"{key:45s} {value:12.3f}" if isinstance(value, float) else f"{key:45s} {value!s:>12}")
+    print_report(report, args.json, width=45)
     return 0
 
 

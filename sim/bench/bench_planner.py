@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import time
 from dataclasses import replace
 
 import numpy as np
 
+from sim.bench import print_report
 from sim.optimizer import OptimizerConfig, QpData, SpeedOptimizer, SpeedProblem
 
 PATH_LENGTH_M = 800.0  # [m]
@@ -171,11 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         figures = bench_horizon(horizon, args.steps, args.rounds)
         suffix = "" if index == 0 else f"_k{horizon}"
         report.update({f"{key}{suffix}": value for key, value in figures.items()})
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for key, value in report.items():
-            print(f"{key:40s} {value:12.3f}" if isinstance(value, float) else f"{key:40s} {value:12d}")
+    print_report(report, args.json)
     return 0
 
 

@@ -12,10 +12,11 @@ once per path and map) is timed separately. Budget: 1 ms per decision (Park et a
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
+
+from sim.bench import print_report
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,11 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         "scenes": scenes,
         "budget_us": 1000.0,
     }
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for key, value in report.items():
-            print(f"{key:40s} {value:12.3f}" if isinstance(value, float) else f"{key:40s} {value:12d}")
+    print_report(report, args.json)
     return 0
 
 
