@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from scenarios import tfrecord
+from scenarios.womd import SceneRef, load_scene
 
 REPORT_KEYS = ("scenario_id", "accepted", "reasons", "thresholds", "lane_shape_dev_mean_m",
                "lane_shape_dev_max_m", "links_preserved_frac", "tracks_matched_frac")
@@ -56,6 +57,11 @@ class SceneTask:
     @property
     def source(self) -> str:
         return f"{self.path}#{self.record_index}"
+
+    @property
+    def scene(self) -> SceneRef:
+        """The record as ``scenarios.womd`` references scenes (read with ``load_scene``)."""
+        return SceneRef(self.path, self.record_index, self.offset_bytes, self.scenario_id)
 
 
 def failure_row(key: str, source: str, error: str, scenario_id: str = "",
@@ -129,14 +135,9 @@ def list_tasks(paths: Iterable[str | os.PathLike[str]], out_dir: str | os.PathLi
 def convert_task(task: SceneTask) -> dict[str, Any]:
     """Convert one record (see the module docstring); raises on an unreadable record or a failed build."""
     from networks.convert import convert_scenario
-    from scenarios.womd import decode_scenario
 
     start = time.perf_counter()
-    data = tfrecord.read_record_at(task.path, task.record_index, task.offset_bytes).data
-    try:
-        scenario = decode_scenario(data)
-    except ValueError as error:
-        raise tfrecord.RecordError(task.path, task.record_index, f"not a valid Scenario: {error}") from None
+    scenario = load_scene(task.scene)  # names the file and record when it cannot be read
     out = Path(task.out_dir) / scenario.scenario_id
     net = convert_scenario(scenario, out, cache_dir=task.cache_dir or None)
     row: dict[str, Any] = net.report.to_dict()
