@@ -42,7 +42,7 @@ import numpy as np
 
 from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
 from risk.labels import FutureConfig, HiddenAgents, LabelConfig, ground_truth_risk, model_futures
-from scenarios.geometry import arc_length_m
+from scenarios.geometry import arc_length_m, thin_polyline
 from scenarios.model import LaneType, ObjectType, Scenario
 from scenarios.selection import choose_ego, stored_choice
 from scenarios.visibility import FovConfig, agent_boxes, occluded_lane_segments, visibility_from_pose
@@ -373,23 +373,14 @@ def ego_path(scenario: Scenario, ego_index: int, extend_m: float, min_spacing_m:
              start_step: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The open loop's reference path: logged ego points >= ``min_spacing_m`` apart, extended straight.
 
-    Same construction as ``sim.path.ReferencePath.from_points``. Returns xy (M, 2) and arc length (M,).
+    The construction of ``sim.path.ReferencePath.from_points`` (both use
+    ``scenarios.geometry.thin_polyline``). Returns xy (M, 2) and arc length (M,).
     """
     tracks = scenario.tracks
     valid = tracks.valid[ego_index, start_step:]
-    points = tracks.xy_m[ego_index, start_step:][valid]
-    kept = [points[0]]
-    for p in points[1:]:
-        if np.hypot(*(p - kept[-1])) >= min_spacing_m:
-            kept.append(p)
-    if len(kept) >= 2 and not np.array_equal(kept[-1], points[-1]):
-        kept[-1] = points[-1]
-    if len(kept) < 2:
+    xy = thin_polyline(tracks.xy_m[ego_index, start_step:][valid], min_spacing_m, extend_m)
+    if xy.shape[0] < 2:
         raise ValueError(f"scenario {scenario.scenario_id!r}: the ego's path spans less than {min_spacing_m} m")
-    xy = np.array(kept)
-    if extend_m > 0:
-        direction = xy[-1] - xy[-2]
-        xy = np.vstack([xy, xy[-1] + direction / np.linalg.norm(direction) * extend_m])
     return xy, arc_length_m(xy)
 
 

@@ -32,6 +32,26 @@ def polyline_length_m(xy_m: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(xy[:, :2], axis=0), axis=1).sum()) if xy.shape[0] > 1 else 0.0
 
 
+def thin_polyline(points_xy_m: np.ndarray, min_spacing_m: float, extend_m: float = 0.0) -> np.ndarray:
+    """(M, 2) float64 [m]: the points at least ``min_spacing_m`` from the last kept one, ending exactly on
+    the last point, then extended ``extend_m`` straight on; fewer than 2 points if they span too little
+    (the caller says what that means)."""
+    points = np.asarray(points_xy_m, np.float64)
+    if points.shape[0] == 0:
+        return points.reshape(0, 2)
+    kept = [points[0]]
+    for p in points[1:]:
+        if np.hypot(*(p - kept[-1])) >= min_spacing_m:
+            kept.append(p)
+    if len(kept) >= 2 and not np.array_equal(kept[-1], points[-1]):
+        kept[-1] = points[-1]  # end exactly where the points end
+    xy = np.array(kept)
+    if len(kept) >= 2 and extend_m > 0:
+        direction = xy[-1] - xy[-2]
+        xy = np.vstack([xy, xy[-1] + direction / np.linalg.norm(direction) * extend_m])
+    return xy
+
+
 def wrap_angle_rad(angle_rad: np.ndarray | float) -> np.ndarray | float:
     """Angle(s) wrapped to [-pi, pi) [rad]; a float stays a float."""
     wrapped = np.mod(np.asarray(angle_rad, np.float64) + math.pi, 2.0 * math.pi) - math.pi

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from scenarios.geometry import arc_length_m
+from scenarios.geometry import arc_length_m, thin_polyline
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,18 +43,9 @@ class ReferencePath:
         points = np.asarray(xy_m, np.float64)
         if points.ndim != 2 or points.shape[1] != 2 or not np.all(np.isfinite(points)):
             raise ValueError(f"reference path points: expected finite (N, 2), got shape {points.shape}")
-        kept = [points[0]]
-        for p in points[1:]:
-            if np.hypot(*(p - kept[-1])) >= min_spacing_m:
-                kept.append(p)
-        if len(kept) >= 2 and not np.array_equal(kept[-1], points[-1]):
-            kept[-1] = points[-1]  # end exactly where the points end
-        if len(kept) < 2:
+        xy = thin_polyline(points, min_spacing_m, extend_m)
+        if xy.shape[0] < 2:
             raise ValueError(f"reference path: the points span less than {min_spacing_m} m")
-        xy = np.array(kept)
-        if extend_m > 0:
-            direction = xy[-1] - xy[-2]
-            xy = np.vstack([xy, xy[-1] + direction / np.linalg.norm(direction) * extend_m])
         s = arc_length_m(xy)
         return ReferencePath(xy, s)
 
