@@ -120,17 +120,22 @@ class SumoNet:
         return NetFrame(self.offset_xy_m)
 
 
-def netconvert_binary() -> str:
-    """The netconvert of the eclipse-sumo wheel (else one on PATH)."""
+def sumo_binary(name: str) -> str | None:
+    """The SUMO program ``name`` (``netconvert``, ``sumo``) of the eclipse-sumo wheel, else one on PATH, else None."""
     try:
         import sumo
 
-        path = os.path.join(sumo.SUMO_HOME, "bin", "netconvert")
+        path = os.path.join(sumo.SUMO_HOME, "bin", name)
         if os.path.isfile(path):
             return path
     except ImportError:
         pass
-    found = shutil.which("netconvert")
+    return shutil.which(name)
+
+
+def netconvert_binary() -> str:
+    """The netconvert of the eclipse-sumo wheel (else one on PATH)."""
+    found = sumo_binary("netconvert")
     if not found:
         raise ConversionError("netconvert not found: install the eclipse-sumo wheel")
     return found

@@ -33,6 +33,16 @@ from networks.trackmatch import TrackMatch, match_tracks
 from scenarios.model import Scenario
 
 
+def json_ready(value: Any) -> Any:
+    """``value`` with non-finite floats as None and tuples as lists, through nested lists and mappings."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, tuple | list):
+        return [json_ready(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: json_ready(v) for k, v in value.items()}
+    return value
+
 @dataclass(frozen=True)
 class FidelityThresholds:
     """When a conversion is accepted, and how tracks are matched.
@@ -126,15 +136,7 @@ class FidelityReport:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
-        def clean(value: Any) -> Any:
-            if isinstance(value, float) and not math.isfinite(value):
-                return None
-            if isinstance(value, tuple | list):
-                return [clean(v) for v in value]
-            if isinstance(value, Mapping):
-                return {k: clean(v) for k, v in value.items()}
-            return value
-        return {name: clean(getattr(self, name)) for name in self.__dataclass_fields__}
+        return {name: json_ready(getattr(self, name)) for name in self.__dataclass_fields__}
 
 
 @dataclass

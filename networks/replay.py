@@ -37,6 +37,8 @@ from typing import Any
 import numpy as np
 
 from networks import geometry
+from networks.convert import sumo_binary
+from networks.fidelity import json_ready
 from networks.frames import (
     centre_to_front_bumper,
     front_bumper_to_centre,
@@ -93,27 +95,14 @@ class ReplayReport:
         return len(self.insertion_failures)
 
     def to_dict(self) -> dict[str, Any]:
-        def clean(value: Any) -> Any:
-            if isinstance(value, float) and not math.isfinite(value):
-                return None
-            if isinstance(value, tuple | list):
-                return [clean(v) for v in value]
-            return value
-        out = {name: clean(getattr(self, name)) for name in self.__dataclass_fields__}
+        """JSON-ready dict (NaN -> None)."""
+        out = {name: json_ready(getattr(self, name)) for name in self.__dataclass_fields__}
         out["num_insertion_failures"] = self.num_insertion_failures
         return out
 
 
 def _sumo_binary() -> str:
-    try:
-        import sumo
-
-        path = os.path.join(sumo.SUMO_HOME, "bin", "sumo")
-        if os.path.isfile(path):
-            return path
-    except ImportError:
-        pass
-    return "sumo"
+    return sumo_binary("sumo") or "sumo"
 
 
 def _depart(shapes: dict[str, np.ndarray], lengths: dict[str, float], edge: str, lanes: int,
