@@ -35,7 +35,7 @@ PAPER_TABLE_I: dict[str, dict[str, float]] = {
 TABLE_I_COLUMNS = ("ttc_min_s", "ttc_avg_s", "risk_score", "critical_moments")
 TABLE_I_HEADERS = {"ttc_min_s": "TTC_min [s]", "ttc_avg_s": "TTC_avg [s]", "risk_score": "Risk Score",
                    "critical_moments": "Critical Moments"}
-CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "ttc_avg_capped_s")
+CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "hidden_ttc_min_s", "ttc_avg_capped_s")
 """Episode columns in which the cap replaces a TTC above it (inf included) before any averaging."""
 SECONDARY_COLUMNS = ("ttc_min_finite_s", "ttc_pair_fraction", "ttc_avg_capped_s", "ttc_avg_conflict_s",
                      "risk_score_static", "ttc_min_ahead_s", "critical_moments_ahead")
@@ -216,7 +216,20 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
 
 
 PAIRED_COLUMNS = ("ttc_min_s", "critical_moments", "risk_score", "ttc_avg_s", "ttc_min_ahead_s",
-                  "critical_moments_ahead")
+                  "critical_moments_ahead", "hidden_ttc_min_s", "progress_m")
+
+
+def hidden_critical_scenes(episodes: Any, method: str, threshold_s: float = 3.0) -> list[str]:
+    """Scenario ids where ``method`` came within ``threshold_s`` of TTC to a hidden agent (any seed).
+
+    The scenes where occlusion mattered to that method (default: the paper's critical-moment 3 s), the
+    regime an occlusion-aware planner is meant to improve. Failed episodes are left out.
+    """
+    ok = episodes[(episodes["status"] == "ok") & (episodes["method"] == method)]
+    if "hidden_ttc_min_s" not in ok:
+        return []
+    hit = ok[ok["hidden_ttc_min_s"].to_numpy(np.float64) < threshold_s]
+    return sorted(set(hit["scenario_id"]))
 
 
 def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: float,

@@ -107,7 +107,8 @@ class RiskModel(ABC):
 
 
 RISK_MODELS: dict[str, Callable[[], RiskModel]] = {}
-BUILTIN_RISK_MODELS: tuple[str, ...] = ("risk.learned",)  # modules of risk/ that register learned or baseline models
+# modules of risk/ that register models: the learned predictors and the diagnostic oracles
+BUILTIN_RISK_MODELS: tuple[str, ...] = ("risk.learned", "risk.oracle")
 
 
 def register_risk_model(name: str) -> Callable[[type[RiskModel]], type[RiskModel]]:

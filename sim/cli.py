@@ -427,12 +427,15 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
 
     from risk.dataset import build_dataset, default_cache_dir
     from risk.learned import CHECKPOINT_DIR
+    from risk.predictor import PREDICTOR_PRESETS
     from risk.training import evaluate_mse, loss_curve_png, save_checkpoint, train, train_preset
 
     torch.set_num_threads(args.threads)
     config = train_preset(args.preset)
     changes = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr), ("batch_size", args.batch_size),
                                  ("seed", args.seed), ("patience", args.patience)) if v is not None}
+    if args.model is not None:  # the network's size apart from the recipe: a paper-sized net trained the default way
+        changes["model"] = PREDICTOR_PRESETS[args.model]
     config = dataclasses.replace(config, **changes)
     dataset_config = _dataset_config(args)
     dataset = build_dataset(_risk_scenes(args.scenes, args.quiet), dataset_config, progress=not args.quiet,
@@ -442,7 +445,9 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
         sys.stderr.write(f"riskmap: preset {args.preset} asks for {config.max_train_scenes} training scenes; "
                          f"the data has {train_scenes}\n")
     result = train(dataset, config, progress=not args.quiet)
-    name = f"learned-{dataset_config.kind}"
+    # a paper-sized network is the bench's reference (risk/checkpoints/paper-sized-<kind>.pt), not a planner's model
+    paper_sized = config.model == PREDICTOR_PRESETS["paper"]
+    name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
     out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
     checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset)
     curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
@@ -535,6 +540,16 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
         if not method or not baseline:
             raise CliError(f"--pairs: expected METHOD:BASELINE, got {text!r}")
         pairs.append((method, baseline))
+    note = ""
+    if args.hidden_critical:  # only the scenes where occlusion mattered to the baseline
+        from results.metrics import CRITICAL_TTC_S
+        from results.tables import hidden_critical_scenes
+
+        baselines = sorted({b for _, b in pairs})
+        keep = set().union(*(hidden_critical_scenes(episodes, b, CRITICAL_TTC_S) for b in baselines))
+        episodes = episodes[episodes["scenario_id"].isin(keep)]
+        note = (f"Scenes where {' or '.join(baselines)} had a hidden agent within TTC {CRITICAL_TTC_S:g} s: "
+                f"{len(keep)}\n")
     try:
         table = paired_differences(episodes, pairs, cap)
     except ValueError as error:
@@ -542,7 +557,7 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(table.to_dict(orient="records"))
     else:
-        sys.stdout.write(format_paired(table, cap) + "\n")
+        sys.stdout.write(note + format_paired(table, cap) + "\n")
     return EXIT_OK
 
 
@@ -768,6 +783,8 @@ def build_parser() -> argparse.ArgumentParser:
     risk_data_arguments(train_risk)
     train_risk.add_argument("--preset", choices=("default", "paper"), default="default",
                             help="default: small model, minutes; paper: lr 1e-5, batch 4, 100 epochs, paper-sized")
+    train_risk.add_argument("--model", choices=("default", "paper"),
+                            help="network size, overriding the preset's (paper: the paper-sized network)")
     train_risk.add_argument("--epochs", type=int)
     train_risk.add_argument("--lr", type=float)
     train_risk.add_argument("--batch-size", type=int)
@@ -825,6 +842,8 @@ def build_parser() -> argparse.ArgumentParser:
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
                         default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap"])
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
+    paired.add_argument("--hidden-critical", action="store_true",
+                        help="only scenes where a baseline came within TTC 3 s of a hidden agent")
     paired.add_argument("--json", action="store_true")
     paired.set_defaults(handler=_cmd_report_paired)
     return parser

@@ -136,6 +136,8 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
                    goal_s_m=ego.path.length_m, road_map=scenario.road_map)
     planner.reset()
+    if getattr(planner.risk_model, "privileged", False):  # a diagnostic oracle of this logged scene (risk.oracle)
+        planner.risk_model.bind_episode(scenario, ego.ego_index, seed, fov)
 
     s_m, speed_mps = 0.0, float(tracks.speed_mps[ego.ego_index, first])
     ego_xy = np.zeros((num_steps, 2))

@@ -77,6 +77,11 @@ class RunConfig:
         unknown = [m for m in self.methods if m not in PLANNERS]
         if unknown:
             raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+        refused = [f"{m} under {p}" for m in self.methods for p in self.protocols
+                   if PLANNERS[m].protocols is not None and p not in PLANNERS[m].protocols]  # type: ignore[attr-defined]
+        if refused:
+            raise ValueError(f"RunConfig: method(s) cannot run there: {', '.join(refused)} (a method's "
+                             "Planner.protocols names where it runs)")
         if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
             raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
         if len(set(self.seeds)) != len(self.seeds):

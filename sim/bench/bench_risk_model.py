@@ -12,8 +12,10 @@ checkpoint run eager (``trace=False``) is timed in the same process, interleaved
 (``eager_median_ms``, ``speedup_vs_eager``).
 
 A paper-sized network (``risk.predictor.PREDICTOR_PRESETS['paper']``) is timed the same way, with
-its validation MSE when ``--paper-checkpoint`` names one trained on the same data; the paper
-reports 6.67 ms per inference on an RTX 4090.
+its validation MSE: by default the shipped ``risk/checkpoints/paper-sized-<data kind>.pt``, trained
+with the default recipe on the same data as the timed model (``riskmap train risk --model paper``);
+``--paper-checkpoint`` names another. The 5 % comparison is made only where both checkpoints hold the
+same data hash (``paper_sized.same_data``). The paper reports 6.67 ms per inference on an RTX 4090.
 
     riskmap bench risk-model [--json] [--model learned-augmented] [--repeats 3] [--paper-checkpoint PT]
 """
@@ -99,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from risk.learned import LearnedRiskModel
+    from risk.learned import CHECKPOINT_DIR, LearnedRiskModel
     from risk.models import make_risk_model
     from risk.predictor import PREDICTOR_PRESETS, RiskPredictor
 
@@ -114,15 +116,19 @@ def main(argv: list[str] | None = None) -> int:
                                             config=dataclasses.replace(model.config, trace=False))
     ours = _time_model(model, queries, args.repeats)
     eager_times = _time_model(eager, queries, args.repeats)
-    paper_val = None
-    if args.paper_checkpoint:
-        paper_model = LearnedRiskModel(args.paper_checkpoint)
-        paper_val = float(paper_model.meta["val_mse"])
+    paper_val, paper_hash, paper_path = None, None, args.paper_checkpoint
+    shipped = CHECKPOINT_DIR / f"paper-sized-{model.meta.get('data_kind', '')}.pt"
+    if paper_path is None and shipped.is_file():
+        paper_path = str(shipped)
+    if paper_path:
+        paper_model = LearnedRiskModel(paper_path)
+        paper_val, paper_hash = float(paper_model.meta["val_mse"]), paper_model.meta.get("data_hash")
     else:
         paper_model = LearnedRiskModel.from_predictor(RiskPredictor(PREDICTOR_PRESETS["paper"], model.features),
                                                       config=model.config)
     paper = _time_model(paper_model, queries, 1)
     val = float(model.meta["val_mse"])
+    same_data = paper_val is not None and paper_hash == model.meta.get("data_hash")
     result = {
         "median_ms": ours["median_ms"], "threads": 1, "val_mse": val, "model": args.model,
         "p90_ms": ours["p90_ms"], "network_median_ms": ours["network_median_ms"],
@@ -133,8 +139,11 @@ def main(argv: list[str] | None = None) -> int:
         "target_ms": 6.67, "meets_latency_target": ours["median_ms"] <= 6.67,
         "model_config": model.model.config.to_dict(), "checkpoint": str(model.checkpoint),
         "paper_sized": {"median_ms": paper["median_ms"], "network_median_ms": paper["network_median_ms"],
-                        "val_mse": paper_val, "model_config": PREDICTOR_PRESETS["paper"].to_dict()},
-        "val_mse_within_5pct_of_paper_sized": None if paper_val is None else val <= 1.05 * paper_val,
+                        "val_mse": paper_val, "checkpoint": paper_path, "data_hash": paper_hash,
+                        "same_data": same_data, "model_config": paper_model.model.config.to_dict()},
+        "val_mse_ratio_to_paper_sized": None if not same_data else val / paper_val,
+        "val_mse_within_5pct_of_paper_sized": None if not same_data else val <= 1.05 * paper_val,
+        "data_hash": model.meta.get("data_hash"),
         "torch": torch.__version__,
     }
     if args.json:
@@ -143,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.model}: median {ours['median_ms']:.2f} ms (network {ours['network_median_ms']:.2f} ms, eager "
               f"{eager_times['median_ms']:.2f} ms), "
               f"1 thread, val MSE {val:.5f}; ray casting {result['ray_casting_median_ms']:.2f} ms")
-        print(f"paper-sized: median {paper['median_ms']:.2f} ms, val MSE "
-              f"{'not trained' if paper_val is None else f'{paper_val:.5f}'}")
+        trained = "not trained" if paper_val is None else f"{paper_val:.5f}" + (
+            f" (ratio {val / paper_val:.3f}, same data)" if same_data else " (other data: not compared)")
+        print(f"paper-sized: median {paper['median_ms']:.2f} ms, val MSE {trained}")
     return 0

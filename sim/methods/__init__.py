@@ -25,7 +25,8 @@ from sim.methods.base import (
     unregister_planner,
 )
 
-BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom")  # modules of sim.methods, paper order
+# modules of sim.methods: the paper's order, then the worst-case phantom and the diagnostic oracles
+BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom", "oracle")
 
 PAPER_METHODS = ("noap", "o-risk", "srq-p", "opbp", "ours")  # the five methods of the paper's Table I
 

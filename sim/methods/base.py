@@ -369,11 +369,14 @@ class Planner(ABC):
             ``PlannerInput.risk`` before ``plan``.
         config_class: the frozen dataclass of the method's own free parameters (None: it has none);
             the runner records the one in use in the run manifest (``RunConfig.method_configs``).
+        protocols: the canonical protocol names the method can run under (None: every protocol);
+            ``RunConfig`` refuses any other pairing before work starts.
     """
 
     name: str = ""
     risk_model_name: str = "none"
     config_class: type | None = None
+    protocols: tuple[str, ...] | None = None
 
     def __init__(self, optimizer_config: OptimizerConfig | None = None, config: Any = None) -> None:
         self.optimizer = SpeedOptimizer(optimizer_config or OptimizerConfig())

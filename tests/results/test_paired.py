@@ -37,3 +37,14 @@ def test_paired_differences_per_scene_with_the_cap():
 def test_paired_differences_refuses_an_unknown_method():
     with pytest.raises(ValueError, match="'opbp'"):
         paired_differences(_episodes(), [("opbp", "noap")], ttc_cap_s=10.0)
+
+
+def test_hidden_critical_scenes_are_those_where_the_method_met_a_hidden_agent_closely():
+    from results.tables import hidden_critical_scenes
+
+    episodes = _episodes()
+    episodes["hidden_ttc_min_s"] = np.where(episodes["scenario_id"].isin(["s1", "s3"]), 2.0, np.inf)
+    episodes.loc[(episodes.scenario_id == "s3") & (episodes.method == "noap"), "hidden_ttc_min_s"] = 4.0
+    assert hidden_critical_scenes(episodes, "noap") == ["s1"]
+    assert hidden_critical_scenes(episodes, "ours") == ["s1", "s3"]
+    assert hidden_critical_scenes(episodes.drop(columns="hidden_ttc_min_s"), "noap") == []

@@ -242,15 +242,22 @@ def test_ours_predicts_more_risk_than_o_risk_in_the_hidden_agents_path():
     assert ours > o_risk
 
 
-def test_learned_methods_plan_with_risk_in_every_protocol():
-    from sim.methods import make_planner
-    from sim.protocols import PROTOCOLS, known_protocols
+def short_run_config(steps: int = 6):
+    """The default run config cut to ``steps`` planning steps in both protocols (no SUMO outputs written)."""
+    from sim.protocols import known_protocols
     from sim.runner import RunConfig
 
     known_protocols()
     base = RunConfig()
-    config = dataclasses.replace(base, open_loop=dataclasses.replace(base.open_loop, plan_steps=6),
-                                 closed_loop=dataclasses.replace(base.closed_loop, max_steps=6, write_outputs=False))
+    return dataclasses.replace(base, open_loop=dataclasses.replace(base.open_loop, plan_steps=steps),
+                               closed_loop=dataclasses.replace(base.closed_loop, max_steps=steps, write_outputs=False))
+
+
+def test_learned_methods_plan_with_risk_in_every_protocol():
+    from sim.methods import make_planner
+    from sim.protocols import PROTOCOLS
+
+    config = short_run_config()
     scene = crossroads_scenario()
     for name in PROTOCOLS:
         for method in ("o-risk", "ours"):

@@ -15,7 +15,7 @@ import pytest
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
 from sim.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
-from sim.open_loop import OpenLoopConfig
+from sim.open_loop import OpenLoopConfig, setup_ego
 from sim.optimizer import OptimizerConfig, SpeedProblem
 from sim.protocols import PROTOCOLS, get_protocol
 from sim.runner import RunConfig
@@ -34,9 +34,11 @@ RISK_FIELDS = {"risk_s_m", "risk_values"}
 STEPS = 12
 
 
-def _methods() -> list[str]:
-    """The registered methods of the package (tests may register their own, which need not be fair)."""
-    return [name for name, cls in PLANNERS.items() if cls.__module__.startswith("sim.methods.")]
+def _methods(protocol: str | None = None) -> list[str]:
+    """The registered methods of the package (tests may register their own, which need not be fair), those
+    that run under ``protocol`` where one is named."""
+    return [name for name, cls in PLANNERS.items() if cls.__module__.startswith("sim.methods.")
+            and (protocol is None or cls.protocols is None or protocol in cls.protocols)]
 
 
 def _scene() -> Scenario:
@@ -77,7 +79,7 @@ def _config(protocol: str) -> RunConfig:
     # Not the default sensor (so a method using its own would show), but one the shipped learned models
     # were trained for: their ray count and range are fixed by their checkpoints.
     fov = FovConfig(min_occluder_height_m=0.5)
-    return RunConfig(protocols=(protocol,), methods=tuple(_methods()), fov=fov,
+    return RunConfig(protocols=(protocol,), methods=tuple(_methods(protocol)), fov=fov,
                      open_loop=OpenLoopConfig(plan_steps=STEPS))
 
 
@@ -85,7 +87,7 @@ def _config(protocol: str) -> RunConfig:
 def test_every_method_runs_in_every_protocol_with_the_shared_sensor_and_optimizer(protocol: str) -> None:
     config = _config(get_protocol(protocol).name)
     scene = _scene()
-    for method in _methods():
+    for method in _methods(config.protocols[0]):
         inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
         log, *_ = get_protocol(protocol).run(scene, inspected.planner, 0, config)
         assert log.planner_ok[:-1].all(), method
@@ -113,6 +115,9 @@ def test_every_method_hands_the_optimizer_noaps_problem_plus_only_its_own_term()
         np.testing.assert_array_equal(noap_problem.obstacle_s_m, expected)
         for method in _methods():
             inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
+            if getattr(inspected.planner.risk_model, "privileged", False):  # an oracle: bound as the open loop does
+                inspected.planner.risk_model.bind_episode(scene, setup_ego(scene, config.open_loop).ego_index, 0,
+                                                          config.fov)
             inspected.planner.plan(inspected.planner.estimate_risk(planner_input))
             problem = inspected.problems[0]
             allowed = ALLOWED_CHANGES.get(method, RISK_FIELDS if inspected.planner.risk_model_name != "none"

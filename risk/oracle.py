@@ -1,0 +1,88 @@
+"""Privileged oracle risk models: the learned models' own training labels, as a perfect predictor would give them.
+
+A diagnostic, not a method of the paper. ``oracle-raw`` / ``oracle-augmented`` sample the ground-truth
+field that the ``raw`` / ``augmented`` datasets label their anchors from (``risk.dataset.scene_samples``:
+the same label config, the same hidden-agent sampler) at the learned model's anchors and predicted
+steps, and hand those (F, N) values to the learned model's own decoding (``risk.learned.anchors_to_path_risk``).
+So an oracle method differs from O-Risk / Ours only in the predictor's error: where the oracle does
+not beat NOAP either, the shortfall lies in the labels, the optimizer's use of them or the scenes,
+not in the network.
+
+Oracles see what no planner may see (future tracks, hidden agents). They set ``privileged`` and must
+be bound to each episode's scene (``bind_episode``) by the protocol; only the open loop does that, on
+the logged scene whose labels they are. Under any other protocol ``predict`` raises.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from risk.features import FeatureConfig, anchor_features
+from risk.learned import LearnedConfig, anchors_to_path_risk
+from risk.models import PathRisk, RiskModel, RiskQuery, register_risk_model
+from scenarios.model import Scenario
+from scenarios.visibility import FovConfig
+
+
+class OracleRiskModel(RiskModel):
+    """The time-indexed label field of a data kind, sampled at the anchors (subclasses name the kind)."""
+
+    privileged = True
+    data_kind: str = ""
+
+    def __init__(self, features: FeatureConfig | None = None, config: LearnedConfig | None = None) -> None:
+        self.features = features or FeatureConfig()
+        self.config = config or LearnedConfig()
+        self._truth = None
+        self._t0_s = 0.0
+        self._scenario_id = ""
+
+    def reset(self) -> None:
+        self._truth = None
+
+    def bind_episode(self, scenario: Scenario, ego_index: int, seed: int, fov: FovConfig | None = None) -> None:
+        """Build the scene's label field (with the augmented data's hidden agents, seeded by ``seed``)."""
+        from risk.dataset import HiddenConfig, hidden_sampler, label_config_for
+        from risk.labels import ground_truth_risk
+
+        num_steps = scenario.num_steps
+        hidden = None
+        if self.data_kind == "augmented":
+            hidden_config = HiddenConfig()
+            hidden = hidden_sampler(hidden_config.generator)(scenario, ego_index, hidden_config,
+                                                             np.random.default_rng([seed, 0]), fov or FovConfig(),
+                                                             num_steps)
+        self._truth = ground_truth_risk(scenario, ego_index, slice(0, num_steps), label_config_for(self.data_kind),
+                                        hidden).time_indexed
+        self._t0_s = float(scenario.timestamps_s[0])
+        self._scenario_id = scenario.scenario_id
+
+    def anchor_risk(self, query: RiskQuery) -> tuple[np.ndarray, np.ndarray]:
+        """(F, N) label risk at the anchors and predicted steps, and the anchors' arc lengths (N,)."""
+        if self._truth is None or query.scenario_id != self._scenario_id:
+            raise ValueError(f"risk model {self.name}: privileged oracle not bound to scenario "
+                             f"{query.scenario_id!r} (only the open loop binds oracles to their logged scene)")
+        _, anchor_xy, anchor_s = anchor_features(query.path_xy_m, query.path_s_m, query.s_now_m, query.speed_mps,
+                                                 query.ego_xy_m, query.ego_yaw_rad, self.features)
+        elapsed = query.t_s - self._t0_s
+        risk = np.stack([self._truth.sample_at_time(anchor_xy, elapsed + t) for t in self.features.future_t_s])
+        return risk, anchor_s  # (F, N), (N,)
+
+    def predict(self, query: RiskQuery) -> PathRisk:
+        risk_fn, anchor_s = self.anchor_risk(query)
+        return anchors_to_path_risk(risk_fn, anchor_s, self.features.future_t_s, query.s_now_m,
+                                    np.asarray(query.horizon_t_s, np.float64), self.config)
+
+
+@register_risk_model("oracle-raw")
+class OracleRawRisk(OracleRiskModel):
+    """O-Risk's training labels (logged futures only), perfectly predicted."""
+
+    data_kind = "raw"
+
+
+@register_risk_model("oracle-augmented")
+class OracleAugmentedRisk(OracleRiskModel):
+    """Ours' training labels (several futures plus generated hidden agents), perfectly predicted."""
+
+    data_kind = "augmented"
