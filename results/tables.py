@@ -175,9 +175,10 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
     """Table I as text: ours (mean [95% CI]) beside the paper's value, and a footer stating every rule."""
     if len(table) == 0:
         return "no episodes"
-    header = (f"{'protocol':<8} {'method':<8} {'n':>4} {'fail':>4} "
+    w = max(8, *(len(str(m)) for m in table["method"]))  # the method column fits the longest name
+    header = (f"{'protocol':<8} {'method':<{w}} {'n':>4} {'fail':>4} "
               + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS) + f" {'collisions':>11}")
-    lines = [header, f"{'':<8} {'':<8} {'':>4} {'':>4} "
+    lines = [header, f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
              + " ".join(f"{'ours [95% CI] | paper':>27}" for _ in TABLE_I_COLUMNS) + f" {'(at fault)':>11}"]
     for _, row in table.iterrows():
         cells = []
@@ -187,7 +188,7 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
             cells.append(f"{row[c]:6.2f} [{row[f'{c}_ci_low']:5.2f},{row[f'{c}_ci_high']:6.2f}] | {paper_text:>5}")
         collisions = f"{row.get('collision', np.nan):.0f} ({row.get('collision_at_fault', np.nan):.0f})"
         protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
-        lines.append(f"{protocol:<8} {row['method']:<8} {row['episodes']:>4} {row['failed']:>4} "
+        lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
                      + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
     cap = f"{ttc_cap_s:g} s"
     lines.append("Means over scenes (seeds of a scene averaged first), 95% CI: percentile bootstrap over scenes; "
@@ -270,8 +271,10 @@ def format_paired(table: Any, ttc_cap_s: float) -> str:
     """``paired_differences`` as text, one line per (pair, metric)."""
     lines = [f"Per-scene paired differences (method - baseline; seeds averaged per scene; TTC cap {ttc_cap_s:g} s; "
              "95% CI: percentile bootstrap over scenes; scenes higher / equal / lower)"]
+    wm = max([8, *(len(str(m)) for m in table["method"])]) if len(table) else 8
+    wb = max([8, *(len(str(b)) for b in table["baseline"])]) if len(table) else 8
     for _, r in table.iterrows():
-        lines.append(f"{r['method']:>8} - {r['baseline']:<8} {r['metric']:<24} {r['mean_diff']:+9.3f} "
+        lines.append(f"{r['method']:>{wm}} - {r['baseline']:<{wb}} {r['metric']:<24} {r['mean_diff']:+9.3f} "
                      f"[{r['ci_low']:+8.3f}, {r['ci_high']:+8.3f}]  median {r['median_diff']:+8.3f}  "
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")
