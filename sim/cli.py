@@ -718,7 +718,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
     run.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                     help="worker processes (1: in this process); numbers do not depend on it")
+                     help="worker processes (1: in this process, but closed-loop episodes in one worker "
+                          "process, so that a libsumo crash costs one row); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(handler=_cmd_run)
 

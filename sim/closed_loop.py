@@ -739,7 +739,7 @@ def closed_loop_seed_drives(config: RunConfig) -> tuple[str, ...]:
 
 @register_protocol(PROTOCOL, aliases=("closed",), description="SUMO closed loop (libsumo): reactive traffic, hidden "
                                                                 "agents inserted unseen, the method drives the ego",
-                   seed_drives=closed_loop_seed_drives, writes_outputs=True)
+                   seed_drives=closed_loop_seed_drives, writes_outputs=True, isolated=True)
 def closed_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: RunConfig,
                         out_dir: str | Path | None = None) -> tuple[EpisodeLog, EgoSetup, dict[str, Any]]:
     """A runner episode under the closed-loop protocol; ``out_dir`` receives FCD, replay config and arrays."""

@@ -149,15 +149,20 @@ class ProcessExecutor(Executor):
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[str] = ()) -> Executor:
+def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[str] = (),
+                  isolate: bool = False) -> Executor:
     """The executor for ``workers``: in-process for 1, forkserver processes for more.
 
+    ``isolate`` runs even one worker in its own process, so that a task whose native code crashes the
+    process (libsumo can segfault where SUMO over TraCI would only fail) costs that task alone.
     ``backend`` names where the workers run; ``local`` (this machine) is the one there is today.
     """
     if backend != "local":
         raise ValueError(f"unknown executor backend {backend!r}; known: local")
-    if workers <= 1:
+    if workers <= 1 and not isolate:
         return InlineExecutor()
+    if workers <= 1:
+        return ProcessExecutor(1, preload)
     return ProcessExecutor(workers, preload)
 
 
@@ -165,13 +170,14 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Mapping[Hashable, Any] | Iterable
               workers: int = 1, progress: bool = True, desc: str = "tasks", unit: str = "task",
               total: int | None = None, on_result: Callable[[Any, Any], None] | None = None,
               preload: Sequence[str] = (), postfix: Callable[[Any, Any], str] | None = None,
-              keep: bool = True) -> dict[Any, Any]:
+              keep: bool = True, isolate: bool = False) -> dict[Any, Any]:
     """Run every task with a progress bar; returns ``{key: result or TaskFailure}``.
 
     Args:
-        fn: module-level function of one task (picklable for ``workers > 1``).
+        fn: module-level function of one task (picklable for ``workers > 1`` or ``isolate``).
         tasks: ``{key: task}`` or ``(key, task)`` pairs.
-        workers: 1 runs in this process; more runs on forkserver workers.
+        workers: 1 runs in this process (in one worker process with ``isolate``); more runs on
+            forkserver workers.
         on_result: called in this process with ``(key, result)`` as each task finishes (e.g. to write it).
         postfix: text for the bar after each result.
         keep: return the results (False: ``on_result`` consumes them; the dict stays empty).
@@ -179,7 +185,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Mapping[Hashable, Any] | Iterable
     from tqdm import tqdm
 
     items = list(tasks.items()) if isinstance(tasks, Mapping) else list(tasks)
-    executor = make_executor(min(workers, max(len(items), 1)), preload=preload)
+    executor = make_executor(min(workers, max(len(items), 1)), preload=preload, isolate=isolate)
     out: dict[Any, Any] = {}
     with tqdm(total=total if total is not None else len(items), desc=desc, unit=unit,
               disable=not progress) as bar:

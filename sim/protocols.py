@@ -33,6 +33,7 @@ class Protocol:
     description: str
     seed_drives: Callable[[Any], tuple[str, ...]] | None = None
     writes_outputs: bool = False
+    isolated: bool = False
 
     def seeded_by(self, config: Any) -> tuple[str, ...]:
         """What an episode seed drives under run config ``config`` (empty: nothing)."""
@@ -44,10 +45,12 @@ PROTOCOLS: dict[str, Protocol] = {}
 
 def register_protocol(name: str, aliases: tuple[str, ...] = (), description: str = "",
                       seed_drives: Callable[[Any], tuple[str, ...]] | None = None,
-                      writes_outputs: bool = False) -> Callable[[ProtocolFn], ProtocolFn]:
+                      writes_outputs: bool = False, isolated: bool = False) -> Callable[[ProtocolFn], ProtocolFn]:
     """Function decorator: run episodes of protocol ``name`` (also reachable by ``aliases``).
 
-    ``seed_drives(run_config)`` names what the seed drives; ``writes_outputs`` passes ``out_dir``.
+    ``seed_drives(run_config)`` names what the seed drives; ``writes_outputs`` passes ``out_dir``;
+    ``isolated`` runs its episodes in a worker process even with one worker (native code that may
+    crash the process, such as libsumo: a crash then costs one failed row).
     """
 
     def decorator(fn: ProtocolFn) -> ProtocolFn:
@@ -56,7 +59,7 @@ def register_protocol(name: str, aliases: tuple[str, ...] = (), description: str
         if clash:
             raise ValueError(f"protocol name(s) {clash} registered twice")
         PROTOCOLS[name] = Protocol(name, tuple(aliases), fn, description or (fn.__doc__ or "").strip().split("\n")[0],
-                                   seed_drives, writes_outputs)
+                                   seed_drives, writes_outputs, isolated)
         return fn
 
     return decorator

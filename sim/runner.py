@@ -322,9 +322,16 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         status = "failed" if isinstance(result, TaskFailure) else result[0]["status"]
         return f"{task.scene.scenario_id} {task.protocol} {task.method}: {status}"
 
+    # libsumo can segfault where SUMO over TraCI would only fail: with one worker, episodes of such
+    # protocols still run in a worker process (a crash costs its row), the others in this process.
+    isolated = {key for key, task in todo.items() if get_protocol(task.protocol).isolated}
+    groups = [(todo, False)] if workers > 1 else [({k: t for k, t in todo.items() if k not in isolated}, False),
+                                                 ({k: t for k, t in todo.items() if k in isolated}, True)]
     try:
-        run_tasks(episode_task, todo, workers=workers, progress=progress, desc="episodes", unit="ep",
-                  on_result=write, postfix=postfix, preload=("sim.runner",), keep=False)
+        for group, isolate in groups:
+            if group:
+                run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
+                          on_result=write, postfix=postfix, preload=("sim.runner",), keep=False, isolate=isolate)
     finally:
         for ref in refs:
             _SCENES.pop(ref, None)

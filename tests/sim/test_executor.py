@@ -44,6 +44,14 @@ def test_a_killed_worker_costs_only_its_own_task() -> None:
     assert executor.pool_restarts >= 1
 
 
+def test_an_isolated_single_worker_survives_a_task_that_kills_its_process() -> None:
+    executor = make_executor(1, isolate=True)
+    assert isinstance(executor, ProcessExecutor) and isinstance(make_executor(1), InlineExecutor)
+    results = dict(executor.imap(_dies_on_three, ((i, i) for i in range(5))))
+    assert isinstance(results[3], TaskFailure) and results[3].worker_died
+    assert all(results[i] == i + 100 for i in range(5) if i != 3)
+
+
 def test_tasks_are_pulled_lazily_so_a_caller_can_stop_submitting() -> None:
     seen: list[int] = []
 
