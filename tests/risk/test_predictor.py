@@ -266,3 +266,13 @@ def test_learned_methods_plan_with_risk_in_every_protocol():
             assert log.planner_ok[:-1].all() and 2 <= log.t_s.shape[0] <= 7, (name, method)
     planner = make_planner("ours")
     assert planner.risk_model.name == "learned-augmented" and make_planner("o-risk").risk_model.name == "learned-raw"
+
+
+def test_the_shipped_paper_sized_reference_is_paper_sized_and_augmented():
+    from risk.learned import CHECKPOINT_DIR
+    from risk.predictor import PREDICTOR_PRESETS
+    from risk.training import load_checkpoint
+
+    model, meta = load_checkpoint(CHECKPOINT_DIR / "paper-sized-augmented.pt", expect_kind="augmented")
+    assert model.config == PREDICTOR_PRESETS["paper"] and meta["train_config"]["lr"] == 1e-3  # the default recipe
+    assert 0 < meta["val_mse"] < 1 and meta["data_hash"]
