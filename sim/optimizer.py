@@ -16,7 +16,8 @@ x = [v_1..v_K, s_1..s_K] is a sparse QP except for R(s, t) and exp(-d). Those ar
 convexification: each SQP iteration evaluates R_i = R(s_i, t_i) at the linearisation point's positions
 and replaces exp(-d) by its second-order expansion there (convex, since exp is convex), then solves the
 QP with OSQP. Its fixed point treats R as given at the plan's positions (the slope dR/ds is not optimised
-over).
+over). ``OptimizerConfig.risk_cost = "presence"`` replaces C_risk by sum_i R(s_i, t_i), linearised in s
+(a diagnostic outside the paper; the default is the paper's term).
 
 Freezing R at the linearisation point can make plain SQP oscillate: a plan that stops short of a risky
 stretch sees no risk at its positions, so the next QP drives through it, which sees the risk again, and
@@ -64,6 +65,8 @@ STATUSES = (SOLVED, SOLVED_INACCURATE, FALLBACK_INFEASIBLE, FALLBACK_FAILED, FAL
 _FAR_M = 1.0e9  # [m] stand-in arc length for "no obstacle": exp(-d) underflows to exactly 0
 _INF = 1.0e30  # OSQP_INFTY
 _BRAKE_SLACK_M = 1.0e-3  # [m] room left past the hard-braking position when a bound is relaxed to it
+RISK_COSTS = ("speed", "presence")  # OptimizerConfig.risk_cost: the paper's sum R v^2, or sum R (being there)
+RISK_SLOPE_HALF_WIDTH_M = 0.5  # [m] half the span of the central difference dR/ds (risk grids are ~1 m)
 
 
 @dataclass(frozen=True)
@@ -98,7 +101,11 @@ class OptimizerConfig:
         reach_decel_mps2: deceleration that builds the reach target from a desired speed, < 0 [m/s^2].
         w_smooth: w1, weight of sum (v_{i+1} - v_i)^2 [1/(m/s)^2].
         w_reach: w2, weight of sum (d_i - d_desired)^2 [1/m^2].
-        w_risk: w3, weight of sum R_i v_i^2 [1/(m/s)^2].
+        w_risk: w3, weight of sum R_i v_i^2 [1/(m/s)^2] (of sum R_i [-] with ``risk_cost`` "presence").
+        risk_cost: ``speed``, the paper's C_risk = sum R_i v_i^2 (slow down where the risk is), or
+            ``presence``, sum R(s_i, t_i) (do not be where the risk is, at any speed; linearised in s at
+            each SQP iterate, under the same trust region). Not in the paper: a diagnostic for its
+            cost's shape, since under ``speed`` a stopped ego pays nothing for standing in the risk.
         w_collision: w4, weight of sum exp(-d_t / collision_scale_m) [-].
         collision_scale_m: L, the length that d is measured in: exp(-d / L) [m].
         collision_exponent_max: cap on -d / L where the SQP expands exp(-d / L); beyond it the expansion
@@ -142,6 +149,7 @@ class OptimizerConfig:
     w_smooth: float = 50.0
     w_reach: float = 0.1
     w_risk: float = 0.5
+    risk_cost: str = "speed"
     w_collision: float = 50.0
     collision_scale_m: float = 1.0
     collision_exponent_max: float = 5.0
@@ -182,6 +190,8 @@ class OptimizerConfig:
                 number = isinstance(value, int | float | np.number) and not isinstance(value, bool)
                 if not number or not np.isfinite(value) or not test(value):
                     raise ValueError(f"OptimizerConfig.{name}: must be finite and {wanted}, got {value!r}")
+        if self.risk_cost not in RISK_COSTS:
+            raise ValueError(f"OptimizerConfig.risk_cost: expected one of {RISK_COSTS}, got {self.risk_cost!r}")
         if not 0 < self.trust_region_shrink < 1:
             raise ValueError(f"OptimizerConfig.trust_region_shrink: must be in (0, 1), got "
                              f"{self.trust_region_shrink!r}")
@@ -315,6 +325,12 @@ class SpeedProblem:
         left = values[rows, j]
         return left + w * (values[rows, j + 1] - left)
 
+    def risk_slope_at(self, s_m: np.ndarray, half_width_m: float = RISK_SLOPE_HALF_WIDTH_M) -> np.ndarray:
+        """(K,) [1/m] dR/ds at ``s_m`` (K,): the central difference over +-``half_width_m`` (the linear
+        interpolation's slope is piecewise constant; the difference spans about one grid cell)."""
+        s = np.asarray(s_m, np.float64)
+        return (self.risk_at(s + half_width_m) - self.risk_at(s - half_width_m)) / (2.0 * half_width_m)
+
 
 @dataclass(frozen=True, eq=False)
 class SpeedSolution:
@@ -435,11 +451,12 @@ class SpeedOptimizer:
         v0, v_des, explicit, s0 = (ca.SX.sym(name) for name in ("v0", "v_des", "explicit", "s0"))
         s_des_given = ca.SX.sym("s_des_given", k)  # (K,) [m] relative reach target when explicit = 1
         risk = ca.SX.sym("risk", k)  # (K,) [-] R at the linearisation point (at the iterate in profile)
+        risk_slope = ca.SX.sym("risk_slope", k)  # (K,) [1/m] dR/ds there (risk_cost "presence" only)
         s_bar = ca.SX.sym("s_bar", k)  # (K,) [m] relative linearisation point
         obstacle = ca.SX.sym("obstacle", k)  # (K,) [-] o' = (nearest obstacle_s - s0 - margin) / L
         v_up = ca.SX.sym("v_up", k)  # (K,) [m/s] speed bound
         s_up_given = ca.SX.sym("s_up_given", k)  # (K,) [m] relative: path end, stop line
-        p = ca.vertcat(v0, v_des, explicit, s0, s_des_given, risk, s_bar, obstacle, v_up, s_up_given)
+        p = ca.vertcat(v0, v_des, explicit, s0, s_des_given, risk, risk_slope, s_bar, obstacle, v_up, s_up_given)
         # Derived per problem by the ``problem`` Function.
         s_des = ca.SX.sym("s_des", k)  # (K,) [m] relative reach target
         s_up = ca.SX.sym("s_up", k)  # (K,) [m] relative position bound
@@ -474,9 +491,15 @@ class SpeedOptimizer:
         s_prev = ca.vertcat(0, s[:-1])  # (K,) s_{i-1}
         e_c = ca.fmin(s_bar / scale - obstacle, cfg.collision_exponent_max)
         f = ca.exp(e_c)
+        # C_risk: the paper's sum R_i v_i^2 (speed where the risk is), or with risk_cost "presence" the
+        # risk of being there at all, sum R(s_i, t_i), to first order at s_bar: sum R'_i s_i + const.
+        if cfg.risk_cost == "presence":
+            c_risk = ca.dot(risk_slope, s)
+        else:
+            c_risk = ca.dot(risk, v * v)
         cost = (cfg.w_smooth * ca.sumsqr(v - v_prev)
                 + cfg.w_reach * ca.sumsqr(s - s_des)
-                + cfg.w_risk * ca.dot(risk, v * v)
+                + cfg.w_risk * c_risk
                 + cfg.w_collision * (ca.dot(f, s * s) / (2 * scale**2) + ca.dot(f * (1 - obstacle - e_c), s) / scale))
         hessian, gradient = ca.hessian(cost, x)
         zeros_x = ca.DM.zeros(2 * k)
@@ -506,8 +529,9 @@ class SpeedOptimizer:
                   * (ca.mmin(a_out) >= cfg.a_min_mps2 - cfg.bound_tol_mps2)
                   * (ca.mmax(a_out) <= cfg.a_max_mps2 + cfg.bound_tol_mps2)
                   * (ca.mmax(s_out - s_up) <= cfg.bound_tol_m))
+        exact_risk = ca.sum1(risk) if cfg.risk_cost == "presence" else ca.dot(risk, v_out * v_out)  # R at s_out
         exact_cost = (cfg.w_smooth * ca.sumsqr(dv_out) + cfg.w_reach * ca.sumsqr(s_out - s_des)
-                      + cfg.w_risk * ca.dot(risk, v_out * v_out)
+                      + cfg.w_risk * exact_risk
                       + cfg.w_collision * ca.sum1(ca.exp(ca.fmin(s_out / scale - obstacle, 600))))
         profile_out = ca.vertcat(v_out, s0 + s_out, a_out, finite, within, exact_cost)
 
@@ -537,8 +561,9 @@ class SpeedOptimizer:
         # Views into the buffers.
         buf = self._p_buf
         self._p_v0, self._p_v_des, self._p_explicit, self._p_s0 = (buf[i:i + 1] for i in range(4))
-        (self._p_s_des, self._p_risk, self._p_s_bar, self._p_obstacle, self._p_v_up,
-         self._p_s_up) = np.split(buf[4:], 6)
+        (self._p_s_des, self._p_risk, self._p_risk_slope, self._p_s_bar, self._p_obstacle, self._p_v_up,
+         self._p_s_up) = np.split(buf[4:], 7)
+        self._p_risk_both = buf[4 + k:4 + 3 * k]  # R and dR/ds, saved and restored together
         n_p, n_x, n_g = p_nz.shape[0], 2 * k, g.shape[0]
         bounds = np.cumsum([0, n_p, n_x, n_g, n_g])
         self._px, self._q, self._l, self._u = (self._qp_buf[a:b] for a, b in itertools.pairwise(bounds))
@@ -617,7 +642,8 @@ class SpeedOptimizer:
         s0 = problem.s0_m
         collision = self._prepare(problem)
         risk = problem.risk_values.size > 0 and cfg.w_risk > 0
-        solver, p_risk, profile_buf = self._osqp, self._p_risk, self._profile_buf
+        solver, p_risk, profile_buf = self._osqp, self._p_risk_both, self._profile_buf
+        set_risk = self._set_risk
 
         # Step 1: the first linearisation point: the previous plan shifted by one step, or constant speed.
         warm = cfg.warm_start and self._prev_x is not None
@@ -634,7 +660,7 @@ class SpeedOptimizer:
                 solver.update_settings(rho=self._rho0)
                 self._rho_adapted = False
         if risk:
-            p_risk[:] = problem.risk_at(s_bar + s0)
+            set_risk(problem, s_bar + s0)
 
         best: tuple[np.ndarray, np.ndarray, str] | None = None
         profile_is_best = False
@@ -655,7 +681,7 @@ class SpeedOptimizer:
                 s_bar = best[0][k:]
                 profile_is_best = True
             else:  # not within the bounds now: the first QP linearises at its positions, as without risk
-                p_risk[:] = problem.risk_at(s_bar + s0)
+                set_risk(problem, s_bar + s0)
         for it in range(max_iterations):
             # Step 2: convexify at s_bar (R_i at the iterate, exp(-d/L) to second order), update, solve.
             self._p_s_bar[:] = s_bar
@@ -693,7 +719,7 @@ class SpeedOptimizer:
             self._v_in[:] = x[:k]
             if risk:  # R at the profile's own positions, so that the cost below is exact
                 self._evaluate_profile()
-                p_risk[:] = problem.risk_at(profile_buf[k:2 * k])
+                set_risk(problem, profile_buf[k:2 * k])
             self._evaluate_profile()
             profile_is_best = False
             if profile_buf[3 * k] != 1.0:
@@ -750,7 +776,7 @@ class SpeedOptimizer:
             if not profile_is_best:  # rare: fallback, or an iteration failed after an accepted one
                 self._evaluate_profile()
                 if risk:
-                    p_risk[:] = problem.risk_at(profile_buf[k:2 * k])
+                    set_risk(problem, profile_buf[k:2 * k])
                     self._evaluate_profile()
             profile = profile_buf.copy()  # (3K + 3,): v, s, a, finite, within, cost
         profile.setflags(write=False)
@@ -760,6 +786,12 @@ class SpeedOptimizer:
                              admm_iterations=int(admm_iterations), cost=float(profile[-1]),
                              iterate_costs=np.array(costs), best_iteration=best_iteration,
                              rejected_iterations=rejected, trust_region_m=float(radius))
+
+    def _set_risk(self, problem: SpeedProblem, s_m: np.ndarray) -> None:
+        """R(s_k, t_k) at absolute positions ``s_m`` (K,), and for risk_cost "presence" its slope there."""
+        self._p_risk[:] = problem.risk_at(s_m)
+        if self.config.risk_cost == "presence":
+            self._p_risk_slope[:] = problem.risk_slope_at(s_m)
 
     def _shifted_plan(self, problem: SpeedProblem, x_ws: np.ndarray,
                       y_ws: np.ndarray) -> tuple[np.ndarray, np.ndarray, str] | None:
@@ -771,7 +803,7 @@ class SpeedOptimizer:
         k = self.config.horizon_steps
         self._v_in[:] = x_ws[:k]
         self._evaluate_profile()
-        self._p_risk[:] = problem.risk_at(self._profile_buf[k:2 * k])
+        self._set_risk(problem, self._profile_buf[k:2 * k])
         self._evaluate_profile()
         if self._profile_buf[3 * k] != 1.0 or self._profile_buf[3 * k + 1] != 1.0:
             return None
@@ -803,7 +835,7 @@ class SpeedOptimizer:
             self._p_explicit[0] = 1.0
             np.subtract(problem.s_desired_m, s0, out=self._p_s_des)
         if problem.risk_values.size == 0 or cfg.w_risk == 0:
-            self._p_risk.fill(0.0)
+            self._p_risk_both.fill(0.0)
         obstacles = problem.obstacle_s_m
         collision = obstacles is not None and obstacles.size > 0 and cfg.w_collision > 0
         if collision:

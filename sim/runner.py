@@ -106,6 +106,8 @@ class RunConfig:
         data.pop("method_configs")
         if self.method_configs:
             data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
+        if data["optimizer"].get("risk_cost") == "speed":  # the paper's C_risk: configs hash as before it existed
+            del data["optimizer"]["risk_cost"]
         return data
 
     @property

@@ -572,3 +572,33 @@ def test_solution_still_builds_from_its_original_fields():
     t_s = np.arange(1, 4) * 0.1
     solution = SpeedSolution(t_s, t_s, t_s, t_s, "solved", True, 0.0, 1, 10, 1.0)
     assert solution.best_iteration == -1 and solution.iterate_costs.size == 0
+
+
+def test_presence_risk_cost_spends_less_time_in_the_risk_where_the_papers_cost_slows_inside_it():
+    # A crossing: risk on [20, 30] m while an agent passes (t in [2, 3.5] s); the ego comes at 8 m/s.
+    s_grid = np.arange(0.0, 200.0, 0.5)  # (M,) [m]
+    t_s = CONFIG.dt_s * np.arange(1, K + 1)  # (K,) [s]
+    band = ((s_grid >= 20.0) & (s_grid <= 30.0)).astype(float)
+    values = np.where(((t_s >= 2.0) & (t_s <= 3.5))[:, None], band[None, :], 0.0)  # (K, M)
+    problem = SpeedProblem(s0_m=0.0, v0_mps=8.0, path_length_m=1000.0, desired_speed_mps=10.0,
+                           risk_s_m=s_grid, risk_values=values)
+
+    def exposure(config: OptimizerConfig) -> float:
+        solution = SpeedOptimizer(config).solve(problem)
+        assert solution.ok
+        assert_within_bounds(solution, problem, config)
+        return float(problem.risk_at(solution.s_m).sum())  # steps spent in the band while it is there
+
+    paper = exposure(CONFIG)
+    ignored = exposure(replace(CONFIG, w_risk=0.0))
+    presence = exposure(replace(CONFIG, risk_cost="presence", w_risk=20.0))
+    assert presence < ignored - 0.5 < paper - 1.0
+
+
+def test_risk_slope_is_the_derivative_of_the_interpolated_risk():
+    s_grid = np.arange(0.0, 50.0)
+    problem = SpeedProblem(s0_m=0.0, v0_mps=5.0, path_length_m=100.0, desired_speed_mps=5.0, risk_s_m=s_grid,
+                           risk_values=np.tile(0.02 * s_grid, (K, 1)))  # (K, M): R = 0.02 s
+    np.testing.assert_allclose(problem.risk_slope_at(np.linspace(5.0, 40.0, K)), 0.02, atol=1e-12)
+    with pytest.raises(ValueError, match="risk_cost"):
+        OptimizerConfig(risk_cost="exposure")
