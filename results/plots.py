@@ -1,9 +1,12 @@
-"""Figures of one episode: the velocity-distance profile (paper Fig. 3d) and the risk field (paper Fig. 4)."""
+"""Figures of one episode (the velocity-distance profile, paper Fig. 3d; the risk field, paper Fig. 4) and
+of a run's per-scene paired differences (a forest plot)."""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,3 +93,48 @@ def episode_figure(logs: Sequence[EpisodeLog], out_path: str | os.PathLike[str],
         fig.savefig(out_path, dpi=140)
     finally:
         plt.close(fig)
+
+
+def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "") -> Path:
+    """``results.tables.paired_differences`` as a forest plot: one panel per metric, one row per pair.
+
+    Each row is the mean per-scene difference (method - baseline) with its 95 % bootstrap CI; the panel
+    title says which direction is better (from the metric registry) and the dashed line is no change.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from results.metrics import METRICS
+    from scenarios.render import save_figure
+
+    metrics = list(dict.fromkeys(table["metric"]))
+    pairs = list(dict.fromkeys(zip(table["method"], table["baseline"], strict=True)))
+    columns = min(4, max(len(metrics), 1))
+    rows = -(-len(metrics) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 0.45 * len(pairs) * rows + 1.2 * rows),
+                             squeeze=False)
+    y = np.arange(len(pairs))
+    for ax, name in zip(axes.ravel(), metrics, strict=False):
+        part = table[table["metric"] == name].set_index(["method", "baseline"]).reindex(pairs)
+        mean = part["mean_diff"].to_numpy(np.float64)
+        low, high = part["ci_low"].to_numpy(np.float64), part["ci_high"].to_numpy(np.float64)
+        better = METRICS[name].higher_is_better if name in METRICS else None
+        good = (low > 0) if better else (high < 0) if better is False else np.zeros(len(pairs), bool)
+        bad = (high < 0) if better else (low > 0) if better is False else np.zeros(len(pairs), bool)
+        colours = np.where(good, "tab:green", np.where(bad, "tab:red", "tab:grey"))
+        for row in range(len(pairs)):  # one colour per row: CI above zero in the better direction, below, across
+            ax.errorbar(mean[row], y[row], xerr=[[mean[row] - low[row]], [high[row] - mean[row]]], fmt="o",
+                        color=str(colours[row]), capsize=3, ms=4)
+        ax.axvline(0.0, color="black", lw=0.8, ls="--")
+        ax.set_yticks(y, [f"{m} - {b}" for m, b in pairs], fontsize=7)
+        ax.invert_yaxis()
+        arrow = {True: "higher is better", False: "lower is better"}.get(better, "")
+        ax.set_title(f"{name}\n{arrow}", fontsize=8)
+        ax.tick_params(axis="x", labelsize=7)
+    for ax in axes.ravel()[len(metrics):]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return save_figure(fig, out_path)

@@ -554,6 +554,11 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
         table = paired_differences(episodes, pairs, cap)
     except ValueError as error:
         raise CliError(str(error)) from None
+    if args.plot:
+        from results.plots import paired_figure
+
+        paired_figure(table, args.plot, title=f"{args.run}: per-scene paired differences, 95% CI (TTC cap {cap:g} s)"
+                      + (" - hidden-critical scenes" if args.hidden_critical else ""))
     if args.json:
         _print_json(table.to_dict(orient="records"))
     else:
@@ -845,6 +850,7 @@ def build_parser() -> argparse.ArgumentParser:
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
     paired.add_argument("--hidden-critical", action="store_true",
                         help="only scenes where a baseline came within TTC 3 s of a hidden agent")
+    paired.add_argument("--plot", metavar="FILE.png", help="also draw the differences as a forest plot")
     paired.add_argument("--json", action="store_true")
     paired.set_defaults(handler=_cmd_report_paired)
     return parser

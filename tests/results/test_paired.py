@@ -48,3 +48,12 @@ def test_hidden_critical_scenes_are_those_where_the_method_met_a_hidden_agent_cl
     assert hidden_critical_scenes(episodes, "noap") == ["s1"]
     assert hidden_critical_scenes(episodes, "ours") == ["s1", "s3"]
     assert hidden_critical_scenes(episodes.drop(columns="hidden_ttc_min_s"), "noap") == []
+
+
+def test_paired_figure_draws_one_panel_per_metric(tmp_path):
+    from results.plots import paired_figure
+
+    table = paired_differences(_episodes(), [("ours", "noap")], ttc_cap_s=10.0,
+                               columns=("ttc_min_s", "critical_moments"))
+    path = paired_figure(table, tmp_path / "paired.png", title="toy")
+    assert path.is_file() and path.stat().st_size > 1000
