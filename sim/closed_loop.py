@@ -95,6 +95,10 @@ class ClosedLoopConfig:
         heading_tolerance_deg: [deg] and its heading this far off.
         hold_stationary: a logged vehicle that does not move over the window (parked, waiting) is
             held still in SUMO instead of being driven away by its car-following model.
+        static_unplaced: such a vehicle that SUMO cannot take (no lane under it, e.g. in a parking
+            lot, or a placement SUMO refuses) stays in the world as a static box at its logged pose: it
+            still occludes the ego's view and counts for TTC and collisions; SUMO's vehicles do not see
+            it. False drops it from the episode, as before.
         end_on_collision: stop the episode at the ego's first collision.
         write_outputs: write FCD, the replay ``.sumocfg`` and ``episode.npz`` when given a directory.
     """
@@ -109,6 +113,7 @@ class ClosedLoopConfig:
     placement_tolerance_m: float = 1.5
     heading_tolerance_deg: float = 30.0
     hold_stationary: bool = True
+    static_unplaced: bool = True
     end_on_collision: bool = True
     write_outputs: bool = True
 
@@ -256,11 +261,12 @@ class _Vehicle:
     length_m: float
     width_m: float
     insert_step: int = -1
-    status: str = "pending"  # pending | placed | replaced | rejected | inserted (demand)
+    status: str = "pending"  # pending | placed | replaced | rejected | static | inserted (demand)
     reason: str = ""
     trajectory: GeneratedAgent | None = None
     target: tuple[np.ndarray, float] | None = None  # the pose it was placed at
     hidden: bool = False
+    stationary: bool = False  # logged, and it does not move over the window
 
 
 @dataclass(frozen=True)
@@ -430,21 +436,24 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
         a = int(np.flatnonzero(tracks.ids == vehicle.agent_id)[0])
         steps = np.arange(first + window_step, last_step)
         steps = steps[tracks.valid[a, steps]]
-        route = matcher.route(tracks.xy_m[a, steps], tracks.yaw_rad[a, steps], vehicle.length_m)
-        if not route:
-            vehicle.status, vehicle.reason = "rejected", "no lane under its logged trajectory along its heading"
-            return
         step = first + window_step
         vehicle.target = (tracks.xy_m[a, step].copy(), float(tracks.yaw_rad[a, step]))
         moved_m = float(np.linalg.norm(tracks.xy_m[a, steps[-1]] - tracks.xy_m[a, steps[0]]))
-        held = closed.hold_stationary and moved_m < STATIONARY_M and len(steps) > 1
+        stationary = vehicle.stationary = moved_m < STATIONARY_M
+        # SUMO cannot take it: a parked car stays as a static box (it still hides what is behind it)
+        unplaced = "static" if closed.static_unplaced and stationary else "rejected"
+        route = matcher.route(tracks.xy_m[a, steps], tracks.yaw_rad[a, steps], vehicle.length_m)
+        if not route:
+            vehicle.status, vehicle.reason = unplaced, "no lane under its logged trajectory along its heading"
+            return
+        held = closed.hold_stationary and stationary and len(steps) > 1
         try:
             sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
                               0.0 if held else float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m,
                               "logged", external_control=held)
             vehicle.status = "placed"
         except sumo_error as error:
-            vehicle.status, vehicle.reason = "rejected", str(error)
+            vehicle.status, vehicle.reason = unplaced, str(error)
 
     def insert_hidden(vehicle: _Vehicle, window_step: int, ego_pose: tuple[np.ndarray, float],
                       world: WorldState) -> None:
@@ -498,7 +507,9 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
                 continue
             with contextlib.suppress(sumo_error):  # it may have left already
                 sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
-            vehicle.status, vehicle.reason = "rejected", f"{vehicle.reason}; {what}".lstrip("; ")
+            keep = closed.static_unplaced and vehicle.kind == "log" and vehicle.stationary
+            unplaced = "static" if keep else "rejected"
+            vehicle.status, vehicle.reason = unplaced, f"{vehicle.reason}; {what}".lstrip("; ")
         return touched
 
     for vehicle in vehicles.values():
@@ -565,9 +576,20 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         valid[rows, i] = True
         boxes = np.column_stack([states["xy_m"][cols], states["yaw_rad"][cols], states["length_m"][cols],
                                  states["width_m"][cols]]).reshape(-1, 5)
+        moving = states["vel_mps"][cols].reshape(-1, 2)
+        statics = [vid for vid in order if vehicles[vid].status == "static"]
+        if statics:  # parked cars SUMO could not take, at their logged poses (ClosedLoopConfig.static_unplaced)
+            static_rows = np.array([row_of[v] for v in statics], np.int64)
+            xy[static_rows, i] = [vehicles[v].target[0] for v in statics]  # type: ignore[index]
+            yaw[static_rows, i] = [vehicles[v].target[1] for v in statics]  # type: ignore[index]
+            valid[static_rows, i] = True
+            static_boxes = np.column_stack([xy[static_rows, i], yaw[static_rows, i],
+                                            [[vehicles[v].length_m, vehicles[v].width_m] for v in statics]])
+            others, rows = others + statics, np.concatenate([rows, static_rows])
+            boxes = np.concatenate([boxes, static_boxes])
+            moving = np.concatenate([moving, np.zeros((len(statics), 2))])
         world = WorldState(step=i, t_s=i * DT_S, agent_ids=np.array([vehicles[v].agent_id for v in others], np.int64),
-                           boxes=boxes, vel_mps=states["vel_mps"][cols].reshape(-1, 2),
-                           valid=np.ones(len(others), bool))
+                           boxes=boxes, vel_mps=moving, valid=np.ones(len(others), bool))
         state = EgoState(xy_m=ego_xy[i], yaw_rad=float(ego_yaw[i]), s_m=float(ego_s[i]),
                          speed_mps=float(states["speed_mps"][e]), length_m=ego_length, width_m=ego_width)
         planner_input, seen = perceive(world, state, task, config.fov, planner.horizon_steps, DT_S)
@@ -649,6 +671,7 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
         "sumo_collisions": len(ego_collisions), "sumo_collisions_all": len(sumo_collisions),
         "sumo_collisions_json": json.dumps(ego_collisions), "teleports": len(teleports),
         "vehicles_rejected": int(sum(v.status == "rejected" for v in vehicles.values())),
+        "vehicles_static": int(sum(v.status == "static" for v in vehicles.values())),
         "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
         "placements_json": json.dumps(placements), "ego_route": " ".join(ego_route),
         "_fov_distance_m": fov_distance[sl], "_truth": truth, "_step_wall_s": np.array(step_wall_s),

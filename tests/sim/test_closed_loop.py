@@ -57,6 +57,28 @@ def junction_scene() -> Scenario:
     return scene
 
 
+def test_a_parked_car_sumo_cannot_take_stays_as_a_static_box_that_occludes() -> None:
+    scene = _straight_scene([(0.0, 10.0), (40.0, 0.0)])
+    tracks = scene.tracks
+    xy = tracks.xy_m.copy()
+    xy[1, :, 1] = 6.0  # parked 6 m beside the one-lane road: no lane under it
+    scene = dataclasses.replace(scene, tracks=dataclasses.replace(tracks, xy_m=xy))
+    config = RunConfig(protocols=("closed",), closed_loop=ClosedLoopConfig(max_steps=10, write_outputs=False))
+    kept, _, kept_result = run_closed_loop(scene, make_planner("noap"), 0, config)
+    dropped_config = dataclasses.replace(config, closed_loop=dataclasses.replace(config.closed_loop,
+                                                                                 static_unplaced=False))
+    dropped, _, dropped_result = run_closed_loop(scene, make_planner("noap"), 0, dropped_config)
+    assert kept_result.row["vehicles_static"] == 1 and dropped_result.row["vehicles_rejected"] == 1
+    assert [p["status"] for p in json.loads(kept_result.row["placements_json"])] == ["static"]
+    # SUMO puts it on the lane; the placement check finds it 6 m off and removes it, after which it is
+    # either gone or a static box at its logged pose.
+    assert kept.agent_valid[0].all() and not dropped.agent_valid[0, 3:].any()
+    np.testing.assert_allclose(kept.agent_xy_m[0, 3:], np.broadcast_to([40.0, 6.0], kept.agent_xy_m[0, 3:].shape))
+    # It hides what is behind it: some rays end at it rather than at the sensor's range.
+    assert kept_result.row["_fov_distance_m"][-1].min() < config.fov.range_m - 5.0
+    assert dropped_result.row["_fov_distance_m"][-1].min() == pytest.approx(config.fov.range_m)
+
+
 def test_an_ego_that_must_stop_for_a_visible_stopped_vehicle_stops() -> None:
     scene = _straight_scene([(0.0, 10.0), (60.0, 0.0)])
     log, ego, result = run_closed_loop(scene, make_planner("noap"), 0, RunConfig(protocols=("closed",)))
