@@ -161,9 +161,7 @@ def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[st
         raise ValueError(f"unknown executor backend {backend!r}; known: local")
     if workers <= 1 and not isolate:
         return InlineExecutor()
-    if workers <= 1:
-        return ProcessExecutor(1, preload)
-    return ProcessExecutor(workers, preload)
+    return ProcessExecutor(max(workers, 1), preload)
 
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Mapping[Hashable, Any] | Iterable[tuple[Hashable, Any]], *,
