@@ -171,11 +171,16 @@ def _per_method(table: Any, text: Any) -> str:
                      for _, row in table.iterrows())
 
 
+def _name_width(names: Any) -> int:
+    """A method column's width: its longest name, at least 8."""
+    return max([8, *(len(str(n)) for n in names)])
+
+
 def format_table_one(table: Any, ttc_cap_s: float) -> str:
     """Table I as text: ours (mean [95% CI]) beside the paper's value, and a footer stating every rule."""
     if len(table) == 0:
         return "no episodes"
-    w = max(8, *(len(str(m)) for m in table["method"]))  # the method column fits the longest name
+    w = _name_width(table["method"])
     header = (f"{'protocol':<8} {'method':<{w}} {'n':>4} {'fail':>4} "
               + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS) + f" {'collisions':>11}")
     lines = [header, f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
@@ -271,8 +276,7 @@ def format_paired(table: Any, ttc_cap_s: float) -> str:
     """``paired_differences`` as text, one line per (pair, metric)."""
     lines = [f"Per-scene paired differences (method - baseline; seeds averaged per scene; TTC cap {ttc_cap_s:g} s; "
              "95% CI: percentile bootstrap over scenes; scenes higher / equal / lower)"]
-    wm = max([8, *(len(str(m)) for m in table["method"])]) if len(table) else 8
-    wb = max([8, *(len(str(b)) for b in table["baseline"])]) if len(table) else 8
+    wm, wb = _name_width(table["method"]), _name_width(table["baseline"])
     for _, r in table.iterrows():
         lines.append(f"{r['method']:>{wm}} - {r['baseline']:<{wb}} {r['metric']:<24} {r['mean_diff']:+9.3f} "
                      f"[{r['ci_low']:+8.3f}, {r['ci_high']:+8.3f}]  median {r['median_diff']:+8.3f}  "

@@ -399,6 +399,16 @@ def _project_s(path_xy: np.ndarray, path_s: np.ndarray, point: np.ndarray, s_hin
     return float(path_s[near[j]] + u[j] * (path_s[near[j] + 1] - path_s[near[j]]))
 
 
+def scene_label_field(scenario: Scenario, ego_index: int, config: DatasetConfig, rng: np.random.Generator) -> Any:
+    """The time-indexed ground-truth field the anchors of ``config.kind`` are labelled from, over the whole
+    scene (``augmented``: with hidden agents drawn from ``rng``); a ``risk.field.RiskField``."""
+    hidden = None
+    if config.kind == "augmented":
+        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, config.hidden, rng, config.fov,
+                                                          scenario.num_steps)
+    return ground_truth_risk(scenario, ego_index, slice(0, scenario.num_steps), config.labels, hidden).time_indexed
+
+
 def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Generator,
                   ego_index: int | None = None) -> dict[str, np.ndarray]:
     """The samples of one scene (arrays with a leading sample axis; see ``RiskDataset``)."""
@@ -410,11 +420,7 @@ def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Gene
         ego_index = choice.ego_index
     features = config.features
     num_steps = scenario.num_steps
-    hidden = None
-    if config.kind == "augmented":
-        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, config.hidden, rng, config.fov,
-                                                          num_steps)
-    truth = ground_truth_risk(scenario, ego_index, slice(0, num_steps), config.labels, hidden).time_indexed
+    truth = scene_label_field(scenario, ego_index, config, rng)
     path_xy, path_s = ego_path(scenario, ego_index, config.path_extension_m)
     chunks = map_chunks(scenario.road_map, features)
     others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)

@@ -1,8 +1,8 @@
 """Privileged oracle risk models: the learned models' own training labels, as a perfect predictor would give them.
 
 A diagnostic, not a method of the paper. ``oracle-raw`` / ``oracle-augmented`` sample the ground-truth
-field that the ``raw`` / ``augmented`` datasets label their anchors from (``risk.dataset.scene_samples``:
-the same label config, the same hidden-agent sampler) at the learned model's anchors and predicted
+field that the ``raw`` / ``augmented`` datasets label their anchors from (``risk.dataset.scene_label_field``,
+which ``scene_samples`` calls too) at the learned model's anchors and predicted
 steps, and hand those (F, N) values to the learned model's own decoding (``risk.learned.anchors_to_path_risk``).
 So an oracle method differs from O-Risk / Ours only in the predictor's error: where the oracle does
 not beat NOAP either, the shortfall lies in the labels, the optimizer's use of them or the scenes,
@@ -42,18 +42,10 @@ class OracleRiskModel(RiskModel):
 
     def bind_episode(self, scenario: Scenario, ego_index: int, seed: int, fov: FovConfig | None = None) -> None:
         """Build the scene's label field (with the augmented data's hidden agents, seeded by ``seed``)."""
-        from risk.dataset import HiddenConfig, hidden_sampler, label_config_for
-        from risk.labels import ground_truth_risk
+        from risk.dataset import DatasetConfig, scene_label_field
 
-        num_steps = scenario.num_steps
-        hidden = None
-        if self.data_kind == "augmented":
-            hidden_config = HiddenConfig()
-            hidden = hidden_sampler(hidden_config.generator)(scenario, ego_index, hidden_config,
-                                                             np.random.default_rng([seed, 0]), fov or FovConfig(),
-                                                             num_steps)
-        self._truth = ground_truth_risk(scenario, ego_index, slice(0, num_steps), label_config_for(self.data_kind),
-                                        hidden).time_indexed
+        config = DatasetConfig(kind=self.data_kind, features=self.features, fov=fov or FovConfig())
+        self._truth = scene_label_field(scenario, ego_index, config, np.random.default_rng([seed, 0]))
         self._t0_s = float(scenario.timestamps_s[0])
         self._scenario_id = scenario.scenario_id
 

@@ -227,8 +227,12 @@ def train(dataset: RiskDataset, config: TrainConfig | None = None, progress: boo
 
 
 def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: RiskDataset,
-                    config: TrainConfig, preset: str = "") -> Path:
-    """The model with everything needed to rebuild and audit it (written atomically)."""
+                    config: TrainConfig, preset: str = "", weights_dtype: str = "float32") -> Path:
+    """The model with everything needed to rebuild and audit it (written atomically).
+
+    ``weights_dtype`` "float16" halves the file (loading casts back to float32); ``val_mse`` is then
+    that of the stored weights (``val_mse_float32`` the trained one's).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -252,8 +256,20 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
         "train_seconds": result.seconds,
         "code_version": code_version(),
         "torch_version": str(torch.__version__),
+        "weights_dtype": weights_dtype,
         "state_dict": result.model.state_dict(),
     }
+    if weights_dtype == "float16":
+        payload["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+        stored = RiskPredictor(result.model.config, result.model.features)
+        stored.load_state_dict(payload["state_dict"])  # cast back, as load_checkpoint does
+        _, val_idx = dataset.split_indices()
+        val_idx = _limit_scenes(dataset, val_idx, config.max_val_scenes)
+        if val_idx.size:
+            payload["val_mse_float32"] = result.val_mse
+            payload["val_mse"] = evaluate_mse(stored, dataset_tensors(dataset, val_idx))
+    elif weights_dtype != "float32":
+        raise ValueError(f"weights_dtype: expected float32 or float16, got {weights_dtype!r}")
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)

@@ -449,7 +449,8 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     paper_sized = config.model == PREDICTOR_PRESETS["paper"]
     name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
     out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
-    checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset)
+    checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset,
+                                 weights_dtype="float16" if paper_sized else "float32")  # a 5.8 MB reference halved
     curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
     _, val = dataset.split_indices()
     summary = {"checkpoint": str(checkpoint), "loss_curve": str(curve), "data_hash": dataset.hash,

@@ -432,6 +432,11 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
     sim.place_vehicle(EGO_ID, ego_route, ego_xy0, float(ego_yaw0), float(tracks.speed_mps[ego.ego_index, first]),
                       float(ego_size[0]), float(ego_size[1]), "ego", external_control=True)
 
+    def unplaced_status(vehicle: _Vehicle) -> str:
+        """What a vehicle SUMO cannot take becomes: a parked logged car stays as a static box (it still
+        hides what is behind it, ``ClosedLoopConfig.static_unplaced``), anything else is rejected."""
+        return "static" if closed.static_unplaced and vehicle.kind == "log" and vehicle.stationary else "rejected"
+
     def insert_logged(vehicle: _Vehicle, window_step: int) -> None:
         a = int(np.flatnonzero(tracks.ids == vehicle.agent_id)[0])
         steps = np.arange(first + window_step, last_step)
@@ -439,14 +444,13 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
         step = first + window_step
         vehicle.target = (tracks.xy_m[a, step].copy(), float(tracks.yaw_rad[a, step]))
         moved_m = float(np.linalg.norm(tracks.xy_m[a, steps[-1]] - tracks.xy_m[a, steps[0]]))
-        stationary = vehicle.stationary = moved_m < STATIONARY_M
-        # SUMO cannot take it: a parked car stays as a static box (it still hides what is behind it)
-        unplaced = "static" if closed.static_unplaced and stationary else "rejected"
+        vehicle.stationary = moved_m < STATIONARY_M
+        unplaced = unplaced_status(vehicle)
         route = matcher.route(tracks.xy_m[a, steps], tracks.yaw_rad[a, steps], vehicle.length_m)
         if not route:
             vehicle.status, vehicle.reason = unplaced, "no lane under its logged trajectory along its heading"
             return
-        held = closed.hold_stationary and stationary and len(steps) > 1
+        held = closed.hold_stationary and vehicle.stationary and len(steps) > 1
         try:
             sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
                               0.0 if held else float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m,
@@ -507,9 +511,7 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
                 continue
             with contextlib.suppress(sumo_error):  # it may have left already
                 sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
-            keep = closed.static_unplaced and vehicle.kind == "log" and vehicle.stationary
-            unplaced = "static" if keep else "rejected"
-            vehicle.status, vehicle.reason = unplaced, f"{vehicle.reason}; {what}".lstrip("; ")
+            vehicle.status, vehicle.reason = unplaced_status(vehicle), f"{vehicle.reason}; {what}".lstrip("; ")
         return touched
 
     for vehicle in vehicles.values():
