@@ -186,7 +186,13 @@ class LearnedRiskModel(RiskModel):
         Raises:
             ValueError: naming the checkpoint, the field that differs and both values.
         """
-        fov = query.fov_config
+        self._check_fov(query.fov_config, f"scenario {query.scenario_id!r}")
+
+    def check_run_config(self, run_config: Any) -> None:
+        """Refuse a run whose sensor (``RunConfig.fov``) is not the one the checkpoint was trained for."""
+        self._check_fov(run_config.fov, "the run's config")
+
+    def _check_fov(self, fov: Any, where: str) -> None:
         if fov is None:
             return
         trained = self.features
@@ -196,7 +202,7 @@ class LearnedRiskModel(RiskModel):
             if abs(float(got) - float(want)) > 1e-9:
                 raise ValueError(f"risk model {self.name or self.checkpoint_name} ({self.checkpoint or 'in memory'}): "
                                  f"trained for a sensor with FovConfig.{field_name} = {want}, the run's has {got} "
-                                 f"(scenario {query.scenario_id!r}); retrain with that sensor or run with the "
+                                 f"({where}); retrain with that sensor or run with the "
                                  "trained one")
 
     def anchor_risk(self, query: RiskQuery) -> tuple[np.ndarray, Any]:

@@ -15,6 +15,7 @@ import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -100,6 +101,10 @@ class RiskModel(ABC):
 
     def reset(self) -> None:  # noqa: B027 (most models keep nothing between episodes)
         """Forget the previous episode."""
+
+    def check_run_config(self, run_config: Any) -> None:  # noqa: B027 (most models take every config)
+        """Raise ValueError when the model cannot serve under ``run_config`` (``sim.runner.RunConfig``),
+        e.g. a sensor a learned model was not trained for; checked before a sweep runs anything."""
 
     @abstractmethod
     def predict(self, query: RiskQuery) -> PathRisk | None:

@@ -149,16 +149,25 @@ class ProcessExecutor(Executor):
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+BACKENDS = ("local", "ray")
+"""Where workers run: ``local`` (this machine's processes) and ``ray`` (``sim.ray_engine``, Ray imported there)."""
+
+
 def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[str] = (),
-                  isolate: bool = False) -> Executor:
+                  isolate: bool = False, address: str | None = None, max_retries: int = 3) -> Executor:
     """The executor for ``workers``: in-process for 1, forkserver processes for more.
 
     ``isolate`` runs even one worker in its own process, so that a task whose native code crashes the
     process (libsumo can segfault where SUMO over TraCI would only fail) costs that task alone.
-    ``backend`` names where the workers run; ``local`` (this machine) is the one there is today.
+    ``backend`` names where the workers run: ``local`` (this machine), or ``ray`` (a Ray cluster at
+    ``address``, a local one when None; ``max_retries`` reruns of a task whose worker died).
     """
-    if backend != "local":
-        raise ValueError(f"unknown executor backend {backend!r}; known: local")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown executor backend {backend!r}; known: {', '.join(BACKENDS)}")
+    if backend == "ray":
+        from sim.ray_engine import RayExecutor
+
+        return RayExecutor(workers, address=address, max_retries=max_retries)
     if workers <= 1 and not isolate:
         return InlineExecutor()
     return ProcessExecutor(max(workers, 1), preload)

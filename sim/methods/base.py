@@ -406,6 +406,11 @@ class Planner(ABC):
         """(K,) float64 [s] times of the horizon steps after now."""
         return self.optimizer.config.dt_s * np.arange(1, self.horizon_steps + 1)
 
+    def check_run_config(self, run_config: Any) -> None:
+        """Raise ValueError when this method cannot run under ``run_config`` (``sim.runner.RunConfig``);
+        a sweep asks every method at every point before any episode runs. Default: its risk model's check."""
+        self.risk_model.check_run_config(run_config)
+
     def reset(self) -> None:
         """Forget the previous episode (warm starts, internal state)."""
         self.optimizer.reset()

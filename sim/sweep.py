@@ -1,0 +1,837 @@
+"""Scenario sweeps: a TOML spec -> points (a grid or a seeded design over dotted config keys) -> episodes.
+
+A sweep is scenes x methods x protocols x seeds at every point of a design over ``RunConfig`` fields
+(dotted keys, ``fov.range_m``) and, where the scenes are a corpus to build, over its build knobs
+(``corpus.demand.flow_vph_per_lane``). Layout of a sweep directory::
+
+    SWEEP_DIR/sweep.json                  the spec, its points, the engine runs (what ran where)
+    SWEEP_DIR/points/<point id>/          one results store per point (``results.store``): manifest, episodes, steps
+    SWEEP_DIR/corpora/<hash>/             corpora built for points with scene-build knobs
+
+Every point has a stable id from its knob values (``point_id``); every episode a key from the scene
+hash, method, protocol, seed, point and the code and library versions (``sweep_key``, in each row).
+A rerun skips the episodes whose row carries the current key, so a killed sweep resumes with nothing
+lost or repeated; the driver alone writes rows, so the engine (``sim.executor``: the local process
+pool, or Ray through ``sim.ray_engine``) needs no shared disk for results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import time
+import tomllib
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from results.store import ResultStore, RunManifest, canonical_json, code_version, library_versions
+from sim.runner import RunConfig
+
+SWEEP_FILE = "sweep.json"
+POINTS_DIR = "points"
+CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)
+DESIGNS = ("grid", "random", "lhs")
+ENGINES = ("local", "ray")
+LIST_KEYS = ("methods", "protocols", "seeds")  # RunConfig lists set at the top of a spec, never knobs
+TIMING_COLUMNS = ("wall_time_s", "solve_time_median_ms", "traceback")
+"""Episode columns that depend on the machine, not on the spec and seeds (left out of engine comparisons)."""
+
+
+# --------------------------------------------------------------------------------------------
+# built-in corpora and the built-in spec
+# --------------------------------------------------------------------------------------------
+
+
+def _default_corpus(progress: bool) -> Path:
+    from sim.runner import default_corpus
+
+    return default_corpus(progress=progress)
+
+
+BUILTIN_CORPORA: dict[str, Callable[[bool], Path]] = {"default": _default_corpus}
+"""Named corpora a spec can give as ``scenes.builtin``: name -> (progress) -> corpus directory."""
+
+
+def builtin_corpus(name: str, progress: bool = True) -> Path:
+    """The directory of the built-in corpus ``name`` (built and cached on first use)."""
+    if name not in BUILTIN_CORPORA:
+        raise ValueError(f"scenes.builtin: unknown corpus {name!r}; known: {', '.join(sorted(BUILTIN_CORPORA))}")
+    return BUILTIN_CORPORA[name](progress)
+
+
+BUILTIN_SPEC = '''# The main job (`riskmap sweep` with no spec): every method of the paper, both protocols, on a
+# subset of the built-in corpus, over two knobs every method takes:
+#   fov.min_occluder_height_m  which occluders block the view (2.5 m: parked cars no longer do, so
+#                              occluders are sparser);
+#   closed_loop.sigma / hidden agents are left at their defaults; the second knob is the ego's
+#   open_loop.min_desired_speed_mps, the speed it wants to keep where nothing is seen.
+name = "builtin"
+methods = ["noap", "o-risk", "srq-p", "opbp", "ours"]
+protocols = ["open_loop", "closed_loop"]
+seeds = [0]
+
+[scenes]
+builtin = "default"  # the built-in corpus (sim.sweep.BUILTIN_CORPORA)
+limit = 4            # its first scenes, so the whole sweep takes minutes on 2 cores
+
+[grid]
+"fov.min_occluder_height_m" = [1.0, 2.5]
+"open_loop.min_desired_speed_mps" = [5.0, 8.0]
+'''
+
+
+# --------------------------------------------------------------------------------------------
+# the spec
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Where a sweep's scenes come from (one of ``paths``, ``builtin``, ``build``).
+
+    Attributes:
+        paths: WOMD TFRecord shards, directories or globs (corpora from ``riskmap scenes build``).
+        builtin: a named built-in corpus (``BUILTIN_CORPORA``).
+        build: a corpus to build (``sim.corpus.CorpusConfig``), cached under the sweep directory; its
+            fields are the ``corpus.*`` knobs.
+        scenario_ids: keep only these scenes.
+        limit: keep the first ``limit`` scenes (0: all), in file order.
+    """
+
+    paths: tuple[str, ...] = ()
+    builtin: str = ""
+    build: Any = None
+    scenario_ids: tuple[str, ...] = ()
+    limit: int = 0
+
+    def __post_init__(self) -> None:
+        given = [name for name, value in (("paths", self.paths), ("builtin", self.builtin), ("build", self.build))
+                 if value]
+        if len(given) != 1:
+            raise ValueError(f"scenes: give exactly one of paths, builtin, build; got {given or 'none'}")
+        if isinstance(self.limit, bool) or not isinstance(self.limit, int) or self.limit < 0:
+            raise ValueError(f"scenes.limit: expected an int >= 0, got {self.limit!r}")
+        if self.builtin and self.builtin not in BUILTIN_CORPORA:
+            raise ValueError(f"scenes.builtin: unknown corpus {self.builtin!r}; known: "
+                             f"{', '.join(sorted(BUILTIN_CORPORA))}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"paths": list(self.paths), "builtin": self.builtin,
+                "build": self.build.to_dict() if self.build is not None else None,
+                "scenario_ids": list(self.scenario_ids), "limit": self.limit}
+
+
+@dataclass(frozen=True)
+class Knob:
+    """One swept key: discrete ``values``, or (random / lhs designs) a continuous ``[low, high]`` range.
+
+    Attributes:
+        key: dotted ``RunConfig`` key (``optimizer.w_risk``) or ``corpus.``-prefixed build knob.
+        values: the levels (grid: every one; random / lhs: drawn from).
+        low, high: a continuous range instead of levels (random and lhs designs only).
+    """
+
+    key: str
+    values: tuple[Any, ...] = ()
+    low: float | None = None
+    high: float | None = None
+
+    @property
+    def is_range(self) -> bool:
+        return self.low is not None
+
+
+@dataclass(frozen=True)
+class Design:
+    """How points are drawn from the knobs.
+
+    Attributes:
+        kind: ``grid`` (every combination), ``random`` (``samples`` independent draws) or ``lhs``
+            (a Latin hypercube of ``samples``: each knob's range cut in ``samples`` strata, one draw each).
+        samples: points of a random or lhs design.
+        seed: seeds the draws of a random or lhs design.
+    """
+
+    kind: str = "grid"
+    samples: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in DESIGNS:
+            raise ValueError(f"design.kind: {self.kind!r} is not one of {', '.join(DESIGNS)}")
+        if self.kind != "grid" and (isinstance(self.samples, bool) or not isinstance(self.samples, int)
+                                    or self.samples < 1):
+            raise ValueError(f"design.samples: a {self.kind} design needs an int >= 1, got {self.samples!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"design.seed: expected an int >= 0, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    """One point of a sweep: its knob values, the run config and (with build knobs) the corpus there.
+
+    Attributes:
+        point_id: ``p-`` + 10 hex digits of the knob values (``point_id``).
+        knobs: ``(key, value)`` pairs in the spec's knob order; values are JSON-ready.
+        config: the ``RunConfig`` of the point.
+        corpus: the ``CorpusConfig`` built for the point (None: the spec's scenes).
+    """
+
+    point_id: str
+    knobs: tuple[tuple[str, Any], ...]
+    config: RunConfig
+    corpus: Any = None
+
+    def label(self) -> str:
+        return ", ".join(f"{k}={_short(v)}" for k, v in self.knobs) or "(no knobs)"
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A sweep: scenes, the base config (methods, protocols, seeds included), knobs and their design."""
+
+    name: str
+    scenes: SceneSpec
+    base: RunConfig
+    knobs: tuple[Knob, ...] = ()
+    design: Design = field(default_factory=Design)
+    source: str = ""  # the file (or "builtin") it was read from, for messages
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "scenes": self.scenes.to_dict(), "base_config": self.base.to_dict(),
+                "knobs": [dataclasses.asdict(k) for k in self.knobs], "design": dataclasses.asdict(self.design)}
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, list):
+        return "[" + ",".join(_short(v) for v in value) + "]"
+    return str(value)
+
+
+def _json_value(value: Any) -> Any:
+    """A knob value as JSON-ready data (tuples -> lists, numpy scalars -> Python)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, list | tuple):
+        return [_json_value(v) for v in value]
+    return value
+
+
+def point_id(knobs: Iterable[tuple[str, Any]]) -> str:
+    """A point's stable id: sha256 of the canonical JSON of its knob values (order-free), 10 hex digits."""
+    values = {key: _json_value(value) for key, value in knobs}
+    return "p-" + hashlib.sha256(canonical_json(values).encode()).hexdigest()[:10]
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``[grid]`` entries as (dotted key, value); TOML's bare dotted keys arrive as nested tables."""
+    out = []
+    for key, value in table.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and not ({"low", "high"} >= set(value) and value):
+            out += _flatten(value, dotted + ".")
+        else:
+            out.append((dotted, value))
+    return out
+
+
+def _knob(key: str, value: Any, where: str) -> Knob:
+    if isinstance(value, dict):  # {low, high}
+        low, high = value.get("low"), value.get("high")
+        for name, bound in (("low", low), ("high", high)):
+            if isinstance(bound, bool) or not isinstance(bound, int | float) or not math.isfinite(bound):
+                raise ValueError(f"{where}.{key}: a range needs numbers low and high, got {name} = {bound!r}")
+        if not low < high:
+            raise ValueError(f"{where}.{key}: a range needs low < high, got [{low}, {high}]")
+        return Knob(key, low=float(low), high=float(high))
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"{where}.{key}: expected a non-empty list of values (or a {{low, high}} range), "
+                         f"got {value!r}")
+    values = tuple(_json_value(v) for v in value)
+    repeated = [v for v, n in Counter(canonical_json(v) for v in values).items() if n > 1]
+    if repeated:
+        raise ValueError(f"{where}.{key}: repeated value(s) {repeated}")
+    return Knob(key, values)
+
+
+_TOP_KEYS = ("name", "description", "methods", "protocols", "seeds", "scenes", "config", "grid", "design")
+_SCENE_KEYS = ("paths", "builtin", "build", "scenario_ids", "limit")
+
+
+def spec_from_dict(data: dict[str, Any], where: str = "spec") -> SweepSpec:
+    """A ``SweepSpec`` from parsed TOML; unknown keys are refused by name and every value is type-checked.
+
+    Every point's config is built here, so a knob value the config refuses (a wrong type, an unknown
+    field, an out-of-range number) fails now, naming the knob.
+    """
+    from sim.config import _coerce, from_dict
+    from sim.corpus import CorpusConfig
+
+    unknown = sorted(set(data) - set(_TOP_KEYS))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(_TOP_KEYS)}")
+    name = data.get("name", "sweep")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{where}.name: expected a non-empty string, got {name!r}")
+    scenes_raw = data.get("scenes")
+    if not isinstance(scenes_raw, dict):
+        raise ValueError(f"{where}.scenes: expected a table (paths, builtin or build), got {scenes_raw!r}")
+    unknown = sorted(set(scenes_raw) - set(_SCENE_KEYS))
+    if unknown:
+        raise ValueError(f"{where}.scenes: unknown key(s) {unknown}; known: {sorted(_SCENE_KEYS)}")
+    build = scenes_raw.get("build")
+    if build is not None:
+        build = from_dict(CorpusConfig, build, f"{where}.scenes.build")
+    paths = scenes_raw.get("paths", [])
+    if isinstance(paths, str):
+        paths = [paths]
+    try:
+        scenes = SceneSpec(paths=_coerce(paths, tuple[str, ...], f"{where}.scenes.paths"),
+                           builtin=_coerce(scenes_raw.get("builtin", ""), str, f"{where}.scenes.builtin"),
+                           build=build,
+                           scenario_ids=_coerce(scenes_raw.get("scenario_ids", []), tuple[str, ...],
+                                                f"{where}.scenes.scenario_ids"),
+                           limit=_coerce(scenes_raw.get("limit", 0), int, f"{where}.scenes.limit"))
+    except ValueError as error:
+        raise ValueError(f"{where}: {error}") from None
+    config = dict(data.get("config", {}))
+    if not isinstance(data.get("config", {}), dict):
+        raise ValueError(f"{where}.config: expected a table of RunConfig fields")
+    for key in LIST_KEYS:
+        if key in data:
+            if key in config:
+                raise ValueError(f"{where}: {key} given twice (top level and [config])")
+            config[key] = data[key]
+    base = from_dict(RunConfig, config, f"{where}.config")
+    grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ValueError(f"{where}.grid: expected a table of dotted keys -> lists of values")
+    knobs = tuple(_knob(key, value, f"{where}.grid") for key, value in _flatten(grid))
+    design_raw = data.get("design", {})
+    if not isinstance(design_raw, dict):
+        raise ValueError(f"{where}.design: expected a table (kind, samples, seed)")
+    design = from_dict(Design, design_raw, f"{where}.design")
+    spec = SweepSpec(name=name, scenes=scenes, base=base, knobs=knobs, design=design, source=where)
+    for knob in knobs:
+        if knob.key.split(".")[0] in LIST_KEYS:
+            raise ValueError(f"{where}.grid.{knob.key}: {knob.key} is a list of the spec (top-level "
+                             f"{knob.key} = [...]), not a knob")
+        if knob.key.startswith(CORPUS_KNOB) and build is None:
+            raise ValueError(f"{where}.grid.{knob.key}: a scene-build knob needs scenes to build "
+                             "([scenes.build]); these scenes are given, not built")
+        if knob.is_range and design.kind == "grid":
+            raise ValueError(f"{where}.grid.{knob.key}: a {{low, high}} range needs a random or lhs design; "
+                             "a grid takes a list of values")
+    points(spec)  # every point's config is valid, or this raises naming the knob
+    return spec
+
+
+def load_spec(path: str | Path | None) -> SweepSpec:
+    """The spec of TOML file ``path`` (None: the built-in spec, ``BUILTIN_SPEC``)."""
+    if path is None:
+        return spec_from_dict(tomllib.loads(BUILTIN_SPEC), "builtin spec")
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise ValueError(f"{path}: cannot read sweep spec: {error}") from None
+    return spec_from_dict(data, str(path))
+
+
+# --------------------------------------------------------------------------------------------
+# points
+# --------------------------------------------------------------------------------------------
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any, kind: str, where: str) -> None:
+    parts = key.split(".")
+    node = data
+    for depth, part in enumerate(parts):
+        if not isinstance(node, dict):
+            raise ValueError(f"{where}: {'.'.join(parts[:depth])} of {kind} is a value, not a table")
+        if part not in node:
+            known = sorted(node)
+            raise ValueError(f"{where}: {kind} has no key {'.'.join(parts[:depth + 1])!r}; known there: {known}")
+        if depth == len(parts) - 1:
+            if isinstance(node[part], dict):
+                raise ValueError(f"{where}: {key} is a table of {kind} ({sorted(node[part])}); name one of its fields")
+            node[part] = value
+        else:
+            node = node[part]
+
+
+def _draws(spec: SweepSpec) -> list[tuple[tuple[str, Any], ...]]:
+    """The knob values of every point, in design order."""
+    knobs = spec.knobs
+    if not knobs:
+        return [()]
+    if spec.design.kind == "grid":
+        import itertools
+
+        return [tuple(zip([k.key for k in knobs], combo, strict=True))
+                for combo in itertools.product(*(k.values for k in knobs))]
+    n = spec.design.samples
+    rng = np.random.default_rng(spec.design.seed)
+    if spec.design.kind == "random":
+        u = rng.random((n, len(knobs)))  # (n, knobs) uniform in [0, 1)
+    else:  # lhs: per knob a random permutation of the n strata, one uniform draw inside each
+        strata = np.stack([rng.permutation(n) for _ in knobs], axis=1)  # (n, knobs)
+        u = (strata + rng.random((n, len(knobs)))) / n
+    out = []
+    for row in u:
+        values = []
+        for knob, x in zip(knobs, row, strict=True):
+            if knob.is_range:
+                values.append((knob.key, float(knob.low + (knob.high - knob.low) * x)))
+            else:
+                values.append((knob.key, knob.values[min(int(x * len(knob.values)), len(knob.values) - 1)]))
+        out.append(tuple(values))
+    return out
+
+
+def points(spec: SweepSpec) -> list[SweepPoint]:
+    """Every point of the spec (repeated draws of a discrete design counted once), each config built and checked.
+
+    Raises:
+        ValueError: a knob the config has no field for, or a value it refuses, naming the knob and point.
+    """
+    from sim.config import from_dict
+    from sim.corpus import CorpusConfig
+
+    base = spec.base.to_dict()
+    corpus_base = None
+    if spec.scenes.build is not None:
+        corpus_base = spec.scenes.build.to_dict() | {"workers": spec.scenes.build.workers}
+    out: dict[str, SweepPoint] = {}
+    for knobs in _draws(spec):
+        pid = point_id(knobs)
+        if pid in out:
+            continue
+        data = canonical_copy(base)
+        corpus = canonical_copy(corpus_base) if corpus_base is not None else None
+        where = f"{spec.source}: grid key"
+        for key, value in knobs:
+            if key.startswith(CORPUS_KNOB):
+                _set_dotted(corpus, key[len(CORPUS_KNOB):], value, "CorpusConfig", f"{where} {key!r}")
+            else:
+                _set_dotted(data, key, value, "RunConfig", f"{where} {key!r}")
+        label = ", ".join(f"{k} = {_short(v)}" for k, v in knobs)
+        config = from_dict(RunConfig, data, f"{spec.source}: point {pid} ({label})")
+        built = from_dict(CorpusConfig, corpus, f"{spec.source}: point {pid} ({label})") if corpus else None
+        out[pid] = SweepPoint(pid, tuple(knobs), config, built)
+    return list(out.values())
+
+
+def canonical_copy(data: Any) -> Any:
+    """A deep copy of JSON-like data with tuples as lists (what TOML gives)."""
+    if isinstance(data, dict):
+        return {k: canonical_copy(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [canonical_copy(v) for v in data]
+    return data
+
+
+def check_methods(spec: SweepPoint | Iterable[SweepPoint]) -> list[str]:
+    """Why a method cannot take a point's knob values, one line each (empty: every method takes every point).
+
+    Each method is built once per distinct config it would run under and asked
+    (``Planner.check_run_config``): a learned risk model refuses a sensor it was not trained for, so
+    ``fov.range_m = 30`` is refused here for ``ours`` instead of failing each of its episodes.
+    """
+    from sim.methods import make_planner
+
+    problems = []
+    for point in [spec] if isinstance(spec, SweepPoint) else spec:
+        config = point.config
+        for method in config.methods:
+            try:
+                make_planner(method, config.optimizer, config.method_config(method)).check_run_config(config)
+            except (ValueError, KeyError) as error:
+                message = str(error.args[0] if isinstance(error, KeyError) and error.args else error)
+                named = [f"{k} = {_short(v)}" for k, v in point.knobs if k.split(".")[-1] in message]
+                knob = ", ".join(named) or point.label()
+                problems.append(f"method {method!r} cannot take {knob} (point {point.point_id}): {message}")
+    return problems
+
+
+# --------------------------------------------------------------------------------------------
+# episodes
+# --------------------------------------------------------------------------------------------
+
+
+def versions_stamp() -> str:
+    """The code version and every library version, as one short hash (part of each episode's key)."""
+    return hashlib.sha256(canonical_json({"code": code_version(), "libraries": library_versions()}).encode()
+                          ).hexdigest()[:12]
+
+
+def sweep_key(scene_hash: str, method: str, protocol: str, seed: int, pid: str, versions: str) -> str:
+    """An episode's identity in a sweep: scene hash, method, protocol, seed, point, code and library versions."""
+    raw = canonical_json([scene_hash, method, protocol, int(seed), pid, versions])
+    return hashlib.sha256(raw.encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class SweepTask:
+    """One episode of a sweep as an engine ships it.
+
+    Attributes:
+        episode: the runner's task (a scene reference, protocol, method, seed, the point's config).
+        point_id: the point.
+        knobs: the point's ``(key, value)`` pairs, copied into the row as ``knob.<key>`` columns.
+        key: the episode's ``sweep_key``.
+        scene_bytes: the encoded scene, for engines whose workers may not see the scene file (Ray);
+            None: the worker reads ``episode.scene``.
+    """
+
+    episode: Any
+    point_id: str
+    knobs: tuple[tuple[str, Any], ...]
+    key: str
+    scene_bytes: bytes | None = None
+
+
+def knob_column(key: str) -> str:
+    """The row column that holds knob ``key``'s value (``knob.fov.range_m``)."""
+    return f"knob.{key}"
+
+
+def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """The engines' unit: one episode, its row stamped with the point, its knob values and its key."""
+    from sim import runner
+
+    if task.scene_bytes is not None and task.episode.scene not in runner._SCENES:
+        from scenarios.womd import decode_scenario
+
+        runner._SCENES[task.episode.scene] = decode_scenario(task.scene_bytes)
+    row, steps = runner.episode_task(task.episode)
+    return stamp_row(row, task), steps
+
+
+def stamp_row(row: dict[str, Any], task: SweepTask) -> dict[str, Any]:
+    row = dict(row)
+    row["point_id"] = task.point_id
+    row["sweep_key"] = task.key
+    for key, value in task.knobs:
+        row[knob_column(key)] = canonical_json(value) if isinstance(value, list) else value
+    return row
+
+
+@dataclass(frozen=True)
+class _Scenes:
+    refs: list[Any]
+    hashes: dict[str, str]
+
+
+def _read_scenes(paths: list[str], scene_spec: SceneSpec, report: Any) -> _Scenes:
+    from scenarios.womd import iter_scenes_with_refs
+    from sim.runner import scenario_hash
+
+    ids = list(scene_spec.scenario_ids) or None
+    refs, hashes = [], {}
+    for ref, scenario in iter_scenes_with_refs(paths, scenario_ids=ids, on_error="skip", report=report):
+        if scenario.scenario_id in hashes:
+            raise ValueError(f"scenario id {scenario.scenario_id!r} occurs more than once in {' '.join(paths)}")
+        refs.append(ref)
+        hashes[scenario.scenario_id] = scenario_hash(scenario)
+        if scene_spec.limit and len(refs) >= scene_spec.limit:
+            break
+    if ids:
+        missing = sorted(set(ids) - set(hashes))
+        if missing:
+            raise ValueError(f"scenes.scenario_ids: not found in {' '.join(paths)}: {missing[:5]}")
+    return _Scenes(refs, hashes)
+
+
+def _scene_paths(spec: SweepSpec, point: SweepPoint, out_dir: Path, progress: bool) -> list[str]:
+    if spec.scenes.paths:
+        return list(spec.scenes.paths)
+    if spec.scenes.builtin:
+        return [str(builtin_corpus(spec.scenes.builtin, progress))]
+    from results.store import config_hash
+    from sim.corpus import build_corpus
+
+    corpus = point.corpus
+    where = out_dir / "corpora" / config_hash(corpus.to_dict())
+    if not (where / "manifest.json").is_file():
+        build_corpus(corpus, where, progress=progress)
+    return [str(where)]
+
+
+@dataclass
+class SweepResult:
+    """What a sweep did: its points, counts, the failures (point, episode key, error) and timing."""
+
+    out_dir: Path
+    points: list[SweepPoint]
+    engine: str
+    total: int = 0
+    skipped: int = 0
+    done: int = 0
+    failed: int = 0
+    failures: list[tuple[str, str, str]] = field(default_factory=list)
+    wall_time_s: float = 0.0
+    worker_restarts: int = 0
+
+    @property
+    def episodes_failed(self) -> int:
+        """Failed rows of the whole sweep (this run's and earlier ones)."""
+        return len(self.failures)
+
+
+def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
+                  report: Any = None) -> list[tuple[SweepPoint, list[SweepTask]]]:
+    """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs)."""
+    from scenarios.womd import ReadReport
+    from sim.methods import PLANNERS
+    from sim.runner import EpisodeTask
+
+    out_dir = Path(out_dir)
+    report = report if report is not None else ReadReport()
+    versions = versions_stamp()
+    version = code_version()
+    cache: dict[tuple[str, ...], _Scenes] = {}
+    planned = []
+    for point in points(spec):
+        paths = _scene_paths(spec, point, out_dir, progress)
+        scenes = cache.get(tuple(paths))
+        if scenes is None:
+            scenes = cache[tuple(paths)] = _read_scenes(paths, spec.scenes, report)
+        config = point.config
+        run_dir = out_dir / POINTS_DIR / point.point_id
+        tasks = []
+        for protocol in config.protocols:
+            for ref in scenes.refs:
+                scene_hash = scenes.hashes[ref.scenario_id]
+                for method in config.methods:
+                    for seed in config.seeds:
+                        episode = EpisodeTask(ref, protocol, method, seed, config, version, scene_hash,
+                                              PLANNERS[method].__module__, str(run_dir))
+                        key = sweep_key(scene_hash, method, protocol, seed, point.point_id, versions)
+                        tasks.append(SweepTask(episode, point.point_id, point.knobs, key))
+        planned.append((point, tasks))
+    return planned
+
+
+def finished_keys(run_dir: Path, retry_failed: bool = False) -> tuple[set[str], list[tuple[str, str, str]]]:
+    """The sweep keys of a point's rows (failed ones left out with ``retry_failed``) and its failures."""
+    import results
+
+    if not (run_dir / "manifest.json").is_file():
+        return set(), []
+    rows = results.load(run_dir)
+    if not len(rows) or "sweep_key" not in rows:
+        return set(), []
+    failed = rows[rows["status"] != "ok"]
+    keys = set(rows["sweep_key"].dropna())
+    if retry_failed:
+        keys -= set(failed["sweep_key"].dropna())
+    failures = [(str(r.point_id), _row_key(r), str(r.error)) for r in failed.itertuples()]
+    return keys, failures
+
+
+def _row_key(row: Any) -> str:
+    from results.store import episode_key
+
+    return episode_key(row.scenario_id, row.method, row.protocol, row.seed)
+
+
+def make_engine(engine: str, workers: int, address: str | None = None, max_retries: int = 3) -> Any:
+    """The executor of ``engine``: the local process pool (every episode in a worker process) or Ray."""
+    from sim.executor import make_executor
+
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
+    if engine == "ray":
+        return make_executor(workers, backend="ray", address=address, max_retries=max_retries)
+    if address:
+        raise ValueError("--address names a Ray cluster; it needs --engine ray")
+    return make_executor(workers, preload=("sim.runner", "sim.sweep"), isolate=True)
+
+
+def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", workers: int = 2,
+              address: str | None = None, progress: bool = True, retry_failed: bool = False,
+              executor: Any = None, log: Callable[[str], None] | None = None) -> SweepResult:
+    """Run every episode of ``spec`` not yet in ``out_dir``; returns what was done (rows: ``load_sweep``).
+
+    Args:
+        engine: ``local`` (forkserver worker processes) or ``ray`` (``sim.ray_engine``).
+        workers: parallel episodes (local: processes; ray: at most this many in flight, and the CPUs
+            of a local Ray).
+        address: a Ray cluster (``auto``, ``ray://host:port``); None starts a local Ray.
+        retry_failed: run the failed episodes again (their rows are replaced).
+        executor: an ``sim.executor.Executor`` to use instead of building one for ``engine``.
+        log: receives one line per message (default: nothing).
+
+    Raises:
+        ValueError: a method cannot take a point's knob values (nothing has run then).
+    """
+    from scenarios.womd import encode_scenario, load_scene
+    from sim.executor import TaskFailure
+    from sim.runner import _failure_row
+
+    start = time.perf_counter()
+    say = log or (lambda _line: None)
+    out_dir = Path(out_dir)
+    problems = check_methods(points(spec))
+    if problems:
+        raise ValueError(f"{spec.source}: refused before running:\n  " + "\n  ".join(problems))
+    planned = plan_episodes(spec, out_dir, progress)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = SweepResult(out_dir, [p for p, _ in planned], engine)
+    stores: dict[str, ResultStore] = {}
+    todo: dict[str, SweepTask] = {}
+    earlier_failures: list[tuple[str, str, str]] = []
+    for point, tasks in planned:
+        run_dir = out_dir / POINTS_DIR / point.point_id
+        store = stores[point.point_id] = ResultStore(run_dir)
+        hashes = {t.episode.scene.scenario_id: t.episode.scene_hash for t in tasks}
+        store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds))
+        done, failures = finished_keys(run_dir, retry_failed)
+        earlier_failures += [f for f in failures if not retry_failed]
+        result.total += len(tasks)
+        for task in tasks:
+            if task.key in done:
+                result.skipped += 1
+            else:
+                todo[task.key] = task
+    _write_sweep_file(out_dir, spec, result, engine, workers, address)
+    say(f"sweep {spec.name}: {len(planned)} point(s), {result.total} episode(s); {result.skipped} finished "
+        f"earlier, {len(todo)} to run on {engine} ({workers} worker(s))")
+    result.failures = [f for f in earlier_failures if not any(f[1] == _episode_key(t) for t in todo.values())]
+    if todo:
+        if engine == "ray":  # workers need not see the scene files: the driver ships each scene's bytes
+            scene_bytes: dict[Any, bytes] = {}
+            for key, task in todo.items():
+                ref = task.episode.scene
+                if ref not in scene_bytes:
+                    scene_bytes[ref] = encode_scenario(load_scene(ref))
+                todo[key] = dataclasses.replace(task, scene_bytes=scene_bytes[ref])
+        owned = executor is None
+        executor = executor or make_engine(engine, workers, address)
+        from tqdm import tqdm
+
+        counts = Counter()
+        with tqdm(total=len(todo), desc=f"sweep [{engine}]", unit="ep", disable=not progress,
+                  dynamic_ncols=True) as bar:
+            try:
+                for key, outcome in executor.imap(sweep_episode, list(todo.items())):
+                    task = todo[key]
+                    store = stores[task.point_id]
+                    if isinstance(outcome, TaskFailure):
+                        row, steps = stamp_row(_failure_row(task.episode, outcome), task), None
+                    else:
+                        row, steps = outcome
+                    store.write_episode(row, steps)
+                    counts["failed" if row["status"] != "ok" else "ok"] += 1
+                    if row["status"] != "ok":
+                        result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
+                    bar.update(1)
+                    bar.set_postfix_str(f"done {counts['ok']} failed {counts['failed']} "
+                                        f"remaining {len(todo) - counts.total()}")
+            finally:
+                close = getattr(executor, "close", None)
+                if owned and close is not None:
+                    close()
+        result.done, result.failed = counts["ok"], counts["failed"]
+        result.worker_restarts = int(getattr(executor, "pool_restarts", 0) or getattr(executor, "workers_died", 0))
+    result.wall_time_s = time.perf_counter() - start
+    _write_sweep_file(out_dir, spec, result, engine, workers, address)
+    return result
+
+
+def _episode_key(task: SweepTask) -> str:
+    e = task.episode
+    from results.store import episode_key
+
+    return episode_key(e.scene.scenario_id, e.method, e.protocol, e.seed)
+
+
+def _write_sweep_file(out_dir: Path, spec: SweepSpec, result: SweepResult, engine: str, workers: int,
+                      address: str | None) -> None:
+    import json
+    import os
+
+    path = out_dir / SWEEP_FILE
+    runs = []
+    if path.is_file():
+        try:
+            runs = json.loads(path.read_text()).get("runs", [])
+        except (OSError, ValueError):
+            runs = []
+    entry = {"engine": engine, "workers": workers, "address": address, "total": result.total,
+             "skipped": result.skipped, "done": result.done, "failed": result.failed,
+             "wall_time_s": round(result.wall_time_s, 3), "code_version": code_version()}
+    if runs and runs[-1].get("open"):
+        runs[-1] = entry | {"open": result.wall_time_s == 0.0}
+    else:
+        runs.append(entry | {"open": result.wall_time_s == 0.0})
+    data = {"spec": spec.to_dict(), "knobs": [k.key for k in spec.knobs],
+            "points": [{"point_id": p.point_id, "knobs": dict(p.knobs)} for p in result.points], "runs": runs}
+    temporary = out_dir / f".{SWEEP_FILE}.tmp"
+    temporary.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+    os.replace(temporary, path)
+
+
+def is_sweep(out_dir: str | Path) -> bool:
+    return (Path(out_dir) / SWEEP_FILE).is_file()
+
+
+def load_sweep(out_dir: str | Path) -> Any:
+    """Every episode row of a sweep as one DataFrame (``point_id`` and ``knob.<key>`` columns included)."""
+    import json
+
+    import pandas as pd
+
+    import results
+
+    out_dir = Path(out_dir)
+    if not is_sweep(out_dir):
+        raise ValueError(f"{out_dir}: not a sweep directory (no {SWEEP_FILE})")
+    info = json.loads((out_dir / SWEEP_FILE).read_text())
+    frames = []
+    for point in info["points"]:
+        run_dir = out_dir / POINTS_DIR / point["point_id"]
+        if (run_dir / "manifest.json").is_file():
+            frame = results.load(run_dir)
+            if len(frame):
+                frames.append(frame)
+    if not frames:
+        return pd.DataFrame()
+    frame = pd.concat(frames, ignore_index=True)
+    return frame.sort_values(["point_id", "scenario_id", "method", "protocol", "seed"],
+                             kind="stable").reset_index(drop=True)
+
+
+def format_summary(result: SweepResult) -> str:
+    """The end-of-sweep summary: counts, then every failure by point, episode and error."""
+    lines = [f"sweep: {result.total} episode(s) in {len(result.points)} point(s): {result.done} ok and "
+             f"{result.failed} failed in this run, {result.skipped} finished earlier; "
+             f"{result.wall_time_s:.1f} s on {result.engine}"]
+    if result.failures:
+        lines.append(f"{len(result.failures)} failed episode(s):")
+        labels = {p.point_id: p.label() for p in result.points}
+        for pid, key, error in result.failures:
+            first = error.splitlines()[0] if error else ""
+            lines.append(f"  {pid} ({labels.get(pid, '?')}) {key}: {first}")
+    return "\n".join(lines)
+
+
+def describe_points(spec: SweepSpec, planned: list[tuple[SweepPoint, list[SweepTask]]]) -> str:
+    """``--dry-run``'s text: every point, its knob values and episodes, and the total."""
+    lines = [f"sweep {spec.name} ({spec.source}): design {spec.design.kind}, "
+             f"methods {' '.join(spec.base.methods)}, protocols {' '.join(spec.base.protocols)}, "
+             f"seeds {' '.join(map(str, spec.base.seeds))}"]
+    for point, tasks in planned:
+        lines.append(f"  {point.point_id}  {point.label()}  {len(tasks)} episode(s)")
+    total = sum(len(t) for _, t in planned)
+    lines.append(f"{len(planned)} point(s), {total} episode(s)")
+    return "\n".join(lines)
