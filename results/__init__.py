@@ -3,6 +3,6 @@
 ``results.load(run_dir)`` returns a run's episode rows as a pandas DataFrame.
 """
 
-from results.store import load, load_steps
+from results.store import is_sweep, load, load_steps, load_sweep
 
-__all__ = ["load", "load_steps"]
+__all__ = ["is_sweep", "load", "load_steps", "load_sweep"]

@@ -214,3 +214,39 @@ def load(run_dir: str | os.PathLike[str]) -> Any:
 def load_steps(run_dir: str | os.PathLike[str]) -> Any:
     """Step rows of a run as a pandas DataFrame (keyed by the episode key columns and ``t_s``)."""
     return _read_folder(Path(run_dir) / "steps")
+
+
+SWEEP_FILE = "sweep.json"
+"""A sweep directory's index (``sim.sweep``): the spec, its points and knob keys, the engine runs."""
+POINTS_DIR = "points"
+
+
+def is_sweep(out_dir: str | os.PathLike[str]) -> bool:
+    """Whether ``out_dir`` is a sweep (one results store per point under ``points/``), not a run."""
+    return (Path(out_dir) / SWEEP_FILE).is_file()
+
+
+def sweep_info(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """The sweep's index: ``spec``, ``knobs`` (keys), ``points`` (``point_id``, ``knobs``), ``runs``."""
+    path = Path(out_dir) / SWEEP_FILE
+    if not path.is_file():
+        raise ValueError(f"{out_dir}: not a sweep directory (no {SWEEP_FILE})")
+    return json.loads(path.read_text())
+
+
+def point_dirs(out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+    """point id -> its run directory, for the points that have one (in the index's order)."""
+    root = Path(out_dir) / POINTS_DIR
+    return {p["point_id"]: root / p["point_id"] for p in sweep_info(out_dir)["points"]
+            if (root / p["point_id"] / MANIFEST_NAME).is_file()}
+
+
+def load_sweep(out_dir: str | os.PathLike[str]) -> Any:
+    """Every episode row of a sweep as one DataFrame, with its ``point_id`` and ``knob.<key>`` columns."""
+    import pandas as pd
+
+    frames = [frame for run_dir in point_dirs(out_dir).values() if len(frame := load(run_dir))]
+    if not frames:
+        return pd.DataFrame()
+    frame = pd.concat(frames, ignore_index=True)
+    return frame.sort_values(["point_id", *EPISODE_KEY_COLUMNS], kind="stable").reset_index(drop=True)

@@ -3,12 +3,15 @@
 Reads ``RUN_DIR/sumo/<episode key>/episode.npz`` (written by the closed loop): the ego (blue), the
 traffic (grey; light where the ego cannot see it), hidden agents (red outline; filled once seen), the
 field of view (the rays' free-space polygon) and the ground-truth risk field's time slice underneath,
-with the risk at the ego in the title.
+with the risk at the ego in the title. Given the episode's scenario, it also draws the lanes, road
+edges and static occluders (buildings, parked cars), so a reader sees why an agent is hidden, and a
+legend.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,8 +29,12 @@ def episode_arrays_path(run_dir: str | Path, key: str) -> Path:
     return path
 
 
-def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 10, every: int = 1) -> Path:
-    """Write the animation of episode ``key`` to ``out`` (``.gif`` through pillow, ``.mp4`` through ffmpeg)."""
+def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 10, every: int = 1,
+                    scenario: Any = None, dpi: int = 80) -> Path:
+    """Write the animation of episode ``key`` to ``out`` (``.gif`` through pillow, ``.mp4`` through ffmpeg).
+
+    ``scenario`` (the episode's ``scenarios.model.Scenario``) adds its lanes, road edges and occluders.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,7 +55,20 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
     lo = ego_xy.min(axis=0) - 40.0
     hi = ego_xy.max(axis=0) + 40.0
 
-    figure, axes = plt.subplots(figsize=(6, 6), dpi=80)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    road_map = scenario.road_map if scenario is not None else None
+    legend = [Patch(facecolor="royalblue", edgecolor="navy", label="ego"),
+              Patch(facecolor="dimgrey", edgecolor="black", label="seen traffic"),
+              Patch(facecolor="lightgrey", edgecolor="black", label="unseen traffic"),
+              Patch(facecolor="none", edgecolor="red", label="hidden agent (unseen)"),
+              Patch(facecolor="red", edgecolor="red", label="hidden agent (seen)"),
+              Patch(facecolor="gold", alpha=0.3, label="field of view")]
+    if road_map is not None:
+        legend += [Line2D([], [], color="0.75", linewidth=0.8, label="lane centre"),
+                   Patch(facecolor="saddlebrown", alpha=0.6, label="occluder")]
+    figure, axes = plt.subplots(figsize=(6, 6), dpi=dpi)
     frames = list(range(0, t_s.shape[0], max(int(every), 1)))
 
     def box(xy: np.ndarray, yaw: float, size: np.ndarray) -> np.ndarray:
@@ -59,6 +79,14 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
         axes.set_xlim(lo[0], hi[0])
         axes.set_ylim(lo[1], hi[1])
         axes.set_aspect("equal")
+        if road_map is not None:
+            for lane in road_map.lanes:
+                axes.plot(lane.xyz_m[:, 0], lane.xyz_m[:, 1], color="0.75", linewidth=0.8, zorder=0)
+            for edge in road_map.road_edges:
+                axes.plot(edge.xyz_m[:, 0], edge.xyz_m[:, 1], color="0.3", linewidth=1.0, zorder=0)
+            for occluder in road_map.occluders:
+                axes.add_patch(Polygon(occluder.polygon_m[:, :2], closed=True, facecolor="saddlebrown", alpha=0.6,
+                                       edgecolor="none", zorder=1))
         if field is not None:
             gx, gy, res = data["risk_grid"]
             times = data["risk_times_s"]
@@ -82,6 +110,7 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
                                edgecolor="navy"))
         axes.plot(ego_xy[: i + 1, 0], ego_xy[: i + 1, 1], color="royalblue", linewidth=1)
         axes.set_title(f"{key}\nt = {t_s[i]:.1f} s   risk at ego = {data['risk_at_ego'][i]:.2f}", fontsize=8)
+        axes.legend(handles=legend, loc="upper right", fontsize=6, framealpha=0.8)
 
     animation = FuncAnimation(figure, draw, frames=frames, interval=1000 / fps)
     out = Path(out)

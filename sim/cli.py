@@ -239,7 +239,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for _, row in failed.iterrows():
         sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
                          f"{row['error']}\n")
-    sys.stdout.write(format_table_one(table_one(episodes, config.ttc_cap_s), config.ttc_cap_s) + "\n")
+    table = table_one(episodes, config.ttc_cap_s)
+    if args.json:
+        _print_json({"run_dir": out, "episodes": len(episodes), "failed": len(failed), "ttc_cap_s": config.ttc_cap_s,
+                     "table_one": table.to_dict("records")})
+        return EXIT_OK
+    sys.stdout.write(format_table_one(table, config.ttc_cap_s) + "\n")
     sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed; results in {out} "
                      "(pandas: results.load(RUN_DIR))\n")
     return EXIT_OK
@@ -339,36 +344,43 @@ def _cmd_figure_risk(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
+    entries: dict[str, str] = {}  # name -> one line
+    width = 10
     if args.what == "methods":
         from sim.methods import PLANNERS
 
-        for name, cls in PLANNERS.items():
-            sys.stdout.write(f"{name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}\n")
+        entries = {name: (cls.__doc__ or "").strip().splitlines()[0] for name, cls in PLANNERS.items()}
     elif args.what == "protocols":
         from sim.protocols import PROTOCOLS, known_protocols
 
         known_protocols()  # loads the built-in ones
-        for name, protocol in PROTOCOLS.items():
-            aliases = f" (also: {', '.join(protocol.aliases)})" if protocol.aliases else ""
-            sys.stdout.write(f"{name:<12} {protocol.description}{aliases}\n")
+        width = 12
+        entries = {name: protocol.description + (f" (also: {', '.join(protocol.aliases)})" if protocol.aliases else "")
+                   for name, protocol in PROTOCOLS.items()}
     elif args.what == "risk-models":
         from risk.models import RISK_MODELS, make_risk_model
 
         make_risk_model("none")  # loads the built-in ones
-        for name, cls in RISK_MODELS.items():
-            sys.stdout.write(f"{name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}\n")
+        entries = {name: (cls.__doc__ or "").strip().splitlines()[0] for name, cls in RISK_MODELS.items()}
     elif args.what == "metrics":
         from results.metrics import METRICS
 
-        for name, entry in METRICS.items():
-            better = {True: "higher is better", False: "lower is better", None: ""}[entry.higher_is_better]
-            sys.stdout.write(f"{name:<22} [{entry.unit}] {better}\n")
+        width = 22
+        better = {True: "higher is better", False: "lower is better", None: ""}
+        entries = {name: f"[{entry.unit}] {better[entry.higher_is_better]}".rstrip()
+                   for name, entry in METRICS.items()}
     elif args.what == "families":
         from scenarios.synthetic import FAMILIES
 
-        sys.stdout.write("\n".join(FAMILIES) + "\n")
+        entries = {name: "" for name in FAMILIES}
     else:
-        sys.stdout.write("\n".join(_bench_scripts()) + "\n")
+        entries = {name: module for name, module in _bench_scripts().items()}
+    if getattr(args, "json", False):
+        _print_json(entries)
+    elif args.what in ("families", "benchmarks"):
+        sys.stdout.write("\n".join(entries) + "\n")
+    else:
+        sys.stdout.write("".join(f"{name:<{width}} {text}\n" for name, text in entries.items()))
     return EXIT_OK
 
 
@@ -643,10 +655,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
+def _version() -> str:
+    from results.store import code_version
+
+    return code_version()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="riskmap",
         description="Occlusion-aware unified risk maps: WOMD scenes, SUMO networks, planners, results.")
+    parser.add_argument("--version", action="version", version=f"riskmap {_version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     inspect = commands.add_parser("inspect", help="summarise the scenarios of WOMD TFRecord shards")
@@ -727,6 +746,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="worker processes (1: in this process, but closed-loop episodes in one worker "
                           "process, so that a libsumo crash costs one row); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--json", action="store_true", help="print Table I and the counts as JSON instead of text")
     run.set_defaults(handler=_cmd_run)
 
     animate = commands.add_parser("animate", help="a closed-loop episode frame by frame (ego, traffic, hidden agents, "
@@ -742,6 +762,7 @@ def build_parser() -> argparse.ArgumentParser:
     listing = commands.add_parser("list", help="what the registries hold: methods, protocols, risk models, metrics, "
                                                "families, benchmarks")
     listing.add_argument("what", choices=("methods", "protocols", "risk-models", "metrics", "families", "benchmarks"))
+    listing.add_argument("--json", action="store_true", help="print {name: description} as JSON")
     listing.set_defaults(handler=_cmd_list)
 
     figure_risk = commands.add_parser("figure-risk", help="predicted risk along the path over time, predicted vs "
@@ -827,6 +848,9 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.generation_cli import add_commands as add_generation_commands
 
     add_generation_commands(commands, report_commands, train_commands)  # generate, report/train generator
+    from sim.sweep_cli import add_commands as add_sweep_commands
+
+    add_sweep_commands(commands, report_commands)  # sweep, report html (report DIR), config show
     risk_report = report_commands.add_parser(
         "risk-model", help="calibration of the learned risk models: reliability, Spearman, hidden-agent hits")
     risk_data_arguments(risk_report)
@@ -858,8 +882,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sim.sweep_cli import route_report_dir
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(route_report_dir(list(sys.argv[1:] if argv is None else argv)))
     if getattr(args, "handler", None) is None:
         parser.print_help()
         return EXIT_USAGE

@@ -30,11 +30,19 @@ from typing import Any
 
 import numpy as np
 
-from results.store import ResultStore, RunManifest, canonical_json, code_version, library_versions
+from results.store import (
+    POINTS_DIR,
+    SWEEP_FILE,
+    ResultStore,
+    RunManifest,
+    canonical_json,
+    code_version,
+    is_sweep,  # noqa: F401 (re-exported: a sweep's rows are results.load_sweep)
+    library_versions,
+    load_sweep,  # noqa: F401
+)
 from sim.runner import RunConfig
 
-SWEEP_FILE = "sweep.json"
-POINTS_DIR = "points"
 CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)
 DESIGNS = ("grid", "random", "lhs")
 ENGINES = ("local", "ray")
@@ -412,9 +420,6 @@ def points(spec: SweepSpec) -> list[SweepPoint]:
         corpus_base = spec.scenes.build.to_dict() | {"workers": spec.scenes.build.workers}
     out: dict[str, SweepPoint] = {}
     for knobs in _draws(spec):
-        pid = point_id(knobs)
-        if pid in out:
-            continue
         data = canonical_copy(base)
         corpus = canonical_copy(corpus_base) if corpus_base is not None else None
         where = f"{spec.source}: grid key"
@@ -424,10 +429,22 @@ def points(spec: SweepSpec) -> list[SweepPoint]:
             else:
                 _set_dotted(data, key, value, "RunConfig", f"{where} {key!r}")
         label = ", ".join(f"{k} = {_short(v)}" for k, v in knobs)
-        config = from_dict(RunConfig, data, f"{spec.source}: point {pid} ({label})")
-        built = from_dict(CorpusConfig, corpus, f"{spec.source}: point {pid} ({label})") if corpus else None
-        out[pid] = SweepPoint(pid, tuple(knobs), config, built)
+        config = from_dict(RunConfig, data, f"{spec.source}: point ({label})")
+        built = from_dict(CorpusConfig, corpus, f"{spec.source}: point ({label})") if corpus else None
+        # the values as the configs hold them (TOML's 40 is 40.0 where a float is meant): one point, one id
+        knobs = tuple((key, _json_value(_get_dotted(built.to_dict(), key[len(CORPUS_KNOB):])
+                                        if key.startswith(CORPUS_KNOB) else _get_dotted(config.to_dict(), key)))
+                      for key, _ in knobs)
+        pid = point_id(knobs)
+        if pid not in out:
+            out[pid] = SweepPoint(pid, knobs, config, built)
     return list(out.values())
+
+
+def _get_dotted(data: dict[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        data = data[part]
+    return data
 
 
 def canonical_copy(data: Any) -> Any:
@@ -779,36 +796,6 @@ def _write_sweep_file(out_dir: Path, spec: SweepSpec, result: SweepResult, engin
     temporary = out_dir / f".{SWEEP_FILE}.tmp"
     temporary.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
     os.replace(temporary, path)
-
-
-def is_sweep(out_dir: str | Path) -> bool:
-    return (Path(out_dir) / SWEEP_FILE).is_file()
-
-
-def load_sweep(out_dir: str | Path) -> Any:
-    """Every episode row of a sweep as one DataFrame (``point_id`` and ``knob.<key>`` columns included)."""
-    import json
-
-    import pandas as pd
-
-    import results
-
-    out_dir = Path(out_dir)
-    if not is_sweep(out_dir):
-        raise ValueError(f"{out_dir}: not a sweep directory (no {SWEEP_FILE})")
-    info = json.loads((out_dir / SWEEP_FILE).read_text())
-    frames = []
-    for point in info["points"]:
-        run_dir = out_dir / POINTS_DIR / point["point_id"]
-        if (run_dir / "manifest.json").is_file():
-            frame = results.load(run_dir)
-            if len(frame):
-                frames.append(frame)
-    if not frames:
-        return pd.DataFrame()
-    frame = pd.concat(frames, ignore_index=True)
-    return frame.sort_values(["point_id", "scenario_id", "method", "protocol", "seed"],
-                             kind="stable").reset_index(drop=True)
 
 
 def format_summary(result: SweepResult) -> str:

@@ -1,0 +1,449 @@
+"""``riskmap report DIR``: one self-contained HTML page for a run or a sweep, and the same numbers as frames.
+
+``report_frames(DIR)`` (the pandas API) returns every table of the page as a DataFrame:
+
+- ``table_one``: Table I per (point, protocol, method): means over scenes with 95 % bootstrap CIs,
+  the all-agent columns, the at-fault ones (agents ahead of the ego, collisions at fault) and the
+  paper's numbers beside them (``results.tables.table_one``; ``point_id`` is "" for a run);
+- ``paired``: per-scene paired differences (``results.tables.paired_differences``) per point and protocol;
+- ``sweep_curves``: for a sweep, per (knob, value, protocol, method, metric) the mean over scenes and
+  its CI, the other knobs pooled;
+- ``per_scene``: one row per episode with its headline metrics and the paths of its files;
+- ``table_two``: Table II when the directory holds ``table_two.json`` (``riskmap report generation --json``).
+
+``write_report`` draws the figures (PNG, base64 inline; the episode animations as GIFs) into one
+``report.html`` that needs no network and opens from disk. Only the record types, pandas and
+matplotlib: the animations come from ``sim.animate`` when the caller passes ``animate``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from results.store import (
+    MANIFEST_NAME,
+    ResultStore,
+    episode_key,
+    is_sweep,
+    load,
+    load_steps,
+    point_dirs,
+    sweep_info,
+)
+from results.tables import PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_HEADERS, paired_differences, scene_means, table_one
+
+REPORT_NAME = "report.html"
+AT_FAULT_COLUMNS = ("ttc_min_ahead_s", "critical_moments_ahead", "collision", "collision_at_fault")
+AT_FAULT_HEADERS = {"ttc_min_ahead_s": "TTC_min ahead [s]", "critical_moments_ahead": "Crit. moments ahead",
+                    "collision": "collisions", "collision_at_fault": "at fault"}
+HIGHER_IS_BETTER = {"ttc_min_s": True, "ttc_avg_s": True, "risk_score": False, "critical_moments": False}
+DEFAULT_PAIRS = (("ours", "noap"), ("o-risk", "noap"), ("ours", "o-risk"), ("srq-p", "noap"), ("opbp", "noap"))
+WORST_SCENES = 3
+
+
+def _runs(run_dir: Path) -> dict[str, Path]:
+    """point id -> run directory ("" -> the directory itself for a run)."""
+    if is_sweep(run_dir):
+        return point_dirs(run_dir)
+    if not (run_dir / MANIFEST_NAME).is_file():
+        raise ValueError(f"{run_dir}: neither a run (no {MANIFEST_NAME}) nor a sweep directory")
+    return {"": run_dir}
+
+
+def _cap(manifests: dict[str, Any], ttc_cap_s: float | None) -> float:
+    if ttc_cap_s is not None:
+        return float(ttc_cap_s)
+    caps = {float(m.config.get("ttc_cap_s", 10.0)) for m in manifests.values()}
+    return caps.pop() if len(caps) == 1 else max(caps)
+
+
+def report_frames(run_dir: str | Path, ttc_cap_s: float | None = None,
+                  pairs: tuple[tuple[str, str], ...] = DEFAULT_PAIRS) -> dict[str, Any]:
+    """Every table of the report as a pandas DataFrame (see the module docstring); ``ttc_cap`` is a float."""
+    import pandas as pd
+
+    run_dir = Path(run_dir)
+    runs = _runs(run_dir)
+    manifests = {pid: ResultStore(d).manifest() for pid, d in runs.items()}
+    cap = _cap(manifests, ttc_cap_s)
+    episodes = {pid: load(d) for pid, d in runs.items()}
+    knobs = sweep_info(run_dir)["knobs"] if is_sweep(run_dir) else []
+    tables, paired_rows, scene_rows = [], [], []
+    for pid, frame in episodes.items():
+        if not len(frame):
+            continue
+        table = table_one(frame, cap)
+        table.insert(0, "point_id", pid)
+        tables.append(table)
+        for protocol, group in frame.groupby("protocol", sort=True):
+            known = set(group.loc[group["status"] == "ok", "method"])
+            usable = [p for p in pairs if p[0] in known and p[1] in known]
+            if usable:
+                diff = paired_differences(group, usable, cap)
+                diff.insert(0, "protocol", protocol)
+                diff.insert(0, "point_id", pid)
+                paired_rows.append(diff)
+        prefix = f"points/{pid}/" if pid else ""
+        for row in frame.to_dict("records"):
+            key = episode_key(row["scenario_id"], row["method"], row["protocol"], row["seed"])
+            record = {"point_id": pid, **{f"knob.{k}": row.get(f"knob.{k}") for k in knobs},
+                      "protocol": row["protocol"], "scenario_id": row["scenario_id"], "method": row["method"],
+                      "seed": int(row["seed"]), "status": row["status"], "error": row.get("error")}
+            for column in TABLE_I_COLUMNS:
+                record[column] = float(row.get(column, np.nan)) if row["status"] == "ok" else np.nan
+            record["episode_file"] = f"{prefix}episodes/{key}.parquet"
+            replay = runs[pid] / "sumo" / key / "replay.sumocfg"
+            record["replay_sumocfg"] = f"{prefix}sumo/{key}/replay.sumocfg" if replay.is_file() else ""
+            scene_rows.append(record)
+    frames: dict[str, Any] = {
+        "ttc_cap_s": cap,
+        "table_one": pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(),
+        "paired": pd.concat(paired_rows, ignore_index=True) if paired_rows else pd.DataFrame(),
+        "per_scene": pd.DataFrame(scene_rows),
+        "sweep_curves": _sweep_curves(episodes, knobs, cap),
+        "table_two": _table_two(run_dir),
+    }
+    return frames
+
+
+def _sweep_curves(episodes: dict[str, Any], knobs: list[str], cap: float) -> Any:
+    import pandas as pd
+
+    from results.tables import bootstrap_ci
+
+    frames = [f for f in episodes.values() if len(f)]
+    if not knobs or not frames:
+        return pd.DataFrame()
+    rows = pd.concat(frames, ignore_index=True)
+    rows = rows[rows["status"] == "ok"]
+    out = []
+    for knob in knobs:
+        column = f"knob.{knob}"
+        for (value, protocol, method), group in rows.groupby([column, "protocol", "method"], sort=True):
+            for metric in TABLE_I_COLUMNS:
+                # one value per (scene, other knobs' point): the seeds of a scene averaged first
+                per_point = [scene_means(g, metric, cap) for _, g in group.groupby("point_id")]
+                values = np.concatenate([v.to_numpy(np.float64) for v in per_point]) if per_point else np.zeros(0)
+                values = values[np.isfinite(values)]
+                low, high = bootstrap_ci(values)
+                out.append({"knob": knob, "value": value, "protocol": protocol, "method": method, "metric": metric,
+                            "mean": float(values.mean()) if values.size else np.nan, "ci_low": low, "ci_high": high,
+                            "n": int(values.size)})
+    return pd.DataFrame(out)
+
+
+def _table_two(run_dir: Path) -> Any:
+    import pandas as pd
+
+    path = run_dir / "table_two.json"
+    if not path.is_file():
+        return pd.DataFrame()
+    data = json.loads(path.read_text())
+    return pd.DataFrame([{"generator": name, **values} for name, values in data.items()])
+
+
+def report_json(run_dir: str | Path, ttc_cap_s: float | None = None) -> dict[str, Any]:
+    """``report_frames`` as JSON-ready data (lists of records), for ``riskmap report DIR --json``."""
+    frames = report_frames(run_dir, ttc_cap_s)
+    out: dict[str, Any] = {"ttc_cap_s": frames.pop("ttc_cap_s")}
+    for name, frame in frames.items():
+        out[name] = json.loads(frame.to_json(orient="records")) if len(frame) else []
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# HTML
+# --------------------------------------------------------------------------------------------
+
+
+def _png(figure: Any) -> str:
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
+    plt.close(figure)
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def _img(src: str, alt: str) -> str:
+    return f'<img src="{src}" alt="{html.escape(alt)}">'
+
+
+def _num(value: Any, digits: int = 2) -> str:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return html.escape(str(value))
+    if math.isnan(value):
+        return "–"
+    if math.isinf(value):
+        return "∞" if value > 0 else "-∞"
+    return f"{value:.{digits}f}"
+
+
+def _table_one_html(table: Any, pid: str, protocol: str) -> str:
+    head = "".join(f"<th>{TABLE_I_HEADERS[c]}<br><small>ours [95% CI] | paper</small></th>" for c in TABLE_I_COLUMNS)
+    head += "".join(f"<th>{AT_FAULT_HEADERS[c]}</th>" for c in AT_FAULT_COLUMNS)
+    rows = []
+    for _, row in table.iterrows():
+        cells = []
+        for c in TABLE_I_COLUMNS:
+            attrs = (f'data-point="{html.escape(pid)}" data-protocol="{html.escape(protocol)}" '
+                     f'data-method="{html.escape(str(row["method"]))}" data-metric="{c}"')
+            paper = row[f"paper_{c}"]
+            cells.append(f'<td><span class="t1" {attrs} data-value="{float(row[c])!r}">{_num(row[c])}</span> '
+                         f'<small>[{_num(row[f"{c}_ci_low"])}, {_num(row[f"{c}_ci_high"])}]</small> | '
+                         f'<span class="paper">{_num(paper)}</span></td>')
+        cells += [f"<td>{_num(row.get(c, np.nan), 2 if c.endswith('_s') or 'moments' in c else 0)}</td>"
+                  for c in AT_FAULT_COLUMNS]
+        rows.append(f"<tr><th>{html.escape(str(row['method']))}</th><td>{row['episodes']}</td>"
+                    f"<td>{row['failed']}</td>{''.join(cells)}</tr>")
+    return (f'<table class="table-one" data-point="{html.escape(pid)}" data-protocol="{html.escape(protocol)}">'
+            f"<tr><th>method</th><th>n</th><th>failed</th>{head}</tr>{''.join(rows)}</table>")
+
+
+def _paper_table() -> str:
+    rows = "".join(f"<tr><th>{m}</th>" + "".join(f"<td>{v[c]:.2f}</td>" for c in TABLE_I_COLUMNS) + "</tr>"
+                   for m, v in PAPER_TABLE_I.items())
+    head = "".join(f"<th>{TABLE_I_HEADERS[c]}</th>" for c in TABLE_I_COLUMNS)
+    return f"<table><tr><th>paper (WOMD, open loop)</th>{head}</tr>{rows}</table>"
+
+
+def _forest(paired: Any, title: str) -> str:
+    import tempfile
+
+    import matplotlib.pyplot as plt
+
+    from results.plots import paired_figure
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = paired_figure(paired, Path(folder) / "forest.png", title=title)
+        data = Path(path).read_bytes()
+    plt.close("all")
+    return "data:image/png;base64," + base64.b64encode(data).decode()
+
+
+def _knob_figure(curves: Any, knob: str, metric: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = curves[(curves["knob"] == knob) & (curves["metric"] == metric)]
+    protocols = sorted(data["protocol"].unique())
+    figure, axes = plt.subplots(1, len(protocols), figsize=(4.2 * len(protocols), 3.0), squeeze=False)
+    for ax, protocol in zip(axes[0], protocols, strict=True):
+        part = data[data["protocol"] == protocol]
+        values = sorted(part["value"].unique(), key=lambda v: (isinstance(v, str), v))
+        x = {v: i for i, v in enumerate(values)}
+        methods = sorted(part["method"].unique())
+        for j, (method, group) in enumerate(part.groupby("method", sort=True)):
+            offset = (j - (len(methods) - 1) / 2) * 0.06
+            xs = np.array([x[v] for v in group["value"]]) + offset
+            mean = group["mean"].to_numpy(np.float64)
+            err = np.vstack([mean - group["ci_low"].to_numpy(np.float64), group["ci_high"].to_numpy(np.float64) - mean])
+            ax.errorbar(xs, mean, yerr=np.nan_to_num(err), marker="o", capsize=3, label=method)
+        ax.set_xticks(range(len(values)), [str(v) for v in values])
+        ax.set_xlabel(knob)
+        ax.set_title(f"{protocol}", fontsize=9)
+        ax.set_ylabel(TABLE_I_HEADERS[metric] + (" ↑" if HIGHER_IS_BETTER[metric] else " ↓"))
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7)
+    figure.suptitle(f"{TABLE_I_HEADERS[metric]} across {knob} (mean over scenes, 95% CI)", fontsize=10)
+    return _png(figure)
+
+
+def _profile_figure(steps: Any, scenes: list[str], method: str, protocol: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, len(scenes), figsize=(4.0 * len(scenes), 3.0), squeeze=False)
+    for ax, scene in zip(axes[0], scenes, strict=True):
+        part = steps[(steps["scenario_id"] == scene) & (steps["protocol"] == protocol)]
+        for other, group in part.groupby("method", sort=True):
+            ax.plot(group["ego_s_m"], group["ego_speed_mps"], linewidth=2.2 if other == method else 1.0,
+                    label=other, alpha=1.0 if other == method else 0.6)
+        ax.set_title(scene, fontsize=8)
+        ax.set_xlabel("distance along path [m]")
+        ax.set_ylabel("speed [m/s]")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    figure.suptitle(f"{method} ({protocol}): velocity-distance profiles of its {len(scenes)} worst scenes "
+                    "(lowest TTC_min), every method", fontsize=9)
+    return _png(figure)
+
+
+CSS = """body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}
+table{border-collapse:collapse;margin:0.5em 0 1.5em;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}
+th{background:#f3f3f3;text-align:left}small{color:#666}.paper{color:#777}img{max-width:100%;margin:4px 0}
+details{margin:0.5em 0}summary{cursor:pointer;font-weight:bold}.failed{color:#b00}code{font-size:12px}"""
+
+
+def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: float | None = None,
+                 animate: Callable[[Path, str, str, Path], Path] | None = None, max_animations: int = 15,
+                 pairs: tuple[tuple[str, str], ...] = DEFAULT_PAIRS) -> Path:
+    """Write ``report.html`` for the run or sweep at ``run_dir`` (default ``run_dir/report.html``).
+
+    Args:
+        animate: ``(episode run dir, episode key, scenario id, gif path) -> gif path`` for the closed-loop episodes
+            of the worst scenes (e.g. ``sim.animate.animate_episode`` with the scene); None: no animations.
+        max_animations: animations at most (each is one GIF inline).
+    """
+    run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / REPORT_NAME
+    frames = report_frames(run_dir, ttc_cap_s, pairs)
+    cap = frames["ttc_cap_s"]
+    runs = _runs(run_dir)
+    sweep = is_sweep(run_dir)
+    info = sweep_info(run_dir) if sweep else None
+    labels = {p["point_id"]: ", ".join(f"{k} = {v}" for k, v in p["knobs"].items()) for p in info["points"]} \
+        if info else {"": ""}
+    parts = [f"<h1>riskmap {'sweep' if sweep else 'run'} report: {html.escape(run_dir.name)}</h1>",
+             f"<p>{len(frames['per_scene'])} episode(s); TTC cap {cap:g} s. Means over scenes (a scene's seeds "
+             "averaged first); 95% CI: percentile bootstrap over scenes. The paper's numbers (WOMD, 100 validation "
+             "scenes, open loop) stand beside both protocols' rows.</p>"]
+    # Table I
+    parts.append("<h2>Table I</h2>")
+    table = frames["table_one"]
+    for pid in runs:
+        sub = table[table["point_id"] == pid] if len(table) else table
+        if sweep:
+            parts.append(f"<h3>point {pid}: {html.escape(labels.get(pid, ''))}</h3>")
+        for protocol, group in sub.groupby("protocol", sort=True) if len(sub) else []:
+            parts.append(f"<h4>{html.escape(str(protocol))}</h4>" + _table_one_html(group, pid, str(protocol)))
+    parts.append("<details><summary>the paper's Table I</summary>" + _paper_table() + "</details>")
+    parts.append("<p><small>All-agent columns as the paper's; at-fault columns: TTC_min and Critical Moments over "
+                 "agents ahead of the ego only, collisions and those at fault (nuPlan's rule).</small></p>")
+    # sweep curves
+    curves = frames["sweep_curves"]
+    if len(curves):
+        parts.append("<h2>Across the knobs</h2>")
+        for knob in info["knobs"]:
+            for metric in TABLE_I_COLUMNS:
+                parts.append(_img(_knob_figure(curves, knob, metric), f"{metric} across {knob}"))
+    # paired
+    paired = frames["paired"]
+    if len(paired):
+        parts.append("<h2>Paired differences (per scene, method − baseline)</h2>")
+        for (pid, protocol), group in paired.groupby(["point_id", "protocol"], sort=False):
+            title = f"{protocol}" + (f", point {pid}" if pid else "")
+            parts.append(f"<details{' open' if not sweep else ''}><summary>{html.escape(title)}</summary>")
+            parts.append(_img(_forest(group, title), f"forest plot {title}"))
+            rows = "".join(f"<tr><td>{r.method} − {r.baseline}</td><td>{r.metric}</td><td>{_num(r.mean_diff, 3)}</td>"
+                           f"<td>[{_num(r.ci_low, 3)}, {_num(r.ci_high, 3)}]</td><td>{r.scenes}</td>"
+                           f"<td>{r.higher}/{r.equal}/{r.lower}</td></tr>" for r in group.itertuples())
+            parts.append("<table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95% CI</th><th>scenes</th>"
+                         f"<th>higher/equal/lower</th></tr>{rows}</table></details>")
+    # Table II
+    if len(frames["table_two"]):
+        two = frames["table_two"]
+        head = "".join(f"<th>{html.escape(c)}</th>" for c in two.columns)
+        body = "".join("<tr>" + "".join(f"<td>{_num(v) if not isinstance(v, str) else html.escape(v)}</td>"
+                                        for v in row) + "</tr>" for row in two.itertuples(index=False))
+        parts.append(f"<h2>Table II (hidden-agent generation)</h2><table><tr>{head}</tr>{body}</table>")
+    # worst scenes: profiles and animations
+    parts.append(_worst_scenes(runs, frames["per_scene"], cap, animate, max_animations, out.parent))
+    # per-scene table
+    parts.append(_per_scene_html(frames["per_scene"], run_dir, out.parent))
+    # manifest
+    parts.append("<h2>Manifest</h2>")
+    for pid, directory in runs.items():
+        manifest = ResultStore(directory).manifest()
+        parts.append(f"<details><summary>{'point ' + pid if pid else 'run'}: code {html.escape(manifest.code_version)}"
+                     f", config {manifest.config_hash}</summary><pre>"
+                     + html.escape(json.dumps({"code_version": manifest.code_version,
+                                               "library_versions": manifest.library_versions,
+                                               "config": manifest.config, "seeds": manifest.seeds,
+                                               "scenario_hashes": manifest.scenario_hashes}, indent=1, default=str))
+                     + "</pre></details>")
+    if info:
+        parts.append("<details><summary>sweep spec and engine runs</summary><pre>"
+                     + html.escape(json.dumps({"spec": info["spec"], "runs": info["runs"]}, indent=1, default=str))
+                     + "</pre></details>")
+    page = (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>riskmap report "
+            f"{html.escape(run_dir.name)}</title><style>{CSS}</style></head><body>{''.join(parts)}</body></html>")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    temporary = out.with_name(f".{out.name}.tmp")
+    temporary.write_text(page, encoding="utf-8")
+    temporary.replace(out)
+    return out
+
+
+def _worst_scenes(runs: dict[str, Path], per_scene: Any, cap: float, animate: Any, max_animations: int,
+                  out_dir: Path) -> str:
+    """Velocity-distance profiles and animations of each method's three worst scenes (lowest TTC_min)."""
+    if not len(per_scene):
+        return ""
+    parts = ["<h2>Worst scenes per method</h2>"]
+    animations = 0
+    for pid, directory in runs.items():
+        rows = per_scene[(per_scene["point_id"] == pid) & (per_scene["status"] == "ok")]
+        if not len(rows):
+            continue
+        steps = None
+        if pid:
+            parts.append(f"<h3>point {pid}</h3>")
+        for (protocol, method), group in rows.groupby(["protocol", "method"], sort=True):
+            worst = (group.assign(v=np.minimum(group["ttc_min_s"].to_numpy(np.float64), cap))
+                     .groupby("scenario_id")["v"].mean().sort_values(kind="stable").index[:WORST_SCENES].tolist())
+            if steps is None:
+                steps = load_steps(directory)
+            if not len(steps) or "ego_s_m" not in steps:
+                continue
+            parts.append(_img(_profile_figure(steps, worst, method, protocol), f"profiles {method} {protocol}"))
+            if animate is None or protocol != "closed_loop":
+                continue
+            for scene in worst:
+                if animations >= max_animations:
+                    break
+                seed = int(group.loc[group["scenario_id"] == scene, "seed"].iloc[0])
+                key = episode_key(scene, method, protocol, seed)
+                gif = out_dir / ".report-animations" / f"{pid or 'run'}-{key}.gif"
+                try:
+                    animate(directory, key, scene, gif)
+                except (ValueError, OSError) as error:
+                    parts.append(f'<p class="failed">no animation of {html.escape(key)}: '
+                                 f"{html.escape(str(error))}</p>")
+                    continue
+                data = base64.b64encode(gif.read_bytes()).decode()
+                gif.unlink()
+                animations += 1
+                parts.append(f"<figure>{_img('data:image/gif;base64,' + data, 'animation ' + key)}"
+                             f"<figcaption><code>{html.escape(key)}</code></figcaption></figure>")
+    return "".join(parts)
+
+
+def _per_scene_html(per_scene: Any, run_dir: Path, out_dir: Path) -> str:
+    if not len(per_scene):
+        return ""
+    import os
+
+    base = os.path.relpath(run_dir, out_dir)
+    prefix = "" if base == "." else base + "/"
+    knobs = [c for c in per_scene.columns if c.startswith("knob.")]
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in
+                   ["point", *knobs, "protocol", "scene", "method", "seed", "status",
+                    *(TABLE_I_HEADERS[c] for c in TABLE_I_COLUMNS), "files"])
+    rows = []
+    for r in per_scene.to_dict("records"):
+        links = f'<a href="{html.escape(prefix + r["episode_file"])}">episode</a>'
+        if r["replay_sumocfg"]:
+            links += f' <a href="{html.escape(prefix + r["replay_sumocfg"])}">replay.sumocfg</a>'
+        status = (html.escape(r["status"]) if r["status"] == "ok"
+                  else f'<span class="failed" title="{html.escape(str(r["error"]))}">{html.escape(r["status"])}</span>')
+        cells = [r["point_id"], *(r[k] for k in knobs), r["protocol"], r["scenario_id"], r["method"], r["seed"]]
+        rows.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in cells) + f"<td>{status}</td>"
+                    + "".join(f"<td>{_num(r[c])}</td>" for c in TABLE_I_COLUMNS) + f"<td>{links}</td></tr>")
+    return (f"<h2>Episodes</h2><details><summary>{len(rows)} episode(s), each linked to its files</summary>"
+            f"<table class=\"per-scene\"><tr>{head}</tr>{''.join(rows)}</table></details>")

@@ -1,0 +1,65 @@
+"""Planners and scenes for the sweep tests; a module of its own so that worker processes (local or Ray) import it.
+
+``test-dies-once`` kills its own process (SIGKILL, as the OOM killer or a libsumo segfault would) the first
+time it plans for a given marker file, and plans as NOAP afterwards; ``test-slow`` is NOAP that sleeps at
+every step, so that a sweep is still running when a test kills it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from scenarios.womd import write_scenarios
+from sim.methods import PLANNERS, register_planner
+from sim.methods.noap import NoapPlanner
+from tests.sim.test_open_loop import _scene, _track
+
+
+@dataclass(frozen=True)
+class DiesOnceConfig:
+    """Attributes:
+        marker: file created just before the first kill; while it exists the planner plans normally.
+    """
+
+    marker: str = ""
+
+
+class _DiesOnce(NoapPlanner):
+    """NOAP, except that its first plan for a missing marker file kills its process with SIGKILL."""
+
+    config_class = DiesOnceConfig
+
+    def _plan(self, planner_input):
+        marker = Path(self.config.marker)
+        if self.config.marker and not marker.exists():
+            marker.write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super()._plan(planner_input)
+
+
+class _Slow(NoapPlanner):
+    """NOAP that takes 50 ms more per step."""
+
+    def _plan(self, planner_input):
+        time.sleep(0.05)
+        return super()._plan(planner_input)
+
+
+if "test-dies-once" not in PLANNERS:
+    register_planner("test-dies-once")(_DiesOnce)
+if "test-slow" not in PLANNERS:
+    register_planner("test-slow")(_Slow)
+
+
+def hand_shard(path: Path, n: int = 2, parked: bool = False) -> Path:
+    """``n`` tiny hand-made scenes (an ego behind a slow car) in one shard; ``parked`` adds one without an ego."""
+    scenes = [_scene([_track(0.0, 0.0, 8.0 + i, 0.0), _track(70.0, 0.0, 1.0, 0.0)], scenario_id=f"hand-{i}")
+              for i in range(n)]
+    if parked:
+        scenes.append(_scene([_track(0.0, 0.0, 0.0, 0.0)], scenario_id="hand-parked"))
+    write_scenarios(path, scenes)
+    return path

@@ -1,0 +1,266 @@
+"""Sweeps: the spec refuses what it cannot run, points have stable ids, a killed sweep resumes, engines agree."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import results
+from sim import sweep
+from sim.cli import main
+from tests.sim.sweep_helpers import hand_shard
+
+ROOT = Path(__file__).resolve().parents[2]
+IN_CI = bool(os.environ.get("RISKMAP_CI"))  # set by .ci/run: what is skipped here is a failure there
+
+
+def _spec(shard: Path, **extra) -> dict:
+    data = {"name": "tiny", "methods": ["noap"], "scenes": {"paths": [str(shard)]},
+            "config": {"open_loop": {"plan_steps": 10}}, "grid": {"optimizer": {"w_risk": [0.5, 2.0]}}}
+    data.update(extra)
+    return data
+
+
+# --------------------------------------------------------------------------------------------
+# the spec and its points
+# --------------------------------------------------------------------------------------------
+
+
+def test_unknown_keys_and_wrong_types_are_refused_by_name(tmp_path) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord")
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['grdi'\]"):
+        sweep.spec_from_dict(_spec(shard, grdi={}))
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['shards'\]"):
+        sweep.spec_from_dict(_spec(shard, scenes={"shards": ["x"]}))
+    with pytest.raises(ValueError, match=r"no key 'fov.rang_m'.*range_m"):
+        sweep.spec_from_dict(_spec(shard, grid={"fov": {"rang_m": [30.0]}}))
+    with pytest.raises(ValueError, match=r"fov.range_m.*expected a number, got str"):
+        sweep.spec_from_dict(_spec(shard, grid={"fov.range_m": ["far"]}))
+    with pytest.raises(ValueError, match=r"FovConfig.range_m must be finite and > 0"):
+        sweep.spec_from_dict(_spec(shard, grid={"fov.range_m": [-1.0]}))
+    with pytest.raises(ValueError, match=r"methods is a list of the spec"):
+        sweep.spec_from_dict(_spec(shard, grid={"methods": [["noap"]]}))
+    with pytest.raises(ValueError, match=r"scene-build knob needs scenes to build"):
+        sweep.spec_from_dict(_spec(shard, grid={"corpus.demand.flow_vph_per_lane": [[100.0, 200.0]]}))
+    with pytest.raises(ValueError, match=r"is a table of RunConfig"):
+        sweep.spec_from_dict(_spec(shard, grid={"fov": [1]}))
+
+
+def test_point_ids_are_stable_and_follow_the_values_only(tmp_path) -> None:
+    assert sweep.point_id([("a.x", 1.0), ("b", [1, 2])]) == sweep.point_id([("b", [1, 2]), ("a.x", 1.0)])
+    assert sweep.point_id([("a.x", 1.0)]) != sweep.point_id([("a.x", 2.0)])
+    shard = hand_shard(tmp_path / "s.tfrecord")
+    spec = sweep.spec_from_dict(_spec(shard, grid={"optimizer.w_risk": [0.5, 2.0], "fov.range_m": [40, 50]}))
+    ids = [p.point_id for p in sweep.points(spec)]
+    assert len(set(ids)) == 4 and ids == [p.point_id for p in sweep.points(spec)]
+    point = sweep.points(spec)[0]
+    assert point.config.optimizer.w_risk == 0.5 and point.config.fov.range_m == 40.0  # TOML ints -> floats
+    assert point.point_id == sweep.point_id([("optimizer.w_risk", 0.5), ("fov.range_m", 40.0)])
+
+
+def test_a_latin_hypercube_puts_one_point_in_every_stratum_of_every_knob(tmp_path) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord")
+    spec = sweep.spec_from_dict(_spec(shard, grid={"optimizer.w_risk": {"low": 0.0, "high": 8.0},
+                                                   "fov.range_m": {"low": 40.0, "high": 60.0}},
+                                      design={"kind": "lhs", "samples": 8, "seed": 3}))
+    values = np.array([[dict(p.knobs)["optimizer.w_risk"], dict(p.knobs)["fov.range_m"]] for p in sweep.points(spec)])
+    assert values.shape == (8, 2)
+    for column, (low, high) in enumerate([(0.0, 8.0), (40.0, 60.0)]):
+        strata = np.floor((values[:, column] - low) / (high - low) * 8).astype(int)
+        assert sorted(strata) == list(range(8))
+    again = sweep.spec_from_dict(_spec(shard, grid={"optimizer.w_risk": {"low": 0.0, "high": 8.0},
+                                                    "fov.range_m": {"low": 40.0, "high": 60.0}},
+                                       design={"kind": "lhs", "samples": 8, "seed": 3}))
+    assert [p.point_id for p in sweep.points(again)] == [p.point_id for p in sweep.points(spec)]
+    with pytest.raises(ValueError, match="needs a random or lhs design"):
+        sweep.spec_from_dict(_spec(shard, grid={"optimizer.w_risk": {"low": 0.0, "high": 8.0}}))
+
+
+@pytest.mark.torch
+def test_a_knob_a_method_cannot_take_is_refused_before_anything_runs(tmp_path) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord")
+    spec = sweep.spec_from_dict(_spec(shard, methods=["noap", "ours"], grid={"fov.range_m": [30.0, 50.0]}))
+    problems = sweep.check_methods(sweep.points(spec))
+    assert len(problems) == 1
+    assert "method 'ours' cannot take fov.range_m = 30" in problems[0] and "trained for a sensor" in problems[0]
+    with pytest.raises(ValueError, match="refused before running"):
+        sweep.run_sweep(spec, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out" / "points").exists()
+
+
+def test_dry_run_prints_every_point_and_the_episode_count(tmp_path, capsys) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord", n=3)
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text(f'name = "dry"\nmethods = ["noap"]\n[scenes]\npaths = ["{shard}"]\n'
+                         '[grid]\noptimizer.w_risk = [0.5, 2, 8]\n')
+    assert main(["sweep", str(spec_path), "--dry-run", "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "3 point(s), 9 episode(s)" in out and out.count("optimizer.w_risk=") == 3
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_builtin_spec_and_the_example_spec_parse() -> None:
+    spec = sweep.load_spec(None)
+    assert spec.scenes.builtin == "default" and set(spec.base.protocols) == {"open_loop", "closed_loop"}
+    assert len(spec.knobs) == 2 and len(spec.base.methods) == 5
+    example = sweep.load_spec(ROOT / "examples" / "sweep.toml")
+    assert example.knobs
+
+
+# --------------------------------------------------------------------------------------------
+# running, resuming, failing
+# --------------------------------------------------------------------------------------------
+
+
+def test_failures_are_rows_listed_by_point_and_the_exit_status_says_so(tmp_path, capsys) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord", n=1, parked=True)
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text(f'methods = ["noap"]\n[scenes]\npaths = ["{shard}"]\n[config.open_loop]\nplan_steps = 5\n'
+                         '[grid]\n"optimizer.w_risk" = [0.5, 2.0]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec_path), "--out", str(out), "--workers", "1", "--quiet", "--no-report"]) == 1
+    text = capsys.readouterr().out
+    assert "2 ok and 2 failed" in text and text.count("hand-parked__noap__open_loop__s0") == 2
+    rows = results.load_sweep(out)
+    assert len(rows) == 4 and set(rows["knob.optimizer.w_risk"]) == {0.5, 2.0}
+    assert rows.groupby("point_id").size().tolist() == [2, 2]
+    # a rerun runs nothing and still reports the failures
+    assert main(["sweep", str(spec_path), "--out", str(out), "--workers", "1", "--quiet", "--no-report"]) == 1
+    assert "0 ok and 0 failed in this run, 4 finished earlier" in capsys.readouterr().out
+
+
+_KILL_SCRIPT = """
+import sys
+import tests.sim.sweep_helpers  # registers test-slow
+from sim import sweep
+spec = sweep.spec_from_dict({spec!r}, "kill test")
+if __name__ == "__main__":
+    sweep.run_sweep(spec, sys.argv[1], workers=1, progress=False)
+"""
+
+
+def test_a_sweep_killed_with_sigkill_resumes_without_losing_or_duplicating_rows(tmp_path) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord", n=2)
+    data = _spec(shard, methods=["test-slow"], config={"open_loop": {"plan_steps": 12}})
+    script = tmp_path / "run_sweep.py"
+    script.write_text(_KILL_SCRIPT.format(spec=data))
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    process = subprocess.Popen([sys.executable, str(script), str(out)], cwd=ROOT, env=env, start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(out.glob("points/*/episodes/*.parquet"))) < 1:
+        if process.poll() is not None:
+            pytest.fail(f"the sweep ended before it was killed: {process.stderr.read().decode()[-2000:]}")
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)  # the driver and its worker, mid-episode
+    process.wait()
+    before = len(list(out.glob("points/*/episodes/*.parquet")))
+    assert 1 <= before < 4, "the kill must come mid-sweep"
+    import tests.sim.sweep_helpers  # noqa: F401 (registers test-slow here too)
+
+    spec = sweep.spec_from_dict(data, "kill test")
+    resumed = sweep.run_sweep(spec, out, workers=1, progress=False)
+    assert resumed.skipped == before and resumed.done == 4 - before and resumed.failed == 0
+    rows = results.load_sweep(out)
+    assert len(rows) == 4 and rows["sweep_key"].is_unique and (rows["status"] == "ok").all()
+    clean = sweep.run_sweep(spec, tmp_path / "clean", workers=1, progress=False)
+    assert clean.done == 4
+    columns = [c for c in rows.columns if c not in sweep.TIMING_COLUMNS]
+    assert rows[columns].equals(results.load_sweep(tmp_path / "clean")[columns])
+    steps = [len(results.load_steps(d)) for d in sorted((out / "points").iterdir())]
+    assert steps == [2 * 13, 2 * 13]  # every episode's steps once (12 plans + the start)
+
+
+# --------------------------------------------------------------------------------------------
+# Ray
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    """One local Ray for this module's tests (started by the test, two CPUs)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        if IN_CI:
+            pytest.fail("Ray is not installed, but CI installs the ray extra")
+        pytest.skip('Ray is not installed (pip install -e ".[ray]")')
+    from sim.ray_engine import RayExecutor
+
+    executor = RayExecutor(2)
+    executor.start()
+    yield executor
+    executor.close()
+
+
+@pytest.mark.ray
+def test_ray_and_the_local_pool_give_the_same_rows(tmp_path, ray_session) -> None:
+    shard = hand_shard(tmp_path / "s.tfrecord", n=2)
+    spec = sweep.spec_from_dict(_spec(shard, config={"open_loop": {"plan_steps": 15},
+                                                     "hidden": {"generator": "rule"}}, seeds=[0]), "equality")
+    local = sweep.run_sweep(spec, tmp_path / "local", engine="local", workers=2, progress=False)
+    on_ray = sweep.run_sweep(spec, tmp_path / "ray", engine="ray", workers=2, progress=False, executor=ray_session)
+    assert local.done == on_ray.done == 4 and local.failed == on_ray.failed == 0
+    a, b = results.load_sweep(tmp_path / "local"), results.load_sweep(tmp_path / "ray")
+    columns = [c for c in a.columns if c not in sweep.TIMING_COLUMNS]
+    assert list(a.columns) == list(b.columns) and a[columns].equals(b[columns])
+    for pid in a["point_id"].unique():
+        sa = results.load_steps(tmp_path / "local" / "points" / pid).drop(columns="solve_time_ms")
+        sb = results.load_steps(tmp_path / "ray" / "points" / pid).drop(columns="solve_time_ms")
+        order = ["scenario_id", "seed", "t_s"]
+        assert sa.sort_values(order).reset_index(drop=True).equals(sb.sort_values(order).reset_index(drop=True))
+    runs = json.loads((tmp_path / "ray" / "sweep.json").read_text())["runs"]
+    assert runs[-1]["engine"] == "ray" and runs[-1]["done"] == 4
+
+
+@pytest.mark.ray
+def test_a_killed_ray_worker_is_retried_or_becomes_a_failed_row(tmp_path, ray_session) -> None:
+    from sim.ray_engine import RayExecutor
+
+    shard = hand_shard(tmp_path / "s.tfrecord", n=1)
+    marker = tmp_path / "killed-once"
+    data = _spec(shard, methods=["test-dies-once"], grid={},
+                 config={"open_loop": {"plan_steps": 5}, "method_configs": {"test-dies-once": {"marker": str(marker)}}})
+    import tests.sim.sweep_helpers  # noqa: F401 (registers test-dies-once)
+
+    spec = sweep.spec_from_dict(data, "ray kill")
+    retried = sweep.run_sweep(spec, tmp_path / "retried", engine="ray", progress=False, executor=ray_session)
+    assert marker.is_file(), "the first attempt must have killed its worker"
+    assert retried.done == 1 and retried.failed == 0
+    assert (results.load_sweep(tmp_path / "retried")["status"] == "ok").all()
+    marker.unlink()
+    no_retry = RayExecutor(2, max_retries=0)  # joins the running Ray
+    failed = sweep.run_sweep(spec, tmp_path / "failed", engine="ray", progress=False, executor=no_retry)
+    row = results.load_sweep(tmp_path / "failed").iloc[0]
+    assert failed.failed == 1 and row["status"] == "failed" and "Ray worker died" in row["error"]
+    assert failed.failures[0][1] == "hand-0__test-dies-once__open_loop__s0"
+
+
+# --------------------------------------------------------------------------------------------
+# documentation: config show
+# --------------------------------------------------------------------------------------------
+
+
+def test_config_show_prints_valid_toml_of_every_field_that_loads_back(capsys) -> None:
+    from sim.config import from_dict
+    from sim.methods import PAPER_METHODS
+    from sim.runner import RunConfig
+
+    for argv, config in ((["config", "show", "--defaults"], RunConfig()),
+                         (["config", "show"], RunConfig(methods=PAPER_METHODS))):
+        assert main(argv) == 0
+        text = capsys.readouterr().out
+        data = tomllib.loads(text)
+        assert from_dict(RunConfig, data, "shown").hash == config.hash
+        assert "# range_m [m]: [m], sensing range" in text and "[optimizer]" in text
+    assert "[method_configs.srq-p]" in text
