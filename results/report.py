@@ -258,7 +258,7 @@ def _knob_figure(curves: Any, knob: str, metric: str) -> str:
         ax.set_ylabel(TABLE_I_HEADERS[metric] + (" ↑" if HIGHER_IS_BETTER[metric] else " ↓"))
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7)
-    figure.suptitle(f"{TABLE_I_HEADERS[metric]} across {knob} (mean over scenes, 95% CI)", fontsize=10)
+    figure.suptitle(f"{TABLE_I_HEADERS[metric]} across {knob} (mean over scenes, 95% CI)", fontsize=10, y=1.06)
     return _png(figure)
 
 
