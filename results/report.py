@@ -262,25 +262,24 @@ def _knob_figure(curves: Any, knob: str, metric: str) -> str:
     return _png(figure)
 
 
-def _profile_figure(steps: Any, scenes: list[str], method: str, protocol: str) -> str:
+def _profile_figure(panels: list[tuple[str, Any]], method: str, protocol: str) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, len(scenes), figsize=(4.0 * len(scenes), 3.0), squeeze=False)
-    for ax, scene in zip(axes[0], scenes, strict=True):
-        part = steps[(steps["scenario_id"] == scene) & (steps["protocol"] == protocol)]
+    figure, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.0), squeeze=False)
+    for ax, (title, part) in zip(axes[0], panels, strict=True):
         for other, group in part.groupby("method", sort=True):
             ax.plot(group["ego_s_m"], group["ego_speed_mps"], linewidth=2.2 if other == method else 1.0,
                     label=other, alpha=1.0 if other == method else 0.6)
-        ax.set_title(scene, fontsize=8)
+        ax.set_title(title, fontsize=8)
         ax.set_xlabel("distance along path [m]")
         ax.set_ylabel("speed [m/s]")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
-    figure.suptitle(f"{method} ({protocol}): velocity-distance profiles of its {len(scenes)} worst scenes "
-                    "(lowest TTC_min), every method", fontsize=9)
+    figure.suptitle(f"{method} ({protocol}): velocity-distance profiles of its {len(panels)} worst scenes "
+                    "(lowest TTC_min), every method", fontsize=9, y=1.04)
     return _png(figure)
 
 
@@ -382,45 +381,56 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
 
 def _worst_scenes(runs: dict[str, Path], per_scene: Any, cap: float, animate: Any, max_animations: int,
                   out_dir: Path) -> str:
-    """Velocity-distance profiles and animations of each method's three worst scenes (lowest TTC_min)."""
-    if not len(per_scene):
+    """Velocity-distance profiles and (closed loop) animations of each method's three worst scenes.
+
+    Worst: lowest TTC_min (capped, seeds averaged), over every point of a sweep; a scene's panel shows
+    every method at that scene and point, the method in question drawn thick.
+    """
+    rows = per_scene[per_scene["status"] == "ok"] if len(per_scene) else per_scene
+    if not len(rows):
         return ""
-    parts = ["<h2>Worst scenes per method</h2>"]
+    parts = ["<h2>Worst scenes per method</h2><p>Each method's three scenes with the lowest TTC_min (over every "
+             "point of a sweep): velocity-distance profiles of every method there, and for the closed loop the "
+             "episode animated (roads, occluders, field of view, hidden agents).</p>"]
+    steps: dict[str, Any] = {}
     animations = 0
-    for pid, directory in runs.items():
-        rows = per_scene[(per_scene["point_id"] == pid) & (per_scene["status"] == "ok")]
-        if not len(rows):
+    for (protocol, method), group in rows.groupby(["protocol", "method"], sort=True):
+        capped = group.assign(v=np.minimum(group["ttc_min_s"].to_numpy(np.float64), cap))
+        worst = (capped.groupby(["point_id", "scenario_id"])["v"].mean().sort_values(kind="stable")
+                 .index[:WORST_SCENES].tolist())  # [(point, scene)]
+        panels = []
+        for pid, scene in worst:
+            if pid not in steps:
+                steps[pid] = load_steps(runs[pid])
+            frame = steps[pid]
+            if len(frame) and "ego_s_m" in frame:
+                panels.append((f"{scene}" + (f"\n{pid}" if pid else ""),
+                               frame[(frame["scenario_id"] == scene) & (frame["protocol"] == protocol)]))
+        if panels:
+            parts.append(_img(_profile_figure(panels, method, protocol), f"profiles {method} {protocol}"))
+        if animate is None or protocol != "closed_loop":
             continue
-        steps = None
-        if pid:
-            parts.append(f"<h3>point {pid}</h3>")
-        for (protocol, method), group in rows.groupby(["protocol", "method"], sort=True):
-            worst = (group.assign(v=np.minimum(group["ttc_min_s"].to_numpy(np.float64), cap))
-                     .groupby("scenario_id")["v"].mean().sort_values(kind="stable").index[:WORST_SCENES].tolist())
-            if steps is None:
-                steps = load_steps(directory)
-            if not len(steps) or "ego_s_m" not in steps:
+        for pid, scene in worst:
+            if animations >= max_animations:
+                break
+            seed = int(group.loc[(group["scenario_id"] == scene) & (group["point_id"] == pid), "seed"].iloc[0])
+            key = episode_key(scene, method, protocol, seed)
+            gif = out_dir / ".report-animations" / f"{pid or 'run'}-{key}.gif"
+            try:
+                animate(runs[pid], key, scene, gif)
+            except (ValueError, OSError) as error:
+                parts.append(f'<p class="failed">no animation of {html.escape(key)}: '
+                             f"{html.escape(str(error))}</p>")
                 continue
-            parts.append(_img(_profile_figure(steps, worst, method, protocol), f"profiles {method} {protocol}"))
-            if animate is None or protocol != "closed_loop":
-                continue
-            for scene in worst:
-                if animations >= max_animations:
-                    break
-                seed = int(group.loc[group["scenario_id"] == scene, "seed"].iloc[0])
-                key = episode_key(scene, method, protocol, seed)
-                gif = out_dir / ".report-animations" / f"{pid or 'run'}-{key}.gif"
-                try:
-                    animate(directory, key, scene, gif)
-                except (ValueError, OSError) as error:
-                    parts.append(f'<p class="failed">no animation of {html.escape(key)}: '
-                                 f"{html.escape(str(error))}</p>")
-                    continue
-                data = base64.b64encode(gif.read_bytes()).decode()
-                gif.unlink()
-                animations += 1
-                parts.append(f"<figure>{_img('data:image/gif;base64,' + data, 'animation ' + key)}"
-                             f"<figcaption><code>{html.escape(key)}</code></figcaption></figure>")
+            data = base64.b64encode(gif.read_bytes()).decode()
+            gif.unlink()
+            animations += 1
+            parts.append(f"<figure>{_img('data:image/gif;base64,' + data, 'animation ' + key)}"
+                         f"<figcaption><code>{html.escape(key)}</code>{' at ' + pid if pid else ''}</figcaption>"
+                         "</figure>")
+    folder = out_dir / ".report-animations"
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
     return "".join(parts)
 
 

@@ -74,43 +74,55 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
     def box(xy: np.ndarray, yaw: float, size: np.ndarray) -> np.ndarray:
         return box_corners(np.array([[xy[0], xy[1], yaw, size[0], size[1]]]))[0]
 
-    def draw(i: int) -> None:
-        axes.clear()
+    # The static layer (map, limits, legend, the risk image) is drawn once; each frame replaces the rest.
+    axes.set_xlim(lo[0], hi[0])
+    axes.set_ylim(lo[1], hi[1])
+    axes.set_aspect("equal")
+    axes.set_xticks([])  # tick labels would be most of each frame's drawing time
+    axes.set_yticks([])
+    if road_map is not None:
+        from matplotlib.collections import LineCollection, PatchCollection
+
+        axes.add_collection(LineCollection([lane.xyz_m[:, :2] for lane in road_map.lanes], colors="0.75",
+                                           linewidths=0.8, zorder=0))
+        axes.add_collection(LineCollection([edge.xyz_m[:, :2] for edge in road_map.road_edges], colors="0.3",
+                                           linewidths=1.0, zorder=0))
+        axes.add_collection(PatchCollection([Polygon(o.polygon_m[:, :2], closed=True) for o in road_map.occluders],
+                                            facecolor="saddlebrown", alpha=0.6, edgecolor="none", zorder=1))
+    axes.legend(handles=legend, loc="upper right", fontsize=6, framealpha=0.8)
+    image = None
+    if field is not None:
+        gx, gy, res = data["risk_grid"]
+        h, w = field.shape[1:]
+        image = axes.imshow(field[0] / 255.0, origin="lower", extent=(gx, gx + w * res, gy, gy + h * res),
+                            cmap="Reds", vmin=0, vmax=1, alpha=0.6, zorder=0.5)
         axes.set_xlim(lo[0], hi[0])
         axes.set_ylim(lo[1], hi[1])
-        axes.set_aspect("equal")
-        if road_map is not None:
-            for lane in road_map.lanes:
-                axes.plot(lane.xyz_m[:, 0], lane.xyz_m[:, 1], color="0.75", linewidth=0.8, zorder=0)
-            for edge in road_map.road_edges:
-                axes.plot(edge.xyz_m[:, 0], edge.xyz_m[:, 1], color="0.3", linewidth=1.0, zorder=0)
-            for occluder in road_map.occluders:
-                axes.add_patch(Polygon(occluder.polygon_m[:, :2], closed=True, facecolor="saddlebrown", alpha=0.6,
-                                       edgecolor="none", zorder=1))
-        if field is not None:
-            gx, gy, res = data["risk_grid"]
-            times = data["risk_times_s"]
-            k = int(np.argmin(np.abs(times - t_s[i])))
-            h, w = field.shape[1:]
-            axes.imshow(field[k] / 255.0, origin="lower", extent=(gx, gx + w * res, gy, gy + h * res), cmap="Reds",
-                        vmin=0, vmax=1, alpha=0.6)
+    dynamic: list = []
+
+    def draw(i: int) -> None:
+        while dynamic:
+            dynamic.pop().remove()
+        if image is not None:
+            k = int(np.argmin(np.abs(data["risk_times_s"] - t_s[i])))
+            image.set_data(field[k] / 255.0)
         start = ego_yaw[i] - (0.0 if fov_rad >= 2 * np.pi - 1e-9 else fov_rad / 2)
         angles = start + np.linspace(0.0, fov_rad, num_rays, endpoint=fov_rad < 2 * np.pi - 1e-9)
         fov = ego_xy[i] + rays[i][:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
-        axes.add_patch(Polygon(fov, closed=True, facecolor="gold", alpha=0.15, edgecolor="none"))
+        dynamic.append(axes.add_patch(Polygon(fov, closed=True, facecolor="gold", alpha=0.15, edgecolor="none")))
         for a in np.flatnonzero(valid[:, i]):
             corners = box(agent_xy[a, i], agent_yaw[a, i], sizes[a])
             if hidden[a]:
-                axes.add_patch(Polygon(corners, closed=True, facecolor="red" if visible[a, i] else "none",
-                                       edgecolor="red", linewidth=1.5))
+                patch = Polygon(corners, closed=True, facecolor="red" if visible[a, i] else "none",
+                                edgecolor="red", linewidth=1.5)
             else:
-                axes.add_patch(Polygon(corners, closed=True, facecolor="dimgrey" if visible[a, i] else "lightgrey",
-                                       edgecolor="black", linewidth=0.5))
-        axes.add_patch(Polygon(box(ego_xy[i], ego_yaw[i], ego_size), closed=True, facecolor="royalblue",
-                               edgecolor="navy"))
-        axes.plot(ego_xy[: i + 1, 0], ego_xy[: i + 1, 1], color="royalblue", linewidth=1)
+                patch = Polygon(corners, closed=True, facecolor="dimgrey" if visible[a, i] else "lightgrey",
+                                edgecolor="black", linewidth=0.5)
+            dynamic.append(axes.add_patch(patch))
+        dynamic.append(axes.add_patch(Polygon(box(ego_xy[i], ego_yaw[i], ego_size), closed=True,
+                                              facecolor="royalblue", edgecolor="navy")))
+        dynamic.extend(axes.plot(ego_xy[: i + 1, 0], ego_xy[: i + 1, 1], color="royalblue", linewidth=1))
         axes.set_title(f"{key}\nt = {t_s[i]:.1f} s   risk at ego = {data['risk_at_ego'][i]:.2f}", fontsize=8)
-        axes.legend(handles=legend, loc="upper right", fontsize=6, framealpha=0.8)
 
     animation = FuncAnimation(figure, draw, frames=frames, interval=1000 / fps)
     out = Path(out)

@@ -73,12 +73,10 @@ def builtin_corpus(name: str, progress: bool = True) -> Path:
     return BUILTIN_CORPORA[name](progress)
 
 
-BUILTIN_SPEC = '''# The main job (`riskmap sweep` with no spec): every method of the paper, both protocols, on a
-# subset of the built-in corpus, over two knobs every method takes:
-#   fov.min_occluder_height_m  which occluders block the view (2.5 m: parked cars no longer do, so
-#                              occluders are sparser);
-#   closed_loop.sigma / hidden agents are left at their defaults; the second knob is the ego's
-#   open_loop.min_desired_speed_mps, the speed it wants to keep where nothing is seen.
+BUILTIN_SPEC = '''# The main job (`riskmap sweep` with no spec): the paper's five methods, both protocols, on the
+# first scenes of the built-in corpus, with rule-based hidden agents drawn where the ego cannot see,
+# over two knobs every method takes: how many hidden agents (density of what cannot be seen) and how
+# fast they come (hidden-agent speed).
 name = "builtin"
 methods = ["noap", "o-risk", "srq-p", "opbp", "ours"]
 protocols = ["open_loop", "closed_loop"]
@@ -88,9 +86,12 @@ seeds = [0]
 builtin = "default"  # the built-in corpus (sim.sweep.BUILTIN_CORPORA)
 limit = 4            # its first scenes, so the whole sweep takes minutes on 2 cores
 
+[config.hidden]
+generator = "rule"
+
 [grid]
-"fov.min_occluder_height_m" = [1.0, 2.5]
-"open_loop.min_desired_speed_mps" = [5.0, 8.0]
+"hidden.num_agents" = [1, 3]
+"hidden.speed_range_mps" = [[2.0, 6.0], [8.0, 14.0]]
 '''
 
 

@@ -102,7 +102,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
         lookup = _scene_lookup(run_dir, scene_paths)
 
         def animate(directory: Path, key: str, scenario_id: str, gif: Path) -> Path:
-            return animate_episode(directory, key, gif, fps=8, every=2, scenario=lookup(scenario_id), dpi=60)
+            return animate_episode(directory, key, gif, fps=5, every=4, scenario=lookup(scenario_id), dpi=55)
 
     return write(run_dir, out, ttc_cap_s, animate=animate)
 
