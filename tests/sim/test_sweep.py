@@ -264,3 +264,23 @@ def test_config_show_prints_valid_toml_of_every_field_that_loads_back(capsys) ->
         assert from_dict(RunConfig, data, "shown").hash == config.hash
         assert "# range_m [m]: [m], sensing range" in text and "[optimizer]" in text
     assert "[method_configs.srq-p]" in text
+
+
+def test_version_list_run_and_report_speak_json(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0 and capsys.readouterr().out.startswith("riskmap 0.1.0")
+    assert main(["list", "methods", "--json"]) == 0
+    assert "noap" in json.loads(capsys.readouterr().out)
+    shard = hand_shard(tmp_path / "s.tfrecord", n=1)
+    config = tmp_path / "run.toml"
+    config.write_text('methods = ["noap"]\n[open_loop]\nplan_steps = 5\n')
+    run_dir = tmp_path / "run"
+    assert main(["run", "--scenes", str(shard), "--config", str(config), "--out", str(run_dir), "--workers", "1",
+                 "--quiet", "--json"]) == 0
+    ran = json.loads(capsys.readouterr().out)
+    assert ran["episodes"] == 1 and ran["table_one"][0]["method"] == "noap"
+    assert main(["report", str(run_dir), "--json"]) == 0  # `report DIR` is `report html DIR`
+    reported = json.loads(capsys.readouterr().out)
+    assert reported["table_one"][0]["ttc_min_s"] == pytest.approx(ran["table_one"][0]["ttc_min_s"])
+    assert reported["per_scene"][0]["episode_file"] == "episodes/hand-0__noap__open_loop__s0.parquet"
