@@ -823,3 +823,16 @@ def describe_points(spec: SweepSpec, planned: list[tuple[SweepPoint, list[SweepT
     total = sum(len(t) for _, t in planned)
     lines.append(f"{len(planned)} point(s), {total} episode(s)")
     return "\n".join(lines)
+
+
+def describe_build_points(spec: SweepSpec) -> str:
+    """``--dry-run``'s text for scenes to build: per point at most ``CorpusConfig.n`` scenes (nothing is built)."""
+    lines = [f"sweep {spec.name} ({spec.source}): design {spec.design.kind}, scenes built per point"]
+    total = 0
+    for point in points(spec):
+        c = point.config
+        count = point.corpus.n * len(c.methods) * len(c.protocols) * len(c.seeds)
+        total += count
+        lines.append(f"  {point.point_id}  {point.label()}  up to {count} episode(s) ({point.corpus.n} scene(s))")
+    lines.append(f"{len(lines) - 1} point(s), up to {total} episode(s)")
+    return "\n".join(lines)

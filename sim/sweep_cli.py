@@ -36,8 +36,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out or _default_out(spec))
     if args.dry_run:
         problems = sweep.check_methods(sweep.points(spec))
-        planned = sweep.plan_episodes(spec, out, progress=not args.quiet)
-        sys.stdout.write(sweep.describe_points(spec, planned) + "\n")
+        if spec.scenes.build is not None:  # nothing is built by a dry run: each point's corpus counts as n scenes
+            sys.stdout.write(sweep.describe_build_points(spec) + "\n")
+        else:
+            planned = sweep.plan_episodes(spec, out, progress=not args.quiet)
+            sys.stdout.write(sweep.describe_points(spec, planned) + "\n")
         for line in problems:
             sys.stderr.write(f"riskmap: refused: {line}\n")
         return EXIT_ERROR if problems else EXIT_OK

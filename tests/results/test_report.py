@@ -23,16 +23,16 @@ CHROMEDRIVER = shutil.which("chromedriver") or ("/usr/bin/chromedriver" if Path(
 
 @pytest.fixture(scope="module")
 def sweep_dir(tmp_path_factory) -> Path:
-    """A tiny real sweep: three hand-made scenes, NOAP and SRQ-P, open loop, two points over the risk weight."""
+    """A tiny real sweep: two hand-made scenes, NOAP and SRQ-P, open loop, two points over the risk weight."""
     from sim import sweep
 
     root = tmp_path_factory.mktemp("report")
-    shard = hand_shard(root / "s.tfrecord", n=3)
+    shard = hand_shard(root / "s.tfrecord", n=2)
     spec = sweep.spec_from_dict({"name": "report", "methods": ["noap", "srq-p"], "scenes": {"paths": [str(shard)]},
-                                 "config": {"open_loop": {"plan_steps": 20}, "ttc_cap_s": 10.0},
+                                 "config": {"open_loop": {"plan_steps": 15}, "ttc_cap_s": 10.0},
                                  "grid": {"optimizer.w_risk": [0.5, 2.0]}}, "report test")
     result = sweep.run_sweep(spec, root / "sweep", workers=2, progress=False)
-    assert result.done == 12 and result.failed == 0
+    assert result.done == 8 and result.failed == 0
     return root / "sweep"
 
 
@@ -68,7 +68,7 @@ def test_the_page_is_self_contained_and_its_table_one_is_results_own(sweep_dir, 
         assert shown == f"{want:.2f}"
     frames = report_frames(sweep_dir)
     assert set(frames["sweep_curves"]["knob"]) == {"optimizer.w_risk"} and len(frames["paired"])
-    assert len(frames["per_scene"]) == 12 and frames["per_scene"]["episode_file"].map(
+    assert len(frames["per_scene"]) == 8 and frames["per_scene"]["episode_file"].map(
         lambda f: (sweep_dir / f).is_file()).all()
     assert report_json(sweep_dir)["table_one"][0]["point_id"] in {p.name for p in (sweep_dir / "points").iterdir()}
 

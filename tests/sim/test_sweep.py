@@ -284,3 +284,18 @@ def test_version_list_run_and_report_speak_json(tmp_path, capsys) -> None:
     reported = json.loads(capsys.readouterr().out)
     assert reported["table_one"][0]["ttc_min_s"] == pytest.approx(ran["table_one"][0]["ttc_min_s"])
     assert reported["per_scene"][0]["episode_file"] == "episodes/hand-0__noap__open_loop__s0.parquet"
+
+
+@pytest.mark.slow
+@pytest.mark.sumo
+def test_scene_build_knobs_build_one_corpus_per_point(tmp_path) -> None:
+    spec = sweep.spec_from_dict({"methods": ["noap"], "scenes": {"build": {"family": "t_junction", "n": 1,
+                                                                           "scenes_per_map": 1, "workers": 0}},
+                                 "config": {"open_loop": {"plan_steps": 5}},
+                                 "grid": {"corpus.demand.flow_vph_per_lane": [[300.0, 500.0], [800.0, 1200.0]]}},
+                                "build test")
+    assert {p.corpus.demand.flow_vph_per_lane for p in sweep.points(spec)} == {(300.0, 500.0), (800.0, 1200.0)}
+    result = sweep.run_sweep(spec, tmp_path / "out", workers=1, progress=False)
+    assert result.done == 2 and len(list((tmp_path / "out" / "corpora").iterdir())) == 2
+    rows = results.load_sweep(tmp_path / "out")
+    assert rows["scenario_hash"].nunique() == 2  # the traffic differs, so the scenes do
