@@ -253,8 +253,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_animate(args: argparse.Namespace) -> int:
     from sim.animate import animate_episode
 
+    scenario = None
+    if args.scenes:  # roads and occluders under the episode
+        from sim.sweep_cli import _scene_lookup
+
+        scenario = _scene_lookup(Path(args.run_dir), args.scenes)(args.episode.split("__")[0])
     try:
-        out = animate_episode(args.run_dir, args.episode, args.out, fps=args.fps, every=args.every)
+        out = animate_episode(args.run_dir, args.episode, args.out, fps=args.fps, every=args.every,
+                              scenario=scenario)
     except ValueError as error:
         raise CliError(str(error)) from None
     sys.stdout.write(f"{out}\n")
@@ -757,6 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
     animate.add_argument("--out", required=True, metavar="FILE", help=".gif (pillow) or .mp4 (ffmpeg)")
     animate.add_argument("--fps", type=int, default=10)
     animate.add_argument("--every", type=int, default=1, help="draw every n-th step")
+    animate.add_argument("--scenes", nargs="+", metavar="PATH", help="the run's scenes: draws the episode's roads "
+                                                                     "and occluders too")
     animate.set_defaults(handler=_cmd_animate)
 
     listing = commands.add_parser("list", help="what the registries hold: methods, protocols, risk models, metrics, "
