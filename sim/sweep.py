@@ -803,7 +803,8 @@ def format_summary(result: SweepResult) -> str:
     """The end-of-sweep summary: counts, then every failure by point, episode and error."""
     lines = [f"sweep: {result.total} episode(s) in {len(result.points)} point(s): {result.done} ok and "
              f"{result.failed} failed in this run, {result.skipped} finished earlier; "
-             f"{result.wall_time_s:.1f} s on {result.engine}"]
+             f"{result.wall_time_s:.1f} s on {result.engine}"
+             + (f"; {result.worker_restarts} dead worker(s) replaced" if result.worker_restarts else "")]
     if result.failures:
         lines.append(f"{len(result.failures)} failed episode(s):")
         labels = {p.point_id: p.label() for p in result.points}
