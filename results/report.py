@@ -286,7 +286,8 @@ def _profile_figure(panels: list[tuple[str, Any]], method: str, protocol: str) -
 CSS = """body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}
 table{border-collapse:collapse;margin:0.5em 0 1.5em;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px}
 th{background:#f3f3f3;text-align:left}small{color:#666}.paper{color:#777}img{max-width:100%;margin:4px 0}
-figure{display:inline-block;margin:4px;vertical-align:top}details{margin:0.5em 0}summary{cursor:pointer;font-weight:bold}.failed{color:#b00}code{font-size:12px}"""
+figure{display:inline-block;margin:4px;vertical-align:top}
+details{margin:0.5em 0}summary{cursor:pointer;font-weight:bold}.failed{color:#b00}code{font-size:12px}"""
 
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: float | None = None,

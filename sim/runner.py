@@ -286,7 +286,9 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     import results
 
     for method in config.methods:
-        make_planner(method)  # unknown method names fail before any work
+        # unknown method names, and a config a method cannot take (a sensor its model was not trained for),
+        # fail before any work
+        make_planner(method, config.optimizer, config.method_config(method)).check_run_config(config)
     report = report if report is not None else ReadReport()
     refs: list[SceneRef] = []
     hashes: dict[str, str] = {}

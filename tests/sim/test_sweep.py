@@ -299,3 +299,15 @@ def test_scene_build_knobs_build_one_corpus_per_point(tmp_path) -> None:
     assert result.done == 2 and len(list((tmp_path / "out" / "corpora").iterdir())) == 2
     rows = results.load_sweep(tmp_path / "out")
     assert rows["scenario_hash"].nunique() == 2  # the traffic differs, so the scenes do
+
+
+@pytest.mark.torch
+def test_riskmap_run_refuses_a_sensor_ours_was_not_trained_for_before_running(tmp_path) -> None:
+    from scenarios.visibility import FovConfig
+    from sim.runner import RunConfig, run
+
+    shard = hand_shard(tmp_path / "s.tfrecord", n=1)
+    with pytest.raises(ValueError, match=r"trained for a sensor with FovConfig.range_m = 50.0"):
+        run([str(shard)], tmp_path / "run", RunConfig(methods=("noap", "ours"), fov=FovConfig(range_m=30.0)),
+            progress=False)
+    assert not (tmp_path / "run").exists()
