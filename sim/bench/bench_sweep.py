@@ -11,7 +11,8 @@ Prints one JSON object: ``episodes_per_core_minute`` per protocol (1 worker: bus
 per episode), ``speedup_1_to_2_workers`` (target >= 1.8), ``ray_overhead`` (Ray's wall time over the
 pool's on the same sweep, minus 1, without and with ``ray.init``; target <= 0.15), ``fixed_cost_s``
 and ``step_ms`` per protocol, ``model_load_s``, and the closed loop's ``closed_step_median_ms``
-without a model (target <= 2 ms on a quiet machine). The numbers are only as quiet as the machine.
+without a model (target <= 2 ms on a quiet machine). The numbers are only as quiet as the machine:
+the load average before and after is printed beside them.
 """
 
 from __future__ import annotations
@@ -54,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     corpus = default_corpus(progress=False)
     spec = sweep.spec_from_dict(_spec(corpus, args.scenes, args.methods), "bench")
     root = Path(tempfile.mkdtemp(prefix="riskmap-bench-sweep-"))
-    out: dict[str, object] = {"scenes": args.scenes, "methods": args.methods}
+    import os
+
+    out: dict[str, object] = {"scenes": args.scenes, "methods": args.methods, "cpus": os.cpu_count(),
+                              "load_average_1min_before": round(os.getloadavg()[0], 2)}
     _timed_sweep(spec, root / "warmup", workers=1)  # network conversions cached; imports warm
     wall_1, one = _timed_sweep(spec, root / "local-1", workers=1)
     wall_2, two = _timed_sweep(spec, root / "local-2", workers=2)
@@ -112,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     out["fixed_cost_s"] = fixed
     out["step_ms"] = step
     out["fixed_share_of_episode"] = {p: round(fixed[p] / (fixed[p] + step[p] * 80e-3), 3) for p in fixed}
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)  # a load above the CPUs: the figures are noise
     print(json.dumps(out))
     return 0
 
