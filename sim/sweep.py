@@ -724,7 +724,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     _write_sweep_file(out_dir, spec, result, engine, workers, address)
     say(f"sweep {spec.name}: {len(planned)} point(s), {result.total} episode(s); {result.skipped} finished "
         f"earlier, {len(todo)} to run on {engine} ({workers} worker(s))")
-    result.failures = [f for f in earlier_failures if not any(f[1] == _episode_key(t) for t in todo.values())]
+    rerun = {(t.point_id, _episode_key(t)) for t in todo.values()}  # failed rows of older versions run again
+    result.failures = [f for f in earlier_failures if (f[0], f[1]) not in rerun]
     if todo:
         if engine == "ray":  # workers need not see the scene files: the driver ships each scene's bytes
             scene_bytes: dict[Any, bytes] = {}
