@@ -10,7 +10,6 @@ interrupted run resumes without losing or duplicating a row.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import time
 import traceback
@@ -23,9 +22,10 @@ import numpy as np
 
 from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, config_hash, episode_key
+from scenarios.identity import scenario_hash  # a row's scene: one canonical hash, re-exported here
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
-from scenarios.womd import ReadReport, SceneRef, encode_scenario, iter_scenes_with_refs, load_scene
+from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
 from sim.closed_loop import ClosedLoopConfig
 from sim.executor import TaskFailure, run_tasks
 from sim.hidden_agents import HiddenAgentsConfig
@@ -140,11 +140,6 @@ def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, An
         if cls is not None and name not in configs:
             configs[name] = cls()
     return tuple(sorted(configs.items()))
-
-
-def scenario_hash(scenario: Scenario) -> str:
-    """sha256 (16 hex digits) of the scenario's WOMD encoding: a row's scene, exactly."""
-    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
