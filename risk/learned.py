@@ -186,9 +186,11 @@ class LearnedRiskModel(RiskModel):
         Raises:
             ValueError: naming the checkpoint, the field that differs and both values.
         """
-        fov = query.fov_config
-        if fov is None:
-            return
+        if query.fov_config is not None:
+            self.check_fov(query.fov_config, f"scenario {query.scenario_id!r}")
+
+    def check_fov(self, fov: Any, where: str = "the run") -> None:
+        """``check_sensor`` for a ``FovConfig`` alone (a run checks it before its first episode)."""
         trained = self.features
         for field_name, got, want in (("num_rays", fov.num_rays, trained.num_rays),
                                       ("range_m", fov.range_m, trained.fov_range_m),
@@ -196,8 +198,7 @@ class LearnedRiskModel(RiskModel):
             if abs(float(got) - float(want)) > 1e-9:
                 raise ValueError(f"risk model {self.name or self.checkpoint_name} ({self.checkpoint or 'in memory'}): "
                                  f"trained for a sensor with FovConfig.{field_name} = {want}, the run's has {got} "
-                                 f"(scenario {query.scenario_id!r}); retrain with that sensor or run with the "
-                                 "trained one")
+                                 f"({where}); retrain with that sensor or run with the trained one")
 
     def anchor_risk(self, query: RiskQuery) -> tuple[np.ndarray, Any]:
         """Steps 1-2: (F, N) predicted anchor risk and the step's features (the sensor checked first)."""

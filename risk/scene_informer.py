@@ -28,6 +28,7 @@ import functools
 import hashlib
 import json
 import math
+import pickle
 import subprocess
 import sys
 import time
@@ -423,8 +424,12 @@ def load_checkpoint(path: str | Path | None = None) -> LoadedPredictor:
     path = Path(path) if path else DEFAULT_CHECKPOINT
     if not path.is_file():
         raise ValueError(f"no Scene Informer checkpoint at {path}; train one with `riskmap train opbp`")
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    if data.get("format") != "riskmap.scene_informer/1":
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:  # cut or corrupt
+        raise ValueError(f"{path}: cannot read the Scene Informer checkpoint ({type(error).__name__}: "
+                         f"{str(error).split('. ')[0]}); corrupt, cut short or not a torch file") from None
+    if not isinstance(data, dict) or data.get("format") != "riskmap.scene_informer/1":
         raise ValueError(f"{path}: not a riskmap Scene Informer checkpoint (format {data.get('format')!r})")
     config = _config_from_dict(ModelConfig, data["model_config"])
     model = build_model(config)

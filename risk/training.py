@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import pickle
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -286,8 +287,12 @@ def load_checkpoint(path: str | os.PathLike[str], expect_kind: str | None = None
     """
     from torch.torch_version import TorchVersion
 
-    with torch.serialization.safe_globals([TorchVersion]):  # checkpoints of the first format stored one
-        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    try:
+        with torch.serialization.safe_globals([TorchVersion]):  # checkpoints of the first format stored one
+            payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:  # cut or corrupt
+        raise ValueError(f"checkpoint {path}: cannot read it ({type(error).__name__}: "
+                         f"{str(error).split('. ')[0]}); corrupt, cut short or not a torch file") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path}: not a risk-predictor checkpoint of format {CHECKPOINT_FORMAT}")
     kind = payload["data_kind"]

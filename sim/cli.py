@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import warnings
 from collections.abc import Sequence
@@ -13,9 +14,51 @@ from pathlib import Path
 from typing import Any
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
+EXIT_STATUS_HELP = """exit status:
+  0    all done
+  1    some episodes failed or some inputs were skipped (the summary lists them), or an error while running
+  2    usage error: bad arguments, config, seeds, workers, a missing or corrupt checkpoint, a sensor the
+       checkpoint was not trained for, an output that cannot be written (checked before the first episode)
+  130  interrupted (SIGINT), 143 terminated (SIGTERM): finished episodes are kept; run again to resume"""
+
 
 class CliError(Exception):
     """An error to print as one line, without a traceback."""
+
+
+class UsageError(CliError):
+    """A wrong invocation (exit status 2): nothing was run."""
+
+
+class Terminated(Exception):
+    """SIGTERM arrived: unwind like an interrupt (finished work is kept), then exit 143."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (``--workers 0`` and ``-1`` are usage errors, not one worker)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {value}")
+    return value
 
 
 def _json_ready(value: object) -> object:
@@ -208,41 +251,43 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from sim.methods import PAPER_METHODS, PLANNERS
     from sim.protocols import get_protocol
 
-    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=PAPER_METHODS)
-    changes: dict[str, object] = {}
-    if args.protocol:
-        try:
+    try:
+        config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=PAPER_METHODS)
+        changes: dict[str, object] = {}
+        if args.protocol:
             changes["protocols"] = tuple(get_protocol(p).name for p in args.protocol)
-        except ValueError as error:
-            raise CliError(str(error)) from None
-    if args.method:
-        unknown = [m for m in args.method if m.lower() not in PLANNERS]
-        if unknown:
-            raise CliError(f"unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
-        changes["methods"] = tuple(m.lower() for m in args.method)
-    if args.seeds:
-        changes["seeds"] = tuple(args.seeds)
-    config = dataclasses.replace(config, **changes)
+        if args.method:
+            unknown = [m for m in args.method if m.lower() not in PLANNERS]
+            if unknown:
+                raise UsageError(f"unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+            changes["methods"] = tuple(m.lower() for m in args.method)
+        if args.seeds:
+            changes["seeds"] = tuple(args.seeds)
+        config = dataclasses.replace(config, **changes)
+        out = args.out or str(Path("runs") / f"default-{config.hash}")
+        runner.preflight(config, out, args.workers)  # before the corpus is built or any scene is read
+    except (ValueError, KeyError) as error:
+        raise UsageError(str(error.args[0]) if isinstance(error, KeyError) and error.args else str(error)) from None
     scenes = args.scenes
     if not scenes:
         corpus_dir = runner.default_corpus(progress=not args.quiet)
         scenes = [str(corpus_dir)]
         sys.stderr.write(f"riskmap: scenes: the built-in corpus at {corpus_dir}\n")
-    out = args.out or str(Path("runs") / f"default-{config.hash}")
     report = ReadReport()
-    episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
-                          retry_failed=args.retry_failed, workers=args.workers)
-    _read_report_line(report)
-    if len(episodes) == 0:
-        raise CliError(f"no episodes in {out}: no readable scenes in {' '.join(scenes)}")
+    try:
+        episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
+                              retry_failed=args.retry_failed, workers=args.workers)
+    finally:
+        _read_report_line(report)
     failed = episodes[episodes["status"] != "ok"]
     for _, row in failed.iterrows():
         sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
                          f"{row['error']}\n")
     sys.stdout.write(format_table_one(table_one(episodes, config.ttc_cap_s), config.ttc_cap_s) + "\n")
-    sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed; results in {out} "
+    skipped = f", {len(report.skipped)} input(s) skipped" if report.skipped else ""
+    sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed{skipped}; results in {out} "
                      "(pandas: results.load(RUN_DIR))\n")
-    return EXIT_OK
+    return EXIT_ERROR if len(failed) or report.skipped else EXIT_OK
 
 
 def _cmd_animate(args: argparse.Namespace) -> int:
@@ -645,7 +690,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="riskmap",
+        prog="riskmap", epilog=EXIT_STATUS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Occlusion-aware unified risk maps: WOMD scenes, SUMO networks, planners, results.")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -711,7 +756,8 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--quiet", action="store_true", help="no progress bar")
     convert.set_defaults(handler=_cmd_convert)
 
-    run = commands.add_parser("run", help="run methods on scenes under protocols into a results directory")
+    run = commands.add_parser("run", help="run methods on scenes under protocols into a results directory",
+                              epilog=EXIT_STATUS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     run.add_argument("--protocol", nargs="+", help="protocol name(s) (default: open, the paper's log replay; "
                                                    "riskmap list protocols)")
     run.add_argument("--method", nargs="+", help="method name(s) (default: the paper's five, noap o-risk srq-p opbp "
@@ -720,10 +766,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
     run.add_argument("--out", metavar="RUN_DIR",
                      help="results directory, resumed if it exists (default: runs/default-<config hash>)")
-    run.add_argument("--seeds", nargs="+", type=int, help="episode seeds (default 0)")
+    run.add_argument("--seeds", nargs="+", type=_seed, help="episode seeds, >= 0 (default 0)")
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
-    run.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+    run.add_argument("--workers", type=_positive_int, default=min(2, os.cpu_count() or 1),
                      help="worker processes (1: in this process, but closed-loop episodes in one worker "
                           "process, so that a libsumo crash costs one row); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -866,17 +912,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="riskmap: %(message)s")
     warnings.showwarning = lambda message, category, *_: sys.stderr.write(
         f"riskmap: {category.__name__}: {message}\n")
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if _main_thread() else None
     try:
         return args.handler(args)
     except KeyboardInterrupt:
-        sys.stderr.write("riskmap: interrupted\n")
-        return 130
+        sys.stderr.write("riskmap: interrupted (SIGINT); finished work is kept, run again to resume\n")
+        return EXIT_INTERRUPTED
+    except Terminated:
+        sys.stderr.write("riskmap: terminated (SIGTERM); finished work is kept, run again to resume\n")
+        return EXIT_TERMINATED
+    except UsageError as error:
+        sys.stderr.write(f"riskmap: error: {error}\n")
+        return EXIT_USAGE
     except (CliError, ValueError, OSError) as error:
         sys.stderr.write(f"riskmap: error: {error}\n")
         return EXIT_ERROR
     except KeyError as error:  # registries name the known entries in their KeyError
         sys.stderr.write(f"riskmap: error: {error.args[0] if error.args else error}\n")
         return EXIT_ERROR
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":

@@ -84,6 +84,9 @@ class RunConfig:
                              "Planner.protocols names where it runs)")
         if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
             raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
+        negative = [seed for seed in self.seeds if seed < 0]
+        if negative:
+            raise ValueError(f"RunConfig.seeds: seeds must be >= 0, got {negative}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"RunConfig.seeds: repeated seed(s) in {self.seeds}")
         if len(self.seeds) > 1:
@@ -269,6 +272,48 @@ def _failure_row(task: EpisodeTask, failure: TaskFailure) -> dict[str, Any]:
     return row
 
 
+class PreflightError(ValueError):
+    """What a run refuses before its first episode: a method, checkpoint, sensor, worker count or output."""
+
+
+def _check_writable(out_dir: Path) -> None:
+    """``out_dir`` (or its nearest existing ancestor, where it will be made) takes a file; nothing is left."""
+    import tempfile
+
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PreflightError(f"output {out_dir}: exists and is not a directory")
+    probe_dir = out_dir
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise PreflightError(f"output {out_dir}: {probe_dir} is not a directory")
+    try:
+        with tempfile.NamedTemporaryFile(dir=probe_dir, prefix=".riskmap-probe-"):
+            pass
+    except OSError as error:
+        raise PreflightError(f"output {out_dir}: cannot write in {probe_dir} ({error.strerror or error})") from None
+
+
+def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
+    """Everything a run can check before its first episode; raises ``PreflightError`` naming what is wrong.
+
+    Checks: ``workers`` >= 1; every method builds with its config, loads its checkpoints (a missing or
+    corrupt file is named) and accepts the run's sensor (``Planner.preflight``); ``out_dir`` is writable.
+    Seeds (>= 0) and the other config fields are checked by ``RunConfig`` itself.
+    """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise PreflightError(f"workers must be an integer >= 1, got {workers!r}")
+    for method in config.methods:
+        try:
+            planner = make_planner(method, config.optimizer, config.method_config(method))
+            planner.preflight(config.fov)
+        except KeyError as error:
+            raise PreflightError(error.args[0] if error.args else str(error)) from None
+        except ValueError as error:
+            raise PreflightError(f"method {method}: {error}") from None
+    _check_writable(Path(out_dir))
+
+
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
         report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False,
         workers: int = 1) -> Any:
@@ -280,8 +325,7 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     """
     import results
 
-    for method in config.methods:
-        make_planner(method)  # unknown method names fail before any work
+    preflight(config, out_dir, workers)  # methods, checkpoints, sensor, workers, output: before any work
     report = report if report is not None else ReadReport()
     refs: list[SceneRef] = []
     hashes: dict[str, str] = {}
@@ -290,6 +334,9 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         hashes[scenario.scenario_id] = scenario_hash(scenario)
         if workers <= 1:
             _SCENES[ref] = scenario  # in-process episodes need not read it again
+    if not refs:  # nothing to run: no run directory either
+        raise ValueError(f"no readable scene in {' '.join(map(str, scene_paths))}"
+                         + (f" ({report.summary()})" if report.skipped else ""))
     counts = Counter(ref.scenario_id for ref in refs)
     duplicates = sorted(sid for sid, count in counts.items() if count > 1)
     if duplicates:

@@ -397,6 +397,14 @@ class Planner(ABC):
                              f"got {type(config).__name__}")
         return config
 
+    def preflight(self, fov: Any) -> None:
+        """Load what this planner needs and check it against the run's sensor ``fov`` (a ``FovConfig``)
+        before any episode runs; raises ValueError naming the file or field. The default checks the
+        risk model's sensor where it has one (``check_fov``); a method that loads more overrides it."""
+        check_fov = getattr(self.risk_model, "check_fov", None)
+        if check_fov is not None:
+            check_fov(fov)
+
     @property
     def horizon_steps(self) -> int:
         return self.optimizer.config.horizon_steps

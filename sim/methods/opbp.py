@@ -30,6 +30,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -146,6 +147,11 @@ class OpbpPlanner(Planner):
     @property
     def predictor(self):  # type: ignore[no-untyped-def]
         return _predictor(self.config.checkpoint)
+
+    def preflight(self, fov: Any) -> None:
+        """The Scene Informer checkpoint is read (missing or corrupt: ValueError naming it) before any episode."""
+        super().preflight(fov)
+        _ = self.predictor
 
     def _observe(self, planner_input: PlannerInput, history_steps: int) -> AgentHistory:
         """Step 1: remember this step, return the ego's and the visible agents' last H steps."""
