@@ -11,12 +11,20 @@ section 7). A worker killed mid-task (SIGKILL, a crash in native code) breaks th
 ``ProcessPoolExecutor``: the pool is rebuilt, every task that was in flight becomes a suspect and
 runs alone, and a task that kills its worker when alone is a ``TaskFailure`` with ``worker_died``.
 
+No orphans: every worker watches the process that made its pool (``_watch_parent``: a pidfd, else a
+0.1 s poll) and kills itself the moment that process is gone, whatever killed it (SIGKILL included), so
+no episode goes on writing into a run directory after its run died; the forkserver and the
+``multiprocessing`` resource tracker exit with the last worker. When ``imap`` is left early (an
+exception such as SIGINT/SIGTERM in the parent, or the caller closing it), the running workers are
+terminated instead of waited for: their results could no longer be delivered.
+
 ``Executor`` is the interface a later Ray backend implements (``imap`` over keyed tasks); callers use
 ``make_executor`` / ``run_tasks`` and never see which backend runs them.
 """
 
 from __future__ import annotations
 
+import os
 import traceback
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
@@ -40,6 +48,60 @@ def call_task(fn: Callable[[Any], Any], key: Any, task: Any) -> tuple[Any, Any]:
         return key, fn(task)
     except Exception as error:  # one task never stops the others
         return key, TaskFailure(key, f"{type(error).__name__}: {error}", traceback.format_exc())
+
+
+PARENT_POLL_S = 0.1  # [s] how often a worker looks for its parent where pidfd_open is unavailable
+
+
+def _die_with(parent_pid: int) -> None:
+    """Block until process ``parent_pid`` has exited, then SIGKILL this process (runs on a daemon thread)."""
+    import select
+    import signal
+    import time
+
+    try:
+        fd = os.pidfd_open(parent_pid)  # Linux >= 5.3: readable once the process has exited
+    except (AttributeError, OSError):
+        fd = None
+    if fd is not None:
+        select.select([fd], [], [])
+    else:
+        while True:
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                break
+            except PermissionError:  # the pid exists (reused by another user's process: gone for us)
+                break
+            time.sleep(PARENT_POLL_S)
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Pool worker initializer: die as soon as the process that made the pool is gone."""
+    import threading
+
+    if _alive(parent_pid):
+        threading.Thread(target=_die_with, args=(parent_pid,), name="riskmap-parent-watch", daemon=True).start()
+    else:  # the parent died before this worker started
+        os._exit(1)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _terminate_workers(pool: Any) -> None:
+    """SIGTERM every live worker of ``pool`` (a ``ProcessPoolExecutor``), for a shutdown that does not wait."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
 
 
 TaskFeed = Callable[[], "tuple[Hashable, Any] | None"]
@@ -99,19 +161,28 @@ class ProcessExecutor(Executor):
         context = multiprocessing.get_context("forkserver")
         if self.preload:
             context.set_forkserver_preload(list(self.preload))
-        return ProcessPoolExecutor(max_workers=workers, mp_context=context)
+        return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_watch_parent,
+                                   initargs=(os.getpid(),))
 
     def _alone(self, fn: Callable[[Any], Any], key: Any, task: Any) -> tuple[Any, Any]:
         """A suspect on a pool of its own: its result, or a failure if it kills that worker too."""
         from concurrent.futures.process import BrokenProcessPool
 
-        with self._pool(1) as pool:
+        pool = self._pool(1)
+        done = False
+        try:
             try:
-                return pool.submit(call_task, fn, key, task).result()
+                result = pool.submit(call_task, fn, key, task).result()
             except BrokenProcessPool as error:
                 self.pool_restarts += 1
-                return key, TaskFailure(key, f"the worker process died running this task alone ({error!r})",
-                                        None, worker_died=True)
+                result = key, TaskFailure(key, f"the worker process died running this task alone ({error!r})",
+                                          None, worker_died=True)
+            done = True
+            return result
+        finally:
+            if not done:  # interrupted while waiting: do not wait for the task
+                _terminate_workers(pool)
+            pool.shutdown(wait=True)
 
     def imap(self, fn: Callable[[Any], Any],
              tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> Iterator[tuple[Any, Any]]:
@@ -121,12 +192,14 @@ class ProcessExecutor(Executor):
         feed = _as_feed(tasks)
         pool = self._pool(self.workers)
         in_flight: dict[Any, tuple[Any, Any]] = {}  # future -> (key, task)
+        finished_all = False
         try:
             while True:
                 while len(in_flight) < self.max_in_flight and (item := feed()) is not None:
                     key, task = item
                     in_flight[pool.submit(call_task, fn, key, task)] = (key, task)
                 if not in_flight:
+                    finished_all = True
                     return
                 finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                 suspects: list[tuple[Any, Any]] = []
@@ -146,6 +219,8 @@ class ProcessExecutor(Executor):
                         yield self._alone(fn, key, task)
                     pool = self._pool(self.workers)
         finally:
+            if not finished_all:  # left early: nobody will take the running tasks' results
+                _terminate_workers(pool)
             pool.shutdown(wait=True, cancel_futures=True)
 
 
