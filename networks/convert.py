@@ -30,6 +30,7 @@ from networks.lanemap import LaneMap
 from networks.plainxml import write_plain_xml
 from networks.signals import build_programs, program_source
 from networks.topology import PlanOptions, plan_network
+from scenarios.limits import check_limits
 from scenarios.model import Scenario
 
 NET_STEM = "net"
@@ -278,7 +279,9 @@ def convert_scenario(scenario: Scenario, out_dir: str | os.PathLike[str],
 
     Raises:
         ConversionError: netconvert failed (its stderr is in the message) or its output is unreadable.
+        SceneLimitError: the scene is beyond ``scenarios.limits.DEFAULT_LIMITS`` (naming the element).
     """
+    check_limits(scenario)  # a corrupt scene is refused before netconvert or any 0.5 m resampling
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     key = cache.cache_key(scenario, options.cache_options())

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from scenarios import tfrecord
+from scenarios.limits import DEFAULT_LIMITS, SceneLimits, check_counts, check_limits
 from scenarios.model import (
     BoundarySegment,
     Crosswalk,
@@ -615,11 +616,15 @@ def _extension(buf: bytes, batch: _PointBatch, fs: list[Field]) -> tuple[list[Bu
     return occluders, metadata
 
 
-def decode_scenario(data: bytes) -> Scenario:
+def decode_scenario(data: bytes, limits: SceneLimits | None = DEFAULT_LIMITS) -> Scenario:
     """Serialized WOMD ``Scenario`` -> ``Scenario``.
+
+    Track and step counts are checked against ``limits`` before arrays of that size are made, and the
+    decoded scene against all of them (``scenarios.limits``; None: no limits).
 
     Raises:
         DecodeError: bytes that are not a Scenario, naming the field that is wrong.
+        SceneLimitError: a scene beyond ``limits``, naming the element and the field.
         ValueError: a Scenario whose content is invalid (from the model's checks).
     """
     if not isinstance(data, bytes):
@@ -631,6 +636,8 @@ def decode_scenario(data: bytes) -> Scenario:
             raise DecodeError("no scenario_id (field 5): not a WOMD Scenario record")
         scenario_id = _string(data, top[5][-1], "Scenario", "scenario_id")
         timestamps = _repeated_doubles(data, top.get(1, []), "Scenario", "timestamps_seconds")
+        if limits is not None:
+            check_counts(len(top.get(2, [])), len(timestamps), f"scenario {scenario_id!r}", limits)
         if top.get(2) and not timestamps:
             raise DecodeError("tracks without timestamps_seconds (field 1)")
         tracks = _decode_tracks(data, arr, top.get(2, []), len(timestamps))
@@ -652,7 +659,7 @@ def decode_scenario(data: bytes) -> Scenario:
                     values[g[0]] = _int(g, "RequiredPrediction", str(g[0]))
             predictions.append((values[1], values[2]))
         prediction_array = np.asarray(predictions, np.int64).reshape(-1, 2)
-        return Scenario(
+        scenario = Scenario(
             scenario_id=scenario_id,
             timestamps_s=np.asarray(timestamps, np.float64),
             current_index=_int(top[10][-1], "Scenario", "current_time_index") if 10 in top else 0,
@@ -670,6 +677,9 @@ def decode_scenario(data: bytes) -> Scenario:
         raise DecodeError("message ends inside a field: truncated or not a Scenario") from None
     except struct.error as error:
         raise DecodeError(f"message ends inside a field: {error}") from None
+    if limits is not None:
+        check_limits(scenario, limits)
+    return scenario
 
 
 def peek_scenario_id(data: bytes) -> str | None:
@@ -965,8 +975,9 @@ def iter_scenes_with_refs(paths: str | os.PathLike[str] | Iterable[str | os.Path
                 scenario = decode_scenario(record.data)
             except ValueError as error:
                 failure = tfrecord.RecordError(path, record.index, f"not a valid Scenario: {error}")
+                failure.__cause__ = error  # the typed error (DecodeError, SceneLimitError, ...)
                 if on_error == "raise":
-                    raise failure from None
+                    raise failure from error
                 report.skipped.append(failure)
                 continue
             yield SceneRef(str(path), record.index, record.offset, scenario.scenario_id), scenario
