@@ -252,6 +252,17 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
     return record
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """``path`` whole or not at all (a full disk cannot leave a report cut at 4,096 bytes); errors name it."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        temporary.write_text(text)
+        os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        raise OSError(error.errno, f"cannot write {path}: {error.strerror or error}") from None
+
+
 def _write_sumocfg(out_dir: Path, net_name: str, step_length_s: float) -> Path:
     path = out_dir / f"{NET_STEM}.sumocfg"
     path.write_text(
@@ -319,7 +330,7 @@ def convert_scenario(scenario: Scenario, out_dir: str | os.PathLike[str],
         frame = NetFrame.identity()
         lane_map = LaneMap({})
         report = empty_report(scenario, record, "the map has no lane SUMO can use", options.thresholds)
-    (out / "report.json").write_text(json.dumps(report.to_dict(), indent=1))
+    write_text_atomic(out / "report.json", json.dumps(report.to_dict(), indent=1))
     lane_map.write(out / "lane_map.json")
     return SumoNet(scenario_id=scenario.scenario_id, net_path=net_path, sumocfg_path=sumocfg,
                    lane_map=lane_map, offset_xy_m=frame.offset_xy_m, report=report, from_cache=from_cache)

@@ -82,7 +82,9 @@ class LaneMap:
             raise ValueError(f"lane map: malformed entry: {error}") from None
 
     def write(self, path: str | os.PathLike[str]) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1))
+        from networks.convert import write_text_atomic
+
+        write_text_atomic(Path(path), json.dumps(self.to_dict(), indent=1))
 
     @staticmethod
     def read(path: str | os.PathLike[str]) -> LaneMap:

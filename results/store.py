@@ -8,7 +8,11 @@ Layout of a run directory::
 
 Files are written under a name starting with "." and renamed when complete, so a killed writer
 never leaves a half file that a directory read would trip over (pyarrow skips dot-files), and a
-resumed run knows exactly which episodes are done: those with an episode file.
+resumed run knows exactly which episodes are done: those with an episode file. Such temporaries
+are removed when the run is resumed. While a process writes a run directory it holds
+``RUN_DIR/.lock`` (flock; the kernel releases it when the process dies), which names it: a second
+run on the same directory is refused (``RunLockedError``). A write that fails (a full disk) raises
+an OSError naming the file.
 """
 
 from __future__ import annotations
@@ -112,11 +116,79 @@ def episode_key(scenario_id: str, method: str, protocol: str, seed: int) -> str:
     return f"{safe}__{hashlib.sha1(raw.encode()).hexdigest()[:8]}"  # two ids that differ only in unsafe characters
 
 
+TEMPORARY_SUFFIX = ".tmp"  # a writer's unfinished file: ".<name>.<pid>.tmp", renamed when complete
+LOCK_NAME = ".lock"  # held (flock) by the process writing a run directory; names it
+
+
+def _atomic(path: Path, write: Any) -> None:
+    """``write(temporary)`` then rename onto ``path``; an OSError names ``path`` and leaves no temporary."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}{TEMPORARY_SUFFIX}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write(temporary)
+        os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        reason = os.strerror(error.errno) if error.errno else str(error)  # pyarrow's text buries it
+        raise OSError(error.errno, f"cannot write {path}: {reason}") from None
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` to ``path`` whole or not at all (a killed or failing writer leaves the old file)."""
+    _atomic(Path(path), lambda temporary: temporary.write_text(text))
+
+
 def _write_parquet_atomic(frame: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    frame.to_parquet(temporary, index=False)
-    os.replace(temporary, path)
+    _atomic(path, lambda temporary: frame.to_parquet(temporary, index=False))
+
+
+class RunLockedError(OSError):
+    """Another process is writing the run directory (the message names it)."""
+
+
+_HELD_LOCKS: dict[Path, tuple[int, int]] = {}  # run dir -> (lock file descriptor, open stores in this process)
+
+
+def _acquire_lock(run_dir: Path) -> None:
+    """Hold ``run_dir/.lock`` (flock, released by the kernel when the process dies) or raise RunLockedError."""
+    import fcntl
+    import socket
+    import sys
+
+    key = run_dir.resolve()
+    if key in _HELD_LOCKS:
+        fd, count = _HELD_LOCKS[key]
+        _HELD_LOCKS[key] = (fd, count + 1)
+        return
+    path = run_dir / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot open the run lock {path}: {error.strerror}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 4096, 0).decode("utf-8", errors="replace").strip() or "an unknown process"
+        os.close(fd)
+        raise RunLockedError(f"{run_dir} is being written by another run ({holder}); wait for it to end or "
+                             "use another --out") from None
+    holder = (f"pid {os.getpid()} on {socket.gethostname()} since {datetime.now(UTC).isoformat(timespec='seconds')}: "
+              + " ".join(sys.argv)[:300])
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, holder.encode(), 0)
+    _HELD_LOCKS[key] = (fd, 1)
+
+
+def _release_lock(run_dir: Path) -> None:
+    key = run_dir.resolve()
+    if key not in _HELD_LOCKS:
+        return
+    fd, count = _HELD_LOCKS.pop(key)
+    if count > 1:
+        _HELD_LOCKS[key] = (fd, count - 1)
+        return
+    os.ftruncate(fd, 0)
+    os.close(fd)  # releases the flock
 
 
 def _scalar(value: Any) -> Any:
@@ -130,6 +202,7 @@ class ResultStore:
 
     def __init__(self, run_dir: str | os.PathLike[str]) -> None:
         self.run_dir = Path(run_dir)
+        self._locked = False
 
     @property
     def manifest_path(self) -> Path:
@@ -141,7 +214,14 @@ class ResultStore:
         Resuming a directory whose manifest has another config hash raises ``ValueError``: rows of
         two configurations must not mix. The scenario hashes must agree where both name a scene.
         """
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise OSError(error.errno, f"cannot make the run directory {self.run_dir}: {error.strerror}") from None
+        if not self._locked:
+            _acquire_lock(self.run_dir)
+            self._locked = True
+        self.remove_stale_temporaries()
         if self.manifest_path.exists():
             existing = RunManifest.from_json(self.manifest_path.read_text())
             if existing.config_hash != manifest.config_hash:
@@ -155,10 +235,30 @@ class ResultStore:
             merged = dict(existing.scenario_hashes) | dict(manifest.scenario_hashes)
             seeds = tuple(sorted(set(existing.seeds) | set(manifest.seeds)))
             manifest = RunManifest(**{**asdict(existing), "scenario_hashes": merged, "seeds": seeds})
-        temporary = self.run_dir / f".{MANIFEST_NAME}.tmp"
-        temporary.write_text(manifest.to_json())
-        os.replace(temporary, self.manifest_path)
+        write_text_atomic(self.manifest_path, manifest.to_json())
         return manifest
+
+    def close(self) -> None:
+        """Release the run directory's lock (taken by ``open``); the store can be opened again."""
+        if self._locked:
+            _release_lock(self.run_dir)
+            self._locked = False
+
+    def __enter__(self) -> ResultStore:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def remove_stale_temporaries(self) -> list[Path]:
+        """Delete what killed writers left (``.<name>.<pid>.tmp``); only while this store holds the lock."""
+        if not self._locked:
+            raise RuntimeError(f"{self.run_dir}: temporaries are removed only under the run lock (open first)")
+        stale = [p for folder in (self.run_dir, self.run_dir / "episodes", self.run_dir / "steps")
+                 if folder.is_dir() for p in folder.glob(f".*{TEMPORARY_SUFFIX}")]
+        for path in stale:
+            path.unlink(missing_ok=True)
+        return stale
 
     def manifest(self) -> RunManifest:
         if not self.manifest_path.exists():

@@ -343,7 +343,21 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
     manifest = RunManifest.create(config.to_dict(), hashes, config.seeds)
-    store.open(manifest)  # rows carry this process's code version, also when resuming an older run
+    store.open(manifest)  # locks the directory; rows carry this process's code version, also when resuming
+    try:
+        _run_tasks(store, manifest, refs, hashes, config, retry_failed, workers, progress, out_dir)
+    finally:
+        store.close()
+        for ref in refs:
+            _SCENES.pop(ref, None)
+    return results.load(out_dir)
+
+
+def _run_tasks(store: ResultStore, manifest: RunManifest, refs: list[SceneRef], hashes: dict[str, str],
+               config: RunConfig, retry_failed: bool, workers: int, progress: bool, out_dir: str | Path) -> None:
+    """Every episode of ``refs`` not yet in ``store`` (``run``'s body, under the run lock)."""
+    import results
+
     done = store.completed_keys()
     if retry_failed and done:
         previous = results.load(out_dir)
@@ -371,12 +385,7 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     isolated = {key for key, task in todo.items() if get_protocol(task.protocol).isolated}
     groups = [(todo, False)] if workers > 1 else [({k: t for k, t in todo.items() if k not in isolated}, False),
                                                  ({k: t for k, t in todo.items() if k in isolated}, True)]
-    try:
-        for group, isolate in groups:
-            if group:
-                run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
-                          on_result=write, postfix=postfix, preload=("sim.runner",), keep=False, isolate=isolate)
-    finally:
-        for ref in refs:
-            _SCENES.pop(ref, None)
-    return results.load(out_dir)
+    for group, isolate in groups:
+        if group:
+            run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
+                      on_result=write, postfix=postfix, preload=("sim.runner",), keep=False, isolate=isolate)
