@@ -27,7 +27,6 @@ import itertools
 import math
 import os
 import subprocess
-import sys
 import uuid
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -118,6 +117,41 @@ def _depart(shapes: dict[str, np.ndarray], lengths: dict[str, float], edge: str,
             scale = lengths[f"{edge}_{index}"] / max(geometry.polyline_length(shape), 1e-9)
             best = (index, float(s[0]) * scale, float(dist[0]))
     return best
+
+
+def _replay_options(dt_s: float, seed: int) -> list[tuple[str, str]]:
+    """The SUMO options of the replay (one list for its command line and for ``net.sumocfg``)."""
+    return [("step-length", f"{dt_s:g}"), ("begin", "0"), ("seed", str(seed)), ("no-step-log", "true"),
+            ("no-warnings", "true"), ("collision.action", "warn"), ("collision.check-junctions", "true"),
+            ("time-to-teleport", "-1"), ("ignore-route-errors", "true")]
+
+
+_SUMOCFG_SECTIONS = {"step-length": "time", "begin": "time", "seed": "random_number", "no-step-log": "report",
+                     "no-warnings": "report", "collision.action": "processing",
+                     "collision.check-junctions": "processing", "time-to-teleport": "processing",
+                     "ignore-route-errors": "processing"}
+
+
+def write_replay_sumocfg(net_path: Path, routes_path: Path, options: list[tuple[str, str]]) -> Path:
+    """Rewrite ``net.sumocfg`` beside ``net_path`` to load the replay's routes with the replay's options.
+
+    sumo-gui on it then drives the same vehicles on the same routes without teleports, as the report
+    says; the replay's per-step speed commands (TraCI) are not in it, so speeds follow SUMO's own model.
+    """
+    root = ET.Element("configuration")
+    inputs = ET.SubElement(root, "input")
+    ET.SubElement(inputs, "net-file", {"value": net_path.name})
+    ET.SubElement(inputs, "route-files", {"value": routes_path.name})
+    sections: dict[str, ET.Element] = {}
+    for key, value in options:
+        section = _SUMOCFG_SECTIONS[key]
+        if section not in sections:
+            sections[section] = ET.SubElement(root, section)
+        ET.SubElement(sections[section], key, {"value": value})
+    path = net_path.parent / f"{net_path.name.split('.')[0]}.sumocfg"
+    ET.indent(root)
+    ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
+    return path
 
 
 def replay_check(scenario: Any, net: Any, seed: int = 0, follow_rules: bool = False) -> ReplayReport:
@@ -211,12 +245,12 @@ def replay_check(scenario: Any, net: Any, seed: int = 0, follow_rules: bool = Fa
     ET.indent(vtypes)
     ET.ElementTree(vtypes).write(routes_path, encoding="UTF-8", xml_declaration=True)
 
+    options = _replay_options(dt_s, int(seed))
+    write_replay_sumocfg(Path(net.net_path), routes_path, options)  # sumo-gui then shows what this replays
     label = f"replay-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    with contextlib.redirect_stdout(sys.stderr):  # traci prints its connection retries on stdout
-        traci.start([_sumo_binary(), "-n", str(net.net_path), "-r", str(routes_path), "--step-length", f"{dt_s:g}",
-                     "--begin", "0", "--seed", str(int(seed)), "--no-step-log", "true", "--no-warnings", "true",
-                     "--collision.action", "warn", "--collision.check-junctions", "true",
-                     "--time-to-teleport", "-1", "--ignore-route-errors", "true"],
+    with contextlib.redirect_stdout(io.StringIO()):  # traci prints its connection retries on stdout
+        traci.start([_sumo_binary(), "-n", str(net.net_path), "-r", str(routes_path),
+                     *(item for key, value in options for item in (f"--{key}", value))],
                     label=label, stdout=subprocess.DEVNULL)
     conn = traci.getConnection(label)
     try:
@@ -268,6 +302,7 @@ def replay_check(scenario: Any, net: Any, seed: int = 0, follow_rules: bool = Fa
                         blocked_steps[int(vid)] = 0
                 nxt = log_t + 1
                 if nxt > last_step[vid] or not tracks.valid[a, nxt:].any():
+                    conn.vehicle.unsubscribe(vid)  # else SUMO answers its next update with 'not known' errors
                     conn.vehicle.remove(vid)
                     active.pop(vid)
                     continue

@@ -263,6 +263,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             changes["methods"] = tuple(m.lower() for m in args.method)
         if args.seeds:
             changes["seeds"] = tuple(args.seeds)
+        if args.accept_rejected_networks:
+            changes["closed_loop"] = dataclasses.replace(config.closed_loop, accept_rejected_networks=True)
         config = dataclasses.replace(config, **changes)
         out = args.out or str(Path("runs") / f"default-{config.hash}")
         runner.preflight(config, out, args.workers)  # before the corpus is built or any scene is read
@@ -769,6 +771,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seeds", nargs="+", type=_seed, help="episode seeds, >= 0 (default 0)")
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
+    run.add_argument("--accept-rejected-networks", action="store_true",
+                     help="closed loop: run scenes whose SUMO network failed the fidelity thresholds; their rows "
+                          "say network_accepted false and hold the fidelity summary (network_fidelity_json)")
     run.add_argument("--workers", type=_positive_int, default=min(2, os.cpu_count() or 1),
                      help="worker processes (1: in this process, but closed-loop episodes in one worker "
                           "process, so that a libsumo crash costs one row); numbers do not depend on it")

@@ -101,6 +101,10 @@ class ClosedLoopConfig:
             it. False drops it from the episode, as before.
         end_on_collision: stop the episode at the ego's first collision.
         write_outputs: write FCD, the replay ``.sumocfg`` and ``episode.npz`` when given a directory.
+        accept_rejected_networks: run a scene whose network the converter built but rejected (fidelity
+            below its thresholds) instead of failing its episodes; such rows say ``network_accepted``
+            False and carry the fidelity summary (``network_fidelity_json``). Off by default (and then
+            left out of the config hash).
     """
 
     max_steps: int = 80
@@ -116,6 +120,7 @@ class ClosedLoopConfig:
     static_unplaced: bool = True
     end_on_collision: bool = True
     write_outputs: bool = True
+    accept_rejected_networks: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
@@ -164,20 +169,36 @@ def _recorded_map(scenario: Scenario) -> tuple[Scenario, dict[str, float]] | Non
     return map_scenario, offsets
 
 
-def scene_network(scenario: Scenario, work_dir: Path, cache_dir: str | None = None
-                  ) -> tuple[SumoNet, Scenario, dict[str, float]]:
+def scene_network(scenario: Scenario, work_dir: Path, cache_dir: str | None = None,
+                  accept_rejected: bool = False) -> tuple[SumoNet, Scenario, dict[str, float]]:
     """The SUMO network of a scene, the map its lights come from and their recorded phase offsets.
 
+    ``accept_rejected`` takes a network that was built but failed the fidelity thresholds.
+
     Raises:
-        ValueError: the converter rejected the map (its reasons in the message).
+        ValueError: no network, or the converter rejected it and ``accept_rejected`` is False (its
+            reasons in the message).
     """
     recorded = _recorded_map(scenario)
     map_scenario, offsets = recorded if recorded is not None else (scenario, {})
     net = convert_scenario(map_scenario, work_dir, ConvertOptions(), cache_dir=cache_dir)
-    if net.net_path is None or not net.report.accepted:
+    if net.net_path is None or not (net.report.accepted or accept_rejected):
+        hint = "" if net.net_path is None else " (--accept-rejected-networks runs it anyway, flagged)"
         raise ValueError(f"scenario {scenario.scenario_id!r}: netconvert/fidelity rejected the network: "
-                         + "; ".join(net.report.reasons))
+                         + "; ".join(net.report.reasons) + hint)
     return net, map_scenario, offsets
+
+
+FIDELITY_SUMMARY_FIELDS = ("accepted", "reasons", "lane_shape_dev_mean_m", "lane_shape_dev_max_m",
+                           "links_preserved_frac", "tracks_matched_frac", "num_lanes_converted", "num_womd_lanes",
+                           "thresholds")
+
+
+def network_columns(net: SumoNet) -> dict[str, Any]:
+    """The row's network flag and fidelity summary (what a rejected-but-run network was like)."""
+    report = net.report.to_dict()
+    return {"network_accepted": bool(net.report.accepted),
+            "network_fidelity_json": json.dumps({k: report[k] for k in FIDELITY_SUMMARY_FIELDS}, sort_keys=True)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -340,7 +361,8 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="riskmap-closed-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        net, map_scenario, offsets = scene_network(scenario, work / "net")
+        net, map_scenario, offsets = scene_network(scenario, work / "net",
+                                                   accept_rejected=closed.accept_rejected_networks)
         rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 1])
         warmup_steps = round(closed.demand_warmup_s / DT_S) if closed.traffic == "demand" else 0
         # The lights show at episode step i what they showed at scene step first + i (see _recorded_map).
@@ -360,6 +382,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
             log, extras = _drive(sim, scenario, planner, seed, config, ego, choice, first, num_steps, warmup_steps,
                                  rng, VehicleTypeSpec, SumoError)
         extras["signals"] = json.dumps(signal_info, sort_keys=True)
+        extras.update(network_columns(net))
         if closed.write_outputs and out_dir is not None:
             _write_replay(work, net, fcd, num_steps + warmup_steps, extras["_sizes"])
     finally:

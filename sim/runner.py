@@ -111,6 +111,8 @@ class RunConfig:
             data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
         if data["optimizer"].get("risk_cost") == "speed":  # the paper's C_risk: configs hash as before it existed
             del data["optimizer"]["risk_cost"]
+        if not data["closed_loop"].get("accept_rejected_networks", True):  # off: hashes as before it existed
+            del data["closed_loop"]["accept_rejected_networks"]
         return data
 
     @property

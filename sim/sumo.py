@@ -525,9 +525,11 @@ class SumoSimulation:
             edge, pos, lane = libsumo.simulation.convertRoad(float(front[0]), float(front[1]), False, "passenger")
             on_first_edge = edge == route_edges[0] and pos >= float(length_m)
             depart_lane = lane
-            if not on_first_edge:  # inside a junction: depart on the lane its internal lane comes from
+            if edge != route_edges[0]:  # inside a junction: depart on the lane its internal lane comes from
                 incoming = self.internal_lane_links().get(f"{edge}_{lane}", (f"{route_edges[0]}_0", ""))[0]
                 depart_lane = int(incoming.rsplit("_", 1)[1]) if incoming.startswith(route_edges[0] + "_") else 0
+            # (on its first edge but nearer its start than its length: the lane it is on, moved there below)
+            depart_lane = self._usable_lane(route_edges[0], depart_lane, vtype, vehicle_id)
             lane_id = f"{route_edges[0]}_{depart_lane}"
             limit = float(libsumo.lane.getMaxSpeed(lane_id)) * float(libsumo.vehicletype.getSpeedFactor(vtype))
             libsumo.route.add(route_id, list(route_edges))
@@ -550,6 +552,23 @@ class SumoSimulation:
                 libsumo.vehicle.setSpeed(vehicle_id, max(float(speed_mps), 0.0))
         except libsumo.TraCIException as error:
             raise SumoError(f"vehicle {vehicle_id}: SUMO refused the insertion: {error}") from error
+
+    def _usable_lane(self, edge_id: str, wanted: int, vtype: str, vehicle_id: str) -> int:
+        """``wanted`` if that lane of ``edge_id`` exists and takes ``vtype``'s class, else the nearest one that
+        does (a WOMD bike lane is a bicycle-only SUMO lane, often index 0: SUMO calls a departLane there
+        invalid)."""
+        libsumo = self._check_open()
+        vclass = str(libsumo.vehicletype.getVehicleClass(vtype))
+
+        def takes(index: int) -> bool:
+            lane_id = f"{edge_id}_{index}"
+            allowed = tuple(libsumo.lane.getAllowed(lane_id))
+            return (not allowed or vclass in allowed) and vclass not in tuple(libsumo.lane.getDisallowed(lane_id))
+
+        usable = [i for i in range(int(libsumo.edge.getLaneNumber(edge_id))) if takes(i)]
+        if not usable:
+            raise SumoError(f"vehicle {vehicle_id}: no lane of edge {edge_id} takes vehicle class {vclass}")
+        return wanted if wanted in usable else min(usable, key=lambda i: (abs(i - wanted), i))
 
     def move_vehicle(self, vehicle_id: str, centre_xy_m: np.ndarray, yaw_rad: float, length_m: float,
                      speed_mps: float, keep_route: int = 1) -> None:

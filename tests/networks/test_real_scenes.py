@@ -93,3 +93,24 @@ def test_losses_are_counted_by_reason(real_nets):
         assert sum(counts["links_lost"].values()) == len(net.report.links_lost)
         assert sum(counts["tracks"].values()) == len(net.report.tracks_unmatched)
     assert real_nets["2a1e44d405a6833f"][1].report.loss_counts["tracks"] == {"off_map": 4}
+
+
+def test_the_replay_is_quiet_and_its_sumocfg_loads_what_it_replayed(real_nets, capfd):
+    import re
+    import subprocess
+
+    from networks.convert import sumo_binary
+    from networks.replay import replay_check
+
+    scenario, net = real_nets["637f20cafde22ff8"]
+    capfd.readouterr()
+    replay = replay_check(scenario, net)
+    captured = capfd.readouterr()  # file descriptors: SUMO's own output included
+    assert "is not known" not in captured.err + captured.out and "Retrying" not in captured.err + captured.out
+    config = (net.net_path.parent / "net.sumocfg").read_text()
+    assert 'route-files value="replay.rou.xml"' in config and 'time-to-teleport value="-1"' in config
+    done = subprocess.run([sumo_binary("sumo"), "-c", "net.sumocfg", "--duration-log.statistics", "true"],
+                          cwd=net.net_path.parent, capture_output=True, text=True, timeout=120, check=True)
+    inserted = int(re.search(r"Inserted: (\d+)", done.stdout).group(1))
+    teleports = int(re.search(r"Teleports: (\d+)", done.stdout).group(1))
+    assert inserted == replay.num_inserted and teleports == replay.num_teleports == 0

@@ -206,3 +206,73 @@ def test_a_seed_that_drives_nothing_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown generator"):
         HiddenAgentsConfig(generator="nope")
     assert dataclasses.replace(RunConfig(), seeds=(5,)).seeds == (5,)
+
+
+def _rejected_scene() -> Scenario:
+    """The straight road cut in two lanes whose successor link spans a 3 m gap: SUMO cannot keep that link
+    (links_preserved_frac 0 < 0.95), so the converter builds the network and rejects it."""
+    scene = _straight_scene([(0.0, 10.0), (40.0, 8.0)], scenario_id="gapped-link")
+    near = np.column_stack([np.arange(-20.0, 100.5, 0.5), np.zeros(241), np.zeros(241)])
+    far = np.column_stack([np.arange(103.0, 200.5, 0.5), np.zeros(195), np.zeros(195)])
+    road = RoadMap(lanes=(Lane(1, near, speed_limit_mph=25.0, exit_lanes=np.array([2])),
+                          Lane(2, far, speed_limit_mph=25.0, entry_lanes=np.array([1]))))
+    return scene.replace(road_map=road)
+
+
+def test_a_rejected_network_fails_unless_accepted_and_then_its_rows_are_flagged() -> None:
+    scene = _rejected_scene()
+    config = RunConfig(protocols=("closed",), closed_loop=ClosedLoopConfig(max_steps=10, write_outputs=False))
+    refused, _ = run_episode(scene, "noap", 0, config, protocol="closed")
+    assert refused["status"] == "failed" and "rejected the network" in refused["error"]
+    assert "--accept-rejected-networks" in refused["error"]
+    accepting = dataclasses.replace(config, closed_loop=dataclasses.replace(config.closed_loop,
+                                                                            accept_rejected_networks=True))
+    assert accepting.hash != config.hash and config.hash == RunConfig(
+        protocols=("closed",), closed_loop=ClosedLoopConfig(max_steps=10, write_outputs=False)).hash
+    row, _ = run_episode(scene, "noap", 0, accepting, protocol="closed")
+    assert row["status"] == "ok", row["error"]
+    assert row["network_accepted"] is False
+    fidelity = json.loads(row["network_fidelity_json"])
+    assert fidelity["accepted"] is False and any("links" in reason for reason in fidelity["reasons"])
+
+
+def _bike_lane_first_scene() -> Scenario:
+    """A two-lane road whose lane 0 is a WOMD bike lane (bicycle-only in SUMO); the ego starts on the car
+    lane nearer the road's start than its own length, where SUMO would be handed departLane 0."""
+    from scenarios.model import LaneNeighbor, LaneType
+
+    scene = _straight_scene([(-19.0, 8.0)], scenario_id="bike-lane-first")
+    xy = scene.tracks.xy_m.copy()
+    xy[..., 1] = 3.5
+    n = 441
+    bike = np.column_stack([np.arange(-20.0, 200.5, 0.5), np.zeros(n), np.zeros(n)])
+    car = np.column_stack([np.arange(-20.0, 200.5, 0.5), np.full(n, 3.5), np.zeros(n)])
+    road = RoadMap(lanes=(Lane(1, bike, lane_type=LaneType.BIKE_LANE, speed_limit_mph=15.0,
+                               left_neighbors=(LaneNeighbor(2, 0, n - 1, 0, n - 1),)),
+                          Lane(2, car, speed_limit_mph=25.0, right_neighbors=(LaneNeighbor(1, 0, n - 1, 0, n - 1),))))
+    return scene.replace(tracks=dataclasses.replace(scene.tracks, xy_m=xy), road_map=road)
+
+
+def test_the_ego_departs_on_a_lane_its_class_may_use() -> None:
+    config = RunConfig(protocols=("closed",), closed_loop=ClosedLoopConfig(max_steps=10, write_outputs=False))
+    row, _ = run_episode(_bike_lane_first_scene(), "noap", 0, config, protocol="closed")
+    assert row["status"] == "ok", row["error"]  # main: "Invalid departLane definition for vehicle 'ego'"
+    assert row["ego_route"] and row["progress_m"] > 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_every_real_scene_the_converter_accepts_runs_closed_loop_with_noap(womd_record_path, tmp_path) -> None:
+    """The three real scenes of ../shared/womd (about 30 s on two cores)."""
+    import results
+    from networks.convert import convert_scenario
+    from scenarios.womd import iter_scenarios
+
+    shards = sorted(womd_record_path.parent.glob("*.tfrecord"))
+    accepted = {s.scenario_id for s in iter_scenarios(shards)
+                if convert_scenario(s, tmp_path / "nets" / s.scenario_id).report.accepted}
+    frame = run([str(p) for p in shards], tmp_path / "run", RunConfig(protocols=("closed",)), progress=False)
+    rows = frame[frame["scenario_id"].isin(accepted)]
+    assert len(rows) == len(accepted) == 3
+    assert (rows["status"] == "ok").all(), rows.loc[rows["status"] != "ok", "error"].tolist()
+    assert len(results.load(tmp_path / "run")) == 3
