@@ -581,6 +581,8 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
     from results.tables import format_paired, paired_differences
 
     episodes = results.load(args.run)
+    if len(episodes) == 0:  # a run killed before its first episode: a manifest and nothing else
+        raise CliError(f"{args.run}: the run has no episode yet")
     cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
     pairs = []
     for text in args.pairs:

@@ -114,3 +114,12 @@ def test_a_full_disk_names_the_file_and_leaves_no_temporary(full_disk) -> None:
         assert not list((full_disk / "run").rglob("*.tmp"))
     finally:
         store.close()
+
+
+def test_report_paired_on_a_run_without_episodes_says_so(tmp_path, capsys) -> None:
+    from sim.cli import EXIT_ERROR, main
+
+    with ResultStore(tmp_path / "run") as store:  # a run killed before its first episode
+        store.open(RunManifest.create({}, {}, (0,)))
+    assert main(["report", "paired", str(tmp_path / "run")]) == EXIT_ERROR
+    assert "the run has no episode yet" in capsys.readouterr().err
