@@ -39,6 +39,7 @@ class SceneLimits:
         max_polyline_length_m: [m] length of one polyline (polygons: their outline).
         max_map_length_m: [m] summed length of every polyline of the map.
         max_tracks: tracks (agents) of a scene.
+        max_signal_lanes: lanes with a signal state (a (T, S) table is made of them).
         max_steps: timestamps of a scene.
         max_abs_time_s: [s] |timestamp|.
         max_speed_mps: [m/s] speed of a valid track state.
@@ -53,6 +54,7 @@ class SceneLimits:
     max_polyline_length_m: float = 2e4
     max_map_length_m: float = 1e6
     max_tracks: int = 10_000
+    max_signal_lanes: int = 2_000
     max_steps: int = 10_000
     max_abs_time_s: float = 1e6
     max_speed_mps: float = 150.0
@@ -90,6 +92,9 @@ def check_limits(scenario: Scenario, limits: SceneLimits = DEFAULT_LIMITS) -> No
         raise SceneLimitError(f"{where}: timestamps_s[{i}] = {scenario.timestamps_s[i]:g} s beyond "
                               f"|t| <= {limits.max_abs_time_s:g} s (SceneLimits.max_abs_time_s)")
     _check_tracks(scenario, limits, where)
+    if scenario.signals.lane_ids.size > limits.max_signal_lanes:
+        raise SceneLimitError(f"{where}: {scenario.signals.lane_ids.size} signal lanes, beyond the limit of "
+                              f"{limits.max_signal_lanes} (SceneLimits.max_signal_lanes)")
     features = [(f"{kind} {feature.id}", name, xyz) for kind in scenario.road_map.FEATURE_KINDS
                 for feature in getattr(scenario.road_map, kind + "s")
                 for name, xyz in (_points_of(feature),) if xyz is not None]

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from scenarios import tfrecord
-from scenarios.limits import DEFAULT_LIMITS, SceneLimits, check_counts, check_limits
+from scenarios.limits import DEFAULT_LIMITS, SceneLimitError, SceneLimits, check_counts, check_limits
 from scenarios.model import (
     BoundarySegment,
     Crosswalk,
@@ -567,7 +567,7 @@ def _lane_state(buf: bytes, pos: int, end: int) -> tuple[int, int, tuple[float, 
     return lane, state, stop
 
 
-def _signals(buf: bytes, fs: list[Field], num_steps: int) -> TrafficSignals:
+def _signals(buf: bytes, fs: list[Field], num_steps: int, limits: SceneLimits | None = None) -> TrafficSignals:
     if not fs:
         return TrafficSignals.empty(num_steps)
     if len(fs) > num_steps:
@@ -586,6 +586,9 @@ def _signals(buf: bytes, fs: list[Field], num_steps: int) -> TrafficSignals:
                 columns[lane] = len(columns)
                 stop_points.append(stop)
             entries.append((step, columns[lane], state))
+    if limits is not None and len(columns) > limits.max_signal_lanes:  # before the (T, S) tables are made
+        raise SceneLimitError(f"{len(columns)} signal lanes, beyond the limit of {limits.max_signal_lanes} "
+                              "(SceneLimits.max_signal_lanes)")
     state_array = np.zeros((num_steps, len(columns)), np.int64)  # the model checks the range
     reported = np.zeros((num_steps, len(columns)), bool)
     for step, column, state in entries:
@@ -666,7 +669,7 @@ def decode_scenario(data: bytes, limits: SceneLimits | None = DEFAULT_LIMITS) ->
             tracks=tracks,
             sdc_index=_int(top[6][-1], "Scenario", "sdc_track_index") if 6 in top else -1,
             road_map=road_map,
-            signals=_signals(data, top.get(7, []), num_steps),
+            signals=_signals(data, top.get(7, []), num_steps, limits),
             tracks_to_predict=prediction_array[:, 0],
             prediction_difficulty=prediction_array[:, 1],
             objects_of_interest=np.asarray(

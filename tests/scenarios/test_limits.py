@@ -84,3 +84,12 @@ def test_convert_checks_the_limits_before_netconvert(tmp_path) -> None:
     with pytest.raises(SceneLimitError, match="lane 2"):
         convert_scenario(_with_lane_point(1.2e7), tmp_path / "net", use_cache=False)
     assert not (tmp_path / "net").exists()
+
+
+def test_too_many_signal_lanes_are_refused_before_their_table_is_made() -> None:
+    scene = tiny_scenario()
+    n = DEFAULT_LIMITS.max_signal_lanes + 1
+    signals = TrafficSignals(lane_ids=np.arange(n), state=np.full((scene.num_steps, n), 4, np.int8),
+                             reported=np.ones((scene.num_steps, n), bool), stop_point_m=np.zeros((n, 3)))
+    with pytest.raises(SceneLimitError, match=f"{n} signal lanes"):
+        decode_scenario(encode_scenario(scene.replace(signals=signals)))
