@@ -186,15 +186,15 @@ class LearnedRiskModel(RiskModel):
         Raises:
             ValueError: naming the checkpoint, the field that differs and both values.
         """
-        self._check_fov(query.fov_config, f"scenario {query.scenario_id!r}")
+        if query.fov_config is not None:
+            self.check_fov(query.fov_config, f"scenario {query.scenario_id!r}")
 
     def check_run_config(self, run_config: Any) -> None:
         """Refuse a run whose sensor (``RunConfig.fov``) is not the one the checkpoint was trained for."""
-        self._check_fov(run_config.fov, "the run's config")
+        self.check_fov(run_config.fov, "the run's config")
 
-    def _check_fov(self, fov: Any, where: str) -> None:
-        if fov is None:
-            return
+    def check_fov(self, fov: Any, where: str = "the run") -> None:
+        """``check_sensor`` for a ``FovConfig`` alone (a run checks it before its first episode)."""
         trained = self.features
         for field_name, got, want in (("num_rays", fov.num_rays, trained.num_rays),
                                       ("range_m", fov.range_m, trained.fov_range_m),
@@ -202,8 +202,7 @@ class LearnedRiskModel(RiskModel):
             if abs(float(got) - float(want)) > 1e-9:
                 raise ValueError(f"risk model {self.name or self.checkpoint_name} ({self.checkpoint or 'in memory'}): "
                                  f"trained for a sensor with FovConfig.{field_name} = {want}, the run's has {got} "
-                                 f"({where}); retrain with that sensor or run with the "
-                                 "trained one")
+                                 f"({where}); retrain with that sensor or run with the trained one")
 
     def anchor_risk(self, query: RiskQuery) -> tuple[np.ndarray, Any]:
         """Steps 1-2: (F, N) predicted anchor risk and the step's features (the sensor checked first)."""

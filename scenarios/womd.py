@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from scenarios import tfrecord
+from scenarios.limits import DEFAULT_LIMITS, SceneLimitError, SceneLimits, check_counts, check_limits
 from scenarios.model import (
     BoundarySegment,
     Crosswalk,
@@ -566,7 +567,7 @@ def _lane_state(buf: bytes, pos: int, end: int) -> tuple[int, int, tuple[float, 
     return lane, state, stop
 
 
-def _signals(buf: bytes, fs: list[Field], num_steps: int) -> TrafficSignals:
+def _signals(buf: bytes, fs: list[Field], num_steps: int, limits: SceneLimits | None = None) -> TrafficSignals:
     if not fs:
         return TrafficSignals.empty(num_steps)
     if len(fs) > num_steps:
@@ -585,6 +586,9 @@ def _signals(buf: bytes, fs: list[Field], num_steps: int) -> TrafficSignals:
                 columns[lane] = len(columns)
                 stop_points.append(stop)
             entries.append((step, columns[lane], state))
+    if limits is not None and len(columns) > limits.max_signal_lanes:  # before the (T, S) tables are made
+        raise SceneLimitError(f"{len(columns)} signal lanes, beyond the limit of {limits.max_signal_lanes} "
+                              "(SceneLimits.max_signal_lanes)")
     state_array = np.zeros((num_steps, len(columns)), np.int64)  # the model checks the range
     reported = np.zeros((num_steps, len(columns)), bool)
     for step, column, state in entries:
@@ -615,11 +619,15 @@ def _extension(buf: bytes, batch: _PointBatch, fs: list[Field]) -> tuple[list[Bu
     return occluders, metadata
 
 
-def decode_scenario(data: bytes) -> Scenario:
+def decode_scenario(data: bytes, limits: SceneLimits | None = DEFAULT_LIMITS) -> Scenario:
     """Serialized WOMD ``Scenario`` -> ``Scenario``.
+
+    Track and step counts are checked against ``limits`` before arrays of that size are made, and the
+    decoded scene against all of them (``scenarios.limits``; None: no limits).
 
     Raises:
         DecodeError: bytes that are not a Scenario, naming the field that is wrong.
+        SceneLimitError: a scene beyond ``limits``, naming the element and the field.
         ValueError: a Scenario whose content is invalid (from the model's checks).
     """
     if not isinstance(data, bytes):
@@ -631,6 +639,8 @@ def decode_scenario(data: bytes) -> Scenario:
             raise DecodeError("no scenario_id (field 5): not a WOMD Scenario record")
         scenario_id = _string(data, top[5][-1], "Scenario", "scenario_id")
         timestamps = _repeated_doubles(data, top.get(1, []), "Scenario", "timestamps_seconds")
+        if limits is not None:
+            check_counts(len(top.get(2, [])), len(timestamps), f"scenario {scenario_id!r}", limits)
         if top.get(2) and not timestamps:
             raise DecodeError("tracks without timestamps_seconds (field 1)")
         tracks = _decode_tracks(data, arr, top.get(2, []), len(timestamps))
@@ -652,14 +662,14 @@ def decode_scenario(data: bytes) -> Scenario:
                     values[g[0]] = _int(g, "RequiredPrediction", str(g[0]))
             predictions.append((values[1], values[2]))
         prediction_array = np.asarray(predictions, np.int64).reshape(-1, 2)
-        return Scenario(
+        scenario = Scenario(
             scenario_id=scenario_id,
             timestamps_s=np.asarray(timestamps, np.float64),
             current_index=_int(top[10][-1], "Scenario", "current_time_index") if 10 in top else 0,
             tracks=tracks,
             sdc_index=_int(top[6][-1], "Scenario", "sdc_track_index") if 6 in top else -1,
             road_map=road_map,
-            signals=_signals(data, top.get(7, []), num_steps),
+            signals=_signals(data, top.get(7, []), num_steps, limits),
             tracks_to_predict=prediction_array[:, 0],
             prediction_difficulty=prediction_array[:, 1],
             objects_of_interest=np.asarray(
@@ -670,6 +680,9 @@ def decode_scenario(data: bytes) -> Scenario:
         raise DecodeError("message ends inside a field: truncated or not a Scenario") from None
     except struct.error as error:
         raise DecodeError(f"message ends inside a field: {error}") from None
+    if limits is not None:
+        check_limits(scenario, limits)
+    return scenario
 
 
 def peek_scenario_id(data: bytes) -> str | None:
@@ -965,8 +978,9 @@ def iter_scenes_with_refs(paths: str | os.PathLike[str] | Iterable[str | os.Path
                 scenario = decode_scenario(record.data)
             except ValueError as error:
                 failure = tfrecord.RecordError(path, record.index, f"not a valid Scenario: {error}")
+                failure.__cause__ = error  # the typed error (DecodeError, SceneLimitError, ...)
                 if on_error == "raise":
-                    raise failure from None
+                    raise failure from error
                 report.skipped.append(failure)
                 continue
             yield SceneRef(str(path), record.index, record.offset, scenario.scenario_id), scenario

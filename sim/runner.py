@@ -10,7 +10,6 @@ interrupted run resumes without losing or duplicating a row.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import time
 import traceback
@@ -23,9 +22,10 @@ import numpy as np
 
 from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, config_hash, episode_key
+from scenarios.identity import scenario_hash  # a row's scene: one canonical hash, re-exported here
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
-from scenarios.womd import ReadReport, SceneRef, encode_scenario, iter_scenes_with_refs, load_scene
+from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
 from sim.closed_loop import ClosedLoopConfig
 from sim.executor import TaskFailure, run_tasks
 from sim.hidden_agents import HiddenAgentsConfig
@@ -84,6 +84,9 @@ class RunConfig:
                              "Planner.protocols names where it runs)")
         if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
             raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
+        negative = [seed for seed in self.seeds if seed < 0]
+        if negative:
+            raise ValueError(f"RunConfig.seeds: seeds must be >= 0, got {negative}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"RunConfig.seeds: repeated seed(s) in {self.seeds}")
         if len(self.seeds) > 1:
@@ -108,6 +111,8 @@ class RunConfig:
             data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
         if data["optimizer"].get("risk_cost") == "speed":  # the paper's C_risk: configs hash as before it existed
             del data["optimizer"]["risk_cost"]
+        if not data["closed_loop"].get("accept_rejected_networks", True):  # off: hashes as before it existed
+            del data["closed_loop"]["accept_rejected_networks"]
         return data
 
     @property
@@ -140,11 +145,6 @@ def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, An
         if cls is not None and name not in configs:
             configs[name] = cls()
     return tuple(sorted(configs.items()))
-
-
-def scenario_hash(scenario: Scenario) -> str:
-    """sha256 (16 hex digits) of the scenario's WOMD encoding: a row's scene, exactly."""
-    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
@@ -274,6 +274,48 @@ def _failure_row(task: EpisodeTask, failure: TaskFailure) -> dict[str, Any]:
     return row
 
 
+class PreflightError(ValueError):
+    """What a run refuses before its first episode: a method, checkpoint, sensor, worker count or output."""
+
+
+def _check_writable(out_dir: Path) -> None:
+    """``out_dir`` (or its nearest existing ancestor, where it will be made) takes a file; nothing is left."""
+    import tempfile
+
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PreflightError(f"output {out_dir}: exists and is not a directory")
+    probe_dir = out_dir
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise PreflightError(f"output {out_dir}: {probe_dir} is not a directory")
+    try:
+        with tempfile.NamedTemporaryFile(dir=probe_dir, prefix=".riskmap-probe-"):
+            pass
+    except OSError as error:
+        raise PreflightError(f"output {out_dir}: cannot write in {probe_dir} ({error.strerror or error})") from None
+
+
+def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
+    """Everything a run can check before its first episode; raises ``PreflightError`` naming what is wrong.
+
+    Checks: ``workers`` >= 1; every method builds with its config, loads its checkpoints (a missing or
+    corrupt file is named) and accepts the run's config (``Planner.check_run_config``); ``out_dir`` is writable.
+    Seeds (>= 0) and the other config fields are checked by ``RunConfig`` itself.
+    """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise PreflightError(f"workers must be an integer >= 1, got {workers!r}")
+    for method in config.methods:
+        try:
+            planner = make_planner(method, config.optimizer, config.method_config(method))
+            planner.check_run_config(config)
+        except KeyError as error:
+            raise PreflightError(error.args[0] if error.args else str(error)) from None
+        except ValueError as error:
+            raise PreflightError(f"method {method}: {error}") from None
+    _check_writable(Path(out_dir))
+
+
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
         report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False,
         workers: int = 1) -> Any:
@@ -285,10 +327,7 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     """
     import results
 
-    for method in config.methods:
-        # unknown method names, and a config a method cannot take (a sensor its model was not trained for),
-        # fail before any work
-        make_planner(method, config.optimizer, config.method_config(method)).check_run_config(config)
+    preflight(config, out_dir, workers)  # methods, checkpoints, sensor, workers, output: before any work
     report = report if report is not None else ReadReport()
     refs: list[SceneRef] = []
     hashes: dict[str, str] = {}
@@ -297,13 +336,30 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
         hashes[scenario.scenario_id] = scenario_hash(scenario)
         if workers <= 1:
             _SCENES[ref] = scenario  # in-process episodes need not read it again
+    if not refs:  # nothing to run: no run directory either
+        raise ValueError(f"no readable scene in {' '.join(map(str, scene_paths))}"
+                         + (f" ({report.summary()})" if report.skipped else ""))
     counts = Counter(ref.scenario_id for ref in refs)
     duplicates = sorted(sid for sid, count in counts.items() if count > 1)
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
     manifest = RunManifest.create(config.to_dict(), hashes, config.seeds)
-    store.open(manifest)  # rows carry this process's code version, also when resuming an older run
+    store.open(manifest)  # locks the directory; rows carry this process's code version, also when resuming
+    try:
+        _run_tasks(store, manifest, refs, hashes, config, retry_failed, workers, progress, out_dir)
+    finally:
+        store.close()
+        for ref in refs:
+            _SCENES.pop(ref, None)
+    return results.load(out_dir)
+
+
+def _run_tasks(store: ResultStore, manifest: RunManifest, refs: list[SceneRef], hashes: dict[str, str],
+               config: RunConfig, retry_failed: bool, workers: int, progress: bool, out_dir: str | Path) -> None:
+    """Every episode of ``refs`` not yet in ``store`` (``run``'s body, under the run lock)."""
+    import results
+
     done = store.completed_keys()
     if retry_failed and done:
         previous = results.load(out_dir)
@@ -331,12 +387,7 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     isolated = {key for key, task in todo.items() if get_protocol(task.protocol).isolated}
     groups = [(todo, False)] if workers > 1 else [({k: t for k, t in todo.items() if k not in isolated}, False),
                                                  ({k: t for k, t in todo.items() if k in isolated}, True)]
-    try:
-        for group, isolate in groups:
-            if group:
-                run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
-                          on_result=write, postfix=postfix, preload=("sim.runner",), keep=False, isolate=isolate)
-    finally:
-        for ref in refs:
-            _SCENES.pop(ref, None)
-    return results.load(out_dir)
+    for group, isolate in groups:
+        if group:
+            run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
+                      on_result=write, postfix=postfix, preload=("sim.runner",), keep=False, isolate=isolate)

@@ -407,8 +407,9 @@ class Planner(ABC):
         return self.optimizer.config.dt_s * np.arange(1, self.horizon_steps + 1)
 
     def check_run_config(self, run_config: Any) -> None:
-        """Raise ValueError when this method cannot run under ``run_config`` (``sim.runner.RunConfig``);
-        a sweep asks every method at every point before any episode runs. Default: its risk model's check."""
+        """Raise ValueError (naming the file or field) when this method cannot run under ``run_config``
+        (``sim.runner.RunConfig``); ``riskmap run`` and every sweep point ask it before any episode runs.
+        Default: its risk model's check (a learned model's sensor); a method that loads more overrides it."""
         self.risk_model.check_run_config(run_config)
 
     def reset(self) -> None:
