@@ -8,6 +8,12 @@ the finite TTCs at or below ``ttc_cap_s`` (default ``DEFAULT_TTC_CAP_S``), repor
 pairs that had one (``ttc_pair_fraction``); the cap-substituted mean is ``ttc_avg_capped_s``. Tables
 state the cap and the rule for episodes without a finite TTC.
 
+At fault (DESIGN.md section 6, nuPlan's collision-type rule, ``at_fault_pairs``): the all-agent columns
+keep the paper's meaning; beside them ``ttc_min_at_fault_s``, ``ttc_avg_at_fault_s``,
+``critical_moments_at_fault`` and ``collision_at_fault`` count a (step, agent) pair against the ego only
+when the ego moves and the agent is ahead of it or beside it (crossing its path), or stands still. A
+follower running into the ego from behind, and anything meeting a stopped ego, do not count.
+
 Episode metrics live in a registry (``METRICS``) keyed by name: ``register_metric`` refuses a
 duplicate name, ``metric`` raises ``KeyError`` listing the known names. ``compute_metrics`` evaluates
 many at once and shares the pairwise TTC between them. ``step_table`` gives per-step columns for the
@@ -27,7 +33,9 @@ from scenarios.geometry import box_corners
 
 DEFAULT_TTC_CAP_S = 100.0  # [s] cap applied to TTC before averaging (TTC_avg); state it in tables
 CRITICAL_TTC_S = 3.0  # [s] a step is a critical moment when min TTC over agents is below this (paper)
-AT_FAULT_MIN_CLOSING_MPS = 0.5  # [m/s] an ego closing slower than this is taken as standing
+STOPPED_SPEED_MPS = 5e-3  # [m/s] at or below this the ego / an agent is stopped (nuPlan's stopped_speed_threshold)
+BEHIND_ANGLE_RAD = np.deg2rad(150.0)  # [rad] an agent beyond this bearing from the ego's heading is behind it
+# (nuPlan's is_agent_behind, angle_tolerance 150 deg)
 AXIS_SPEED_EPS_MPS = 1e-9  # [m/s] relative speed along a box axis treated as exactly zero
 _PAIR_CHUNK = 16384  # pairs per chunk in the box-distance computation (bounds temporary memory)
 
@@ -271,9 +279,53 @@ class MetricContext:
         return (np.einsum("atd,td->at", offset, heading) >= 0).T  # (T, A)
 
     @cached_property
+    def at_fault(self) -> np.ndarray:
+        """(T, A) bool, a conflict of this pair would count against the ego (``at_fault_pairs``)."""
+        return at_fault_pairs(self.log, self.pairs.overlap)
+
+    @cached_property
+    def step_ttc_min_at_fault_s(self) -> np.ndarray:
+        """(T,) float64 [s], min raw TTC over the pairs that count against the ego (inf if none)."""
+        return np.where(self.at_fault, self.pairs.ttc_s, np.inf).min(axis=1, initial=np.inf)
+
+    @cached_property
     def step_ttc_min_ahead_s(self) -> np.ndarray:
         """(T,) float64 [s], min raw TTC over agents ahead of the ego (see ``ahead``)."""
         return np.where(self.ahead, self.pairs.ttc_s, np.inf).min(axis=1, initial=np.inf)
+
+
+def at_fault_pairs(log: EpisodeLog, overlap: np.ndarray | None = None) -> np.ndarray:
+    """(T, A) bool: nuPlan's rule for whether a conflict of the ego with agent a at step t is the ego's fault.
+
+    nuPlan (``nuplan.planning.metrics.utils.collision_utils.get_collision_type``) types a collision as
+    stopped-ego, stopped-track, active-rear, active-front or active-lateral, and its at-fault
+    collisions and TTC keep stopped-track, front and lateral ones. Here, per step and agent:
+
+    1. The ego is stopped (speed <= ``STOPPED_SPEED_MPS``): not at fault, whoever moves.
+    2. The agent is stopped: at fault (the ego drives into a standing obstacle), wherever it stands.
+    3. The agent is behind the ego (its centre beyond ``BEHIND_ANGLE_RAD`` of the ego's heading, seen
+       from the ego's centre; nuPlan measures from the rear axle): not at fault (it runs into the ego).
+    4. Otherwise (ahead or beside, crossing the ego's path): at fault.
+    5. While the two boxes overlap (``overlap`` (T, A) bool, where given), a pair keeps the verdict of
+       the step its contact began: a replayed follower that drives on through the ego does not turn
+       into an agent ahead of it.
+
+    Invalid agent steps are False.
+    """
+    ego_moving = np.linalg.norm(log.ego_vel_mps, axis=-1) > STOPPED_SPEED_MPS  # (T,)
+    agent_stopped = np.linalg.norm(log.agent_vel_mps, axis=-1).T <= STOPPED_SPEED_MPS  # (T, A)
+    offset = np.swapaxes(log.agent_xy_m, 0, 1) - log.ego_xy_m[:, None, :]  # (T, A, 2)
+    heading = np.stack([np.cos(log.ego_yaw_rad), np.sin(log.ego_yaw_rad)], axis=-1)  # (T, 2)
+    along = np.einsum("tad,td->ta", offset, heading)  # (T, A)
+    across = heading[:, None, 0] * offset[..., 1] - heading[:, None, 1] * offset[..., 0]  # (T, A)
+    behind = np.abs(np.arctan2(across, along)) > BEHIND_ANGLE_RAD  # (T, A)
+    fault = ego_moving[:, None] & (agent_stopped | ~behind) & log.agent_valid.T  # (T, A)
+    if overlap is not None and overlap.any():
+        steps = np.arange(fault.shape[0])[:, None]  # (T, 1)
+        began = overlap & ~np.vstack([np.zeros((1, overlap.shape[1]), bool), overlap[:-1]])  # (T, A)
+        source = np.maximum.accumulate(np.where(began | ~overlap, steps, 0), axis=0)  # (T, A) step of the verdict
+        fault = np.take_along_axis(fault, source, axis=0) & log.agent_valid.T
+    return fault
 
 
 MetricFn = Callable[[MetricContext], float]
@@ -461,24 +513,18 @@ def _collision(ctx: MetricContext) -> float:
 
 @register_metric("collision_at_fault", unit="bool", higher_is_better=False)
 def _collision_at_fault(ctx: MetricContext) -> float:
-    """1 if, at first contact with some agent, the ego was the one closing in (faster than the agent).
+    """1 if the ego's first contact with some agent counts against it (nuPlan's rule, ``at_fault_pairs``).
 
     Under log replay the other agents do not react: a logged follower drives into an ego that brakes
-    earlier than the logged driver did, a replayed crossing car into an ego that waits. Contacts where
-    the ego closed at under AT_FAULT_MIN_CLOSING_MPS, or slower than the agent, are not its fault.
+    earlier than the logged driver did, a replayed car into an ego that waits. Those are not its fault;
+    a moving ego touching an agent ahead, beside it, or standing still is.
     """
     overlap = ctx.pairs.overlap  # (T, A)
     if not overlap.any():
         return 0.0
-    log = ctx.log
     agent = np.flatnonzero(overlap.any(axis=0))  # (C,) agents ever touched
     step = np.argmax(overlap[:, agent], axis=0)  # (C,) first contact of each (replayed agents drive on through)
-    offset = log.agent_xy_m[agent, step] - log.ego_xy_m[step]  # (C, 2)
-    towards = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-9)  # (C, 2) ego -> agent
-    ego_closing = np.einsum("cd,cd->c", log.ego_vel_mps[step], towards)  # (C,) [m/s]
-    agent_closing = -np.einsum("cd,cd->c", log.agent_vel_mps[agent, step], towards)  # (C,) [m/s]
-    at_fault = (ego_closing > AT_FAULT_MIN_CLOSING_MPS) & (ego_closing >= agent_closing)
-    return float(at_fault.any())
+    return float(ctx.at_fault[step, agent].any())
 
 
 @register_metric("first_collision_s", unit="s", higher_is_better=None)
@@ -568,6 +614,26 @@ def _ttc_min_ahead_s(ctx: MetricContext) -> float:
     return float(ctx.step_ttc_min_ahead_s.min(initial=np.inf))
 
 
+@register_metric("ttc_min_at_fault_s", unit="s", higher_is_better=True)
+def _ttc_min_at_fault_s(ctx: MetricContext) -> float:
+    """``ttc_min_s`` over the (step, agent) pairs that count against the ego (``at_fault_pairs``)."""
+    return float(ctx.step_ttc_min_at_fault_s.min(initial=np.inf))
+
+
+@register_metric("ttc_avg_at_fault_s", unit="s", higher_is_better=True)
+def _ttc_avg_at_fault_s(ctx: MetricContext) -> float:
+    """``ttc_avg_s`` over the pairs that count against the ego: mean finite TTC <= ttc_cap_s (NaN if none)."""
+    ttc = ctx.pairs.ttc_s[ctx.at_fault]
+    ttc = ttc[ttc <= ctx.ttc_cap_s]
+    return float(ttc.mean()) if ttc.size else np.nan
+
+
+@register_metric("critical_moments_at_fault", unit="count", higher_is_better=False)
+def _critical_moments_at_fault(ctx: MetricContext) -> float:
+    """``critical_moments`` over the pairs that count against the ego: steps whose at-fault min TTC < 3 s."""
+    return float(np.count_nonzero(ctx.step_ttc_min_at_fault_s < CRITICAL_TTC_S))
+
+
 @register_metric("critical_moments_ahead", unit="count", higher_is_better=False)
 def _critical_moments_ahead(ctx: MetricContext) -> float:
     """``critical_moments`` over agents ahead of the ego only (see ``ttc_min_ahead_s``)."""
@@ -585,8 +651,9 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf,
 
     Columns: ``step``, ``t_s``, ``ego_x_m``, ``ego_y_m``, ``ego_yaw_rad``, ``ego_s_m``,
     ``ego_speed_mps``, ``ego_accel_mps2``, ``ego_jerk_mps3``, ``ttc_min_s`` (raw, inf allowed),
-    ``ttc_min_agent_id`` (-1 if no finite TTC), ``hidden_ttc_min_s``, ``min_distance_m``,
-    ``collision`` (any overlap), ``critical`` (ttc_min_s < 3 s), ``num_valid``, ``num_visible``,
+    ``ttc_min_agent_id`` (-1 if no finite TTC), ``ttc_min_at_fault_s`` (over the pairs that count against
+    the ego), ``hidden_ttc_min_s``, ``min_distance_m``,
+    ``collision`` (any overlap), ``critical`` (ttc_min_s < 3 s), ``critical_at_fault``, ``num_valid``, ``num_visible``,
     ``hidden_visible`` (any hidden agent perceived), ``risk_at_ego`` (time-indexed ground truth),
     ``risk_static_at_ego`` (static ground truth, NaN if not logged), ``planner_ok``,
     ``solve_time_ms``. Identity (scenario, method, protocol, seed) is left to the store.
@@ -612,10 +679,12 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf,
         "ego_jerk_mps3": log.jerk_mps3.copy(),
         "ttc_min_s": ttc_min.copy(),
         "ttc_min_agent_id": ttc_min_agent_id,
+        "ttc_min_at_fault_s": ctx.step_ttc_min_at_fault_s.copy(),
         "hidden_ttc_min_s": pairs.ttc_s[:, hidden].min(axis=1, initial=np.inf),
         "min_distance_m": pairs.distance_m.min(axis=1, initial=np.inf),
         "collision": pairs.overlap.any(axis=1),
         "critical": ttc_min < CRITICAL_TTC_S,
+        "critical_at_fault": ctx.step_ttc_min_at_fault_s < CRITICAL_TTC_S,
         "num_valid": log.agent_valid.sum(axis=0).astype(np.int64),
         "num_visible": log.agent_visible.sum(axis=0).astype(np.int64),
         "hidden_visible": log.agent_visible[hidden].any(axis=0),

@@ -483,3 +483,57 @@ def test_static_risk_score_reads_its_own_column() -> None:
     assert np.isnan(step_table(make_log())["risk_static_at_ego"]).all()
     with pytest.raises(ValueError, match="risk_static_at_ego: step 3"):
         make_log(risk_static_at_ego=np.where(np.arange(41) == 3, 1.5, 0.0))
+
+
+def _two_agent_log(ego_vx: float, agents_xy: np.ndarray, agents_vel: np.ndarray, agents_yaw: np.ndarray) -> EpisodeLog:
+    """An ego driving along +x at ``ego_vx`` and agents (A, T, 2) with constant velocities (A, 2)."""
+    t = np.arange(30) * 0.1
+    steps = len(t)
+    a = agents_xy.shape[0]
+    ego_xy = np.column_stack([ego_vx * t, np.zeros(steps)])
+    return EpisodeLog(
+        scenario_id="fault", method="noap", protocol="open_loop", seed=0, t_s=t,
+        ego_xy_m=ego_xy, ego_yaw_rad=np.zeros(steps), ego_vel_mps=np.tile([ego_vx, 0.0], (steps, 1)),
+        ego_s_m=ego_xy[:, 0], ego_length_m=4.0, ego_width_m=2.0, goal_s_m=50.0,
+        agent_ids=np.arange(1, a + 1), agent_xy_m=agents_xy,
+        agent_yaw_rad=np.repeat(agents_yaw[:, None], steps, axis=1),
+        agent_vel_mps=np.repeat(agents_vel[:, None, :], steps, axis=1), agent_length_m=np.full(a, 4.0),
+        agent_width_m=np.full(a, 2.0), agent_valid=np.ones((a, steps), bool), agent_visible=np.ones((a, steps), bool),
+        agent_hidden=np.zeros(a, bool), planner_ok=np.ones(steps, bool), solve_time_s=np.zeros(steps),
+        risk_at_ego=np.zeros(steps))
+
+
+AT_FAULT = ["ttc_min_s", "ttc_min_at_fault_s", "critical_moments", "critical_moments_at_fault", "ttc_avg_s",
+            "ttc_avg_at_fault_s", "collision", "collision_at_fault"]
+
+
+def test_at_fault_measures_keep_a_crossing_car_and_leave_out_a_fast_follower() -> None:
+    """nuPlan's rule: a moving ego against a car crossing ahead is at fault; a follower from behind is not."""
+    t = np.arange(30) * 0.1
+    # The ego drives at 5 m/s; a car crossing from the right reaches x = 10 m at t = 2 s (the ego too).
+    crossing = np.column_stack([np.full(30, 10.0), -10.0 + 5.0 * t])
+    m = compute_metrics(_two_agent_log(5.0, crossing[None], np.array([[0.0, 5.0]]), np.array([np.pi / 2])),
+                        names=AT_FAULT)
+    for name in ("ttc_min", "critical_moments", "ttc_avg"):  # the same pair, the same numbers
+        suffix = "_s" if name != "critical_moments" else ""
+        np.testing.assert_allclose(m[f"{name}_at_fault{suffix}"], m[f"{name}{suffix}"], err_msg=name)
+    assert m["critical_moments_at_fault"] > 0 and m["collision_at_fault"] == m["collision"] == 1.0
+    # A follower at 12 m/s closes on the 5 m/s ego from 20 m behind: every measure but the at-fault ones sees it.
+    follower = np.column_stack([-20.0 + 12.0 * t, np.zeros(30)])
+    m = compute_metrics(_two_agent_log(5.0, follower[None], np.array([[12.0, 0.0]]), np.zeros(1)), names=AT_FAULT)
+    assert m["collision"] == 1.0 and m["critical_moments"] > 0 and np.isfinite(m["ttc_min_s"])
+    assert m["collision_at_fault"] == 0.0 and m["critical_moments_at_fault"] == 0
+    assert m["ttc_min_at_fault_s"] == np.inf and np.isnan(m["ttc_avg_at_fault_s"])
+
+
+def test_at_fault_pairs_follow_nuplans_cases() -> None:
+    """Stopped ego: never; stopped agent: always (even behind); moving agent: unless behind (> 150 deg)."""
+    from results.metrics import at_fault_pairs
+
+    xy = np.array([[10.0, 0.0], [0.0, 5.0], [-10.0, 0.5], [-10.0, 0.0]])  # ahead, beside, behind, behind
+    vel = np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 0.0]])  # the last one stands
+    agents = np.repeat(xy[:, None, :], 30, axis=1)
+    moving = at_fault_pairs(_two_agent_log(1e-3, agents, vel, np.zeros(4)))  # the ego barely moves: stopped
+    assert not moving.any()
+    fault = at_fault_pairs(_two_agent_log(2.0, agents, vel, np.zeros(4)))[0]
+    np.testing.assert_array_equal(fault, [True, True, False, True])
