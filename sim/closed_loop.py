@@ -594,7 +594,8 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
                            boxes=boxes, vel_mps=moving, valid=np.ones(len(others), bool))
         state = EgoState(xy_m=ego_xy[i], yaw_rad=float(ego_yaw[i]), s_m=float(ego_s[i]),
                          speed_mps=float(states["speed_mps"][e]), length_m=ego_length, width_m=ego_width)
-        planner_input, seen = perceive(world, state, task, config.fov, planner.horizon_steps, DT_S)
+        planner_input, seen = perceive(world, state, task, config.fov, planner.horizon_steps, DT_S,
+                                       sees_all=planner.sees_all_agents)
         visible[rows, i] = seen.visible
         fov_distance[i] = seen.ray_distance_m
         # end conditions: a collision (SUMO's or box overlap), the goal, the time limit.

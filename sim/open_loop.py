@@ -157,7 +157,8 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
                            valid=tracks.valid[others, step])
         state = EgoState(xy_m=xy, yaw_rad=float(yaw), s_m=s_m, speed_mps=speed_mps,
                          length_m=float(ego_size[0]), width_m=float(ego_size[1]))
-        planner_input, seen = perceive(world, state, task, fov, planner.horizon_steps, dt_s)
+        planner_input, seen = perceive(world, state, task, fov, planner.horizon_steps, dt_s,
+                                       sees_all=planner.sees_all_agents)
         visible[:, i] = seen.visible
         if i == num_steps - 1:
             break

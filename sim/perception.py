@@ -5,7 +5,10 @@ SUMO's vehicles in the closed loop) and the ego as an ``EgoState`` on its ``EgoT
 casts the field-of-view rays from the ego's pose, decides which agents are visible (line of sight
 against the map's occluders and the other agents' boxes), predicts the visible ones under constant
 velocity, and packs it all into the frozen ``PlannerInput``. Hidden agents reach a planner only
-through its own reasoning (its risk model, phantoms, a predictor), never through their true tracks.
+through its own reasoning (its risk model, phantoms, a predictor), never through their true tracks;
+the one exception is the full-observability reference (``sim.methods.full_obs``), a planner that
+declares ``sees_all_agents``: it is handed every agent that exists now, seen or not (``sees_all``), with
+the same sensor reading and the same prediction, so it bounds what seeing through occluders could gain.
 """
 
 from __future__ import annotations
@@ -89,7 +92,7 @@ class EgoTask:
 
 
 def perceive(world: WorldState, ego: EgoState, task: EgoTask, fov: FovConfig, horizon_steps: int,
-             dt_s: float) -> tuple[PlannerInput, Visibility]:
+             dt_s: float, sees_all: bool = False) -> tuple[PlannerInput, Visibility]:
     """Observe -> visibility -> ``PlannerInput`` (risk not yet estimated), and the raw ``Visibility``.
 
     Args:
@@ -99,10 +102,13 @@ def perceive(world: WorldState, ego: EgoState, task: EgoTask, fov: FovConfig, ho
         fov: the sensor model (the same for every method).
         horizon_steps: K of the planner's horizon, for the constant-velocity prediction.
         dt_s: [s] horizon step.
+        sees_all: hand the planner every valid agent, seen or hidden (the full-observability
+            reference); the returned ``Visibility`` is the sensor's either way, so logs record what
+            the sensor saw.
     """
     seen = visibility_from_pose(ego.xy_m, float(ego.yaw_rad), world.boxes, world.valid,
                                 task.road_map.occluders, fov)
-    v = np.flatnonzero(seen.visible)
+    v = np.flatnonzero(world.valid if sees_all else seen.visible)
     boxes = world.boxes[v]
     visible = VisibleAgents(ids=world.agent_ids[v], xy_m=boxes[:, :2], yaw_rad=boxes[:, 2],
                             vel_mps=world.vel_mps[v], length_m=boxes[:, 3], width_m=boxes[:, 4])

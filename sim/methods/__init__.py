@@ -25,8 +25,8 @@ from sim.methods.base import (
     unregister_planner,
 )
 
-# modules of sim.methods: the paper's order, then the worst-case phantom and the diagnostic oracles
-BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom", "oracle")
+# modules of sim.methods: the paper's order, the worst-case phantom, the diagnostic oracles, the full-obs bound
+BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom", "oracle", "full_obs")
 
 PAPER_METHODS = ("noap", "o-risk", "srq-p", "opbp", "ours")  # the five methods of the paper's Table I
 

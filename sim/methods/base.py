@@ -371,12 +371,15 @@ class Planner(ABC):
             the runner records the one in use in the run manifest (``RunConfig.method_configs``).
         protocols: the canonical protocol names the method can run under (None: every protocol);
             ``RunConfig`` refuses any other pairing before work starts.
+        sees_all_agents: the protocols hand it every agent that exists, hidden ones included
+            (``sim.perception.perceive(sees_all=True)``); only the full-observability reference does.
     """
 
     name: str = ""
     risk_model_name: str = "none"
     config_class: type | None = None
     protocols: tuple[str, ...] | None = None
+    sees_all_agents: bool = False
 
     def __init__(self, optimizer_config: OptimizerConfig | None = None, config: Any = None) -> None:
         self.optimizer = SpeedOptimizer(optimizer_config or OptimizerConfig())

@@ -14,6 +14,7 @@ import pytest
 
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
+from sim.hidden_agents import HiddenAgentsConfig
 from sim.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
 from sim.open_loop import OpenLoopConfig, setup_ego
 from sim.optimizer import OptimizerConfig, SpeedProblem
@@ -29,6 +30,7 @@ ALLOWED_CHANGES = {
     "srq-p": {"speed_limit_mps"},  # the dynamic speed limit (hard bound)
     "wc-phantom": {"speed_limit_mps", "stop_s_m"},  # phantom speed limit and stop line
     "opbp": {"obstacle_s_m"},  # predicted occluded agents join the collision term, after the visible rows
+    "full-obs": set(),  # NOAP's problem from what it perceives: every agent (test_full_obs_differs_only_in_...)
 }
 RISK_FIELDS = {"risk_s_m", "risk_values"}
 STEPS = 12
@@ -41,16 +43,17 @@ def _methods(protocol: str | None = None) -> list[str]:
             and (protocol is None or cls.protocols is None or protocol in cls.protocols)]
 
 
-def _scene() -> Scenario:
-    """The hidden-crossing junction with a visible car ahead of the ego, so the collision term is used."""
+def _scene(crosser: bool = False) -> Scenario:
+    """The hidden-crossing junction with a visible car ahead of the ego, so the collision term is used; with
+    ``crosser``, also a car driving north on the crossing lane behind the building (hidden at first)."""
     scene = _junction((BUILDING,))
-    lead = _track(25.0, 0.0, 5.0, 0.0)
+    added = [_track(25.0, 0.0, 5.0, 0.0), *([_track(40.0, -40.0, 0.0, 6.0)] if crosser else [])]
     tracks = scene.tracks
-    stack = {name: np.concatenate([getattr(tracks, name), value[None]])
-             for name, value in (("xy_m", lead["xy"]), ("yaw_rad", lead["yaw"]), ("vel_mps", lead["vel"]))}
-    more = {name: np.concatenate([getattr(tracks, name), getattr(tracks, name)[:1]])
+    stack = {name: np.concatenate([getattr(tracks, name), np.stack([a[key] for a in added])])
+             for name, key in (("xy_m", "xy"), ("yaw_rad", "yaw"), ("vel_mps", "vel"))}
+    more = {name: np.concatenate([getattr(tracks, name), np.repeat(getattr(tracks, name)[:1], len(added), axis=0)])
             for name in ("z_m", "length_m", "width_m", "height_m", "valid", "object_type")}
-    tracks = dataclasses.replace(tracks, ids=np.arange(tracks.num_agents + 1), **stack, **more)
+    tracks = dataclasses.replace(tracks, ids=np.arange(tracks.num_agents + len(added)), **stack, **more)
     return dataclasses.replace(scene, tracks=tracks)
 
 
@@ -136,3 +139,31 @@ def test_every_method_hands_the_optimizer_noaps_problem_plus_only_its_own_term()
                                               err_msg=f"{method}: the visible agents' rows")
             if "speed_limit_mps" in allowed:  # a limit may only tighten NOAP's
                 assert np.all(np.asarray(problem.speed_limit_mps) <= noap_problem.speed_limit_mps + 1e-12), method
+
+
+@pytest.mark.parametrize("protocol", sorted(PROTOCOLS) or ["open_loop"])
+def test_full_obs_differs_from_noap_only_in_what_it_perceives(protocol: str) -> None:
+    """The bound perceives every agent (the hidden crosser too) through the same sensor; NOAP only the seen ones.
+
+    Given the same ``PlannerInput`` it hands the optimizer NOAP's problem (the test above); here, under each
+    protocol, its inputs hold every agent of the world, a superset of what the sensor saw. The scene has a car
+    crossing behind the building; the closed loop may not place it on this tiny map, so a rule-generated
+    hidden agent is inserted there as well: some agent exists while the sensor does not see it.
+    """
+    config = _config(get_protocol(protocol).name)
+    if config.protocols[0] != "open_loop":
+        config = dataclasses.replace(config, hidden=HiddenAgentsConfig(generator="rule"))
+    scene = _scene(crosser=True)
+    perceived = {}
+    for method in ("noap", "full-obs"):
+        inspected = Inspected(make_planner(method, config.optimizer))
+        log, *_ = get_protocol(protocol).run(scene, inspected.planner, 0, config)
+        perceived[method] = inspected.inputs
+        sensed = [set(log.agent_ids[log.agent_visible[:, i]].tolist()) for i in range(len(inspected.inputs))]
+        existing = [set(log.agent_ids[log.agent_valid[:, i]].tolist()) for i in range(len(inspected.inputs))]
+        got = [set(i.visible.ids.tolist()) for i in inspected.inputs]
+        assert got == (existing if method == "full-obs" else sensed), method
+        assert all(i.fov.config == config.fov for i in inspected.inputs), method
+        assert any(e - v for e, v in zip(existing, sensed, strict=True)), "some agent must exist while unseen"
+    pairs = zip(perceived["noap"], perceived["full-obs"], strict=False)
+    assert any(set(a.visible.ids.tolist()) < set(b.visible.ids.tolist()) for a, b in pairs)
