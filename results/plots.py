@@ -98,7 +98,8 @@ def episode_figure(logs: Sequence[EpisodeLog], out_path: str | os.PathLike[str],
 def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "") -> Path:
     """``results.tables.paired_differences`` as a forest plot: one panel per metric, one row per pair.
 
-    Each row is the mean per-scene difference (method - baseline) with its 95 % bootstrap CI; the panel
+    Each row (one per protocol and pair) is the mean per-scene difference (method - baseline) with its
+    95 % bootstrap CI; the panel
     title says which direction is better (from the metric registry) and the dashed line is no change.
     """
     import matplotlib
@@ -110,14 +111,16 @@ def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "")
     from scenarios.render import save_figure
 
     metrics = list(dict.fromkeys(table["metric"]))
-    pairs = list(dict.fromkeys(zip(table["method"], table["baseline"], strict=True)))
+    if "protocol" not in table:
+        table = table.assign(protocol="open_loop")
+    pairs = list(dict.fromkeys(zip(table["protocol"], table["method"], table["baseline"], strict=True)))
     columns = min(4, max(len(metrics), 1))
     rows = -(-len(metrics) // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 0.45 * len(pairs) * rows + 1.2 * rows),
                              squeeze=False)
     y = np.arange(len(pairs))
     for ax, name in zip(axes.ravel(), metrics, strict=False):
-        part = table[table["metric"] == name].set_index(["method", "baseline"]).reindex(pairs)
+        part = table[table["metric"] == name].set_index(["protocol", "method", "baseline"]).reindex(pairs)
         mean = part["mean_diff"].to_numpy(np.float64)
         low, high = part["ci_low"].to_numpy(np.float64), part["ci_high"].to_numpy(np.float64)
         better = METRICS[name].higher_is_better if name in METRICS else None
@@ -128,7 +131,7 @@ def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "")
             ax.errorbar(mean[row], y[row], xerr=[[mean[row] - low[row]], [high[row] - mean[row]]], fmt="o",
                         color=str(colours[row]), capsize=3, ms=4)
         ax.axvline(0.0, color="black", lw=0.8, ls="--")
-        ax.set_yticks(y, [f"{m} - {b}" for m, b in pairs], fontsize=7)
+        ax.set_yticks(y, [f"{m} - {b} ({str(p).removesuffix('_loop')})" for p, m, b in pairs], fontsize=7)
         ax.invert_yaxis()
         arrow = {True: "higher is better", False: "lower is better"}.get(better, "")
         ax.set_title(f"{name}\n{arrow}", fontsize=8)

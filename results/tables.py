@@ -14,6 +14,9 @@ stated where the table is printed (``format_table_one``):
   averaged in at the cap; the share of pairs that had one is ``ttc_pair_fraction``. The
   cap-substituted mean stays as ``ttc_avg_capped_s``.
 - Risk Score: the time-indexed ground truth (``risk_score``); the static field's is ``risk_score_static``.
+- At fault (``AT_FAULT_COLUMNS``, beside the paper's all-agent columns): TTC_min, TTC_avg and Critical
+  Moments over the (step, agent) pairs nuPlan's rule counts against the ego (``results.metrics.at_fault_pairs``);
+  the same cap rules; collisions are counted both ways.
 
 Failed episodes are counted, not averaged. Only numpy (and pandas, imported where a table is built).
 """
@@ -35,7 +38,11 @@ PAPER_TABLE_I: dict[str, dict[str, float]] = {
 TABLE_I_COLUMNS = ("ttc_min_s", "ttc_avg_s", "risk_score", "critical_moments")
 TABLE_I_HEADERS = {"ttc_min_s": "TTC_min [s]", "ttc_avg_s": "TTC_avg [s]", "risk_score": "Risk Score",
                    "critical_moments": "Critical Moments"}
-CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "hidden_ttc_min_s", "ttc_avg_capped_s")
+AT_FAULT_COLUMNS = ("ttc_min_at_fault_s", "ttc_avg_at_fault_s", "critical_moments_at_fault")
+"""Table I's at-fault columns (nuPlan's rule), each beside the all-agent column of the same measure."""
+AT_FAULT_HEADERS = {"ttc_min_at_fault_s": "TTC_min at fault [s]", "ttc_avg_at_fault_s": "TTC_avg at fault [s]",
+                    "critical_moments_at_fault": "Crit. Moments at fault"}
+CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "ttc_min_at_fault_s", "hidden_ttc_min_s", "ttc_avg_capped_s")
 """Episode columns in which the cap replaces a TTC above it (inf included) before any averaging."""
 SECONDARY_COLUMNS = ("ttc_min_finite_s", "ttc_pair_fraction", "ttc_avg_capped_s", "ttc_avg_conflict_s",
                      "risk_score_static", "ttc_min_ahead_s", "critical_moments_ahead")
@@ -117,9 +124,12 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
     Rows are sorted by protocol, then method (rows without a protocol column count as ``open_loop``).
     Columns per row: ``protocol``, ``method``, ``episodes``, ``failed``, ``scenes``; per headline metric its mean,
     ``<metric>_ci_low`` / ``_ci_high``, ``paper_<metric>`` and ``<metric>_scenes`` (scenes with a
-    value); ``ttc_min_none`` / ``ttc_min_capped`` (episodes without a finite TTC_min / entering at
+    value), the same for each of ``AT_FAULT_COLUMNS`` (without a paper value); ``ttc_min_none`` /
+    ``ttc_min_capped`` (episodes without a finite TTC_min / entering at
     the cap), ``ttc_avg_none`` (episodes without a finite TTC at or below the cap); the
-    ``SECONDARY_COLUMNS``; and the counts ``collision``, ``collision_at_fault``, ``planner_failures``.
+    ``SECONDARY_COLUMNS``; the counts ``collision``, ``collision_at_fault``, ``planner_failures``; and,
+    where the protocol has both references, ``gap_share_<metric>`` (with ``_ci_low`` / ``_ci_high``) for
+    each of ``GAP_COLUMNS``: the method's share of the NOAP-to-full-obs gap (``gap_closed``).
     Rows of older runs are read through ``upgrade_legacy_columns``.
     """
     import pandas as pd
@@ -145,6 +155,12 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[f"{column}_scenes"] = int(values.size)
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
+        for column in AT_FAULT_COLUMNS:
+            values = scene_means(ok, column, cap).to_numpy(np.float64)
+            values = values[np.isfinite(values)]
+            row[column] = float(np.mean(values)) if values.size else np.nan
+            row[f"{column}_scenes"] = int(values.size)
+            row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
         raw_min = ok["ttc_min_s"].to_numpy(np.float64) if "ttc_min_s" in ok else np.zeros(0)
         row["ttc_min_none"] = int(np.count_nonzero(np.isposinf(raw_min)))
         row["ttc_min_capped"] = int(np.count_nonzero(raw_min > cap))
@@ -157,7 +173,13 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             if column in ok:
                 row[column] = float(ok[column].astype(float).sum())
         rows.append(row)
-    return pd.DataFrame(rows)
+    table = pd.DataFrame(rows)
+    shares = gap_closed(episodes, cap)
+    for _, r in shares.iterrows():  # each method's share of the NOAP -> full-obs gap, beside its own row
+        at = (table["protocol"] == r["protocol"]) & (table["method"] == r["method"])
+        for suffix, key in (("", "share"), ("_ci_low", "share_ci_low"), ("_ci_high", "share_ci_high")):
+            table.loc[at, f"gap_share_{r['metric']}{suffix}"] = r[key]
+    return table
 
 
 def _short_protocol(protocol: Any) -> str:
@@ -195,7 +217,39 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
         protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
         lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
                      + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
+    lines.append("")
+    blank = f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
+    lines.append(blank + " ".join(f"{AT_FAULT_HEADERS[c]:>27}" for c in AT_FAULT_COLUMNS))
+    lines.append(f"{'':<8} {'':<{w}} {'':>4} {'':>4} " + " ".join(f"{'ours [95% CI]':>27}" for _ in AT_FAULT_COLUMNS))
+    for _, row in table.iterrows():
+        if not all(c in row for c in AT_FAULT_COLUMNS):
+            continue
+        cells = [f"{row[c]:6.2f} [{row[f'{c}_ci_low']:5.2f},{row[f'{c}_ci_high']:6.2f}]" for c in AT_FAULT_COLUMNS]
+        protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
+        lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
+                     + " ".join(f"{x:>27}" for x in cells))
+    share_columns = [c for c in GAP_COLUMNS if f"gap_share_{c}" in table]
+    if share_columns:
+        lines.append("")
+        lines.append(f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
+                     + " ".join(f"{'gap share ' + c:>27}" for c in share_columns))
+        for _, row in table.iterrows():
+            if not np.isfinite(row.get(f"gap_share_{share_columns[0]}", np.nan)):
+                continue
+            cells = [f"{row[f'gap_share_{c}']:6.2f} [{row[f'gap_share_{c}_ci_low']:5.2f},"
+                     f"{row[f'gap_share_{c}_ci_high']:6.2f}]" for c in share_columns]
+            protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
+            lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
+                         + " ".join(f"{x:>27}" for x in cells))
+        lines.append(f"Gap share: a method's share of the {GAP_BASELINE} -> {GAP_BOUND} gap (0 = {GAP_BASELINE}, "
+                     f"1 = {GAP_BOUND}, the full-observability bound), mean(method - {GAP_BASELINE}) / "
+                     f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished; 95% CI: paired bootstrap "
+                     "over scenes (riskmap report paired prints the gap itself).")
     cap = f"{ttc_cap_s:g} s"
+    lines.append("Columns: TTC_min, TTC_avg, Risk Score and Critical Moments (first block) count every agent, as the "
+                 "paper's do; the at-fault block (second) and collisions in brackets count only what nuPlan's rule "
+                 "puts on the ego: a moving ego against an agent ahead of it, beside it (crossing its path) or "
+                 "stopped; not a follower running into it from behind, nor anything while the ego stands still.")
     lines.append("Means over scenes (seeds of a scene averaged first), 95% CI: percentile bootstrap over scenes; "
                  "paper: WOMD, 100 validation scenes, open loop (its numbers stand beside both protocols' rows).")
     ok = table["episodes"] - table["failed"]
@@ -221,17 +275,28 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
     return "\n".join(lines)
 
 
-PAIRED_COLUMNS = ("ttc_min_s", "critical_moments", "risk_score", "ttc_avg_s", "ttc_min_ahead_s",
-                  "critical_moments_ahead", "hidden_ttc_min_s", "progress_m")
+PAIRED_COLUMNS = ("ttc_min_s", "critical_moments", "risk_score", "ttc_avg_s", "ttc_min_at_fault_s",
+                  "critical_moments_at_fault", "ttc_avg_at_fault_s", "collision_at_fault", "hidden_ttc_min_s",
+                  "progress_m")
 
 
-def hidden_critical_scenes(episodes: Any, method: str, threshold_s: float = 3.0) -> list[str]:
+def _protocols(episodes: Any) -> Any:
+    """The rows with a ``protocol`` column (rows of runs that have none count as ``open_loop``)."""
+    return episodes if "protocol" in episodes else episodes.assign(protocol="open_loop")
+
+
+def hidden_critical_scenes(episodes: Any, method: str, threshold_s: float = 3.0,
+                           protocol: str | None = None) -> list[str]:
     """Scenario ids where ``method`` came within ``threshold_s`` of TTC to a hidden agent (any seed).
 
     The scenes where occlusion mattered to that method (default: the paper's critical-moment 3 s), the
-    regime an occlusion-aware planner is meant to improve. Failed episodes are left out.
+    regime an occlusion-aware planner is meant to improve. Failed episodes are left out. ``protocol``
+    keeps that protocol's rows only (None: every row).
     """
+    episodes = _protocols(episodes)
     ok = episodes[(episodes["status"] == "ok") & (episodes["method"] == method)]
+    if protocol is not None:
+        ok = ok[ok["protocol"] == protocol]
     if "hidden_ttc_min_s" not in ok:
         return []
     hit = ok[ok["hidden_ttc_min_s"].to_numpy(np.float64) < threshold_s]
@@ -240,45 +305,142 @@ def hidden_critical_scenes(episodes: Any, method: str, threshold_s: float = 3.0)
 
 def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: float,
                        columns: tuple[str, ...] = PAIRED_COLUMNS) -> Any:
-    """Per-scene paired differences ``method - baseline`` of each column, with a 95 % bootstrap CI.
+    """Per-scene paired differences ``method - baseline`` of each column, with a 95 % bootstrap CI, per protocol.
 
-    Per scene, each method's seeds are averaged first (``scene_means``, the cap rule of Table I); only
-    scenes where both methods have a value enter. Columns per row: ``method``, ``baseline``, ``metric``,
-    ``scenes``, ``mean_diff``, ``ci_low``, ``ci_high``, ``median_diff``, ``higher`` / ``equal`` /
-    ``lower`` (scenes where the method's value is above / equal to (within 1e-9) / below the
-    baseline's). Failed episodes are left out. Unknown methods raise ValueError.
+    A scene is paired with itself under the same protocol only: a run holding both protocols is
+    reported protocol by protocol (an open-loop row is never averaged with a closed-loop one). Per
+    scene, each method's seeds are averaged first (``scene_means``, the cap rule of Table I); only
+    scenes where both methods have a value enter. Columns per row: ``protocol``, ``method``,
+    ``baseline``, ``metric``, ``scenes``, ``mean_diff``, ``ci_low``, ``ci_high``, ``median_diff``,
+    ``higher`` / ``equal`` / ``lower`` (scenes where the method's value is above / equal to (within
+    1e-9) / below the baseline's). Failed episodes are left out. A pair is reported under every protocol
+    where both methods finished episodes; a method with no finished episode under any protocol raises
+    ValueError.
     """
     import pandas as pd
 
-    episodes = upgrade_legacy_columns(episodes)
+    episodes = _protocols(upgrade_legacy_columns(episodes))
     ok = episodes[episodes["status"] == "ok"]
     known = set(ok["method"])
-    rows = []
     for method, baseline in pairs:
         for name in (method, baseline):
             if name not in known:
                 raise ValueError(f"paired_differences: no finished episode of method {name!r}; known: {sorted(known)}")
+    rows = []
+    for protocol, part in ok.groupby("protocol", sort=True):
+        here = set(part["method"])
+        for method, baseline in pairs:
+            if method not in here or baseline not in here:
+                continue
+            for column in columns:
+                a = scene_means(part[part["method"] == method], column, ttc_cap_s)
+                b = scene_means(part[part["method"] == baseline], column, ttc_cap_s)
+                both = pd.concat([a, b], axis=1, keys=["a", "b"]).dropna()
+                diff = (both["a"] - both["b"]).to_numpy(np.float64)
+                low, high = bootstrap_ci(diff)
+                rows.append({"protocol": protocol, "method": method, "baseline": baseline, "metric": column,
+                             "scenes": int(diff.size), "mean_diff": float(diff.mean()) if diff.size else np.nan,
+                             "ci_low": low, "ci_high": high,
+                             "median_diff": float(np.median(diff)) if diff.size else np.nan,
+                             "higher": int(np.sum(diff > 1e-9)), "equal": int(np.sum(np.abs(diff) <= 1e-9)),
+                             "lower": int(np.sum(diff < -1e-9))})
+    return pd.DataFrame(rows, columns=["protocol", "method", "baseline", "metric", "scenes", "mean_diff", "ci_low",
+                                       "ci_high", "median_diff", "higher", "equal", "lower"])
+
+
+GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
+"""The two reference rows of every table: NOAP ignores occlusion, full-obs sees every agent (DESIGN.md 5)."""
+GAP_COLUMNS = ("ttc_min_s", "ttc_min_at_fault_s", "critical_moments_at_fault")
+"""The measures whose NOAP-to-full-obs gap a method's share is reported of."""
+
+
+def paired_ratio_ci(numerator: np.ndarray, denominator: np.ndarray, level: float = 0.95, resamples: int = 2000,
+                    seed: int = 0) -> tuple[float, float, float]:
+    """mean(numerator) / mean(denominator) of paired per-scene values, with a percentile bootstrap CI.
+
+    Scenes are resampled jointly (the same draws for both, as ``bootstrap_ci`` draws them), so the
+    interval keeps the pairing. A resample whose denominator is 0 gives no ratio and is dropped.
+    Fewer than two scenes, or a zero denominator, give NaN.
+    """
+    numerator, denominator = np.asarray(numerator, np.float64), np.asarray(denominator, np.float64)
+    keep = np.isfinite(numerator) & np.isfinite(denominator)
+    numerator, denominator = numerator[keep], denominator[keep]
+    n = numerator.size
+    if n < 2 or denominator.mean() == 0:
+        return (np.nan, np.nan, np.nan)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, n, (resamples, n))  # (resamples, n)
+    num, den = numerator[draws].mean(axis=1), denominator[draws].mean(axis=1)  # (resamples,) each
+    ratios = num[den != 0] / den[den != 0]
+    tail = (1 - level) / 2
+    return (float(numerator.mean() / denominator.mean()), float(np.quantile(ratios, tail)),
+            float(np.quantile(ratios, 1 - tail)))
+
+
+def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bound: str = GAP_BOUND,
+               columns: tuple[str, ...] = GAP_COLUMNS) -> Any:
+    """Per protocol, method and measure: the share of the ``baseline``-to-``bound`` gap the method closes.
+
+    On the scenes where the method, the baseline and the bound all have a value (seeds averaged per
+    scene, the cap rule of Table I), share = mean(method - baseline) / mean(bound - baseline): 0 is
+    the baseline, 1 the bound. Its 95 % CI is a paired percentile bootstrap over scenes
+    (``paired_ratio_ci``). ``gap`` (with ``gap_ci_low`` / ``gap_ci_high``) is mean(bound - baseline):
+    where its CI holds zero the share means little. Protocols without both references give no rows;
+    the references' own rows (0 and 1) are left out.
+    """
+    import pandas as pd
+
+    episodes = _protocols(upgrade_legacy_columns(episodes))
+    ok = episodes[episodes["status"] == "ok"]
+    rows = []
+    for protocol, part in ok.groupby("protocol", sort=True):
+        methods = [m for m in dict.fromkeys(part["method"]) if m not in (baseline, bound)]
+        if baseline not in set(part["method"]) or bound not in set(part["method"]):
+            continue
         for column in columns:
-            a = scene_means(ok[ok["method"] == method], column, ttc_cap_s)
-            b = scene_means(ok[ok["method"] == baseline], column, ttc_cap_s)
-            both = pd.concat([a, b], axis=1, keys=["a", "b"]).dropna()
-            diff = (both["a"] - both["b"]).to_numpy(np.float64)
-            low, high = bootstrap_ci(diff)
-            rows.append({"method": method, "baseline": baseline, "metric": column, "scenes": int(diff.size),
-                         "mean_diff": float(diff.mean()) if diff.size else np.nan, "ci_low": low, "ci_high": high,
-                         "median_diff": float(np.median(diff)) if diff.size else np.nan,
-                         "higher": int(np.sum(diff > 1e-9)), "equal": int(np.sum(np.abs(diff) <= 1e-9)),
-                         "lower": int(np.sum(diff < -1e-9))})
-    return pd.DataFrame(rows)
+            b = scene_means(part[part["method"] == baseline], column, ttc_cap_s)
+            u = scene_means(part[part["method"] == bound], column, ttc_cap_s)
+            for method in sorted(methods):
+                m = scene_means(part[part["method"] == method], column, ttc_cap_s)
+                both = pd.concat([m, b, u], axis=1, keys=["m", "b", "u"]).dropna()
+                both = both[np.isfinite(both.to_numpy(np.float64)).all(axis=1)]
+                gap = (both["u"] - both["b"]).to_numpy(np.float64)
+                share, low, high = paired_ratio_ci((both["m"] - both["b"]).to_numpy(np.float64), gap)
+                gap_low, gap_high = bootstrap_ci(gap)
+                rows.append({"protocol": protocol, "method": method, "metric": column, "scenes": int(gap.size),
+                             "gap": float(gap.mean()) if gap.size else np.nan, "gap_ci_low": gap_low,
+                             "gap_ci_high": gap_high, "share": share, "share_ci_low": low, "share_ci_high": high})
+    return pd.DataFrame(rows, columns=["protocol", "method", "metric", "scenes", "gap", "gap_ci_low", "gap_ci_high",
+                                       "share", "share_ci_low", "share_ci_high"])
+
+
+def format_gap_closed(table: Any, baseline: str = GAP_BASELINE, bound: str = GAP_BOUND) -> str:
+    """``gap_closed`` as text: per protocol the gap itself, then each method's share of it."""
+    if len(table) == 0:
+        return (f"Share of the {baseline} -> {bound} gap: not available (the run needs both {baseline} and {bound} "
+                "under a protocol).")
+    lines = [f"Share of the {baseline} -> {bound} gap closed (0 = {baseline}, 1 = {bound}; mean(method - {baseline}) / "
+             f"mean({bound} - {baseline}) over scenes; 95% CI: paired bootstrap over scenes)"]
+    w = _name_width(table["method"])
+    for (protocol, metric), part in table.groupby(["protocol", "metric"], sort=False):
+        first = part.iloc[0]
+        lines.append(f"{_short_protocol(protocol):<6} {metric:<26} gap {first['gap']:+8.3f} "
+                     f"[{first['gap_ci_low']:+7.3f}, {first['gap_ci_high']:+7.3f}] n={first['scenes']}")
+        for _, r in part.iterrows():
+            lines.append(f"{'':<6} {'':<26} {r['method']:>{w}} {r['share']:+7.2f} "
+                         f"[{r['share_ci_low']:+7.2f}, {r['share_ci_high']:+7.2f}]")
+    return "\n".join(lines)
 
 
 def format_paired(table: Any, ttc_cap_s: float) -> str:
-    """``paired_differences`` as text, one line per (pair, metric)."""
-    lines = [f"Per-scene paired differences (method - baseline; seeds averaged per scene; TTC cap {ttc_cap_s:g} s; "
-             "95% CI: percentile bootstrap over scenes; scenes higher / equal / lower)"]
+    """``paired_differences`` as text, one line per (protocol, pair, metric)."""
+    lines = [f"Per-scene paired differences (method - baseline, each scene with itself under the same protocol; seeds "
+             f"averaged per scene; TTC cap {ttc_cap_s:g} s; 95% CI: percentile bootstrap over scenes; scenes higher / "
+             "equal / lower)"]
     wm, wb = _name_width(table["method"]), _name_width(table["baseline"])
-    for _, r in table.iterrows():
-        lines.append(f"{r['method']:>{wm}} - {r['baseline']:<{wb}} {r['metric']:<24} {r['mean_diff']:+9.3f} "
+    for _, r in _protocols(table).iterrows():
+        lines.append(f"{_short_protocol(r['protocol']):<6} {r['method']:>{wm}} - {r['baseline']:<{wb}} "
+                     f"{r['metric']:<26} {r['mean_diff']:+9.3f} "
                      f"[{r['ci_low']:+8.3f}, {r['ci_high']:+8.3f}]  median {r['median_diff']:+8.3f}  "
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")

@@ -233,6 +233,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
                           retry_failed=args.retry_failed, workers=args.workers)
     _read_report_line(report)
+    from results.store import MANIFEST_NAME, RunManifest
+    from sim.provenance import overlap_warnings
+
+    for line in overlap_warnings(RunManifest.from_json((Path(out) / MANIFEST_NAME).read_text()).model_overlap):
+        sys.stderr.write(f"riskmap: warning: {line}\n")
     if len(episodes) == 0:
         raise CliError(f"no episodes in {out}: no readable scenes in {' '.join(scenes)}")
     failed = episodes[episodes["status"] != "ok"]
@@ -529,11 +534,17 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
 
 
 def _cmd_report_paired(args: argparse.Namespace) -> int:
-    """Per-scene paired differences of a run's methods (``results.tables.paired_differences``)."""
+    """Per-scene paired differences of a run's methods, per protocol (``results.tables.paired_differences``).
+
+    Exit status 0 with the table; 1 (``EXIT_ERROR``) with a message naming the baselines when
+    ``--hidden-critical`` leaves no scene under any protocol, or when a method has no finished episode.
+    """
     import results
-    from results.tables import format_paired, paired_differences
+    from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences
 
     episodes = results.load(args.run)
+    if "protocol" not in episodes:
+        episodes = episodes.assign(protocol="open_loop")
     cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
     pairs = []
     for text in args.pairs:
@@ -542,28 +553,38 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
             raise CliError(f"--pairs: expected METHOD:BASELINE, got {text!r}")
         pairs.append((method, baseline))
     note = ""
-    if args.hidden_critical:  # only the scenes where occlusion mattered to the baseline
+    if args.hidden_critical:  # only the scenes where occlusion mattered to the baseline, protocol by protocol
         from results.metrics import CRITICAL_TTC_S
         from results.tables import hidden_critical_scenes
 
         baselines = sorted({b for _, b in pairs})
-        keep = set().union(*(hidden_critical_scenes(episodes, b, CRITICAL_TTC_S) for b in baselines))
-        episodes = episodes[episodes["scenario_id"].isin(keep)]
-        note = (f"Scenes where {' or '.join(baselines)} had a hidden agent within TTC {CRITICAL_TTC_S:g} s: "
-                f"{len(keep)}\n")
+        keep = {protocol: set().union(*(hidden_critical_scenes(episodes, b, CRITICAL_TTC_S, protocol)
+                                        for b in baselines))
+                for protocol in sorted(set(episodes["protocol"]))}
+        selected = [(p, s) for p, scenes in keep.items() for s in scenes]
+        if not selected:
+            raise CliError(f"--hidden-critical: no scene of {args.run} where {' or '.join(baselines)} came within "
+                           f"TTC {CRITICAL_TTC_S:g} s of a hidden agent, under any protocol "
+                           f"({', '.join(keep)}); nothing to pair")
+        chosen = {(p, s) for p, s in selected}
+        episodes = episodes[[(p, s) in chosen for p, s in zip(episodes["protocol"], episodes["scenario_id"],
+                                                              strict=True)]]
+        note = "".join(f"{p}: scenes where {' or '.join(baselines)} had a hidden agent within TTC "
+                       f"{CRITICAL_TTC_S:g} s: {len(scenes)}\n" for p, scenes in keep.items())
     try:
         table = paired_differences(episodes, pairs, cap)
     except ValueError as error:
         raise CliError(str(error)) from None
+    shares = gap_closed(episodes, cap)
     if args.plot:
         from results.plots import paired_figure
 
         paired_figure(table, args.plot, title=f"{args.run}: per-scene paired differences, 95% CI (TTC cap {cap:g} s)"
                       + (" - hidden-critical scenes" if args.hidden_critical else ""))
     if args.json:
-        _print_json(table.to_dict(orient="records"))
+        _print_json({"paired": table.to_dict(orient="records"), "gap_closed": shares.to_dict(orient="records")})
     else:
-        sys.stdout.write(note + format_paired(table, cap) + "\n")
+        sys.stdout.write(note + format_paired(table, cap) + "\n" + format_gap_closed(shares) + "\n")
     return EXIT_OK
 
 
@@ -844,10 +865,13 @@ def build_parser() -> argparse.ArgumentParser:
     risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
     risk_report.add_argument("--json", action="store_true")
     risk_report.set_defaults(handler=_cmd_report_risk_model)
-    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs")
+    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs, "
+                                        "per protocol; and each method's share of the noap -> full-obs gap",
+                                        epilog="exit status: 0 table printed; 1 no finished episode of a named "
+                                        "method, or --hidden-critical left no scene; 2 usage")
     paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
-                        default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap"])
+                        default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap", "full-obs:noap"])
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
     paired.add_argument("--hidden-critical", action="store_true",
                         help="only scenes where a baseline came within TTC 3 s of a hidden agent")

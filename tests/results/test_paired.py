@@ -57,3 +57,47 @@ def test_paired_figure_draws_one_panel_per_metric(tmp_path):
                                columns=("ttc_min_s", "critical_moments"))
     path = paired_figure(table, tmp_path / "paired.png", title="toy")
     assert path.is_file() and path.stat().st_size > 1000
+
+
+def _two_protocols() -> pd.DataFrame:
+    """noap, ours and full-obs on 4 scenes under both protocols; the closed loop's numbers differ in sign."""
+    rows = []
+    for protocol, sign in (("open_loop", 1.0), ("closed_loop", -1.0)):
+        for scene in range(4):
+            for method, value in (("noap", 2.0), ("ours", 2.0 + sign * (1.0 + scene)), ("full-obs", 2.0 + 4.0 * sign)):
+                rows.append({"scenario_id": f"s{scene}", "method": method, "protocol": protocol, "seed": 0,
+                             "status": "ok", "ttc_min_s": value, "critical_moments": 1.0, "ttc_pair_fraction": 0.1,
+                             "hidden_ttc_min_s": 1.0 if (protocol, scene) == ("open_loop", 0) else np.inf})
+    return pd.DataFrame(rows)
+
+
+def test_a_mixed_run_is_paired_protocol_by_protocol():
+    table = paired_differences(_two_protocols(), [("ours", "noap")], ttc_cap_s=10.0, columns=("ttc_min_s",))
+    by_protocol = table.set_index("protocol")
+    assert sorted(by_protocol.index) == ["closed_loop", "open_loop"]
+    # +1..+4 in the open loop, -1..-4 in the closed loop: averaged together they would cancel to 0.
+    assert by_protocol.loc["open_loop", "mean_diff"] == pytest.approx(2.5)
+    assert by_protocol.loc["closed_loop", "mean_diff"] == pytest.approx(-2.5)
+    assert (by_protocol["scenes"] == 4).all()
+
+
+def test_a_pair_is_reported_only_where_both_methods_ran():
+    episodes = _two_protocols()
+    episodes = episodes[~((episodes.method == "ours") & (episodes.protocol == "closed_loop"))]
+    table = paired_differences(episodes, [("ours", "noap")], ttc_cap_s=10.0, columns=("ttc_min_s",))
+    assert list(table["protocol"]) == ["open_loop"]
+
+
+def test_gap_closed_is_the_share_of_the_noap_to_bound_gap_with_a_paired_ci():
+    from results.tables import gap_closed, paired_ratio_ci
+
+    table = gap_closed(_two_protocols(), ttc_cap_s=10.0, columns=("ttc_min_s",)).set_index("protocol")
+    # ours - noap = 1..4 (mean 2.5), full-obs - noap = 4 everywhere: 62.5 % of the gap, in both protocols.
+    for protocol, gap in (("open_loop", 4.0), ("closed_loop", -4.0)):
+        row = table.loc[protocol]
+        assert row["method"] == "ours" and row["gap"] == pytest.approx(gap)
+        assert row["share"] == pytest.approx(0.625)
+        assert row["share_ci_low"] <= 0.625 <= row["share_ci_high"] and row["share_ci_high"] > row["share_ci_low"]
+    share, low, high = paired_ratio_ci(np.array([1.0, 2.0]), np.array([0.0, 0.0]))
+    assert np.isnan(share) and np.isnan(low) and np.isnan(high)  # no gap: no share
+

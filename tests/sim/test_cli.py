@@ -126,3 +126,27 @@ def test_benchmarks_come_from_the_installed_package(capsys) -> None:
     assert main(["list", "benchmarks"]) == 0
     assert "planner" in capsys.readouterr().out
     assert main(["bench", "no-such-bench"]) != 0
+
+
+def test_report_paired_cli_pairs_per_protocol_and_says_when_hidden_critical_is_empty(tmp_path, capsys):
+    from results.store import MANIFEST_NAME
+    from sim.cli import main
+    from tests.results.test_paired import _two_protocols
+
+    run = tmp_path / "run"
+    (run / "episodes").mkdir(parents=True)
+    (run / MANIFEST_NAME).write_text("{}")
+    episodes = _two_protocols().assign(ttc_cap_s=10.0)
+    episodes.to_parquet(run / "episodes" / "all.parquet", index=False)
+    assert main(["report", "paired", str(run), "--pairs", "ours:noap"]) == 0
+    out = capsys.readouterr().out
+    assert "open " in out and "closed " in out and "Share of the noap -> full-obs gap" in out
+    assert main(["report", "paired", str(run), "--pairs", "ours:noap", "--hidden-critical"]) == 0
+    out = capsys.readouterr().out
+    assert "open_loop: scenes where noap had a hidden agent within TTC 3 s: 1" in out
+    assert "closed_loop: scenes where noap had a hidden agent within TTC 3 s: 0" in out
+    empty = episodes.assign(hidden_ttc_min_s=float("inf"))
+    empty.to_parquet(run / "episodes" / "all.parquet", index=False)
+    assert main(["report", "paired", str(run), "--pairs", "ours:noap", "--hidden-critical"]) == 1
+    err = capsys.readouterr().err
+    assert "no scene" in err and "noap" in err and "nothing to pair" in err
