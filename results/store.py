@@ -84,14 +84,18 @@ class RunManifest:
     scenario_hashes: dict[str, str]
     seeds: tuple[int, ...]
     library_versions: dict[str, str] = field(default_factory=dict)
+    model_overlap: dict[str, Any] = field(default_factory=dict)
+    """Per shipped learned model, the evaluation scenes of this run it was trained or validated on
+    (``sim.provenance.model_overlap``: ``scenes_known``, ``model_scenes``, ``evaluation_scenes_seen``, ``seen``)."""
 
     @staticmethod
     def create(config: Mapping[str, Any], scenario_hashes: Mapping[str, str],
-               seeds: Iterable[int]) -> RunManifest:
+               seeds: Iterable[int], model_overlap: Mapping[str, Any] | None = None) -> RunManifest:
         return RunManifest(run_id=uuid.uuid4().hex[:12], created_utc=datetime.now(UTC).isoformat(),
                            code_version=code_version(), config=dict(config),
                            config_hash=config_hash(config), scenario_hashes=dict(scenario_hashes),
-                           seeds=tuple(int(s) for s in seeds), library_versions=library_versions())
+                           seeds=tuple(int(s) for s in seeds), library_versions=library_versions(),
+                           model_overlap=dict(model_overlap or {}))
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True, default=str)
@@ -154,7 +158,9 @@ class ResultStore:
                                  "since the run began")
             merged = dict(existing.scenario_hashes) | dict(manifest.scenario_hashes)
             seeds = tuple(sorted(set(existing.seeds) | set(manifest.seeds)))
-            manifest = RunManifest(**{**asdict(existing), "scenario_hashes": merged, "seeds": seeds})
+            overlap = manifest.model_overlap or existing.model_overlap  # the latest check of the models
+            manifest = RunManifest(**{**asdict(existing), "scenario_hashes": merged, "seeds": seeds,
+                                      "model_overlap": overlap})
         temporary = self.run_dir / f".{MANIFEST_NAME}.tmp"
         temporary.write_text(manifest.to_json())
         os.replace(temporary, self.manifest_path)

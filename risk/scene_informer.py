@@ -468,5 +468,10 @@ def train_and_save(scenes: list, out: str | Path, dataset_config: DatasetConfig 
         "final_loss": history["loss"][-1],
         "val": asdict(evaluation) if evaluation else None, "train": asdict(train_eval),
     }
+    from scenarios.provenance import RECORD_KEY, scenes_record
+
+    by_split = {split: set(dataset.scene_ids[dataset.split == split].tolist()) for split in ("train", "val")}
+    provenance[RECORD_KEY] = scenes_record([s for s in scenes if s.scenario_id in by_split["train"]],
+                                           [s for s in scenes if s.scenario_id in by_split["val"]])
     path = save_checkpoint(out, model, provenance)
     return path, evaluation, provenance

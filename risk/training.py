@@ -227,8 +227,12 @@ def train(dataset: RiskDataset, config: TrainConfig | None = None, progress: boo
 
 
 def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: RiskDataset,
-                    config: TrainConfig, preset: str = "", weights_dtype: str = "float32") -> Path:
+                    config: TrainConfig, preset: str = "", weights_dtype: str = "float32",
+                    scene_hashes: dict[str, Any] | None = None) -> Path:
     """The model with everything needed to rebuild and audit it (written atomically).
+
+    ``scene_hashes`` is the ``scenarios.provenance.scenes_record`` of the dataset's scenes (train and
+    validation), kept at the top level so ``riskmap run`` can count the evaluation scenes it has seen.
 
     ``weights_dtype`` "float16" halves the file (loading casts back to float32); ``val_mse`` is then
     that of the stored weights (``val_mse_float32`` the trained one's).
@@ -259,6 +263,10 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
         "weights_dtype": weights_dtype,
         "state_dict": result.model.state_dict(),
     }
+    if scene_hashes is not None:
+        from scenarios.provenance import RECORD_KEY
+
+        payload[RECORD_KEY] = scene_hashes
     if weights_dtype == "float16":
         payload["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         stored = RiskPredictor(result.model.config, result.model.features)

@@ -893,6 +893,11 @@ def train(scenarios: Sequence[Scenario], config: TrainConfig, progress: bool = T
                   "epochs": config.epochs, "lr": config.lr, "batch_size": config.batch_size,
                   "history_dropout": config.history_dropout, "code_version": code_version(),
                   "train_loss": history["train_loss"], "val_loss": history["val_loss"]}
+    from scenarios.provenance import RECORD_KEY, scenes_record
+
+    val_scenes = set(examples.scene[val_rows].tolist())
+    provenance[RECORD_KEY] = scenes_record([s for i, s in enumerate(scenarios) if i not in val_scenes],
+                                           [s for i, s in enumerate(scenarios) if i in val_scenes])
     if out_png is not None:
         plot_losses(history, out_png)
     return model, provenance

@@ -443,7 +443,8 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
         changes["model"] = PREDICTOR_PRESETS[args.model]
     config = dataclasses.replace(config, **changes)
     dataset_config = _dataset_config(args)
-    dataset = build_dataset(_risk_scenes(args.scenes, args.quiet), dataset_config, progress=not args.quiet,
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    dataset = build_dataset(scenes, dataset_config, progress=not args.quiet,
                             cache_dir=args.dataset_dir or default_cache_dir())
     train_scenes = len(dataset.scene_ids) - int(dataset.val_scenes.size)
     if config.max_train_scenes and train_scenes < config.max_train_scenes:
@@ -454,8 +455,15 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     paper_sized = config.model == PREDICTOR_PRESETS["paper"]
     name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
     out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
+    from scenarios.provenance import scenes_record
+
+    val_ids = {dataset.scene_ids[i] for i in dataset.val_scenes.tolist()}
+    used = [s for s in scenes if s.scenario_id in set(dataset.scene_ids)]
+    record = scenes_record([s for s in used if s.scenario_id not in val_ids],
+                           [s for s in used if s.scenario_id in val_ids])
     checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset,
-                                 weights_dtype="float16" if paper_sized else "float32")  # a 5.8 MB reference halved
+                                 weights_dtype="float16" if paper_sized else "float32",  # a 5.8 MB reference halved
+                                 scene_hashes=record)
     curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
     _, val = dataset.split_indices()
     summary = {"checkpoint": str(checkpoint), "loss_curve": str(curve), "data_hash": dataset.hash,
@@ -593,19 +601,28 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
+def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]
+    """A training set that holds a scene of a built-in evaluation corpus is refused (CliError naming them)."""
+    from sim.provenance import builtin_evaluation_hashes, scene_hash
+
+    evaluation = builtin_evaluation_hashes(progress=not quiet)
+    seen = sorted(evaluation[h] for h in {scene_hash(s) for s in scenarios} if h in evaluation)
+    if seen:
+        raise CliError(f"{len(seen)} training scene(s) belong to a built-in evaluation corpus: "
+                       f"{', '.join(seen[:8])}{' ...' if len(seen) > 8 else ''}; build training scenes with "
+                       "another seed (riskmap scenes build --seed N)")
+
+
 def _cmd_train_opbp(args: argparse.Namespace) -> int:
     import dataclasses
 
     from risk.occlusion_data import DatasetConfig
     from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, TrainConfig, train_and_save
     from scenarios.womd import iter_scenarios
-    from sim import runner
 
-    scenes = args.scenes
-    if not scenes:
-        scenes = [str(runner.default_corpus(progress=not args.quiet))]
-        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {scenes[0]}\n")
+    scenes = args.scenes  # required: the built-in corpus is for evaluation, never for training
     scenarios = list(iter_scenarios(scenes))
+    refuse_evaluation_scenes(scenarios, args.quiet)
     train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
                                                                            ("seed", args.seed)) if v is not None})
     dataset_config = DatasetConfig()
@@ -827,8 +844,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_risk.set_defaults(handler=_cmd_train_risk)
     train_opbp = train_commands.add_parser("opbp", help="the Scene-Informer-style occluded-agent predictor of the "
                                                         "OPBP baseline (checkpoint, AUROC, minADE/minFDE)")
-    train_opbp.add_argument("--scenes", nargs="+", metavar="PATH",
-                            help="WOMD TFRecord shards (default: the built-in corpus)")
+    train_opbp.add_argument("--scenes", nargs="+", metavar="PATH", required=True,
+                            help="WOMD TFRecord shards to train on (scenes of a built-in evaluation corpus are "
+                                 "refused)")
     train_opbp.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
     train_opbp.add_argument("--epochs", type=int, help="training epochs (default 60)")
     train_opbp.add_argument("--seed", type=int, help="seed (default 0)")

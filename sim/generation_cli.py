@@ -117,7 +117,10 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
     if args.epochs is not None:
         config = dataclasses.replace(config, epochs=args.epochs)
     config = dataclasses.replace(config, seed=args.seed)
-    scenes = read_scenarios(_scene_paths(args))
+    from sim.cli import refuse_evaluation_scenes
+
+    scenes = read_scenarios(args.scenes)  # required: the built-in corpus is for evaluation, never for training
+    refuse_evaluation_scenes(scenes, args.quiet)
     out = Path(args.out) if args.out else DEFAULT_CHECKPOINT
     png = out.with_suffix(".loss.png") if args.loss_png is None else Path(args.loss_png)
     model, provenance = train(scenes, config, progress=not args.quiet, out_png=png)
@@ -167,8 +170,9 @@ def add_commands(commands: Any, report_commands: Any, train_commands: Any) -> No
     generator = train_commands.add_parser("generator", help="the diffusion generator of hidden agents (torch)")
     generator.add_argument("--preset", choices=("default", "paper"), default="default",
                            help="default: CPU minutes; paper: lr 2e-4, batch 6, 16 epochs, MSE")
-    generator.add_argument("--scenes", nargs="+", metavar="PATH",
-                           help="WOMD TFRecord shards (default: the built-in corpus)")
+    generator.add_argument("--scenes", nargs="+", metavar="PATH", required=True,
+                           help="WOMD TFRecord shards to train on (scenes of a built-in evaluation corpus are "
+                                "refused)")
     generator.add_argument("--epochs", type=int, help="override the preset's epochs")
     generator.add_argument("--seed", type=int, default=0)
     generator.add_argument("--out", help="checkpoint path (default: the shipped "

@@ -10,7 +10,6 @@ interrupted run resumes without losing or duplicating a row.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import time
 import traceback
@@ -24,8 +23,9 @@ import numpy as np
 from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, config_hash, episode_key
 from scenarios.model import Scenario
+from scenarios.provenance import scene_hash
 from scenarios.visibility import FovConfig
-from scenarios.womd import ReadReport, SceneRef, encode_scenario, iter_scenes_with_refs, load_scene
+from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
 from sim.closed_loop import ClosedLoopConfig
 from sim.executor import TaskFailure, run_tasks
 from sim.hidden_agents import HiddenAgentsConfig
@@ -143,8 +143,12 @@ def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, An
 
 
 def scenario_hash(scenario: Scenario) -> str:
-    """sha256 (16 hex digits) of the scenario's WOMD encoding: a row's scene, exactly."""
-    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
+    """sha256 (16 hex digits) of the scenario's WOMD encoding: a row's scene, exactly.
+
+    The one scene hash of the project (``scenarios.provenance.scene_hash``): checkpoints record their
+    training scenes with it, so a run can count the evaluation scenes a model has seen.
+    """
+    return scene_hash(scenario)
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
@@ -300,7 +304,10 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
-    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds)
+    from sim.provenance import model_overlap
+
+    # every shipped model against the run's scenes (sim.provenance); the CLI warns from the manifest
+    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds, model_overlap(hashes))
     store.open(manifest)  # rows carry this process's code version, also when resuming an older run
     done = store.completed_keys()
     if retry_failed and done:

@@ -105,8 +105,14 @@ def test_scenes_build_then_run_on_the_corpus(tmp_path, capsys) -> None:
     summary = json.loads(capsys.readouterr().out)
     assert summary["num_scenes"] == 2
     assert main(["run", "--method", "noap", "--scenes", str(corpus), "--out", str(tmp_path / "run"), "--quiet"]) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "noap" in out and "2 episode(s), 0 failed" in out and "3.59" in out  # the paper's row beside ours
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    overlap = manifest["model_overlap"]  # every shipped learned model, checked against the run's scenes
+    assert "scenarios/checkpoints/diffusion_default.pt" in overlap and "risk/checkpoints/scene_informer.pt" in overlap
+    for model, entry in overlap.items():  # a model of unknown scenes is named in a warning, never taken as clean
+        assert entry["scenes_known"] or f"warning: {model}: its training scenes are unknown" in captured.err
 
 
 def test_list_shows_the_registries(capsys) -> None:
@@ -150,3 +156,12 @@ def test_report_paired_cli_pairs_per_protocol_and_says_when_hidden_critical_is_e
     assert main(["report", "paired", str(run), "--pairs", "ours:noap", "--hidden-critical"]) == 1
     err = capsys.readouterr().err
     assert "no scene" in err and "noap" in err and "nothing to pair" in err
+
+
+@pytest.mark.sumo
+def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_path, capsys) -> None:
+    for command in (["train", "generator", "--epochs", "1"], ["train", "opbp", "--epochs", "1"]):
+        code = main([*command, "--scenes", str(builtin_corpus), "--out", str(tmp_path / "m.pt"), "--quiet"])
+        assert code == 1, command
+        assert "belong to a built-in evaluation corpus" in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()

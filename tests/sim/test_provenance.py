@@ -1,0 +1,66 @@
+"""No train/eval overlap: checkpoints record their scenes' hashes, runs count the evaluation scenes a model saw."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from scenarios.provenance import RECORD_KEY, SCENE_HASH_NAME, checkpoint_scenes_record, scenes_record, seen_scene_hashes
+from sim.provenance import model_overlap, overlap_warnings, shipped_checkpoints
+from sim.runner import scenario_hash
+from tests.scenarios.tiny import tiny_scenario
+
+# Shipped models whose training scenes are not recorded yet, with the reason. Every other shipped model
+# must record its scenes (test_every_shipped_model_records_its_scenes_and_has_seen_no_builtin_scene).
+SCENES_UNKNOWN = {
+    "risk/checkpoints/learned-raw.pt": "trained before scene records; retrained by the riskmap branch (issue 17)",
+    "risk/checkpoints/learned-augmented.pt": "trained before scene records; retrained by the riskmap branch",
+    "risk/checkpoints/paper-sized-augmented.pt": "trained before scene records; retrained by the riskmap branch",
+}
+
+
+def test_a_record_holds_train_and_val_hashes_by_the_run_s_own_scene_hash() -> None:
+    a, b = tiny_scenario("a"), tiny_scenario("b", num_steps=12)
+    record = scenes_record([a], [b])
+    assert record == {"hash": SCENE_HASH_NAME, "train": {"a": scenario_hash(a)}, "val": {"b": scenario_hash(b)}}
+    assert seen_scene_hashes(record) == {scenario_hash(a): "a", scenario_hash(b): "b"}
+    assert seen_scene_hashes(None) is None and seen_scene_hashes({**record, "hash": "md5"}) is None  # unknown
+    assert checkpoint_scenes_record({RECORD_KEY: record}) == record  # the risk nets' layout
+    assert checkpoint_scenes_record({"provenance": {RECORD_KEY: record}}) == record  # generator / OPBP
+    assert checkpoint_scenes_record({"provenance": {"scenes": 40}}) is None
+
+
+@pytest.mark.torch
+def test_overlap_counts_and_names_the_evaluation_scenes_a_model_has_seen(tmp_path) -> None:
+    import torch
+
+    seen, unseen = tiny_scenario("seen"), tiny_scenario("unseen", num_steps=12)
+    renamed = dataclasses.replace(seen, scenario_id="same-content")  # another id, another encoding
+    torch.save({"provenance": {RECORD_KEY: scenes_record([seen])}}, tmp_path / "model.pt")
+    torch.save({"provenance": {"scenes": 1}}, tmp_path / "old.pt")
+    run = {s.scenario_id: scenario_hash(s) for s in (seen, unseen, renamed)}
+    report = model_overlap(run, [tmp_path / "model.pt", tmp_path / "old.pt"])
+    model, old = report[str(tmp_path / "model.pt")], report[str(tmp_path / "old.pt")]
+    assert model == {"scenes_known": True, "model_scenes": 1, "evaluation_scenes_seen": 1, "seen": ["seen"]}
+    assert old["scenes_known"] is False and old["evaluation_scenes_seen"] is None
+    lines = overlap_warnings(report)
+    assert any("model.pt" in line and "1 evaluation scene(s)" in line and "seen" in line for line in lines)
+    assert any("old.pt" in line and "unknown" in line for line in lines)
+
+
+@pytest.mark.torch
+@pytest.mark.sumo
+def test_every_shipped_model_records_its_scenes_and_has_seen_no_builtin_scene(builtin_corpus) -> None:
+    from scenarios.womd import iter_scenarios
+
+    hashes = {s.scenario_id: scenario_hash(s) for s in iter_scenarios([str(builtin_corpus)])}
+    report = model_overlap(hashes)
+    assert {p for p in report} >= {"risk/checkpoints/scene_informer.pt", "scenarios/checkpoints/diffusion_default.pt"}
+    assert len(report) == len(shipped_checkpoints())
+    for model, entry in report.items():
+        if not entry["scenes_known"]:
+            assert model in SCENES_UNKNOWN, f"{model}: records no training scenes"
+            continue
+        assert entry["model_scenes"] > 0, model
+        assert entry["evaluation_scenes_seen"] == 0, f"{model} has seen {entry['seen']}"
