@@ -297,11 +297,16 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
         straddles = (lateral.max(axis=-1) > 0) & (lateral.min(axis=-1) < 0) & (
             np.abs(lateral).min(axis=-1) <= reach + np.max(half))  # (N,)
         occupied = near.any(axis=-1) | straddles
-        nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)  # (N,)
-        front = nearest - ego_length_m / 2
-        # 4. Only what lies beyond the ego's front bumper can be yielded to; a box across the ego's own
-        #    body (a car crossing where the ego is now) is not an obstacle ahead.
-        ahead = occupied & (nearest > s_now_m + ego_length_m / 2) & np.isfinite(nearest)
+        touching = near | straddles[..., None]  # (N, 4)
+        nearest = np.min(np.where(touching, s, np.inf), axis=-1)  # (N,)
+        farthest = np.max(np.where(touching & np.isfinite(s), s, -np.inf), axis=-1)  # (N,)
+        # 4. Only what reaches beyond the ego's front bumper can be yielded to. A box wholly behind the
+        #    bumper (a car beside or across the ego's own body) is not an obstacle ahead; one that reaches
+        #    past the bumper from behind it (a car crossing just in front of the ego's nose) blocks the ego
+        #    where it stands: driving on would push the nose into it.
+        bumper = s_now_m + ego_length_m / 2
+        ahead = occupied & np.isfinite(nearest) & (farthest > bumper)
+        front = np.maximum(nearest - ego_length_m / 2, s_now_m)
         occupancy.reshape(-1)[rows[ahead]] = front[ahead]
     occupancy[stationary] = occupancy[stationary, :1]
     return occupancy

@@ -44,9 +44,19 @@ def test_a_car_crossing_the_ego_s_own_body_is_not_an_obstacle_ahead() -> None:
     assert np.isnan(occ).all()
 
 
+def test_a_car_crossing_just_in_front_of_the_ego_s_nose_blocks_it_where_it_stands() -> None:
+    # Northbound at x = 12.5: its box spans 11.5-13.5 m along the path, across the front bumper (12.25 m).
+    occ = path_occupancy_s(_path(), _agent(12.5, -8.0, 0.0, 8.0), 10.0, EGO_LENGTH, EGO_WIDTH)[0]
+    crossing = np.isfinite(occ)
+    assert crossing.any()
+    np.testing.assert_allclose(occ[crossing], 10.0)  # the ego's own arc length: it may not move on
+    # Once the car is past, nothing is left.
+    assert not crossing[-1]
+
+
 def test_registry_refuses_unknown_names() -> None:
     assert "noap" in PLANNERS and make_planner("NOAP").name == "noap"
-    with pytest.raises(KeyError, match="known: noap"):
+    with pytest.raises(KeyError, match="known: full-obs, noap"):
         make_planner("bogus")
 
 
@@ -66,12 +76,13 @@ def _occupancy_reference(path: ReferencePath, agents: PredictedAgents, s_now_m: 
     near = np.abs(lateral) <= reach
     straddles = (lateral.max(-1) > 0) & (lateral.min(-1) < 0) & (np.abs(lateral).min(-1) <= reach + np.max(half))
     nearest = np.min(np.where(near | straddles[..., None], s, np.inf), axis=-1)
-    ahead = (near.any(-1) | straddles) & (nearest > s_now_m + EGO_LENGTH / 2) & np.isfinite(nearest)
+    farthest = np.max(np.where((near | straddles[..., None]) & np.isfinite(s), s, -np.inf), axis=-1)
+    ahead = (near.any(-1) | straddles) & (farthest > s_now_m + EGO_LENGTH / 2) & np.isfinite(nearest)
     ego_xy, ego_yaw = path.pose_at(s_now_m)
     behind = (agents.xy_m[:, 0] - ego_xy) @ np.array([np.cos(ego_yaw), np.sin(ego_yaw)]) < 0
     aligned = np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3)
     ahead &= ~(behind & aligned)[:, None]
-    return np.where(ahead, nearest - EGO_LENGTH / 2, np.nan)
+    return np.where(ahead, np.maximum(nearest - EGO_LENGTH / 2, s_now_m), np.nan)
 
 
 def test_occupancy_shortcuts_change_nothing() -> None:
