@@ -232,7 +232,7 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
     if share_columns:
         lines.append("")
         lines.append(f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
-                     + " ".join(f"{'gap share ' + c:>27}" for c in share_columns))
+                     + " ".join(f"{GAP_HEADERS.get(c, c):>27}" for c in share_columns))
         for _, row in table.iterrows():
             if not np.isfinite(row.get(f"gap_share_{share_columns[0]}", np.nan)):
                 continue
@@ -352,6 +352,8 @@ GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
 """The two reference rows of every table: NOAP ignores occlusion, full-obs sees every agent (DESIGN.md 5)."""
 GAP_COLUMNS = ("ttc_min_s", "ttc_min_at_fault_s", "critical_moments_at_fault")
 """The measures whose NOAP-to-full-obs gap a method's share is reported of."""
+GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_at_fault_s": "gap share TTC_min a.f.",
+               "critical_moments_at_fault": "gap share Crit. M. a.f."}
 
 
 def paired_ratio_ci(numerator: np.ndarray, denominator: np.ndarray, level: float = 0.95, resamples: int = 2000,

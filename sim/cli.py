@@ -205,10 +205,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from scenarios.womd import ReadReport
     from sim import runner
     from sim.config import load_config
-    from sim.methods import PAPER_METHODS, PLANNERS
+    from sim.methods import PLANNERS, TABLE_METHODS
     from sim.protocols import get_protocol
 
-    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=PAPER_METHODS)
+    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=TABLE_METHODS)
     changes: dict[str, object] = {}
     if args.protocol:
         try:
@@ -549,12 +549,18 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
     """
     import results
     from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences
+    from sim.methods import TABLE_METHODS
 
     episodes = results.load(args.run)
     if "protocol" not in episodes:
         episodes = episodes.assign(protocol="open_loop")
     cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
     pairs = []
+    if not args.pairs:  # every method of the run against noap, the paper's order first; ours against o-risk
+        ran = set(episodes["method"])
+        order = [*TABLE_METHODS, *sorted(ran - set(TABLE_METHODS))]
+        defaults = [f"{m}:noap" for m in order if m != "noap"] + ["ours:o-risk"]
+        args.pairs = [p for p in defaults if set(p.split(":")) <= ran]
     for text in args.pairs:
         method, _, baseline = text.partition(":")
         if not method or not baseline:
@@ -753,7 +759,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--protocol", nargs="+", help="protocol name(s) (default: open, the paper's log replay; "
                                                    "riskmap list protocols)")
     run.add_argument("--method", nargs="+", help="method name(s) (default: the paper's five, noap o-risk srq-p opbp "
-                                                 "ours; riskmap list methods)")
+                                                 "ours, and the full-observability bound full-obs; riskmap list "
+                                                 "methods)")
     run.add_argument("--scenes", nargs="+", metavar="PATH",
                      help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
     run.add_argument("--out", metavar="RUN_DIR",
@@ -889,7 +896,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "method, or --hidden-critical left no scene; 2 usage")
     paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
-                        default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap", "full-obs:noap"])
+                        help="pairs to compare (default: every method of the run against noap, and ours:o-risk)")
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
     paired.add_argument("--hidden-critical", action="store_true",
                         help="only scenes where a baseline came within TTC 3 s of a hidden agent")

@@ -29,10 +29,25 @@ from sim.methods.base import (
 BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom", "oracle", "full_obs")
 
 PAPER_METHODS = ("noap", "o-risk", "srq-p", "opbp", "ours")  # the five methods of the paper's Table I
+TABLE_METHODS = (*PAPER_METHODS, "full-obs")  # riskmap run's default: the five and the full-observability bound
 
 for _module in BUILTIN_METHODS:
     importlib.import_module(f"sim.methods.{_module}")
 
-__all__ = ["BUILTIN_METHODS", "PAPER_METHODS", "PLANNERS", "EgoFrameMap", "FieldOfView", "Planner", "PlannerInput",
-           "PredictedAgents", "SpeedPlan", "VisibleAgents", "make_planner", "path_occupancy_s", "register_planner",
-           "unregister_planner"]
+__all__ = [
+    "BUILTIN_METHODS",
+    "PAPER_METHODS",
+    "PLANNERS",
+    "TABLE_METHODS",
+    "EgoFrameMap",
+    "FieldOfView",
+    "Planner",
+    "PlannerInput",
+    "PredictedAgents",
+    "SpeedPlan",
+    "VisibleAgents",
+    "make_planner",
+    "path_occupancy_s",
+    "register_planner",
+    "unregister_planner",
+]
