@@ -248,11 +248,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from scenarios.womd import ReadReport
     from sim import runner
     from sim.config import load_config
-    from sim.methods import PAPER_METHODS, PLANNERS
+    from sim.methods import PLANNERS, TABLE_METHODS
     from sim.protocols import get_protocol
 
     try:
-        config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=PAPER_METHODS)
+        config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=TABLE_METHODS)
         changes: dict[str, object] = {}
         if args.protocol:
             changes["protocols"] = tuple(get_protocol(p).name for p in args.protocol)
@@ -281,6 +281,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
                               retry_failed=args.retry_failed, workers=args.workers)
     finally:
         _read_report_line(report)
+    from results.store import MANIFEST_NAME, RunManifest
+    from sim.provenance import overlap_warnings
+
+    for line in overlap_warnings(RunManifest.from_json((Path(out) / MANIFEST_NAME).read_text()).model_overlap):
+        sys.stderr.write(f"riskmap: warning: {line}\n")
     failed = episodes[episodes["status"] != "ok"]
     for _, row in failed.iterrows():
         sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
@@ -505,7 +510,8 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
         changes["model"] = PREDICTOR_PRESETS[args.model]
     config = dataclasses.replace(config, **changes)
     dataset_config = _dataset_config(args)
-    dataset = build_dataset(_risk_scenes(args.scenes, args.quiet), dataset_config, progress=not args.quiet,
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    dataset = build_dataset(scenes, dataset_config, progress=not args.quiet,
                             cache_dir=args.dataset_dir or default_cache_dir())
     train_scenes = len(dataset.scene_ids) - int(dataset.val_scenes.size)
     if config.max_train_scenes and train_scenes < config.max_train_scenes:
@@ -516,8 +522,15 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     paper_sized = config.model == PREDICTOR_PRESETS["paper"]
     name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
     out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
+    from scenarios.provenance import scenes_record
+
+    val_ids = {dataset.scene_ids[i] for i in dataset.val_scenes.tolist()}
+    used = [s for s in scenes if s.scenario_id in set(dataset.scene_ids)]
+    record = scenes_record([s for s in used if s.scenario_id not in val_ids],
+                           [s for s in used if s.scenario_id in val_ids])
     checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset,
-                                 weights_dtype="float16" if paper_sized else "float32")  # a 5.8 MB reference halved
+                                 weights_dtype="float16" if paper_sized else "float32",  # a 5.8 MB reference halved
+                                 scene_hashes=record)
     curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
     _, val = dataset.split_indices()
     summary = {"checkpoint": str(checkpoint), "loss_curve": str(curve), "data_hash": dataset.hash,
@@ -596,43 +609,65 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
 
 
 def _cmd_report_paired(args: argparse.Namespace) -> int:
-    """Per-scene paired differences of a run's methods (``results.tables.paired_differences``)."""
+    """Per-scene paired differences of a run's methods, per protocol (``results.tables.paired_differences``).
+
+    Exit status 0 with the table; 1 (``EXIT_ERROR``) with a message naming the baselines when
+    ``--hidden-critical`` leaves no scene under any protocol, or when a method has no finished episode.
+    """
     import results
-    from results.tables import format_paired, paired_differences
+    from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences
+    from sim.methods import TABLE_METHODS
 
     episodes = results.load(args.run)
     if len(episodes) == 0:  # a run killed before its first episode: a manifest and nothing else
         raise CliError(f"{args.run}: the run has no episode yet")
+    if "protocol" not in episodes:
+        episodes = episodes.assign(protocol="open_loop")
     cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
     pairs = []
+    if not args.pairs:  # every method of the run against noap, the paper's order first; ours against o-risk
+        ran = set(episodes["method"])
+        order = [*TABLE_METHODS, *sorted(ran - set(TABLE_METHODS))]
+        defaults = [f"{m}:noap" for m in order if m != "noap"] + ["ours:o-risk"]
+        args.pairs = [p for p in defaults if set(p.split(":")) <= ran]
     for text in args.pairs:
         method, _, baseline = text.partition(":")
         if not method or not baseline:
             raise CliError(f"--pairs: expected METHOD:BASELINE, got {text!r}")
         pairs.append((method, baseline))
     note = ""
-    if args.hidden_critical:  # only the scenes where occlusion mattered to the baseline
+    if args.hidden_critical:  # only the scenes where occlusion mattered to the baseline, protocol by protocol
         from results.metrics import CRITICAL_TTC_S
         from results.tables import hidden_critical_scenes
 
         baselines = sorted({b for _, b in pairs})
-        keep = set().union(*(hidden_critical_scenes(episodes, b, CRITICAL_TTC_S) for b in baselines))
-        episodes = episodes[episodes["scenario_id"].isin(keep)]
-        note = (f"Scenes where {' or '.join(baselines)} had a hidden agent within TTC {CRITICAL_TTC_S:g} s: "
-                f"{len(keep)}\n")
+        keep = {protocol: set().union(*(hidden_critical_scenes(episodes, b, CRITICAL_TTC_S, protocol)
+                                        for b in baselines))
+                for protocol in sorted(set(episodes["protocol"]))}
+        selected = [(p, s) for p, scenes in keep.items() for s in scenes]
+        if not selected:
+            raise CliError(f"--hidden-critical: no scene of {args.run} where {' or '.join(baselines)} came within "
+                           f"TTC {CRITICAL_TTC_S:g} s of a hidden agent, under any protocol "
+                           f"({', '.join(keep)}); nothing to pair")
+        chosen = {(p, s) for p, s in selected}
+        episodes = episodes[[(p, s) in chosen for p, s in zip(episodes["protocol"], episodes["scenario_id"],
+                                                              strict=True)]]
+        note = "".join(f"{p}: scenes where {' or '.join(baselines)} had a hidden agent within TTC "
+                       f"{CRITICAL_TTC_S:g} s: {len(scenes)}\n" for p, scenes in keep.items())
     try:
         table = paired_differences(episodes, pairs, cap)
     except ValueError as error:
         raise CliError(str(error)) from None
+    shares = gap_closed(episodes, cap)
     if args.plot:
         from results.plots import paired_figure
 
         paired_figure(table, args.plot, title=f"{args.run}: per-scene paired differences, 95% CI (TTC cap {cap:g} s)"
                       + (" - hidden-critical scenes" if args.hidden_critical else ""))
     if args.json:
-        _print_json(table.to_dict(orient="records"))
+        _print_json({"paired": table.to_dict(orient="records"), "gap_closed": shares.to_dict(orient="records")})
     else:
-        sys.stdout.write(note + format_paired(table, cap) + "\n")
+        sys.stdout.write(note + format_paired(table, cap) + "\n" + format_gap_closed(shares) + "\n")
     return EXIT_OK
 
 
@@ -641,19 +676,28 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
+def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]
+    """A training set that holds a scene of a built-in evaluation corpus is refused (CliError naming them)."""
+    from sim.provenance import builtin_evaluation_hashes, scene_hash
+
+    evaluation = builtin_evaluation_hashes(progress=not quiet)
+    seen = sorted(evaluation[h] for h in {scene_hash(s) for s in scenarios} if h in evaluation)
+    if seen:
+        raise CliError(f"{len(seen)} training scene(s) belong to a built-in evaluation corpus: "
+                       f"{', '.join(seen[:8])}{' ...' if len(seen) > 8 else ''}; build training scenes with "
+                       "another seed (riskmap scenes build --seed N)")
+
+
 def _cmd_train_opbp(args: argparse.Namespace) -> int:
     import dataclasses
 
     from risk.occlusion_data import DatasetConfig
     from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, TrainConfig, train_and_save
     from scenarios.womd import iter_scenarios
-    from sim import runner
 
-    scenes = args.scenes
-    if not scenes:
-        scenes = [str(runner.default_corpus(progress=not args.quiet))]
-        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {scenes[0]}\n")
+    scenes = args.scenes  # required: the built-in corpus is for evaluation, never for training
     scenarios = list(iter_scenarios(scenes))
+    refuse_evaluation_scenes(scenarios, args.quiet)
     train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
                                                                            ("seed", args.seed)) if v is not None})
     dataset_config = DatasetConfig()
@@ -792,7 +836,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--protocol", nargs="+", help="protocol name(s) (default: open, the paper's log replay; "
                                                    "riskmap list protocols)")
     run.add_argument("--method", nargs="+", help="method name(s) (default: the paper's five, noap o-risk srq-p opbp "
-                                                 "ours; riskmap list methods)")
+                                                 "ours, and the full-observability bound full-obs; riskmap list "
+                                                 "methods)")
     run.add_argument("--scenes", nargs="+", metavar="PATH",
                      help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
     run.add_argument("--out", metavar="RUN_DIR",
@@ -890,8 +935,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_risk.set_defaults(handler=_cmd_train_risk)
     train_opbp = train_commands.add_parser("opbp", help="the Scene-Informer-style occluded-agent predictor of the "
                                                         "OPBP baseline (checkpoint, AUROC, minADE/minFDE)")
-    train_opbp.add_argument("--scenes", nargs="+", metavar="PATH",
-                            help="WOMD TFRecord shards (default: the built-in corpus)")
+    train_opbp.add_argument("--scenes", nargs="+", metavar="PATH", required=True,
+                            help="WOMD TFRecord shards to train on (scenes of a built-in evaluation corpus are "
+                                 "refused)")
     train_opbp.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
     train_opbp.add_argument("--epochs", type=int, help="training epochs (default 60)")
     train_opbp.add_argument("--seed", type=int, help="seed (default 0)")
@@ -931,10 +977,13 @@ def build_parser() -> argparse.ArgumentParser:
     risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
     risk_report.add_argument("--json", action="store_true")
     risk_report.set_defaults(handler=_cmd_report_risk_model)
-    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs")
+    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs, "
+                                        "per protocol; and each method's share of the noap -> full-obs gap",
+                                        epilog="exit status: 0 table printed; 1 no finished episode of a named "
+                                        "method, or --hidden-critical left no scene; 2 usage")
     paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
-                        default=["ours:noap", "o-risk:noap", "ours:o-risk", "srq-p:noap"])
+                        help="pairs to compare (default: every method of the run against noap, and ours:o-risk)")
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
     paired.add_argument("--hidden-critical", action="store_true",
                         help="only scenes where a baseline came within TTC 3 s of a hidden agent")

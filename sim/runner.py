@@ -344,7 +344,10 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
-    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds)
+    from sim.provenance import model_overlap
+
+    # every shipped model against the run's scenes (sim.provenance); the CLI warns from the manifest
+    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds, model_overlap(hashes))
     store.open(manifest)  # locks the directory; rows carry this process's code version, also when resuming
     try:
         _run_tasks(store, manifest, refs, hashes, config, retry_failed, workers, progress, out_dir)

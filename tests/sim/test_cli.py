@@ -105,8 +105,14 @@ def test_scenes_build_then_run_on_the_corpus(tmp_path, capsys) -> None:
     summary = json.loads(capsys.readouterr().out)
     assert summary["num_scenes"] == 2
     assert main(["run", "--method", "noap", "--scenes", str(corpus), "--out", str(tmp_path / "run"), "--quiet"]) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "noap" in out and "2 episode(s), 0 failed" in out and "3.59" in out  # the paper's row beside ours
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    overlap = manifest["model_overlap"]  # every shipped learned model, checked against the run's scenes
+    assert "scenarios/checkpoints/diffusion_default.pt" in overlap and "risk/checkpoints/scene_informer.pt" in overlap
+    for model, entry in overlap.items():  # a model of unknown scenes is named in a warning, never taken as clean
+        assert entry["scenes_known"] or f"warning: {model}: its training scenes are unknown" in captured.err
 
 
 def test_list_shows_the_registries(capsys) -> None:
@@ -126,3 +132,36 @@ def test_benchmarks_come_from_the_installed_package(capsys) -> None:
     assert main(["list", "benchmarks"]) == 0
     assert "planner" in capsys.readouterr().out
     assert main(["bench", "no-such-bench"]) != 0
+
+
+def test_report_paired_cli_pairs_per_protocol_and_says_when_hidden_critical_is_empty(tmp_path, capsys):
+    from results.store import MANIFEST_NAME
+    from sim.cli import main
+    from tests.results.test_paired import _two_protocols
+
+    run = tmp_path / "run"
+    (run / "episodes").mkdir(parents=True)
+    (run / MANIFEST_NAME).write_text("{}")
+    episodes = _two_protocols().assign(ttc_cap_s=10.0)
+    episodes.to_parquet(run / "episodes" / "all.parquet", index=False)
+    assert main(["report", "paired", str(run), "--pairs", "ours:noap"]) == 0
+    out = capsys.readouterr().out
+    assert "open " in out and "closed " in out and "Share of the noap -> full-obs gap" in out
+    assert main(["report", "paired", str(run), "--pairs", "ours:noap", "--hidden-critical"]) == 0
+    out = capsys.readouterr().out
+    assert "open_loop: scenes where noap had a hidden agent within TTC 3 s: 1" in out
+    assert "closed_loop: scenes where noap had a hidden agent within TTC 3 s: 0" in out
+    empty = episodes.assign(hidden_ttc_min_s=float("inf"))
+    empty.to_parquet(run / "episodes" / "all.parquet", index=False)
+    assert main(["report", "paired", str(run), "--pairs", "ours:noap", "--hidden-critical"]) == 1
+    err = capsys.readouterr().err
+    assert "no scene" in err and "noap" in err and "nothing to pair" in err
+
+
+@pytest.mark.sumo
+def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_path, capsys) -> None:
+    for command in (["train", "generator", "--epochs", "1"], ["train", "opbp", "--epochs", "1"]):
+        code = main([*command, "--scenes", str(builtin_corpus), "--out", str(tmp_path / "m.pt"), "--quiet"])
+        assert code == 1, command
+        assert "belong to a built-in evaluation corpus" in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()
