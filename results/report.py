@@ -88,8 +88,7 @@ def report_frames(run_dir: str | Path, ttc_cap_s: float | None = None,
             known = set(group.loc[group["status"] == "ok", "method"])
             usable = [p for p in pairs if p[0] in known and p[1] in known]
             if usable:
-                diff = paired_differences(group, usable, cap)
-                diff.insert(0, "protocol", protocol)
+                diff = paired_differences(group, usable, cap)  # carries its protocol column
                 diff.insert(0, "point_id", pid)
                 paired_rows.append(diff)
         prefix = f"points/{pid}/" if pid else ""
