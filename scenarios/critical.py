@@ -196,7 +196,7 @@ class SceneSelection:
                 "nearest": self.nearest.to_dict() if self.nearest is not None else None}
 
 
-def _desired_speed_mps(scenario: Scenario, path_xy_m: np.ndarray, config: CriticalConfig) -> float:
+def desired_speed_mps(scenario: Scenario, path_xy_m: np.ndarray, config: CriticalConfig) -> float:
     """Median speed limit of the lanes within ``lane_match_m`` of the path, else the default; floored."""
     limits: list[float] = []
     probe = path_xy_m[:: max(len(path_xy_m) // 20, 1)]
@@ -236,7 +236,7 @@ def nominal_progress(scenario: Scenario, ego_index: int, config: CriticalConfig 
         raise ValueError(f"scenario {scenario.scenario_id!r}: ego track {int(tracks.ids[ego_index])} is not "
                          "valid at step 0")
     path_xy, path_s = _path(scenario, ego_index, config)
-    desired = _desired_speed_mps(scenario, path_xy, config)
+    desired = desired_speed_mps(scenario, path_xy, config)
     dt_s = scenario.dt_s
     t = scenario.num_steps
     s, v = np.zeros(t), float(tracks.speed_mps[ego_index, 0])

@@ -45,6 +45,7 @@ from scenarios.model import (
     Lane,
     LaneNeighbor,
     LaneType,
+    ObjectType,
     Occluder,
     RoadEdge,
     RoadEdgeType,
@@ -1107,3 +1108,371 @@ def junction_lane_ids(scenario: Scenario) -> frozenset[int]:
                 and lane.id not in approach | exits):
             found.add(lane.id)
     return frozenset(found)
+
+
+# --------------------------------------------------------------------------------------------
+# Occlusion-critical families (issue 17): the paper's four figure scenes with scripted traffic
+# --------------------------------------------------------------------------------------------
+
+CRITICAL_FAMILIES: dict[str, str] = {
+    "critical_left_turn": "left_turn",
+    "critical_t_junction": "t_junction",
+    "critical_narrow_road": "narrow_road",
+    "critical_consecutive": "consecutive",
+}
+"""Occlusion-critical family -> the map family it scripts traffic on. Each scene has an ego on the
+minor movement (a permissive left turn, a stop-controlled side road or side street) and an agent on the
+priority movement that reaches the conflict close in time to the ego's nominal (risk-ignorant)
+progress while it is hidden: behind a leading vehicle on the same approach (Fig. 4's left turn),
+behind corner buildings and parked cars (T-junction, narrow road, consecutive intersections). Map
+geometry, speeds, vehicle sizes, start speeds, arrival times and headways are drawn per scene; the
+corpus builder keeps a scene only where ``scenarios.critical.select_scene`` finds the interactor."""
+
+CRITICAL_GENERATOR = "riskmap.synthetic.critical/1"
+_CRITICAL_ID_BASE = 100  # track ids: ego 100, interactor 101, then occluding and context vehicles
+
+
+@dataclass(frozen=True)
+class _Route:
+    """A lane sequence through one junction as a polyline (P points ~0.5 m apart)."""
+
+    lane_ids: tuple[int, ...]
+    xy_m: np.ndarray  # (P, 2) [m]
+    s_m: np.ndarray  # (P,) [m] arc length
+    junction_s_m: float  # [m] arc length where the connector starts (the stop line)
+    approach_rad: float  # direction from the junction centre to the stop line (the arm)
+    turn: str  # classify_turn of the connector
+    speed_limit_mps: float  # [m/s] of the approach lane
+
+
+def _lane_chain(lanes: dict[int, Lane], start: int, back_m: float, ahead_m: float) -> list[int]:
+    """``start`` with predecessors until ``back_m`` lies before it and successors (straightest first)
+    until ``ahead_m`` lies after it."""
+    chain = [start]
+    length = 0.0
+    while length < back_m:
+        entries = [int(i) for i in lanes[chain[0]].entry_lanes if int(i) in lanes and int(i) not in chain]
+        if not entries:
+            break
+        chain.insert(0, entries[0])
+        length += geometry.polyline_length_m(lanes[entries[0]].xy_m)
+    length = 0.0
+    while length < ahead_m:
+        last = lanes[chain[-1]]
+        exits = [int(i) for i in last.exit_lanes if int(i) in lanes and int(i) not in chain]
+        if not exits:
+            break
+        end_yaw = _lane_yaw(last, -1)
+        nxt = min(exits, key=lambda i: abs(_wrap(_lane_yaw(lanes[i], -1) - end_yaw)))
+        chain.append(nxt)
+        length += geometry.polyline_length_m(lanes[nxt].xy_m)
+    return chain
+
+
+def _lane_yaw(lane: Lane, at: int) -> float:
+    xy = lane.xy_m
+    d = xy[1] - xy[0] if at == 0 else xy[-1] - xy[-2]
+    return math.atan2(float(d[1]), float(d[0]))
+
+
+def _junction_routes(scenario: Scenario, junction: int, back_m: float = 120.0, ahead_m: float = 60.0) -> list[_Route]:
+    """Every movement through junction ``junction`` of a synthetic map, as a route."""
+    lanes = scenario.road_map.lane_by_id
+    spec = scenario.metadata["layout"]["junctions"][junction]
+    centre = np.asarray(spec["centre_m"], np.float64)
+    routes = []
+    for connector in spec["lane_ids"]:
+        lane = lanes[int(connector)]
+        if len(lane.entry_lanes) == 0 or len(lane.exit_lanes) == 0:
+            continue
+        entry = int(lane.entry_lanes[0])
+        chain = _lane_chain(lanes, entry, back_m, 0.0)
+        chain += _lane_chain(lanes, int(connector), 0.0, ahead_m)
+        parts = [lanes[chain[0]].xy_m] + [lanes[i].xy_m[1:] for i in chain[1:]]
+        xy = np.concatenate(parts)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
+        xy = xy[keep]
+        s = arc_length_m(xy)
+        stop = lanes[entry].xy_m[-1]
+        junction_s = float(s[int(np.argmin(np.linalg.norm(xy - stop, axis=1)))])
+        turn = geometry.classify_turn(geometry.heading_change_rad(_lane_yaw(lane, 0), _lane_yaw(lane, -1)))
+        routes.append(_Route(tuple(chain), xy, s, junction_s, math.atan2(*(stop - centre)[::-1]), turn,
+                             lanes[entry].speed_limit_mps or 11.2))
+    return routes
+
+
+def _route_crossing(a: _Route, b: _Route) -> tuple[float, float, float] | None:
+    """(s on a, s on b, distance) of the closest approach of two routes at crossing headings, or None."""
+    step = 2  # every second point (~1 m) is enough to find it
+    pa, pb = a.xy_m[::step], b.xy_m[::step]
+    distance = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
+    ya = np.arctan2(*np.gradient(pa, axis=0).T[::-1])
+    yb = np.arctan2(*np.gradient(pb, axis=0).T[::-1])
+    distance = np.where(np.abs(wrap_angle_rad(ya[:, None] - yb[None])) >= 0.35, distance, np.inf)
+    i, j = np.unravel_index(np.argmin(distance), distance.shape)
+    if not np.isfinite(distance[i, j]) or distance[i, j] > 1.5:
+        return None
+    return float(a.s_m[::step][i]), float(b.s_m[::step][j]), float(distance[i, j])
+
+
+def _profile_s(v0: float, v_des: float, accel: float, dt_s: float, num_steps: int) -> np.ndarray:
+    """(T,) [m] distance covered going from v0 to v_des at ``accel`` (the nominal progress rule)."""
+    s, v = np.zeros(num_steps), v0
+    for k in range(1, num_steps):
+        v_next = v + float(np.clip(v_des - v, -accel * dt_s, accel * dt_s))
+        s[k] = s[k - 1] + 0.5 * (v + v_next) * dt_s
+        v = v_next
+    return s
+
+
+def _speeds_to_s(v: np.ndarray, dt_s: float) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt_s)])
+
+
+@dataclass
+class _Agent:
+    route: _Route | None  # None: parked at ``fixed_pose``
+    s_m: np.ndarray  # (T,) [m] arc length along the route per step (nan: not on the map)
+    size_m: tuple[float, float, float]  # length, width, height
+    fixed_pose: tuple[float, float, float] | None = None  # x, y, yaw of a parked vehicle
+
+
+def _agents_to_tracks(agents: list[_Agent], num_steps: int, dt_s: float) -> Tracks:
+    a = len(agents)
+    xy, vel = np.zeros((a, num_steps, 2)), np.zeros((a, num_steps, 2))
+    yaw, valid = np.zeros((a, num_steps)), np.zeros((a, num_steps), bool)
+    for k, agent in enumerate(agents):
+        if agent.route is None:
+            x, y, heading = agent.fixed_pose
+            xy[k] = (x, y)
+            yaw[k] = heading
+            valid[k] = True
+            continue
+        route = agent.route
+        s = agent.s_m
+        ok = np.isfinite(s) & (s >= 0) & (s <= route.s_m[-1])
+        sc = np.clip(np.nan_to_num(s), 0.0, route.s_m[-1])
+        xy[k, :, 0] = np.interp(sc, route.s_m, route.xy_m[:, 0])
+        xy[k, :, 1] = np.interp(sc, route.s_m, route.xy_m[:, 1])
+        ahead = np.column_stack([np.interp(sc + 0.5, route.s_m, route.xy_m[:, 0]),
+                                 np.interp(sc + 0.5, route.s_m, route.xy_m[:, 1])])
+        behind = np.column_stack([np.interp(sc - 0.5, route.s_m, route.xy_m[:, 0]),
+                                  np.interp(sc - 0.5, route.s_m, route.xy_m[:, 1])])
+        yaw[k] = np.arctan2(ahead[:, 1] - behind[:, 1], ahead[:, 0] - behind[:, 0])
+        speed = np.gradient(np.nan_to_num(s), dt_s)
+        vel[k] = np.column_stack([np.cos(yaw[k]), np.sin(yaw[k])]) * speed[:, None]
+        valid[k] = ok
+    sizes = np.array([agent.size_m for agent in agents], np.float64).reshape(a, 3)
+    f32 = np.float32  # WOMD stores box sizes, heading and velocity as float32
+    return Tracks(ids=_CRITICAL_ID_BASE + np.arange(a, dtype=np.int64),
+                  object_type=np.full(a, int(ObjectType.VEHICLE), np.int8), xy_m=np.where(valid[..., None], xy, 0.0),
+                  z_m=np.zeros((a, num_steps)), yaw_rad=np.where(valid, yaw, 0.0).astype(f32).astype(np.float64),
+                  vel_mps=np.where(valid[..., None], vel, 0.0).astype(f32).astype(np.float64),
+                  length_m=np.repeat(sizes[:, 0:1], num_steps, 1).astype(f32).astype(np.float64),
+                  width_m=np.repeat(sizes[:, 1:2], num_steps, 1).astype(f32).astype(np.float64),
+                  height_m=np.repeat(sizes[:, 2:3], num_steps, 1).astype(f32).astype(np.float64), valid=valid)
+
+
+def _car(rng: np.random.Generator) -> tuple[float, float, float]:
+    return (_uniform(rng, 4.2, 5.0, 2), _uniform(rng, 1.8, 2.0, 2), _uniform(rng, 1.4, 1.7, 2))
+
+
+def _large(rng: np.random.Generator) -> tuple[float, float, float]:
+    """A van, a box truck or a bus: what hides the car behind it (Fig. 4)."""
+    return (_uniform(rng, 5.5, 12.0, 2), _uniform(rng, 2.2, 2.6, 2), _uniform(rng, 2.6, 3.8, 2))
+
+
+def _axis_green(scenario: Scenario, junction: int, approach_rad: float) -> TrafficSignals:
+    """The map's signals with junction ``junction``'s movements from the arms along ``approach_rad``
+    (both ways) GO over the whole scene and the others STOP (the interactor's axis has green)."""
+    signals = scenario.signals
+    if signals.lane_ids.size == 0:
+        return signals
+    spec = scenario.metadata["layout"]["junctions"][junction]
+    if not spec.get("signalised"):
+        return signals
+    lanes = scenario.road_map.lane_by_id
+    centre = np.asarray(spec["centre_m"], np.float64)
+    state = signals.state.copy()
+    members = {int(i) for i in spec["lane_ids"]}
+    for col, lane_id in enumerate(signals.lane_ids.tolist()):
+        if int(lane_id) not in members:
+            continue
+        lane = lanes[int(lane_id)]
+        entry = lanes[int(lane.entry_lanes[0])] if len(lane.entry_lanes) else lane
+        arm = math.atan2(*(entry.xy_m[-1] - centre)[::-1])
+        along = abs(math.sin(_wrap(arm - approach_rad))) < math.sin(math.radians(30.0))
+        state[:, col] = int(SignalState.GO if along else SignalState.STOP)
+    return TrafficSignals(lane_ids=signals.lane_ids, state=state, reported=np.ones_like(state, bool),
+                          stop_point_m=signals.stop_point_m)
+
+
+def _desired_mps(scenario: Scenario, path_xy_m: np.ndarray) -> float:
+    from scenarios.critical import CriticalConfig, desired_speed_mps
+
+    return desired_speed_mps(scenario, path_xy_m, CriticalConfig())
+
+
+def _lateral_m(route: _Route, ego: _Route) -> float:
+    """[m] how far the route's stop line lies from the ego's start (the outer lane is farther)."""
+    stop = route.xy_m[int(np.argmin(np.abs(route.s_m - route.junction_s_m)))]
+    return float(np.linalg.norm(stop - ego.xy_m[int(np.argmin(np.abs(ego.s_m - ego.junction_s_m)))]))
+
+
+def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
+                    ) -> tuple[int, _Route, _Route, list[_Route]] | None:
+    """(junction, ego route, interactor route, routes of the same approach as the interactor) of a
+    family's scene, or None when the map has no such pair."""
+    layout = scenario.metadata["layout"]
+    junctions = list(range(len(layout["junctions"])))
+    if family == "critical_consecutive":
+        params = scenario.metadata["params"]
+        junctions = [j for j in junctions if params["controls"][j] == "two_way_stop"]
+    elif family == "critical_left_turn":
+        junctions = [0] if scenario.metadata["params"]["through_lanes"][0] == 2 else []  # a lead hides a car
+    options = []
+    for j in junctions:
+        routes = _junction_routes(scenario, j)
+        for ego in routes:
+            if family == "critical_left_turn":
+                if ego.lane_ids[-3:] != tuple(layout["ego_route_lane_ids"]) and not (
+                        set(layout["ego_route_lane_ids"]) <= set(ego.lane_ids)):
+                    continue
+            elif family == "critical_narrow_road":
+                if ego.turn == geometry.TURN_STRAIGHT or ego.turn == geometry.TURN_UTURN:
+                    continue
+            if ego.turn == geometry.TURN_UTURN:
+                continue
+            for other in routes:
+                if other.turn != geometry.TURN_STRAIGHT or abs(_wrap(other.approach_rad - ego.approach_rad)) < 0.5:
+                    continue
+                if family == "critical_left_turn" and abs(_wrap(other.approach_rad - ego.approach_rad)) < 2.6:
+                    continue  # the oncoming approach only
+                if family != "critical_left_turn" and abs(math.sin(_wrap(other.approach_rad - ego.approach_rad))) < 0.5:
+                    continue  # the ego comes from a side road; the interactor along the main road
+                if _route_crossing(ego, other) is None:
+                    continue
+                same = [r for r in routes if r.turn == geometry.TURN_STRAIGHT
+                        and abs(_wrap(r.approach_rad - other.approach_rad)) < 0.3]
+                if family == "critical_left_turn" and other is not max(same, key=lambda r: _lateral_m(r, ego)):
+                    continue  # the interactor in the outer lane, behind a lead in the inner one (Fig. 4)
+                options.append((j, ego, other, same))
+    if not options:
+        return None
+    return options[int(rng.integers(len(options)))]
+
+
+def critical_map(family: str, seed: int, index: int) -> Scenario:
+    """The map of scene ``index`` of a critical family: ``build_map(base family, seed, 64 * index + k)``
+    for the first k < 8 whose map has the family's movements (``_pick_movements``)."""
+    if family not in CRITICAL_FAMILIES:
+        raise ValueError(f"unknown critical family {family!r}; known: {', '.join(CRITICAL_FAMILIES)}")
+    for k in range(8):
+        map_scene = build_map(CRITICAL_FAMILIES[family], seed, 64 * index + k)
+        if _pick_movements(family, map_scene, np.random.default_rng(0)) is not None:
+            return map_scene
+    raise ValueError(f"{family}-s{seed}-{index:05d}: no map of 8 has the family's movements")
+
+
+def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -> Scenario:
+    """One occlusion-critical scene of ``family`` (``CRITICAL_FAMILIES``): map + scripted traffic.
+
+    Steps:
+        1. The map: ``build_map(base family, seed, 64 * index + k)`` for the first k whose map has the
+           family's movements (a two-way-stop junction for consecutive intersections).
+        2. Ego: a minor movement (left turn across the oncoming approach; out of a side road or side
+           street), starting at a drawn speed (0.5-7 m/s) where its nominal progress
+           (``scenarios.critical.nominal_progress``'s rule) reaches the conflict at a drawn 3.5-6.5 s
+           (earlier where the approach is shorter, not before 3 s).
+        3. Interactor: a car on the priority approach at a drawn 0.85-1.1 x its speed limit, reaching
+           the conflict a drawn -0.6..0.6 s from the nominal ego.
+        4. Occluders: a large vehicle 18-30 m ahead of the interactor on the approach's nearer lane
+           (left turn: always, on a two-lane approach with the interactor in the outer lane, the
+           paper's Fig. 4; elsewhere with probability 0.5) and, at a left turn with an
+           opposite left-turn lane, a car queued there with probability 0.5; the map's buildings and
+           parked cars.
+        5. The logged ego is a careful driver: it follows the nominal profile, brakes at 2.5 m/s^2 to
+           1-2 m/s 2 s before the conflict, lets the interactor pass and goes on at 1.5 m/s^2, so the
+           log itself is collision-free and its path runs through the conflict.
+        6. Signals: the interactor's axis GO, the other movements STOP, for the whole scene.
+
+    ``attempt`` redraws the traffic (not the map); the same (family, seed, index, attempt) always gives
+    the same scene. Raises ``ValueError`` when no map of the first 8 has the movements.
+    """
+    if family not in CRITICAL_FAMILIES:
+        raise ValueError(f"unknown critical family {family!r}; known: {', '.join(CRITICAL_FAMILIES)}")
+    map_scene = critical_map(family, seed, index)
+    code = list(CRITICAL_FAMILIES).index(family)
+    rng = np.random.default_rng([seed, index, 1000 + code, attempt])
+    picked = _pick_movements(family, map_scene, rng)
+    if picked is None:  # critical_map checked it
+        raise ValueError(f"{family}-s{seed}-{index:05d}: the map has no movements of the family")
+    base = CRITICAL_FAMILIES[family]
+    junction, ego_route, other_route, same = picked
+    dt_s, num_steps = DT_S, NUM_STEPS
+    s_ego_c, s_other_c, _ = _route_crossing(ego_route, other_route)
+    # 2. the ego's nominal progress
+    v0 = _uniform(rng, 0.5, 7.0, 2)
+    v_des = _desired_mps(map_scene, ego_route.xy_m)
+    nominal = _profile_s(v0, v_des, 1.5, dt_s, num_steps)
+    t_ego = _uniform(rng, 3.5, 6.5, 2)
+    k_ego = round(t_ego / dt_s)
+    if nominal[k_ego] > s_ego_c:  # a short approach: arrive as late as it allows, not before 3 s
+        k_ego = int(np.searchsorted(nominal, s_ego_c, side="right")) - 1
+        t_ego = round(k_ego * dt_s, 2)
+        if t_ego < 3.0:
+            raise ValueError(f"{family}-s{seed}-{index:05d}: the ego's approach is too short")
+    s0 = s_ego_c - nominal[k_ego]
+    # 3. the interactor
+    v_other = other_route.speed_limit_mps * _uniform(rng, 0.85, 1.1, 3)
+    t_other = t_ego + _uniform(rng, -0.6, 0.6, 2)
+    t_s = np.arange(num_steps) * dt_s
+    other_s = s_other_c - v_other * (t_other - t_s)
+    agents_other = [_Agent(other_route, np.where(other_s >= 0, other_s, np.nan), _car(rng))]
+    # 4. occluding vehicles on the interactor's approach
+    lead = family == "critical_left_turn" or rng.random() < 0.5
+    if lead:
+        lane = min(same, key=lambda r: _lateral_m(r, ego_route))  # the nearer lane hides best
+        gap_m = _uniform(rng, 18.0, 30.0, 2)  # centre to centre: hides it from 50 m on, passes 1 s before
+        size = _large(rng)
+        lead_s = other_s + gap_m - other_route.junction_s_m + lane.junction_s_m
+        agents_other.append(_Agent(lane, np.where(lead_s >= 0, lead_s, np.nan), size))
+    layout = map_scene.metadata["layout"]
+    if family == "critical_left_turn" and layout.get("queue_lane_ids") and rng.random() < 0.5:
+        queue = map_scene.road_map.lane_by_id[int(layout["queue_lane_ids"][0])]
+        stop_xy = queue.xy_m[-1]
+        yaw = _lane_yaw(queue, -1)
+        size = _car(rng) if rng.random() < 0.6 else _large(rng)
+        back = 1.0 + 0.5 * size[0]
+        pose = (float(stop_xy[0] - back * math.cos(yaw)), float(stop_xy[1] - back * math.sin(yaw)), yaw)
+        agents_other.append(_Agent(None, np.zeros(num_steps), size, fixed_pose=pose))
+    # 5. the logged ego: careful, lets the interactor pass
+    v = np.empty(num_steps)
+    v[0] = v0
+    yield_from = max(k_ego - round(2.0 / dt_s), 1)
+    crawl = _uniform(rng, 1.0, 2.0, 2)
+    passed = round((t_other + 1.2) / dt_s)
+    for k in range(1, num_steps):
+        if k < yield_from:
+            target, rate = v_des, 1.5
+        elif k < passed:
+            target, rate = crawl, 2.5
+        else:
+            target, rate = v_des, 1.5
+        v[k] = v[k - 1] + float(np.clip(target - v[k - 1], -rate * dt_s, rate * dt_s))
+    ego_s = s0 + _speeds_to_s(v, dt_s)
+    ego = _Agent(ego_route, ego_s, (_uniform(rng, 4.4, 5.0, 2), _uniform(rng, 1.85, 2.0, 2), 1.6))
+    tracks = _agents_to_tracks([ego, *agents_other], num_steps, dt_s)
+    signals = _axis_green(map_scene, junction, other_route.approach_rad)
+    metadata = dict(map_scene.metadata)
+    metadata.update(family=family, map_family=base, map_scenario_id=map_scene.scenario_id, seed=seed, index=index,
+                    scene_generator=CRITICAL_GENERATOR,
+                    script={"attempt": attempt, "junction": junction, "ego_lane_ids": list(ego_route.lane_ids),
+                            "interactor_lane_ids": list(other_route.lane_ids), "ego_start_speed_mps": v0,
+                            "ego_desired_speed_mps": round(v_des, 3), "ego_nominal_arrival_s": t_ego,
+                            "interactor_speed_mps": round(v_other, 3), "interactor_arrival_s": t_other,
+                            "lead_vehicle": bool(lead), "num_agents": tracks.num_agents})
+    metadata.setdefault("layout", layout)
+    return map_scene.replace(
+        scenario_id=f"{family}-s{seed}-{index:05d}-a{attempt}", tracks=tracks, sdc_index=0,
+        signals=signals, metadata_json=json.dumps(_json_ready(metadata), sort_keys=True, separators=(",", ":")))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -129,6 +130,18 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
                          f"{summary.wall_time_s:.1f} s ({summary.scenes_per_min:.1f} scenes/min)\n"
                          f"index: {summary.index_path}\n")
         sys.stdout.write(format_type_mix(summary.type_mix))
+    hazard = args.hazard if args.hazard is not None else (["open"] if config.scripted else [])
+    if hazard and summary.num_scenes:
+        from results.hazard import format_hazard, hazard_measures
+        from sim import runner
+        from sim.protocols import get_protocol
+
+        run_config = dataclasses.replace(runner.RunConfig(), methods=("noap",),
+                                         protocols=tuple(get_protocol(p).name for p in hazard))
+        run_dir = Path(args.out) / "hazard-noap"
+        runner.run([str(Path(args.out))], run_dir, run_config, progress=not args.quiet,
+                   workers=max(args.workers, 1))
+        sys.stdout.write(format_hazard(hazard_measures(__import__("results").load_steps(run_dir))))
     if summary.num_scenes < args.n:
         sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had an occluded interaction\n")
         return EXIT_ERROR
@@ -240,6 +253,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
                          f"{row['error']}\n")
     sys.stdout.write(format_table_one(table_one(episodes, config.ttc_cap_s), config.ttc_cap_s) + "\n")
+    if "noap" in config.methods:
+        from results.hazard import format_hazard, hazard_measures
+
+        try:
+            sys.stdout.write(format_hazard(hazard_measures(__import__("results").load_steps(out))))
+        except ValueError as error:
+            sys.stderr.write(f"riskmap: hazard measures: {error}\n")
     sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed; results in {out} "
                      "(pandas: results.load(RUN_DIR))\n")
     return EXIT_OK
@@ -674,7 +694,9 @@ def build_parser() -> argparse.ArgumentParser:
     scene_map.set_defaults(handler=_cmd_scenes_map)
     build = scene_commands.add_parser(
         "build", help="a corpus of WOMD-format scenes with SUMO traffic and an ego with an occluded interaction")
-    build.add_argument("--family", default="all", help="a scene family, or all (the default)")
+    build.add_argument("--family", default="all",
+                       help="a scene family, all (the four map families, SUMO traffic; the default) or critical "
+                            "(the four occlusion-critical families, scripted traffic)")
     build.add_argument("--n", type=int, default=100, help="number of scenes")
     build.add_argument("--seed", type=int, default=0)
     build.add_argument("--out", required=True, metavar="DIR", help="shards, index.jsonl and manifest.json")
@@ -688,6 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--shard-size", type=int, default=100, help="scenes per shard")
     build.add_argument("--no-compress", action="store_true", help="plain .tfrecord shards instead of gzip")
     build.add_argument("--cache-dir", help="network cache directory")
+    build.add_argument("--hazard", nargs="*", metavar="PROTOCOL",
+                       help="run NOAP on the corpus in these protocols (open, closed) into DIR/hazard-noap and "
+                            "print the hazard measures (default: open for the critical families, none otherwise)")
     build.add_argument("--json", action="store_true", help="print the build summary as JSON")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(handler=_cmd_scenes_build)

@@ -58,7 +58,8 @@ from scenarios import tfrecord
 from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, TURN_UTURN, classify_turn, heading_change_rad
 from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
 from scenarios.selection import INTERACTION_TYPES, ONCOMING_LEFT_TURN, SelectionConfig, choose_ego
-from scenarios.synthetic import FAMILIES, SignalProgram, build_map
+from scenarios.critical import CriticalConfig, select_scene, selection_metadata
+from scenarios.synthetic import CRITICAL_FAMILIES, FAMILIES, SignalProgram, build_critical_scene, build_map, critical_map
 from scenarios.womd import encode_scenario
 from sim.demand import DemandConfig, schedule_departures, vehicle_types
 from sim.executor import Executor, InlineExecutor, ProcessExecutor, TaskFailure
@@ -80,6 +81,11 @@ CONVERSION = "conversion"
 SUMO_ERROR = "sumo_error"
 ERROR = "error"
 WORKER_DIED = "worker_died"
+
+CRITICAL = "critical"
+"""``CorpusConfig.family`` of the occlusion-critical corpus: map m is ``CRITICAL_FAMILIES`` m mod 4."""
+CRITICAL_SELECTION = CriticalConfig()
+"""The selection that keeps an occlusion-critical scene (the thresholds of ``scenarios.critical``)."""
 
 FAMILY_INTERACTION_TYPES: dict[str, tuple[str, ...]] = {"left_turn": (ONCOMING_LEFT_TURN,)}
 """Per scene family, the interaction types of its paper scene, preferred in the ego choice
@@ -128,8 +134,9 @@ class CorpusConfig:
     compress: bool = True
 
     def __post_init__(self) -> None:
-        if self.family != "all" and self.family not in FAMILIES:
-            raise ValueError(f"CorpusConfig.family {self.family!r} is not 'all' or one of {', '.join(FAMILIES)}")
+        if self.family not in ("all", CRITICAL) and self.family not in FAMILIES and self.family not in CRITICAL_FAMILIES:
+            raise ValueError(f"CorpusConfig.family {self.family!r} is not 'all', {CRITICAL!r} or one of "
+                             f"{', '.join((*FAMILIES, *CRITICAL_FAMILIES))}")
         for name, low in (("n", 1), ("seed", 0), ("scenes_per_map", 1), ("max_attempts", 1),
                           ("preferred_attempts", 1), ("workers", 0), ("shard_size", 1)):
             value = getattr(self, name)
@@ -153,7 +160,14 @@ class CorpusConfig:
         return 2 * math.ceil(self.n / self.scenes_per_map) + 2
 
     def family_of(self, map_index: int) -> str:
+        if self.family == CRITICAL:
+            return list(CRITICAL_FAMILIES)[map_index % len(CRITICAL_FAMILIES)]
         return FAMILIES[map_index % len(FAMILIES)] if self.family == "all" else self.family
+
+    @property
+    def scripted(self) -> bool:
+        """Occlusion-critical families: scripted traffic, kept by ``scenarios.critical.select_scene``."""
+        return self.family == CRITICAL or self.family in CRITICAL_FAMILIES
 
     def to_dict(self) -> dict[str, Any]:
         """The config as JSON-ready data, without ``workers`` (it does not change the output)."""
@@ -244,8 +258,36 @@ MapBuilder = Callable[[CorpusConfig, int], Scenario]
 
 
 def synthetic_map(config: CorpusConfig, map_index: int) -> Scenario:
-    """Map ``map_index`` of the corpus: ``build_map(config.family_of(map_index), config.seed, map_index)``."""
-    return build_map(config.family_of(map_index), config.seed, map_index)
+    """Map ``map_index`` of the corpus: ``build_map(config.family_of(map_index), config.seed, map_index)``
+    (``critical_map`` for the occlusion-critical families)."""
+    family = config.family_of(map_index)
+    if family in CRITICAL_FAMILIES:
+        return critical_map(family, config.seed, map_index)
+    return build_map(family, config.seed, map_index)
+
+
+def build_critical(config: CorpusConfig, map_index: int, attempt: int) -> Scenario | Rejection:
+    """Scene ``map_index`` of an occlusion-critical family with traffic draw ``attempt``
+    (``scenarios.synthetic.build_critical_scene``), kept when ``scenarios.critical.select_scene`` finds an
+    occluded interactor of its scripted ego; the evidence goes into the metadata (``critical_selection``
+    and the ``selection`` the episodes read)."""
+    family = config.family_of(map_index)
+    sid = f"{family}-s{config.seed}-{map_index:05d}-a{attempt}"
+    try:
+        scene = build_critical_scene(family, config.seed, map_index, attempt)
+    except ValueError as error:
+        return Rejection(sid, attempt, MAP_FAILED, str(error))
+    verdict = select_scene(scene, CRITICAL_SELECTION)
+    if not verdict.kept or verdict.ego_index != scene.sdc_index:
+        why = verdict.reason if not verdict.kept else "an other vehicle than the scripted ego qualified"
+        return Rejection(scene.scenario_id, attempt, NO_OCCLUSION, why)
+    metadata = scene.metadata
+    metadata["critical_selection"] = verdict.evidence(scene)
+    metadata["selection"] = selection_metadata(verdict, scene)
+    hidden = sorted({i.other_id for i in verdict.interactors})
+    return scene.replace(tracks_to_predict=np.array([scene.sdc_index], np.int64),
+                         prediction_difficulty=np.zeros(1, np.int8), objects_of_interest=np.array(hidden, np.int64),
+                         metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
 
 
 def scene_id(map_scenario: Scenario, traffic_seed: int) -> str:
@@ -556,7 +598,8 @@ def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
             "num_agents": scene.tracks.num_agents, "num_interactions": len(interactions),
             "hidden_steps": primary["hidden_steps"], "first_visible_step": primary["first_visible_step"],
             "gap_m": primary["gap_m"], "time_gap_s": primary["time_gap_s"], "ego_step": primary["ego_step"],
-            "interaction_type": primary["type"], "interactions": interactions}
+            "interaction_type": primary["type"], "interactions": interactions,
+            **({"critical": scene.metadata["critical_selection"]} if "critical_selection" in scene.metadata else {})}
 
 
 def _has_type(scene: Scenario, types: tuple[str, ...]) -> bool:
@@ -611,7 +654,7 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
         if net.net_path is None or not net.report.accepted:
             return reject_all(map_scenario.scenario_id, CONVERSION,
                               "the converter rejected the map: " + "; ".join(net.report.reasons))
-        preferred = FAMILY_INTERACTION_TYPES.get(str(map_scenario.metadata.get("family", "")), ())
+        preferred = () if config.scripted else FAMILY_INTERACTION_TYPES.get(str(map_scenario.metadata.get("family", "")), ())
         out = []
         for slot in slots:
             attempts: list[Rejection] = []
@@ -620,7 +663,8 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
             for attempt in range(config.max_attempts):
                 traffic_seed = slot * config.max_attempts + attempt
                 try:
-                    result = build_scene(map_scenario, traffic_seed, config, net)
+                    result = (build_critical(config, map_index, traffic_seed) if config.scripted
+                              else build_scene(map_scenario, traffic_seed, config, net))
                 except Exception as error:  # one scene never stops the corpus
                     result = Rejection(scene_id(map_scenario, traffic_seed), traffic_seed, ERROR,
                                        f"{type(error).__name__}: {error}".splitlines()[0], traceback.format_exc())
@@ -636,7 +680,8 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
                     break
             row = {**base, "slot": slot, "attempts": [a.to_dict() for a in attempts]}
             if isinstance(result, Scenario):
-                row["traffic_seed"] = int(result.metadata["traffic"]["traffic_seed"])
+                row["traffic_seed"] = (int(result.metadata["script"]["attempt"]) if config.scripted
+                                       else int(result.metadata["traffic"]["traffic_seed"]))
                 out.append(SlotResult(map_index, slot, encode_scenario(result), _accepted_row(result, row)))
             else:
                 row["traffic_seed"] = attempts[-1].traffic_seed
@@ -847,6 +892,7 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
 
 
 SCENE_BUILDER_MODULES = ("sim.corpus", "sim.demand", "sim.sumo", "scenarios.synthetic", "scenarios.selection",
+                         "scenarios.critical",
                          "scenarios.visibility", "scenarios.geometry", "scenarios.model", "scenarios.womd",
                          "scenarios.tfrecord")
 """Modules whose code decides a corpus's bytes (with ``networks/``, which the converter fingerprint covers)."""

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from results.hazard import hazard_step_columns
 from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, config_hash, episode_key
 from scenarios.model import Scenario
@@ -182,17 +183,45 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
         context = MetricContext(log, ttc_cap_s=config.ttc_cap_s)  # pairwise TTC once, for both
         row.update(compute_metrics(log, context=context))
         steps = step_table(log, context=context)
+        steps.update(hazard_step_columns(log, context=context))  # issue 17's hazard measures
     except Exception as error:  # a sweep never dies because of one episode
         row.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc())
     row["wall_time_s"] = time.perf_counter() - start
     return row, steps
 
 
-DEFAULT_CORPUS_SCENES = 40
+DEFAULT_CORPUS = "critical"
+"""The built-in corpus ``riskmap run`` uses by default (``--scenes builtin:critical``)."""
+LEGACY_CORPUS = "legacy"
+DEFAULT_CORPUS_SCENES = 100  # the paper's 100 evaluation scenes
+BUILTIN_PREFIX = "builtin:"
 
 
-def default_corpus(progress: bool = True, cache_dir: str | Path | None = None) -> Path:
-    """The built-in scene corpus (all four families, seed 0), built on first use and cached.
+def builtin_corpus_config(name: str = DEFAULT_CORPUS):  # -> sim.corpus.CorpusConfig
+    """The config of a named built-in corpus.
+
+    - ``critical`` (default): 100 occlusion-critical scenes, one per map, 25 of each of
+      ``scenarios.synthetic.CRITICAL_FAMILIES`` (seed 0), each kept by ``scenarios.critical.select_scene``;
+    - ``legacy``: the 40-scene corpus of SUMO-recorded traffic on the four map families (seed 0, 5 scenes
+      per map, ego by ``scenarios.selection.choose_ego``) that every run used before issue 17.
+    """
+    from sim.corpus import CRITICAL, CorpusConfig
+
+    if name == DEFAULT_CORPUS:
+        return CorpusConfig(family=CRITICAL, n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=1)
+    if name == LEGACY_CORPUS:
+        return CorpusConfig(family="all", n=40, seed=0, scenes_per_map=5)
+    raise ValueError(f"unknown built-in corpus {name!r}; known: {DEFAULT_CORPUS}, {LEGACY_CORPUS}")
+
+
+def resolve_scene_paths(paths: list[str], progress: bool = True) -> list[str]:
+    """Scene paths with every ``builtin:NAME`` replaced by that built-in corpus's directory."""
+    return [str(default_corpus(progress, name=p[len(BUILTIN_PREFIX):])) if p.startswith(BUILTIN_PREFIX) else p
+            for p in paths]
+
+
+def default_corpus(progress: bool = True, cache_dir: str | Path | None = None, name: str = DEFAULT_CORPUS) -> Path:
+    """A built-in scene corpus by name (``builtin_corpus_config``), built on first use and cached.
 
     It lives under ``$RISKMAP_CACHE_DIR/corpus/<config hash>-<builder code hash>`` (default
     ``~/.cache/riskmap``): a corpus is reused only by the same config and the same scene-building code
@@ -201,9 +230,9 @@ def default_corpus(progress: bool = True, cache_dir: str | Path | None = None) -
     """
     import os
 
-    from sim.corpus import CorpusConfig, build_corpus, builder_fingerprint
+    from sim.corpus import build_corpus, builder_fingerprint
 
-    config = CorpusConfig(family="all", n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=5)
+    config = builtin_corpus_config(name)
     root = Path(cache_dir or os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
     out = root / "corpus" / f"{config_hash(config.to_dict())}-{builder_fingerprint()}"
     if not (out / "manifest.json").is_file():
@@ -290,6 +319,7 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     report = report if report is not None else ReadReport()
     refs: list[SceneRef] = []
     hashes: dict[str, str] = {}
+    scene_paths = resolve_scene_paths([str(p) for p in scene_paths], progress)
     for ref, scenario in iter_scenes_with_refs(scene_paths, on_error=on_error, report=report):
         refs.append(ref)
         hashes[scenario.scenario_id] = scenario_hash(scenario)

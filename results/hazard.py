@@ -1,0 +1,94 @@
+"""Is the hazard there? The two measures of issue 17 item 4, from a run's step tables.
+
+A corpus of occlusion-critical scenes is only worth its name if a planner that ignores occlusion
+(NOAP) actually meets the hidden agent in a critical way. Two measures, both from the per-step
+columns that ``hazard_step_columns`` adds to every episode's step table:
+
+- **unseen critical scenes**: the share of a method's episodes (one protocol) in which a hidden agent
+  (``EpisodeLog.agent_hidden``, the scene's occluded interactors and generated hidden agents) comes
+  within ``CRITICAL_TTC_S`` of the ego at a step where no hidden agent was perceived in the
+  ``unseen_window_s`` (1 s) before it (``hidden_critical_unseen``);
+- **hidden lowest-TTC share**: over the critical-moment steps counting agents ahead of the ego only
+  (``ttc_min_ahead_s`` < 3 s; an agent ahead is one not behind the ego's centre along its heading, as
+  ``results.metrics.MetricContext.ahead``), the share at which the lowest-TTC agent ahead is hidden
+  (``ttc_min_ahead_hidden``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from results.episode import EpisodeLog
+from results.metrics import CRITICAL_TTC_S, MetricContext
+
+UNSEEN_WINDOW_S = 1.0  # [s] "unseen in the second before"
+HAZARD_STEP_COLUMNS = ("ttc_min_ahead_s", "ttc_min_ahead_hidden", "hidden_unseen_1s", "hidden_critical_unseen")
+
+
+def hazard_step_columns(log: EpisodeLog, context: MetricContext | None = None,
+                        unseen_window_s: float = UNSEEN_WINDOW_S) -> dict[str, np.ndarray]:
+    """Per-step (T,) columns of the hazard measures.
+
+    Columns: ``ttc_min_ahead_s`` (raw TTC of the lowest-TTC agent ahead, inf if none),
+    ``ttc_min_ahead_hidden`` (that agent is hidden), ``hidden_unseen_1s`` (no hidden agent perceived
+    in the ``unseen_window_s`` before the step, the step itself excluded), ``hidden_critical_unseen``
+    (some hidden agent within ``CRITICAL_TTC_S`` at the step and ``hidden_unseen_1s``).
+    """
+    ctx = context if context is not None and context.log is log else MetricContext(log)
+    ttc = ctx.pairs.ttc_s  # (T, A)
+    ahead_ttc = np.where(ctx.ahead, ttc, np.inf)  # (T, A)
+    num_steps = log.num_steps
+    if log.num_agents:
+        nearest = ahead_ttc.argmin(axis=1)  # (T,)
+        ahead_min = ahead_ttc[np.arange(num_steps), nearest]
+        ahead_hidden = np.isfinite(ahead_min) & log.agent_hidden[nearest]
+    else:
+        ahead_min, ahead_hidden = np.full(num_steps, np.inf), np.zeros(num_steps, bool)
+    hidden = log.agent_hidden
+    seen = log.agent_visible[hidden].any(axis=0) if hidden.any() else np.zeros(num_steps, bool)  # (T,)
+    window = max(int(round(unseen_window_s / log.dt_s)), 1)
+    seen_before = np.array([seen[max(k - window, 0):k].any() for k in range(num_steps)], bool)
+    hidden_ttc = ttc[:, hidden].min(axis=1, initial=np.inf)
+    return {"ttc_min_ahead_s": ahead_min, "ttc_min_ahead_hidden": ahead_hidden, "hidden_unseen_1s": ~seen_before,
+            "hidden_critical_unseen": (hidden_ttc < CRITICAL_TTC_S) & ~seen_before}
+
+
+def hazard_measures(steps: Any, method: str = "noap") -> dict[str, dict[str, float]]:
+    """The two measures per protocol for ``method``'s episodes of a run's step table (pandas).
+
+    Returns:
+        protocol -> ``episodes``, ``episodes_unseen_critical``, ``unseen_critical_share``,
+        ``critical_ahead_steps``, ``hidden_lowest_steps``, ``hidden_lowest_share`` (nan where no step).
+
+    Raises:
+        ValueError: the step table lacks the columns (a run from before they were recorded).
+    """
+    missing = [c for c in HAZARD_STEP_COLUMNS if c not in steps.columns]
+    if missing:
+        raise ValueError(f"hazard_measures: the step table has no column(s) {missing} (rerun the episodes)")
+    out: dict[str, dict[str, float]] = {}
+    mine = steps[steps["method"] == method]
+    for protocol, group in mine.groupby("protocol", sort=True):
+        per_episode = group.groupby(["scenario_id", "seed"])["hidden_critical_unseen"].any()
+        critical = group[group["ttc_min_ahead_s"] < CRITICAL_TTC_S]
+        hidden_lowest = int(critical["ttc_min_ahead_hidden"].sum())
+        out[str(protocol)] = {
+            "episodes": int(per_episode.size), "episodes_unseen_critical": int(per_episode.sum()),
+            "unseen_critical_share": float(per_episode.mean()) if per_episode.size else float("nan"),
+            "critical_ahead_steps": int(len(critical)), "hidden_lowest_steps": hidden_lowest,
+            "hidden_lowest_share": hidden_lowest / len(critical) if len(critical) else float("nan")}
+    return out
+
+
+def format_hazard(measures: dict[str, dict[str, float]], method: str = "noap") -> str:
+    """One line per protocol, e.g. for the end of a run's report."""
+    lines = []
+    for protocol, m in measures.items():
+        lines.append(f"hazard ({method}, {protocol}): hidden agent within TTC {CRITICAL_TTC_S:g} s while unseen "
+                     f"the second before in {m['episodes_unseen_critical']}/{m['episodes']} episodes "
+                     f"({100 * m['unseen_critical_share']:.0f} %, want >= 70 %); hidden agent lowest-TTC in "
+                     f"{m['hidden_lowest_steps']}/{m['critical_ahead_steps']} critical steps ahead "
+                     f"({100 * m['hidden_lowest_share']:.0f} %, want >= 50 %)")
+    return "".join(line + "\n" for line in lines)
