@@ -77,7 +77,7 @@ def hazard_measures(steps: Any, method: str = "noap") -> dict[str, dict[str, flo
         out[str(protocol)] = {
             "episodes": int(per_episode.size), "episodes_unseen_critical": int(per_episode.sum()),
             "unseen_critical_share": float(per_episode.mean()) if per_episode.size else float("nan"),
-            "critical_ahead_steps": int(len(critical)), "hidden_lowest_steps": hidden_lowest,
+            "critical_ahead_steps": len(critical), "hidden_lowest_steps": hidden_lowest,
             "hidden_lowest_share": hidden_lowest / len(critical) if len(critical) else float("nan")}
     return out
 

@@ -1381,14 +1381,16 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
         1. The map: ``build_map(base family, seed, 64 * index + k)`` for the first k whose map has the
            family's movements (a two-way-stop junction for consecutive intersections).
         2. Ego: a minor movement (left turn across the oncoming approach; out of a side road or side
-           street), starting at a drawn speed (0.5-7 m/s) where its nominal progress
+           street), starting at 0.85-1.0 x its nominal cruise speed (so that the nominal progress and a
+           planner that keeps its speed agree) where its nominal progress
            (``scenarios.critical.nominal_progress``'s rule) reaches the conflict at a drawn 3.5-6.5 s
            (earlier where the approach is shorter, not before 3 s).
-        3. Interactor: a car on the priority approach at a drawn 0.85-1.1 x its speed limit, reaching
-           the conflict a drawn -0.6..0.6 s from the nominal ego.
-        4. Occluders: a large vehicle 18-30 m ahead of the interactor on the approach's nearer lane
-           (left turn: always, on a two-lane approach with the interactor in the outer lane, the
-           paper's Fig. 4; elsewhere with probability 0.5) and, at a left turn with an
+        3. Interactor: a car on the priority approach at a drawn 0.85-1.1 x its speed limit (with a lead:
+           at most so fast that the lead passes 2-2.6 s before it), reaching the conflict a drawn
+           -0.6..0.6 s from the nominal ego.
+        4. Occluders: a large leading vehicle 18-30 m ahead of the interactor in the nearer lane of its
+           approach (left turn: always, on a two-lane approach with the interactor in the outer lane,
+           the paper's Fig. 4; elsewhere with probability 0.5) and, at a left turn with an
            opposite left-turn lane, a car queued there with probability 0.5; the map's buildings and
            parked cars.
         5. The logged ego is a careful driver: it follows the nominal profile, brakes at 2.5 m/s^2 to
@@ -1412,8 +1414,8 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
     dt_s, num_steps = DT_S, NUM_STEPS
     s_ego_c, s_other_c, _ = _route_crossing(ego_route, other_route)
     # 2. the ego's nominal progress
-    v0 = _uniform(rng, 0.5, 7.0, 2)
     v_des = _desired_mps(map_scene, ego_route.xy_m)
+    v0 = round(v_des * _uniform(rng, 0.85, 1.0, 3), 3)  # at cruise: the nominal and NOAP's progress agree
     nominal = _profile_s(v0, v_des, 1.5, dt_s, num_steps)
     t_ego = _uniform(rng, 3.5, 6.5, 2)
     k_ego = round(t_ego / dt_s)
@@ -1425,18 +1427,19 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
     s0 = s_ego_c - nominal[k_ego]
     # 3. the interactor
     v_other = other_route.speed_limit_mps * _uniform(rng, 0.85, 1.1, 3)
+    lead = family == "critical_left_turn" or rng.random() < 0.5
+    gap_m = _uniform(rng, 18.0, 30.0, 2)  # lead to interactor, centre to centre: hides it from 50 m on
+    if lead:
+        v_other = min(v_other, gap_m / _uniform(rng, 2.0, 2.6, 2))  # the lead passes 2-2.6 s before it
     t_other = t_ego + _uniform(rng, -0.6, 0.6, 2)
     t_s = np.arange(num_steps) * dt_s
     other_s = s_other_c - v_other * (t_other - t_s)
     agents_other = [_Agent(other_route, np.where(other_s >= 0, other_s, np.nan), _car(rng))]
     # 4. occluding vehicles on the interactor's approach
-    lead = family == "critical_left_turn" or rng.random() < 0.5
     if lead:
         lane = min(same, key=lambda r: _lateral_m(r, ego_route))  # the nearer lane hides best
-        gap_m = _uniform(rng, 18.0, 30.0, 2)  # centre to centre: hides it from 50 m on, passes 1 s before
-        size = _large(rng)
         lead_s = other_s + gap_m - other_route.junction_s_m + lane.junction_s_m
-        agents_other.append(_Agent(lane, np.where(lead_s >= 0, lead_s, np.nan), size))
+        agents_other.append(_Agent(lane, np.where(lead_s >= 0, lead_s, np.nan), _large(rng)))
     layout = map_scene.metadata["layout"]
     if family == "critical_left_turn" and layout.get("queue_lane_ids") and rng.random() < 0.5:
         queue = map_scene.road_map.lane_by_id[int(layout["queue_lane_ids"][0])]

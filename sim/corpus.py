@@ -55,11 +55,18 @@ import numpy as np
 from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_scenario
 from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
 from scenarios import tfrecord
+from scenarios.critical import CriticalConfig, select_scene, selection_metadata
 from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, TURN_UTURN, classify_turn, heading_change_rad
 from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
 from scenarios.selection import INTERACTION_TYPES, ONCOMING_LEFT_TURN, SelectionConfig, choose_ego
-from scenarios.critical import CriticalConfig, select_scene, selection_metadata
-from scenarios.synthetic import CRITICAL_FAMILIES, FAMILIES, SignalProgram, build_critical_scene, build_map, critical_map
+from scenarios.synthetic import (
+    CRITICAL_FAMILIES,
+    FAMILIES,
+    SignalProgram,
+    build_critical_scene,
+    build_map,
+    critical_map,
+)
 from scenarios.womd import encode_scenario
 from sim.demand import DemandConfig, schedule_departures, vehicle_types
 from sim.executor import Executor, InlineExecutor, ProcessExecutor, TaskFailure
