@@ -48,7 +48,7 @@ def hazard_step_columns(log: EpisodeLog, context: MetricContext | None = None,
         ahead_min, ahead_hidden = np.full(num_steps, np.inf), np.zeros(num_steps, bool)
     hidden = log.agent_hidden
     seen = log.agent_visible[hidden].any(axis=0) if hidden.any() else np.zeros(num_steps, bool)  # (T,)
-    window = max(int(round(unseen_window_s / log.dt_s)), 1)
+    window = max(round(unseen_window_s / log.dt_s), 1)
     seen_before = np.array([seen[max(k - window, 0):k].any() for k in range(num_steps)], bool)
     hidden_ttc = ttc[:, hidden].min(axis=1, initial=np.inf)
     return {"ttc_min_ahead_s": ahead_min, "ttc_min_ahead_hidden": ahead_hidden, "hidden_unseen_1s": ~seen_before,

@@ -451,3 +451,78 @@ def selection_metadata(selection: SceneSelection, scenario: Scenario) -> dict[st
                       "type": i.interaction_type, "evidence": i.to_dict()})
     return {"ego_id": int(tracks.ids[selection.ego_index]), "reason": selection.reason, "selection": "critical",
             "preferred_types": [], "interactions": items}
+
+
+SELECTED_SHARD = "selected.tfrecord"
+TABLE_NAME = "selection.parquet"
+
+
+def mark_selected(scenario: Scenario, selection: SceneSelection) -> Scenario:
+    """A kept scene with its ego as the SDC, its interactors as ``objects_of_interest`` and the evidence in
+    its metadata (``critical_selection``, and the ``selection`` the episodes read)."""
+    import json
+
+    metadata = scenario.metadata
+    metadata["critical_selection"] = selection.evidence(scenario)
+    metadata["selection"] = selection_metadata(selection, scenario)
+    hidden = sorted({i.other_id for i in selection.interactors})
+    return scenario.replace(sdc_index=selection.ego_index,
+                            tracks_to_predict=np.array([selection.ego_index], np.int64),
+                            prediction_difficulty=np.zeros(1, np.int8), objects_of_interest=np.array(hidden, np.int64),
+                            metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
+
+
+def selection_row(selection: SceneSelection, scenario: Scenario, source: str = "", record: int = -1) -> dict[str, Any]:
+    """One table row: the verdict, the reason and the best (kept) or nearest (left out) candidate's evidence."""
+    item = selection.interactors[0] if selection.kept else selection.nearest
+    ego_id = int(scenario.tracks.ids[selection.ego_index]) if selection.ego_index >= 0 else -1
+    row: dict[str, Any] = {"scenario_id": scenario.scenario_id, "source": source, "record": record,
+                           "kept": selection.kept, "reason": selection.reason, "ego_id": ego_id,
+                           "ego_is_sdc": selection.ego_index == scenario.sdc_index and selection.ego_index >= 0,
+                           "candidates": selection.candidates, "interactors": len(selection.interactors)}
+    fields = ("other_id", "interaction_type", "failed", "value", "threshold", "conflict_gap_m", "ego_arrival_s",
+              "other_arrival_s", "time_gap_s", "hidden_s", "hidden_from_s", "first_visible_s", "visible_lead_s")
+    for name in fields:
+        value = getattr(item, name) if item is not None else None
+        row[name] = (float("nan") if value is None and name not in ("other_id", "interaction_type", "failed")
+                     else value)
+    row["other_id"] = int(row["other_id"]) if row["other_id"] is not None else -1
+    row["interaction_type"] = row["interaction_type"] or ""
+    row["failed"] = row["failed"] or ""
+    row["tests_passed"] = item.passed if item is not None else 0
+    return row
+
+
+def select_shards(paths: list[str], out_dir: str, config: CriticalConfig | None = None,
+                  on_error: str = "skip") -> Any:
+    """Scan WOMD shards (real or synthetic) with ``select_scene``: the kept scenes (marked by
+    ``mark_selected``) go to ``out_dir/selected.tfrecord``, one row per scene (kept or left out, with the
+    reason) to ``out_dir/selection.parquet``. Returns the table (pandas); a record that cannot be read is
+    a row with ``failed="read"`` where ``on_error="skip"``."""
+    import os
+    from pathlib import Path
+
+    import pandas as pd
+
+    from scenarios import tfrecord
+    from scenarios.womd import ReadReport, encode_scenario, iter_scenes_with_refs
+
+    config = config or CriticalConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    report = ReadReport()
+    rows, kept = [], []
+    for ref, scenario in iter_scenes_with_refs(paths, on_error=on_error, report=report):
+        selection = select_scene(scenario, config)
+        rows.append(selection_row(selection, scenario, str(ref.path), int(ref.record_index)))
+        if selection.kept:
+            kept.append(encode_scenario(mark_selected(scenario, selection)))
+    for problem in report.skipped:
+        rows.append({"scenario_id": "", "source": str(getattr(problem, "path", "")), "record": -1,
+                     "kept": False, "reason": str(problem), "failed": "read"})
+    tfrecord.write_records(out / SELECTED_SHARD, kept, compress=False)
+    table = pd.DataFrame(rows)
+    temporary = out / f".{TABLE_NAME}.tmp"
+    table.to_parquet(temporary, index=False)
+    os.replace(temporary, out / TABLE_NAME)
+    return table

@@ -1338,9 +1338,8 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
                 if ego.lane_ids[-3:] != tuple(layout["ego_route_lane_ids"]) and not (
                         set(layout["ego_route_lane_ids"]) <= set(ego.lane_ids)):
                     continue
-            elif family == "critical_narrow_road":
-                if ego.turn == geometry.TURN_STRAIGHT or ego.turn == geometry.TURN_UTURN:
-                    continue
+            elif family == "critical_narrow_road" and ego.turn in (geometry.TURN_STRAIGHT, geometry.TURN_UTURN):
+                continue  # out of a side street: a turn
             if ego.turn == geometry.TURN_UTURN:
                 continue
             for other in routes:

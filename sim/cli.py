@@ -153,6 +153,20 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
+def _cmd_select(args: argparse.Namespace) -> int:
+    from scenarios.critical import SELECTED_SHARD, TABLE_NAME, CriticalConfig, select_shards
+
+    try:
+        table = select_shards(args.paths, args.out, CriticalConfig(egos=args.egos))
+    except (ValueError, OSError) as error:
+        raise CliError(str(error)) from None
+    for _, row in table.iterrows():
+        sys.stdout.write(f"{row['scenario_id']}: {'KEPT' if row['kept'] else 'left out'}: {row['reason']}\n")
+    sys.stdout.write(f"{int(table['kept'].sum())} of {len(table)} scene(s) kept -> {Path(args.out) / SELECTED_SHARD}; "
+                     f"table {Path(args.out) / TABLE_NAME}\n")
+    return EXIT_OK
+
+
 def _cmd_convert(args: argparse.Namespace) -> int:
     from networks import batch
 
@@ -716,6 +730,15 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--json", action="store_true", help="print the build summary as JSON")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(handler=_cmd_scenes_build)
+
+    select = commands.add_parser(
+        "select", help="the occlusion-critical selection (scenarios.critical) over WOMD shards: kept scenes and a "
+                       "Parquet table of every scene with the reason")
+    select.add_argument("paths", nargs="+", metavar="SHARD", help="TFRecord files (gzip or not), directories, globs")
+    select.add_argument("--out", required=True, metavar="DIR", help="DIR/selected.tfrecord and DIR/selection.parquet")
+    select.add_argument("--egos", choices=("any", "sdc"), default="any",
+                        help="ego candidates: the SDC first, then any moving vehicle (default), or the SDC only")
+    select.set_defaults(handler=_cmd_select)
 
     convert = commands.add_parser(
         "convert", help="convert every scenario of WOMD shards to SUMO networks with fidelity reports "

@@ -141,7 +141,8 @@ class CorpusConfig:
     compress: bool = True
 
     def __post_init__(self) -> None:
-        if self.family not in ("all", CRITICAL) and self.family not in FAMILIES and self.family not in CRITICAL_FAMILIES:
+        known = ("all", CRITICAL, *FAMILIES, *CRITICAL_FAMILIES)
+        if self.family not in known:
             raise ValueError(f"CorpusConfig.family {self.family!r} is not 'all', {CRITICAL!r} or one of "
                              f"{', '.join((*FAMILIES, *CRITICAL_FAMILIES))}")
         for name, low in (("n", 1), ("seed", 0), ("scenes_per_map", 1), ("max_attempts", 1),
@@ -661,7 +662,8 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
         if net.net_path is None or not net.report.accepted:
             return reject_all(map_scenario.scenario_id, CONVERSION,
                               "the converter rejected the map: " + "; ".join(net.report.reasons))
-        preferred = () if config.scripted else FAMILY_INTERACTION_TYPES.get(str(map_scenario.metadata.get("family", "")), ())
+        family_name = str(map_scenario.metadata.get("family", ""))
+        preferred = () if config.scripted else FAMILY_INTERACTION_TYPES.get(family_name, ())
         out = []
         for slot in slots:
             attempts: list[Rejection] = []
