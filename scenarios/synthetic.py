@@ -28,6 +28,7 @@ the left-turn family's ego route and queue lane).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Iterator
@@ -798,7 +799,7 @@ class ConsecutiveParams:
 _Built = tuple[_Network, list[Occluder], list[Driveway], dict]
 
 
-def _left_turn(rng: np.random.Generator) -> tuple[LeftTurnParams, _Built]:
+def _left_turn(rng: np.random.Generator, overrides: dict | None = None) -> tuple[LeftTurnParams, _Built]:
     variant = str(_pick(rng, ("buildings", "queue", "buildings_and_queue")))
     main, cross = int(rng.integers(1, 3)), int(rng.integers(1, 3))
     queue = variant != "buildings"
@@ -821,6 +822,8 @@ def _left_turn(rng: np.random.Generator) -> tuple[LeftTurnParams, _Built]:
         buildings=() if variant == "queue" else _buildings(rng, 4, (12, 30), (10, 25), (6, 30)),
         signal=_program(rng),
     )
+    if overrides:  # after every draw, so the other parameters are those of the plain map
+        params = dataclasses.replace(params, **overrides)
     p = params
     rotation = math.radians(p.map_rotation_deg)
     roads = []
@@ -1042,7 +1045,12 @@ def build_map(family: str, seed: int, index: int = 0) -> Scenario:
             raise ValueError(f"{family}: {name} must be a non-negative int, got {value!r}")
     seed, index = int(seed), int(index)
     rng = np.random.default_rng([seed, index, FAMILIES.index(family)])
-    params, (net, occluders, driveways, layout) = _BUILDERS[family](rng)
+    return _assemble(family, seed, index, *_BUILDERS[family](rng))
+
+
+def _assemble(family: str, seed: int, index: int, params: object, built: _Built, suffix: str = "") -> Scenario:
+    """The map scene of a family builder's parameters and network (``build_map``'s last step)."""
+    net, occluders, driveways, layout = built
     lanes = tuple(draft.freeze() for draft in net.lanes.values())
     layout = {**layout,
               "junction_lane_ids": sorted(i for ids in net.connectors for i in ids),
@@ -1055,7 +1063,7 @@ def build_map(family: str, seed: int, index: int = 0) -> Scenario:
                        stop_signs=tuple(net.stop_signs), crosswalks=tuple(net.crosswalks),
                        driveways=tuple(driveways), occluders=tuple(occluders))
     return Scenario(
-        scenario_id=f"{family}-s{seed}-{index:05d}",
+        scenario_id=f"{family}-s{seed}-{index:05d}{suffix}",
         timestamps_s=_timestamps_s(),
         current_index=CURRENT_INDEX,
         tracks=Tracks.empty(NUM_STEPS),
@@ -1329,7 +1337,15 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
         params = scenario.metadata["params"]
         junctions = [j for j in junctions if params["controls"][j] == "two_way_stop"]
     elif family == "critical_left_turn":
-        junctions = [0] if scenario.metadata["params"]["through_lanes"][0] == 2 else []  # a lead hides a car
+        params = scenario.metadata["params"]
+        aligned = (abs(params["approach_angles_deg"][2] - 180.0) <= 3.0
+                   and max(abs(params["curvature_per_m"][0]), abs(params["curvature_per_m"][2])) <= 0.001)
+        # two through lanes (a lead in the inner one hides a car in the outer one) on a main road straight
+        # enough that the oncoming lead, predicted at constant velocity, stays in its own lane
+        # and left-turn lanes on both main arms, so that the oncoming through lanes lie two lanes from the
+        # ego's (a lead one lane away, predicted straight on a slightly bent road, looks head-on)
+        turn_lanes = params["left_turn_lane"][0] and params["left_turn_lane"][2]
+        junctions = [0] if params["through_lanes"][0] == 2 and aligned and turn_lanes else []
     options = []
     for j in junctions:
         routes = _junction_routes(scenario, j)
@@ -1361,44 +1377,63 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
     return options[int(rng.integers(len(options)))]
 
 
+@functools.lru_cache(maxsize=16)
 def critical_map(family: str, seed: int, index: int) -> Scenario:
     """The map of scene ``index`` of a critical family: ``build_map(base family, seed, 64 * index + k)``
-    for the first k < 8 whose map has the family's movements (``_pick_movements``)."""
+    for the first k < 64 whose map has the family's movements (``_pick_movements``; the left turn's needs
+    two through lanes and left-turn lanes on a straight main road)."""
     if family not in CRITICAL_FAMILIES:
         raise ValueError(f"unknown critical family {family!r}; known: {', '.join(CRITICAL_FAMILIES)}")
-    for k in range(8):
-        map_scene = build_map(CRITICAL_FAMILIES[family], seed, 64 * index + k)
+    for k in range(64):
+        if family == "critical_left_turn":
+            map_scene = _aligned_left_turn_map(seed, 64 * index + k)
+        else:
+            map_scene = build_map(CRITICAL_FAMILIES[family], seed, 64 * index + k)
         if _pick_movements(family, map_scene, np.random.default_rng(0)) is not None:
             return map_scene
-    raise ValueError(f"{family}-s{seed}-{index:05d}: no map of 8 has the family's movements")
+    raise ValueError(f"{family}-s{seed}-{index:05d}: no map of 64 has the family's movements")
 
 
-def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -> Scenario:
+def _aligned_left_turn_map(seed: int, index: int) -> Scenario:
+    """``build_map("left_turn", seed, index)`` with a straight main road (arms 0 and 2 opposite, no
+    curvature), two through lanes and left-turn lanes on it: an oncoming lead predicted at constant
+    velocity then stays in its lane, two lanes from the ego's, instead of looking head-on."""
+    rng = np.random.default_rng([seed, index, FAMILIES.index("left_turn")])
+    plain, _ = _left_turn(np.random.default_rng([seed, index, FAMILIES.index("left_turn")]))
+    angles, curvature, lanes = plain.approach_angles_deg, plain.curvature_per_m, plain.left_turn_lane
+    overrides = {"approach_angles_deg": (0.0, angles[1], 180.0, angles[3]),
+                 "curvature_per_m": (0.0, curvature[1], 0.0, curvature[3]),
+                 "through_lanes": (2, plain.through_lanes[1]), "left_turn_lane": (True, lanes[1], True, lanes[3])}
+    return _assemble("left_turn", seed, index, *_left_turn(rng, overrides), suffix="-aligned")
+
+
+def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
+                         delay_s: float | None = None) -> Scenario:
     """One occlusion-critical scene of ``family`` (``CRITICAL_FAMILIES``): map + scripted traffic.
 
     Steps:
         1. The map: ``build_map(base family, seed, 64 * index + k)`` for the first k whose map has the
            family's movements (a two-way-stop junction for consecutive intersections).
         2. Ego: a minor movement (left turn across the oncoming approach; out of a side road or side
-           street), starting at 0.85-1.0 x its nominal cruise speed (so that the nominal progress and a
+           street), starting at 0.97-1.0 x its nominal cruise speed (so that the nominal progress and a
            planner that keeps its speed agree) where its nominal progress
            (``scenarios.critical.nominal_progress``'s rule) reaches the conflict at a drawn 3.5-6.5 s
            (earlier where the approach is shorter, not before 3 s).
         3. Interactor: a car on the priority approach at a drawn 0.85-1.1 x its speed limit (with a lead:
-           at most so fast that the lead passes 2-2.6 s before it), reaching the conflict a drawn
-           -0.6..0.6 s from the nominal ego.
-        4. Occluders: a large leading vehicle 18-30 m ahead of the interactor in the nearer lane of its
-           approach (left turn: always, on a two-lane approach with the interactor in the outer lane,
-           the paper's Fig. 4; elsewhere with probability 0.5) and, at a left turn with an
-           opposite left-turn lane, a car queued there with probability 0.5; the map's buildings and
-           parked cars.
+           at most so fast that the lead passes the conflict 2.4-3 s before the nominal ego), reaching
+           the conflict a drawn 0.2 s before to 0.3 s after the nominal ego, or with a lead 0-1 s after it (a driver
+           who eases off for the visible lead comes a little later and meets the car it hid: Fig. 4).
+        4. Occluders: at the left turn a large leading vehicle 18-30 m ahead of the interactor in the
+           inner of two through lanes, the interactor in the outer one (the paper's Fig. 4); elsewhere
+           the map's buildings and parked cars.
         5. The logged ego is a careful driver: it follows the nominal profile, brakes at 2.5 m/s^2 to
            1-2 m/s 2 s before the conflict, lets the interactor pass and goes on at 1.5 m/s^2, so the
            log itself is collision-free and its path runs through the conflict.
         6. Signals: the interactor's axis GO, the other movements STOP, for the whole scene.
 
     ``attempt`` redraws the traffic (not the map); the same (family, seed, index, attempt) always gives
-    the same scene. Raises ``ValueError`` when no map of the first 8 has the movements.
+    the same scene. ``delay_s`` [s] replaces the drawn interactor delay after the nominal ego (studies of
+    the timing; every other draw stays). Raises ``ValueError`` when no map of the first 8 has the movements.
     """
     if family not in CRITICAL_FAMILIES:
         raise ValueError(f"unknown critical family {family!r}; known: {', '.join(CRITICAL_FAMILIES)}")
@@ -1410,11 +1445,12 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
         raise ValueError(f"{family}-s{seed}-{index:05d}: the map has no movements of the family")
     base = CRITICAL_FAMILIES[family]
     junction, ego_route, other_route, same = picked
+    variant = "lead" if family == "critical_left_turn" else "map"  # what hides the interactor
     dt_s, num_steps = DT_S, NUM_STEPS
     s_ego_c, s_other_c, _ = _route_crossing(ego_route, other_route)
     # 2. the ego's nominal progress
     v_des = _desired_mps(map_scene, ego_route.xy_m)
-    v0 = round(v_des * _uniform(rng, 0.85, 1.0, 3), 3)  # at cruise: the nominal and NOAP's progress agree
+    v0 = round(v_des * _uniform(rng, 0.97, 1.0, 3), 3)  # at cruise: the nominal and NOAP's progress agree
     nominal = _profile_s(v0, v_des, 1.5, dt_s, num_steps)
     t_ego = _uniform(rng, 3.5, 6.5, 2)
     k_ego = round(t_ego / dt_s)
@@ -1426,11 +1462,17 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
     s0 = s_ego_c - nominal[k_ego]
     # 3. the interactor
     v_other = other_route.speed_limit_mps * _uniform(rng, 0.85, 1.1, 3)
-    lead = family == "critical_left_turn" or rng.random() < 0.5
+    lead = variant == "lead"  # elsewhere buildings and parked cars hide it (a visible lead that crosses
+    # first makes a careful planner wait until the hidden car has passed: no hazard left)
     gap_m = _uniform(rng, 18.0, 30.0, 2)  # lead to interactor, centre to centre: hides it from 50 m on
+    # With a lead, the interactor comes 0-1 s after the nominal ego (a driver who eases off for the
+    # visible lead comes a little later) and the lead 2.4-3 s before the nominal ego, so that the lead
+    # has crossed before the ego gets near (at most so fast); without one, 0.2 s before to 0.3 s after.
+    drawn = _uniform(rng, 0.0, 1.0, 2) if lead else _uniform(rng, -0.2, 0.3, 2)
+    delay_s = drawn if delay_s is None else float(delay_s)
     if lead:
-        v_other = min(v_other, gap_m / _uniform(rng, 2.0, 2.6, 2))  # the lead passes 2-2.6 s before it
-    t_other = t_ego + _uniform(rng, -0.6, 0.6, 2)
+        v_other = min(v_other, gap_m / (delay_s + _uniform(rng, 2.4, 3.0, 2)))
+    t_other = t_ego + delay_s
     t_s = np.arange(num_steps) * dt_s
     other_s = s_other_c - v_other * (t_other - t_s)
     agents_other = [_Agent(other_route, np.where(other_s >= 0, other_s, np.nan), _car(rng))]
@@ -1440,14 +1482,6 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
         lead_s = other_s + gap_m - other_route.junction_s_m + lane.junction_s_m
         agents_other.append(_Agent(lane, np.where(lead_s >= 0, lead_s, np.nan), _large(rng)))
     layout = map_scene.metadata["layout"]
-    if family == "critical_left_turn" and layout.get("queue_lane_ids") and rng.random() < 0.5:
-        queue = map_scene.road_map.lane_by_id[int(layout["queue_lane_ids"][0])]
-        stop_xy = queue.xy_m[-1]
-        yaw = _lane_yaw(queue, -1)
-        size = _car(rng) if rng.random() < 0.6 else _large(rng)
-        back = 1.0 + 0.5 * size[0]
-        pose = (float(stop_xy[0] - back * math.cos(yaw)), float(stop_xy[1] - back * math.sin(yaw)), yaw)
-        agents_other.append(_Agent(None, np.zeros(num_steps), size, fixed_pose=pose))
     # 5. the logged ego: careful, lets the interactor pass
     v = np.empty(num_steps)
     v[0] = v0
@@ -1473,7 +1507,7 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0) -
                             "interactor_lane_ids": list(other_route.lane_ids), "ego_start_speed_mps": v0,
                             "ego_desired_speed_mps": round(v_des, 3), "ego_nominal_arrival_s": t_ego,
                             "interactor_speed_mps": round(v_other, 3), "interactor_arrival_s": t_other,
-                            "lead_vehicle": bool(lead), "num_agents": tracks.num_agents})
+                            "lead_vehicle": bool(lead), "occluder": variant, "num_agents": tracks.num_agents})
     metadata.setdefault("layout", layout)
     return map_scene.replace(
         scenario_id=f"{family}-s{seed}-{index:05d}-a{attempt}", tracks=tracks, sdc_index=0,
