@@ -1,0 +1,54 @@
+"""The hazard measures of issue 17 (``results.hazard``) on the hand-made log of ``test_metrics``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from results.hazard import HAZARD_STEP_COLUMNS, format_hazard, hazard_measures, hazard_step_columns
+from tests.results.test_metrics import leader_ttc_s, make_log
+
+
+def test_a_hidden_leader_is_critical_while_unseen_until_a_second_after_it_is_seen() -> None:
+    log = make_log()  # the hidden leader is seen from step 20 on
+    columns = hazard_step_columns(log)
+    critical = leader_ttc_s(log) < 3.0
+    unseen = np.arange(log.num_steps) <= 20  # nothing seen in the second before steps 0..20
+    np.testing.assert_array_equal(columns["hidden_unseen_1s"], unseen)
+    np.testing.assert_array_equal(columns["hidden_critical_unseen"], critical & unseen)
+    assert columns["hidden_critical_unseen"].any()
+    # the leader is ahead and the only agent with a finite TTC: it is the lowest-TTC agent ahead
+    np.testing.assert_allclose(columns["ttc_min_ahead_s"], leader_ttc_s(log), atol=1e-9)
+    assert columns["ttc_min_ahead_hidden"].all()
+
+
+def test_a_leader_seen_all_along_is_never_critical_while_unseen() -> None:
+    log = make_log()
+    visible = log.agent_valid.copy()
+    columns = hazard_step_columns(make_log(agent_visible=visible))
+    assert not columns["hidden_critical_unseen"][1:].any()  # step 0 has no second before it
+    assert not columns["hidden_unseen_1s"][1:].any()
+
+
+def test_the_measures_count_episodes_and_critical_steps_per_protocol() -> None:
+    rows = []
+    for seed, visible_from in ((0, 20), (1, 0)):
+        log = make_log()
+        visible = log.agent_valid.copy()
+        visible[0, :visible_from] = False
+        columns = hazard_step_columns(make_log(agent_visible=visible))
+        frame = pd.DataFrame(columns)
+        frame["scenario_id"], frame["seed"], frame["method"], frame["protocol"] = "s", seed, "noap", "open_loop"
+        rows.append(frame)
+    measures = hazard_measures(pd.concat(rows))["open_loop"]
+    assert measures["episodes"] == 2 and measures["episodes_unseen_critical"] == 1
+    assert measures["unseen_critical_share"] == pytest.approx(0.5)
+    assert measures["hidden_lowest_share"] == pytest.approx(1.0)
+    assert "1/2 episodes" in format_hazard({"open_loop": measures})
+
+
+def test_a_step_table_without_the_columns_is_refused() -> None:
+    with pytest.raises(ValueError, match="no column"):
+        hazard_measures(pd.DataFrame({"method": ["noap"], "protocol": ["open_loop"]}))
+    assert set(HAZARD_STEP_COLUMNS) == set(hazard_step_columns(make_log()))
