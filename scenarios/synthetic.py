@@ -1342,9 +1342,10 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
                    and max(abs(params["curvature_per_m"][0]), abs(params["curvature_per_m"][2])) <= 0.001)
         # two through lanes (a lead in the inner one hides a car in the outer one) on a main road straight
         # enough that the oncoming lead, predicted at constant velocity, stays in its own lane
-        # and left-turn lanes on both main arms, so that the oncoming through lanes lie two lanes from the
-        # ego's (a lead one lane away, predicted straight on a slightly bent road, looks head-on)
-        turn_lanes = params["left_turn_lane"][0] and params["left_turn_lane"][2]
+        # and a left-turn lane for the ego but none opposite: then the oncoming through lanes run straight
+        # through the junction (with one, they shift a lane over, and a lead predicted at constant
+        # velocity there heads into the ego's lane: a careful planner stops for it)
+        turn_lanes = params["left_turn_lane"][0] and not params["left_turn_lane"][2]
         junctions = [0] if params["through_lanes"][0] == 2 and aligned and turn_lanes else []
     options = []
     for j in junctions:
@@ -1381,7 +1382,7 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
 def critical_map(family: str, seed: int, index: int) -> Scenario:
     """The map of scene ``index`` of a critical family: ``build_map(base family, seed, 64 * index + k)``
     for the first k < 64 whose map has the family's movements (``_pick_movements``; the left turn's needs
-    two through lanes and left-turn lanes on a straight main road)."""
+    two through lanes on a straight main road, a left-turn lane for the ego only)."""
     if family not in CRITICAL_FAMILIES:
         raise ValueError(f"unknown critical family {family!r}; known: {', '.join(CRITICAL_FAMILIES)}")
     for k in range(64):
@@ -1396,14 +1397,15 @@ def critical_map(family: str, seed: int, index: int) -> Scenario:
 
 def _aligned_left_turn_map(seed: int, index: int) -> Scenario:
     """``build_map("left_turn", seed, index)`` with a straight main road (arms 0 and 2 opposite, no
-    curvature), two through lanes and left-turn lanes on it: an oncoming lead predicted at constant
-    velocity then stays in its lane, two lanes from the ego's, instead of looking head-on."""
+    curvature), two through lanes, a left-turn lane for the ego and none opposite: the oncoming lanes run
+    straight through the junction, so an oncoming lead predicted at constant velocity stays in its lane
+    instead of looking head-on."""
     rng = np.random.default_rng([seed, index, FAMILIES.index("left_turn")])
     plain, _ = _left_turn(np.random.default_rng([seed, index, FAMILIES.index("left_turn")]))
     angles, curvature, lanes = plain.approach_angles_deg, plain.curvature_per_m, plain.left_turn_lane
     overrides = {"approach_angles_deg": (0.0, angles[1], 180.0, angles[3]),
                  "curvature_per_m": (0.0, curvature[1], 0.0, curvature[3]),
-                 "through_lanes": (2, plain.through_lanes[1]), "left_turn_lane": (True, lanes[1], True, lanes[3])}
+                 "through_lanes": (2, plain.through_lanes[1]), "left_turn_lane": (True, lanes[1], False, lanes[3])}
     return _assemble("left_turn", seed, index, *_left_turn(rng, overrides), suffix="-aligned")
 
 
@@ -1415,7 +1417,8 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
         1. The map: ``build_map(base family, seed, 64 * index + k)`` for the first k whose map has the
            family's movements (a two-way-stop junction for consecutive intersections).
         2. Ego: a minor movement (left turn across the oncoming approach; out of a side road or side
-           street), starting at 0.97-1.0 x its nominal cruise speed (so that the nominal progress and a
+           street), starting at 0.97-1.0 x its nominal cruise speed (the median speed limit along the
+           path it will drive, as the open loop's planner takes it; so that the nominal progress and a
            planner that keeps its speed agree) where its nominal progress
            (``scenarios.critical.nominal_progress``'s rule) reaches the conflict at a drawn 3.5-6.5 s
            (earlier where the approach is shorter, not before 3 s).
@@ -1449,17 +1452,21 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
     dt_s, num_steps = DT_S, NUM_STEPS
     s_ego_c, s_other_c, _ = _route_crossing(ego_route, other_route)
     # 2. the ego's nominal progress
-    v_des = _desired_mps(map_scene, ego_route.xy_m)
-    v0 = round(v_des * _uniform(rng, 0.97, 1.0, 3), 3)  # at cruise: the nominal and NOAP's progress agree
-    nominal = _profile_s(v0, v_des, 1.5, dt_s, num_steps)
+    cruise = _uniform(rng, 0.97, 1.0, 3)  # the ego starts at cruise: the nominal and NOAP's progress agree
     t_ego = _uniform(rng, 3.5, 6.5, 2)
-    k_ego = round(t_ego / dt_s)
-    if nominal[k_ego] > s_ego_c:  # a short approach: arrive as late as it allows, not before 3 s
-        k_ego = int(np.searchsorted(nominal, s_ego_c, side="right")) - 1
-        t_ego = round(k_ego * dt_s, 2)
-        if t_ego < 3.0:
-            raise ValueError(f"{family}-s{seed}-{index:05d}: the ego's approach is too short")
-    s0 = s_ego_c - nominal[k_ego]
+    s0 = 0.0
+    for _ in range(3):  # the cruise speed is the speed limit along the path the ego will drive (from s0 on)
+        ahead = ego_route.xy_m[(ego_route.s_m >= s0) & (ego_route.s_m <= s_ego_c + 60.0)]
+        v_des = _desired_mps(map_scene, ahead)
+        v0 = round(v_des * cruise, 3)
+        nominal = _profile_s(v0, v_des, 1.5, dt_s, num_steps)
+        k_ego = round(t_ego / dt_s)
+        if nominal[k_ego] > s_ego_c:  # a short approach: arrive as late as it allows, not before 3 s
+            k_ego = int(np.searchsorted(nominal, s_ego_c, side="right")) - 1
+            if k_ego * dt_s < 3.0:
+                raise ValueError(f"{family}-s{seed}-{index:05d}: the ego's approach is too short")
+        s0 = s_ego_c - nominal[k_ego]
+    t_ego = round(k_ego * dt_s, 2)
     # 3. the interactor
     v_other = other_route.speed_limit_mps * _uniform(rng, 0.85, 1.1, 3)
     lead = variant == "lead"  # elsewhere buildings and parked cars hide it (a visible lead that crosses
