@@ -1422,7 +1422,7 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
            planner that keeps its speed agree) where its nominal progress
            (``scenarios.critical.nominal_progress``'s rule) reaches the conflict at a drawn 3.5-6.5 s
            (earlier where the approach is shorter, not before 3 s).
-        3. Interactor: a car on the priority approach at a drawn 0.85-1.1 x its speed limit (with a lead:
+        3. Interactor: a car on the priority approach at a drawn 0.95-1.02 x its speed limit (with a lead:
            at most so fast that the lead passes the conflict 2.4-3 s before the nominal ego), reaching
            the conflict a drawn 0.2 s before to 0.3 s after the nominal ego, or with a lead 0-1 s after it (a driver
            who eases off for the visible lead comes a little later and meets the car it hid: Fig. 4).
@@ -1468,7 +1468,8 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
         s0 = s_ego_c - nominal[k_ego]
     t_ego = round(k_ego * dt_s, 2)
     # 3. the interactor
-    v_other = other_route.speed_limit_mps * _uniform(rng, 0.85, 1.1, 3)
+    # about its speed limit, where SUMO's car-following keeps it in the closed loop (so its timing holds)
+    v_other = other_route.speed_limit_mps * _uniform(rng, 0.95, 1.02, 3)
     lead = variant == "lead"  # elsewhere buildings and parked cars hide it (a visible lead that crosses
     # first makes a careful planner wait until the hidden car has passed: no hazard left)
     gap_m = _uniform(rng, 18.0, 30.0, 2)  # lead to interactor, centre to centre: hides it from 50 m on

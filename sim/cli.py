@@ -398,9 +398,11 @@ def _cmd_list(args: argparse.Namespace) -> int:
             better = {True: "higher is better", False: "lower is better", None: ""}[entry.higher_is_better]
             sys.stdout.write(f"{name:<22} [{entry.unit}] {better}\n")
     elif args.what == "families":
-        from scenarios.synthetic import FAMILIES
+        from scenarios.synthetic import CRITICAL_FAMILIES, FAMILIES
 
         sys.stdout.write("\n".join(FAMILIES) + "\n")
+        sys.stdout.write("".join(f"{name} (occlusion-critical, on {base} maps)\n"
+                                 for name, base in CRITICAL_FAMILIES.items()))
     else:
         sys.stdout.write("\n".join(_bench_scripts()) + "\n")
     return EXIT_OK
