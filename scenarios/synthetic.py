@@ -1335,6 +1335,10 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
     junctions = list(range(len(layout["junctions"])))
     if family == "critical_consecutive":
         params = scenario.metadata["params"]
+        # the ego crosses at a two-way stop; the interactor may come through the other junction, which
+        # must not stop it (no all-way stop; a signal there is green along the main road)
+        if "all_way_stop" in params["controls"]:
+            return None
         junctions = [j for j in junctions if params["controls"][j] == "two_way_stop"]
     elif family == "critical_left_turn":
         params = scenario.metadata["params"]
@@ -1432,7 +1436,8 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
         5. The logged ego is a careful driver: it follows the nominal profile, brakes at 2.5 m/s^2 to
            1-2 m/s 2 s before the conflict, lets the interactor pass and goes on at 1.5 m/s^2, so the
            log itself is collision-free and its path runs through the conflict.
-        6. Signals: the interactor's axis GO, the other movements STOP, for the whole scene.
+        6. Signals: at every signalised junction the interactor's axis GO, the other movements STOP, for
+           the whole scene (consecutive intersections: no all-way stop, which would stop it).
 
     ``attempt`` redraws the traffic (not the map); the same (family, seed, index, attempt) always gives
     the same scene. ``delay_s`` [s] replaces the drawn interactor delay after the nominal ego (studies of
@@ -1507,7 +1512,9 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
     ego_s = s0 + _speeds_to_s(v, dt_s)
     ego = _Agent(ego_route, ego_s, (_uniform(rng, 4.4, 5.0, 2), _uniform(rng, 1.85, 2.0, 2), 1.6))
     tracks = _agents_to_tracks([ego, *agents_other], num_steps, dt_s)
-    signals = _axis_green(map_scene, junction, other_route.approach_rad)
+    signals = map_scene.signals
+    for j in range(len(layout["junctions"])):  # green along the interactor's axis wherever there is a signal
+        signals = _axis_green(map_scene.replace(signals=signals), j, other_route.approach_rad)
     metadata = dict(map_scene.metadata)
     metadata.update(family=family, map_family=base, map_scenario_id=map_scene.scenario_id, seed=seed, index=index,
                     scene_generator=CRITICAL_GENERATOR,
