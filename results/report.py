@@ -84,7 +84,7 @@ def report_frames(run_dir: str | Path, ttc_cap_s: float | None = None,
         table = table_one(frame, cap)
         table.insert(0, "point_id", pid)
         tables.append(table)
-        for protocol, group in frame.groupby("protocol", sort=True):
+        for _protocol, group in frame.groupby("protocol", sort=True):
             known = set(group.loc[group["status"] == "ok", "method"])
             usable = [p for p in pairs if p[0] in known and p[1] in known]
             if usable:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -172,6 +173,19 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
                          f"{summary.wall_time_s:.1f} s ({summary.scenes_per_min:.1f} scenes/min)\n"
                          f"index: {summary.index_path}\n")
         sys.stdout.write(format_type_mix(summary.type_mix))
+    hazard = args.hazard if args.hazard is not None else (["open"] if config.scripted else [])
+    if hazard and summary.num_scenes:
+        from results import load_steps
+        from results.hazard import format_hazard, hazard_measures
+        from sim import runner
+        from sim.protocols import get_protocol
+
+        run_config = dataclasses.replace(runner.RunConfig(), methods=("noap",),
+                                         protocols=tuple(get_protocol(p).name for p in hazard))
+        run_dir = Path(args.out) / "hazard-noap"
+        runner.run([str(Path(args.out))], run_dir, run_config, progress=not args.quiet,
+                   workers=max(args.workers, 1))
+        sys.stdout.write(format_hazard(hazard_measures(load_steps(run_dir))))
     if summary.num_scenes < args.n:
         sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had an occluded interaction\n")
         return EXIT_ERROR
@@ -181,6 +195,20 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 # convert
 # --------------------------------------------------------------------------------------------
+
+
+def _cmd_select(args: argparse.Namespace) -> int:
+    from scenarios.critical import SELECTED_SHARD, TABLE_NAME, CriticalConfig, select_shards
+
+    try:
+        table = select_shards(args.paths, args.out, CriticalConfig(egos=args.egos))
+    except (ValueError, OSError) as error:
+        raise CliError(str(error)) from None
+    for _, row in table.iterrows():
+        sys.stdout.write(f"{row['scenario_id']}: {'KEPT' if row['kept'] else 'left out'}: {row['reason']}\n")
+    sys.stdout.write(f"{int(table['kept'].sum())} of {len(table)} scene(s) kept -> {Path(args.out) / SELECTED_SHARD}; "
+                     f"table {Path(args.out) / TABLE_NAME}\n")
+    return EXIT_OK
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
@@ -298,6 +326,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      "table_one": table.to_dict("records")})
         return status
     sys.stdout.write(format_table_one(table, config.ttc_cap_s) + "\n")
+    if "noap" in config.methods:
+        from results import load_steps
+        from results.hazard import format_hazard, hazard_measures
+
+        try:
+            sys.stdout.write(format_hazard(hazard_measures(load_steps(out))))
+        except ValueError as error:
+            sys.stderr.write(f"riskmap: hazard measures: {error}\n")
     skipped = f", {len(report.skipped)} input(s) skipped" if report.skipped else ""
     sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed{skipped}; results in {out} "
                      "(pandas: results.load(RUN_DIR))\n")
@@ -430,14 +466,15 @@ def _cmd_list(args: argparse.Namespace) -> int:
         entries = {name: f"[{entry.unit}] {better[entry.higher_is_better]}".rstrip()
                    for name, entry in METRICS.items()}
     elif args.what == "families":
-        from scenarios.synthetic import FAMILIES
+        from scenarios.synthetic import CRITICAL_FAMILIES, FAMILIES
 
         entries = {name: "" for name in FAMILIES}
+        entries.update({name: f"(occlusion-critical, on {base} maps)" for name, base in CRITICAL_FAMILIES.items()})
     else:
         entries = {name: module for name, module in _bench_scripts().items()}
     if getattr(args, "json", False):
         _print_json(entries)
-    elif args.what in ("families", "benchmarks"):
+    elif args.what == "benchmarks":
         sys.stdout.write("\n".join(entries) + "\n")
     else:
         sys.stdout.write("".join(f"{name:<{width}} {text}\n" for name, text in entries.items()))
@@ -794,7 +831,9 @@ def build_parser() -> argparse.ArgumentParser:
     scene_map.set_defaults(handler=_cmd_scenes_map)
     build = scene_commands.add_parser(
         "build", help="a corpus of WOMD-format scenes with SUMO traffic and an ego with an occluded interaction")
-    build.add_argument("--family", default="all", help="a scene family, or all (the default)")
+    build.add_argument("--family", default="all",
+                       help="a scene family, all (the four map families, SUMO traffic; the default) or critical "
+                            "(the four occlusion-critical families, scripted traffic)")
     build.add_argument("--n", type=int, default=100, help="number of scenes")
     build.add_argument("--seed", type=int, default=0)
     build.add_argument("--out", required=True, metavar="DIR", help="shards, index.jsonl and manifest.json")
@@ -808,9 +847,21 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--shard-size", type=int, default=100, help="scenes per shard")
     build.add_argument("--no-compress", action="store_true", help="plain .tfrecord shards instead of gzip")
     build.add_argument("--cache-dir", help="network cache directory")
+    build.add_argument("--hazard", nargs="*", metavar="PROTOCOL",
+                       help="run NOAP on the corpus in these protocols (open, closed) into DIR/hazard-noap and "
+                            "print the hazard measures (default: open for the critical families, none otherwise)")
     build.add_argument("--json", action="store_true", help="print the build summary as JSON")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(handler=_cmd_scenes_build)
+
+    select = commands.add_parser(
+        "select", help="the occlusion-critical selection (scenarios.critical) over WOMD shards: kept scenes and a "
+                       "Parquet table of every scene with the reason")
+    select.add_argument("paths", nargs="+", metavar="SHARD", help="TFRecord files (gzip or not), directories, globs")
+    select.add_argument("--out", required=True, metavar="DIR", help="DIR/selected.tfrecord and DIR/selection.parquet")
+    select.add_argument("--egos", choices=("any", "sdc"), default="any",
+                        help="ego candidates: the SDC first, then any moving vehicle (default), or the SDC only")
+    select.set_defaults(handler=_cmd_select)
 
     convert = commands.add_parser(
         "convert", help="convert every scenario of WOMD shards to SUMO networks with fidelity reports "

@@ -56,14 +56,22 @@ TIMING_COLUMNS = ("wall_time_s", "solve_time_median_ms", "traceback")
 # --------------------------------------------------------------------------------------------
 
 
-def _default_corpus(progress: bool) -> Path:
-    from sim.runner import default_corpus
+def _named_corpus(name: str) -> Callable[[bool], Path]:
+    def build(progress: bool) -> Path:
+        from sim.runner import default_corpus
 
-    return default_corpus(progress=progress)
+        return default_corpus(progress=progress, name=name)
+
+    return build
 
 
-BUILTIN_CORPORA: dict[str, Callable[[bool], Path]] = {"default": _default_corpus}
-"""Named corpora a spec can give as ``scenes.builtin``: name -> (progress) -> corpus directory."""
+BUILTIN_CORPORA: dict[str, Callable[[bool], Path]] = {
+    "default": _named_corpus("critical"),  # what `riskmap run` uses (sim.runner.DEFAULT_CORPUS)
+    "critical": _named_corpus("critical"),
+    "legacy": _named_corpus("legacy"),
+}
+"""Named corpora a spec can give as ``scenes.builtin``: name -> (progress) -> corpus directory
+(``sim.runner.builtin_corpus_config``)."""
 
 
 def builtin_corpus(name: str, progress: bool = True) -> Path:
@@ -83,7 +91,7 @@ protocols = ["open_loop", "closed_loop"]
 seeds = [0]
 
 [scenes]
-builtin = "default"  # the built-in corpus (sim.sweep.BUILTIN_CORPORA)
+builtin = "default"  # the built-in occlusion-critical corpus (sim.sweep.BUILTIN_CORPORA)
 limit = 4            # its first scenes, so the whole sweep takes minutes on 2 cores
 
 [config.hidden]

@@ -64,3 +64,16 @@ def test_every_shipped_model_records_its_scenes_and_has_seen_no_builtin_scene(bu
             continue
         assert entry["model_scenes"] > 0, model
         assert entry["evaluation_scenes_seen"] == 0, f"{model} has seen {entry['seen']}"
+
+
+@pytest.mark.slow
+@pytest.mark.torch
+@pytest.mark.sumo
+def test_no_shipped_model_has_seen_a_scene_of_any_builtin_corpus() -> None:
+    """Every built-in evaluation corpus, the 100-scene critical one included (slow: builds it)."""
+    from sim.provenance import builtin_evaluation_hashes
+
+    hashes = {scene_id: digest for digest, scene_id in builtin_evaluation_hashes(progress=False).items()}
+    assert len(hashes) >= 140  # 100 critical + 40 legacy scenes
+    for model, entry in model_overlap(hashes).items():
+        assert entry["evaluation_scenes_seen"] == 0 or model in SCENES_UNKNOWN, f"{model} has seen {entry['seen']}"
