@@ -159,7 +159,12 @@ def test_report_paired_cli_pairs_per_protocol_and_says_when_hidden_critical_is_e
 
 
 @pytest.mark.sumo
-def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_path, capsys) -> None:
+def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_path, capsys, monkeypatch) -> None:
+    from sim import runner
+
+    # the refusal checks every built-in corpus; here only the legacy one, so that the 100-scene critical
+    # corpus is not built inside the default suite (tests/sim/test_provenance.py checks it, marked slow)
+    monkeypatch.setattr(runner, "BUILTIN_CORPUS_NAMES", (runner.LEGACY_CORPUS,))
     for command in (["train", "generator", "--epochs", "1"], ["train", "opbp", "--epochs", "1"]):
         code = main([*command, "--scenes", str(builtin_corpus), "--out", str(tmp_path / "m.pt"), "--quiet"])
         assert code == 1, command
