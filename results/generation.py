@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from results.metrics import DEFAULT_TTC_CAP_S, ttc_oriented_boxes
+from results.metrics import CRITICAL_TTC_S, DEFAULT_TTC_CAP_S, ttc_oriented_boxes
 from scenarios.drivable import DrivableArea
 from scenarios.hidden import HiddenAgent
 from scenarios.model import Scenario
@@ -84,6 +84,7 @@ class GenerationStats:
     offroad_weight: float = 0.0
     offroad_sum_m: float = 0.0
     interacting_sum: int = 0
+    critical_weight: float = 0.0
 
     def add_scene(self, scenario: Scenario, ego_index: int, agents: Sequence[HiddenAgent], drivable: DrivableArea,
                   add_to_logged: bool) -> None:
@@ -92,7 +93,9 @@ class GenerationStats:
         tracks = scenario.tracks
         for agent in agents:
             self.hidden_agents += 1
-            self.ttc_sum_s += agent_min_ttc_s(scenario, ego_index, agent, self.config.ttc_cap_s)
+            per_future = agent_future_min_ttc_s(scenario, ego_index, agent, self.config.ttc_cap_s)  # (S,)
+            self.ttc_sum_s += float(np.sum(agent.weights * per_future))
+            self.critical_weight += float(np.sum(agent.weights * (per_future < CRITICAL_TTC_S)))
             sd = drivable.signed_distance_m(agent.xy_m)  # (S, T)
             point_w = np.where(agent.valid, agent.weights[:, None], 0.0) / np.maximum(agent.valid.sum(axis=1),
                                                                                      1)[:, None]  # (S, T)
@@ -131,6 +134,8 @@ class GenerationStats:
             "offroad_dist_m": self.offroad_sum_m / self.offroad_weight if self.offroad_weight else 0.0,
             "offroad_dist_all_m": self.offroad_sum_m / self.point_weight if self.point_weight else nan,
             "interacting_agents": self.interacting_sum / self.scenes if self.scenes else nan,
+            # share of hidden agents (weighted over their futures) that come within TTC 3 s of the ego
+            "ttc_under_3s_pct": 100.0 * self.critical_weight / self.hidden_agents if self.hidden_agents else nan,
             "hidden_agents": self.hidden_agents,
             "scenes": self.scenes,
             "ttc_cap_s": self.config.ttc_cap_s,
@@ -149,6 +154,12 @@ def _interacts(xy: np.ndarray, t: np.ndarray, ego_xy: np.ndarray, ego_t: np.ndar
 def agent_min_ttc_s(scenario: Scenario, ego_index: int, agent: HiddenAgent,
                     ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> float:
     """[s] the weighted mean over an agent's futures of the capped minimum ego-agent TTC (module docstring)."""
+    return float(np.sum(agent.weights * agent_future_min_ttc_s(scenario, ego_index, agent, ttc_cap_s)))
+
+
+def agent_future_min_ttc_s(scenario: Scenario, ego_index: int, agent: HiddenAgent,
+                           ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> np.ndarray:
+    """(S,) [s] each future's capped minimum ego-agent TTC."""
     tracks = scenario.tracks
     steps = agent.start_step + np.arange(agent.num_steps)  # (T,)
     inside = steps < tracks.num_steps
@@ -160,8 +171,7 @@ def agent_min_ttc_s(scenario: Scenario, ego_index: int, agent: HiddenAgent,
     ttc, _ = ttc_oriented_boxes(agent.xy_m - ego_xy[None], agent.vel_mps - ego_vel[None], ego_yaw[None],
                                 agent.yaw_rad, ego_size, np.array([agent.length_m, agent.width_m]))  # (S, T)
     ttc = np.where(agent.valid & ego_valid[None], ttc, np.inf)
-    per_future = np.minimum(ttc.min(axis=1), ttc_cap_s)  # (S,)
-    return float(np.sum(agent.weights * per_future))
+    return np.minimum(ttc.min(axis=1), ttc_cap_s)  # (S,)
 
 
 def format_table_two(rows: dict[str, dict[str, float | int]], ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> str:

@@ -1,4 +1,5 @@
-"""Calibration of a risk predictor on held-out scenes: reliability, rank correlation, hidden-agent hits.
+"""Calibration of a risk predictor on held-out scenes: reliability, rank correlation, hidden-agent hits,
+and whether it reads occlusion (the all-rays-clear ablation).
 
 Issue 11, Training: "do high predicted risks coincide with where hidden agents actually appeared? Use a
 reliability plot and the rank correlation with held-out labels." Three views of the same predictions
@@ -13,7 +14,11 @@ once):
    is, at the entry's future time ``step + h``, within ``hit_radius_m`` of the anchor, and was not
    visible from the ego at the sample's step. The predicted risk of hits against the others (means
    and the AUROC of the prediction as a hit detector: 0.5 is chance) says whether the model puts
-   risk where hidden agents really came from.
+   risk where hidden agents really came from. For the static field (one risk per anchor) an anchor
+   is a hit when such an agent comes within the radius at any step of the sample's label window;
+4. the all-rays-clear ablation (``occluded_conflict_zones``, ``rays_clear_ablation``): the same
+   samples with every ray clear to the sensor's range; a model that reads occlusion lowers its risk
+   in occluded conflict zones when the occluders are gone.
 
 numpy and scipy only; the predictions come from ``risk.training.predict_dataset``.
 """
@@ -104,8 +109,12 @@ def hidden_agent_hits(dataset: RiskDataset, scenes: list[Scenario], indices: np.
     if missing:
         raise ValueError(f"hidden_agent_hits: the dataset's scenes {missing[:3]} are not among the given scenes")
     features = dataset.config.features
-    horizon = np.asarray(features.future_steps, np.int64)  # (F,)
-    hits = np.zeros((indices.size, features.num_anchors, horizon.size), bool)
+    # (F, H') scene-step offsets each label entry looks at: its own step, or (static) the whole window
+    if features.static:
+        offsets = np.arange(1, features.label_horizon_steps + 1, dtype=np.int64)[None, :]
+    else:
+        offsets = np.asarray(features.future_steps, np.int64)[:, None]
+    hits = np.zeros((indices.size, features.num_anchors, features.num_future), bool)
     cache: dict[int, tuple[Scenario, int, np.ndarray]] = {}
     for row, sample in enumerate(indices):
         scene_index = int(dataset.scene[sample])
@@ -130,16 +139,87 @@ def hidden_agent_hits(dataset: RiskDataset, scenes: list[Scenario], indices: np.
         local = dataset.anchors[sample, :, :2].astype(np.float64) * features.position_scale_m  # (N, 2) ego frame
         c, s = np.cos(yaw), np.sin(yaw)
         anchor_xy = xy + local @ np.array([[c, s], [-s, c]])  # (N, 2) world
-        for f, h in enumerate(horizon):
-            t = step + int(h)
-            if t >= scenario.num_steps:
-                continue
-            ok = tracks.valid[unseen, t]
-            if not ok.any():
-                continue
-            gap = np.linalg.norm(anchor_xy[:, None] - tracks.xy_m[unseen[ok], t][None], axis=-1)  # (N, A')
-            hits[row, :, f] = (gap <= hit_radius_m).any(axis=1)
+        for f in range(offsets.shape[0]):
+            for h in offsets[f]:
+                t = step + int(h)
+                if t >= scenario.num_steps:
+                    break
+                ok = tracks.valid[unseen, t]
+                if not ok.any():
+                    continue
+                gap = np.linalg.norm(anchor_xy[:, None] - tracks.xy_m[unseen[ok], t][None], axis=-1)  # (N, A')
+                hits[row, :, f] |= (gap <= hit_radius_m).any(axis=1)
     return hits
+
+
+def occluded_conflict_zones(dataset: RiskDataset, indices: np.ndarray, conflict_radius_m: float = 3.0,
+                            shadow_radius_m: float = 15.0, min_heading_rad: float = 0.35,
+                            blocked_margin_m: float = 1.0, batch: int = 256) -> np.ndarray:
+    """(B', N) bool: anchors inside an occluded conflict zone, from the samples' own inputs alone.
+
+    An anchor is in one when (1) a vehicle lane that is not parallel to the ego's path there (heading
+    difference > ``min_heading_rad``: crossing, merging or oncoming) passes within ``conflict_radius_m``
+    of it, and (2) a point of such a lane within ``shadow_radius_m`` of it is blocked from the ego's
+    view: farther than its ray's first hit (plus ``blocked_margin_m``), on a ray that hit something
+    inside the sensor's range. So the conflict is there, and a car on its way to it could be hidden.
+    """
+    features = dataset.config.features
+    scale = features.position_scale_m
+    zones = np.zeros((indices.size, features.num_anchors), bool)
+    for start in range(0, indices.size, batch):
+        rows = indices[start:start + batch]
+        anchor = dataset.anchors[rows, :, :2].astype(np.float64) * scale  # (b, N, 2) ego frame [m]
+        path_heading = np.arctan2(dataset.anchors[rows, :, 3], dataset.anchors[rows, :, 2])  # (b, N)
+        lanes = (dataset.polyline_kind[rows] < 3) & dataset.polyline_mask[rows]  # (b, L) vehicle lanes
+        points = dataset.polylines[rows, :, :, :2].astype(np.float64) * scale  # (b, L, P, 2)
+        direction = dataset.polylines[rows, :, :, 2:4].astype(np.float64)  # (b, L, P, 2)
+        b, length, p, _ = points.shape
+        points = points.reshape(b, length * p, 2)  # (b, Q, 2)
+        heading = np.arctan2(direction[..., 1], direction[..., 0]).reshape(b, length * p)  # (b, Q)
+        on_lane = np.repeat(lanes, p, axis=1)  # (b, Q)
+        # blocked: beyond the first hit of the ray towards the point, on a ray that hit inside its range
+        angle = np.arctan2(points[..., 1], points[..., 0])  # (b, Q) relative to the heading
+        # the ray whose bin holds the point (FovConfig's rays: bins of fov_rad / R from -fov_rad / 2)
+        ray = np.clip(np.floor((angle + 0.5 * features.fov_rad) / features.fov_rad * features.num_rays),
+                      0, features.num_rays - 1).astype(np.int64)  # (b, Q)
+        ray_m = np.take_along_axis(dataset.fov[rows].astype(np.float64), ray, axis=1) * features.fov_range_m
+        blocked = (np.hypot(points[..., 0], points[..., 1]) > ray_m + blocked_margin_m) & (
+            ray_m < features.fov_range_m - 1e-6)  # (b, Q)
+        gap = np.linalg.norm(anchor[:, :, None] - points[:, None], axis=-1)  # (b, N, Q)
+        turn = np.abs(np.angle(np.exp(1j * (heading[:, None, :] - path_heading[:, :, None]))))  # (b, N, Q)
+        crossing = on_lane[:, None, :] & (turn > min_heading_rad)  # (b, N, Q)
+        conflict = (crossing & (gap <= conflict_radius_m)).any(axis=2)  # (b, N)
+        shadow = (crossing & blocked[:, None, :] & (gap <= shadow_radius_m)).any(axis=2)  # (b, N)
+        zones[start:start + rows.size] = conflict & shadow
+    return zones
+
+
+def rays_clear_ablation(predicted: np.ndarray, predicted_clear: np.ndarray, zones: np.ndarray,
+                        labels: np.ndarray | None = None) -> dict[str, Any]:
+    """Mean predicted risk at the anchors of occluded conflict zones with the real rays and with every ray
+    clear to the sensor's range, and the relative change (issue 18's target: at most -1/3).
+
+    Args:
+        predicted, predicted_clear: (B', N, F) predictions with the real and the cleared rays.
+        zones: (B', N) anchors in occluded conflict zones (``occluded_conflict_zones``).
+        labels: (B', N, F) the samples' labels, whose means in and outside the zones are reported beside.
+    """
+    inside = np.broadcast_to(zones[..., None], predicted.shape)
+    real, clear = predicted[inside].astype(np.float64), predicted_clear[inside].astype(np.float64)
+    outside = ~inside
+    mean_real = float(real.mean()) if real.size else float("nan")
+    mean_clear = float(clear.mean()) if clear.size else float("nan")
+    extra = {}
+    if labels is not None:
+        extra = {"label_mean_zone": float(labels[inside].mean()) if real.size else float("nan"),
+                 "label_mean_elsewhere": float(labels[outside].mean()) if outside.any() else float("nan")}
+    return {**extra, "zone_entries": int(real.size), "zone_share": float(zones.mean()) if zones.size else float("nan"),
+            "predicted_mean_zone": mean_real, "predicted_mean_zone_clear": mean_clear,
+            "relative_change_zone": (mean_clear - mean_real) / mean_real if real.size and mean_real > 0
+            else float("nan"),
+            "predicted_mean_elsewhere": float(predicted[outside].mean()) if outside.any() else float("nan"),
+            "predicted_mean_elsewhere_clear": float(predicted_clear[outside].mean()) if outside.any()
+            else float("nan")}
 
 
 def calibration_summary(predicted: np.ndarray, dataset: RiskDataset, indices: np.ndarray,

@@ -1,25 +1,29 @@
-"""The risk predictor's training set: lane anchors along the ego's path with multi-step risk labels.
+"""The risk predictor's training set: lane anchors along the ego's path with their risk labels.
 
 Paper, Implementation Details (Risk Prediction Network Training): "The training set is constructed by
 uniformly sampling 20 anchor points along the ego vehicle trajectories ... and caching the
 corresponding risk values derived from the risk modeling at these anchors."
 
-Per scene and ego step t (the first ``plan_steps`` steps, where the ego is logged):
+Per scene and ego step t (every ``step_stride``-th of the first ``plan_steps`` steps where the ego is
+logged), one sample:
 
 1. the ego's pose, speed and arc length along its logged path (the open loop's reference path);
 2. its FOV rays from that pose against the other agents' logged boxes and the map's occluders;
 3. the map chunks near it, in its frame (``risk.features``);
 4. ``num_anchors`` anchors uniform along its path ahead;
-5. labels: the time-indexed ground-truth field (``risk.labels.ground_truth_risk``, one slice per
-   scene step) sampled at each anchor in the slices of steps ``t + h`` for the horizon steps ``h`` of
-   ``FeatureConfig.future_steps``; masked where ``t + h`` lies beyond the scene.
+5. the sample's own label field (``scene_label_field``): the window t .. t + ``label_horizon_steps``;
+   every other agent's futures from t on and, for ``augmented`` data, hidden agents sampled in the
+   blind zones of *this* sample's view at t (``HiddenConfig``), with their generated futures; the
+   collision term against the ego's logged path from t on (``risk.labels.window_label_field``).
+   Labels: the static field at each anchor (one risk per anchor, the paper's y_risk), or with
+   ``FeatureConfig.field_kind = "time"`` the window's slice of each ``future_steps`` step (masked
+   where it lies beyond the scene).
 
 Two kinds of data (``DATA_KINDS``):
 
 - ``raw``: each logged agent's logged future only (S = 1), no hidden agents. Trains O-Risk.
 - ``augmented``: each logged agent's weighted futures (logged, constant velocity, lane following;
-  ``risk.labels.FutureConfig``) plus hidden agents sampled in the lanes the ego cannot see, with
-  their generated futures. Trains Ours.
+  ``risk.labels.FutureConfig``) plus the generated hidden agents. Trains Ours.
 
 A dataset is cached under a content hash of its scenes, the hidden-agent generator (name and
 checkpoint digest), the label and feature configs and the feature code version; train and validation
@@ -29,6 +33,7 @@ are split by scene, never by step.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -41,14 +46,14 @@ from typing import Any
 import numpy as np
 
 from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
-from risk.labels import FutureConfig, HiddenAgents, LabelConfig, ground_truth_risk, model_futures
+from risk.labels import FutureConfig, HiddenAgents, LabelConfig, model_futures, window_label_field
 from scenarios.geometry import arc_length_m, thin_polyline
 from scenarios.model import LaneType, ObjectType, Scenario
 from scenarios.selection import choose_ego, stored_choice
 from scenarios.visibility import FovConfig, agent_boxes, occluded_lane_segments, visibility_from_pose
 
 DATA_KINDS = ("raw", "augmented")
-DATASET_FORMAT = 1
+DATASET_FORMAT = 2
 DEFAULT_DIFFUSION_CHECKPOINT = (Path(__file__).resolve().parents[1] / "scenarios" / "checkpoints"
                                 / "diffusion_default.pt")
 """The shipped generator checkpoint (``scenarios.diffusion.DEFAULT_CHECKPOINT``, without importing torch)."""
@@ -57,12 +62,13 @@ RAW_LABELS = LabelConfig(futures=FutureConfig(modes=("log",), mode_weights=(1.0,
 """The raw labels: logged futures only (what a risk model learns from the logs alone)."""
 
 
-def label_config_for(kind: str) -> LabelConfig:
-    """The label config of a data kind (``raw``: logged futures; ``augmented``: the default several futures)."""
+def label_config_for(kind: str, field_kind: str = "static") -> LabelConfig:
+    """The label config of a data kind (``raw``: logged futures; ``augmented``: the default several
+    futures), of the field kind ``field_kind`` (``static``, the paper's, or ``time``)."""
     if kind == "raw":
-        return RAW_LABELS
+        return dataclasses.replace(RAW_LABELS, field_kind=field_kind)
     if kind == "augmented":
-        return LabelConfig()
+        return LabelConfig(field_kind=field_kind)
     raise ValueError(f"data kind {kind!r}: expected one of {DATA_KINDS}")
 
 
@@ -73,27 +79,26 @@ def label_config_for(kind: str) -> LabelConfig:
 
 @dataclass(frozen=True)
 class HiddenConfig:
-    """How hidden agents are sampled for the augmented labels.
+    """How hidden agents are sampled for the augmented labels: per sample, from that sample's own view.
 
     Attributes:
         generator: ``diffusion`` (the paper's: blind-zone initial states and the guided diffusion
             generator's futures, ``scenarios.diffusion``), ``rule`` (the same states, constant
             velocity) or ``occluded_lane`` (built in: vehicles on occluded lane segments with
             constant-velocity and lane-following futures).
-        sample_steps: scene steps at which hidden agents are sampled from the ego's view then (each
-            agent exists from its step on). Every 20 steps over the open loop's 80: the ego's view,
-            and so its blind zones, change as it drives, and an agent sampled from the first view
-            says little about what the ego cannot see 4 s later.
-        per_step: hidden agents sampled per sample step (at most; fewer where little is occluded).
-        min_segment_m: [m] occluded lane runs shorter than this hold no hidden agent.
-        speed_fraction: (low, high) of the lane's speed limit, the hidden agent's speed drawn uniformly.
+        per_step: hidden agents sampled per training sample, in the blind zones of the ego's view at
+            the sample's own step (at most; fewer where little is occluded). Earlier data pooled the
+            agents of the views at steps 0/20/40/60 into every sample's label, so a label could hold
+            agents where that sample's own FOV saw empty road.
+        min_segment_m: [m] occluded lane runs shorter than this hold no hidden agent (``occluded_lane``).
+        speed_fraction: (low, high) of the lane's speed limit, the hidden agent's speed drawn uniformly
+            (``occluded_lane``).
         default_speed_mps: [m/s] speed limit where the lane gives none.
         checkpoint: path of the generator's checkpoint (its digest enters the dataset hash), or "".
         futures: futures per hidden agent asked of a ``scenarios.generators`` generator.
     """
 
     generator: str = "diffusion"
-    sample_steps: tuple[int, ...] = (0, 20, 40, 60)
     per_step: int = 4
     min_segment_m: float = 5.0
     speed_fraction: tuple[float, float] = (0.5, 1.0)
@@ -102,8 +107,8 @@ class HiddenConfig:
     futures: int = 3
 
     def __post_init__(self) -> None:
-        if self.per_step < 0 or any(s < 0 for s in self.sample_steps):
-            raise ValueError(f"HiddenConfig: per_step and sample_steps must be >= 0, got {self}")
+        if self.per_step < 0:
+            raise ValueError(f"HiddenConfig: per_step must be >= 0, got {self}")
         low, high = self.speed_fraction
         if not 0 <= low <= high:
             raise ValueError(f"HiddenConfig.speed_fraction: expected 0 <= low <= high, got {self.speed_fraction}")
@@ -115,90 +120,90 @@ def _lane_direction(xy: np.ndarray, index: int) -> float:
     return float(math.atan2(delta[1], delta[0]))
 
 
-def occluded_lane_agents(scenario: Scenario, ego_index: int, config: HiddenConfig, rng: np.random.Generator,
-                         fov: FovConfig, num_steps: int) -> HiddenAgents | None:
-    """Hidden vehicles on the lanes the ego cannot see, with model futures over ``num_steps`` scene steps.
+def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig,
+                         rng: np.random.Generator, fov: FovConfig, num_steps: int) -> HiddenAgents | None:
+    """Hidden vehicles on the lanes the ego cannot see at ``step``, with model futures over the window
+    of ``num_steps`` steps from ``step`` on.
 
-    Paper, Initial State Generation: occluded agents are sampled "within occluded lane segments". At
-    each ``sample_steps`` step: the occluded runs of vehicle lanes seen from the ego's logged pose;
-    ``per_step`` of them (long enough) drawn without replacement; a point drawn uniformly along each;
-    heading along the lane, speed a fraction of its speed limit; futures from
-    ``risk.labels.model_futures`` (constant velocity, lane following), invalid before their step.
+    Paper, Initial State Generation: occluded agents are sampled "within occluded lane segments": the
+    occluded runs of vehicle lanes seen from the ego's logged pose at ``step``; ``per_step`` of them
+    (long enough) drawn without replacement; a point drawn uniformly along each; heading along the
+    lane, speed a fraction of its speed limit; futures from ``risk.labels.model_futures`` (constant
+    velocity, lane following).
     """
     tracks = scenario.tracks
+    if step >= scenario.num_steps or not tracks.valid[ego_index, step]:
+        return None
     others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)
     lanes = scenario.road_map.lane_by_id
-    xy_all, yaw_all, speed_all, futures_xy, futures_valid, futures_w = [], [], [], [], [], []
     model_config = FutureConfig(modes=("constant_velocity", "lane_following"), mode_weights=(0.5, 0.5))
-    for step in config.sample_steps:
-        if step >= num_steps or not tracks.valid[ego_index, step]:
-            continue
-        boxes = agent_boxes(scenario, step)[others]
-        blockers = boxes[tracks.valid[others, step]]
-        segments = [seg for seg in occluded_lane_segments(scenario.road_map, tracks.xy_m[ego_index, step],
-                                                          float(tracks.yaw_rad[ego_index, step]), blockers, fov)
-                    if seg.length_m >= config.min_segment_m
-                    and int(lanes[seg.lane_id].lane_type) != int(LaneType.BIKE_LANE)]
-        if not segments:
-            continue
-        chosen = rng.choice(len(segments), size=min(config.per_step, len(segments)), replace=False)
-        for j in np.sort(chosen):
-            seg = segments[int(j)]
-            lane = lanes[seg.lane_id]
-            index = int(rng.integers(seg.start_index, seg.end_index + 1))
-            yaw = _lane_direction(lane.xy_m, index)
-            limit = lane.speed_limit_mps or config.default_speed_mps
-            speed = float(rng.uniform(*config.speed_fraction)) * limit
-            xy = lane.xy_m[index]
-            elapsed = scenario.dt_s * np.arange(num_steps - step)
-            model = model_futures(xy[None], np.array([yaw]), speed * np.array([[math.cos(yaw), math.sin(yaw)]]),
-                                  np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config)
-            padded_xy = np.full((1, model.num_futures, num_steps, 2), np.nan)
-            padded_valid = np.zeros((1, model.num_futures, num_steps), bool)
-            padded_xy[:, :, step:] = model.xy_m
-            padded_valid[:, :, step:] = model.valid
-            xy_all.append(xy)
-            yaw_all.append(yaw)
-            speed_all.append(speed)
-            futures_xy.append(padded_xy)
-            futures_valid.append(padded_valid)
-            futures_w.append(model.weights)
+    boxes = agent_boxes(scenario, step)[others]
+    blockers = boxes[tracks.valid[others, step]]
+    segments = [seg for seg in occluded_lane_segments(scenario.road_map, tracks.xy_m[ego_index, step],
+                                                      float(tracks.yaw_rad[ego_index, step]), blockers, fov)
+                if seg.length_m >= config.min_segment_m
+                and int(lanes[seg.lane_id].lane_type) != int(LaneType.BIKE_LANE)]
+    if not segments:
+        return None
+    xy_all, yaw_all, speed_all, futures = [], [], [], []
+    elapsed = scenario.dt_s * np.arange(num_steps)
+    chosen = rng.choice(len(segments), size=min(config.per_step, len(segments)), replace=False)
+    for j in np.sort(chosen):
+        seg = segments[int(j)]
+        lane = lanes[seg.lane_id]
+        index = int(rng.integers(seg.start_index, seg.end_index + 1))
+        yaw = _lane_direction(lane.xy_m, index)
+        limit = lane.speed_limit_mps or config.default_speed_mps
+        speed = float(rng.uniform(*config.speed_fraction)) * limit
+        xy = lane.xy_m[index]
+        futures.append(model_futures(xy[None], np.array([yaw]), speed * np.array([[math.cos(yaw), math.sin(yaw)]]),
+                                     np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config))
+        xy_all.append(xy)
+        yaw_all.append(yaw)
+        speed_all.append(speed)
     if not xy_all:
         return None
     from risk.labels import WeightedFutures
 
-    futures = WeightedFutures(np.concatenate(futures_xy), np.concatenate(futures_valid), np.concatenate(futures_w))
-    return HiddenAgents(np.array(xy_all), np.array(yaw_all), np.array(speed_all), futures, source="occluded_lane")
+    return HiddenAgents(np.array(xy_all), np.array(yaw_all), np.array(speed_all),
+                        WeightedFutures.concatenate(*futures), source="occluded_lane")
 
 
-HiddenSampler = Callable[[Scenario, int, HiddenConfig, np.random.Generator, FovConfig, int], "HiddenAgents | None"]
+HiddenSampler = Callable[[Scenario, int, int, HiddenConfig, np.random.Generator, FovConfig, int],
+                         "HiddenAgents | None"]
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_generator(name: str, checkpoint: str, fov: FovConfig) -> Any:
+    """One generator per (name, checkpoint, sensor) and process: a diffusion checkpoint loads once."""
+    from scenarios.generators import make_generator
+
+    options: dict[str, Any] = {"fov": fov}
+    if checkpoint:
+        options["checkpoint"] = checkpoint
+    return make_generator(name, **options)
 
 
 def _generator_sampler(name: str) -> HiddenSampler:
-    """A sampler from ``scenarios.generators`` (``rule``: constant velocity; ``diffusion`` when present).
+    """A sampler from ``scenarios.generators`` (``rule``: constant velocity; ``diffusion``: the paper's).
 
-    At each sample step: blind-zone initial states (``scenarios.hidden.sample_initial_states``), then
-    ``futures`` futures each from the generator, converted to label agents over the scene's window.
+    At the sample's step: blind-zone initial states of that view (``scenarios.hidden.sample_initial_states``),
+    then ``futures`` futures each from the generator, converted to label agents over the sample's window.
     """
     from risk.labels import hidden_agents_from_generated
-    from scenarios.generators import make_generator
     from scenarios.hidden import HiddenAgentConfig, sample_initial_states
 
-    def sample(scenario: Scenario, ego_index: int, config: HiddenConfig, rng: np.random.Generator,
+    def sample(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig, rng: np.random.Generator,
                fov: FovConfig, num_steps: int) -> HiddenAgents | None:
-        options: dict[str, Any] = {"fov": fov}
-        if config.checkpoint:
-            options["checkpoint"] = config.checkpoint
-        generator = make_generator(name, **options)
-        agents = []
-        for step in config.sample_steps:
-            if step >= num_steps or not scenario.tracks.valid[ego_index, step]:
-                continue
-            states = sample_initial_states(scenario, ego_index, step, HiddenAgentConfig(), rng, fov=fov)
-            states = states[: config.per_step]
-            if states:
-                agents += generator.generate(scenario, ego_index, states, config.futures, rng)
-        return hidden_agents_from_generated(agents, 0, num_steps)
+        if step >= scenario.num_steps or not scenario.tracks.valid[ego_index, step]:
+            return None
+        states = sample_initial_states(scenario, ego_index, step, HiddenAgentConfig(), rng, fov=fov)
+        states = states[: config.per_step]
+        if not states:
+            return None
+        generator = _cached_generator(name, config.checkpoint, fov)
+        agents = generator.generate(scenario, ego_index, states, config.futures, rng)
+        return hidden_agents_from_generated(agents, step, num_steps)
 
     return sample
 
@@ -258,7 +263,7 @@ class DatasetConfig:
 
     @property
     def labels(self) -> LabelConfig:
-        return label_config_for(self.kind)
+        return label_config_for(self.kind, self.features.field_kind)
 
     def describe(self) -> dict[str, Any]:
         """Everything that changes the data, as JSON-ready values (hashed)."""
@@ -399,14 +404,42 @@ def _project_s(path_xy: np.ndarray, path_s: np.ndarray, point: np.ndarray, s_hin
     return float(path_s[near[j]] + u[j] * (path_s[near[j] + 1] - path_s[near[j]]))
 
 
-def scene_label_field(scenario: Scenario, ego_index: int, config: DatasetConfig, rng: np.random.Generator) -> Any:
-    """The time-indexed ground-truth field the anchors of ``config.kind`` are labelled from, over the whole
-    scene (``augmented``: with hidden agents drawn from ``rng``); a ``risk.field.RiskField``."""
+def label_window(scenario: Scenario, step: int, config: DatasetConfig) -> slice:
+    """The steps a sample at ``step`` is labelled from: ``step`` .. ``step + label_horizon_steps`` (clipped)."""
+    return slice(step, min(step + config.features.label_horizon_steps + 1, scenario.num_steps))
+
+
+def scene_label_field(scenario: Scenario, ego_index: int, config: DatasetConfig, rng: np.random.Generator,
+                      step: int = 0) -> Any:
+    """The label field of the sample at ``step`` (a ``risk.field.RiskField``, static or time-indexed by
+    ``config.features.field_kind``) over its window (``label_window``); ``augmented``: with hidden
+    agents sampled from ``rng`` in the blind zones of the ego's logged view at ``step``."""
+    window = label_window(scenario, step, config)
+    num_steps = window.stop - window.start
     hidden = None
     if config.kind == "augmented":
-        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, config.hidden, rng, config.fov,
-                                                          scenario.num_steps)
-    return ground_truth_risk(scenario, ego_index, slice(0, scenario.num_steps), config.labels, hidden).time_indexed
+        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, step, config.hidden, rng, config.fov,
+                                                          num_steps)
+    return window_label_field(scenario, ego_index, window, config.labels, hidden)
+
+
+def anchor_labels(field: Any, anchor_xy_m: np.ndarray, features: FeatureConfig, window_steps: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, F) float32 labels of the anchors ``(N, 2)`` [m] from a sample's label field, and their (N, F) mask.
+
+    Static: the field at each anchor (F = 1). Time-indexed: the slice of each ``future_steps`` step
+    (masked where the window ends before it).
+    """
+    n = anchor_xy_m.shape[0]
+    if features.static:
+        labels = field.sample(anchor_xy_m).astype(np.float32)[:, None]  # (N, 1)
+        return labels, np.ones((n, 1), bool)
+    horizon = np.asarray(features.future_steps, np.int64)  # (F,)
+    valid = horizon < window_steps  # (F,)
+    labels = np.zeros((n, horizon.size), np.float32)
+    for f in np.flatnonzero(valid):
+        labels[:, f] = field.sample_at_time(anchor_xy_m, float(field.times_s[horizon[f]]))
+    return labels, np.broadcast_to(valid[None, :], labels.shape).copy()
 
 
 def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Generator,
@@ -420,11 +453,9 @@ def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Gene
         ego_index = choice.ego_index
     features = config.features
     num_steps = scenario.num_steps
-    truth = scene_label_field(scenario, ego_index, config, rng)
     path_xy, path_s = ego_path(scenario, ego_index, config.path_extension_m)
     chunks = map_chunks(scenario.road_map, features)
     others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)
-    horizon = np.asarray(features.future_steps, np.int64)  # (F,)
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("fov", "polylines", "polyline_kind", "polyline_mask",
                                                           "anchors", "labels", "label_mask", "step")}
     s_now = 0.0
@@ -439,15 +470,13 @@ def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Gene
                                     scenario.road_map.occluders, config.fov)
         sample = step_features(chunks, seen.ray_distance_m, path_xy, path_s, s_now,
                                float(tracks.speed_mps[ego_index, step]), xy, yaw, features)
-        target = step + horizon  # (F,) scene steps of the labels
-        valid = target < num_steps
-        labels = np.zeros((features.num_anchors, horizon.size), np.float32)
-        for f in np.flatnonzero(valid):
-            labels[:, f] = truth.sample_at_time(sample.anchor_xy_m, float(truth.times_s[target[f]]))
+        window = label_window(scenario, step, config)
+        field_ = scene_label_field(scenario, ego_index, config, rng, step)
+        labels, mask = anchor_labels(field_, sample.anchor_xy_m, features, window.stop - window.start)
         for name in ("fov", "polylines", "polyline_kind", "polyline_mask", "anchors"):
             rows[name].append(getattr(sample, name))
         rows["labels"].append(labels)
-        rows["label_mask"].append(np.broadcast_to(valid[None, :], labels.shape).copy())
+        rows["label_mask"].append(mask)
         rows["step"].append(np.int64(step))
     return {name: np.stack(values) if values else np.zeros((0,)) for name, values in rows.items()}
 

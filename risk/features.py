@@ -25,7 +25,7 @@ import numpy as np
 from scenarios.geometry import to_frame
 from scenarios.model import RoadMap
 
-FEATURES_VERSION = 1
+FEATURES_VERSION = 2
 """Bumped whenever what the functions below compute changes (part of the dataset hash)."""
 
 NUM_LANE_TYPES = 4  # WOMD LaneType 0..3 (undefined, freeway, surface street, bike lane)
@@ -59,6 +59,11 @@ class FeatureConfig:
         polyline_length_m: [m] lanes, road edges and occluder outlines are cut into chunks this long.
         position_scale_m: [m] positions and arc lengths are divided by this.
         speed_scale_mps: [m/s] the ego speed is divided by this.
+        field_kind: ``"static"`` (default, the paper's y_risk in R^{B x N_a}: one risk per anchor, the
+            static label field of the sample's window) or ``"time"`` (one risk per anchor and
+            ``future_steps`` step, read from the time-indexed label; the option to compare against).
+        label_horizon_steps: K_w, steps of a sample's label window after its own step (the futures
+            and the ego path the label is built from); 40 = 4 s, the optimizer's horizon.
     """
 
     num_anchors: int = 20
@@ -74,8 +79,16 @@ class FeatureConfig:
     polyline_length_m: float = 15.0
     position_scale_m: float = 50.0
     speed_scale_mps: float = 10.0
+    field_kind: str = "static"
+    label_horizon_steps: int = 40
 
     def __post_init__(self) -> None:
+        if self.field_kind not in ("static", "time"):
+            raise ValueError(f"FeatureConfig.field_kind: expected 'static' or 'time', got {self.field_kind!r}")
+        if (isinstance(self.label_horizon_steps, bool) or not isinstance(self.label_horizon_steps, int)
+                or self.label_horizon_steps < 1):
+            raise ValueError(f"FeatureConfig.label_horizon_steps: expected an int >= 1, "
+                             f"got {self.label_horizon_steps!r}")
         for name in ("num_anchors", "num_rays", "max_polylines", "polyline_points"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < (2 if name != "num_rays" else 1):
@@ -92,12 +105,20 @@ class FeatureConfig:
         object.__setattr__(self, "future_steps", steps)
 
     @property
+    def static(self) -> bool:
+        return self.field_kind == "static"
+
+    @property
     def num_future(self) -> int:
-        return len(self.future_steps)
+        """F, risks per anchor: 1 for the static field, one per ``future_steps`` step otherwise."""
+        return 1 if self.static else len(self.future_steps)
 
     @property
     def future_t_s(self) -> np.ndarray:
-        """(F,) float64 [s] times after now of the predicted steps."""
+        """(F,) float64 [s] times after now of the predicted steps ((0,) for the static field: one
+        risk per anchor, the same at every horizon time)."""
+        if self.static:
+            return np.zeros(1)
         return self.dt_s * np.asarray(self.future_steps, np.float64)
 
     def to_dict(self) -> dict:
@@ -110,6 +131,7 @@ class FeatureConfig:
         if unknown:
             raise ValueError(f"FeatureConfig: unknown keys {unknown}")
         values = dict(values)
+        values.setdefault("field_kind", "time")  # checkpoints of FEATURES_VERSION 1 predicted R(s, t)
         if "future_steps" in values:
             values["future_steps"] = tuple(int(k) for k in values["future_steps"])
         return FeatureConfig(**values)

@@ -32,6 +32,8 @@ GAUSSIAN_TRUNCATE_SIGMAS = 3.0  # [-] filter kernel radius in sigmas (99.7 % of 
 _MAX_SPLAT_ENTRIES = 1 << 21  # (point, box column) pairs computed at once: bounds the temporaries
 # [1/m] lambda range the float32 footprint arithmetic supports without under- / overflow (or lambda = 0)
 _MIN_DECAY_PER_M, _MAX_DECAY_PER_M = 1e-6, 1e6
+COLLISION_POINTS = ("agent", "midpoint")
+"""Where ``RiskFieldConfig.collision_point`` puts a collision event."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -191,6 +193,10 @@ class RiskFieldConfig:
             point marks only its own instant; 0.5 s spreads it over about +-1 s, the time a car at
             urban speed needs to cover one or two car lengths. Slices beyond the first and last are
             taken equal to them (``mode="nearest"``). Ignored by a static field.
+        collision_point: where a collision event (t, x, y) is placed. ``"agent"`` (default, the
+            paper's C_collision): at the agent's point traj_k^j(t) that comes within delta of the
+            ego's, so the hotspot marks where the conflicting agent is, a place on the map.
+            ``"midpoint"`` (earlier runs): halfway between ego and agent, on the ego's own line.
     """
 
     v_min_mps: float = 0.5
@@ -202,8 +208,12 @@ class RiskFieldConfig:
     gaussian_sigma_m: float = 1.0
     per_time_bins: int = 8
     time_sigma_s: float = 0.0
+    collision_point: str = "agent"
 
     def __post_init__(self) -> None:
+        if self.collision_point not in COLLISION_POINTS:
+            raise ValueError(f"RiskFieldConfig.collision_point: expected one of {COLLISION_POINTS}, "
+                             f"got {self.collision_point!r}")
         for name in ("v_min_mps", "decay_per_m", "splat_radius_m", "alpha", "beta", "gaussian_sigma_m",
                      "time_sigma_s"):
             _check_number(getattr(self, name), f"RiskFieldConfig.{name}")
@@ -569,10 +579,12 @@ def unified_risk_field(agent_xy_m: Any, agent_valid: Any, times_s: Any, ego_xy_m
             raise ValueError(f"ego_valid: expected shape ({times.shape[0]},), got {ego_present.shape}")
         event &= ego_present[None, None, :]
 
-    # 4. Collision points: the midpoint of ego and agent, which lies within delta / 2 of the ego's
-    # path, so the planner reading risk along that path sees the hotspot (R_collision).
+    # 4. Collision points (R_collision): the agent's point traj_k^j(t) of each event (paper), or the
+    # midpoint of ego and agent (``collision_point = "midpoint"``, within delta / 2 of the ego's line).
     event_step = step_index[event]  # (P_c,)
-    event_xy = 0.5 * (_masked_points(xy, event) + ego[event_step])  # (P_c, 2)
+    event_xy = _masked_points(xy, event)  # (P_c, 2)
+    if config.collision_point == "midpoint":
+        event_xy = 0.5 * (event_xy + ego[event_step])  # (P_c, 2)
     event_w = config.beta * mode_weight[event]  # (P_c,)
 
     # 5. R_total = alpha R_flow + beta R_collision: splatting is linear in the weights, so both point

@@ -56,7 +56,8 @@ def risk_figure(out: str | Path, s_m: np.ndarray, t_s: np.ndarray, path_risk: np
     # Each field on its own colour scale (a learned model's risks may be an order of magnitude below the
     # label's peak, and a shared scale would hide them); the peaks are in the titles.
     for ax, field, name in ((axes[1], predicted, f"predicted field at +{horizon_s:.1f} s"),
-                            (axes[2], truth.values[truth_slice], f"ground truth at +{horizon_s:.1f} s")):
+                            (axes[2], truth.values[truth_slice] if truth.per_time else truth.values,
+                             f"ground truth at +{horizon_s:.1f} s" if truth.per_time else "ground truth (static)")):
         vmax = max(float(field.max()), 1e-6)
         shown = ax.imshow(field, origin="lower", extent=extent, cmap="hot_r", vmin=0, vmax=vmax)
         fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)

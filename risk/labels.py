@@ -12,9 +12,10 @@ So a label is computed from
 
 Every future is weighted by its probability (the weights of an agent sum to 1) in R_flow and
 R_collision (``risk.field.unified_risk_field``, paper eqs. for R_flow, C_collision, R_collision and
-R_total). ``ground_truth_risk`` gives the time-indexed field ``(K, H, W)``, one slice per step over the
-horizon, that the Risk Score samples at each step's time, and the static ``(H, W)`` field of earlier
-runs for comparison.
+R_total). ``ground_truth_risk`` gives the paper's static ``(H, W)`` field (summed over the window: the
+default, ``LabelConfig.field_kind = "static"``) and the time-indexed ``(K, H, W)`` field, one slice
+per step, kept as an option to compare against; the Risk Score reads the chosen one.
+``window_label_field`` builds one field of either kind (a training sample's label).
 
 Dimension letters (DESIGN.md section 3): A agents, S futures (modes), K time steps, H x W grid cells,
 N hidden agents, P polyline points.
@@ -34,6 +35,9 @@ from scenarios.model import ObjectType, RoadMap, Scenario
 
 FUTURE_MODES = ("log", "constant_velocity", "lane_following")
 """Names of the futures ``scene_futures`` can build for a logged agent."""
+
+FIELD_KINDS = ("static", "time")
+"""The label field's kinds (``LabelConfig.field_kind``): the paper's static field, or time-indexed."""
 
 _MAX_ROUTE_LANES = 64  # lanes a lane-following future may chain through (guards against lane-graph cycles)
 
@@ -489,9 +493,13 @@ class LabelConfig:
 
     Attributes:
         field: the unified risk field's parameters.
-        futures: the futures of each logged agent and their weights (time-indexed label).
-        static_modes: the futures of the static label, the secondary Risk Score. ``("log",)``, the
-            default, is the field of earlier runs: the logged futures summed over the horizon.
+        futures: the futures of each logged agent and their weights.
+        static_modes: the futures of the static label where they differ from ``futures`` (None, the
+            default: the same futures). ``("log",)`` is the static field of earlier runs.
+        field_kind: which field is *the* label (``FIELD_KINDS``): ``"static"`` (default, the paper's:
+            R_flow and R_collision summed over the window, one (H, W) map; one risk per anchor) or
+            ``"time"`` (one slice per step, (K, H, W); issue 8's reading of "spatiotemporal", kept to
+            compare against). The Risk Score reads the chosen one.
         grid_margin_m: [m] the grid covers the ego's logged positions of the window plus this margin
             plus ``path_extension_m`` on every side; agent points outside it are dropped.
         path_extension_m: [m] the open loop extends the ego's logged path by this much
@@ -502,7 +510,8 @@ class LabelConfig:
 
     field: RiskFieldConfig = dataclasses.field(default_factory=_default_field)
     futures: FutureConfig = dataclasses.field(default_factory=FutureConfig)
-    static_modes: tuple[str, ...] = ("log",)
+    static_modes: tuple[str, ...] | None = None
+    field_kind: str = "static"
     grid_margin_m: float = 20.0
     path_extension_m: float = 30.0
     resolution_m: float = 0.5
@@ -512,8 +521,10 @@ class LabelConfig:
             raise ValueError(f"LabelConfig.field: expected a RiskFieldConfig, got {type(self.field).__name__}")
         if not isinstance(self.futures, FutureConfig):
             raise ValueError(f"LabelConfig.futures: expected a FutureConfig, got {type(self.futures).__name__}")
-        unknown = [m for m in self.static_modes if m not in FUTURE_MODES]
-        if not self.static_modes or unknown:
+        if self.field_kind not in FIELD_KINDS:
+            raise ValueError(f"LabelConfig.field_kind: expected one of {FIELD_KINDS}, got {self.field_kind!r}")
+        unknown = [m for m in (self.static_modes or ()) if m not in FUTURE_MODES]
+        if self.static_modes is not None and (not self.static_modes or unknown):
             raise ValueError(f"LabelConfig.static_modes: expected names from {FUTURE_MODES}, got {self.static_modes!r}")
         for name, strict in (("grid_margin_m", False), ("path_extension_m", False), ("resolution_m", True)):
             value = getattr(self, name)
@@ -524,7 +535,10 @@ class LabelConfig:
 
     @property
     def static_futures(self) -> FutureConfig:
-        """The ``FutureConfig`` of the static label: ``static_modes`` with the same relative weights."""
+        """The ``FutureConfig`` of the static label: ``static_modes`` with the same relative weights
+        (``futures`` itself where ``static_modes`` is None)."""
+        if self.static_modes is None:
+            return self.futures
         weight = dict(zip(FUTURE_MODES, (0.5, 0.25, 0.25), strict=True))
         weight.update(zip(self.futures.modes, self.futures.mode_weights, strict=True))
         return dataclasses.replace(self.futures, modes=self.static_modes,
@@ -563,20 +577,33 @@ class GroundTruthRisk:
     Attributes:
         time_indexed: (K, H, W) field, one slice per step of the window; ``times_s`` are the steps'
             times since the window's first step.
-        static: (H, W) field of ``LabelConfig.static_modes`` summed over the window, on the same grid.
+        static: (H, W) field of the same futures (``LabelConfig.static_futures``) summed over the
+            window, on the same grid.
+        kind: the label's kind (``LabelConfig.field_kind``): which of the two ``risk_at`` reads.
     """
 
     time_indexed: RiskField
     static: RiskField
+    kind: str = "static"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.time_indexed, RiskField) and self.time_indexed.per_time):
             raise ValueError("GroundTruthRisk.time_indexed: expected a per-time RiskField")
         if not (isinstance(self.static, RiskField) and not self.static.per_time):
             raise ValueError("GroundTruthRisk.static: expected a static RiskField")
+        if self.kind not in FIELD_KINDS:
+            raise ValueError(f"GroundTruthRisk.kind: expected one of {FIELD_KINDS}, got {self.kind!r}")
+
+    @property
+    def field(self) -> RiskField:
+        """The label field of ``kind``."""
+        return self.static if self.kind == "static" else self.time_indexed
 
     def risk_at(self, xy_m: Any, elapsed_s: Any) -> np.ndarray:
-        """(T,) risk(t_i) at ``xy_m (T, 2)`` [m] in the slice of time ``elapsed_s (T,)`` [s] (nearest slice)."""
+        """(T,) risk(t_i) at ``xy_m (T, 2)`` [m]: the static field there, or (``kind = "time"``) its slice
+        of time ``elapsed_s (T,)`` [s] (nearest slice)."""
+        if self.kind == "static":
+            return self.static.sample(xy_m)
         return self.time_indexed.sample_at_time(xy_m, elapsed_s)
 
     def static_at(self, xy_m: Any) -> np.ndarray:
@@ -600,7 +627,7 @@ def _ego_window(scenario: Scenario, ego_index: int, steps: slice) -> tuple[np.nd
 
 def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = None,
                       config: LabelConfig | None = None, hidden: HiddenAgents | None = None) -> GroundTruthRisk:
-    """The paper's labels of a scene (Implementation Details, Risk Field Modeling), time-indexed and static.
+    """The paper's labels of a scene (Implementation Details, Risk Field Modeling), static and time-indexed.
 
     1. Futures: every agent but the ego gets ``scene_futures`` (``config.futures``); ``hidden`` adds
        sampled occluded agents with their generator's futures (none until a generator exists: the
@@ -609,7 +636,8 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
     3. Time-indexed field (K, H, W): one slice per step, slice times = the steps' times since the
        window's first step; the collision term uses the ego's logged path (paper: "the ego vehicle's
        planned path"). Max-normalised over all slices to [0, 1].
-    4. Static field (H, W): the futures of ``config.static_modes`` summed over the window.
+    4. Static field (H, W): the same futures (or those of ``config.static_modes``) summed over the window.
+    5. ``kind`` = ``config.field_kind``: which of the two ``risk_at`` (the Risk Score) reads.
     """
     config = config or LabelConfig()
     steps = steps if steps is not None else slice(0, scenario.num_steps)
@@ -628,11 +656,43 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
             raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {k}")
         futures = WeightedFutures.concatenate(futures, hidden.futures)
     time_indexed = label_field(futures, elapsed, ego_xy, grid, config.field, per_time=True, ego_valid=ego_valid)
-    static_futures = scene_futures(scenario, others, steps, config.static_futures)
-    if hidden is not None:
+    static_futures = futures if config.static_modes is None else scene_futures(scenario, others, steps,
+                                                                             config.static_futures)
+    if hidden is not None and config.static_modes is not None:
         static_futures = WeightedFutures.concatenate(static_futures, hidden.futures)
     static = label_field(static_futures, elapsed, ego_xy, grid, config.field, per_time=False, ego_valid=ego_valid)
-    return GroundTruthRisk(time_indexed=time_indexed, static=static)
+    return GroundTruthRisk(time_indexed=time_indexed, static=static, kind=config.field_kind)
+
+
+def window_label_field(scenario: Scenario, ego_index: int, steps: slice, config: LabelConfig | None = None,
+                       hidden: HiddenAgents | None = None, kind: str | None = None,
+                       grid: GridSpec | None = None) -> RiskField:
+    """One label field of the window ``steps``: static (H, W) or time-indexed (K, H, W) (``kind``,
+    default ``config.field_kind``), from every other agent's futures (``config.futures``) and ``hidden``.
+
+    ``ground_truth_risk``'s construction for one kind only (a training sample needs one): the grid
+    (unless given) covers the ego's logged positions of the window plus ``grid_margin_m +
+    path_extension_m``; the collision term uses the ego's logged path of the window.
+    """
+    config = config or LabelConfig()
+    kind = kind or config.field_kind
+    if kind not in FIELD_KINDS:
+        raise ValueError(f"kind: expected one of {FIELD_KINDS}, got {kind!r}")
+    tracks = scenario.tracks
+    others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)
+    ego_xy, ego_valid = _ego_window(scenario, ego_index, steps)
+    elapsed = scenario.dt_s * np.arange(ego_xy.shape[0])
+    if grid is None:
+        grid = GridSpec.around(ego_xy[ego_valid], margin_m=config.grid_margin_m + config.path_extension_m,
+                               resolution_m=config.resolution_m)
+    futures = scene_futures(scenario, others, steps, config.futures)
+    if hidden is not None:
+        if not isinstance(hidden, HiddenAgents):
+            raise ValueError(f"hidden: expected HiddenAgents, got {type(hidden).__name__}")
+        if hidden.futures.num_steps != ego_xy.shape[0]:
+            raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {ego_xy.shape[0]}")
+        futures = WeightedFutures.concatenate(futures, hidden.futures)
+    return label_field(futures, elapsed, ego_xy, grid, config.field, per_time=kind == "time", ego_valid=ego_valid)
 
 
 def scene_risk_field(scenario: Scenario, ego_index: int, steps: slice | None = None,

@@ -61,7 +61,8 @@ def naive_unified_risk_field(agent_xy_m: np.ndarray, agent_valid: np.ndarray, ti
                 x, y = agent_xy_m[a, s, k]
                 splat(x, y, config.alpha * weights[a, s], int(step_bin[k]))
                 if math.dist((x, y), ego_xy_m[k]) < config.collision_distance_m:
-                    mx, my = 0.5 * (x + ego_xy_m[k, 0]), 0.5 * (y + ego_xy_m[k, 1])
+                    mx, my = ((0.5 * (x + ego_xy_m[k, 0]), 0.5 * (y + ego_xy_m[k, 1]))
+                              if config.collision_point == "midpoint" else (x, y))
                     splat(mx, my, config.beta * weights[a, s], int(step_bin[k]))
     for k in range(total.shape[0]):
         if sigma_cells > 0:

@@ -128,12 +128,18 @@ def evaluate_mse(model: RiskPredictor, tensors: dict[str, torch.Tensor], batch_s
 
 @torch.inference_mode()
 def predict_dataset(model: RiskPredictor, dataset: RiskDataset, indices: np.ndarray,
-                    batch_size: int = 256) -> np.ndarray:
-    """(B', N, F) float32 predictions of ``model`` for the samples ``indices`` of ``dataset``."""
+                    batch_size: int = 256, clear_rays: bool = False) -> np.ndarray:
+    """(B', N, F) float32 predictions of ``model`` for the samples ``indices`` of ``dataset``.
+
+    ``clear_rays``: every ray clear to the sensor's range (scaled distance 1), the all-rays-clear
+    ablation of ``risk.calibration.rays_clear_ablation``.
+    """
     model.eval()
     out = []
     for start in range(0, indices.size, batch_size):
         batch = dataset_tensors(dataset, indices[start:start + batch_size])
+        if clear_rays:
+            batch["fov"] = torch.ones_like(batch["fov"])
         out.append(model(*(batch[k] for k in INPUTS)).numpy())
     if not out:
         return np.zeros((0, dataset.config.features.num_anchors, dataset.config.features.num_future), np.float32)
@@ -227,11 +233,15 @@ def train(dataset: RiskDataset, config: TrainConfig | None = None, progress: boo
 
 
 def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: RiskDataset,
-                    config: TrainConfig, preset: str = "", weights_dtype: str = "float32") -> Path:
+                    config: TrainConfig, preset: str = "", weights_dtype: str = "float32",
+                    scene_hashes: list[str] | None = None, recipe: dict[str, Any] | None = None) -> Path:
     """The model with everything needed to rebuild and audit it (written atomically).
 
     ``weights_dtype`` "float16" halves the file (loading casts back to float32); ``val_mse`` is then
-    that of the stored weights (``val_mse_float32`` the trained one's).
+    that of the stored weights (``val_mse_float32`` the trained one's). ``scene_hashes``: the hashes
+    (``sim.runner.scenario_hash``) of the dataset's scenes in its order; stored as
+    ``training_scene_hashes`` (the training split) and ``validation_scene_hashes``. ``recipe``: how the
+    training scenes and data were made (commands, pool), stored as is.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -257,8 +267,15 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
         "code_version": code_version(),
         "torch_version": str(torch.__version__),
         "weights_dtype": weights_dtype,
+        "recipe": dict(recipe or {}),
         "state_dict": result.model.state_dict(),
     }
+    if scene_hashes is not None:
+        if len(scene_hashes) != len(dataset.scene_ids):
+            raise ValueError(f"save_checkpoint: {len(scene_hashes)} scene hashes for {len(dataset.scene_ids)} scenes")
+        val = set(dataset.val_scenes.tolist())
+        payload["training_scene_hashes"] = [h for i, h in enumerate(scene_hashes) if i not in val]
+        payload["validation_scene_hashes"] = [h for i, h in enumerate(scene_hashes) if i in val]
     if weights_dtype == "float16":
         payload["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         stored = RiskPredictor(result.model.config, result.model.features)

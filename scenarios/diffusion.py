@@ -15,9 +15,11 @@ imports torch. Pieces, each kept apart:
 * Guidance (paper's F(u) and update): at every reverse step, a gradient step of size ``lambda *
   sigma_k`` that lowers ``lambda_1 * closest approach to the ego (+ lambda_other * to other agents) +
   lambda_2 * road violation`` (the signed distance of ``scenarios.drivable``). The paper's signs are
-  loose; here guidance *lowers* the closest approach and *keeps* agents on the road. The step is
-  taken on the clean-control estimate a_hat that the posterior mean is built from (the gradient of
-  F through the bicycle model, not back through the network); sigma_k = sqrt(1 - abar_k).
+  loose; here guidance *lowers* the closest approach and *keeps* agents on the road. As the paper
+  writes it (``GuidanceConfig.through_denoiser``, default), the step moves the noisy controls u_k along
+  the gradient of F(D_theta(u_k)) taken back through the bicycle model and the denoiser; the earlier
+  shortcut (an option) steps the clean-control estimate a_hat instead, through the bicycle model only;
+  sigma_k = sqrt(1 - abar_k).
 
 Frames and units: controls are frame-free ([m/s^2], [rad/s]); the network sees positions divided by
 ``position_scale_m`` and controls divided by ``accel_scale_mps2`` / ``yaw_rate_scale_radps``.
@@ -126,6 +128,11 @@ class GuidanceConfig:
         road_margin_m: [m] the road term starts this far inside the drivable area's edge.
         softmin_temperature_m: [m] temperature of the smooth minimum over time.
         max_grad_norm: per-sample gradient norm cap (normalised control units).
+        through_denoiser: the paper's update, u_k <- u_k - lambda sigma_k grad_{u_k} F(D_theta(u_k)): the
+            gradient of F taken back through the bicycle model *and the denoiser* to the noisy controls
+            u_k, then a_hat = D_theta(u_k) of the moved u_k (True, the default). False: the earlier
+            shortcut, a step on the clean estimate a_hat itself (the gradient through the bicycle model
+            only, no backward pass through the network and no second denoiser call).
     """
 
     step_size: float = 1.0
@@ -135,6 +142,7 @@ class GuidanceConfig:
     road_margin_m: float = 0.5
     softmin_temperature_m: float = 1.0
     max_grad_norm: float = 4.0
+    through_denoiser: bool = True
 
     @property
     def enabled(self) -> bool:
@@ -525,9 +533,12 @@ def sample_controls(model: ControlDiffusion, schedule: DDPMSchedule, ctx: dict[s
     """Reverse diffusion (ancestral DDPM) with guidance at every step.
 
     For k = K..1:
-      1. a_hat = D_theta(u_k, k, context) (clean normalised controls).
-      2. Guidance: a_hat <- a_hat - lambda sigma_k grad_{a_hat} F(rollout(a_hat)), the per-future gradient
-         norm capped at ``max_grad_norm``.
+      1. Guidance through the denoiser (paper eq. update_rule, ``through_denoiser``):
+         u_k <- u_k - lambda sigma_k grad_{u_k} F(rollout(D_theta(u_k, k, context))), the per-future
+         gradient norm capped at ``max_grad_norm`` (F is lowered: closer to the ego, on the road).
+      2. a_hat = D_theta(u_k, k, context) (clean normalised controls) of the guided u_k.
+         (Shortcut, ``through_denoiser = False``: a_hat = D_theta(u_k) first, then
+         a_hat <- a_hat - lambda sigma_k grad_{a_hat} F(rollout(a_hat)), no gradient through the network.)
       3. u_{k-1} = mu_k(u_k, a_hat) + sqrt(beta_tilde_k) z (z = 0 at k = 1), mu_k the paper's posterior mean.
 
     Args:
@@ -547,18 +558,28 @@ def sample_controls(model: ControlDiffusion, schedule: DDPMSchedule, ctx: dict[s
         padding = padding.repeat_interleave(num_samples, dim=0)
     initial = initial_world.float().repeat_interleave(num_samples, dim=0)  # (B S, 4)
     u = torch.randn((b * num_samples, config.horizon_steps, 2), generator=generator)
+    def capped(grad: torch.Tensor) -> torch.Tensor:
+        norm = grad.flatten(1).norm(dim=1).clamp(min=1e-12)[:, None, None]
+        return grad * torch.clamp(guidance.max_grad_norm / norm, max=1.0)
+
     for k in range(schedule.num_steps, 0, -1):
         steps = torch.full((u.shape[0],), k, dtype=torch.long)
+        if guide and guidance.through_denoiser:
+            u_var = u.detach().requires_grad_(True)
+            with torch.enable_grad():
+                a_var = model.denoise(u_var, steps, memory, padding)  # (B S, T, 2)
+                states = bicycle_rollout(initial, denormalise_controls(a_var, config), config.dt_s)
+                objective = guidance_objective(states, targets, guidance, sdf).sum()
+                (grad,) = torch.autograd.grad(objective, u_var)
+            u = u - guidance.step_size * schedule.noise_level(k) * capped(grad)
         with torch.no_grad():
             a_hat = model.denoise(u, steps, memory, padding)  # (B S, T, 2)
-        if guide:
+        if guide and not guidance.through_denoiser:
             a_var = a_hat.detach().requires_grad_(True)
             states = bicycle_rollout(initial, denormalise_controls(a_var, config), config.dt_s)
             objective = guidance_objective(states, targets, guidance, sdf).sum()
             (grad,) = torch.autograd.grad(objective, a_var)
-            norm = grad.flatten(1).norm(dim=1).clamp(min=1e-12)[:, None, None]
-            grad = grad * torch.clamp(guidance.max_grad_norm / norm, max=1.0)
-            a_hat = a_hat - guidance.step_size * schedule.noise_level(k) * grad
+            a_hat = a_hat - guidance.step_size * schedule.noise_level(k) * capped(grad)
         c_u, c_a = schedule.posterior_coefficients(k)
         mean = c_u * u + c_a * a_hat
         if k > 1:

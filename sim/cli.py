@@ -116,7 +116,7 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
         config = CorpusConfig(family=args.family, n=args.n, seed=args.seed, scenes_per_map=args.scenes_per_map,
                               max_attempts=args.max_attempts, preferred_attempts=args.preferred_attempts,
                               warmup_s=args.warmup_s, workers=args.workers,
-                              shard_size=args.shard_size, compress=not args.no_compress)
+                              shard_size=args.shard_size, compress=not args.no_compress, pool=args.pool)
     except ValueError as error:
         raise CliError(str(error)) from None
     summary = build_corpus(config, args.out, progress=not args.quiet, cache_dir=args.cache_dir)
@@ -130,7 +130,8 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
                          f"index: {summary.index_path}\n")
         sys.stdout.write(format_type_mix(summary.type_mix))
     if summary.num_scenes < args.n:
-        sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had an occluded interaction\n")
+        wanted = "an occluded interaction" if args.pool == "occluded_interaction" else "a blocked view into the path"
+        sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had {wanted}\n")
         return EXIT_ERROR
     return EXIT_OK
 
@@ -291,9 +292,8 @@ def _cmd_figure(args: argparse.Namespace) -> int:
 def _cmd_figure_risk(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from risk.dataset import DatasetConfig, hidden_sampler, label_config_for
+    from risk.dataset import DatasetConfig, scene_label_field
     from risk.figures import risk_figure
-    from risk.labels import ground_truth_risk
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
     from sim import runner
@@ -320,15 +320,10 @@ def _cmd_figure_risk(args: argparse.Namespace) -> int:
     f = min(args.horizon_index, anchor_risk.shape[0] - 1)
     horizon_s = float(model.features.future_t_s[f])
     kind = "augmented" if args.model.endswith("augmented") else "raw"
-    hidden_agents = None
-    if kind == "augmented":  # the augmented labels' hidden agents, sampled as the training data samples them
-        data_config = DatasetConfig(kind="augmented")
-        hidden_agents = hidden_sampler(data_config.hidden.generator)(
-            scenario, ego.ego_index, data_config.hidden, np.random.default_rng(args.seed), data_config.fov,
-            scenario.num_steps)
-    truth = ground_truth_risk(scenario, ego.ego_index, slice(0, scenario.num_steps), label_config_for(kind),
-                              hidden_agents).time_indexed
-    target = min(step + int(model.features.future_steps[f]), truth.values.shape[0] - 1)
+    # the label of the training sample at this step (augmented: hidden agents from this step's view)
+    data_config = DatasetConfig(kind=kind, features=model.features)
+    truth = scene_label_field(scenario, ego.ego_index, data_config, np.random.default_rng(args.seed), step)
+    target = min(int(model.features.future_steps[f]), truth.values.shape[0] - 1) if truth.per_time else 0
     hidden = np.array([tracks.xy_m[i, step] for i in ego.hidden_indices if tracks.valid[i, step]]).reshape(-1, 2)
     out = risk_figure(args.out, path_risk.s_m, path_risk.t_s, path_risk.values, truth, target,
                       sample.anchor_xy_m, anchor_risk[f], xy, [lane.xy_m for lane in scenario.road_map.lanes],
@@ -394,9 +389,10 @@ def _dataset_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     import dataclasses
 
     from risk.dataset import DatasetConfig, HiddenConfig
+    from risk.features import FeatureConfig
 
     hidden = HiddenConfig(generator=args.generator, checkpoint=args.generator_checkpoint or "")
-    config = DatasetConfig(kind=args.data, hidden=hidden)
+    config = DatasetConfig(kind=args.data, hidden=hidden, features=FeatureConfig(field_kind=args.field))
     if args.step_stride:
         config = dataclasses.replace(config, step_stride=args.step_stride)
     return config
@@ -438,19 +434,27 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
         changes["model"] = PREDICTOR_PRESETS[args.model]
     config = dataclasses.replace(config, **changes)
     dataset_config = _dataset_config(args)
-    dataset = build_dataset(_risk_scenes(args.scenes, args.quiet), dataset_config, progress=not args.quiet,
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    dataset = build_dataset(scenes, dataset_config, progress=not args.quiet,
                             cache_dir=args.dataset_dir or default_cache_dir())
     train_scenes = len(dataset.scene_ids) - int(dataset.val_scenes.size)
     if config.max_train_scenes and train_scenes < config.max_train_scenes:
         sys.stderr.write(f"riskmap: preset {args.preset} asks for {config.max_train_scenes} training scenes; "
                          f"the data has {train_scenes}\n")
+    from sim.runner import scenario_hash
+
     result = train(dataset, config, progress=not args.quiet)
     # a paper-sized network is the bench's reference (risk/checkpoints/paper-sized-<kind>.pt), not a planner's model
     paper_sized = config.model == PREDICTOR_PRESETS["paper"]
     name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
     out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
+    recipe = {"scenes": [str(p) for p in (args.scenes or ["built-in corpus"])], "data": dataset_config.kind,
+              "field": dataset_config.features.field_kind, "step_stride": dataset_config.step_stride,
+              "generator": args.generator if dataset_config.kind == "augmented" else None,
+              "preset": args.preset, "model": args.model or args.preset, "note": args.recipe_note or ""}
     checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset,
-                                 weights_dtype="float16" if paper_sized else "float32")  # a 5.8 MB reference halved
+                                 weights_dtype="float16",  # halves the file; val_mse is the stored weights'
+                                 scene_hashes=[scenario_hash(s) for s in scenes], recipe=recipe)
     curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
     _, val = dataset.split_indices()
     summary = {"checkpoint": str(checkpoint), "loss_curve": str(curve), "data_hash": dataset.hash,
@@ -478,7 +482,7 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from risk.calibration import calibration_summary, reliability_png
+    from risk.calibration import calibration_summary, occluded_conflict_zones, rays_clear_ablation, reliability_png
     from risk.dataset import build_dataset, default_cache_dir
     from risk.learned import checkpoint_path
     from risk.training import load_checkpoint, predict_dataset
@@ -500,6 +504,10 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
             raise CliError(f"report risk-model: no {args.split} sample in the {kind} data")
         predicted = predict_dataset(model, dataset, indices)
         summary, bins = calibration_summary(predicted, dataset, indices, scenes, hit_radius_m=args.hit_radius)
+        zones = occluded_conflict_zones(dataset, indices)
+        summary["rays_clear"] = rays_clear_ablation(predicted, predict_dataset(model, dataset, indices,
+                                                                               clear_rays=True), zones,
+                                                    dataset.labels[indices])
         summary.update(checkpoint=str(path), data_hash=dataset.hash, split=args.split,
                        checkpoint_data_hash=meta.get("data_hash"), checkpoint_val_mse=meta.get("val_mse"))
         report[f"learned-{kind}"] = summary
@@ -524,7 +532,10 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
                 f"{r['label_mean']:.3f}; hidden-agent hits {hits.get('hit_entries', 0)}: predicted "
                 f"{hits.get('predicted_mean_hit', nan):.3f} vs {hits.get('predicted_mean_other', nan):.3f}"
                 f" elsewhere, AUROC {hits.get('auroc_predicted', nan):.3f} (labels' "
-                f"{hits.get('auroc_label', nan):.3f})\n")
+                f"{hits.get('auroc_label', nan):.3f}); rays clear: occluded-conflict-zone risk "
+                f"{r['rays_clear']['predicted_mean_zone']:.4f} -> {r['rays_clear']['predicted_mean_zone_clear']:.4f}"
+                f" ({100 * r['rays_clear']['relative_change_zone']:+.1f} %, {r['rays_clear']['zone_entries']} "
+                f"entries)\n")
     return EXIT_OK
 
 
@@ -680,6 +691,10 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--out", required=True, metavar="DIR", help="shards, index.jsonl and manifest.json")
     build.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
     build.add_argument("--scenes-per-map", type=int, default=10, help="traffic seeds per map (one network each)")
+    build.add_argument("--pool", choices=("occluded_interaction", "view_uncertainty"), default="occluded_interaction",
+                       help="occluded_interaction: the ego has a logged occluded conflict (evaluation corpora); "
+                            "view_uncertainty: its view is blocked where lanes lead into its path (risk training "
+                            "pool, no interaction required)")
     build.add_argument("--max-attempts", type=int, default=6, help="traffic seeds tried per scene slot")
     build.add_argument("--preferred-attempts", type=int, default=3,
                        help="seeds tried per slot for the family's own interaction type (left_turn: "
@@ -774,6 +789,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="hidden-agent generator of the augmented data: diffusion (default), rule, occluded_lane")
         sub.add_argument("--generator-checkpoint", help="the generator's checkpoint (its digest keys the cache)")
         sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
+        sub.add_argument("--field", choices=("static", "time"), default="static",
+                         help="static: the paper's field, one risk per anchor (default); time: R(s, t) per step")
         sub.add_argument("--quiet", action="store_true", help="no progress bar")
 
     dataset = commands.add_parser("dataset", help="build training data")
@@ -792,6 +809,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="default: small model, minutes; paper: lr 1e-5, batch 4, 100 epochs, paper-sized")
     train_risk.add_argument("--model", choices=("default", "paper"),
                             help="network size, overriding the preset's (paper: the paper-sized network)")
+    train_risk.add_argument("--recipe-note", help="how the scenes were made (stored in the checkpoint's recipe)")
     train_risk.add_argument("--epochs", type=int)
     train_risk.add_argument("--lr", type=float)
     train_risk.add_argument("--batch-size", type=int)
@@ -828,7 +846,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_generation_commands(commands, report_commands, train_commands)  # generate, report/train generator
     risk_report = report_commands.add_parser(
-        "risk-model", help="calibration of the learned risk models: reliability, Spearman, hidden-agent hits")
+        "risk-model", help="calibration of the learned risk models: reliability, Spearman, hidden-agent hits, "
+                           "all-rays-clear ablation")
     risk_data_arguments(risk_report)
     risk_report.set_defaults(data=["raw", "augmented"])
     for action in risk_report._actions:

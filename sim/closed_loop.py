@@ -664,6 +664,7 @@ def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, 
                    "insert_step": v.insert_step} for v in vehicles.values() if v.status not in ("pending", "inserted")]
     extras = {
         "end_reason": end, "sumo_seed": sumo_seed(scenario.scenario_id, seed), "traffic": closed.traffic,
+        "risk_field": config.open_loop.risk.field_kind,
         "hidden_generator": choice.generator,
         "hidden_agents_inserted": int(sum(v.hidden and v.status in INSERTED for v in vehicles.values())),
         "hidden_agents_json": json.dumps([{"id": v.agent_id, "kind": v.kind, "status": v.status,

@@ -73,6 +73,8 @@ SHARD_STEM = "scenes"
 
 # Rejection kinds
 NO_OCCLUSION = "no_occluded_interaction"
+NO_BLOCKED_VIEW = "no_blocked_view_into_path"
+CORPUS_POOLS = ("occluded_interaction", "view_uncertainty")
 NOT_PREFERRED = "no_preferred_interaction"  # a scene, kept as the slot's fallback
 NO_TRAFFIC = "no_traffic"
 MAP_FAILED = "map"
@@ -110,6 +112,12 @@ class CorpusConfig:
         workers: worker processes (0: build in the calling process).
         shard_size: scenes per TFRecord shard.
         compress: gzip the shards (``.tfrecord.gz``).
+        pool: which scenes are kept. ``occluded_interaction`` (default; the evaluation corpora): the
+            ego has a logged occluded conflict. ``view_uncertainty`` (the risk model's training
+            pool, paper: scenes "with potential perception uncertainty beyond the field of view"):
+            the ego's view is blocked where lanes lead into its path
+            (``scenarios.uncertainty.view_blocked_into_path``); no logged interaction is required or
+            preferred, so those that occur are as rare as the traffic makes them.
     """
 
     family: str = "all"
@@ -126,8 +134,11 @@ class CorpusConfig:
     workers: int = 2
     shard_size: int = 100
     compress: bool = True
+    pool: str = "occluded_interaction"
 
     def __post_init__(self) -> None:
+        if self.pool not in CORPUS_POOLS:
+            raise ValueError(f"CorpusConfig.pool {self.pool!r} is not one of {', '.join(CORPUS_POOLS)}")
         if self.family != "all" and self.family not in FAMILIES:
             raise ValueError(f"CorpusConfig.family {self.family!r} is not 'all' or one of {', '.join(FAMILIES)}")
         for name, low in (("n", 1), ("seed", 0), ("scenes_per_map", 1), ("max_attempts", 1),
@@ -159,6 +170,8 @@ class CorpusConfig:
         """The config as JSON-ready data, without ``workers`` (it does not change the output)."""
         data = dataclasses.asdict(self)
         data.pop("workers")
+        if data["pool"] == "occluded_interaction":
+            data.pop("pool")  # the default: corpora built before the option keep their hash
         return data
 
 
@@ -524,7 +537,21 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
                      current_index=CURRENT_INDEX, tracks=tracks, sdc_index=-1, road_map=map_scenario.road_map,
                      signals=signals, metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
     preferred = FAMILY_INTERACTION_TYPES.get(str(metadata.get("family", "")), ())
-    choice = choose_ego(scene, config.selection, preferred_types=preferred)
+    view: dict[str, Any] | None = None
+    if config.pool == "view_uncertainty":
+        from scenarios.uncertainty import ViewUncertaintyConfig, view_blocked_into_path
+
+        preferred = ()
+        choice = choose_ego(scene, config.selection, require_occlusion=False)
+        if choice is None:
+            return Rejection(sid, traffic_seed, NO_TRAFFIC, f"no vehicle of {tracks.num_agents} can be the ego")
+        blocked, view = view_blocked_into_path(scene, choice.ego_index,
+                                               ViewUncertaintyConfig(fov=config.selection.fov))
+        if not blocked:
+            return Rejection(sid, traffic_seed, NO_BLOCKED_VIEW,
+                             f"the ego's view is nowhere blocked where lanes lead into its path ({view})")
+    else:
+        choice = choose_ego(scene, config.selection, preferred_types=preferred)
     if choice is None:
         return Rejection(sid, traffic_seed, NO_OCCLUSION,
                          f"no vehicle of {tracks.num_agents} has an occluded interaction")
@@ -532,6 +559,8 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
     metadata["selection"] = {"ego_id": int(tracks.ids[choice.ego_index]), "reason": choice.reason,
                              "preferred_types": list(preferred),
                              "interactions": [_interaction_dict(i) for i in choice.interactions]}
+    if view is not None:
+        metadata["selection"]["view_uncertainty"] = view
     return scene.replace(sdc_index=choice.ego_index, tracks_to_predict=np.array([choice.ego_index], np.int64),
                          prediction_difficulty=np.zeros(1, np.int8),
                          objects_of_interest=np.array(hidden, np.int64),
@@ -547,7 +576,10 @@ def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
     selection = scene.metadata["selection"]
     interactions = selection["interactions"]
     preferred = set(selection.get("preferred_types", ()))
-    primary = max(interactions, key=lambda i: (i["type"] in preferred, i["hidden_steps"], -i["other_id"]))
+    none = {"hidden_steps": 0, "first_visible_step": -1, "gap_m": float("nan"), "time_gap_s": float("nan"),
+            "ego_step": -1, "type": "none"}  # a view-uncertainty pool scene without a logged interaction
+    primary = max(interactions, key=lambda i: (i["type"] in preferred, i["hidden_steps"], -i["other_id"]),
+                  default=none)
     ego = scene.sdc_index
     yaw = scene.tracks.yaw_rad[ego, scene.tracks.valid[ego]]
     ego_turn = classify_turn(heading_change_rad(float(yaw[0]), float(yaw[-1])))
@@ -612,6 +644,8 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
             return reject_all(map_scenario.scenario_id, CONVERSION,
                               "the converter rejected the map: " + "; ".join(net.report.reasons))
         preferred = FAMILY_INTERACTION_TYPES.get(str(map_scenario.metadata.get("family", "")), ())
+        if config.pool == "view_uncertainty":
+            preferred = ()  # the training pool prefers no interaction type
         out = []
         for slot in slots:
             attempts: list[Rejection] = []

@@ -61,8 +61,13 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_samples: int, seed: int,
-                     step: int = 0, agents_per_scene: int = 12, quiet: bool = True) -> dict[str, dict[str, Any]]:
-    """Table II rows keyed by generator, computed on the same scenes and initial states."""
+                     step: int = 0, agents_per_scene: int = 12, quiet: bool = True,
+                     guidance: str = "denoiser") -> dict[str, dict[str, Any]]:
+    """Table II rows keyed by generator, computed on the same scenes and initial states.
+
+    ``guidance``: the diffusion generator's guidance, ``denoiser`` (the paper's gradient through the
+    denoiser) or ``shortcut`` (the step on the clean estimate, ``GuidanceConfig.through_denoiser``).
+    """
     from results.generation import GenerationStats
     from scenarios.drivable import build_drivable_area
     from scenarios.generated_scenes import generate_hidden, pick_ego, without_generated_tracks
@@ -75,7 +80,12 @@ def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_sa
     made: dict[str, Any] = {}
     for name in generators:
         try:
-            made[name] = make_generator(name)
+            if name == "diffusion":
+                from scenarios.diffusion import GuidanceConfig
+
+                made[name] = make_generator(name, guidance=GuidanceConfig(through_denoiser=guidance == "denoiser"))
+            else:
+                made[name] = make_generator(name)
         except (ImportError, ValueError, OSError) as error:
             rows[name] = {"error": str(error)}
     stats = {name: GenerationStats() for name in made}
@@ -96,7 +106,7 @@ def _cmd_report_generation(args: argparse.Namespace) -> int:
     from sim.cli import _print_json
 
     rows = generation_table(_scene_paths(args), tuple(args.generator), args.samples, args.seed, args.step,
-                            args.agents, args.quiet)
+                            args.agents, args.quiet, args.guidance)
     if args.json:
         _print_json(rows)
     else:
@@ -158,6 +168,9 @@ def add_commands(commands: Any, report_commands: Any, train_commands: Any) -> No
     generation.add_argument("--seed", type=int, default=0)
     generation.add_argument("--step", type=int, default=0)
     generation.add_argument("--agents", type=int, default=12, help="hidden agents wanted per scene")
+    generation.add_argument("--guidance", choices=("denoiser", "shortcut"), default="denoiser",
+                            help="diffusion guidance: the paper's gradient through the denoiser, or the step on "
+                                 "the clean estimate")
     generation.add_argument("--json", action="store_true",
                             help="a dict keyed by generator: ttc_s, onroad_rate_pct, offroad_dist_m, "
                                  "interacting_agents")

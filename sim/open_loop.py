@@ -207,6 +207,7 @@ def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: R
     ego = dataclasses.replace(ego, hidden_indices=ego.hidden_indices + added)
     log, ego = run_open_loop(scene, planner, seed=seed, config=config.open_loop, fov=config.fov, ego=ego)
     extras = {"end_reason": "time_limit", "hidden_generator": choice.generator,
+              "risk_field": config.open_loop.risk.field_kind,
               "hidden_agents_inserted": len(added),
               "hidden_agents_json": json.dumps([{"id": int(scene.tracks.ids[a]), "kind": "hidden" if a in added
                                                  else "log", "status": "replayed"} for a in ego.hidden_indices]),

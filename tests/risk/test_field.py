@@ -3,6 +3,7 @@ R_collision, R_total, Gaussian filtering and normalisation, on small hand-built 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -175,16 +176,17 @@ def test_collision_risk_needs_same_place_at_same_time():
     met = unified_risk_field(grid=grid, config=COLLISION_ONLY, **_scene([meet], ego))
     missed = unified_risk_field(grid=grid, config=COLLISION_ONLY, **_scene([late], ego))
     assert not missed.values.any()
-    # Hotspot at the midpoints of the close pairs, around the crossing (12.1, 10.1)
+    # Hotspot at the agent's points of the close pairs, around the crossing (12.1, 10.1)
     row, col = np.unravel_index(met.values.argmax(), met.values.shape)
-    assert abs(row - 20) <= 1 and abs(col - 24) <= 1
+    assert abs(col - 24) <= 1 and abs(row - 20) <= 5  # on the agent's line x = 12.1, in its close stretch
     # Only steps with ||ego - agent|| < 3 m count: the hotspot spans at most the 3 m around it.
     centres = grid.cell_centres_xy()[met.values > 0]
     assert np.max(np.hypot(centres[:, 0] - 12.1, centres[:, 1] - 10.1)) < 3.0 / math.sqrt(2) + 1.5 + 0.5
     # With flow risk on, both agents paint their paths; only the meeting one adds a collision term.
     both = unified_risk_field(grid=grid, config=RiskFieldConfig(gaussian_sigma_m=0.0),
                               **_scene([meet, late], ego))
-    assert both.values[20, 24] == 1.0
+    peak_row, peak_col = np.unravel_index(both.values.argmax(), both.values.shape)
+    assert abs(peak_col - 24) <= 1 and abs(peak_row - 20) <= 5  # the collision term tops the flow there
 
 
 def test_collision_threshold_delta():
@@ -196,14 +198,20 @@ def test_collision_threshold_delta():
         assert field.values.any() == expect
 
 
-def test_collision_points_are_ego_agent_midpoints():
+def test_collision_points_are_the_agents_points_or_the_midpoints():
     # One close pair at step 1 only: agent at (10.2, 13.3), ego at (10.2, 11.3): midpoint (10.2, 12.3).
     agent = np.array([[10.2, 25.0], [10.2, 13.3], [10.2, 1.0]])
     ego = np.array([[1.0, 11.3], [10.2, 11.3], [19.0, 11.3]])
     config = RiskFieldConfig(alpha=0.0, beta=1.0, splat_radius_m=0.0, gaussian_sigma_m=0.0)
     field = unified_risk_field(grid=_grid(), config=config, **_scene([agent], ego))
     assert np.count_nonzero(field.values) == 1
-    assert field.values[24, 20] == 1.0  # cell of (10.2, 12.3)
+    assert field.values[26, 20] == 1.0  # the paper's event point: the agent's, cell of (10.2, 13.3)
+    midpoint = unified_risk_field(grid=_grid(), config=dataclasses.replace(config, collision_point="midpoint"),
+                                  **_scene([agent], ego))
+    assert np.count_nonzero(midpoint.values) == 1
+    assert midpoint.values[24, 20] == 1.0  # cell of (10.2, 12.3)
+    with pytest.raises(ValueError, match="collision_point"):
+        RiskFieldConfig(collision_point="ego")
 
 
 def test_fusion_weights_alpha_beta():
@@ -214,7 +222,7 @@ def test_fusion_weights_alpha_beta():
     # Raw components from the same splatting, built by hand from the scene.
     flow = splat_points(meet, np.ones(40), grid, 1.0, 1.5)[0]
     close = np.hypot(*(meet - ego).T) < 3.0
-    collision = splat_points(0.5 * (meet[close] + ego[close]), np.ones(close.sum()), grid, 1.0, 1.5)[0]
+    collision = splat_points(meet[close], np.ones(close.sum()), grid, 1.0, 1.5)[0]
     assert collision.any()
     for alpha, beta in ((1.0, 0.0), (0.0, 1.0), (1.0, 2.0), (0.5, 4.0)):
         config = RiskFieldConfig(alpha=alpha, beta=beta, gaussian_sigma_m=0.0)

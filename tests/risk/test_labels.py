@@ -21,6 +21,7 @@ from risk.labels import (
     model_futures,
     scene_futures,
     scene_risk_field,
+    window_label_field,
 )
 from scenarios.model import Lane, ObjectType, RoadMap, Scenario, Tracks, TrafficSignals
 
@@ -76,8 +77,9 @@ def test_logged_futures_reproduce_the_single_mode_field() -> None:
     reference = unified_risk_field(tracks.xy_m[1:, None], tracks.valid[1:, None], times, tracks.xy_m[0], grid)
     np.testing.assert_array_equal(ours.values, reference.values)
     # The earlier entry point is the same field (the grid margin there adds path_extension_m).
+    logged_only = LabelConfig(static_modes=("log",))
     np.testing.assert_array_equal(scene_risk_field(scenario, 0).values,
-                                  ground_truth_risk(scenario, 0).static.values)
+                                  ground_truth_risk(scenario, 0, config=logged_only).static.values)
 
 
 def test_a_future_split_in_two_halves_is_the_same_field() -> None:
@@ -179,9 +181,12 @@ def test_scene_futures_start_from_the_windows_first_step() -> None:
 # --------------------------------------------------------------------------------------------
 
 
+TIME = LabelConfig(field_kind="time")
+
+
 def test_time_indexed_ground_truth_is_one_slice_per_step_and_peaks_where_the_agents_are() -> None:
     scenario = crossing_scenario()
-    truth = ground_truth_risk(scenario, 0)
+    truth = ground_truth_risk(scenario, 0, config=TIME)
     assert isinstance(truth, GroundTruthRisk)
     values = truth.time_indexed.values
     assert values.shape == (NUM_STEPS, *truth.static.grid.shape)
@@ -198,9 +203,23 @@ def test_time_indexed_ground_truth_is_one_slice_per_step_and_peaks_where_the_age
     assert static[0] > 0.5 and static[1] > 0.05
 
 
+def test_the_static_default_reads_the_summed_field_whatever_the_time() -> None:
+    """The paper's static field (the default): risk_at is the summed field, the same for an early or late ego."""
+    scenario = crossing_scenario()
+    truth = ground_truth_risk(scenario, 0)
+    assert truth.kind == "static" and truth.field is truth.static
+    probe = np.array([[0.0, 0.0], [0.0, -32.0]])
+    np.testing.assert_array_equal(truth.risk_at(probe, [5.0, 1.0]), truth.static_at(probe))
+    np.testing.assert_array_equal(truth.risk_at(probe, [0.0, 8.0]), truth.static_at(probe))
+    # One field from the same futures, window_label_field's, for either kind.
+    np.testing.assert_allclose(window_label_field(scenario, 0, slice(0, NUM_STEPS)).values, truth.static.values)
+    np.testing.assert_allclose(window_label_field(scenario, 0, slice(0, NUM_STEPS), kind="time").values,
+                               truth.time_indexed.values, atol=1e-12)
+
+
 def test_the_risk_score_of_a_later_ego_drops_under_the_time_indexed_field() -> None:
     """An ego that reaches the crossing 3 s after the agent passed reads low risk(t_i) there."""
-    truth = ground_truth_risk(crossing_scenario(), 0)
+    truth = ground_truth_risk(crossing_scenario(), 0, config=TIME)
     t = DT_S * np.arange(NUM_STEPS)
     on_time = np.column_stack([-40.0 + SPEED_MPS * t, np.zeros(NUM_STEPS)])
     late = np.column_stack([-40.0 + SPEED_MPS * np.maximum(t - 3.0, 0.0), np.zeros(NUM_STEPS)])
@@ -215,8 +234,8 @@ def test_hidden_agents_add_their_futures_to_the_labels() -> None:
     start, vel = np.array([[0.0, 40.0]]), np.array([[0.0, -SPEED_MPS]])
     futures = model_futures(start, [-math.pi / 2], vel, [int(ObjectType.VEHICLE)], scenario.road_map, elapsed)
     hidden = HiddenAgents(start, np.array([-math.pi / 2]), np.array([SPEED_MPS]), futures, source="constant_velocity")
-    without = ground_truth_risk(scenario, 0)
-    with_hidden = ground_truth_risk(scenario, 0, hidden=hidden)
+    without = ground_truth_risk(scenario, 0, config=TIME)
+    with_hidden = ground_truth_risk(scenario, 0, config=TIME, hidden=hidden)
     probe = np.array([[0.0, 24.0]])  # on the hidden car's path at 2 s
     assert with_hidden.risk_at(probe, [2.0])[0] > 0.1 > without.risk_at(probe, [2.0])[0]
     assert with_hidden.static_at(probe)[0] > without.static_at(probe)[0]
@@ -248,7 +267,10 @@ def test_label_and_future_configs_refuse_bad_values() -> None:
         LabelConfig(grid_margin_m=-1.0)
     with pytest.raises(ValueError, match=r"LabelConfig\.static_modes"):
         LabelConfig(static_modes=())
-    assert LabelConfig().static_futures.modes == ("log",)
+    assert LabelConfig().static_futures == LabelConfig().futures  # default: the same futures
+    assert LabelConfig(static_modes=("log",)).static_futures.modes == ("log",)
+    with pytest.raises(ValueError, match=r"LabelConfig\.field_kind"):
+        LabelConfig(field_kind="dynamic")
     assert LabelConfig(static_modes=("log", "constant_velocity")).static_futures.mode_weights == (0.5, 0.25)
 
 

@@ -14,7 +14,7 @@ from tests.scenarios.crossroads import crossroads_scenario
 torch = pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
-TINY_FEATURES = FeatureConfig(future_steps=(5, 20, 40), max_polylines=48)
+TINY_FEATURES = FeatureConfig(future_steps=(5, 20, 40), max_polylines=48, field_kind="time")
 TINY_DATA = DatasetConfig(kind="raw", features=TINY_FEATURES, plan_steps=80, step_stride=8, val_fraction=0.0)
 
 
@@ -67,6 +67,49 @@ def test_dataset_shapes_and_label_mask(raw_data, scene):
     assert np.all(raw_data.polylines[~raw_data.polyline_mask] == 0)
     # Ray distances are scaled by the range: the building cuts some rays short.
     assert raw_data.fov.max() == pytest.approx(1.0) and raw_data.fov.min() < 0.5
+
+
+def test_static_labels_are_one_risk_per_anchor_from_the_samples_own_window(scene):
+    from risk.dataset import label_window, scene_label_field
+
+    features = dataclasses.replace(TINY_FEATURES, field_kind="static")
+    config = dataclasses.replace(TINY_DATA, features=features)
+    data = build_dataset([scene], config)
+    assert data.labels.shape == data.label_mask.shape == (data.num_samples, 20, 1) and data.label_mask.all()
+    assert features.num_future == 1 and features.future_t_s.tolist() == [0.0]
+    # The label of the sample at step 16 is its own window's static field at its anchors.
+    row = int(np.flatnonzero(data.step == 16)[0])
+    window = label_window(scene, 16, config)
+    assert (window.start, window.stop) == (16, 16 + features.label_horizon_steps + 1)
+    field = scene_label_field(scene, 0, config, np.random.default_rng(0), 16)
+    assert not field.per_time
+    local = data.anchors[row, :, :2].astype(np.float64) * features.position_scale_m  # (N, 2) ego frame
+    xy, yaw = scene.tracks.xy_m[0, 16], float(scene.tracks.yaw_rad[0, 16])
+    c, s = np.cos(yaw), np.sin(yaw)
+    np.testing.assert_allclose(data.labels[row, :, 0], field.sample(xy + local @ np.array([[c, s], [-s, c]])),
+                               atol=1e-4)
+
+
+def test_augmented_hidden_agents_come_from_each_samples_own_view(scene):
+    """Hidden agents of a sample are placed in the blind zones of that sample's view, at its step."""
+    from risk.dataset import hidden_sampler
+    from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
+
+    empty = crossroads_scenario(with_hidden_car=False)
+    sampler = hidden_sampler("occluded_lane")
+    fov = FovConfig()
+    tracks = empty.tracks
+    for step in (0, 40):
+        hidden = sampler(empty, 0, step, HiddenConfig(generator="occluded_lane"), np.random.default_rng(step), fov, 41)
+        assert hidden is not None and hidden.futures.num_steps == 41
+        seen = visibility_from_pose(tracks.xy_m[0, step], float(tracks.yaw_rad[0, step]),
+                                    agent_boxes(empty, step)[1:], tracks.valid[1:, step], empty.road_map.occluders,
+                                    fov)
+        # Each initial position is out of sight at that step: beyond the ray towards it.
+        rel = hidden.initial_xy_m - tracks.xy_m[0, step]
+        angle = np.arctan2(rel[:, 1], rel[:, 0]) - float(tracks.yaw_rad[0, step])
+        ray = np.floor(np.mod(angle + np.pi, 2 * np.pi) / (2 * np.pi) * fov.num_rays).astype(int) % fov.num_rays
+        assert np.all(np.hypot(rel[:, 0], rel[:, 1]) > seen.ray_distance_m[ray] - 1.0)
 
 
 def test_masked_polylines_do_not_change_the_prediction(raw_data):

@@ -196,6 +196,23 @@ def test_guidance_lowers_the_closest_approach_and_keeps_agents_on_the_road(shipp
     assert guided.record()["guidance"]["adversarial_weight"] == 1.0
 
 
+def test_guidance_through_the_denoiser_and_the_shortcut_both_pull_toward_the_ego(shipped) -> None:
+    """The paper's update steps u_k by the gradient of F(D_theta(u_k)) (through the network); the shortcut
+    steps a_hat. Both lower the closest approach against unguided samples, from the same noise."""
+    scenario = crossroads_scenario(with_hidden_car=False)
+    states = _states(scenario, n=4)
+    assert GuidanceConfig().through_denoiser
+    free = DiffusionGenerator(model=shipped, guidance=GuidanceConfig(step_size=0.0)).generate(
+        scenario, 0, states, 3, np.random.default_rng(5))
+    paper = DiffusionGenerator(model=shipped).generate(scenario, 0, states, 3, np.random.default_rng(5))
+    shortcut = DiffusionGenerator(model=shipped, guidance=GuidanceConfig(through_denoiser=False)).generate(
+        scenario, 0, states, 3, np.random.default_rng(5))
+    for guided in (paper, shortcut):
+        assert _closest_approach_m(scenario, guided) < _closest_approach_m(scenario, free) - 0.5
+    # Two different updates: the futures differ.
+    assert not np.allclose(paper[0].xy_m, shortcut[0].xy_m)
+
+
 @pytest.mark.sumo
 def test_guided_samples_stay_on_the_road_more_than_the_rule_baseline(shipped, builtin_corpus) -> None:
     from scenarios.generated_scenes import generate_hidden
