@@ -13,6 +13,7 @@ numpy only; the visibility geometry is ``scenarios.visibility``'s.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -121,3 +122,37 @@ def view_blocked_into_path(scenario: Scenario, ego_index: int,
                 longest = max(longest, max(hidden))
     return blocked_steps > 0, {"steps_blocked": blocked_steps, "longest_hidden_m": round(longest, 2),
                                "lanes_into_path": len(lanes)}
+
+
+def pool_ego(scenario: Scenario, selection: Any, rng: np.random.Generator,
+             config: ViewUncertaintyConfig | None = None) -> tuple[Any, dict[str, float | int]] | None:
+    """The training pool's ego, chosen as a recording car is: without regard to what it meets.
+
+    Candidates are the vehicles logged over the whole horizon that drive at least
+    ``selection.min_ego_path_m`` (the selection's own rule); they are tried in a seeded random order
+    and the first whose view is blocked where lanes lead into its path (``view_blocked_into_path``) is
+    the ego. Its occluded interactions (``scenarios.selection.occluded_interactions``) are recorded,
+    not required, so their share in the pool is what the traffic makes it.
+
+    Returns:
+        (``scenarios.selection.EgoChoice``, the view evidence), or None where no candidate qualifies.
+    """
+    from scenarios.geometry import polyline_length_m
+    from scenarios.model import ObjectType
+    from scenarios.selection import EgoChoice, occluded_interactions
+
+    config = config or ViewUncertaintyConfig()
+    tracks = scenario.tracks
+    steps = min(selection.horizon_steps, tracks.num_steps)
+    candidates = [a for a in range(tracks.num_agents)
+                  if tracks.object_type[a] == ObjectType.VEHICLE and tracks.valid[a, :steps].all()
+                  and polyline_length_m(tracks.xy_m[a, :steps]) >= selection.min_ego_path_m]
+    for a in rng.permutation(np.asarray(candidates, np.int64)).tolist():
+        blocked, evidence = view_blocked_into_path(scenario, int(a), config)
+        if blocked:
+            interactions = tuple(occluded_interactions(scenario, int(a), selection))
+            kinds = ", ".join(sorted({i.interaction_type for i in interactions})) or "none"
+            reason = (f"training pool: a random vehicle whose view is blocked into its path "
+                      f"({evidence['steps_blocked']} views); occluded interactions: {kinds}")
+            return EgoChoice(int(a), interactions, reason), evidence
+    return None

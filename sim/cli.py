@@ -539,6 +539,20 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_report_approach(args: argparse.Namespace) -> int:
+    """Mean ego speed over the window before each hidden agent is first seen, a method minus a baseline."""
+    import results
+    from results.approach import approach_speed_difference, velocity_distance_png
+
+    episodes, steps = results.load(args.run), results.load_steps(args.run)
+    report = approach_speed_difference(episodes, steps, args.method, args.baseline, args.window_s)
+    if args.figure:
+        report["figure"] = str(velocity_distance_png(steps, episodes, args.figure, [args.baseline, args.method],
+                                                     args.out or "velocity_distance.png"))
+    _print_json(report)
+    return EXIT_OK
+
+
 def _cmd_report_paired(args: argparse.Namespace) -> int:
     """Per-scene paired differences of a run's methods (``results.tables.paired_differences``)."""
     import results
@@ -863,6 +877,15 @@ def build_parser() -> argparse.ArgumentParser:
     risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
     risk_report.add_argument("--json", action="store_true")
     risk_report.set_defaults(handler=_cmd_report_risk_model)
+    approach = report_commands.add_parser("approach", help="ego speed over the 2 s before each hidden agent is "
+                                                           "seen, a method minus a baseline (+ Fig. 4d)")
+    approach.add_argument("run", metavar="RUN_DIR")
+    approach.add_argument("--method", default="ours")
+    approach.add_argument("--baseline", default="noap")
+    approach.add_argument("--window-s", type=float, default=2.0)
+    approach.add_argument("--figure", metavar="SCENARIO_ID", help="velocity-distance figure of this scene")
+    approach.add_argument("--out", metavar="PNG")
+    approach.set_defaults(handler=_cmd_report_approach)
     paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs")
     paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",

@@ -539,17 +539,15 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
     preferred = FAMILY_INTERACTION_TYPES.get(str(metadata.get("family", "")), ())
     view: dict[str, Any] | None = None
     if config.pool == "view_uncertainty":
-        from scenarios.uncertainty import ViewUncertaintyConfig, view_blocked_into_path
+        from scenarios.uncertainty import ViewUncertaintyConfig, pool_ego
 
         preferred = ()
-        choice = choose_ego(scene, config.selection, require_occlusion=False)
-        if choice is None:
-            return Rejection(sid, traffic_seed, NO_TRAFFIC, f"no vehicle of {tracks.num_agents} can be the ego")
-        blocked, view = view_blocked_into_path(scene, choice.ego_index,
-                                               ViewUncertaintyConfig(fov=config.selection.fov))
-        if not blocked:
-            return Rejection(sid, traffic_seed, NO_BLOCKED_VIEW,
-                             f"the ego's view is nowhere blocked where lanes lead into its path ({view})")
+        picked = pool_ego(scene, config.selection, np.random.default_rng([config.seed, traffic_seed, 18]),
+                          ViewUncertaintyConfig(fov=config.selection.fov))
+        if picked is None:
+            return Rejection(sid, traffic_seed, NO_BLOCKED_VIEW, f"no vehicle of {tracks.num_agents} has a view "
+                                                                "blocked where lanes lead into its path")
+        choice, view = picked
     else:
         choice = choose_ego(scene, config.selection, preferred_types=preferred)
     if choice is None:

@@ -22,3 +22,32 @@ def test_without_the_building_nothing_on_the_crossing_lane_is_hidden():
     open_map = scene.replace(road_map=dataclasses.replace(scene.road_map, occluders=()))
     blocked, evidence = view_blocked_into_path(open_map, 0)
     assert not blocked and evidence["steps_blocked"] == 0
+
+
+def test_the_training_pool_option_leaves_the_default_corpus_hash_alone():
+    import pytest
+
+    from sim.corpus import CorpusConfig
+
+    assert "pool" not in CorpusConfig().to_dict()  # corpora built before the option keep their key
+    assert CorpusConfig(pool="view_uncertainty").to_dict()["pool"] == "view_uncertainty"
+    with pytest.raises(ValueError, match="pool"):
+        CorpusConfig(pool="everything")
+
+
+def test_the_pool_ego_is_drawn_without_regard_to_interactions():
+    import numpy as np
+
+    from scenarios.selection import SelectionConfig
+    from scenarios.uncertainty import pool_ego
+
+    scene = crossroads_scenario()  # the ego (track 0) has an occluded crossing with the hidden car (track 1)
+    picks = set()
+    for seed in range(6):
+        choice, evidence = pool_ego(scene, SelectionConfig(), np.random.default_rng(seed))
+        assert evidence["steps_blocked"] >= 1 and "training pool" in choice.reason
+        picks.add(choice.ego_index)
+    assert 0 in picks  # the ego qualifies; whoever is drawn, interactions are recorded, not required
+    open_map = scene.replace(road_map=dataclasses.replace(scene.road_map, occluders=()), tracks=scene.tracks)
+    assert pool_ego(crossroads_scenario(with_hidden_car=False).replace(road_map=open_map.road_map),
+                    SelectionConfig(), np.random.default_rng(0)) is None
