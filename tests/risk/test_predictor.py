@@ -319,3 +319,19 @@ def test_the_shipped_paper_sized_reference_is_paper_sized_and_augmented():
     model, meta = load_checkpoint(CHECKPOINT_DIR / "paper-sized-augmented.pt", expect_kind="augmented")
     assert model.config == PREDICTOR_PRESETS["paper"] and meta["train_config"]["lr"] == 1e-3  # the default recipe
     assert 0 < meta["val_mse"] < 1 and meta["data_hash"]
+
+
+@pytest.mark.parametrize("name", ["learned-raw", "learned-augmented", "paper-sized-augmented"])
+def test_the_shipped_checkpoints_predict_the_static_field_and_name_their_training_scenes(name):
+    from risk.learned import CHECKPOINT_DIR
+    from risk.training import load_checkpoint
+
+    path = CHECKPOINT_DIR / f"{name}.pt"
+    model, meta = load_checkpoint(path)
+    assert path.stat().st_size <= 5 * 1024 * 1024  # <= 5 MiB each
+    assert model.features.field_kind == "static" and model.features.num_future == 1
+    hashes = meta["training_scene_hashes"]
+    assert len(hashes) == meta["num_scenes"] - len(meta["validation_scene_hashes"]) > 0
+    assert len(set(hashes)) == len(hashes) and all(len(h) == 16 for h in hashes)
+    assert meta["recipe"]["field"] == "static" and "view_uncertainty" in meta["recipe"]["note"]
+    assert meta["dataset_config"]["kind"] == meta["data_kind"] == ("raw" if name == "learned-raw" else "augmented")
