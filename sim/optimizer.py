@@ -85,7 +85,11 @@ class OptimizerConfig:
     - ``w_risk`` = 0.5 /(m/s)^2: full risk (R = 1) at 10 m/s costs 50 a step, as much as lagging the
       target by about 22 m; R = 0.2 at 10 m/s costs 10, as much as a 4.5 m/s^2 deceleration. A risk near
       1 therefore slows the ego to walking pace, a moderate one takes off a few m/s, and R < 0.05 barely
-      matters (R is in [0, 1], the label normalisation).
+      matters (R is in [0, 1], the label normalisation). Chosen, not assumed (issue 18): on a validation
+      corpus disjoint from every evaluation corpus (seed 200), the grid 0.5 / 2 / 5 / 15 for Ours with
+      the static-field checkpoints; criterion: the highest mean hidden-agent TTC_min (capped at 10 s)
+      among the weights that keep >= 90 % of NOAP's progress; 0.5 won (2 and above cost 20-80 % of the
+      progress and did not raise the hidden TTC). The sweep: ``risk/checkpoints/w_risk_selection.json``.
     - ``w_collision`` = 50 (with L = 1 m and a 2 m margin): at the margin (d = 0) it costs 50 a step, as
       much as full risk at 10 m/s, and it grows by e per metre inside it, so no reach or comfort gain
       pays for closing in; 4 m outside the margin it costs under 1, so far obstacles do not slow the ego.
