@@ -129,12 +129,18 @@ def evaluate_mse(model: RiskPredictor, tensors: dict[str, torch.Tensor], batch_s
 
 @torch.inference_mode()
 def predict_dataset(model: RiskPredictor, dataset: RiskDataset, indices: np.ndarray,
-                    batch_size: int = 256) -> np.ndarray:
-    """(B', N, F) float32 predictions of ``model`` for the samples ``indices`` of ``dataset``."""
+                    batch_size: int = 256, clear_rays: bool = False) -> np.ndarray:
+    """(B', N, F) float32 predictions of ``model`` for the samples ``indices`` of ``dataset``.
+
+    ``clear_rays``: every ray clear to the sensor's range (scaled distance 1), the all-rays-clear
+    ablation of ``risk.calibration.rays_clear_ablation``.
+    """
     model.eval()
     out = []
     for start in range(0, indices.size, batch_size):
         batch = dataset_tensors(dataset, indices[start:start + batch_size])
+        if clear_rays:
+            batch["fov"] = torch.ones_like(batch["fov"])
         out.append(model(*(batch[k] for k in INPUTS)).numpy())
     if not out:
         return np.zeros((0, dataset.config.features.num_anchors, dataset.config.features.num_future), np.float32)
@@ -229,14 +235,15 @@ def train(dataset: RiskDataset, config: TrainConfig | None = None, progress: boo
 
 def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: RiskDataset,
                     config: TrainConfig, preset: str = "", weights_dtype: str = "float32",
-                    scene_hashes: dict[str, Any] | None = None) -> Path:
+                    scene_hashes: dict[str, Any] | None = None, recipe: dict[str, Any] | None = None) -> Path:
     """The model with everything needed to rebuild and audit it (written atomically).
 
     ``scene_hashes`` is the ``scenarios.provenance.scenes_record`` of the dataset's scenes (train and
     validation), kept at the top level so ``riskmap run`` can count the evaluation scenes it has seen.
 
     ``weights_dtype`` "float16" halves the file (loading casts back to float32); ``val_mse`` is then
-    that of the stored weights (``val_mse_float32`` the trained one's).
+    that of the stored weights (``val_mse_float32`` the trained one's). ``recipe``: how the
+    training scenes and data were made (commands, pool), stored as is.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -262,6 +269,7 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
         "code_version": code_version(),
         "torch_version": str(torch.__version__),
         "weights_dtype": weights_dtype,
+        "recipe": dict(recipe or {}),
         "state_dict": result.model.state_dict(),
     }
     if scene_hashes is not None:
