@@ -91,8 +91,9 @@ class EpisodeLog:
         agent_hidden: (A,) bool, the occluded agent(s) of interest (logged or generated hidden agents).
         planner_ok: (T,) bool, the planner returned a feasible plan at that step.
         solve_time_s: (T,) float64 [s], planner wall time per step (>= 0; NaN where not measured).
-        risk_at_ego: (T,) float64 [-], ground-truth unified risk at the ego position in the field's
-            time slice of that step (``risk.labels.ground_truth_risk``), in [0, 1].
+        risk_at_ego: (T,) float64 [-], ground-truth unified risk at the ego position, in [0, 1]: the
+            static field, or the time slice of that step under ``field_kind = "time"``
+            (``risk.labels.ground_truth_risk``).
         risk_static_at_ego: None, or (T,) float64 [-], the static ground-truth field (one (H, W) map
             over the horizon) at the ego position, in [0, 1]; the secondary Risk Score reads it.
     """

@@ -486,8 +486,9 @@ def _critical_moments(ctx: MetricContext) -> float:
 def _risk_score(ctx: MetricContext) -> float:
     """Paper eq. (Evaluation Metrics): sum_{i=0}^{N-1} risk(t_i) * v(t_i) * dt, ground-truth risk.
 
-    ``risk_at_ego[i]`` is the ground-truth field's time slice at step i sampled at the ego's position
-    (``risk.labels.ground_truth_risk``), so risk(t_i) is the risk where and when the ego is.
+    ``risk_at_ego[i]`` is the ground-truth field at the ego's position at step i
+    (``risk.labels.ground_truth_risk``): the static field by default, the time slice of step i under
+    ``field_kind = "time"`` (the row's ``risk_field``).
     """
     log = ctx.log
     return float(np.sum(log.risk_at_ego * log.speed_mps) * log.dt_s)

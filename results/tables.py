@@ -266,8 +266,9 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
         + f". Cap-substituted mean (never-meeting pairs at {cap}): "
         + _per_method(table, lambda r: f"{r['ttc_avg_capped_s']:.2f} s") + ".")
     lines.append(
-        "Risk Score: sum_i risk(t_i) v(t_i) dt with risk(t_i) from the time slice of the ground-truth field at "
-        "step i (weighted futures of every agent); static field (logged futures summed over the horizon): "
+        "Risk Score: sum_i risk(t_i) v(t_i) dt with risk(t_i) the ground-truth field at the ego at step i "
+        "(the paper's static field by default, the time slice under field_kind = 'time'; the row's risk_field "
+        "says which); logged futures only, summed over the horizon: "
         + _per_method(table, lambda r: f"{r['risk_score_static']:.2f}") + ".")
     lines.append("TTC_min / Critical Moments over agents ahead of the ego only (log-replay followers left out): "
                  + _per_method(table, lambda r: f"{r['ttc_min_ahead_s']:.2f} s / {r['critical_moments_ahead']:.2f}")

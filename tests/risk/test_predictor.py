@@ -330,8 +330,12 @@ def test_the_shipped_checkpoints_predict_the_static_field_and_name_their_trainin
     model, meta = load_checkpoint(path)
     assert path.stat().st_size <= 5 * 1024 * 1024  # <= 5 MiB each
     assert model.features.field_kind == "static" and model.features.num_future == 1
-    hashes = meta["training_scene_hashes"]
-    assert len(hashes) == meta["num_scenes"] - len(meta["validation_scene_hashes"]) > 0
+    from scenarios.provenance import SCENE_HASH_NAME, checkpoint_scenes_record
+
+    record = checkpoint_scenes_record(meta)
+    assert record is not None and record["hash"] == SCENE_HASH_NAME
+    hashes = list(record["train"].values())
+    assert len(hashes) == meta["num_scenes"] - len(record["val"]) > 0
     assert len(set(hashes)) == len(hashes) and all(len(h) == 16 for h in hashes)
     assert meta["recipe"]["field"] == "static" and "view_uncertainty" in meta["recipe"]["note"]
     assert meta["dataset_config"]["kind"] == meta["data_kind"] == ("raw" if name == "learned-raw" else "augmented")

@@ -13,11 +13,7 @@ from tests.scenarios.tiny import tiny_scenario
 
 # Shipped models whose training scenes are not recorded yet, with the reason. Every other shipped model
 # must record its scenes (test_every_shipped_model_records_its_scenes_and_has_seen_no_builtin_scene).
-SCENES_UNKNOWN = {
-    "risk/checkpoints/learned-raw.pt": "trained before scene records; retrained by the riskmap branch (issue 17)",
-    "risk/checkpoints/learned-augmented.pt": "trained before scene records; retrained by the riskmap branch",
-    "risk/checkpoints/paper-sized-augmented.pt": "trained before scene records; retrained by the riskmap branch",
-}
+SCENES_UNKNOWN: dict[str, str] = {}  # every shipped model records its scenes
 
 
 def test_a_record_holds_train_and_val_hashes_by_the_run_s_own_scene_hash() -> None:
