@@ -3,8 +3,8 @@
 ``report_frames(DIR)`` (the pandas API) returns every table of the page as a DataFrame:
 
 - ``table_one``: Table I per (point, protocol, method): means over scenes with 95 % bootstrap CIs,
-  the all-agent columns, the at-fault ones (agents ahead of the ego, collisions at fault) and the
-  paper's numbers beside them (``results.tables.table_one``; ``point_id`` is "" for a run);
+  the all-agent columns, the at-fault ones (nuPlan's rule), collisions, the share of the
+  NOAP-to-full-obs gap and the paper's numbers beside them (``results.tables.table_one``; ``point_id`` is "" for a run);
 - ``paired``: per-scene paired differences (``results.tables.paired_differences``) per point and protocol;
 - ``sweep_curves``: for a sweep, per (knob, value, protocol, method, metric) the mean over scenes and
   its CI, the other knobs pooled;
@@ -39,12 +39,22 @@ from results.store import (
     point_dirs,
     sweep_info,
 )
-from results.tables import PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_HEADERS, paired_differences, scene_means, table_one
+from results.tables import (
+    AT_FAULT_COLUMNS,
+    AT_FAULT_HEADERS,
+    GAP_COLUMNS,
+    PAPER_TABLE_I,
+    TABLE_I_COLUMNS,
+    TABLE_I_HEADERS,
+    paired_differences,
+    scene_means,
+    table_one,
+)
 
 REPORT_NAME = "report.html"
-AT_FAULT_COLUMNS = ("ttc_min_ahead_s", "critical_moments_ahead", "collision", "collision_at_fault")
-AT_FAULT_HEADERS = {"ttc_min_ahead_s": "TTC_min ahead [s]", "critical_moments_ahead": "Crit. moments ahead",
-                    "collision": "collisions", "collision_at_fault": "at fault"}
+COLLISION_HEADERS = {"collision": "collisions", "collision_at_fault": "at fault"}
+GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_at_fault_s": "gap share TTC_min a.f.",
+               "critical_moments_at_fault": "gap share CM a.f."}
 HIGHER_IS_BETTER = {"ttc_min_s": True, "ttc_avg_s": True, "risk_score": False, "critical_moments": False}
 DEFAULT_PAIRS = (("ours", "noap"), ("o-risk", "noap"), ("ours", "o-risk"), ("srq-p", "noap"), ("opbp", "noap"))
 WORST_SCENES = 3
@@ -189,9 +199,19 @@ def _num(value: Any, digits: int = 2) -> str:
     return f"{value:.{digits}f}"
 
 
+def _with_ci(row: Any, column: str) -> str:
+    return (f"{_num(row.get(column, np.nan))} <small>[{_num(row.get(f'{column}_ci_low', np.nan))}, "
+            f"{_num(row.get(f'{column}_ci_high', np.nan))}]</small>")
+
+
 def _table_one_html(table: Any, pid: str, protocol: str) -> str:
+    """Table I of one point and protocol: the paper's columns (ours [CI] | paper), the at-fault ones with
+    CIs, collisions, and each method's share of the NOAP-to-full-obs gap where both references ran."""
+    gap_columns = [c for c in GAP_COLUMNS if f"gap_share_{c}" in table and table[f"gap_share_{c}"].notna().any()]
     head = "".join(f"<th>{TABLE_I_HEADERS[c]}<br><small>ours [95% CI] | paper</small></th>" for c in TABLE_I_COLUMNS)
-    head += "".join(f"<th>{AT_FAULT_HEADERS[c]}</th>" for c in AT_FAULT_COLUMNS)
+    head += "".join(f"<th>{AT_FAULT_HEADERS[c]}<br><small>[95% CI]</small></th>" for c in AT_FAULT_COLUMNS)
+    head += "".join(f"<th>{COLLISION_HEADERS[c]}</th>" for c in COLLISION_HEADERS)
+    head += "".join(f"<th>{GAP_HEADERS[c]}<br><small>[95% CI]</small></th>" for c in gap_columns)
     rows = []
     for _, row in table.iterrows():
         cells = []
@@ -202,8 +222,9 @@ def _table_one_html(table: Any, pid: str, protocol: str) -> str:
             cells.append(f'<td><span class="t1" {attrs} data-value="{float(row[c])!r}">{_num(row[c])}</span> '
                          f'<small>[{_num(row[f"{c}_ci_low"])}, {_num(row[f"{c}_ci_high"])}]</small> | '
                          f'<span class="paper">{_num(paper)}</span></td>')
-        cells += [f"<td>{_num(row.get(c, np.nan), 2 if c.endswith('_s') or 'moments' in c else 0)}</td>"
-                  for c in AT_FAULT_COLUMNS]
+        cells += [f"<td>{_with_ci(row, c)}</td>" for c in AT_FAULT_COLUMNS]
+        cells += [f"<td>{_num(row.get(c, np.nan), 0)}</td>" for c in COLLISION_HEADERS]
+        cells += [f"<td>{_with_ci(row, f'gap_share_{c}')}</td>" for c in gap_columns]
         rows.append(f"<tr><th>{html.escape(str(row['method']))}</th><td>{row['episodes']}</td>"
                     f"<td>{row['failed']}</td>{''.join(cells)}</tr>")
     return (f'<table class="table-one" data-point="{html.escape(pid)}" data-protocol="{html.escape(protocol)}">'
@@ -322,8 +343,10 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
         for protocol, group in sub.groupby("protocol", sort=True) if len(sub) else []:
             parts.append(f"<h4>{html.escape(str(protocol))}</h4>" + _table_one_html(group, pid, str(protocol)))
     parts.append("<details><summary>the paper's Table I</summary>" + _paper_table() + "</details>")
-    parts.append("<p><small>All-agent columns as the paper's; at-fault columns: TTC_min and Critical Moments over "
-                 "agents ahead of the ego only, collisions and those at fault (nuPlan's rule).</small></p>")
+    parts.append("<p><small>All-agent columns as the paper's; at-fault columns: TTC_min, TTC_avg and Critical "
+                 "Moments over the (step, agent) pairs nuPlan's rule counts against the ego; collisions, and those "
+                 "at fault; gap share: the method's share of the NOAP-to-full-observability gap (0 = NOAP, "
+                 "1 = full-obs; where both ran).</small></p>")
     # sweep curves
     curves = frames["sweep_curves"]
     if len(curves):
