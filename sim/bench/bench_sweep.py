@@ -88,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
                                "with_init": round((wall_ray + init_s) / wall_2 - 1.0, 3)}
         a, b = results.load_sweep(root / "local-2"), results.load_sweep(root / "ray-2")
         columns = [c for c in a.columns if c not in sweep.TIMING_COLUMNS and c != "step_median_ms"]
-        out["ray_rows_equal_local"] = bool(a[columns].equals(b[columns]))
+        keys = ["point_id", "scenario_id", "method", "protocol", "seed"]  # rows land in completion order
+        a, b = (frame[columns].sort_values(keys).reset_index(drop=True) for frame in (a, b))
+        out["ray_rows_equal_local"] = bool(a.equals(b))
     # per-episode fixed cost against stepping, in this process
     from scenarios.womd import iter_scenarios
 
