@@ -1131,12 +1131,13 @@ CRITICAL_FAMILIES: dict[str, str] = {
 """Occlusion-critical family -> the map family it scripts traffic on. Each scene has an ego on the
 minor movement (a permissive left turn, a stop-controlled side road or side street) and an agent on the
 priority movement that reaches the conflict close in time to the ego's nominal (risk-ignorant)
-progress while it is hidden: behind a leading vehicle on the same approach (Fig. 4's left turn),
-behind corner buildings and parked cars (T-junction, narrow road, consecutive intersections). Map
+progress while it is hidden: behind a large oncoming vehicle waiting in the junction to turn left from
+the inner through lane (the left turn; Fig. 4's occluder, standing), behind corner buildings and parked
+cars (T-junction, narrow road, consecutive intersections). Map
 geometry, speeds, vehicle sizes, start speeds, arrival times and headways are drawn per scene; the
 corpus builder keeps a scene only where ``scenarios.critical.select_scene`` finds the interactor."""
 
-CRITICAL_GENERATOR = "riskmap.synthetic.critical/1"
+CRITICAL_GENERATOR = "riskmap.synthetic.critical/2"  # 2: the left turn's occluder waits
 _CRITICAL_ID_BASE = 100  # track ids: ego 100, interactor 101, then occluding and context vehicles
 
 
@@ -1344,11 +1345,10 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
         params = scenario.metadata["params"]
         aligned = (abs(params["approach_angles_deg"][2] - 180.0) <= 3.0
                    and max(abs(params["curvature_per_m"][0]), abs(params["curvature_per_m"][2])) <= 0.001)
-        # two through lanes (a lead in the inner one hides a car in the outer one) on a main road straight
-        # enough that the oncoming lead, predicted at constant velocity, stays in its own lane
-        # and a left-turn lane for the ego but none opposite: then the oncoming through lanes run straight
-        # through the junction (with one, they shift a lane over, and a lead predicted at constant
-        # velocity there heads into the ego's lane: a careful planner stops for it)
+        # two through lanes (a vehicle waiting in the inner one hides a car in the outer one) on a straight
+        # main road, and a left-turn lane for the ego but none opposite: then the oncoming through lanes run
+        # straight through the junction (with one, they shift a lane over, and the hidden car predicted at
+        # constant velocity there heads into the ego's lane long before it turns)
         turn_lanes = params["left_turn_lane"][0] and not params["left_turn_lane"][2]
         junctions = [0] if params["through_lanes"][0] == 2 and aligned and turn_lanes else []
     options = []
@@ -1375,7 +1375,7 @@ def _pick_movements(family: str, scenario: Scenario, rng: np.random.Generator
                 same = [r for r in routes if r.turn == geometry.TURN_STRAIGHT
                         and abs(_wrap(r.approach_rad - other.approach_rad)) < 0.3]
                 if family == "critical_left_turn" and other is not max(same, key=lambda r: _lateral_m(r, ego)):
-                    continue  # the interactor in the outer lane, behind a lead in the inner one (Fig. 4)
+                    continue  # the interactor in the outer lane, behind the waiting vehicle in the inner one
                 options.append((j, ego, other, same))
     if not options:
         return None
@@ -1402,8 +1402,8 @@ def critical_map(family: str, seed: int, index: int) -> Scenario:
 def _aligned_left_turn_map(seed: int, index: int) -> Scenario:
     """``build_map("left_turn", seed, index)`` with a straight main road (arms 0 and 2 opposite, no
     curvature), two through lanes, a left-turn lane for the ego and none opposite: the oncoming lanes run
-    straight through the junction, so an oncoming lead predicted at constant velocity stays in its lane
-    instead of looking head-on."""
+    straight through the junction, so the hidden oncoming car predicted at constant velocity stays in its
+    lane instead of looking head-on."""
     rng = np.random.default_rng([seed, index, FAMILIES.index("left_turn")])
     plain, _ = _left_turn(np.random.default_rng([seed, index, FAMILIES.index("left_turn")]))
     angles, curvature, lanes = plain.approach_angles_deg, plain.curvature_per_m, plain.left_turn_lane
@@ -1426,13 +1426,15 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
            planner that keeps its speed agree) where its nominal progress
            (``scenarios.critical.nominal_progress``'s rule) reaches the conflict at a drawn 3.5-6.5 s
            (earlier where the approach is shorter, not before 3 s).
-        3. Interactor: a car on the priority approach at a drawn 0.95-1.02 x its speed limit (with a lead:
-           at most so fast that the lead passes the conflict 2.4-3 s before the nominal ego), reaching
-           the conflict a drawn 0.2 s before to 0.3 s after the nominal ego, or with a lead 0-1 s after it (a driver
-           who eases off for the visible lead comes a little later and meets the car it hid: Fig. 4).
-        4. Occluders: at the left turn a large leading vehicle 18-30 m ahead of the interactor in the
-           inner of two through lanes, the interactor in the outer one (the paper's Fig. 4); elsewhere
-           the map's buildings and parked cars.
+        3. Interactor: a car on the priority approach at a drawn 0.95-1.02 x its speed limit, reaching
+           the conflict a drawn 0.2 s before to 0.3 s after the nominal ego.
+        4. Occluders: at the left turn a large oncoming vehicle (van, box truck, bus) that waits in
+           the junction to turn left from the inner of two through lanes, its front 3-6 m short of the
+           ego's path (behind the stop line it stands too far from the ego's line of sight), the
+           interactor in the outer one (the textbook occluded left turn; a moving lead that crosses first
+           made a careful planner wait until the car it hid had passed, and a lead still coming, predicted
+           at constant velocity, kept the ego from turning: no hazard in either); elsewhere the map's
+           buildings and parked cars.
         5. The logged ego is a careful driver: it follows the nominal profile, brakes at 2.5 m/s^2 to
            1-2 m/s 2 s before the conflict, lets the interactor pass and goes on at 1.5 m/s^2, so the
            log itself is collision-free and its path runs through the conflict.
@@ -1453,7 +1455,7 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
         raise ValueError(f"{family}-s{seed}-{index:05d}: the map has no movements of the family")
     base = CRITICAL_FAMILIES[family]
     junction, ego_route, other_route, same = picked
-    variant = "lead" if family == "critical_left_turn" else "map"  # what hides the interactor
+    variant = "waiting" if family == "critical_left_turn" else "map"  # what hides the interactor
     dt_s, num_steps = DT_S, NUM_STEPS
     s_ego_c, s_other_c, _ = _route_crossing(ego_route, other_route)
     # 2. the ego's nominal progress
@@ -1475,25 +1477,25 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
     # 3. the interactor
     # about its speed limit, where SUMO's car-following keeps it in the closed loop (so its timing holds)
     v_other = other_route.speed_limit_mps * _uniform(rng, 0.95, 1.02, 3)
-    lead = variant == "lead"  # elsewhere buildings and parked cars hide it (a visible lead that crosses
-    # first makes a careful planner wait until the hidden car has passed: no hazard left)
-    gap_m = _uniform(rng, 18.0, 30.0, 2)  # lead to interactor, centre to centre: hides it from 50 m on
-    # With a lead, the interactor comes 0-1 s after the nominal ego (a driver who eases off for the
-    # visible lead comes a little later) and the lead 2.4-3 s before the nominal ego, so that the lead
-    # has crossed before the ego gets near (at most so fast); without one, 0.2 s before to 0.3 s after.
-    drawn = _uniform(rng, 0.0, 1.0, 2) if lead else _uniform(rng, -0.2, 0.3, 2)
+    # elsewhere buildings and parked cars hide it (a visible lead that crosses first makes a careful
+    # planner wait until the hidden car has passed: no hazard left, so at the left turn the occluder waits)
+    drawn = _uniform(rng, -0.2, 0.3, 2)
     delay_s = drawn if delay_s is None else float(delay_s)
-    if lead:
-        v_other = min(v_other, gap_m / (delay_s + _uniform(rng, 2.4, 3.0, 2)))
     t_other = t_ego + delay_s
     t_s = np.arange(num_steps) * dt_s
     other_s = s_other_c - v_other * (t_other - t_s)
     agents_other = [_Agent(other_route, np.where(other_s >= 0, other_s, np.nan), _car(rng))]
-    # 4. occluding vehicles on the interactor's approach
-    if lead:
+    # 4. the occluding vehicle at the left turn: a large oncoming one that has pulled into the junction
+    # from the inner through lane to turn left and waits there the whole scene, its front a drawn 3-6 m
+    # short of where the ego's path crosses its lane. Behind the stop line it would stand too far from the
+    # ego's line of sight to the outer lane (which crosses the inner lane about halfway) to hide anything.
+    if variant == "waiting":
         lane = min(same, key=lambda r: _lateral_m(r, ego_route))  # the nearer lane hides best
-        lead_s = other_s + gap_m - other_route.junction_s_m + lane.junction_s_m
-        agents_other.append(_Agent(lane, np.where(lead_s >= 0, lead_s, np.nan), _large(rng)))
+        size = _large(rng)
+        crossing = _route_crossing(ego_route, lane)
+        front_s = (crossing[1] if crossing else lane.junction_s_m) - _uniform(rng, 3.0, 6.0, 2)
+        waiting_s = max(front_s, lane.junction_s_m) - 0.5 * size[0]
+        agents_other.append(_Agent(lane, np.full(num_steps, waiting_s), size))
     layout = map_scene.metadata["layout"]
     # 5. the logged ego: careful, lets the interactor pass
     v = np.empty(num_steps)
@@ -1522,7 +1524,7 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
                             "interactor_lane_ids": list(other_route.lane_ids), "ego_start_speed_mps": v0,
                             "ego_desired_speed_mps": round(v_des, 3), "ego_nominal_arrival_s": t_ego,
                             "interactor_speed_mps": round(v_other, 3), "interactor_arrival_s": t_other,
-                            "lead_vehicle": bool(lead), "occluder": variant, "num_agents": tracks.num_agents})
+                            "waiting_vehicle": variant == "waiting", "occluder": variant, "num_agents": tracks.num_agents})
     metadata.setdefault("layout", layout)
     return map_scene.replace(
         scenario_id=f"{family}-s{seed}-{index:05d}-a{attempt}", tracks=tracks, sdc_index=0,
