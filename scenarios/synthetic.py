@@ -1524,7 +1524,8 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
                             "interactor_lane_ids": list(other_route.lane_ids), "ego_start_speed_mps": v0,
                             "ego_desired_speed_mps": round(v_des, 3), "ego_nominal_arrival_s": t_ego,
                             "interactor_speed_mps": round(v_other, 3), "interactor_arrival_s": t_other,
-                            "waiting_vehicle": variant == "waiting", "occluder": variant, "num_agents": tracks.num_agents})
+                            "waiting_vehicle": variant == "waiting", "occluder": variant,
+                            "num_agents": tracks.num_agents})
     metadata.setdefault("layout", layout)
     return map_scene.replace(
         scenario_id=f"{family}-s{seed}-{index:05d}-a{attempt}", tracks=tracks, sdc_index=0,

@@ -63,6 +63,7 @@ if TYPE_CHECKING:
 
 PROTOCOL = "closed_loop"
 TRAFFIC_SOURCES = ("log", "demand")
+LOGGED_SPEEDS = ("log", "limit")
 HIDDEN_MOTIONS = ("trajectory", "sumo")
 DT_S = 0.1  # [s] SUMO step = planner step
 EGO_ID = "ego"
@@ -93,6 +94,10 @@ class ClosedLoopConfig:
         speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed).
         placement_tolerance_m: [m] a placed vehicle's box centre may be this far off its pose.
         heading_tolerance_deg: [deg] and its heading this far off.
+        logged_speed: what a SUMO-driven logged vehicle cruises at: ``log`` (its 95th-percentile logged
+            speed over the window, its cruise robust to a noisy sample, times its drawn speed factor,
+            so the log's timing holds: a car logged at 0.9 x the limit that SUMO drives at the limit
+            reaches a conflict 10 % early) or ``limit`` (SUMO's lane limit times that factor, as before).
         hold_stationary: a logged vehicle that does not move over the window (parked, waiting) is
             held still in SUMO instead of being driven away by its car-following model.
         static_unplaced: such a vehicle that SUMO cannot take (no lane under it, e.g. in a parking
@@ -116,6 +121,7 @@ class ClosedLoopConfig:
     speed_dev: float = 0.1
     placement_tolerance_m: float = 1.5
     heading_tolerance_deg: float = 30.0
+    logged_speed: str = "log"
     hold_stationary: bool = True
     static_unplaced: bool = True
     end_on_collision: bool = True
@@ -134,6 +140,8 @@ class ClosedLoopConfig:
         if not 0 <= self.sigma <= 1 or not self.speed_dev >= 0:
             raise ValueError(f"ClosedLoopConfig: sigma must be in [0, 1] and speed_dev >= 0, got "
                              f"{self.sigma}, {self.speed_dev}")
+        if self.logged_speed not in LOGGED_SPEEDS:
+            raise ValueError(f"ClosedLoopConfig.logged_speed: {self.logged_speed!r} is not one of {LOGGED_SPEEDS}")
         for name in ("placement_tolerance_m", "heading_tolerance_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ClosedLoopConfig.{name}: must be > 0, got {getattr(self, name)}")
@@ -218,8 +226,14 @@ class _RouteMatcher:
         self.full_routes = [r.edges for r in self.sim.enumerate_routes()]
 
     def edges_under(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> list[str]:
-        """Normal edges along a trajectory ((N, 2) centres, (N,) yaw), in order, heading-checked."""
-        edges: list[str] = []
+        """Normal edges along a trajectory ((N, 2) centres, (N,) yaw), in order, heading-checked.
+
+        A junction's internal lanes overlap near its entries and exits (a straight and a right-turn
+        connector leave the same lane side by side), so the internal lane under a point may be the wrong
+        connector: between two normal edges they are skipped and SUMO's router joins the edges. Only a
+        trajectory that starts or ends inside a junction (or never leaves it) takes its edges from there.
+        """
+        matches: list[tuple[str, ...]] = []  # per probe: (edge,) on a normal edge, (incoming, outgoing) inside
         probe = np.unique(np.r_[np.arange(0, len(xy), 5), len(xy) - 1])  # every 0.5 s and the last point
         for p, h in zip(xy[probe], yaw[probe], strict=True):
             try:
@@ -230,17 +244,22 @@ class _RouteMatcher:
             lane_heading = self.sim.lane_heading_rad(lane_id, pos)
             if abs(math.remainder(lane_heading - float(h), 2 * math.pi)) > self.heading_tolerance_rad:
                 continue
-            if edge.startswith(":"):
-                link = self.internal.get(lane_id)
-                if link is None:
-                    continue
-                incoming, outgoing = link[0].rsplit("_", 1)[0], link[1].rsplit("_", 1)[0]
-                names = [outgoing] if edges and edges[-1] == outgoing else [incoming, outgoing]
-            else:
-                names = [edge]
-            for name in names:
-                if not edges or edges[-1] != name:
-                    edges.append(name)
+            if not edge.startswith(":"):
+                matches.append((edge,))
+            elif (link := self.internal.get(lane_id)) is not None:
+                matches.append((link[0].rsplit("_", 1)[0], link[1].rsplit("_", 1)[0]))
+        normal = [k for k, m in enumerate(matches) if len(m) == 1]
+        if not normal:
+            picked = [name for m in matches[:1] for name in m]  # inside a junction throughout
+        else:
+            first, last = normal[0], normal[-1]
+            head = [m[0] for m in matches[:first] if len(m) == 2][:1]  # it starts inside: where it came from
+            tail = [m[1] for m in matches[last + 1:] if len(m) == 2][-1:]  # it ends inside: where it goes
+            picked = head + [m[0] for m in matches[first:last + 1] if len(m) == 1] + tail
+        edges: list[str] = []
+        for name in picked:
+            if not edges or edges[-1] != name:
+                edges.append(name)
         return edges
 
     def route(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> tuple[str, ...]:
@@ -477,7 +496,9 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
         try:
             sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
                               0.0 if held else float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m,
-                              "logged", external_control=held)
+                              "logged", external_control=held,
+                              desired_speed_mps=(float(np.percentile(tracks.speed_mps[a, steps], 95))
+                                                 if closed.logged_speed == "log" and not held else None))
             vehicle.status = "placed"
         except sumo_error as error:
             vehicle.status, vehicle.reason = unplaced, str(error)

@@ -505,7 +505,8 @@ class SumoSimulation:
 
     def place_vehicle(self, vehicle_id: str, route_edges: Sequence[str], centre_xy_m: np.ndarray, yaw_rad: float,
                       speed_mps: float, length_m: float, width_m: float, vtype: str = "DEFAULT_VEHTYPE", *,
-                      keep_lane: bool = False, external_control: bool = False) -> None:
+                      keep_lane: bool = False, external_control: bool = False,
+                      desired_speed_mps: float | None = None) -> None:
         """Insert a vehicle on ``route_edges`` at a WOMD box pose; it appears there after the next ``step``.
 
         The vehicle departs on the route's first edge and is moved to the pose with ``moveToXY``
@@ -513,6 +514,8 @@ class SumoSimulation:
         wrong internal lane (sumo issue 15282): check the result with ``vehicle_pose`` after the step.
         ``external_control`` turns off every SUMO speed rule for it (safe speed, right of way,
         acceleration bounds: ``setSpeedMode(0)``), so ``set_speed`` is obeyed exactly.
+        ``desired_speed_mps`` [m/s], where given, scales its speed factor (the one SUMO drew from the type's
+        spread) so that it cruises about that speed on the departure lane instead of the lane's limit.
         """
         libsumo = self._check_open()
         if not route_edges:
@@ -539,10 +542,15 @@ class SumoSimulation:
                                 departLane=str(depart_lane),
                                 departPos=f"{pos:.3f}" if on_first_edge else "base",
                                 departSpeed=f"{min(speed, limit) if limit > 0 else speed:.4f}")
-            if speed > limit > 0 or external_control:  # let it keep its speed above the limit
-                libsumo.vehicle.setSpeedFactor(vehicle_id, max(2.0, 1.05 * speed / limit) if limit > 0 else 2.0)
             libsumo.vehicle.setLength(vehicle_id, float(length_m))
             libsumo.vehicle.setWidth(vehicle_id, float(width_m))
+            # the speed factor after setLength/setWidth: the vehicle's own type they create resets it
+            if speed > limit > 0 or external_control:  # let it keep its speed above the limit
+                libsumo.vehicle.setSpeedFactor(vehicle_id, max(2.0, 1.05 * speed / limit) if limit > 0 else 2.0)
+            elif desired_speed_mps and desired_speed_mps > 0 < limit:
+                drawn = float(libsumo.vehicle.getSpeedFactor(vehicle_id))
+                lane_limit = float(libsumo.lane.getMaxSpeed(lane_id))
+                libsumo.vehicle.setSpeedFactor(vehicle_id, drawn * max(desired_speed_mps, speed) / lane_limit)
             if not on_first_edge:
                 libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), 1)
             if keep_lane or external_control:

@@ -276,3 +276,35 @@ def test_every_real_scene_the_converter_accepts_runs_closed_loop_with_noap(womd_
     assert len(rows) == len(accepted) == 3
     assert (rows["status"] == "ok").all(), rows.loc[rows["status"] != "ok", "error"].tolist()
     assert len(results.load(tmp_path / "run")) == 3
+
+
+@pytest.mark.parametrize(("logged_speed", "low", "high"), [("log", 5.7, 6.3), ("limit", 9.0, 11.5)])
+def test_a_logged_car_below_the_limit_keeps_its_logged_speed(logged_speed, low, high) -> None:
+    # 6 m/s on a 25 mph (11.2 m/s) road: SUMO left to itself speeds it up to the limit
+    scene = _straight_scene([(0.0, 5.0), (30.0, 6.0)])
+    closed = ClosedLoopConfig(max_steps=60, write_outputs=False, sigma=0.0, speed_dev=0.0, logged_speed=logged_speed)
+    log, _, _ = run_closed_loop(scene, make_planner("noap"), 0, RunConfig(protocols=("closed",), closed_loop=closed))
+    speed = np.linalg.norm(log.agent_vel_mps[0, -1])
+    assert low < speed < high
+
+
+def test_a_straight_car_beside_a_right_turn_connector_is_routed_straight(tmp_path) -> None:
+    # At the left turn's junction the outer lane's straight and right-turn connectors leave side by side:
+    # the route of a car that goes straight through must go straight, not onto the right turn's exit.
+    from scenarios.synthetic import build_critical_scene
+    from sim.closed_loop import _RouteMatcher, scene_network
+    from sim.sumo import SumoSimulation
+
+    scene = build_critical_scene("critical_left_turn", 11, 0)
+    net, _, _ = scene_network(scene, tmp_path / "net")
+    tracks = scene.tracks
+    with SumoSimulation(net) as sim:
+        matcher = _RouteMatcher(sim, np.radians(60.0))
+        for a in range(tracks.num_agents):
+            valid = np.flatnonzero(tracks.valid[a])
+            xy, yaw = tracks.xy_m[a, valid], tracks.yaw_rad[a, valid]
+            if np.linalg.norm(xy[-1] - xy[0]) < 5.0:
+                continue
+            route = matcher.route(xy, yaw, float(tracks.length_m[a, valid[0]]))
+            last_edge = sim.road_at(xy[-1], float(yaw[-1]), float(tracks.length_m[a, valid[0]]))[0]
+            assert last_edge.startswith(":") or last_edge in route, (int(tracks.ids[a]), route, last_edge)
