@@ -363,9 +363,11 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
             parts.append(f"<details{' open' if not sweep else ''}><summary>{html.escape(title)}</summary>")
             parts.append(_img(_forest(group, title), f"forest plot {title}"))
             rows = "".join(f"<tr><td>{r.method} − {r.baseline}</td><td>{r.metric}</td><td>{_num(r.mean_diff, 3)}</td>"
-                           f"<td>[{_num(r.ci_low, 3)}, {_num(r.ci_high, 3)}]</td><td>{r.scenes}</td>"
+                           f"<td>[{_num(r.ci_low, 3)}, {_num(r.ci_high, 3)}]</td><td>{_num(r.median_diff, 3)}</td>"
+                           f"<td>[{_num(r.median_ci_low, 3)}, {_num(r.median_ci_high, 3)}]</td><td>{r.scenes}</td>"
                            f"<td>{r.higher}/{r.equal}/{r.lower}</td></tr>" for r in group.itertuples())
-            parts.append("<table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95% CI</th><th>scenes</th>"
+            parts.append("<table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95% CI</th><th>median diff</th>"
+                         "<th>95% CI</th><th>scenes</th>"
                          f"<th>higher/equal/lower</th></tr>{rows}</table></details>")
     # Table II
     if len(frames["table_two"]):

@@ -50,8 +50,11 @@ SECONDARY_COLUMNS = ("ttc_min_finite_s", "ttc_pair_fraction", "ttc_avg_capped_s"
 
 
 def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
-                 seed: int = 0) -> tuple[float, float]:
+                 seed: int = 0, statistic: str = "mean") -> tuple[float, float]:
     """Percentile bootstrap confidence interval of the mean (seeded, so tables are reproducible).
+
+    ``statistic = "median"`` gives the same interval of the median (same draws), for heavy-tailed
+    values such as capped TTCs, where a few scenes at the cap move the mean by tens of seconds.
 
     Non-finite values are dropped first. Draws ``resamples`` resamples of the n values with
     ``np.random.default_rng(seed).integers(0, n, (resamples, n))`` and returns the ``(1 - level) / 2``
@@ -66,7 +69,10 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
     if values.size == 1:
         return (float(values[0]), float(values[0]))
     rng = np.random.default_rng(seed)
-    means = values[rng.integers(0, values.size, (resamples, values.size))].mean(axis=1)  # (resamples,)
+    draws = values[rng.integers(0, values.size, (resamples, values.size))]  # (resamples, n)
+    if statistic not in ("mean", "median"):
+        raise ValueError(f"bootstrap_ci: statistic must be 'mean' or 'median', got {statistic!r}")
+    means = draws.mean(axis=1) if statistic == "mean" else np.median(draws, axis=1)  # (resamples,)
     tail = (1 - level) / 2
     return float(np.quantile(means, tail)), float(np.quantile(means, 1 - tail))
 
@@ -313,7 +319,8 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
     scene, each method's seeds are averaged first (``scene_means``, the cap rule of Table I); only
     scenes where both methods have a value enter. Columns per row: ``protocol``, ``method``,
     ``baseline``, ``metric``, ``scenes``, ``mean_diff``, ``ci_low``, ``ci_high``, ``median_diff``,
-    ``higher`` / ``equal`` / ``lower`` (scenes where the method's value is above / equal to (within
+    ``median_ci_low``, ``median_ci_high`` (the median's 95 % bootstrap CI, for capped TTCs whose mean a
+    few scenes at the cap dominate), ``higher`` / ``equal`` / ``lower`` (scenes where the method's value is above / equal to (within
     1e-9) / below the baseline's). Failed episodes are left out. A pair is reported under every protocol
     where both methods finished episodes; a method with no finished episode under any protocol raises
     ValueError.
@@ -339,14 +346,17 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
                 both = pd.concat([a, b], axis=1, keys=["a", "b"]).dropna()
                 diff = (both["a"] - both["b"]).to_numpy(np.float64)
                 low, high = bootstrap_ci(diff)
+                median_low, median_high = bootstrap_ci(diff, statistic="median")
                 rows.append({"protocol": protocol, "method": method, "baseline": baseline, "metric": column,
                              "scenes": int(diff.size), "mean_diff": float(diff.mean()) if diff.size else np.nan,
                              "ci_low": low, "ci_high": high,
                              "median_diff": float(np.median(diff)) if diff.size else np.nan,
+                             "median_ci_low": median_low, "median_ci_high": median_high,
                              "higher": int(np.sum(diff > 1e-9)), "equal": int(np.sum(np.abs(diff) <= 1e-9)),
                              "lower": int(np.sum(diff < -1e-9))})
     return pd.DataFrame(rows, columns=["protocol", "method", "baseline", "metric", "scenes", "mean_diff", "ci_low",
-                                       "ci_high", "median_diff", "higher", "equal", "lower"])
+                                       "ci_high", "median_diff", "median_ci_low", "median_ci_high", "higher",
+                                       "equal", "lower"])
 
 
 GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
@@ -438,13 +448,14 @@ def format_gap_closed(table: Any, baseline: str = GAP_BASELINE, bound: str = GAP
 def format_paired(table: Any, ttc_cap_s: float) -> str:
     """``paired_differences`` as text, one line per (protocol, pair, metric)."""
     lines = [f"Per-scene paired differences (method - baseline, each scene with itself under the same protocol; seeds "
-             f"averaged per scene; TTC cap {ttc_cap_s:g} s; 95% CI: percentile bootstrap over scenes; scenes higher / "
-             "equal / lower)"]
+             f"averaged per scene; TTC cap {ttc_cap_s:g} s; 95% CI of the mean and of the median: percentile bootstrap "
+             "over scenes; scenes higher / equal / lower)"]
     wm, wb = _name_width(table["method"]), _name_width(table["baseline"])
     for _, r in _protocols(table).iterrows():
         lines.append(f"{_short_protocol(r['protocol']):<6} {r['method']:>{wm}} - {r['baseline']:<{wb}} "
                      f"{r['metric']:<26} {r['mean_diff']:+9.3f} "
-                     f"[{r['ci_low']:+8.3f}, {r['ci_high']:+8.3f}]  median {r['median_diff']:+8.3f}  "
+                     f"[{r['ci_low']:+8.3f}, {r['ci_high']:+8.3f}]  median {r['median_diff']:+8.3f} "
+                     f"[{r['median_ci_low']:+7.3f}, {r['median_ci_high']:+7.3f}]  "
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")
     return "\n".join(lines)

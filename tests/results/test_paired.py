@@ -101,3 +101,16 @@ def test_gap_closed_is_the_share_of_the_noap_to_bound_gap_with_a_paired_ci():
     share, low, high = paired_ratio_ci(np.array([1.0, 2.0]), np.array([0.0, 0.0]))
     assert np.isnan(share) and np.isnan(low) and np.isnan(high)  # no gap: no share
 
+
+
+def test_the_median_ci_is_not_swamped_by_scenes_at_the_cap():
+    # 18 scenes 0.5 s better, 2 where only the baseline never meets anyone (it enters at the cap, 100 s)
+    rows = []
+    for scene in range(20):
+        ours, noap = (2.0, 100.0) if scene < 2 else (1.5, 1.0)
+        rows += [{"scenario_id": f"s{scene}", "method": "ours", "seed": 0, "status": "ok", "ttc_min_s": ours},
+                 {"scenario_id": f"s{scene}", "method": "noap", "seed": 0, "status": "ok", "ttc_min_s": noap}]
+    ttc = paired_differences(pd.DataFrame(rows), [("ours", "noap")], ttc_cap_s=100.0, columns=("ttc_min_s",)).iloc[0]
+    assert ttc.mean_diff < 0 and ttc.ci_low < 0  # the two cap scenes outweigh the other 18
+    assert ttc.median_diff == pytest.approx(0.5) and ttc.median_ci_low == pytest.approx(0.5)
+    assert ttc.median_ci_low <= ttc.median_diff <= ttc.median_ci_high
