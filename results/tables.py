@@ -321,9 +321,9 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
     ``baseline``, ``metric``, ``scenes``, ``mean_diff``, ``ci_low``, ``ci_high``, ``median_diff``,
     ``median_ci_low``, ``median_ci_high`` (the median's 95 % bootstrap CI, for capped TTCs whose mean a
     few scenes at the cap dominate), ``higher`` / ``equal`` / ``lower`` (scenes where the method's value
-    is above / equal to (within 1e-9) / below the baseline's). Failed episodes are left out. A pair is reported under every protocol
-    where both methods finished episodes; a method with no finished episode under any protocol raises
-    ValueError.
+    is above / equal to (within 1e-9) / below the baseline's). Failed episodes are left out. A pair is
+    reported under every protocol where both methods finished episodes; a method with no finished
+    episode under any protocol raises ValueError.
     """
     import pandas as pd
 
