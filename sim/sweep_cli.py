@@ -284,7 +284,7 @@ def add_commands(commands: Any, report_commands: Any) -> None:
     show.set_defaults(handler=_cmd_config_show)
 
 
-REPORT_SUBCOMMANDS = ("generation", "risk-model", "paired", "html")
+REPORT_SUBCOMMANDS = ("generation", "risk-model", "approach", "paired", "html")  # every `report_commands` parser
 
 
 def route_report_dir(argv: list[str]) -> list[str]:
