@@ -62,6 +62,8 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
     quantiles as ``scipy.stats.bootstrap(..., method="percentile", rng=default_rng(seed))``.
     One value gives a zero-width interval, none gives (NaN, NaN).
     """
+    if statistic not in ("mean", "median"):
+        raise ValueError(f"bootstrap_ci: statistic must be 'mean' or 'median', got {statistic!r}")
     values = np.asarray(values, np.float64)
     values = values[np.isfinite(values)]
     if values.size == 0:
@@ -70,11 +72,9 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
         return (float(values[0]), float(values[0]))
     rng = np.random.default_rng(seed)
     draws = values[rng.integers(0, values.size, (resamples, values.size))]  # (resamples, n)
-    if statistic not in ("mean", "median"):
-        raise ValueError(f"bootstrap_ci: statistic must be 'mean' or 'median', got {statistic!r}")
-    means = draws.mean(axis=1) if statistic == "mean" else np.median(draws, axis=1)  # (resamples,)
+    stats = draws.mean(axis=1) if statistic == "mean" else np.median(draws, axis=1)  # (resamples,)
     tail = (1 - level) / 2
-    return float(np.quantile(means, tail)), float(np.quantile(means, 1 - tail))
+    return float(np.quantile(stats, tail)), float(np.quantile(stats, 1 - tail))
 
 
 def episode_values(episodes: Any, column: str, ttc_cap_s: float) -> np.ndarray:

@@ -1477,8 +1477,6 @@ def build_critical_scene(family: str, seed: int, index: int, attempt: int = 0,
     # 3. the interactor
     # about its speed limit, where SUMO's car-following keeps it in the closed loop (so its timing holds)
     v_other = other_route.speed_limit_mps * _uniform(rng, 0.95, 1.02, 3)
-    # elsewhere buildings and parked cars hide it (a visible lead that crosses first makes a careful
-    # planner wait until the hidden car has passed: no hazard left, so at the left turn the occluder waits)
     drawn = _uniform(rng, -0.2, 0.3, 2)
     delay_s = drawn if delay_s is None else float(delay_s)
     t_other = t_ego + delay_s

@@ -250,12 +250,12 @@ class _RouteMatcher:
                 matches.append((link[0].rsplit("_", 1)[0], link[1].rsplit("_", 1)[0]))
         normal = [k for k, m in enumerate(matches) if len(m) == 1]
         if not normal:
-            picked = [name for m in matches[:1] for name in m]  # inside a junction throughout
+            picked = list(matches[0]) if matches else []  # inside a junction throughout
         else:
             first, last = normal[0], normal[-1]
-            head = [m[0] for m in matches[:first] if len(m) == 2][:1]  # it starts inside: where it came from
-            tail = [m[1] for m in matches[last + 1:] if len(m) == 2][-1:]  # it ends inside: where it goes
-            picked = head + [m[0] for m in matches[first:last + 1] if len(m) == 1] + tail
+            head = [matches[0][0]] if first > 0 else []  # it starts inside a junction: where it came from
+            tail = [matches[-1][1]] if last < len(matches) - 1 else []  # it ends inside one: where it goes
+            picked = head + [matches[k][0] for k in normal] + tail
         edges: list[str] = []
         for name in picked:
             if not edges or edges[-1] != name:

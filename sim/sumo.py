@@ -534,7 +534,8 @@ class SumoSimulation:
             # (on its first edge but nearer its start than its length: the lane it is on, moved there below)
             depart_lane = self._usable_lane(route_edges[0], depart_lane, vtype, vehicle_id)
             lane_id = f"{route_edges[0]}_{depart_lane}"
-            limit = float(libsumo.lane.getMaxSpeed(lane_id)) * float(libsumo.vehicletype.getSpeedFactor(vtype))
+            lane_limit = float(libsumo.lane.getMaxSpeed(lane_id))
+            limit = lane_limit * float(libsumo.vehicletype.getSpeedFactor(vtype))
             libsumo.route.add(route_id, list(route_edges))
             # On a normal edge: depart exactly there; inside a junction: depart on the route's first
             # edge and move onto the internal lane (moveToXY, keepRoute=1) before the step.
@@ -547,9 +548,8 @@ class SumoSimulation:
             # the speed factor after setLength/setWidth: the vehicle's own type they create resets it
             if speed > limit > 0 or external_control:  # let it keep its speed above the limit
                 libsumo.vehicle.setSpeedFactor(vehicle_id, max(2.0, 1.05 * speed / limit) if limit > 0 else 2.0)
-            elif desired_speed_mps and desired_speed_mps > 0 < limit:
+            elif desired_speed_mps is not None and desired_speed_mps > 0 and limit > 0:
                 drawn = float(libsumo.vehicle.getSpeedFactor(vehicle_id))
-                lane_limit = float(libsumo.lane.getMaxSpeed(lane_id))
                 libsumo.vehicle.setSpeedFactor(vehicle_id, drawn * max(desired_speed_mps, speed) / lane_limit)
             if not on_first_edge:
                 libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), 1)
