@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from scenarios.model import Scenario, Tracks
+from scenarios.provenance import cache_path
 from scenarios.womd import encode_scenario
 
 CONVERTER_VERSION = "1"
@@ -30,8 +31,7 @@ COMPLETE_MARKER = "build.json"
 
 def default_cache_dir() -> Path:
     """``$RISKMAP_CACHE_DIR/networks`` if set, else ``~/.cache/riskmap/networks``."""
-    env = os.environ.get("RISKMAP_CACHE_DIR")
-    return (Path(env) if env else Path.home() / ".cache" / "riskmap") / "networks"
+    return cache_path("networks")
 
 
 @functools.lru_cache(maxsize=1)

@@ -32,6 +32,7 @@ from networks.signals import build_programs, program_source
 from networks.topology import PlanOptions, plan_network
 from scenarios.limits import check_limits
 from scenarios.model import Scenario
+from scenarios.provenance import write_text_atomic
 
 NET_STEM = "net"
 
@@ -250,17 +251,6 @@ def _build(scenario: Scenario, options: ConvertOptions, staging: Path) -> dict[s
             record["warnings"].append(f"netconvert: {len(messages) - 20} more messages")
     (staging / cache.COMPLETE_MARKER).write_text(json.dumps(record, indent=1))
     return record
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """``path`` whole or not at all (a full disk cannot leave a report cut at 4,096 bytes); errors name it."""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        temporary.write_text(text)
-        os.replace(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        raise OSError(error.errno, f"cannot write {path}: {error.strerror or error}") from None
 
 
 def _write_sumocfg(out_dir: Path, net_name: str, step_length_s: float) -> Path:

@@ -82,7 +82,7 @@ class LaneMap:
             raise ValueError(f"lane map: malformed entry: {error}") from None
 
     def write(self, path: str | os.PathLike[str]) -> None:
-        from networks.convert import write_text_atomic
+        from scenarios.provenance import write_text_atomic
 
         write_text_atomic(Path(path), json.dumps(self.to_dict(), indent=1))
 

@@ -29,7 +29,8 @@ from functools import cached_property
 import numpy as np
 
 from results.episode import EpisodeLog
-from scenarios.geometry import box_corners
+from scenarios.geometry import box_corners, box_pair_axes
+from scenarios.registry import Registry
 
 DEFAULT_TTC_CAP_S = 100.0  # [s] cap applied to TTC before averaging (TTC_avg); state it in tables
 CRITICAL_TTC_S = 3.0  # [s] a step is a critical moment when min TTC over agents is below this (paper)
@@ -43,12 +44,6 @@ _PAIR_CHUNK = 16384  # pairs per chunk in the box-distance computation (bounds t
 # --------------------------------------------------------------------------------------------
 # Oriented-box geometry
 # --------------------------------------------------------------------------------------------
-
-
-def _unit_axes(yaw_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Heading and left-normal unit vectors, each (..., 2), of boxes with heading ``yaw_rad`` (...)."""
-    cos, sin = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.stack([cos, sin], axis=-1), np.stack([-sin, cos], axis=-1)
 
 
 def _check_pair(name: str, array: np.ndarray) -> None:
@@ -91,19 +86,9 @@ def ttc_oriented_boxes(d0_m: np.ndarray, rel_vel_mps: np.ndarray, yaw_a_rad: np.
     if not horizon_s > 0:
         raise ValueError(f"horizon_s: expected a positive look-ahead, got {horizon_s}")
 
-    # 1. The 4 candidate separating axes: a's heading and normal, b's heading and normal.
-    heading_a, normal_a = _unit_axes(np.asarray(yaw_a_rad, dtype=np.float64))
-    heading_b, normal_b = _unit_axes(np.asarray(yaw_b_rad, dtype=np.float64))
-    axes = np.stack(np.broadcast_arrays(heading_a, normal_a, heading_b, normal_b), axis=-2)  # (..., 4, 2)
-
-    # 2. h_k: half extents of both boxes projected on each axis, (..., 4).
-    def projected_half_extent(heading: np.ndarray, normal: np.ndarray, size: np.ndarray) -> np.ndarray:
-        along = np.abs(np.einsum("...kj,...j->...k", axes, heading))  # (..., 4)
-        across = np.abs(np.einsum("...kj,...j->...k", axes, normal))  # (..., 4)
-        return 0.5 * size[..., 0, None] * along + 0.5 * size[..., 1, None] * across
-
-    half = (projected_half_extent(heading_a, normal_a, size_a)
-            + projected_half_extent(heading_b, normal_b, size_b))  # (..., 4)
+    # 1-2. The 4 candidate separating axes (a's and b's heading and normal) and h_k, both boxes' half
+    # extents projected on each (scenarios.geometry.box_pair_axes), (..., 4, 2) and (..., 4).
+    axes, half = box_pair_axes(yaw_a_rad, yaw_b_rad, size_a, size_b)
 
     # 3. Per axis, |p + q t| <= h with p = k.d0, q = k.r: branch on q == 0 before dividing.
     p = np.einsum("...kj,...j->...k", axes, d0)  # (..., 4)
@@ -357,31 +342,19 @@ class Metric:
         return float(self.fn(MetricContext(log, ttc_cap_s=ttc_cap_s, horizon_s=horizon_s)))
 
 
-METRICS: dict[str, Metric] = {}
+METRICS: Registry[Metric] = Registry("metric")
 """Every registered episode metric, by name, in registration order."""
 
 
 def register_metric(name: str, unit: str, higher_is_better: bool | None) -> Callable[[MetricFn], MetricFn]:
     """Decorator that registers ``fn(context) -> float`` as metric ``name``; refuses duplicate names."""
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"register_metric: expected a non-empty name, got {name!r}")
-
-    def decorator(fn: MetricFn) -> MetricFn:
-        if name in METRICS:
-            raise ValueError(f"register_metric: metric {name!r} is already registered "
-                             f"(by {METRICS[name].fn.__qualname__})")
-        METRICS[name] = Metric(name=name, unit=unit, higher_is_better=higher_is_better, fn=fn)
-        return fn
-
-    return decorator
+    return METRICS.decorator(name, lambda key, fn: Metric(name=key, unit=unit, higher_is_better=higher_is_better,
+                                                          fn=fn))
 
 
 def metric(name: str) -> Metric:
     """The registered metric ``name``; ``KeyError`` listing the known names if there is none."""
-    try:
-        return METRICS[name]
-    except KeyError:
-        raise KeyError(f"unknown metric {name!r}; known metrics: {sorted(METRICS)}") from None
+    return METRICS.lookup(name)
 
 
 def compute_metrics(log: EpisodeLog, names: Iterable[str] | None = None,

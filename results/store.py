@@ -22,7 +22,6 @@ import json
 import os
 import platform
 import re
-import subprocess
 import uuid
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
@@ -32,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from scenarios.provenance import TEMPORARY_SUFFIX, atomic_write, code_version, write_text_atomic
 
 MANIFEST_NAME = "manifest.json"
 EPISODE_KEY_COLUMNS = ("scenario_id", "method", "protocol", "seed")
@@ -47,23 +48,6 @@ def canonical_json(value: Any) -> str:
 def config_hash(config: Mapping[str, Any]) -> str:
     """sha256 (first 16 hex digits) of the canonical JSON of ``config``."""
     return hashlib.sha256(canonical_json(config).encode()).hexdigest()[:16]
-
-
-def code_version(repo_dir: str | os.PathLike[str] | None = None) -> str:
-    """``<package version>+g<commit>[.dirty]`` when run from a git checkout, else the package version."""
-    try:
-        version = metadata.version("riskmap")
-    except metadata.PackageNotFoundError:
-        version = "unknown"
-    repo = Path(repo_dir) if repo_dir else Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short=12", "HEAD"],
-                                capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return version
-    return f"{version}+g{commit}" + (".dirty" if dirty else "")
 
 
 def library_versions() -> dict[str, str]:
@@ -120,30 +104,11 @@ def episode_key(scenario_id: str, method: str, protocol: str, seed: int) -> str:
     return f"{safe}__{hashlib.sha1(raw.encode()).hexdigest()[:8]}"  # two ids that differ only in unsafe characters
 
 
-TEMPORARY_SUFFIX = ".tmp"  # a writer's unfinished file: ".<name>.<pid>.tmp", renamed when complete
 LOCK_NAME = ".lock"  # held (flock) by the process writing a run directory; names it
 
 
-def _atomic(path: Path, write: Any) -> None:
-    """``write(temporary)`` then rename onto ``path``; an OSError names ``path`` and leaves no temporary."""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}{TEMPORARY_SUFFIX}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write(temporary)
-        os.replace(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        reason = os.strerror(error.errno) if error.errno else str(error)  # pyarrow's text buries it
-        raise OSError(error.errno, f"cannot write {path}: {reason}") from None
-
-
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` to ``path`` whole or not at all (a killed or failing writer leaves the old file)."""
-    _atomic(Path(path), lambda temporary: temporary.write_text(text))
-
-
 def _write_parquet_atomic(frame: Any, path: Path) -> None:
-    _atomic(path, lambda temporary: frame.to_parquet(temporary, index=False))
+    atomic_write(path, lambda temporary: frame.to_parquet(temporary, index=False))
 
 
 class RunLockedError(OSError):

@@ -49,6 +49,7 @@ from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_feat
 from risk.labels import FutureConfig, HiddenAgents, LabelConfig, model_futures, window_label_field
 from scenarios.geometry import arc_length_m, thin_polyline
 from scenarios.model import LaneType, ObjectType, Scenario
+from scenarios.provenance import cache_path
 from scenarios.selection import choose_ego, stored_choice
 from scenarios.visibility import FovConfig, agent_boxes, occluded_lane_segments, visibility_from_pose
 
@@ -530,5 +531,4 @@ def build_dataset(scenarios: Iterable[Scenario], config: DatasetConfig, progress
 
 def default_cache_dir() -> Path:
     """``$RISKMAP_CACHE_DIR/risk-datasets`` (default ``~/.cache/riskmap/risk-datasets``)."""
-    root = Path(os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
-    return root / "risk-datasets"
+    return cache_path("risk-datasets")

@@ -11,7 +11,6 @@ To add a model: subclass ``RiskModel`` in a module of ``risk/``, decorate it wit
 
 from __future__ import annotations
 
-import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from scenarios.model import RoadMap
+from scenarios.registry import Registry
 from scenarios.visibility import FovConfig
 
 
@@ -103,7 +103,7 @@ class RiskModel(ABC):
         """Forget the previous episode."""
 
     def check_run_config(self, run_config: Any) -> None:  # noqa: B027 (most models take every config)
-        """Raise ValueError when the model cannot serve under ``run_config`` (``sim.runner.RunConfig``),
+        """Raise ValueError when the model cannot serve under ``run_config`` (``sim.config.RunConfig``),
         e.g. a sensor a learned model was not trained for; checked before a sweep runs anything."""
 
     @abstractmethod
@@ -111,33 +111,24 @@ class RiskModel(ABC):
         """The risk along the path, or None when the model adds no risk term."""
 
 
-RISK_MODELS: dict[str, Callable[[], RiskModel]] = {}
 # modules of risk/ that register models: the learned predictors and the diagnostic oracles
 BUILTIN_RISK_MODELS: tuple[str, ...] = ("risk.learned", "risk.oracle")
+RISK_MODELS: Registry[Callable[[], RiskModel]] = Registry("risk model", modules=BUILTIN_RISK_MODELS, casefold=True)
+
+
+def _named(key: str, cls: type[RiskModel]) -> type[RiskModel]:
+    cls.name = key
+    return cls
 
 
 def register_risk_model(name: str) -> Callable[[type[RiskModel]], type[RiskModel]]:
     """Class decorator: make a risk model available under ``name`` (refuses duplicates)."""
-    key = name.lower()
-
-    def decorator(cls: type[RiskModel]) -> type[RiskModel]:
-        if key in RISK_MODELS:
-            raise ValueError(f"risk model {name!r} is registered twice")
-        cls.name = key
-        RISK_MODELS[key] = cls
-        return cls
-
-    return decorator
+    return RISK_MODELS.decorator(name, _named)
 
 
 def make_risk_model(name: str) -> RiskModel:
     """A new risk model ``name``; unknown names raise KeyError listing the known ones."""
-    for module in BUILTIN_RISK_MODELS:
-        importlib.import_module(module)
-    key = name.lower()
-    if key not in RISK_MODELS:
-        raise KeyError(f"unknown risk model {name!r}; known: {', '.join(sorted(RISK_MODELS))}")
-    return RISK_MODELS[key]()
+    return RISK_MODELS.lookup(name)()
 
 
 @register_risk_model("none")

@@ -28,8 +28,6 @@ import functools
 import hashlib
 import json
 import math
-import pickle
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -47,8 +45,10 @@ from risk.occlusion_data import (
     FeatureConfig,
     SceneFeatures,
 )
+from scenarios.provenance import code_version, read_checkpoint, write_checkpoint
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+CHECKPOINT_FORMAT = "riskmap.scene_informer/1"
 DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "scene_informer.pt"
 
 
@@ -357,19 +357,6 @@ def train(dataset: Dataset, model_config: ModelConfig | None = None, train_confi
 # --------------------------------------------------------------------------------------------
 
 
-def code_version() -> str:
-    """The git commit of the code (with ``-dirty`` when the tree differs), or "unknown"."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--", "risk"], capture_output=True,
-                               text=True, timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return commit + ("-dirty" if dirty else "")
-
-
 def _config_from_dict(cls: type, data: dict[str, Any]) -> Any:
     """A (nested) frozen config from its ``asdict``; unknown keys raise ValueError."""
     names = {f.name: f for f in dataclasses.fields(cls)}
@@ -390,12 +377,9 @@ def save_checkpoint(path: str | Path, model: Any, provenance: dict[str, Any]) ->
     """Write the weights, ``ModelConfig`` and ``provenance`` (data hash, seed, epochs, code version...)."""
     import torch
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to(torch.float32).clone() for k, v in model.state_dict().items()}
-    torch.save({"format": "riskmap.scene_informer/1", "model_config": asdict(model.config),
-                "provenance": json.loads(json.dumps(provenance, default=str)), "state_dict": state}, path)
-    return path
+    return write_checkpoint(path, {"format": CHECKPOINT_FORMAT, "model_config": asdict(model.config),
+                                   "provenance": json.loads(json.dumps(provenance, default=str)), "state_dict": state})
 
 
 @dataclass(frozen=True)
@@ -419,18 +403,10 @@ class LoadedPredictor:
 
 def load_checkpoint(path: str | Path | None = None) -> LoadedPredictor:
     """The predictor of ``path`` (default: the shipped ``risk/checkpoints/scene_informer.pt``)."""
-    import torch
-
     path = Path(path) if path else DEFAULT_CHECKPOINT
     if not path.is_file():
         raise ValueError(f"no Scene Informer checkpoint at {path}; train one with `riskmap train opbp`")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:  # cut or corrupt
-        raise ValueError(f"{path}: cannot read the Scene Informer checkpoint ({type(error).__name__}: "
-                         f"{str(error).split('. ')[0]}); corrupt, cut short or not a torch file") from None
-    if not isinstance(data, dict) or data.get("format") != "riskmap.scene_informer/1":
-        raise ValueError(f"{path}: not a riskmap Scene Informer checkpoint (format {data.get('format')!r})")
+    data = read_checkpoint(path, CHECKPOINT_FORMAT, "Scene Informer")
     config = _config_from_dict(ModelConfig, data["model_config"])
     model = build_model(config)
     model.load_state_dict(data["state_dict"])

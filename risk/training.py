@@ -11,8 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import pickle
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ import torch
 from risk.dataset import DATA_KINDS, RiskDataset
 from risk.features import FeatureConfig
 from risk.predictor import PREDICTOR_PRESETS, PredictorConfig, RiskPredictor, masked_mse
+from scenarios.provenance import code_version, read_checkpoint, write_checkpoint
 from scenarios.render import save_figure
 
 CHECKPOINT_FORMAT = 1
@@ -76,19 +75,6 @@ def train_preset(name: str) -> TrainConfig:
     if name not in TRAIN_PRESETS:
         raise ValueError(f"unknown training preset {name!r}; known: {', '.join(TRAIN_PRESETS)}")
     return TRAIN_PRESETS[name]
-
-
-def code_version() -> str:
-    """The git commit of this checkout (``+dirty`` with local changes), or ``unknown``."""
-    repo = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                                text=True, check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return commit + ("+dirty" if dirty else "")
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,10 +273,7 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
             payload["val_mse"] = evaluate_mse(stored, dataset_tensors(dataset, val_idx))
     elif weights_dtype != "float32":
         raise ValueError(f"weights_dtype: expected float32 or float16, got {weights_dtype!r}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+    return write_checkpoint(path, payload)
 
 
 def load_checkpoint(path: str | os.PathLike[str], expect_kind: str | None = None,
@@ -303,14 +286,8 @@ def load_checkpoint(path: str | os.PathLike[str], expect_kind: str | None = None
     """
     from torch.torch_version import TorchVersion
 
-    try:
-        with torch.serialization.safe_globals([TorchVersion]):  # checkpoints of the first format stored one
-            payload = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:  # cut or corrupt
-        raise ValueError(f"checkpoint {path}: cannot read it ({type(error).__name__}: "
-                         f"{str(error).split('. ')[0]}); corrupt, cut short or not a torch file") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path}: not a risk-predictor checkpoint of format {CHECKPOINT_FORMAT}")
+    # checkpoints of the first format stored a TorchVersion
+    payload = read_checkpoint(path, CHECKPOINT_FORMAT, "risk-predictor", safe_globals=[TorchVersion])
     kind = payload["data_kind"]
     if kind not in DATA_KINDS or (expect_kind is not None and kind != expect_kind):
         raise ValueError(f"checkpoint {path}: trained on {kind!r} data, expected {expect_kind!r}")

@@ -32,7 +32,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +46,7 @@ from scenarios.generators import Generator, register_generator
 from scenarios.geometry import wrap_angle_rad
 from scenarios.hidden import HiddenAgent, InitialState, first_visible_steps, fresh_agent_ids
 from scenarios.model import ObjectType, Scenario
+from scenarios.provenance import code_version, read_checkpoint, write_checkpoint
 from scenarios.render import save_figure
 from scenarios.visibility import FovConfig
 
@@ -595,21 +595,9 @@ def sample_controls(model: ControlDiffusion, schedule: DDPMSchedule, ctx: dict[s
 # --------------------------------------------------------------------------------------------
 
 
-def code_version() -> str:
-    """The git commit of this checkout (``unknown`` outside one)."""
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                              text=True, timeout=5, check=True).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def save_checkpoint(path: str | Path, model: ControlDiffusion, provenance: dict[str, Any]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": CHECKPOINT_FORMAT, "config": dataclasses.asdict(model.config),
-                "provenance": provenance, "state_dict": model.state_dict()}, path)
-    return path
+    return write_checkpoint(path, {"format": CHECKPOINT_FORMAT, "config": dataclasses.asdict(model.config),
+                                   "provenance": provenance, "state_dict": model.state_dict()})
 
 
 def load_checkpoint(path: str | Path | None = None) -> tuple[ControlDiffusion, dict[str, Any]]:
@@ -617,9 +605,7 @@ def load_checkpoint(path: str | Path | None = None) -> tuple[ControlDiffusion, d
     path = Path(path) if path is not None else DEFAULT_CHECKPOINT
     if not path.is_file():
         raise ValueError(f"diffusion checkpoint {path} not found (train one: riskmap train generator)")
-    data = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a diffusion checkpoint of format {CHECKPOINT_FORMAT}")
+    data = read_checkpoint(path, CHECKPOINT_FORMAT, "diffusion")
     stored = data["config"]
     known = {f.name for f in dataclasses.fields(DiffusionConfig)}
     if set(stored) != known:

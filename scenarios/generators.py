@@ -17,13 +17,13 @@ initial states' step:
 from __future__ import annotations
 
 import abc
-import importlib
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from scenarios.hidden import HiddenAgent, InitialState, first_visible_steps, fresh_agent_ids
 from scenarios.model import Scenario
+from scenarios.registry import Registry
 from scenarios.selection import occluded_interactions, stored_choice
 from scenarios.visibility import FovConfig
 
@@ -61,36 +61,24 @@ class Generator(abc.ABC):
         """Hidden agents (S futures each, S <= ``num_samples``) from ``initial_states``."""
 
 
-GENERATORS: dict[str, Callable[..., Generator]] = {}
+GENERATORS: Registry[Callable[..., Generator]] = Registry("generator", lazy=LAZY_GENERATORS)
 """Registry: name -> factory taking keyword options."""
 
 
 def register_generator(name: str, factory: Callable[..., Generator] | None = None):  # type: ignore[no-untyped-def]
     """Register ``factory`` under ``name`` (usable as a class decorator); refuses a name twice."""
-
-    def add(target: Callable[..., Generator]) -> Callable[..., Generator]:
-        if not isinstance(name, str) or not name:
-            raise ValueError(f"generator name must be a non-empty string, got {name!r}")
-        if name in GENERATORS and GENERATORS[name] is not target:
-            raise ValueError(f"generator {name!r} is registered already")
-        GENERATORS[name] = target
-        return target
-
-    return add(factory) if factory is not None else add
+    register = GENERATORS.decorator(name)
+    return register(factory) if factory is not None else register
 
 
 def known_generators() -> list[str]:
     """Names ``make_generator`` accepts, including the lazily imported ones."""
-    return sorted(set(GENERATORS) | set(LAZY_GENERATORS))
+    return GENERATORS.known()
 
 
 def make_generator(name: str, **options: object) -> Generator:
     """The generator registered as ``name``; unknown names raise ``ValueError`` listing the known ones."""
-    if name not in GENERATORS and name in LAZY_GENERATORS:
-        importlib.import_module(LAZY_GENERATORS[name])
-    if name not in GENERATORS:
-        raise ValueError(f"unknown generator {name!r}; known: {', '.join(known_generators())}")
-    return GENERATORS[name](**options)
+    return GENERATORS.lookup(name)(**options)
 
 
 def _check_request(scenario: Scenario, ego_index: int, num_samples: int) -> None:

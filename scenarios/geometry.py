@@ -77,6 +77,46 @@ def box_corners(center_xy_m: np.ndarray, yaw_rad: np.ndarray, length_m: np.ndarr
                      center[..., None, 1] + sin * local[..., 0] + cos * local[..., 1]], axis=-1)
 
 
+def box_axes(yaw_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Heading and left-normal unit vectors, each (..., 2), of boxes with heading ``yaw_rad`` (...)."""
+    cos, sin = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.stack([cos, sin], axis=-1), np.stack([-sin, cos], axis=-1)
+
+
+def box_pair_axes(yaw_a_rad: np.ndarray, yaw_b_rad: np.ndarray, size_a_m: np.ndarray,
+                  size_b_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The separating-axis test's 4 candidate axes of two oriented boxes, and both boxes' half extents on each.
+
+    Two boxes overlap iff on every axis k (each box's heading and normal) |k . d| <= h_k, with d the
+    centre of b minus the centre of a (separating axis theorem). Inputs broadcast.
+
+    Returns:
+        axes: (..., 4, 2) unit axes (a's heading, a's normal, b's heading, b's normal).
+        half: (..., 4) [m] h_k, the sum of both boxes' half extents projected on each axis.
+    """
+    heading_a, normal_a = box_axes(np.asarray(yaw_a_rad, dtype=np.float64))
+    heading_b, normal_b = box_axes(np.asarray(yaw_b_rad, dtype=np.float64))
+    axes = np.stack(np.broadcast_arrays(heading_a, normal_a, heading_b, normal_b), axis=-2)  # (..., 4, 2)
+
+    def projected_half_extent(heading: np.ndarray, normal: np.ndarray, size: np.ndarray) -> np.ndarray:
+        along = np.abs(np.einsum("...kj,...j->...k", axes, heading))  # (..., 4)
+        across = np.abs(np.einsum("...kj,...j->...k", axes, normal))  # (..., 4)
+        return 0.5 * size[..., 0, None] * along + 0.5 * size[..., 1, None] * across
+
+    size_a = np.asarray(size_a_m, dtype=np.float64)
+    size_b = np.asarray(size_b_m, dtype=np.float64)
+    return axes, projected_half_extent(heading_a, normal_a, size_a) + projected_half_extent(heading_b, normal_b, size_b)
+
+
+def boxes_overlap(d0_m: np.ndarray, yaw_a_rad: np.ndarray, yaw_b_rad: np.ndarray, size_a_m: np.ndarray,
+                  size_b_m: np.ndarray) -> np.ndarray:
+    """(...) bool: oriented boxes a and b overlap or touch (``box_pair_axes``); ``d0_m`` (..., 2) [m] is b's
+    centre minus a's, sizes (..., 2) [m] are (length, width)."""
+    axes, half = box_pair_axes(yaw_a_rad, yaw_b_rad, size_a_m, size_b_m)
+    p = np.einsum("...kj,...j->...k", axes, np.asarray(d0_m, dtype=np.float64))
+    return (np.abs(p) <= half).all(axis=-1)
+
+
 def to_frame(points_xy_m: np.ndarray, origin_xy_m: np.ndarray, heading_rad: float) -> np.ndarray:
     """(..., 2) points in the frame at ``origin_xy_m`` whose +x axis points along ``heading_rad``."""
     rel = np.asarray(points_xy_m, np.float64) - np.asarray(origin_xy_m, np.float64)

@@ -7,11 +7,21 @@ scene's content hash (``scene_hash``, the same hash a run's manifest gives each 
 (``sim.provenance``): an evaluation scene a model has seen is counted in the manifest and named in a
 warning. The hash is defined here, once: ``sim.runner.scenario_hash`` is this function, so a change
 to the hash changes every record and every run the same way (records name their hash, ``SCENE_HASH_NAME``).
+
+The one home of provenance: the same module gives the code version a row or checkpoint records
+(``code_version``), the cache root every cache lives under (``cache_path``), the atomic writes every
+store and cache makes (``write_text_atomic``), and the checkpoint files every trainer writes and
+reads (``write_checkpoint``, ``read_checkpoint``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import os
+import pickle
+import subprocess
+from collections.abc import Callable, Iterable, Mapping
+from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 from scenarios.model import Scenario
@@ -55,3 +65,95 @@ def checkpoint_scenes_record(checkpoint: Mapping[str, Any]) -> dict[str, Any] | 
     if record is None:
         record = dict(checkpoint.get("provenance") or {}).get(RECORD_KEY)
     return dict(record) if isinstance(record, Mapping) else None
+
+
+
+# --------------------------------------------------------------------------------------------
+# Code version, cache root, atomic writes
+# --------------------------------------------------------------------------------------------
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+CACHE_ENV = "RISKMAP_CACHE_DIR"
+
+
+def code_version(repo_dir: str | os.PathLike[str] | None = None) -> str:
+    """``<package version>+g<commit>[.dirty]`` when run from a git checkout, else the package version."""
+    try:
+        version = metadata.version("riskmap")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    repo = Path(repo_dir) if repo_dir else PROJECT_ROOT
+    try:
+        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short=12", "HEAD"],
+                                capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return version
+    return f"{version}+g{commit}" + (".dirty" if dirty else "")
+
+
+def cache_path(name: str = "") -> Path:
+    """``$RISKMAP_CACHE_DIR/<name>`` (default root ``~/.cache/riskmap``): where every cache of the project lives."""
+    root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "riskmap")
+    return root / name if name else root
+
+
+TEMPORARY_SUFFIX = ".tmp"  # a writer's unfinished file: ".<name>.<pid>.tmp", renamed when complete
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
+    """``write(temporary)`` then rename onto ``path``, so ``path`` is whole or untouched (a killed writer or a
+    full disk leaves the old file); an OSError names ``path`` and leaves no temporary."""
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}{TEMPORARY_SUFFIX}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write(temporary)
+        os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        reason = os.strerror(error.errno) if error.errno else str(error)  # pyarrow's text buries it
+        raise OSError(error.errno, f"cannot write {path}: {reason}") from None
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` to ``path`` whole or not at all."""
+    atomic_write(path, lambda temporary: temporary.write_text(text))
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoint files (torch imported here only when one is written or read)
+# --------------------------------------------------------------------------------------------
+
+
+def write_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
+    """``payload`` (its ``format`` key names the kind) saved with torch, atomically."""
+    import torch
+
+    path = Path(path)
+    atomic_write(path, lambda temporary: torch.save(dict(payload), temporary))
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike[str], formats: Any, what: str,
+                    weights_only: bool = True, safe_globals: Iterable[Any] = ()) -> dict[str, Any]:
+    """The payload of a checkpoint whose ``format`` is ``formats`` (one value, or a tuple/list/set of them); a
+    missing, cut, corrupt or foreign file raises ValueError naming it and ``what`` it should have been."""
+    import torch
+
+    path = Path(path)
+    formats = tuple(formats) if isinstance(formats, tuple | list | set | frozenset) else (formats,)
+    if not path.is_file():
+        raise ValueError(f"{path}: no {what} checkpoint there")
+    try:
+        with torch.serialization.safe_globals(list(safe_globals)):
+            payload = torch.load(path, map_location="cpu", weights_only=weights_only)
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as error:  # cut or corrupt
+        raise ValueError(f"{path}: cannot read the {what} checkpoint ({type(error).__name__}: "
+                         f"{str(error).split('. ')[0]}); corrupt, cut short or not a torch file") from None
+    if not isinstance(payload, dict) or payload.get("format") not in formats:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        expected = " or ".join(map(str, formats))
+        raise ValueError(f"{path}: not a {what} checkpoint of format {expected} (found {found!r})")
+    return payload

@@ -39,7 +39,7 @@ import shutil
 import tempfile
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -48,103 +48,37 @@ import numpy as np
 from networks.convert import ConvertOptions, SumoNet, convert_scenario
 from results.episode import EpisodeLog
 from risk.labels import ground_truth_risk
+from scenarios.geometry import boxes_overlap
 from scenarios.model import ObjectType, Scenario, Tracks, TrafficSignals
-from scenarios.visibility import FovConfig, visibility_from_pose
-from sim.demand import DemandConfig
+from scenarios.visibility import FovConfig, Visibility, visibility_from_pose
+from sim.config import ClosedLoopConfig, RunConfig
+from sim.episode import (
+    END_COLLISION,
+    END_GOAL,
+    EgoSetup,
+    EpisodeRecord,
+    Observation,
+    World,
+    run_episode,
+    setup_ego,
+)
 from sim.hidden_agents import HIDDEN_ID_BASE, GeneratedAgent, HiddenChoice, choose_hidden_agents, first_visible_s
-from sim.methods.base import Planner
-from sim.open_loop import EgoSetup, setup_ego
-from sim.perception import EgoState, EgoTask, WorldState, perceive
+from sim.methods.base import Planner, SpeedPlan
+from sim.perception import EgoState, EgoTask, WorldState
 from sim.protocols import register_protocol
 
 if TYPE_CHECKING:
-    from sim.runner import RunConfig
     from sim.sumo import SumoSimulation
 
 PROTOCOL = "closed_loop"
-TRAFFIC_SOURCES = ("log", "demand")
-LOGGED_SPEEDS = ("log", "limit")
-HIDDEN_MOTIONS = ("trajectory", "sumo")
 DT_S = 0.1  # [s] SUMO step = planner step
 EGO_ID = "ego"
 DEMAND_ID_BASE = 1_000_000
 """Demand vehicle k gets agent id ``DEMAND_ID_BASE + k`` in the log."""
 
-# How an episode ended.
-END_COLLISION = "collision"
-END_GOAL = "goal"
-END_TIME = "time_limit"
-END_ROUTE = "route_end"
 STATIONARY_M = 0.5  # [m] a logged vehicle moving less than this over the window is held still
 INSERTED = ("placed", "replaced", "released")
 """Statuses of a vehicle that is (or was) in the simulation."""
-
-
-@dataclass(frozen=True)
-class ClosedLoopConfig:
-    """Settings of the closed-loop protocol (the ego's set-up is the open loop's: ``OpenLoopConfig``).
-
-    Attributes:
-        max_steps: time limit in 0.1 s steps (80 = the open loop's 8 s, so pairs cover the same time).
-        traffic: ``log`` (logged vehicles at their logged states, then SUMO-driven) or ``demand``.
-        demand: SUMO demand when ``traffic="demand"``.
-        demand_warmup_s: [s] demand simulated before the ego enters.
-        hidden_motion: ``trajectory`` (generated agents follow their trajectory) or ``sumo``.
-        sigma: Krauss driver imperfection of logged vehicles (SUMO's seed drives it).
-        speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed).
-        placement_tolerance_m: [m] a placed vehicle's box centre may be this far off its pose.
-        heading_tolerance_deg: [deg] and its heading this far off.
-        logged_speed: what a SUMO-driven logged vehicle cruises at: ``log`` (its 95th-percentile logged
-            speed over the window, its cruise robust to a noisy sample, times its drawn speed factor,
-            so the log's timing holds: a car logged at 0.9 x the limit that SUMO drives at the limit
-            reaches a conflict 10 % early) or ``limit`` (SUMO's lane limit times that factor, as before).
-        hold_stationary: a logged vehicle that does not move over the window (parked, waiting) is
-            held still in SUMO instead of being driven away by its car-following model.
-        static_unplaced: such a vehicle that SUMO cannot take (no lane under it, e.g. in a parking
-            lot, or a placement SUMO refuses) stays in the world as a static box at its logged pose: it
-            still occludes the ego's view and counts for TTC and collisions; SUMO's vehicles do not see
-            it. False drops it from the episode, as before.
-        end_on_collision: stop the episode at the ego's first collision.
-        write_outputs: write FCD, the replay ``.sumocfg`` and ``episode.npz`` when given a directory.
-        accept_rejected_networks: run a scene whose network the converter built but rejected (fidelity
-            below its thresholds) instead of failing its episodes; such rows say ``network_accepted``
-            False and carry the fidelity summary (``network_fidelity_json``). Off by default (and then
-            left out of the config hash).
-    """
-
-    max_steps: int = 80
-    traffic: str = "log"
-    demand: DemandConfig = field(default_factory=DemandConfig)
-    demand_warmup_s: float = 20.0
-    hidden_motion: str = "trajectory"
-    sigma: float = 0.5
-    speed_dev: float = 0.1
-    placement_tolerance_m: float = 1.5
-    heading_tolerance_deg: float = 30.0
-    logged_speed: str = "log"
-    hold_stationary: bool = True
-    static_unplaced: bool = True
-    end_on_collision: bool = True
-    write_outputs: bool = True
-    accept_rejected_networks: bool = False
-
-    def __post_init__(self) -> None:
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
-            raise ValueError(f"ClosedLoopConfig.max_steps: expected an int >= 1, got {self.max_steps!r}")
-        if self.traffic not in TRAFFIC_SOURCES:
-            raise ValueError(f"ClosedLoopConfig.traffic: {self.traffic!r} is not one of {TRAFFIC_SOURCES}")
-        if self.hidden_motion not in HIDDEN_MOTIONS:
-            raise ValueError(f"ClosedLoopConfig.hidden_motion: {self.hidden_motion!r} is not one of {HIDDEN_MOTIONS}")
-        if not math.isfinite(self.demand_warmup_s) or self.demand_warmup_s < 0:
-            raise ValueError(f"ClosedLoopConfig.demand_warmup_s: must be >= 0, got {self.demand_warmup_s}")
-        if not 0 <= self.sigma <= 1 or not self.speed_dev >= 0:
-            raise ValueError(f"ClosedLoopConfig: sigma must be in [0, 1] and speed_dev >= 0, got "
-                             f"{self.sigma}, {self.speed_dev}")
-        if self.logged_speed not in LOGGED_SPEEDS:
-            raise ValueError(f"ClosedLoopConfig.logged_speed: {self.logged_speed!r} is not one of {LOGGED_SPEEDS}")
-        for name in ("placement_tolerance_m", "heading_tolerance_deg"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ClosedLoopConfig.{name}: must be > 0, got {getattr(self, name)}")
 
 
 def sumo_seed(scenario_id: str, seed: int) -> int:
@@ -398,8 +332,9 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
             from sim.corpus import install_signal_programs
 
             signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
-            log, extras = _drive(sim, scenario, planner, seed, config, ego, choice, first, num_steps, warmup_steps,
-                                 rng, VehicleTypeSpec, SumoError)
+            world = SumoWorld(sim, scenario, config, ego, choice, first, num_steps, warmup_steps, rng,
+                              VehicleTypeSpec, SumoError)
+            log, extras = world.finish(run_episode(world, planner, world.task, config.fov), planner.name, seed)
         extras["signals"] = json.dumps(signal_info, sort_keys=True)
         extras.update(network_columns(net))
         if closed.write_outputs and out_dir is not None:
@@ -410,101 +345,288 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     return log, ego, ClosedLoopResult(extras)
 
 
-def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, config: RunConfig, ego: EgoSetup,
-           choice: HiddenChoice, first: int, num_steps: int, warmup_steps: int, rng: np.random.Generator,
-           vehicle_type: Any, sumo_error: type[Exception]) -> tuple[EpisodeLog, dict[str, Any]]:
-    """Set up traffic, ego and hidden agents in a running simulation; then the loop. Returns log and row columns."""
-    closed: ClosedLoopConfig = config.closed_loop
-    fov: FovConfig = config.fov
-    tracks = scenario.tracks
-    matcher = _RouteMatcher(sim, math.radians(60.0))
-    tolerance_rad = math.radians(closed.heading_tolerance_deg)
-    sim.add_vehicle_type(vehicle_type("logged", sigma=closed.sigma, speed_dev=closed.speed_dev))
-    sim.add_vehicle_type(vehicle_type("ego", sigma=0.0, speed_dev=0.0))
-    vehicles: dict[str, _Vehicle] = {}
+class SumoWorld(World):
+    """The closed loop's world: the ego is a SUMO vehicle driven at its plan's speed, traffic reacts, hidden
+    agents enter where the ego cannot see them (module docstring, steps 3-7).
 
-    # 1. Background traffic.
-    last_step = min(first + num_steps, scenario.num_steps)
-    if closed.traffic == "log":
-        for a in range(tracks.num_agents):
-            if a == ego.ego_index or tracks.object_type[a] != int(ObjectType.VEHICLE):
+    Building it sets up traffic, the ego and the hidden agents in the running simulation ``sim`` and steps
+    it once; ``task`` is the ego's task; after the loop, ``finish`` builds the log and the row's columns.
+    """
+
+    dt_s = DT_S
+
+    def __init__(self, sim: SumoSimulation, scenario: Scenario, config: RunConfig, ego: EgoSetup,
+                 choice: HiddenChoice, first: int, num_steps: int, warmup_steps: int, rng: np.random.Generator,
+                 vehicle_type: Any, sumo_error: type[Exception]) -> None:
+        closed: ClosedLoopConfig = config.closed_loop
+        self.sim, self.scenario, self.config, self.closed = sim, scenario, config, closed
+        self.ego, self.choice = ego, choice
+        self.first, self.num_steps, self.sumo_error = first, num_steps, sumo_error
+        tracks = scenario.tracks
+        self.matcher = _RouteMatcher(sim, math.radians(60.0))
+        self.tolerance_rad = math.radians(closed.heading_tolerance_deg)
+        sim.add_vehicle_type(vehicle_type("logged", sigma=closed.sigma, speed_dev=closed.speed_dev))
+        sim.add_vehicle_type(vehicle_type("ego", sigma=0.0, speed_dev=0.0))
+        self.vehicles: dict[str, _Vehicle] = {}
+        vehicles = self.vehicles
+
+        # 1. Background traffic.
+        self.last_step = min(first + num_steps, scenario.num_steps)
+        if closed.traffic == "log":
+            for a in range(tracks.num_agents):
+                if a == ego.ego_index or tracks.object_type[a] != int(ObjectType.VEHICLE):
+                    continue
+                valid = np.flatnonzero(tracks.valid[a, first:self.last_step])
+                if not valid.size:
+                    continue
+                vid = f"v{int(tracks.ids[a])}"
+                vehicles[vid] = _Vehicle(vid, int(tracks.ids[a]), "log",
+                                         float(max(tracks.length_m[a, first + valid[0]], 1.0)),
+                                         float(max(tracks.width_m[a, first + valid[0]], 0.5)),
+                                         insert_step=int(valid[0]), hidden=a in ego.hidden_indices)
+        else:
+            from sim.demand import schedule_departures, vehicle_types
+
+            routes = sim.enumerate_routes()
+            types = vehicle_types(closed.demand, rng)
+            for spec in types:
+                sim.add_vehicle_type(spec)
+            lane_counts = {r.edges[0]: sim.edge_lane_count(r.edges[0]) for r in routes}
+            departures, _ = schedule_departures(routes, lane_counts, closed.demand, (warmup_steps + num_steps) * DT_S,
+                                                rng)
+            for k, route in enumerate(routes):
+                sim.add_route(f"r{k}", route.edges)
+            for k, (depart_s, route, vtype) in enumerate(departures):
+                sim.schedule_vehicle(f"d{k}", f"r{route}", depart_s, types[vtype].type_id)
+                vehicles[f"d{k}"] = _Vehicle(f"d{k}", DEMAND_ID_BASE + k, "demand", types[vtype].length_m,
+                                             types[vtype].width_m, status="inserted")
+            for _ in range(warmup_steps):
+                sim.step()
+        for agent in choice.agents:
+            vid = f"h{agent.agent_id - HIDDEN_ID_BASE}"
+            vehicles[vid] = _Vehicle(vid, agent.agent_id, "hidden", agent.length_m, agent.width_m,
+                                     insert_step=agent.first_step, trajectory=agent, hidden=True)
+
+        # 2. The ego at its logged start state, on the route of its reference path.
+        ego_xy0, ego_yaw0 = ego.path.pose_at(0.0)
+        ego_size = tracks.box_size_m(first)[ego.ego_index]
+        self.ego_length_m, self.ego_width_m = float(ego_size[0]), float(ego_size[1])
+        self.ego_route = self.matcher.route(*_ego_route_trajectory(scenario, ego, first), float(ego_size[0]))
+        if not self.ego_route:
+            raise ValueError(f"scenario {scenario.scenario_id!r}: no SUMO route under the ego's path")
+        if closed.traffic == "demand":  # clear the ego's start from demand vehicles
+            states = sim.vehicle_states()
+            near = np.linalg.norm(states["xy_m"] - ego_xy0, axis=1) < float(ego_size[0]) + 6.0
+            for vid in states["ids"][near]:
+                sim.remove_vehicle(str(vid))
+                vehicles[str(vid)].status, vehicles[str(vid)].reason = "removed", "at the ego's start"
+        sim.place_vehicle(EGO_ID, self.ego_route, ego_xy0, float(ego_yaw0),
+                          float(tracks.speed_mps[ego.ego_index, first]), float(ego_size[0]), float(ego_size[1]),
+                          "ego", external_control=True)
+        for vehicle in vehicles.values():
+            if vehicle.kind == "log" and vehicle.insert_step == 0:
+                self._insert_logged(vehicle, 0)
+        sim.subscribe_vehicles()
+        sim.step()
+
+        # 3. The loop's task and the record of everything but the ego's side (sim.episode records that).
+        self.task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
+                            goal_s_m=ego.path.length_m - config.open_loop.path_extension_m, road_map=scenario.road_map)
+        self.order = list(vehicles)  # agent rows of the log
+        self.row_of = {vid: r for r, vid in enumerate(self.order)}
+        a = len(self.order)
+        self.xy = np.zeros((a, num_steps, 2))
+        self.yaw = np.zeros((a, num_steps))
+        self.vel = np.zeros((a, num_steps, 2))
+        self.valid = np.zeros((a, num_steps), bool)
+        self.visible = np.zeros((a, num_steps), bool)
+        self.ego_vel = np.zeros((num_steps, 2))
+        self.fov_distance = np.zeros((num_steps, config.fov.num_rays))
+        self.sumo_collisions: list[dict[str, Any]] = []
+        self.teleports: list[str] = []
+        self.step_wall_s: list[float] = []
+        self.odometer0 = sim.odometer_m(EGO_ID) if sim.has_vehicle(EGO_ID) else 0.0
+        self.read = _states(sim)
+        self.fresh = not self._check_placements(0, *self.read)  # the read still holds: SUMO has not changed since
+        self._tick = 0.0
+        self._index: dict[str, int] = {}
+        self._rows = np.zeros(0, np.int64)
+        self._boxes = np.zeros((0, 5))
+
+    # -- the loop's calls ------------------------------------------------------------------------
+
+    def observe(self, i: int) -> Observation | None:
+        """Every vehicle's box from SUMO (front bumper -> centre in sim.sumo): the read after the last step,
+        unless a placement check moved or removed a vehicle since."""
+        self._tick = time.perf_counter()
+        vehicles, row_of = self.vehicles, self.row_of
+        states, index = self.read if self.fresh else _states(self.sim)
+        if EGO_ID not in index:
+            if i == 0:
+                raise ValueError(f"scenario {self.scenario.scenario_id!r}: SUMO did not insert the ego")
+            return None
+        e = index[EGO_ID]
+        self.ego_vel[i] = states["vel_mps"][e]
+        others = [vid for vid in states["ids"] if vid in row_of]
+        rows = np.array([row_of[v] for v in others], np.int64)
+        cols = np.array([index[v] for v in others], np.int64)
+        self.xy[rows, i], self.yaw[rows, i] = states["xy_m"][cols], states["yaw_rad"][cols]
+        self.vel[rows, i] = states["vel_mps"][cols]
+        self.valid[rows, i] = True
+        boxes = np.column_stack([states["xy_m"][cols], states["yaw_rad"][cols], states["length_m"][cols],
+                                 states["width_m"][cols]]).reshape(-1, 5)
+        moving = states["vel_mps"][cols].reshape(-1, 2)
+        statics = [vid for vid in self.order if vehicles[vid].status == "static"]
+        if statics:  # parked cars SUMO could not take, at their logged poses (ClosedLoopConfig.static_unplaced)
+            static_rows = np.array([row_of[v] for v in statics], np.int64)
+            self.xy[static_rows, i] = [vehicles[v].target[0] for v in statics]  # type: ignore[index]
+            self.yaw[static_rows, i] = [vehicles[v].target[1] for v in statics]  # type: ignore[index]
+            self.valid[static_rows, i] = True
+            static_boxes = np.column_stack([self.xy[static_rows, i], self.yaw[static_rows, i],
+                                            [[vehicles[v].length_m, vehicles[v].width_m] for v in statics]])
+            others, rows = others + statics, np.concatenate([rows, static_rows])
+            boxes = np.concatenate([boxes, static_boxes])
+            moving = np.concatenate([moving, np.zeros((len(statics), 2))])
+        self._index, self._rows, self._boxes = index, rows, boxes
+        world = WorldState(step=i, t_s=i * DT_S, agent_ids=np.array([vehicles[v].agent_id for v in others], np.int64),
+                           boxes=boxes, vel_mps=moving, valid=np.ones(len(others), bool))
+        state = EgoState(xy_m=states["xy_m"][e], yaw_rad=float(states["yaw_rad"][e]),
+                         s_m=float(self.sim.odometer_m(EGO_ID) - self.odometer0),
+                         speed_mps=float(states["speed_mps"][e]), length_m=self.ego_length_m, width_m=self.ego_width_m)
+        return Observation(world, state)
+
+    def saw(self, i: int, observation: Observation, seen: Visibility) -> None:
+        self.visible[self._rows, i] = seen.visible
+        self.fov_distance[i] = seen.ray_distance_m
+
+    def end_reason(self, i: int, observation: Observation) -> str | None:
+        """A collision (SUMO's report, or the boxes overlap), or the goal."""
+        ego, boxes = observation.ego, self._boxes
+        # Only boxes whose circumscribed circles meet the ego's can overlap it (1 um slack for rounding).
+        offset = boxes[:, :2] - ego.xy_m
+        close = np.flatnonzero(np.hypot(offset[:, 0], offset[:, 1]) <= 0.5 * (
+            math.hypot(self.ego_length_m, self.ego_width_m) + np.hypot(boxes[:, 3], boxes[:, 4])) + 1e-6)
+        overlap = bool(close.size) and bool(np.any(boxes_overlap(
+            offset[close], np.full(close.size, ego.yaw_rad), boxes[close, 2],
+            np.broadcast_to([self.ego_length_m, self.ego_width_m], (close.size, 2)), boxes[close, 3:5])))
+        ego_hit = any(EGO_ID in (c["collider"], c["victim"]) for c in self.sumo_collisions if c["step"] == i)
+        if self.closed.end_on_collision and (overlap or ego_hit):
+            return END_COLLISION
+        if ego.s_m >= self.task.goal_s_m:
+            return END_GOAL
+        return None
+
+    def act(self, i: int, plan: SpeedPlan, observation: Observation) -> None:
+        """The ego's speed for the next step; hidden agents and logged arrivals enter unseen."""
+        self.sim.set_speed(EGO_ID, float(max(plan.v_mps[0], 0.0)))
+        ego_pose = (observation.ego.xy_m, float(observation.ego.yaw_rad))
+        for vehicle in self.vehicles.values():
+            if vehicle.status != "pending" or vehicle.insert_step > i + 1:
                 continue
-            valid = np.flatnonzero(tracks.valid[a, first:last_step])
-            if not valid.size:
-                continue
-            vid = f"v{int(tracks.ids[a])}"
-            vehicles[vid] = _Vehicle(vid, int(tracks.ids[a]), "log",
-                                     float(max(tracks.length_m[a, first + valid[0]], 1.0)),
-                                     float(max(tracks.width_m[a, first + valid[0]], 0.5)), insert_step=int(valid[0]),
-                                     hidden=a in ego.hidden_indices)
-    else:
-        from sim.demand import schedule_departures, vehicle_types
+            if vehicle.kind == "log":
+                self._insert_logged(vehicle, i + 1)
+            elif vehicle.kind == "hidden":
+                self._insert_hidden(vehicle, i + 1, ego_pose, observation.world)
+        _follow_trajectories(self.sim, self.vehicles, self._index, i + 1, self.closed.hidden_motion)
 
-        routes = sim.enumerate_routes()
-        types = vehicle_types(closed.demand, rng)
-        for spec in types:
-            sim.add_vehicle_type(spec)
-        lane_counts = {r.edges[0]: sim.edge_lane_count(r.edges[0]) for r in routes}
-        departures, _ = schedule_departures(routes, lane_counts, closed.demand, (warmup_steps + num_steps) * DT_S, rng)
-        for k, route in enumerate(routes):
-            sim.add_route(f"r{k}", route.edges)
-        for k, (depart_s, route, vtype) in enumerate(departures):
-            sim.schedule_vehicle(f"d{k}", f"r{route}", depart_s, types[vtype].type_id)
-            vehicles[f"d{k}"] = _Vehicle(f"d{k}", DEMAND_ID_BASE + k, "demand", types[vtype].length_m,
-                                         types[vtype].width_m, status="inserted")
-        for _ in range(warmup_steps):
-            sim.step()
-    for agent in choice.agents:
-        vid = f"h{agent.agent_id - HIDDEN_ID_BASE}"
-        vehicles[vid] = _Vehicle(vid, agent.agent_id, "hidden", agent.length_m, agent.width_m,
-                                 insert_step=agent.first_step, trajectory=agent, hidden=True)
+    def advance(self, i: int) -> None:
+        """Step SUMO; record what it reports about the step; check what it placed."""
+        sim = self.sim
+        sim.step()
+        self.sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in sim.collisions()]
+        self.teleports += list(sim.teleported_ids())
+        self.read = _states(sim)
+        self.fresh = not self._check_placements(i + 1, *self.read)
+        self.step_wall_s.append(time.perf_counter() - self._tick)
 
-    # 2. The ego at its logged start state, on the route of its reference path.
-    ego_xy0, ego_yaw0 = ego.path.pose_at(0.0)
-    ego_size = tracks.box_size_m(first)[ego.ego_index]
-    ego_route = matcher.route(*_ego_route_trajectory(scenario, ego, first), float(ego_size[0]))
-    if not ego_route:
-        raise ValueError(f"scenario {scenario.scenario_id!r}: no SUMO route under the ego's path")
-    if closed.traffic == "demand":  # clear the ego's start from demand vehicles
-        states = sim.vehicle_states()
-        near = np.linalg.norm(states["xy_m"] - ego_xy0, axis=1) < float(ego_size[0]) + 6.0
-        for vid in states["ids"][near]:
-            sim.remove_vehicle(str(vid))
-            vehicles[str(vid)].status, vehicles[str(vid)].reason = "removed", "at the ego's start"
-    sim.place_vehicle(EGO_ID, ego_route, ego_xy0, float(ego_yaw0), float(tracks.speed_mps[ego.ego_index, first]),
-                      float(ego_size[0]), float(ego_size[1]), "ego", external_control=True)
+    # -- after the loop ---------------------------------------------------------------------------
 
-    def unplaced_status(vehicle: _Vehicle) -> str:
+    def finish(self, record: EpisodeRecord, method: str, seed: int) -> tuple[EpisodeLog, dict[str, Any]]:
+        """The episode's log and the row's closed-loop columns."""
+        scenario, vehicles, order, closed = self.scenario, self.vehicles, self.order, self.closed
+        t = max(record.steps, 2)
+        sl = slice(0, t)
+        ego_xy, ego_yaw = record.ego_xy_m[sl], record.ego_yaw_rad[sl]
+        hidden_rows = np.array([vehicles[v].hidden for v in order], bool)
+        sizes = np.array([[vehicles[v].length_m, vehicles[v].width_m] for v in order]).reshape(-1, 2)
+        ids = np.array([vehicles[v].agent_id for v in order], np.int64)
+        xy, yaw, vel, valid = self.xy[:, sl], self.yaw[:, sl], self.vel[:, sl], self.valid[:, sl]
+        recorded = _recorded_scene(scenario, self.first, t, ego_xy, ego_yaw, self.ego_vel[sl],
+                                   np.array([self.ego_length_m, self.ego_width_m]),
+                                   ids, xy, yaw, vel, sizes[:, 0], sizes[:, 1], valid)
+        truth = ground_truth_risk(recorded, 0, None, self.config.open_loop.risk)
+        elapsed = DT_S * np.arange(t)
+        log = EpisodeLog(
+            scenario_id=scenario.scenario_id, method=method, protocol=PROTOCOL, seed=seed, t_s=elapsed,
+            ego_xy_m=ego_xy, ego_yaw_rad=ego_yaw, ego_vel_mps=self.ego_vel[sl], ego_s_m=record.ego_s_m[sl],
+            ego_length_m=self.ego_length_m, ego_width_m=self.ego_width_m, goal_s_m=self.task.goal_s_m, agent_ids=ids,
+            agent_xy_m=np.where(valid[..., None], xy, 0.0), agent_yaw_rad=yaw, agent_vel_mps=vel,
+            agent_length_m=sizes[:, 0], agent_width_m=sizes[:, 1], agent_valid=valid,
+            agent_visible=self.visible[:, sl], agent_hidden=hidden_rows, planner_ok=record.planner_ok[sl],
+            solve_time_s=record.solve_time_s[sl], risk_at_ego=truth.risk_at(ego_xy, elapsed),
+            risk_static_at_ego=truth.static_at(ego_xy))
+        first_visible = first_visible_s(log)
+        collisions, step_wall_s = self.sumo_collisions, self.step_wall_s
+        ego_collisions = [c for c in collisions if EGO_ID in (c["collider"], c["victim"])]
+        placements = [{"id": v.agent_id, "kind": v.kind, "status": v.status, "reason": v.reason,
+                       "insert_step": v.insert_step} for v in vehicles.values()
+                      if v.status not in ("pending", "inserted")]
+        extras = {
+            "end_reason": record.end_reason, "sumo_seed": sumo_seed(scenario.scenario_id, seed),
+            "traffic": closed.traffic, "risk_field": self.config.open_loop.risk.field_kind,
+            "hidden_generator": self.choice.generator,
+            "hidden_agents_inserted": int(sum(v.hidden and v.status in INSERTED for v in vehicles.values())),
+            "hidden_agents_json": json.dumps([{"id": v.agent_id, "kind": v.kind, "status": v.status,
+                                               "insert_t_s": round(v.insert_step * DT_S, 3), "reason": v.reason}
+                                              for v in vehicles.values() if v.hidden]),
+            "hidden_first_visible_json": json.dumps(first_visible, sort_keys=True),
+            "sumo_collisions": len(ego_collisions), "sumo_collisions_all": len(collisions),
+            "sumo_collisions_json": json.dumps(ego_collisions), "teleports": len(self.teleports),
+            "vehicles_rejected": int(sum(v.status == "rejected" for v in vehicles.values())),
+            "vehicles_static": int(sum(v.status == "static" for v in vehicles.values())),
+            "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
+            "placements_json": json.dumps(placements), "ego_route": " ".join(self.ego_route),
+            "_fov_distance_m": self.fov_distance[sl], "_truth": truth, "_step_wall_s": np.array(step_wall_s),
+            "step_median_ms": float(np.median(step_wall_s) * 1e3) if step_wall_s else float("nan"),
+            "_sizes": {EGO_ID: (self.ego_length_m, self.ego_width_m),
+                       **{v.sumo_id: (v.length_m, v.width_m) for v in vehicles.values()}},
+        }
+        return log, extras
+
+    # -- insertions ------------------------------------------------------------------------------
+
+    def _unplaced_status(self, vehicle: _Vehicle) -> str:
         """What a vehicle SUMO cannot take becomes: a parked logged car stays as a static box (it still
         hides what is behind it, ``ClosedLoopConfig.static_unplaced``), anything else is rejected."""
-        return "static" if closed.static_unplaced and vehicle.kind == "log" and vehicle.stationary else "rejected"
+        return "static" if self.closed.static_unplaced and vehicle.kind == "log" and vehicle.stationary else "rejected"
 
-    def insert_logged(vehicle: _Vehicle, window_step: int) -> None:
+    def _insert_logged(self, vehicle: _Vehicle, window_step: int) -> None:
+        tracks, first, closed = self.scenario.tracks, self.first, self.closed
         a = int(np.flatnonzero(tracks.ids == vehicle.agent_id)[0])
-        steps = np.arange(first + window_step, last_step)
+        steps = np.arange(first + window_step, self.last_step)
         steps = steps[tracks.valid[a, steps]]
         step = first + window_step
         vehicle.target = (tracks.xy_m[a, step].copy(), float(tracks.yaw_rad[a, step]))
         moved_m = float(np.linalg.norm(tracks.xy_m[a, steps[-1]] - tracks.xy_m[a, steps[0]]))
         vehicle.stationary = moved_m < STATIONARY_M
-        unplaced = unplaced_status(vehicle)
-        route = matcher.route(tracks.xy_m[a, steps], tracks.yaw_rad[a, steps], vehicle.length_m)
+        unplaced = self._unplaced_status(vehicle)
+        route = self.matcher.route(tracks.xy_m[a, steps], tracks.yaw_rad[a, steps], vehicle.length_m)
         if not route:
             vehicle.status, vehicle.reason = unplaced, "no lane under its logged trajectory along its heading"
             return
         held = closed.hold_stationary and vehicle.stationary and len(steps) > 1
         try:
-            sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
-                              0.0 if held else float(tracks.speed_mps[a, step]), vehicle.length_m, vehicle.width_m,
-                              "logged", external_control=held,
-                              desired_speed_mps=(float(np.percentile(tracks.speed_mps[a, steps], 95))
-                                                 if closed.logged_speed == "log" and not held else None))
+            self.sim.place_vehicle(vehicle.sumo_id, route, tracks.xy_m[a, step], float(tracks.yaw_rad[a, step]),
+                                   0.0 if held else float(tracks.speed_mps[a, step]), vehicle.length_m,
+                                   vehicle.width_m, "logged", external_control=held,
+                                   desired_speed_mps=(float(np.percentile(tracks.speed_mps[a, steps], 95))
+                                                      if closed.logged_speed == "log" and not held else None))
             vehicle.status = "placed"
-        except sumo_error as error:
+        except self.sumo_error as error:
             vehicle.status, vehicle.reason = unplaced, str(error)
 
-    def insert_hidden(vehicle: _Vehicle, window_step: int, ego_pose: tuple[np.ndarray, float],
-                      world: WorldState) -> None:
+    def _insert_hidden(self, vehicle: _Vehicle, window_step: int, ego_pose: tuple[np.ndarray, float],
+                       world: WorldState) -> None:
         """Place a hidden agent at the first step from ``window_step`` on where the ego cannot see it."""
         agent = vehicle.trajectory
         if agent is None:
@@ -515,19 +637,20 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             box = np.array([[*agent.xy_m[k], agent.yaw_rad[k], agent.length_m, agent.width_m]])
             boxes = np.concatenate([world.boxes, box])
             seen = visibility_from_pose(ego_pose[0], ego_pose[1], boxes, np.concatenate([world.valid, [True]]),
-                                        scenario.road_map.occluders, fov)
+                                        self.scenario.road_map.occluders, self.config.fov)
             if seen.visible[-1]:
                 continue
-            route = matcher.route(agent.xy_m[k:][agent.valid[k:]], agent.yaw_rad[k:][agent.valid[k:]], agent.length_m)
+            route = self.matcher.route(agent.xy_m[k:][agent.valid[k:]], agent.yaw_rad[k:][agent.valid[k:]],
+                                       agent.length_m)
             if not route:
                 vehicle.status, vehicle.reason = "rejected", "no lane under its trajectory along its heading"
                 return
             speed = float(np.linalg.norm(agent.vel_mps[k]))
             try:
-                sim.place_vehicle(vehicle.sumo_id, route, agent.xy_m[k], float(agent.yaw_rad[k]), speed,
-                                  agent.length_m, agent.width_m, "logged",
-                                  external_control=closed.hidden_motion == "trajectory")
-            except sumo_error as error:
+                self.sim.place_vehicle(vehicle.sumo_id, route, agent.xy_m[k], float(agent.yaw_rad[k]), speed,
+                                       agent.length_m, agent.width_m, "logged",
+                                       external_control=self.closed.hidden_motion == "trajectory")
+            except self.sumo_error as error:
                 vehicle.status, vehicle.reason = "rejected", str(error)
                 return
             vehicle.status, vehicle.insert_step = "placed", k
@@ -535,16 +658,17 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
             return
         vehicle.status, vehicle.reason = "rejected", "visible from the ego at every step of its trajectory"
 
-    def check_placements(step: int, states: dict[str, np.ndarray], index: dict[str, int]) -> bool:
+    def _check_placements(self, step: int, states: dict[str, np.ndarray], index: dict[str, int]) -> bool:
         """Step 6: a vehicle placed this step is on its pose, else re-placed once, else removed.
 
         Returns whether it moved or removed a vehicle (the states read before are then out of date)."""
+        sim, closed = self.sim, self.closed
         touched = False
-        for vehicle in vehicles.values():
+        for vehicle in self.vehicles.values():
             if vehicle.insert_step != step or vehicle.status not in ("placed", "replaced") or vehicle.target is None:
                 continue
             error = _placement_error(sim, states, index, vehicle.sumo_id, *vehicle.target)
-            if error is not None and error[0] <= closed.placement_tolerance_m and error[1] <= tolerance_rad:
+            if error is not None and error[0] <= closed.placement_tolerance_m and error[1] <= self.tolerance_rad:
                 continue
             what = "not inserted" if error is None else f"{error[0]:.2f} m, {math.degrees(error[1]):.0f} deg off"
             touched = True
@@ -553,180 +677,10 @@ def _drive(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int,
                                  float(states["speed_mps"][index[vehicle.sumo_id]]))
                 vehicle.status, vehicle.reason, vehicle.insert_step = "replaced", f"first placement {what}", step + 1
                 continue
-            with contextlib.suppress(sumo_error):  # it may have left already
+            with contextlib.suppress(self.sumo_error):  # it may have left already
                 sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
-            vehicle.status, vehicle.reason = unplaced_status(vehicle), f"{vehicle.reason}; {what}".lstrip("; ")
+            vehicle.status, vehicle.reason = self._unplaced_status(vehicle), f"{vehicle.reason}; {what}".lstrip("; ")
         return touched
-
-    for vehicle in vehicles.values():
-        if vehicle.kind == "log" and vehicle.insert_step == 0:
-            insert_logged(vehicle, 0)
-    sim.subscribe_vehicles()
-    sim.step()
-    return _loop(sim, scenario, planner, seed, config, ego, choice, first, num_steps, vehicles, insert_logged,
-                 insert_hidden, check_placements, ego_route)
-
-
-def _loop(sim: SumoSimulation, scenario: Scenario, planner: Planner, seed: int, config: RunConfig, ego: EgoSetup,
-          choice: HiddenChoice, first: int, num_steps: int, vehicles: dict[str, _Vehicle], insert_logged: Any,
-          insert_hidden: Any, check_placements: Any, ego_route: tuple[str, ...]) -> tuple[EpisodeLog, dict[str, Any]]:
-    """The closed loop proper: observe -> estimate risk -> plan -> act -> step -> record."""
-    from results.metrics import ttc_oriented_boxes
-
-    closed: ClosedLoopConfig = config.closed_loop
-    tracks = scenario.tracks
-    ego_size = tracks.box_size_m(first)[ego.ego_index]
-    ego_length, ego_width = float(ego_size[0]), float(ego_size[1])
-    task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
-                   goal_s_m=ego.path.length_m - config.open_loop.path_extension_m, road_map=scenario.road_map)
-    planner.reset()
-    order = list(vehicles)  # agent rows of the log
-    row_of = {vid: r for r, vid in enumerate(order)}
-    a = len(order)
-    xy = np.zeros((a, num_steps, 2))
-    yaw = np.zeros((a, num_steps))
-    vel = np.zeros((a, num_steps, 2))
-    valid = np.zeros((a, num_steps), bool)
-    visible = np.zeros((a, num_steps), bool)
-    ego_xy = np.zeros((num_steps, 2))
-    ego_yaw = np.zeros(num_steps)
-    ego_vel = np.zeros((num_steps, 2))
-    ego_s = np.zeros(num_steps)
-    planner_ok = np.ones(num_steps, bool)
-    solve_time_s = np.full(num_steps, np.nan)
-    fov_distance = np.zeros((num_steps, config.fov.num_rays))
-    sumo_collisions: list[dict[str, Any]] = []
-    teleports: list[str] = []
-    odometer0 = sim.odometer_m(EGO_ID) if sim.has_vehicle(EGO_ID) else 0.0
-    end, t = END_TIME, num_steps
-    read = _states(sim)
-    fresh = not check_placements(0, *read)  # the read still holds: SUMO has not changed since
-    step_wall_s: list[float] = []
-    for i in range(num_steps):
-        tick = time.perf_counter()
-        # observe: every vehicle's box from SUMO (front bumper -> centre in sim.sumo), what the ego sees
-        # (the read after the last step, unless a placement check moved or removed a vehicle since).
-        states, index = read if fresh else _states(sim)
-        if EGO_ID not in index:
-            if i == 0:
-                raise ValueError(f"scenario {scenario.scenario_id!r}: SUMO did not insert the ego")
-            end, t = END_ROUTE, i
-            break
-        e = index[EGO_ID]
-        ego_xy[i], ego_yaw[i], ego_vel[i] = states["xy_m"][e], states["yaw_rad"][e], states["vel_mps"][e]
-        ego_s[i] = sim.odometer_m(EGO_ID) - odometer0
-        others = [vid for vid in states["ids"] if vid in row_of]
-        rows = np.array([row_of[v] for v in others], np.int64)
-        cols = np.array([index[v] for v in others], np.int64)
-        xy[rows, i], yaw[rows, i], vel[rows, i] = states["xy_m"][cols], states["yaw_rad"][cols], states["vel_mps"][cols]
-        valid[rows, i] = True
-        boxes = np.column_stack([states["xy_m"][cols], states["yaw_rad"][cols], states["length_m"][cols],
-                                 states["width_m"][cols]]).reshape(-1, 5)
-        moving = states["vel_mps"][cols].reshape(-1, 2)
-        statics = [vid for vid in order if vehicles[vid].status == "static"]
-        if statics:  # parked cars SUMO could not take, at their logged poses (ClosedLoopConfig.static_unplaced)
-            static_rows = np.array([row_of[v] for v in statics], np.int64)
-            xy[static_rows, i] = [vehicles[v].target[0] for v in statics]  # type: ignore[index]
-            yaw[static_rows, i] = [vehicles[v].target[1] for v in statics]  # type: ignore[index]
-            valid[static_rows, i] = True
-            static_boxes = np.column_stack([xy[static_rows, i], yaw[static_rows, i],
-                                            [[vehicles[v].length_m, vehicles[v].width_m] for v in statics]])
-            others, rows = others + statics, np.concatenate([rows, static_rows])
-            boxes = np.concatenate([boxes, static_boxes])
-            moving = np.concatenate([moving, np.zeros((len(statics), 2))])
-        world = WorldState(step=i, t_s=i * DT_S, agent_ids=np.array([vehicles[v].agent_id for v in others], np.int64),
-                           boxes=boxes, vel_mps=moving, valid=np.ones(len(others), bool))
-        state = EgoState(xy_m=ego_xy[i], yaw_rad=float(ego_yaw[i]), s_m=float(ego_s[i]),
-                         speed_mps=float(states["speed_mps"][e]), length_m=ego_length, width_m=ego_width)
-        planner_input, seen = perceive(world, state, task, config.fov, planner.horizon_steps, DT_S,
-                                       sees_all=planner.sees_all_agents)
-        visible[rows, i] = seen.visible
-        fov_distance[i] = seen.ray_distance_m
-        # end conditions: a collision (SUMO's or box overlap), the goal, the time limit.
-        # Only boxes whose circumscribed circles meet the ego's can overlap it (1 um slack for rounding).
-        offset = boxes[:, :2] - ego_xy[i]
-        close = np.flatnonzero(np.hypot(offset[:, 0], offset[:, 1]) <= 0.5 * (
-            math.hypot(ego_length, ego_width) + np.hypot(boxes[:, 3], boxes[:, 4])) + 1e-6)
-        overlap = False
-        if close.size:
-            _, touching = ttc_oriented_boxes(offset[close], np.zeros((close.size, 2)), np.full(close.size, ego_yaw[i]),
-                                             boxes[close, 2], np.broadcast_to([ego_length, ego_width], (close.size, 2)),
-                                             boxes[close, 3:5])
-            overlap = bool(np.any(touching))
-        ego_hit = any(EGO_ID in (c["collider"], c["victim"]) for c in sumo_collisions if c["step"] == i)
-        if closed.end_on_collision and (overlap or ego_hit):
-            end, t = END_COLLISION, i + 1
-            break
-        if ego_s[i] >= task.goal_s_m:
-            end, t = END_GOAL, i + 1
-            break
-        if i == num_steps - 1:
-            break
-        # estimate risk, then plan.
-        plan = planner.plan(planner.estimate_risk(planner_input))
-        planner_ok[i], solve_time_s[i] = plan.ok, plan.solve_time_s
-        # act: the ego's speed for the next step; hidden agents and logged arrivals enter unseen.
-        sim.set_speed(EGO_ID, float(max(plan.v_mps[0], 0.0)))
-        for vehicle in vehicles.values():
-            if vehicle.status != "pending" or vehicle.insert_step > i + 1:
-                continue
-            if vehicle.kind == "log":
-                insert_logged(vehicle, i + 1)
-            elif vehicle.kind == "hidden":
-                insert_hidden(vehicle, i + 1, (ego_xy[i], float(ego_yaw[i])), world)
-        _follow_trajectories(sim, vehicles, index, i + 1, closed.hidden_motion)
-        # step.
-        sim.step()
-        # record what SUMO reports about the step.
-        sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in sim.collisions()]
-        teleports += list(sim.teleported_ids())
-        read = _states(sim)
-        fresh = not check_placements(i + 1, *read)
-        step_wall_s.append(time.perf_counter() - tick)
-
-    t = max(t, 2)
-    sl = slice(0, t)
-    hidden_rows = np.array([vehicles[v].hidden for v in order], bool)
-    sizes = np.array([[vehicles[v].length_m, vehicles[v].width_m] for v in order]).reshape(-1, 2)
-    ids = np.array([vehicles[v].agent_id for v in order], np.int64)
-    recorded = _recorded_scene(scenario, first, t, ego_xy[sl], ego_yaw[sl], ego_vel[sl],
-                               np.array([ego_length, ego_width]),
-                               ids, xy[:, sl], yaw[:, sl], vel[:, sl], sizes[:, 0], sizes[:, 1], valid[:, sl])
-    truth = ground_truth_risk(recorded, 0, None, config.open_loop.risk)
-    elapsed = DT_S * np.arange(t)
-    log = EpisodeLog(
-        scenario_id=scenario.scenario_id, method=planner.name, protocol=PROTOCOL, seed=seed, t_s=elapsed,
-        ego_xy_m=ego_xy[sl], ego_yaw_rad=ego_yaw[sl], ego_vel_mps=ego_vel[sl], ego_s_m=ego_s[sl],
-        ego_length_m=ego_length, ego_width_m=ego_width, goal_s_m=task.goal_s_m, agent_ids=ids,
-        agent_xy_m=np.where(valid[:, sl, None], xy[:, sl], 0.0), agent_yaw_rad=yaw[:, sl],
-        agent_vel_mps=vel[:, sl], agent_length_m=sizes[:, 0], agent_width_m=sizes[:, 1], agent_valid=valid[:, sl],
-        agent_visible=visible[:, sl], agent_hidden=hidden_rows, planner_ok=planner_ok[sl],
-        solve_time_s=solve_time_s[sl], risk_at_ego=truth.risk_at(ego_xy[sl], elapsed),
-        risk_static_at_ego=truth.static_at(ego_xy[sl]))
-    first_visible = first_visible_s(log)
-    ego_collisions = [c for c in sumo_collisions if EGO_ID in (c["collider"], c["victim"])]
-    placements = [{"id": v.agent_id, "kind": v.kind, "status": v.status, "reason": v.reason,
-                   "insert_step": v.insert_step} for v in vehicles.values() if v.status not in ("pending", "inserted")]
-    extras = {
-        "end_reason": end, "sumo_seed": sumo_seed(scenario.scenario_id, seed), "traffic": closed.traffic,
-        "risk_field": config.open_loop.risk.field_kind,
-        "hidden_generator": choice.generator,
-        "hidden_agents_inserted": int(sum(v.hidden and v.status in INSERTED for v in vehicles.values())),
-        "hidden_agents_json": json.dumps([{"id": v.agent_id, "kind": v.kind, "status": v.status,
-                                           "insert_t_s": round(v.insert_step * DT_S, 3), "reason": v.reason}
-                                          for v in vehicles.values() if v.hidden]),
-        "hidden_first_visible_json": json.dumps(first_visible, sort_keys=True),
-        "sumo_collisions": len(ego_collisions), "sumo_collisions_all": len(sumo_collisions),
-        "sumo_collisions_json": json.dumps(ego_collisions), "teleports": len(teleports),
-        "vehicles_rejected": int(sum(v.status == "rejected" for v in vehicles.values())),
-        "vehicles_static": int(sum(v.status == "static" for v in vehicles.values())),
-        "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
-        "placements_json": json.dumps(placements), "ego_route": " ".join(ego_route),
-        "_fov_distance_m": fov_distance[sl], "_truth": truth, "_step_wall_s": np.array(step_wall_s),
-        "step_median_ms": float(np.median(step_wall_s) * 1e3) if step_wall_s else float("nan"),
-        "_sizes": {EGO_ID: (ego_length, ego_width), **{v.sumo_id: (v.length_m, v.width_m) for v in vehicles.values()}},
-    }
-    return log, extras
 
 
 def _states(sim: SumoSimulation) -> tuple[dict[str, np.ndarray], dict[str, int]]:

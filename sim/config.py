@@ -1,14 +1,296 @@
-"""Config files (TOML) -> frozen config dataclasses, rejecting unknown keys (read only by the CLI)."""
+"""The run's configuration: the frozen config dataclasses of a run and its protocols, and TOML files ->
+those dataclasses, rejecting unknown keys.
+
+``RunConfig`` is everything that determines a run's numbers; it holds the protocols' own settings
+(``OpenLoopConfig``, ``ClosedLoopConfig``) and the hidden agents' (``HiddenAgentsConfig``). They live
+here, below the protocols and the runner, so that every layer can name them without importing upward.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
+
+from results.metrics import DEFAULT_TTC_CAP_S
+from results.store import config_hash
+from risk.labels import LabelConfig
+from scenarios.selection import SelectionConfig
+from scenarios.visibility import FovConfig
+from sim.demand import DemandConfig
+from sim.methods import PLANNERS
+from sim.optimizer import OptimizerConfig
+from sim.protocols import get_protocol
+
 T = TypeVar("T")
+
+
+# --------------------------------------------------------------------------------------------
+# Config dataclasses
+# --------------------------------------------------------------------------------------------
+
+
+NO_GENERATOR = "none"
+LOGGED_ONLY = (NO_GENERATOR, "log")
+"""Generator names that add no agent: the logged occluded agents are in the scene already."""
+
+
+@dataclass(frozen=True)
+class HiddenAgentsConfig:
+    """The generated hidden agents of every episode (shared by all protocols).
+
+    Attributes:
+        generator: a generator of ``scenarios.generators`` (``rule``, ``diffusion``, ...), or ``none``
+            / ``log`` (only the scene's logged hidden agents, which it holds already).
+        num_agents: agents drawn per episode (fewer when the blind zones give fewer).
+        speed_range_mps: [m/s] (v_min, v_max) of the sampled initial speeds
+            (``scenarios.hidden.HiddenAgentConfig``).
+    """
+
+    generator: str = NO_GENERATOR
+    num_agents: int = 1
+    speed_range_mps: tuple[float, float] = (2.0, 12.0)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.generator, str) or not self.generator:
+            raise ValueError(f"HiddenAgentsConfig.generator: expected a name, got {self.generator!r}")
+        if self.generator not in LOGGED_ONLY:
+            from scenarios.generators import known_generators
+
+            if self.generator not in known_generators():
+                raise ValueError(f"HiddenAgentsConfig.generator: unknown generator {self.generator!r}; known: "
+                                 f"{', '.join([*LOGGED_ONLY, *known_generators()])}")
+        if isinstance(self.num_agents, bool) or not isinstance(self.num_agents, int) or self.num_agents < 1:
+            raise ValueError(f"HiddenAgentsConfig.num_agents: expected an int >= 1, got {self.num_agents!r}")
+        low, high = self.speed_range_mps
+        if not 0 <= low <= high:
+            raise ValueError(f"HiddenAgentsConfig.speed_range_mps: expected 0 <= v_min <= v_max, got "
+                             f"{self.speed_range_mps!r}")
+
+    @property
+    def generates(self) -> bool:
+        return self.generator not in LOGGED_ONLY
+
+
+@dataclass(frozen=True)
+class OpenLoopConfig:
+    """Settings of the open-loop protocol.
+
+    Attributes:
+        plan_steps: re-planning steps from ``start_step`` (paper: the first 8 s at 10 Hz = 80).
+        start_step: step the ego starts from (its logged state there).
+        path_extension_m: [m] straight extension of the logged path, so a planner may drive on.
+        default_speed_limit_mps: [m/s] desired speed where the map gives no speed limit.
+        min_desired_speed_mps: [m/s] floor of the desired speed.
+        selection: the occluded-interaction test that picks the ego and the hidden agents of a scene
+            that does not store its ego (real WOMD scenes).
+        risk: how the ground-truth risk labels of the Risk Score are built (``risk.labels.LabelConfig``).
+    """
+
+    plan_steps: int = 80
+    start_step: int = 0
+    path_extension_m: float = 30.0
+    default_speed_limit_mps: float = 11.2  # [m/s] 25 mph, a US urban default
+    min_desired_speed_mps: float = 5.0
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    risk: LabelConfig = field(default_factory=LabelConfig)
+
+    def __post_init__(self) -> None:
+        if self.plan_steps < 1 or self.start_step < 0:
+            raise ValueError("OpenLoopConfig: plan_steps must be >= 1 and start_step >= 0")
+
+
+TRAFFIC_SOURCES = ("log", "demand")
+LOGGED_SPEEDS = ("log", "limit")
+HIDDEN_MOTIONS = ("trajectory", "sumo")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Settings of the closed-loop protocol (the ego's set-up is the open loop's: ``OpenLoopConfig``).
+
+    Attributes:
+        max_steps: time limit in 0.1 s steps (80 = the open loop's 8 s, so pairs cover the same time).
+        traffic: ``log`` (logged vehicles at their logged states, then SUMO-driven) or ``demand``.
+        demand: SUMO demand when ``traffic="demand"``.
+        demand_warmup_s: [s] demand simulated before the ego enters.
+        hidden_motion: ``trajectory`` (generated agents follow their trajectory) or ``sumo``.
+        sigma: Krauss driver imperfection of logged vehicles (SUMO's seed drives it).
+        speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed).
+        placement_tolerance_m: [m] a placed vehicle's box centre may be this far off its pose.
+        heading_tolerance_deg: [deg] and its heading this far off.
+        logged_speed: what a SUMO-driven logged vehicle cruises at: ``log`` (its 95th-percentile logged
+            speed over the window, its cruise robust to a noisy sample, times its drawn speed factor,
+            so the log's timing holds: a car logged at 0.9 x the limit that SUMO drives at the limit
+            reaches a conflict 10 % early) or ``limit`` (SUMO's lane limit times that factor, as before).
+        hold_stationary: a logged vehicle that does not move over the window (parked, waiting) is
+            held still in SUMO instead of being driven away by its car-following model.
+        static_unplaced: such a vehicle that SUMO cannot take (no lane under it, e.g. in a parking
+            lot, or a placement SUMO refuses) stays in the world as a static box at its logged pose: it
+            still occludes the ego's view and counts for TTC and collisions; SUMO's vehicles do not see
+            it. False drops it from the episode, as before.
+        end_on_collision: stop the episode at the ego's first collision.
+        write_outputs: write FCD, the replay ``.sumocfg`` and ``episode.npz`` when given a directory.
+        accept_rejected_networks: run a scene whose network the converter built but rejected (fidelity
+            below its thresholds) instead of failing its episodes; such rows say ``network_accepted``
+            False and carry the fidelity summary (``network_fidelity_json``). Off by default (and then
+            left out of the config hash).
+    """
+
+    max_steps: int = 80
+    traffic: str = "log"
+    demand: DemandConfig = field(default_factory=DemandConfig)
+    demand_warmup_s: float = 20.0
+    hidden_motion: str = "trajectory"
+    sigma: float = 0.5
+    speed_dev: float = 0.1
+    placement_tolerance_m: float = 1.5
+    heading_tolerance_deg: float = 30.0
+    logged_speed: str = "log"
+    hold_stationary: bool = True
+    static_unplaced: bool = True
+    end_on_collision: bool = True
+    write_outputs: bool = True
+    accept_rejected_networks: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ValueError(f"ClosedLoopConfig.max_steps: expected an int >= 1, got {self.max_steps!r}")
+        if self.traffic not in TRAFFIC_SOURCES:
+            raise ValueError(f"ClosedLoopConfig.traffic: {self.traffic!r} is not one of {TRAFFIC_SOURCES}")
+        if self.hidden_motion not in HIDDEN_MOTIONS:
+            raise ValueError(f"ClosedLoopConfig.hidden_motion: {self.hidden_motion!r} is not one of {HIDDEN_MOTIONS}")
+        if not math.isfinite(self.demand_warmup_s) or self.demand_warmup_s < 0:
+            raise ValueError(f"ClosedLoopConfig.demand_warmup_s: must be >= 0, got {self.demand_warmup_s}")
+        if not 0 <= self.sigma <= 1 or not self.speed_dev >= 0:
+            raise ValueError(f"ClosedLoopConfig: sigma must be in [0, 1] and speed_dev >= 0, got "
+                             f"{self.sigma}, {self.speed_dev}")
+        if self.logged_speed not in LOGGED_SPEEDS:
+            raise ValueError(f"ClosedLoopConfig.logged_speed: {self.logged_speed!r} is not one of {LOGGED_SPEEDS}")
+        for name in ("placement_tolerance_m", "heading_tolerance_deg"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ClosedLoopConfig.{name}: must be > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that determines a run's numbers (hashed into the manifest and every row).
+
+    Attributes:
+        protocols: registered protocol names or aliases (``sim.protocols``); stored canonical.
+        methods: registered method names (``sim.methods``).
+        seeds: episode seeds. Several seeds are refused for a protocol where the seed drives nothing
+            (``sim.protocols.Protocol.seeded_by``): they would repeat identical work.
+        ttc_cap_s: [s] cap on TTC before averaging (stated in the tables).
+        fov: the ego's sensor model, the same for every protocol and method.
+        open_loop: the open-loop protocol's settings.
+        optimizer: the shared speed optimizer's settings.
+        hidden: the generated hidden agents of every episode (the same in every protocol).
+        closed_loop: the closed-loop protocol's settings.
+        method_configs: each method's own free parameters, as ``(name, config)`` pairs (a mapping of
+            name -> config or -> table of its fields is accepted); a method of ``methods`` with a
+            ``config_class`` that is not given runs on, and records, its defaults. Stored sorted by name.
+    """
+
+    protocols: tuple[str, ...] = ("open_loop",)
+    methods: tuple[str, ...] = ("noap",)
+    seeds: tuple[int, ...] = (0,)
+    ttc_cap_s: float = DEFAULT_TTC_CAP_S
+    fov: FovConfig = field(default_factory=FovConfig)
+    open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    hidden: HiddenAgentsConfig = field(default_factory=HiddenAgentsConfig)
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
+    method_configs: Any = ()
+
+    def __post_init__(self) -> None:
+        for name, kind in (("protocols", str), ("methods", str), ("seeds", int)):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or not value or not all(
+                    isinstance(v, kind) and not isinstance(v, bool) for v in value):
+                raise ValueError(f"RunConfig.{name}: expected a non-empty tuple of {kind.__name__}, got {value!r}")
+        object.__setattr__(self, "protocols", tuple(dict.fromkeys(get_protocol(p).name for p in self.protocols)))
+        object.__setattr__(self, "methods", tuple(m.lower() for m in self.methods))
+        unknown = [m for m in self.methods if m not in PLANNERS]
+        if unknown:
+            raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+        refused = [f"{m} under {p}" for m in self.methods for p in self.protocols
+                   if PLANNERS[m].protocols is not None and p not in PLANNERS[m].protocols]  # type: ignore[attr-defined]
+        if refused:
+            raise ValueError(f"RunConfig: method(s) cannot run there: {', '.join(refused)} (a method's "
+                             "Planner.protocols names where it runs)")
+        if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
+            raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
+        negative = [seed for seed in self.seeds if seed < 0]
+        if negative:
+            raise ValueError(f"RunConfig.seeds: seeds must be >= 0, got {negative}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"RunConfig.seeds: repeated seed(s) in {self.seeds}")
+        if len(self.seeds) > 1:
+            idle = [p for p in self.protocols if not get_protocol(p).seeded_by(self)]
+            if idle:
+                raise ValueError(
+                    f"RunConfig.seeds: {len(self.seeds)} seeds, but under protocol(s) {', '.join(idle)} the seed "
+                    "drives nothing with this config (log replay without generated hidden agents), so every seed "
+                    "would repeat the same episode; give one seed, or set hidden.generator (e.g. 'rule')")
+        object.__setattr__(self, "method_configs", _method_configs(self.method_configs, self.methods))
+
+    def method_config(self, method: str) -> Any:
+        """The config ``method`` runs with (None for a method without one)."""
+        return dict(self.method_configs).get(method.lower())
+
+    def to_dict(self) -> dict[str, Any]:
+        data = {f.name: dataclasses.asdict(getattr(self, f.name)) if dataclasses.is_dataclass(getattr(self, f.name))
+                else getattr(self, f.name) for f in dataclasses.fields(self)}
+        # Each method's free parameters; left out when no method has any, so such configs hash as before.
+        data.pop("method_configs")
+        if self.method_configs:
+            data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
+        if data["optimizer"].get("risk_cost") == "speed":  # the paper's C_risk: configs hash as before it existed
+            del data["optimizer"]["risk_cost"]
+        if not data["closed_loop"].get("accept_rejected_networks", True):  # off: hashes as before it existed
+            del data["closed_loop"]["accept_rejected_networks"]
+        return data
+
+    @property
+    def hash(self) -> str:
+        return config_hash(self.to_dict())
+
+
+def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
+    """``RunConfig.method_configs`` as sorted ``(name, config)`` pairs, defaults filled for ``methods``."""
+    pairs = value.items() if isinstance(value, dict) else value
+    if not isinstance(pairs, tuple | list) and not isinstance(value, dict):
+        raise ValueError(f"RunConfig.method_configs: expected a table or (name, config) pairs, got {value!r}")
+    configs: dict[str, Any] = {}
+    for pair in pairs:
+        if not isinstance(pair, tuple | list) or len(pair) != 2 or not isinstance(pair[0], str):
+            raise ValueError(f"RunConfig.method_configs: expected (name, config) pairs, got {pair!r}")
+        name = pair[0].lower()
+        if name not in PLANNERS:
+            raise ValueError(f"RunConfig.method_configs: unknown method {pair[0]!r}; "
+                             f"known: {', '.join(sorted(PLANNERS))}")
+        cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
+        if cls is None:
+            raise ValueError(f"RunConfig.method_configs: method {name!r} has no config")
+        config = from_dict(cls, pair[1], f"method_configs.{name}") if isinstance(pair[1], dict) else pair[1]
+        configs[name] = PLANNERS[name].checked_config(config)  # type: ignore[attr-defined]
+    for name in methods:
+        cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
+        if cls is not None and name not in configs:
+            configs[name] = cls()
+    return tuple(sorted(configs.items()))
+
+
+# --------------------------------------------------------------------------------------------
+# TOML files -> dataclasses
+# --------------------------------------------------------------------------------------------
 
 
 def from_dict(cls: type[T], data: dict[str, Any], where: str) -> T:

@@ -732,11 +732,6 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
         shutil.rmtree(work_dir, ignore_errors=True)
 
 
-def _worker_map_slots(config: CorpusConfig, map_index: int, cache_dir: str | None,
-                      map_builder: MapBuilder | None) -> list[SlotResult]:
-    return build_map_slots(config, map_index, tuple(range(config.scenes_per_map)), cache_dir, map_builder)
-
-
 # --------------------------------------------------------------------------------------------
 # The corpus: scheduling, ordered writing
 # --------------------------------------------------------------------------------------------

@@ -31,6 +31,8 @@ from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Seq
 from dataclasses import dataclass
 from typing import Any
 
+from scenarios.registry import Registry
+
 
 @dataclass(frozen=True)
 class TaskFailure:
@@ -224,8 +226,20 @@ class ProcessExecutor(Executor):
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-BACKENDS = ("local", "ray")
-"""Where workers run: ``local`` (this machine's processes) and ``ray`` (``sim.ray_engine``, Ray imported there)."""
+ExecutorFactory = Callable[..., "Executor"]  # (workers, preload, isolate, address, max_retries) -> Executor
+BACKENDS: Registry[ExecutorFactory] = Registry("executor backend", lazy={"ray": "sim.ray_engine"})
+"""Where workers run: ``local`` (this machine's processes) and ``ray`` (``sim.ray_engine`` registers it, and
+imports Ray, when first asked for)."""
+
+
+def _local_executor(workers: int, preload: Sequence[str], isolate: bool, address: str | None,
+                    max_retries: int) -> Executor:
+    if workers <= 1 and not isolate:
+        return InlineExecutor()
+    return ProcessExecutor(max(workers, 1), preload)
+
+
+BACKENDS.add("local", _local_executor)
 
 
 def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[str] = (),
@@ -237,15 +251,7 @@ def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[st
     ``backend`` names where the workers run: ``local`` (this machine), or ``ray`` (a Ray cluster at
     ``address``, a local one when None; ``max_retries`` reruns of a task whose worker died).
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown executor backend {backend!r}; known: {', '.join(BACKENDS)}")
-    if backend == "ray":
-        from sim.ray_engine import RayExecutor
-
-        return RayExecutor(workers, address=address, max_retries=max_retries)
-    if workers <= 1 and not isolate:
-        return InlineExecutor()
-    return ProcessExecutor(max(workers, 1), preload)
+    return BACKENDS.lookup(backend)(workers, preload, isolate, address, max_retries)
 
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Mapping[Hashable, Any] | Iterable[tuple[Hashable, Any]], *,

@@ -20,52 +20,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from scenarios.model import ObjectType, Scenario, Tracks
+from sim.config import HiddenAgentsConfig
 
 if TYPE_CHECKING:
-    from sim.open_loop import EgoSetup
+    from sim.episode import EgoSetup
 
-NO_GENERATOR = "none"
-LOGGED_ONLY = (NO_GENERATOR, "log")
-"""Generator names that add no agent: the logged occluded agents are in the scene already."""
 HIDDEN_ID_BASE = 2_000_000
 """Generated hidden agent k gets track id ``HIDDEN_ID_BASE + k`` (WOMD ids are far below)."""
-
-
-@dataclass(frozen=True)
-class HiddenAgentsConfig:
-    """The generated hidden agents of every episode (shared by all protocols).
-
-    Attributes:
-        generator: a generator of ``scenarios.generators`` (``rule``, ``diffusion``, ...), or ``none``
-            / ``log`` (only the scene's logged hidden agents, which it holds already).
-        num_agents: agents drawn per episode (fewer when the blind zones give fewer).
-        speed_range_mps: [m/s] (v_min, v_max) of the sampled initial speeds
-            (``scenarios.hidden.HiddenAgentConfig``).
-    """
-
-    generator: str = NO_GENERATOR
-    num_agents: int = 1
-    speed_range_mps: tuple[float, float] = (2.0, 12.0)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.generator, str) or not self.generator:
-            raise ValueError(f"HiddenAgentsConfig.generator: expected a name, got {self.generator!r}")
-        if self.generator not in LOGGED_ONLY:
-            from scenarios.generators import known_generators
-
-            if self.generator not in known_generators():
-                raise ValueError(f"HiddenAgentsConfig.generator: unknown generator {self.generator!r}; known: "
-                                 f"{', '.join([*LOGGED_ONLY, *known_generators()])}")
-        if isinstance(self.num_agents, bool) or not isinstance(self.num_agents, int) or self.num_agents < 1:
-            raise ValueError(f"HiddenAgentsConfig.num_agents: expected an int >= 1, got {self.num_agents!r}")
-        low, high = self.speed_range_mps
-        if not 0 <= low <= high:
-            raise ValueError(f"HiddenAgentsConfig.speed_range_mps: expected 0 <= v_min <= v_max, got "
-                             f"{self.speed_range_mps!r}")
-
-    @property
-    def generates(self) -> bool:
-        return self.generator not in LOGGED_ONLY
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,104 +11,66 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from results.episode import EpisodeLog
-from risk.labels import LabelConfig, ground_truth_risk
+from risk.labels import ground_truth_risk
 from scenarios.model import Scenario
-from scenarios.selection import SelectionConfig, choose_ego, occluded_interactions, stored_choice
-from scenarios.visibility import FovConfig, agent_boxes
+from scenarios.visibility import FovConfig, Visibility, agent_boxes
+from sim.config import OpenLoopConfig, RunConfig
+from sim.episode import EgoSetup, Observation, World, run_episode, setup_ego
 from sim.hidden_agents import choose_hidden_agents, first_visible_s, seed_drives, with_hidden_tracks
-from sim.methods.base import Planner
-from sim.path import ReferencePath
-from sim.perception import EgoState, EgoTask, WorldState, perceive
+from sim.methods.base import Planner, SpeedPlan
+from sim.perception import EgoState, EgoTask, WorldState
 from sim.protocols import register_protocol
-
-if TYPE_CHECKING:
-    from sim.runner import RunConfig
 
 PROTOCOL = "open_loop"
 
 
-@dataclass(frozen=True)
-class OpenLoopConfig:
-    """Settings of the open-loop protocol.
+class LogReplayWorld(World):
+    """The open loop's world: the ego moves along its logged path by its plan, everyone else replays the log.
 
-    Attributes:
-        plan_steps: re-planning steps from ``start_step`` (paper: the first 8 s at 10 Hz = 80).
-        start_step: step the ego starts from (its logged state there).
-        path_extension_m: [m] straight extension of the logged path, so a planner may drive on.
-        default_speed_limit_mps: [m/s] desired speed where the map gives no speed limit.
-        min_desired_speed_mps: [m/s] floor of the desired speed.
-        selection: the occluded-interaction test that picks the ego and the hidden agents of a scene
-            that does not store its ego (real WOMD scenes).
-        risk: how the ground-truth risk labels of the Risk Score are built (``risk.labels.LabelConfig``).
+    Args:
+        scenario: the scene (with any generated hidden agents as extra tracks).
+        ego: the episode's ego.
+        first, last: the scene steps of the episode's first and last step.
+        seed, fov: the episode's, for a diagnostic oracle of the logged scene (``risk.oracle``).
     """
 
-    plan_steps: int = 80
-    start_step: int = 0
-    path_extension_m: float = 30.0
-    default_speed_limit_mps: float = 11.2  # [m/s] 25 mph, a US urban default
-    min_desired_speed_mps: float = 5.0
-    selection: SelectionConfig = field(default_factory=SelectionConfig)
-    risk: LabelConfig = field(default_factory=LabelConfig)
+    def __init__(self, scenario: Scenario, ego: EgoSetup, first: int, last: int, seed: int, fov: FovConfig) -> None:
+        tracks = scenario.tracks
+        self.scenario, self.ego, self.first, self.seed, self.fov = scenario, ego, first, seed, fov
+        self.dt_s = scenario.dt_s
+        self.num_steps = last - first + 1
+        self.others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
+        ego_size = tracks.box_size_m(first)[ego.ego_index]
+        self.ego_length_m, self.ego_width_m = float(ego_size[0]), float(ego_size[1])
+        self.s_m, self.speed_mps = 0.0, float(tracks.speed_mps[ego.ego_index, first])
+        self.visible = np.zeros((len(self.others), self.num_steps), bool)
 
-    def __post_init__(self) -> None:
-        if self.plan_steps < 1 or self.start_step < 0:
-            raise ValueError("OpenLoopConfig: plan_steps must be >= 1 and start_step >= 0")
+    def prepare(self, planner: Planner) -> None:
+        if getattr(planner.risk_model, "privileged", False):  # a diagnostic oracle of this logged scene
+            planner.risk_model.bind_episode(self.scenario, self.ego.ego_index, self.seed, self.fov)
 
+    def observe(self, i: int) -> Observation:
+        """The ego's pose on its path; everyone else's logged box at this step."""
+        scenario, tracks, others, step = self.scenario, self.scenario.tracks, self.others, self.first + i
+        xy, yaw = self.ego.path.pose_at(self.s_m)
+        world = WorldState(step=step, t_s=float(scenario.timestamps_s[step]), agent_ids=tracks.ids[others],
+                           boxes=agent_boxes(scenario, step)[others], vel_mps=tracks.vel_mps[others, step],
+                           valid=tracks.valid[others, step])
+        state = EgoState(xy_m=xy, yaw_rad=float(yaw), s_m=self.s_m, speed_mps=self.speed_mps,
+                         length_m=self.ego_length_m, width_m=self.ego_width_m)
+        return Observation(world, state)
 
-@dataclass(frozen=True)
-class EgoSetup:
-    """The ego of an episode: which track, why, its path and its hidden counterparts."""
+    def saw(self, i: int, observation: Observation, seen: Visibility) -> None:
+        self.visible[:, i] = seen.visible
 
-    ego_index: int
-    reason: str
-    path: ReferencePath
-    hidden_indices: tuple[int, ...]
-    desired_speed_mps: float
-
-
-def _desired_speed_mps(scenario: Scenario, path: ReferencePath, config: OpenLoopConfig) -> float:
-    """Speed limit of the lanes the path runs along (median), else the default; never below the floor."""
-    limits = []
-    probe = path.xy_m[:: max(len(path.xy_m) // 20, 1)]
-    for lane in scenario.road_map.lanes:
-        if lane.speed_limit_mph <= 0:
-            continue
-        gap = np.min(np.linalg.norm(lane.xy_m[None, :, :] - probe[:, None, :], axis=-1), axis=1)
-        limits += [lane.speed_limit_mps] * int(np.count_nonzero(gap < 1.5))
-    limit = float(np.median(limits)) if limits else config.default_speed_limit_mps
-    return max(limit, config.min_desired_speed_mps)
-
-
-def setup_ego(scenario: Scenario, config: OpenLoopConfig, ego_index: int | None = None) -> EgoSetup:
-    """The episode's ego: ``ego_index`` if given, else the one the scene stores (the corpus chose it when
-    it recorded the scene), else the paper's selection (the SDC when it has an occluded interaction,
-    else the best vehicle)."""
-    tracks = scenario.tracks
-    if ego_index is None:
-        choice = stored_choice(scenario) or choose_ego(scenario, config.selection, require_occlusion=False)
-        if choice is None:
-            raise ValueError(f"scenario {scenario.scenario_id!r}: no vehicle moves far enough over the "
-                             "horizon to be the ego")
-        ego_index, reason, interactions = choice.ego_index, choice.reason, choice.interactions
-    else:
-        if not 0 <= ego_index < tracks.num_agents:
-            raise ValueError(f"scenario {scenario.scenario_id!r}: ego index {ego_index} outside the tracks")
-        interactions = tuple(occluded_interactions(scenario, ego_index, config.selection))
-        reason = "given"
-    valid = tracks.valid[ego_index]
-    if not valid[config.start_step]:
-        raise ValueError(f"scenario {scenario.scenario_id!r}: ego track {int(tracks.ids[ego_index])} is "
-                         f"not valid at the start step {config.start_step}")
-    path = ReferencePath.from_points(tracks.xy_m[ego_index, config.start_step:][valid[config.start_step:]],
-                                     extend_m=config.path_extension_m)
-    desired = _desired_speed_mps(scenario, path, config)
-    return EgoSetup(ego_index, reason, path, tuple(i.other_index for i in interactions), desired)
+    def act(self, i: int, plan: SpeedPlan, observation: Observation) -> None:
+        """Follow the plan's first step."""
+        self.s_m, self.speed_mps = float(plan.s_m[0]), float(max(plan.v_mps[0], 0.0))
 
 
 def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: OpenLoopConfig | None = None,
@@ -125,64 +87,32 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     ego = ego or setup_ego(scenario, config, ego_index)
     first = config.start_step
     last = min(first + config.plan_steps, scenario.num_steps - 1)
-    num_steps = last - first + 1
     dt_s = scenario.dt_s
     if abs(planner.optimizer.config.dt_s - dt_s) > 0.01 * dt_s:  # real logs jitter by ~50 us
         raise ValueError(f"scenario {scenario.scenario_id!r}: the planner steps {planner.optimizer.config.dt_s} s, "
                          f"the scene {dt_s:.3f} s; the open loop replans once per scene step")
-    others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
-    ego_size = tracks.box_size_m(first)[ego.ego_index]
     truth = ground_truth_risk(scenario, ego.ego_index, slice(first, last + 1), config.risk)
     task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
                    goal_s_m=ego.path.length_m, road_map=scenario.road_map)
-    planner.reset()
-    if getattr(planner.risk_model, "privileged", False):  # a diagnostic oracle of this logged scene (risk.oracle)
-        planner.risk_model.bind_episode(scenario, ego.ego_index, seed, fov)
+    world = LogReplayWorld(scenario, ego, first, last, seed, fov)
+    record = run_episode(world, planner, task, fov)
 
-    s_m, speed_mps = 0.0, float(tracks.speed_mps[ego.ego_index, first])
-    ego_xy = np.zeros((num_steps, 2))
-    ego_yaw = np.zeros(num_steps)
-    ego_s = np.zeros(num_steps)
-    ego_speed = np.zeros(num_steps)
-    visible = np.zeros((len(others), num_steps), bool)
-    planner_ok = np.ones(num_steps, bool)
-    solve_time_s = np.full(num_steps, np.nan)
-    for i in range(num_steps):
-        step = first + i
-        # observe: the ego's pose on its path, what it can see from there.
-        xy, yaw = ego.path.pose_at(s_m)
-        ego_xy[i], ego_yaw[i], ego_s[i], ego_speed[i] = xy, yaw, s_m, speed_mps
-        world = WorldState(step=step, t_s=float(scenario.timestamps_s[step]), agent_ids=tracks.ids[others],
-                           boxes=agent_boxes(scenario, step)[others], vel_mps=tracks.vel_mps[others, step],
-                           valid=tracks.valid[others, step])
-        state = EgoState(xy_m=xy, yaw_rad=float(yaw), s_m=s_m, speed_mps=speed_mps,
-                         length_m=float(ego_size[0]), width_m=float(ego_size[1]))
-        planner_input, seen = perceive(world, state, task, fov, planner.horizon_steps, dt_s,
-                                       sees_all=planner.sees_all_agents)
-        visible[:, i] = seen.visible
-        if i == num_steps - 1:
-            break
-        # estimate risk, then plan.
-        plan = planner.plan(planner.estimate_risk(planner_input))
-        planner_ok[i] = plan.ok
-        solve_time_s[i] = plan.solve_time_s
-        # act: follow the plan's first step.
-        s_m, speed_mps = float(plan.s_m[0]), float(max(plan.v_mps[0], 0.0))
-
-    heading = np.stack([np.cos(ego_yaw), np.sin(ego_yaw)], axis=1)
+    others, num_steps = world.others, world.num_steps
+    heading = np.stack([np.cos(record.ego_yaw_rad), np.sin(record.ego_yaw_rad)], axis=1)
     hidden = np.isin(others, np.asarray(ego.hidden_indices, np.int64))
     sizes = tracks.box_size_m(first)[others]
+    elapsed = dt_s * np.arange(num_steps)
     log = EpisodeLog(
         scenario_id=scenario.scenario_id, method=planner.name, protocol=PROTOCOL, seed=seed,
-        t_s=dt_s * np.arange(num_steps), ego_xy_m=ego_xy, ego_yaw_rad=ego_yaw,
-        ego_vel_mps=heading * ego_speed[:, None], ego_s_m=ego_s, ego_length_m=float(ego_size[0]),
-        ego_width_m=float(ego_size[1]), goal_s_m=ego.path.length_m - config.path_extension_m,
+        t_s=elapsed, ego_xy_m=record.ego_xy_m, ego_yaw_rad=record.ego_yaw_rad,
+        ego_vel_mps=heading * record.ego_speed_mps[:, None], ego_s_m=record.ego_s_m, ego_length_m=world.ego_length_m,
+        ego_width_m=world.ego_width_m, goal_s_m=ego.path.length_m - config.path_extension_m,
         agent_ids=tracks.ids[others], agent_xy_m=tracks.xy_m[others, first:last + 1],
         agent_yaw_rad=tracks.yaw_rad[others, first:last + 1], agent_vel_mps=tracks.vel_mps[others, first:last + 1],
         agent_length_m=np.maximum(sizes[:, 0], 0.1), agent_width_m=np.maximum(sizes[:, 1], 0.1),
-        agent_valid=tracks.valid[others, first:last + 1], agent_visible=visible, agent_hidden=hidden,
-        planner_ok=planner_ok, solve_time_s=solve_time_s,
-        risk_at_ego=truth.risk_at(ego_xy, dt_s * np.arange(num_steps)), risk_static_at_ego=truth.static_at(ego_xy))
+        agent_valid=tracks.valid[others, first:last + 1], agent_visible=world.visible, agent_hidden=hidden,
+        planner_ok=record.planner_ok, solve_time_s=record.solve_time_s,
+        risk_at_ego=truth.risk_at(record.ego_xy_m, elapsed), risk_static_at_ego=truth.static_at(record.ego_xy_m))
     return log, ego
 
 

@@ -13,10 +13,11 @@ repeat identical work. A protocol that ``writes_outputs`` receives a per-episode
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+from scenarios.registry import Registry
 
 BUILTIN_PROTOCOLS = ("sim.open_loop", "sim.closed_loop")
 
@@ -40,7 +41,7 @@ class Protocol:
         return tuple(self.seed_drives(config)) if self.seed_drives is not None else ()
 
 
-PROTOCOLS: dict[str, Protocol] = {}
+PROTOCOLS: Registry[Protocol] = Registry("protocol", modules=BUILTIN_PROTOCOLS)
 
 
 def register_protocol(name: str, aliases: tuple[str, ...] = (), description: str = "",
@@ -53,33 +54,18 @@ def register_protocol(name: str, aliases: tuple[str, ...] = (), description: str
     crash the process, such as libsumo: a crash then costs one failed row).
     """
 
-    def decorator(fn: ProtocolFn) -> ProtocolFn:
-        taken = {n for p in PROTOCOLS.values() for n in (p.name, *p.aliases)}
-        clash = sorted(taken & {name, *aliases})
-        if clash:
-            raise ValueError(f"protocol name(s) {clash} registered twice")
-        PROTOCOLS[name] = Protocol(name, tuple(aliases), fn, description or (fn.__doc__ or "").strip().split("\n")[0],
-                                   seed_drives, writes_outputs, isolated)
-        return fn
+    def entry(key: str, fn: ProtocolFn) -> Protocol:
+        return Protocol(key, tuple(aliases), fn, description or (fn.__doc__ or "").strip().split("\n")[0],
+                        seed_drives, writes_outputs, isolated)
 
-    return decorator
-
-
-def _load_builtins() -> None:
-    for module in BUILTIN_PROTOCOLS:
-        importlib.import_module(module)
+    return PROTOCOLS.decorator(name, entry, aliases)
 
 
 def known_protocols() -> list[str]:
     """Every accepted name: canonical names and aliases."""
-    _load_builtins()
-    return sorted(n for p in PROTOCOLS.values() for n in (p.name, *p.aliases))
+    return PROTOCOLS.known()
 
 
 def get_protocol(name: str) -> Protocol:
     """The protocol called ``name`` (or one of its aliases); unknown names raise ValueError listing the known."""
-    _load_builtins()
-    for protocol in PROTOCOLS.values():
-        if name == protocol.name or name in protocol.aliases:
-            return protocol
-    raise ValueError(f"unknown protocol {name!r}; known: {', '.join(known_protocols())}")
+    return PROTOCOLS.lookup(name)

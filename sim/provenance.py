@@ -39,7 +39,7 @@ def shipped_checkpoints() -> list[Path]:
 
 def builtin_evaluation_corpora(progress: bool = False) -> list[Path]:
     """Every built-in evaluation corpus (built on first use): no learned model may train on their scenes."""
-    from sim.runner import BUILTIN_CORPUS_NAMES, default_corpus
+    from sim.corpora import BUILTIN_CORPUS_NAMES, default_corpus
 
     return [default_corpus(progress=progress, name=name) for name in BUILTIN_CORPUS_NAMES]
 

@@ -20,7 +20,7 @@ from collections.abc import Callable, Hashable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from sim.executor import Executor, TaskFailure, TaskFeed, _as_feed, call_task
+from sim.executor import BACKENDS, Executor, TaskFailure, TaskFeed, _as_feed, call_task
 
 _PROJECT_ROOT = str(Path(__file__).resolve().parents[1])
 
@@ -118,3 +118,11 @@ class RayExecutor(Executor):
         if self.started_here:
             _ray().shutdown()
             self.started_here = False
+
+
+def _ray_executor(workers: int, preload: tuple[str, ...], isolate: bool, address: str | None,
+                  max_retries: int) -> RayExecutor:
+    return RayExecutor(workers, address=address, max_retries=max_retries)  # Ray isolates every task
+
+
+BACKENDS.add("ray", _ray_executor)

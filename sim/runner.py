@@ -9,143 +9,27 @@ interrupted run resumes without losing or duplicating a row.
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import time
 import traceback
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from results.hazard import hazard_step_columns
-from results.metrics import DEFAULT_TTC_CAP_S, MetricContext, compute_metrics, step_table
-from results.store import ResultStore, RunManifest, config_hash, episode_key
+from results.metrics import MetricContext, compute_metrics, step_table
+from results.store import ResultStore, RunManifest, episode_key
 from scenarios.identity import scenario_hash  # a row's scene: one canonical hash, re-exported here
 from scenarios.model import Scenario
-from scenarios.visibility import FovConfig
 from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
-from sim.closed_loop import ClosedLoopConfig
+from sim.config import RunConfig
+from sim.corpora import resolve_scene_paths
 from sim.executor import TaskFailure, run_tasks
-from sim.hidden_agents import HiddenAgentsConfig
 from sim.methods import PLANNERS, make_planner
-from sim.open_loop import OpenLoopConfig
-from sim.optimizer import OptimizerConfig
 from sim.protocols import get_protocol
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything that determines a run's numbers (hashed into the manifest and every row).
-
-    Attributes:
-        protocols: registered protocol names or aliases (``sim.protocols``); stored canonical.
-        methods: registered method names (``sim.methods``).
-        seeds: episode seeds. Several seeds are refused for a protocol where the seed drives nothing
-            (``sim.protocols.Protocol.seeded_by``): they would repeat identical work.
-        ttc_cap_s: [s] cap on TTC before averaging (stated in the tables).
-        fov: the ego's sensor model, the same for every protocol and method.
-        open_loop: the open-loop protocol's settings.
-        optimizer: the shared speed optimizer's settings.
-        hidden: the generated hidden agents of every episode (the same in every protocol).
-        closed_loop: the closed-loop protocol's settings.
-        method_configs: each method's own free parameters, as ``(name, config)`` pairs (a mapping of
-            name -> config or -> table of its fields is accepted); a method of ``methods`` with a
-            ``config_class`` that is not given runs on, and records, its defaults. Stored sorted by name.
-    """
-
-    protocols: tuple[str, ...] = ("open_loop",)
-    methods: tuple[str, ...] = ("noap",)
-    seeds: tuple[int, ...] = (0,)
-    ttc_cap_s: float = DEFAULT_TTC_CAP_S
-    fov: FovConfig = field(default_factory=FovConfig)
-    open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
-    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
-    hidden: HiddenAgentsConfig = field(default_factory=HiddenAgentsConfig)
-    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
-    method_configs: Any = ()
-
-    def __post_init__(self) -> None:
-        for name, kind in (("protocols", str), ("methods", str), ("seeds", int)):
-            value = getattr(self, name)
-            if not isinstance(value, tuple) or not value or not all(
-                    isinstance(v, kind) and not isinstance(v, bool) for v in value):
-                raise ValueError(f"RunConfig.{name}: expected a non-empty tuple of {kind.__name__}, got {value!r}")
-        object.__setattr__(self, "protocols", tuple(dict.fromkeys(get_protocol(p).name for p in self.protocols)))
-        object.__setattr__(self, "methods", tuple(m.lower() for m in self.methods))
-        unknown = [m for m in self.methods if m not in PLANNERS]
-        if unknown:
-            raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
-        refused = [f"{m} under {p}" for m in self.methods for p in self.protocols
-                   if PLANNERS[m].protocols is not None and p not in PLANNERS[m].protocols]  # type: ignore[attr-defined]
-        if refused:
-            raise ValueError(f"RunConfig: method(s) cannot run there: {', '.join(refused)} (a method's "
-                             "Planner.protocols names where it runs)")
-        if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
-            raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
-        negative = [seed for seed in self.seeds if seed < 0]
-        if negative:
-            raise ValueError(f"RunConfig.seeds: seeds must be >= 0, got {negative}")
-        if len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"RunConfig.seeds: repeated seed(s) in {self.seeds}")
-        if len(self.seeds) > 1:
-            idle = [p for p in self.protocols if not get_protocol(p).seeded_by(self)]
-            if idle:
-                raise ValueError(
-                    f"RunConfig.seeds: {len(self.seeds)} seeds, but under protocol(s) {', '.join(idle)} the seed "
-                    "drives nothing with this config (log replay without generated hidden agents), so every seed "
-                    "would repeat the same episode; give one seed, or set hidden.generator (e.g. 'rule')")
-        object.__setattr__(self, "method_configs", _method_configs(self.method_configs, self.methods))
-
-    def method_config(self, method: str) -> Any:
-        """The config ``method`` runs with (None for a method without one)."""
-        return dict(self.method_configs).get(method.lower())
-
-    def to_dict(self) -> dict[str, Any]:
-        data = {f.name: dataclasses.asdict(getattr(self, f.name)) if dataclasses.is_dataclass(getattr(self, f.name))
-                else getattr(self, f.name) for f in dataclasses.fields(self)}
-        # Each method's free parameters; left out when no method has any, so such configs hash as before.
-        data.pop("method_configs")
-        if self.method_configs:
-            data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
-        if data["optimizer"].get("risk_cost") == "speed":  # the paper's C_risk: configs hash as before it existed
-            del data["optimizer"]["risk_cost"]
-        if not data["closed_loop"].get("accept_rejected_networks", True):  # off: hashes as before it existed
-            del data["closed_loop"]["accept_rejected_networks"]
-        return data
-
-    @property
-    def hash(self) -> str:
-        return config_hash(self.to_dict())
-
-
-def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
-    """``RunConfig.method_configs`` as sorted ``(name, config)`` pairs, defaults filled for ``methods``."""
-    from sim.config import from_dict
-
-    pairs = value.items() if isinstance(value, dict) else value
-    if not isinstance(pairs, tuple | list) and not isinstance(value, dict):
-        raise ValueError(f"RunConfig.method_configs: expected a table or (name, config) pairs, got {value!r}")
-    configs: dict[str, Any] = {}
-    for pair in pairs:
-        if not isinstance(pair, tuple | list) or len(pair) != 2 or not isinstance(pair[0], str):
-            raise ValueError(f"RunConfig.method_configs: expected (name, config) pairs, got {pair!r}")
-        name = pair[0].lower()
-        if name not in PLANNERS:
-            raise ValueError(f"RunConfig.method_configs: unknown method {pair[0]!r}; "
-                             f"known: {', '.join(sorted(PLANNERS))}")
-        cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
-        if cls is None:
-            raise ValueError(f"RunConfig.method_configs: method {name!r} has no config")
-        config = from_dict(cls, pair[1], f"method_configs.{name}") if isinstance(pair[1], dict) else pair[1]
-        configs[name] = PLANNERS[name].checked_config(config)  # type: ignore[attr-defined]
-    for name in methods:
-        cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
-        if cls is not None and name not in configs:
-            configs[name] = cls()
-    return tuple(sorted(configs.items()))
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
@@ -188,60 +72,6 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
         row.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc())
     row["wall_time_s"] = time.perf_counter() - start
     return row, steps
-
-
-DEFAULT_CORPUS = "critical"
-"""The built-in corpus ``riskmap run`` uses by default (``--scenes builtin:critical``)."""
-LEGACY_CORPUS = "legacy"
-BUILTIN_CORPUS_NAMES = (DEFAULT_CORPUS, LEGACY_CORPUS)
-"""Every built-in evaluation corpus: no shipped model may have trained on their scenes (``sim.provenance``)."""
-DEFAULT_CORPUS_SCENES = 100  # the paper's 100 evaluation scenes
-BUILTIN_PREFIX = "builtin:"
-
-
-def builtin_corpus_config(name: str = DEFAULT_CORPUS):  # -> sim.corpus.CorpusConfig
-    """The config of a named built-in corpus.
-
-    - ``critical`` (default): 100 occlusion-critical scenes, one per map, 25 of each of
-      ``scenarios.synthetic.CRITICAL_FAMILIES`` (seed 0), each kept by ``scenarios.critical.select_scene``;
-    - ``legacy``: the 40-scene corpus of SUMO-recorded traffic on the four map families (seed 0, 5 scenes
-      per map, ego by ``scenarios.selection.choose_ego``) that every run used before issue 17.
-    """
-    from sim.corpus import CRITICAL, CorpusConfig
-
-    if name == DEFAULT_CORPUS:
-        return CorpusConfig(family=CRITICAL, n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=1)
-    if name == LEGACY_CORPUS:
-        return CorpusConfig(family="all", n=40, seed=0, scenes_per_map=5)
-    raise ValueError(f"unknown built-in corpus {name!r}; known: {DEFAULT_CORPUS}, {LEGACY_CORPUS}")
-
-
-def resolve_scene_paths(paths: list[str], progress: bool = True) -> list[str]:
-    """Scene paths with every ``builtin:NAME`` replaced by that built-in corpus's directory."""
-    return [str(default_corpus(progress, name=p[len(BUILTIN_PREFIX):])) if p.startswith(BUILTIN_PREFIX) else p
-            for p in paths]
-
-
-def default_corpus(progress: bool = True, cache_dir: str | Path | None = None, name: str = DEFAULT_CORPUS) -> Path:
-    """A built-in scene corpus by name (``builtin_corpus_config``), built on first use and cached.
-
-    It lives under ``$RISKMAP_CACHE_DIR/corpus/<config hash>-<builder code hash>`` (default
-    ``~/.cache/riskmap``): a corpus is reused only by the same config and the same scene-building code
-    (``sim.corpus.builder_fingerprint``). One whose manifest is present is complete (the builder writes
-    it last).
-    """
-    import os
-
-    from sim.corpus import build_corpus, builder_fingerprint
-
-    config = builtin_corpus_config(name)
-    root = Path(cache_dir or os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
-    out = root / "corpus" / f"{config_hash(config.to_dict())}-{builder_fingerprint()}"
-    if not (out / "manifest.json").is_file():
-        summary = build_corpus(config, out, progress=progress)
-        if summary.num_scenes == 0:
-            raise ValueError(f"the built-in corpus at {out} has no scene: {summary.rejection_counts}")
-    return out
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ from results.store import (
     library_versions,
     load_sweep,  # noqa: F401
 )
-from sim.runner import RunConfig
+from sim.config import RunConfig
 
 CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)
 DESIGNS = ("grid", "random", "lhs")
@@ -58,7 +58,7 @@ TIMING_COLUMNS = ("wall_time_s", "solve_time_median_ms", "traceback")
 
 def _named_corpus(name: str) -> Callable[[bool], Path]:
     def build(progress: bool) -> Path:
-        from sim.runner import default_corpus
+        from sim.corpora import default_corpus
 
         return default_corpus(progress=progress, name=name)
 
@@ -66,12 +66,12 @@ def _named_corpus(name: str) -> Callable[[bool], Path]:
 
 
 BUILTIN_CORPORA: dict[str, Callable[[bool], Path]] = {
-    "default": _named_corpus("critical"),  # what `riskmap run` uses (sim.runner.DEFAULT_CORPUS)
+    "default": _named_corpus("critical"),  # what `riskmap run` uses (sim.corpora.DEFAULT_CORPUS)
     "critical": _named_corpus("critical"),
     "legacy": _named_corpus("legacy"),
 }
 """Named corpora a spec can give as ``scenes.builtin``: name -> (progress) -> corpus directory
-(``sim.runner.builtin_corpus_config``)."""
+(``sim.corpora.builtin_corpus_config``)."""
 
 
 def builtin_corpus(name: str, progress: bool = True) -> Path:

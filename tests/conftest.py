@@ -28,7 +28,7 @@ def womd_scenario(womd_record_path):
 
 @pytest.fixture(scope="session")
 def builtin_corpus(tmp_path_factory) -> Path:
-    """The legacy built-in scene corpus (``sim.runner.default_corpus(name="legacy")``, 40 scenes), built
+    """The legacy built-in scene corpus (``sim.corpora.default_corpus(name="legacy")``, 40 scenes), built
     once per session; the golden numbers are on it. Tests never build the 100-scene default corpus.
 
     It is reused from ``$RISKMAP_CACHE_DIR`` when set (its key includes the builder code, so a cached
@@ -36,7 +36,7 @@ def builtin_corpus(tmp_path_factory) -> Path:
     """
     import os
 
-    from sim.runner import default_corpus
+    from sim.corpora import default_corpus
 
     root = os.environ.get("RISKMAP_CACHE_DIR") or tmp_path_factory.mktemp("riskmap-cache")
     return default_corpus(progress=False, cache_dir=root, name="legacy")

@@ -30,9 +30,10 @@ def main(argv: list[str] | None = None) -> int:
     from risk.learned import LearnedRiskModel
     from scenarios.synthetic import build_map
     from sim.closed_loop import DT_S, run_closed_loop
+    from sim.config import RunConfig
+    from sim.corpora import DEFAULT_CORPUS_SCENES
     from sim.corpus import CorpusConfig, build_scene
     from sim.methods import make_planner
-    from sim.runner import DEFAULT_CORPUS_SCENES, RunConfig
 
     parser = argparse.ArgumentParser(prog="riskmap bench closed-loop", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")

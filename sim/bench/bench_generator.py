@@ -27,7 +27,7 @@ def main(argv: list[str]) -> int:
     from scenarios.generated_scenes import generate_hidden
     from scenarios.generators import make_generator
     from scenarios.womd import iter_scenarios
-    from sim.runner import default_corpus
+    from sim.corpora import default_corpus
 
     torch.set_num_threads(args.threads)
     paths = args.scenes or [str(default_corpus(progress=False))]

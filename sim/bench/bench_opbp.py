@@ -22,10 +22,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from scenarios.womd import iter_scenes_with_refs
+    from sim.corpora import default_corpus
     from sim.methods import make_planner
     from sim.methods.opbp import OpbpPlanner
     from sim.open_loop import run_open_loop
-    from sim.runner import default_corpus
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -6,7 +6,8 @@ Builds a shard of >= 200 WOMD-format records (synthetic maps of every family plu
 - baseline: TFRecord framing with CRC-32C checks only (bytes -> records), the floor of any reader;
 - reader: framing + decoding into ``Scenario`` objects (``scenarios.womd.iter_scenarios``);
 - protobuf: framing + decoding into the same ``Scenario`` objects through the ``protobuf`` package
-  (upb) and ``scenarios/womd_scenario.proto`` (``scenarios.womd_pb``), when protobuf is installed.
+  (upb) and ``tests/scenarios/womd_scenario.proto`` (``tests.scenarios.womd_pb``), when protobuf is installed
+  and the bench runs from a checkout.
 
 Prints JSON with medians over repeats: MB/s, scenarios/s, the reader/baseline time ratio and the
 protobuf/reader time ratio (above 1: the project's reader is faster).
@@ -25,6 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
+
+def _protobuf_oracle():  # type: ignore[no-untyped-def]
+    """The test suite's protobuf decoder (``tests/scenarios/womd_pb.py``): it lives with the tests, so a
+    checkout's root goes on the path; ImportError outside a checkout or without protobuf."""
+    root = Path(__file__).resolve().parents[2]
+    if (root / "tests" / "scenarios" / "womd_pb.py").is_file() and str(root) not in sys.path:
+        sys.path.append(str(root))
+    from tests.scenarios.womd_pb import decode_scenario_pb, load_messages
+
+    return decode_scenario_pb, load_messages
 
 def _with_traffic(scenario, rng: np.random.Generator, num_agents: int = 64):  # type: ignore[no-untyped-def]
     from scenarios.model import Tracks
@@ -104,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         reader = _time(lambda: sum(1 for _ in iter_scenarios(paths)), args.repeats)
         protobuf = None
         try:
-            from scenarios.womd_pb import decode_scenario_pb, load_messages
+            decode_scenario_pb, load_messages = _protobuf_oracle()
 
             load_messages()  # build the classes once, outside the timing
             protobuf = _time(lambda: sum(1 for p in paths for r in tfrecord.iter_records(p)

@@ -34,11 +34,12 @@ def _queries(scene_paths: list[str] | None, num_scenes: int) -> tuple[list, list
     """Risk queries of the open loop's perception and the ray-casting time of each [ms]."""
     from scenarios.visibility import FovConfig, agent_boxes
     from scenarios.womd import read_scenarios
-    from sim import runner
-    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim import corpora
+    from sim.config import OpenLoopConfig
+    from sim.episode import setup_ego
     from sim.perception import EgoState, EgoTask, WorldState, perceive
 
-    paths = scene_paths or [str(runner.default_corpus(progress=False))]
+    paths = scene_paths or [str(corpora.default_corpus(progress=False))]
     queries, ray_ms = [], []
     horizon_t_s = 0.1 * np.arange(1, 41)
     for scenario in read_scenarios(paths)[:num_scenes]:

@@ -43,8 +43,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import results
     from sim import sweep
+    from sim.config import RunConfig
+    from sim.corpora import default_corpus
     from sim.methods import make_planner
-    from sim.runner import RunConfig, default_corpus, run_episode
+    from sim.runner import run_episode
 
     parser = argparse.ArgumentParser(prog="riskmap bench sweep", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")
@@ -124,13 +126,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _open(steps: int):
-    from sim.open_loop import OpenLoopConfig
+    from sim.config import OpenLoopConfig
 
     return OpenLoopConfig(plan_steps=steps)
 
 
 def _closed(steps: int):
-    from sim.closed_loop import ClosedLoopConfig
+    from sim.config import ClosedLoopConfig
 
     return ClosedLoopConfig(max_steps=steps, write_outputs=False)
 

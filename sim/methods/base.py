@@ -23,6 +23,7 @@ import numpy as np
 from risk.models import PathRisk, RiskModel, RiskQuery, make_risk_model
 from scenarios.geometry import box_corners, to_frame
 from scenarios.model import RoadMap
+from scenarios.registry import Registry
 from scenarios.visibility import FovConfig
 from sim.optimizer import OptimizerConfig, SpeedOptimizer, SpeedProblem, SpeedSolution
 from sim.path import ReferencePath
@@ -416,7 +417,7 @@ class Planner(ABC):
 
     def check_run_config(self, run_config: Any) -> None:
         """Raise ValueError (naming the file or field) when this method cannot run under ``run_config``
-        (``sim.runner.RunConfig``); ``riskmap run`` and every sweep point ask it before any episode runs.
+        (``sim.config.RunConfig``); ``riskmap run`` and every sweep point ask it before any episode runs.
         Default: its risk model's check (a learned model's sensor); a method that loads more overrides it."""
         self.risk_model.check_run_config(run_config)
 
@@ -464,35 +465,28 @@ class Planner(ABC):
         return SpeedProblem(**fields)
 
 
-PLANNERS: dict[str, Callable[..., Planner]] = {}
+PLANNERS: Registry[Callable[..., Planner]] = Registry("method", casefold=True)
+
+
+def _named(key: str, cls: type[Planner]) -> type[Planner]:
+    cls.name = key
+    return cls
 
 
 def register_planner(name: str) -> Callable[[type[Planner]], type[Planner]]:
     """Class decorator: make a planner available under ``name`` (refuses duplicates)."""
-
-    key = name.lower()
-
-    def decorator(cls: type[Planner]) -> type[Planner]:
-        if key in PLANNERS:
-            raise ValueError(f"planner {name!r} is registered twice")
-        cls.name = key
-        PLANNERS[key] = cls
-        return cls
-
-    return decorator
+    return PLANNERS.decorator(name, _named)
 
 
 def unregister_planner(name: str) -> None:
     """Remove ``name`` from the registry (for methods defined in tests or notebooks)."""
-    PLANNERS.pop(name.lower(), None)
+    PLANNERS.remove(name)
 
 
 def make_planner(name: str, optimizer_config: OptimizerConfig | None = None, config: Any = None) -> Planner:
     """A new planner of method ``name`` (with its own ``config``, default its defaults); unknown names raise
     KeyError listing the known ones."""
-    key = name.lower()
-    if key not in PLANNERS:
-        raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(PLANNERS))}")
+    planner = PLANNERS.lookup(name)
     if config is None:
-        return PLANNERS[key](optimizer_config)
-    return PLANNERS[key](optimizer_config, config=config)
+        return planner(optimizer_config)
+    return planner(optimizer_config, config=config)

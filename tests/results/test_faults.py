@@ -12,8 +12,8 @@ import pytest
 
 from results.store import ResultStore, RunLockedError, RunManifest
 from scenarios.womd import write_scenarios
-from sim.open_loop import OpenLoopConfig
-from sim.runner import RunConfig, run
+from sim.config import OpenLoopConfig, RunConfig
+from sim.runner import run
 from tests.sim.test_open_loop import _scene, _track
 
 ROOT = Path(__file__).resolve().parents[2]

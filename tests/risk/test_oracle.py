@@ -73,7 +73,7 @@ def test_oracle_methods_run_in_the_open_loop_and_are_refused_in_the_closed_loop(
 
 
 def test_run_config_refuses_an_oracle_under_the_closed_loop():
-    from sim.runner import RunConfig
+    from sim.config import RunConfig
 
     with pytest.raises(ValueError, match="oracle-augmented under closed_loop"):
         RunConfig(protocols=("open", "closed"), methods=("noap", "oracle-augmented"))

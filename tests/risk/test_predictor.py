@@ -216,7 +216,8 @@ def test_registry_refuses_a_checkpoint_trained_for_another_config(raw_data, tmp_
 def test_learned_model_refuses_a_sensor_it_was_not_trained_for(change):
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
-    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim.config import OpenLoopConfig
+    from sim.episode import setup_ego
     from sim.perception import EgoState, EgoTask, WorldState, perceive
 
     scene = crossroads_scenario()
@@ -258,7 +259,8 @@ def _risk_in_hidden_path(model_name: str, scene) -> float:
     """Mean predicted risk at the anchors within 6 m of where the hidden car crosses (x = 20 m), first 2 s."""
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
-    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim.config import OpenLoopConfig
+    from sim.episode import setup_ego
     from sim.perception import EgoState, EgoTask, WorldState, perceive
 
     model = make_risk_model(model_name)
@@ -287,8 +289,8 @@ def test_ours_predicts_more_risk_than_o_risk_in_the_hidden_agents_path():
 
 def short_run_config(steps: int = 6):
     """The default run config cut to ``steps`` planning steps in both protocols (no SUMO outputs written)."""
+    from sim.config import RunConfig
     from sim.protocols import known_protocols
-    from sim.runner import RunConfig
 
     known_protocols()
     base = RunConfig()

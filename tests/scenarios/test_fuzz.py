@@ -228,8 +228,7 @@ def _toml(table: dict, prefix: str = "") -> str:
 @settings(FAST, max_examples=80, suppress_health_check=list(HealthCheck))
 @given(tables)
 def test_config_loader_gives_a_config_or_a_value_error(tmp_path_factory, table) -> None:
-    from sim.config import load_config
-    from sim.runner import RunConfig
+    from sim.config import RunConfig, load_config
 
     path = tmp_path_factory.mktemp("toml") / "run.toml"
     path.write_text(_toml(table))

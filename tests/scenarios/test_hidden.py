@@ -97,7 +97,7 @@ def test_the_registry_refuses_unknown_and_duplicate_names() -> None:
         def generate(self, scenario, ego_index, initial_states, num_samples, rng):  # type: ignore[no-untyped-def]
             return ()
 
-    with pytest.raises(ValueError, match="registered already"):
+    with pytest.raises(ValueError, match="registered twice"):
         register_generator("rule", Other)
     assert set(GENERATORS) >= {"log", "rule"}
 

@@ -10,9 +10,9 @@ import pytest
 pytest.importorskip("google.protobuf", reason="protobuf is a dev dependency (pip install riskmap[dev])")
 
 from scenarios import tfrecord, womd
-from scenarios.womd_pb import decode_scenario_pb, load_messages
 from tests.conftest import SHARED_DIR
 from tests.scenarios.tiny import tiny_scenario
+from tests.scenarios.womd_pb import decode_scenario_pb, load_messages
 
 REAL_SHARDS = ("motion_data_one_scenario.tfrecord", "womd_two_more_scenarios.tfrecord")
 

@@ -124,7 +124,7 @@ def test_list_shows_the_registries(capsys) -> None:
 
 
 def test_benchmarks_come_from_the_installed_package(capsys) -> None:
-    from sim.cli import _bench_scripts
+    from sim.cli.main import _bench_scripts
 
     scripts = _bench_scripts()
     assert {"planner", "reader", "risk-field", "visibility", "corpus"} <= set(scripts)
@@ -160,11 +160,11 @@ def test_report_paired_cli_pairs_per_protocol_and_says_when_hidden_critical_is_e
 
 @pytest.mark.sumo
 def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_path, capsys, monkeypatch) -> None:
-    from sim import runner
+    from sim import corpora
 
     # the refusal checks every built-in corpus; here only the legacy one, so that the 100-scene critical
     # corpus is not built inside the default suite (tests/sim/test_provenance.py checks it, marked slow)
-    monkeypatch.setattr(runner, "BUILTIN_CORPUS_NAMES", (runner.LEGACY_CORPUS,))
+    monkeypatch.setattr(corpora, "BUILTIN_CORPUS_NAMES", (corpora.LEGACY_CORPUS,))
     for command in (["train", "generator", "--epochs", "1"], ["train", "opbp", "--epochs", "1"]):
         code = main([*command, "--scenes", str(builtin_corpus), "--out", str(tmp_path / "m.pt"), "--quiet"])
         assert code == 1, command
@@ -176,7 +176,7 @@ def test_every_report_subcommand_is_routed_as_itself_not_as_a_report_directory()
     import argparse
 
     from sim.cli import build_parser
-    from sim.sweep_cli import REPORT_SUBCOMMANDS, route_report_dir
+    from sim.cli.sweep import REPORT_SUBCOMMANDS, route_report_dir
 
     parser = build_parser()
     top = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))

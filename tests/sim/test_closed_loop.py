@@ -11,11 +11,10 @@ import pytest
 from results.metrics import compute_metrics
 from scenarios.model import Lane, RoadMap, Scenario, Tracks, TrafficSignals
 from scenarios.womd import write_scenarios
-from sim.closed_loop import ClosedLoopConfig, run_closed_loop
-from sim.hidden_agents import HiddenAgentsConfig
+from sim.closed_loop import run_closed_loop
+from sim.config import ClosedLoopConfig, HiddenAgentsConfig, OpenLoopConfig, RunConfig
 from sim.methods import make_planner
-from sim.open_loop import OpenLoopConfig
-from sim.runner import RunConfig, run, run_episode
+from sim.runner import run, run_episode
 
 pytestmark = pytest.mark.sumo
 
@@ -46,8 +45,8 @@ def junction_scene() -> Scenario:
 
     from networks.convert import convert_scenario
     from scenarios.synthetic import build_map
+    from sim.corpora import DEFAULT_CORPUS_SCENES
     from sim.corpus import CorpusConfig, build_scene
-    from sim.runner import DEFAULT_CORPUS_SCENES
 
     config = CorpusConfig(family="all", n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=5)
     map_scenario = build_map("t_junction", 0, 1)

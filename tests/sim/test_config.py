@@ -8,8 +8,7 @@ import pytest
 
 from risk.field import RiskFieldConfig
 from risk.labels import FutureConfig, LabelConfig
-from sim.config import from_dict, load_config
-from sim.runner import RunConfig
+from sim.config import RunConfig, from_dict, load_config
 
 
 @dataclasses.dataclass(frozen=True)

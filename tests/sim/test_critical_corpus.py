@@ -11,8 +11,8 @@ from scenarios import womd
 from scenarios.critical import select_scene
 from scenarios.synthetic import CRITICAL_FAMILIES, build_critical_scene
 from sim.cli import main
+from sim.corpora import DEFAULT_CORPUS, LEGACY_CORPUS, builtin_corpus_config, resolve_scene_paths
 from sim.corpus import CRITICAL, CorpusConfig, build_corpus, read_index
-from sim.runner import DEFAULT_CORPUS, LEGACY_CORPUS, builtin_corpus_config, resolve_scene_paths
 
 SEED = 6  # no corpus uses it
 

@@ -14,12 +14,11 @@ import pytest
 
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
-from sim.hidden_agents import HiddenAgentsConfig
+from sim.config import HiddenAgentsConfig, OpenLoopConfig, RunConfig
+from sim.episode import setup_ego
 from sim.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
-from sim.open_loop import OpenLoopConfig, setup_ego
 from sim.optimizer import OptimizerConfig, SpeedProblem
 from sim.protocols import PROTOCOLS, get_protocol
-from sim.runner import RunConfig
 from tests.sim.test_open_loop import _track
 from tests.sim.test_wc_phantom import BUILDING, _junction
 

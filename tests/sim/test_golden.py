@@ -22,7 +22,8 @@ import pandas as pd
 import pytest
 
 import results
-from sim.runner import RunConfig, run
+from sim.config import RunConfig
+from sim.runner import run
 
 GOLDEN = Path(__file__).parent / "golden"
 KEYS = ["scenario_id", "method", "seed"]
@@ -45,7 +46,7 @@ def _run(corpus: Path, out: Path) -> Path:
 def _corpus() -> Path:
     import os
 
-    from sim.runner import default_corpus
+    from sim.corpora import default_corpus
 
     return default_corpus(progress=False, cache_dir=os.environ.get("RISKMAP_CACHE_DIR"))
 

@@ -9,11 +9,11 @@ import pytest
 import results
 from scenarios.womd import write_scenarios
 from sim.cli import main
+from sim.config import OpenLoopConfig, RunConfig
 from sim.methods import PLANNERS, PlannerInput, make_planner, register_planner
 from sim.methods.base import Planner
-from sim.open_loop import OpenLoopConfig
 from sim.protocols import PROTOCOLS, get_protocol, known_protocols
-from sim.runner import RunConfig, run
+from sim.runner import run
 from tests.sim.test_open_loop import _scene, _track
 
 SEEN: list[PlannerInput] = []

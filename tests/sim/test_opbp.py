@@ -7,12 +7,11 @@ import pytest
 
 from risk.occlusion_data import DatasetConfig
 from scenarios.visibility import FovConfig
-from sim.closed_loop import ClosedLoopConfig
+from sim.config import ClosedLoopConfig, OpenLoopConfig, RunConfig
 from sim.methods import PLANNERS, make_planner
 from sim.methods.opbp import OpbpConfig, OpbpPlanner, interpolation_matrix
-from sim.open_loop import OpenLoopConfig, run_open_loop
+from sim.open_loop import run_open_loop
 from sim.protocols import PROTOCOLS, get_protocol, known_protocols
-from sim.runner import RunConfig
 from tests.risk.test_scene_informer import hidden_crossing
 
 pytestmark = pytest.mark.torch

@@ -7,9 +7,10 @@ import pytest
 
 from results.metrics import compute_metrics
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, Tracks, TrafficSignals
+from sim.config import OpenLoopConfig, RunConfig
 from sim.methods import make_planner
-from sim.open_loop import OpenLoopConfig, run_open_loop
-from sim.runner import RunConfig, run_episode
+from sim.open_loop import run_open_loop
+from sim.runner import run_episode
 
 STEPS = 91
 DT = 0.1

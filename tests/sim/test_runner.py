@@ -7,11 +7,10 @@ import numpy as np
 import results
 from results.store import ResultStore
 from scenarios.womd import write_scenarios
-from sim.hidden_agents import HiddenAgentsConfig
+from sim.config import HiddenAgentsConfig, OpenLoopConfig, RunConfig
 from sim.methods import register_planner
 from sim.methods.noap import NoapPlanner
-from sim.open_loop import OpenLoopConfig
-from sim.runner import RunConfig, run, scenario_hash
+from sim.runner import run, scenario_hash
 from tests.sim.test_open_loop import _scene, _track
 
 

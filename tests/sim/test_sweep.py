@@ -252,9 +252,8 @@ def test_a_killed_ray_worker_is_retried_or_becomes_a_failed_row(tmp_path, ray_se
 
 
 def test_config_show_prints_valid_toml_of_every_field_that_loads_back(capsys) -> None:
-    from sim.config import from_dict
+    from sim.config import RunConfig, from_dict
     from sim.methods import PAPER_METHODS
-    from sim.runner import RunConfig
 
     for argv, config in ((["config", "show", "--defaults"], RunConfig()),
                          (["config", "show"], RunConfig(methods=PAPER_METHODS))):
@@ -304,7 +303,8 @@ def test_scene_build_knobs_build_one_corpus_per_point(tmp_path) -> None:
 @pytest.mark.torch
 def test_riskmap_run_refuses_a_sensor_ours_was_not_trained_for_before_running(tmp_path) -> None:
     from scenarios.visibility import FovConfig
-    from sim.runner import RunConfig, run
+    from sim.config import RunConfig
+    from sim.runner import run
 
     shard = hand_shard(tmp_path / "s.tfrecord", n=1)
     with pytest.raises(ValueError, match=r"trained for a sensor with FovConfig.range_m = 50.0"):

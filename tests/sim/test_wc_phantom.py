@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, TrafficSignals
+from sim.config import RunConfig
 from sim.methods import PLANNERS, PlannerInput, make_planner
 from sim.methods.wc_phantom import Phantom, WcPhantomConfig, WcPhantomPlanner, earliest_arrival_s
 from sim.open_loop import run_open_loop
-from sim.runner import RunConfig, run_episode
+from sim.runner import run_episode
 from tests.sim.test_open_loop import STEPS, _scene, _track
 
 # A building on the ego's right before the junction at x = 40 (the crossing lane runs north there).
@@ -108,7 +109,7 @@ def test_a_committed_ego_is_not_given_an_infeasible_stop_line() -> None:
 
 
 def test_runs_on_the_womd_record(womd_scenario: Scenario) -> None:
-    from sim.open_loop import OpenLoopConfig
+    from sim.config import OpenLoopConfig
 
     config = RunConfig(methods=("wc-phantom",), open_loop=OpenLoopConfig(plan_steps=40))
     row, steps = run_episode(womd_scenario, "wc-phantom", 0, config)

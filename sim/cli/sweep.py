@@ -15,6 +15,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from sim.cli.common import scene_lookup
+
 EXIT_OK, EXIT_ERROR = 0, 1
 
 
@@ -60,38 +62,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def _scene_lookup(run_dir: Path, scene_paths: list[str] | None) -> Any:
-    """scenario id -> Scenario, from ``scene_paths`` or the sweep's own scenes; None when unknown."""
-    from results.store import is_sweep, sweep_info
-
-    paths = list(scene_paths or [])
-    if not paths and is_sweep(run_dir):
-        scenes = sweep_info(run_dir)["spec"]["scenes"]
-        if scenes["paths"]:
-            paths = scenes["paths"]
-        elif scenes["builtin"]:
-            from sim.sweep import builtin_corpus
-
-            paths = [str(builtin_corpus(scenes["builtin"], progress=False))]
-        else:
-            paths = [str(p) for p in sorted((run_dir / "corpora").glob("*")) if p.is_dir()]
-    if not paths:
-        return lambda _scenario_id: None
-    cache: dict[str, Any] = {}
-
-    def lookup(scenario_id: str) -> Any:
-        if scenario_id not in cache:
-            from scenarios.womd import iter_scenarios
-
-            try:
-                cache[scenario_id] = next(iter(iter_scenarios(paths, scenario_ids=[scenario_id])), None)
-            except (OSError, ValueError):
-                cache[scenario_id] = None
-        return cache[scenario_id]
-
-    return lookup
-
-
 def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: float | None = None,
                  animations: bool = True, scene_paths: list[str] | None = None) -> Path:
     """``results.report.write_report`` with the closed-loop animations drawn over each episode's scene."""
@@ -102,7 +72,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
     if animations:
         from sim.animate import animate_episode
 
-        lookup = _scene_lookup(run_dir, scene_paths)
+        lookup = scene_lookup(run_dir, scene_paths)
 
         def animate(directory: Path, key: str, scenario_id: str, gif: Path) -> Path:
             return animate_episode(directory, key, gif, fps=5, every=4, scenario=lookup(scenario_id), dpi=55)
@@ -111,12 +81,12 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
 
 
 def _cmd_report_html(args: argparse.Namespace) -> int:
-    from sim.cli import _print_json
+    from sim.cli.common import print_json
 
     if args.json:
         from results.report import report_json
 
-        _print_json(report_json(args.dir, args.ttc_cap))
+        print_json(report_json(args.dir, args.ttc_cap))
         return EXIT_OK
     page = write_report(args.dir, args.out, args.ttc_cap, animations=not args.no_animations,
                         scene_paths=args.scenes)
@@ -186,7 +156,7 @@ def _toml_value(value: Any) -> str | None:
 
 def config_toml(config: Any, prefix: str = "") -> str:
     """A frozen config dataclass as TOML: every field with its value, and a comment with its unit and meaning."""
-    from sim.runner import RunConfig
+    from sim.config import RunConfig
 
     cls = type(config)
     docs = field_docs(cls)
@@ -220,9 +190,8 @@ def config_toml(config: Any, prefix: str = "") -> str:
 
 
 def _cmd_config_show(args: argparse.Namespace) -> int:
-    from sim.config import load_config
+    from sim.config import RunConfig, load_config
     from sim.methods import PAPER_METHODS
-    from sim.runner import RunConfig
 
     if args.config:
         config = load_config(RunConfig, args.config)

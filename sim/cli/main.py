@@ -14,6 +14,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from sim.cli.common import (
+    CliError,
+    UsageError,
+    one_scenario,
+    positive_int,
+    print_json,
+    refuse_evaluation_scenes,
+    seed_arg,
+)
+
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
 EXIT_STATUS_HELP = """exit status:
@@ -24,14 +34,6 @@ EXIT_STATUS_HELP = """exit status:
   130  interrupted (SIGINT), 143 terminated (SIGTERM): finished episodes are kept; run again to resume"""
 
 
-class CliError(Exception):
-    """An error to print as one line, without a traceback."""
-
-
-class UsageError(CliError):
-    """A wrong invocation (exit status 2): nothing was run."""
-
-
 class Terminated(Exception):
     """SIGTERM arrived: unwind like an interrupt (finished work is kept), then exit 143."""
 
@@ -40,59 +42,11 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise Terminated()
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (``--workers 0`` and ``-1`` are usage errors, not one worker)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {value}")
-    return value
-
-
-def _json_ready(value: object) -> object:
-    """NaN and infinities become null: stdout must stay strict JSON for other tools."""
-    if isinstance(value, float):
-        return value if value == value and abs(value) != float("inf") else None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    return value
-
-
-def _print_json(value: object) -> None:
-    sys.stdout.write(json.dumps(_json_ready(value), indent=2, allow_nan=False, default=str) + "\n")
-
-
 def _read_report_line(report) -> None:  # type: ignore[no-untyped-def]
     if report.skipped:
         sys.stderr.write(f"riskmap: {report.summary()}\n")
         for error in report.skipped:
             sys.stderr.write(f"  skipped {error}\n")
-
-
-def _one_scenario(paths, scenario_id: str | None):  # type: ignore[no-untyped-def]
-    """The scenario ``scenario_id`` of ``paths`` (default: the first one)."""
-    from scenarios.womd import iter_scenarios
-
-    scenario = next(iter(iter_scenarios(paths, scenario_ids=[scenario_id] if scenario_id else None)), None)
-    if scenario is None:
-        where = paths if isinstance(paths, str) else " ".join(paths)
-        raise CliError(f"{where}: no scenario" + (f" with id {scenario_id!r}" if scenario_id else ""))
-    return scenario
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,7 +61,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     report = ReadReport()
     summaries = [summarize(s) for s in iter_scenarios(args.paths, on_error=args.on_error, report=report)]
     if args.json:
-        _print_json(summaries)
+        print_json(summaries)
     else:
         for s in summaries:
             tracks = ", ".join(f"{k} {v}" for k, v in s["tracks_by_type"].items() if v)
@@ -124,7 +78,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     from scenarios.render import render_scenario
 
-    scenario = _one_scenario(args.path, args.scenario)
+    scenario = one_scenario(args.path, args.scenario)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     render_scenario(scenario, args.out, step=args.step)
     sys.stderr.write(f"wrote {args.out} ({scenario.scenario_id})\n")
@@ -166,7 +120,7 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
     summary = build_corpus(config, args.out, progress=not args.quiet, cache_dir=args.cache_dir)
     report = summary.to_dict()
     if args.json:
-        _print_json(report)
+        print_json(report)
     else:
         sys.stdout.write(f"{summary.num_scenes} scene(s) in {len(summary.shards)} shard(s) at {args.out}; "
                          f"{summary.num_rejected} slot(s) rejected {dict(summary.rejection_counts)}; "
@@ -178,9 +132,10 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
         from results import load_steps
         from results.hazard import format_hazard, hazard_measures
         from sim import runner
+        from sim.config import RunConfig
         from sim.protocols import get_protocol
 
-        run_config = dataclasses.replace(runner.RunConfig(), methods=("noap",),
+        run_config = dataclasses.replace(RunConfig(), methods=("noap",),
                                          protocols=tuple(get_protocol(p).name for p in hazard))
         run_dir = Path(args.out) / "hazard-noap"
         runner.run([str(Path(args.out))], run_dir, run_config, progress=not args.quiet,
@@ -234,7 +189,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     summary = batch.summary_rows(rows)
     summary_path = batch.write_summary(summary, out / "summary.parquet")
     if args.json:
-        _print_json(rows)
+        print_json(rows)
     else:
         sys.stdout.write(_summary_table(summary))
         sys.stdout.write(f"summary: {summary_path}\n")
@@ -275,13 +230,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from results.tables import format_table_one, table_one
     from scenarios.womd import ReadReport
-    from sim import runner
-    from sim.config import load_config
+    from sim import corpora, runner
+    from sim.config import RunConfig, load_config
     from sim.methods import PLANNERS, TABLE_METHODS
     from sim.protocols import get_protocol
 
     try:
-        config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig(methods=TABLE_METHODS)
+        config = load_config(RunConfig, args.config) if args.config else RunConfig(methods=TABLE_METHODS)
         changes: dict[str, object] = {}
         if args.protocol:
             changes["protocols"] = tuple(get_protocol(p).name for p in args.protocol)
@@ -301,7 +256,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(str(error.args[0]) if isinstance(error, KeyError) and error.args else str(error)) from None
     scenes = args.scenes
     if not scenes:
-        corpus_dir = runner.default_corpus(progress=not args.quiet)
+        corpus_dir = corpora.default_corpus(progress=not args.quiet)
         scenes = [str(corpus_dir)]
         sys.stderr.write(f"riskmap: scenes: the built-in corpus at {corpus_dir}\n")
     report = ReadReport()
@@ -322,7 +277,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     table = table_one(episodes, config.ttc_cap_s)
     status = EXIT_ERROR if len(failed) or report.skipped else EXIT_OK
     if args.json:
-        _print_json({"run_dir": out, "episodes": len(episodes), "failed": len(failed),
+        print_json({"run_dir": out, "episodes": len(episodes), "failed": len(failed),
                      "skipped_inputs": len(report.skipped), "ttc_cap_s": config.ttc_cap_s,
                      "table_one": table.to_dict("records")})
         return status
@@ -346,9 +301,9 @@ def _cmd_animate(args: argparse.Namespace) -> int:
 
     scenario = None
     if args.scenes:  # roads and occluders under the episode
-        from sim.sweep_cli import _scene_lookup
+        from sim.cli.sweep import scene_lookup
 
-        scenario = _scene_lookup(Path(args.run_dir), args.scenes)(args.episode.split("__")[0])
+        scenario = scene_lookup(Path(args.run_dir), args.scenes)(args.episode.split("__")[0])
     try:
         out = animate_episode(args.run_dir, args.episode, args.out, fps=args.fps, every=args.every,
                               scenario=scenario)
@@ -361,13 +316,12 @@ def _cmd_animate(args: argparse.Namespace) -> int:
 def _cmd_figure(args: argparse.Namespace) -> int:
     from results.plots import episode_figure
     from risk.labels import scene_risk_field
-    from sim import runner
-    from sim.config import load_config
+    from sim.config import RunConfig, load_config
     from sim.methods import make_planner
     from sim.open_loop import run_open_loop
 
-    config = load_config(runner.RunConfig, args.config) if args.config else runner.RunConfig()
-    scenario = _one_scenario(args.scenes, args.scenario)
+    config = load_config(RunConfig, args.config) if args.config else RunConfig()
+    scenario = one_scenario(args.scenes, args.scenario)
     logs, setup = [], None
     for method in args.method:
         try:
@@ -397,12 +351,13 @@ def _cmd_figure_risk(args: argparse.Namespace) -> int:
     from risk.figures import risk_figure
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
-    from sim import runner
-    from sim.open_loop import OpenLoopConfig, setup_ego
+    from sim import corpora
+    from sim.config import OpenLoopConfig
+    from sim.episode import setup_ego
     from sim.perception import EgoState, EgoTask, WorldState, perceive
 
-    paths = args.scenes or [str(runner.default_corpus(progress=False))]
-    scenario = _one_scenario(paths, args.scenario)
+    paths = args.scenes or [str(corpora.default_corpus(progress=False))]
+    scenario = one_scenario(paths, args.scenario)
     model = make_risk_model(args.model)
     ego = setup_ego(scenario, OpenLoopConfig())
     tracks, step = scenario.tracks, args.step
@@ -468,7 +423,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
     else:
         entries = {name: module for name, module in _bench_scripts().items()}
     if getattr(args, "json", False):
-        _print_json(entries)
+        print_json(entries)
     elif args.what == "benchmarks":
         sys.stdout.write("\n".join(entries) + "\n")
     else:
@@ -483,10 +438,10 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 def _risk_scenes(paths: list[str] | None, quiet: bool) -> list:  # type: ignore[type-arg]
     from scenarios.womd import read_scenarios
-    from sim import runner
+    from sim import corpora
 
     if not paths:
-        paths = [str(runner.default_corpus(progress=not quiet))]
+        paths = [str(corpora.default_corpus(progress=not quiet))]
         sys.stderr.write(f"riskmap: scenes: the built-in corpus at {paths[0]}\n")
     scenes = read_scenarios(paths)
     if not scenes:
@@ -520,7 +475,7 @@ def _cmd_dataset_risk(args: argparse.Namespace) -> int:
                "kind": config.kind, "scenes": len(dataset.scene_ids), "val_scenes": int(dataset.val_scenes.size),
                "samples": dataset.num_samples, "train_samples": int(train.size), "val_samples": int(val.size),
                "label_mean": float(labelled.mean()), "label_max": float(labelled.max())}
-    _print_json(summary)
+    print_json(summary)
     return EXIT_OK
 
 
@@ -587,7 +542,7 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     if args.install:
         shutil.copyfile(checkpoint, CHECKPOINT_DIR / checkpoint.name)
         summary["installed"] = str(CHECKPOINT_DIR / checkpoint.name)
-    _print_json(summary)
+    print_json(summary)
     return EXIT_OK
 
 
@@ -633,7 +588,7 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
                                                         title=f"risk predictor calibration ({args.split} samples)"))
         (out / "calibration.json").write_text(json.dumps(report, indent=1, default=float))
     if args.json:
-        _print_json(report)
+        print_json(report)
     else:
         for name, r in report.items():
             if not isinstance(r, dict):
@@ -663,7 +618,7 @@ def _cmd_report_approach(args: argparse.Namespace) -> int:
     if args.figure:
         report["figure"] = str(velocity_distance_png(steps, episodes, args.figure, [args.baseline, args.method],
                                                      args.out or "velocity_distance.png"))
-    _print_json(report)
+    print_json(report)
     return EXIT_OK
 
 
@@ -724,7 +679,7 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
         paired_figure(table, args.plot, title=f"{args.run}: per-scene paired differences, 95% CI (TTC cap {cap:g} s)"
                       + (" - hidden-critical scenes" if args.hidden_critical else ""))
     if args.json:
-        _print_json({"paired": table.to_dict(orient="records"), "gap_closed": shares.to_dict(orient="records")})
+        print_json({"paired": table.to_dict(orient="records"), "gap_closed": shares.to_dict(orient="records")})
     else:
         sys.stdout.write(note + format_paired(table, cap) + "\n" + format_gap_closed(shares) + "\n")
     return EXIT_OK
@@ -733,18 +688,6 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 # train opbp: the Scene-Informer-style predictor of the OPBP baseline
 # --------------------------------------------------------------------------------------------
-
-
-def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]
-    """A training set that holds a scene of a built-in evaluation corpus is refused (CliError naming them)."""
-    from sim.provenance import builtin_evaluation_hashes, scene_hash
-
-    evaluation = builtin_evaluation_hashes(progress=not quiet)
-    seen = sorted(evaluation[h] for h in {scene_hash(s) for s in scenarios} if h in evaluation)
-    if seen:
-        raise CliError(f"{len(seen)} training scene(s) belong to a built-in evaluation corpus: "
-                       f"{', '.join(seen[:8])}{' ...' if len(seen) > 8 else ''}; build training scenes with "
-                       "another seed (riskmap scenes build --seed N)")
 
 
 def _cmd_train_opbp(args: argparse.Namespace) -> int:
@@ -760,8 +703,9 @@ def _cmd_train_opbp(args: argparse.Namespace) -> int:
     train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
                                                                            ("seed", args.seed)) if v is not None})
     dataset_config = DatasetConfig()
-    cache = args.cache_dir or str(Path(os.environ.get("RISKMAP_CACHE_DIR") or Path.home() / ".cache" / "riskmap")
-                                  / "occlusion_data")
+    from scenarios.provenance import cache_path
+
+    cache = args.cache_dir or str(cache_path("occlusion_data"))
     out = args.out or str(DEFAULT_CHECKPOINT)
     path, _, provenance = train_and_save(
         scenarios, out, dataset_config, ModelConfig(features=dataset_config.features), train_config,
@@ -770,7 +714,7 @@ def _cmd_train_opbp(args: argparse.Namespace) -> int:
               "train": provenance["train"], "data_hash": provenance["data_hash"],
               "wall_time_s": provenance["wall_time_s"], "epochs": provenance["epochs"]}
     if args.json:
-        _print_json(report)
+        print_json(report)
     else:
         sys.stdout.write(f"wrote {path} ({report['size_bytes'] / 1e6:.2f} MB, {provenance['epochs']} epochs, "
                          f"{provenance['wall_time_s']:.0f} s)\n")
@@ -919,13 +863,13 @@ def build_parser() -> argparse.ArgumentParser:
                      help="WOMD TFRecord shards (default: the built-in corpus, built on first use)")
     run.add_argument("--out", metavar="RUN_DIR",
                      help="results directory, resumed if it exists (default: runs/default-<config hash>)")
-    run.add_argument("--seeds", nargs="+", type=_seed, help="episode seeds, >= 0 (default 0)")
+    run.add_argument("--seeds", nargs="+", type=seed_arg, help="episode seeds, >= 0 (default 0)")
     run.add_argument("--config", help="TOML file of RunConfig fields (unknown keys are refused)")
     run.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
     run.add_argument("--accept-rejected-networks", action="store_true",
                      help="closed loop: run scenes whose SUMO network failed the fidelity thresholds; their rows "
                           "say network_accepted false and hold the fidelity summary (network_fidelity_json)")
-    run.add_argument("--workers", type=_positive_int, default=min(2, os.cpu_count() or 1),
+    run.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
                      help="worker processes (1: in this process, but closed-loop episodes in one worker "
                           "process, so that a libsumo crash costs one row); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -1034,10 +978,10 @@ def build_parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="result tables (riskmap report generation: Table II)")
     report_commands = report.add_subparsers(dest="report_command", metavar="TABLE", required=True)
 
-    from sim.generation_cli import add_commands as add_generation_commands
+    from sim.cli.generation import add_commands as add_generation_commands
 
     add_generation_commands(commands, report_commands, train_commands)  # generate, report/train generator
-    from sim.sweep_cli import add_commands as add_sweep_commands
+    from sim.cli.sweep import add_commands as add_sweep_commands
 
     add_sweep_commands(commands, report_commands)  # sweep, report html (report DIR), config show
     risk_report = report_commands.add_parser(
@@ -1084,7 +1028,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from sim.sweep_cli import route_report_dir
+    from sim.cli.sweep import route_report_dir
 
     parser = build_parser()
     args = parser.parse_args(route_report_dir(list(sys.argv[1:] if argv is None else argv)))
@@ -1122,6 +1066,3 @@ def _main_thread() -> bool:
 
     return threading.current_thread() is threading.main_thread()
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -25,7 +25,7 @@ def _progress(items: Any, total: int | None, desc: str, quiet: bool) -> Any:
 def _scene_paths(args: argparse.Namespace) -> list[str]:
     if args.scenes:
         return list(args.scenes)
-    from sim.runner import default_corpus
+    from sim.corpora import default_corpus
 
     return [str(default_corpus(progress=not args.quiet))]
 
@@ -103,12 +103,12 @@ def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_sa
 
 def _cmd_report_generation(args: argparse.Namespace) -> int:
     from results.generation import format_table_two
-    from sim.cli import _print_json
+    from sim.cli.common import print_json
 
     rows = generation_table(_scene_paths(args), tuple(args.generator), args.samples, args.seed, args.step,
                             args.agents, args.quiet, args.guidance)
     if args.json:
-        _print_json(rows)
+        print_json(rows)
     else:
         sys.stdout.write(format_table_two(rows) + "\n")
     return 0
@@ -127,7 +127,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
     if args.epochs is not None:
         config = dataclasses.replace(config, epochs=args.epochs)
     config = dataclasses.replace(config, seed=args.seed)
-    from sim.cli import refuse_evaluation_scenes
+    from sim.cli.common import refuse_evaluation_scenes
 
     scenes = read_scenarios(args.scenes)  # required: the built-in corpus is for evaluation, never for training
     refuse_evaluation_scenes(scenes, args.quiet)

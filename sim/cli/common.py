@@ -1,0 +1,111 @@
+"""What every command group of the CLI shares: its errors, argument types, JSON output, scene lookups and
+the refusal to train on evaluation scenes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+class CliError(Exception):
+    """An error to print as one line, without a traceback."""
+
+
+class UsageError(CliError):
+    """A wrong invocation (exit status 2): nothing was run."""
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (``--workers 0`` and ``-1`` are usage errors, not one worker)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def seed_arg(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {value}")
+    return value
+
+
+def json_ready(value: object) -> object:
+    """NaN and infinities become null: stdout must stay strict JSON for other tools."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    return value
+
+
+def print_json(value: object) -> None:
+    sys.stdout.write(json.dumps(json_ready(value), indent=2, allow_nan=False, default=str) + "\n")
+
+
+def one_scenario(paths, scenario_id: str | None):  # type: ignore[no-untyped-def]
+    """The scenario ``scenario_id`` of ``paths`` (default: the first one)."""
+    from scenarios.womd import iter_scenarios
+
+    scenario = next(iter(iter_scenarios(paths, scenario_ids=[scenario_id] if scenario_id else None)), None)
+    if scenario is None:
+        where = paths if isinstance(paths, str) else " ".join(paths)
+        raise CliError(f"{where}: no scenario" + (f" with id {scenario_id!r}" if scenario_id else ""))
+    return scenario
+
+
+def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]
+    """A training set that holds a scene of a built-in evaluation corpus is refused (CliError naming them)."""
+    from sim.provenance import builtin_evaluation_hashes, scene_hash
+
+    evaluation = builtin_evaluation_hashes(progress=not quiet)
+    seen = sorted(evaluation[h] for h in {scene_hash(s) for s in scenarios} if h in evaluation)
+    if seen:
+        raise CliError(f"{len(seen)} training scene(s) belong to a built-in evaluation corpus: "
+                       f"{', '.join(seen[:8])}{' ...' if len(seen) > 8 else ''}; build training scenes with "
+                       "another seed (riskmap scenes build --seed N)")
+
+
+def scene_lookup(run_dir: Path, scene_paths: list[str] | None) -> Any:
+    """scenario id -> Scenario, from ``scene_paths`` or the sweep's own scenes; None when unknown."""
+    from results.store import is_sweep, sweep_info
+
+    paths = list(scene_paths or [])
+    if not paths and is_sweep(run_dir):
+        scenes = sweep_info(run_dir)["spec"]["scenes"]
+        if scenes["paths"]:
+            paths = scenes["paths"]
+        elif scenes["builtin"]:
+            from sim.sweep import builtin_corpus
+
+            paths = [str(builtin_corpus(scenes["builtin"], progress=False))]
+        else:
+            paths = [str(p) for p in sorted((run_dir / "corpora").glob("*")) if p.is_dir()]
+    if not paths:
+        return lambda _scenario_id: None
+    cache: dict[str, Any] = {}
+
+    def lookup(scenario_id: str) -> Any:
+        if scenario_id not in cache:
+            from scenarios.womd import iter_scenarios
+
+            try:
+                cache[scenario_id] = next(iter(iter_scenarios(paths, scenario_ids=[scenario_id])), None)
+            except (OSError, ValueError):
+                cache[scenario_id] = None
+        return cache[scenario_id]
+
+    return lookup
+
