@@ -74,7 +74,7 @@ class RunManifest:
     library_versions: dict[str, str] = field(default_factory=dict)
     model_overlap: dict[str, Any] = field(default_factory=dict)
     """Per shipped learned model, the evaluation scenes of this run it was trained or validated on
-    (``sim.provenance.model_overlap``: ``scenes_known``, ``model_scenes``, ``evaluation_scenes_seen``, ``seen``)."""
+    (``sim.engine.overlap.model_overlap``: ``scenes_known``, ``model_scenes``, ``evaluation_scenes_seen``, ``seen``)."""
 
     @staticmethod
     def create(config: Mapping[str, Any], scenario_hashes: Mapping[str, str],
@@ -288,7 +288,7 @@ def load_steps(run_dir: str | os.PathLike[str]) -> Any:
 
 
 SWEEP_FILE = "sweep.json"
-"""A sweep directory's index (``sim.sweep``): the spec, its points and knob keys, the engine runs."""
+"""A sweep directory's index (``sim.engine.sweep``): the spec, its points and knob keys, the engine runs."""
 POINTS_DIR = "points"
 
 

@@ -379,7 +379,7 @@ def ego_path(scenario: Scenario, ego_index: int, extend_m: float, min_spacing_m:
              start_step: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The open loop's reference path: logged ego points >= ``min_spacing_m`` apart, extended straight.
 
-    The construction of ``sim.path.ReferencePath.from_points`` (both use
+    The construction of ``sim.planning.path.ReferencePath.from_points`` (both use
     ``scenarios.geometry.thin_polyline``). Returns xy (M, 2) and arc length (M,).
     """
     tracks = scenario.tracks

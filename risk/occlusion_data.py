@@ -5,7 +5,7 @@ Scene Informer (Lange, Li and Kochenderfer, ICRA 2024) encodes a partially obser
 regions that might meet the ego's planned path; per anchor it predicts whether an occluded agent is
 there and where it goes. This module builds those vectors for one ego pose, the anchors, and the
 training labels, and turns a corpus of logged scenes into a dataset (split by scene, cached by content
-hash). The network is ``risk.scene_informer``; the planner is ``sim.methods.opbp``.
+hash). The network is ``risk.scene_informer``; the planner is ``sim.planning.methods.opbp``.
 
 Steps (numbered as in the code):
 

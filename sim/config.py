@@ -23,10 +23,10 @@ from results.store import config_hash
 from risk.labels import LabelConfig
 from scenarios.selection import SelectionConfig
 from scenarios.visibility import FovConfig
-from sim.demand import DemandConfig
-from sim.methods import PLANNERS
-from sim.optimizer import OptimizerConfig
+from sim.planning.methods import PLANNERS
+from sim.planning.optimizer import OptimizerConfig
 from sim.protocols import get_protocol
+from sim.traffic import DemandConfig
 
 T = TypeVar("T")
 
@@ -184,7 +184,7 @@ class RunConfig:
 
     Attributes:
         protocols: registered protocol names or aliases (``sim.protocols``); stored canonical.
-        methods: registered method names (``sim.methods``).
+        methods: registered method names (``sim.planning.methods``).
         seeds: episode seeds. Several seeds are refused for a protocol where the seed drives nothing
             (``sim.protocols.Protocol.seeded_by``): they would repeat identical work.
         ttc_cap_s: [s] cap on TTC before averaging (stated in the tables).

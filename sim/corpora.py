@@ -13,7 +13,7 @@ DEFAULT_CORPUS = "critical"
 """The built-in corpus ``riskmap run`` uses by default (``--scenes builtin:critical``)."""
 LEGACY_CORPUS = "legacy"
 BUILTIN_CORPUS_NAMES = (DEFAULT_CORPUS, LEGACY_CORPUS)
-"""Every built-in evaluation corpus: no shipped model may have trained on their scenes (``sim.provenance``)."""
+"""Every built-in evaluation corpus: no shipped model may have trained on their scenes (``sim.engine.overlap``)."""
 DEFAULT_CORPUS_SCENES = 100  # the paper's 100 evaluation scenes
 BUILTIN_PREFIX = "builtin:"
 

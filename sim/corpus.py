@@ -20,7 +20,7 @@
    conflicts with vehicles it cannot see for part of the approach; it becomes ``sdc_index`` and
    ``tracks_to_predict``, the hidden partners go to ``objects_of_interest``, and the choice is stored
    in the scene's metadata (``selection``), which every episode then uses.
-5. Workers (``sim.executor``: forkserver processes, one libsumo simulation each at a time) build
+5. Workers (``sim.engine.executor``: forkserver processes, one libsumo simulation each at a time) build
    whole maps; the parent
    writes TFRecord shards and the JSON-lines index in (map, slot) order whatever the completion
    order, keeps the first ``n`` accepted scenes, and adds maps while fewer than ``n`` are accepted.
@@ -53,7 +53,6 @@ from typing import Any
 import numpy as np
 
 from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_scenario
-from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
 from scenarios import tfrecord
 from scenarios.critical import CriticalConfig, select_scene, selection_metadata
 from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, TURN_UTURN, classify_turn, heading_change_rad
@@ -62,19 +61,25 @@ from scenarios.selection import INTERACTION_TYPES, ONCOMING_LEFT_TURN, Selection
 from scenarios.synthetic import (
     CRITICAL_FAMILIES,
     FAMILIES,
-    SignalProgram,
     build_critical_scene,
     build_map,
     critical_map,
 )
 from scenarios.womd import encode_scenario
-from sim.demand import DemandConfig, schedule_departures, vehicle_types
-from sim.executor import Executor, InlineExecutor, ProcessExecutor, TaskFailure
+from sim.engine.executor import Executor, InlineExecutor, ProcessExecutor, TaskFailure
+from sim.traffic import (
+    DT_S,
+    RECORDED_TRAFFIC,
+    DemandConfig,
+    SignalRecorder,
+    install_signal_programs,
+    schedule_departures,
+    vehicle_types,
+)
 
-GENERATOR = "riskmap.corpus/1"
+GENERATOR = RECORDED_TRAFFIC  # the tag of every scene and manifest this builder writes
 NUM_STEPS = 91  # recorded steps: WOMD's 11 past + 80 future
 CURRENT_INDEX = 10
-DT_S = 0.1  # [s] SUMO step and recording interval
 INDEX_NAME = "index.jsonl"
 MANIFEST_NAME = "manifest.json"
 SHARD_STEM = "scenes"
@@ -318,158 +323,6 @@ def scene_id(map_scenario: Scenario, traffic_seed: int) -> str:
 # --------------------------------------------------------------------------------------------
 # Signals: the synthetic map's full fixed-time cycle as SUMO programs, recorded states back to WOMD
 # --------------------------------------------------------------------------------------------
-
-
-def _junction_programs(map_scenario: Scenario) -> dict[int, tuple[SignalProgram, int]]:
-    """WOMD connector lane id -> (its junction's fixed-time program, its signal group) for synthetic maps.
-
-    ``networks.signals`` can only build programs from the 9.1 s signal log, which compresses the
-    cycle into 9.1 s; the synthetic map's metadata holds the real program. A lane's group is the one
-    whose states over the logged steps equal the log (the groups differ within any 9.1 s window).
-    """
-    metadata = map_scenario.metadata
-    params, layout = metadata.get("params", {}), metadata.get("layout", {})
-    junctions = layout.get("junctions", [])
-    raw = params.get("signals")
-    if raw is None and "signal" in params:
-        raw = [params["signal"]]
-    if not isinstance(raw, list) or len(raw) != len(junctions):
-        return {}
-    signals = map_scenario.signals
-    column = {int(lane_id): k for k, lane_id in enumerate(signals.lane_ids.tolist())}
-    t_s = map_scenario.timestamps_s
-    out: dict[int, tuple[SignalProgram, int]] = {}
-    for junction, spec in zip(junctions, raw, strict=True):
-        if not spec or not junction.get("signalised"):
-            continue
-        program = SignalProgram(green_s=tuple(spec["green_s"]), yellow_s=spec["yellow_s"],
-                                all_red_s=spec["all_red_s"], offset_s=spec["offset_s"])
-        by_group = [program.states(group, t_s) for group in (0, 1)]
-        for lane_id in junction["lane_ids"]:
-            if int(lane_id) not in column:
-                continue
-            logged = signals.state[:, column[int(lane_id)]]
-            for group in (0, 1):
-                if np.array_equal(by_group[group], logged):
-                    out[int(lane_id)] = (program, group)
-                    break
-    return out
-
-
-def _cycle_s(program: SignalProgram) -> float:
-    return program.green_s[0] + program.green_s[1] + 2.0 * (program.yellow_s + program.all_red_s)
-
-
-def _link_lanes(net: SumoNet, links: tuple[tuple[tuple[str, str, str], ...], ...],
-                wanted: set[int]) -> list[int | None]:
-    """Per link index: the WOMD lane (from ``wanted``) of its internal (via) lane, or None."""
-    out: list[int | None] = []
-    for triples in links:
-        found = None
-        for _, _, via in triples:
-            for womd_id, _ in net.lane_map.to_womd(via):
-                if womd_id in wanted:
-                    found = womd_id
-                    break
-            if found is not None:
-                break
-        out.append(found)
-    return out
-
-
-def _full_cycle_phases(program: SignalProgram, groups: list[int], permissive: list[bool],
-                       phase_offset_s: float) -> list[tuple[float, str]]:
-    """(duration [s], state) phases of one cycle from program time ``phase_offset_s`` on, in 0.1 s steps."""
-    steps = max(1, round(_cycle_s(program) / DT_S))
-    t_s = phase_offset_s + (np.arange(steps) + 0.5) * DT_S  # mid-step samples: boundaries fall between
-    by_group = [program.states(group, t_s) for group in (0, 1)]  # (2, steps)
-    chars = []
-    for group, minor in zip(groups, permissive, strict=True):
-        column = [WOMD_TO_SUMO_STATE[int(v)] for v in by_group[group]]
-        chars.append(["g" if minor and c == "G" else c for c in column])
-    phases: list[list[Any]] = []
-    for k in range(steps):
-        state = "".join(column[k] for column in chars)
-        if phases and phases[-1][1] == state:
-            phases[-1][0] += 1
-        else:
-            phases.append([1, state])
-    return [(round(count * DT_S, 1), state) for count, state in phases]
-
-
-def install_signal_programs(sim: Any, net: SumoNet, map_scenario: Scenario,
-                            rng: np.random.Generator | None,
-                            phase_offsets_s: dict[str, float] | None = None) -> dict[str, Any]:
-    """Give every traffic light of a synthetic map its full fixed-time cycle, at a phase drawn from ``rng``.
-
-    Lights whose links do not all map to connector lanes of one synthetic junction program (WOMD
-    maps, say) keep the network's program.
-
-    Args:
-        sim: a running ``sim.sumo.SumoSimulation`` of ``net``, before its first step.
-        net: the converted ``map_scenario``.
-        map_scenario: the map, with its synthetic metadata and signal log.
-        rng: draws each light's phase offset [s] into its cycle (not used for lights in ``phase_offsets_s``).
-        phase_offsets_s: light id -> the phase offset [s] to install instead of a drawn one (the
-            closed loop replays a recorded scene's signal phase this way).
-
-    Returns:
-        Per light id: ``source`` (``synthetic_program`` or ``network``) and, where installed,
-        ``phase_offset_s`` (program time at SUMO time 0) and ``cycle_s``. After the step that ends
-        at SUMO time t, the light shows ``program.states(group, phase_offset_s + t - dt / 2)``: the
-        program's state in the middle of that step.
-    """
-    lanes = _junction_programs(map_scenario)
-    installed: dict[str, Any] = {}
-    for tl_id in sim.traffic_light_ids():
-        link_lanes = _link_lanes(net, sim.controlled_links(tl_id), set(lanes))
-        programs = {id(lanes[lane][0]) for lane in link_lanes if lane is not None}
-        if not link_lanes or None in link_lanes or len(programs) != 1:
-            installed[tl_id] = {"source": "network"}
-            continue
-        program = lanes[link_lanes[0]][0]
-        original = sim.signal_program_states(tl_id)
-        permissive = [any(state[i] == "g" for state in original) for i in range(len(link_lanes))]
-        if phase_offsets_s is not None and tl_id in phase_offsets_s:
-            phase_offset_s = round(float(phase_offsets_s[tl_id]) % _cycle_s(program), 1)
-        elif rng is not None:
-            phase_offset_s = round(float(rng.uniform(0.0, _cycle_s(program))), 1)
-        else:
-            raise ValueError(f"traffic light {tl_id}: no phase offset given and no generator to draw one")
-        groups = [lanes[lane][1] for lane in link_lanes]
-        sim.set_signal_program(tl_id, _full_cycle_phases(program, groups, permissive, phase_offset_s))
-        installed[tl_id] = {"source": "synthetic_program", "phase_offset_s": phase_offset_s,
-                            "cycle_s": round(_cycle_s(program), 3)}
-    return installed
-
-
-class SignalRecorder:
-    """Reads SUMO's link states into WOMD states of the map's signal-controlled (connector) lanes.
-
-    A lane takes the state of the traffic-light link whose internal lane it maps to: G/g -> GO,
-    y -> CAUTION, r -> STOP (s -> FLASHING_STOP, o -> FLASHING_CAUTION); lanes no link maps to stay
-    UNKNOWN. Columns follow ``map_scenario.signals.lane_ids``.
-    """
-
-    def __init__(self, sim: Any, net: SumoNet, map_scenario: Scenario) -> None:
-        self.sim = sim
-        self.lane_ids = map_scenario.signals.lane_ids
-        column = {int(lane_id): k for k, lane_id in enumerate(self.lane_ids.tolist())}
-        self._lights: list[tuple[str, list[tuple[int, int]]]] = []
-        for tl_id in sim.traffic_light_ids():
-            link_lanes = _link_lanes(net, sim.controlled_links(tl_id), set(column))
-            pairs = [(i, column[lane]) for i, lane in enumerate(link_lanes) if lane is not None]
-            if pairs:
-                self._lights.append((tl_id, pairs))
-
-    def record(self) -> np.ndarray:
-        """(S,) int8 ``SignalState`` of every signal lane now."""
-        row = np.full(self.lane_ids.shape[0], int(SignalState.UNKNOWN), np.int8)
-        for tl_id, pairs in self._lights:
-            state = self.sim.signal_state(tl_id)
-            for link, col in pairs:
-                row[col] = int(SUMO_TO_WOMD_STATE.get(state[link], SignalState.UNKNOWN))
-        return row
 
 
 # --------------------------------------------------------------------------------------------
@@ -927,7 +780,7 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
                          pool_restarts=stats["pool_restarts"], type_mix=type_mix(writer.rows))
 
 
-SCENE_BUILDER_MODULES = ("sim.corpus", "sim.demand", "sim.sumo", "scenarios.synthetic", "scenarios.selection",
+SCENE_BUILDER_MODULES = ("sim.corpus", "sim.traffic", "sim.sumo", "scenarios.synthetic", "scenarios.selection",
                          "scenarios.critical",
                          "scenarios.visibility", "scenarios.geometry", "scenarios.model", "scenarios.womd",
                          "scenarios.tfrecord")

@@ -21,6 +21,15 @@ ALLOWED = {
     "results": {"scenarios"},
     "sim": {"scenarios", "networks", "risk", "results"},
 }
+# Inside sim, layers that import only their own or lower ones (README, "Architecture"): the SUMO side and
+# planning; the run's config and the protocols with their one episode loop; the engine and the scene corpora;
+# the command line, the benchmarks and the animations.
+SIM_LAYERS = (
+    ("sim.sumo", "sim.traffic", "sim.planning"),
+    ("sim.config", "sim.protocols"),
+    ("sim.engine", "sim.corpus", "sim.corpora"),
+    ("sim.cli", "sim.bench", "sim.animate", "sim"),
+)
 
 
 def _modules() -> dict[str, Path]:
@@ -93,8 +102,8 @@ def test_the_checker_sees_a_circle_and_a_lazy_import():
     assert _circles(graph) == [["a", "b", "c"]]
     modules = _modules()
     assert "sim.cli.main" in modules and "scenarios" in modules
-    # sim.executor names the Ray backend by module path only; sim.ray_engine imports sim.executor
-    assert "sim.executor" in _import_graph(modules)["sim.ray_engine"]
+    # sim.engine.executor names the Ray backend by module path only; sim.engine.ray imports sim.engine.executor
+    assert "sim.engine.executor" in _import_graph(modules)["sim.engine.ray"]
 
 
 def test_no_import_circles():
@@ -105,6 +114,19 @@ def test_packages_import_only_downward():
     upward = sorted(f"{source} -> {target}" for source, targets in _import_graph(_modules()).items()
                     for target in targets
                     if (a := source.split(".")[0]) != (b := target.split(".")[0]) and b not in ALLOWED[a])
+    assert upward == []
+
+
+def _sim_layer(module: str) -> int:
+    parts = module.split(".")
+    group = ".".join(parts[:2]) if len(parts) > 1 else module
+    return next(k for k, layer in enumerate(SIM_LAYERS) if group in layer)
+
+
+def test_sim_layers_import_only_their_own_or_lower_ones():
+    upward = sorted(f"{source} -> {target}" for source, targets in _import_graph(_modules()).items()
+                    for target in targets if source.startswith("sim") and target.startswith("sim")
+                    and _sim_layer(target) > _sim_layer(source))
     assert upward == []
 
 

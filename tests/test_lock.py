@@ -35,7 +35,8 @@ def _pins() -> dict[str, Version]:
 def _requirements() -> list[Requirement]:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extras = project.get("optional-dependencies", {})
-    return [Requirement(r) for r in [*project["dependencies"], *extras.get("dev", []), *extras.get("ray", [])]]
+    wanted = [Requirement(r) for r in [*project["dependencies"], *(r for group in extras.values() for r in group)]]
+    return [r for r in wanted if canonicalize_name(r.name) != "riskmap"]  # dev names the project's own extras
 
 
 def test_lock_pins_every_requirement_within_its_range() -> None:

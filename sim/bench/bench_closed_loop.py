@@ -29,11 +29,11 @@ def main(argv: list[str] | None = None) -> int:
     from networks.convert import convert_scenario
     from risk.learned import LearnedRiskModel
     from scenarios.synthetic import build_map
-    from sim.closed_loop import DT_S, run_closed_loop
     from sim.config import RunConfig
     from sim.corpora import DEFAULT_CORPUS_SCENES
     from sim.corpus import CorpusConfig, build_scene
-    from sim.methods import make_planner
+    from sim.planning.methods import make_planner
+    from sim.protocols.closed_loop import DT_S, run_closed_loop
 
     parser = argparse.ArgumentParser(prog="riskmap bench closed-loop", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")

@@ -21,7 +21,7 @@ from dataclasses import replace
 import numpy as np
 
 from sim.bench import print_report
-from sim.optimizer import OptimizerConfig, QpData, SpeedOptimizer, SpeedProblem
+from sim.planning.optimizer import OptimizerConfig, QpData, SpeedOptimizer, SpeedProblem
 
 PATH_LENGTH_M = 800.0  # [m]
 DESIRED_SPEED_MPS = 12.0  # [m/s]

@@ -36,8 +36,8 @@ def _queries(scene_paths: list[str] | None, num_scenes: int) -> tuple[list, list
     from scenarios.womd import read_scenarios
     from sim import corpora
     from sim.config import OpenLoopConfig
-    from sim.episode import setup_ego
-    from sim.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.protocols.episode import setup_ego
 
     paths = scene_paths or [str(corpora.default_corpus(progress=False))]
     queries, ray_ms = [], []

@@ -22,9 +22,9 @@ from sim.bench import print_report
 def main(argv: list[str] | None = None) -> int:
     from scenarios.womd import iter_scenes_with_refs
     from sim.corpora import default_corpus
-    from sim.methods import make_planner
-    from sim.methods.srqp import SrqpPlanner, find_phantom_lanes
-    from sim.open_loop import run_open_loop
+    from sim.planning.methods import make_planner
+    from sim.planning.methods.srqp import SrqpPlanner, find_phantom_lanes
+    from sim.protocols.open_loop import run_open_loop
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")

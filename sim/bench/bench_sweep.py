@@ -31,7 +31,7 @@ def _spec(corpus: Path, scenes: int, methods: list[str]) -> dict:
 
 
 def _timed_sweep(spec, out: Path, **options) -> tuple[float, object]:
-    from sim import sweep
+    from sim.engine import sweep
 
     start = time.perf_counter()
     result = sweep.run_sweep(spec, out, progress=False, **options)
@@ -42,11 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     import results
-    from sim import sweep
     from sim.config import RunConfig
     from sim.corpora import default_corpus
-    from sim.methods import make_planner
-    from sim.runner import run_episode
+    from sim.engine import sweep
+    from sim.engine.runner import run_episode
+    from sim.planning.methods import make_planner
 
     parser = argparse.ArgumentParser(prog="riskmap bench sweep", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="(the output is always one JSON object)")
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         for protocol, group in rows.groupby("protocol")}
     out["episodes_per_core_minute_whole_run"] = round(60.0 * one.total / wall_1, 2)
     if not args.no_ray:
-        from sim.ray_engine import RayExecutor
+        from sim.engine.ray import RayExecutor
 
         executor = RayExecutor(2)
         start = time.perf_counter()

@@ -68,7 +68,7 @@ def one_scenario(paths, scenario_id: str | None):  # type: ignore[no-untyped-def
 
 def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]
     """A training set that holds a scene of a built-in evaluation corpus is refused (CliError naming them)."""
-    from sim.provenance import builtin_evaluation_hashes, scene_hash
+    from sim.engine.overlap import builtin_evaluation_hashes, scene_hash
 
     evaluation = builtin_evaluation_hashes(progress=not quiet)
     seen = sorted(evaluation[h] for h in {scene_hash(s) for s in scenarios} if h in evaluation)
@@ -88,7 +88,7 @@ def scene_lookup(run_dir: Path, scene_paths: list[str] | None) -> Any:
         if scenes["paths"]:
             paths = scenes["paths"]
         elif scenes["builtin"]:
-            from sim.sweep import builtin_corpus
+            from sim.engine.sweep import builtin_corpus
 
             paths = [str(builtin_corpus(scenes["builtin"], progress=False))]
         else:

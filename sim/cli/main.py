@@ -131,8 +131,8 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
     if hazard and summary.num_scenes:
         from results import load_steps
         from results.hazard import format_hazard, hazard_measures
-        from sim import runner
         from sim.config import RunConfig
+        from sim.engine import runner
         from sim.protocols import get_protocol
 
         run_config = dataclasses.replace(RunConfig(), methods=("noap",),
@@ -173,7 +173,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     out = Path(args.out)
     tasks, failures = batch.list_tasks(args.paths, out, scenario_ids=args.scenario, cache_dir=args.cache_dir,
                                        plot_path=args.plot, replay=args.replay)
-    from sim.executor import run_tasks
+    from sim.engine.executor import run_tasks
 
     results = run_tasks(batch.convert_task, tasks, workers=args.workers, progress=not (args.quiet or args.json),
                         desc="convert", unit="scene", preload=("networks.batch",))
@@ -230,9 +230,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from results.tables import format_table_one, table_one
     from scenarios.womd import ReadReport
-    from sim import corpora, runner
+    from sim import corpora
     from sim.config import RunConfig, load_config
-    from sim.methods import PLANNERS, TABLE_METHODS
+    from sim.engine import runner
+    from sim.planning.methods import PLANNERS, TABLE_METHODS
     from sim.protocols import get_protocol
 
     try:
@@ -266,7 +267,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         _read_report_line(report)
     from results.store import MANIFEST_NAME, RunManifest
-    from sim.provenance import overlap_warnings
+    from sim.engine.overlap import overlap_warnings
 
     for line in overlap_warnings(RunManifest.from_json((Path(out) / MANIFEST_NAME).read_text()).model_overlap):
         sys.stderr.write(f"riskmap: warning: {line}\n")
@@ -317,8 +318,8 @@ def _cmd_figure(args: argparse.Namespace) -> int:
     from results.plots import episode_figure
     from risk.labels import scene_risk_field
     from sim.config import RunConfig, load_config
-    from sim.methods import make_planner
-    from sim.open_loop import run_open_loop
+    from sim.planning.methods import make_planner
+    from sim.protocols.open_loop import run_open_loop
 
     config = load_config(RunConfig, args.config) if args.config else RunConfig()
     scenario = one_scenario(args.scenes, args.scenario)
@@ -353,8 +354,8 @@ def _cmd_figure_risk(args: argparse.Namespace) -> int:
     from scenarios.visibility import FovConfig, agent_boxes
     from sim import corpora
     from sim.config import OpenLoopConfig
-    from sim.episode import setup_ego
-    from sim.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.protocols.episode import setup_ego
 
     paths = args.scenes or [str(corpora.default_corpus(progress=False))]
     scenario = one_scenario(paths, args.scenario)
@@ -393,7 +394,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
     entries: dict[str, str] = {}  # name -> one line
     width = 10
     if args.what == "methods":
-        from sim.methods import PLANNERS
+        from sim.planning.methods import PLANNERS
 
         entries = {name: (cls.__doc__ or "").strip().splitlines()[0] for name, cls in PLANNERS.items()}
     elif args.what == "protocols":
@@ -630,7 +631,7 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
     """
     import results
     from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences
-    from sim.methods import TABLE_METHODS
+    from sim.planning.methods import TABLE_METHODS
 
     episodes = results.load(args.run)
     if len(episodes) == 0:  # a run killed before its first episode: a manifest and nothing else

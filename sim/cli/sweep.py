@@ -32,7 +32,7 @@ def _default_out(spec: Any) -> str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from sim import sweep
+    from sim.engine import sweep
 
     spec = sweep.load_spec(args.spec)
     out = Path(args.out or _default_out(spec))
@@ -191,7 +191,7 @@ def config_toml(config: Any, prefix: str = "") -> str:
 
 def _cmd_config_show(args: argparse.Namespace) -> int:
     from sim.config import RunConfig, load_config
-    from sim.methods import PAPER_METHODS
+    from sim.planning.methods import PAPER_METHODS
 
     if args.config:
         config = load_config(RunConfig, args.config)
@@ -218,7 +218,8 @@ def add_commands(commands: Any, report_commands: Any) -> None:
         "sweep", help="the main job: methods x protocols x scenes x seeds over a grid of config knobs (a TOML spec; "
                       "none: the built-in spec), resumable, then report.html (exit status 1 if any episode failed)")
     sweep.add_argument("spec", nargs="?", metavar="SPEC.toml",
-                       help="sweep spec (default: the built-in one, sim.sweep.BUILTIN_SPEC; see examples/sweep.toml)")
+                       help="sweep spec (default: the built-in one, sim.engine.sweep.BUILTIN_SPEC; see "
+                            "examples/sweep.toml)")
     sweep.add_argument("--out", metavar="DIR", help="sweep directory, resumed if it exists "
                                                     "(default runs/sweep-<name>-<spec hash>)")
     sweep.add_argument("--dry-run", action="store_true", help="print the points and the episode count; run nothing")

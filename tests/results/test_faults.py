@@ -13,7 +13,7 @@ import pytest
 from results.store import ResultStore, RunLockedError, RunManifest
 from scenarios.womd import write_scenarios
 from sim.config import OpenLoopConfig, RunConfig
-from sim.runner import run
+from sim.engine.runner import run
 from tests.sim.test_open_loop import _scene, _track
 
 ROOT = Path(__file__).resolve().parents[2]

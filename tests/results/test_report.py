@@ -24,7 +24,7 @@ CHROMEDRIVER = shutil.which("chromedriver") or ("/usr/bin/chromedriver" if Path(
 @pytest.fixture(scope="module")
 def sweep_dir(tmp_path_factory) -> Path:
     """A tiny real sweep: two hand-made scenes, NOAP and SRQ-P, open loop, two points over the risk weight."""
-    from sim import sweep
+    from sim.engine import sweep
 
     root = tmp_path_factory.mktemp("report")
     shard = hand_shard(root / "s.tfrecord", n=2)

@@ -26,7 +26,7 @@ def _documented(section: str) -> dict[str, str]:
 
 @pytest.mark.sumo
 def test_the_schema_page_lists_exactly_the_columns_of_an_open_and_a_closed_loop_sweep(builtin_corpus, tmp_path) -> None:
-    from sim import sweep
+    from sim.engine import sweep
 
     first = next(iter(__import__("scenarios.womd", fromlist=["iter_scenarios"]).iter_scenarios(builtin_corpus)))
     spec = sweep.spec_from_dict({"methods": ["noap"], "protocols": ["open_loop", "closed_loop"],

@@ -59,7 +59,7 @@ def test_unbound_oracle_refuses_to_predict():
 
 
 def test_oracle_methods_run_in_the_open_loop_and_are_refused_in_the_closed_loop():
-    from sim.methods import make_planner
+    from sim.planning.methods import make_planner
     from sim.protocols import PROTOCOLS
     from tests.risk.test_predictor import short_run_config
 

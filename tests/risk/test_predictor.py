@@ -217,8 +217,8 @@ def test_learned_model_refuses_a_sensor_it_was_not_trained_for(change):
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
     from sim.config import OpenLoopConfig
-    from sim.episode import setup_ego
-    from sim.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.protocols.episode import setup_ego
 
     scene = crossroads_scenario()
     model = make_risk_model("learned-raw")
@@ -260,8 +260,8 @@ def _risk_in_hidden_path(model_name: str, scene) -> float:
     from risk.models import make_risk_model
     from scenarios.visibility import FovConfig, agent_boxes
     from sim.config import OpenLoopConfig
-    from sim.episode import setup_ego
-    from sim.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.protocols.episode import setup_ego
 
     model = make_risk_model(model_name)
     ego = setup_ego(scene, OpenLoopConfig(), ego_index=0)
@@ -299,7 +299,7 @@ def short_run_config(steps: int = 6):
 
 
 def test_learned_methods_plan_with_risk_in_every_protocol():
-    from sim.methods import make_planner
+    from sim.planning.methods import make_planner
     from sim.protocols import PROTOCOLS
 
     config = short_run_config()

@@ -8,8 +8,8 @@ from results.metrics import METRICS
 from risk.models import RISK_MODELS
 from scenarios.generators import GENERATORS
 from scenarios.registry import Registry, UnknownName
-from sim.executor import BACKENDS
-from sim.methods import PLANNERS
+from sim.engine.executor import BACKENDS
+from sim.planning.methods import PLANNERS
 from sim.protocols import PROTOCOLS
 
 

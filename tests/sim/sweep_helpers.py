@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scenarios.womd import write_scenarios
-from sim.methods import PLANNERS, register_planner
-from sim.methods.noap import NoapPlanner
+from sim.planning.methods import PLANNERS, register_planner
+from sim.planning.methods.noap import NoapPlanner
 from tests.sim.test_open_loop import _scene, _track
 
 

@@ -11,10 +11,10 @@ import pytest
 from results.metrics import compute_metrics
 from scenarios.model import Lane, RoadMap, Scenario, Tracks, TrafficSignals
 from scenarios.womd import write_scenarios
-from sim.closed_loop import run_closed_loop
 from sim.config import ClosedLoopConfig, HiddenAgentsConfig, OpenLoopConfig, RunConfig
-from sim.methods import make_planner
-from sim.runner import run, run_episode
+from sim.engine.runner import run, run_episode
+from sim.planning.methods import make_planner
+from sim.protocols.closed_loop import run_closed_loop
 
 pytestmark = pytest.mark.sumo
 
@@ -291,7 +291,7 @@ def test_a_straight_car_beside_a_right_turn_connector_is_routed_straight(tmp_pat
     # At the left turn's junction the outer lane's straight and right-turn connectors leave side by side:
     # the route of a car that goes straight through must go straight, not onto the right turn's exit.
     from scenarios.synthetic import build_critical_scene
-    from sim.closed_loop import _RouteMatcher, scene_network
+    from sim.protocols.closed_loop import _RouteMatcher, scene_network
     from sim.sumo import SumoSimulation
 
     scene = build_critical_scene("critical_left_turn", 11, 0)

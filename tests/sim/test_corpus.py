@@ -26,13 +26,12 @@ from sim.corpus import (
     WORKER_DIED,
     CorpusConfig,
     Rejection,
-    SignalRecorder,
     build_corpus,
     build_scene,
-    install_signal_programs,
     read_index,
     synthetic_map,
 )
+from sim.traffic import SignalRecorder, install_signal_programs
 
 pytestmark = pytest.mark.sumo
 

@@ -1,4 +1,4 @@
-"""The one episode loop (``sim.episode.run_episode``) that both protocols run: its order of calls, its end
+"""The one episode loop (``sim.protocols.episode.run_episode``) that both protocols run: its order of calls, its end
 conditions and its record, on a tiny hand-built scene with the real NOAP planner."""
 
 from __future__ import annotations
@@ -7,10 +7,10 @@ import numpy as np
 
 from scenarios.visibility import FovConfig
 from sim.config import OpenLoopConfig
-from sim.episode import END_GOAL, END_ROUTE, END_TIME, run_episode, setup_ego
-from sim.methods import make_planner
-from sim.open_loop import LogReplayWorld, run_open_loop
-from sim.perception import EgoTask
+from sim.planning.methods import make_planner
+from sim.planning.perception import EgoTask
+from sim.protocols.episode import END_GOAL, END_ROUTE, END_TIME, run_episode, setup_ego
+from sim.protocols.open_loop import LogReplayWorld, run_open_loop
 from tests.sim.test_open_loop import _scene, _track
 
 

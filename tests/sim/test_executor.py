@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from sim.executor import InlineExecutor, ProcessExecutor, TaskFailure, make_executor, run_tasks
+from sim.engine.executor import InlineExecutor, ProcessExecutor, TaskFailure, make_executor, run_tasks
 
 
 def _square(task: int) -> int:  # runs in a worker process

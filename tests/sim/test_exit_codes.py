@@ -8,7 +8,7 @@ import pytest
 from scenarios.womd import write_scenarios
 from sim.cli import EXIT_ERROR, EXIT_OK, EXIT_USAGE, main
 from sim.config import RunConfig
-from sim.runner import PreflightError, preflight
+from sim.engine.runner import PreflightError, preflight
 from tests.sim.test_open_loop import _scene, _track
 
 

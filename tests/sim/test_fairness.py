@@ -15,10 +15,10 @@ import pytest
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
 from sim.config import HiddenAgentsConfig, OpenLoopConfig, RunConfig
-from sim.episode import setup_ego
-from sim.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
-from sim.optimizer import OptimizerConfig, SpeedProblem
+from sim.planning.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
+from sim.planning.optimizer import OptimizerConfig, SpeedProblem
 from sim.protocols import PROTOCOLS, get_protocol
+from sim.protocols.episode import setup_ego
 from tests.sim.test_open_loop import _track
 from tests.sim.test_wc_phantom import BUILDING, _junction
 
@@ -38,7 +38,7 @@ STEPS = 12
 def _methods(protocol: str | None = None) -> list[str]:
     """The registered methods of the package (tests may register their own, which need not be fair), those
     that run under ``protocol`` where one is named."""
-    return [name for name, cls in PLANNERS.items() if cls.__module__.startswith("sim.methods.")
+    return [name for name, cls in PLANNERS.items() if cls.__module__.startswith("sim.planning.methods.")
             and (protocol is None or cls.protocols is None or protocol in cls.protocols)]
 
 

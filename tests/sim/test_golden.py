@@ -23,7 +23,7 @@ import pytest
 
 import results
 from sim.config import RunConfig
-from sim.runner import run
+from sim.engine.runner import run
 
 GOLDEN = Path(__file__).parent / "golden"
 KEYS = ["scenario_id", "method", "seed"]

@@ -1,4 +1,4 @@
-"""A method added from outside ``sim.methods`` registers and runs through the runner and the CLI, in every
+"""A method added from outside ``sim.planning.methods`` registers and runs through the runner and the CLI, in every
 protocol, without touching any other file; the fair-input contract every method gets."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import results
 from scenarios.womd import write_scenarios
 from sim.cli import main
 from sim.config import OpenLoopConfig, RunConfig
-from sim.methods import PLANNERS, PlannerInput, make_planner, register_planner
-from sim.methods.base import Planner
+from sim.engine.runner import run
+from sim.planning.methods import PLANNERS, PlannerInput, make_planner, register_planner
+from sim.planning.methods.base import Planner
 from sim.protocols import PROTOCOLS, get_protocol, known_protocols
-from sim.runner import run
 from tests.sim.test_open_loop import _scene, _track
 
 SEEN: list[PlannerInput] = []
@@ -89,7 +89,7 @@ def test_the_ego_frame_map_puts_what_lies_ahead_on_plus_x() -> None:
     import math
 
     from scenarios.model import Lane, Occluder, RoadEdge, RoadMap
-    from sim.methods import EgoFrameMap
+    from sim.planning.methods import EgoFrameMap
 
     road_map = RoadMap(lanes=(Lane(1, np.array([[0.0, 10.0, 0.0], [0.0, 20.0, 0.0]])),),
                        road_edges=(RoadEdge(2, np.array([[3.0, 10.0, 0.0], [3.0, 20.0, 0.0]])),),

@@ -8,10 +8,10 @@ import pytest
 from risk.occlusion_data import DatasetConfig
 from scenarios.visibility import FovConfig
 from sim.config import ClosedLoopConfig, OpenLoopConfig, RunConfig
-from sim.methods import PLANNERS, make_planner
-from sim.methods.opbp import OpbpConfig, OpbpPlanner, interpolation_matrix
-from sim.open_loop import run_open_loop
+from sim.planning.methods import PLANNERS, make_planner
+from sim.planning.methods.opbp import OpbpConfig, OpbpPlanner, interpolation_matrix
 from sim.protocols import PROTOCOLS, get_protocol, known_protocols
+from sim.protocols.open_loop import run_open_loop
 from tests.risk.test_scene_informer import hidden_crossing
 
 pytestmark = pytest.mark.torch

@@ -8,9 +8,9 @@ import pytest
 from results.metrics import compute_metrics
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, Tracks, TrafficSignals
 from sim.config import OpenLoopConfig, RunConfig
-from sim.methods import make_planner
-from sim.open_loop import run_open_loop
-from sim.runner import run_episode
+from sim.engine.runner import run_episode
+from sim.planning.methods import make_planner
+from sim.protocols.open_loop import run_open_loop
 
 STEPS = 91
 DT = 0.1

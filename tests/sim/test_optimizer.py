@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.optimizer import (
+from sim.planning.optimizer import (
     FALLBACK_INFEASIBLE,
     OptimizerConfig,
     SpeedOptimizer,
@@ -359,7 +359,7 @@ def test_horizon_mismatch_and_malformed_inputs_raise():
 
 
 def test_importing_the_module_does_not_import_casadi_or_osqp():
-    code = "import sys, sim.optimizer; sys.exit(int('casadi' in sys.modules or 'osqp' in sys.modules))"
+    code = "import sys, sim.planning.optimizer; sys.exit(int('casadi' in sys.modules or 'osqp' in sys.modules))"
     root = Path(__file__).resolve().parents[2]
     assert subprocess.run([sys.executable, "-c", code], cwd=root, check=False).returncode == 0
 

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 DRIVER = """
 import sys
-from sim.executor import ProcessExecutor
+from sim.engine.executor import ProcessExecutor
 from tests.sim.orphan_task import write_ticks
 
 if __name__ == "__main__":

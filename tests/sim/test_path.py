@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.path import ReferencePath
+from sim.planning.path import ReferencePath
 
 
 def _arc() -> ReferencePath:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.methods import PLANNERS, PredictedAgents, make_planner, path_occupancy_s
-from sim.path import ReferencePath
+from sim.planning.methods import PLANNERS, PredictedAgents, make_planner, path_occupancy_s
+from sim.planning.path import ReferencePath
 
 EGO_LENGTH, EGO_WIDTH = 4.5, 2.0
 

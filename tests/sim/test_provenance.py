@@ -7,8 +7,8 @@ import dataclasses
 import pytest
 
 from scenarios.provenance import RECORD_KEY, SCENE_HASH_NAME, checkpoint_scenes_record, scenes_record, seen_scene_hashes
-from sim.provenance import model_overlap, overlap_warnings, shipped_checkpoints
-from sim.runner import scenario_hash
+from sim.engine.overlap import model_overlap, overlap_warnings, shipped_checkpoints
+from sim.engine.runner import scenario_hash
 from tests.scenarios.tiny import tiny_scenario
 
 # Shipped models whose training scenes are not recorded yet, with the reason. Every other shipped model
@@ -67,7 +67,7 @@ def test_every_shipped_model_records_its_scenes_and_has_seen_no_builtin_scene(bu
 @pytest.mark.sumo
 def test_no_shipped_model_has_seen_a_scene_of_any_builtin_corpus() -> None:
     """Every built-in evaluation corpus, the 100-scene critical one included (slow: builds it)."""
-    from sim.provenance import builtin_evaluation_hashes
+    from sim.engine.overlap import builtin_evaluation_hashes
 
     hashes = {scene_id: digest for digest, scene_id in builtin_evaluation_hashes(progress=False).items()}
     assert len(hashes) >= 140  # 100 critical + 40 legacy scenes

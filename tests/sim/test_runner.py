@@ -8,9 +8,9 @@ import results
 from results.store import ResultStore
 from scenarios.womd import write_scenarios
 from sim.config import HiddenAgentsConfig, OpenLoopConfig, RunConfig
-from sim.methods import register_planner
-from sim.methods.noap import NoapPlanner
-from sim.runner import run, scenario_hash
+from sim.engine.runner import run, scenario_hash
+from sim.planning.methods import register_planner
+from sim.planning.methods.noap import NoapPlanner
 from tests.sim.test_open_loop import _scene, _track
 
 

@@ -10,10 +10,10 @@ import pytest
 from risk.srq import SrqConfig
 from scenarios.model import Occluder, Scenario
 from sim.config import OpenLoopConfig, RunConfig
-from sim.methods import PLANNERS, make_planner
-from sim.methods.srqp import SrqpPlanner, SrqpState
-from sim.open_loop import run_open_loop
-from sim.runner import run_episode
+from sim.engine.runner import run_episode
+from sim.planning.methods import PLANNERS, make_planner
+from sim.planning.methods.srqp import SrqpPlanner, SrqpState
+from sim.protocols.open_loop import run_open_loop
 from tests.sim.test_open_loop import _track
 from tests.sim.test_wc_phantom import _junction
 

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import results
-from sim import sweep
 from sim.cli import main
+from sim.engine import sweep
 from tests.sim.sweep_helpers import hand_shard
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -141,7 +141,7 @@ def test_failures_are_rows_listed_by_point_and_the_exit_status_says_so(tmp_path,
 _KILL_SCRIPT = """
 import sys
 import tests.sim.sweep_helpers  # registers test-slow
-from sim import sweep
+from sim.engine import sweep
 spec = sweep.spec_from_dict({spec!r}, "kill test")
 if __name__ == "__main__":
     sweep.run_sweep(spec, sys.argv[1], workers=1, progress=False)
@@ -195,7 +195,7 @@ def ray_session():
         if IN_CI:
             pytest.fail("Ray is not installed, but CI installs the ray extra")
         pytest.skip('Ray is not installed (pip install -e ".[ray]")')
-    from sim.ray_engine import RayExecutor
+    from sim.engine.ray import RayExecutor
 
     executor = RayExecutor(2)
     executor.start()
@@ -225,7 +225,7 @@ def test_ray_and_the_local_pool_give_the_same_rows(tmp_path, ray_session) -> Non
 
 @pytest.mark.ray
 def test_a_killed_ray_worker_is_retried_or_becomes_a_failed_row(tmp_path, ray_session) -> None:
-    from sim.ray_engine import RayExecutor
+    from sim.engine.ray import RayExecutor
 
     shard = hand_shard(tmp_path / "s.tfrecord", n=1)
     marker = tmp_path / "killed-once"
@@ -253,7 +253,7 @@ def test_a_killed_ray_worker_is_retried_or_becomes_a_failed_row(tmp_path, ray_se
 
 def test_config_show_prints_valid_toml_of_every_field_that_loads_back(capsys) -> None:
     from sim.config import RunConfig, from_dict
-    from sim.methods import PAPER_METHODS
+    from sim.planning.methods import PAPER_METHODS
 
     for argv, config in ((["config", "show", "--defaults"], RunConfig()),
                          (["config", "show"], RunConfig(methods=PAPER_METHODS))):
@@ -304,7 +304,7 @@ def test_scene_build_knobs_build_one_corpus_per_point(tmp_path) -> None:
 def test_riskmap_run_refuses_a_sensor_ours_was_not_trained_for_before_running(tmp_path) -> None:
     from scenarios.visibility import FovConfig
     from sim.config import RunConfig
-    from sim.runner import run
+    from sim.engine.runner import run
 
     shard = hand_shard(tmp_path / "s.tfrecord", n=1)
     with pytest.raises(ValueError, match=r"trained for a sensor with FovConfig.range_m = 50.0"):

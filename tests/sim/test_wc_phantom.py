@@ -9,10 +9,10 @@ import pytest
 
 from scenarios.model import Lane, Occluder, RoadMap, Scenario, TrafficSignals
 from sim.config import RunConfig
-from sim.methods import PLANNERS, PlannerInput, make_planner
-from sim.methods.wc_phantom import Phantom, WcPhantomConfig, WcPhantomPlanner, earliest_arrival_s
-from sim.open_loop import run_open_loop
-from sim.runner import run_episode
+from sim.engine.runner import run_episode
+from sim.planning.methods import PLANNERS, PlannerInput, make_planner
+from sim.planning.methods.wc_phantom import Phantom, WcPhantomConfig, WcPhantomPlanner, earliest_arrival_s
+from sim.protocols.open_loop import run_open_loop
 from tests.sim.test_open_loop import STEPS, _scene, _track
 
 # A building on the ego's right before the junction at x = 40 (the crossing lane runs north there).

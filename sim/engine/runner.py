@@ -2,7 +2,7 @@
 
 Each episode is a pure function of (scene, protocol, method, seed, config): it returns an episode row
 (identity, status, error, metrics, provenance) and its step table; nothing is printed. Episodes run
-through ``sim.executor`` (in-process, or on forkserver workers that read their scene from a
+through ``sim.engine.executor`` (in-process, or on forkserver workers that read their scene from a
 ``SceneRef``). The store writes one file per episode and skips episodes already written, so an
 interrupted run resumes without losing or duplicating a row.
 """
@@ -27,8 +27,8 @@ from scenarios.model import Scenario
 from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
 from sim.config import RunConfig
 from sim.corpora import resolve_scene_paths
-from sim.executor import TaskFailure, run_tasks
-from sim.methods import PLANNERS, make_planner
+from sim.engine.executor import TaskFailure, run_tasks
+from sim.planning.methods import PLANNERS, make_planner
 from sim.protocols import get_protocol
 
 
@@ -111,7 +111,7 @@ def episode_task(task: EpisodeTask) -> tuple[dict[str, Any], dict[str, np.ndarra
     """The executor's unit: read the scene (once per process), run the episode."""
     try:
         if task.method not in PLANNERS and task.method_module:
-            importlib.import_module(task.method_module)  # a method registered outside sim.methods
+            importlib.import_module(task.method_module)  # a method registered outside sim.planning.methods
         scenario = _scene(task.scene)
     except Exception as error:
         row = _identity(task.scene.scenario_id, task.protocol, task.method, task.seed, task.config,
@@ -206,9 +206,9 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
-    from sim.provenance import model_overlap
+    from sim.engine.overlap import model_overlap
 
-    # every shipped model against the run's scenes (sim.provenance); the CLI warns from the manifest
+    # every shipped model against the run's scenes (sim.engine.overlap); the CLI warns from the manifest
     manifest = RunManifest.create(config.to_dict(), hashes, config.seeds, model_overlap(hashes))
     store.open(manifest)  # locks the directory; rows carry this process's code version, also when resuming
     try:
@@ -255,4 +255,4 @@ def _run_tasks(store: ResultStore, manifest: RunManifest, refs: list[SceneRef], 
     for group, isolate in groups:
         if group:
             run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
-                      on_result=write, postfix=postfix, preload=("sim.runner",), keep=False, isolate=isolate)
+                      on_result=write, postfix=postfix, preload=("sim.engine.runner",), keep=False, isolate=isolate)

@@ -23,7 +23,7 @@ from scenarios.model import ObjectType, Scenario, Tracks
 from sim.config import HiddenAgentsConfig
 
 if TYPE_CHECKING:
-    from sim.episode import EgoSetup
+    from sim.protocols.episode import EgoSetup
 
 HIDDEN_ID_BASE = 2_000_000
 """Generated hidden agent k gets track id ``HIDDEN_ID_BASE + k`` (WOMD ids are far below)."""

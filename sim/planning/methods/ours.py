@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from sim.methods.base import register_planner
-from sim.methods.noap import NoapPlanner
+from sim.planning.methods.base import register_planner
+from sim.planning.methods.noap import NoapPlanner
 
 
 @register_planner("ours")

@@ -25,8 +25,8 @@ from scenarios.geometry import box_corners, to_frame
 from scenarios.model import RoadMap
 from scenarios.registry import Registry
 from scenarios.visibility import FovConfig
-from sim.optimizer import OptimizerConfig, SpeedOptimizer, SpeedProblem, SpeedSolution
-from sim.path import ReferencePath
+from sim.planning.optimizer import OptimizerConfig, SpeedOptimizer, SpeedProblem, SpeedSolution
+from sim.planning.path import ReferencePath
 
 SpeedPlan = SpeedSolution
 """A planner's output: the optimizer's speed profile over the horizon (or its braking fallback)."""
@@ -206,7 +206,7 @@ class EgoFrameMap:
 class PlannerInput:
     """What a planner knows at one planning instant (nothing of hidden agents' true tracks).
 
-    Built by ``sim.perception.perceive`` for every protocol; ``risk`` is filled by the planner's risk
+    Built by ``sim.planning.perception.perceive`` for every protocol; ``risk`` is filled by the planner's risk
     model after perception.
 
     Attributes:
@@ -378,7 +378,7 @@ class Planner(ABC):
         protocols: the canonical protocol names the method can run under (None: every protocol);
             ``RunConfig`` refuses any other pairing before work starts.
         sees_all_agents: the protocols hand it every agent that exists, hidden ones included
-            (``sim.perception.perceive(sees_all=True)``); only the full-observability reference does.
+            (``sim.planning.perception.perceive(sees_all=True)``); only the full-observability reference does.
     """
 
     name: str = ""

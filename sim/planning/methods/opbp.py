@@ -35,8 +35,15 @@ from typing import Any
 import numpy as np
 
 from risk.occlusion_data import AgentHistory, Region, anchor_to_ego_frame, find_region, scene_features
-from sim.methods.base import Planner, PlannerInput, PredictedAgents, SpeedPlan, path_occupancy_s, register_planner
-from sim.optimizer import OptimizerConfig
+from sim.planning.methods.base import (
+    Planner,
+    PlannerInput,
+    PredictedAgents,
+    SpeedPlan,
+    path_occupancy_s,
+    register_planner,
+)
+from sim.planning.optimizer import OptimizerConfig
 
 __all__ = ["OpbpConfig", "OpbpPlanner", "OpbpPrediction"]
 

@@ -3,7 +3,7 @@
 Every shipped checkpoint (``risk/checkpoints/*.pt``: the risk nets and the OPBP predictor;
 ``scenarios/checkpoints/*.pt``: the diffusion generator) records the content hashes of its training
 and validation scenes (``scenarios.provenance.scenes_record``). ``model_overlap`` compares a run's
-scene hashes (the manifest's, ``sim.runner.scenario_hash``) with each record: the run's manifest keeps
+scene hashes (the manifest's, ``sim.engine.runner.scenario_hash``) with each record: the run's manifest keeps
 the result (``RunManifest.model_overlap``) and ``riskmap run`` warns naming every evaluation scene a
 model has seen. A checkpoint without a record is reported as ``scenes_known: false``, never as clean.
 torch is imported only to read the checkpoints.
@@ -21,7 +21,7 @@ from scenarios.provenance import checkpoint_scenes_record, scene_hash, seen_scen
 __all__ = ["builtin_evaluation_corpora", "builtin_evaluation_hashes", "model_overlap", "model_scenes",
            "overlap_warnings", "scene_hash", "shipped_checkpoints"]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED_CHECKPOINT_DIRS = (ROOT / "risk" / "checkpoints", ROOT / "scenarios" / "checkpoints")
 """Where the shipped learned models live (every ``*.pt`` there is one)."""
 RISK_CHECKPOINT_ENV = "RISKMAP_RISK_CHECKPOINT_DIR"  # risk.learned's override of the risk nets' directory

@@ -11,8 +11,8 @@ A sweep is scenes x methods x protocols x seeds at every point of a design over 
 Every point has a stable id from its knob values (``point_id``); every episode a key from the scene
 hash, method, protocol, seed, point and the code and library versions (``sweep_key``, in each row).
 A rerun skips the episodes whose row carries the current key, so a killed sweep resumes with nothing
-lost or repeated; the driver alone writes rows, so the engine (``sim.executor``: the local process
-pool, or Ray through ``sim.ray_engine``) needs no shared disk for results.
+lost or repeated; the driver alone writes rows, so the engine (``sim.engine.executor``: the local process
+pool, or Ray through ``sim.engine.ray``) needs no shared disk for results.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ protocols = ["open_loop", "closed_loop"]
 seeds = [0]
 
 [scenes]
-builtin = "default"  # the built-in occlusion-critical corpus (sim.sweep.BUILTIN_CORPORA)
+builtin = "default"  # the built-in occlusion-critical corpus (sim.engine.sweep.BUILTIN_CORPORA)
 limit = 4            # its first scenes, so the whole sweep takes minutes on 2 cores
 
 [config.hidden]
@@ -472,7 +472,7 @@ def check_methods(spec: SweepPoint | Iterable[SweepPoint]) -> list[str]:
     (``Planner.check_run_config``): a learned risk model refuses a sensor it was not trained for, so
     ``fov.range_m = 30`` is refused here for ``ours`` instead of failing each of its episodes.
     """
-    from sim.methods import make_planner
+    from sim.planning.methods import make_planner
 
     problems = []
     for point in [spec] if isinstance(spec, SweepPoint) else spec:
@@ -532,7 +532,7 @@ def knob_column(key: str) -> str:
 
 def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """The engines' unit: one episode, its row stamped with the point, its knob values and its key."""
-    from sim import runner
+    from sim.engine import runner
 
     if task.scene_bytes is not None and task.episode.scene not in runner._SCENES:
         from scenarios.womd import decode_scenario
@@ -559,7 +559,7 @@ class _Scenes:
 
 def _read_scenes(paths: list[str], scene_spec: SceneSpec, report: Any) -> _Scenes:
     from scenarios.womd import iter_scenes_with_refs
-    from sim.runner import scenario_hash
+    from sim.engine.runner import scenario_hash
 
     ids = list(scene_spec.scenario_ids) or None
     refs, hashes = [], {}
@@ -617,8 +617,8 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
                   report: Any = None) -> list[tuple[SweepPoint, list[SweepTask]]]:
     """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs)."""
     from scenarios.womd import ReadReport
-    from sim.methods import PLANNERS
-    from sim.runner import EpisodeTask
+    from sim.engine.runner import EpisodeTask
+    from sim.planning.methods import PLANNERS
 
     out_dir = Path(out_dir)
     report = report if report is not None else ReadReport()
@@ -672,7 +672,7 @@ def _row_key(row: Any) -> str:
 
 def make_engine(engine: str, workers: int, address: str | None = None, max_retries: int = 3) -> Any:
     """The executor of ``engine``: the local process pool (every episode in a worker process) or Ray."""
-    from sim.executor import make_executor
+    from sim.engine.executor import make_executor
 
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
@@ -680,7 +680,7 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
         return make_executor(workers, backend="ray", address=address, max_retries=max_retries)
     if address:
         raise ValueError("--address names a Ray cluster; it needs --engine ray")
-    return make_executor(workers, preload=("sim.runner", "sim.sweep"), isolate=True)
+    return make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep"), isolate=True)
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", workers: int = 2,
@@ -689,20 +689,20 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     """Run every episode of ``spec`` not yet in ``out_dir``; returns what was done (rows: ``load_sweep``).
 
     Args:
-        engine: ``local`` (forkserver worker processes) or ``ray`` (``sim.ray_engine``).
+        engine: ``local`` (forkserver worker processes) or ``ray`` (``sim.engine.ray``).
         workers: parallel episodes (local: processes; ray: at most this many in flight, and the CPUs
             of a local Ray).
         address: a Ray cluster (``auto``, ``ray://host:port``); None starts a local Ray.
         retry_failed: run the failed episodes again (their rows are replaced).
-        executor: an ``sim.executor.Executor`` to use instead of building one for ``engine``.
+        executor: an ``sim.engine.executor.Executor`` to use instead of building one for ``engine``.
         log: receives one line per message (default: nothing).
 
     Raises:
         ValueError: a method cannot take a point's knob values (nothing has run then).
     """
     from scenarios.womd import encode_scenario, load_scene
-    from sim.executor import TaskFailure
-    from sim.runner import _failure_row
+    from sim.engine.executor import TaskFailure
+    from sim.engine.runner import _failure_row
 
     start = time.perf_counter()
     say = log or (lambda _line: None)

@@ -1,4 +1,4 @@
-"""The Ray backend of ``sim.executor``: keyed tasks as Ray tasks, retried when their worker dies.
+"""The Ray backend of ``sim.engine.executor``: keyed tasks as Ray tasks, retried when their worker dies.
 
 The only module that imports Ray, lazily (``pip install -e ".[ray]"``). ``RayExecutor.imap`` runs
 ``fn`` over keyed tasks like the local pool does and yields ``(key, result or TaskFailure)`` in
@@ -20,9 +20,9 @@ from collections.abc import Callable, Hashable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from sim.executor import BACKENDS, Executor, TaskFailure, TaskFeed, _as_feed, call_task
+from sim.engine.executor import BACKENDS, Executor, TaskFailure, TaskFeed, _as_feed, call_task
 
-_PROJECT_ROOT = str(Path(__file__).resolve().parents[1])
+_PROJECT_ROOT = str(Path(__file__).resolve().parents[2])
 
 
 def _ray() -> Any:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 
-from sim.methods.base import (
+from sim.planning.methods.base import (
     PLANNERS,
     EgoFrameMap,
     FieldOfView,
@@ -25,14 +25,14 @@ from sim.methods.base import (
     unregister_planner,
 )
 
-# modules of sim.methods: the paper's order, the worst-case phantom, the diagnostic oracles, the full-obs bound
+# modules of sim.planning.methods: the paper's order, the worst-case phantom, the diagnostic oracles, the full-obs bound
 BUILTIN_METHODS = ("noap", "orisk", "srqp", "opbp", "ours", "wc_phantom", "oracle", "full_obs")
 
 PAPER_METHODS = ("noap", "o-risk", "srq-p", "opbp", "ours")  # the five methods of the paper's Table I
 TABLE_METHODS = (*PAPER_METHODS, "full-obs")  # riskmap run's default: the five and the full-observability bound
 
 for _module in BUILTIN_METHODS:
-    importlib.import_module(f"sim.methods.{_module}")
+    importlib.import_module(f"sim.planning.methods.{_module}")
 
 __all__ = [
     "BUILTIN_METHODS",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sim.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
+from sim.planning.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
 
 
 @register_planner("noap")

@@ -8,8 +8,8 @@ hidden agents (``risk.oracle``), so they run under the open loop only.
 
 from __future__ import annotations
 
-from sim.methods.base import register_planner
-from sim.methods.noap import NoapPlanner
+from sim.planning.methods.base import register_planner
+from sim.planning.methods.noap import NoapPlanner
 
 
 @register_planner("oracle-raw")

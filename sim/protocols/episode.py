@@ -4,10 +4,10 @@
 
     observe -> estimate risk -> plan -> act -> step -> record
 
-A ``World`` is where it runs: the log replay of the open loop (``sim.open_loop.LogReplayWorld``: the
-ego moves along its logged path by its plan, everyone else replays) or SUMO (``sim.closed_loop.SumoWorld``:
+A ``World`` is where it runs: the log replay of the open loop (``sim.protocols.open_loop.LogReplayWorld``: the
+ego moves along its logged path by its plan, everyone else replays) or SUMO (``sim.protocols.closed_loop.SumoWorld``:
 the ego is a SUMO vehicle, traffic reacts, hidden agents are inserted unseen). The loop perceives through
-``sim.perception.perceive`` with the same sensor for every method and records the ego's side of the episode
+``sim.planning.perception.perceive`` with the same sensor for every method and records the ego's side of the episode
 (``EpisodeRecord``); the world records its agents and builds the ``EpisodeLog`` from both.
 """
 
@@ -22,9 +22,9 @@ from scenarios.model import Scenario
 from scenarios.selection import choose_ego, occluded_interactions, stored_choice
 from scenarios.visibility import FovConfig, Visibility
 from sim.config import OpenLoopConfig
-from sim.methods.base import Planner, SpeedPlan
-from sim.path import ReferencePath
-from sim.perception import EgoState, EgoTask, WorldState, perceive
+from sim.planning.methods.base import Planner, SpeedPlan
+from sim.planning.path import ReferencePath
+from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
 
 END_TIME = "time_limit"
 END_COLLISION = "collision"

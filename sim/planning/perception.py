@@ -6,7 +6,7 @@ casts the field-of-view rays from the ego's pose, decides which agents are visib
 against the map's occluders and the other agents' boxes), predicts the visible ones under constant
 velocity, and packs it all into the frozen ``PlannerInput``. Hidden agents reach a planner only
 through its own reasoning (its risk model, phantoms, a predictor), never through their true tracks;
-the one exception is the full-observability reference (``sim.methods.full_obs``), a planner that
+the one exception is the full-observability reference (``sim.planning.methods.full_obs``), a planner that
 declares ``sees_all_agents``: it is handed every agent that exists now, seen or not (``sees_all``), with
 the same sensor reading and the same prediction, so it bounds what seeing through occluders could gain.
 """
@@ -19,8 +19,8 @@ import numpy as np
 
 from scenarios.model import RoadMap
 from scenarios.visibility import FovConfig, Visibility, visibility_from_pose
-from sim.methods.base import FieldOfView, PlannerInput, PredictedAgents, VisibleAgents
-from sim.path import ReferencePath
+from sim.planning.methods.base import FieldOfView, PlannerInput, PredictedAgents, VisibleAgents
+from sim.planning.path import ReferencePath
 
 
 @dataclass(frozen=True, eq=False)

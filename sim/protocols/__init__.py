@@ -1,8 +1,12 @@
-"""The protocols an episode can run under, by name (``open_loop``, ``closed_loop``).
+"""The protocols an episode can run under, by name (``open_loop``, ``closed_loop``), and their parts.
+
+Both run the one episode loop of ``sim.protocols.episode`` in their own world: ``open_loop`` (the log
+replay) and ``closed_loop`` (SUMO); ``hidden_agents`` is the one seeded choice of generated hidden agents
+they share.
 
 A protocol is a function ``(scenario, planner, seed, config) -> (EpisodeLog, EgoSetup, extra row columns)``
 registered with ``@register_protocol``; the runner knows protocols only through this registry. Every protocol
-observes through ``sim.perception.perceive``, so methods see the same thing under each. To add one:
+observes through ``sim.planning.perception.perceive``, so methods see the same thing under each. To add one:
 write its module, register its function, and add the module to ``BUILTIN_PROTOCOLS``.
 
 A protocol also says what an episode seed drives under a run config (``seed_drives``): a run with
@@ -19,7 +23,7 @@ from typing import Any
 
 from scenarios.registry import Registry
 
-BUILTIN_PROTOCOLS = ("sim.open_loop", "sim.closed_loop")
+BUILTIN_PROTOCOLS = ("sim.protocols.open_loop", "sim.protocols.closed_loop")
 
 ProtocolFn = Callable[..., Any]  # (scenario, planner, seed, run_config) -> (EpisodeLog, EgoSetup, dict)
 

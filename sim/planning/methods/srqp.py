@@ -38,9 +38,9 @@ import numpy as np
 from risk.srq import SrqConfig, lateral_weight, rays_see, reachable_mass, speed_limit_mps, unseen_intervals
 from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
-from sim.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
-from sim.optimizer import OptimizerConfig
-from sim.path import ReferencePath
+from sim.planning.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
+from sim.planning.optimizer import OptimizerConfig
+from sim.planning.path import ReferencePath
 
 __all__ = ["PhantomLane", "SrqpPlanner", "SrqpState", "find_phantom_lanes"]
 

@@ -5,18 +5,18 @@ One episode (``run_closed_loop``), DESIGN.md section 5:
 1. Network: the scene's map converted by ``networks.convert.convert_scenario`` (content-hash cache).
    A scene of the built-in corpus is converted from its synthetic map (the network it was recorded
    on), and its lights get the map's full fixed-time cycle at the recorded phase
-   (``sim.corpus.install_signal_programs``); other scenes keep the lights their conversion built.
+   (``sim.traffic.install_signal_programs``); other scenes keep the lights their conversion built.
 2. SUMO (``sim.sumo``, libsumo, one simulation per process) with a seed derived from the episode
    seed, a 0.1 s step, collision checks on (junctions included, ``warn``: nobody is removed) and
    teleports off.
 3. Traffic: ``log`` inserts every logged vehicle at its logged state on the route its logged
    trajectory matches (at the first step it is valid), then SUMO drives it (Krauss car following,
    junction right of way; SUMO's seed drives the drivers' imperfection); ``demand`` runs SUMO demand
-   (``sim.demand``) through a warm-up instead.
+   (``sim.traffic``) through a warm-up instead.
 4. The ego: a SUMO vehicle on the route of its reference path, at its logged start state; its speed
    is set every step from the planner, with every SUMO speed rule off for it alone (speed mode 0) and
    no lane changes.
-5. Hidden agents (``sim.hidden_agents.choose_hidden_agents``, the open loop's too): each is inserted
+5. Hidden agents (``sim.protocols.hidden_agents.choose_hidden_agents``, the open loop's too): each is inserted
    at a step and pose the ego cannot see (checked with ``scenarios.visibility`` at insertion, the
    insertion slides along its trajectory until it is unseen), then follows its generated trajectory
    or is handed to SUMO (``ClosedLoopConfig.hidden_motion``).
@@ -52,7 +52,10 @@ from scenarios.geometry import boxes_overlap
 from scenarios.model import ObjectType, Scenario, Tracks, TrafficSignals
 from scenarios.visibility import FovConfig, Visibility, visibility_from_pose
 from sim.config import ClosedLoopConfig, RunConfig
-from sim.episode import (
+from sim.planning.methods.base import Planner, SpeedPlan
+from sim.planning.perception import EgoState, EgoTask, WorldState
+from sim.protocols import register_protocol
+from sim.protocols.episode import (
     END_COLLISION,
     END_GOAL,
     EgoSetup,
@@ -62,10 +65,14 @@ from sim.episode import (
     run_episode,
     setup_ego,
 )
-from sim.hidden_agents import HIDDEN_ID_BASE, GeneratedAgent, HiddenChoice, choose_hidden_agents, first_visible_s
-from sim.methods.base import Planner, SpeedPlan
-from sim.perception import EgoState, EgoTask, WorldState
-from sim.protocols import register_protocol
+from sim.protocols.hidden_agents import (
+    HIDDEN_ID_BASE,
+    GeneratedAgent,
+    HiddenChoice,
+    choose_hidden_agents,
+    first_visible_s,
+)
+from sim.traffic import RECORDED_TRAFFIC
 
 if TYPE_CHECKING:
     from sim.sumo import SumoSimulation
@@ -93,11 +100,9 @@ def sumo_seed(scenario_id: str, seed: int) -> int:
 
 def _recorded_map(scenario: Scenario) -> tuple[Scenario, dict[str, float]] | None:
     """(synthetic map, light id -> phase offset at this scene's step 0) for a scene of the built-in corpus."""
-    from sim.corpus import GENERATOR
-
     metadata = scenario.metadata
     traffic = metadata.get("traffic", {})
-    if traffic.get("generator") != GENERATOR or "family" not in metadata:
+    if traffic.get("generator") != RECORDED_TRAFFIC or "family" not in metadata:
         return None
     from scenarios.synthetic import build_map
 
@@ -329,7 +334,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
             args += ["--fcd-output", str(fcd), "--fcd-output.geo", "false"]
         with SumoSimulation(net, step_length_s=DT_S, seed=sumo_seed(scenario.scenario_id, seed),
                             extra_args=args) as sim:
-            from sim.corpus import install_signal_programs
+            from sim.traffic import install_signal_programs
 
             signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
             world = SumoWorld(sim, scenario, config, ego, choice, first, num_steps, warmup_steps, rng,
@@ -385,7 +390,7 @@ class SumoWorld(World):
                                          float(max(tracks.width_m[a, first + valid[0]], 0.5)),
                                          insert_step=int(valid[0]), hidden=a in ego.hidden_indices)
         else:
-            from sim.demand import schedule_departures, vehicle_types
+            from sim.traffic import schedule_departures, vehicle_types
 
             routes = sim.enumerate_routes()
             types = vehicle_types(closed.demand, rng)
@@ -429,7 +434,7 @@ class SumoWorld(World):
         sim.subscribe_vehicles()
         sim.step()
 
-        # 3. The loop's task and the record of everything but the ego's side (sim.episode records that).
+        # 3. The loop's task and the record of everything but the ego's side (sim.protocols.episode records that).
         self.task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
                             goal_s_m=ego.path.length_m - config.open_loop.path_extension_m, road_map=scenario.road_map)
         self.order = list(vehicles)  # agent rows of the log
@@ -755,7 +760,7 @@ def write_episode_arrays(path: Path, log: EpisodeLog, extras: dict[str, Any], fo
 
 def closed_loop_seed_drives(config: RunConfig) -> tuple[str, ...]:
     """What a seed drives in the closed loop: SUMO's traffic (always), and any generated hidden agents."""
-    from sim.hidden_agents import seed_drives
+    from sim.protocols.hidden_agents import seed_drives
 
     closed: ClosedLoopConfig = config.closed_loop
     random_traffic = closed.traffic == "demand" or closed.sigma > 0 or closed.speed_dev > 0

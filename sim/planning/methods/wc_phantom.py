@@ -6,7 +6,7 @@ boundary of every lane that conflicts with the ego's path, driving at the lane l
 to a top speed; its earliest arrival at the conflict point gives a stopping-distance speed limit and a
 stop line (hard constraints). There is no risk term; the visible-agent collision term of the shared
 optimizer stays. (It was registered as ``srq-p`` before; it is not Park et al.'s simplified
-reachability quantification, which is ``sim.methods.srqp``.)
+reachability quantification, which is ``sim.planning.methods.srqp``.)
 
 Steps (numbered as in the code):
 
@@ -63,9 +63,9 @@ import numpy as np
 from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
 from scenarios.visibility import POINT_OCCLUDED, POINT_OUT_OF_VIEW, point_visibility
-from sim.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
-from sim.optimizer import OptimizerConfig, SpeedProblem
-from sim.path import ReferencePath
+from sim.planning.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
+from sim.planning.optimizer import OptimizerConfig, SpeedProblem
+from sim.planning.path import ReferencePath
 
 __all__ = ["Conflict", "Phantom", "WcPhantomConfig", "WcPhantomPlanner", "earliest_arrival_s", "find_conflicts"]
 

@@ -227,8 +227,8 @@ class ProcessExecutor(Executor):
 
 
 ExecutorFactory = Callable[..., "Executor"]  # (workers, preload, isolate, address, max_retries) -> Executor
-BACKENDS: Registry[ExecutorFactory] = Registry("executor backend", lazy={"ray": "sim.ray_engine"})
-"""Where workers run: ``local`` (this machine's processes) and ``ray`` (``sim.ray_engine`` registers it, and
+BACKENDS: Registry[ExecutorFactory] = Registry("executor backend", lazy={"ray": "sim.engine.ray"})
+"""Where workers run: ``local`` (this machine's processes) and ``ray`` (``sim.engine.ray`` registers it, and
 imports Ray, when first asked for)."""
 
 

@@ -1,6 +1,6 @@
 """The paper's open-loop protocol: the ego's planner sets its speed along its logged path; the rest replays.
 
-Per step (every 0.1 s over the first 8 s): observe (``sim.perception.perceive``: field of view from
+Per step (every 0.1 s over the first 8 s): observe (``sim.planning.perception.perceive``: field of view from
 the ego's *replanned* pose, against the logged boxes of everyone else and the map's occluders) ->
 estimate risk (the planner's risk model) -> plan (the method) -> act (advance along the path by the
 plan's first step) -> record. Hidden agents enter the planner only through the method's own
@@ -20,11 +20,11 @@ from risk.labels import ground_truth_risk
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig, Visibility, agent_boxes
 from sim.config import OpenLoopConfig, RunConfig
-from sim.episode import EgoSetup, Observation, World, run_episode, setup_ego
-from sim.hidden_agents import choose_hidden_agents, first_visible_s, seed_drives, with_hidden_tracks
-from sim.methods.base import Planner, SpeedPlan
-from sim.perception import EgoState, EgoTask, WorldState
+from sim.planning.methods.base import Planner, SpeedPlan
+from sim.planning.perception import EgoState, EgoTask, WorldState
 from sim.protocols import register_protocol
+from sim.protocols.episode import EgoSetup, Observation, World, run_episode, setup_ego
+from sim.protocols.hidden_agents import choose_hidden_agents, first_visible_s, seed_drives, with_hidden_tracks
 
 PROTOCOL = "open_loop"
 
@@ -127,7 +127,7 @@ def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: R
                       ) -> tuple[EpisodeLog, EgoSetup, dict[str, Any]]:
     """A runner episode under the open-loop protocol.
 
-    The episode's generated hidden agents (``sim.hidden_agents.choose_hidden_agents``, the closed
+    The episode's generated hidden agents (``sim.protocols.hidden_agents.choose_hidden_agents``, the closed
     loop's too) replay as extra agents of the scene; they count among the ego's hidden agents.
     """
     ego = setup_ego(scenario, config.open_loop)
