@@ -23,13 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from networks import cache, geometry
+from networks import cache
 from networks.fidelity import FidelityReport, FidelityThresholds, build_lane_map, empty_report, measure, read_net
 from networks.frames import NetFrame
 from networks.lanemap import LaneMap
 from networks.plainxml import write_plain_xml
 from networks.signals import build_programs, program_source
 from networks.topology import PlanOptions, plan_network
+from scenarios import geometry
 from scenarios.limits import check_limits
 from scenarios.model import Scenario
 from scenarios.provenance import write_text_atomic

@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from networks import geometry
 from networks.frames import NetFrame
 from networks.lanemap import LaneMap, LaneRef
 from networks.trackmatch import TrackMatch, match_tracks
+from scenarios import geometry
 from scenarios.model import Scenario
 
 
@@ -235,7 +235,7 @@ def build_lane_map(scenario: Scenario, build: Mapping[str, Any], view: _SumoView
     def ref(lane_id: str, point: np.ndarray) -> tuple[LaneRef, float]:
         shape = view.lane_shapes[lane_id]
         dist, s, _ = geometry.project(point[None], shape)
-        scale = view.lane_lengths[lane_id] / max(geometry.polyline_length(shape), 1e-9)
+        scale = view.lane_lengths[lane_id] / max(geometry.polyline_length_m(shape), 1e-9)
         edge_id, index = lane_id.rsplit("_", 1)
         return LaneRef(edge_id, int(index), round(float(s[0]) * scale, 3)), float(dist[0])
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from networks import geometry
 from networks.signals import SignalProgram
 from networks.topology import NetworkPlan, PlannedConnection, PlannedNode
+from scenarios import geometry
 
 _TINY_SQUARE_M = np.array([[-0.05, -0.05], [0.05, -0.05], [0.05, 0.05], [-0.05, 0.05]])  # (4, 2) [m]
 _NETCONVERT_EXTENSION_M = 100.0  # [m] netconvert prolongs a lane by this much when it cuts it at a node
@@ -45,7 +45,7 @@ def _forbidden_parts(xy_m: np.ndarray, ends_here: bool) -> list[np.ndarray]:
     everything but the last (``ends_here``) or first ``_LANE_END_MARGIN_M`` of the lane and of its
     prolongation beyond that end."""
     ext = _NETCONVERT_EXTENSION_M
-    length = geometry.polyline_length(xy_m)
+    length = geometry.polyline_length_m(xy_m)
     line = geometry.extended(xy_m, ext)
     end_s = ext + length if ends_here else ext  # arc length of the node's end on the prolonged line
     return [geometry.trimmed(line, 0.0, end_s - _LANE_END_MARGIN_M),

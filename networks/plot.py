@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from networks import geometry
 from networks.fidelity import FidelityReport, read_net
 from networks.frames import NetFrame
+from scenarios import geometry
 from scenarios.model import Scenario
 from scenarios.render import save_figure
 

@@ -35,7 +35,6 @@ from typing import Any
 
 import numpy as np
 
-from networks import geometry
 from networks.convert import sumo_binary
 from networks.fidelity import json_ready
 from networks.frames import (
@@ -44,6 +43,7 @@ from networks.frames import (
     sumo_angle_deg_to_womd_yaw,
     womd_yaw_to_sumo_angle_deg,
 )
+from scenarios import geometry
 
 BLOCKED_SPEED_MPS = 0.1  # [m/s] SUMO speed below this while the log moves ...
 BLOCKED_LOG_SPEED_MPS = 2.0  # [m/s] ... faster than this, for ...
@@ -114,7 +114,7 @@ def _depart(shapes: dict[str, np.ndarray], lengths: dict[str, float], edge: str,
             continue
         dist, s, _ = geometry.project(front_xy_m[None], shape)
         if dist[0] < best[2]:
-            scale = lengths[f"{edge}_{index}"] / max(geometry.polyline_length(shape), 1e-9)
+            scale = lengths[f"{edge}_{index}"] / max(geometry.polyline_length_m(shape), 1e-9)
             best = (index, float(s[0]) * scale, float(dist[0]))
     return best
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from networks import geometry
+from scenarios import geometry
 from scenarios.geometry import TURN_STRAIGHT, classify_turn
 from scenarios.model import BoundarySegment, Lane, LaneNeighbor, LaneType, Scenario
 
@@ -203,7 +203,7 @@ def _clean_lanes(lanes: tuple[Lane, ...], opts: PlanOptions, dropped: list[LaneD
             reason = "single_point" if len(lane.xyz_m) == 1 else "degenerate_polyline (all points coincide)"
             dropped.append(LaneDrop(lane.id, reason))
             continue
-        if geometry.polyline_length(xyz) < opts.min_lane_length_m:
+        if geometry.polyline_length_m(xyz) < opts.min_lane_length_m:
             dropped.append(LaneDrop(lane.id, f"too_short (< {opts.min_lane_length_m} m)"))
             continue
         kept[lane.id] = lane if len(xyz) == len(lane.xyz_m) else _reindexed(lane, kept_index)
@@ -405,7 +405,7 @@ def _turn(shape: np.ndarray) -> str:
     """``l``, ``r`` or ``s`` with the project's one turn threshold (``scenarios.geometry.classify_turn``);
     a U-turn counts as its side."""
     coarse, _ = geometry.decimate(shape, 2.0)
-    change = geometry.heading_change_rad(coarse)
+    change = geometry.polyline_turn_rad(coarse)
     if classify_turn(change) == TURN_STRAIGHT:
         return "s"
     return "l" if change > 0 else "r"
@@ -617,7 +617,7 @@ def plan_network(scenario: Scenario, opts: PlanOptions = PlanOptions()) -> Netwo
         members = tuple(sorted({i for i, _ in slots if i in connectors}))
         shape = np.zeros((0, 2))
         if members:
-            hull = geometry.convex_hull(np.concatenate([points, *[kept[c].xyz_m[:, :2] for c in members]]))
+            hull = geometry.convex_hull_mm(np.concatenate([points, *[kept[c].xyz_m[:, :2] for c in members]]))
             if len(hull) >= 3:
                 shape = hull
         if node_id in signal_nodes:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from networks import geometry
+from scenarios import geometry
 from scenarios.model import ObjectType, Scenario
 
 State = str | tuple[str, str]  # a normal edge id, or (from edge, to edge) for an internal lane

@@ -43,7 +43,7 @@ import numpy as np
 
 from scenarios.geometry import arc_length_m, to_frame
 from scenarios.model import RoadMap, Scenario
-from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
+from scenarios.visibility import FovConfig, agent_boxes, in_shadow, visibility_from_pose
 
 AGENT_FEATURES = 7  # [x, y, cos yaw, sin yaw, vx, vy, valid] per history step
 POLYLINE_FEATURES = 5  # [x, y, dx, dy, in shadow] per polyline point
@@ -239,23 +239,6 @@ def find_region(path_xy_m: np.ndarray, road_map: RoadMap, config: FeatureConfig)
     if not points:
         return Region(np.zeros((0, 2)), np.zeros(0))
     return Region(np.concatenate(points), np.concatenate(headings))
-
-
-def in_shadow(points_xy_m: np.ndarray, origin_xy_m: np.ndarray, heading_rad: float, angles_rad: np.ndarray,
-              distance_m: np.ndarray, fov: FovConfig, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Step 2: (P,) bool in a shadow and (P,) float64 [m] depth behind the ray's first hit.
-
-    The ray of a point is the one whose angular bin holds it (``scenarios.visibility`` casts R rays at
-    bin centres over the sector); points outside range or sector are not in a shadow (depth 0).
-    """
-    rel = np.asarray(points_xy_m, np.float64).reshape(-1, 2) - np.asarray(origin_xy_m, np.float64)  # (P, 2)
-    dist = np.hypot(rel[:, 0], rel[:, 1])  # (P,)
-    r = angles_rad.shape[0]
-    phi = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - heading_rad + 0.5 * fov.fov_rad, 2.0 * math.pi)  # (P,)
-    index = np.clip(np.floor(phi / fov.fov_rad * r).astype(np.int64), 0, r - 1)  # (P,) ray bin
-    depth = dist - distance_m[index]  # (P,)
-    shadow = (phi < fov.fov_rad) & (dist < fov.range_m) & (depth > margin_m)
-    return shadow, np.where(shadow, depth, 0.0)
 
 
 def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHistory, road_map: RoadMap,

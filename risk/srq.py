@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SrqConfig", "lateral_weight", "rays_see", "reachable_mass", "speed_limit_mps", "unseen_intervals"]
+__all__ = ["SrqConfig", "lateral_weight", "reachable_mass", "speed_limit_mps", "unseen_intervals"]
 
 NORMAL_90_Z = 1.645  # z of the two-sided 90 % interval of a standard normal
 
@@ -130,30 +130,6 @@ def speed_limit_mps(risk: float, config: SrqConfig) -> float:
         return math.inf
     fraction = min((risk - config.risk_low) / (config.risk_high - config.risk_low), 1.0)
     return config.speed_max_mps - fraction * (config.speed_max_mps - config.speed_min_mps)
-
-
-def rays_see(points_xy_m: np.ndarray, origin_xy_m: np.ndarray, heading_rad: float, angles_rad: np.ndarray,
-             distance_m: np.ndarray, range_m: float, fov_rad: float) -> np.ndarray:
-    """(P,) bool: which points the field-of-view rays reach (the rest is unseen, beyond range included).
-
-    A point is seen when it lies within range and the sector, and no nearer than the first hit of the
-    ray whose angular bin holds it (``scenarios.visibility`` casts R rays at bin centres over the sector).
-
-    Args:
-        points_xy_m: (P, 2) float64 [m].
-        origin_xy_m: (2,) float64 [m] sensor origin; ``heading_rad`` its heading [rad].
-        angles_rad: (R,) float64 [rad] absolute ray angles (bin centres, increasing).
-        distance_m: (R,) float64 [m] first-hit distance per ray.
-        range_m: [m] sensor range; ``fov_rad`` [rad] sector width.
-    """
-    points = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
-    rel = points - np.asarray(origin_xy_m, np.float64)  # (P, 2)
-    dist = np.hypot(rel[:, 0], rel[:, 1])  # (P,)
-    r = angles_rad.shape[0]
-    phi = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - heading_rad + 0.5 * fov_rad, 2.0 * math.pi)  # (P,) in sector
-    in_sector = phi < fov_rad
-    index = np.clip(np.floor(phi / fov_rad * r).astype(np.int64), 0, r - 1)  # (P,) ray bin
-    return in_sector & (dist < range_m) & (dist <= distance_m[index])
 
 
 def unseen_intervals(d_m: np.ndarray, unseen: np.ndarray, piece: np.ndarray) -> list[tuple[float, float]]:

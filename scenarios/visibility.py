@@ -626,6 +626,47 @@ def _line_of_sight_blocked(origin: np.ndarray, targets: np.ndarray, boxes: np.nd
 # --------------------------------------------------------------------------------------------
 
 
+def _ray_bins(points_xy_m: np.ndarray, origin_xy_m: np.ndarray, heading_rad: float, num_rays: int,
+              fov_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P,) distance [m], angle into the sector [rad] and the index of the ray whose angular bin holds each
+    point (``cast_rays`` casts R rays at bin centres over the sector)."""
+    rel = np.asarray(points_xy_m, np.float64).reshape(-1, 2) - np.asarray(origin_xy_m, np.float64)  # (P, 2)
+    dist = np.hypot(rel[:, 0], rel[:, 1])  # (P,)
+    phi = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) - heading_rad + 0.5 * fov_rad, 2.0 * math.pi)  # (P,)
+    index = np.clip(np.floor(phi / fov_rad * num_rays).astype(np.int64), 0, num_rays - 1)  # (P,) ray bin
+    return dist, phi, index
+
+
+def rays_see(points_xy_m: np.ndarray, origin_xy_m: np.ndarray, heading_rad: float, angles_rad: np.ndarray,
+             distance_m: np.ndarray, range_m: float, fov_rad: float) -> np.ndarray:
+    """(P,) bool: which points the field-of-view rays reach (the rest is unseen, beyond range included).
+
+    A point is seen when it lies within range and the sector, and no nearer than the first hit of the
+    ray whose angular bin holds it: the ray fan's answer, which a planner can read from its FOV alone
+    (``point_visibility`` is the exact line of sight).
+
+    Args:
+        points_xy_m: (P, 2) float64 [m].
+        origin_xy_m: (2,) float64 [m] sensor origin; ``heading_rad`` its heading [rad].
+        angles_rad: (R,) float64 [rad] absolute ray angles (bin centres, increasing).
+        distance_m: (R,) float64 [m] first-hit distance per ray.
+        range_m: [m] sensor range; ``fov_rad`` [rad] sector width.
+    """
+    dist, phi, index = _ray_bins(points_xy_m, origin_xy_m, heading_rad, angles_rad.shape[0], fov_rad)
+    return (phi < fov_rad) & (dist < range_m) & (dist <= distance_m[index])
+
+
+def in_shadow(points_xy_m: np.ndarray, origin_xy_m: np.ndarray, heading_rad: float, angles_rad: np.ndarray,
+              distance_m: np.ndarray, fov: FovConfig, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) bool in a shadow (more than ``margin_m`` behind the first hit of its ray, within range and the
+    sector) and (P,) float64 [m] its depth behind that hit (0 outside a shadow); the ray fan's test, as
+    ``rays_see``."""
+    dist, phi, index = _ray_bins(points_xy_m, origin_xy_m, heading_rad, angles_rad.shape[0], fov.fov_rad)
+    depth = dist - distance_m[index]  # (P,)
+    shadow = (phi < fov.fov_rad) & (dist < fov.range_m) & (depth > margin_m)
+    return shadow, np.where(shadow, depth, 0.0)
+
+
 def point_visibility(origin_xy_m: np.ndarray, heading_rad: float, points_xy_m: np.ndarray,
                      blockers: np.ndarray, occluders: Sequence[Occluder] = (),
                      config: FovConfig | None = None) -> np.ndarray:

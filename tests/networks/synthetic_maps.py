@@ -50,7 +50,7 @@ def u_turn_lanes() -> tuple[Lane, ...]:
 def vehicle_tracks(paths: list[np.ndarray], speed_mps: float = 8.0, first_id: int = 100,
                    start_steps: list[int] | None = None) -> Tracks:
     """Vehicles driving along polylines at a constant speed (valid until each path ends)."""
-    from networks import geometry
+    from scenarios import geometry
 
     a, t = len(paths), NUM_STEPS
     xy = np.zeros((a, t, 2))
@@ -60,7 +60,7 @@ def vehicle_tracks(paths: list[np.ndarray], speed_mps: float = 8.0, first_id: in
     for k, path in enumerate(paths):
         path = np.asarray(path, float)[:, :2]
         start = (start_steps or [0] * a)[k]
-        length = geometry.polyline_length(path)
+        length = geometry.polyline_length_m(path)
         for step in range(start, t):
             s = (step - start) * DT_S * speed_mps
             if s > length:

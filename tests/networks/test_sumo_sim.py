@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from networks import geometry
+from scenarios import geometry
 
 pytestmark = pytest.mark.sumo
 

@@ -7,16 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from risk.occlusion_data import (
-    DatasetConfig,
-    FeatureConfig,
-    build_dataset,
-    find_region,
-    in_shadow,
-    scene_samples,
-)
+from risk.occlusion_data import DatasetConfig, FeatureConfig, build_dataset, find_region, scene_samples
 from scenarios.model import Scenario
-from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
+from scenarios.visibility import FovConfig, agent_boxes, in_shadow, visibility_from_pose
 from tests.sim.test_open_loop import _track
 from tests.sim.test_wc_phantom import BUILDING, _junction
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from risk.srq import SrqConfig, lateral_weight, rays_see, reachable_mass, speed_limit_mps, unseen_intervals
+from risk.srq import SrqConfig, lateral_weight, reachable_mass, speed_limit_mps, unseen_intervals
+from scenarios.visibility import rays_see
 
 V_MAX, HORIZON = 10.0, 4.0  # [m/s], [s] the OACP defaults
 

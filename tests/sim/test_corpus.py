@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from networks import geometry
 from networks.convert import convert_scenario
+from scenarios import geometry
 from scenarios.model import Lane, ObjectType, RoadMap, Scenario, SignalState, Tracks, TrafficSignals
 from scenarios.selection import CONFLICT_TYPES, INTERACTION_TYPES, choose_ego, occluded_interactions
 from scenarios.synthetic import SignalProgram, junction_lane_ids

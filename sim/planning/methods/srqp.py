@@ -35,9 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from risk.srq import SrqConfig, lateral_weight, rays_see, reachable_mass, speed_limit_mps, unseen_intervals
+from risk.srq import SrqConfig, lateral_weight, reachable_mass, speed_limit_mps, unseen_intervals
 from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
+from scenarios.visibility import rays_see
 from sim.planning.methods.base import Planner, PlannerInput, SpeedPlan, register_planner
 from sim.planning.optimizer import OptimizerConfig
 from sim.planning.path import ReferencePath

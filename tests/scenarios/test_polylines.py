@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from networks import geometry
+from scenarios import geometry
 
 
 def _brute(points: np.ndarray, lines: list[np.ndarray]) -> np.ndarray:
@@ -26,7 +26,7 @@ def test_densified_keeps_the_curve():
     line = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 0.4]])
     dense = geometry.densified(line, 1.0)
     assert np.max(np.linalg.norm(np.diff(dense, axis=0), axis=1)) <= 1.0 + 1e-12
-    np.testing.assert_allclose(geometry.polyline_length(dense), geometry.polyline_length(line))
+    np.testing.assert_allclose(geometry.polyline_length_m(dense), geometry.polyline_length_m(line))
     np.testing.assert_allclose(dense[[0, -1]], line[[0, -1]])
 
 
