@@ -113,6 +113,11 @@ def evaluate_mse(model: RiskPredictor, tensors: dict[str, torch.Tensor], batch_s
     return total / max(count, 1.0)
 
 
+def zero_predictor_mse(tensors: dict[str, torch.Tensor]) -> float:
+    """The masked MSE of predicting zero risk everywhere: the floor a net must beat to have learned anything."""
+    return float((tensors["labels"] ** 2 * tensors["label_mask"]).sum() / tensors["label_mask"].sum())
+
+
 @torch.inference_mode()
 def predict_dataset(model: RiskPredictor, dataset: RiskDataset, indices: np.ndarray,
                     batch_size: int = 256, clear_rays: bool = False) -> np.ndarray:

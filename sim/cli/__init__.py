@@ -2,6 +2,7 @@
 sweep command groups live in ``sim.cli.generation`` and ``sim.cli.sweep``, what they share in
 ``sim.cli.common``."""
 
-from sim.cli.main import EXIT_ERROR, EXIT_OK, EXIT_USAGE, build_parser, main
+from sim.cli.common import EXIT_ERROR, EXIT_OK, EXIT_USAGE
+from sim.cli.main import build_parser, main
 
 __all__ = ["EXIT_ERROR", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]

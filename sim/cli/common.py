@@ -9,6 +9,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
+EXIT_STATUS_HELP = """exit status:
+  0    all done
+  1    some episodes failed or some inputs were skipped (the summary lists them), or an error while running
+  2    usage error: bad arguments, config, seeds, workers, a missing or corrupt checkpoint, a sensor the
+       checkpoint was not trained for, an output that cannot be written (checked before the first episode)
+  130  interrupted (SIGINT), 143 terminated (SIGTERM): finished episodes are kept; run again to resume"""
+
 
 class CliError(Exception):
     """An error to print as one line, without a traceback."""
@@ -109,3 +118,10 @@ def scene_lookup(run_dir: Path, scene_paths: list[str] | None) -> Any:
 
     return lookup
 
+
+def read_report_line(report) -> None:  # type: ignore[no-untyped-def]
+    """The reader's skipped records, one line each, on stderr."""
+    if report.skipped:
+        sys.stderr.write(f"riskmap: {report.summary()}\n")
+        for error in report.skipped:
+            sys.stderr.write(f"  skipped {error}\n")

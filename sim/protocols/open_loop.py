@@ -20,8 +20,8 @@ from risk.labels import ground_truth_risk
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig, Visibility, agent_boxes
 from sim.config import OpenLoopConfig, RunConfig
-from sim.planning.methods.base import Planner, SpeedPlan
-from sim.planning.perception import EgoState, EgoTask, WorldState
+from sim.planning.methods.base import Planner, PlannerInput, SpeedPlan
+from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
 from sim.protocols import register_protocol
 from sim.protocols.episode import EgoSetup, Observation, World, run_episode, setup_ego
 from sim.protocols.hidden_agents import choose_hidden_agents, first_visible_s, seed_drives, with_hidden_tracks
@@ -71,6 +71,20 @@ class LogReplayWorld(World):
     def act(self, i: int, plan: SpeedPlan, observation: Observation) -> None:
         """Follow the plan's first step."""
         self.s_m, self.speed_mps = float(plan.s_m[0]), float(max(plan.v_mps[0], 0.0))
+
+
+def logged_planner_input(scenario: Scenario, ego: EgoSetup, step: int, fov: FovConfig, horizon_steps: int,
+                         dt_s: float) -> PlannerInput:
+    """What the planner is handed at scene ``step`` with the ego at its logged position (projected onto its
+    path) and logged speed: the open loop's observation there, risk not yet estimated (figures, probes)."""
+    tracks = scenario.tracks
+    world = LogReplayWorld(scenario, ego, step, step, 0, fov)
+    s_m = float(np.clip(ego.path.project(tracks.xy_m[ego.ego_index, step][None])[0][0], 0, ego.path.length_m))
+    world.s_m, world.speed_mps = s_m, float(tracks.speed_mps[ego.ego_index, step])
+    observation = world.observe(0)
+    task = EgoTask(scenario.scenario_id, ego.path, ego.desired_speed_mps, ego.path.length_m, scenario.road_map)
+    planner_input, _ = perceive(observation.world, observation.ego, task, fov, horizon_steps, dt_s)
+    return planner_input
 
 
 def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: OpenLoopConfig | None = None,

@@ -124,9 +124,9 @@ def test_list_shows_the_registries(capsys) -> None:
 
 
 def test_benchmarks_come_from_the_installed_package(capsys) -> None:
-    from sim.cli.main import _bench_scripts
+    from sim.cli.bench import bench_scripts
 
-    scripts = _bench_scripts()
+    scripts = bench_scripts()
     assert {"planner", "reader", "risk-field", "visibility", "corpus"} <= set(scripts)
     assert all(module.startswith("sim.bench.bench_") for module in scripts.values())  # no checkout paths
     assert main(["list", "benchmarks"]) == 0

@@ -1,0 +1,308 @@
+"""``riskmap dataset risk | train risk | train opbp | report risk-model``: the learned models' data, training
+and calibration."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from sim.cli.common import (
+    EXIT_OK,
+    CliError,
+    print_json,
+    refuse_evaluation_scenes,
+)
+
+
+def _risk_scenes(paths: list[str] | None, quiet: bool) -> list:  # type: ignore[type-arg]
+    from scenarios.womd import read_scenarios
+    from sim import corpora
+
+    if not paths:
+        paths = [str(corpora.default_corpus(progress=not quiet))]
+        sys.stderr.write(f"riskmap: scenes: the built-in corpus at {paths[0]}\n")
+    scenes = read_scenarios(paths)
+    if not scenes:
+        raise CliError(f"no scenario in {' '.join(paths)}")
+    return scenes
+
+
+def _dataset_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+
+    from risk.dataset import DatasetConfig, HiddenConfig
+    from risk.features import FeatureConfig
+
+    hidden = HiddenConfig(generator=args.generator, checkpoint=args.generator_checkpoint or "")
+    config = DatasetConfig(kind=args.data, hidden=hidden, features=FeatureConfig(field_kind=args.field))
+    if args.step_stride:
+        config = dataclasses.replace(config, step_stride=args.step_stride)
+    return config
+
+
+def _cmd_dataset_risk(args: argparse.Namespace) -> int:
+    from risk.dataset import build_dataset, default_cache_dir
+
+    config = _dataset_config(args)
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    out = Path(args.out) if args.out else default_cache_dir()
+    dataset = build_dataset(scenes, config, progress=not args.quiet, cache_dir=out)
+    train, val = dataset.split_indices()
+    labelled = dataset.labels[dataset.label_mask]
+    summary = {"path": str(out / f"risk-{config.kind}-{dataset.hash}.npz"), "hash": dataset.hash,
+               "kind": config.kind, "scenes": len(dataset.scene_ids), "val_scenes": int(dataset.val_scenes.size),
+               "samples": dataset.num_samples, "train_samples": int(train.size), "val_samples": int(val.size),
+               "label_mean": float(labelled.mean()), "label_max": float(labelled.max())}
+    print_json(summary)
+    return EXIT_OK
+
+
+def _cmd_train_risk(args: argparse.Namespace) -> int:
+    import shutil
+
+    import torch
+
+    from risk.dataset import build_dataset, default_cache_dir
+    from risk.learned import CHECKPOINT_DIR
+    from risk.predictor import PREDICTOR_PRESETS
+    from risk.training import evaluate_mse, loss_curve_png, save_checkpoint, train, train_preset
+
+    torch.set_num_threads(args.threads)
+    config = train_preset(args.preset)
+    changes = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr), ("batch_size", args.batch_size),
+                                 ("seed", args.seed), ("patience", args.patience)) if v is not None}
+    if args.model is not None:  # the network's size apart from the recipe: a paper-sized net trained the default way
+        changes["model"] = PREDICTOR_PRESETS[args.model]
+    config = dataclasses.replace(config, **changes)
+    dataset_config = _dataset_config(args)
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    dataset = build_dataset(scenes, dataset_config, progress=not args.quiet,
+                            cache_dir=args.dataset_dir or default_cache_dir())
+    train_scenes = len(dataset.scene_ids) - int(dataset.val_scenes.size)
+    if config.max_train_scenes and train_scenes < config.max_train_scenes:
+        sys.stderr.write(f"riskmap: preset {args.preset} asks for {config.max_train_scenes} training scenes; "
+                         f"the data has {train_scenes}\n")
+
+    result = train(dataset, config, progress=not args.quiet)
+    # a paper-sized network is the bench's reference (risk/checkpoints/paper-sized-<kind>.pt), not a planner's model
+    paper_sized = config.model == PREDICTOR_PRESETS["paper"]
+    name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
+    out = Path(args.out or Path("runs") / f"train-risk-{dataset_config.kind}-{args.preset}")
+    from scenarios.provenance import scenes_record
+
+    val_ids = {dataset.scene_ids[i] for i in dataset.val_scenes.tolist()}
+    used = [s for s in scenes if s.scenario_id in set(dataset.scene_ids)]
+    record = scenes_record([s for s in used if s.scenario_id not in val_ids],
+                           [s for s in used if s.scenario_id in val_ids])
+    recipe = {"scenes": [str(p) for p in (args.scenes or ["built-in corpus"])], "data": dataset_config.kind,
+              "field": dataset_config.features.field_kind, "step_stride": dataset_config.step_stride,
+              "generator": args.generator if dataset_config.kind == "augmented" else None,
+              "preset": args.preset, "model": args.model or args.preset, "note": args.recipe_note or ""}
+    checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset,
+                                 weights_dtype="float16",  # halves the file; val_mse is the stored weights'
+                                 scene_hashes=record, recipe=recipe)
+    curve = loss_curve_png(result, out / "loss.png", title=f"{name} ({args.preset}), data {dataset.hash}")
+    _, val = dataset.split_indices()
+    summary = {"checkpoint": str(checkpoint), "loss_curve": str(curve), "data_hash": dataset.hash,
+               "train_samples": result.num_train_samples, "val_samples": result.num_val_samples,
+               "epochs_run": len(result.train_mse), "best_epoch": result.best_epoch + 1,
+               "val_mse": result.val_mse, "train_mse_last": result.train_mse[-1], "seconds": result.seconds,
+               "size_bytes": checkpoint.stat().st_size}
+    if val.size:
+        from risk.training import dataset_tensors, zero_predictor_mse
+
+        tensors = dataset_tensors(dataset, val)
+        summary["val_mse_zero_predictor"] = zero_predictor_mse(tensors)
+        summary["val_mse_recomputed"] = evaluate_mse(result.model, tensors)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if args.install:
+        shutil.copyfile(checkpoint, CHECKPOINT_DIR / checkpoint.name)
+        summary["installed"] = str(CHECKPOINT_DIR / checkpoint.name)
+    print_json(summary)
+    return EXIT_OK
+
+
+def _cmd_report_risk_model(args: argparse.Namespace) -> int:
+    """Calibration of the learned risk models on held-out scenes (``risk.calibration``)."""
+    import numpy as np
+    import torch
+
+    from risk.calibration import calibration_summary, occluded_conflict_zones, rays_clear_ablation, reliability_png
+    from risk.dataset import build_dataset, default_cache_dir
+    from risk.learned import checkpoint_path
+    from risk.training import load_checkpoint, predict_dataset
+
+    torch.set_num_threads(args.threads)
+    scenes = _risk_scenes(args.scenes, args.quiet)
+    report: dict[str, object] = {}
+    curves = {}
+    for kind in args.data:
+        args.data = kind  # _dataset_config reads one kind
+        dataset = build_dataset(scenes, _dataset_config(args), progress=not args.quiet,
+                                cache_dir=args.dataset_dir or default_cache_dir())
+        path = Path(args.checkpoint_dir) / f"learned-{kind}.pt" if args.checkpoint_dir else checkpoint_path(
+            f"learned-{kind}")
+        model, meta = load_checkpoint(path, expect_kind=kind, features=dataset.config.features)
+        _, val_idx = dataset.split_indices()
+        indices = val_idx if args.split == "val" else np.arange(dataset.num_samples)
+        if indices.size == 0:
+            raise CliError(f"report risk-model: no {args.split} sample in the {kind} data")
+        predicted = predict_dataset(model, dataset, indices)
+        summary, bins = calibration_summary(predicted, dataset, indices, scenes, hit_radius_m=args.hit_radius)
+        zones = occluded_conflict_zones(dataset, indices)
+        summary["rays_clear"] = rays_clear_ablation(predicted, predict_dataset(model, dataset, indices,
+                                                                               clear_rays=True), zones,
+                                                    dataset.labels[indices])
+        summary.update(checkpoint=str(path), data_hash=dataset.hash, split=args.split,
+                       checkpoint_data_hash=meta.get("data_hash"), checkpoint_val_mse=meta.get("val_mse"))
+        report[f"learned-{kind}"] = summary
+        curves[f"learned-{kind} ({kind} labels)"] = bins
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        report["reliability_png"] = str(reliability_png(curves, out / "reliability.png",
+                                                        title=f"risk predictor calibration ({args.split} samples)"))
+        (out / "calibration.json").write_text(json.dumps(report, indent=1, default=float))
+    if args.json:
+        print_json(report)
+    else:
+        for name, r in report.items():
+            if not isinstance(r, dict):
+                continue
+            hits = r.get("hidden_hits", {})
+            nan = float("nan")
+            sys.stdout.write(
+                f"{name}: {r['samples']} samples, Spearman {r['spearman']:.3f}, MSE {r['mse']:.5f} (constant "
+                f"{r['mse_constant']:.5f}), ECE {r['ece']:.4f}, predicted mean {r['predicted_mean']:.3f} / label "
+                f"{r['label_mean']:.3f}; hidden-agent hits {hits.get('hit_entries', 0)}: predicted "
+                f"{hits.get('predicted_mean_hit', nan):.3f} vs {hits.get('predicted_mean_other', nan):.3f}"
+                f" elsewhere, AUROC {hits.get('auroc_predicted', nan):.3f} (labels' "
+                f"{hits.get('auroc_label', nan):.3f}); rays clear: occluded-conflict-zone risk "
+                f"{r['rays_clear']['predicted_mean_zone']:.4f} -> {r['rays_clear']['predicted_mean_zone_clear']:.4f}"
+                f" ({100 * r['rays_clear']['relative_change_zone']:+.1f} %, {r['rays_clear']['zone_entries']} "
+                f"entries)\n")
+    return EXIT_OK
+
+
+def _cmd_train_opbp(args: argparse.Namespace) -> int:
+
+    from risk.occlusion_data import DatasetConfig
+    from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, TrainConfig, train_and_save
+    from scenarios.womd import iter_scenarios
+
+    scenes = args.scenes  # required: the built-in corpus is for evaluation, never for training
+    scenarios = list(iter_scenarios(scenes))
+    refuse_evaluation_scenes(scenarios, args.quiet)
+    train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
+                                                                           ("seed", args.seed)) if v is not None})
+    dataset_config = DatasetConfig()
+    from scenarios.provenance import cache_path
+
+    cache = args.cache_dir or str(cache_path("occlusion_data"))
+    out = args.out or str(DEFAULT_CHECKPOINT)
+    path, _, provenance = train_and_save(
+        scenarios, out, dataset_config, ModelConfig(features=dataset_config.features), train_config,
+        cache_dir=cache, progress=not args.quiet, corpus=" ".join(scenes))
+    report = {"checkpoint": str(path), "size_bytes": path.stat().st_size, "val": provenance["val"],
+              "train": provenance["train"], "data_hash": provenance["data_hash"],
+              "wall_time_s": provenance["wall_time_s"], "epochs": provenance["epochs"]}
+    if args.json:
+        print_json(report)
+    else:
+        sys.stdout.write(f"wrote {path} ({report['size_bytes'] / 1e6:.2f} MB, {provenance['epochs']} epochs, "
+                         f"{provenance['wall_time_s']:.0f} s)\n")
+        for split in ("train", "val"):
+            ev = provenance[split]
+            if ev:
+                sys.stdout.write(f"  {split}: occupancy AUROC {ev['auroc']:.3f} (base rate {ev['positive_rate']:.3f}), "
+                                 f"minADE {ev['min_ade_m']:.2f} m, minFDE {ev['min_fde_m']:.2f} m over "
+                                 f"{ev['num_occupied']} occupied of {ev['num_anchors']} anchors, "
+                                 f"{ev['num_samples']} samples, {ev['num_scenes']} scenes\n")
+    return EXIT_OK
+
+
+def risk_data_arguments(sub: argparse.ArgumentParser) -> None:
+    """The data arguments of every command that builds or reads risk training data."""
+    sub.add_argument("--data", choices=("raw", "augmented"), required=True,
+                     help="raw: logged futures only (O-Risk); augmented: several futures + hidden agents (Ours)")
+    sub.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the built-in "
+                                                                 "corpus)")
+    sub.add_argument("--generator", default="diffusion",
+                     help="hidden-agent generator of the augmented data: diffusion (default), rule, occluded_lane")
+    sub.add_argument("--generator-checkpoint", help="the generator's checkpoint (its digest keys the cache)")
+    sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
+    sub.add_argument("--field", choices=("static", "time"), default="static",
+                     help="static: the paper's field, one risk per anchor (default); time: R(s, t) per step")
+    sub.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_commands(commands: Any) -> Any:
+    """dataset risk, train risk, train opbp; returns the ``train`` group (others add to it)."""
+    dataset = commands.add_parser("dataset", help="build training data")
+    dataset_commands = dataset.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND", required=True)
+    dataset_risk = dataset_commands.add_parser("risk", help="anchor risk labels for the risk predictor (cached)")
+    risk_data_arguments(dataset_risk)
+    dataset_risk.add_argument("--out", metavar="DIR",
+                              help="dataset directory (default $RISKMAP_CACHE_DIR/risk-datasets)")
+    dataset_risk.set_defaults(handler=_cmd_dataset_risk)
+
+    training = commands.add_parser("train", help="train a learned model")
+    train_commands = training.add_subparsers(dest="train_command", metavar="SUBCOMMAND", required=True)
+    train_risk = train_commands.add_parser("risk", help="train the risk predictor on CPU (checkpoint, loss curve)")
+    risk_data_arguments(train_risk)
+    train_risk.add_argument("--preset", choices=("default", "paper"), default="default",
+                            help="default: small model, minutes; paper: lr 1e-5, batch 4, 100 epochs, paper-sized")
+    train_risk.add_argument("--model", choices=("default", "paper"),
+                            help="network size, overriding the preset's (paper: the paper-sized network)")
+    train_risk.add_argument("--recipe-note", help="how the scenes were made (stored in the checkpoint's recipe)")
+    train_risk.add_argument("--epochs", type=int)
+    train_risk.add_argument("--lr", type=float)
+    train_risk.add_argument("--batch-size", type=int)
+    train_risk.add_argument("--patience", type=int, help="early-stopping patience in epochs (0: none)")
+    train_risk.add_argument("--seed", type=int)
+    train_risk.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    train_risk.add_argument("--dataset-dir", metavar="DIR", help="dataset cache directory")
+    train_risk.add_argument("--out", metavar="DIR", help="checkpoint, loss.png, summary.json "
+                                                         "(default runs/train-risk-<data>-<preset>)")
+    train_risk.add_argument("--install", action="store_true",
+                            help="also copy the checkpoint over the shipped one in risk/checkpoints/")
+    train_risk.set_defaults(handler=_cmd_train_risk)
+    train_opbp = train_commands.add_parser("opbp", help="the Scene-Informer-style occluded-agent predictor of the "
+                                                        "OPBP baseline (checkpoint, AUROC, minADE/minFDE)")
+    train_opbp.add_argument("--scenes", nargs="+", metavar="PATH", required=True,
+                            help="WOMD TFRecord shards to train on (scenes of a built-in evaluation corpus are "
+                                 "refused)")
+    train_opbp.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
+    train_opbp.add_argument("--epochs", type=int, help="training epochs (default 60)")
+    train_opbp.add_argument("--seed", type=int, help="seed (default 0)")
+    train_opbp.add_argument("--cache-dir", help="dataset cache (default $RISKMAP_CACHE_DIR/occlusion_data)")
+    train_opbp.add_argument("--json", action="store_true", help="print the evaluation as JSON")
+    train_opbp.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_opbp.set_defaults(handler=_cmd_train_opbp)
+
+    return train_commands
+
+
+def add_report_commands(report_commands: Any) -> None:
+    """report risk-model."""
+    risk_report = report_commands.add_parser(
+        "risk-model", help="calibration of the learned risk models: reliability, Spearman, hidden-agent hits, "
+                           "all-rays-clear ablation")
+    risk_data_arguments(risk_report)
+    risk_report.set_defaults(data=["raw", "augmented"])
+    for action in risk_report._actions:
+        if action.dest == "data":  # one or both kinds here
+            action.nargs, action.required, action.default = "+", False, ["raw", "augmented"]
+    risk_report.add_argument("--checkpoint-dir", metavar="DIR", help="learned-<data>.pt there (default: the "
+                                                                      "shipped or $RISKMAP_RISK_CHECKPOINT_DIR)")
+    risk_report.add_argument("--split", choices=("val", "all"), default="val",
+                             help="val: the held-out scenes of the data's split; all: every sample (unseen scenes)")
+    risk_report.add_argument("--hit-radius", type=float, default=4.0, help="[m] anchor-to-hidden-agent hit distance")
+    risk_report.add_argument("--dataset-dir", metavar="DIR", help="dataset cache directory")
+    risk_report.add_argument("--threads", type=int, default=1)
+    risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
+    risk_report.add_argument("--json", action="store_true")
+    risk_report.set_defaults(handler=_cmd_report_risk_model)

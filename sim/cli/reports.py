@@ -1,0 +1,116 @@
+"""``riskmap report approach | report paired``: a run's methods compared scene by scene."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from sim.cli.common import (
+    EXIT_OK,
+    CliError,
+    print_json,
+)
+
+
+def _cmd_report_approach(args: argparse.Namespace) -> int:
+    """Mean ego speed over the window before each hidden agent is first seen, a method minus a baseline."""
+    import results
+    from results.approach import approach_speed_difference, velocity_distance_png
+
+    episodes, steps = results.load(args.run), results.load_steps(args.run)
+    report = approach_speed_difference(episodes, steps, args.method, args.baseline, args.window_s)
+    if args.figure:
+        report["figure"] = str(velocity_distance_png(steps, episodes, args.figure, [args.baseline, args.method],
+                                                     args.out or "velocity_distance.png"))
+    print_json(report)
+    return EXIT_OK
+
+
+def _cmd_report_paired(args: argparse.Namespace) -> int:
+    """Per-scene paired differences of a run's methods, per protocol (``results.tables.paired_differences``).
+
+    Exit status 0 with the table; 1 (``EXIT_ERROR``) with a message naming the baselines when
+    ``--hidden-critical`` leaves no scene under any protocol, or when a method has no finished episode.
+    """
+    import results
+    from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences
+    from sim.planning.methods import TABLE_METHODS
+
+    episodes = results.load(args.run)
+    if len(episodes) == 0:  # a run killed before its first episode: a manifest and nothing else
+        raise CliError(f"{args.run}: the run has no episode yet")
+    if "protocol" not in episodes:
+        episodes = episodes.assign(protocol="open_loop")
+    cap = float(args.ttc_cap) if args.ttc_cap else float(episodes["ttc_cap_s"].iloc[0])
+    pairs = []
+    if not args.pairs:  # every method of the run against noap, the paper's order first; ours against o-risk
+        ran = set(episodes["method"])
+        order = [*TABLE_METHODS, *sorted(ran - set(TABLE_METHODS))]
+        defaults = [f"{m}:noap" for m in order if m != "noap"] + ["ours:o-risk"]
+        args.pairs = [p for p in defaults if set(p.split(":")) <= ran]
+    for text in args.pairs:
+        method, _, baseline = text.partition(":")
+        if not method or not baseline:
+            raise CliError(f"--pairs: expected METHOD:BASELINE, got {text!r}")
+        pairs.append((method, baseline))
+    note = ""
+    if args.hidden_critical:  # only the scenes where occlusion mattered to the baseline, protocol by protocol
+        from results.metrics import CRITICAL_TTC_S
+        from results.tables import hidden_critical_scenes
+
+        baselines = sorted({b for _, b in pairs})
+        keep = {protocol: set().union(*(hidden_critical_scenes(episodes, b, CRITICAL_TTC_S, protocol)
+                                        for b in baselines))
+                for protocol in sorted(set(episodes["protocol"]))}
+        selected = [(p, s) for p, scenes in keep.items() for s in scenes]
+        if not selected:
+            raise CliError(f"--hidden-critical: no scene of {args.run} where {' or '.join(baselines)} came within "
+                           f"TTC {CRITICAL_TTC_S:g} s of a hidden agent, under any protocol "
+                           f"({', '.join(keep)}); nothing to pair")
+        chosen = {(p, s) for p, s in selected}
+        episodes = episodes[[(p, s) in chosen for p, s in zip(episodes["protocol"], episodes["scenario_id"],
+                                                              strict=True)]]
+        note = "".join(f"{p}: scenes where {' or '.join(baselines)} had a hidden agent within TTC "
+                       f"{CRITICAL_TTC_S:g} s: {len(scenes)}\n" for p, scenes in keep.items())
+    try:
+        table = paired_differences(episodes, pairs, cap)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    shares = gap_closed(episodes, cap)
+    if args.plot:
+        from results.plots import paired_figure
+
+        paired_figure(table, args.plot, title=f"{args.run}: per-scene paired differences, 95% CI (TTC cap {cap:g} s)"
+                      + (" - hidden-critical scenes" if args.hidden_critical else ""))
+    if args.json:
+        print_json({"paired": table.to_dict(orient="records"), "gap_closed": shares.to_dict(orient="records")})
+    else:
+        sys.stdout.write(note + format_paired(table, cap) + "\n" + format_gap_closed(shares) + "\n")
+    return EXIT_OK
+
+
+def add_commands(report_commands: Any) -> None:
+    """report approach, report paired."""
+    approach = report_commands.add_parser("approach", help="ego speed over the 2 s before each hidden agent is "
+                                                           "seen, a method minus a baseline (+ Fig. 4d)")
+    approach.add_argument("run", metavar="RUN_DIR")
+    approach.add_argument("--method", default="ours")
+    approach.add_argument("--baseline", default="noap")
+    approach.add_argument("--window-s", type=float, default=2.0)
+    approach.add_argument("--figure", metavar="SCENARIO_ID", help="velocity-distance figure of this scene")
+    approach.add_argument("--out", metavar="PNG")
+    approach.set_defaults(handler=_cmd_report_approach)
+    paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs, "
+                                        "per protocol; and each method's share of the noap -> full-obs gap",
+                                        epilog="exit status: 0 table printed; 1 no finished episode of a named "
+                                        "method, or --hidden-critical left no scene; 2 usage")
+    paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
+    paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
+                        help="pairs to compare (default: every method of the run against noap, and ours:o-risk)")
+    paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
+    paired.add_argument("--hidden-critical", action="store_true",
+                        help="only scenes where a baseline came within TTC 3 s of a hidden agent")
+    paired.add_argument("--plot", metavar="FILE.png", help="also draw the differences as a forest plot")
+    paired.add_argument("--json", action="store_true")
+    paired.set_defaults(handler=_cmd_report_paired)
