@@ -248,6 +248,31 @@ class HiddenAgent:
     def num_steps(self) -> int:
         return int(self.t_s.shape[0])
 
+    @property
+    def first_valid_index(self) -> int:
+        """Index into ``t_s`` of the first step where any future exists."""
+        return int(np.flatnonzero(self.valid.any(axis=0))[0])
+
+    def on_window(self, future: int, first_step: int, num_steps: int, dt_s: float,
+                  agent_id: int | None = None) -> HiddenAgent | None:
+        """Future ``future`` alone, on the window of ``num_steps`` scene steps from scene step ``first_step``:
+        the one future an episode realises (the protocols drive it). Steps of the window outside the
+        future's own are invalid (zeros); None when no step of the future falls in the window."""
+        t = num_steps
+        offset = self.start_step - first_step
+        xy, yaw, vel, valid = np.zeros((t, 2)), np.zeros(t), np.zeros((t, 2)), np.zeros(t, bool)
+        n = max(0, min(self.num_steps, t - offset))
+        xy[offset:offset + n] = self.xy_m[future, :n]
+        yaw[offset:offset + n] = self.yaw_rad[future, :n]
+        vel[offset:offset + n] = self.vel_mps[future, :n]
+        valid[offset:offset + n] = self.valid[future, :n]
+        if not valid.any():
+            return None
+        return HiddenAgent(self.agent_id if agent_id is None else agent_id, self.initial, dt_s * np.arange(t),
+                           xy[None], yaw[None], vel[None], np.ones(1), self.source,
+                           self.first_visible_step[future:future + 1], first_step, self.length_m, self.width_m,
+                           valid[None])
+
 
 # --------------------------------------------------------------------------------------------
 # Lane geometry: headings, successor chains, conflicts with the ego's path

@@ -49,6 +49,7 @@ from networks.convert import ConvertOptions, SumoNet, convert_scenario
 from results.episode import EpisodeLog
 from risk.labels import ground_truth_risk
 from scenarios.geometry import boxes_overlap
+from scenarios.hidden import HiddenAgent
 from scenarios.model import ObjectType, Scenario, Tracks, TrafficSignals
 from scenarios.visibility import FovConfig, Visibility, visibility_from_pose
 from sim.config import ClosedLoopConfig, RunConfig
@@ -67,7 +68,6 @@ from sim.protocols.episode import (
 )
 from sim.protocols.hidden_agents import (
     HIDDEN_ID_BASE,
-    GeneratedAgent,
     HiddenChoice,
     choose_hidden_agents,
     first_visible_s,
@@ -242,7 +242,7 @@ class _Vehicle:
     insert_step: int = -1
     status: str = "pending"  # pending | placed | replaced | rejected | static | inserted (demand)
     reason: str = ""
-    trajectory: GeneratedAgent | None = None
+    trajectory: HiddenAgent | None = None  # a generated agent's one realised future on the window
     target: tuple[np.ndarray, float] | None = None  # the pose it was placed at
     hidden: bool = False
     stationary: bool = False  # logged, and it does not move over the window
@@ -410,7 +410,7 @@ class SumoWorld(World):
         for agent in choice.agents:
             vid = f"h{agent.agent_id - HIDDEN_ID_BASE}"
             vehicles[vid] = _Vehicle(vid, agent.agent_id, "hidden", agent.length_m, agent.width_m,
-                                     insert_step=agent.first_step, trajectory=agent, hidden=True)
+                                     insert_step=agent.first_valid_index, trajectory=agent, hidden=True)
 
         # 2. The ego at its logged start state, on the route of its reference path.
         ego_xy0, ego_yaw0 = ego.path.pose_at(0.0)
@@ -636,30 +636,30 @@ class SumoWorld(World):
         agent = vehicle.trajectory
         if agent is None:
             return
-        for k in range(window_step, agent.valid.shape[0]):
-            if not agent.valid[k]:
+        xy, yaw, vel, valid = agent.xy_m[0], agent.yaw_rad[0], agent.vel_mps[0], agent.valid[0]
+        for k in range(window_step, agent.num_steps):
+            if not valid[k]:
                 continue
-            box = np.array([[*agent.xy_m[k], agent.yaw_rad[k], agent.length_m, agent.width_m]])
+            box = np.array([[*xy[k], yaw[k], agent.length_m, agent.width_m]])
             boxes = np.concatenate([world.boxes, box])
             seen = visibility_from_pose(ego_pose[0], ego_pose[1], boxes, np.concatenate([world.valid, [True]]),
                                         self.scenario.road_map.occluders, self.config.fov)
             if seen.visible[-1]:
                 continue
-            route = self.matcher.route(agent.xy_m[k:][agent.valid[k:]], agent.yaw_rad[k:][agent.valid[k:]],
-                                       agent.length_m)
+            route = self.matcher.route(xy[k:][valid[k:]], yaw[k:][valid[k:]], agent.length_m)
             if not route:
                 vehicle.status, vehicle.reason = "rejected", "no lane under its trajectory along its heading"
                 return
-            speed = float(np.linalg.norm(agent.vel_mps[k]))
+            speed = float(np.linalg.norm(vel[k]))
             try:
-                self.sim.place_vehicle(vehicle.sumo_id, route, agent.xy_m[k], float(agent.yaw_rad[k]), speed,
+                self.sim.place_vehicle(vehicle.sumo_id, route, xy[k], float(yaw[k]), speed,
                                        agent.length_m, agent.width_m, "logged",
                                        external_control=self.closed.hidden_motion == "trajectory")
             except self.sumo_error as error:
                 vehicle.status, vehicle.reason = "rejected", str(error)
                 return
             vehicle.status, vehicle.insert_step = "placed", k
-            vehicle.target = (agent.xy_m[k].copy(), float(agent.yaw_rad[k]))
+            vehicle.target = (xy[k].copy(), float(yaw[k]))
             return
         vehicle.status, vehicle.reason = "rejected", "visible from the ego at every step of its trajectory"
 
@@ -704,9 +704,9 @@ def _follow_trajectories(sim: SumoSimulation, vehicles: dict[str, _Vehicle], ind
             continue
         if vehicle.insert_step >= step:
             continue  # placed this step already
-        if step < agent.valid.shape[0] and agent.valid[step]:
-            sim.move_vehicle(vehicle.sumo_id, agent.xy_m[step], float(agent.yaw_rad[step]), agent.length_m,
-                             float(np.linalg.norm(agent.vel_mps[step])))
+        if step < agent.num_steps and agent.valid[0, step]:  # its one realised future
+            sim.move_vehicle(vehicle.sumo_id, agent.xy_m[0, step], float(agent.yaw_rad[0, step]), agent.length_m,
+                             float(np.linalg.norm(agent.vel_mps[0, step])))
         elif vehicle.status != "released":
             sim.release_vehicle(vehicle.sumo_id)
             vehicle.status = "released"

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from scenarios.hidden import HiddenAgent
 from scenarios.model import ObjectType, Scenario, Tracks
 from sim.config import HiddenAgentsConfig
 
@@ -29,51 +30,14 @@ HIDDEN_ID_BASE = 2_000_000
 """Generated hidden agent k gets track id ``HIDDEN_ID_BASE + k`` (WOMD ids are far below)."""
 
 
-@dataclass(frozen=True, eq=False)
-class GeneratedAgent:
-    """One generated hidden agent over the episode window (T steps of the scene from its first step).
-
-    Attributes:
-        agent_id: int, its track id (``HIDDEN_ID_BASE + k``).
-        source: the generator's name.
-        xy_m: (T, 2) float64 [m] box centre; ``yaw_rad`` (T,) [rad] CCW; ``vel_mps`` (T, 2) [m/s].
-        valid: (T,) bool, where the trajectory is defined (from its first step on).
-        length_m, width_m: [m] its box.
-    """
-
-    agent_id: int
-    source: str
-    xy_m: np.ndarray
-    yaw_rad: np.ndarray
-    vel_mps: np.ndarray
-    valid: np.ndarray
-    length_m: float = 4.5
-    width_m: float = 1.9
-
-    def __post_init__(self) -> None:
-        t = np.shape(self.valid)[0]
-        for name, shape in (("xy_m", (t, 2)), ("yaw_rad", (t,)), ("vel_mps", (t, 2))):
-            if np.shape(getattr(self, name)) != shape:
-                raise ValueError(f"hidden agent {self.agent_id}: {name} expected {shape}, "
-                                 f"got {np.shape(getattr(self, name))}")
-        if not np.any(self.valid):
-            raise ValueError(f"hidden agent {self.agent_id}: no valid step")
-        if not (self.length_m > 0 and self.width_m > 0):
-            raise ValueError(f"hidden agent {self.agent_id}: box {self.length_m} x {self.width_m} m")
-
-    @property
-    def first_step(self) -> int:
-        """Index into the window of its first valid step."""
-        return int(np.flatnonzero(self.valid)[0])
-
-
 @dataclass(frozen=True)
 class HiddenChoice:
-    """An episode's hidden agents: the generated ones and what drew them."""
+    """An episode's hidden agents: the generated ones, each one realised future on the episode window
+    (``scenarios.hidden.HiddenAgent`` with S = 1, ``HiddenAgent.on_window``), and what drew them."""
 
     generator: str
     seed: int
-    agents: tuple[GeneratedAgent, ...] = field(default_factory=tuple)
+    agents: tuple[HiddenAgent, ...] = field(default_factory=tuple)
 
 
 def seed_drives(config: HiddenAgentsConfig) -> tuple[str, ...]:
@@ -109,17 +73,9 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
     agents = []
     for k, hidden in enumerate(generator.generate(scenario, ego.ego_index, states, 1, rng)):
         s = int(rng.choice(hidden.num_samples, p=hidden.weights)) if hidden.num_samples > 1 else 0
-        t = num_steps
-        offset = hidden.start_step - first_step
-        xy, yaw, vel, valid = np.zeros((t, 2)), np.zeros(t), np.zeros((t, 2)), np.zeros(t, bool)
-        n = max(0, min(hidden.num_steps, t - offset))
-        xy[offset:offset + n] = hidden.xy_m[s, :n]
-        yaw[offset:offset + n] = hidden.yaw_rad[s, :n]
-        vel[offset:offset + n] = hidden.vel_mps[s, :n]
-        valid[offset:offset + n] = hidden.valid[s, :n]
-        if valid.any():
-            agents.append(GeneratedAgent(HIDDEN_ID_BASE + k, hidden.source, xy, yaw, vel, valid, hidden.length_m,
-                                         hidden.width_m))
+        realised = hidden.on_window(s, first_step, num_steps, scenario.dt_s, HIDDEN_ID_BASE + k)
+        if realised is not None:
+            agents.append(realised)
     return HiddenChoice(config.generator, int(seed), tuple(agents))
 
 
@@ -136,11 +92,11 @@ def with_hidden_tracks(scenario: Scenario, choice: HiddenChoice, first_step: int
     valid = np.zeros((n, t), bool)
     length = np.zeros((n, t))
     width = np.zeros((n, t))
-    for k, agent in enumerate(choice.agents):
-        window = min(agent.valid.shape[0], t - first_step)
+    for k, agent in enumerate(choice.agents):  # each realises one future (scenarios.hidden.HiddenAgent.on_window)
+        window = min(agent.num_steps, t - first_step)
         sl = slice(first_step, first_step + window)
-        xy[k, sl], yaw[k, sl], vel[k, sl] = agent.xy_m[:window], agent.yaw_rad[:window], agent.vel_mps[:window]
-        valid[k, sl] = agent.valid[:window]
+        xy[k, sl], yaw[k, sl] = agent.xy_m[0, :window], agent.yaw_rad[0, :window]
+        vel[k, sl], valid[k, sl] = agent.vel_mps[0, :window], agent.valid[0, :window]
         length[k], width[k] = agent.length_m, agent.width_m
     extra = Tracks(ids=np.array([a.agent_id for a in choice.agents], np.int64),
                    object_type=np.full(n, int(ObjectType.VEHICLE), np.int8), xy_m=xy, z_m=np.zeros((n, t)),
