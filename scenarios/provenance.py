@@ -5,7 +5,8 @@ Every shipped learned model (the risk nets, the diffusion generator, the OPBP pr
 scene's content hash (``scene_hash``, the same hash a run's manifest gives each evaluation scene).
 ``riskmap run`` compares a run's scene hashes with every shipped model's record
 (``sim.engine.overlap``): an evaluation scene a model has seen is counted in the manifest and named in a
-warning. The hash is defined here, once: ``sim.engine.runner.scenario_hash`` is this function, so a change
+warning. The hash is defined once, in ``scenarios.identity.scenario_hash`` (``scene_hash`` delegates to it, and
+``sim.engine.runner`` re-exports it for the rows), so a change
 to the hash changes every record and every run the same way (records name their hash, ``SCENE_HASH_NAME``).
 
 The one home of provenance: the same module gives the code version a row or checkpoint records

@@ -1,4 +1,5 @@
-"""Simulation: planning (``sim.planning``), the protocols and their one episode loop (``sim.protocols``),
-running many episodes (``sim.engine``), the command line (``sim.cli``), and the SUMO side shared by the
-scene corpus and the closed loop (``sim.sumo``, ``sim.traffic``, ``sim.corpus``, ``sim.corpora``).
-The README's "Architecture" section draws the whole house."""
+"""Simulation, in four layers: the SUMO side shared by the scene corpus and the closed loop (``sim.sumo``,
+``sim.traffic``) and planning (``sim.planning``); the run's config (``sim.config``) and the protocols with
+their one episode loop (``sim.protocols``); running many episodes and building scene corpora
+(``sim.engine``, ``sim.corpus``, ``sim.corpora``); the command line (``sim.cli``), the benchmarks and the
+animations. The README's "Architecture" section draws the whole house."""

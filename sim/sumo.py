@@ -511,7 +511,7 @@ class SumoSimulation:
 
         The vehicle departs on the route's first edge and is moved to the pose with ``moveToXY``
         (``keepRoute=1``: onto the route, internal junction lanes included). SUMO may still pick the
-        wrong internal lane (sumo issue 15282): check the result with ``vehicle_pose`` after the step.
+        wrong internal lane (sumo issue 15282): check the result with ``vehicle_states`` after the step.
         ``external_control`` turns off every SUMO speed rule for it (safe speed, right of way,
         acceleration bounds: ``setSpeedMode(0)``), so ``set_speed`` is obeyed exactly.
         ``desired_speed_mps`` [m/s], where given, scales its speed factor (the one SUMO drew from the type's

@@ -4,7 +4,7 @@ Timed per step (``full``): the predictor's inputs from the perception (FOV ray f
 chunks near the ego in its frame, the anchors), the network's forward pass (FOV encoding, map
 encoding, fusion, decoder) in inference mode, and the interpolation and Gaussian filtering into
 ``R(s, t)``. The ray casting itself is the perception step every method shares; it is timed apart
-(``ray_casting_ms``). The queries are real: the open loop's perception at every 4th step of the
+(``ray_casting_median_ms``). The queries are real: the open loop's perception at every 4th step of the
 first scenes of the built-in corpus (or ``--scenes``).
 
 The network runs as a frozen TorchScript trace (``risk.learned.LearnedConfig.trace``); the same

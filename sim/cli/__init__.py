@@ -1,6 +1,6 @@
-"""The ``riskmap`` command line: ``main`` parses and routes (``sim.cli.main``); the scene-generation and
-sweep command groups live in ``sim.cli.generation`` and ``sim.cli.sweep``, what they share in
-``sim.cli.common``."""
+"""The ``riskmap`` command line: ``main`` parses and routes (``sim.cli.main``); the command groups are
+``scenes``, ``runs``, ``learning``, ``reports``, ``generation``, ``sweep`` and ``bench``, each with its
+arguments beside its handlers; what they share is in ``sim.cli.common``."""
 
 from sim.cli.common import EXIT_ERROR, EXIT_OK, EXIT_USAGE
 from sim.cli.main import build_parser, main

@@ -1,7 +1,7 @@
-"""``riskmap generate`` and ``riskmap report generation``: hidden agents for scenes, and Table II.
+"""``riskmap generate``, ``riskmap train generator`` and ``riskmap report generation``: hidden agents for
+scenes, the diffusion generator's training, and Table II.
 
-Kept apart from ``sim.cli`` (which only registers these commands) so that the generator code and its
-options sit together.
+Registered by ``sim.cli.main``; the generator code and its options sit together here.
 """
 
 from __future__ import annotations

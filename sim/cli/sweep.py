@@ -1,6 +1,6 @@
 """``riskmap sweep``, ``riskmap report DIR`` and ``riskmap config show``: the sweep side of the command line.
 
-Kept beside ``sim.cli`` (which calls ``add_commands``) so that the main parser stays small.
+Registered by ``sim.cli.main`` (which calls ``add_commands``).
 """
 
 from __future__ import annotations

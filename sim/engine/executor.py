@@ -18,8 +18,8 @@ no episode goes on writing into a run directory after its run died; the forkserv
 exception such as SIGINT/SIGTERM in the parent, or the caller closing it), the running workers are
 terminated instead of waited for: their results could no longer be delivered.
 
-``Executor`` is the interface a later Ray backend implements (``imap`` over keyed tasks); callers use
-``make_executor`` / ``run_tasks`` and never see which backend runs them.
+``Executor`` is the interface the Ray backend (``sim.engine.ray``) implements too (``imap`` over keyed tasks);
+callers use ``make_executor`` / ``run_tasks`` and never see which backend runs them.
 """
 
 from __future__ import annotations

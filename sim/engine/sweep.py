@@ -36,11 +36,11 @@ from results.store import (
     ResultStore,
     RunManifest,
     canonical_json,
-    code_version,
     is_sweep,  # noqa: F401 (re-exported: a sweep's rows are results.load_sweep)
     library_versions,
     load_sweep,  # noqa: F401
 )
+from scenarios.provenance import code_version
 from sim.config import RunConfig
 
 CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)

@@ -23,7 +23,8 @@ One episode (``run_closed_loop``), DESIGN.md section 5:
 6. Every inserted vehicle's lane and heading are checked after the step that places it
    (``moveToXY`` may pick a wrong internal lane, sumo issue 15282): a vehicle off its pose is
    re-placed once, then removed, and the outcome recorded.
-7. The loop (``_drive``): observe -> estimate risk -> plan -> act -> step -> record, until the ego
+7. The loop: ``sim.protocols.episode.run_episode`` over ``SumoWorld`` (observe, saw, end_reason, act, advance;
+   then ``SumoWorld.finish`` builds the log): observe -> estimate risk -> plan -> act -> step -> record, until the ego
    collides (SUMO's report or box overlap), reaches its goal, leaves its route or the time limit.
 
 Per episode it writes (when given a directory) SUMO's FCD output, a ``.sumocfg`` replaying it in

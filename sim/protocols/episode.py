@@ -8,7 +8,8 @@ A ``World`` is where it runs: the log replay of the open loop (``sim.protocols.o
 ego moves along its logged path by its plan, everyone else replays) or SUMO (``sim.protocols.closed_loop.SumoWorld``:
 the ego is a SUMO vehicle, traffic reacts, hidden agents are inserted unseen). The loop perceives through
 ``sim.planning.perception.perceive`` with the same sensor for every method and records the ego's side of the episode
-(``EpisodeRecord``); the world records its agents and builds the ``EpisodeLog`` from both.
+(``EpisodeRecord``); the world records its agents, and the protocol builds the ``EpisodeLog`` from both
+(``run_open_loop``; ``SumoWorld.finish``).
 """
 
 from __future__ import annotations

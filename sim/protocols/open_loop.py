@@ -92,8 +92,9 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
                   ego: EgoSetup | None = None) -> tuple[EpisodeLog, EgoSetup]:
     """One open-loop episode of ``planner`` on ``scenario``; returns its log and the ego set-up.
 
-    The log replay has no randomness: ``seed`` only labels the episode (the runner's episode draws
-    generated hidden agents from it and adds them to the scene first). ``ego`` overrides the set-up.
+    The log replay has no randomness: ``seed`` labels the episode and seeds a diagnostic oracle's labels
+    (``LogReplayWorld.prepare``); the protocol function (``open_loop_episode``) draws the generated hidden
+    agents from it and adds them to the scene first. ``ego`` overrides the set-up.
     """
     config = config or OpenLoopConfig()
     fov = fov or FovConfig()

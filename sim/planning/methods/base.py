@@ -371,8 +371,9 @@ class Planner(ABC):
 
     Class attributes:
         name: the registry key (set by ``register_planner``).
-        risk_model_name: the risk model (``risk.models``) whose ``R(s, t)`` the protocols put into
-            ``PlannerInput.risk`` before ``plan``.
+        risk_model_name: the risk model (``risk.models``) whose ``R(s, t)`` the episode loop
+            (``sim.protocols.episode.run_episode``, through ``estimate_risk``) puts into ``PlannerInput.risk``
+            before ``plan``.
         config_class: the frozen dataclass of the method's own free parameters (None: it has none);
             the runner records the one in use in the run manifest (``RunConfig.method_configs``).
         protocols: the canonical protocol names the method can run under (None: every protocol);
