@@ -490,9 +490,31 @@ def _val_scenes(scene_ids: Sequence[str], fraction: float, seed: int) -> np.ndar
     return np.sort(np.array(order[:count], np.int64))
 
 
+SceneTask = tuple[int, Scenario, "DatasetConfig"]
+"""(index in the scene list, the scene, the config): one scene's samples, a unit a worker can take."""
+
+
+def scene_part(task: SceneTask) -> dict[str, np.ndarray]:
+    """The samples of one scene, drawn from ``default_rng([config.seed, index])``: the same whichever process
+    builds them (given the same torch thread count where the generator uses torch)."""
+    index, scenario, config = task
+    try:
+        part = scene_samples(scenario, config, np.random.default_rng([config.seed, index]))
+    except ValueError as error:
+        raise ValueError(f"scenario {scenario.scenario_id!r}: {error}") from None
+    part["scene"] = np.full(part["step"].shape[0], index, np.int64)
+    return part
+
+
 def build_dataset(scenarios: Iterable[Scenario], config: DatasetConfig, progress: bool = False,
-                  cache_dir: str | os.PathLike[str] | None = None) -> RiskDataset:
+                  cache_dir: str | os.PathLike[str] | None = None,
+                  map_tasks: Callable[[Callable[[SceneTask], dict[str, np.ndarray]], list[SceneTask]],
+                                      list[dict[str, np.ndarray]]] | None = None) -> RiskDataset:
     """The dataset of ``scenarios`` (loaded from ``cache_dir`` when it holds one of the same hash).
+
+    ``map_tasks(scene_part, tasks)`` -> the parts in task order, e.g. on worker processes (the CLI's
+    ``--workers`` maps them through ``sim.engine.executor``); None builds them here, one by one. Every scene's
+    samples come from its own seed, so the dataset is the same either way.
 
     A scene whose ego cannot be set up raises ValueError naming it.
     """
@@ -505,20 +527,16 @@ def build_dataset(scenarios: Iterable[Scenario], config: DatasetConfig, progress
         cached = Path(cache_dir) / f"risk-{config.kind}-{key}.npz"
         if cached.is_file() and cached.with_suffix(".json").is_file():
             return RiskDataset.load(cached, config)
-    parts: list[dict[str, np.ndarray]] = []
-    iterator: Iterable[Scenario] = scenes
-    if progress:
-        from tqdm import tqdm
+    tasks: list[SceneTask] = [(index, scenario, config) for index, scenario in enumerate(scenes)]
+    if map_tasks is not None:
+        parts = list(map_tasks(scene_part, tasks))
+    else:
+        iterator: Iterable[SceneTask] = tasks
+        if progress:
+            from tqdm import tqdm
 
-        iterator = tqdm(scenes, desc=f"risk dataset ({config.kind})", unit="scene")
-    for index, scenario in enumerate(iterator):
-        rng = np.random.default_rng([config.seed, index])
-        try:
-            part = scene_samples(scenario, config, rng)
-        except ValueError as error:
-            raise ValueError(f"scenario {scenario.scenario_id!r}: {error}") from None
-        part["scene"] = np.full(part["step"].shape[0], index, np.int64)
-        parts.append(part)
+            iterator = tqdm(tasks, desc=f"risk dataset ({config.kind})", unit="scene")
+        parts = [scene_part(task) for task in iterator]
     parts = [p for p in parts if p["step"].shape[0]]
     arrays = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
     ids = tuple(s.scenario_id for s in scenes)

@@ -13,6 +13,7 @@ from typing import Any
 from sim.cli.common import (
     EXIT_OK,
     CliError,
+    positive_int,
     print_json,
     refuse_evaluation_scenes,
 )
@@ -29,6 +30,35 @@ def _risk_scenes(paths: list[str] | None, quiet: bool) -> list:  # type: ignore[
     if not scenes:
         raise CliError(f"no scenario in {' '.join(paths)}")
     return scenes
+
+
+def _scene_part_one_thread(task):  # type: ignore[no-untyped-def]
+    """A worker's ``risk.dataset.scene_part``, torch on one thread as ``train risk`` runs it in-process (the
+    generator's floats then do not depend on the worker count)."""
+    import torch
+
+    from risk.dataset import scene_part
+
+    torch.set_num_threads(1)
+    return scene_part(task)
+
+
+def _map_tasks(workers: int, quiet: bool):  # type: ignore[no-untyped-def]
+    """``build_dataset``'s ``map_tasks`` on ``workers`` processes (None: in this process)."""
+    if workers <= 1:
+        return None
+
+    def map_tasks(_fn, tasks):  # type: ignore[no-untyped-def]
+        from sim.engine.executor import TaskFailure, run_tasks
+
+        done = run_tasks(_scene_part_one_thread, {task[0]: task for task in tasks}, workers=workers,
+                         progress=not quiet, desc="risk dataset", unit="scene")
+        failed = [result for result in done.values() if isinstance(result, TaskFailure)]
+        if failed:
+            raise ValueError(f"{len(failed)} scene(s) failed: {failed[0].error}")
+        return [done[task[0]] for task in tasks]
+
+    return map_tasks
 
 
 def _dataset_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
@@ -49,7 +79,8 @@ def _cmd_dataset_risk(args: argparse.Namespace) -> int:
     config = _dataset_config(args)
     scenes = _risk_scenes(args.scenes, args.quiet)
     out = Path(args.out) if args.out else default_cache_dir()
-    dataset = build_dataset(scenes, config, progress=not args.quiet, cache_dir=out)
+    dataset = build_dataset(scenes, config, progress=not args.quiet, cache_dir=out,
+                            map_tasks=_map_tasks(args.workers, args.quiet))
     train, val = dataset.split_indices()
     labelled = dataset.labels[dataset.label_mask]
     summary = {"path": str(out / f"risk-{config.kind}-{dataset.hash}.npz"), "hash": dataset.hash,
@@ -80,7 +111,8 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     dataset_config = _dataset_config(args)
     scenes = _risk_scenes(args.scenes, args.quiet)
     dataset = build_dataset(scenes, dataset_config, progress=not args.quiet,
-                            cache_dir=args.dataset_dir or default_cache_dir())
+                            cache_dir=args.dataset_dir or default_cache_dir(),
+                            map_tasks=_map_tasks(args.workers, args.quiet))
     train_scenes = len(dataset.scene_ids) - int(dataset.val_scenes.size)
     if config.max_train_scenes and train_scenes < config.max_train_scenes:
         sys.stderr.write(f"riskmap: preset {args.preset} asks for {config.max_train_scenes} training scenes; "
@@ -142,7 +174,8 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
     for kind in args.data:
         args.data = kind  # _dataset_config reads one kind
         dataset = build_dataset(scenes, _dataset_config(args), progress=not args.quiet,
-                                cache_dir=args.dataset_dir or default_cache_dir())
+                                cache_dir=args.dataset_dir or default_cache_dir(),
+                                map_tasks=_map_tasks(args.workers, args.quiet))
         path = Path(args.checkpoint_dir) / f"learned-{kind}.pt" if args.checkpoint_dir else checkpoint_path(
             f"learned-{kind}")
         model, meta = load_checkpoint(path, expect_kind=kind, features=dataset.config.features)
@@ -236,6 +269,8 @@ def risk_data_arguments(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
     sub.add_argument("--field", choices=("static", "time"), default="static",
                      help="static: the paper's field, one risk per anchor (default); time: R(s, t) per step")
+    sub.add_argument("--workers", type=positive_int, default=1,
+                     help="worker processes building the data (1: in this process); the data is the same")
     sub.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
