@@ -236,8 +236,6 @@ def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: 
     that of the stored weights (``val_mse_float32`` the trained one's). ``recipe``: how the
     training scenes and data were made (commands, pool), stored as is.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": CHECKPOINT_FORMAT,
         "model_config": result.model.config.to_dict(),

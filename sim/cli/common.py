@@ -27,26 +27,24 @@ class UsageError(CliError):
     """A wrong invocation (exit status 2): nothing was run."""
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (``--workers 0`` and ``-1`` are usage errors, not one worker)."""
+def _int_at_least(text: str, minimum: int, too_small: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+        raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"{too_small}, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (``--workers 0`` and ``-1`` are usage errors, not one worker)."""
+    return _int_at_least(text, 1, "expected an integer >= 1")
 
 
 def seed_arg(text: str) -> int:
     """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {value}")
-    return value
+    return _int_at_least(text, 0, "seeds must be >= 0")
 
 
 def json_ready(value: object) -> object:

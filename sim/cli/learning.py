@@ -32,15 +32,13 @@ def _risk_scenes(paths: list[str] | None, quiet: bool) -> list:  # type: ignore[
     return scenes
 
 
-def _scene_part_one_thread(task):  # type: ignore[no-untyped-def]
-    """A worker's ``risk.dataset.scene_part``, torch on one thread as ``train risk`` runs it in-process (the
-    generator's floats then do not depend on the worker count)."""
+def _on_one_thread(fn, task):  # type: ignore[no-untyped-def]
+    """``fn(task)`` in a worker with torch on one thread, as ``train risk`` runs it in-process (the generator's
+    floats then do not depend on the worker count)."""
     import torch
 
-    from risk.dataset import scene_part
-
     torch.set_num_threads(1)
-    return scene_part(task)
+    return fn(task)
 
 
 def _map_tasks(workers: int, quiet: bool):  # type: ignore[no-untyped-def]
@@ -48,10 +46,12 @@ def _map_tasks(workers: int, quiet: bool):  # type: ignore[no-untyped-def]
     if workers <= 1:
         return None
 
-    def map_tasks(_fn, tasks):  # type: ignore[no-untyped-def]
+    def map_tasks(fn, tasks):  # type: ignore[no-untyped-def]
+        import functools
+
         from sim.engine.executor import TaskFailure, run_tasks
 
-        done = run_tasks(_scene_part_one_thread, {task[0]: task for task in tasks}, workers=workers,
+        done = run_tasks(functools.partial(_on_one_thread, fn), {task[0]: task for task in tasks}, workers=workers,
                          progress=not quiet, desc="risk dataset", unit="scene")
         failed = [result for result in done.values() if isinstance(result, TaskFailure)]
         if failed:

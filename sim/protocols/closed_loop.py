@@ -366,7 +366,7 @@ class SumoWorld(World):
                  vehicle_type: Any, sumo_error: type[Exception]) -> None:
         closed: ClosedLoopConfig = config.closed_loop
         self.sim, self.scenario, self.config, self.closed = sim, scenario, config, closed
-        self.ego, self.choice = ego, choice
+        self.choice = choice
         self.first, self.num_steps, self.sumo_error = first, num_steps, sumo_error
         tracks = scenario.tracks
         self.matcher = _RouteMatcher(sim, math.radians(60.0))

@@ -37,9 +37,11 @@ class LogReplayWorld(World):
         ego: the episode's ego.
         first, last: the scene steps of the episode's first and last step.
         seed, fov: the episode's, for a diagnostic oracle of the logged scene (``risk.oracle``).
+        s_m: [m] the ego's arc length along its path at ``first`` (its logged speed there is its speed).
     """
 
-    def __init__(self, scenario: Scenario, ego: EgoSetup, first: int, last: int, seed: int, fov: FovConfig) -> None:
+    def __init__(self, scenario: Scenario, ego: EgoSetup, first: int, last: int, seed: int, fov: FovConfig,
+                 s_m: float = 0.0) -> None:
         tracks = scenario.tracks
         self.scenario, self.ego, self.first, self.seed, self.fov = scenario, ego, first, seed, fov
         self.dt_s = scenario.dt_s
@@ -47,7 +49,7 @@ class LogReplayWorld(World):
         self.others = np.array([a for a in range(tracks.num_agents) if a != ego.ego_index], np.int64)
         ego_size = tracks.box_size_m(first)[ego.ego_index]
         self.ego_length_m, self.ego_width_m = float(ego_size[0]), float(ego_size[1])
-        self.s_m, self.speed_mps = 0.0, float(tracks.speed_mps[ego.ego_index, first])
+        self.s_m, self.speed_mps = s_m, float(tracks.speed_mps[ego.ego_index, first])
         self.visible = np.zeros((len(self.others), self.num_steps), bool)
 
     def prepare(self, planner: Planner) -> None:
@@ -78,10 +80,8 @@ def logged_planner_input(scenario: Scenario, ego: EgoSetup, step: int, fov: FovC
     """What the planner is handed at scene ``step`` with the ego at its logged position (projected onto its
     path) and logged speed: the open loop's observation there, risk not yet estimated (figures, probes)."""
     tracks = scenario.tracks
-    world = LogReplayWorld(scenario, ego, step, step, 0, fov)
     s_m = float(np.clip(ego.path.project(tracks.xy_m[ego.ego_index, step][None])[0][0], 0, ego.path.length_m))
-    world.s_m, world.speed_mps = s_m, float(tracks.speed_mps[ego.ego_index, step])
-    observation = world.observe(0)
+    observation = LogReplayWorld(scenario, ego, step, step, 0, fov, s_m).observe(0)
     task = EgoTask(scenario.scenario_id, ego.path, ego.desired_speed_mps, ego.path.length_m, scenario.road_map)
     planner_input, _ = perceive(observation.world, observation.ego, task, fov, horizon_steps, dt_s)
     return planner_input

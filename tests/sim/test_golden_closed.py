@@ -14,15 +14,13 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-import results
 from scenarios.womd import iter_scenarios, write_scenarios
 from sim.config import HiddenAgentsConfig, RunConfig
 from sim.engine.runner import run
-from tests.sim.test_golden import FLOAT_FORMAT, GOLDEN, column_differences
+from tests.sim.test_golden import FLOAT_FORMAT, GOLDEN, _episodes, _steps, column_differences
 
 EPISODES = GOLDEN / "closed_loop_episodes.csv"
 STEPS = GOLDEN / "closed_loop_steps.csv.gz"
-KEYS = ["scenario_id", "method", "seed"]
 NUM_SCENES = 6
 CONFIG = RunConfig(protocols=("closed_loop",), methods=("noap", "wc-phantom"),
                    hidden=HiddenAgentsConfig(generator="rule", num_agents=2))
@@ -41,14 +39,6 @@ def _run(corpus: Path, out: Path) -> Path:
 @pytest.fixture(scope="module")
 def golden_run(tmp_path_factory, builtin_corpus):
     return _run(builtin_corpus, tmp_path_factory.mktemp("golden-closed") / "run")
-
-
-def _episodes(run_dir: Path) -> pd.DataFrame:
-    return results.load(run_dir).sort_values(KEYS).reset_index(drop=True)
-
-
-def _steps(run_dir: Path) -> pd.DataFrame:
-    return results.load_steps(run_dir).sort_values([*KEYS, "step"]).reset_index(drop=True)
 
 
 def test_closed_loop_episode_rows_are_unchanged(golden_run) -> None:
@@ -73,10 +63,7 @@ if __name__ == "__main__":  # python -m tests.sim.test_golden_closed: rewrite th
     with tempfile.TemporaryDirectory() as tmp:
         corpus = default_corpus(progress=False, cache_dir=os.environ.get("RISKMAP_CACHE_DIR"), name="legacy")
         run_dir = _run(corpus, Path(tmp) / "run")
-        episodes = _episodes(run_dir)
-        keep = [c for c in episodes.columns if not any(word in c for word in TIMING)]
-        episodes[keep].to_csv(EPISODES, index=False, float_format=FLOAT_FORMAT)
-        steps = _steps(run_dir)
-        steps[[c for c in steps.columns if not any(word in c for word in TIMING)]].to_csv(
-            STEPS, index=False, float_format=FLOAT_FORMAT)
+        for table, path in ((_episodes(run_dir), EPISODES), (_steps(run_dir), STEPS)):
+            table[[c for c in table.columns if not any(word in c for word in TIMING)]].to_csv(
+                path, index=False, float_format=FLOAT_FORMAT)
     print(f"wrote {EPISODES} and {STEPS}")
