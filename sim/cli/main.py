@@ -33,8 +33,11 @@ from sim.cli.runs import add_commands as add_run_commands
 from sim.cli.scenes import add_commands as add_scene_commands
 
 
-class Terminated(Exception):
-    """SIGTERM arrived: unwind like an interrupt (finished work is kept), then exit 143."""
+class Terminated(BaseException):
+    """SIGTERM arrived: unwind like an interrupt (finished work is kept), then exit 143.
+
+    A ``BaseException``, as ``KeyboardInterrupt`` is: the sweep's ``except Exception`` turns an episode's error
+    into a failed row and goes on, and a SIGTERM caught there would be recorded as a failure and ignored."""
 
 
 def _on_sigterm(signum: int, frame: object) -> None:

@@ -106,3 +106,31 @@ def test_a_dying_worker_costs_one_failed_row_and_the_rest_is_written(tmp_path) -
     assert len(frame) == 4
     assert frame.loc["hand-1", "status"] == "failed" and "died" in frame.loc["hand-1", "error"]
     assert (frame.drop(["hand-1", "hand-parked"])["status"] == "ok").all()
+
+
+@register_planner("test-sigterm-on-hand-1")
+class _SigtermOnHand1(NoapPlanner):
+    """NOAP, except that a SIGTERM reaches its own process while it plans scene hand-1."""
+
+    def _plan(self, planner_input):
+        if planner_input.scenario_id == "hand-1":
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGTERM)
+        return super()._plan(planner_input)
+
+
+def test_a_sigterm_inside_an_episode_stops_the_run_and_is_not_recorded_as_a_failure(tmp_path, capsys) -> None:
+    from sim.cli import main
+
+    path, _ = _shard(tmp_path)
+    config = tmp_path / "run.toml"
+    config.write_text("methods = ['test-sigterm-on-hand-1']\n[open_loop]\nplan_steps = 10\n")
+    code = main(["run", "--quiet", "--workers", "1", "--scenes", str(path), "--config", str(config),
+                 "--out", str(tmp_path / "run")])
+    assert code == 143
+    assert "terminated (SIGTERM)" in capsys.readouterr().err
+    kept = results.load(tmp_path / "run")
+    assert "hand-1" not in set(kept["scenario_id"])  # neither a failed row nor a finished one: it reruns
+    assert (kept["status"] == "ok").all()
