@@ -31,6 +31,7 @@ from sim.cli.learning import add_report_commands as add_learning_reports
 from sim.cli.reports import add_commands as add_report_commands
 from sim.cli.runs import add_commands as add_run_commands
 from sim.cli.scenes import add_commands as add_scene_commands
+from sim.cli.tune import add_commands as add_tune_commands
 
 
 class Terminated(BaseException):
@@ -61,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_commands(commands)
     train_commands = add_learning_commands(commands)
     add_bench_commands(commands)
+    add_tune_commands(commands)
     report = commands.add_parser("report", help="result tables (riskmap report generation: Table II)")
     report_commands = report.add_subparsers(dest="report_command", metavar="TABLE", required=True)
 
