@@ -82,14 +82,16 @@ class OptimizerConfig:
     - ``w_reach`` = 0.1 /m^2: lagging the reach target by 5 m costs 2.5 a step and by 20 m costs 40. It
       is the weakest term, so progress gives way to risk and obstacles, yet it is strong enough that,
       when nothing else costs, the ego gets within a few tenths of a metre of the target.
-    - ``w_risk`` = 0.5 /(m/s)^2: full risk (R = 1) at 10 m/s costs 50 a step, as much as lagging the
-      target by about 22 m; R = 0.2 at 10 m/s costs 10, as much as a 4.5 m/s^2 deceleration. A risk near
-      1 therefore slows the ego to walking pace, a moderate one takes off a few m/s, and R < 0.05 barely
-      matters (R is in [0, 1], the label normalisation). Chosen, not assumed (issue 18): on a validation
-      corpus disjoint from every evaluation corpus (seed 200), the grid 0.5 / 2 / 5 / 15 for Ours with
-      the static-field checkpoints; criterion: the highest mean hidden-agent TTC_min (capped at 10 s)
-      among the weights that keep >= 90 % of NOAP's progress; 0.5 won (2 and above cost 20-80 % of the
-      progress and did not raise the hidden TTC). The sweep: ``risk/checkpoints/w_risk_selection.json``.
+    - ``w_risk`` = 2 /(m/s)^2: full risk (R = 1) at 10 m/s costs 200 a step, as much as lagging the
+      target by about 45 m; R = 0.05 at 10 m/s costs 10, as much as a 4.5 m/s^2 deceleration. A risk
+      near 1 therefore stops the ego, one of 0.1-0.3 (what the learned maps predict near conflicts)
+      takes off several m/s, and R < 0.01 barely matters (R is in [0, 1], the label normalisation).
+      Chosen, not assumed (issue 18), with ``riskmap tune w-risk`` (``sim.engine.tuning``): on 40
+      occlusion-critical validation scenes (seed 200, disjoint from every evaluation corpus and the
+      training pool), the grid 0.25 / 0.5 / 1 / 2 / 5 / 15 for Ours with the shipped 1,000-scene
+      checkpoints; criterion: the highest mean hidden-agent TTC_min (capped at 10 s) among the weights
+      that keep >= 90 % of NOAP's progress; 2 won (96 % of the progress; 5 keeps 86 %). The sweep:
+      ``risk/checkpoints/w_risk_selection.json``.
     - ``w_collision`` = 50 (with L = 1 m and a 2 m margin): at the margin (d = 0) it costs 50 a step, as
       much as full risk at 10 m/s, and it grows by e per metre inside it, so no reach or comfort gain
       pays for closing in; 4 m outside the margin it costs under 1, so far obstacles do not slow the ego.
@@ -152,7 +154,7 @@ class OptimizerConfig:
     reach_decel_mps2: float = -2.0
     w_smooth: float = 50.0
     w_reach: float = 0.1
-    w_risk: float = 0.5
+    w_risk: float = 2.0
     risk_cost: str = "speed"
     w_collision: float = 50.0
     collision_scale_m: float = 1.0

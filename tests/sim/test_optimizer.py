@@ -19,7 +19,10 @@ from sim.planning.optimizer import (
     braking_speeds,
 )
 
-CONFIG = OptimizerConfig()
+# The mechanics tests run at w_risk = 0.5, where the risk bump below (peak 0.8) slows the ego through it; the
+# shipped weight is chosen by `riskmap tune w-risk` for the shipped nets, whose risk is far below 0.8, and can
+# change with them (test_the_shipped_weight_solves_the_bump_and_slows_more_than_the_mechanics_weight).
+CONFIG = OptimizerConfig(w_risk=0.5)
 K = CONFIG.horizon_steps
 TOL_MPS = CONFIG.bound_tol_mps
 TOL_MPS2 = CONFIG.bound_tol_mps2
@@ -96,6 +99,19 @@ def test_stops_before_stationary_obstacle(optimizer):
     assert positions.max() < obstacle_m - CONFIG.safety_margin_m
     assert positions[-1] > obstacle_m - CONFIG.safety_margin_m - 8.0  # stops near it, not far away
     np.testing.assert_allclose(speeds[-1], 0.0, atol=0.05)
+
+
+def test_the_shipped_weight_solves_the_bump_and_slows_more_than_the_mechanics_weight():
+    def risky(s_m, v_mps, step):
+        return SpeedProblem(s0_m=s_m, v0_mps=v_mps, path_length_m=1000.0, desired_speed_mps=12.0,
+                            speed_limit_mps=12.0, risk_s_m=RISK_S_M, risk_values=0.25 * RISK_BUMP)  # peak 0.2
+
+    shipped, mechanics = OptimizerConfig(), CONFIG
+    _, speeds, solutions, _ = drive(SpeedOptimizer(shipped), risky, steps=100)
+    _, speeds_mechanics, _, _ = drive(SpeedOptimizer(mechanics), risky, steps=100)
+    assert all(solution.ok for solution in solutions)
+    if shipped.w_risk > mechanics.w_risk:
+        assert speeds.min() < speeds_mechanics.min() - 1.0  # a risk of 0.2 (what the nets predict near conflicts) acts
 
 
 def test_yields_to_obstacle_crossing_the_path(optimizer):

@@ -85,3 +85,20 @@ def test_validation_scenes_from_an_evaluation_corpus_are_refused(builtin_corpus,
     with pytest.raises(ValueError, match="in a built-in evaluation corpus"):
         tune_w_risk([str(builtin_corpus)], tmp_path / "sweep", grid=(0.5,), progress=False)
     assert not (tmp_path / "sweep").exists()
+
+
+def test_the_default_w_risk_is_the_shipped_selection_for_the_shipped_checkpoints() -> None:
+    """Retraining a risk net without choosing w_risk again fails here: the choice names the data it was made on."""
+    import torch
+
+    from risk.learned import CHECKPOINT_DIR
+    from sim.planning.optimizer import OptimizerConfig
+
+    record = json.loads((CHECKPOINT_DIR / "w_risk_selection.json").read_text())
+    assert OptimizerConfig().w_risk == record["chosen_w_risk"]
+    chosen = next(r for r in record["sweep"]
+                  if r["method"] == record["method"] and r["w_risk"] == record["chosen_w_risk"])
+    assert chosen["eligible"] and record["evaluation_scenes_in_validation"] == 0
+    for name, entry in record["checkpoints"].items():
+        shipped = torch.load(CHECKPOINT_DIR / f"{name}.pt", map_location="cpu", weights_only=False)
+        assert shipped["data_hash"] == entry["data"], name
