@@ -122,13 +122,15 @@ class ClosedLoopConfig:
         demand_warmup_s: [s] demand simulated before the ego enters.
         hidden_motion: ``trajectory`` (generated agents follow their trajectory) or ``sumo``.
         sigma: Krauss driver imperfection of logged vehicles (SUMO's seed drives it).
-        speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed).
+        speed_dev: spread of logged vehicles' speed factor (drawn per vehicle from SUMO's seed) under
+            ``logged_speed = "limit"``; under ``"log"`` a vehicle's desired speed is its logged one, no spread.
         placement_tolerance_m: [m] a placed vehicle's box centre may be this far off its pose.
         heading_tolerance_deg: [deg] and its heading this far off.
         logged_speed: what a SUMO-driven logged vehicle cruises at: ``log`` (its 95th-percentile logged
-            speed over the window, its cruise robust to a noisy sample, times its drawn speed factor,
-            so the log's timing holds: a car logged at 0.9 x the limit that SUMO drives at the limit
-            reaches a conflict 10 % early) or ``limit`` (SUMO's lane limit times that factor, as before).
+            speed over the window, its cruise robust to a noisy sample, so the log's timing holds: a car
+            logged at 0.9 x the limit that SUMO drives at the limit reaches a conflict 10 % early, and one
+            given a drawn factor of 1.1 on top of its logged speed 10 % early too) or ``limit`` (SUMO's
+            lane limit times a factor drawn with ``speed_dev``, as before).
         hold_stationary: a logged vehicle that does not move over the window (parked, waiting) is
             held still in SUMO instead of being driven away by its car-following model.
         static_unplaced: such a vehicle that SUMO cannot take (no lane under it, e.g. in a parking

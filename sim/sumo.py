@@ -514,8 +514,9 @@ class SumoSimulation:
         wrong internal lane (sumo issue 15282): check the result with ``vehicle_states`` after the step.
         ``external_control`` turns off every SUMO speed rule for it (safe speed, right of way,
         acceleration bounds: ``setSpeedMode(0)``), so ``set_speed`` is obeyed exactly.
-        ``desired_speed_mps`` [m/s], where given, scales its speed factor (the one SUMO drew from the type's
-        spread) so that it cruises about that speed on the departure lane instead of the lane's limit.
+        ``desired_speed_mps`` [m/s], where given, sets its speed factor so that it cruises at that speed on
+        the departure lane instead of the lane's limit; the factor SUMO drew from the type's spread is
+        replaced, not scaled: the spread models a population's unknown desired speeds, and this one is known.
         """
         libsumo = self._check_open()
         if not route_edges:
@@ -549,8 +550,7 @@ class SumoSimulation:
             if speed > limit > 0 or external_control:  # let it keep its speed above the limit
                 libsumo.vehicle.setSpeedFactor(vehicle_id, max(2.0, 1.05 * speed / limit) if limit > 0 else 2.0)
             elif desired_speed_mps is not None and desired_speed_mps > 0 and limit > 0:
-                drawn = float(libsumo.vehicle.getSpeedFactor(vehicle_id))
-                libsumo.vehicle.setSpeedFactor(vehicle_id, drawn * max(desired_speed_mps, speed) / lane_limit)
+                libsumo.vehicle.setSpeedFactor(vehicle_id, max(desired_speed_mps, speed) / lane_limit)
             if not on_first_edge:
                 libsumo.vehicle.moveToXY(vehicle_id, "", -1, float(front[0]), float(front[1]), float(angle), 1)
             if keep_lane or external_control:

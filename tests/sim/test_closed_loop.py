@@ -307,3 +307,21 @@ def test_a_straight_car_beside_a_right_turn_connector_is_routed_straight(tmp_pat
             route = matcher.route(xy, yaw, float(tracks.length_m[a, valid[0]]))
             last_edge = sim.road_at(xy[-1], float(yaw[-1]), float(tracks.length_m[a, valid[0]]))[0]
             assert last_edge.startswith(":") or last_edge in route, (int(tracks.ids[a]), route, last_edge)
+
+
+def test_a_logged_car_cruises_at_its_logged_speed_whatever_factor_sumo_draws() -> None:
+    # The speed-factor spread models a population's unknown desired speeds; a logged car's is known, so its
+    # cruise does not move with the seed under "log", while under "limit" the drawn factor still spreads it.
+    scene = _straight_scene([(0.0, 5.0), (30.0, 6.0)])
+
+    def cruise(logged_speed: str, seed: int) -> float:
+        closed = ClosedLoopConfig(max_steps=60, write_outputs=False, sigma=0.0, speed_dev=0.1,
+                                  logged_speed=logged_speed)
+        log, _, _ = run_closed_loop(scene, make_planner("noap"), seed, RunConfig(protocols=("closed",),
+                                                                              closed_loop=closed))
+        return float(np.linalg.norm(log.agent_vel_mps[0, -1]))
+
+    logged = [cruise("log", seed) for seed in range(4)]
+    limited = [cruise("limit", seed) for seed in range(4)]
+    assert max(logged) - min(logged) < 0.05 and min(logged) > 5.5
+    assert max(limited) - min(limited) > 0.2
