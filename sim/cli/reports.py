@@ -1,4 +1,5 @@
-"""``riskmap report approach | report paired``: a run's methods compared scene by scene."""
+"""``riskmap report approach | paired | path-risk``: a run's methods compared scene by scene, and where the risk
+maps put risk on the ego's path."""
 
 from __future__ import annotations
 
@@ -24,6 +25,21 @@ def _cmd_report_approach(args: argparse.Namespace) -> int:
         report["figure"] = str(velocity_distance_png(steps, episodes, args.figure, [args.baseline, args.method],
                                                      args.out or "velocity_distance.png"))
     print_json(report)
+    return EXIT_OK
+
+
+def _cmd_report_path_risk(args: argparse.Namespace) -> int:
+    """Each risk map's R(s) near the ego and at the conflict ahead, before hidden agents appear (NOAP's drive)."""
+    from sim.engine.path_risk import format_profile, path_risk_profile
+
+    try:
+        profile = path_risk_profile(args.scenes, models=args.models, window_s=args.window_s)
+    except ValueError as error:
+        raise CliError(str(error)) from None
+    if args.json:
+        print_json(profile)
+    else:
+        sys.stdout.write(format_profile(profile) + "\n")
     return EXIT_OK
 
 
@@ -91,7 +107,7 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
 
 
 def add_commands(report_commands: Any) -> None:
-    """report approach, report paired."""
+    """report approach, report paired, report path-risk."""
     approach = report_commands.add_parser("approach", help="ego speed over the 2 s before each hidden agent is "
                                                            "seen, a method minus a baseline (+ Fig. 4d)")
     approach.add_argument("run", metavar="RUN_DIR")
@@ -114,3 +130,12 @@ def add_commands(report_commands: Any) -> None:
     paired.add_argument("--plot", metavar="FILE.png", help="also draw the differences as a forest plot")
     paired.add_argument("--json", action="store_true")
     paired.set_defaults(handler=_cmd_report_paired)
+    path_risk = report_commands.add_parser(
+        "path-risk", help="each risk map's R(s) on the ego's path, 0-15 m and 15-40 m ahead, in the 2 s before "
+                          "each hidden agent is first seen against other steps (NOAP's open-loop drive)")
+    path_risk.add_argument("--scenes", nargs="+", required=True, metavar="PATH",
+                           help="scenes with hidden agents (riskmap scenes build --family critical)")
+    path_risk.add_argument("--models", nargs="+", default=["learned-raw", "learned-augmented"], metavar="MODEL")
+    path_risk.add_argument("--window-s", type=float, default=2.0)
+    path_risk.add_argument("--json", action="store_true")
+    path_risk.set_defaults(handler=_cmd_report_path_risk)

@@ -254,7 +254,8 @@ def add_commands(commands: Any, report_commands: Any) -> None:
     show.set_defaults(handler=_cmd_config_show)
 
 
-REPORT_SUBCOMMANDS = ("generation", "risk-model", "approach", "paired", "html")  # every `report_commands` parser
+# every `report_commands` parser
+REPORT_SUBCOMMANDS = ("generation", "risk-model", "approach", "paired", "path-risk", "html")
 
 
 def route_report_dir(argv: list[str]) -> list[str]:
