@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from risk.srq import SrqConfig, lateral_weight, reachable_mass, speed_limit_mps, unseen_intervals
+from scenarios.conflicts import corridor_entries, corridor_mask
 from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
 from scenarios.visibility import rays_see
@@ -121,45 +122,25 @@ def find_phantom_lanes(path: ReferencePath, road_map: RoadMap, config: SrqConfig
     """Step 1: every lane that enters the ego path's corridor from outside it, with its upstream segments."""
     reach = config.conflict_distance_m
     max_upstream = config.phantom_max_speed_mps * config.horizon_s
-    low, high = path.xy_m.min(axis=0) - reach, path.xy_m.max(axis=0) + reach
     cos_head_on = math.cos(config.min_conflict_angle_rad)
-
-    def in_corridor(xy: np.ndarray) -> np.ndarray:
-        inside = np.all((xy >= low) & (xy <= high), axis=1)  # (P,) cheap box test first
-        near = np.zeros(xy.shape[0], bool)
-        if inside.any():
-            near[inside] = np.abs(path.project(xy[inside])[1]) <= reach
-        return near
-
     lanes = []
-    for lane in road_map.lanes:
-        xy = lane.xy_m[:, :2]
-        if xy.shape[0] < 2:
-            continue
-        near = in_corridor(xy)
-        if not near.any():
-            continue
-        s, lateral = np.full(xy.shape[0], np.nan), np.full(xy.shape[0], np.inf)
-        s[near], lateral[near] = path.project(xy[near])
+    for entry in corridor_entries(path, road_map, reach):
+        lane, xy, index, near, s, lateral = entry.lane, entry.xy_m, entry.index, entry.near, entry.s_m, entry.lateral_m
+        if entry.cos <= -cos_head_on:
+            continue  # head-on in the ego's own corridor: not a lane that leads into its path
+        if index == 0:
+            predecessors = [road_map.lane_by_id.get(int(i)) for i in lane.entry_lanes]
+            before = [p.xy_m[-2, :2] for p in predecessors if p is not None and p.xy_m.shape[0] >= 2]
+            if (before and corridor_mask(path, np.array(before), reach).any()) or (not before
+                                                                                 and entry.cos >= cos_head_on):
+                continue  # the continuation of a lane already in the corridor (the ego's own lanes)
         arc = arc_length_m(xy)
-        entries = np.flatnonzero(near & ~np.concatenate([[False], near[:-1]]))
-        for index in entries:
-            step = xy[min(index + 1, xy.shape[0] - 1)] - xy[max(index - 1, 0)]
-            _, path_yaw = path.pose_at(s[index])
-            cos = float(np.dot(step, [np.cos(path_yaw), np.sin(path_yaw)]) / max(np.hypot(*step), 1e-9))
-            if cos <= -cos_head_on:
-                continue  # head-on in the ego's own corridor: not a lane that leads into its path
-            if index == 0:
-                predecessors = [road_map.lane_by_id.get(int(i)) for i in lane.entry_lanes]
-                before = [p.xy_m[-2, :2] for p in predecessors if p is not None and p.xy_m.shape[0] >= 2]
-                if (before and in_corridor(np.array(before)).any()) or (not before and cos >= cos_head_on):
-                    continue  # the continuation of a lane already in the corridor (the ego's own lanes)
-            run = index + np.flatnonzero(np.cumprod(near[index:]))  # the corridor points from the entry on
-            u = arc[run] - arc[index]
-            run = run[u <= max_upstream]
-            mids, dists, pieces = _upstream_segments(road_map, lane, int(index), max_upstream)
-            lanes.append(PhantomLane(int(lane.id), float(s[index]), arc[run] - arc[index], s[run], lateral[run],
-                                     mids, dists, pieces))
+        run = index + np.flatnonzero(np.cumprod(near[index:]))  # the corridor points from the entry on
+        u = arc[run] - arc[index]
+        run = run[u <= max_upstream]
+        mids, dists, pieces = _upstream_segments(road_map, lane, index, max_upstream)
+        lanes.append(PhantomLane(int(lane.id), float(s[index]), arc[run] - arc[index], s[run], lateral[run],
+                                 mids, dists, pieces))
     return lanes
 
 

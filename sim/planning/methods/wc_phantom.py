@@ -60,6 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scenarios.conflicts import corridor_entries
 from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
 from scenarios.visibility import POINT_OCCLUDED, POINT_OUT_OF_VIEW, point_visibility
@@ -217,33 +218,16 @@ def _upstream(road_map: RoadMap, lane: Lane, index: int, max_upstream_m: float) 
 
 def find_conflicts(path: ReferencePath, road_map: RoadMap, config: WcPhantomConfig) -> list[Conflict]:
     """Step 1: every lane entering the ego path's corridor at an angle, with its upstream points."""
-    if not road_map.lanes:
-        return []
-    reach = config.conflict_distance_m
-    low, high = path.xy_m.min(axis=0) - reach, path.xy_m.max(axis=0) + reach
     cos_aligned = math.cos(config.min_conflict_angle_rad)
     conflicts = []
-    for lane in road_map.lanes:
-        xy = lane.xy_m
-        inside = np.all((xy >= low) & (xy <= high), axis=1)  # (P,) cheap box test first
-        if xy.shape[0] < 2 or not inside.any():
+    for entry in corridor_entries(path, road_map, config.conflict_distance_m):
+        if abs(entry.cos) >= cos_aligned:
             continue
-        s = np.full(xy.shape[0], np.nan)
-        lateral = np.full(xy.shape[0], np.inf)
-        s[inside], lateral[inside] = path.project(xy[inside])
-        near = np.abs(lateral) <= reach  # (P,)
-        # A run of corridor points starts where the lane enters the corridor (lane order = driving order).
-        entries = np.flatnonzero(near & ~np.concatenate([[False], near[:-1]]))
-        for index in entries:
-            step = xy[min(index + 1, xy.shape[0] - 1)] - xy[max(index - 1, 0)]
-            _, path_yaw = path.pose_at(s[index])
-            cos = float(np.dot(step, [np.cos(path_yaw), np.sin(path_yaw)]) / max(np.hypot(*step), 1e-9))
-            if abs(cos) >= cos_aligned:
-                continue
-            points, distances = _upstream(road_map, lane, int(index), config.max_upstream_m)
-            speed = (lane.speed_limit_mps if config.use_lane_speed_limit and lane.speed_limit_mps > 0
-                     else config.phantom_speed_mps)
-            conflicts.append(Conflict(int(lane.id), float(s[index]), points, distances, float(speed)))
+        lane = entry.lane
+        points, distances = _upstream(road_map, lane, entry.index, config.max_upstream_m)
+        speed = (lane.speed_limit_mps if config.use_lane_speed_limit and lane.speed_limit_mps > 0
+                 else config.phantom_speed_mps)
+        conflicts.append(Conflict(int(lane.id), float(entry.s_m[entry.index]), points, distances, float(speed)))
     return conflicts
 
 
