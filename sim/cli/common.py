@@ -75,10 +75,9 @@ def one_scenario(paths, scenario_id: str | None):  # type: ignore[no-untyped-def
 
 def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]
     """A training set that holds a scene of a built-in evaluation corpus is refused (CliError naming them)."""
-    from sim.engine.overlap import builtin_evaluation_hashes, scene_hash
+    from sim.engine.overlap import evaluation_scenes_among, scene_hash
 
-    evaluation = builtin_evaluation_hashes(progress=not quiet)
-    seen = sorted(evaluation[h] for h in {scene_hash(s) for s in scenarios} if h in evaluation)
+    seen = evaluation_scenes_among((scene_hash(s) for s in scenarios), progress=not quiet)
     if seen:
         raise CliError(f"{len(seen)} training scene(s) belong to a built-in evaluation corpus: "
                        f"{', '.join(seen[:8])}{' ...' if len(seen) > 8 else ''}; build training scenes with "

@@ -32,10 +32,7 @@ def _cmd_report_path_risk(args: argparse.Namespace) -> int:
     """Each risk map's R(s) near the ego and at the conflict ahead, before hidden agents appear (NOAP's drive)."""
     from sim.engine.path_risk import format_profile, path_risk_profile
 
-    try:
-        profile = path_risk_profile(args.scenes, models=args.models, window_s=args.window_s)
-    except ValueError as error:
-        raise CliError(str(error)) from None
+    profile = path_risk_profile(args.scenes, models=args.models, window_s=args.window_s)  # ValueError: exit 1
     if args.json:
         print_json(profile)
     else:

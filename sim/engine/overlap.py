@@ -12,13 +12,14 @@ torch is imported only to read the checkpoints.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from scenarios.provenance import checkpoint_scenes_record, scene_hash, seen_scene_hashes
 
-__all__ = ["builtin_evaluation_corpora", "builtin_evaluation_hashes", "model_overlap", "model_scenes",
+__all__ = ["builtin_evaluation_corpora", "builtin_evaluation_hashes", "evaluation_scenes_among", "model_overlap",
+           "model_scenes",
            "overlap_warnings", "scene_hash", "shipped_checkpoints"]
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,6 +51,13 @@ def builtin_evaluation_hashes(progress: bool = False) -> dict[str, str]:
 
     paths = [str(p) for p in builtin_evaluation_corpora(progress)]
     return {scene_hash(s): s.scenario_id for s in iter_scenarios(paths)}
+
+
+def evaluation_scenes_among(scene_hashes: Iterable[str], progress: bool = False) -> list[str]:
+    """The ids (sorted) of the built-in evaluation scenes whose hash is among ``scene_hashes``: a training or
+    validation set must hold none."""
+    evaluation = builtin_evaluation_hashes(progress)
+    return sorted(evaluation[h] for h in set(scene_hashes) if h in evaluation)
 
 
 def model_scenes(path: str | os.PathLike[str]) -> dict[str, str] | None:

@@ -11,6 +11,7 @@ kinds of map need different costs (``OptimizerConfig.risk_cost``).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -99,14 +100,14 @@ def path_risk_profile(scene_paths: Sequence[str], models: Sequence[str] = ("lear
         probe.reset()
         log, *_ = protocol.run(scene, probe, seed, config)
         steps_before = round(window_s / log.dt_s)
-        near: set[int] = set()
+        approach_window: set[int] = set()
         for agent in np.flatnonzero(log.agent_hidden):
             seen = np.flatnonzero(log.agent_visible[agent])
             if seen.size and seen[0] > 0:
-                near |= set(range(max(0, int(seen[0]) - steps_before), int(seen[0])))
+                approach_window |= set(range(max(0, int(seen[0]) - steps_before), int(seen[0])))
         scenes += 1
         for row in probe.rows:
-            in_approach = int(row["step"]) in near
+            in_approach = int(row["step"]) in approach_window
             approach_steps += in_approach
             other_steps += not in_approach
             for key, value in row.items():
@@ -119,7 +120,7 @@ def path_risk_profile(scene_paths: Sequence[str], models: Sequence[str] = ("lear
     for key in other:
         model, band = key.split("|")
         a, o = float(np.mean(approach.get(key, [np.nan]))), float(np.mean(other[key]))
-        bands.append(BandRisk(model, band, a, o, a / o if o > 0 else float("nan")).__dict__)
+        bands.append(dataclasses.asdict(BandRisk(model, band, a, o, a / o if o > 0 else float("nan"))))
     return {"bands": bands, "scenes": scenes, "approach_steps": approach_steps, "other_steps": other_steps,
             "window_s": window_s, "seed": seed, "protocol": "open_loop (NOAP's drive)"}
 

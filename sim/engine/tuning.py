@@ -15,6 +15,7 @@ progress are out. The cap keeps one hazard-free episode (no finite TTC) from out
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -78,7 +79,7 @@ class WeightSelection:
     def to_dict(self) -> dict[str, Any]:
         return {"criterion": self.criterion, "method": self.method, "protocol": self.protocol,
                 "chosen_w_risk": self.chosen_w_risk, "grid": sorted({r.w_risk for r in self.rows}),
-                "noap": self.noap, "sweep": [r.__dict__ for r in self.rows], **self.provenance}
+                "noap": self.noap, "sweep": [dataclasses.asdict(r) for r in self.rows], **self.provenance}
 
 
 def _capped(values: Any, cap_s: float) -> Any:
@@ -86,11 +87,6 @@ def _capped(values: Any, cap_s: float) -> Any:
 
     values = np.asarray(values, dtype=float)
     return np.where(np.isfinite(values), np.minimum(values, cap_s), cap_s)
-
-
-def _at_fault_cm(frame: Any) -> Any:
-    column = "critical_moments_at_fault" if "critical_moments_at_fault" in frame else "critical_moments"
-    return frame[column]
 
 
 def select_weight(rows: Any, method: str, protocol: str = "open_loop", cap_s: float = TTC_CAP_S,
@@ -124,8 +120,8 @@ def select_weight(rows: Any, method: str, protocol: str = "open_loop", cap_s: fl
                 w_risk=float(weight), method=name, episodes=len(common),
                 hidden_ttc_min_capped_s=float(_capped(ours["hidden_ttc_min_s"], cap_s).mean()),
                 progress_m=float(ours["progress_m"].mean()), progress_vs_noap=ratio,
-                critical_moments_at_fault=float(_at_fault_cm(ours).mean()),
-                collisions_at_fault=int(ours.get("collision_at_fault", ours.get("collision", 0)).astype(bool).sum()),
+                critical_moments_at_fault=float(ours["critical_moments_at_fault"].mean()),
+                collisions_at_fault=int(ours["collision_at_fault"].astype(bool).sum()),
                 eligible=ratio >= floor))
     if not any(r.method == method for r in table):
         raise ValueError(f"no finished {method!r} episode of protocol {protocol!r} paired with NOAP")
@@ -134,7 +130,7 @@ def select_weight(rows: Any, method: str, protocol: str = "open_loop", cap_s: fl
     noap_row = {"episodes": len(noap),
                 "hidden_ttc_min_capped_s": float(_capped(noap["hidden_ttc_min_s"], cap_s).mean()),
                 "progress_m": float(noap["progress_m"].mean()),
-                "critical_moments_at_fault": float(_at_fault_cm(noap).mean())}
+                "critical_moments_at_fault": float(noap["critical_moments_at_fault"].mean())}
     return WeightSelection(method=method, protocol=protocol, chosen_w_risk=None if best is None else best.w_risk,
                            noap=noap_row, rows=tuple(table),
                            criterion=CRITERION.format(method=method, cap=cap_s, floor=floor, protocol=protocol))
@@ -143,8 +139,6 @@ def select_weight(rows: Any, method: str, protocol: str = "open_loop", cap_s: fl
 def weight_spec(scene_paths: Sequence[str], grid: Sequence[float], methods: Sequence[str], protocol: str,
                 seeds: Sequence[int], base: RunConfig | None = None) -> Any:
     """The sweep of NOAP and ``methods`` over ``optimizer.w_risk`` = ``grid`` on ``scene_paths``."""
-    import dataclasses
-
     from sim.engine.sweep import Design, Knob, SceneSpec, SweepSpec, points
 
     if not grid or any(not (isinstance(w, int | float) and math.isfinite(w) and w >= 0) for w in grid):
@@ -163,15 +157,16 @@ def _checkpoint_record() -> dict[str, Any]:
     import torch
 
     from risk.learned import checkpoint_path
-    from sim.engine.overlap import model_scenes
+    from scenarios.provenance import checkpoint_scenes_record, seen_scene_hashes
 
     record: dict[str, Any] = {}
     for name in ("learned-raw", "learned-augmented"):
         path = checkpoint_path(name)
         if path.is_file():
             checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-            data = checkpoint.get("data_hash", "") if isinstance(checkpoint, dict) else ""
-            record[name] = {"path": str(path), "data": str(data), "training_scenes": len(model_scenes(path) or {})}
+            seen = seen_scene_hashes(checkpoint_scenes_record(checkpoint)) or {}
+            record[name] = {"path": str(path), "data": str(checkpoint.get("data_hash", "")),
+                            "training_scenes": len(seen)}
     return record
 
 
@@ -187,12 +182,11 @@ def tune_w_risk(scene_paths: Sequence[str], out_dir: str | Path, grid: Sequence[
     """
     from results.store import load_sweep
     from scenarios.womd import iter_scenarios
-    from sim.engine.overlap import builtin_evaluation_hashes, model_overlap, scene_hash
+    from sim.engine.overlap import evaluation_scenes_among, model_overlap, scene_hash
     from sim.engine.sweep import run_sweep
 
     hashes = {s.scenario_id: scene_hash(s) for s in iter_scenarios([str(p) for p in scene_paths])}
-    evaluation = builtin_evaluation_hashes(progress)
-    peeked = sorted(evaluation[h] for h in hashes.values() if h in evaluation)
+    peeked = evaluation_scenes_among(hashes.values(), progress)
     if peeked:
         raise ValueError(f"{len(peeked)} validation scene(s) are in a built-in evaluation corpus (for example "
                          f"{', '.join(peeked[:4])}): choose the weight on scenes no evaluation uses")
@@ -210,7 +204,7 @@ def tune_w_risk(scene_paths: Sequence[str], out_dir: str | Path, grid: Sequence[
         "sweep_dir": str(out_dir), "failed_episodes": len(result.failures), "seeds": list(seeds),
         "code_version": code_version(),
     }
-    selection = WeightSelection(**{**selection.__dict__, "provenance": provenance})
+    selection = dataclasses.replace(selection, provenance=provenance)
     write_text_atomic(out_dir / SELECTION_FILE, json.dumps(selection.to_dict(), indent=1, sort_keys=True) + "\n")
     return selection
 
