@@ -430,8 +430,8 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
 def format_gap_closed(table: Any, baseline: str = GAP_BASELINE, bound: str = GAP_BOUND) -> str:
     """``gap_closed`` as text: per protocol the gap itself, then each method's share of it."""
     if len(table) == 0:
-        return (f"Share of the {baseline} -> {bound} gap: not available (the run needs both {baseline} and {bound} "
-                "under a protocol).")
+        return (f"Share of the {baseline} -> {bound} gap: not available (the run needs {baseline}, {bound} and "
+                "another method under one protocol).")
     lines = [f"Share of the {baseline} -> {bound} gap closed (0 = {baseline}, 1 = {bound}; mean(method - {baseline}) / "
              f"mean({bound} - {baseline}) over scenes; 95% CI: paired bootstrap over scenes)"]
     w = _name_width(table["method"])

@@ -102,6 +102,16 @@ def test_gap_closed_is_the_share_of_the_noap_to_bound_gap_with_a_paired_ci():
     assert np.isnan(share) and np.isnan(low) and np.isnan(high)  # no gap: no share
 
 
+def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
+    from results.tables import format_gap_closed, gap_closed
+
+    episodes = _two_protocols()
+    references = episodes[episodes.method != "ours"]
+    assert set(references.method) == {"noap", "full-obs"}
+    text = format_gap_closed(gap_closed(references, ttc_cap_s=10.0, columns=("ttc_min_s",)))
+    assert "not available" in text and "another method" in text
+
+
 
 def test_the_median_ci_is_not_swamped_by_scenes_at_the_cap():
     # 18 scenes 0.5 s better, 2 where only the baseline never meets anyone (it enters at the cap, 100 s)
