@@ -56,7 +56,8 @@ COLLISION_HEADERS = {"collision": "collisions", "collision_at_fault": "at fault"
 GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_at_fault_s": "gap share TTC_min a.f.",
                "critical_moments_at_fault": "gap share CM a.f."}
 HIGHER_IS_BETTER = {"ttc_min_s": True, "ttc_avg_s": True, "risk_score": False, "critical_moments": False}
-DEFAULT_PAIRS = (("ours", "noap"), ("o-risk", "noap"), ("ours", "o-risk"), ("srq-p", "noap"), ("opbp", "noap"))
+DEFAULT_PAIRS = (("ours", "noap"), ("o-risk", "noap"), ("ours", "o-risk"), ("srq-p", "noap"), ("opbp", "noap"),
+                 ("full-obs", "noap"))
 WORST_SCENES = 3
 
 
@@ -238,6 +239,15 @@ def _paper_table() -> str:
     return f"<table><tr><th>paper (WOMD, open loop)</th>{head}</tr>{rows}</table>"
 
 
+def _finite_pairs_cell(row: Any) -> str:
+    """A minimum TTC's pairing by DESIGN.md's rule (``results.tables.FINITE_PAIR_FIELDS``); empty elsewhere."""
+    if getattr(row, "finite_scenes", np.nan) != getattr(row, "finite_scenes", np.nan):  # NaN: not a minimum TTC
+        return ""
+    return (f"{_num(row.finite_mean_diff, 3)} [{_num(row.finite_ci_low, 3)}, {_num(row.finite_ci_high, 3)}] "
+            f"n={int(row.finite_scenes)}; {int(row.no_finite_method)} / {int(row.no_finite_baseline)} / "
+            f"{int(row.no_finite_both)}")
+
+
 def _forest(paired: Any, title: str) -> str:
     import tempfile
 
@@ -365,10 +375,12 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
             rows = "".join(f"<tr><td>{r.method} − {r.baseline}</td><td>{r.metric}</td><td>{_num(r.mean_diff, 3)}</td>"
                            f"<td>[{_num(r.ci_low, 3)}, {_num(r.ci_high, 3)}]</td><td>{_num(r.median_diff, 3)}</td>"
                            f"<td>[{_num(r.median_ci_low, 3)}, {_num(r.median_ci_high, 3)}]</td><td>{r.scenes}</td>"
-                           f"<td>{r.higher}/{r.equal}/{r.lower}</td></tr>" for r in group.itertuples())
+                           f"<td>{r.higher}/{r.equal}/{r.lower}</td><td>{_finite_pairs_cell(r)}</td></tr>"
+                           for r in group.itertuples())
             parts.append("<table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95% CI</th><th>median diff</th>"
-                         "<th>95% CI</th><th>scenes</th>"
-                         f"<th>higher/equal/lower</th></tr>{rows}</table></details>")
+                         "<th>95% CI</th><th>scenes</th><th>higher/equal/lower</th>"
+                         "<th>finite pairs, no cap: mean [95% CI] n; no finite TTC: method / baseline / both</th>"
+                         f"</tr>{rows}</table></details>")
     # Table II
     if len(frames["table_two"]):
         two = frames["table_two"]

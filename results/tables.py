@@ -285,6 +285,10 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
 PAIRED_COLUMNS = ("ttc_min_s", "critical_moments", "risk_score", "ttc_avg_s", "ttc_min_at_fault_s",
                   "critical_moments_at_fault", "ttc_avg_at_fault_s", "collision_at_fault", "hidden_ttc_min_s",
                   "progress_m")
+FINITE_PAIR_COLUMNS = ("ttc_min_s", "ttc_min_at_fault_s", "hidden_ttc_min_s")
+"""Episode minimum TTCs, infinite where the ego met no one: paired also by DESIGN.md's rule (below)."""
+FINITE_PAIR_FIELDS = ("finite_scenes", "finite_mean_diff", "finite_ci_low", "finite_ci_high", "no_finite_method",
+                      "no_finite_baseline", "no_finite_both")
 
 
 def _protocols(episodes: Any) -> Any:
@@ -324,6 +328,12 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
     is above / equal to (within 1e-9) / below the baseline's). Failed episodes are left out. A pair is
     reported under every protocol where both methods finished episodes; a method with no finished
     episode under any protocol raises ValueError.
+
+    The minimum TTCs (``FINITE_PAIR_COLUMNS``) are also paired by DESIGN.md's TTC_min rule, averaged over
+    episodes with a finite TTC and the rest counted, in ``FINITE_PAIR_FIELDS``: the mean difference and its
+    CI over the scenes where both methods have a finite TTC in every seed (no cap enters), and the scenes
+    where only the method, only the baseline, or both have none. Where one side of a few scenes never meets
+    anyone, the capped mean swings with the cap and these show by how much; other columns get NaN there.
     """
     import pandas as pd
 
@@ -347,16 +357,34 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
                 diff = (both["a"] - both["b"]).to_numpy(np.float64)
                 low, high = bootstrap_ci(diff)
                 median_low, median_high = bootstrap_ci(diff, statistic="median")
+                finite = _finite_pairs(part[part["method"] == method], part[part["method"] == baseline], column)
                 rows.append({"protocol": protocol, "method": method, "baseline": baseline, "metric": column,
                              "scenes": int(diff.size), "mean_diff": float(diff.mean()) if diff.size else np.nan,
                              "ci_low": low, "ci_high": high,
                              "median_diff": float(np.median(diff)) if diff.size else np.nan,
                              "median_ci_low": median_low, "median_ci_high": median_high,
                              "higher": int(np.sum(diff > 1e-9)), "equal": int(np.sum(np.abs(diff) <= 1e-9)),
-                             "lower": int(np.sum(diff < -1e-9))})
+                             "lower": int(np.sum(diff < -1e-9)), **finite})
     return pd.DataFrame(rows, columns=["protocol", "method", "baseline", "metric", "scenes", "mean_diff", "ci_low",
                                        "ci_high", "median_diff", "median_ci_low", "median_ci_high", "higher",
-                                       "equal", "lower"])
+                                       "equal", "lower", *FINITE_PAIR_FIELDS])
+
+
+def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> dict[str, float]:
+    """``FINITE_PAIR_FIELDS`` of one pair and column (``paired_differences``); NaN for other columns."""
+    import pandas as pd
+
+    if column not in FINITE_PAIR_COLUMNS:
+        return dict.fromkeys(FINITE_PAIR_FIELDS, np.nan)
+    raw = pd.concat([scene_means(method_episodes, column, np.inf), scene_means(baseline_episodes, column, np.inf)],
+                    axis=1, keys=["a", "b"]).dropna()  # no cap: a scene is finite where every seed is
+    finite_a, finite_b = np.isfinite(raw["a"].to_numpy()), np.isfinite(raw["b"].to_numpy())
+    diff = (raw["a"] - raw["b"]).to_numpy(np.float64)[finite_a & finite_b]
+    low, high = bootstrap_ci(diff)
+    return {"finite_scenes": int(diff.size), "finite_mean_diff": float(diff.mean()) if diff.size else np.nan,
+            "finite_ci_low": low, "finite_ci_high": high, "no_finite_method": int(np.sum(~finite_a & finite_b)),
+            "no_finite_baseline": int(np.sum(finite_a & ~finite_b)),
+            "no_finite_both": int(np.sum(~finite_a & ~finite_b))}
 
 
 GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
@@ -458,4 +486,10 @@ def format_paired(table: Any, ttc_cap_s: float) -> str:
                      f"[{r['median_ci_low']:+7.3f}, {r['median_ci_high']:+7.3f}]  "
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")
+        if r["metric"] in FINITE_PAIR_COLUMNS and r["finite_scenes"] == r["finite_scenes"]:
+            lines.append(f"{'':<6} {'':>{wm}}   {'':<{wb}} {'  finite pairs, no cap':<26} "
+                         f"{r['finite_mean_diff']:+9.3f} [{r['finite_ci_low']:+8.3f}, {r['finite_ci_high']:+8.3f}]  "
+                         f"n={int(r['finite_scenes'])}; no finite TTC: "
+                         f"{r['method']} only {int(r['no_finite_method'])}, "
+                         f"{r['baseline']} only {int(r['no_finite_baseline'])}, both {int(r['no_finite_both'])}")
     return "\n".join(lines)

@@ -102,6 +102,22 @@ def test_gap_closed_is_the_share_of_the_noap_to_bound_gap_with_a_paired_ci():
     assert np.isnan(share) and np.isnan(low) and np.isnan(high)  # no gap: no share
 
 
+def test_minimum_ttcs_are_also_paired_over_finite_scenes_with_the_rest_counted():
+    from results.tables import format_paired
+
+    table = paired_differences(_episodes(), [("ours", "noap")], ttc_cap_s=10.0,
+                               columns=("ttc_min_s", "critical_moments"))
+    ttc, moments = table.iloc[0], table.iloc[1]
+    # scene s3: ours never met anyone (inf): out of the finite pairs, counted on ours' side; no cap enters
+    assert ttc.finite_scenes == 3 and ttc.finite_mean_diff == pytest.approx((2.0 + 0.0 - 3.0) / 3)
+    assert (ttc.no_finite_method, ttc.no_finite_baseline, ttc.no_finite_both) == (1, 0, 0)
+    assert ttc.finite_ci_low <= ttc.finite_mean_diff <= ttc.finite_ci_high
+    assert np.isnan(moments.finite_mean_diff) and np.isnan(moments.no_finite_method)
+    text = format_paired(table, 10.0)
+    assert "finite pairs, no cap" in text and "ours only 1, noap only 0, both 0" in text
+    assert text.count("finite pairs") == 1  # not for critical moments
+
+
 def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
     from results.tables import format_gap_closed, gap_closed
 
