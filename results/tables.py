@@ -331,9 +331,10 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
 
     The minimum TTCs (``FINITE_PAIR_COLUMNS``) are also paired by DESIGN.md's TTC_min rule, averaged over
     episodes with a finite TTC and the rest counted, in ``FINITE_PAIR_FIELDS``: the mean difference and its
-    CI over the scenes where both methods have a finite TTC in every seed (no cap enters), and the scenes
-    where only the method, only the baseline, or both have none. Where one side of a few scenes never meets
-    anyone, the capped mean swings with the cap and these show by how much; other columns get NaN there.
+    CI over the scenes where both methods have a finite TTC (per scene, the mean over the seeds that have one;
+    no cap enters), and the scenes where only the method, only the baseline, or both have none in any seed.
+    Where one side of a few scenes never meets anyone, the capped mean swings with the cap and these show by
+    how much; other columns get NaN there.
     """
     import pandas as pd
 
@@ -376,15 +377,29 @@ def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> 
 
     if column not in FINITE_PAIR_COLUMNS:
         return dict.fromkeys(FINITE_PAIR_FIELDS, np.nan)
-    raw = pd.concat([scene_means(method_episodes, column, np.inf), scene_means(baseline_episodes, column, np.inf)],
-                    axis=1, keys=["a", "b"]).dropna()  # no cap: a scene is finite where every seed is
-    finite_a, finite_b = np.isfinite(raw["a"].to_numpy()), np.isfinite(raw["b"].to_numpy())
-    diff = (raw["a"] - raw["b"]).to_numpy(np.float64)[finite_a & finite_b]
+    both = pd.concat([_finite_scene_means(method_episodes, column), _finite_scene_means(baseline_episodes, column)],
+                     axis=1, keys=["a", "b"]).dropna()  # scenes where both methods have a value (inf or finite)
+    finite_a, finite_b = np.isfinite(both["a"].to_numpy()), np.isfinite(both["b"].to_numpy())
+    diff = (both["a"] - both["b"]).to_numpy(np.float64)[finite_a & finite_b]
     low, high = bootstrap_ci(diff)
     return {"finite_scenes": int(diff.size), "finite_mean_diff": float(diff.mean()) if diff.size else np.nan,
             "finite_ci_low": low, "finite_ci_high": high, "no_finite_method": int(np.sum(~finite_a & finite_b)),
             "no_finite_baseline": int(np.sum(finite_a & ~finite_b)),
             "no_finite_both": int(np.sum(~finite_a & ~finite_b))}
+
+
+def _finite_scene_means(episodes: Any, column: str) -> Any:
+    """Per scenario id, the mean of ``column`` over the seeds with a finite value, no cap (DESIGN.md's TTC_min
+    rule); ``inf`` where every seed with a value has none finite (the ego met no one), NaN where no seed has one."""
+    import pandas as pd
+
+    values = episodes[column].to_numpy(np.float64) if column in episodes else np.full(len(episodes), np.nan)
+    finite = pd.Series(np.where(np.isfinite(values), values, np.nan), index=episodes.index)
+    present = pd.Series(~np.isnan(values), index=episodes.index)
+    groups = episodes["scenario_id"]
+    means = finite.groupby(groups, sort=True).mean()
+    has_value = present.groupby(groups, sort=True).any()
+    return means.where(means.notna() | ~has_value, np.inf)
 
 
 GAP_BASELINE, GAP_BOUND = "noap", "full-obs"

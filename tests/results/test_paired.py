@@ -118,6 +118,18 @@ def test_minimum_ttcs_are_also_paired_over_finite_scenes_with_the_rest_counted()
     assert text.count("finite pairs") == 1  # not for critical moments
 
 
+def test_a_scene_counts_as_never_meeting_only_when_no_seed_met_anyone():
+    # ours meets someone in one seed of s0 and in no seed of s1; DESIGN.md's rule averages the finite seeds
+    rows = [{"scenario_id": scene, "method": method, "seed": seed, "status": "ok", "ttc_min_s": value}
+            for scene, method, seed, value in [("s0", "ours", 0, np.inf), ("s0", "ours", 1, 3.0),
+                                               ("s0", "noap", 0, 2.0), ("s0", "noap", 1, 2.0),
+                                               ("s1", "ours", 0, np.inf), ("s1", "ours", 1, np.inf),
+                                               ("s1", "noap", 0, 1.0), ("s1", "noap", 1, np.nan)]]
+    ttc = paired_differences(pd.DataFrame(rows), [("ours", "noap")], ttc_cap_s=10.0, columns=("ttc_min_s",)).iloc[0]
+    assert ttc.finite_scenes == 1 and ttc.finite_mean_diff == pytest.approx(3.0 - 2.0)
+    assert (ttc.no_finite_method, ttc.no_finite_baseline, ttc.no_finite_both) == (1, 0, 0)
+
+
 def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
     from results.tables import format_gap_closed, gap_closed
 
@@ -126,7 +138,6 @@ def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
     assert set(references.method) == {"noap", "full-obs"}
     text = format_gap_closed(gap_closed(references, ttc_cap_s=10.0, columns=("ttc_min_s",)))
     assert "not available" in text and "another method" in text
-
 
 
 def test_the_median_ci_is_not_swamped_by_scenes_at_the_cap():
