@@ -53,7 +53,9 @@ from results.tables import (
 
 REPORT_NAME = "report.html"
 COLLISION_HEADERS = {"collision": "collisions", "collision_at_fault": "at fault"}
-GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_at_fault_s": "gap share TTC_min a.f.",
+GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_finite_s": "gap share TTC_min, finite",
+               "ttc_min_at_fault_s": "gap share TTC_min a.f.",
+               "ttc_min_at_fault_finite_s": "gap share TTC_min a.f., finite",
                "critical_moments_at_fault": "gap share CM a.f."}
 HIGHER_IS_BETTER = {"ttc_min_s": True, "ttc_avg_s": True, "risk_score": False, "critical_moments": False}
 DEFAULT_PAIRS = (("ours", "noap"), ("o-risk", "noap"), ("ours", "o-risk"), ("srq-p", "noap"), ("opbp", "noap"),

@@ -44,6 +44,8 @@ AT_FAULT_HEADERS = {"ttc_min_at_fault_s": "TTC_min at fault [s]", "ttc_avg_at_fa
                     "critical_moments_at_fault": "Crit. Moments at fault"}
 CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "ttc_min_at_fault_s", "hidden_ttc_min_s", "ttc_avg_capped_s")
 """Episode columns in which the cap replaces a TTC above it (inf included) before any averaging."""
+FINITE_VARIANTS = {"ttc_min_finite_s": "ttc_min_s", "ttc_min_at_fault_finite_s": "ttc_min_at_fault_s"}
+"""Derived columns: the source's finite values only, so a mean leaves out episodes that met no one."""
 SECONDARY_COLUMNS = ("ttc_min_finite_s", "ttc_pair_fraction", "ttc_avg_capped_s", "ttc_avg_conflict_s",
                      "risk_score_static", "ttc_min_ahead_s", "critical_moments_ahead")
 """Footer columns of Table I: per-scene means like the headline ones, without a CI."""
@@ -80,14 +82,15 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
 def episode_values(episodes: Any, column: str, ttc_cap_s: float) -> np.ndarray:
     """(E,) float64 values of ``column`` per episode row, with the cap rule applied to ``CAPPED_COLUMNS``.
 
-    ``ttc_min_finite_s`` is ``ttc_min_s`` where finite (capped like it) and NaN where infinite, so its
-    mean leaves out the episodes without a finite TTC. A missing column gives NaN.
+    A finite variant (``FINITE_VARIANTS``, e.g. ``ttc_min_finite_s``) is its source column where finite
+    (capped like it) and NaN where infinite, so its mean leaves out the episodes without a finite TTC
+    (DESIGN.md's TTC_min rule). A missing column gives NaN.
     """
-    source = "ttc_min_s" if column == "ttc_min_finite_s" else column
+    source = FINITE_VARIANTS.get(column, column)
     if source not in episodes:
         return np.full(len(episodes), np.nan)
     values = episodes[source].to_numpy(np.float64).copy()
-    if column == "ttc_min_finite_s":
+    if column in FINITE_VARIANTS:
         values = np.where(np.isfinite(values), np.minimum(values, ttc_cap_s), np.nan)
     elif column in CAPPED_COLUMNS:
         values = np.where(np.isnan(values), np.nan, np.minimum(values, ttc_cap_s))
@@ -249,8 +252,9 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
                          + " ".join(f"{x:>27}" for x in cells))
         lines.append(f"Gap share: a method's share of the {GAP_BASELINE} -> {GAP_BOUND} gap (0 = {GAP_BASELINE}, "
                      f"1 = {GAP_BOUND}, the full-observability bound), mean(method - {GAP_BASELINE}) / "
-                     f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished; 95% CI: paired bootstrap "
-                     "over scenes (riskmap report paired prints the gap itself).")
+                     f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished "
+                     "(\"finite\": over those where all three met someone: DESIGN.md's TTC_min rule); 95% CI: "
+                     "paired bootstrap over scenes (riskmap report paired prints the gap itself).")
     cap = f"{ttc_cap_s:g} s"
     lines.append("Columns: TTC_min, TTC_avg, Risk Score and Critical Moments (first block) count every agent, as the "
                  "paper's do; the at-fault block (second) and collisions in brackets count only what nuPlan's rule "
@@ -404,10 +408,13 @@ def _finite_scene_means(episodes: Any, column: str) -> Any:
 
 GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
 """The two reference rows of every table: NOAP ignores occlusion, full-obs sees every agent (DESIGN.md 5)."""
-GAP_COLUMNS = ("ttc_min_s", "ttc_min_at_fault_s", "critical_moments_at_fault")
-"""The measures whose NOAP-to-full-obs gap a method's share is reported of."""
-GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_at_fault_s": "gap share TTC_min a.f.",
-               "critical_moments_at_fault": "gap share Crit. M. a.f."}
+GAP_COLUMNS = ("ttc_min_s", "ttc_min_finite_s", "ttc_min_at_fault_s", "ttc_min_at_fault_finite_s",
+               "critical_moments_at_fault")
+"""The measures whose NOAP-to-full-obs gap a method's share is reported of: each minimum TTC by the cap
+rule and by DESIGN.md's finite rule (the scenes where all three methods met someone)."""
+GAP_HEADERS = {"ttc_min_s": "gap share: TTC_min", "ttc_min_finite_s": "TTC_min finite",
+               "ttc_min_at_fault_s": "TTC_min a.f.", "ttc_min_at_fault_finite_s": "TTC_min a.f. finite",
+               "critical_moments_at_fault": "Crit. M. a.f."}
 
 
 def paired_ratio_ci(numerator: np.ndarray, denominator: np.ndarray, level: float = 0.95, resamples: int = 2000,
@@ -438,11 +445,11 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
     """Per protocol, method and measure: the share of the ``baseline``-to-``bound`` gap the method closes.
 
     On the scenes where the method, the baseline and the bound all have a value (seeds averaged per
-    scene, the cap rule of Table I), share = mean(method - baseline) / mean(bound - baseline): 0 is
-    the baseline, 1 the bound. Its 95 % CI is a paired percentile bootstrap over scenes
-    (``paired_ratio_ci``). ``gap`` (with ``gap_ci_low`` / ``gap_ci_high``) is mean(bound - baseline):
-    where its CI holds zero the share means little. Protocols without both references give no rows;
-    the references' own rows (0 and 1) are left out.
+    scene, the cap rule of Table I; for a finite variant, the scenes where all three met someone),
+    share = mean(method - baseline) / mean(bound - baseline): 0 is the baseline, 1 the bound. Its 95 % CI
+    is a paired percentile bootstrap over scenes (``paired_ratio_ci``). ``gap`` (with ``gap_ci_low`` /
+    ``gap_ci_high``) is mean(bound - baseline): where its CI holds zero the share means little.
+    Protocols without both references give no rows; the references' own rows (0 and 1) are left out.
     """
     import pandas as pd
 

@@ -130,6 +130,20 @@ def test_a_scene_counts_as_never_meeting_only_when_no_seed_met_anyone():
     assert (ttc.no_finite_method, ttc.no_finite_baseline, ttc.no_finite_both) == (1, 0, 0)
 
 
+def test_the_finite_gap_share_leaves_out_scenes_where_one_of_the_three_met_no_one():
+    from results.tables import gap_closed
+
+    # s0-s2: noap 1 s, full-obs 3 s, ours 2 s (half the gap); s3: noap never met anyone (inf), which the cap turns
+    # into a gap of 10 - 3 = -7 s and the finite rule leaves out
+    rows = [{"scenario_id": f"s{scene}", "method": method, "seed": 0, "status": "ok", "ttc_min_s": value}
+            for scene in range(4)
+            for method, value in (("noap", np.inf if scene == 3 else 1.0), ("full-obs", 3.0), ("ours", 2.0))]
+    table = gap_closed(pd.DataFrame(rows), ttc_cap_s=10.0, columns=("ttc_min_s", "ttc_min_finite_s"))
+    capped, finite = table.set_index("metric").loc["ttc_min_s"], table.set_index("metric").loc["ttc_min_finite_s"]
+    assert capped["scenes"] == 4 and capped["gap"] == pytest.approx((3 * 2.0 - 7.0) / 4)
+    assert finite["scenes"] == 3 and finite["gap"] == pytest.approx(2.0) and finite["share"] == pytest.approx(0.5)
+
+
 def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
     from results.tables import format_gap_closed, gap_closed
 
