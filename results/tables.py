@@ -253,7 +253,7 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
         lines.append(f"Gap share: a method's share of the {GAP_BASELINE} -> {GAP_BOUND} gap (0 = {GAP_BASELINE}, "
                      f"1 = {GAP_BOUND}, the full-observability bound), mean(method - {GAP_BASELINE}) / "
                      f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished "
-                     "(\"finite\": over those where all three met someone: DESIGN.md's TTC_min rule); 95% CI: "
+                     "(\"finite\": over those where all three met someone, no cap: DESIGN.md's TTC_min rule); 95% CI: "
                      "paired bootstrap over scenes (riskmap report paired prints the gap itself).")
     cap = f"{ttc_cap_s:g} s"
     lines.append("Columns: TTC_min, TTC_avg, Risk Score and Critical Moments (first block) count every agent, as the "
@@ -445,7 +445,7 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
     """Per protocol, method and measure: the share of the ``baseline``-to-``bound`` gap the method closes.
 
     On the scenes where the method, the baseline and the bound all have a value (seeds averaged per
-    scene, the cap rule of Table I; for a finite variant, the scenes where all three met someone),
+    scene, the cap rule of Table I; for a finite variant, the scenes where all three met someone, uncapped),
     share = mean(method - baseline) / mean(bound - baseline): 0 is the baseline, 1 the bound. Its 95 % CI
     is a paired percentile bootstrap over scenes (``paired_ratio_ci``). ``gap`` (with ``gap_ci_low`` /
     ``gap_ci_high``) is mean(bound - baseline): where its CI holds zero the share means little.
@@ -461,10 +461,11 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
         if baseline not in set(part["method"]) or bound not in set(part["method"]):
             continue
         for column in columns:
-            b = scene_means(part[part["method"] == baseline], column, ttc_cap_s)
-            u = scene_means(part[part["method"] == bound], column, ttc_cap_s)
+            cap = np.inf if column in FINITE_VARIANTS else ttc_cap_s  # the finite rule: no cap, as report paired
+            b = scene_means(part[part["method"] == baseline], column, cap)
+            u = scene_means(part[part["method"] == bound], column, cap)
             for method in sorted(methods):
-                m = scene_means(part[part["method"] == method], column, ttc_cap_s)
+                m = scene_means(part[part["method"] == method], column, cap)
                 both = pd.concat([m, b, u], axis=1, keys=["m", "b", "u"]).dropna()
                 both = both[np.isfinite(both.to_numpy(np.float64)).all(axis=1)]
                 gap = (both["u"] - both["b"]).to_numpy(np.float64)

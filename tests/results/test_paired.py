@@ -142,6 +142,10 @@ def test_the_finite_gap_share_leaves_out_scenes_where_one_of_the_three_met_no_on
     capped, finite = table.set_index("metric").loc["ttc_min_s"], table.set_index("metric").loc["ttc_min_finite_s"]
     assert capped["scenes"] == 4 and capped["gap"] == pytest.approx((3 * 2.0 - 7.0) / 4)
     assert finite["scenes"] == 3 and finite["gap"] == pytest.approx(2.0) and finite["share"] == pytest.approx(0.5)
+    # a finite TTC above the cap enters the finite rule as it is (report paired pairs them so too)
+    rows = [{**r, "ttc_min_s": 50.0} if r["method"] == "full-obs" else r for r in rows]
+    finite = gap_closed(pd.DataFrame(rows), ttc_cap_s=10.0, columns=("ttc_min_finite_s",)).iloc[0]
+    assert finite["gap"] == pytest.approx(49.0) and finite["share"] == pytest.approx(1.0 / 49.0)
 
 
 def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
