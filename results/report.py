@@ -47,6 +47,7 @@ from results.tables import (
     TABLE_I_COLUMNS,
     TABLE_I_HEADERS,
     paired_differences,
+    paired_records,
     scene_means,
     table_one,
 )
@@ -168,7 +169,13 @@ def report_json(run_dir: str | Path, ttc_cap_s: float | None = None) -> dict[str
     frames = report_frames(run_dir, ttc_cap_s)
     out: dict[str, Any] = {"ttc_cap_s": frames.pop("ttc_cap_s")}
     for name, frame in frames.items():
-        out[name] = json.loads(frame.to_json(orient="records")) if len(frame) else []
+        if not len(frame):
+            out[name] = []
+        elif name == "paired":  # ints for counts, finite-pair fields only where they apply
+            out[name] = [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in record.items()}
+                         for record in paired_records(frame)]
+        else:
+            out[name] = json.loads(frame.to_json(orient="records"))
     return out
 
 

@@ -375,6 +375,21 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
                                        "equal", "lower", *FINITE_PAIR_FIELDS])
 
 
+def paired_records(table: Any) -> list[dict[str, Any]]:
+    """``paired_differences`` rows as JSON-ready dicts: scene counts as ints, and the finite-pair fields only on
+    the metrics that have them (``FINITE_PAIR_COLUMNS``), so no count reads 3.0 or NaN."""
+    import pandas as pd
+
+    counts = {"scenes", "higher", "equal", "lower", "finite_scenes", "no_finite_method", "no_finite_baseline",
+              "no_finite_both"}
+    records = []
+    for row in table.to_dict(orient="records"):
+        if row.get("metric") not in FINITE_PAIR_COLUMNS:
+            row = {k: v for k, v in row.items() if k not in FINITE_PAIR_FIELDS}
+        records.append({k: int(v) if k in counts and not pd.isna(v) else v for k, v in row.items()})
+    return records
+
+
 def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> dict[str, float]:
     """``FINITE_PAIR_FIELDS`` of one pair and column (``paired_differences``); NaN for other columns."""
     import pandas as pd

@@ -47,7 +47,7 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
     ``--hidden-critical`` leaves no scene under any protocol, or when a method has no finished episode.
     """
     import results
-    from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences
+    from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences, paired_records
     from sim.planning.methods import TABLE_METHODS
 
     episodes = results.load(args.run)
@@ -97,7 +97,7 @@ def _cmd_report_paired(args: argparse.Namespace) -> int:
         paired_figure(table, args.plot, title=f"{args.run}: per-scene paired differences, 95% CI (TTC cap {cap:g} s)"
                       + (" - hidden-critical scenes" if args.hidden_critical else ""))
     if args.json:
-        print_json({"paired": table.to_dict(orient="records"), "gap_closed": shares.to_dict(orient="records")})
+        print_json({"paired": paired_records(table), "gap_closed": shares.to_dict(orient="records")})
     else:
         sys.stdout.write(note + format_paired(table, cap) + "\n" + format_gap_closed(shares) + "\n")
     return EXIT_OK

@@ -118,6 +118,19 @@ def test_minimum_ttcs_are_also_paired_over_finite_scenes_with_the_rest_counted()
     assert text.count("finite pairs") == 1  # not for critical moments
 
 
+def test_paired_records_give_int_counts_and_finite_fields_only_where_they_apply():
+    import json
+
+    from results.tables import paired_records
+
+    table = paired_differences(_episodes(), [("ours", "noap")], ttc_cap_s=10.0,
+                               columns=("ttc_min_s", "critical_moments"))
+    ttc, moments = paired_records(table)
+    assert ttc["finite_scenes"] == 3 and isinstance(ttc["finite_scenes"], int) and isinstance(ttc["scenes"], int)
+    assert "finite_scenes" not in moments and "no_finite_method" not in moments
+    assert '"finite_scenes": 3,' in json.dumps(ttc)  # not 3.0
+
+
 def test_a_scene_counts_as_never_meeting_only_when_no_seed_met_anyone():
     # ours meets someone in one seed of s0 and in no seed of s1; DESIGN.md's rule averages the finite seeds
     rows = [{"scenario_id": scene, "method": method, "seed": seed, "status": "ok", "ttc_min_s": value}
