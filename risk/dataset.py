@@ -47,11 +47,11 @@ import numpy as np
 
 from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
 from risk.labels import FutureConfig, HiddenAgents, LabelConfig, model_futures, window_label_field
-from scenarios.geometry import arc_length_m, thin_polyline
-from scenarios.model import LaneType, ObjectType, Scenario
+from scenarios.geometry import arc_length_m, project_near_s, thin_polyline
+from scenarios.model import ObjectType, Scenario
 from scenarios.provenance import cache_path
 from scenarios.selection import choose_ego, stored_choice
-from scenarios.visibility import FovConfig, agent_boxes, occluded_lane_segments, visibility_from_pose
+from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
 
 DATA_KINDS = ("raw", "augmented")
 DATASET_FORMAT = 2
@@ -82,92 +82,65 @@ def label_config_for(kind: str, field_kind: str = "static") -> LabelConfig:
 class HiddenConfig:
     """How hidden agents are sampled for the augmented labels: per sample, from that sample's own view.
 
+    Every generator starts from the same initial states: ``scenarios.hidden.sample_initial_states`` (the
+    paper's Initial State Generation) in the blind zones of the ego's view at the sample's step.
+
     Attributes:
-        generator: ``diffusion`` (the paper's: blind-zone initial states and the guided diffusion
-            generator's futures, ``scenarios.diffusion``), ``rule`` (the same states, constant
-            velocity) or ``occluded_lane`` (built in: vehicles on occluded lane segments with
-            constant-velocity and lane-following futures).
-        per_step: hidden agents sampled per training sample, in the blind zones of the ego's view at
-            the sample's own step (at most; fewer where little is occluded). Earlier data pooled the
-            agents of the views at steps 0/20/40/60 into every sample's label, so a label could hold
-            agents where that sample's own FOV saw empty road.
-        min_segment_m: [m] occluded lane runs shorter than this hold no hidden agent (``occluded_lane``).
-        speed_fraction: (low, high) of the lane's speed limit, the hidden agent's speed drawn uniformly
-            (``occluded_lane``).
-        default_speed_mps: [m/s] speed limit where the lane gives none.
+        generator: whose futures the states get: ``diffusion`` (the paper's guided diffusion generator,
+            ``scenarios.diffusion``), ``rule`` (constant velocity) or ``occluded_lane`` (constant velocity
+            and lane following, ``risk.labels.model_futures``; needs no torch).
+        per_step: hidden agents per training sample (at most; fewer where little is occluded). Earlier
+            data pooled the agents of the views at steps 0/20/40/60 into every sample's label, so a label
+            could hold agents where that sample's own FOV saw empty road.
         checkpoint: path of the generator's checkpoint (its digest enters the dataset hash), or "".
         futures: futures per hidden agent asked of a ``scenarios.generators`` generator.
     """
 
     generator: str = "diffusion"
     per_step: int = 4
-    min_segment_m: float = 5.0
-    speed_fraction: tuple[float, float] = (0.5, 1.0)
-    default_speed_mps: float = 11.2
     checkpoint: str = ""
     futures: int = 3
 
     def __post_init__(self) -> None:
         if self.per_step < 0:
             raise ValueError(f"HiddenConfig: per_step must be >= 0, got {self}")
-        low, high = self.speed_fraction
-        if not 0 <= low <= high:
-            raise ValueError(f"HiddenConfig.speed_fraction: expected 0 <= low <= high, got {self.speed_fraction}")
 
 
-def _lane_direction(xy: np.ndarray, index: int) -> float:
-    a, b = (index, index + 1) if index + 1 < len(xy) else (index - 1, index)
-    delta = xy[b] - xy[a]
-    return float(math.atan2(delta[1], delta[0]))
+# Fields the occluded_lane sampler had before it drew from the shared initial states (its own segment length
+# and a speed law of the lane's limit). They stay in the hash of the other generators' data, so data built
+# before they went (the shipped nets' data hashes) keeps its key; occluded_lane data changed, and its key too.
+_RETIRED_HIDDEN_FIELDS = {"min_segment_m": 5.0, "speed_fraction": (0.5, 1.0), "default_speed_mps": 11.2}
+
+
+def _initial_states(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig,
+                    rng: np.random.Generator, fov: FovConfig) -> tuple[Any, ...]:
+    """The sample's hidden agents' initial states: the first ``per_step`` of the blind-zone sampler's draws."""
+    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
+
+    if step >= scenario.num_steps or not scenario.tracks.valid[ego_index, step]:
+        return ()
+    return sample_initial_states(scenario, ego_index, step, HiddenAgentConfig(), rng, fov=fov)[: config.per_step]
 
 
 def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig,
                          rng: np.random.Generator, fov: FovConfig, num_steps: int) -> HiddenAgents | None:
-    """Hidden vehicles on the lanes the ego cannot see at ``step``, with model futures over the window
-    of ``num_steps`` steps from ``step`` on.
-
-    Paper, Initial State Generation: occluded agents are sampled "within occluded lane segments": the
-    occluded runs of vehicle lanes seen from the ego's logged pose at ``step``; ``per_step`` of them
-    (long enough) drawn without replacement; a point drawn uniformly along each; heading along the
-    lane, speed a fraction of its speed limit; futures from ``risk.labels.model_futures`` (constant
-    velocity, lane following).
-    """
-    tracks = scenario.tracks
-    if step >= scenario.num_steps or not tracks.valid[ego_index, step]:
-        return None
-    others = np.array([a for a in range(tracks.num_agents) if a != ego_index], np.int64)
-    lanes = scenario.road_map.lane_by_id
-    model_config = FutureConfig(modes=("constant_velocity", "lane_following"), mode_weights=(0.5, 0.5))
-    boxes = agent_boxes(scenario, step)[others]
-    blockers = boxes[tracks.valid[others, step]]
-    segments = [seg for seg in occluded_lane_segments(scenario.road_map, tracks.xy_m[ego_index, step],
-                                                      float(tracks.yaw_rad[ego_index, step]), blockers, fov)
-                if seg.length_m >= config.min_segment_m
-                and int(lanes[seg.lane_id].lane_type) != int(LaneType.BIKE_LANE)]
-    if not segments:
-        return None
-    xy_all, yaw_all, speed_all, futures = [], [], [], []
-    elapsed = scenario.dt_s * np.arange(num_steps)
-    chosen = rng.choice(len(segments), size=min(config.per_step, len(segments)), replace=False)
-    for j in np.sort(chosen):
-        seg = segments[int(j)]
-        lane = lanes[seg.lane_id]
-        index = int(rng.integers(seg.start_index, seg.end_index + 1))
-        yaw = _lane_direction(lane.xy_m, index)
-        limit = lane.speed_limit_mps or config.default_speed_mps
-        speed = float(rng.uniform(*config.speed_fraction)) * limit
-        xy = lane.xy_m[index]
-        futures.append(model_futures(xy[None], np.array([yaw]), speed * np.array([[math.cos(yaw), math.sin(yaw)]]),
-                                     np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config))
-        xy_all.append(xy)
-        yaw_all.append(yaw)
-        speed_all.append(speed)
-    if not xy_all:
+    """Hidden vehicles in the blind zones at ``step`` (``_initial_states``) with model futures over the window
+    of ``num_steps`` steps from ``step`` on: constant velocity and lane following, weighted 0.5 each
+    (``risk.labels.model_futures``)."""
+    states = _initial_states(scenario, ego_index, step, config, rng, fov)
+    if not states:
         return None
     from risk.labels import WeightedFutures
 
-    return HiddenAgents(np.array(xy_all), np.array(yaw_all), np.array(speed_all),
-                        WeightedFutures.concatenate(*futures), source="occluded_lane")
+    model_config = FutureConfig(modes=("constant_velocity", "lane_following"), mode_weights=(0.5, 0.5))
+    elapsed = scenario.dt_s * np.arange(num_steps)
+    futures = [model_futures(state.xy_m[None], np.array([state.yaw_rad]),
+                             state.speed_mps * np.array([[math.cos(state.yaw_rad), math.sin(state.yaw_rad)]]),
+                             np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config)
+               for state in states]
+    return HiddenAgents(np.array([state.xy_m for state in states]), np.array([state.yaw_rad for state in states]),
+                        np.array([state.speed_mps for state in states]), WeightedFutures.concatenate(*futures),
+                        source="occluded_lane")
 
 
 HiddenSampler = Callable[[Scenario, int, int, HiddenConfig, np.random.Generator, FovConfig, int],
@@ -186,20 +159,14 @@ def _cached_generator(name: str, checkpoint: str, fov: FovConfig) -> Any:
 
 
 def _generator_sampler(name: str) -> HiddenSampler:
-    """A sampler from ``scenarios.generators`` (``rule``: constant velocity; ``diffusion``: the paper's).
-
-    At the sample's step: blind-zone initial states of that view (``scenarios.hidden.sample_initial_states``),
-    then ``futures`` futures each from the generator, converted to label agents over the sample's window.
-    """
+    """A sampler from ``scenarios.generators`` (``rule``: constant velocity; ``diffusion``: the paper's):
+    the sample's initial states (``_initial_states``), then ``futures`` futures each from the generator,
+    converted to label agents over the sample's window."""
     from risk.labels import hidden_agents_from_generated
-    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
 
     def sample(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig, rng: np.random.Generator,
                fov: FovConfig, num_steps: int) -> HiddenAgents | None:
-        if step >= scenario.num_steps or not scenario.tracks.valid[ego_index, step]:
-            return None
-        states = sample_initial_states(scenario, ego_index, step, HiddenAgentConfig(), rng, fov=fov)
-        states = states[: config.per_step]
+        states = _initial_states(scenario, ego_index, step, config, rng, fov)
         if not states:
             return None
         generator = _cached_generator(name, config.checkpoint, fov)
@@ -269,6 +236,10 @@ class DatasetConfig:
     def describe(self) -> dict[str, Any]:
         """Everything that changes the data, as JSON-ready values (hashed)."""
         hidden = dataclasses.asdict(self.hidden) if self.kind == "augmented" else None
+        if hidden is not None and self.hidden.generator != "occluded_lane":
+            hidden.update(_RETIRED_HIDDEN_FIELDS)
+        elif hidden is not None:
+            hidden["initial_states"] = "scenarios.hidden.sample_initial_states"
         if hidden is not None and self.hidden.checkpoint:
             hidden["checkpoint"] = _file_digest(self.hidden.checkpoint)
         elif hidden is not None and self.hidden.generator == "diffusion" and DEFAULT_DIFFUSION_CHECKPOINT.is_file():
@@ -390,21 +361,6 @@ def ego_path(scenario: Scenario, ego_index: int, extend_m: float, min_spacing_m:
     return xy, arc_length_m(xy)
 
 
-def _project_s(path_xy: np.ndarray, path_s: np.ndarray, point: np.ndarray, s_hint: float) -> float:
-    """Arc length of the path point nearest ``point`` among segments within 20 m of ``s_hint``."""
-    near = np.flatnonzero(np.abs(path_s - s_hint) <= 20.0)
-    if near.size < 2:
-        near = np.arange(len(path_s))
-    a = path_xy[near[:-1]]
-    b = path_xy[near[1:]]
-    delta = b - a  # (Q, 2)
-    length2 = np.maximum((delta ** 2).sum(axis=1), 1e-12)
-    u = np.clip(((point - a) * delta).sum(axis=1) / length2, 0.0, 1.0)
-    gap = np.linalg.norm(a + u[:, None] * delta - point, axis=1)
-    j = int(np.argmin(gap))
-    return float(path_s[near[j]] + u[j] * (path_s[near[j] + 1] - path_s[near[j]]))
-
-
 def label_window(scenario: Scenario, step: int, config: DatasetConfig) -> slice:
     """The steps a sample at ``step`` is labelled from: ``step`` .. ``step + label_horizon_steps`` (clipped)."""
     return slice(step, min(step + config.features.label_horizon_steps + 1, scenario.num_steps))
@@ -464,7 +420,7 @@ def scene_samples(scenario: Scenario, config: DatasetConfig, rng: np.random.Gene
         if not tracks.valid[ego_index, step]:
             continue
         xy, yaw = tracks.xy_m[ego_index, step], float(tracks.yaw_rad[ego_index, step])
-        s_now = _project_s(path_xy, path_s, xy, s_now)
+        s_now = project_near_s(path_xy, path_s, xy, s_now)
         if step % config.step_stride:
             continue
         seen = visibility_from_pose(xy, yaw, agent_boxes(scenario, step)[others], tracks.valid[others, step],

@@ -54,7 +54,7 @@ DATASET_VERSION = "occlusion-data/2"  # bump when features or labels change (inv
 
 
 @dataclass(frozen=True)
-class FeatureConfig:
+class OcclusionFeatureConfig:
     """How a scene becomes predictor inputs and labels (stored in the checkpoint).
 
     Attributes:
@@ -97,14 +97,14 @@ class FeatureConfig:
         for name in ("history_steps", "max_agents", "max_polylines", "polyline_points", "max_anchors",
                      "future_points"):
             if getattr(self, name) < 1 + (name in ("polyline_points", "future_points")):
-                raise ValueError(f"FeatureConfig.{name} too small: {getattr(self, name)}")
+                raise ValueError(f"OcclusionFeatureConfig.{name} too small: {getattr(self, name)}")
         for name in ("polyline_spacing_m", "region_spacing_m", "path_corridor_m", "upstream_m", "lane_reach_m",
                      "anchor_spacing_m", "label_radius_m", "future_step_s", "position_scale_m"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
-                raise ValueError(f"FeatureConfig.{name} must be finite and > 0, got {value}")
+                raise ValueError(f"OcclusionFeatureConfig.{name} must be finite and > 0, got {value}")
         if self.shadow_margin_m < 0:
-            raise ValueError(f"FeatureConfig.shadow_margin_m must be >= 0, got {self.shadow_margin_m}")
+            raise ValueError(f"OcclusionFeatureConfig.shadow_margin_m must be >= 0, got {self.shadow_margin_m}")
 
     @property
     def future_times_s(self) -> np.ndarray:
@@ -196,7 +196,7 @@ class AnchorLabels:
     future_valid: np.ndarray
 
 
-def find_region(path_xy_m: np.ndarray, road_map: RoadMap, config: FeatureConfig) -> Region:
+def find_region(path_xy_m: np.ndarray, road_map: RoadMap, config: OcclusionFeatureConfig) -> Region:
     """Step 1: lane points from ``upstream_m`` before each lane's first corridor point on (world frame)."""
     from scipy.spatial import cKDTree
 
@@ -243,7 +243,7 @@ def find_region(path_xy_m: np.ndarray, road_map: RoadMap, config: FeatureConfig)
 
 def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHistory, road_map: RoadMap,
                    region: Region, angles_rad: np.ndarray, distance_m: np.ndarray, fov: FovConfig,
-                   config: FeatureConfig) -> SceneFeatures:
+                   config: OcclusionFeatureConfig) -> SceneFeatures:
     """Steps 2-4: the predictor's inputs at one ego pose (origin, heading) given what it sees."""
     from scipy.spatial import cKDTree
 
@@ -321,7 +321,7 @@ def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHi
 
 
 def anchor_labels(features: SceneFeatures, origin_xy_m: np.ndarray, heading_rad: float, hidden_future_xy_m: np.ndarray,
-                  hidden_future_valid: np.ndarray, config: FeatureConfig) -> AnchorLabels:
+                  hidden_future_valid: np.ndarray, config: OcclusionFeatureConfig) -> AnchorLabels:
     """Step 5: occupancy and targets from the hidden agents' futures.
 
     Args:
@@ -368,7 +368,7 @@ def anchor_to_ego_frame(features: SceneFeatures, anchor_frame_xy_m: np.ndarray) 
 
 
 @dataclass(frozen=True)
-class DatasetConfig:
+class OcclusionDatasetConfig:
     """Which samples a corpus of logged scenes gives.
 
     Attributes:
@@ -382,7 +382,7 @@ class DatasetConfig:
         seed: picks the extra egos.
     """
 
-    features: FeatureConfig = field(default_factory=FeatureConfig)
+    features: OcclusionFeatureConfig = field(default_factory=OcclusionFeatureConfig)
     fov: FovConfig = field(default_factory=FovConfig)
     current_steps: tuple[int, ...] = (10, 20, 30, 40, 50)
     egos_per_scene: int = 4
@@ -392,11 +392,11 @@ class DatasetConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.val_fraction < 1:
-            raise ValueError(f"DatasetConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+            raise ValueError(f"OcclusionDatasetConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.egos_per_scene < 1:
-            raise ValueError(f"DatasetConfig.egos_per_scene must be >= 1, got {self.egos_per_scene}")
+            raise ValueError(f"OcclusionDatasetConfig.egos_per_scene must be >= 1, got {self.egos_per_scene}")
         if not self.current_steps or min(self.current_steps) < self.features.history_steps - 1:
-            raise ValueError(f"DatasetConfig.current_steps {self.current_steps}: each needs "
+            raise ValueError(f"OcclusionDatasetConfig.current_steps {self.current_steps}: each needs "
                              f"{self.features.history_steps - 1} steps of history")
 
     def to_dict(self) -> dict:
@@ -455,7 +455,7 @@ def scene_split(scenario_id: str, val_fraction: float) -> str:
     return "val" if bucket < val_fraction else "train"
 
 
-def _egos(scenario: Scenario, config: DatasetConfig) -> list[int]:
+def _egos(scenario: Scenario, config: OcclusionDatasetConfig) -> list[int]:
     """The stored ego first, then up to ``egos_per_scene - 1`` moving vehicles valid over the used steps."""
     tracks = scenario.tracks
     meta = scenario.metadata.get("selection") or {}
@@ -480,7 +480,7 @@ def history_from_track(scenario: Scenario, rows: Sequence[int], step: int, histo
                         vel_mps=tracks.vel_mps[rows][:, use], valid=tracks.valid[rows][:, use] & inside[None])
 
 
-def scene_samples(scenario: Scenario, config: DatasetConfig) -> list[tuple[SceneFeatures, AnchorLabels]]:
+def scene_samples(scenario: Scenario, config: OcclusionDatasetConfig) -> list[tuple[SceneFeatures, AnchorLabels]]:
     """Every (ego, current step) sample of one logged scene."""
     fcfg = config.features
     tracks = scenario.tracks
@@ -514,7 +514,8 @@ def scene_samples(scenario: Scenario, config: DatasetConfig) -> list[tuple[Scene
     return samples
 
 
-def build_dataset(scenes: Iterable[Scenario], config: DatasetConfig, cache_dir: str | os.PathLike[str] | None = None,
+def build_dataset(scenes: Iterable[Scenario], config: OcclusionDatasetConfig,
+                  cache_dir: str | os.PathLike[str] | None = None,
                   progress: bool = False) -> Dataset:
     """The samples of ``scenes`` (split by scene), cached under ``cache_dir`` by content hash.
 

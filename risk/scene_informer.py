@@ -41,8 +41,8 @@ from risk.occlusion_data import (
     ANCHOR_FEATURES,
     POLYLINE_FEATURES,
     Dataset,
-    DatasetConfig,
-    FeatureConfig,
+    OcclusionDatasetConfig,
+    OcclusionFeatureConfig,
     SceneFeatures,
 )
 from scenarios.provenance import code_version, read_checkpoint, write_checkpoint
@@ -66,7 +66,7 @@ class ModelConfig:
         fourier_bands: sin/cos bands of anchor and map positions (down to a 100 m / 2^(bands-1) wavelength).
     """
 
-    features: FeatureConfig = field(default_factory=FeatureConfig)
+    features: OcclusionFeatureConfig = field(default_factory=OcclusionFeatureConfig)
     d_model: int = 64
     num_heads: int = 4
     num_layers: int = 2
@@ -82,7 +82,7 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class PredictorTrainConfig:
     """Training (``riskmap train opbp``).
 
     Attributes:
@@ -296,8 +296,9 @@ def evaluate(model: Any, dataset: Dataset) -> Evaluation:
                       positive_rate=float(positive.sum() / max(mask.sum(), 1)))
 
 
-def train(dataset: Dataset, model_config: ModelConfig | None = None, train_config: TrainConfig | None = None,
-          progress: bool = True, log: Any = None) -> tuple[Any, dict[str, Any]]:
+def train_predictor(dataset: Dataset, model_config: ModelConfig | None = None,
+                    train_config: PredictorTrainConfig | None = None, progress: bool = True,
+                    log: Any = None) -> tuple[Any, dict[str, Any]]:
     """Train on ``dataset``'s "train" split, validating on its "val" split after every epoch.
 
     One torch thread (the machine is shared). Returns the model and a history dict (per-epoch losses
@@ -307,7 +308,7 @@ def train(dataset: Dataset, model_config: ModelConfig | None = None, train_confi
     from tqdm import tqdm
 
     model_config = model_config or ModelConfig()
-    train_config = train_config or TrainConfig()
+    train_config = train_config or PredictorTrainConfig()
     torch.set_num_threads(1)
     torch.manual_seed(train_config.seed)
     rng = np.random.default_rng(train_config.seed)
@@ -366,7 +367,7 @@ def _config_from_dict(cls: type, data: dict[str, Any]) -> Any:
     values = {}
     for name, value in data.items():
         if name == "features":
-            value = _config_from_dict(FeatureConfig, value)
+            value = _config_from_dict(OcclusionFeatureConfig, value)
         elif isinstance(value, list):
             value = tuple(value)
         values[name] = value
@@ -422,21 +423,21 @@ def predict_one(model: Any, features: SceneFeatures) -> tuple[np.ndarray, np.nda
     return occ[0], modes[0], traj[0]
 
 
-def train_and_save(scenes: list, out: str | Path, dataset_config: DatasetConfig | None = None,
-                   model_config: ModelConfig | None = None, train_config: TrainConfig | None = None,
+def train_and_save(scenes: list, out: str | Path, dataset_config: OcclusionDatasetConfig | None = None,
+                   model_config: ModelConfig | None = None, train_config: PredictorTrainConfig | None = None,
                    cache_dir: str | Path | None = None, progress: bool = True,
                    corpus: str = "") -> tuple[Path, Evaluation, dict[str, Any]]:
     """Build the dataset of ``scenes``, train, evaluate on the held-out scenes, write the checkpoint."""
-    dataset_config = dataset_config or DatasetConfig()
+    dataset_config = dataset_config or OcclusionDatasetConfig()
     model_config = model_config or ModelConfig(features=dataset_config.features)
     if model_config.features != dataset_config.features:
         raise ValueError("train_and_save: the model's feature config differs from the dataset's")
-    train_config = train_config or TrainConfig()
+    train_config = train_config or PredictorTrainConfig()
     from risk.occlusion_data import build_dataset
 
     start = time.perf_counter()
     dataset = build_dataset(scenes, dataset_config, cache_dir=cache_dir, progress=progress)
-    model, history = train(dataset, model_config, train_config, progress=progress)
+    model, history = train_predictor(dataset, model_config, train_config, progress=progress)
     evaluation = evaluate(model, dataset.subset("val")) if (dataset.split == "val").any() else None
     train_eval = evaluate(model, dataset.subset("train"))
     provenance = {

@@ -29,7 +29,7 @@ CHECKPOINT_FORMAT = 1
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class RiskTrainConfig:
     """How the predictor is trained.
 
     Attributes:
@@ -55,23 +55,23 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"TrainConfig.lr: expected > 0, got {self.lr}")
+            raise ValueError(f"RiskTrainConfig.lr: expected > 0, got {self.lr}")
         for name in ("batch_size", "epochs"):
             if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name}: expected >= 1, got {getattr(self, name)}")
+                raise ValueError(f"RiskTrainConfig.{name}: expected >= 1, got {getattr(self, name)}")
         for name in ("patience", "max_train_scenes", "max_val_scenes"):
             if getattr(self, name) < 0:
-                raise ValueError(f"TrainConfig.{name}: expected >= 0, got {getattr(self, name)}")
+                raise ValueError(f"RiskTrainConfig.{name}: expected >= 0, got {getattr(self, name)}")
 
 
 TRAIN_PRESETS = {
-    "default": TrainConfig(),
-    "paper": TrainConfig(lr=1e-5, batch_size=4, epochs=100, patience=0, max_train_scenes=1000, max_val_scenes=100,
+    "default": RiskTrainConfig(),
+    "paper": RiskTrainConfig(lr=1e-5, batch_size=4, epochs=100, patience=0, max_train_scenes=1000, max_val_scenes=100,
                          model=PREDICTOR_PRESETS["paper"]),
 }
 
 
-def train_preset(name: str) -> TrainConfig:
+def train_preset(name: str) -> RiskTrainConfig:
     if name not in TRAIN_PRESETS:
         raise ValueError(f"unknown training preset {name!r}; known: {', '.join(TRAIN_PRESETS)}")
     return TRAIN_PRESETS[name]
@@ -153,13 +153,14 @@ class TrainResult:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-def train(dataset: RiskDataset, config: TrainConfig | None = None, progress: bool = False) -> TrainResult:
+def train_risk_model(dataset: RiskDataset, config: RiskTrainConfig | None = None,
+                     progress: bool = False) -> TrainResult:
     """Train on the dataset's training scenes, early-stopping on its validation scenes (one CPU thread).
 
     The weights of the epoch with the lowest validation MSE are kept (the last epoch where there is no
     validation split).
     """
-    config = config or TrainConfig()
+    config = config or RiskTrainConfig()
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     train_idx, val_idx = dataset.split_indices()
@@ -225,7 +226,7 @@ def train(dataset: RiskDataset, config: TrainConfig | None = None, progress: boo
 
 
 def save_checkpoint(path: str | os.PathLike[str], result: TrainResult, dataset: RiskDataset,
-                    config: TrainConfig, preset: str = "", weights_dtype: str = "float32",
+                    config: RiskTrainConfig, preset: str = "", weights_dtype: str = "float32",
                     scene_hashes: dict[str, Any] | None = None, recipe: dict[str, Any] | None = None) -> Path:
     """The model with everything needed to rebuild and audit it (written atomically).
 

@@ -777,7 +777,7 @@ class DiffusionGenerator(Generator):
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class GeneratorTrainConfig:
     """One training run. Presets: ``default`` (CPU minutes) and ``paper`` (lr 2e-4, batch 6, 16 epochs, MSE).
 
     Attributes:
@@ -801,8 +801,8 @@ class TrainConfig:
 
 
 PRESETS = {
-    "default": TrainConfig(),
-    "paper": TrainConfig(lr=2e-4, batch_size=6, epochs=16),
+    "default": GeneratorTrainConfig(),
+    "paper": GeneratorTrainConfig(lr=2e-4, batch_size=6, epochs=16),
 }
 
 
@@ -852,7 +852,7 @@ def _subset(examples: Examples, rows: np.ndarray) -> tuple[dict[str, torch.Tenso
     return ctx, torch.as_tensor(examples.controls[rows])
 
 
-def train(scenarios: Sequence[Scenario], config: TrainConfig, progress: bool = True,
+def train_generator(scenarios: Sequence[Scenario], config: GeneratorTrainConfig, progress: bool = True,
           out_png: str | Path | None = None) -> tuple[ControlDiffusion, dict[str, Any]]:
     """Train the denoiser on the scenes' vehicle trajectories; returns the model and its provenance."""
     torch.manual_seed(config.seed)

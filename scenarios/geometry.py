@@ -295,6 +295,80 @@ def project(points_m: np.ndarray, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndar
     return dist[rows, best], s_foot, lateral
 
 
+def project_near_s(xy_m: np.ndarray, s_m: np.ndarray, point_m: np.ndarray, s_hint_m: float,
+                   window_m: float = 20.0) -> float:
+    """Arc length [m] of the polyline point nearest ``point_m`` (2,) among the vertices within ``window_m`` of
+    ``s_hint_m`` (all of them when fewer than two are): follows a point moving along a path that loops back.
+
+    Args:
+        xy_m: (P, 2) polyline; s_m: (P,) its arc length (``arc_length_m``).
+    """
+    near = np.flatnonzero(np.abs(s_m - s_hint_m) <= window_m)
+    if near.size < 2:
+        near = np.arange(len(s_m))
+    a = xy_m[near[:-1]]
+    b = xy_m[near[1:]]
+    delta = b - a  # (Q, 2)
+    length2 = np.maximum((delta ** 2).sum(axis=1), 1e-12)
+    u = np.clip(((point_m - a) * delta).sum(axis=1) / length2, 0.0, 1.0)
+    gap = np.linalg.norm(a + u[:, None] * delta - point_m, axis=1)
+    j = int(np.argmin(gap))
+    return float(s_m[near[j]] + u[j] * (s_m[near[j] + 1] - s_m[near[j]]))
+
+
+def polyline_segments(xy_m: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(P - 1,) float64 each: segment start x, y [m], its delta x, y [m] and squared length [m^2] of a (P, 2)
+    polyline (what ``project_on_vertex_segments`` reads; cache it per polyline)."""
+    start = xy_m[:-1]
+    delta = xy_m[1:] - start
+    return (np.ascontiguousarray(start[:, 0]), np.ascontiguousarray(start[:, 1]),
+            np.ascontiguousarray(delta[:, 0]), np.ascontiguousarray(delta[:, 1]),
+            delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1])
+
+
+def project_on_vertex_segments(points_xy_m: np.ndarray, s_m: np.ndarray, segments: tuple[np.ndarray, ...],
+                               vertex: np.ndarray, s_window_m: tuple[float, float] | None = None
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length (N,) [m] and signed lateral offset (N,) [m, left positive] of each point, projected onto the
+    segments that start or end at its candidate vertices and keeping the closest foot.
+
+    Args:
+        points_xy_m: (N, 2) points.
+        s_m: (P,) the polyline's arc length; ``segments`` its ``polyline_segments``.
+        vertex: (N, k) int candidate vertex indices per point (its nearest ones, say from a KD-tree).
+        s_window_m: keep only candidate vertices in this arc-length window (a polyline that loops back is
+            not matched on its far part); a point with no candidate in it gets s NaN, lateral inf.
+    """
+    points = points_xy_m
+    fallback = None
+    if s_window_m is not None:
+        s_vertex = s_m[vertex]
+        inside = (s_vertex >= s_window_m[0]) & (s_vertex <= s_window_m[1])  # (N, k)
+        fallback = ~inside.any(axis=1)
+        vertex = np.where(inside, vertex, -1)
+    # Candidate segments: the one starting and the one ending at each vertex (a vertex out of the
+    # window is -1: neither of its segments is usable).
+    seg = np.concatenate([vertex, vertex - 1], axis=1)  # (N, 2k)
+    usable = (seg >= 0) & (seg <= len(s_m) - 2)
+    seg = np.where(usable, seg, 0)
+    # Foot of each point on each candidate segment, x and y apart (gathers from (P - 1,) arrays).
+    start_x, start_y, delta_x, delta_y, length2_all = segments
+    delta_x, delta_y, length2 = delta_x[seg], delta_y[seg], length2_all[seg]  # (N, 2k)
+    rel_x, rel_y = points[:, :1] - start_x[seg], points[:, 1:] - start_y[seg]  # (N, 2k) start -> point
+    t = np.minimum(np.maximum((rel_x * delta_x + rel_y * delta_y) / length2, 0.0), 1.0)  # (N, 2k) clipped
+    offset_x, offset_y = rel_x - t * delta_x, rel_y - t * delta_y  # (N, 2k) foot -> point
+    distance2 = np.where(usable, offset_x * offset_x + offset_y * offset_y, np.inf)  # (N, 2k)
+    best = np.argmin(distance2, axis=1) + np.arange(0, distance2.size, distance2.shape[1])  # (N,) flat
+    t, delta_x, delta_y, rel_x, rel_y = (a.ravel()[best] for a in (t, delta_x, delta_y, rel_x, rel_y))
+    s = s_m[seg.ravel()[best]] + t * np.sqrt(length2.ravel()[best])
+    cross = delta_x * rel_y - delta_y * rel_x
+    with np.errstate(invalid="ignore"):  # rows with no vertex in the window are set below
+        lateral = np.sign(cross) * np.sqrt(distance2.ravel()[best])
+    if fallback is not None:
+        s[fallback], lateral[fallback] = np.nan, np.inf
+    return s, lateral
+
+
 def distance_to_polylines(points_m: np.ndarray, polylines: list[np.ndarray]) -> np.ndarray:
     """(N,) [m] distance of each point to the nearest of several polylines (inf when none)."""
     pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)

@@ -404,35 +404,8 @@ def _ego_pose_and_path(scenario: Scenario, ego_index: int, step: int, config: Hi
 
 
 def _boxes_overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """(M,) bool, whether box (5,) overlaps each of ``others`` (M, 5) (separating axis test)."""
-    overlap = np.zeros(others.shape[0], bool)
-    reach = 0.5 * (math.hypot(box[3], box[4]) + np.hypot(others[:, 3], others[:, 4]))  # (M,) circumscribed
-    near = np.flatnonzero(np.hypot(others[:, 0] - box[0], others[:, 1] - box[1]) <= reach)
-    if near.size == 0:
-        return overlap
-    overlap[near] = _boxes_overlap_exact(box, others[near])
-    return overlap
-
-
-def _boxes_overlap_exact(box: np.ndarray, others: np.ndarray) -> np.ndarray:
-    a = geometry.box_corners(box[None, :2], box[None, 2], box[None, 3], box[None, 4])[0]  # (4, 2)
-    b = geometry.box_corners(others[:, :2], others[:, 2], others[:, 3], others[:, 4])  # (M, 4, 2)
-    overlap = np.ones(others.shape[0], bool)
-    for yaw in (box[2], box[2] + math.pi / 2):
-        axis = np.array([math.cos(yaw), math.sin(yaw)])
-        pa = a @ axis  # (4,)
-        pb = b @ axis  # (M, 4)
-        overlap &= (pb.max(axis=1) >= pa.min()) & (pb.min(axis=1) <= pa.max())
-    for m in range(others.shape[0]):
-        if not overlap[m]:
-            continue
-        for yaw in (others[m, 2], others[m, 2] + math.pi / 2):
-            axis = np.array([math.cos(yaw), math.sin(yaw)])
-            pa, pb = a @ axis, b[m] @ axis
-            if pb.max() < pa.min() or pb.min() > pa.max():
-                overlap[m] = False
-                break
-    return overlap
+    """(M,) bool, whether box (5,) overlaps each of ``others`` (M, 5), boxes as (x, y, yaw, length, width)."""
+    return geometry.boxes_overlap(others[:, :2] - box[:2], box[2], others[:, 2], box[3:5], others[:, 3:5])
 
 
 def _hits_occluder(box: np.ndarray, road_map: RoadMap) -> bool:

@@ -21,6 +21,7 @@ import numpy as np
 from results.metrics import DEFAULT_TTC_CAP_S
 from results.store import config_hash
 from risk.labels import LabelConfig
+from scenarios.hidden import HiddenAgentConfig
 from scenarios.selection import SelectionConfig
 from scenarios.visibility import FovConfig
 from sim.planning.methods import PLANNERS
@@ -49,13 +50,13 @@ class HiddenAgentsConfig:
         generator: a generator of ``scenarios.generators`` (``rule``, ``diffusion``, ...), or ``none``
             / ``log`` (only the scene's logged hidden agents, which it holds already).
         num_agents: agents drawn per episode (fewer when the blind zones give fewer).
-        speed_range_mps: [m/s] (v_min, v_max) of the sampled initial speeds
-            (``scenarios.hidden.HiddenAgentConfig``).
+        speed_range_mps: [m/s] (v_min, v_max) of the sampled initial speeds (default: the blind-zone
+            sampler's, ``scenarios.hidden.HiddenAgentConfig``).
     """
 
     generator: str = NO_GENERATOR
     num_agents: int = 1
-    speed_range_mps: tuple[float, float] = (2.0, 12.0)
+    speed_range_mps: tuple[float, float] = HiddenAgentConfig.speed_range_mps
 
     def __post_init__(self) -> None:
         if not isinstance(self.generator, str) or not self.generator:

@@ -58,6 +58,12 @@ def json_ready(value: object) -> object:
     return value
 
 
+def given(args: argparse.Namespace, **fields: str) -> dict[str, Any]:
+    """``{field: args.<name>}`` for each ``field=name`` the user gave (not None): the rest keep the config
+    dataclass's default, so the CLI never restates one."""
+    return {field: getattr(args, name) for field, name in fields.items() if getattr(args, name) is not None}
+
+
 def print_json(value: object) -> None:
     sys.stdout.write(json.dumps(json_ready(value), indent=2, allow_nan=False, default=str) + "\n")
 

@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from sim.cli.common import given
+
 GENERATOR_ORDER = ("log", "rule", "diffusion")
 
 
@@ -39,7 +41,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
     generator = make_generator(args.generator)
-    config = HiddenAgentConfig(agents_per_scene=args.agents)
+    config = HiddenAgentConfig(**given(args, agents_per_scene="agents"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     written, skipped, agents, tracks = [], [], 0, 0
@@ -61,7 +63,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_samples: int, seed: int,
-                     step: int = 0, agents_per_scene: int = 12, quiet: bool = True,
+                     step: int = 0, agents_per_scene: int | None = None, quiet: bool = True,
                      guidance: str = "denoiser") -> dict[str, dict[str, Any]]:
     """Table II rows keyed by generator, computed on the same scenes and initial states.
 
@@ -75,7 +77,7 @@ def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_sa
     from scenarios.hidden import HiddenAgentConfig
     from scenarios.womd import iter_scenarios
 
-    config = HiddenAgentConfig(agents_per_scene=agents_per_scene)
+    config = HiddenAgentConfig() if agents_per_scene is None else HiddenAgentConfig(agents_per_scene=agents_per_scene)
     rows: dict[str, dict[str, Any]] = {}
     made: dict[str, Any] = {}
     for name in generators:
@@ -119,7 +121,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
 
     import torch
 
-    from scenarios.diffusion import DEFAULT_CHECKPOINT, PRESETS, provenance_json, save_checkpoint, train
+    from scenarios.diffusion import DEFAULT_CHECKPOINT, PRESETS, provenance_json, save_checkpoint, train_generator
     from scenarios.womd import read_scenarios
 
     torch.set_num_threads(args.threads)
@@ -133,7 +135,7 @@ def _cmd_train_generator(args: argparse.Namespace) -> int:
     refuse_evaluation_scenes(scenes, args.quiet)
     out = Path(args.out) if args.out else DEFAULT_CHECKPOINT
     png = out.with_suffix(".loss.png") if args.loss_png is None else Path(args.loss_png)
-    model, provenance = train(scenes, config, progress=not args.quiet, out_png=png)
+    model, provenance = train_generator(scenes, config, progress=not args.quiet, out_png=png)
     provenance["preset"] = args.preset
     save_checkpoint(out, model, provenance)
     size_mb = out.stat().st_size / 2**20
@@ -158,7 +160,7 @@ def add_commands(commands: Any, report_commands: Any, train_commands: Any) -> No
     generate.add_argument("--samples", type=int, default=1, help="futures per hidden agent (S; rule and log give 1)")
     generate.add_argument("--seed", type=int, default=0)
     generate.add_argument("--step", type=int, default=0, help="scene step the hidden agents start at")
-    generate.add_argument("--agents", type=int, default=12, help="hidden agents wanted per scene")
+    generate.add_argument("--agents", type=int, help="hidden agents wanted per scene (default: HiddenAgentConfig's)")
     generate.add_argument("--quiet", action="store_true", help="no progress bar")
     generate.set_defaults(handler=_cmd_generate)
 
@@ -170,7 +172,7 @@ def add_commands(commands: Any, report_commands: Any, train_commands: Any) -> No
     generation.add_argument("--samples", type=int, default=4, help="futures per hidden agent")
     generation.add_argument("--seed", type=int, default=0)
     generation.add_argument("--step", type=int, default=0)
-    generation.add_argument("--agents", type=int, default=12, help="hidden agents wanted per scene")
+    generation.add_argument("--agents", type=int, help="hidden agents wanted per scene (default: HiddenAgentConfig's)")
     generation.add_argument("--guidance", choices=("denoiser", "shortcut"), default="denoiser",
                             help="diffusion guidance: the paper's gradient through the denoiser, or the step on "
                                  "the clean estimate")

@@ -13,6 +13,7 @@ from typing import Any
 from sim.cli.common import (
     EXIT_OK,
     CliError,
+    given,
     positive_int,
     print_json,
     refuse_evaluation_scenes,
@@ -66,11 +67,9 @@ def _dataset_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from risk.dataset import DatasetConfig, HiddenConfig
     from risk.features import FeatureConfig
 
-    hidden = HiddenConfig(generator=args.generator, checkpoint=args.generator_checkpoint or "")
-    config = DatasetConfig(kind=args.data, hidden=hidden, features=FeatureConfig(field_kind=args.field))
-    if args.step_stride:
-        config = dataclasses.replace(config, step_stride=args.step_stride)
-    return config
+    hidden = HiddenConfig(**given(args, generator="generator", checkpoint="generator_checkpoint"))
+    return DatasetConfig(kind=args.data, hidden=hidden, features=FeatureConfig(**given(args, field_kind="field")),
+                         **given(args, step_stride="step_stride"))
 
 
 def _cmd_dataset_risk(args: argparse.Namespace) -> int:
@@ -99,7 +98,7 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
     from risk.dataset import build_dataset, default_cache_dir
     from risk.learned import CHECKPOINT_DIR
     from risk.predictor import PREDICTOR_PRESETS
-    from risk.training import evaluate_mse, loss_curve_png, save_checkpoint, train, train_preset
+    from risk.training import evaluate_mse, loss_curve_png, save_checkpoint, train_preset, train_risk_model
 
     torch.set_num_threads(args.threads)
     config = train_preset(args.preset)
@@ -118,7 +117,7 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
         sys.stderr.write(f"riskmap: preset {args.preset} asks for {config.max_train_scenes} training scenes; "
                          f"the data has {train_scenes}\n")
 
-    result = train(dataset, config, progress=not args.quiet)
+    result = train_risk_model(dataset, config, progress=not args.quiet)
     # a paper-sized network is the bench's reference (risk/checkpoints/paper-sized-<kind>.pt), not a planner's model
     paper_sized = config.model == PREDICTOR_PRESETS["paper"]
     name = f"{'paper-sized' if paper_sized else 'learned'}-{dataset_config.kind}"
@@ -222,16 +221,16 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
 
 def _cmd_train_opbp(args: argparse.Namespace) -> int:
 
-    from risk.occlusion_data import DatasetConfig
-    from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, TrainConfig, train_and_save
+    from risk.occlusion_data import OcclusionDatasetConfig
+    from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, PredictorTrainConfig, train_and_save
     from scenarios.womd import iter_scenarios
 
     scenes = args.scenes  # required: the built-in corpus is for evaluation, never for training
     scenarios = list(iter_scenarios(scenes))
     refuse_evaluation_scenes(scenarios, args.quiet)
-    train_config = dataclasses.replace(TrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
+    train_config = dataclasses.replace(PredictorTrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
                                                                            ("seed", args.seed)) if v is not None})
-    dataset_config = DatasetConfig()
+    dataset_config = OcclusionDatasetConfig()
     from scenarios.provenance import cache_path
 
     cache = args.cache_dir or str(cache_path("occlusion_data"))
@@ -263,11 +262,11 @@ def risk_data_arguments(sub: argparse.ArgumentParser) -> None:
                      help="raw: logged futures only (O-Risk); augmented: several futures + hidden agents (Ours)")
     sub.add_argument("--scenes", nargs="+", metavar="PATH", help="WOMD TFRecord shards (default: the built-in "
                                                                  "corpus)")
-    sub.add_argument("--generator", default="diffusion",
+    sub.add_argument("--generator",
                      help="hidden-agent generator of the augmented data: diffusion (default), rule, occluded_lane")
     sub.add_argument("--generator-checkpoint", help="the generator's checkpoint (its digest keys the cache)")
-    sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default 2)")
-    sub.add_argument("--field", choices=("static", "time"), default="static",
+    sub.add_argument("--step-stride", type=int, help="every this many ego steps is a sample (default: DatasetConfig's)")
+    sub.add_argument("--field", choices=("static", "time"),
                      help="static: the paper's field, one risk per anchor (default); time: R(s, t) per step")
     sub.add_argument("--workers", type=positive_int, default=1,
                      help="worker processes building the data (1: in this process); the data is the same")
@@ -311,8 +310,8 @@ def add_commands(commands: Any) -> Any:
                             help="WOMD TFRecord shards to train on (scenes of a built-in evaluation corpus are "
                                  "refused)")
     train_opbp.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
-    train_opbp.add_argument("--epochs", type=int, help="training epochs (default 60)")
-    train_opbp.add_argument("--seed", type=int, help="seed (default 0)")
+    train_opbp.add_argument("--epochs", type=int, help="training epochs (default: PredictorTrainConfig's)")
+    train_opbp.add_argument("--seed", type=int, help="seed (default: PredictorTrainConfig's)")
     train_opbp.add_argument("--cache-dir", help="dataset cache (default $RISKMAP_CACHE_DIR/occlusion_data)")
     train_opbp.add_argument("--json", action="store_true", help="print the evaluation as JSON")
     train_opbp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -12,6 +12,7 @@ from sim.cli.common import (
     EXIT_ERROR,
     EXIT_OK,
     CliError,
+    given,
     one_scenario,
     print_json,
     read_report_line,
@@ -70,10 +71,11 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
     from sim.corpus import CorpusConfig, build_corpus, format_type_mix
 
     try:
-        config = CorpusConfig(family=args.family, n=args.n, seed=args.seed, scenes_per_map=args.scenes_per_map,
-                              max_attempts=args.max_attempts, preferred_attempts=args.preferred_attempts,
-                              warmup_s=args.warmup_s, workers=args.workers,
-                              shard_size=args.shard_size, compress=not args.no_compress, pool=args.pool)
+        config = CorpusConfig(n=args.n, compress=not args.no_compress,
+                              **given(args, family="family", seed="seed", scenes_per_map="scenes_per_map",
+                                      max_attempts="max_attempts", preferred_attempts="preferred_attempts",
+                                      warmup_s="warmup_s", workers="workers", shard_size="shard_size",
+                                      pool="pool"))
     except ValueError as error:
         raise CliError(str(error)) from None
     summary = build_corpus(config, args.out, progress=not args.quiet, cache_dir=args.cache_dir)
@@ -201,24 +203,25 @@ def add_commands(commands: Any) -> None:
     scene_map.set_defaults(handler=_cmd_scenes_map)
     build = scene_commands.add_parser(
         "build", help="a corpus of WOMD-format scenes with SUMO traffic and an ego with an occluded interaction")
-    build.add_argument("--family", default="all",
+    # Options left out keep sim.corpus.CorpusConfig's defaults (`--n` is the built-in corpus's 100, not the pool's).
+    build.add_argument("--family",
                        help="a scene family, all (the four map families, SUMO traffic; the default) or critical "
                             "(the four occlusion-critical families, scripted traffic)")
-    build.add_argument("--n", type=int, default=100, help="number of scenes")
-    build.add_argument("--seed", type=int, default=0)
+    build.add_argument("--n", type=int, default=100, help="number of scenes (default 100, the built-in corpus's)")
+    build.add_argument("--seed", type=int, help="corpus seed (default: CorpusConfig's)")
     build.add_argument("--out", required=True, metavar="DIR", help="shards, index.jsonl and manifest.json")
-    build.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
-    build.add_argument("--scenes-per-map", type=int, default=10, help="traffic seeds per map (one network each)")
-    build.add_argument("--pool", choices=("occluded_interaction", "view_uncertainty"), default="occluded_interaction",
-                       help="occluded_interaction: the ego has a logged occluded conflict (evaluation corpora); "
-                            "view_uncertainty: its view is blocked where lanes lead into its path (risk training "
-                            "pool, no interaction required)")
-    build.add_argument("--max-attempts", type=int, default=6, help="traffic seeds tried per scene slot")
-    build.add_argument("--preferred-attempts", type=int, default=3,
+    build.add_argument("--workers", type=int, help="worker processes (0: in this process; default: CorpusConfig's)")
+    build.add_argument("--scenes-per-map", type=int, help="traffic seeds per map (one network each)")
+    build.add_argument("--pool", choices=("occluded_interaction", "view_uncertainty"),
+                       help="occluded_interaction (default): the ego has a logged occluded conflict (evaluation "
+                            "corpora); view_uncertainty: its view is blocked where lanes lead into its path (risk "
+                            "training pool, no interaction required)")
+    build.add_argument("--max-attempts", type=int, help="traffic seeds tried per scene slot")
+    build.add_argument("--preferred-attempts", type=int,
                        help="seeds tried per slot for the family's own interaction type (left_turn: "
                             "oncoming_left_turn) before any occluded interaction is taken")
-    build.add_argument("--warmup-s", type=float, default=30.0, help="[s] simulated before recording")
-    build.add_argument("--shard-size", type=int, default=100, help="scenes per shard")
+    build.add_argument("--warmup-s", type=float, help="[s] simulated before recording")
+    build.add_argument("--shard-size", type=int, help="scenes per shard")
     build.add_argument("--no-compress", action="store_true", help="plain .tfrecord shards instead of gzip")
     build.add_argument("--cache-dir", help="network cache directory")
     build.add_argument("--hazard", nargs="*", metavar="PROTOCOL",

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from scenarios.geometry import arc_length_m, thin_polyline
+from scenarios.geometry import arc_length_m, polyline_segments, project_on_vertex_segments, thin_polyline
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,12 +70,7 @@ class ReferencePath:
 
     @cached_property
     def _segments(self) -> tuple[np.ndarray, ...]:
-        """(M - 1,) float64 each: segment start x, y [m], its delta x, y [m] and squared length [m^2]."""
-        start = self.xy_m[:-1]
-        delta = self.xy_m[1:] - start
-        return (np.ascontiguousarray(start[:, 0]), np.ascontiguousarray(start[:, 1]),
-                np.ascontiguousarray(delta[:, 0]), np.ascontiguousarray(delta[:, 1]),
-                delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1])
+        return polyline_segments(self.xy_m)
 
     @cached_property
     def _vertex_tree(self) -> Any:
@@ -98,30 +93,4 @@ class ReferencePath:
         k = min(neighbours, len(self.s_m))
         _, vertex = self._vertex_tree.query(points, k=k)  # (N, k)
         vertex = vertex.reshape(points.shape[0], k)
-        fallback = None
-        if s_window_m is not None:
-            s_vertex = self.s_m[vertex]
-            inside = (s_vertex >= s_window_m[0]) & (s_vertex <= s_window_m[1])  # (N, k)
-            fallback = ~inside.any(axis=1)
-            vertex = np.where(inside, vertex, -1)
-        # Candidate segments: the one starting and the one ending at each vertex (a vertex out of the
-        # window is -1: neither of its segments is usable).
-        seg = np.concatenate([vertex, vertex - 1], axis=1)  # (N, 2k)
-        usable = (seg >= 0) & (seg <= len(self.s_m) - 2)
-        seg = np.where(usable, seg, 0)
-        # Foot of each point on each candidate segment, x and y apart (gathers from (M - 1,) arrays).
-        start_x, start_y, delta_x, delta_y, length2_all = self._segments
-        delta_x, delta_y, length2 = delta_x[seg], delta_y[seg], length2_all[seg]  # (N, 2k)
-        rel_x, rel_y = points[:, :1] - start_x[seg], points[:, 1:] - start_y[seg]  # (N, 2k) start -> point
-        t = np.minimum(np.maximum((rel_x * delta_x + rel_y * delta_y) / length2, 0.0), 1.0)  # (N, 2k) clipped
-        offset_x, offset_y = rel_x - t * delta_x, rel_y - t * delta_y  # (N, 2k) foot -> point
-        distance2 = np.where(usable, offset_x * offset_x + offset_y * offset_y, np.inf)  # (N, 2k)
-        best = np.argmin(distance2, axis=1) + np.arange(0, distance2.size, distance2.shape[1])  # (N,) flat
-        t, delta_x, delta_y, rel_x, rel_y = (a.ravel()[best] for a in (t, delta_x, delta_y, rel_x, rel_y))
-        s = self.s_m[seg.ravel()[best]] + t * np.sqrt(length2.ravel()[best])
-        cross = delta_x * rel_y - delta_y * rel_x
-        with np.errstate(invalid="ignore"):  # rows with no vertex in the window are set below
-            lateral = np.sign(cross) * np.sqrt(distance2.ravel()[best])
-        if fallback is not None:
-            s[fallback], lateral[fallback] = np.nan, np.inf
-        return s, lateral
+        return project_on_vertex_segments(points, self.s_m, self._segments, vertex, s_window_m)

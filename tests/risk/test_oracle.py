@@ -26,8 +26,9 @@ def _logged_query(scene, step: int, path_xy, path_s, s_now: float) -> RiskQuery:
 
 
 def test_raw_oracle_gives_the_raw_datasets_labels_at_the_logged_pose():
-    from risk.dataset import _project_s, ego_path
+    from risk.dataset import ego_path
     from risk.oracle import OracleRawRisk
+    from scenarios.geometry import project_near_s
 
     scene = crossroads_scenario()
     config = DatasetConfig(kind="raw", features=FEATURES, step_stride=10, val_fraction=0.0)
@@ -37,7 +38,7 @@ def test_raw_oracle_gives_the_raw_datasets_labels_at_the_logged_pose():
     path_xy, path_s = ego_path(scene, 0, config.path_extension_m)
     s_now, checked = 0.0, 0
     for step in range(int(samples["step"].max()) + 1):
-        s_now = _project_s(path_xy, path_s, scene.tracks.xy_m[0, step], s_now)
+        s_now = project_near_s(path_xy, path_s, scene.tracks.xy_m[0, step], s_now)
         row = np.flatnonzero(samples["step"] == step)
         if row.size == 0:
             continue

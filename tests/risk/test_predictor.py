@@ -112,6 +112,32 @@ def test_augmented_hidden_agents_come_from_each_samples_own_view(scene):
         assert np.all(np.hypot(rel[:, 0], rel[:, 1]) > seen.ray_distance_m[ray] - 1.0)
 
 
+
+def test_every_label_generator_starts_from_the_same_blind_zone_states():
+    """One blind-zone sampler: ``occluded_lane`` and ``rule`` differ in the futures, never in where and how fast
+    the hidden agents start (same seed, same states; each reaches the ego's path, ``sample_initial_states``)."""
+    from risk.dataset import hidden_sampler
+    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
+    from scenarios.visibility import FovConfig
+
+    empty = crossroads_scenario(with_hidden_car=False)
+    fov = FovConfig()
+    checked = 0
+    for step in (0, 20, 40):
+        drawn = {name: hidden_sampler(name)(empty, 0, step, HiddenConfig(generator=name, per_step=3),
+                                            np.random.default_rng(step), fov, 41)
+                 for name in ("occluded_lane", "rule")}
+        states = sample_initial_states(empty, 0, step, HiddenAgentConfig(), np.random.default_rng(step), fov=fov)[:3]
+        if not states:
+            assert drawn["occluded_lane"] is None and drawn["rule"] is None
+            continue
+        for hidden in drawn.values():
+            np.testing.assert_array_equal(hidden.initial_xy_m, np.array([s.xy_m for s in states]))
+            np.testing.assert_array_equal(hidden.initial_speed_mps, [s.speed_mps for s in states])
+        assert drawn["occluded_lane"].source == "occluded_lane" and drawn["occluded_lane"].futures.num_steps == 41
+        checked += 1
+    assert checked >= 1
+
 def test_masked_polylines_do_not_change_the_prediction(raw_data):
     model = _tiny_model().eval()
     inputs = _inputs(raw_data, slice(0, 2))
@@ -166,10 +192,10 @@ def test_tiny_model_overfits_a_tiny_set(raw_data):
 
 def _train_tiny(data, seed: int):
     from risk.predictor import PredictorConfig
-    from risk.training import TrainConfig, train
+    from risk.training import RiskTrainConfig, train_risk_model
 
-    config = TrainConfig(epochs=3, batch_size=4, seed=seed, model=PredictorConfig(d_model=16, fov_group=30))
-    return train(data, config), config
+    config = RiskTrainConfig(epochs=3, batch_size=4, seed=seed, model=PredictorConfig(d_model=16, fov_group=30))
+    return train_risk_model(data, config), config
 
 
 def test_checkpoint_round_trip_and_seeded_determinism(raw_data, tmp_path):

@@ -7,14 +7,20 @@ import dataclasses
 import numpy as np
 import pytest
 
-from risk.occlusion_data import DatasetConfig, FeatureConfig, build_dataset, find_region, scene_samples
+from risk.occlusion_data import (
+    OcclusionDatasetConfig,
+    OcclusionFeatureConfig,
+    build_dataset,
+    find_region,
+    scene_samples,
+)
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig, agent_boxes, in_shadow, visibility_from_pose
 from tests.sim.test_open_loop import _track
 from tests.sim.test_wc_phantom import BUILDING, _junction
 
 FOV = FovConfig(num_rays=360, range_m=50.0)
-CONFIG = DatasetConfig(fov=FOV, current_steps=(10, 14, 18), egos_per_scene=1, val_fraction=0.0)
+CONFIG = OcclusionDatasetConfig(fov=FOV, current_steps=(10, 14, 18), egos_per_scene=1, val_fraction=0.0)
 
 
 def hidden_crossing() -> Scenario:
@@ -77,29 +83,31 @@ def test_dataset_is_cached_by_content_hash(tmp_path) -> None:
 
 def test_feature_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="anchor_spacing_m"):
-        FeatureConfig(anchor_spacing_m=0.0)
+        OcclusionFeatureConfig(anchor_spacing_m=0.0)
     with pytest.raises(ValueError, match="val_fraction"):
-        DatasetConfig(val_fraction=1.0)
+        OcclusionDatasetConfig(val_fraction=1.0)
 
 
 @pytest.mark.torch
 def test_predictor_overfits_a_tiny_set_and_survives_a_checkpoint_round_trip(tmp_path) -> None:
     from risk.scene_informer import (
         ModelConfig,
-        TrainConfig,
+        PredictorTrainConfig,
         evaluate,
         load_checkpoint,
         predict_arrays,
         save_checkpoint,
-        train,
+        train_predictor,
     )
 
     dataset = build_dataset([hidden_crossing()], CONFIG)
     assert dataset.arrays["occupied"].any() and (~dataset.arrays["occupied"] & dataset.arrays["anchor_mask"]).any()
     model_config = ModelConfig(features=CONFIG.features, d_model=32, num_layers=1)
-    untrained = evaluate(train(dataset, model_config, TrainConfig(epochs=0), progress=False)[0], dataset)
-    model, history = train(dataset, model_config, TrainConfig(epochs=150, batch_size=4, lr=3e-3, history_dropout=0.0),
-                           progress=False)
+    untrained = evaluate(train_predictor(dataset, model_config, PredictorTrainConfig(epochs=0), progress=False)[0],
+                         dataset)
+    model, history = train_predictor(dataset, model_config,
+                                     PredictorTrainConfig(epochs=150, batch_size=4, lr=3e-3, history_dropout=0.0),
+                                     progress=False)
     fitted = evaluate(model, dataset)
     assert history["loss"][-1] < 0.2 * history["loss"][0]
     assert fitted.auroc > 0.99

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from risk.occlusion_data import DatasetConfig
+from risk.occlusion_data import OcclusionDatasetConfig
 from scenarios.visibility import FovConfig
 from sim.config import ClosedLoopConfig, OpenLoopConfig, RunConfig
 from sim.planning.methods import PLANNERS, make_planner
@@ -40,12 +40,13 @@ def test_interpolation_is_linear_in_time_and_held_past_the_last_point() -> None:
 def fitted_checkpoint(tmp_path_factory) -> str:
     """A predictor overfit on the hidden-crossing junction (it knows the car behind the building)."""
     from risk.occlusion_data import build_dataset
-    from risk.scene_informer import ModelConfig, TrainConfig, save_checkpoint, train
+    from risk.scene_informer import ModelConfig, PredictorTrainConfig, save_checkpoint, train_predictor
 
-    config = DatasetConfig(fov=FOV, current_steps=(10, 12, 14, 16, 18, 20), egos_per_scene=1, val_fraction=0.0)
+    config = OcclusionDatasetConfig(fov=FOV, current_steps=(10, 12, 14, 16, 18, 20), egos_per_scene=1, val_fraction=0.0)
     dataset = build_dataset([hidden_crossing()], config)
-    model, _ = train(dataset, ModelConfig(features=config.features, d_model=32, num_layers=1),
-                     TrainConfig(epochs=200, batch_size=6, lr=1e-2, history_dropout=0.0), progress=False)
+    model, _ = train_predictor(dataset, ModelConfig(features=config.features, d_model=32, num_layers=1),
+                               PredictorTrainConfig(epochs=200, batch_size=6, lr=1e-2, history_dropout=0.0),
+                               progress=False)
     return str(save_checkpoint(tmp_path_factory.mktemp("opbp") / "fitted.pt", model, {"test": True}))
 
 
