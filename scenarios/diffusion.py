@@ -853,7 +853,7 @@ def _subset(examples: Examples, rows: np.ndarray) -> tuple[dict[str, torch.Tenso
 
 
 def train_generator(scenarios: Sequence[Scenario], config: GeneratorTrainConfig, progress: bool = True,
-          out_png: str | Path | None = None) -> tuple[ControlDiffusion, dict[str, Any]]:
+                    out_png: str | Path | None = None) -> tuple[ControlDiffusion, dict[str, Any]]:
     """Train the denoiser on the scenes' vehicle trajectories; returns the model and its provenance."""
     torch.manual_seed(config.seed)
     examples = training_examples(scenarios, config.model)

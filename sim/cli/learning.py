@@ -130,7 +130,7 @@ def _cmd_train_risk(args: argparse.Namespace) -> int:
                            [s for s in used if s.scenario_id in val_ids])
     recipe = {"scenes": [str(p) for p in (args.scenes or ["built-in corpus"])], "data": dataset_config.kind,
               "field": dataset_config.features.field_kind, "step_stride": dataset_config.step_stride,
-              "generator": args.generator if dataset_config.kind == "augmented" else None,
+              "generator": dataset_config.hidden.generator if dataset_config.kind == "augmented" else None,
               "preset": args.preset, "model": args.model or args.preset, "note": args.recipe_note or ""}
     checkpoint = save_checkpoint(out / f"{name}.pt", result, dataset, config, preset=args.preset,
                                  weights_dtype="float16",  # halves the file; val_mse is the stored weights'

@@ -100,10 +100,10 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
                                          protocols=tuple(get_protocol(p).name for p in hazard))
         run_dir = Path(args.out) / "hazard-noap"
         runner.run([str(Path(args.out))], run_dir, run_config, progress=not args.quiet,
-                   workers=max(args.workers, 1))
+                   workers=max(config.workers, 1))
         sys.stdout.write(format_hazard(hazard_measures(load_steps(run_dir))))
     if summary.num_scenes < args.n:
-        wanted = "an occluded interaction" if args.pool == "occluded_interaction" else "a blocked view into the path"
+        wanted = "an occluded interaction" if config.pool == "occluded_interaction" else "a blocked view into the path"
         sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had {wanted}\n")
         return EXIT_ERROR
     return EXIT_OK

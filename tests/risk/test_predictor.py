@@ -112,7 +112,6 @@ def test_augmented_hidden_agents_come_from_each_samples_own_view(scene):
         assert np.all(np.hypot(rel[:, 0], rel[:, 1]) > seen.ray_distance_m[ray] - 1.0)
 
 
-
 def test_every_label_generator_starts_from_the_same_blind_zone_states():
     """One blind-zone sampler: ``occluded_lane`` and ``rule`` differ in the futures, never in where and how fast
     the hidden agents start (same seed, same states; each reaches the ego's path, ``sample_initial_states``)."""

@@ -115,6 +115,17 @@ def test_scenes_build_then_run_on_the_corpus(tmp_path, capsys) -> None:
         assert entry["scenes_known"] or f"warning: {model}: its training scenes are unknown" in captured.err
 
 
+@pytest.mark.sumo
+def test_scenes_build_of_the_critical_family_checks_the_hazard_with_every_option_at_its_default(tmp_path, capsys):
+    # no --workers, --pool or --hazard: each falls to CorpusConfig's default, and the critical family's NOAP check runs
+    out = tmp_path / "crit"
+    assert main(["scenes", "build", "--family", "critical", "--n", "1", "--seed", "5", "--scenes-per-map", "1",
+                 "--out", str(out), "--quiet", "--cache-dir", str(tmp_path / "cache")]) == 0
+    text = capsys.readouterr().out
+    assert "1 scene(s) in 1 shard(s)" in text and "hazard (noap, open_loop):" in text
+    assert (out / "hazard-noap" / "manifest.json").is_file()
+
+
 def test_list_shows_the_registries(capsys) -> None:
     assert main(["list", "methods"]) == 0 and "noap" in capsys.readouterr().out
     assert main(["list", "metrics"]) == 0
