@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
-from risk.labels import FutureConfig, HiddenAgents, LabelConfig, model_futures, window_label_field
+from risk.labels import FutureConfig, HiddenAgentBatch, LabelConfig, model_futures, window_label_field
 from scenarios.geometry import arc_length_m, project_near_s, thin_polyline
 from scenarios.model import ObjectType, Scenario
 from scenarios.provenance import cache_path
@@ -123,7 +123,7 @@ def _initial_states(scenario: Scenario, ego_index: int, step: int, config: Hidde
 
 
 def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig,
-                         rng: np.random.Generator, fov: FovConfig, num_steps: int) -> HiddenAgents | None:
+                         rng: np.random.Generator, fov: FovConfig, num_steps: int) -> HiddenAgentBatch | None:
     """Hidden vehicles in the blind zones at ``step`` (``_initial_states``) with model futures over the window
     of ``num_steps`` steps from ``step`` on: constant velocity and lane following, weighted 0.5 each
     (``risk.labels.model_futures``)."""
@@ -138,13 +138,13 @@ def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: 
                              state.speed_mps * np.array([[math.cos(state.yaw_rad), math.sin(state.yaw_rad)]]),
                              np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config)
                for state in states]
-    return HiddenAgents(np.array([state.xy_m for state in states]), np.array([state.yaw_rad for state in states]),
+    return HiddenAgentBatch(np.array([state.xy_m for state in states]), np.array([state.yaw_rad for state in states]),
                         np.array([state.speed_mps for state in states]), WeightedFutures.concatenate(*futures),
                         source="occluded_lane")
 
 
 HiddenSampler = Callable[[Scenario, int, int, HiddenConfig, np.random.Generator, FovConfig, int],
-                         "HiddenAgents | None"]
+                         "HiddenAgentBatch | None"]
 
 
 @functools.lru_cache(maxsize=4)
@@ -165,7 +165,7 @@ def _generator_sampler(name: str) -> HiddenSampler:
     from risk.labels import hidden_agents_from_generated
 
     def sample(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig, rng: np.random.Generator,
-               fov: FovConfig, num_steps: int) -> HiddenAgents | None:
+               fov: FovConfig, num_steps: int) -> HiddenAgentBatch | None:
         states = _initial_states(scenario, ego_index, step, config, rng, fov)
         if not states:
             return None

@@ -6,9 +6,9 @@ So a label is computed from
 
 - every logged agent's S weighted futures (``WeightedFutures``; the logged future alone is S = 1 with
   weight 1), built by ``scene_futures`` from the modes that ``FutureConfig`` names, and
-- hidden agents (``HiddenAgents``): initial states plus weighted futures from any generator. Until the
-  diffusion generator exists, ``model_futures`` gives constant-velocity and lane-following futures from
-  initial states; diffusion samples enter through the same ``WeightedFutures`` type, unchanged.
+- hidden agents (``HiddenAgentBatch``, the array form of N ``scenarios.hidden.HiddenAgent``): initial states
+  plus weighted futures from any generator. ``model_futures`` gives constant-velocity and lane-following
+  futures from initial states; diffusion samples enter through the same ``WeightedFutures`` type, unchanged.
 
 Every future is weighted by its probability (the weights of an agent sum to 1) in R_flow and
 R_collision (``risk.field.unified_risk_field``, paper eqs. for R_flow, C_collision, R_collision and
@@ -181,8 +181,11 @@ class WeightedFutures:
 
 
 @dataclass(frozen=True, eq=False)
-class HiddenAgents:
-    """Agents the ego cannot see, sampled by a generator: initial states and weighted futures.
+class HiddenAgentBatch:
+    """N agents the ego cannot see, as arrays: their initial states and weighted futures.
+
+    The labels' batch form of the generator's ``scenarios.hidden.HiddenAgent`` list (one type per agent
+    there, one batch here, so a label is computed with array operations).
 
     Attributes:
         initial_xy_m: (N, 2) float64 [m], box centre at the first step of the window.
@@ -200,22 +203,22 @@ class HiddenAgents:
 
     def __post_init__(self) -> None:
         if not isinstance(self.futures, WeightedFutures):
-            raise ValueError(f"HiddenAgents.futures: expected WeightedFutures, got {type(self.futures).__name__}")
+            raise ValueError(f"HiddenAgentBatch.futures: expected WeightedFutures, got {type(self.futures).__name__}")
         n = self.futures.num_agents
         for name, shape in (("initial_xy_m", (n, 2)), ("initial_yaw_rad", (n,)), ("initial_speed_mps", (n,))):
             array = np.asarray(getattr(self, name), dtype=np.float64)
             if array.shape != shape:
-                raise ValueError(f"HiddenAgents.{name}: expected shape {shape} (one per future's agent), "
+                raise ValueError(f"HiddenAgentBatch.{name}: expected shape {shape} (one per future's agent), "
                                  f"got {array.shape}")
             if not np.all(np.isfinite(array)):
-                raise ValueError(f"HiddenAgents.{name}: holds NaN or infinite values")
+                raise ValueError(f"HiddenAgentBatch.{name}: holds NaN or infinite values")
             object.__setattr__(self, name, _frozen(array))
         if np.any(self.initial_speed_mps < 0):
             agent = int(np.flatnonzero(self.initial_speed_mps < 0)[0])
-            raise ValueError(f"HiddenAgents.initial_speed_mps: agent {agent}: negative speed "
+            raise ValueError(f"HiddenAgentBatch.initial_speed_mps: agent {agent}: negative speed "
                              f"{self.initial_speed_mps[agent]}")
         if not isinstance(self.source, str) or not self.source:
-            raise ValueError(f"HiddenAgents.source: expected a generator name, got {self.source!r}")
+            raise ValueError(f"HiddenAgentBatch.source: expected a generator name, got {self.source!r}")
 
     @property
     def num_agents(self) -> int:
@@ -626,7 +629,7 @@ def _ego_window(scenario: Scenario, ego_index: int, steps: slice) -> tuple[np.nd
 
 
 def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = None,
-                      config: LabelConfig | None = None, hidden: HiddenAgents | None = None) -> GroundTruthRisk:
+                      config: LabelConfig | None = None, hidden: HiddenAgentBatch | None = None) -> GroundTruthRisk:
     """The paper's labels of a scene (Implementation Details, Risk Field Modeling), static and time-indexed.
 
     1. Futures: every agent but the ego gets ``scene_futures`` (``config.futures``); ``hidden`` adds
@@ -650,8 +653,8 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
                            resolution_m=config.resolution_m)
     futures = scene_futures(scenario, others, steps, config.futures)
     if hidden is not None:
-        if not isinstance(hidden, HiddenAgents):
-            raise ValueError(f"hidden: expected HiddenAgents, got {type(hidden).__name__}")
+        if not isinstance(hidden, HiddenAgentBatch):
+            raise ValueError(f"hidden: expected HiddenAgentBatch, got {type(hidden).__name__}")
         if hidden.futures.num_steps != k:
             raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {k}")
         futures = WeightedFutures.concatenate(futures, hidden.futures)
@@ -665,7 +668,7 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
 
 
 def window_label_field(scenario: Scenario, ego_index: int, steps: slice, config: LabelConfig | None = None,
-                       hidden: HiddenAgents | None = None, kind: str | None = None,
+                       hidden: HiddenAgentBatch | None = None, kind: str | None = None,
                        grid: GridSpec | None = None) -> RiskField:
     """One label field of the window ``steps``: static (H, W) or time-indexed (K, H, W) (``kind``,
     default ``config.field_kind``), from every other agent's futures (``config.futures``) and ``hidden``.
@@ -687,8 +690,8 @@ def window_label_field(scenario: Scenario, ego_index: int, steps: slice, config:
                                resolution_m=config.resolution_m)
     futures = scene_futures(scenario, others, steps, config.futures)
     if hidden is not None:
-        if not isinstance(hidden, HiddenAgents):
-            raise ValueError(f"hidden: expected HiddenAgents, got {type(hidden).__name__}")
+        if not isinstance(hidden, HiddenAgentBatch):
+            raise ValueError(f"hidden: expected HiddenAgentBatch, got {type(hidden).__name__}")
         if hidden.futures.num_steps != ego_xy.shape[0]:
             raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {ego_xy.shape[0]}")
         futures = WeightedFutures.concatenate(futures, hidden.futures)
@@ -719,8 +722,8 @@ def scene_risk_field(scenario: Scenario, ego_index: int, steps: slice | None = N
     return label_field(futures, elapsed, ego_xy, grid, config, ego_valid=ego_valid)
 
 
-def hidden_agents_from_generated(agents: Any, window_start_step: int, num_steps: int) -> HiddenAgents | None:
-    """``scenarios.hidden.HiddenAgent`` s (any generator) -> the ``HiddenAgents`` of a label window.
+def hidden_agents_from_generated(agents: Any, window_start_step: int, num_steps: int) -> HiddenAgentBatch | None:
+    """``scenarios.hidden.HiddenAgent`` s (any generator) -> the ``HiddenAgentBatch`` of a label window.
 
     Future s of an agent is at ``xy_m[s, k]`` at scenario step ``start_step + k``; it lands at window index
     ``start_step + k - window_start_step`` where that is in ``0..num_steps - 1`` (and nowhere else). Agents
@@ -733,7 +736,7 @@ def hidden_agents_from_generated(agents: Any, window_start_step: int, num_steps:
         num_steps: K, slices of the window.
 
     Returns:
-        ``HiddenAgents`` with ``source`` the agents' generator (``+``-joined where several), or None where
+        ``HiddenAgentBatch`` with ``source`` the agents' generator (``+``-joined where several), or None where
         ``agents`` is empty.
     """
     from scenarios.hidden import HiddenAgent
@@ -771,5 +774,5 @@ def hidden_agents_from_generated(agents: Any, window_start_step: int, num_steps:
             initial_xy[i], initial_yaw[i] = agent.xy_m[j, t], agent.yaw_rad[j, t]
             initial_speed[i] = float(np.hypot(*agent.vel_mps[j, t]))
     sources = sorted({a.source for a in agents})
-    return HiddenAgents(initial_xy_m=initial_xy, initial_yaw_rad=initial_yaw, initial_speed_mps=initial_speed,
+    return HiddenAgentBatch(initial_xy_m=initial_xy, initial_yaw_rad=initial_yaw, initial_speed_mps=initial_speed,
                         futures=WeightedFutures(xy, valid, weights), source="+".join(sources))

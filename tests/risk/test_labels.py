@@ -11,7 +11,7 @@ from risk.field import GridSpec, RiskFieldConfig, unified_risk_field
 from risk.labels import (
     FutureConfig,
     GroundTruthRisk,
-    HiddenAgents,
+    HiddenAgentBatch,
     LabelConfig,
     WeightedFutures,
     constant_velocity_futures,
@@ -233,19 +233,20 @@ def test_hidden_agents_add_their_futures_to_the_labels() -> None:
     # A hidden car coming south down lane 2 from y = 40 m meets the ego at the origin at 5 s too.
     start, vel = np.array([[0.0, 40.0]]), np.array([[0.0, -SPEED_MPS]])
     futures = model_futures(start, [-math.pi / 2], vel, [int(ObjectType.VEHICLE)], scenario.road_map, elapsed)
-    hidden = HiddenAgents(start, np.array([-math.pi / 2]), np.array([SPEED_MPS]), futures, source="constant_velocity")
+    hidden = HiddenAgentBatch(start, np.array([-math.pi / 2]), np.array([SPEED_MPS]), futures,
+                              source="constant_velocity")
     without = ground_truth_risk(scenario, 0, config=TIME)
     with_hidden = ground_truth_risk(scenario, 0, config=TIME, hidden=hidden)
     probe = np.array([[0.0, 24.0]])  # on the hidden car's path at 2 s
     assert with_hidden.risk_at(probe, [2.0])[0] > 0.1 > without.risk_at(probe, [2.0])[0]
     assert with_hidden.static_at(probe)[0] > without.static_at(probe)[0]
     with pytest.raises(ValueError, match="futures span 5 steps, the window 81"):
-        ground_truth_risk(scenario, 0, hidden=HiddenAgents(start, [0.0], [1.0], WeightedFutures.logged(
+        ground_truth_risk(scenario, 0, hidden=HiddenAgentBatch(start, [0.0], [1.0], WeightedFutures.logged(
             np.zeros((1, 5, 2)), np.ones((1, 5), bool)), source="rule"))
     with pytest.raises(ValueError, match="initial_speed_mps: agent 0: negative speed"):
-        HiddenAgents(start, [0.0], [-1.0], futures, source="rule")
+        HiddenAgentBatch(start, [0.0], [-1.0], futures, source="rule")
     with pytest.raises(ValueError, match="initial_xy_m: expected shape"):
-        HiddenAgents(np.zeros((2, 2)), [0.0], [1.0], futures, source="rule")
+        HiddenAgentBatch(np.zeros((2, 2)), [0.0], [1.0], futures, source="rule")
 
 
 def test_the_stationary_filter_drops_the_parked_car() -> None:
