@@ -49,7 +49,7 @@ from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_feat
 from risk.labels import FutureConfig, HiddenAgentBatch, LabelConfig, model_futures, window_label_field
 from scenarios.geometry import arc_length_m, project_near_s, thin_polyline
 from scenarios.model import ObjectType, Scenario
-from scenarios.provenance import cache_path
+from scenarios.provenance import cache_path, encoding_digest
 from scenarios.selection import choose_ego, stored_choice
 from scenarios.visibility import FovConfig, agent_boxes, visibility_from_pose
 
@@ -256,13 +256,6 @@ def _file_digest(path: str) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()[:16]
-
-
-def scene_digest(scenario: Scenario) -> str:
-    """sha256 (16 hex) of the scenario's WOMD encoding."""
-    from scenarios.womd import encode_scenario
-
-    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
 
 
 def dataset_hash(scene_digests: Sequence[str], config: DatasetConfig) -> str:
@@ -477,7 +470,7 @@ def build_dataset(scenarios: Iterable[Scenario], config: DatasetConfig, progress
     scenes = list(scenarios)
     if not scenes:
         raise ValueError("build_dataset: no scenes")
-    digests = [scene_digest(s) for s in scenes]
+    digests = [encoding_digest(s) for s in scenes]
     key = dataset_hash(digests, config)
     if cache_dir is not None:
         cached = Path(cache_dir) / f"risk-{config.kind}-{key}.npz"

@@ -43,6 +43,7 @@ import numpy as np
 
 from scenarios.geometry import arc_length_m, to_frame
 from scenarios.model import RoadMap, Scenario
+from scenarios.provenance import content_digest
 from scenarios.visibility import FovConfig, agent_boxes, in_shadow, visibility_from_pose
 
 AGENT_FEATURES = 7  # [x, y, cos yaw, sin yaw, vx, vy, valid] per history step
@@ -434,21 +435,6 @@ class Dataset:
                        self.content_hash)
 
 
-def scene_content_hash(scenario: Scenario) -> str:
-    """Hash of what the samples of a scene depend on: its tracks and its map."""
-    digest = hashlib.sha256(scenario.scenario_id.encode())
-    tracks = scenario.tracks
-    for array in (tracks.ids, tracks.xy_m, tracks.yaw_rad, tracks.vel_mps, tracks.length_m, tracks.width_m,
-                  tracks.valid):
-        digest.update(np.ascontiguousarray(array).tobytes())
-    for lane in scenario.road_map.lanes:
-        digest.update(np.ascontiguousarray(lane.xy_m).tobytes() + np.asarray(lane.entry_lanes, np.int64).tobytes())
-    for occluder in scenario.road_map.occluders:
-        digest.update(np.ascontiguousarray(occluder.polygon_m).tobytes())
-    digest.update(scenario.metadata_json.encode())
-    return digest.hexdigest()[:16]
-
-
 def scene_split(scenario_id: str, val_fraction: float) -> str:
     """"val" for a stable ``val_fraction`` share of scene ids (by hash), else "train"."""
     bucket = int(hashlib.sha256(scenario_id.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
@@ -464,7 +450,7 @@ def _egos(scenario: Scenario, config: OcclusionDatasetConfig) -> list[int]:
     hi = min(max(config.current_steps) + 1, tracks.num_steps)
     moving = [a for a in range(tracks.num_agents) if a not in first and tracks.valid[a, lo:hi].all()
               and np.hypot(*(tracks.xy_m[a, hi - 1] - tracks.xy_m[a, lo])) >= config.min_path_m]
-    rng = np.random.default_rng([config.seed, int(scene_content_hash(scenario)[:8], 16)])
+    rng = np.random.default_rng([config.seed, int(content_digest(scenario)[:8], 16)])
     extra = list(rng.permutation(moving)[: config.egos_per_scene - 1]) if moving else []
     return first + [int(a) for a in extra]
 
@@ -519,13 +505,13 @@ def build_dataset(scenes: Iterable[Scenario], config: OcclusionDatasetConfig,
                   progress: bool = False) -> Dataset:
     """The samples of ``scenes`` (split by scene), cached under ``cache_dir`` by content hash.
 
-    The cache key hashes every scene's content (``scene_content_hash``), the config and
+    The cache key hashes every scene's content (``scenarios.provenance.content_digest``), the config and
     ``DATASET_VERSION``: the same scenes and config load the same file; any change rebuilds.
     """
     scenes = list(scenes)
     digest = hashlib.sha256((DATASET_VERSION + json.dumps(config.to_dict(), sort_keys=True)).encode())
     for scenario in scenes:
-        digest.update(scene_content_hash(scenario).encode())
+        digest.update(content_digest(scenario).encode())
     key = digest.hexdigest()[:16]
     path = Path(cache_dir) / f"occlusion-{key}.npz" if cache_dir is not None else None
     if path is not None and path.is_file():

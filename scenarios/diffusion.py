@@ -29,7 +29,6 @@ Dimension letters: B batch, S samples, T time steps (80 controls), N agents, L l
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from collections.abc import Sequence
@@ -46,7 +45,7 @@ from scenarios.generators import Generator, register_generator
 from scenarios.geometry import wrap_angle_rad
 from scenarios.hidden import HiddenAgent, InitialState, first_visible_steps, fresh_agent_ids
 from scenarios.model import ObjectType, Scenario
-from scenarios.provenance import code_version, read_checkpoint, write_checkpoint
+from scenarios.provenance import code_version, read_checkpoint, tracks_digest, write_checkpoint
 from scenarios.render import save_figure
 from scenarios.visibility import FovConfig
 
@@ -838,15 +837,6 @@ def training_examples(scenarios: Sequence[Scenario], config: DiffusionConfig, st
     return Examples(Context.stack(contexts), np.stack(controls).astype(np.float32), np.array(scene))
 
 
-def data_hash(scenarios: Sequence[Scenario]) -> str:
-    """SHA-256 (16 hex) over the scene ids and their tracks' positions."""
-    digest = hashlib.sha256()
-    for scenario in scenarios:
-        digest.update(scenario.scenario_id.encode())
-        digest.update(np.ascontiguousarray(scenario.tracks.xy_m, np.float64).tobytes())
-    return digest.hexdigest()[:16]
-
-
 def _subset(examples: Examples, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     ctx = {f.name: torch.as_tensor(getattr(examples.context, f.name)[rows]) for f in dataclasses.fields(Context)}
     return ctx, torch.as_tensor(examples.controls[rows])
@@ -895,7 +885,7 @@ def train_generator(scenarios: Sequence[Scenario], config: GeneratorTrainConfig,
         if progress:
             epochs.set_postfix(train=f"{history['train_loss'][-1]:.4f}", val=f"{history['val_loss'][-1]:.4f}")
     model.eval()
-    provenance = {"data_hash": data_hash(scenarios), "scenes": len(scenarios), "examples": int(examples.scene.size),
+    provenance = {"data_hash": tracks_digest(scenarios), "scenes": len(scenarios), "examples": int(examples.scene.size),
                   "train_examples": int(train_rows.size), "val_examples": int(val_rows.size), "seed": config.seed,
                   "epochs": config.epochs, "lr": config.lr, "batch_size": config.batch_size,
                   "history_dropout": config.history_dropout, "code_version": code_version(),

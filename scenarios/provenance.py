@@ -13,10 +13,21 @@ The one home of provenance: the same module gives the code version a row or chec
 (``code_version``), the cache root every cache lives under (``cache_path``), the atomic writes every
 store and cache makes (``write_text_atomic``), and the checkpoint files every trainer writes and
 reads (``write_checkpoint``, ``read_checkpoint``).
+
+Besides the identity, three older digests key data already built and recorded, so each keeps its own
+definition here (moving one to ``scene_hash`` would orphan every cache, data hash and checkpoint record
+made with it, and the second also seeds OPBP's data RNG):
+
+- ``encoding_digest``: the scene's exact WOMD encoding; the risk datasets' key (``risk.dataset``).
+- ``content_digest``: the tracks, lanes, occluders and metadata; OPBP's data key and RNG seed
+  (``risk.occlusion_data``).
+- ``tracks_digest``: the ids and positions of a list of scenes; the generator's ``data_hash``
+  (``scenarios.diffusion``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 import subprocess
@@ -24,6 +35,8 @@ from collections.abc import Callable, Iterable, Mapping
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from scenarios.model import Scenario
 
@@ -39,6 +52,37 @@ def scene_hash(scenario: Scenario) -> str:
     from scenarios.identity import scenario_hash
 
     return scenario_hash(scenario)
+
+
+def encoding_digest(scenario: Scenario) -> str:
+    """sha256 (16 hex) of the scene's WOMD encoding: any change of any stored value changes it."""
+    from scenarios.womd import encode_scenario
+
+    return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
+
+
+def content_digest(scenario: Scenario) -> str:
+    """sha256 (16 hex) of what OPBP's samples of a scene depend on: its id, tracks, lanes, occluders, metadata."""
+    digest = hashlib.sha256(scenario.scenario_id.encode())
+    tracks = scenario.tracks
+    for array in (tracks.ids, tracks.xy_m, tracks.yaw_rad, tracks.vel_mps, tracks.length_m, tracks.width_m,
+                  tracks.valid):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    for lane in scenario.road_map.lanes:
+        digest.update(np.ascontiguousarray(lane.xy_m).tobytes() + np.asarray(lane.entry_lanes, np.int64).tobytes())
+    for occluder in scenario.road_map.occluders:
+        digest.update(np.ascontiguousarray(occluder.polygon_m).tobytes())
+    digest.update(scenario.metadata_json.encode())
+    return digest.hexdigest()[:16]
+
+
+def tracks_digest(scenarios: Iterable[Scenario]) -> str:
+    """sha256 (16 hex) over the scenes' ids and their tracks' positions, in order."""
+    digest = hashlib.sha256()
+    for scenario in scenarios:
+        digest.update(scenario.scenario_id.encode())
+        digest.update(np.ascontiguousarray(scenario.tracks.xy_m, np.float64).tobytes())
+    return digest.hexdigest()[:16]
 
 
 def scenes_record(train: Iterable[Scenario], val: Iterable[Scenario] = ()) -> dict[str, Any]:

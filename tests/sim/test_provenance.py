@@ -27,6 +27,24 @@ def test_a_record_holds_train_and_val_hashes_by_the_run_s_own_scene_hash() -> No
     assert checkpoint_scenes_record({"provenance": {"scenes": 40}}) is None
 
 
+def test_each_data_key_digest_moves_with_what_its_data_depends_on() -> None:
+    from scenarios.provenance import content_digest, encoding_digest, tracks_digest
+    from scenarios.womd import decode_scenario, encode_scenario
+
+    a, b = tiny_scenario("a"), tiny_scenario("b")
+    copy = decode_scenario(encode_scenario(a))  # a round trip through the WOMD encoding is the same scene
+    assert (encoding_digest(copy), content_digest(copy), tracks_digest([copy])) == \
+        (encoding_digest(a), content_digest(a), tracks_digest([a]))
+    moved_xy = a.tracks.xy_m.copy()
+    moved_xy[0, 0, 0] += 0.5
+    moved = dataclasses.replace(a, tracks=dataclasses.replace(a.tracks, xy_m=moved_xy))
+    assert encoding_digest(moved) != encoding_digest(a) and content_digest(moved) != content_digest(a)
+    assert tracks_digest([moved]) != tracks_digest([a])
+    relabelled = dataclasses.replace(a, metadata_json='{"note": "other"}')  # the tracks' positions are the same
+    assert content_digest(relabelled) != content_digest(a) and tracks_digest([relabelled]) == tracks_digest([a])
+    assert tracks_digest([a, b]) != tracks_digest([b, a])  # an ordered list of scenes
+
+
 @pytest.mark.torch
 def test_overlap_counts_and_names_the_evaluation_scenes_a_model_has_seen(tmp_path) -> None:
     import torch
