@@ -220,7 +220,6 @@ def _cmd_report_risk_model(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_opbp(args: argparse.Namespace) -> int:
-
     from risk.occlusion_data import OcclusionDatasetConfig
     from risk.scene_informer import DEFAULT_CHECKPOINT, ModelConfig, PredictorTrainConfig, train_and_save
     from scenarios.womd import iter_scenarios
@@ -228,8 +227,7 @@ def _cmd_train_opbp(args: argparse.Namespace) -> int:
     scenes = args.scenes  # required: the built-in corpus is for evaluation, never for training
     scenarios = list(iter_scenarios(scenes))
     refuse_evaluation_scenes(scenarios, args.quiet)
-    train_config = dataclasses.replace(PredictorTrainConfig(), **{k: v for k, v in (("epochs", args.epochs),
-                                                                           ("seed", args.seed)) if v is not None})
+    train_config = PredictorTrainConfig(**given(args, epochs="epochs", seed="seed"))
     dataset_config = OcclusionDatasetConfig()
     from scenarios.provenance import cache_path
 
