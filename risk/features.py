@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from scenarios.geometry import to_frame
+from scenarios.geometry import arc_length_m, to_frame
 from scenarios.model import RoadMap
 
 FEATURES_VERSION = 2
@@ -155,8 +155,7 @@ def _resample_chunks(xy: np.ndarray, chunk_m: float, points: int, closed: bool =
     xy = np.asarray(xy, np.float64)[:, :2]
     if closed:
         xy = np.vstack([xy, xy[:1]])
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1) if len(xy) > 1 else np.zeros(0)
-    s = np.concatenate([[0.0], np.cumsum(seg)])  # (Q,)
+    s = arc_length_m(xy) if len(xy) else np.zeros(1)  # (Q,)
     total = float(s[-1])
     if total < 1e-6:
         return [np.repeat(xy[:1], points, axis=0)]

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from risk.field import GridSpec, RiskField, RiskFieldConfig, unified_risk_field
+from scenarios.geometry import arc_length_m
 from scenarios.model import ObjectType, RoadMap, Scenario
 
 FUTURE_MODES = ("log", "constant_velocity", "lane_following")
@@ -298,8 +299,7 @@ def _lane_route(road_map: RoadMap, lane_index: int, start_m: float, length_m: fl
     by_id = road_map.lane_by_id
     lane = lanes[lane_index]
     xy = lane.xy_m
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])  # (P,)
+    s = arc_length_m(xy)  # (P,)
     keep = s > start_m
     start_xy = np.array([np.interp(start_m, s, xy[:, 0]), np.interp(start_m, s, xy[:, 1])])
     points = [start_xy[None], xy[keep]]
