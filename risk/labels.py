@@ -6,7 +6,7 @@ So a label is computed from
 
 - every logged agent's S weighted futures (``WeightedFutures``; the logged future alone is S = 1 with
   weight 1), built by ``scene_futures`` from the modes that ``FutureConfig`` names, and
-- hidden agents (``HiddenAgentBatch``, the array form of N ``scenarios.hidden.HiddenAgent``): initial states
+- hidden agents (``HiddenAgentBatch``, N hidden agents as arrays): initial states
   plus weighted futures from any generator. ``model_futures`` gives constant-velocity and lane-following
   futures from initial states; diffusion samples enter through the same ``WeightedFutures`` type, unchanged.
 
@@ -185,8 +185,9 @@ class WeightedFutures:
 class HiddenAgentBatch:
     """N agents the ego cannot see, as arrays: their initial states and weighted futures.
 
-    The labels' batch form of the generator's ``scenarios.hidden.HiddenAgent`` list (one type per agent
-    there, one batch here, so a label is computed with array operations).
+    The labels' array form of hidden agents: built from a generator's ``scenarios.hidden.HiddenAgent`` list,
+    or from initial states and ``model_futures`` (``risk.dataset.occluded_lane_agents``), so a label is
+    computed with array operations over all of them at once.
 
     Attributes:
         initial_xy_m: (N, 2) float64 [m], box centre at the first step of the window.

@@ -55,7 +55,8 @@ def scene_hash(scenario: Scenario) -> str:
 
 
 def encoding_digest(scenario: Scenario) -> str:
-    """sha256 (16 hex) of the scene's WOMD encoding: any change of any stored value changes it."""
+    """sha256 (16 hex) of the scene's WOMD encoding: any change the encoding keeps changes it (headings,
+    velocities and box sizes are stored as float32, so a change below their precision does not)."""
     from scenarios.womd import encode_scenario
 
     return hashlib.sha256(encode_scenario(scenario)).hexdigest()[:16]
