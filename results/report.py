@@ -42,6 +42,7 @@ from results.store import (
 from results.tables import (
     AT_FAULT_COLUMNS,
     AT_FAULT_HEADERS,
+    FINITE_PAIR_COLUMNS,
     GAP_COLUMNS,
     PAPER_TABLE_I,
     TABLE_I_COLUMNS,
@@ -172,8 +173,7 @@ def report_json(run_dir: str | Path, ttc_cap_s: float | None = None) -> dict[str
         if not len(frame):
             out[name] = []
         elif name == "paired":  # ints for counts, finite-pair fields only where they apply
-            out[name] = [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in record.items()}
-                         for record in paired_records(frame)]
+            out[name] = paired_records(frame)
         else:
             out[name] = json.loads(frame.to_json(orient="records"))
     return out
@@ -250,7 +250,7 @@ def _paper_table() -> str:
 
 def _finite_pairs_cell(row: Any) -> str:
     """A minimum TTC's pairing by DESIGN.md's rule (``results.tables.FINITE_PAIR_FIELDS``); empty elsewhere."""
-    if getattr(row, "finite_scenes", np.nan) != getattr(row, "finite_scenes", np.nan):  # NaN: not a minimum TTC
+    if row.metric not in FINITE_PAIR_COLUMNS:
         return ""
     return (f"{_num(row.finite_mean_diff, 3)} [{_num(row.finite_ci_low, 3)}, {_num(row.finite_ci_high, 3)}] "
             f"n={int(row.finite_scenes)}; {int(row.no_finite_method)} / {int(row.no_finite_baseline)} / "

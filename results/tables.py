@@ -376,18 +376,22 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
 
 
 def paired_records(table: Any) -> list[dict[str, Any]]:
-    """``paired_differences`` rows as JSON-ready dicts: scene counts as ints, and the finite-pair fields only on
-    the metrics that have them (``FINITE_PAIR_COLUMNS``), so no count reads 3.0 or NaN."""
-    import pandas as pd
-
+    """``paired_differences`` rows as JSON-ready dicts: scene counts as ints, NaN as None, and the finite-pair
+    fields only on the metrics that have them (``FINITE_PAIR_COLUMNS``), so no count reads 3.0 or NaN."""
     counts = {"scenes", "higher", "equal", "lower", "finite_scenes", "no_finite_method", "no_finite_baseline",
               "no_finite_both"}
     records = []
     for row in table.to_dict(orient="records"):
         if row.get("metric") not in FINITE_PAIR_COLUMNS:
             row = {k: v for k, v in row.items() if k not in FINITE_PAIR_FIELDS}
-        records.append({k: int(v) if k in counts and not pd.isna(v) else v for k, v in row.items()})
+        records.append({k: _json_value(v, as_int=k in counts) for k, v in row.items()})
     return records
+
+
+def _json_value(value: Any, as_int: bool) -> Any:
+    if isinstance(value, float) and np.isnan(value):
+        return None
+    return int(value) if as_int else value
 
 
 def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> dict[str, float]:
@@ -524,7 +528,7 @@ def format_paired(table: Any, ttc_cap_s: float) -> str:
                      f"[{r['median_ci_low']:+7.3f}, {r['median_ci_high']:+7.3f}]  "
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")
-        if r["metric"] in FINITE_PAIR_COLUMNS and r["finite_scenes"] == r["finite_scenes"]:
+        if r["metric"] in FINITE_PAIR_COLUMNS:
             lines.append(f"{'':<6} {'':>{wm}}   {'':<{wb}} {'  finite pairs, no cap':<26} "
                          f"{r['finite_mean_diff']:+9.3f} [{r['finite_ci_low']:+8.3f}, {r['finite_ci_high']:+8.3f}]  "
                          f"n={int(r['finite_scenes'])}; no finite TTC: "

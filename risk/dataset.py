@@ -138,9 +138,10 @@ def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: 
                              state.speed_mps * np.array([[math.cos(state.yaw_rad), math.sin(state.yaw_rad)]]),
                              np.array([int(ObjectType.VEHICLE)]), scenario.road_map, elapsed, model_config)
                for state in states]
-    return HiddenAgentBatch(np.array([state.xy_m for state in states]), np.array([state.yaw_rad for state in states]),
-                        np.array([state.speed_mps for state in states]), WeightedFutures.concatenate(*futures),
-                        source="occluded_lane")
+    return HiddenAgentBatch(np.array([state.xy_m for state in states]),
+                            np.array([state.yaw_rad for state in states]),
+                            np.array([state.speed_mps for state in states]), WeightedFutures.concatenate(*futures),
+                            source="occluded_lane")
 
 
 HiddenSampler = Callable[[Scenario, int, int, HiddenConfig, np.random.Generator, FovConfig, int],

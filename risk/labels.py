@@ -6,9 +6,9 @@ So a label is computed from
 
 - every logged agent's S weighted futures (``WeightedFutures``; the logged future alone is S = 1 with
   weight 1), built by ``scene_futures`` from the modes that ``FutureConfig`` names, and
-- hidden agents (``HiddenAgentBatch``, N hidden agents as arrays): initial states
-  plus weighted futures from any generator. ``model_futures`` gives constant-velocity and lane-following
-  futures from initial states; diffusion samples enter through the same ``WeightedFutures`` type, unchanged.
+- hidden agents (``HiddenAgentBatch``, N hidden agents as arrays): initial states plus weighted futures from
+  any generator. ``model_futures`` gives constant-velocity and lane-following futures from initial states;
+  diffusion samples enter through the same ``WeightedFutures`` type, unchanged.
 
 Every future is weighted by its probability (the weights of an agent sum to 1) in R_flow and
 R_collision (``risk.field.unified_risk_field``, paper eqs. for R_flow, C_collision, R_collision and
@@ -629,6 +629,17 @@ def _ego_window(scenario: Scenario, ego_index: int, steps: slice) -> tuple[np.nd
     return ego_xy[index], ego_valid
 
 
+def _with_hidden(futures: WeightedFutures, hidden: HiddenAgentBatch | None, num_steps: int) -> WeightedFutures:
+    """``futures`` followed by ``hidden``'s, which must span the window's ``num_steps`` steps (None: unchanged)."""
+    if hidden is None:
+        return futures
+    if not isinstance(hidden, HiddenAgentBatch):
+        raise ValueError(f"hidden: expected HiddenAgentBatch, got {type(hidden).__name__}")
+    if hidden.futures.num_steps != num_steps:
+        raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {num_steps}")
+    return WeightedFutures.concatenate(futures, hidden.futures)
+
+
 def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = None,
                       config: LabelConfig | None = None, hidden: HiddenAgentBatch | None = None) -> GroundTruthRisk:
     """The paper's labels of a scene (Implementation Details, Risk Field Modeling), static and time-indexed.
@@ -652,18 +663,10 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
     elapsed = scenario.dt_s * np.arange(k)  # uniform clock (real logs jitter by ~50 us)
     grid = GridSpec.around(ego_xy[ego_valid], margin_m=config.grid_margin_m + config.path_extension_m,
                            resolution_m=config.resolution_m)
-    futures = scene_futures(scenario, others, steps, config.futures)
-    if hidden is not None:
-        if not isinstance(hidden, HiddenAgentBatch):
-            raise ValueError(f"hidden: expected HiddenAgentBatch, got {type(hidden).__name__}")
-        if hidden.futures.num_steps != k:
-            raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {k}")
-        futures = WeightedFutures.concatenate(futures, hidden.futures)
+    futures = _with_hidden(scene_futures(scenario, others, steps, config.futures), hidden, k)
     time_indexed = label_field(futures, elapsed, ego_xy, grid, config.field, per_time=True, ego_valid=ego_valid)
-    static_futures = futures if config.static_modes is None else scene_futures(scenario, others, steps,
-                                                                             config.static_futures)
-    if hidden is not None and config.static_modes is not None:
-        static_futures = WeightedFutures.concatenate(static_futures, hidden.futures)
+    static_futures = futures if config.static_modes is None else _with_hidden(
+        scene_futures(scenario, others, steps, config.static_futures), hidden, k)
     static = label_field(static_futures, elapsed, ego_xy, grid, config.field, per_time=False, ego_valid=ego_valid)
     return GroundTruthRisk(time_indexed=time_indexed, static=static, kind=config.field_kind)
 
@@ -689,13 +692,7 @@ def window_label_field(scenario: Scenario, ego_index: int, steps: slice, config:
     if grid is None:
         grid = GridSpec.around(ego_xy[ego_valid], margin_m=config.grid_margin_m + config.path_extension_m,
                                resolution_m=config.resolution_m)
-    futures = scene_futures(scenario, others, steps, config.futures)
-    if hidden is not None:
-        if not isinstance(hidden, HiddenAgentBatch):
-            raise ValueError(f"hidden: expected HiddenAgentBatch, got {type(hidden).__name__}")
-        if hidden.futures.num_steps != ego_xy.shape[0]:
-            raise ValueError(f"hidden: futures span {hidden.futures.num_steps} steps, the window {ego_xy.shape[0]}")
-        futures = WeightedFutures.concatenate(futures, hidden.futures)
+    futures = _with_hidden(scene_futures(scenario, others, steps, config.futures), hidden, ego_xy.shape[0])
     return label_field(futures, elapsed, ego_xy, grid, config.field, per_time=kind == "time", ego_valid=ego_valid)
 
 

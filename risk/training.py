@@ -66,8 +66,8 @@ class RiskTrainConfig:
 
 TRAIN_PRESETS = {
     "default": RiskTrainConfig(),
-    "paper": RiskTrainConfig(lr=1e-5, batch_size=4, epochs=100, patience=0, max_train_scenes=1000, max_val_scenes=100,
-                         model=PREDICTOR_PRESETS["paper"]),
+    "paper": RiskTrainConfig(lr=1e-5, batch_size=4, epochs=100, patience=0, max_train_scenes=1000,
+                             max_val_scenes=100, model=PREDICTOR_PRESETS["paper"]),
 }
 
 

@@ -56,33 +56,34 @@ class CorridorEntry:
     cos: float
 
 
-def corridor_mask(path: PathLike, xy_m: np.ndarray, reach_m: float) -> np.ndarray:
-    """(N,) bool: the points of ``xy_m`` (N, 2) within ``reach_m`` of ``path`` (a box test first)."""
+def _project_in_box(path: PathLike, xy_m: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,) each: whether a point of ``xy_m`` (N, 2) is in the path's bounding box grown by ``reach_m`` (the cheap
+    test first), and its arc length and signed offset along the path (NaN and inf outside the box)."""
     low, high = path.xy_m.min(axis=0) - reach_m, path.xy_m.max(axis=0) + reach_m
     inside = np.all((xy_m >= low) & (xy_m <= high), axis=1)
-    near = np.zeros(xy_m.shape[0], bool)
+    s, lateral = np.full(xy_m.shape[0], np.nan), np.full(xy_m.shape[0], np.inf)
     if inside.any():
-        near[inside] = np.abs(path.project(xy_m[inside])[1]) <= reach_m
-    return near
+        s[inside], lateral[inside] = path.project(xy_m[inside])
+    return inside, s, lateral
+
+
+def corridor_mask(path: PathLike, xy_m: np.ndarray, reach_m: float) -> np.ndarray:
+    """(N,) bool: the points of ``xy_m`` (N, 2) within ``reach_m`` of ``path`` (a box test first)."""
+    return np.abs(_project_in_box(path, xy_m, reach_m)[2]) <= reach_m
 
 
 def corridor_entries(path: PathLike, road_map: RoadMap, reach_m: float) -> Iterator[CorridorEntry]:
     """Every entry of every lane of ``road_map`` into the corridor of half-width ``reach_m`` around ``path``."""
-    low, high = path.xy_m.min(axis=0) - reach_m, path.xy_m.max(axis=0) + reach_m
     for lane in road_map.lanes:
         xy = lane.xy_m[:, :2]
         if xy.shape[0] < 2:
             continue
-        inside = np.all((xy >= low) & (xy <= high), axis=1)  # (P,) cheap box test first
+        inside, s, lateral = _project_in_box(path, xy, reach_m)
         if not inside.any():
             continue
-        s, lateral = np.full(xy.shape[0], np.nan), np.full(xy.shape[0], np.inf)
-        s[inside], lateral[inside] = path.project(xy[inside])
         near = np.abs(lateral) <= reach_m  # (P,)
         for index in np.flatnonzero(near & ~np.concatenate([[False], near[:-1]])):
             step = xy[min(index + 1, xy.shape[0] - 1)] - xy[max(index - 1, 0)]
             _, path_yaw = path.pose_at(s[index])
             cos = float(np.dot(step, [np.cos(path_yaw), np.sin(path_yaw)]) / max(np.hypot(*step), 1e-9))
             yield CorridorEntry(lane, xy, int(index), near, s, lateral, cos)
-
-

@@ -19,8 +19,7 @@ from typing import Any
 from scenarios.provenance import checkpoint_scenes_record, scene_hash, seen_scene_hashes
 
 __all__ = ["builtin_evaluation_corpora", "builtin_evaluation_hashes", "evaluation_scenes_among", "model_overlap",
-           "model_scenes",
-           "overlap_warnings", "scene_hash", "shipped_checkpoints"]
+           "model_scenes", "overlap_warnings", "scene_hash", "shipped_checkpoints"]
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED_CHECKPOINT_DIRS = (ROOT / "risk" / "checkpoints", ROOT / "scenarios" / "checkpoints")
