@@ -13,7 +13,7 @@ logged), one sample:
 4. ``num_anchors`` anchors uniform along its path ahead;
 5. the sample's own label field (``scene_label_field``): the window t .. t + ``label_horizon_steps``;
    every other agent's futures from t on and, for ``augmented`` data, hidden agents sampled in the
-   blind zones of *this* sample's view at t (``HiddenConfig``), with their generated futures; the
+   blind zones of *this* sample's view at t (``DatasetConfig.hidden``), with their generated futures; the
    collision term against the ego's logged path from t on (``risk.labels.window_label_field``).
    Labels: the static field at each anchor (one risk per anchor, the paper's y_risk), or with
    ``FeatureConfig.field_kind = "time"`` the window's slice of each ``future_steps`` step (masked
@@ -48,6 +48,7 @@ import numpy as np
 from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
 from risk.labels import FutureConfig, HiddenAgentBatch, LabelConfig, model_futures, window_label_field
 from scenarios.geometry import arc_length_m, project_near_s, thin_polyline
+from scenarios.hidden import HiddenAgentConfig
 from scenarios.model import ObjectType, Scenario
 from scenarios.provenance import cache_path, encoding_digest
 from scenarios.selection import choose_ego, stored_choice
@@ -78,33 +79,14 @@ def label_config_for(kind: str, field_kind: str = "static") -> LabelConfig:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class HiddenConfig:
-    """How hidden agents are sampled for the augmented labels: per sample, from that sample's own view.
+LABEL_HIDDEN = HiddenAgentConfig(generator="diffusion", num_agents=12, futures=3)
+"""The hidden agents of the augmented labels by default: the paper's guided diffusion generator, 3 futures
+each, placed by the blind-zone sampler at the class defaults (the paper's 8 s horizon), 12 drawn per sample
+view and the first ``DatasetConfig.hidden_per_sample`` kept. The generators: ``diffusion``
+(``scenarios.diffusion``), ``rule`` (constant velocity), or ``occluded_lane`` (constant velocity and lane
+following, ``risk.labels.model_futures``; needs no torch)."""
 
-    Every generator starts from the same initial states: ``scenarios.hidden.sample_initial_states`` (the
-    paper's Initial State Generation) in the blind zones of the ego's view at the sample's step.
-
-    Attributes:
-        generator: whose futures the states get: ``diffusion`` (the paper's guided diffusion generator,
-            ``scenarios.diffusion``), ``rule`` (constant velocity) or ``occluded_lane`` (constant velocity
-            and lane following, ``risk.labels.model_futures``; needs no torch).
-        per_step: hidden agents per training sample (at most; fewer where little is occluded). Earlier
-            data pooled the agents of the views at steps 0/20/40/60 into every sample's label, so a label
-            could hold agents where that sample's own FOV saw empty road.
-        checkpoint: path of the generator's checkpoint (its digest enters the dataset hash), or "".
-        futures: futures per hidden agent asked of a ``scenarios.generators`` generator.
-    """
-
-    generator: str = "diffusion"
-    per_step: int = 4
-    checkpoint: str = ""
-    futures: int = 3
-
-    def __post_init__(self) -> None:
-        if self.per_step < 0:
-            raise ValueError(f"HiddenConfig: per_step must be >= 0, got {self}")
-
+LABEL_GENERATORS = ("occluded_lane", "rule", "diffusion")
 
 # Fields the occluded_lane sampler had before it drew from the shared initial states (its own segment length
 # and a speed law of the lane's limit). They stay in the hash of the other generators' data, so data built
@@ -112,22 +94,24 @@ class HiddenConfig:
 _RETIRED_HIDDEN_FIELDS = {"min_segment_m": 5.0, "speed_fraction": (0.5, 1.0), "default_speed_mps": 11.2}
 
 
-def _initial_states(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig,
-                    rng: np.random.Generator, fov: FovConfig) -> tuple[Any, ...]:
-    """The sample's hidden agents' initial states: the first ``per_step`` of the blind-zone sampler's draws."""
-    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
+def _initial_states(scenario: Scenario, ego_index: int, step: int, config: DatasetConfig,
+                    rng: np.random.Generator) -> tuple[Any, ...]:
+    """The sample's hidden agents' initial states: the first ``hidden_per_sample`` of the blind-zone sampler's
+    draws, hidden from the sample's own view."""
+    from scenarios.hidden import sample_initial_states
 
     if step >= scenario.num_steps or not scenario.tracks.valid[ego_index, step]:
         return ()
-    return sample_initial_states(scenario, ego_index, step, HiddenAgentConfig(), rng, fov=fov)[: config.per_step]
+    return sample_initial_states(scenario, ego_index, step, config.hidden, rng,
+                                 fov=config.fov)[: config.hidden_per_sample]
 
 
-def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig,
-                         rng: np.random.Generator, fov: FovConfig, num_steps: int) -> HiddenAgentBatch | None:
+def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: DatasetConfig,
+                         rng: np.random.Generator, num_steps: int) -> HiddenAgentBatch | None:
     """Hidden vehicles in the blind zones at ``step`` (``_initial_states``) with model futures over the window
     of ``num_steps`` steps from ``step`` on: constant velocity and lane following, weighted 0.5 each
     (``risk.labels.model_futures``)."""
-    states = _initial_states(scenario, ego_index, step, config, rng, fov)
+    states = _initial_states(scenario, ego_index, step, config, rng)
     if not states:
         return None
     from risk.labels import WeightedFutures
@@ -144,8 +128,8 @@ def occluded_lane_agents(scenario: Scenario, ego_index: int, step: int, config: 
                             source="occluded_lane")
 
 
-HiddenSampler = Callable[[Scenario, int, int, HiddenConfig, np.random.Generator, FovConfig, int],
-                         "HiddenAgentBatch | None"]
+HiddenSampler = Callable[[Scenario, int, int, "DatasetConfig", np.random.Generator, int], "HiddenAgentBatch | None"]
+"""(scene, ego index, step, dataset config, rng, window steps) -> the sample's hidden agents, or None."""
 
 
 @functools.lru_cache(maxsize=4)
@@ -161,17 +145,17 @@ def _cached_generator(name: str, checkpoint: str, fov: FovConfig) -> Any:
 
 def _generator_sampler(name: str) -> HiddenSampler:
     """A sampler from ``scenarios.generators`` (``rule``: constant velocity; ``diffusion``: the paper's):
-    the sample's initial states (``_initial_states``), then ``futures`` futures each from the generator,
+    the sample's initial states (``_initial_states``), then ``hidden.futures`` futures each from the generator,
     converted to label agents over the sample's window."""
     from risk.labels import hidden_agents_from_generated
 
-    def sample(scenario: Scenario, ego_index: int, step: int, config: HiddenConfig, rng: np.random.Generator,
-               fov: FovConfig, num_steps: int) -> HiddenAgentBatch | None:
-        states = _initial_states(scenario, ego_index, step, config, rng, fov)
+    def sample(scenario: Scenario, ego_index: int, step: int, config: DatasetConfig, rng: np.random.Generator,
+               num_steps: int) -> HiddenAgentBatch | None:
+        states = _initial_states(scenario, ego_index, step, config, rng)
         if not states:
             return None
-        generator = _cached_generator(name, config.checkpoint, fov)
-        agents = generator.generate(scenario, ego_index, states, config.futures, rng)
+        generator = _cached_generator(name, config.hidden.checkpoint, config.fov)
+        agents = generator.generate(scenario, ego_index, states, config.hidden.futures, rng)
         return hidden_agents_from_generated(agents, step, num_steps)
 
     return sample
@@ -183,7 +167,7 @@ def hidden_sampler(name: str) -> HiddenSampler:
         return occluded_lane_agents
     if name in ("rule", "diffusion"):
         return _generator_sampler(name)
-    raise ValueError(f"unknown hidden-agent generator {name!r}; known: occluded_lane, rule, diffusion")
+    raise ValueError(f"unknown hidden-agent generator {name!r}; known: {', '.join(LABEL_GENERATORS)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -198,7 +182,10 @@ class DatasetConfig:
     Attributes:
         kind: ``raw`` or ``augmented`` (``DATA_KINDS``).
         features: the predictor's inputs and outputs.
-        hidden: hidden-agent sampling (``augmented`` only).
+        hidden: the hidden agents (``augmented`` only; ``LABEL_HIDDEN``'s fields by default).
+        hidden_per_sample: hidden agents per training sample: the first this many of ``hidden``'s draws
+            (fewer where little is occluded). Earlier data pooled the agents of the views at steps 0/20/40/60
+            into every sample's label, so a label could hold agents where that sample's own FOV saw empty road.
         fov: the sensor model of the rays (ray count and range must match ``features``).
         plan_steps: ego steps per scene (the open loop's 80).
         step_stride: every this many of them becomes a sample (consecutive steps are near copies).
@@ -209,7 +196,8 @@ class DatasetConfig:
 
     kind: str = "raw"
     features: FeatureConfig = field(default_factory=FeatureConfig)
-    hidden: HiddenConfig = field(default_factory=HiddenConfig)
+    hidden: HiddenAgentConfig = LABEL_HIDDEN
+    hidden_per_sample: int = 4
     fov: FovConfig = field(default_factory=FovConfig)
     plan_steps: int = 80
     step_stride: int = 2
@@ -229,14 +217,36 @@ class DatasetConfig:
         if self.plan_steps < 1 or self.step_stride < 1:
             raise ValueError(f"DatasetConfig: plan_steps and step_stride must be >= 1, got {self.plan_steps}, "
                              f"{self.step_stride}")
+        if not isinstance(self.hidden, HiddenAgentConfig) or self.hidden.generator not in LABEL_GENERATORS:
+            raise ValueError(f"DatasetConfig.hidden: expected a HiddenAgentConfig of a label generator "
+                             f"({', '.join(LABEL_GENERATORS)}), got {self.hidden!r}")
+        if self.hidden.horizon_s is None:
+            raise ValueError("DatasetConfig.hidden.horizon_s: a label's hidden agents need a horizon, got None")
+        if isinstance(self.hidden_per_sample, bool) or not isinstance(self.hidden_per_sample, int) \
+                or self.hidden_per_sample < 0:
+            raise ValueError(f"DatasetConfig.hidden_per_sample: expected an int >= 0, got {self.hidden_per_sample!r}")
 
     @property
     def labels(self) -> LabelConfig:
         return label_config_for(self.kind, self.features.field_kind)
 
+    def _hidden_description(self) -> dict[str, Any]:
+        """The hidden agents' part of ``describe``: the four fields the labels' own config had before the hidden
+        agents had one config (``per_step`` is ``hidden_per_sample``), and under ``sampler`` every other field
+        that differs from ``LABEL_HIDDEN`` (absent when none does: the data built so far was sampled at those
+        values, and keeps its key). ``sampler`` is its own table so that no field meets a retired key of
+        ``_RETIRED_HIDDEN_FIELDS`` (``min_segment_m`` is both)."""
+        hidden, default = dataclasses.asdict(self.hidden), dataclasses.asdict(LABEL_HIDDEN)
+        described: dict[str, Any] = {"generator": self.hidden.generator, "per_step": self.hidden_per_sample,
+                                     "checkpoint": self.hidden.checkpoint, "futures": self.hidden.futures}
+        sampler = {name: value for name, value in hidden.items() if name not in described and value != default[name]}
+        if sampler:
+            described["sampler"] = sampler
+        return described
+
     def describe(self) -> dict[str, Any]:
         """Everything that changes the data, as JSON-ready values (hashed)."""
-        hidden = dataclasses.asdict(self.hidden) if self.kind == "augmented" else None
+        hidden = self._hidden_description() if self.kind == "augmented" else None
         if hidden is not None and self.hidden.generator != "occluded_lane":
             hidden.update(_RETIRED_HIDDEN_FIELDS)
         elif hidden is not None:
@@ -369,8 +379,7 @@ def scene_label_field(scenario: Scenario, ego_index: int, config: DatasetConfig,
     num_steps = window.stop - window.start
     hidden = None
     if config.kind == "augmented":
-        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, step, config.hidden, rng, config.fov,
-                                                          num_steps)
+        hidden = hidden_sampler(config.hidden.generator)(scenario, ego_index, step, config, rng, num_steps)
     return window_label_field(scenario, ego_index, window, config.labels, hidden)
 
 

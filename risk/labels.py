@@ -330,9 +330,8 @@ def _lane_route(road_map: RoadMap, lane_index: int, start_m: float, length_m: fl
 
 def _along(route: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
     """(K, 2) [m] points at arc lengths ``distance_m (K,)`` along polyline ``route (P, 2)``."""
-    seg = np.linalg.norm(np.diff(route, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    keep = np.concatenate([[True], seg > 0])  # np.interp needs increasing arc lengths
+    s = arc_length_m(route)
+    keep = np.concatenate([[True], np.diff(s) > 0])  # np.interp needs increasing arc lengths
     return np.stack([np.interp(distance_m, s[keep], route[keep, 0]),
                      np.interp(distance_m, s[keep], route[keep, 1])], axis=-1)
 

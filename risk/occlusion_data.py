@@ -41,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scenarios.geometry import arc_length_m, to_frame
+from scenarios.conflicts import Region, upstream_region
+from scenarios.geometry import arc_length_m, resample_every, to_frame
 from scenarios.model import RoadMap, Scenario
 from scenarios.provenance import content_digest
 from scenarios.visibility import FovConfig, agent_boxes, in_shadow, visibility_from_pose
@@ -118,19 +119,6 @@ class OcclusionFeatureConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class Region:
-    """Step 1: the lane points that may lead into the ego path, world frame.
-
-    Attributes:
-        xy_m: (Q, 2) float64 [m] points.
-        heading_rad: (Q,) float64 [rad] lane heading at each point.
-    """
-
-    xy_m: np.ndarray
-    heading_rad: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
 class AgentHistory:
     """The ego and the agents it sees now, over the last H steps, world frame (row 0 is the ego).
 
@@ -198,48 +186,9 @@ class AnchorLabels:
 
 
 def find_region(path_xy_m: np.ndarray, road_map: RoadMap, config: OcclusionFeatureConfig) -> Region:
-    """Step 1: lane points from ``upstream_m`` before each lane's first corridor point on (world frame)."""
-    from scipy.spatial import cKDTree
-
-    path = np.asarray(path_xy_m, np.float64)[:, :2]
-    if path.shape[0] < 2:
-        raise ValueError(f"find_region: the path needs >= 2 points, got {path.shape[0]}")
-    dense = _resample(path, config.region_spacing_m / 2)
-    tree = cKDTree(dense)
-    resampled = {}
-    for lane in road_map.lanes:
-        if lane.xy_m.shape[0] >= 2:
-            xy = _resample(lane.xy_m[:, :2], config.region_spacing_m)
-            resampled[lane.id] = (xy, arc_length_m(xy), _headings(xy))
-    points, headings = [], []
-    done: set[tuple[int, int]] = set()
-    for lane_id, (xy, arc, heading) in resampled.items():
-        near = tree.query(xy, distance_upper_bound=config.path_corridor_m)[0] <= config.path_corridor_m  # (Q_l,)
-        if not near.any():
-            continue
-        first = int(np.argmax(near))
-        keep = arc >= arc[first] - config.upstream_m
-        points.append(xy[keep])
-        headings.append(heading[keep])
-        # Predecessors, while the walk back is shorter than upstream_m.
-        stack = [(lane_id, config.upstream_m - arc[first])]
-        while stack:
-            current, left = stack.pop()
-            if left <= 0:
-                continue
-            for entry_id in road_map.lane_by_id[current].entry_lanes:
-                entry = resampled.get(int(entry_id))
-                if entry is None or (int(entry_id), lane_id) in done:
-                    continue
-                done.add((int(entry_id), lane_id))
-                e_xy, e_arc, e_heading = entry
-                keep = e_arc >= e_arc[-1] - left
-                points.append(e_xy[keep])
-                headings.append(e_heading[keep])
-                stack.append((int(entry_id), left - e_arc[-1]))
-    if not points:
-        return Region(np.zeros((0, 2)), np.zeros(0))
-    return Region(np.concatenate(points), np.concatenate(headings))
+    """Step 1: the upstream region of the path (``scenarios.conflicts.upstream_region``) at the config's spacing,
+    corridor and upstream extent."""
+    return upstream_region(path_xy_m, road_map, config.region_spacing_m, config.path_corridor_m, config.upstream_m)
 
 
 def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHistory, road_map: RoadMap,
@@ -274,7 +223,7 @@ def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHi
     for lane in road_map.lanes:
         if lane.xy_m.shape[0] < 2:
             continue
-        dense = _resample(lane.xy_m[:, :2], config.polyline_spacing_m)
+        dense = resample_every(lane.xy_m[:, :2], config.polyline_spacing_m)
         for lo in range(0, max(dense.shape[0] - 1, 1), config.polyline_points - 1):
             piece = dense[lo: lo + config.polyline_points]
             if piece.shape[0] >= 2:
@@ -537,20 +486,3 @@ def build_dataset(scenes: Iterable[Scenario], config: OcclusionDatasetConfig,
         np.savez_compressed(tmp, scene_ids=dataset.scene_ids, split=dataset.split, **dataset.arrays)
         os.replace(tmp, path)
     return dataset
-
-
-def _resample(xy: np.ndarray, spacing_m: float) -> np.ndarray:
-    """(Q, 2) points every ``spacing_m`` along a polyline (its ends included)."""
-    arc = arc_length_m(xy)
-    if arc[-1] <= 0:
-        return xy[:1].copy()
-    s = np.append(np.arange(0.0, arc[-1], spacing_m), arc[-1])
-    return np.column_stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])])
-
-
-def _headings(xy: np.ndarray) -> np.ndarray:
-    """(Q,) float64 [rad] direction of travel at each point of a polyline."""
-    if xy.shape[0] < 2:
-        return np.zeros(xy.shape[0])
-    d = np.gradient(xy, axis=0)
-    return np.arctan2(d[:, 1], d[:, 0])

@@ -293,6 +293,8 @@ def _lane_pieces(scenario: Scenario, config: DiffusionConfig) -> np.ndarray:
         xy = lane.xy_m
         if xy.shape[0] < 2:
             continue
+        # np.hypot, not scenarios.geometry.arc_length_m's norm: the two differ in the last bit on about one lane
+        # in five, and the shipped generator was trained on these pieces.
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         n = max(math.ceil(s[-1] / config.lane_piece_m), 1)
         for i in range(n):

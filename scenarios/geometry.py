@@ -562,3 +562,32 @@ def turns_back_across_an_end(xy_m: np.ndarray, reach_m: float, margin_m: float =
         if np.any((along < margin_m) & (side <= reach_m)):
             return True
     return False
+
+
+def resample_every(xy: np.ndarray, spacing_m: float) -> np.ndarray:
+    """(Q, 2) points every ``spacing_m`` along a polyline from its start, its end added (``resample`` spreads
+    them evenly instead)."""
+    arc = arc_length_m(xy)
+    if arc[-1] <= 0:
+        return xy[:1].copy()
+    s = np.append(np.arange(0.0, arc[-1], spacing_m), arc[-1])
+    return np.column_stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])])
+
+
+def gradient_headings_rad(xy: np.ndarray) -> np.ndarray:
+    """(Q,) float64 [rad] direction of travel at each point of a polyline (central differences;
+    ``forward_headings_rad``: forward ones)."""
+    if xy.shape[0] < 2:
+        return np.zeros(xy.shape[0])
+    d = np.gradient(xy, axis=0)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+def forward_headings_rad(xy: np.ndarray) -> np.ndarray:
+    """(P,) [rad] direction of a (P, 2) polyline at each point (forward differences, the last
+    repeated; ``gradient_headings_rad``: central ones)."""
+    if xy.shape[0] < 2:
+        return np.zeros(xy.shape[0])
+    delta = np.diff(xy, axis=0)  # (P-1, 2)
+    heading = np.arctan2(delta[:, 1], delta[:, 0])
+    return np.concatenate([heading, heading[-1:]])

@@ -7,8 +7,8 @@ uniform distribution ... within occluded lane segments". Here, from the ego's po
 1. Blind zones: ``scenarios.visibility.occluded_lane_segments`` from the ego's pose, with every valid
    agent but the ego as a blocker (plus the map's occluders), on vehicle lanes (not bike lanes),
    keeping runs at least ``min_segment_m`` long.
-2. Conflicts: a lane point *conflicts* with the ego's path when it lies within ``conflict_distance_m``
-   of a point of the path and its lane direction differs from the path's by at least
+2. Conflicts (``scenarios.conflicts.lane_conflicts``): a lane point *conflicts* with the ego's path when it
+   lies within ``conflict_distance_m`` of a point of the path and its lane direction differs from the path's by at least
    ``min_conflict_heading_rad`` (crossing or merging, not following in one lane; the threshold of
    ``scenarios.selection.SelectionConfig``). The *distance to conflict* from a lane position is the
    shortest arc length along the lane and its successor chains (``exit_lanes``, any branch) to a
@@ -30,12 +30,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from scenarios import geometry
-from scenarios.geometry import arc_length_m, wrap_angle_rad
+from scenarios.conflicts import distance_to_conflict, lane_conflicts
+from scenarios.geometry import arc_length_m, forward_headings_rad
 from scenarios.model import LaneType, RoadMap, Scenario
 from scenarios.visibility import (
     POINT_VISIBLE,
@@ -50,8 +51,6 @@ from scenarios.visibility import (
 HIDDEN_SOURCES = ("log", "rule", "diffusion")
 """Generators a ``HiddenAgent`` may come from."""
 
-_MAX_CHAIN_LANES = 32  # lanes a successor search may walk through (guards against lane-graph cycles)
-
 
 def _positive(value: object, where: str, allow_zero: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
@@ -61,18 +60,38 @@ def _positive(value: object, where: str, allow_zero: bool = False) -> float:
     return float(value)
 
 
+NO_GENERATOR = "none"
+LOGGED_ONLY = (NO_GENERATOR, "log")
+"""Generator names that add no agent: the scene's logged occluded agents are in it already."""
+
+
 @dataclass(frozen=True)
 class HiddenAgentConfig:
-    """How hidden agents are placed in the ego's blind zones.
+    """The hidden agents, from sampling through generation: whose futures they get, how many there are, and
+    how their initial states are placed in the ego's blind zones (module docstring).
+
+    The one config of the concept: an episode's (``sim.config.RunConfig.hidden``, a run's ``[hidden]`` table),
+    the training labels' (``risk.dataset.DatasetConfig.hidden``) and ``riskmap generate``'s. Each use starts from
+    its own defaults (``sim.config.RUN_HIDDEN``: none, 1 agent, 1 future, the episode's window;
+    ``risk.dataset.LABEL_HIDDEN``: diffusion, 12 drawn, 3 futures); the class defaults are the paper's scene
+    augmentation (Table II). The sensor is the caller's (``sample_initial_states(fov=...)``), so that every use
+    hides the agents from the view it plans or labels with.
 
     Attributes:
-        agents_per_scene: wanted agents per scene (paper, Table II: interacting agents rise from 24.99
-            with the log to 37.42 with sampled agents, about 12 more per scene).
+        generator: whose futures the agents get: a generator of ``scenarios.generators`` (``rule``,
+            ``diffusion``, ...), ``none`` / ``log`` (``LOGGED_ONLY``: no generated agent), or, for training
+            labels only, ``occluded_lane`` (``risk.dataset``).
+        num_agents: wanted agents (paper, Table II: interacting agents rise from 24.99 with the log to 37.42
+            with sampled agents, about 12 more per scene); fewer where the blind zones give fewer.
+        futures: futures asked of the generator per agent (an episode realises one, drawn by their weights).
+        checkpoint: the diffusion generator's checkpoint file ("": the shipped one; the other generators have
+            none).
         speed_range_mps: [m/s] (v_min, v_max) of the uniform speed (paper: uniform on [v_min, v_max],
             values not given). 2-12 m/s spans crawling to the 25 mph (11.2 m/s) urban limit.
         min_segment_m: [m] occluded runs shorter than this are not sampled from (a one-point run is
             a sliver of shadow, too short to hide a car's length).
-        horizon_s: [s] a sample must reach a conflict within this time at its speed (the paper's 8 s).
+        horizon_s: [s] a sample must reach a conflict within this time at its speed (the paper's 8 s);
+            None: the episode's window (an episode's own span, ``sim.protocols.hidden_agents``).
         length_m: [m] box length of a sampled vehicle (WOMD's median passenger car, about 4.5 m).
         width_m: [m] box width (about 2.0 m).
         conflict_distance_m: [m] a lane point this close to the ego's path conflicts with it (about a
@@ -81,37 +100,53 @@ class HiddenAgentConfig:
         min_conflict_heading_rad: [rad] ... when its direction differs by at least this (0.35 rad, as
             ``SelectionConfig.min_heading_difference_rad``: crossing or merging, not car following).
         max_attempts_per_agent: draws per wanted agent before giving up (rejection sampling).
-        fov: the ego's sensor model.
     """
 
-    agents_per_scene: int = 12
+    generator: str = "rule"
+    num_agents: int = 12
+    futures: int = 3
+    checkpoint: str = ""
     speed_range_mps: tuple[float, float] = (2.0, 12.0)
     min_segment_m: float = 2.0
-    horizon_s: float = 8.0
+    horizon_s: float | None = 8.0
     length_m: float = 4.5
     width_m: float = 2.0
     conflict_distance_m: float = 2.5
     min_conflict_heading_rad: float = 0.35
     max_attempts_per_agent: int = 30
-    fov: FovConfig = field(default_factory=FovConfig)
 
     def __post_init__(self) -> None:
-        for name in ("agents_per_scene", "max_attempts_per_agent"):
+        if not isinstance(self.generator, str) or not self.generator:
+            raise ValueError(f"HiddenAgentConfig.generator: expected a name, got {self.generator!r}")
+        if not isinstance(self.checkpoint, str):
+            raise ValueError(f"HiddenAgentConfig.checkpoint: expected a path, got {self.checkpoint!r}")
+        for name, least in (("num_agents", 0), ("futures", 1), ("max_attempts_per_agent", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-                raise ValueError(f"HiddenAgentConfig.{name}: expected an int >= 0, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+                raise ValueError(f"HiddenAgentConfig.{name}: expected an int >= {least}, got {value!r}")
         speeds = self.speed_range_mps
         if (not isinstance(speeds, tuple) or len(speeds) != 2
                 or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in speeds)
                 or not 0 <= speeds[0] <= speeds[1]):
             raise ValueError(f"HiddenAgentConfig.speed_range_mps: expected (v_min, v_max) with 0 <= v_min <= v_max, "
                              f"got {speeds!r}")
-        for name in ("horizon_s", "length_m", "width_m", "conflict_distance_m"):
+        if self.horizon_s is not None:
+            _positive(self.horizon_s, "HiddenAgentConfig.horizon_s")
+        for name in ("length_m", "width_m", "conflict_distance_m"):
             _positive(getattr(self, name), f"HiddenAgentConfig.{name}")
         for name in ("min_segment_m", "min_conflict_heading_rad"):
             _positive(getattr(self, name), f"HiddenAgentConfig.{name}", allow_zero=True)
-        if not isinstance(self.fov, FovConfig):
-            raise ValueError(f"HiddenAgentConfig.fov: expected a FovConfig, got {type(self.fov).__name__}")
+
+    @property
+    def generates(self) -> bool:
+        """Whether the agents are generated (not ``LOGGED_ONLY``)."""
+        return self.generator not in LOGGED_ONLY
+
+    def sampling_horizon_s(self) -> float:
+        """[s] the horizon the sampler reaches the conflict within (refused where the caller must give it)."""
+        if self.horizon_s is None:
+            raise ValueError("HiddenAgentConfig.horizon_s is None (the episode's window): give the window's span")
+        return float(self.horizon_s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -279,97 +314,6 @@ class HiddenAgent:
 # --------------------------------------------------------------------------------------------
 
 
-def _lane_headings(xy: np.ndarray) -> np.ndarray:
-    """(P,) [rad] direction of a (P, 2) polyline at each point (forward difference, last repeats)."""
-    if xy.shape[0] < 2:
-        return np.zeros(xy.shape[0])
-    delta = np.diff(xy, axis=0)  # (P-1, 2)
-    heading = np.arctan2(delta[:, 1], delta[:, 0])
-    return np.concatenate([heading, heading[-1:]])
-
-
-def _path_headings(xy: np.ndarray) -> np.ndarray:
-    """(N,) [rad] direction of travel along a (N, 2) path, holding the last one over stops."""
-    if xy.shape[0] < 2:
-        return np.zeros(xy.shape[0])
-    delta = np.diff(xy, axis=0)
-    moving = np.hypot(delta[:, 0], delta[:, 1]) > 1e-3
-    heading = np.arctan2(delta[:, 1], delta[:, 0])
-    if not moving.any():
-        return np.zeros(xy.shape[0])
-    index = np.where(moving, np.arange(moving.size), -1)
-    index = np.maximum.accumulate(index)
-    index = np.where(index < 0, int(np.argmax(moving)), index)
-    heading = heading[index]
-    return np.concatenate([heading, heading[-1:]])
-
-
-@dataclass(frozen=True)
-class _LaneConflicts:
-    """Per lane: sorted arc lengths of its own conflict points, and the shortest distance from its end on."""
-
-    own_s_m: dict[int, np.ndarray]
-    downstream: dict[int, tuple[float, int]]  # lane id -> (distance from the lane's end [m], conflict lane id)
-
-
-def _lane_conflicts(road_map: RoadMap, path_xy: np.ndarray, config: HiddenAgentConfig,
-                    reach_m: float) -> _LaneConflicts:
-    """Where each lane conflicts with the path (step 2 of the module docstring)."""
-    path_heading = _path_headings(path_xy)  # (N,)
-    lo, hi = path_xy.min(axis=0) - config.conflict_distance_m, path_xy.max(axis=0) + config.conflict_distance_m
-    own: dict[int, np.ndarray] = {}
-    for lane in road_map.lanes:
-        xy = lane.xy_m
-        near = np.all((xy >= lo) & (xy <= hi), axis=1)
-        if not near.any() or path_xy.shape[0] == 0:
-            own[lane.id] = np.zeros(0)
-            continue
-        s = arc_length_m(xy)
-        heading = _lane_headings(xy)
-        points = np.flatnonzero(near)
-        distance = np.linalg.norm(xy[points, None, :] - path_xy[None, :, :], axis=-1)  # (n, N)
-        gap = np.abs(wrap_angle_rad(heading[points, None] - path_heading[None, :]))  # (n, N)
-        hit = ((distance <= config.conflict_distance_m) & (gap >= config.min_conflict_heading_rad)).any(axis=1)
-        own[lane.id] = s[points[hit]]
-    by_id = road_map.lane_by_id
-    memo: dict[int, tuple[float, int]] = {}
-
-    def downstream(lane_id: int, budget_m: float, depth: int) -> tuple[float, int]:
-        """Shortest distance from the end of ``lane_id`` to a conflict over its exits, within budget."""
-        if lane_id in memo:
-            return memo[lane_id]
-        best = (math.inf, -1)
-        lane = by_id[lane_id]
-        if depth < _MAX_CHAIN_LANES and budget_m > 0:
-            for exit_id in (int(i) for i in lane.exit_lanes):
-                if exit_id not in by_id:
-                    continue
-                conflicts = own[exit_id]
-                if conflicts.size:
-                    candidate = (float(conflicts[0]), exit_id)
-                else:
-                    rest, where = downstream(exit_id, budget_m - by_id[exit_id].length_m, depth + 1)
-                    candidate = (by_id[exit_id].length_m + rest, where)
-                if candidate[0] < best[0]:
-                    best = candidate
-        memo[lane_id] = best
-        return best
-
-    result = {lane.id: downstream(lane.id, reach_m, 0) for lane in road_map.lanes}
-    return _LaneConflicts(own_s_m=own, downstream=result)
-
-
-def _distance_to_conflict(conflicts: _LaneConflicts, lane_id: int, lane_length_m: float,
-                          s_m: float) -> tuple[float, int]:
-    """Arc length from ``s_m`` on a lane to the first conflict ahead, and the lane holding it."""
-    own = conflicts.own_s_m[lane_id]
-    ahead = own[own >= s_m]
-    if ahead.size:
-        return float(ahead[0] - s_m), lane_id
-    rest, where = conflicts.downstream[lane_id]
-    return lane_length_m - s_m + rest, where
-
-
 # --------------------------------------------------------------------------------------------
 # Sampling
 # --------------------------------------------------------------------------------------------
@@ -393,7 +337,7 @@ def _ego_pose_and_path(scenario: Scenario, ego_index: int, step: int, config: Hi
     if xy.shape != (2,) or not np.all(np.isfinite(xy)) or not math.isfinite(yaw):
         raise ValueError(f"ego pose: expected finite xy (2,) and yaw, got {ego_xy_m!r}, {ego_yaw_rad!r}")
     if ego_path_xy_m is None:
-        steps = round(config.horizon_s / scenario.dt_s)
+        steps = round(config.sampling_horizon_s() / scenario.dt_s)
         window = slice(step, min(step + steps + 1, tracks.num_steps))
         path = tracks.xy_m[ego_index, window][tracks.valid[ego_index, window]]
     else:
@@ -434,19 +378,20 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
         step: the scenario step the agents are placed at.
         config: sampling parameters.
         rng: the random generator (the only source of randomness: same seed, same samples).
-        fov: the sensor model (default ``config.fov``).
+        fov: the sensor model the agents are hidden from (default ``FovConfig()``).
         ego_xy_m: (2,) [m] the ego's position (default: logged at ``step``).
         ego_yaw_rad: [rad] its heading (default: logged at ``step``).
         ego_path_xy_m: (N, 2) [m] its path (default: its logged positions over ``horizon_s`` from ``step``).
 
     Returns:
-        Up to ``config.agents_per_scene`` initial states, in the order drawn.
+        Up to ``config.num_agents`` initial states, in the order drawn.
     """
     if not isinstance(config, HiddenAgentConfig):
         raise ValueError(f"config: expected a HiddenAgentConfig, got {type(config).__name__}")
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
-    fov = config.fov if fov is None else fov
+    fov = FovConfig() if fov is None else fov
+    horizon_s = config.sampling_horizon_s()
     origin, heading, path = _ego_pose_and_path(scenario, ego_index, step, config, ego_xy_m, ego_yaw_rad,
                                                ego_path_xy_m)
     tracks = scenario.tracks
@@ -460,13 +405,13 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
     segments = [seg for seg in occluded_lane_segments(road_map, origin, heading, blockers, fov)
                 if seg.length_m >= config.min_segment_m
                 and road_map.lane_by_id[seg.lane_id].lane_type != LaneType.BIKE_LANE]
-    if not segments or config.agents_per_scene == 0 or path.shape[0] == 0:
+    if not segments or config.num_agents == 0 or path.shape[0] == 0:
         return ()
     # 2. Conflicts of every lane with the ego's path.
-    reach_m = config.speed_range_mps[1] * config.horizon_s
-    conflicts = _lane_conflicts(road_map, path, config, reach_m)
+    reach_m = config.speed_range_mps[1] * horizon_s
+    conflicts = lane_conflicts(road_map, path, config.conflict_distance_m, config.min_conflict_heading_rad, reach_m)
     segments = [seg for seg in segments
-                if _distance_to_conflict(conflicts, seg.lane_id, road_map.lane_by_id[seg.lane_id].length_m,
+                if distance_to_conflict(conflicts, seg.lane_id, road_map.lane_by_id[seg.lane_id].length_m,
                                          seg.end_s_m)[0] <= reach_m + seg.length_m]
     if not segments:
         return ()
@@ -478,8 +423,8 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
     placed: list[InitialState] = []
     placed_boxes = np.zeros((0, 5))
     v_min, v_max = config.speed_range_mps
-    for _ in range(config.agents_per_scene * config.max_attempts_per_agent):
-        if len(placed) == config.agents_per_scene:
+    for _ in range(config.num_agents * config.max_attempts_per_agent):
+        if len(placed) == config.num_agents:
             break
         k = int(rng.choice(len(segments), p=probability))
         seg = segments[k]
@@ -489,9 +434,9 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
         arc, xy = lane_arc[seg.lane_id], lane.xy_m
         position = np.array([np.interp(s_m, arc, xy[:, 0]), np.interp(s_m, arc, xy[:, 1])])
         index = int(np.clip(np.searchsorted(arc, s_m, side="right") - 1, 0, max(xy.shape[0] - 2, 0)))
-        yaw = float(_lane_headings(xy)[index])
-        distance, conflict_lane = _distance_to_conflict(conflicts, seg.lane_id, lane.length_m, s_m)
-        if not distance <= speed * config.horizon_s:  # (a) reaches the conflict within the horizon
+        yaw = float(forward_headings_rad(xy)[index])
+        distance, conflict_lane = distance_to_conflict(conflicts, seg.lane_id, lane.length_m, s_m)
+        if not distance <= speed * horizon_s:  # (a) reaches the conflict within the horizon
             continue
         box = np.array([position[0], position[1], yaw, config.length_m, config.width_m])
         if _boxes_overlap(box, blockers).any() or _boxes_overlap(box, placed_boxes).any() \
@@ -503,7 +448,7 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
         reason = (f"occluded run {seg.start_s_m:.1f}-{seg.end_s_m:.1f} m of lane {seg.lane_id} "
                   f"(points {seg.start_index}-{seg.end_index}) seen from the ego at step {step}; reaches the "
                   f"ego's path on lane {conflict_lane} after {distance:.1f} m "
-                  f"({distance / max(speed, 1e-9):.1f} s at {speed:.1f} m/s <= {config.horizon_s:g} s); "
+                  f"({distance / max(speed, 1e-9):.1f} s at {speed:.1f} m/s <= {horizon_s:g} s); "
                   "every box point hidden")
         placed.append(InitialState(lane_id=seg.lane_id, segment=seg, lane_s_m=s_m, xy_m=position, yaw_rad=yaw,
                                    speed_mps=speed, length_m=config.length_m, width_m=config.width_m, step=int(step),

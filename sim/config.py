@@ -2,7 +2,8 @@
 those dataclasses, rejecting unknown keys.
 
 ``RunConfig`` is everything that determines a run's numbers; it holds the protocols' own settings
-(``OpenLoopConfig``, ``ClosedLoopConfig``) and the hidden agents' (``HiddenAgentsConfig``). They live
+(``OpenLoopConfig``, ``ClosedLoopConfig``) and the hidden agents' (``scenarios.hidden.HiddenAgentConfig``,
+from ``RUN_HIDDEN``). They live
 here, below the protocols and the runner, so that every layer can name them without importing upward.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +23,7 @@ import numpy as np
 from results.metrics import DEFAULT_TTC_CAP_S
 from results.store import config_hash
 from risk.labels import LabelConfig
-from scenarios.hidden import HiddenAgentConfig
+from scenarios.hidden import LOGGED_ONLY, NO_GENERATOR, HiddenAgentConfig
 from scenarios.selection import SelectionConfig
 from scenarios.visibility import FovConfig
 from sim.planning.methods import PLANNERS
@@ -37,46 +39,18 @@ T = TypeVar("T")
 # --------------------------------------------------------------------------------------------
 
 
-NO_GENERATOR = "none"
-LOGGED_ONLY = (NO_GENERATOR, "log")
-"""Generator names that add no agent: the logged occluded agents are in the scene already."""
+RUN_HIDDEN = HiddenAgentConfig(generator=NO_GENERATOR, num_agents=1, futures=1, horizon_s=None)
+"""The hidden agents of an episode by default: none generated; when a generator is named, one agent per episode,
+one future, reaching the ego's path within the episode's window."""
+
+_HIDDEN_ALWAYS_HASHED = ("generator", "num_agents", "speed_range_mps")
+"""The ``[hidden]`` fields a run hashed before the hidden agents had one config; the others enter the hash
+only where they differ from ``RUN_HIDDEN``, so that every earlier config keeps its hash."""
 
 
-@dataclass(frozen=True)
-class HiddenAgentsConfig:
-    """The generated hidden agents of every episode (shared by all protocols).
-
-    Attributes:
-        generator: a generator of ``scenarios.generators`` (``rule``, ``diffusion``, ...), or ``none``
-            / ``log`` (only the scene's logged hidden agents, which it holds already).
-        num_agents: agents drawn per episode (fewer when the blind zones give fewer).
-        speed_range_mps: [m/s] (v_min, v_max) of the sampled initial speeds (default: the blind-zone
-            sampler's, ``scenarios.hidden.HiddenAgentConfig``).
-    """
-
-    generator: str = NO_GENERATOR
-    num_agents: int = 1
-    speed_range_mps: tuple[float, float] = HiddenAgentConfig.speed_range_mps
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.generator, str) or not self.generator:
-            raise ValueError(f"HiddenAgentsConfig.generator: expected a name, got {self.generator!r}")
-        if self.generator not in LOGGED_ONLY:
-            from scenarios.generators import known_generators
-
-            if self.generator not in known_generators():
-                raise ValueError(f"HiddenAgentsConfig.generator: unknown generator {self.generator!r}; known: "
-                                 f"{', '.join([*LOGGED_ONLY, *known_generators()])}")
-        if isinstance(self.num_agents, bool) or not isinstance(self.num_agents, int) or self.num_agents < 1:
-            raise ValueError(f"HiddenAgentsConfig.num_agents: expected an int >= 1, got {self.num_agents!r}")
-        low, high = self.speed_range_mps
-        if not 0 <= low <= high:
-            raise ValueError(f"HiddenAgentsConfig.speed_range_mps: expected 0 <= v_min <= v_max, got "
-                             f"{self.speed_range_mps!r}")
-
-    @property
-    def generates(self) -> bool:
-        return self.generator not in LOGGED_ONLY
+def run_hidden(**fields: Any) -> HiddenAgentConfig:
+    """``RUN_HIDDEN`` with ``fields`` changed (what a run's ``[hidden]`` table gives)."""
+    return dataclasses.replace(RUN_HIDDEN, **fields)
 
 
 @dataclass(frozen=True)
@@ -194,7 +168,8 @@ class RunConfig:
         fov: the ego's sensor model, the same for every protocol and method.
         open_loop: the open-loop protocol's settings.
         optimizer: the shared speed optimizer's settings.
-        hidden: the generated hidden agents of every episode (the same in every protocol).
+        hidden: the generated hidden agents of every episode (the same in every protocol); a ``[hidden]``
+            table changes the fields it names of ``RUN_HIDDEN``.
         closed_loop: the closed-loop protocol's settings.
         method_configs: each method's own free parameters, as ``(name, config)`` pairs (a mapping of
             name -> config or -> table of its fields is accepted); a method of ``methods`` with a
@@ -208,7 +183,7 @@ class RunConfig:
     fov: FovConfig = field(default_factory=FovConfig)
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
-    hidden: HiddenAgentsConfig = field(default_factory=HiddenAgentsConfig)
+    hidden: HiddenAgentConfig = RUN_HIDDEN
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
     method_configs: Any = ()
 
@@ -228,6 +203,7 @@ class RunConfig:
         if refused:
             raise ValueError(f"RunConfig: method(s) cannot run there: {', '.join(refused)} (a method's "
                              "Planner.protocols names where it runs)")
+        _check_run_hidden(self.hidden)
         if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
             raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
         negative = [seed for seed in self.seeds if seed < 0]
@@ -248,13 +224,22 @@ class RunConfig:
         """The config ``method`` runs with (None for a method without one)."""
         return dict(self.method_configs).get(method.lower())
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, full: bool = False) -> dict[str, Any]:
+        """The config as JSON-ready tables: what is hashed, or with ``full`` every field (what a sweep sets its
+        knobs in and reads them back from). The hashed form leaves out a field added since configs were first
+        hashed while it holds the value that reproduces the old behaviour, so that earlier configs keep their
+        hashes."""
         data = {f.name: dataclasses.asdict(getattr(self, f.name)) if dataclasses.is_dataclass(getattr(self, f.name))
                 else getattr(self, f.name) for f in dataclasses.fields(self)}
         # Each method's free parameters; left out when no method has any, so such configs hash as before.
         data.pop("method_configs")
         if self.method_configs:
             data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
+        if full:
+            return data
+        default_hidden = dataclasses.asdict(RUN_HIDDEN)
+        data["hidden"] = {name: value for name, value in data["hidden"].items()
+                          if name in _HIDDEN_ALWAYS_HASHED or value != default_hidden[name]}
         if data["optimizer"].get("risk_cost") == "speed":  # the paper's C_risk: configs hash as before it existed
             del data["optimizer"]["risk_cost"]
         if not data["closed_loop"].get("accept_rejected_networks", True):  # off: hashes as before it existed
@@ -264,6 +249,26 @@ class RunConfig:
     @property
     def hash(self) -> str:
         return config_hash(self.to_dict())
+
+
+def _check_run_hidden(hidden: HiddenAgentConfig) -> None:
+    """Refuses a ``[hidden]`` an episode cannot run: not the one config, or a generator no episode knows."""
+    if not isinstance(hidden, HiddenAgentConfig):
+        raise ValueError(f"RunConfig.hidden: expected a scenarios.hidden.HiddenAgentConfig, got "
+                         f"{type(hidden).__name__}")
+    if hidden.generator not in LOGGED_ONLY:
+        from scenarios.generators import known_generators
+
+        if hidden.generator not in known_generators():
+            raise ValueError(f"RunConfig.hidden.generator: unknown generator {hidden.generator!r}; known: "
+                             f"{', '.join([*LOGGED_ONLY, *known_generators()])}")
+    if hidden.num_agents < 1:
+        raise ValueError(f"RunConfig.hidden.num_agents: expected an int >= 1, got {hidden.num_agents!r}")
+    if hidden.checkpoint and hidden.generator != "diffusion":
+        raise ValueError(f"RunConfig.hidden.checkpoint: only the diffusion generator has a checkpoint, not "
+                         f"{hidden.generator!r}")
+    if hidden.checkpoint and not Path(hidden.checkpoint).is_file():
+        raise ValueError(f"RunConfig.hidden.checkpoint: no such file {hidden.checkpoint!r}")
 
 
 def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
@@ -296,8 +301,11 @@ def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, An
 # --------------------------------------------------------------------------------------------
 
 
-def from_dict(cls: type[T], data: dict[str, Any], where: str) -> T:
+def from_dict(cls: type[T], data: dict[str, Any], where: str, base: T | None = None) -> T:
     """Build dataclass ``cls`` from ``data``; nested dataclasses from nested tables.
+
+    A key left out takes the field's default, or ``base``'s value when given; a nested table changes the
+    fields it names of its field's default (``RunConfig.hidden``: of ``RUN_HIDDEN``).
 
     Raises:
         ValueError: an unknown key (with the known ones), or a value the dataclass refuses.
@@ -313,13 +321,20 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str) -> T:
     for name, value in data.items():
         hint = hints[name]
         if dataclasses.is_dataclass(hint):
-            values[name] = from_dict(hint, value, f"{where}.{name}")  # type: ignore[arg-type]
+            values[name] = from_dict(hint, value, f"{where}.{name}", _field_default(fields[name]))  # type: ignore[arg-type]
         else:
             values[name] = _coerce(value, hint, f"{where}.{name}")
     try:
-        return cls(**values)
+        return cls(**values) if base is None else dataclasses.replace(base, **values)  # type: ignore[type-var]
     except (TypeError, ValueError) as error:
         raise ValueError(f"{where}: {error}") from None
+
+
+def _field_default(spec: dataclasses.Field[Any]) -> Any:
+    """The default value of a dataclass field (None where it has none)."""
+    if spec.default_factory is not dataclasses.MISSING:
+        return spec.default_factory()
+    return None if spec.default is dataclasses.MISSING else spec.default
 
 
 def _coerce(value: Any, hint: Any, where: str) -> Any:
@@ -329,6 +344,10 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     one config hash).
     """
     origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType) and value is not None:  # ``X | None``: a value is an X
+        members = [member for member in typing.get_args(hint) if member is not type(None)]
+        if len(members) == 1:
+            return _coerce(value, members[0], where)
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ValueError(f"{where}: expected a list, got {type(value).__name__} {value!r}")

@@ -17,7 +17,7 @@ import numpy as np
 
 from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
 from scenarios.model import Scenario, SignalState
-from scenarios.synthetic import SignalProgram
+from scenarios.synthetic import SignalProgram, build_map
 
 if TYPE_CHECKING:
     from networks.convert import SumoNet
@@ -279,3 +279,25 @@ class SignalRecorder:
             for link, col in pairs:
                 row[col] = int(SUMO_TO_WOMD_STATE.get(state[link], SignalState.UNKNOWN))
         return row
+
+
+def recorded_signal_map(scenario: Scenario) -> tuple[Scenario, dict[str, float]] | None:
+    """(synthetic map, light id -> phase offset at this scene's step 0) for a scene whose traffic the corpus
+    recorded in SUMO (``RECORDED_TRAFFIC``: the legacy corpus); None for any other scene.
+
+    Such a scene holds its lights' recorded states, not their programs: the closed loop replays its signal
+    phase on the programs of the map it was recorded on, rebuilt from the scene's family, seed and index
+    (``scenarios.synthetic.build_map``; checked against the recorded map id). Every other scene, the
+    occlusion-critical corpus's among them, is its own signal map (its programs in its synthetic metadata)."""
+    metadata = scenario.metadata
+    traffic = metadata.get("traffic", {})
+    if traffic.get("generator") != RECORDED_TRAFFIC or "family" not in metadata:
+        return None
+    map_scenario = build_map(str(metadata["family"]), int(metadata["seed"]), int(metadata["index"]))
+    if map_scenario.scenario_id != traffic.get("map_scenario_id"):
+        return None
+    # The recording's step 0 followed the step ending at SUMO time warmup + dt.
+    shift_s = float(traffic.get("warmup_s", 0.0))
+    offsets = {tl: float(info["phase_offset_s"]) + shift_s for tl, info in traffic.get("signals", {}).items()
+               if info.get("source") == "synthetic_program"}
+    return map_scenario, offsets

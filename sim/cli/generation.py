@@ -41,7 +41,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
     generator = make_generator(args.generator)
-    config = HiddenAgentConfig(**given(args, agents_per_scene="agents"))
+    config = HiddenAgentConfig(generator=args.generator, futures=args.samples, **given(args, num_agents="agents"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     written, skipped, agents, tracks = [], [], 0, 0
@@ -63,7 +63,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_samples: int, seed: int,
-                     step: int = 0, agents_per_scene: int | None = None, quiet: bool = True,
+                     step: int = 0, num_agents: int | None = None, quiet: bool = True,
                      guidance: str = "denoiser") -> dict[str, dict[str, Any]]:
     """Table II rows keyed by generator, computed on the same scenes and initial states.
 
@@ -77,7 +77,7 @@ def generation_table(scene_paths: list[str], generators: tuple[str, ...], num_sa
     from scenarios.hidden import HiddenAgentConfig
     from scenarios.womd import iter_scenarios
 
-    config = HiddenAgentConfig() if agents_per_scene is None else HiddenAgentConfig(agents_per_scene=agents_per_scene)
+    config = HiddenAgentConfig() if num_agents is None else HiddenAgentConfig(num_agents=num_agents)
     rows: dict[str, dict[str, Any]] = {}
     made: dict[str, Any] = {}
     for name in generators:

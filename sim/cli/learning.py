@@ -63,11 +63,10 @@ def _map_tasks(workers: int, quiet: bool):  # type: ignore[no-untyped-def]
 
 
 def _dataset_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-
-    from risk.dataset import DatasetConfig, HiddenConfig
+    from risk.dataset import LABEL_HIDDEN, DatasetConfig
     from risk.features import FeatureConfig
 
-    hidden = HiddenConfig(**given(args, generator="generator", checkpoint="generator_checkpoint"))
+    hidden = dataclasses.replace(LABEL_HIDDEN, **given(args, generator="generator", checkpoint="generator_checkpoint"))
     return DatasetConfig(kind=args.data, hidden=hidden, features=FeatureConfig(**given(args, field_kind="field")),
                          **given(args, step_stride="step_stride"))
 

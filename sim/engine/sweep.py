@@ -423,7 +423,7 @@ def points(spec: SweepSpec) -> list[SweepPoint]:
     from sim.config import from_dict
     from sim.corpus import CorpusConfig
 
-    base = spec.base.to_dict()
+    base = spec.base.to_dict(full=True)  # every field a knob may set
     corpus_base = None
     if spec.scenes.build is not None:
         corpus_base = spec.scenes.build.to_dict() | {"workers": spec.scenes.build.workers}
@@ -441,8 +441,9 @@ def points(spec: SweepSpec) -> list[SweepPoint]:
         config = from_dict(RunConfig, data, f"{spec.source}: point ({label})")
         built = from_dict(CorpusConfig, corpus, f"{spec.source}: point ({label})") if corpus else None
         # the values as the configs hold them (TOML's 40 is 40.0 where a float is meant): one point, one id
+        full = config.to_dict(full=True)
         knobs = tuple((key, _json_value(_get_dotted(built.to_dict(), key[len(CORPUS_KNOB):])
-                                        if key.startswith(CORPUS_KNOB) else _get_dotted(config.to_dict(), key)))
+                                        if key.startswith(CORPUS_KNOB) else _get_dotted(full, key)))
                       for key, _ in knobs)
         pid = point_id(knobs)
         if pid not in out:

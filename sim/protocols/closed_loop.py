@@ -73,7 +73,7 @@ from sim.protocols.hidden_agents import (
     choose_hidden_agents,
     first_visible_s,
 )
-from sim.traffic import RECORDED_TRAFFIC
+from sim.traffic import recorded_signal_map
 
 if TYPE_CHECKING:
     from sim.sumo import SumoSimulation
@@ -99,24 +99,6 @@ def sumo_seed(scenario_id: str, seed: int) -> int:
 # --------------------------------------------------------------------------------------------
 
 
-def _recorded_map(scenario: Scenario) -> tuple[Scenario, dict[str, float]] | None:
-    """(synthetic map, light id -> phase offset at this scene's step 0) for a scene of the built-in corpus."""
-    metadata = scenario.metadata
-    traffic = metadata.get("traffic", {})
-    if traffic.get("generator") != RECORDED_TRAFFIC or "family" not in metadata:
-        return None
-    from scenarios.synthetic import build_map
-
-    map_scenario = build_map(str(metadata["family"]), int(metadata["seed"]), int(metadata["index"]))
-    if map_scenario.scenario_id != traffic.get("map_scenario_id"):
-        return None
-    # The recording's step 0 followed the step ending at SUMO time warmup + dt.
-    shift_s = float(traffic.get("warmup_s", 0.0))
-    offsets = {tl: float(info["phase_offset_s"]) + shift_s for tl, info in traffic.get("signals", {}).items()
-               if info.get("source") == "synthetic_program"}
-    return map_scenario, offsets
-
-
 def scene_network(scenario: Scenario, work_dir: Path, cache_dir: str | None = None,
                   accept_rejected: bool = False) -> tuple[SumoNet, Scenario, dict[str, float]]:
     """The SUMO network of a scene, the map its lights come from and their recorded phase offsets.
@@ -127,7 +109,7 @@ def scene_network(scenario: Scenario, work_dir: Path, cache_dir: str | None = No
         ValueError: no network, or the converter rejected it and ``accept_rejected`` is False (its
             reasons in the message).
     """
-    recorded = _recorded_map(scenario)
+    recorded = recorded_signal_map(scenario)
     map_scenario, offsets = recorded if recorded is not None else (scenario, {})
     net = convert_scenario(map_scenario, work_dir, ConvertOptions(), cache_dir=cache_dir)
     if net.net_path is None or not (net.report.accepted or accept_rejected):
@@ -316,7 +298,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     ego = setup_ego(scenario, config.open_loop)
     first = config.open_loop.start_step
     num_steps = closed.max_steps + 1
-    choice = choose_hidden_agents(scenario, ego, seed, config.hidden, first, num_steps)
+    choice = choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first, num_steps)
     work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="riskmap-closed-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
@@ -324,7 +306,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
                                                    accept_rejected=closed.accept_rejected_networks)
         rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 1])
         warmup_steps = round(closed.demand_warmup_s / DT_S) if closed.traffic == "demand" else 0
-        # The lights show at episode step i what they showed at scene step first + i (see _recorded_map).
+        # The lights show at episode step i what they showed at scene step first + i (recorded_signal_map).
         shift_s = first * DT_S - warmup_steps * DT_S
         offsets = {tl: v + shift_s for tl, v in offsets.items()}
         fcd = work / "fcd.xml"

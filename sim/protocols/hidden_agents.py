@@ -1,10 +1,10 @@
 """Which hidden agents an episode gets: ONE seeded choice that both protocols use.
 
-``choose_hidden_agents(scenario, ego, seed, config)`` draws the episode's generated hidden agents
-(occluded initial states and their futures, from a generator of ``scenarios.generators``) from
-``seed``. The open loop replays them as extra agents (``with_hidden_tracks``); the closed loop
-inserts them into SUMO where the ego cannot see them. Because both call this one function with the
-same (scene, ego, seed, config), an open and a closed episode of one key share their hidden agents.
+``choose_hidden_agents(scenario, ego, seed, config, fov, ...)`` draws the episode's generated hidden agents
+(initial states in the blind zones of the run's sensor ``fov`` and their futures, from a generator of
+``scenarios.generators``) from ``seed``. The open loop replays them as extra agents (``with_hidden_tracks``);
+the closed loop inserts them into SUMO where the ego cannot see them. Because both call this one function with
+the same (scene, ego, seed, config, fov), an open and a closed episode of one key share their hidden agents.
 
 With ``generator="none"`` no agent is generated: the scene's logged occluded agents (the ego
 set-up's ``hidden_indices``) are the hidden agents, and in the log replay the seed then drives
@@ -13,15 +13,16 @@ nothing (``seed_drives``).
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from scenarios.hidden import HiddenAgent
+from scenarios.hidden import HiddenAgent, HiddenAgentConfig
 from scenarios.model import ObjectType, Scenario, Tracks
-from sim.config import HiddenAgentsConfig
+from scenarios.visibility import FovConfig
 
 if TYPE_CHECKING:
     from sim.protocols.episode import EgoSetup
@@ -40,12 +41,12 @@ class HiddenChoice:
     agents: tuple[HiddenAgent, ...] = field(default_factory=tuple)
 
 
-def seed_drives(config: HiddenAgentsConfig) -> tuple[str, ...]:
+def seed_drives(config: HiddenAgentConfig) -> tuple[str, ...]:
     """What an episode seed drives through the hidden-agent choice (empty: nothing)."""
     return (f"hidden-agent samples ({config.generator})",) if config.generates else ()
 
 
-def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: HiddenAgentsConfig,
+def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: HiddenAgentConfig, fov: FovConfig,
                          first_step: int, num_steps: int) -> HiddenChoice:
     """The episode's generated hidden agents, drawn from ``seed`` (the same in every protocol).
 
@@ -53,25 +54,29 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
         scenario: the scene.
         ego: its ego set-up (the agents are hidden from this ego).
         seed: the episode seed; the draw is ``np.random.default_rng([seed, crc32(scene id)])``.
-        config: generator and number of agents.
+        config: the hidden agents (``RunConfig.hidden``); a ``horizon_s`` of None is the window's span.
+        fov: the ego's sensor (``RunConfig.fov``): the agents start hidden from it.
         first_step: scene step the episode window starts at.
         num_steps: T, steps of the window.
     """
     if not config.generates:
         return HiddenChoice(config.generator, int(seed))
     from scenarios.generators import make_generator
-    from scenarios.hidden import HiddenAgentConfig, sample_initial_states
+    from scenarios.hidden import sample_initial_states
 
     # 1. Initial states in the ego's blind zones at the window's first step (its logged pose and path).
     rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 7])
-    horizon_s = (num_steps - 1) * scenario.dt_s
-    sampling = HiddenAgentConfig(agents_per_scene=config.num_agents, speed_range_mps=config.speed_range_mps,
-                                 horizon_s=horizon_s)
-    states = sample_initial_states(scenario, ego.ego_index, first_step, sampling, rng)
-    # 2. Their futures from the generator; one future per agent, drawn by the futures' weights.
-    generator = make_generator(config.generator, horizon_s=horizon_s)
+    window_s = (num_steps - 1) * scenario.dt_s
+    if config.horizon_s is None:
+        config = dataclasses.replace(config, horizon_s=window_s)
+    states = sample_initial_states(scenario, ego.ego_index, first_step, config, rng, fov=fov)
+    # 2. Their futures from the generator over the window; one future per agent, drawn by the futures' weights.
+    options: dict[str, Any] = {"horizon_s": window_s, "fov": fov}
+    if config.checkpoint:
+        options["checkpoint"] = config.checkpoint
+    generator = make_generator(config.generator, **options)
     agents = []
-    for k, hidden in enumerate(generator.generate(scenario, ego.ego_index, states, 1, rng)):
+    for k, hidden in enumerate(generator.generate(scenario, ego.ego_index, states, config.futures, rng)):
         s = int(rng.choice(hidden.num_samples, p=hidden.weights)) if hidden.num_samples > 1 else 0
         realised = hidden.on_window(s, first_step, num_steps, scenario.dt_s, HIDDEN_ID_BASE + k)
         if realised is not None:

@@ -147,7 +147,8 @@ def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: R
     """
     ego = setup_ego(scenario, config.open_loop)
     first = config.open_loop.start_step
-    choice = choose_hidden_agents(scenario, ego, seed, config.hidden, first, config.open_loop.plan_steps + 1)
+    choice = choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first,
+                                  config.open_loop.plan_steps + 1)
     scene = with_hidden_tracks(scenario, choice, first)
     added = tuple(range(scenario.tracks.num_agents, scene.tracks.num_agents))
     ego = dataclasses.replace(ego, hidden_indices=ego.hidden_indices + added)

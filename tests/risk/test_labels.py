@@ -282,7 +282,7 @@ def test_generated_hidden_agents_convert_into_the_label_window() -> None:
     from tests.scenarios.crossroads import crossroads_scenario
 
     scenario = crossroads_scenario(with_hidden_car=False)
-    states = sample_initial_states(scenario, 0, 10, HiddenAgentConfig(agents_per_scene=3), np.random.default_rng(2))
+    states = sample_initial_states(scenario, 0, 10, HiddenAgentConfig(num_agents=3), np.random.default_rng(2))
     agents = make_generator("rule").generate(scenario, 0, states, 1, np.random.default_rng(0))
     assert hidden_agents_from_generated([], 0, 5) is None
     # Window from step 5, 50 slices: the agents start at window index 5 and run to the window's end.

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from risk.dataset import DatasetConfig, HiddenConfig, build_dataset, scene_samples
+from risk.dataset import LABEL_HIDDEN, DatasetConfig, build_dataset, scene_samples
 from risk.features import FeatureConfig, map_chunks, polyline_features
 from tests.scenarios.crossroads import crossroads_scenario
 
@@ -100,7 +100,9 @@ def test_augmented_hidden_agents_come_from_each_samples_own_view(scene):
     fov = FovConfig()
     tracks = empty.tracks
     for step in (0, 40):
-        hidden = sampler(empty, 0, step, HiddenConfig(generator="occluded_lane"), np.random.default_rng(step), fov, 41)
+        config = DatasetConfig(kind="augmented", hidden=dataclasses.replace(LABEL_HIDDEN, generator="occluded_lane"),
+                               fov=fov)
+        hidden = sampler(empty, 0, step, config, np.random.default_rng(step), 41)
         assert hidden is not None and hidden.futures.num_steps == 41
         seen = visibility_from_pose(tracks.xy_m[0, step], float(tracks.yaw_rad[0, step]),
                                     agent_boxes(empty, step)[1:], tracks.valid[1:, step], empty.road_map.occluders,
@@ -123,9 +125,9 @@ def test_every_label_generator_starts_from_the_same_blind_zone_states():
     fov = FovConfig()
     checked = 0
     for step in (0, 20, 40):
-        drawn = {name: hidden_sampler(name)(empty, 0, step, HiddenConfig(generator=name, per_step=3),
-                                            np.random.default_rng(step), fov, 41)
-                 for name in ("occluded_lane", "rule")}
+        drawn = {name: hidden_sampler(name)(empty, 0, step, DatasetConfig(
+                     kind="augmented", hidden=dataclasses.replace(LABEL_HIDDEN, generator=name), hidden_per_sample=3,
+                     fov=fov), np.random.default_rng(step), 41) for name in ("occluded_lane", "rule")}
         states = sample_initial_states(empty, 0, step, HiddenAgentConfig(), np.random.default_rng(step), fov=fov)[:3]
         if not states:
             assert drawn["occluded_lane"] is None and drawn["rule"] is None
@@ -156,7 +158,7 @@ def test_dataset_cache_key_follows_labels_and_generator(scene, tmp_path):
     assert again.hash == first.hash
     np.testing.assert_array_equal(again.labels, first.labels)
     augmented = dataclasses.replace(TINY_DATA, kind="augmented")
-    other_generator = dataclasses.replace(augmented, hidden=HiddenConfig(generator="rule"))
+    other_generator = dataclasses.replace(augmented, hidden=dataclasses.replace(LABEL_HIDDEN, generator="rule"))
     hashes = {build_dataset([scene], c, cache_dir=tmp_path).hash for c in (augmented, other_generator)}
     assert first.hash not in hashes and len(hashes) == 2
 

@@ -140,7 +140,7 @@ def test_checkpoint_round_trip_and_a_mismatched_config_fails(tmp_path) -> None:
 
 
 def _states(scenario, n=6, seed=4):
-    return sample_initial_states(scenario, 0, 0, HiddenAgentConfig(agents_per_scene=n), np.random.default_rng(seed))
+    return sample_initial_states(scenario, 0, 0, HiddenAgentConfig(num_agents=n), np.random.default_rng(seed))
 
 
 def test_generation_is_seeded_and_shaped() -> None:

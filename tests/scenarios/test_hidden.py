@@ -38,7 +38,7 @@ def _box_visible(scenario, step, box) -> bool:
 
 def test_samples_lie_hidden_on_the_crossing_lane_and_reach_the_ego_path() -> None:
     scenario = crossroads_scenario(with_hidden_car=False)
-    config = HiddenAgentConfig(agents_per_scene=6)
+    config = HiddenAgentConfig(num_agents=6)
     states = sample_initial_states(scenario, 0, 10, config, np.random.default_rng(3))
     assert len(states) == 6
     assert _hidden_from_ego(scenario, 0, states).all()
@@ -60,7 +60,7 @@ def test_samples_lie_hidden_on_the_crossing_lane_and_reach_the_ego_path() -> Non
 
 def test_sampling_is_seeded() -> None:
     scenario = crossroads_scenario()
-    config = HiddenAgentConfig(agents_per_scene=5)
+    config = HiddenAgentConfig(num_agents=5)
     a = sample_initial_states(scenario, 0, 0, config, np.random.default_rng(7))
     b = sample_initial_states(scenario, 0, 0, config, np.random.default_rng(7))
     c = sample_initial_states(scenario, 0, 0, config, np.random.default_rng(8))
@@ -70,7 +70,7 @@ def test_sampling_is_seeded() -> None:
 
 def test_a_replanned_pose_and_a_short_path_are_used() -> None:
     scenario = crossroads_scenario(with_hidden_car=False)
-    config = HiddenAgentConfig(agents_per_scene=4)
+    config = HiddenAgentConfig(num_agents=4)
     # A path that stops 15 m before the crossing lane: nothing can conflict with it.
     path = np.column_stack([np.linspace(-20.0, 0.0, 21), np.zeros(21)])
     assert sample_initial_states(scenario, 0, 0, config, np.random.default_rng(0), ego_path_xy_m=path) == ()
@@ -83,8 +83,10 @@ def test_a_replanned_pose_and_a_short_path_are_used() -> None:
 def test_config_refuses_bad_values() -> None:
     with pytest.raises(ValueError, match="speed_range_mps"):
         HiddenAgentConfig(speed_range_mps=(5.0, 2.0))
-    with pytest.raises(ValueError, match="agents_per_scene"):
-        HiddenAgentConfig(agents_per_scene=-1)
+    with pytest.raises(ValueError, match="num_agents"):
+        HiddenAgentConfig(num_agents=-1)
+    with pytest.raises(ValueError, match="futures"):
+        HiddenAgentConfig(futures=0)
     with pytest.raises(ValueError, match="horizon_s"):
         HiddenAgentConfig(horizon_s=0.0)
 
@@ -104,7 +106,7 @@ def test_the_registry_refuses_unknown_and_duplicate_names() -> None:
 
 def test_the_rule_generator_keeps_speed_and_heading() -> None:
     scenario = crossroads_scenario(with_hidden_car=False)
-    states = sample_initial_states(scenario, 0, 10, HiddenAgentConfig(agents_per_scene=3), np.random.default_rng(1))
+    states = sample_initial_states(scenario, 0, 10, HiddenAgentConfig(num_agents=3), np.random.default_rng(1))
     agents = make_generator("rule").generate(scenario, 0, states, 4, np.random.default_rng(0))
     assert len(agents) == 3
     ids = {a.agent_id for a in agents}

@@ -11,7 +11,7 @@ import pytest
 from results.metrics import compute_metrics
 from scenarios.model import Lane, RoadMap, Scenario, Tracks, TrafficSignals
 from scenarios.womd import write_scenarios
-from sim.config import ClosedLoopConfig, HiddenAgentsConfig, OpenLoopConfig, RunConfig
+from sim.config import ClosedLoopConfig, OpenLoopConfig, RunConfig, run_hidden
 from sim.engine.runner import run, run_episode
 from sim.planning.methods import make_planner
 from sim.protocols.closed_loop import run_closed_loop
@@ -91,7 +91,7 @@ def test_an_ego_that_must_stop_for_a_visible_stopped_vehicle_stops() -> None:
 
 
 def test_a_hidden_agent_is_unseen_at_insertion_and_seen_later(junction_scene) -> None:
-    config = RunConfig(protocols=("closed",), hidden=HiddenAgentsConfig(generator="rule", num_agents=3))
+    config = RunConfig(protocols=("closed",), hidden=run_hidden(generator="rule", num_agents=3))
     log, _, result = run_closed_loop(junction_scene, make_planner("noap"), 0, config)
     hidden = [h for h in json.loads(result.row["hidden_agents_json"]) if h["kind"] == "hidden"]
     inserted = [h for h in hidden if h["status"] in ("placed", "replaced", "released")]
@@ -179,7 +179,7 @@ def test_workers_give_the_same_rows_and_a_sumo_failure_is_a_row(tmp_path) -> Non
 
 def test_paired_open_and_closed_rows_share_scene_seed_ego_and_hidden_agents(junction_scene) -> None:
     config = RunConfig(protocols=("open", "closed"), seeds=(3,),
-                       hidden=HiddenAgentsConfig(generator="rule", num_agents=2))
+                       hidden=run_hidden(generator="rule", num_agents=2))
     open_row, _ = run_episode(junction_scene, "noap", 3, config, protocol="open")
     closed_row, _ = run_episode(junction_scene, "noap", 3, config, protocol="closed")
     assert open_row["status"] == closed_row["status"] == "ok", (open_row["error"], closed_row["error"])
@@ -197,13 +197,13 @@ def test_a_seed_that_drives_nothing_is_refused() -> None:
         RunConfig(protocols=("open",), seeds=(0, 1, 2))
     with pytest.raises(ValueError, match="open_loop"):
         RunConfig(protocols=("open", "closed"), seeds=(0, 1))
-    RunConfig(protocols=("open", "closed"), seeds=(0, 1), hidden=HiddenAgentsConfig(generator="rule"))
+    RunConfig(protocols=("open", "closed"), seeds=(0, 1), hidden=run_hidden(generator="rule"))
     RunConfig(protocols=("closed",), seeds=(0, 1))  # SUMO's drivers are random
     quiet = ClosedLoopConfig(sigma=0.0, speed_dev=0.0)
     with pytest.raises(ValueError, match="closed_loop"):
         RunConfig(protocols=("closed",), seeds=(0, 1), closed_loop=quiet)
     with pytest.raises(ValueError, match="unknown generator"):
-        HiddenAgentsConfig(generator="nope")
+        RunConfig(hidden=run_hidden(generator="nope"))
     assert dataclasses.replace(RunConfig(), seeds=(5,)).seeds == (5,)
 
 

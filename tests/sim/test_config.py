@@ -109,3 +109,47 @@ def test_load_config_reports_unreadable_files_and_refused_values(tmp_path) -> No
     refused.write_text('methods = ["nope"]\n')
     with pytest.raises(ValueError, match=r"refused\.toml: RunConfig\.methods: unknown method\(s\) \['nope'\]"):
         load_config(RunConfig, refused)
+
+
+def test_a_hidden_table_changes_only_what_it_names_of_the_run_defaults() -> None:
+    """``[hidden]`` is the one hidden-agent config (``scenarios.hidden.HiddenAgentConfig``) from the run's defaults:
+    naming a generator keeps one agent, one future and the episode's window, not the class's 12 agents over 8 s."""
+    from scenarios.hidden import HiddenAgentConfig
+    from sim.config import RUN_HIDDEN, run_hidden
+
+    config = from_dict(RunConfig, {"hidden": {"generator": "rule", "horizon_s": 6}}, "cfg")
+    assert config.hidden == run_hidden(generator="rule", horizon_s=6.0) and isinstance(config.hidden.horizon_s, float)
+    assert (config.hidden.num_agents, config.hidden.futures) == (RUN_HIDDEN.num_agents, RUN_HIDDEN.futures) == (1, 1)
+    assert RUN_HIDDEN.horizon_s is None and HiddenAgentConfig().num_agents == 12
+    with pytest.raises(ValueError, match="unknown generator 'occluded_lane'"):
+        from_dict(RunConfig, {"hidden": {"generator": "occluded_lane"}}, "cfg")  # a labels-only generator
+
+
+def test_hidden_fields_at_the_run_defaults_leave_the_hash_where_it_was() -> None:
+    """The three fields a run always hashed are hashed; any other enters the hash only when it differs from
+    ``RUN_HIDDEN`` (so earlier configs keep their hashes) and then moves it."""
+    from sim.config import run_hidden
+
+    rule = RunConfig(hidden=run_hidden(generator="rule"))
+    assert set(rule.to_dict()["hidden"]) == {"generator", "num_agents", "speed_range_mps"}
+    assert rule.hash == RunConfig(hidden=run_hidden(generator="rule", futures=1, checkpoint="")).hash
+    moved = {RunConfig(hidden=run_hidden(generator="rule", **change)).hash
+             for change in ({"futures": 2}, {"horizon_s": 6.0}, {"length_m": 5.0}, {"num_agents": 2})}
+    assert len(moved) == 4 and rule.hash not in moved
+
+
+def test_a_nested_table_starts_from_its_fields_default_not_the_classs() -> None:
+    """``LabelConfig.field`` defaults to a field with ``time_sigma_s = 0.5`` where ``RiskFieldConfig`` has 0:
+    a table that sets another key keeps the 0.5 (it used to fall to 0, silently)."""
+    config = from_dict(RunConfig, {"open_loop": {"risk": {"field": {"alpha": 2.0}}}}, "cfg")
+    assert config.open_loop.risk.field == dataclasses.replace(LabelConfig().field, alpha=2.0)
+    assert config.open_loop.risk.field.time_sigma_s == LabelConfig().field.time_sigma_s == 0.5
+
+
+def test_a_checkpoint_is_refused_for_a_generator_without_one(tmp_path) -> None:
+    from sim.config import run_hidden
+
+    with pytest.raises(ValueError, match="only the diffusion generator has a checkpoint"):
+        RunConfig(hidden=run_hidden(generator="rule", checkpoint=str(tmp_path / "x.pt")))
+    with pytest.raises(ValueError, match="no such file"):
+        RunConfig(hidden=run_hidden(generator="diffusion", checkpoint=str(tmp_path / "x.pt")))

@@ -14,7 +14,7 @@ import pytest
 
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig
-from sim.config import HiddenAgentsConfig, OpenLoopConfig, RunConfig
+from sim.config import OpenLoopConfig, RunConfig, run_hidden
 from sim.planning.methods import PLANNERS, Planner, PlannerInput, make_planner, path_occupancy_s
 from sim.planning.optimizer import OptimizerConfig, SpeedProblem
 from sim.protocols import PROTOCOLS, get_protocol
@@ -151,7 +151,7 @@ def test_full_obs_differs_from_noap_only_in_what_it_perceives(protocol: str) -> 
     """
     config = _config(get_protocol(protocol).name)
     if config.protocols[0] != "open_loop":
-        config = dataclasses.replace(config, hidden=HiddenAgentsConfig(generator="rule"))
+        config = dataclasses.replace(config, hidden=run_hidden(generator="rule"))
     scene = _scene(crosser=True)
     perceived = {}
     for method in ("noap", "full-obs"):

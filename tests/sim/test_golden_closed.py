@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 
 from scenarios.womd import iter_scenarios, write_scenarios
-from sim.config import HiddenAgentsConfig, RunConfig
+from sim.config import RunConfig, run_hidden
 from sim.engine.runner import run
 from tests.sim.test_golden import FLOAT_FORMAT, GOLDEN, _episodes, _steps, column_differences
 
@@ -23,7 +23,7 @@ EPISODES = GOLDEN / "closed_loop_episodes.csv"
 STEPS = GOLDEN / "closed_loop_steps.csv.gz"
 NUM_SCENES = 6
 CONFIG = RunConfig(protocols=("closed_loop",), methods=("noap", "wc-phantom"),
-                   hidden=HiddenAgentsConfig(generator="rule", num_agents=2))
+                   hidden=run_hidden(generator="rule", num_agents=2))
 TIMING = ("wall_time_s", "solve_time", "step_median_ms", "code_version", "traceback", "created")
 
 pytestmark = pytest.mark.sumo

@@ -55,6 +55,20 @@ def test_unknown_keys_and_wrong_types_are_refused_by_name(tmp_path) -> None:
         sweep.spec_from_dict(_spec(shard, grid={"fov": [1]}))
 
 
+def test_every_field_is_a_knob_also_one_the_hash_leaves_out_at_its_default(tmp_path) -> None:
+    """A config's hashed form leaves out fields at the values that reproduce older configs (``RunConfig.to_dict``);
+    a knob may still set them, and each point's config holds the value."""
+    shard = hand_shard(tmp_path / "s.tfrecord")
+    spec = sweep.spec_from_dict(_spec(shard, config={"hidden": {"generator": "rule"}},
+                                      grid={"hidden.futures": [1, 2], "hidden.horizon_s": [4.0],
+                                            "optimizer.risk_cost": ["speed"]}))
+    made = sweep.points(spec)
+    assert sorted(p.config.hidden.futures for p in made) == [1, 2]
+    assert {p.config.hidden.horizon_s for p in made} == {4.0}
+    assert {p.config.optimizer.risk_cost for p in made} == {"speed"}
+    assert len({p.config.hash for p in made}) == 2
+
+
 def test_point_ids_are_stable_and_follow_the_values_only(tmp_path) -> None:
     assert sweep.point_id([("a.x", 1.0), ("b", [1, 2])]) == sweep.point_id([("b", [1, 2]), ("a.x", 1.0)])
     assert sweep.point_id([("a.x", 1.0)]) != sweep.point_id([("a.x", 2.0)])
