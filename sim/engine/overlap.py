@@ -19,7 +19,7 @@ from typing import Any
 from scenarios.provenance import checkpoint_scenes_record, scene_hash, seen_scene_hashes
 
 __all__ = ["builtin_evaluation_corpora", "builtin_evaluation_hashes", "evaluation_scenes_among", "model_overlap",
-           "model_scenes", "overlap_warnings", "scene_hash", "shipped_checkpoints"]
+           "model_scenes", "overlap_warnings", "run_checkpoints", "scene_hash", "shipped_checkpoints"]
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED_CHECKPOINT_DIRS = (ROOT / "risk" / "checkpoints", ROOT / "scenarios" / "checkpoints")
@@ -35,6 +35,13 @@ def shipped_checkpoints() -> list[Path]:
     if os.environ.get(RISK_CHECKPOINT_ENV):
         dirs.append(Path(os.environ[RISK_CHECKPOINT_ENV]))
     return sorted({p.resolve() for d in dirs if d.is_dir() for p in d.glob("*.pt")})
+
+
+def run_checkpoints(config: Any) -> list[Path]:
+    """Every learned model a run of ``config`` (a ``RunConfig``) may load: the shipped ones (``shipped_checkpoints``)
+    and any its config names, a diffusion generator's ``[hidden] checkpoint`` or a method's ``checkpoint``."""
+    named = [config.hidden.checkpoint, *(getattr(method, "checkpoint", "") for _, method in config.method_configs)]
+    return sorted({*shipped_checkpoints(), *(Path(path).resolve() for path in named if path)})
 
 
 def builtin_evaluation_corpora(progress: bool = False) -> list[Path]:
@@ -85,7 +92,7 @@ def model_overlap(scenario_hashes: Mapping[str, str], checkpoints: list[Path] | 
 
     Args:
         scenario_hashes: evaluation scene id -> ``scenario_hash`` (a run manifest's).
-        checkpoints: the models to check (default ``shipped_checkpoints()``).
+        checkpoints: the models to check (default ``shipped_checkpoints()``; a run's: ``run_checkpoints``).
 
     Returns:
         ``{model: {"scenes_known": bool, "model_scenes": int | None, "evaluation_scenes_seen": int | None,

@@ -206,10 +206,11 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     if duplicates:
         raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
     store = ResultStore(out_dir)
-    from sim.engine.overlap import model_overlap
+    from sim.engine.overlap import model_overlap, run_checkpoints
 
-    # every shipped model against the run's scenes (sim.engine.overlap); the CLI warns from the manifest
-    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds, model_overlap(hashes))
+    # every model the run may load against its scenes (sim.engine.overlap); the CLI warns from the manifest
+    manifest = RunManifest.create(config.to_dict(), hashes, config.seeds,
+                                  model_overlap(hashes, run_checkpoints(config)))
     store.open(manifest)  # locks the directory; rows carry this process's code version, also when resuming
     try:
         _run_tasks(store, manifest, refs, hashes, config, retry_failed, workers, progress, out_dir)

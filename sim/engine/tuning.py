@@ -182,7 +182,7 @@ def tune_w_risk(scene_paths: Sequence[str], out_dir: str | Path, grid: Sequence[
     """
     from results.store import load_sweep
     from scenarios.womd import iter_scenarios
-    from sim.engine.overlap import evaluation_scenes_among, model_overlap, scene_hash
+    from sim.engine.overlap import evaluation_scenes_among, model_overlap, run_checkpoints, scene_hash
     from sim.engine.sweep import run_sweep
 
     hashes = {s.scenario_id: scene_hash(s) for s in iter_scenarios([str(p) for p in scene_paths])}
@@ -194,7 +194,7 @@ def tune_w_risk(scene_paths: Sequence[str], out_dir: str | Path, grid: Sequence[
     out_dir = Path(out_dir)
     result = run_sweep(spec, out_dir, engine=engine, workers=workers, progress=progress, log=log)
     selection = select_weight(load_sweep(out_dir), method, protocol, methods=also)
-    overlap = model_overlap(hashes)
+    overlap = model_overlap(hashes, run_checkpoints(spec.base))
     provenance = {
         "scenes": {"paths": [str(p) for p in scene_paths], "count": len(hashes),
                    "hashes": dict(sorted(hashes.items()))},

@@ -91,3 +91,16 @@ def test_no_shipped_model_has_seen_a_scene_of_any_builtin_corpus() -> None:
     assert len(hashes) >= 140  # 100 critical + 40 legacy scenes
     for model, entry in model_overlap(hashes).items():
         assert entry["evaluation_scenes_seen"] == 0 or model in SCENES_UNKNOWN, f"{model} has seen {entry['seen']}"
+
+
+def test_a_run_counts_the_overlap_of_every_checkpoint_its_config_names(tmp_path) -> None:
+    """The shipped models, and a model the config names (a diffusion generator's ``[hidden] checkpoint``): a run
+    counts what each has seen of its scenes (``sim.engine.runner.run`` keeps it in the manifest)."""
+    from sim.config import RunConfig, run_hidden
+    from sim.engine.overlap import run_checkpoints
+
+    generator = tmp_path / "my-diffusion.pt"
+    generator.write_bytes(b"weights")
+    config = RunConfig(hidden=run_hidden(generator="diffusion", checkpoint=str(generator)))
+    assert set(run_checkpoints(config)) == {*shipped_checkpoints(), generator.resolve()}
+    assert run_checkpoints(RunConfig()) == shipped_checkpoints()
