@@ -703,6 +703,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     """
     from scenarios.womd import encode_scenario, load_scene
     from sim.engine.executor import TaskFailure
+    from sim.engine.overlap import model_overlap, run_checkpoints
     from sim.engine.runner import _failure_row
 
     start = time.perf_counter()
@@ -721,7 +722,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
         run_dir = out_dir / POINTS_DIR / point.point_id
         store = stores[point.point_id] = ResultStore(run_dir)
         hashes = {t.episode.scene.scenario_id: t.episode.scene_hash for t in tasks}
-        store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds))
+        store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds,
+                                      model_overlap(hashes, run_checkpoints(point.config))))
         done, failures = finished_keys(run_dir, retry_failed)
         earlier_failures += [f for f in failures if not retry_failed]
         result.total += len(tasks)

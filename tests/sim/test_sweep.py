@@ -147,6 +147,15 @@ def test_failures_are_rows_listed_by_point_and_the_exit_status_says_so(tmp_path,
     rows = results.load_sweep(out)
     assert len(rows) == 4 and set(rows["knob.optimizer.w_risk"]) == {0.5, 2.0}
     assert rows.groupby("point_id").size().tolist() == [2, 2]
+    # every point counts what each learned model has seen of its scenes, as riskmap run does
+    from sim.engine.overlap import shipped_checkpoints
+
+    manifests = sorted((out / sweep.POINTS_DIR).glob("*/manifest.json"))
+    assert len(manifests) == 2
+    for manifest in manifests:
+        overlap = json.loads(manifest.read_text())["model_overlap"]
+        assert len(overlap) == len(shipped_checkpoints())
+        assert all(entry["scenes_known"] and entry["evaluation_scenes_seen"] == 0 for entry in overlap.values())
     # a rerun runs nothing and still reports the failures
     assert main(["sweep", str(spec_path), "--out", str(out), "--workers", "1", "--quiet", "--no-report"]) == 1
     assert "0 ok and 0 failed in this run, 4 finished earlier" in capsys.readouterr().out
