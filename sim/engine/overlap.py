@@ -96,14 +96,20 @@ def model_overlap(scenario_hashes: Mapping[str, str], checkpoints: list[Path] | 
 
     Returns:
         ``{model: {"scenes_known": bool, "model_scenes": int | None, "evaluation_scenes_seen": int | None,
-        "seen": [evaluation scene ids]}}``, models by path relative to the repository.
+        "seen": [evaluation scene ids]}}``, models by path relative to the repository; without torch (an install
+        without the ``ml`` extra) each model is unknown with ``"unread"`` saying why.
     """
     by_hash: dict[str, list[str]] = {}
     for scene_id, digest in scenario_hashes.items():
         by_hash.setdefault(str(digest), []).append(str(scene_id))
     report: dict[str, Any] = {}
     for path in checkpoints if checkpoints is not None else shipped_checkpoints():
-        seen = model_scenes(path)
+        try:
+            seen = model_scenes(path)
+        except ImportError:  # an install without the ml extra reads no checkpoint, and no run of it loads one
+            report[_name(path)] = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
+                                   "seen": [], "unread": "torch is not installed"}
+            continue
         if seen is None:
             report[_name(path)] = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
                                    "seen": []}
@@ -118,7 +124,9 @@ def overlap_warnings(report: Mapping[str, Any], limit: int = 8) -> list[str]:
     """One line per model that has seen evaluation scenes (naming them) or whose scenes are unknown."""
     lines = []
     for model, entry in report.items():
-        if not entry.get("scenes_known"):
+        if entry.get("unread"):
+            lines.append(f"{model}: not checked ({entry['unread']}; a run without it cannot load the model either)")
+        elif not entry.get("scenes_known"):
             lines.append(f"{model}: its training scenes are unknown (no scene record); it may have seen "
                          "evaluation scenes")
         elif entry.get("evaluation_scenes_seen"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import pytest
 
@@ -104,3 +105,16 @@ def test_a_run_counts_the_overlap_of_every_checkpoint_its_config_names(tmp_path)
     config = RunConfig(hidden=run_hidden(generator="diffusion", checkpoint=str(generator)))
     assert set(run_checkpoints(config)) == {*shipped_checkpoints(), generator.resolve()}
     assert run_checkpoints(RunConfig()) == shipped_checkpoints()
+
+
+def test_without_torch_the_models_are_reported_unread_and_the_run_goes_on(tmp_path, monkeypatch) -> None:
+    """An install without the ``ml`` extra cannot read a checkpoint (nor load one): the overlap says so per model
+    instead of failing the run (``riskmap run --method noap`` used to stop at its manifest)."""
+    model = tmp_path / "model.pt"
+    model.write_bytes(b"weights")
+    monkeypatch.setitem(sys.modules, "torch", None)
+    report = model_overlap({"a": "h"}, [model])
+    assert report[str(model)] == {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
+                                  "seen": [], "unread": "torch is not installed"}
+    assert overlap_warnings(report) == [f"{model}: not checked (torch is not installed; a run without it cannot "
+                                        "load the model either)"]
