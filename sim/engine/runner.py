@@ -161,7 +161,8 @@ def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
     """Everything a run can check before its first episode; raises ``PreflightError`` naming what is wrong.
 
     Checks: ``workers`` >= 1; every method builds with its config, loads its checkpoints (a missing or
-    corrupt file is named) and accepts the run's config (``Planner.check_run_config``); ``out_dir`` is writable.
+    corrupt file is named, as is a missing extra such as torch) and accepts the run's config
+    (``Planner.check_run_config``); ``out_dir`` is writable.
     Seeds (>= 0) and the other config fields are checked by ``RunConfig`` itself.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -174,6 +175,10 @@ def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
             raise PreflightError(error.args[0] if error.args else str(error)) from None
         except ValueError as error:
             raise PreflightError(f"method {method}: {error}") from None
+        except ImportError as error:  # an install without an extra the method needs (torch: ml; libsumo: sim)
+            raise PreflightError(f"method {method}: needs {error.name or error}, which is not installed (pip "
+                                 "install -c requirements.lock -e \".[ml]\" for torch, \".[sim]\" for libsumo "
+                                 "and CasADi)") from None
     _check_writable(Path(out_dir))
 
 

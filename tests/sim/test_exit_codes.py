@@ -131,3 +131,25 @@ def test_a_bad_config_and_an_unknown_method_are_usage_errors(tmp_path, shard, ca
     assert _run(tmp_path, "--scenes", str(shard), "--config", _config(tmp_path, "bogus = 1\n")) == EXIT_USAGE
     assert "bogus" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_method_whose_extra_is_not_installed_is_a_usage_error_naming_it(tmp_path, shard) -> None:
+    """An install without torch (no ``ml`` extra) runs noap, and refuses ``ours`` before anything runs, naming the
+    package and the extra: one line, no traceback (it used to be a ModuleNotFoundError traceback)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    blocked = ("import sys; sys.modules['torch'] = None; from sim.cli import main; "
+               "sys.exit(main(sys.argv[1:]))")
+    argv = [sys.executable, "-c", blocked, "run", "--quiet", "--workers", "1", "--scenes", str(shard),
+            "--protocol", "open"]
+    root = Path(__file__).resolve().parents[2]
+    refused = subprocess.run([*argv, "--method", "ours", "--out", str(tmp_path / "ours")], cwd=root,
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode == EXIT_USAGE, refused.stderr
+    assert "method ours: needs torch" in refused.stderr and '".[ml]"' in refused.stderr
+    assert "Traceback" not in refused.stderr and not (tmp_path / "ours").exists()
+    ran = subprocess.run([*argv, "--method", "noap", "--out", str(tmp_path / "noap")], cwd=root,
+                         capture_output=True, text=True, timeout=300)
+    assert ran.returncode == EXIT_OK, ran.stderr
