@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import tempfile
 import time
 import tomllib
 from collections import Counter
@@ -40,7 +41,7 @@ from results.store import (
     library_versions,
     load_sweep,  # noqa: F401
 )
-from scenarios.provenance import code_version
+from scenarios.provenance import atomic_write, code_version
 from sim.config import RunConfig
 
 CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)
@@ -517,6 +518,10 @@ class SweepTask:
         key: the episode's ``sweep_key``.
         scene_bytes: the encoded scene, for engines whose workers may not see the scene file (Ray);
             None: the worker reads ``episode.scene``.
+        ship_outputs: the worker writes the protocol's files (the closed loop's FCD, replay config,
+            network) in a directory of its own and returns them, and the driver writes them into the
+            point's run directory: for engines whose workers may not share its disk (Ray). False: the
+            worker writes them there itself.
     """
 
     episode: Any
@@ -524,6 +529,7 @@ class SweepTask:
     knobs: tuple[tuple[str, Any], ...]
     key: str
     scene_bytes: bytes | None = None
+    ship_outputs: bool = False
 
 
 def knob_column(key: str) -> str:
@@ -531,16 +537,30 @@ def knob_column(key: str) -> str:
     return f"knob.{key}"
 
 
-def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
-    """The engines' unit: one episode, its row stamped with the point, its knob values and its key."""
+def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], dict[str, np.ndarray] | None, dict[str, bytes] | None]:
+    """The engines' unit: one episode, its row stamped with the point, its knob values and its key; with
+    ``ship_outputs``, also the protocol's files (path relative to the run directory -> bytes), else None."""
     from sim.engine import runner
 
     if task.scene_bytes is not None and task.episode.scene not in runner._SCENES:
         from scenarios.womd import decode_scenario
 
         runner._SCENES[task.episode.scene] = decode_scenario(task.scene_bytes)
-    row, steps = runner.episode_task(task.episode)
-    return stamp_row(row, task), steps
+    if not (task.ship_outputs and task.episode.run_dir):
+        row, steps = runner.episode_task(task.episode)
+        return stamp_row(row, task), steps, None
+    with tempfile.TemporaryDirectory(prefix="riskmap-outputs-") as local:
+        row, steps = runner.episode_task(dataclasses.replace(task.episode, run_dir=local))
+        outputs = {path.relative_to(local).as_posix(): path.read_bytes()
+                   for path in sorted(Path(local).rglob("*")) if path.is_file()}
+    return stamp_row(row, task), steps, outputs
+
+
+def _write_outputs(run_dir: Path, outputs: dict[str, bytes]) -> None:
+    """A shipped episode's files into its run directory, each written whole (``ship_outputs``)."""
+    for relative, data in outputs.items():
+        target = run_dir / relative
+        atomic_write(target, lambda tmp, data=data: tmp.write_bytes(data))
 
 
 def stamp_row(row: dict[str, Any], task: SweepTask) -> dict[str, Any]:
@@ -738,13 +758,13 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     rerun = {(t.point_id, _episode_key(t)) for t in todo.values()}  # failed rows of older versions run again
     result.failures = [f for f in earlier_failures if (f[0], f[1]) not in rerun]
     if todo:
-        if engine == "ray":  # workers need not see the scene files: the driver ships each scene's bytes
+        if engine == "ray":  # workers need not share the driver's disk: scenes go out and protocol files come back
             scene_bytes: dict[Any, bytes] = {}
             for key, task in todo.items():
                 ref = task.episode.scene
                 if ref not in scene_bytes:
                     scene_bytes[ref] = encode_scenario(load_scene(ref))
-                todo[key] = dataclasses.replace(task, scene_bytes=scene_bytes[ref])
+                todo[key] = dataclasses.replace(task, scene_bytes=scene_bytes[ref], ship_outputs=True)
         owned = executor is None
         executor = executor or make_engine(engine, workers, address)
         from tqdm import tqdm
@@ -759,7 +779,9 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
                     if isinstance(outcome, TaskFailure):
                         row, steps = stamp_row(_failure_row(task.episode, outcome), task), None
                     else:
-                        row, steps = outcome
+                        row, steps, outputs = outcome
+                        if outputs:  # the files first: a row on disk always has its files
+                            _write_outputs(Path(task.episode.run_dir), outputs)
                     store.write_episode(row, steps)
                     counts["failed" if row["status"] != "ok" else "ok"] += 1
                     if row["status"] != "ok":

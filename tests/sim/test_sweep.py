@@ -247,6 +247,36 @@ def test_ray_and_the_local_pool_give_the_same_rows(tmp_path, ray_session) -> Non
 
 
 @pytest.mark.ray
+@pytest.mark.sumo
+def test_on_ray_the_closed_loops_files_come_back_to_the_drivers_run_directory(tmp_path, ray_session) -> None:
+    """Ray workers need not share the driver's disk: each writes the closed loop's files (FCD, replay config,
+    network, arrays) in a directory of its own and ships them back, and the driver writes them where a local
+    run puts them. The files are the same but for the paths and the time SUMO writes into the FCD's header
+    comment."""
+    shard = hand_shard(tmp_path / "s.tfrecord", n=1)
+    spec = sweep.spec_from_dict(_spec(shard, protocols=["closed"], config={"closed_loop": {"max_steps": 30}},
+                                      grid={"optimizer": {"w_risk": [2.0]}}), "files")
+    local = sweep.run_sweep(spec, tmp_path / "local", engine="local", workers=1, progress=False)
+    on_ray = sweep.run_sweep(spec, tmp_path / "ray", engine="ray", workers=2, progress=False, executor=ray_session)
+    assert local.done == on_ray.done == 1 and local.failed == on_ray.failed == 0
+
+    def files(root: Path) -> dict[str, bytes]:
+        found = {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+        header = (b"/tmp", b"generated on", str(root).encode())  # SUMO's comment: where and when it ran
+        return {name: b"".join(line for line in data.splitlines(keepends=True) if not any(h in line for h in header))
+                for name, data in found.items()}
+
+    (point,) = [p.name for p in (tmp_path / "ray" / sweep.POINTS_DIR).iterdir()]
+    ours, theirs = (files(tmp_path / run / sweep.POINTS_DIR / point / "sumo") for run in ("local", "ray"))
+    assert {"fcd.xml", "replay.sumocfg", "episode.npz", "net/net.net.xml"} <= {n.split("/", 1)[1] for n in ours}
+    assert set(ours) == set(theirs)
+    assert [name for name in ours if not name.endswith(".npz") and ours[name] != theirs[name]] == []
+    # the Ray worker wrote them in its own directory (SUMO's header says where), not in the run directory
+    fcd = next((tmp_path / "ray" / sweep.POINTS_DIR / point / "sumo").rglob("fcd.xml")).read_bytes()
+    assert b"riskmap-outputs-" in fcd and str(tmp_path).encode() not in fcd
+
+
+@pytest.mark.ray
 def test_a_killed_ray_worker_is_retried_or_becomes_a_failed_row(tmp_path, ray_session) -> None:
     from sim.engine.ray import RayExecutor
 
