@@ -40,7 +40,8 @@ def shipped_checkpoints() -> list[Path]:
 def run_checkpoints(config: Any) -> list[Path]:
     """Every learned model a run of ``config`` (a ``RunConfig``) may load: the shipped ones (``shipped_checkpoints``)
     and any its config names, a diffusion generator's ``[hidden] checkpoint`` or a method's ``checkpoint``."""
-    named = [config.hidden.checkpoint, *(getattr(method, "checkpoint", "") for _, method in config.method_configs)]
+    named = [config.hidden.checkpoint, *(getattr(config.method_config(method), "checkpoint", "")
+                                         for method in config.methods)]  # only the methods that run
     return sorted({*shipped_checkpoints(), *(Path(path).resolve() for path in named if path)})
 
 
@@ -97,7 +98,7 @@ def model_overlap(scenario_hashes: Mapping[str, str], checkpoints: list[Path] | 
     Returns:
         ``{model: {"scenes_known": bool, "model_scenes": int | None, "evaluation_scenes_seen": int | None,
         "seen": [evaluation scene ids]}}``, models by path relative to the repository; without torch (an install
-        without the ``ml`` extra) each model is unknown with ``"unread"`` saying why.
+        without the ``ml`` extra) or a file that cannot be read, the model is unknown with ``"unread"`` saying why.
     """
     by_hash: dict[str, list[str]] = {}
     for scene_id, digest in scenario_hashes.items():
@@ -106,9 +107,9 @@ def model_overlap(scenario_hashes: Mapping[str, str], checkpoints: list[Path] | 
     for path in checkpoints if checkpoints is not None else shipped_checkpoints():
         try:
             seen = model_scenes(path)
-        except ImportError:  # an install without the ml extra reads no checkpoint, and no run of it loads one
+        except Exception as error:  # what cannot be read is reported, never counted as clean
             report[_name(path)] = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
-                                   "seen": [], "unread": "torch is not installed"}
+                                   "seen": [], "unread": _unread_reason(error)}
             continue
         if seen is None:
             report[_name(path)] = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
@@ -120,12 +121,23 @@ def model_overlap(scenario_hashes: Mapping[str, str], checkpoints: list[Path] | 
     return report
 
 
+def _unread_reason(error: Exception) -> str:
+    """Why a checkpoint could not be read: torch missing (an install without the ``ml`` extra, which can load no
+    model either), or the file itself (named by the caller)."""
+    if isinstance(error, ImportError) and (error.name or "").split(".")[0] == "torch":
+        return "torch is not installed"
+    return f"cannot read it ({type(error).__name__}: {error})"
+
+
 def overlap_warnings(report: Mapping[str, Any], limit: int = 8) -> list[str]:
     """One line per model that has seen evaluation scenes (naming them) or whose scenes are unknown."""
     lines = []
     for model, entry in report.items():
-        if entry.get("unread"):
-            lines.append(f"{model}: not checked ({entry['unread']}; a run without it cannot load the model either)")
+        if entry.get("unread") == "torch is not installed":
+            lines.append(f"{model}: not checked (torch is not installed; a run without it cannot load the model "
+                         "either)")
+        elif entry.get("unread"):
+            lines.append(f"{model}: not checked, {entry['unread']}; it may have seen evaluation scenes")
         elif not entry.get("scenes_known"):
             lines.append(f"{model}: its training scenes are unknown (no scene record); it may have seen "
                          "evaluation scenes")

@@ -175,11 +175,47 @@ def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
             raise PreflightError(error.args[0] if error.args else str(error)) from None
         except ValueError as error:
             raise PreflightError(f"method {method}: {error}") from None
-        except ImportError as error:  # an install without an extra the method needs (torch: ml; libsumo: sim)
-            raise PreflightError(f"method {method}: needs {error.name or error}, which is not installed (pip "
-                                 "install -c requirements.lock -e \".[ml]\" for torch, \".[sim]\" for libsumo "
-                                 "and CasADi)") from None
+        except ImportError as error:
+            missing = missing_extra(error)
+            if missing is None:
+                raise  # our own import failed: a bug to see whole, not an install to fix
+            raise PreflightError(f"method {method}: {missing}") from None
+    if config.hidden.generates:
+        _check_hidden_generator(config)
     _check_writable(Path(out_dir))
+
+
+EXTRAS = {"torch": "ml", "libsumo": "sim", "casadi": "sim", "osqp": "sim", "ray": "ray"}
+"""Third-party package -> the extra of ``pyproject.toml`` that installs it."""
+
+
+def missing_extra(error: ImportError) -> str | None:
+    """The one line for an ImportError of a package an extra installs (None for any other import error)."""
+    package = (error.name or "").split(".")[0]
+    if package not in EXTRAS:
+        return None
+    return (f"needs {package}, which is not installed (pip install -c requirements.lock -e \".[{EXTRAS[package]}]\"; "
+            "the README's commands install every extra)")
+
+
+def _check_hidden_generator(config: RunConfig) -> None:
+    """The run's hidden-agent generator builds and loads its checkpoint (a corrupt file is named here, not at the
+    manifest or in every episode)."""
+    from scenarios.generators import make_generator
+
+    options: dict[str, Any] = {"fov": config.fov}
+    if config.hidden.checkpoint:
+        options["checkpoint"] = config.hidden.checkpoint
+    try:
+        make_generator(config.hidden.generator, **options)
+    except ImportError as error:
+        missing = missing_extra(error)
+        if missing is None:
+            raise
+        raise PreflightError(f"hidden agents ({config.hidden.generator}): {missing}") from None
+    except Exception as error:  # a checkpoint that does not load, whatever the reader raises
+        raise PreflightError(f"hidden agents ({config.hidden.generator}): cannot load "
+                             f"{config.hidden.checkpoint or 'its default checkpoint'}: {error}") from None
 
 
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,

@@ -153,3 +153,22 @@ def test_a_method_whose_extra_is_not_installed_is_a_usage_error_naming_it(tmp_pa
     ran = subprocess.run([*argv, "--method", "noap", "--out", str(tmp_path / "noap")], cwd=root,
                          capture_output=True, text=True, timeout=300)
     assert ran.returncode == EXIT_OK, ran.stderr
+
+
+def test_only_a_missing_extra_becomes_the_one_line_and_our_own_import_errors_stay_errors() -> None:
+    from sim.engine.runner import missing_extra
+
+    assert '".[ml]"' in missing_extra(ModuleNotFoundError("No module named 'torch'", name="torch"))
+    assert '".[sim]"' in missing_extra(ImportError("libsumo", name="libsumo.libsumo"))
+    assert missing_extra(ImportError("cannot import name 'x' from 'risk.learned'", name="risk.learned")) is None
+
+
+@pytest.mark.torch
+def test_a_corrupt_hidden_agent_checkpoint_is_refused_before_the_first_episode(tmp_path, shard, capsys) -> None:
+    checkpoint = tmp_path / "generator.pt"
+    checkpoint.write_bytes(b"not a torch file")
+    config = _config(tmp_path, f'[hidden]\ngenerator = "diffusion"\ncheckpoint = "{checkpoint}"\n')
+    code = _run(tmp_path, "--method", "noap", "--scenes", str(shard), "--config", config)
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE and not (tmp_path / "run").exists()
+    assert "hidden agents (diffusion): cannot load" in err and str(checkpoint) in err and "Traceback" not in err

@@ -105,6 +105,19 @@ def test_a_run_counts_the_overlap_of_every_checkpoint_its_config_names(tmp_path)
     config = RunConfig(hidden=run_hidden(generator="diffusion", checkpoint=str(generator)))
     assert set(run_checkpoints(config)) == {*shipped_checkpoints(), generator.resolve()}
     assert run_checkpoints(RunConfig()) == shipped_checkpoints()
+    # a method's table of a method the run does not run names nothing it loads
+    idle = RunConfig(methods=("noap",), method_configs={"opbp": {"checkpoint": str(tmp_path / "absent.pt")}})
+    assert run_checkpoints(idle) == shipped_checkpoints()
+
+
+@pytest.mark.torch
+def test_a_checkpoint_that_cannot_be_read_is_reported_unknown_naming_why(tmp_path) -> None:
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a torch file")
+    entry = model_overlap({"a": "h"}, [garbage])[str(garbage)]
+    assert entry["scenes_known"] is False and entry["unread"].startswith("cannot read it (")
+    assert overlap_warnings({str(garbage): entry}) == [f"{garbage}: not checked, {entry['unread']}; it may have "
+                                                       "seen evaluation scenes"]
 
 
 def test_without_torch_the_models_are_reported_unread_and_the_run_goes_on(tmp_path, monkeypatch) -> None:
