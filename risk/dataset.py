@@ -48,7 +48,7 @@ import numpy as np
 from risk.features import FEATURES_VERSION, FeatureConfig, map_chunks, step_features
 from risk.labels import FutureConfig, HiddenAgentBatch, LabelConfig, model_futures, window_label_field
 from scenarios.geometry import arc_length_m, project_near_s, thin_polyline
-from scenarios.hidden import HiddenAgentConfig
+from scenarios.hidden import HiddenAgentConfig, sample_initial_states
 from scenarios.model import ObjectType, Scenario
 from scenarios.provenance import cache_path, encoding_digest
 from scenarios.selection import choose_ego, stored_choice
@@ -98,8 +98,6 @@ def _initial_states(scenario: Scenario, ego_index: int, step: int, config: Datas
                     rng: np.random.Generator) -> tuple[Any, ...]:
     """The sample's hidden agents' initial states: the first ``hidden_per_sample`` of the blind-zone sampler's
     draws, hidden from the sample's own view."""
-    from scenarios.hidden import sample_initial_states
-
     if step >= scenario.num_steps or not scenario.tracks.valid[ego_index, step]:
         return ()
     return sample_initial_states(scenario, ego_index, step, config.hidden, rng,
@@ -135,12 +133,9 @@ HiddenSampler = Callable[[Scenario, int, int, "DatasetConfig", np.random.Generat
 @functools.lru_cache(maxsize=4)
 def _cached_generator(name: str, checkpoint: str, fov: FovConfig) -> Any:
     """One generator per (name, checkpoint, sensor) and process: a diffusion checkpoint loads once."""
-    from scenarios.generators import make_generator
+    from scenarios.generators import make_hidden_generator
 
-    options: dict[str, Any] = {"fov": fov}
-    if checkpoint:
-        options["checkpoint"] = checkpoint
-    return make_generator(name, **options)
+    return make_hidden_generator(name, fov, checkpoint)
 
 
 def _generator_sampler(name: str) -> HiddenSampler:

@@ -772,4 +772,4 @@ def hidden_agents_from_generated(agents: Any, window_start_step: int, num_steps:
             initial_speed[i] = float(np.hypot(*agent.vel_mps[j, t]))
     sources = sorted({a.source for a in agents})
     return HiddenAgentBatch(initial_xy_m=initial_xy, initial_yaw_rad=initial_yaw, initial_speed_mps=initial_speed,
-                        futures=WeightedFutures(xy, valid, weights), source="+".join(sources))
+                            futures=WeightedFutures(xy, valid, weights), source="+".join(sources))

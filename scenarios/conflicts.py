@@ -144,7 +144,7 @@ def lane_conflicts(road_map: RoadMap, path_xy: np.ndarray, conflict_distance_m: 
     for lane in road_map.lanes:
         xy = lane.xy_m
         near = np.all((xy >= lo) & (xy <= hi), axis=1)
-        if not near.any() or path_xy.shape[0] == 0:
+        if not near.any():
             own[lane.id] = np.zeros(0)
             continue
         s = arc_length_m(xy)

@@ -81,6 +81,19 @@ def make_generator(name: str, **options: object) -> Generator:
     return GENERATORS.lookup(name)(**options)
 
 
+def make_hidden_generator(name: str, fov: FovConfig, checkpoint: str = "", horizon_s: float | None = None
+                          ) -> Generator:
+    """The generator a hidden-agent config names (``scenarios.hidden.HiddenAgentConfig.generator`` and
+    ``.checkpoint``: "" is the generator's own) for the sensor ``fov``, its futures ``horizon_s`` long (None: the
+    generator's default). Episodes, the training labels and a run's preflight all build it here."""
+    options: dict[str, object] = {"fov": fov}
+    if checkpoint:
+        options["checkpoint"] = checkpoint
+    if horizon_s is not None:
+        options["horizon_s"] = horizon_s
+    return make_generator(name, **options)
+
+
 def _check_request(scenario: Scenario, ego_index: int, num_samples: int) -> None:
     if not 0 <= ego_index < scenario.tracks.num_agents:
         raise ValueError(f"scenario {scenario.scenario_id!r}: ego_index {ego_index} outside the "

@@ -8,8 +8,8 @@ uniform distribution ... within occluded lane segments". Here, from the ego's po
    agent but the ego as a blocker (plus the map's occluders), on vehicle lanes (not bike lanes),
    keeping runs at least ``min_segment_m`` long.
 2. Conflicts (``scenarios.conflicts.lane_conflicts``): a lane point *conflicts* with the ego's path when it
-   lies within ``conflict_distance_m`` of a point of the path and its lane direction differs from the path's by at least
-   ``min_conflict_heading_rad`` (crossing or merging, not following in one lane; the threshold of
+   lies within ``conflict_distance_m`` of a point of the path and its lane direction differs from the path's
+   by at least ``min_conflict_heading_rad`` (crossing or merging, not following in one lane; the threshold of
    ``scenarios.selection.SelectionConfig``). The *distance to conflict* from a lane position is the
    shortest arc length along the lane and its successor chains (``exit_lanes``, any branch) to a
    conflicting point ahead of it.
@@ -418,6 +418,7 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
     lengths = np.array([seg.length_m for seg in segments])
     probability = lengths / lengths.sum()
     lane_arc = {seg.lane_id: arc_length_m(road_map.lane_by_id[seg.lane_id].xy_m) for seg in segments}
+    lane_heading = {lane_id: forward_headings_rad(road_map.lane_by_id[lane_id].xy_m) for lane_id in lane_arc}
 
     # 3. Rejection sampling.
     placed: list[InitialState] = []
@@ -434,7 +435,7 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
         arc, xy = lane_arc[seg.lane_id], lane.xy_m
         position = np.array([np.interp(s_m, arc, xy[:, 0]), np.interp(s_m, arc, xy[:, 1])])
         index = int(np.clip(np.searchsorted(arc, s_m, side="right") - 1, 0, max(xy.shape[0] - 2, 0)))
-        yaw = float(forward_headings_rad(xy)[index])
+        yaw = float(lane_heading[seg.lane_id][index])
         distance, conflict_lane = distance_to_conflict(conflicts, seg.lane_id, lane.length_m, s_m)
         if not distance <= speed * horizon_s:  # (a) reaches the conflict within the horizon
             continue

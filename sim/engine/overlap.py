@@ -26,6 +26,9 @@ SHIPPED_CHECKPOINT_DIRS = (ROOT / "risk" / "checkpoints", ROOT / "scenarios" / "
 """Where the shipped learned models live (every ``*.pt`` there is one)."""
 RISK_CHECKPOINT_ENV = "RISKMAP_RISK_CHECKPOINT_DIR"  # risk.learned's override of the risk nets' directory
 
+TORCH_MISSING = "torch is not installed"
+"""``model_overlap``'s ``unread`` on an install without the ``ml`` extra."""
+
 _RECORDS: dict[tuple[str, int, int], dict[str, str] | None] = {}
 
 
@@ -105,15 +108,14 @@ def model_overlap(scenario_hashes: Mapping[str, str], checkpoints: list[Path] | 
         by_hash.setdefault(str(digest), []).append(str(scene_id))
     report: dict[str, Any] = {}
     for path in checkpoints if checkpoints is not None else shipped_checkpoints():
+        unknown = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None, "seen": []}
         try:
             seen = model_scenes(path)
         except Exception as error:  # what cannot be read is reported, never counted as clean
-            report[_name(path)] = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
-                                   "seen": [], "unread": _unread_reason(error)}
+            report[_name(path)] = {**unknown, "unread": _unread_reason(error)}
             continue
         if seen is None:
-            report[_name(path)] = {"scenes_known": False, "model_scenes": None, "evaluation_scenes_seen": None,
-                                   "seen": []}
+            report[_name(path)] = unknown
             continue
         hits = sorted(s for digest in seen if digest in by_hash for s in by_hash[digest])
         report[_name(path)] = {"scenes_known": True, "model_scenes": len(seen), "evaluation_scenes_seen": len(hits),
@@ -125,7 +127,7 @@ def _unread_reason(error: Exception) -> str:
     """Why a checkpoint could not be read: torch missing (an install without the ``ml`` extra, which can load no
     model either), or the file itself (named by the caller)."""
     if isinstance(error, ImportError) and (error.name or "").split(".")[0] == "torch":
-        return "torch is not installed"
+        return TORCH_MISSING
     return f"cannot read it ({type(error).__name__}: {error})"
 
 
@@ -133,9 +135,8 @@ def overlap_warnings(report: Mapping[str, Any], limit: int = 8) -> list[str]:
     """One line per model that has seen evaluation scenes (naming them) or whose scenes are unknown."""
     lines = []
     for model, entry in report.items():
-        if entry.get("unread") == "torch is not installed":
-            lines.append(f"{model}: not checked (torch is not installed; a run without it cannot load the model "
-                         "either)")
+        if entry.get("unread") == TORCH_MISSING:
+            lines.append(f"{model}: not checked ({TORCH_MISSING}; a run without it cannot load the model either)")
         elif entry.get("unread"):
             lines.append(f"{model}: not checked, {entry['unread']}; it may have seen evaluation scenes")
         elif not entry.get("scenes_known"):

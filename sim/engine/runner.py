@@ -176,10 +176,7 @@ def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
         except ValueError as error:
             raise PreflightError(f"method {method}: {error}") from None
         except ImportError as error:
-            missing = missing_extra(error)
-            if missing is None:
-                raise  # our own import failed: a bug to see whole, not an install to fix
-            raise PreflightError(f"method {method}: {missing}") from None
+            raise PreflightError(f"method {method}: {needed_extra(error)}") from None
     if config.hidden.generates:
         _check_hidden_generator(config)
     _check_writable(Path(out_dir))
@@ -198,21 +195,24 @@ def missing_extra(error: ImportError) -> str | None:
             "the README's commands install every extra)")
 
 
+def needed_extra(error: ImportError) -> str:
+    """``missing_extra``'s line for ``error``, raised during an ``except``; any other import error is raised again
+    whole (our own import failed: a bug to see, not an install to fix)."""
+    missing = missing_extra(error)
+    if missing is None:
+        raise error
+    return missing
+
+
 def _check_hidden_generator(config: RunConfig) -> None:
     """The run's hidden-agent generator builds and loads its checkpoint (a corrupt file is named here, not at the
     manifest or in every episode)."""
-    from scenarios.generators import make_generator
+    from scenarios.generators import make_hidden_generator
 
-    options: dict[str, Any] = {"fov": config.fov}
-    if config.hidden.checkpoint:
-        options["checkpoint"] = config.hidden.checkpoint
     try:
-        make_generator(config.hidden.generator, **options)
+        make_hidden_generator(config.hidden.generator, config.fov, config.hidden.checkpoint)
     except ImportError as error:
-        missing = missing_extra(error)
-        if missing is None:
-            raise
-        raise PreflightError(f"hidden agents ({config.hidden.generator}): {missing}") from None
+        raise PreflightError(f"hidden agents ({config.hidden.generator}): {needed_extra(error)}") from None
     except Exception as error:  # a checkpoint that does not load, whatever the reader raises
         raise PreflightError(f"hidden agents ({config.hidden.generator}): cannot load "
                              f"{config.hidden.checkpoint or 'its default checkpoint'}: {error}") from None

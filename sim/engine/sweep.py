@@ -474,7 +474,7 @@ def check_methods(spec: SweepPoint | Iterable[SweepPoint]) -> list[str]:
     (``Planner.check_run_config``): a learned risk model refuses a sensor it was not trained for, so
     ``fov.range_m = 30`` is refused here for ``ours`` instead of failing each of its episodes.
     """
-    from sim.engine.runner import missing_extra
+    from sim.engine.runner import needed_extra
     from sim.planning.methods import make_planner
 
     problems = []
@@ -484,10 +484,7 @@ def check_methods(spec: SweepPoint | Iterable[SweepPoint]) -> list[str]:
             try:
                 make_planner(method, config.optimizer, config.method_config(method)).check_run_config(config)
             except ImportError as error:
-                missing = missing_extra(error)
-                if missing is None:
-                    raise
-                problems.append(f"method {method!r} (point {point.point_id}): {missing}")
+                problems.append(f"method {method!r} (point {point.point_id}): {needed_extra(error)}")
             except (ValueError, KeyError) as error:
                 message = str(error.args[0] if isinstance(error, KeyError) and error.args else error)
                 named = [f"{k} = {_short(v)}" for k, v in point.knobs if k.split(".")[-1] in message]

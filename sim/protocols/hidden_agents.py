@@ -61,7 +61,7 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
     """
     if not config.generates:
         return HiddenChoice(config.generator, int(seed))
-    from scenarios.generators import make_generator
+    from scenarios.generators import make_hidden_generator
     from scenarios.hidden import sample_initial_states
 
     # 1. Initial states in the ego's blind zones at the window's first step (its logged pose and path).
@@ -71,10 +71,7 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
         config = dataclasses.replace(config, horizon_s=window_s)
     states = sample_initial_states(scenario, ego.ego_index, first_step, config, rng, fov=fov)
     # 2. Their futures from the generator over the window; one future per agent, drawn by the futures' weights.
-    options: dict[str, Any] = {"horizon_s": window_s, "fov": fov}
-    if config.checkpoint:
-        options["checkpoint"] = config.checkpoint
-    generator = make_generator(config.generator, **options)
+    generator = make_hidden_generator(config.generator, fov, config.checkpoint, horizon_s=window_s)
     agents = []
     for k, hidden in enumerate(generator.generate(scenario, ego.ego_index, states, config.futures, rng)):
         s = int(rng.choice(hidden.num_samples, p=hidden.weights)) if hidden.num_samples > 1 else 0
