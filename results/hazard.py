@@ -24,6 +24,7 @@ from results.episode import EpisodeLog
 from results.metrics import CRITICAL_TTC_S, MetricContext
 
 UNSEEN_WINDOW_S = 1.0  # [s] "unseen in the second before"
+HAZARD_TARGET = 0.70  # [-] share of NOAP's episodes with an unseen critical hidden agent a critical corpus needs
 HAZARD_STEP_COLUMNS = ("ttc_min_ahead_s", "ttc_min_ahead_hidden", "hidden_unseen_1s", "hidden_critical_unseen")
 
 

@@ -29,6 +29,14 @@ from functools import cached_property
 import numpy as np
 
 from results.episode import EpisodeLog
+from results.stuck import (
+    SHORT_SHARE,
+    STUCK_STAND_S,
+    EgoReference,
+    episode_nominal_progress_m,
+    longest_run_s,
+    standing_clear,
+)
 from scenarios.geometry import box_corners, box_pair_axes
 from scenarios.registry import Registry
 
@@ -238,6 +246,7 @@ class MetricContext:
     log: EpisodeLog
     ttc_cap_s: float = DEFAULT_TTC_CAP_S
     horizon_s: float = np.inf
+    reference: EgoReference | None = None  # the ego's path and desired speed (the stuck metrics)
 
     @cached_property
     def pairs(self) -> PairwiseTTC:
@@ -668,3 +677,38 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf,
         "planner_ok": log.planner_ok.copy(),
         "solve_time_ms": log.solve_time_s * 1e3,
     }
+
+
+
+@register_metric("stuck_standing_clear_s", unit="s", higher_is_better=False)
+def _stuck_standing_clear_s(ctx: MetricContext) -> float:
+    """Longest time the ego stood (< 0.3 m/s) while no agent it saw was in or entering its path (NaN: no reference)."""
+    if ctx.reference is None:
+        return float("nan")
+    return longest_run_s(standing_clear(ctx.log, ctx.reference), ctx.log.dt_s)
+
+
+@register_metric("nominal_progress_m", unit="m", higher_is_better=None)
+def _nominal_progress_m(ctx: MetricContext) -> float:
+    """Progress of the risk-ignorant driver over the episode's time, capped at the goal (NaN: no reference)."""
+    if ctx.reference is None:
+        return float("nan")
+    return episode_nominal_progress_m(ctx.log, ctx.reference)
+
+
+@register_metric("progress_share_nominal", unit="-", higher_is_better=True)
+def _progress_share_nominal(ctx: MetricContext) -> float:
+    """Progress as a share of the nominal progress (NaN: no reference, or a nominal of 0)."""
+    nominal = _nominal_progress_m(ctx)
+    if not nominal > 0:
+        return float("nan")
+    return float((ctx.log.ego_s_m[-1] - ctx.log.ego_s_m[0]) / nominal)
+
+
+@register_metric("stuck", unit="bool", higher_is_better=False)
+def _stuck(ctx: MetricContext) -> float:
+    """1 when the ego stood >= 3 s with a clear way, or ended under half its nominal progress (``results.stuck``)."""
+    if ctx.reference is None:
+        return float("nan")
+    short = _progress_share_nominal(ctx) < SHORT_SHARE
+    return float(_stuck_standing_clear_s(ctx) >= STUCK_STAND_S - 1e-9 or short)

@@ -12,7 +12,13 @@ from scenarios.provenance import cache_path
 DEFAULT_CORPUS = "critical"
 """The built-in corpus ``riskmap run`` uses by default (``--scenes builtin:critical``)."""
 LEGACY_CORPUS = "legacy"
-BUILTIN_CORPUS_NAMES = (DEFAULT_CORPUS, LEGACY_CORPUS)
+MIXED_CORPUS = "mixed"
+MIXED_HAZARD_PREVALENCE = 0.17
+"""[-] The mixed corpus's share of critical scenes: the one measured rate of how often an occluded approach
+meets a hidden conflicting agent that this project has, 16.7 % (167 of the 1,000 scenes of the risk model's
+view-uncertainty training pool, whose ego's view into its path is blocked, hold a logged occluded interaction).
+It is synthetic traffic's rate and likely high: 0 of the 9 real WOMD scenes at hand pass the selection."""
+BUILTIN_CORPUS_NAMES = (DEFAULT_CORPUS, LEGACY_CORPUS, MIXED_CORPUS)
 """Every built-in evaluation corpus: no shipped model may have trained on their scenes (``sim.engine.overlap``)."""
 DEFAULT_CORPUS_SCENES = 100  # the paper's 100 evaluation scenes
 BUILTIN_PREFIX = "builtin:"
@@ -22,9 +28,12 @@ def builtin_corpus_config(name: str = DEFAULT_CORPUS):  # -> sim.corpus.CorpusCo
     """The config of a named built-in corpus.
 
     - ``critical`` (default): 100 occlusion-critical scenes, one per map, 25 of each of
-      ``scenarios.synthetic.CRITICAL_FAMILIES`` (seed 0), each kept by ``scenarios.critical.select_scene``;
+      ``scenarios.critical_scenes.CRITICAL_FAMILIES`` (seed 0), each kept by ``scenarios.critical.select_scene``;
     - ``legacy``: the 40-scene corpus of SUMO-recorded traffic on the four map families (seed 0, 5 scenes
-      per map, ego by ``scenarios.selection.choose_ego``) that every run used before issue 17.
+      per map, ego by ``scenarios.selection.choose_ego``) that every run used before issue 17;
+    - ``mixed``: the critical corpus's 100 slots, each critical with probability ``MIXED_HAZARD_PREVALENCE``
+      and otherwise one of its benign twins (interactor removed, or out of conflict): a corpus where caution
+      costs progress.
     """
     from sim.corpus import CRITICAL, CorpusConfig
 
@@ -32,7 +41,10 @@ def builtin_corpus_config(name: str = DEFAULT_CORPUS):  # -> sim.corpus.CorpusCo
         return CorpusConfig(family=CRITICAL, n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=1)
     if name == LEGACY_CORPUS:
         return CorpusConfig(family="all", n=40, seed=0, scenes_per_map=5)
-    raise ValueError(f"unknown built-in corpus {name!r}; known: {DEFAULT_CORPUS}, {LEGACY_CORPUS}")
+    if name == MIXED_CORPUS:
+        return CorpusConfig(family=CRITICAL, n=DEFAULT_CORPUS_SCENES, seed=0, scenes_per_map=1,
+                            hazard_prevalence=MIXED_HAZARD_PREVALENCE)
+    raise ValueError(f"unknown built-in corpus {name!r}; known: {', '.join(BUILTIN_CORPUS_NAMES)}")
 
 
 def resolve_scene_paths(paths: list[str], progress: bool = True) -> list[str]:

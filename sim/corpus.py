@@ -54,17 +54,19 @@ import numpy as np
 
 from networks.convert import ConversionError, ConvertOptions, SumoNet, convert_scenario
 from scenarios import tfrecord
-from scenarios.critical import CriticalConfig, select_scene, selection_metadata
+from scenarios.critical import CriticalConfig, SceneSelection, select_scene, selection_metadata
+from scenarios.critical_scenes import (
+    BENIGN_TWINS,
+    CRITICAL_FAMILIES,
+    CriticalKnobs,
+    build_critical_scene,
+    critical_map,
+    scene_hazard,
+)
 from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, TURN_UTURN, classify_turn, heading_change_rad
 from scenarios.model import ObjectType, Scenario, SignalState, Tracks, TrafficSignals
 from scenarios.selection import INTERACTION_TYPES, ONCOMING_LEFT_TURN, SelectionConfig, choose_ego
-from scenarios.synthetic import (
-    CRITICAL_FAMILIES,
-    FAMILIES,
-    build_critical_scene,
-    build_map,
-    critical_map,
-)
+from scenarios.synthetic import FAMILIES, build_map
 from scenarios.womd import encode_scenario
 from sim.engine.executor import Executor, InlineExecutor, ProcessExecutor, TaskFailure
 from sim.traffic import (
@@ -136,6 +138,14 @@ class CorpusConfig:
             the ego's view is blocked where lanes lead into its path
             (``scenarios.uncertainty.view_blocked_into_path``); no logged interaction is required or
             preferred, so those that occur are as rare as the traffic makes them.
+        knobs: the occlusion-critical families' scene knobs (``scenarios.critical_scenes.CriticalKnobs``;
+            unset ones are drawn per scene). A slot is kept by the selection of the scene *as drawn*, then
+            built with the knobs, so every knob setting and twin shares the drawn corpus's slots.
+        hazard_prevalence: None (every slot as ``knobs`` says), or the share of slots that stay critical in a
+            mixed corpus: each kept slot is critical with this probability (a draw of (seed, map index)) and
+            otherwise a benign twin of ``benign_twin`` kind.
+        benign_twin: the twin of a mixed corpus's benign slots: ``removed``, ``shifted`` or ``any`` (each
+            slot draws one of the two).
     """
 
     family: str = "all"
@@ -153,8 +163,26 @@ class CorpusConfig:
     shard_size: int = 100
     compress: bool = True
     pool: str = "occluded_interaction"
+    knobs: CriticalKnobs = field(default_factory=CriticalKnobs)
+    hazard_prevalence: float | None = None
+    benign_twin: str = "any"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.knobs, CriticalKnobs):
+            raise ValueError(f"CorpusConfig.knobs must be CriticalKnobs, got {type(self.knobs).__name__}")
+        if not (self.knobs.is_default and self.hazard_prevalence is None) and not self.scripted:
+            raise ValueError(f"CorpusConfig.knobs and hazard_prevalence apply to the occlusion-critical families "
+                             f"only, not family {self.family!r}")
+        if self.hazard_prevalence is not None:
+            p = self.hazard_prevalence
+            if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 <= p <= 1.0:
+                raise ValueError(f"CorpusConfig.hazard_prevalence must be a share in [0, 1] or unset, got {p!r}")
+            if self.knobs.twin != "critical":
+                raise ValueError("CorpusConfig.hazard_prevalence mixes critical scenes and twins; "
+                                 f"knobs.twin must stay 'critical', got {self.knobs.twin!r}")
+        if self.benign_twin not in (*BENIGN_TWINS, "any"):
+            raise ValueError(f"CorpusConfig.benign_twin {self.benign_twin!r} is not one of "
+                             f"{', '.join((*BENIGN_TWINS, 'any'))}")
         if self.pool not in CORPUS_POOLS:
             raise ValueError(f"CorpusConfig.pool {self.pool!r} is not one of {', '.join(CORPUS_POOLS)}")
         known = ("all", CRITICAL, *FAMILIES, *CRITICAL_FAMILIES)
@@ -193,13 +221,33 @@ class CorpusConfig:
         """Occlusion-critical families: scripted traffic, kept by ``scenarios.critical.select_scene``."""
         return self.family == CRITICAL or self.family in CRITICAL_FAMILIES
 
-    def to_dict(self) -> dict[str, Any]:
-        """The config as JSON-ready data, without ``workers`` (it does not change the output)."""
+    def to_dict(self, full: bool = False) -> dict[str, Any]:
+        """The config as JSON-ready data, without ``workers`` (it does not change the output). Options at
+        their defaults are left out (corpora built before an option existed keep their hash), unless ``full``
+        (every field, as a sweep's dotted keys address them); ``knobs`` holds only the knobs set."""
         data = dataclasses.asdict(self)
         data.pop("workers")
+        if full:
+            return data
         if data["pool"] == "occluded_interaction":
-            data.pop("pool")  # the default: corpora built before the option keep their hash
+            data.pop("pool")
+        data["knobs"] = self.knobs.set_values()
+        for name, default in (("knobs", {}), ("hazard_prevalence", None), ("benign_twin", "any")):
+            if data[name] == default:
+                data.pop(name)
         return data
+
+    def slot_twin(self, map_index: int) -> str:
+        """The twin kind of the slot of map ``map_index``: ``knobs.twin``, or in a mixed corpus a seeded draw."""
+        if self.hazard_prevalence is None:
+            return self.knobs.twin
+        rng = np.random.default_rng([self.seed, map_index, 28])  # 28: this draw's own stream
+        critical, pick = rng.random(2)
+        if critical < self.hazard_prevalence:
+            return "critical"
+        if self.benign_twin != "any":
+            return self.benign_twin
+        return BENIGN_TWINS[int(pick * len(BENIGN_TWINS))]
 
 
 @dataclass(frozen=True)
@@ -294,7 +342,7 @@ def synthetic_map(config: CorpusConfig, map_index: int) -> Scenario:
 
 def build_critical(config: CorpusConfig, map_index: int, attempt: int) -> Scenario | Rejection:
     """Scene ``map_index`` of an occlusion-critical family with traffic draw ``attempt``
-    (``scenarios.synthetic.build_critical_scene``), kept when ``scenarios.critical.select_scene`` finds an
+    (``scenarios.critical_scenes.build_critical_scene``), kept when ``scenarios.critical.select_scene`` finds an
     occluded interactor of its scripted ego; the evidence goes into the metadata (``critical_selection``
     and the ``selection`` the episodes read)."""
     family = config.family_of(map_index)
@@ -307,10 +355,40 @@ def build_critical(config: CorpusConfig, map_index: int, attempt: int) -> Scenar
     if not verdict.kept or verdict.ego_index != scene.sdc_index:
         why = verdict.reason if not verdict.kept else "an other vehicle than the scripted ego qualified"
         return Rejection(scene.scenario_id, attempt, NO_OCCLUSION, why)
+    twin = config.slot_twin(map_index)
+    knobs = dataclasses.replace(config.knobs, twin=twin)
+    if knobs.is_default:
+        return _mark_critical(scene, verdict, verdict)
+    try:  # the slot is the drawn scene's; the knobs build its variant (a twin, other timings, ...)
+        variant = build_critical_scene(family, config.seed, map_index, attempt, knobs=knobs)
+    except ValueError as error:
+        return Rejection(sid, attempt, MAP_FAILED, f"with knobs {knobs.set_values()}: {error}")
+    return _mark_critical(variant, verdict, select_scene(variant, CRITICAL_SELECTION))
+
+
+def _mark_critical(scene: Scenario, drawn: SceneSelection, verdict: SceneSelection) -> Scenario:
+    """``scene`` with the evidence in its metadata and its interactors as ``objects_of_interest``.
+
+    ``drawn`` is the selection of the scene as drawn (what kept the slot), ``verdict`` that of ``scene`` itself.
+    A benign twin has no occluded interaction (no interactor for the episodes; ``scene_hazard``); a knob
+    variant the selection would leave out keeps the drawn scene's interactor (the same track id), and records
+    why it would be left out, since the knobs, not the scene, moved it.
+    """
     metadata = scene.metadata
-    metadata["critical_selection"] = verdict.evidence(scene)
-    metadata["selection"] = selection_metadata(verdict, scene)
-    hidden = sorted({i.other_id for i in verdict.interactors})
+    twin = metadata.get("twin", {}).get("kind", "critical")
+    if twin != "critical":
+        metadata["critical_selection"] = verdict.evidence(scene) if verdict.kept else {"kept": False,
+                                                                                      "reason": verdict.reason}
+        metadata["selection"] = {"ego_id": int(scene.tracks.ids[scene.sdc_index]), "reason": f"benign twin ({twin})",
+                                 "selection": "critical", "preferred_types": [], "interactions": []}
+        hidden: list[int] = []
+    else:
+        kept = verdict if verdict.kept and verdict.ego_index == scene.sdc_index else drawn
+        metadata["critical_selection"] = kept.evidence(scene)
+        if kept is drawn and verdict is not drawn:
+            metadata["critical_selection_with_knobs"] = {"kept": bool(verdict.kept), "reason": verdict.reason}
+        metadata["selection"] = selection_metadata(kept, scene)
+        hidden = sorted({i.other_id for i in kept.interactors})
     return scene.replace(tracks_to_predict=np.array([scene.sdc_index], np.int64),
                          prediction_difficulty=np.zeros(1, np.int8), objects_of_interest=np.array(hidden, np.int64),
                          metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
@@ -490,7 +568,9 @@ def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
             "hidden_steps": primary["hidden_steps"], "first_visible_step": primary["first_visible_step"],
             "gap_m": primary["gap_m"], "time_gap_s": primary["time_gap_s"], "ego_step": primary["ego_step"],
             "interaction_type": primary["type"], "interactions": interactions,
-            **({"critical": scene.metadata["critical_selection"]} if "critical_selection" in scene.metadata else {})}
+            **({"critical": scene.metadata["critical_selection"]} if "critical_selection" in scene.metadata else {}),
+            "scene_hazard": scene_hazard(scene), **({"knobs": scene.metadata["knobs"]} if "knobs" in scene.metadata
+                                                   else {})}
 
 
 def _has_type(scene: Scenario, types: tuple[str, ...]) -> bool:
@@ -780,7 +860,8 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
                          pool_restarts=stats["pool_restarts"], type_mix=type_mix(writer.rows))
 
 
-SCENE_BUILDER_MODULES = ("sim.corpus", "sim.traffic", "sim.sumo", "scenarios.synthetic", "scenarios.selection",
+SCENE_BUILDER_MODULES = ("sim.corpus", "sim.traffic", "sim.sumo", "scenarios.synthetic", "scenarios.critical_scenes",
+                         "scenarios.knobs", "scenarios.selection",
                          "scenarios.critical",
                          "scenarios.visibility", "scenarios.geometry", "scenarios.model", "scenarios.womd",
                          "scenarios.tfrecord")

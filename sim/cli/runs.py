@@ -208,7 +208,8 @@ def _cmd_list(args: argparse.Namespace) -> int:
         entries = {name: f"[{entry.unit}] {better[entry.higher_is_better]}".rstrip()
                    for name, entry in METRICS.items()}
     elif args.what == "families":
-        from scenarios.synthetic import CRITICAL_FAMILIES, FAMILIES
+        from scenarios.critical_scenes import CRITICAL_FAMILIES
+        from scenarios.synthetic import FAMILIES
 
         entries = {name: "" for name in FAMILIES}
         entries.update({name: f"(occlusion-critical, on {base} maps)" for name, base in CRITICAL_FAMILIES.items()})

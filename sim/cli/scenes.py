@@ -68,14 +68,17 @@ def _cmd_scenes_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenes_build(args: argparse.Namespace) -> int:
+    from scenarios.critical_scenes import CriticalKnobs
     from sim.corpus import CorpusConfig, build_corpus, format_type_mix
 
     try:
-        config = CorpusConfig(n=args.n, compress=not args.no_compress,
+        knobs = CriticalKnobs.from_dict(_knob_values(args.knob or []))
+        config = CorpusConfig(n=args.n, compress=not args.no_compress, knobs=knobs,
                               **given(args, family="family", seed="seed", scenes_per_map="scenes_per_map",
                                       max_attempts="max_attempts", preferred_attempts="preferred_attempts",
                                       warmup_s="warmup_s", workers="workers", shard_size="shard_size",
-                                      pool="pool"))
+                                      pool="pool", hazard_prevalence="hazard_prevalence",
+                                      benign_twin="benign_twin"))
     except ValueError as error:
         raise CliError(str(error)) from None
     summary = build_corpus(config, args.out, progress=not args.quiet, cache_dir=args.cache_dir)
@@ -91,7 +94,7 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
     hazard = args.hazard if args.hazard is not None else (["open"] if config.scripted else [])
     if hazard and summary.num_scenes:
         from results import load_steps
-        from results.hazard import format_hazard, hazard_measures
+        from results.hazard import HAZARD_TARGET, format_hazard, hazard_measures
         from sim.config import RunConfig
         from sim.engine import runner
         from sim.protocols import get_protocol
@@ -101,12 +104,36 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
         run_dir = Path(args.out) / "hazard-noap"
         runner.run([str(Path(args.out))], run_dir, run_config, progress=not args.quiet,
                    workers=max(config.workers, 1))
-        sys.stdout.write(format_hazard(hazard_measures(load_steps(run_dir))))
+        measures = hazard_measures(load_steps(run_dir))
+        sys.stdout.write(format_hazard(measures))
+        low = [p for p, m in measures.items() if not m["unseen_critical_share"] >= HAZARD_TARGET]
+        if low and config.scripted and config.knobs.twin == "critical" and config.hazard_prevalence is None:
+            shares = ", ".join(f"{p} {100 * measures[p]['unseen_critical_share']:.0f} %" for p in low)
+            if not args.accept_low_hazard:
+                sys.stderr.write(f"riskmap: the corpus at {args.out} falls below the hazard target "
+                                 f"(>= {100 * HAZARD_TARGET:.0f} % of NOAP's episodes meet a hidden agent unseen): "
+                                 f"{shares}; pass --accept-low-hazard to keep it as it is\n")
+                return EXIT_ERROR
+            sys.stderr.write(f"riskmap: kept below the hazard target (--accept-low-hazard): {shares}\n")
     if summary.num_scenes < args.n:
         wanted = "an occluded interaction" if config.pool == "occluded_interaction" else "a blocked view into the path"
         sys.stderr.write(f"riskmap: only {summary.num_scenes} of {args.n} scenes had {wanted}\n")
         return EXIT_ERROR
     return EXIT_OK
+
+
+def _knob_values(items: list[str]) -> dict[str, object]:
+    """``NAME=VALUE`` pairs as knob values (numbers where they parse as one)."""
+    out: dict[str, object] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--knob {item!r}: expected NAME=VALUE")
+        try:
+            out[name.strip()] = float(text)
+        except ValueError:
+            out[name.strip()] = text.strip()
+    return out
 
 
 def _cmd_select(args: argparse.Namespace) -> int:
@@ -227,6 +254,15 @@ def add_commands(commands: Any) -> None:
     build.add_argument("--hazard", nargs="*", metavar="PROTOCOL",
                        help="run NOAP on the corpus in these protocols (open, closed) into DIR/hazard-noap and "
                             "print the hazard measures (default: open for the critical families, none otherwise)")
+    build.add_argument("--accept-low-hazard", action="store_true",
+                       help="keep a critical corpus whose --hazard check falls below the target (exit 0, not 1)")
+    build.add_argument("--knob", action="append", metavar="NAME=VALUE",
+                       help="fix a scene knob of the critical families (repeatable; riskmap list knobs), e.g. "
+                            "twin=removed or interactor_delay_s=1.5")
+    build.add_argument("--hazard-prevalence", type=float, metavar="P",
+                       help="a mixed corpus: each slot stays critical with probability P, else a benign twin")
+    build.add_argument("--benign-twin", choices=("removed", "shifted", "any"),
+                       help="the twin of a mixed corpus's benign slots (default any: each slot draws one)")
     build.add_argument("--json", action="store_true", help="print the build summary as JSON")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(handler=_cmd_scenes_build)

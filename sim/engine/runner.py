@@ -22,6 +22,8 @@ import numpy as np
 from results.hazard import hazard_step_columns
 from results.metrics import MetricContext, compute_metrics, step_table
 from results.store import ResultStore, RunManifest, episode_key
+from results.stuck import EgoReference
+from scenarios.critical_scenes import scene_hazard
 from scenarios.identity import scenario_hash  # a row's scene: one canonical hash, re-exported here
 from scenarios.model import Scenario
 from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
@@ -61,10 +63,12 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
             result = spec.run(scenario, planner, seed, config)
         log, ego, *extra = result
         row.update(ego_id=int(scenario.tracks.ids[ego.ego_index]), ego_reason=ego.reason,
-                   hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))
+                   hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]),
+                   scene_hazard=scene_hazard(scenario))
         if extra:
             row.update(extra[0])  # the protocol's own columns (hidden agents, SUMO collisions, ...)
-        context = MetricContext(log, ttc_cap_s=config.ttc_cap_s)  # pairwise TTC once, for both
+        reference = EgoReference(ego.path.xy_m, ego.path.s_m, ego.desired_speed_mps)  # the stuck metrics' yardstick
+        context = MetricContext(log, ttc_cap_s=config.ttc_cap_s, reference=reference)  # pairwise TTC once, for both
         row.update(compute_metrics(log, context=context))
         steps = step_table(log, context=context)
         steps.update(hazard_step_columns(log, context=context))  # issue 17's hazard measures

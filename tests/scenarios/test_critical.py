@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from scenarios.critical import TESTS, CriticalConfig, mark_selected, nominal_progress, select_scene, selection_row
+from scenarios.critical_scenes import CRITICAL_FAMILIES, build_critical_scene, critical_map
 from scenarios.selection import CONFLICT_TYPES, stored_choice
-from scenarios.synthetic import CRITICAL_FAMILIES, build_critical_scene, critical_map
 
 SEED = 5  # no corpus uses it
 

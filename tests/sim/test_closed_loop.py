@@ -290,7 +290,7 @@ def test_a_logged_car_below_the_limit_keeps_its_logged_speed(logged_speed, low, 
 def test_a_straight_car_beside_a_right_turn_connector_is_routed_straight(tmp_path) -> None:
     # At the left turn's junction the outer lane's straight and right-turn connectors leave side by side:
     # the route of a car that goes straight through must go straight, not onto the right turn's exit.
-    from scenarios.synthetic import build_critical_scene
+    from scenarios.critical_scenes import build_critical_scene
     from sim.protocols.closed_loop import _RouteMatcher, scene_network
     from sim.sumo import SumoSimulation
 

@@ -9,7 +9,7 @@ import pytest
 
 from scenarios import womd
 from scenarios.critical import select_scene
-from scenarios.synthetic import CRITICAL_FAMILIES, build_critical_scene
+from scenarios.critical_scenes import CRITICAL_FAMILIES, build_critical_scene
 from sim.cli import main
 from sim.corpora import DEFAULT_CORPUS, LEGACY_CORPUS, builtin_corpus_config, resolve_scene_paths
 from sim.corpus import CRITICAL, CorpusConfig, build_corpus, read_index

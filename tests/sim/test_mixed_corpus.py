@@ -1,0 +1,62 @@
+"""Benign twins and the mixed corpus (issue 28 item 3), and the hazard check's exit status (item 6)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from scenarios.identity import scenario_hash
+from scenarios.womd import iter_scenarios
+from sim.corpus import CRITICAL, CorpusConfig, build_corpus
+
+pytestmark = pytest.mark.sumo
+SEED = 11
+
+
+def _scenes(out: Path) -> dict[str, object]:
+    return {s.scenario_id: s for s in iter_scenarios([str(out)])}
+
+
+def test_a_mixed_corpus_holds_the_critical_corpus_slots_or_their_benign_twins(tmp_path):
+    plain = CorpusConfig(family=CRITICAL, n=4, seed=SEED, scenes_per_map=1, workers=0)
+    mixed = CorpusConfig(family=CRITICAL, n=4, seed=SEED, scenes_per_map=1, workers=0, hazard_prevalence=0.5)
+    build_corpus(plain, tmp_path / "plain", progress=False)
+    build_corpus(mixed, tmp_path / "mixed", progress=False)
+    critical, both = _scenes(tmp_path / "plain"), _scenes(tmp_path / "mixed")
+    rows = [r for line in (tmp_path / "mixed" / "index.jsonl").read_text().splitlines()
+            if (r := json.loads(line))["status"] == "ok"]
+    hazard = {r["scene_id"]: r["scene_hazard"] for r in rows}
+    assert sorted(hazard) == sorted(both)
+    for scene in both.values():  # each slot is what the seeded prevalence draw of its map says
+        kind = mixed.slot_twin(int(scene.metadata["index"]))
+        assert scene.metadata.get("twin", {}).get("kind", "critical") == kind
+        assert hazard[scene.scenario_id] == ("critical" if kind == "critical" else "benign")
+    for scene in both.values():
+        twin = scene.metadata.get("twin")
+        if twin is None:  # a critical slot: the very scene of the critical corpus
+            assert scenario_hash(scene) == scenario_hash(critical[scene.scenario_id])
+        else:  # a benign slot: a twin of the critical corpus's scene of that slot, with no interactor to meet
+            assert twin["of"] in critical and scene.scenario_id == f"{twin['of']}-{twin['kind']}"
+            assert scene.metadata["selection"]["interactions"] == []
+    assert "hazard_prevalence" not in plain.to_dict() and mixed.to_dict()["hazard_prevalence"] == 0.5
+
+
+def _riskmap(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "sim.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_a_critical_corpus_below_the_hazard_target_exits_1_naming_the_protocol(tmp_path):
+    # the interactor arrives 3.5 s after the nominal ego: NOAP is through before it comes, so no hazard
+    args = ["scenes", "build", "--family", "critical", "--n", "2", "--seed", str(SEED), "--scenes-per-map", "1",
+            "--workers", "0", "--knob", "interactor_delay_s=3.5", "--hazard", "open", "--quiet"]
+    low = _riskmap(*args, "--out", str(tmp_path / "low"), cwd=Path(__file__).parents[2])
+    assert low.returncode == 1, low.stderr
+    assert "falls below the hazard target" in low.stderr and "open_loop 0 %" in low.stderr
+    kept = _riskmap(*args, "--out", str(tmp_path / "kept"), "--accept-low-hazard", cwd=Path(__file__).parents[2])
+    assert kept.returncode == 0, kept.stderr
+    assert "kept below the hazard target" in kept.stderr
