@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.cli.sweep import add_commands as add_sweep_commands
 
     add_sweep_commands(commands, report_commands)  # sweep, report html (report DIR), config show
+    from sim.cli.frontier import add_commands as add_frontier_commands
+
+    add_frontier_commands(commands, report_commands)  # frontier, report frontier
     add_learning_reports(report_commands)
     add_report_commands(report_commands)
     return parser

@@ -70,6 +70,7 @@ BUILTIN_CORPORA: dict[str, Callable[[bool], Path]] = {
     "default": _named_corpus("critical"),  # what `riskmap run` uses (sim.corpora.DEFAULT_CORPUS)
     "critical": _named_corpus("critical"),
     "legacy": _named_corpus("legacy"),
+    "mixed": _named_corpus("mixed"),
 }
 """Named corpora a spec can give as ``scenes.builtin``: name -> (progress) -> corpus directory
 (``sim.corpora.builtin_corpus_config``)."""
