@@ -91,6 +91,7 @@ NO_OCCLUSION = "no_occluded_interaction"
 NO_BLOCKED_VIEW = "no_blocked_view_into_path"
 CORPUS_POOLS = ("occluded_interaction", "view_uncertainty")
 NOT_PREFERRED = "no_preferred_interaction"  # a scene, kept as the slot's fallback
+SHARE_MISMATCH = "interaction_share"  # a pool slot wanted a scene with (or without) a logged interaction
 NO_TRAFFIC = "no_traffic"
 MAP_FAILED = "map"
 CONVERSION = "conversion"
@@ -146,6 +147,10 @@ class CorpusConfig:
             otherwise a benign twin of ``benign_twin`` kind.
         benign_twin: the twin of a mixed corpus's benign slots: ``removed``, ``shifted`` or ``any`` (each
             slot draws one of the two).
+        interaction_share: None (a pool's logged occluded interactions are as rare as the traffic makes them),
+            or, for a ``view_uncertainty`` pool, the share of its scenes that hold one: each slot draws (seeded
+            by seed, map and slot) whether it wants a scene with one, and only such a traffic draw fills it (the
+            same view-uncertainty rule otherwise). Tests the paper's premise that logs rarely hold the event.
     """
 
     family: str = "all"
@@ -166,8 +171,16 @@ class CorpusConfig:
     knobs: CriticalKnobs = field(default_factory=CriticalKnobs)
     hazard_prevalence: float | None = None
     benign_twin: str = "any"
+    interaction_share: float | None = None
 
     def __post_init__(self) -> None:
+        if self.interaction_share is not None:
+            share = self.interaction_share
+            if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share <= 1.0:
+                raise ValueError(f"CorpusConfig.interaction_share must be a share in [0, 1] or unset, got {share!r}")
+            if self.pool != "view_uncertainty":
+                raise ValueError("CorpusConfig.interaction_share applies to the view_uncertainty pool only, "
+                                 f"not pool {self.pool!r}")
         if not isinstance(self.knobs, CriticalKnobs):
             raise ValueError(f"CorpusConfig.knobs must be CriticalKnobs, got {type(self.knobs).__name__}")
         if not (self.knobs.is_default and self.hazard_prevalence is None) and not self.scripted:
@@ -232,10 +245,17 @@ class CorpusConfig:
         if data["pool"] == "occluded_interaction":
             data.pop("pool")
         data["knobs"] = self.knobs.set_values()
-        for name, default in (("knobs", {}), ("hazard_prevalence", None), ("benign_twin", "any")):
+        for name, default in (("knobs", {}), ("hazard_prevalence", None), ("benign_twin", "any"),
+                              ("interaction_share", None)):
             if data[name] == default:
                 data.pop(name)
         return data
+
+    def slot_wants_interaction(self, map_index: int, slot: int) -> bool | None:
+        """Whether slot ``slot`` of map ``map_index`` must hold a logged occluded interaction (None: either)."""
+        if self.interaction_share is None:
+            return None
+        return bool(np.random.default_rng([self.seed, map_index, slot, 29]).random() < self.interaction_share)
 
     def slot_twin(self, map_index: int) -> str:
         """The twin kind of the slot of map ``map_index``: ``knobs.twin``, or in a mixed corpus a seeded draw."""
@@ -642,6 +662,13 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
                 except Exception as error:  # one scene never stops the corpus
                     result = Rejection(scene_id(map_scenario, traffic_seed), traffic_seed, ERROR,
                                        f"{type(error).__name__}: {error}".splitlines()[0], traceback.format_exc())
+                wants = config.slot_wants_interaction(map_index, slot)
+                if isinstance(result, Scenario) and wants is not None:
+                    has = bool(result.metadata["selection"]["interactions"])
+                    if has != wants:
+                        result = Rejection(result.scenario_id, traffic_seed, SHARE_MISMATCH,
+                                           f"the slot wants a scene {'with' if wants else 'without'} a logged "
+                                           f"occluded interaction (interaction_share {config.interaction_share:g})")
                 if isinstance(result, Scenario):
                     if not preferred or _has_type(result, preferred):
                         break

@@ -78,7 +78,7 @@ def _cmd_scenes_build(args: argparse.Namespace) -> int:
                                       max_attempts="max_attempts", preferred_attempts="preferred_attempts",
                                       warmup_s="warmup_s", workers="workers", shard_size="shard_size",
                                       pool="pool", hazard_prevalence="hazard_prevalence",
-                                      benign_twin="benign_twin"))
+                                      benign_twin="benign_twin", interaction_share="interaction_share"))
     except ValueError as error:
         raise CliError(str(error)) from None
     summary = build_corpus(config, args.out, progress=not args.quiet, cache_dir=args.cache_dir)
@@ -261,6 +261,9 @@ def add_commands(commands: Any) -> None:
                             "twin=removed or interactor_delay_s=1.5")
     build.add_argument("--hazard-prevalence", type=float, metavar="P",
                        help="a mixed corpus: each slot stays critical with probability P, else a benign twin")
+    build.add_argument("--interaction-share", type=float, metavar="P",
+                       help="a view_uncertainty pool whose share P of scenes hold a logged occluded interaction "
+                            "(default: as the traffic makes them)")
     build.add_argument("--benign-twin", choices=("removed", "shifted", "any"),
                        help="the twin of a mixed corpus's benign slots (default any: each slot draws one)")
     build.add_argument("--json", action="store_true", help="print the build summary as JSON")

@@ -44,6 +44,7 @@ from results.store import (
 from scenarios.provenance import atomic_write, code_version
 from sim.config import RunConfig
 
+MIN_SCENES_FOR_CI = 10  # below this a bootstrap CI over scenes is too wide to read (and its coverage poor)
 CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)
 DESIGNS = ("grid", "random", "lhs")
 ENGINES = ("local", "ray")
@@ -83,25 +84,25 @@ def builtin_corpus(name: str, progress: bool = True) -> Path:
     return BUILTIN_CORPORA[name](progress)
 
 
-BUILTIN_SPEC = '''# The main job (`riskmap sweep` with no spec): the paper's five methods, both protocols, on the
-# first scenes of the built-in corpus, with rule-based hidden agents drawn where the ego cannot see,
-# over two knobs every method takes: how many hidden agents (density of what cannot be seen) and how
-# fast they come (hidden-agent speed).
+BUILTIN_SPEC = '''# The main job (`riskmap sweep` with no spec): the paper's five methods and the full-observability
+# bound, both protocols, on 12 occlusion-critical scenes (built for the sweep: the first 12 of the built-in
+# corpus's slots), over two knobs that move the outcome: when the hidden interactor reaches the conflict
+# after the ego's nominal arrival (0 s: together; 2.5 s: the nominal ego is through first) and the learned
+# maps' risk weight.
 name = "builtin"
-methods = ["noap", "o-risk", "srq-p", "opbp", "ours"]
+methods = ["noap", "full-obs", "o-risk", "srq-p", "opbp", "ours"]
 protocols = ["open_loop", "closed_loop"]
 seeds = [0]
 
-[scenes]
-builtin = "default"  # the built-in occlusion-critical corpus (sim.engine.sweep.BUILTIN_CORPORA)
-limit = 4            # its first scenes, so the whole sweep takes minutes on 2 cores
-
-[config.hidden]
-generator = "rule"
+[scenes.build]
+family = "critical"
+n = 12
+seed = 0
+scenes_per_map = 1
 
 [grid]
-"hidden.num_agents" = [1, 3]
-"hidden.speed_range_mps" = [[2.0, 6.0], [8.0, 14.0]]
+"corpus.knobs.interactor_delay_s" = [0.0, 2.5]
+"optimizer.w_risk" = [1.0, 4.0]
 '''
 
 
@@ -428,7 +429,7 @@ def points(spec: SweepSpec) -> list[SweepPoint]:
     base = spec.base.to_dict(full=True)  # every field a knob may set
     corpus_base = None
     if spec.scenes.build is not None:
-        corpus_base = spec.scenes.build.to_dict() | {"workers": spec.scenes.build.workers}
+        corpus_base = spec.scenes.build.to_dict(full=True) | {"workers": spec.scenes.build.workers}
     out: dict[str, SweepPoint] = {}
     for knobs in _draws(spec):
         data = canonical_copy(base)
@@ -631,6 +632,7 @@ class SweepResult:
     failures: list[tuple[str, str, str]] = field(default_factory=list)
     wall_time_s: float = 0.0
     worker_restarts: int = 0
+    scenes: dict[str, int] = field(default_factory=dict)  # point id -> scenes it runs on
 
     @property
     def episodes_failed(self) -> int:
@@ -746,6 +748,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
         run_dir = out_dir / POINTS_DIR / point.point_id
         store = stores[point.point_id] = ResultStore(run_dir)
         hashes = {t.episode.scene.scenario_id: t.episode.scene_hash for t in tasks}
+        result.scenes[point.point_id] = len(hashes)
         store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds,
                                       model_overlap(hashes, run_checkpoints(point.config))))
         done, failures = finished_keys(run_dir, retry_failed)
@@ -843,6 +846,11 @@ def format_summary(result: SweepResult) -> str:
              f"{result.failed} failed in this run, {result.skipped} finished earlier; "
              f"{result.wall_time_s:.1f} s on {result.engine}"
              + (f"; {result.worker_restarts} dead worker(s) replaced" if result.worker_restarts else "")]
+    few = {pid: n for pid, n in result.scenes.items() if n < MIN_SCENES_FOR_CI}
+    if few:
+        lines.append(f"warning: {len(few)} point(s) run on fewer than {MIN_SCENES_FOR_CI} scenes "
+                     f"({', '.join(f'{pid}: {n}' for pid, n in sorted(few.items()))}): their CIs over scenes span "
+                     "most of the axis")
     if result.failures:
         lines.append(f"{len(result.failures)} failed episode(s):")
         labels = {p.point_id: p.label() for p in result.points}

@@ -60,3 +60,15 @@ def test_a_critical_corpus_below_the_hazard_target_exits_1_naming_the_protocol(t
     kept = _riskmap(*args, "--out", str(tmp_path / "kept"), "--accept-low-hazard", cwd=Path(__file__).parents[2])
     assert kept.returncode == 0, kept.stderr
     assert "kept below the hazard target" in kept.stderr
+
+
+def test_a_pool_at_interaction_share_zero_holds_no_logged_occluded_interaction(tmp_path):
+    config = CorpusConfig(family="t_junction", n=3, seed=SEED, scenes_per_map=3, workers=0, pool="view_uncertainty",
+                          interaction_share=0.0, max_attempts=8, preferred_attempts=1)
+    summary = build_corpus(config, tmp_path / "pool", progress=False)
+    assert summary.num_scenes == 3
+    for scene in iter_scenarios([str(tmp_path / "pool")]):
+        assert scene.metadata["selection"]["interactions"] == []
+    assert config.to_dict()["interaction_share"] == 0.0
+    with pytest.raises(ValueError, match="view_uncertainty pool only"):
+        CorpusConfig(family="t_junction", interaction_share=0.1)
