@@ -23,6 +23,7 @@ import html
 import io
 import json
 import math
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -43,22 +44,25 @@ from results.tables import (
     AT_FAULT_COLUMNS,
     AT_FAULT_HEADERS,
     FINITE_PAIR_COLUMNS,
+    GAP_BASELINE,
+    GAP_BOUND,
     GAP_COLUMNS,
     PAPER_TABLE_I,
+    PROGRESS_COLUMNS,
+    PROGRESS_HEADERS,
     TABLE_I_COLUMNS,
     TABLE_I_HEADERS,
     paired_differences,
     paired_records,
     scene_means,
     table_one,
+    table_one_notes,
 )
 
 REPORT_NAME = "report.html"
-COLLISION_HEADERS = {"collision": "collisions", "collision_at_fault": "at fault"}
-GAP_HEADERS = {"ttc_min_s": "gap share TTC_min", "ttc_min_finite_s": "gap share TTC_min, finite",
-               "ttc_min_at_fault_s": "gap share TTC_min a.f.",
-               "ttc_min_at_fault_finite_s": "gap share TTC_min a.f., finite",
-               "critical_moments_at_fault": "gap share CM a.f."}
+COLLISION_HEADERS = {"collision": "collisions [episodes]", "collision_at_fault": "at fault [episodes]"}
+GAP_HEADERS = {"critical_moments_at_fault": "gap share: Crit. Moments a.f.", "collision_at_fault":
+               "gap share: collisions a.f.", "critical_moments": "gap share: Crit. Moments"}
 HIGHER_IS_BETTER = {"ttc_min_s": True, "ttc_avg_s": True, "risk_score": False, "critical_moments": False}
 DEFAULT_PAIRS = (("ours", "noap"), ("o-risk", "noap"), ("ours", "o-risk"), ("srq-p", "noap"), ("opbp", "noap"),
                  ("full-obs", "noap"))
@@ -214,14 +218,37 @@ def _with_ci(row: Any, column: str) -> str:
             f"{_num(row.get(f'{column}_ci_high', np.nan))}]</small>")
 
 
+def _reason(row: Any, column: str) -> str:
+    reason = row.get(f"{column}_reason", "")
+    return reason if isinstance(reason, str) else ""
+
+
+def _share_cell(row: Any, column: str, percent: bool = False) -> str:
+    """A share with its CI, or a dash with the reason it is undefined (``results.tables.gap_closed``)."""
+    value, reason = row.get(column, np.nan), _reason(row, column)
+    if reason or not np.isfinite(float(value)):
+        return (f'<td class="undefined" title="{html.escape(reason)}">– '
+                f'<small>({html.escape(reason or "n/a")})</small></td>')
+    scale, digits = (100.0, 1) if percent else (1.0, 2)
+    return (f"<td>{_num(scale * value, digits)} <small>[{_num(scale * row[f'{column}_ci_low'], digits)}, "
+            f"{_num(scale * row[f'{column}_ci_high'], digits)}]</small></td>")
+
+
 def _table_one_html(table: Any, pid: str, protocol: str) -> str:
-    """Table I of one point and protocol: the paper's columns (ours [CI] | paper), the at-fault ones with
-    CIs, collisions, and each method's share of the NOAP-to-full-obs gap where both references ran."""
-    gap_columns = [c for c in GAP_COLUMNS if f"gap_share_{c}" in table and table[f"gap_share_{c}"].notna().any()]
+    """Table I of one point and protocol: the paper's columns (ours [CI] | paper), the at-fault ones beside
+    progress (m, and % of NOAP's paired over scenes), collisions, and each method's share of the
+    NOAP-to-full-obs gap where both references ran (a dash with the reason where it is undefined). Every
+    header has its unit; ``episodes`` and ``scenes`` are both counted, the CIs being over scenes."""
+    gap_columns = [c for c in GAP_COLUMNS if f"gap_share_{c}" in table]
+    progress = [c for c in PROGRESS_COLUMNS if c in table]
     head = "".join(f"<th>{TABLE_I_HEADERS[c]}<br><small>ours [95% CI] | paper</small></th>" for c in TABLE_I_COLUMNS)
     head += "".join(f"<th>{AT_FAULT_HEADERS[c]}<br><small>[95% CI]</small></th>" for c in AT_FAULT_COLUMNS)
+    head += "".join(f"<th>{PROGRESS_HEADERS[c]}<br><small>[95% CI]</small></th>" for c in progress)
+    if "progress_share_noap" in table:
+        head += (f"<th>{PROGRESS_HEADERS['progress_share_noap']}<br><small>paired over scenes [Fieller 95% CI]"
+                 "</small></th>")
     head += "".join(f"<th>{COLLISION_HEADERS[c]}</th>" for c in COLLISION_HEADERS)
-    head += "".join(f"<th>{GAP_HEADERS[c]}<br><small>[95% CI]</small></th>" for c in gap_columns)
+    head += "".join(f"<th>{GAP_HEADERS[c]} [–]<br><small>[Fieller 95% CI]</small></th>" for c in gap_columns)
     rows = []
     for _, row in table.iterrows():
         cells = []
@@ -232,13 +259,18 @@ def _table_one_html(table: Any, pid: str, protocol: str) -> str:
             cells.append(f'<td><span class="t1" {attrs} data-value="{float(row[c])!r}">{_num(row[c])}</span> '
                          f'<small>[{_num(row[f"{c}_ci_low"])}, {_num(row[f"{c}_ci_high"])}]</small> | '
                          f'<span class="paper">{_num(paper)}</span></td>')
-        cells += [f"<td>{_with_ci(row, c)}</td>" for c in AT_FAULT_COLUMNS]
+        cells += [f"<td>{_with_ci(row, c)}</td>" for c in (*AT_FAULT_COLUMNS, *progress)]
+        if "progress_share_noap" in table:
+            cells.append(_share_cell(row, "progress_share_noap", percent=True))
         cells += [f"<td>{_num(row.get(c, np.nan), 0)}</td>" for c in COLLISION_HEADERS]
-        cells += [f"<td>{_with_ci(row, f'gap_share_{c}')}</td>" for c in gap_columns]
+        reference = str(row["method"]) in (GAP_BASELINE, GAP_BOUND)
+        cells += ["<td><small>reference</small></td>" if reference else _share_cell(row, f"gap_share_{c}")
+                  for c in gap_columns]
         rows.append(f"<tr><th>{html.escape(str(row['method']))}</th><td>{row['episodes']}</td>"
-                    f"<td>{row['failed']}</td>{''.join(cells)}</tr>")
+                    f"<td>{row['scenes']}</td><td>{row['failed']}</td>{''.join(cells)}</tr>")
     return (f'<table class="table-one" data-point="{html.escape(pid)}" data-protocol="{html.escape(protocol)}">'
-            f"<tr><th>method</th><th>n</th><th>failed</th>{head}</tr>{''.join(rows)}</table>")
+            f"<tr><th>method</th><th>episodes</th><th>scenes<br><small>n of each CI</small></th><th>failed</th>"
+            f"{head}</tr>{''.join(rows)}</table>")
 
 
 def _paper_table() -> str:
@@ -331,17 +363,45 @@ details{margin:0.5em 0}summary{cursor:pointer;font-weight:bold}.failed{color:#b0
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: float | None = None,
                  animate: Callable[[Path, str, str, Path], Path] | None = None, max_animations: int = 15,
-                 pairs: tuple[tuple[str, str], ...] = DEFAULT_PAIRS) -> Path:
+                 pairs: tuple[tuple[str, str], ...] = DEFAULT_PAIRS, progress: bool = False) -> Path:
     """Write ``report.html`` for the run or sweep at ``run_dir`` (default ``run_dir/report.html``).
 
     Args:
         animate: ``(episode run dir, episode key, scenario id, gif path) -> gif path`` for the closed-loop episodes
             of the worst scenes (e.g. ``sim.animate.animate_episode`` with the scene); None: no animations.
         max_animations: animations at most (each is one GIF inline).
+        progress: a tqdm bar on stderr, one step per table and figure (a sweep's page takes minutes).
     """
+    from tqdm import tqdm
+
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / REPORT_NAME
+    bar = tqdm(total=1, desc="report", unit="part", disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    bar.set_postfix_str("tables")
+    try:
+        return _write_report(run_dir, out, ttc_cap_s, animate, max_animations, pairs, bar)
+    finally:
+        bar.close()
+
+
+def _step(bar: Any, what: str) -> None:
+    """One part of the page done (``write_report``'s progress bar)."""
+    bar.set_postfix_str(what, refresh=False)
+    bar.update(1)
+
+
+def _write_report(run_dir: Path, out: Path, ttc_cap_s: float | None, animate: Any, max_animations: int,
+                  pairs: tuple[tuple[str, str], ...], bar: Any) -> Path:
     frames = report_frames(run_dir, ttc_cap_s, pairs)
+    curves, paired, per_scene = frames["sweep_curves"], frames["paired"], frames["per_scene"]
+    knobs = sorted(set(curves["knob"])) if len(curves) else []
+    methods = per_scene[per_scene["status"] == "ok"].groupby(["protocol", "method"]).ngroups if len(per_scene) else 0
+    closed = (per_scene[(per_scene["status"] == "ok") & (per_scene["protocol"] == "closed_loop")]["method"].nunique()
+              if len(per_scene) else 0)
+    animations = min(max_animations, WORST_SCENES * closed) if animate is not None else 0
+    bar.total = (1 + len(knobs) * len(TABLE_I_COLUMNS) + (paired.groupby(["point_id", "protocol"]).ngroups
+                                                          if len(paired) else 0) + methods + animations + 1)
+    _step(bar, "tables")
     cap = frames["ttc_cap_s"]
     runs = _runs(run_dir)
     sweep = is_sweep(run_dir)
@@ -363,9 +423,13 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
             parts.append(f"<h4>{html.escape(str(protocol))}</h4>" + _table_one_html(group, pid, str(protocol)))
     parts.append("<details><summary>the paper's Table I</summary>" + _paper_table() + "</details>")
     parts.append("<p><small>All-agent columns as the paper's; at-fault columns: TTC_min, TTC_avg and Critical "
-                 "Moments over the (step, agent) pairs nuPlan's rule counts against the ego; collisions, and those "
-                 "at fault; gap share: the method's share of the NOAP-to-full-observability gap (0 = NOAP, "
-                 "1 = full-obs; where both ran).</small></p>")
+                 "Moments over the (step, agent) pairs nuPlan's rule counts against the ego, beside progress; "
+                 "collisions, and those at fault; gap share: the method's share of the NOAP-to-full-observability "
+                 "gap (0 = NOAP, 1 = full-obs; where both ran; counts only), a dash with the reason where the gap's "
+                 "own CI holds 0.</small></p>")
+    if len(table):
+        notes = "".join(f"<li>{html.escape(line)}</li>" for line in table_one_notes(table, cap))
+        parts.append(f"<details><summary>how each column of Table I is computed</summary><ul>{notes}</ul></details>")
     # sweep curves
     curves = frames["sweep_curves"]
     if len(curves):
@@ -373,6 +437,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
         for knob in info["knobs"]:
             for metric in TABLE_I_COLUMNS:
                 parts.append(_img(_knob_figure(curves, knob, metric), f"{metric} across {knob}"))
+                _step(bar, f"{metric} across {knob}")
     # paired
     paired = frames["paired"]
     if len(paired):
@@ -381,6 +446,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
             title = f"{protocol}" + (f", point {pid}" if pid else "")
             parts.append(f"<details{' open' if not sweep else ''}><summary>{html.escape(title)}</summary>")
             parts.append(_img(_forest(group, title), f"forest plot {title}"))
+            _step(bar, f"forest plot {title}")
             rows = "".join(f"<tr><td>{r.method} − {r.baseline}</td><td>{r.metric}</td><td>{_num(r.mean_diff, 3)}</td>"
                            f"<td>[{_num(r.ci_low, 3)}, {_num(r.ci_high, 3)}]</td><td>{_num(r.median_diff, 3)}</td>"
                            f"<td>[{_num(r.median_ci_low, 3)}, {_num(r.median_ci_high, 3)}]</td><td>{r.scenes}</td>"
@@ -398,7 +464,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
                                         for v in row) + "</tr>" for row in two.itertuples(index=False))
         parts.append(f"<h2>Table II (hidden-agent generation)</h2><table><tr>{head}</tr>{body}</table>")
     # worst scenes: profiles and animations
-    parts.append(_worst_scenes(runs, frames["per_scene"], cap, animate, max_animations, out.parent))
+    parts.append(_worst_scenes(runs, frames["per_scene"], cap, animate, max_animations, out.parent, bar))
     # per-scene table
     parts.append(_per_scene_html(frames["per_scene"], run_dir, out.parent))
     # manifest
@@ -422,11 +488,13 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
     temporary = out.with_name(f".{out.name}.tmp")
     temporary.write_text(page, encoding="utf-8")
     temporary.replace(out)
+    bar.n = max(bar.total - 1, bar.n)  # parts that drew nothing (a failed animation) are done too
+    _step(bar, "written")
     return out
 
 
 def _worst_scenes(runs: dict[str, Path], per_scene: Any, cap: float, animate: Any, max_animations: int,
-                  out_dir: Path) -> str:
+                  out_dir: Path, bar: Any) -> str:
     """Velocity-distance profiles and (closed loop) animations of each method's three worst scenes.
 
     Worst: lowest TTC_min (capped, seeds averaged), over every point of a sweep; a scene's panel shows
@@ -454,6 +522,7 @@ def _worst_scenes(runs: dict[str, Path], per_scene: Any, cap: float, animate: An
                                frame[(frame["scenario_id"] == scene) & (frame["protocol"] == protocol)]))
         if panels:
             parts.append(_img(_profile_figure(panels, method, protocol), f"profiles {method} {protocol}"))
+        _step(bar, f"profiles {method} {protocol}")
         if animate is None or protocol != "closed_loop":
             continue
         for pid, scene in worst:
@@ -471,6 +540,7 @@ def _worst_scenes(runs: dict[str, Path], per_scene: Any, cap: float, animate: An
             data = base64.b64encode(gif.read_bytes()).decode()
             gif.unlink()
             animations += 1
+            _step(bar, f"animation {key}")
             parts.append(f"<figure>{_img('data:image/gif;base64,' + data, 'animation ' + key)}"
                          f"<figcaption><code>{html.escape(key)}</code>{' at ' + pid if pid else ''}</figcaption>"
                          "</figure>")

@@ -36,12 +36,19 @@ PAPER_TABLE_I: dict[str, dict[str, float]] = {
     "ours": {"ttc_min_s": 7.72, "ttc_avg_s": 35.14, "risk_score": 0.68, "critical_moments": 5.41},
 }
 TABLE_I_COLUMNS = ("ttc_min_s", "ttc_avg_s", "risk_score", "critical_moments")
-TABLE_I_HEADERS = {"ttc_min_s": "TTC_min [s]", "ttc_avg_s": "TTC_avg [s]", "risk_score": "Risk Score",
-                   "critical_moments": "Critical Moments"}
+TABLE_I_HEADERS = {"ttc_min_s": "TTC_min [s]", "ttc_avg_s": "TTC_avg [s]", "risk_score": "Risk Score [m]",
+                   "critical_moments": "Critical Moments [steps]"}
+"""Headers with units: Risk Score sums risk (in [0, 1]) x speed x dt, so metres; Critical Moments counts steps."""
 AT_FAULT_COLUMNS = ("ttc_min_at_fault_s", "ttc_avg_at_fault_s", "critical_moments_at_fault")
 """Table I's at-fault columns (nuPlan's rule), each beside the all-agent column of the same measure."""
 AT_FAULT_HEADERS = {"ttc_min_at_fault_s": "TTC_min at fault [s]", "ttc_avg_at_fault_s": "TTC_avg at fault [s]",
-                    "critical_moments_at_fault": "Crit. Moments at fault"}
+                    "critical_moments_at_fault": "Crit. Moments a.f. [steps]"}
+PROGRESS_COLUMNS = ("progress_m",)
+"""Table I's progress columns, beside the at-fault ones: a safer row that drives less is not better (DESIGN.md 6).
+Each also has ``progress_share_noap`` (``progress_share``)."""
+PROGRESS_HEADERS = {"progress_m": "Progress [m]", "progress_share_noap": "Progress [% of NOAP]"}
+COUNT_HEADERS = {"episodes": "episodes", "scenes": "scenes", "failed": "failed",
+                 "collision": "collisions [episodes]", "collision_at_fault": "at fault [episodes]"}
 CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "ttc_min_at_fault_s", "hidden_ttc_min_s", "ttc_avg_capped_s")
 """Episode columns in which the cap replaces a TTC above it (inf included) before any averaging."""
 FINITE_VARIANTS = {"ttc_min_finite_s": "ttc_min_s", "ttc_min_at_fault_finite_s": "ttc_min_at_fault_s"}
@@ -49,6 +56,10 @@ FINITE_VARIANTS = {"ttc_min_finite_s": "ttc_min_s", "ttc_min_at_fault_finite_s":
 SECONDARY_COLUMNS = ("ttc_min_finite_s", "ttc_pair_fraction", "ttc_avg_capped_s", "ttc_avg_conflict_s",
                      "risk_score_static", "ttc_min_ahead_s", "critical_moments_ahead")
 """Footer columns of Table I: per-scene means like the headline ones, without a CI."""
+
+
+GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
+"""The two reference rows of every table: NOAP ignores occlusion, full-obs sees every agent (DESIGN.md 5)."""
 
 
 def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
@@ -164,7 +175,7 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[f"{column}_scenes"] = int(values.size)
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
-        for column in AT_FAULT_COLUMNS:
+        for column in (*AT_FAULT_COLUMNS, *PROGRESS_COLUMNS):
             values = scene_means(ok, column, cap).to_numpy(np.float64)
             values = values[np.isfinite(values)]
             row[column] = float(np.mean(values)) if values.size else np.nan
@@ -183,12 +194,41 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
                 row[column] = float(ok[column].astype(float).sum())
         rows.append(row)
     table = pd.DataFrame(rows)
+    for key, value in progress_share(episodes, cap).items():  # (protocol, method) -> share of NOAP's progress
+        at = (table["protocol"] == key[0]) & (table["method"] == key[1])
+        for suffix, item in zip(("", "_ci_low", "_ci_high", "_reason"), value, strict=True):
+            table.loc[at, f"progress_share_noap{suffix}"] = item
     shares = gap_closed(episodes, cap)
     for _, r in shares.iterrows():  # each method's share of the NOAP -> full-obs gap, beside its own row
         at = (table["protocol"] == r["protocol"]) & (table["method"] == r["method"])
-        for suffix, key in (("", "share"), ("_ci_low", "share_ci_low"), ("_ci_high", "share_ci_high")):
+        for suffix, key in (("", "share"), ("_ci_low", "share_ci_low"), ("_ci_high", "share_ci_high"),
+                            ("_reason", "share_reason")):
             table.loc[at, f"gap_share_{r['metric']}{suffix}"] = r[key]
     return table
+
+
+def progress_share(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE) -> dict[tuple[str, str], tuple]:
+    """Per (protocol, method): mean progress / ``baseline``'s mean progress, paired over scenes.
+
+    Over the scenes where both finished (seeds averaged per scene), with Fieller's 95 % CI
+    (``fieller_ratio_ci``): ``(share, low, high, reason)``, reason "" when defined. The baseline's own row is
+    1 exactly; a protocol without the baseline gives no entries.
+    """
+    import pandas as pd
+
+    episodes = _protocols(episodes)
+    ok = episodes[episodes["status"] == "ok"]
+    out: dict[tuple[str, str], tuple] = {}
+    for protocol, part in ok.groupby("protocol", sort=True):
+        if baseline not in set(part["method"]) or "progress_m" not in part:
+            continue
+        b = scene_means(part[part["method"] == baseline], "progress_m", ttc_cap_s)
+        for method in sorted(set(part["method"])):
+            m = scene_means(part[part["method"] == method], "progress_m", ttc_cap_s)
+            both = pd.concat([m, b], axis=1, keys=["m", "b"]).dropna()
+            out[(protocol, method)] = ((1.0, 1.0, 1.0, "") if method == baseline else
+                                       fieller_ratio_ci(both["m"].to_numpy(np.float64), both["b"].to_numpy(np.float64)))
+    return out
 
 
 def _short_protocol(protocol: Any) -> str:
@@ -207,54 +247,95 @@ def _name_width(names: Any) -> int:
     return max([8, *(len(str(n)) for n in names)])
 
 
-def format_table_one(table: Any, ttc_cap_s: float) -> str:
-    """Table I as text: ours (mean [95% CI]) beside the paper's value, and a footer stating every rule."""
+CELL = 27
+"""Width of one ``mean [95% CI]`` cell of the text table."""
+
+
+def _ci_cell(row: Any, column: str, paper: bool = False) -> str:
+    low, high = row.get(f"{column}_ci_low", np.nan), row.get(f"{column}_ci_high", np.nan)
+    text = f"{row.get(column, np.nan):6.2f} [{low:5.2f},{high:6.2f}]"
+    if paper:
+        value = row.get(f"paper_{column}", np.nan)
+        text += f" | {'-' if np.isnan(value) else f'{value:.2f}':>5}"
+    return text
+
+
+def _percent_cell(row: Any, column: str) -> str:
+    share, reason = row.get(column, np.nan), row.get(f"{column}_reason", "")
+    if not isinstance(reason, str):
+        reason = ""
+    if reason or not np.isfinite(share):
+        return f"- ({reason or 'undefined'})"
+    return (f"{100 * share:5.1f} [{100 * row[f'{column}_ci_low']:5.1f},"
+            f"{100 * row[f'{column}_ci_high']:6.1f}]")
+
+
+def format_table_one(table: Any, ttc_cap_s: float, explain: bool = False) -> str:
+    """Table I as text, every header with its unit: the paper's columns (ours [95% CI] | paper); the headline
+    block, at-fault columns beside progress (m and % of NOAP's, paired over scenes); the gap shares.
+
+    ``n`` is two counts: episodes (``eps``) and the scenes the CIs are over. Without ``explain`` one line
+    points to the rules (``table_one_notes``); with it they follow the table.
+    """
     if len(table) == 0:
         return "no episodes"
     w = _name_width(table["method"])
-    header = (f"{'protocol':<8} {'method':<{w}} {'n':>4} {'fail':>4} "
-              + " ".join(f"{TABLE_I_HEADERS[c]:>27}" for c in TABLE_I_COLUMNS) + f" {'collisions':>11}")
-    lines = [header, f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
-             + " ".join(f"{'ours [95% CI] | paper':>27}" for _ in TABLE_I_COLUMNS) + f" {'(at fault)':>11}"]
+    lead = f"{'protocol':<8} {'method':<{w}} {'eps':>4} {'scn':>4} {'fail':>4} "
+    blank = f"{'':<8} {'':<{w}} {'':>4} {'':>4} {'':>4} "
+
+    def start(row: Any) -> str:
+        protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
+        return f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['scenes']:>4} {row['failed']:>4} "
+
+    lines = [lead + " ".join(f"{TABLE_I_HEADERS[c]:>{CELL}}" for c in TABLE_I_COLUMNS)
+             + f" {'collisions [eps]':>17}",
+             blank + " ".join(f"{'ours [95% CI] | paper':>{CELL}}" for _ in TABLE_I_COLUMNS) + f" {'(at fault)':>17}"]
     for _, row in table.iterrows():
-        cells = []
-        for c in TABLE_I_COLUMNS:
-            paper = row[f"paper_{c}"]
-            paper_text = "-" if np.isnan(paper) else f"{paper:.2f}"
-            cells.append(f"{row[c]:6.2f} [{row[f'{c}_ci_low']:5.2f},{row[f'{c}_ci_high']:6.2f}] | {paper_text:>5}")
         collisions = f"{row.get('collision', np.nan):.0f} ({row.get('collision_at_fault', np.nan):.0f})"
-        protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
-        lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
-                     + " ".join(f"{x:>27}" for x in cells) + f" {collisions:>11}")
+        lines.append(start(row) + " ".join(f"{_ci_cell(row, c, paper=True):>{CELL}}" for c in TABLE_I_COLUMNS)
+                     + f" {collisions:>17}")
     lines.append("")
-    blank = f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
-    lines.append(blank + " ".join(f"{AT_FAULT_HEADERS[c]:>27}" for c in AT_FAULT_COLUMNS))
-    lines.append(f"{'':<8} {'':<{w}} {'':>4} {'':>4} " + " ".join(f"{'ours [95% CI]':>27}" for _ in AT_FAULT_COLUMNS))
+    headline = [c for c in (*AT_FAULT_COLUMNS, *PROGRESS_COLUMNS) if c in table]
+    lines.append(blank + " ".join(f"{(AT_FAULT_HEADERS | PROGRESS_HEADERS)[c]:>{CELL}}" for c in headline)
+                 + f" {PROGRESS_HEADERS['progress_share_noap']:>{CELL}}")
+    lines.append(blank + " ".join(f"{'ours [95% CI]':>{CELL}}" for _ in headline)
+                 + f" {'paired over scenes [CI]':>{CELL}}")
     for _, row in table.iterrows():
-        if not all(c in row for c in AT_FAULT_COLUMNS):
-            continue
-        cells = [f"{row[c]:6.2f} [{row[f'{c}_ci_low']:5.2f},{row[f'{c}_ci_high']:6.2f}]" for c in AT_FAULT_COLUMNS]
-        protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
-        lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
-                     + " ".join(f"{x:>27}" for x in cells))
+        lines.append(start(row) + " ".join(f"{_ci_cell(row, c):>{CELL}}" for c in headline)
+                     + f" {_percent_cell(row, 'progress_share_noap'):>{CELL}}")
     share_columns = [c for c in GAP_COLUMNS if f"gap_share_{c}" in table]
     if share_columns:
         lines.append("")
-        lines.append(f"{'':<8} {'':<{w}} {'':>4} {'':>4} "
-                     + " ".join(f"{GAP_HEADERS.get(c, c):>27}" for c in share_columns))
+        lines.append(blank + " ".join(f"{GAP_HEADERS.get(c, c) + ' [-]':>{CELL}}" for c in share_columns))
         for _, row in table.iterrows():
-            if not np.isfinite(row.get(f"gap_share_{share_columns[0]}", np.nan)):
+            if str(row["method"]) in (GAP_BASELINE, GAP_BOUND) or not isinstance(
+                    row.get(f"gap_share_{share_columns[0]}_reason"), str):
                 continue
-            cells = [f"{row[f'gap_share_{c}']:6.2f} [{row[f'gap_share_{c}_ci_low']:5.2f},"
-                     f"{row[f'gap_share_{c}_ci_high']:6.2f}]" for c in share_columns]
-            protocol = _short_protocol(row["protocol"]) if "protocol" in row else "open"
-            lines.append(f"{protocol:<8} {row['method']:<{w}} {row['episodes']:>4} {row['failed']:>4} "
-                         + " ".join(f"{x:>27}" for x in cells))
-        lines.append(f"Gap share: a method's share of the {GAP_BASELINE} -> {GAP_BOUND} gap (0 = {GAP_BASELINE}, "
-                     f"1 = {GAP_BOUND}, the full-observability bound), mean(method - {GAP_BASELINE}) / "
-                     f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished "
-                     "(\"finite\": over those where all three met someone, no cap: DESIGN.md's TTC_min rule); 95% CI: "
-                     "paired bootstrap over scenes (riskmap report paired prints the gap itself).")
+            cells = [share_text(row[f"gap_share_{c}"], row[f"gap_share_{c}_ci_low"], row[f"gap_share_{c}_ci_high"],
+                                row[f"gap_share_{c}_reason"]) for c in share_columns]
+            lines.append(start(row) + " ".join(f"{x:>{CELL}}" for x in cells))
+    if explain:
+        lines += ["", *table_one_notes(table, ttc_cap_s)]
+    else:
+        lines.append(f"eps: episodes; scn: scenes, over which the CIs are; TTC cap {ttc_cap_s:g} s. The rules behind "
+                     "each column: riskmap run --explain, or the report (riskmap report RUN_DIR).")
+    return "\n".join(lines)
+
+
+def table_one_notes(table: Any, ttc_cap_s: float) -> list[str]:
+    """The rules behind each column of ``format_table_one``, one paragraph each, with the run's own counts."""
+    lines = [f"Gap share: a method's share of the {GAP_BASELINE} -> {GAP_BOUND} gap (0 = {GAP_BASELINE}, "
+             f"1 = {GAP_BOUND}, the full-observability bound), mean(method - {GAP_BASELINE}) / "
+             f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished; 95% CI: Fieller's interval "
+             "(paired over scenes). A dash where it is undefined: the gap's own 95% CI (percentile bootstrap over "
+             "scenes) holds 0, or Fieller's interval is unbounded. Shares of counts only (at-fault critical "
+             "moments, at-fault collision rate, critical moments), never of a capped TTC, whose gap the cap sets "
+             "(riskmap report paired prints the gap itself).",
+             f"Progress: metres along the reference path, mean over scenes; % of NOAP: mean(method) / "
+             f"mean({GAP_BASELINE}) over the scenes both finished, Fieller's 95% CI. A safer row that drives less "
+             "is not better until compared at matched progress.",
+             "Counts: eps = episodes (scenes x seeds), scn = scenes with a finished episode; every mean and CI is "
+             "over scenes (a scene's seeds averaged first), so scn, not eps, is the n of a CI."]
     cap = f"{ttc_cap_s:g} s"
     lines.append("Columns: TTC_min, TTC_avg, Risk Score and Critical Moments (first block) count every agent, as the "
                  "paper's do; the at-fault block (second) and collisions in brackets count only what nuPlan's rule "
@@ -283,7 +364,7 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
     lines.append("TTC_min / Critical Moments over agents ahead of the ego only (log-replay followers left out): "
                  + _per_method(table, lambda r: f"{r['ttc_min_ahead_s']:.2f} s / {r['critical_moments_ahead']:.2f}")
                  + ".")
-    return "\n".join(lines)
+    return lines
 
 
 PAIRED_COLUMNS = ("ttc_min_s", "critical_moments", "risk_score", "ttc_avg_s", "ttc_min_at_fault_s",
@@ -425,38 +506,59 @@ def _finite_scene_means(episodes: Any, column: str) -> Any:
     return means.where(means.notna() | ~has_value, np.inf)
 
 
-GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
-"""The two reference rows of every table: NOAP ignores occlusion, full-obs sees every agent (DESIGN.md 5)."""
-GAP_COLUMNS = ("ttc_min_s", "ttc_min_finite_s", "ttc_min_at_fault_s", "ttc_min_at_fault_finite_s",
-               "critical_moments_at_fault")
-"""The measures whose NOAP-to-full-obs gap a method's share is reported of: each minimum TTC by the cap
-rule and by DESIGN.md's finite rule (the scenes where all three methods met someone)."""
-GAP_HEADERS = {"ttc_min_s": "gap share: TTC_min", "ttc_min_finite_s": "TTC_min finite",
-               "ttc_min_at_fault_s": "TTC_min a.f.", "ttc_min_at_fault_finite_s": "TTC_min a.f. finite",
-               "critical_moments_at_fault": "Crit. M. a.f."}
+GAP_COLUMNS = ("critical_moments_at_fault", "collision_at_fault", "critical_moments")
+"""The measures whose NOAP-to-full-obs gap a method's share is reported of: counts only (at-fault critical
+moments, the at-fault collision rate, all-agent critical moments). No TTC: a capped TTC's gap is set by the cap
+(a scene that meets no one enters at it), and the finite rule's gap by which scenes all three met someone, so
+neither share is a share of a gain (``gap_closed`` refuses them)."""
+GAP_HEADERS = {"critical_moments_at_fault": "gap share: Crit. M. a.f.", "collision_at_fault": "coll. a.f.",
+               "critical_moments": "Crit. M."}
+NO_SHARE_COLUMNS = frozenset({*CAPPED_COLUMNS, *FINITE_VARIANTS, "ttc_avg_s", "ttc_avg_at_fault_s",
+                              "ttc_avg_conflict_s"})
+"""TTC columns: ``gap_closed`` gives no share of them (see ``GAP_COLUMNS``)."""
 
 
-def paired_ratio_ci(numerator: np.ndarray, denominator: np.ndarray, level: float = 0.95, resamples: int = 2000,
-                    seed: int = 0) -> tuple[float, float, float]:
-    """mean(numerator) / mean(denominator) of paired per-scene values, with a percentile bootstrap CI.
+def fieller_ratio_ci(numerator: np.ndarray, denominator: np.ndarray, level: float = 0.95
+                     ) -> tuple[float, float, float, str]:
+    """mean(numerator) / mean(denominator) of paired per-scene values, with Fieller's confidence interval.
 
-    Scenes are resampled jointly (the same draws for both, as ``bootstrap_ci`` draws them), so the
-    interval keeps the pairing. A resample whose denominator is 0 gives no ratio and is dropped.
-    Fewer than two scenes, or a zero denominator, give NaN.
+    Fieller (1954), "Some problems in interval estimation", J. R. Stat. Soc. B 16(2):175-185; in the form of
+    Franz (2007), "Ratios: a short guide to confidence limits and proper use" (arXiv:0710.2024). With the n paired
+    values' means x, y, their sample (co)variances s_xx, s_yy, s_xy divided by n (the variances of the
+    means) and t the two-sided Student-t quantile at n - 1 degrees of freedom, the interval is the set of
+    ratios r with (x - r y)^2 <= t^2 (s_xx - 2 r s_xy + r^2 s_yy):
+
+    1. a = y^2 - t^2 s_yy,  b = -2 (x y - t^2 s_xy),  c = x^2 - t^2 s_xx;
+    2. a <= 0 (g = t^2 s_yy / y^2 >= 1: the denominator's own t interval holds 0): the set is unbounded,
+       no interval (NaN, with the reason);
+    3. else the interval is the roots (-b -+ sqrt(b^2 - 4ac)) / 2a (b^2 - 4ac >= 0 whenever a > 0).
+
+    Unlike a percentile bootstrap of the ratio, it cannot blow up: it is bounded exactly when the
+    denominator is clearly non-zero, and says so otherwise. Non-finite pairs are dropped first.
+
+    Returns:
+        (ratio, low, high, reason): reason is "" when the ratio and its interval are defined, else a few words
+        ("Fieller CI unbounded", "denominator 0", "1 scene(s), need 2").
     """
+    from scipy.stats import t as student_t
+
     numerator, denominator = np.asarray(numerator, np.float64), np.asarray(denominator, np.float64)
     keep = np.isfinite(numerator) & np.isfinite(denominator)
     numerator, denominator = numerator[keep], denominator[keep]
     n = numerator.size
-    if n < 2 or denominator.mean() == 0:
-        return (np.nan, np.nan, np.nan)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, n, (resamples, n))  # (resamples, n)
-    num, den = numerator[draws].mean(axis=1), denominator[draws].mean(axis=1)  # (resamples,) each
-    ratios = num[den != 0] / den[den != 0]
-    tail = (1 - level) / 2
-    return (float(numerator.mean() / denominator.mean()), float(np.quantile(ratios, tail)),
-            float(np.quantile(ratios, 1 - tail)))
+    if n < 2:
+        return (np.nan, np.nan, np.nan, f"{n} scene(s), need 2")
+    x, y = float(numerator.mean()), float(denominator.mean())
+    if y == 0:
+        return (np.nan, np.nan, np.nan, "denominator 0")
+    covariance = np.cov(numerator, denominator, ddof=1) / n  # (2, 2): variances of the two means
+    s_xx, s_xy, s_yy = covariance[0, 0], covariance[0, 1], covariance[1, 1]
+    t2 = float(student_t.ppf((1 + level) / 2, n - 1)) ** 2
+    a, b, c = y * y - t2 * s_yy, -2.0 * (x * y - t2 * s_xy), x * x - t2 * s_xx  # step 1
+    if a <= 0:  # step 2
+        return (x / y, np.nan, np.nan, "Fieller CI unbounded")
+    root = np.sqrt(max(b * b - 4 * a * c, 0.0))  # step 3
+    return (x / y, float((-b - root) / (2 * a)), float((-b + root) / (2 * a)), "")
 
 
 def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bound: str = GAP_BOUND,
@@ -464,14 +566,20 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
     """Per protocol, method and measure: the share of the ``baseline``-to-``bound`` gap the method closes.
 
     On the scenes where the method, the baseline and the bound all have a value (seeds averaged per
-    scene, the cap rule of Table I; for a finite variant, the scenes where all three met someone, uncapped),
-    share = mean(method - baseline) / mean(bound - baseline): 0 is the baseline, 1 the bound. Its 95 % CI
-    is a paired percentile bootstrap over scenes (``paired_ratio_ci``). ``gap`` (with ``gap_ci_low`` /
-    ``gap_ci_high``) is mean(bound - baseline): where its CI holds zero the share means little.
+    scene), share = mean(method - baseline) / mean(bound - baseline): 0 is the baseline, 1 the bound.
+    ``gap`` (with ``gap_ci_low`` / ``gap_ci_high``, a percentile bootstrap over scenes) is
+    mean(bound - baseline). The share is undefined (NaN, and ``share_reason`` says why) where the gap's CI
+    holds zero ("gap CI holds 0"), or where Fieller's interval (``fieller_ratio_ci``, the share's 95 % CI) is
+    unbounded ("Fieller CI unbounded").
     Protocols without both references give no rows; the references' own rows (0 and 1) are left out.
+    Only counts have shares (``GAP_COLUMNS``): a TTC column (``NO_SHARE_COLUMNS``) raises ValueError.
     """
     import pandas as pd
 
+    refused = [c for c in columns if c in NO_SHARE_COLUMNS]
+    if refused:
+        raise ValueError(f"gap_closed: no share of a TTC ({', '.join(refused)}): a capped TTC's gap is set by the "
+                         f"cap; shares are of counts such as {', '.join(GAP_COLUMNS)}")
     episodes = _protocols(upgrade_legacy_columns(episodes))
     ok = episodes[episodes["status"] == "ok"]
     rows = []
@@ -480,38 +588,50 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
         if baseline not in set(part["method"]) or bound not in set(part["method"]):
             continue
         for column in columns:
-            cap = np.inf if column in FINITE_VARIANTS else ttc_cap_s  # the finite rule: no cap, as report paired
-            b = scene_means(part[part["method"] == baseline], column, cap)
-            u = scene_means(part[part["method"] == bound], column, cap)
+            b = scene_means(part[part["method"] == baseline], column, ttc_cap_s)
+            u = scene_means(part[part["method"] == bound], column, ttc_cap_s)
             for method in sorted(methods):
-                m = scene_means(part[part["method"] == method], column, cap)
+                m = scene_means(part[part["method"] == method], column, ttc_cap_s)
                 both = pd.concat([m, b, u], axis=1, keys=["m", "b", "u"]).dropna()
                 both = both[np.isfinite(both.to_numpy(np.float64)).all(axis=1)]
                 gap = (both["u"] - both["b"]).to_numpy(np.float64)
-                share, low, high = paired_ratio_ci((both["m"] - both["b"]).to_numpy(np.float64), gap)
                 gap_low, gap_high = bootstrap_ci(gap)
+                share, low, high, reason = fieller_ratio_ci((both["m"] - both["b"]).to_numpy(np.float64), gap)
+                if gap.size and gap_low <= 0 <= gap_high:
+                    reason = "gap CI holds 0"
+                if reason:
+                    share, low, high = np.nan, np.nan, np.nan
                 rows.append({"protocol": protocol, "method": method, "metric": column, "scenes": int(gap.size),
                              "gap": float(gap.mean()) if gap.size else np.nan, "gap_ci_low": gap_low,
-                             "gap_ci_high": gap_high, "share": share, "share_ci_low": low, "share_ci_high": high})
+                             "gap_ci_high": gap_high, "share": share, "share_ci_low": low, "share_ci_high": high,
+                             "share_reason": reason})
     return pd.DataFrame(rows, columns=["protocol", "method", "metric", "scenes", "gap", "gap_ci_low", "gap_ci_high",
-                                       "share", "share_ci_low", "share_ci_high"])
+                                       "share", "share_ci_low", "share_ci_high", "share_reason"])
+
+
+def share_text(share: float, low: float, high: float, reason: str, width: int = 6) -> str:
+    """A share with its CI, or a dash with the reason it is undefined."""
+    if reason or not np.isfinite(share):
+        return f"- ({reason or 'undefined'})"
+    return f"{share:+{width}.2f} [{low:+.2f}, {high:+.2f}]"
 
 
 def format_gap_closed(table: Any, baseline: str = GAP_BASELINE, bound: str = GAP_BOUND) -> str:
-    """``gap_closed`` as text: per protocol the gap itself, then each method's share of it."""
+    """``gap_closed`` as text: per protocol the gap itself, then each method's share of it (or why none)."""
     if len(table) == 0:
         return (f"Share of the {baseline} -> {bound} gap: not available (the run needs {baseline}, {bound} and "
                 "another method under one protocol).")
     lines = [f"Share of the {baseline} -> {bound} gap closed (0 = {baseline}, 1 = {bound}; mean(method - {baseline}) / "
-             f"mean({bound} - {baseline}) over scenes; 95% CI: paired bootstrap over scenes)"]
+             f"mean({bound} - {baseline}) over scenes; gap 95% CI: percentile bootstrap over scenes; share 95% CI: "
+             "Fieller's; a dash where the gap's CI holds 0; counts only, no TTC)"]
     w = _name_width(table["method"])
     for (protocol, metric), part in table.groupby(["protocol", "metric"], sort=False):
         first = part.iloc[0]
         lines.append(f"{_short_protocol(protocol):<6} {metric:<26} gap {first['gap']:+8.3f} "
-                     f"[{first['gap_ci_low']:+7.3f}, {first['gap_ci_high']:+7.3f}] n={first['scenes']}")
+                     f"[{first['gap_ci_low']:+7.3f}, {first['gap_ci_high']:+7.3f}] n={first['scenes']} scenes")
         for _, r in part.iterrows():
-            lines.append(f"{'':<6} {'':<26} {r['method']:>{w}} {r['share']:+7.2f} "
-                         f"[{r['share_ci_low']:+7.2f}, {r['share_ci_high']:+7.2f}]")
+            lines.append(f"{'':<6} {'':<26} {r['method']:>{w}} "
+                         + share_text(r["share"], r["share_ci_low"], r["share_ci_high"], r.get("share_reason", "")))
     return "\n".join(lines)
 
 

@@ -59,6 +59,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenes = [str(corpus_dir)]
         sys.stderr.write(f"riskmap: scenes: the built-in corpus at {corpus_dir}\n")
     report = ReadReport()
+    from results.store import ResultStore
+
+    before = ResultStore(out).completed_keys()
     try:
         episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
                               retry_failed=args.retry_failed, workers=args.workers)
@@ -71,8 +74,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"riskmap: warning: {line}\n")
     failed = episodes[episodes["status"] != "ok"]
     for _, row in failed.iterrows():
+        first = str(row["error"]).strip().splitlines()[0] if str(row["error"]).strip() else "no message"
         sys.stderr.write(f"riskmap: episode {row['scenario_id']} {row['method']} seed {row['seed']} failed: "
-                         f"{row['error']}\n")
+                         f"{first}\n")
     table = table_one(episodes, config.ttc_cap_s)
     status = EXIT_ERROR if len(failed) or report.skipped else EXIT_OK
     if args.json:
@@ -80,7 +84,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                      "skipped_inputs": len(report.skipped), "ttc_cap_s": config.ttc_cap_s,
                      "table_one": table.to_dict("records")})
         return status
-    sys.stdout.write(format_table_one(table, config.ttc_cap_s) + "\n")
+    sys.stdout.write(format_table_one(table, config.ttc_cap_s, explain=args.explain) + "\n")
     if "noap" in config.methods:
         from results import load_steps
         from results.hazard import format_hazard, hazard_measures
@@ -90,6 +94,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         except ValueError as error:
             sys.stderr.write(f"riskmap: hazard measures: {error}\n")
     skipped = f", {len(report.skipped)} input(s) skipped" if report.skipped else ""
+    if not args.retry_failed and len(episodes) and not ResultStore(out).completed_keys() - before:
+        sys.stdout.write(f"nothing to do: {len(episodes)} episode(s) already done in {out}\n")
     sys.stdout.write(f"{len(episodes)} episode(s), {len(failed)} failed{skipped}; results in {out} "
                      "(pandas: results.load(RUN_DIR))\n")
     return status
@@ -247,6 +253,8 @@ def add_commands(commands: Any) -> None:
                           "process, so that a libsumo crash costs one row); numbers do not depend on it")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--json", action="store_true", help="print Table I and the counts as JSON instead of text")
+    run.add_argument("--explain", action="store_true", help="print the rules behind each column of Table I (also "
+                                                            "in riskmap report RUN_DIR)")
     run.set_defaults(handler=_cmd_run)
 
     animate = commands.add_parser("animate", help="a closed-loop episode frame by frame (ego, traffic, hidden agents, "

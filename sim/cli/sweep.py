@@ -50,8 +50,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                              progress=not args.quiet, retry_failed=args.retry_failed,
                              log=lambda line: sys.stderr.write(f"riskmap: {line}\n"))
     sys.stdout.write(sweep.format_summary(result) + "\n")
+    if result.total and not result.done and not result.failed:
+        sys.stdout.write(f"nothing to do: {result.skipped} episode(s) already done in {out}\n")
     if not args.no_report:
-        page = write_report(out, animations=not args.no_animations)
+        page = write_report(out, animations=not args.no_animations, progress=not args.quiet)
         sys.stdout.write(f"report: {page}\n")
     sys.stdout.write(f"results in {out} (pandas: results.load_sweep(DIR))\n")
     return EXIT_ERROR if result.failures else EXIT_OK
@@ -63,7 +65,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: float | None = None,
-                 animations: bool = True, scene_paths: list[str] | None = None) -> Path:
+                 animations: bool = True, scene_paths: list[str] | None = None, progress: bool = False) -> Path:
     """``results.report.write_report`` with the closed-loop animations drawn over each episode's scene."""
     from results.report import write_report as write
 
@@ -77,7 +79,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
         def animate(directory: Path, key: str, scenario_id: str, gif: Path) -> Path:
             return animate_episode(directory, key, gif, fps=5, every=4, scenario=lookup(scenario_id), dpi=55)
 
-    return write(run_dir, out, ttc_cap_s, animate=animate)
+    return write(run_dir, out, ttc_cap_s, animate=animate, progress=progress)
 
 
 def _cmd_report_html(args: argparse.Namespace) -> int:
@@ -89,7 +91,7 @@ def _cmd_report_html(args: argparse.Namespace) -> int:
         print_json(report_json(args.dir, args.ttc_cap))
         return EXIT_OK
     page = write_report(args.dir, args.out, args.ttc_cap, animations=not args.no_animations,
-                        scene_paths=args.scenes)
+                        scene_paths=args.scenes, progress=not args.quiet)
     sys.stdout.write(f"{page}\n")
     return EXIT_OK
 
@@ -243,6 +245,7 @@ def add_commands(commands: Any, report_commands: Any) -> None:
                                                                   "in the animations (a sweep knows its own)")
     page.add_argument("--no-animations", action="store_true", help="no episode animations (faster)")
     page.add_argument("--json", action="store_true", help="print the report's numbers as JSON instead")
+    page.add_argument("--quiet", action="store_true", help="no progress bar")
     page.set_defaults(handler=_cmd_report_html)
 
     config = commands.add_parser("config", help="config files: every RunConfig field with its default, unit and "

@@ -88,18 +88,77 @@ def test_a_pair_is_reported_only_where_both_methods_ran():
     assert list(table["protocol"]) == ["open_loop"]
 
 
-def test_gap_closed_is_the_share_of_the_noap_to_bound_gap_with_a_paired_ci():
-    from results.tables import gap_closed, paired_ratio_ci
+def _counts(spread: float = 0.0) -> pd.DataFrame:
+    """noap, ours and full-obs on 4 scenes, both protocols: at-fault critical moments (a count), noap 10 a scene,
+    full-obs 10 - 4 (open) / 10 + 4 (closed), ours 1..4 steps fewer (open) / more (closed); ``spread`` adds
+    +-spread to full-obs scene by scene."""
+    rows = []
+    for protocol, sign in (("open_loop", -1.0), ("closed_loop", 1.0)):
+        for scene in range(4):
+            wobble = spread * (1 if scene % 2 else -1)
+            for method, value in (("noap", 10.0), ("ours", 10.0 + sign * (1.0 + scene)),
+                                  ("full-obs", 10.0 + 4.0 * sign + wobble)):
+                rows.append({"scenario_id": f"s{scene}", "method": method, "protocol": protocol, "seed": 0,
+                             "status": "ok", "critical_moments_at_fault": value, "ttc_min_s": 1.0})
+    return pd.DataFrame(rows)
 
-    table = gap_closed(_two_protocols(), ttc_cap_s=10.0, columns=("ttc_min_s",)).set_index("protocol")
-    # ours - noap = 1..4 (mean 2.5), full-obs - noap = 4 everywhere: 62.5 % of the gap, in both protocols.
-    for protocol, gap in (("open_loop", 4.0), ("closed_loop", -4.0)):
+
+def test_gap_closed_is_the_share_of_the_noap_to_bound_gap_with_fiellers_ci():
+    from results.tables import fieller_ratio_ci, gap_closed
+
+    table = gap_closed(_counts(), ttc_cap_s=10.0, columns=("critical_moments_at_fault",)).set_index("protocol")
+    # ours - noap = 1..4 steps (mean 2.5), full-obs - noap = 4 everywhere: 62.5 % of the gap, in both protocols.
+    for protocol, gap in (("open_loop", -4.0), ("closed_loop", 4.0)):
         row = table.loc[protocol]
-        assert row["method"] == "ours" and row["gap"] == pytest.approx(gap)
+        assert row["method"] == "ours" and row["gap"] == pytest.approx(gap) and row["share_reason"] == ""
         assert row["share"] == pytest.approx(0.625)
         assert row["share_ci_low"] <= 0.625 <= row["share_ci_high"] and row["share_ci_high"] > row["share_ci_low"]
-    share, low, high = paired_ratio_ci(np.array([1.0, 2.0]), np.array([0.0, 0.0]))
-    assert np.isnan(share) and np.isnan(low) and np.isnan(high)  # no gap: no share
+    # the denominator has no spread: Fieller's interval is the numerator's t interval divided by the gap
+    low, high = table.loc["open_loop", ["share_ci_low", "share_ci_high"]]
+    half = 3.182446305284263 * np.std([1.0, 2.0, 3.0, 4.0], ddof=1) / 2 / 4  # t(0.975, 3) * s / sqrt(n) / gap
+    np.testing.assert_allclose([low, high], [0.625 - half, 0.625 + half], rtol=1e-9)
+    share, low, high, reason = fieller_ratio_ci(np.array([1.0, 2.0]), np.array([0.0, 0.0]))
+    assert np.isnan(share) and np.isnan(low) and np.isnan(high) and reason == "denominator 0"
+
+
+def test_a_share_is_a_dash_with_its_reason_when_the_gap_ci_holds_zero():
+    """The issue's `0.60 [-28641870.90, 0.78]`: a gap near 0 made the ratio bootstrap explode. Now no share."""
+    from results.tables import format_gap_closed, format_table_one, gap_closed, table_one
+
+    # full-obs - noap = -2, +10, -2, +10 (mean +4, but the scenes disagree): the gap's bootstrap CI holds 0
+    episodes = _counts(spread=6.0)
+    episodes = episodes[episodes.protocol == "closed_loop"]
+    row = gap_closed(episodes, ttc_cap_s=10.0, columns=("critical_moments_at_fault",)).iloc[0]
+    assert row["gap_ci_low"] <= 0 <= row["gap_ci_high"]
+    assert np.isnan(row["share"]) and np.isnan(row["share_ci_low"]) and np.isnan(row["share_ci_high"])
+    assert row["share_reason"] == "gap CI holds 0"
+    assert "ours - (gap CI holds 0)" in format_gap_closed(gap_closed(episodes, 10.0))
+    table = table_one(episodes, 10.0)
+    text = format_table_one(table, 10.0)
+    ours_line = next(line for line in text.splitlines()[-4:] if " ours " in line)
+    assert "- (gap CI holds 0)" in ours_line and "nan" not in ours_line
+
+
+def test_the_share_ci_never_blows_up_on_a_small_noisy_gap():
+    from results.tables import fieller_ratio_ci
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):  # gaps whose mean is near 0 against their spread: bounded intervals or none at all
+        gap = rng.normal(0.3, 1.0, 8)
+        share, low, high, reason = fieller_ratio_ci(gap * 0.5 + rng.normal(0, 0.1, 8), gap)
+        if reason:
+            assert reason == "Fieller CI unbounded" and np.isnan(low) and np.isnan(high)
+        else:
+            assert low <= share <= high and high - low < 1e3
+
+
+def test_gap_closed_gives_no_share_of_a_ttc():
+    from results.tables import GAP_COLUMNS, gap_closed
+
+    assert not any("ttc" in c for c in GAP_COLUMNS)
+    for column in ("ttc_min_s", "ttc_min_finite_s", "ttc_min_at_fault_s"):
+        with pytest.raises(ValueError, match="no share of a TTC"):
+            gap_closed(_two_protocols(), ttc_cap_s=10.0, columns=(column,))
 
 
 def test_minimum_ttcs_are_also_paired_over_finite_scenes_with_the_rest_counted():
@@ -143,31 +202,13 @@ def test_a_scene_counts_as_never_meeting_only_when_no_seed_met_anyone():
     assert (ttc.no_finite_method, ttc.no_finite_baseline, ttc.no_finite_both) == (1, 0, 0)
 
 
-def test_the_finite_gap_share_leaves_out_scenes_where_one_of_the_three_met_no_one():
-    from results.tables import gap_closed
-
-    # s0-s2: noap 1 s, full-obs 3 s, ours 2 s (half the gap); s3: noap never met anyone (inf), which the cap turns
-    # into a gap of 10 - 3 = -7 s and the finite rule leaves out
-    rows = [{"scenario_id": f"s{scene}", "method": method, "seed": 0, "status": "ok", "ttc_min_s": value}
-            for scene in range(4)
-            for method, value in (("noap", np.inf if scene == 3 else 1.0), ("full-obs", 3.0), ("ours", 2.0))]
-    table = gap_closed(pd.DataFrame(rows), ttc_cap_s=10.0, columns=("ttc_min_s", "ttc_min_finite_s"))
-    capped, finite = table.set_index("metric").loc["ttc_min_s"], table.set_index("metric").loc["ttc_min_finite_s"]
-    assert capped["scenes"] == 4 and capped["gap"] == pytest.approx((3 * 2.0 - 7.0) / 4)
-    assert finite["scenes"] == 3 and finite["gap"] == pytest.approx(2.0) and finite["share"] == pytest.approx(0.5)
-    # a finite TTC above the cap enters the finite rule as it is (report paired pairs them so too)
-    rows = [{**r, "ttc_min_s": 50.0} if r["method"] == "full-obs" else r for r in rows]
-    finite = gap_closed(pd.DataFrame(rows), ttc_cap_s=10.0, columns=("ttc_min_finite_s",)).iloc[0]
-    assert finite["gap"] == pytest.approx(49.0) and finite["share"] == pytest.approx(1.0 / 49.0)
-
-
 def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():
     from results.tables import format_gap_closed, gap_closed
 
     episodes = _two_protocols()
     references = episodes[episodes.method != "ours"]
     assert set(references.method) == {"noap", "full-obs"}
-    text = format_gap_closed(gap_closed(references, ttc_cap_s=10.0, columns=("ttc_min_s",)))
+    text = format_gap_closed(gap_closed(references, ttc_cap_s=10.0, columns=("critical_moments",)))
     assert "not available" in text and "another method" in text
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -123,7 +125,7 @@ def test_paper_numbers_are_beside_ours_not_in_place_of_them() -> None:
 
 
 def test_footer_states_both_ttc_avg_definitions_and_the_cap_rule() -> None:
-    text = format_table_one(table_one(_episodes(), CAP_S), CAP_S)
+    text = format_table_one(table_one(_episodes(), CAP_S), CAP_S, explain=True)
     assert "enters at the cap 100 s; no finite TTC: noap 1 of 5" in text
     assert "finite TTCs <= 100 s" in text and "episodes with none, left out: noap 2" in text
     assert "Cap-substituted mean (never-meeting pairs at 100 s): noap 95.67 s" in text
@@ -149,3 +151,33 @@ def test_rows_of_an_older_run_are_read_with_their_old_meaning() -> None:
 def test_table_one_refuses_a_bad_cap() -> None:
     with pytest.raises(ValueError, match="ttc_cap_s"):
         table_one(_episodes(), np.inf)
+
+
+def test_table_one_holds_progress_beside_safety_with_a_unit_on_every_header() -> None:
+    """A safer row that only drives less must show it: progress in m and as a share of NOAP's, paired."""
+    from results.tables import AT_FAULT_HEADERS, PROGRESS_HEADERS, TABLE_I_HEADERS
+
+    noap = _episodes().assign(progress_m=[40.0, 44.0, 30.0, 30.0, 50.0, NAN])
+    slow = noap.assign(method="slow", progress_m=noap["progress_m"] / 2)  # half of NOAP's on every scene
+    table = table_one(pd.concat([noap, slow], ignore_index=True), CAP_S).set_index("method")
+    np.testing.assert_allclose(table.loc["noap", "progress_m"], (42.0 + 30.0 + 50.0) / 3)
+    slow_row = table.loc["slow"]
+    assert slow_row["progress_m_ci_low"] <= slow_row["progress_m"] <= slow_row["progress_m_ci_high"]
+    np.testing.assert_allclose(table.loc["slow", ["progress_share_noap", "progress_share_noap_ci_low",
+                                                  "progress_share_noap_ci_high"]].to_numpy(float), 0.5, atol=1e-9)
+    assert table.loc["noap", "progress_share_noap"] == 1.0
+    assert (table["episodes"] == 6).all() and (table["scenes"] == 3).all()
+    headers = [*TABLE_I_HEADERS.values(), *AT_FAULT_HEADERS.values(), *PROGRESS_HEADERS.values()]
+    assert all(re.search(r"\[[^\]]+\]$", h) for h in headers), headers
+    text = format_table_one(table.reset_index(), CAP_S)
+    assert "Progress [m]" in text and "Progress [% of NOAP]" in text and "Risk Score [m]" in text
+    slow_line = [line for line in text.splitlines() if line.startswith("open     slow")][1]
+    assert " 50.0 [ 50.0,  50.0]" in slow_line
+    assert "eps" in text and "scn" in text  # episodes and scenes, the CIs' n, both counted
+
+
+def test_the_terminal_table_has_one_line_for_its_rules_and_explain_gives_them() -> None:
+    table = table_one(_episodes(), CAP_S)
+    short, long = format_table_one(table, CAP_S), format_table_one(table, CAP_S, explain=True)
+    assert "--explain" in short and "Cap rule" not in short and max(len(x) for x in short.splitlines()[-1:]) < 200
+    assert "Cap rule" in long and "Fieller" in long and len(long.splitlines()) > len(short.splitlines()) + 5
