@@ -95,20 +95,58 @@ def episode_figure(logs: Sequence[EpisodeLog], out_path: str | os.PathLike[str],
         plt.close(fig)
 
 
+TTC_LINEAR_WITHIN_S = 1.0
+"""TTC axes are symmetric-log: linear within this many seconds of 0, logarithmic beyond, so a method whose
+capped TTC sits at tens of seconds (SRQ-P, which barely meets anyone) does not flatten every other near 0."""
+
+
+def is_ttc(metric: str) -> bool:
+    """A TTC column (seconds, heavy-tailed up to the cap): its axes are symmetric-log (``ttc_axis``)."""
+    return "ttc" in metric and metric.endswith("_s")
+
+
+def ttc_axis(ax: Any, axis: str = "y") -> str:
+    """Put a TTC axis on the symmetric-log scale; returns the words that say so, for its label."""
+    (ax.set_yscale if axis == "y" else ax.set_xscale)("symlog", linthresh=TTC_LINEAR_WITHIN_S)
+    return f"symlog: linear within ±{TTC_LINEAR_WITHIN_S:g} s"
+
+
+UNIT_WORDS = {"bool": "share of episodes"}
+"""How a metric registry unit reads on an axis of per-scene means (a bool's mean is a share)."""
+FOREST_COLOURS = {"better": ("tab:green", "CI on the better side of 0"),
+                  "worse": ("tab:red", "CI on the worse side of 0"),
+                  "neither": ("tab:grey", "CI holds 0 (or no better side)")}
+
+
 def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "") -> Path:
+    """Write ``forest_figure`` of ``table`` to ``out_path`` (PNG); returns the path."""
+    import matplotlib.pyplot as plt
+
+    figure = forest_figure(table, title)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        figure.savefig(out, dpi=120, bbox_inches="tight")
+    finally:
+        plt.close(figure)
+    return out
+
+
+def forest_figure(table: Any, title: str = "") -> Any:
     """``results.tables.paired_differences`` as a forest plot: one panel per metric, one row per pair.
 
     Each row (one per protocol and pair) is the mean per-scene difference (method - baseline) with its
-    95 % bootstrap CI; the panel
-    title says which direction is better (from the metric registry) and the dashed line is no change.
+    95 % bootstrap CI, coloured by where the CI lies (``FOREST_COLOURS``, in the figure's legend); the panel
+    title says which direction is better (from the metric registry), the x label gives the unit, and the
+    dashed line is no change. TTC panels are symmetric-log (``ttc_axis``) and say so.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     from results.metrics import METRICS
-    from scenarios.render import save_figure
 
     metrics = list(dict.fromkeys(table["metric"]))
     if "protocol" not in table:
@@ -116,8 +154,8 @@ def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "")
     pairs = list(dict.fromkeys(zip(table["protocol"], table["method"], table["baseline"], strict=True)))
     columns = min(4, max(len(metrics), 1))
     rows = -(-len(metrics) // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 0.45 * len(pairs) * rows + 1.2 * rows),
-                             squeeze=False)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.4 * columns, 0.45 * len(pairs) * rows + 1.5 * rows + 0.6),
+                             squeeze=False)  # the legend's 0.6 in at the bottom
     y = np.arange(len(pairs))
     for ax, name in zip(axes.ravel(), metrics, strict=False):
         part = table[table["metric"] == name].set_index(["protocol", "method", "baseline"]).reindex(pairs)
@@ -126,18 +164,31 @@ def paired_figure(table: Any, out_path: str | os.PathLike[str], title: str = "")
         better = METRICS[name].higher_is_better if name in METRICS else None
         good = (low > 0) if better else (high < 0) if better is False else np.zeros(len(pairs), bool)
         bad = (high < 0) if better else (low > 0) if better is False else np.zeros(len(pairs), bool)
-        colours = np.where(good, "tab:green", np.where(bad, "tab:red", "tab:grey"))
+        kinds = np.where(good, "better", np.where(bad, "worse", "neither"))
         for row in range(len(pairs)):  # one colour per row: CI above zero in the better direction, below, across
             ax.errorbar(mean[row], y[row], xerr=[[mean[row] - low[row]], [high[row] - mean[row]]], fmt="o",
-                        color=str(colours[row]), capsize=3, ms=4)
+                        color=FOREST_COLOURS[str(kinds[row])][0], capsize=3, ms=4)
         ax.axvline(0.0, color="black", lw=0.8, ls="--")
         ax.set_yticks(y, [f"{m} - {b} ({str(p).removesuffix('_loop')})" for p, m, b in pairs], fontsize=7)
         ax.invert_yaxis()
+        unit = UNIT_WORDS.get(METRICS[name].unit, METRICS[name].unit) if name in METRICS else ""
+        label = f"method - baseline [{unit}]" if unit else "method - baseline"
+        if is_ttc(name):
+            label += f"\n({ttc_axis(ax, 'x')})"
+            finite = np.concatenate([low[np.isfinite(low)], high[np.isfinite(high)], [0.0]])
+            ax.set_xlim(1.6 * finite.min() - 0.5, 1.6 * finite.max() + 0.5)  # room for a point at the cap
+        ax.set_xlabel(label, fontsize=7)
         arrow = {True: "higher is better", False: "lower is better"}.get(better, "")
         ax.set_title(f"{name}\n{arrow}", fontsize=8)
         ax.tick_params(axis="x", labelsize=7)
     for ax in axes.ravel()[len(metrics):]:
         ax.set_visible(False)
+    handles = [Line2D([], [], color=colour, marker="o", linestyle="-", label=text)
+               for colour, text in FOREST_COLOURS.values()]
+    height = 0.45 * len(pairs) * rows + 1.5 * rows + 0.6
+    fig.tight_layout(rect=(0, 0.6 / height, 1, 1 - 0.5 / height if title else 1))
+    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=7, frameon=False,
+               title="colour: mean difference over scenes with its 95% bootstrap CI", title_fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    return save_figure(fig, out_path)
+    return fig

@@ -304,10 +304,20 @@ def _forest(paired: Any, title: str) -> str:
 
 
 def _knob_figure(curves: Any, knob: str, metric: str) -> str:
+    return _png(knob_figure(curves, knob, metric))
+
+
+def knob_figure(curves: Any, knob: str, metric: str) -> Any:
+    """One metric's mean over scenes (95 % CI) against one knob's values, per protocol, one line per method.
+
+    TTC axes are symmetric-log (``results.plots.ttc_axis``) and say so in their label. Returns the figure.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from results.plots import is_ttc, ttc_axis
 
     data = curves[(curves["knob"] == knob) & (curves["metric"] == metric)]
     protocols = sorted(data["protocol"].unique())
@@ -326,32 +336,53 @@ def _knob_figure(curves: Any, knob: str, metric: str) -> str:
         ax.set_xticks(range(len(values)), [str(v) for v in values])
         ax.set_xlabel(knob)
         ax.set_title(f"{protocol}", fontsize=9)
-        ax.set_ylabel(TABLE_I_HEADERS[metric] + (" ↑" if HIGHER_IS_BETTER[metric] else " ↓"))
+        label = TABLE_I_HEADERS[metric] + (" ↑" if HIGHER_IS_BETTER[metric] else " ↓")
+        ax.set_ylabel(label + (f"\n({ttc_axis(ax)})" if is_ttc(metric) else ""))
+        if is_ttc(metric):
+            ax.set_ylim(bottom=0.0)  # a TTC is never negative
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7)
     figure.suptitle(f"{TABLE_I_HEADERS[metric]} across {knob} (mean over scenes, 95% CI)", fontsize=10, y=1.06)
-    return _png(figure)
+    return figure
 
 
-def _profile_figure(panels: list[tuple[str, Any]], method: str, protocol: str) -> str:
+def profile_figure(panels: list[tuple[str, Any]], method: str, protocol: str) -> Any:
+    """Velocity-distance profiles of ``method``'s worst scenes: one panel per scene, one line per episode.
+
+    Each (method, seed) of a panel's step rows is its own line (a method's seeds joined into one line would
+    draw a stroke from one episode's end back to the next one's start); ``method`` is drawn thick, one colour
+    per method, its seeds in that colour. Returns the matplotlib figure.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figure, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.0), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    names = sorted({str(m) for _, part in panels for m in part["method"]})
     for ax, (title, part) in zip(axes[0], panels, strict=True):
-        for other, group in part.groupby("method", sort=True):
-            ax.plot(group["ego_s_m"], group["ego_speed_mps"], linewidth=2.2 if other == method else 1.0,
-                    label=other, alpha=1.0 if other == method else 0.6)
+        keys = ["method", "seed"] if "seed" in part else ["method"]
+        order = [*keys, "step"] if "step" in part else keys
+        labelled: set[str] = set()
+        for key, group in part.sort_values(order, kind="stable").groupby(keys, sort=True):
+            other = str(key[0] if isinstance(key, tuple) else key)
+            ax.plot(group["ego_s_m"], group["ego_speed_mps"], color=colours(names.index(other) % 10),
+                    linewidth=2.2 if other == method else 1.0, alpha=1.0 if other == method else 0.6,
+                    label=None if other in labelled else other)
+            labelled.add(other)
         ax.set_title(title, fontsize=8)
         ax.set_xlabel("distance along path [m]")
         ax.set_ylabel("speed [m/s]")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+    axes[0][0].legend(fontsize=7, title="method (one line per seed)", title_fontsize=7)
     figure.suptitle(f"{method} ({protocol}): velocity-distance profiles of its {len(panels)} worst scenes "
-                    "(lowest TTC_min), every method", fontsize=9, y=1.04)
-    return _png(figure)
+                    "(lowest TTC_min), every method, one line per episode", fontsize=9, y=1.04)
+    return figure
+
+
+def _profile_figure(panels: list[tuple[str, Any]], method: str, protocol: str) -> str:
+    return _png(profile_figure(panels, method, protocol))
 
 
 CSS = """body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}
