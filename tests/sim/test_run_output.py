@@ -23,7 +23,7 @@ def tiny_run(tmp_path_factory) -> tuple[Path, list[str]]:
 
 
 def test_a_run_prints_the_table_and_one_line_for_its_rules_and_a_rerun_says_nothing_to_do(tiny_run, capsys):
-    run_dir, argv = tiny_run
+    _, argv = tiny_run
     assert main(argv) == 0
     first = capsys.readouterr().out
     assert "nothing to do" not in first and "Progress [m]" in first
