@@ -29,19 +29,49 @@ def episode_arrays_path(run_dir: str | Path, key: str) -> Path:
     return path
 
 
+SCALE_BAR_STEPS_M = (5.0, 10.0, 20.0, 50.0, 100.0, 200.0)
+"""Scale bar lengths to choose from: the largest at most a fifth of the view's width."""
+
+
 def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 10, every: int = 1,
-                    scenario: Any = None, dpi: int = 80) -> Path:
+                    scenario: Any = None, dpi: int = 100, width_px: int = 720) -> Path:
     """Write the animation of episode ``key`` to ``out`` (``.gif`` through pillow, ``.mp4`` through ffmpeg).
 
     ``scenario`` (the episode's ``scenarios.model.Scenario``) adds its lanes, road edges and occluders.
+    Each frame is ``width_px`` wide (at least 600) at ``dpi``: the map with a scale bar, the legend beside it.
     """
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+
+    figure, draw, frames = _animation(run_dir, key, scenario, dpi, width_px, every)
+    animation = FuncAnimation(figure, draw, frames=frames, interval=1000 / fps)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    writer = FFMpegWriter(fps=fps) if out.suffix.lower() == ".mp4" else PillowWriter(fps=fps)
+    animation.save(str(out), writer=writer)
+    plt.close(figure)
+    return out
+
+
+def animation_frame(run_dir: str | Path, key: str, step: int = 0, scenario: Any = None, dpi: int = 100,
+                    width_px: int = 720) -> Any:
+    """One frame of ``animate_episode`` (step ``step``) as a matplotlib figure, e.g. to save as a PNG."""
+    figure, draw, _ = _animation(run_dir, key, scenario, dpi, width_px, 1)
+    draw(step)
+    return figure
+
+
+def _animation(run_dir: str | Path, key: str, scenario: Any, dpi: int, width_px: int, every: int
+               ) -> tuple[Any, Any, list[int]]:
+    """(figure, draw(step), frame steps) of episode ``key``: the static layer drawn, ``draw`` adds a step's."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
     from matplotlib.patches import Polygon
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
+    width_px = max(int(width_px), 600)
     data = np.load(episode_arrays_path(run_dir, key), allow_pickle=False)
     t_s, ego_xy, ego_yaw = data["t_s"], data["ego_xy_m"], data["ego_yaw_rad"]
     agent_xy, agent_yaw, valid, visible = data["agent_xy_m"], data["agent_yaw_rad"], data["agent_valid"], \
@@ -65,10 +95,16 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
               Patch(facecolor="none", edgecolor="red", label="hidden agent (unseen)"),
               Patch(facecolor="red", edgecolor="red", label="hidden agent (seen)"),
               Patch(facecolor="gold", alpha=0.3, label="field of view")]
+    if field is not None:
+        legend.append(Patch(facecolor=plt.get_cmap("Reds")(0.7), alpha=0.6, label="ground-truth risk (0-1)"))
     if road_map is not None:
         legend += [Line2D([], [], color="0.75", linewidth=0.8, label="lane centre"),
                    Patch(facecolor="saddlebrown", alpha=0.6, label="occluder")]
-    figure, axes = plt.subplots(figsize=(6, 6), dpi=dpi)
+    # the map on the left (square), the legend in the column beside it
+    span_x, span_y = float(hi[0] - lo[0]), float(hi[1] - lo[1])
+    height_px = min(max(0.68 * width_px * span_y / max(span_x, 1e-6) / 0.86, 0.5 * width_px), 1.2 * width_px)
+    figure = plt.figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
+    axes = figure.add_axes((0.02, 0.03, 0.68, 0.86))
     frames = list(range(0, t_s.shape[0], max(int(every), 1)))
 
     def box(xy: np.ndarray, yaw: float, size: np.ndarray) -> np.ndarray:
@@ -89,7 +125,10 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
                                            linewidths=1.0, zorder=0))
         axes.add_collection(PatchCollection([Polygon(o.polygon_m[:, :2], closed=True) for o in road_map.occluders],
                                             facecolor="saddlebrown", alpha=0.6, edgecolor="none", zorder=1))
-    axes.legend(handles=legend, loc="upper right", fontsize=6, framealpha=0.8)
+    figure.legend(handles=legend, loc="center left", bbox_to_anchor=(0.71, 0.5), fontsize=9, frameon=False)
+    bar_m = max([m for m in SCALE_BAR_STEPS_M if m <= span_x / 5] or [SCALE_BAR_STEPS_M[0]])
+    axes.add_artist(AnchoredSizeBar(axes.transData, bar_m, f"{bar_m:g} m", "lower left", pad=0.4, frameon=True,
+                                    size_vertical=span_x / 150, fontproperties={"size": 9}))
     image = None
     if field is not None:
         gx, gy, res = data["risk_grid"]
@@ -122,12 +161,6 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
         dynamic.append(axes.add_patch(Polygon(box(ego_xy[i], ego_yaw[i], ego_size), closed=True,
                                               facecolor="royalblue", edgecolor="navy")))
         dynamic.extend(axes.plot(ego_xy[: i + 1, 0], ego_xy[: i + 1, 1], color="royalblue", linewidth=1))
-        axes.set_title(f"{key}\nt = {t_s[i]:.1f} s   risk at ego = {data['risk_at_ego'][i]:.2f}", fontsize=8)
+        axes.set_title(f"{key}\nt = {t_s[i]:.1f} s   risk at ego = {data['risk_at_ego'][i]:.2f}", fontsize=9)
 
-    animation = FuncAnimation(figure, draw, frames=frames, interval=1000 / fps)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    writer = FFMpegWriter(fps=fps) if out.suffix.lower() == ".mp4" else PillowWriter(fps=fps)
-    animation.save(str(out), writer=writer)
-    plt.close(figure)
-    return out
+    return figure, draw, frames

@@ -77,7 +77,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
         lookup = scene_lookup(run_dir, scene_paths)
 
         def animate(directory: Path, key: str, scenario_id: str, gif: Path) -> Path:
-            return animate_episode(directory, key, gif, fps=5, every=4, scenario=lookup(scenario_id), dpi=55)
+            return animate_episode(directory, key, gif, fps=5, every=4, scenario=lookup(scenario_id), dpi=80,
+                                   width_px=640)
 
     return write(run_dir, out, ttc_cap_s, animate=animate, progress=progress)
 
