@@ -137,6 +137,10 @@ def test_a_share_is_a_dash_with_its_reason_when_the_gap_ci_holds_zero():
     text = format_table_one(table, 10.0)
     ours_line = next(line for line in text.splitlines()[-4:] if " ours " in line)
     assert "- (gap CI holds 0)" in ours_line and "nan" not in ours_line
+    from results.report import _table_one_html  # the report's Table I: the same dash and reason
+
+    page = _table_one_html(table, "", "closed_loop")
+    assert page.count("– <small>(gap CI holds 0)</small>") == 1 and "<th>scenes" in page and "<th>episodes" in page
 
 
 def test_the_share_ci_never_blows_up_on_a_small_noisy_gap():
