@@ -218,6 +218,15 @@ def _with_ci(row: Any, column: str) -> str:
             f"{_num(row.get(f'{column}_ci_high', np.nan))}]</small>")
 
 
+def _unit(metric: str) -> str:
+    """A metric's unit as an axis or header reads it (``results.metrics.METRICS``)."""
+    from results.metrics import METRICS
+    from results.plots import UNIT_WORDS
+
+    unit = METRICS[metric].unit if metric in METRICS else "-"
+    return UNIT_WORDS.get(unit, unit)
+
+
 def _reason(row: Any, column: str) -> str:
     reason = row.get(f"{column}_reason", "")
     return reason if isinstance(reason, str) else ""
@@ -338,8 +347,9 @@ def knob_figure(curves: Any, knob: str, metric: str) -> Any:
         ax.set_title(f"{protocol}", fontsize=9)
         label = TABLE_I_HEADERS[metric] + (" ↑" if HIGHER_IS_BETTER[metric] else " ↓")
         ax.set_ylabel(label + (f"\n({ttc_axis(ax)})" if is_ttc(metric) else ""))
-        if is_ttc(metric):
-            ax.set_ylim(bottom=0.0)  # a TTC is never negative
+        if is_ttc(metric):  # a TTC is never negative; headroom above a method at the cap
+            highs = part["ci_high"].to_numpy(np.float64)
+            ax.set_ylim(0.0, 1.8 * max(float(np.nanmax(highs)) if np.isfinite(highs).any() else 1.0, 1.0))
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7)
     figure.suptitle(f"{TABLE_I_HEADERS[metric]} across {knob} (mean over scenes, 95% CI)", fontsize=10, y=1.06)
@@ -478,12 +488,14 @@ def _write_report(run_dir: Path, out: Path, ttc_cap_s: float | None, animate: An
             parts.append(f"<details{' open' if not sweep else ''}><summary>{html.escape(title)}</summary>")
             parts.append(_img(_forest(group, title), f"forest plot {title}"))
             _step(bar, f"forest plot {title}")
-            rows = "".join(f"<tr><td>{r.method} − {r.baseline}</td><td>{r.metric}</td><td>{_num(r.mean_diff, 3)}</td>"
+            rows = "".join(f"<tr><td>{r.method} − {r.baseline}</td><td>{r.metric} [{_unit(r.metric)}]</td>"
+                           f"<td>{_num(r.mean_diff, 3)}</td>"
                            f"<td>[{_num(r.ci_low, 3)}, {_num(r.ci_high, 3)}]</td><td>{_num(r.median_diff, 3)}</td>"
                            f"<td>[{_num(r.median_ci_low, 3)}, {_num(r.median_ci_high, 3)}]</td><td>{r.scenes}</td>"
                            f"<td>{r.higher}/{r.equal}/{r.lower}</td><td>{_finite_pairs_cell(r)}</td></tr>"
                            for r in group.itertuples())
-            parts.append("<table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95% CI</th><th>median diff</th>"
+            parts.append("<table><tr><th>pair</th><th>metric [unit]</th><th>mean diff</th><th>95% CI</th>"
+                         "<th>median diff</th>"
                          "<th>95% CI</th><th>scenes</th><th>higher/equal/lower</th>"
                          "<th>finite pairs, no cap: mean [95% CI] n; no finite TTC: method / baseline / both</th>"
                          f"</tr>{rows}</table></details>")
