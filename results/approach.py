@@ -73,8 +73,9 @@ def approach_speed_difference(episodes: pd.DataFrame, steps: pd.DataFrame, metho
 
 def velocity_distance_png(steps: pd.DataFrame, episodes: pd.DataFrame, scenario_id: str, methods: list[str],
                           path: Any, seed: int = 0) -> Any:
-    """The paper's Fig. 4d: ego speed against distance travelled on one scene, one line per method, each
-    method's moment of first sight of a hidden agent marked (a dot on its line, a dotted line at its s)."""
+    """The paper's Fig. 4d: ego speed against distance travelled on one scene, one line per episode (method,
+    and protocol where the run holds several), each episode's moment of first sight of a hidden agent marked
+    (a dot on its line, a dotted line at its s)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -87,17 +88,22 @@ def velocity_distance_png(steps: pd.DataFrame, episodes: pd.DataFrame, scenario_
         rows = steps[(steps["scenario_id"] == scenario_id) & (steps["method"] == method) & (steps["seed"] == seed)]
         if rows.empty:
             raise ValueError(f"velocity_distance_png: no steps of {method!r} on {scenario_id!r} (seed {seed})")
-        rows = rows.sort_values("step")
-        s, v, t = (rows[c].to_numpy(float) for c in ("ego_s_m", "ego_speed_mps", "t_s"))
-        (line,) = ax.plot(s, v, label=method)
-        episode = episodes[(episodes["scenario_id"] == scenario_id) & (episodes["method"] == method)
-                           & (episodes["seed"] == seed)]
-        first = json.loads(episode.iloc[0].get("hidden_first_visible_json") or "{}") if len(episode) else {}
-        for seen_s in (x for x in first.values() if x is not None and x > 0):
-            k = int(np.searchsorted(t, seen_s))
-            if k < s.size:
-                ax.plot(s[k], v[k], "o", color=line.get_color())
-                ax.axvline(s[k], color=line.get_color(), ls=":", lw=0.8)
+        protocols = sorted(set(rows["protocol"])) if "protocol" in rows else [None]
+        for protocol in protocols:  # one episode each: open and closed loop joined would zig-zag
+            one = rows if protocol is None else rows[rows["protocol"] == protocol]
+            one = one.sort_values("step")
+            s, v, t = (one[c].to_numpy(float) for c in ("ego_s_m", "ego_speed_mps", "t_s"))
+            (line,) = ax.plot(s, v, label=method if len(protocols) == 1 else f"{method} ({protocol})")
+            episode = episodes[(episodes["scenario_id"] == scenario_id) & (episodes["method"] == method)
+                               & (episodes["seed"] == seed)]
+            if protocol is not None and "protocol" in episode:
+                episode = episode[episode["protocol"] == protocol]
+            first = json.loads(episode.iloc[0].get("hidden_first_visible_json") or "{}") if len(episode) else {}
+            for seen_s in (x for x in first.values() if x is not None and x > 0):
+                k = int(np.searchsorted(t, seen_s))
+                if k < s.size:
+                    ax.plot(s[k], v[k], "o", color=line.get_color())
+                    ax.axvline(s[k], color=line.get_color(), ls=":", lw=0.8)
     ax.set_xlabel("distance travelled along the path [m]")
     ax.set_ylabel("ego speed [m/s]")
     ax.set_title(f"{scenario_id}: velocity-distance (dot: hidden agent first seen)", fontsize=8)

@@ -35,3 +35,21 @@ def test_approach_speed_is_the_mean_over_the_window_before_first_sight(tmp_path)
     assert diff["share_slower"] == 1.0
     png = velocity_distance_png(steps, episodes, "a", ["noap", "ours"], tmp_path / "fig.png")
     assert png.is_file() and png.stat().st_size > 0
+
+
+def test_the_velocity_distance_figure_draws_one_line_per_episode_when_a_run_holds_both_protocols(tmp_path,
+                                                                                                   monkeypatch):
+    import scenarios.render
+
+    episodes, steps = _tables()
+    closed = steps.assign(protocol="closed_loop", ego_speed_mps=0.5 * steps["ego_speed_mps"])
+    both = pd.concat([steps, closed], ignore_index=True)
+    drawn = []
+    monkeypatch.setattr(scenarios.render, "save_figure", lambda fig, path: drawn.append(fig) or path)
+    velocity_distance_png(both, pd.concat([episodes, episodes.assign(protocol="closed_loop")]), "a",
+                          ["noap", "ours"], tmp_path / "fig.png")
+    ax = drawn[0].axes[0]
+    lines = [line for line in ax.get_lines() if line.get_label() and not line.get_label().startswith("_")]
+    assert sorted(line.get_label() for line in lines) == ["noap (closed_loop)", "noap (open_loop)",
+                                                          "ours (closed_loop)", "ours (open_loop)"]
+    assert all(np.all(np.diff(line.get_xdata()) >= 0) for line in lines)  # no stroke back along the path
