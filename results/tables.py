@@ -43,10 +43,11 @@ AT_FAULT_COLUMNS = ("ttc_min_at_fault_s", "ttc_avg_at_fault_s", "critical_moment
 """Table I's at-fault columns (nuPlan's rule), each beside the all-agent column of the same measure."""
 AT_FAULT_HEADERS = {"ttc_min_at_fault_s": "TTC_min at fault [s]", "ttc_avg_at_fault_s": "TTC_avg at fault [s]",
                     "critical_moments_at_fault": "Crit. Moments a.f. [steps]"}
-PROGRESS_COLUMNS = ("progress_m",)
+PROGRESS_COLUMNS = ("progress_m", "stuck")
 """Table I's progress columns, beside the at-fault ones: a safer row that drives less is not better (DESIGN.md 6).
 Each also has ``progress_share_noap`` (``progress_share``)."""
-PROGRESS_HEADERS = {"progress_m": "Progress [m]", "progress_share_noap": "Progress [% of NOAP]"}
+PROGRESS_HEADERS = {"progress_m": "Progress [m]", "stuck": "Stuck [share]",
+                    "progress_share_noap": "Progress [% of NOAP]"}
 COUNT_HEADERS = {"episodes": "episodes", "scenes": "scenes", "failed": "failed",
                  "collision": "collisions [episodes]", "collision_at_fault": "at fault [episodes]"}
 CAPPED_COLUMNS = ("ttc_min_s", "ttc_min_ahead_s", "ttc_min_at_fault_s", "hidden_ttc_min_s", "ttc_avg_capped_s")
@@ -176,6 +177,8 @@ def table_one(episodes: Any, ttc_cap_s: float) -> Any:
             row[f"{column}_ci_low"], row[f"{column}_ci_high"] = bootstrap_ci(values)
             row[f"paper_{column}"] = PAPER_TABLE_I.get(str(method).lower(), {}).get(column, np.nan)
         for column in (*AT_FAULT_COLUMNS, *PROGRESS_COLUMNS):
+            if column not in ok:  # a run from before the column existed (the stuck rate)
+                continue
             values = scene_means(ok, column, cap).to_numpy(np.float64)
             values = values[np.isfinite(values)]
             row[column] = float(np.mean(values)) if values.size else np.nan

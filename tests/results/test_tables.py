@@ -181,3 +181,13 @@ def test_the_terminal_table_has_one_line_for_its_rules_and_explain_gives_them() 
     short, long = format_table_one(table, CAP_S), format_table_one(table, CAP_S, explain=True)
     assert "--explain" in short and "Cap rule" not in short and max(len(x) for x in short.splitlines()[-1:]) < 200
     assert "Cap rule" in long and "Fieller" in long and len(long.splitlines()) > len(short.splitlines()) + 5
+
+
+def test_table_one_holds_the_stuck_rate_beside_progress() -> None:
+    noap = _episodes().assign(progress_m=40.0, stuck=0.0)
+    frozen = noap.assign(method="frozen", progress_m=5.0, stuck=[1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+    table = table_one(pd.concat([noap, frozen], ignore_index=True), CAP_S).set_index("method")
+    assert table.loc["noap", "stuck"] == 0.0
+    assert table.loc["frozen", "stuck"] == pytest.approx((1.0 + 1.0 + 0.0) / 3)  # per-scene means, then over scenes
+    assert "Stuck [share]" in format_table_one(table.reset_index(), CAP_S)
+    assert "stuck" not in table_one(_episodes(), CAP_S)  # a run from before the column
