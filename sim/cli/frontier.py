@@ -28,14 +28,18 @@ def _load(spec_path: str | None):  # -> FrontierSpec
 def _cmd_frontier(args: argparse.Namespace) -> int:
     from results.store import config_hash
     from sim.engine.frontier import run_frontier, write_frontier
-    from sim.engine.sweep import check_methods, describe_points, plan_episodes, points
+    from sim.engine.sweep import check_methods, describe_build_points, describe_points, plan_episodes, points
 
     spec = _load(args.spec)
     out = Path(args.out or Path("runs") / f"{spec.risk.name}-{config_hash(spec.risk.to_dict())[:10]}")
     if args.dry_run:
         problems = check_methods(points(spec.risk)) + check_methods(points(spec.baselines))
         for part, name in ((spec.risk, "risk"), (spec.baselines, "baselines")):
-            sys.stdout.write(describe_points(part, plan_episodes(part, out / name, progress=not args.quiet)) + "\n")
+            if part.scenes.build is not None:  # nothing is built by a dry run: each point's corpus counts as n scenes
+                sys.stdout.write(describe_build_points(part) + "\n")
+            else:
+                planned = plan_episodes(part, out / name, progress=not args.quiet)
+                sys.stdout.write(describe_points(part, planned) + "\n")
         for line in problems:
             sys.stderr.write(f"riskmap: refused: {line}\n")
         return EXIT_ERROR if problems else EXIT_OK
