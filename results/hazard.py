@@ -6,8 +6,13 @@ columns that ``hazard_step_columns`` adds to every episode's step table:
 
 - **unseen critical scenes**: the share of a method's episodes (one protocol) in which a hidden agent
   (``EpisodeLog.agent_hidden``, the scene's occluded interactors and generated hidden agents) comes
-  within ``CRITICAL_TTC_S`` of the ego at a step where no hidden agent was perceived in the
-  ``unseen_window_s`` (1 s) before it (``hidden_critical_unseen``);
+  within ``CRITICAL_TTC_S`` of the ego while it is a surprise: not yet seen, or first seen less than
+  ``unseen_window_s`` (1 s, a driver's perception-reaction time) before (``hidden_critical_unseen``).
+  Issue 28 changed the rule from "no hidden agent perceived in the second before": under it a car that
+  appears 0.2 s before a constant-velocity TTC of 0.5 s counted as seen, which is what a left turn across
+  oncoming traffic gives (the turning ego's straight-line TTC becomes finite only at the last moment); on
+  the 11 left-turn scenes of a fresh seed (4242) NOAP collided at fault in 8 open-loop episodes that the
+  old rule called unhazardous;
 - **hidden lowest-TTC share**: over the critical-moment steps counting agents ahead of the ego only
   (``ttc_min_ahead_s`` < 3 s; an agent ahead is one not behind the ego's centre along its heading, as
   ``results.metrics.MetricContext.ahead``), the share at which the lowest-TTC agent ahead is hidden
@@ -33,9 +38,10 @@ def hazard_step_columns(log: EpisodeLog, context: MetricContext | None = None,
     """Per-step (T,) columns of the hazard measures.
 
     Columns: ``ttc_min_ahead_s`` (raw TTC of the lowest-TTC agent ahead, inf if none),
-    ``ttc_min_ahead_hidden`` (that agent is hidden), ``hidden_unseen_1s`` (no hidden agent perceived
-    in the ``unseen_window_s`` before the step, the step itself excluded), ``hidden_critical_unseen``
-    (some hidden agent within ``CRITICAL_TTC_S`` at the step and ``hidden_unseen_1s``).
+    ``ttc_min_ahead_hidden`` (that agent is hidden), ``hidden_unseen_1s`` (no hidden agent had been
+    perceived more than ``unseen_window_s`` before the step: each is unseen so far or first seen within it;
+    an agent seen at the first step is no surprise), ``hidden_critical_unseen`` (some hidden agent within
+    ``CRITICAL_TTC_S`` at the step that is unseen so far or first seen within the window).
     """
     ctx = context if context is not None and context.log is log else MetricContext(log)
     ttc = ctx.pairs.ttc_s  # (T, A)
@@ -47,13 +53,17 @@ def hazard_step_columns(log: EpisodeLog, context: MetricContext | None = None,
         ahead_hidden = np.isfinite(ahead_min) & log.agent_hidden[nearest]
     else:
         ahead_min, ahead_hidden = np.full(num_steps, np.inf), np.zeros(num_steps, bool)
-    hidden = log.agent_hidden
-    seen = log.agent_visible[hidden].any(axis=0) if hidden.any() else np.zeros(num_steps, bool)  # (T,)
+    hidden = np.flatnonzero(log.agent_hidden)
     window = max(round(unseen_window_s / log.dt_s), 1)
-    seen_before = np.array([seen[max(k - window, 0):k].any() for k in range(num_steps)], bool)
-    hidden_ttc = ttc[:, hidden].min(axis=1, initial=np.inf)
-    return {"ttc_min_ahead_s": ahead_min, "ttc_min_ahead_hidden": ahead_hidden, "hidden_unseen_1s": ~seen_before,
-            "hidden_critical_unseen": (hidden_ttc < CRITICAL_TTC_S) & ~seen_before}
+    steps = np.arange(num_steps)
+    visible = log.agent_visible[hidden]  # (H, T)
+    first = np.where(visible.any(axis=1), visible.argmax(axis=1), num_steps)  # (H,) first step seen (T: never)
+    first = np.where(first == 0, -num_steps, first)  # seen from the first step: seen all along, no surprise
+    surprise = first[:, None] >= steps[None, :] - window  # (H, T) unseen so far, or first seen within the window
+    critical = ttc[:, hidden].T < CRITICAL_TTC_S  # (H, T)
+    return {"ttc_min_ahead_s": ahead_min, "ttc_min_ahead_hidden": ahead_hidden,
+            "hidden_unseen_1s": surprise.all(axis=0) if hidden.size else np.ones(num_steps, bool),
+            "hidden_critical_unseen": (critical & surprise).any(axis=0)}
 
 
 def hazard_measures(steps: Any, method: str = "noap") -> dict[str, dict[str, float]]:

@@ -14,7 +14,7 @@ def test_a_hidden_leader_is_critical_while_unseen_until_a_second_after_it_is_see
     log = make_log()  # the hidden leader is seen from step 20 on
     columns = hazard_step_columns(log)
     critical = leader_ttc_s(log) < 3.0
-    unseen = np.arange(log.num_steps) <= 20  # nothing seen in the second before steps 0..20
+    unseen = np.arange(log.num_steps) <= 30  # a surprise until a reaction time (1 s, 10 steps) after it is seen
     np.testing.assert_array_equal(columns["hidden_unseen_1s"], unseen)
     np.testing.assert_array_equal(columns["hidden_critical_unseen"], critical & unseen)
     assert columns["hidden_critical_unseen"].any()
@@ -52,3 +52,14 @@ def test_a_step_table_without_the_columns_is_refused() -> None:
     with pytest.raises(ValueError, match="no column"):
         hazard_measures(pd.DataFrame({"method": ["noap"], "protocol": ["open_loop"]}))
     assert set(HAZARD_STEP_COLUMNS) == set(hazard_step_columns(make_log()))
+
+
+def test_a_car_that_appears_just_before_a_last_moment_ttc_counts_as_a_surprise() -> None:
+    """A turning ego's straight-line TTC becomes finite only at the last moment: seen 0.2 s before a TTC under
+    3 s is still a surprise (the old rule, "nothing seen in the second before", called it seen)."""
+    log = make_log()
+    critical = np.flatnonzero(leader_ttc_s(log) < 3.0)
+    visible = log.agent_valid.copy()
+    visible[0, :critical[0] - 2] = False  # first seen 2 steps before its TTC drops under 3 s
+    columns = hazard_step_columns(make_log(agent_visible=visible))
+    assert columns["hidden_critical_unseen"][critical[0]]
