@@ -331,7 +331,7 @@ class RiskDataset:
         tmp = out / f".{path.name}.tmp.npz"
         np.savez_compressed(tmp, **{name: getattr(self, name) for name in self.ARRAYS})
         os.replace(tmp, path)
-        meta = {"hash": self.hash, "scene_ids": list(self.scene_ids), "config": self.config.describe(),
+        meta = {"hash": self.hash, "scenario_ids": list(self.scene_ids), "config": self.config.describe(),
                 "num_samples": self.num_samples, "num_val_scenes": int(self.val_scenes.size)}
         path.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=str))
         return path
@@ -342,7 +342,8 @@ class RiskDataset:
         meta = json.loads(path.with_suffix(".json").read_text())
         with np.load(path) as data:
             arrays = {name: data[name] for name in RiskDataset.ARRAYS}
-        return RiskDataset(**arrays, scene_ids=tuple(meta["scene_ids"]), config=config, hash=meta["hash"])
+        ids = meta["scenario_ids"] if "scenario_ids" in meta else meta["scene_ids"]  # files before the rename
+        return RiskDataset(**arrays, scene_ids=tuple(ids), config=config, hash=meta["hash"])
 
 
 def ego_path(scenario: Scenario, ego_index: int, extend_m: float, min_spacing_m: float = 0.5,

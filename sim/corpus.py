@@ -207,21 +207,22 @@ class Rejection:
     """A scene attempt that gave no scene.
 
     Attributes:
-        scene_id: the scene it would have been.
+        scenario_id: the scene it would have been (its ``Scenario.scenario_id``).
         traffic_seed: its traffic seed (-1 for map-level failures).
         kind: one of the module's rejection kinds (``no_occluded_interaction``, ``sumo_error``, ...).
         reason: one line.
         detail: a traceback for unexpected errors, else empty.
     """
 
-    scene_id: str
+    scenario_id: str
     traffic_seed: int
     kind: str
     reason: str
     detail: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        out = {"scene_id": self.scene_id, "traffic_seed": self.traffic_seed, "kind": self.kind, "reason": self.reason}
+        out = {"scenario_id": self.scenario_id, "traffic_seed": self.traffic_seed, "kind": self.kind,
+               "reason": self.reason}
         if self.detail:
             out["detail"] = self.detail
         return out
@@ -246,7 +247,7 @@ class CorpusSummary:
         num_scenes: scenes written.
         num_rejected: slots rejected (within the written prefix of slots).
         rejection_counts: kind -> count of those slots.
-        rejected: (scene id, kind, reason) per rejected slot.
+        rejected: (scenario id, kind, reason) per rejected slot.
         shards: the shard files, in order.
         index_path: the JSON-lines index.
         maps_built: maps processed (including any beyond the written prefix).
@@ -316,7 +317,8 @@ def build_critical(config: CorpusConfig, map_index: int, attempt: int) -> Scenar
                          metadata_json=json.dumps(metadata, sort_keys=True, separators=(",", ":")))
 
 
-def scene_id(map_scenario: Scenario, traffic_seed: int) -> str:
+def traffic_scenario_id(map_scenario: Scenario, traffic_seed: int) -> str:
+    """The ``scenario_id`` of the scene a map's traffic seed gives."""
     return f"{map_scenario.scenario_id}-t{traffic_seed}"
 
 
@@ -384,7 +386,7 @@ def build_scene(map_scenario: Scenario, traffic_seed: int, config: CorpusConfig,
     """
     from sim.sumo import SumoError, SumoSimulation, libsumo_errors, sumo_version
 
-    sid = scene_id(map_scenario, traffic_seed)
+    sid = traffic_scenario_id(map_scenario, traffic_seed)
     rng = _traffic_rng(config, map_scenario, traffic_seed)
     sumo_seed = int(rng.integers(2**31 - 1))
     warmup_steps = round(config.warmup_s / DT_S)
@@ -484,8 +486,9 @@ def _accepted_row(scene: Scenario, base: dict[str, Any]) -> dict[str, Any]:
     ego = scene.sdc_index
     yaw = scene.tracks.yaw_rad[ego, scene.tracks.valid[ego]]
     ego_turn = classify_turn(heading_change_rad(float(yaw[0]), float(yaw[-1])))
-    return {**base, "status": "ok", "scene_id": scene.scenario_id, "ego_id": selection["ego_id"], "ego_turn": ego_turn,
-            "ego_index": scene.sdc_index, "hidden_agent_ids": [int(i) for i in scene.objects_of_interest],
+    return {**base, "status": "ok", "scenario_id": scene.scenario_id, "ego_id": selection["ego_id"],
+            "ego_turn": ego_turn, "ego_index": scene.sdc_index,
+            "hidden_agent_ids": [int(i) for i in scene.objects_of_interest],
             "num_agents": scene.tracks.num_agents, "num_interactions": len(interactions),
             "hidden_steps": primary["hidden_steps"], "first_visible_step": primary["first_visible_step"],
             "gap_m": primary["gap_m"], "time_gap_s": primary["time_gap_s"], "ego_step": primary["ego_step"],
@@ -508,7 +511,7 @@ def _not_preferred(scene: Scenario, preferred: tuple[str, ...], first: bool) -> 
 
 def _rejected_row(base: dict[str, Any], attempts: list[Rejection]) -> dict[str, Any]:
     last = attempts[-1]
-    return {**base, "status": "rejected", "scene_id": last.scene_id, "kind": last.kind,
+    return {**base, "status": "rejected", "scenario_id": last.scenario_id, "kind": last.kind,
             "reason": last.reason if len(attempts) == 1 else f"{last.reason} ({len(attempts)} attempts)"}
 
 
@@ -560,7 +563,7 @@ def build_map_slots(config: CorpusConfig, map_index: int, slots: tuple[int, ...]
                     result = (build_critical(config, map_index, traffic_seed) if config.scripted
                               else build_scene(map_scenario, traffic_seed, config, net))
                 except Exception as error:  # one scene never stops the corpus
-                    result = Rejection(scene_id(map_scenario, traffic_seed), traffic_seed, ERROR,
+                    result = Rejection(traffic_scenario_id(map_scenario, traffic_seed), traffic_seed, ERROR,
                                        f"{type(error).__name__}: {error}".splitlines()[0], traceback.format_exc())
                 if isinstance(result, Scenario):
                     if not preferred or _has_type(result, preferred):
@@ -708,7 +711,7 @@ def _died(config: CorpusConfig, map_index: int, failure: TaskFailure) -> list[Sl
     map_id = f"{family}-s{config.seed}-{map_index:05d}"
     return [SlotResult(map_index, slot, None, {
         "family": family, "seed": config.seed, "map_index": map_index, "map_id": map_id, "slot": slot,
-        "traffic_seed": -1, "attempts": [], "status": "rejected", "scene_id": f"{map_id}-slot{slot}",
+        "traffic_seed": -1, "attempts": [], "status": "rejected", "scenario_id": f"{map_id}-slot{slot}",
         "kind": WORKER_DIED if failure.worker_died else ERROR,
         "reason": ("the worker process building this map died (twice)" if failure.worker_died
                    else failure.error)})
@@ -773,7 +776,7 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
     attempts = sum(len(r["attempts"]) + (r["status"] == "ok") for r in writer.rows)
     return CorpusSummary(out_dir=out, num_scenes=writer.num_scenes, num_rejected=len(rejected),
                          rejection_counts=dict(sorted(counts.items())),
-                         rejected=tuple((r["scene_id"], r["kind"], r["reason"]) for r in rejected),
+                         rejected=tuple((r["scenario_id"], r["kind"], r["reason"]) for r in rejected),
                          shards=tuple(writer.shards), index_path=index, maps_built=stats["maps_built"],
                          attempts=attempts, wall_time_s=wall,
                          scenes_per_min=60.0 * writer.num_scenes / wall if wall > 0 else 0.0,
@@ -866,6 +869,20 @@ def format_type_mix(mix: dict[str, Any]) -> str:
 
 
 def read_index(out_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The rows of a corpus index (one per scene slot, accepted or rejected), in corpus order."""
+    """The rows of a corpus index (one per scene slot, accepted or rejected), in corpus order.
+
+    Indexes written before the rename say ``scene_id`` where they now say ``scenario_id`` (the results'
+    name), in a row and in its attempts; they are read under the new name.
+    """
     path = Path(out_dir) / INDEX_NAME
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [_renamed_ids(json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _renamed_ids(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with an old index's ``scene_id`` keys (its own and its attempts') as ``scenario_id``."""
+    if "scene_id" in row:
+        row["scenario_id"] = row.pop("scene_id")
+    for attempt in row.get("attempts") or ():
+        if "scene_id" in attempt:
+            attempt["scenario_id"] = attempt.pop("scene_id")
+    return row

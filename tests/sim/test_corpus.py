@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import multiprocessing
 import os
 import signal
@@ -78,7 +79,8 @@ def test_tiny_corpus_writes_n_decodable_scenes_in_shards(corpus_one, scenes):
     assert [p.name for p in summary.shards] == ["scenes-00000.tfrecord.gz", "scenes-00001.tfrecord.gz"]
     rows = read_index(out)
     accepted = [r for r in rows if r["status"] == "ok"]
-    assert [r["scene_id"] for r in accepted] == [s.scenario_id for s in scenes]
+    assert [r["scenario_id"] for r in accepted] == [s.scenario_id for s in scenes]
+    assert '"scene_id"' not in (out / "index.jsonl").read_text()  # one name, the results' (scenario_id)
     assert len(rows) - len(accepted) == summary.num_rejected
     assert len({s.scenario_id for s in scenes}) == len(scenes)
     for scene, row in zip(scenes, accepted, strict=True):
@@ -89,6 +91,18 @@ def test_tiny_corpus_writes_n_decodable_scenes_in_shards(corpus_one, scenes):
         assert scene.metadata["family"] == row["family"]
         assert (scene.tracks.object_type == ObjectType.VEHICLE).all()
         assert len(scene.road_map.occluders) > 0  # the map's occluders are kept
+
+
+def test_an_index_written_before_the_rename_reads_its_scene_ids_as_scenario_ids(tmp_path):
+    old_rows = [{"status": "ok", "scene_id": "left_turn-s0-00000-t1", "attempts": []},
+                {"status": "rejected", "scene_id": "t_junction-s0-00001-t3", "kind": "sumo_error",
+                 "attempts": [{"scene_id": "t_junction-s0-00001-t3", "traffic_seed": 3, "kind": "sumo_error",
+                               "reason": "SUMO failed"}]}]
+    (tmp_path / "index.jsonl").write_text("".join(json.dumps(r) + "\n" for r in old_rows))
+    rows = read_index(tmp_path)
+    assert [r["scenario_id"] for r in rows] == ["left_turn-s0-00000-t1", "t_junction-s0-00001-t3"]
+    assert rows[1]["attempts"][0]["scenario_id"] == "t_junction-s0-00001-t3"
+    assert not any("scene_id" in r or any("scene_id" in a for a in r["attempts"]) for r in rows)
 
 
 def test_every_scene_has_an_sdc_with_a_real_occluded_interaction(corpus_one, scenes):
