@@ -2,4 +2,4 @@
 ``sim.traffic``) and planning (``sim.planning``); the run's config (``sim.config``) and the protocols with
 their one episode loop (``sim.protocols``); running many episodes and building scene corpora
 (``sim.engine``, ``sim.corpus``, ``sim.corpora``); the command line (``sim.cli``), the benchmarks and the
-animations. The README's "Architecture" section draws the whole house."""
+animations. docs/concepts.md draws the whole house."""

@@ -1,4 +1,4 @@
-"""The house as the README's architecture section draws it: layers that import only downward, no import
+"""The house as docs/concepts.md ("Packages") draws it: layers that import only downward, no import
 circles, and no module that defines one name twice.
 
 Every ``import`` counts, at module level or inside a function: a lazy import is still an arrow.
@@ -12,7 +12,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("scenarios", "networks", "risk", "results", "sim")
-# package -> the packages it may import (README, "Architecture"): scenarios is the base; networks, risk
+# package -> the packages it may import (docs/concepts.md, "Packages"): scenarios is the base; networks, risk
 # and results build on it alone; sim (planning, protocols, engine, CLI) sits on top of all four.
 ALLOWED = {
     "scenarios": set(),
@@ -21,7 +21,7 @@ ALLOWED = {
     "results": {"scenarios"},
     "sim": {"scenarios", "networks", "risk", "results"},
 }
-# Inside sim, layers that import only their own or lower ones (README, "Architecture"): the SUMO side and
+# Inside sim, layers that import only their own or lower ones (docs/concepts.md, "Packages"): the SUMO side and
 # planning; the run's config and the protocols with their one episode loop; the engine and the scene corpora;
 # the command line, the benchmarks and the animations.
 SIM_LAYERS = (

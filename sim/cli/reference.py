@@ -67,12 +67,12 @@ def _subcommands(parser: argparse.ArgumentParser) -> list[tuple[str, str, argpar
     for action in parser._actions:
         if not isinstance(action, argparse._SubParsersAction):
             continue
-        helps = {a.dest: a.help or "" for a in action._choices_actions}
+        helps = {a.dest: _help(a, parser.prog) for a in action._choices_actions}
         seen: set[int] = set()
         for name, sub in action.choices.items():
             if id(sub) not in seen:
                 seen.add(id(sub))
-                out.append((name, " ".join(helps.get(name, "").split()), sub))
+                out.append((name, helps.get(name, ""), sub))
     return out
 
 

@@ -41,7 +41,11 @@ def test_the_reference_renders_nargs_choices_and_required_as_usage_does():
     parser.add_argument("--mode", choices=["a", "b"], required=True, help="100 %% %(choices)s")
     parser.add_argument("--hazard", nargs="*", metavar="PROTOCOL")
     parser.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands.add_parser("tune", aliases=["t"], help="keep 90 %% of the progress").add_argument("--grid", nargs=2)
     text = cli_reference(parser)
-    assert "tool PATH [PATH ...] --mode {a,b} [--hazard [PROTOCOL ...]]\n" in text
+    assert "tool PATH [PATH ...] --mode {a,b} [--hazard [PROTOCOL ...]] COMMAND ...\n" in text
     assert "    100 % a, b (required)\n" in text
     assert "--quiet" not in text
+    assert "  tune: keep 90 % of the progress\n" in text and "### `tool tune`" in text and "`tool t`" not in text
+    assert "tool tune [--grid GRID GRID]\n" in text
