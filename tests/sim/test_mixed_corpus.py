@@ -29,7 +29,7 @@ def test_a_mixed_corpus_holds_the_critical_corpus_slots_or_their_benign_twins(tm
     critical, both = _scenes(tmp_path / "plain"), _scenes(tmp_path / "mixed")
     rows = [r for line in (tmp_path / "mixed" / "index.jsonl").read_text().splitlines()
             if (r := json.loads(line))["status"] == "ok"]
-    hazard = {r["scene_id"]: r["scene_hazard"] for r in rows}
+    hazard = {r["scenario_id"]: r["scene_hazard"] for r in rows}
     assert sorted(hazard) == sorted(both)
     for scene in both.values():  # each slot is what the seeded prevalence draw of its map says
         kind = mixed.slot_twin(int(scene.metadata["index"]))
