@@ -388,7 +388,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, ttc_cap_s: 
                            for r in group.itertuples())
             parts.append("<table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95% CI</th><th>median diff</th>"
                          "<th>95% CI</th><th>scenes</th><th>higher/equal/lower</th>"
-                         "<th>finite pairs, no cap: mean [95% CI] n; no finite TTC: method / baseline / both</th>"
+                         "<th>finite pairs (a TTC above the cap at the cap): mean [95% CI] n; no finite TTC: "
+                         "method / baseline / both</th>"
                          f"</tr>{rows}</table></details>")
     # Table II
     if len(frames["table_two"]):

@@ -253,8 +253,9 @@ def format_table_one(table: Any, ttc_cap_s: float) -> str:
         lines.append(f"Gap share: a method's share of the {GAP_BASELINE} -> {GAP_BOUND} gap (0 = {GAP_BASELINE}, "
                      f"1 = {GAP_BOUND}, the full-observability bound), mean(method - {GAP_BASELINE}) / "
                      f"mean({GAP_BOUND} - {GAP_BASELINE}) over the scenes all three finished "
-                     "(\"finite\": over those where all three met someone, no cap: DESIGN.md's TTC_min rule); 95% CI: "
-                     "paired bootstrap over scenes (riskmap report paired prints the gap itself).")
+                     "(\"finite\": over those where all three met someone, a TTC above the cap at the cap: DESIGN.md's "
+                     "TTC_min rule); 95% CI: paired bootstrap over scenes (riskmap report paired prints the gap "
+                     "itself).")
     cap = f"{ttc_cap_s:g} s"
     lines.append("Columns: TTC_min, TTC_avg, Risk Score and Critical Moments (first block) count every agent, as the "
                  "paper's do; the at-fault block (second) and collisions in brackets count only what nuPlan's rule "
@@ -335,8 +336,9 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
 
     The minimum TTCs (``FINITE_PAIR_COLUMNS``) are also paired by DESIGN.md's TTC_min rule, averaged over
     episodes with a finite TTC and the rest counted, in ``FINITE_PAIR_FIELDS``: the mean difference and its
-    CI over the scenes where both methods have a finite TTC (per scene, the mean over the seeds that have one;
-    no cap enters), and the scenes where only the method, only the baseline, or both have none in any seed.
+    CI over the scenes where both methods have a finite TTC (per scene, the mean over the seeds that have one,
+    each finite TTC above the cap at the cap), and the scenes where only the method, only the baseline, or both
+    have none in any seed.
     Where one side of a few scenes never meets anyone, the capped mean swings with the cap and these show by
     how much; other columns get NaN there.
     """
@@ -362,7 +364,8 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
                 diff = (both["a"] - both["b"]).to_numpy(np.float64)
                 low, high = bootstrap_ci(diff)
                 median_low, median_high = bootstrap_ci(diff, statistic="median")
-                finite = _finite_pairs(part[part["method"] == method], part[part["method"] == baseline], column)
+                finite = _finite_pairs(part[part["method"] == method], part[part["method"] == baseline], column,
+                                       ttc_cap_s)
                 rows.append({"protocol": protocol, "method": method, "baseline": baseline, "metric": column,
                              "scenes": int(diff.size), "mean_diff": float(diff.mean()) if diff.size else np.nan,
                              "ci_low": low, "ci_high": high,
@@ -394,13 +397,14 @@ def _json_value(value: Any, as_int: bool) -> Any:
     return int(value) if as_int else value
 
 
-def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> dict[str, float]:
+def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str, ttc_cap_s: float) -> dict[str, float]:
     """``FINITE_PAIR_FIELDS`` of one pair and column (``paired_differences``); NaN for other columns."""
     import pandas as pd
 
     if column not in FINITE_PAIR_COLUMNS:
         return dict.fromkeys(FINITE_PAIR_FIELDS, np.nan)
-    both = pd.concat([_finite_scene_means(method_episodes, column), _finite_scene_means(baseline_episodes, column)],
+    both = pd.concat([_finite_scene_means(method_episodes, column, ttc_cap_s),
+                      _finite_scene_means(baseline_episodes, column, ttc_cap_s)],
                      axis=1, keys=["a", "b"]).dropna()  # scenes where both methods have a value (inf or finite)
     finite_a, finite_b = np.isfinite(both["a"].to_numpy()), np.isfinite(both["b"].to_numpy())
     diff = (both["a"] - both["b"]).to_numpy(np.float64)[finite_a & finite_b]
@@ -411,13 +415,14 @@ def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> 
             "no_finite_both": int(np.sum(~finite_a & ~finite_b))}
 
 
-def _finite_scene_means(episodes: Any, column: str) -> Any:
-    """Per scenario id, the mean of ``column`` over the seeds with a finite value, no cap (DESIGN.md's TTC_min
-    rule); ``inf`` where every seed with a value has none finite (the ego met no one), NaN where no seed has one."""
+def _finite_scene_means(episodes: Any, column: str, ttc_cap_s: float) -> Any:
+    """Per scenario id, the mean of ``column`` over the seeds with a finite value, each at most ``ttc_cap_s``
+    (DESIGN.md's TTC_min rule; no TTC escapes the cap); ``inf`` where every seed with a value has none finite
+    (the ego met no one), NaN where no seed has one."""
     import pandas as pd
 
     values = episodes[column].to_numpy(np.float64) if column in episodes else np.full(len(episodes), np.nan)
-    finite = pd.Series(np.where(np.isfinite(values), values, np.nan), index=episodes.index)
+    finite = pd.Series(np.where(np.isfinite(values), np.minimum(values, ttc_cap_s), np.nan), index=episodes.index)
     present = pd.Series(~np.isnan(values), index=episodes.index)
     groups = episodes["scenario_id"]
     means = finite.groupby(groups, sort=True).mean()
@@ -464,7 +469,8 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
     """Per protocol, method and measure: the share of the ``baseline``-to-``bound`` gap the method closes.
 
     On the scenes where the method, the baseline and the bound all have a value (seeds averaged per
-    scene, the cap rule of Table I; for a finite variant, the scenes where all three met someone, uncapped),
+    scene, the cap rule of Table I; for a finite variant, the scenes where all three met someone, each finite
+    TTC above the cap at the cap, as everywhere),
     share = mean(method - baseline) / mean(bound - baseline): 0 is the baseline, 1 the bound. Its 95 % CI
     is a paired percentile bootstrap over scenes (``paired_ratio_ci``). ``gap`` (with ``gap_ci_low`` /
     ``gap_ci_high``) is mean(bound - baseline): where its CI holds zero the share means little.
@@ -480,11 +486,11 @@ def gap_closed(episodes: Any, ttc_cap_s: float, baseline: str = GAP_BASELINE, bo
         if baseline not in set(part["method"]) or bound not in set(part["method"]):
             continue
         for column in columns:
-            cap = np.inf if column in FINITE_VARIANTS else ttc_cap_s  # the finite rule: no cap, as report paired
-            b = scene_means(part[part["method"] == baseline], column, cap)
-            u = scene_means(part[part["method"] == bound], column, cap)
+            # the finite rule too respects the cap: it leaves out who met no one, and a TTC above the cap is the cap
+            b = scene_means(part[part["method"] == baseline], column, ttc_cap_s)
+            u = scene_means(part[part["method"] == bound], column, ttc_cap_s)
             for method in sorted(methods):
-                m = scene_means(part[part["method"] == method], column, cap)
+                m = scene_means(part[part["method"] == method], column, ttc_cap_s)
                 both = pd.concat([m, b, u], axis=1, keys=["m", "b", "u"]).dropna()
                 both = both[np.isfinite(both.to_numpy(np.float64)).all(axis=1)]
                 gap = (both["u"] - both["b"]).to_numpy(np.float64)
@@ -529,7 +535,7 @@ def format_paired(table: Any, ttc_cap_s: float) -> str:
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")
         if r["metric"] in FINITE_PAIR_COLUMNS:
-            lines.append(f"{'':<6} {'':>{wm}}   {'':<{wb}} {'  finite pairs, no cap':<26} "
+            lines.append(f"{'':<6} {'':>{wm}}   {'':<{wb}} {'  finite pairs':<26} "
                          f"{r['finite_mean_diff']:+9.3f} [{r['finite_ci_low']:+8.3f}, {r['finite_ci_high']:+8.3f}]  "
                          f"n={int(r['finite_scenes'])}; no finite TTC: "
                          f"{r['method']} only {int(r['no_finite_method'])}, "

@@ -152,8 +152,22 @@ def weight_spec(scene_paths: Sequence[str], grid: Sequence[float], methods: Sequ
     return spec
 
 
+def record_path(path: str | Path) -> str:
+    """``path`` as a selection record keeps it: relative to the repository when inside it (the shipped
+    checkpoints), else its name alone, so the record holds no machine's temporary folders; the data hashes
+    and scene hashes beside it say which files they were."""
+    from sim.engine.overlap import ROOT
+
+    resolved = Path(path).resolve()
+    try:
+        return resolved.relative_to(ROOT).as_posix()
+    except ValueError:
+        return resolved.name
+
+
 def _checkpoint_record() -> dict[str, Any]:
-    """name -> path, data hash and training-scene count of the risk nets the learned methods load now."""
+    """name -> path (``record_path``), data hash and training-scene count of the risk nets the learned methods
+    load now."""
     import torch
 
     from risk.learned import checkpoint_path
@@ -165,7 +179,7 @@ def _checkpoint_record() -> dict[str, Any]:
         if path.is_file():
             checkpoint = torch.load(path, map_location="cpu", weights_only=False)
             seen = seen_scene_hashes(checkpoint_scenes_record(checkpoint)) or {}
-            record[name] = {"path": str(path), "data": str(checkpoint.get("data_hash", "")),
+            record[name] = {"path": record_path(path), "data": str(checkpoint.get("data_hash", "")),
                             "training_scenes": len(seen)}
     return record
 
@@ -196,12 +210,13 @@ def tune_w_risk(scene_paths: Sequence[str], out_dir: str | Path, grid: Sequence[
     selection = select_weight(load_sweep(out_dir), method, protocol, methods=also)
     overlap = model_overlap(hashes, run_checkpoints(spec.base))
     provenance = {
-        "scenes": {"paths": [str(p) for p in scene_paths], "count": len(hashes),
+        "scenes": {"paths": [record_path(p) for p in scene_paths], "count": len(hashes),
                    "hashes": dict(sorted(hashes.items()))},
         "evaluation_scenes_in_validation": 0,
         "checkpoints": _checkpoint_record(),
-        "validation_scenes_seen_by_models": {k: v["evaluation_scenes_seen"] for k, v in overlap.items()},
-        "sweep_dir": str(out_dir), "failed_episodes": len(result.failures), "seeds": list(seeds),
+        "validation_scenes_seen_by_models": {record_path(k) if Path(k).is_absolute() else k: v["evaluation_scenes_seen"]
+                                             for k, v in overlap.items()},
+        "sweep_dir": record_path(out_dir), "failed_episodes": len(result.failures), "seeds": list(seeds),
         "code_version": code_version(),
     }
     selection = dataclasses.replace(selection, provenance=provenance)

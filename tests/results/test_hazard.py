@@ -52,3 +52,15 @@ def test_a_step_table_without_the_columns_is_refused() -> None:
     with pytest.raises(ValueError, match="no column"):
         hazard_measures(pd.DataFrame({"method": ["noap"], "protocol": ["open_loop"]}))
     assert set(HAZARD_STEP_COLUMNS) == set(hazard_step_columns(make_log()))
+
+
+def test_the_hazard_line_says_no_critical_steps_instead_of_nan() -> None:
+    """A run in which no agent ahead comes within 3 s has no critical step: the line says so (it printed nan %)."""
+    frame = pd.DataFrame(hazard_step_columns(make_log()))
+    frame["ttc_min_ahead_s"] = np.inf  # nothing ahead on a collision course
+    frame["scenario_id"], frame["seed"], frame["method"], frame["protocol"] = "s", 0, "noap", "open_loop"
+    measures = hazard_measures(frame)
+    assert measures["open_loop"]["critical_ahead_steps"] == 0
+    line = format_hazard(measures)
+    assert "nan" not in line and "no critical steps" in line
+    assert "/1 episodes" in line  # the first measure keeps its count

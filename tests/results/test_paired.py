@@ -108,13 +108,13 @@ def test_minimum_ttcs_are_also_paired_over_finite_scenes_with_the_rest_counted()
     table = paired_differences(_episodes(), [("ours", "noap")], ttc_cap_s=10.0,
                                columns=("ttc_min_s", "critical_moments"))
     ttc, moments = table.iloc[0], table.iloc[1]
-    # scene s3: ours never met anyone (inf): out of the finite pairs, counted on ours' side; no cap enters
+    # scene s3: ours never met anyone (inf): out of the finite pairs, counted on ours' side
     assert ttc.finite_scenes == 3 and ttc.finite_mean_diff == pytest.approx((2.0 + 0.0 - 3.0) / 3)
     assert (ttc.no_finite_method, ttc.no_finite_baseline, ttc.no_finite_both) == (1, 0, 0)
     assert ttc.finite_ci_low <= ttc.finite_mean_diff <= ttc.finite_ci_high
     assert np.isnan(moments.finite_mean_diff) and np.isnan(moments.no_finite_method)
     text = format_paired(table, 10.0)
-    assert "finite pairs, no cap" in text and "ours only 1, noap only 0, both 0" in text
+    assert "finite pairs" in text and "ours only 1, noap only 0, both 0" in text
     assert text.count("finite pairs") == 1  # not for critical moments
 
 
@@ -155,10 +155,30 @@ def test_the_finite_gap_share_leaves_out_scenes_where_one_of_the_three_met_no_on
     capped, finite = table.set_index("metric").loc["ttc_min_s"], table.set_index("metric").loc["ttc_min_finite_s"]
     assert capped["scenes"] == 4 and capped["gap"] == pytest.approx((3 * 2.0 - 7.0) / 4)
     assert finite["scenes"] == 3 and finite["gap"] == pytest.approx(2.0) and finite["share"] == pytest.approx(0.5)
-    # a finite TTC above the cap enters the finite rule as it is (report paired pairs them so too)
+    # a finite TTC above the cap enters the finite rule at the cap: no TTC escapes it
     rows = [{**r, "ttc_min_s": 50.0} if r["method"] == "full-obs" else r for r in rows]
     finite = gap_closed(pd.DataFrame(rows), ttc_cap_s=10.0, columns=("ttc_min_finite_s",)).iloc[0]
-    assert finite["gap"] == pytest.approx(49.0) and finite["share"] == pytest.approx(1.0 / 49.0)
+    assert finite["gap"] == pytest.approx(9.0) and finite["share"] == pytest.approx(1.0 / 9.0)
+
+
+def test_no_ttc_escapes_the_cap_in_the_finite_pairs_and_gaps():
+    """An at-fault TTC_min of 133 s stood above the 100 s cap in the finite pairs and gaps (issue 30): each TTC
+    above the cap now enters at the cap, and who met no one is still left out."""
+    from results.tables import gap_closed
+
+    cap = 100.0
+    rows = [{"scenario_id": f"s{scene}", "method": method, "seed": 0, "status": "ok", "ttc_min_s": 1.0,
+             "ttc_min_at_fault_s": value}
+            for scene in range(3)
+            for method, value in (("noap", 2.0), ("full-obs", 133.0), ("ours", 140.0 if scene else np.inf))]
+    episodes = pd.DataFrame(rows)
+    gaps = gap_closed(episodes, ttc_cap_s=cap, columns=("ttc_min_at_fault_s", "ttc_min_at_fault_finite_s"))
+    for _, row in gaps.iterrows():
+        assert row["gap"] == pytest.approx(cap - 2.0), row["metric"]  # not 131 s
+    pair = paired_differences(episodes, [("ours", "full-obs")], ttc_cap_s=cap,
+                              columns=("ttc_min_at_fault_s",)).iloc[0]
+    assert pair.finite_scenes == 2 and pair.finite_mean_diff == pytest.approx(0.0)  # 140 and 133: both the cap
+    assert pair.no_finite_method == 1
 
 
 def test_gap_closed_says_why_a_run_of_the_references_alone_has_no_share():

@@ -102,3 +102,30 @@ def test_the_default_w_risk_is_the_shipped_selection_for_the_shipped_checkpoints
     for name, entry in record["checkpoints"].items():
         shipped = torch.load(CHECKPOINT_DIR / f"{name}.pt", map_location="cpu", weights_only=False)
         assert shipped["data_hash"] == entry["data"], name
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        for key, item in value.items():
+            yield key
+            yield from _strings(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _strings(item)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_the_selection_record_holds_no_temporary_or_absolute_paths(tmp_path) -> None:
+    """The shipped record named checkpoints in a temporary folder (/tmp/p1k/ckdir/...): the writer keeps paths
+    inside the repository relative to it and any other by its name alone, and the shipped file does so too."""
+    from risk.learned import CHECKPOINT_DIR
+    from sim.engine.tuning import record_path
+
+    assert record_path(CHECKPOINT_DIR / "learned-raw.pt") == "risk/checkpoints/learned-raw.pt"
+    assert record_path(tmp_path / "ckdir" / "learned-raw.pt") == "learned-raw.pt"
+    assert record_path(tmp_path / "sweep") == "sweep"
+    record = json.loads((CHECKPOINT_DIR / "w_risk_selection.json").read_text())
+    paths = [s for s in _strings(record) if s.startswith("/") or "tmp/" in s]
+    assert not paths, paths
+    assert record["chosen_w_risk"] == 2.0 and record["checkpoints"]["learned-raw"]["data"] == "4cf6c2fc9f39d1bf"
