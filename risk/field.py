@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from scenarios.bounds import bounded, check_bounds
+
 GAUSSIAN_TRUNCATE_SIGMAS = 3.0  # [-] filter kernel radius in sigmas (99.7 % of the 1-D mass; renormalised)
 _MAX_SPLAT_ENTRIES = 1 << 21  # (point, box column) pairs computed at once: bounds the temporaries
 # [1/m] lambda range the float32 footprint arithmetic supports without under- / overflow (or lambda = 0)
@@ -199,18 +201,25 @@ class RiskFieldConfig:
             ``"midpoint"`` (earlier runs): halfway between ego and agent, on the ego's own line.
     """
 
-    v_min_mps: float = 0.5
-    decay_per_m: float = 1.0
-    splat_radius_m: float = 1.5
-    collision_distance_m: float = 3.0
-    alpha: float = 1.0
-    beta: float = 2.0
-    gaussian_sigma_m: float = 1.0
-    per_time_bins: int = 8
-    time_sigma_s: float = 0.0
+    v_min_mps: float = bounded(0.5, low=0.0, high=70.0, why="a road speed; 70 m/s = 252 km/h")
+    decay_per_m: float = bounded(1.0, low=0.0, high=_MAX_DECAY_PER_M, why="lambda; the float32 footprint "
+                                 "arithmetic under- or overflows beyond it")
+    splat_radius_m: float = bounded(1.5, low=0.0, high=50.0, why="a footprint radius; each future point splats "
+                                    "(2 r / resolution)^2 cells")
+    collision_distance_m: float = bounded(3.0, low=0.0, high=50.0, low_open=True, why="a gap between boxes; "
+                                          "50 m is no collision")
+    alpha: float = bounded(1.0, low=0.0, high=1000.0, why="a weight of the field's flow term")
+    beta: float = bounded(2.0, low=0.0, high=1000.0, why="a weight of the field's collision term")
+    gaussian_sigma_m: float = bounded(1.0, low=0.0, high=50.0, why="a smoothing length; the kernel spans 3 "
+                                      "sigma each way")
+    per_time_bins: int = bounded(8, low=1, high=4000, why="the time-indexed field holds (bins, H, W) float64; "
+                                 "a label has one bin per step of its episode's window, whose steps are bounded "
+                                 "at 3000 (OpenLoopConfig.plan_steps, ClosedLoopConfig.max_steps)")
+    time_sigma_s: float = bounded(0.0, low=0.0, high=60.0, why="a smoothing time within a scene")
     collision_point: str = "agent"
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if self.collision_point not in COLLISION_POINTS:
             raise ValueError(f"RiskFieldConfig.collision_point: expected one of {COLLISION_POINTS}, "
                              f"got {self.collision_point!r}")

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from risk.field import GridSpec, RiskField, RiskFieldConfig, unified_risk_field
+from scenarios.bounds import bounded, check_bounds
 from scenarios.geometry import arc_length_m
 from scenarios.model import ObjectType, RoadMap, Scenario
 
@@ -254,11 +255,14 @@ class FutureConfig:
     """
 
     modes: tuple[str, ...] = FUTURE_MODES
-    mode_weights: tuple[float, ...] = (0.5, 0.25, 0.25)
-    lane_snap_m: float = 2.0
-    lane_heading_tolerance_rad: float = math.pi / 4
+    mode_weights: tuple[float, ...] = bounded((0.5, 0.25, 0.25), low=0.0, high=1e6, low_open=True,
+                                              why="relative weights, renormalised per agent")
+    lane_snap_m: float = bounded(2.0, low=0.0, high=50.0, why="a distance to a lane centre line")
+    lane_heading_tolerance_rad: float = bounded(math.pi / 4, low=0.0, high=math.pi, why="an angle between "
+                                                "headings")
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         unknown = [m for m in self.modes if m not in FUTURE_MODES]
         if not self.modes or unknown or len(set(self.modes)) != len(self.modes):
             raise ValueError(f"FutureConfig.modes: expected distinct names from {FUTURE_MODES}, got {self.modes!r}")
@@ -515,11 +519,15 @@ class LabelConfig:
     futures: FutureConfig = dataclasses.field(default_factory=FutureConfig)
     static_modes: tuple[str, ...] | None = None
     field_kind: str = "static"
-    grid_margin_m: float = 20.0
-    path_extension_m: float = 30.0
-    resolution_m: float = 0.5
+    grid_margin_m: float = bounded(20.0, low=0.0, high=500.0, why="a margin of the label grid, whose cells grow "
+                                   "with its side squared")
+    path_extension_m: float = bounded(30.0, low=0.0, high=1000.0, why="a path extension; the grid grows with "
+                                      "it")
+    resolution_m: float = bounded(0.5, low=0.05, high=10.0, why="a cell side: below 5 cm a 400 m scene is "
+                                  "64 M cells (0.5 GB a float64 grid); above 10 m a cell is wider than a road")
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if not isinstance(self.field, RiskFieldConfig):
             raise ValueError(f"LabelConfig.field: expected a RiskFieldConfig, got {type(self.field).__name__}")
         if not isinstance(self.futures, FutureConfig):

@@ -40,6 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scenarios.bounds import bounded, check_bounds
+
 __all__ = ["SrqConfig", "lateral_weight", "reachable_mass", "speed_limit_mps", "unseen_intervals"]
 
 NORMAL_90_Z = 1.645  # z of the two-sided 90 % interval of a standard normal
@@ -69,18 +71,22 @@ class SrqConfig:
             the desired speed, not the current one, so the look-ahead does not shrink as SRQ-P slows).
     """
 
-    phantom_max_speed_mps: float = 10.0
-    horizon_s: float = 4.0
-    lane_width_m: float = 3.75
-    risk_low: float = 0.2
-    risk_high: float = 50.0
-    speed_min_mps: float = 1.0
-    speed_max_mps: float = 6.0
-    conflict_distance_m: float = 2.5
-    min_conflict_angle_rad: float = math.radians(20.0)
-    lookahead_s: float = 4.0
+    phantom_max_speed_mps: float = bounded(10.0, low=0.0, high=70.0, low_open=True, why="a road speed; 70 m/s = "
+                                           "252 km/h")
+    horizon_s: float = bounded(4.0, low=0.0, high=60.0, low_open=True, why="a reachability horizon; the "
+                               "reachable sets grow with it")
+    lane_width_m: float = bounded(3.75, low=0.0, high=10.0, low_open=True, why="a lane's width")
+    risk_low: float = bounded(0.2, low=0.0, high=1e6, why="a risk level of eq. 5")
+    risk_high: float = bounded(50.0, low=0.0, high=1e6, low_open=True, why="a risk level of eq. 5")
+    speed_min_mps: float = bounded(1.0, low=0.0, high=70.0, why="a road speed")
+    speed_max_mps: float = bounded(6.0, low=0.0, high=70.0, low_open=True, why="a road speed")
+    conflict_distance_m: float = bounded(2.5, low=0.0, high=50.0, low_open=True, why="a gap between paths")
+    min_conflict_angle_rad: float = bounded(math.radians(20.0), low=0.0, high=math.pi / 2, high_open=True,
+                                            why="an angle below a right angle")
+    lookahead_s: float = bounded(4.0, low=0.0, high=60.0, low_open=True, why="a time ahead within a scene")
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         for name in ("phantom_max_speed_mps", "horizon_s", "lane_width_m", "risk_high", "speed_max_mps",
                      "conflict_distance_m", "lookahead_s"):
             value = getattr(self, name)

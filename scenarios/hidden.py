@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scenarios import geometry
+from scenarios.bounds import bounded, check_bounds
 from scenarios.conflicts import distance_to_conflict, lane_conflicts
 from scenarios.geometry import arc_length_m, forward_headings_rad
 from scenarios.model import LaneType, RoadMap, Scenario
@@ -103,19 +104,27 @@ class HiddenAgentConfig:
     """
 
     generator: str = "rule"
-    num_agents: int = 12
-    futures: int = 3
+    num_agents: int = bounded(12, low=0, high=100, why="agents per scene (the paper adds about 12); each is "
+                              "sampled, generated and simulated, and labels splat each future on the grid")
+    futures: int = bounded(3, low=1, high=100, why="futures per agent; the generator's memory grows with "
+                           "agents x futures x steps")
     checkpoint: str = ""
-    speed_range_mps: tuple[float, float] = (2.0, 12.0)
-    min_segment_m: float = 2.0
-    horizon_s: float | None = 8.0
-    length_m: float = 4.5
-    width_m: float = 2.0
-    conflict_distance_m: float = 2.5
-    min_conflict_heading_rad: float = 0.35
-    max_attempts_per_agent: int = 30
+    speed_range_mps: tuple[float, float] = bounded((2.0, 12.0), low=0.0, high=70.0, why="road speeds; 70 m/s "
+                                                   "= 252 km/h")
+    min_segment_m: float = bounded(2.0, low=0.0, high=1000.0, why="a length of occluded lane")
+    horizon_s: float | None = bounded(8.0, low=0.0, high=600.0, low_open=True, why="a time within a scene "
+                                      "(WOMD: 9.1 s)")
+    length_m: float = bounded(4.5, low=0.0, high=30.0, low_open=True, why="a road vehicle's length (a "
+                              "semi-trailer is about 20 m)")
+    width_m: float = bounded(2.0, low=0.0, high=5.0, low_open=True, why="a road vehicle's width (at most "
+                             "about 2.6 m)")
+    conflict_distance_m: float = bounded(2.5, low=0.0, high=50.0, low_open=True, why="a gap between paths")
+    min_conflict_heading_rad: float = bounded(0.35, low=0.0, high=math.pi, why="an angle between headings")
+    max_attempts_per_agent: int = bounded(30, low=0, high=100_000, why="rejection draws per agent, each a "
+                                          "visibility test")
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if not isinstance(self.generator, str) or not self.generator:
             raise ValueError(f"HiddenAgentConfig.generator: expected a name, got {self.generator!r}")
         if not isinstance(self.checkpoint, str):

@@ -16,11 +16,20 @@ as they always did) with the rules every kind shares:
 
 from __future__ import annotations
 
+import difflib
 import importlib
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """`` (did you mean 'noap'?)`` for a typo of one of ``known`` (difflib's close matches), else ""."""
+    matches = difflib.get_close_matches(str(name).lower(), [str(k) for k in known], n=3, cutoff=0.6)
+    if not matches:
+        return ""
+    return " (did you mean " + " or ".join(repr(m) for m in matches) + "?)"
 
 
 class UnknownName(KeyError, ValueError):
@@ -106,7 +115,8 @@ class Registry(dict[str, T]):
                 importlib.import_module(self.lazy[key])
         key = self.aliases.get(key, key)
         if key not in self:
-            raise UnknownName(f"unknown {self.kind} {name!r}; known: {', '.join(self.known())}")
+            known = self.known()
+            raise UnknownName(f"unknown {self.kind} {name!r}{did_you_mean(name, known)}; known: {', '.join(known)}")
         return dict.__getitem__(self, key)
 
     def __missing__(self, name: str) -> T:

@@ -18,10 +18,12 @@ recorded by ``path_conflicts`` but are not occluded *conflicts*.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from scenarios.bounds import bounded, check_bounds
 from scenarios.geometry import (
     STRAIGHT_LIMIT_RAD,
     TURN_LEFT,
@@ -66,20 +68,22 @@ class SelectionConfig:
         fov: the sensor model.
     """
 
-    horizon_steps: int = 81
-    min_ego_path_m: float = 10.0
-    min_other_speed_mps: float = 1.0
-    conflict_distance_m: float = 3.0
-    max_time_gap_s: float = 4.0
-    min_heading_difference_rad: float = 0.35
-    min_hidden_steps: int = 5
+    horizon_steps: int = bounded(81, low=1, high=10_000, why="steps of a log searched (WOMD: 91); each is a "
+                                 "visibility test of every agent")
+    min_ego_path_m: float = bounded(10.0, low=0.0, high=10_000.0, why="a path length within a scene")
+    min_other_speed_mps: float = bounded(1.0, low=0.0, high=70.0, why="a road speed; 70 m/s = 252 km/h")
+    conflict_distance_m: float = bounded(3.0, low=0.0, high=50.0, why="a gap between paths; 50 m is no conflict")
+    max_time_gap_s: float = bounded(4.0, low=0.0, high=600.0, why="a time within a scene")
+    min_heading_difference_rad: float = bounded(0.35, low=0.0, high=math.pi, why="an angle between headings")
+    min_hidden_steps: int = bounded(5, low=1, high=10_000, why="steps of a log")
     interaction_types: tuple[str, ...] = CONFLICT_TYPES
-    same_path_distance_m: float = 1.0
-    same_path_heading_rad: float = 0.5
-    path_piece_m: tuple[float, float] = (3.0, 12.0)
+    same_path_distance_m: float = bounded(1.0, low=0.0, high=50.0, why="a gap between paths")
+    same_path_heading_rad: float = bounded(0.5, low=0.0, high=math.pi, why="an angle between headings")
+    path_piece_m: tuple[float, float] = bounded((3.0, 12.0), low=0.0, high=1000.0, why="lengths along a path")
     fov: FovConfig = field(default_factory=FovConfig)
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         for name in ("horizon_steps", "min_hidden_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SelectionConfig.{name} must be >= 1")

@@ -36,6 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from scenarios import geometry
+from scenarios.bounds import bounded, check_bounds
 from scenarios.geometry import arc_length_m, wrap_angle_rad
 from scenarios.model import Occluder, RoadMap, Scenario
 
@@ -62,23 +63,17 @@ class FovConfig:
         min_occluder_height_m: [m], map occluders shorter than this do not block (>= 0).
     """
 
-    num_rays: int = 360
-    range_m: float = 50.0
-    fov_rad: float = 2.0 * math.pi
-    min_occluder_height_m: float = 1.0
+    num_rays: int = bounded(360, low=1, high=7200, why="0.05 deg apart over 360 deg; each step casts rays x "
+                            "occluder edges")
+    range_m: float = bounded(50.0, low=0.0, high=500.0, low_open=True, why="beyond any automotive sensor "
+                             "(lidar 200-300 m); the visible polygon grows with it")
+    fov_rad: float = bounded(2.0 * math.pi, low=0.0, high=2.0 * math.pi + 1e-9, low_open=True,
+                             why="a sector of at most the full circle")
+    min_occluder_height_m: float = bounded(1.0, low=0.0, high=100.0, why="a height; 100 m is above any building "
+                                           "a sensor sees past")
 
     def __post_init__(self) -> None:
-        if isinstance(self.num_rays, bool) or not isinstance(self.num_rays, int | np.integer):
-            raise ValueError(f"FovConfig.num_rays must be an int, got {self.num_rays!r}")
-        if self.num_rays < 1:
-            raise ValueError(f"FovConfig.num_rays must be >= 1, got {self.num_rays}")
-        if not math.isfinite(self.range_m) or self.range_m <= 0:
-            raise ValueError(f"FovConfig.range_m must be finite and > 0, got {self.range_m}")
-        if not math.isfinite(self.fov_rad) or not 0 < self.fov_rad <= 2.0 * math.pi + 1e-9:
-            raise ValueError(f"FovConfig.fov_rad must be in (0, 2 pi], got {self.fov_rad}")
-        if not math.isfinite(self.min_occluder_height_m) or self.min_occluder_height_m < 0:
-            raise ValueError(f"FovConfig.min_occluder_height_m must be finite and >= 0, "
-                             f"got {self.min_occluder_height_m}")
+        check_bounds(self)
 
     @property
     def full_circle(self) -> bool:

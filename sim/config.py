@@ -10,7 +10,6 @@ here, below the protocols and the runner, so that every layer can name them with
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 import types
 import typing
@@ -18,12 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-import numpy as np
-
 from results.metrics import DEFAULT_TTC_CAP_S
 from results.store import config_hash
 from risk.labels import LabelConfig
+from scenarios.bounds import bounded, check_bounds
 from scenarios.hidden import LOGGED_ONLY, NO_GENERATOR, HiddenAgentConfig
+from scenarios.registry import did_you_mean
 from scenarios.selection import SelectionConfig
 from scenarios.visibility import FovConfig
 from sim.planning.methods import PLANNERS
@@ -53,6 +52,10 @@ def run_hidden(**fields: Any) -> HiddenAgentConfig:
     return dataclasses.replace(RUN_HIDDEN, **fields)
 
 
+_STEPS_WHY = ("5 min at 0.1 s (WOMD scenes have 91 steps): the Risk Score's time-indexed label holds one (H, W) "
+              "float64 slice per step, and 3000 slices of a 200 m x 200 m grid at 0.5 m are 3.8 GB")
+
+
 @dataclass(frozen=True)
 class OpenLoopConfig:
     """Settings of the open-loop protocol.
@@ -68,17 +71,19 @@ class OpenLoopConfig:
         risk: how the ground-truth risk labels of the Risk Score are built (``risk.labels.LabelConfig``).
     """
 
-    plan_steps: int = 80
-    start_step: int = 0
-    path_extension_m: float = 30.0
-    default_speed_limit_mps: float = 11.2  # [m/s] 25 mph, a US urban default
-    min_desired_speed_mps: float = 5.0
+    plan_steps: int = bounded(80, low=1, high=3000, why=_STEPS_WHY)
+    start_step: int = bounded(0, low=0, high=100_000, why="a step of a scene; checked against each scene's "
+                              "length before the first episode")
+    path_extension_m: float = bounded(30.0, low=0.0, high=1000.0, why="a path extension; the risk grid grows "
+                                      "with it")
+    default_speed_limit_mps: float = bounded(11.2, low=0.0, high=70.0, low_open=True,
+                                             why="a road speed; 70 m/s = 252 km/h")  # 11.2: 25 mph, a US urban default
+    min_desired_speed_mps: float = bounded(5.0, low=0.0, high=70.0, why="a road speed; 70 m/s = 252 km/h")
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     risk: LabelConfig = field(default_factory=LabelConfig)
 
     def __post_init__(self) -> None:
-        if self.plan_steps < 1 or self.start_step < 0:
-            raise ValueError("OpenLoopConfig: plan_steps must be >= 1 and start_step >= 0")
+        check_bounds(self)
 
 
 TRAFFIC_SOURCES = ("log", "demand")
@@ -120,15 +125,18 @@ class ClosedLoopConfig:
             left out of the config hash).
     """
 
-    max_steps: int = 80
+    max_steps: int = bounded(80, low=1, high=3000, why=_STEPS_WHY)
     traffic: str = "log"
     demand: DemandConfig = field(default_factory=DemandConfig)
-    demand_warmup_s: float = 20.0
+    demand_warmup_s: float = bounded(20.0, low=0.0, high=3600.0, why="simulated before the ego enters; an hour "
+                                     "fills any network")
     hidden_motion: str = "trajectory"
-    sigma: float = 0.5
-    speed_dev: float = 0.1
-    placement_tolerance_m: float = 1.5
-    heading_tolerance_deg: float = 30.0
+    sigma: float = bounded(0.5, low=0.0, high=1.0, why="SUMO's Krauss imperfection is in [0, 1]")
+    speed_dev: float = bounded(0.1, low=0.0, high=1.0, why="a spread of speed factors around 1")
+    placement_tolerance_m: float = bounded(1.5, low=0.0, high=100.0, low_open=True, why="a distance within a "
+                                           "scene")
+    heading_tolerance_deg: float = bounded(30.0, low=0.0, high=180.0, low_open=True, why="an angle between "
+                                           "headings")
     logged_speed: str = "log"
     hold_stationary: bool = True
     static_unplaced: bool = True
@@ -137,22 +145,13 @@ class ClosedLoopConfig:
     accept_rejected_networks: bool = False
 
     def __post_init__(self) -> None:
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
-            raise ValueError(f"ClosedLoopConfig.max_steps: expected an int >= 1, got {self.max_steps!r}")
+        check_bounds(self)
         if self.traffic not in TRAFFIC_SOURCES:
             raise ValueError(f"ClosedLoopConfig.traffic: {self.traffic!r} is not one of {TRAFFIC_SOURCES}")
         if self.hidden_motion not in HIDDEN_MOTIONS:
             raise ValueError(f"ClosedLoopConfig.hidden_motion: {self.hidden_motion!r} is not one of {HIDDEN_MOTIONS}")
-        if not math.isfinite(self.demand_warmup_s) or self.demand_warmup_s < 0:
-            raise ValueError(f"ClosedLoopConfig.demand_warmup_s: must be >= 0, got {self.demand_warmup_s}")
-        if not 0 <= self.sigma <= 1 or not self.speed_dev >= 0:
-            raise ValueError(f"ClosedLoopConfig: sigma must be in [0, 1] and speed_dev >= 0, got "
-                             f"{self.sigma}, {self.speed_dev}")
         if self.logged_speed not in LOGGED_SPEEDS:
             raise ValueError(f"ClosedLoopConfig.logged_speed: {self.logged_speed!r} is not one of {LOGGED_SPEEDS}")
-        for name in ("placement_tolerance_m", "heading_tolerance_deg"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ClosedLoopConfig.{name}: must be > 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -178,8 +177,10 @@ class RunConfig:
 
     protocols: tuple[str, ...] = ("open_loop",)
     methods: tuple[str, ...] = ("noap",)
-    seeds: tuple[int, ...] = (0,)
-    ttc_cap_s: float = DEFAULT_TTC_CAP_S
+    seeds: tuple[int, ...] = bounded((0,), low=0, high=2**31 - 1,
+                                     why="seeds must be >= 0 and fit SUMO's --seed, a C int")
+    ttc_cap_s: float = bounded(DEFAULT_TTC_CAP_S, low=0.0, high=3600.0, low_open=True, why="a TTC cap; above an "
+                               "hour every TTC is no conflict")
     fov: FovConfig = field(default_factory=FovConfig)
     open_loop: OpenLoopConfig = field(default_factory=OpenLoopConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
@@ -193,22 +194,19 @@ class RunConfig:
             if not isinstance(value, tuple) or not value or not all(
                     isinstance(v, kind) and not isinstance(v, bool) for v in value):
                 raise ValueError(f"RunConfig.{name}: expected a non-empty tuple of {kind.__name__}, got {value!r}")
+        check_bounds(self)
         object.__setattr__(self, "protocols", tuple(dict.fromkeys(get_protocol(p).name for p in self.protocols)))
         object.__setattr__(self, "methods", tuple(m.lower() for m in self.methods))
         unknown = [m for m in self.methods if m not in PLANNERS]
         if unknown:
-            raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+            raise ValueError(f"RunConfig.methods: unknown method(s) {unknown}{did_you_mean(unknown[0], PLANNERS)}; "
+                             f"known: {', '.join(sorted(PLANNERS))}")
         refused = [f"{m} under {p}" for m in self.methods for p in self.protocols
                    if PLANNERS[m].protocols is not None and p not in PLANNERS[m].protocols]  # type: ignore[attr-defined]
         if refused:
             raise ValueError(f"RunConfig: method(s) cannot run there: {', '.join(refused)} (a method's "
                              "Planner.protocols names where it runs)")
         _check_run_hidden(self.hidden)
-        if not np.isfinite(self.ttc_cap_s) or self.ttc_cap_s <= 0:
-            raise ValueError(f"RunConfig.ttc_cap_s: must be finite and > 0, got {self.ttc_cap_s}")
-        negative = [seed for seed in self.seeds if seed < 0]
-        if negative:
-            raise ValueError(f"RunConfig.seeds: seeds must be >= 0, got {negative}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"RunConfig.seeds: repeated seed(s) in {self.seeds}")
         if len(self.seeds) > 1:
@@ -237,6 +235,14 @@ class RunConfig:
             data["method_configs"] = {name: dataclasses.asdict(config) for name, config in self.method_configs}
         if full:
             return data
+        # A method that does not run has no effect on the numbers: its config is kept (a later ``methods``
+        # may name it) but not hashed, so ``--method noap`` hashes as a config that never named the others.
+        if "method_configs" in data:
+            running = {name: table for name, table in data["method_configs"].items() if name in self.methods}
+            if running:
+                data["method_configs"] = running
+            else:
+                del data["method_configs"]
         default_hidden = dataclasses.asdict(RUN_HIDDEN)
         data["hidden"] = {name: value for name, value in data["hidden"].items()
                           if name in _HIDDEN_ALWAYS_HASHED or value != default_hidden[name]}
@@ -282,7 +288,7 @@ def _method_configs(value: Any, methods: tuple[str, ...]) -> tuple[tuple[str, An
             raise ValueError(f"RunConfig.method_configs: expected (name, config) pairs, got {pair!r}")
         name = pair[0].lower()
         if name not in PLANNERS:
-            raise ValueError(f"RunConfig.method_configs: unknown method {pair[0]!r}; "
+            raise ValueError(f"RunConfig.method_configs: unknown method {pair[0]!r}{did_you_mean(name, PLANNERS)}; "
                              f"known: {', '.join(sorted(PLANNERS))}")
         cls = PLANNERS[name].config_class  # type: ignore[attr-defined]
         if cls is None:
@@ -316,7 +322,8 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str, base: T | None = N
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(fields)}")
+        raise ValueError(f"{where}: unknown key(s) {unknown}{did_you_mean(unknown[0], fields)}; "
+                         f"known: {sorted(fields)}")
     values: dict[str, Any] = {}
     for name, value in data.items():
         hint = hints[name]

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from networks.signals import SUMO_TO_WOMD_STATE, WOMD_TO_SUMO_STATE
+from scenarios.bounds import bounded, check_bounds
 from scenarios.model import Scenario, SignalState
 from scenarios.synthetic import SignalProgram, build_map
 
@@ -50,20 +51,30 @@ class DemandConfig:
         max_depart_delay_s: [s] a vehicle SUMO could not insert for this long is dropped.
     """
 
-    flow_vph_per_lane: tuple[float, float] = (500.0, 1000.0)
-    turn_weights: tuple[float, float, float] = (0.4, 0.35, 0.25)
-    num_vehicle_types: int = 4
-    sigma: tuple[float, float] = (0.2, 0.8)
-    speed_factor: tuple[float, float] = (0.9, 1.1)
-    speed_dev: float = 0.1
-    impatience: tuple[float, float] = (0.0, 0.5)
-    tau_s: tuple[float, float] = (0.8, 1.4)
-    length_m: tuple[float, float] = (4.2, 5.4)
-    width_m: tuple[float, float] = (1.75, 2.0)
-    height_m: tuple[float, float] = (1.4, 2.0)
-    max_depart_delay_s: float = 20.0
+    flow_vph_per_lane: tuple[float, float] = bounded((500.0, 1000.0), low=0.0, high=3600.0, why="a lane carries "
+                                                     "about 2000 veh/h; 3600 is one a second")
+    turn_weights: tuple[float, float, float] = bounded((0.4, 0.35, 0.25), low=0.0, high=1.0, why="shares of "
+                                                       "the turns")
+    num_vehicle_types: int = bounded(4, low=1, high=64, why="vehicle types SUMO is given")
+    sigma: tuple[float, float] = bounded((0.2, 0.8), low=0.0, high=1.0, why="SUMO's Krauss imperfection is in "
+                                         "[0, 1]")
+    speed_factor: tuple[float, float] = bounded((0.9, 1.1), low=0.0, high=3.0, low_open=True, why="a factor on "
+                                                "the lane's limit")
+    speed_dev: float = bounded(0.1, low=0.0, high=1.0, why="a spread of speed factors around 1")
+    impatience: tuple[float, float] = bounded((0.0, 0.5), low=0.0, high=1.0, why="SUMO's impatience is in [0, 1]")
+    tau_s: tuple[float, float] = bounded((0.8, 1.4), low=0.0, high=10.0, low_open=True, why="a driver's "
+                                         "headway time")
+    length_m: tuple[float, float] = bounded((4.2, 5.4), low=0.0, high=30.0, low_open=True, why="a road "
+                                            "vehicle's length")
+    width_m: tuple[float, float] = bounded((1.75, 2.0), low=0.0, high=5.0, low_open=True, why="a road vehicle's "
+                                           "width")
+    height_m: tuple[float, float] = bounded((1.4, 2.0), low=0.0, high=6.0, low_open=True, why="a road vehicle's "
+                                            "height")
+    max_depart_delay_s: float = bounded(20.0, low=0.0, high=3600.0, low_open=True, why="a delay within a "
+                                        "simulated hour")
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         _check_range("DemandConfig.flow_vph_per_lane", self.flow_vph_per_lane, 0.0, 3600.0)
         if (len(self.turn_weights) != 3 or not all(math.isfinite(w) and w >= 0 for w in self.turn_weights)
                 or sum(self.turn_weights) <= 0):

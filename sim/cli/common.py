@@ -14,8 +14,10 @@ EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
 EXIT_STATUS_HELP = """exit status:
   0    all done
   1    some episodes failed or some inputs were skipped (the summary lists them), or an error while running
-  2    usage error: bad arguments, config, seeds, workers, a missing or corrupt checkpoint, a sensor the
-       checkpoint was not trained for, an output that cannot be written (checked before the first episode)
+  2    usage error, refused before the first episode: bad arguments, a missing file (--scenes, --config, a
+       sweep spec), a bad config or spec (an unknown or wrongly typed key, a number outside its range),
+       seeds, workers, a missing or corrupt checkpoint, a sensor the checkpoint was not trained for, an
+       output that cannot be written or that another riskmap process holds (--out locked)
   130  interrupted (SIGINT), 143 terminated (SIGTERM): finished episodes are kept; run again to resume"""
 
 
@@ -77,6 +79,24 @@ def one_scenario(paths, scenario_id: str | None):  # type: ignore[no-untyped-def
         where = paths if isinstance(paths, str) else " ".join(paths)
         raise CliError(f"{where}: no scenario" + (f" with id {scenario_id!r}" if scenario_id else ""))
     return scenario
+
+
+def check_scene_paths(paths: list[str] | tuple[str, ...], what: str = "--scenes") -> None:
+    """Refuse (``UsageError``, exit 2, before anything runs) a scene path that names nothing to read: a missing
+    file, a pattern that matches none, a directory without shards. ``builtin:NAME`` is built on demand."""
+    from scenarios import tfrecord
+    from sim.corpora import BUILTIN_PREFIX
+
+    problems = []
+    for path in paths:
+        if str(path).startswith(BUILTIN_PREFIX):
+            continue
+        try:
+            tfrecord.expand_paths([path])
+        except tfrecord.RecordError as error:
+            problems.append(str(error))
+    if problems:
+        raise UsageError(f"{what}: " + "; ".join(problems))
 
 
 def refuse_evaluation_scenes(scenarios: list, quiet: bool = True) -> None:  # type: ignore[type-arg]

@@ -16,6 +16,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 
+from results.store import RunLockedError
 from sim.cli.bench import add_commands as add_bench_commands
 from sim.cli.common import (
     EXIT_ERROR,
@@ -98,6 +99,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write("riskmap: terminated (SIGTERM); finished work is kept, run again to resume\n")
         return EXIT_TERMINATED
     except UsageError as error:
+        sys.stderr.write(f"riskmap: error: {error}\n")
+        return EXIT_USAGE
+    except RunLockedError as error:  # another process writes --out: refused before any episode
         sys.stderr.write(f"riskmap: error: {error}\n")
         return EXIT_USAGE
     except (CliError, ValueError, OSError) as error:

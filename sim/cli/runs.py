@@ -16,6 +16,7 @@ from sim.cli.common import (
     EXIT_STATUS_HELP,
     CliError,
     UsageError,
+    check_scene_paths,
     one_scenario,
     positive_int,
     print_json,
@@ -27,6 +28,7 @@ from sim.cli.common import (
 def _cmd_run(args: argparse.Namespace) -> int:
 
     from results.tables import format_table_one, table_one
+    from scenarios.registry import did_you_mean
     from scenarios.womd import ReadReport
     from sim import corpora
     from sim.config import RunConfig, load_config
@@ -42,7 +44,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.method:
             unknown = [m for m in args.method if m.lower() not in PLANNERS]
             if unknown:
-                raise UsageError(f"unknown method(s) {unknown}; known: {', '.join(sorted(PLANNERS))}")
+                raise UsageError(f"unknown method(s) {unknown}{did_you_mean(unknown[0], PLANNERS)}; "
+                                 f"known: {', '.join(sorted(PLANNERS))}")
             changes["methods"] = tuple(m.lower() for m in args.method)
         if args.seeds:
             changes["seeds"] = tuple(args.seeds)
@@ -54,6 +57,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except (ValueError, KeyError) as error:
         raise UsageError(str(error.args[0]) if isinstance(error, KeyError) and error.args else str(error)) from None
     scenes = args.scenes
+    if scenes:
+        check_scene_paths(scenes)  # a missing file is refused now (exit 2), not skipped after the set-up
     if not scenes:
         corpus_dir = corpora.default_corpus(progress=not args.quiet)
         scenes = [str(corpus_dir)]
@@ -62,6 +67,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         episodes = runner.run(scenes, out, config, progress=not args.quiet, report=report,
                               retry_failed=args.retry_failed, workers=args.workers)
+    except runner.PreflightError as error:  # refused before the first episode (a start_step past a scene's end)
+        raise UsageError(str(error)) from None
     finally:
         read_report_line(report)
     from results.store import MANIFEST_NAME, RunManifest

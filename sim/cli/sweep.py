@@ -15,10 +15,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from sim.cli.common import scene_lookup
-
-EXIT_OK, EXIT_ERROR = 0, 1
-
+from sim.cli.common import EXIT_ERROR, EXIT_OK, EXIT_USAGE, UsageError, check_scene_paths, scene_lookup
 
 # --------------------------------------------------------------------------------------------
 # sweep
@@ -33,22 +30,33 @@ def _default_out(spec: Any) -> str:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from sim.engine import sweep
+    from sim.engine.runner import PreflightError
 
-    spec = sweep.load_spec(args.spec)
+    try:  # a missing, unreadable or wrongly typed spec, or scenes that name nothing: refused, exit 2
+        spec = sweep.load_spec(args.spec)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    check_scene_paths(spec.scenes.paths, f"{spec.source}: scenes.paths")
     out = Path(args.out or _default_out(spec))
     if args.dry_run:
         problems = sweep.check_methods(sweep.points(spec))
         if spec.scenes.build is not None:  # nothing is built by a dry run: each point's corpus counts as n scenes
             sys.stdout.write(sweep.describe_build_points(spec) + "\n")
         else:
-            planned = sweep.plan_episodes(spec, out, progress=not args.quiet)
+            try:
+                planned = sweep.plan_episodes(spec, out, progress=not args.quiet)
+            except PreflightError as error:  # a start_step past a scene's end, a scene id not found
+                raise UsageError(str(error)) from None
             sys.stdout.write(sweep.describe_points(spec, planned) + "\n")
         for line in problems:
             sys.stderr.write(f"riskmap: refused: {line}\n")
-        return EXIT_ERROR if problems else EXIT_OK
-    result = sweep.run_sweep(spec, out, engine=args.engine, workers=args.workers, address=args.address,
-                             progress=not args.quiet, retry_failed=args.retry_failed,
-                             log=lambda line: sys.stderr.write(f"riskmap: {line}\n"))
+        return EXIT_USAGE if problems else EXIT_OK
+    try:
+        result = sweep.run_sweep(spec, out, engine=args.engine, workers=args.workers, address=args.address,
+                                 progress=not args.quiet, retry_failed=args.retry_failed,
+                                 log=lambda line: sys.stderr.write(f"riskmap: {line}\n"))
+    except PreflightError as error:  # refused before the first episode: a method, a start_step past a scene
+        raise UsageError(str(error)) from None
     sys.stdout.write(sweep.format_summary(result) + "\n")
     if not args.no_report:
         page = write_report(out, animations=not args.no_animations)
@@ -156,6 +164,7 @@ def _toml_value(value: Any) -> str | None:
 
 def config_toml(config: Any, prefix: str = "") -> str:
     """A frozen config dataclass as TOML: every field with its value, and a comment with its unit and meaning."""
+    from scenarios.bounds import field_bound
     from sim.config import RunConfig
 
     cls = type(config)
@@ -175,6 +184,9 @@ def config_toml(config: Any, prefix: str = "") -> str:
         unit = _unit(f.name, meaning)
         comment = f"# {f.name}" + (f" [{unit}]" if unit else "") + (f": {meaning}" if meaning else "")
         lines.append(comment)
+        bound = field_bound(f)
+        if bound is not None:
+            lines.append(f"#   range {bound.text()}: {bound.why}")
         text = _toml_value(value)
         if text is None:
             lines.append(f"# {f.name} = (unset; type {hints.get(f.name, Any)})")

@@ -218,6 +218,19 @@ def _check_hidden_generator(config: RunConfig) -> None:
                              f"{config.hidden.checkpoint or 'its default checkpoint'}: {error}") from None
 
 
+def check_scene_lengths(config: RunConfig, scene_steps: dict[str, int]) -> None:
+    """Refuse a ``start_step`` a scene cannot start from (``PreflightError`` naming the field, its value, the
+    protocols and the scene's length): every protocol starts the ego there and needs a step after it."""
+    start = config.open_loop.start_step
+    short = {sid: steps for sid, steps in scene_steps.items() if start > steps - 2}
+    if short:
+        scene, steps = min(short.items(), key=lambda item: item[1])
+        raise PreflightError(
+            f"[open_loop] start_step = {start} is past what protocol(s) {', '.join(config.protocols)} can start from "
+            f"in {len(short)} of {len(scene_steps)} scene(s): scene {scene!r} has {steps} steps (0..{steps - 1}), "
+            f"so start_step must be at most {steps - 2} there")
+
+
 def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress: bool = True,
         report: ReadReport | None = None, on_error: str = "skip", retry_failed: bool = False,
         workers: int = 1) -> Any:
@@ -233,10 +246,12 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     report = report if report is not None else ReadReport()
     refs: list[SceneRef] = []
     hashes: dict[str, str] = {}
+    lengths: dict[str, int] = {}
     scene_paths = resolve_scene_paths([str(p) for p in scene_paths], progress)
     for ref, scenario in iter_scenes_with_refs(scene_paths, on_error=on_error, report=report):
         refs.append(ref)
         hashes[scenario.scenario_id] = scenario_hash(scenario)
+        lengths[scenario.scenario_id] = scenario.num_steps
         if workers <= 1:
             _SCENES[ref] = scenario  # in-process episodes need not read it again
     if not refs:  # nothing to run: no run directory either
@@ -245,7 +260,9 @@ def run(scene_paths: list[str], out_dir: str | Path, config: RunConfig, progress
     counts = Counter(ref.scenario_id for ref in refs)
     duplicates = sorted(sid for sid, count in counts.items() if count > 1)
     if duplicates:
-        raise ValueError(f"scenario id(s) {duplicates[:5]} occur more than once in {' '.join(map(str, scene_paths))}")
+        raise PreflightError(f"scenario id(s) {duplicates[:5]} occur more than once in "
+                             f"{' '.join(map(str, scene_paths))}")
+    check_scene_lengths(config, lengths)  # before the run directory is made
     store = ResultStore(out_dir)
     from sim.engine.overlap import model_overlap, run_checkpoints
 

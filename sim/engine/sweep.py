@@ -42,6 +42,7 @@ from results.store import (
     load_sweep,  # noqa: F401
 )
 from scenarios.provenance import atomic_write, code_version
+from scenarios.registry import did_you_mean
 from sim.config import RunConfig
 
 CORPUS_KNOB = "corpus."  # dotted keys with this prefix are scene-build knobs (``sim.corpus.CorpusConfig``)
@@ -295,7 +296,8 @@ def spec_from_dict(data: dict[str, Any], where: str = "spec") -> SweepSpec:
 
     unknown = sorted(set(data) - set(_TOP_KEYS))
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(_TOP_KEYS)}")
+        raise ValueError(f"{where}: unknown key(s) {unknown}{did_you_mean(unknown[0], _TOP_KEYS)}; "
+                         f"known: {sorted(_TOP_KEYS)}")
     name = data.get("name", "sweep")
     if not isinstance(name, str) or not name:
         raise ValueError(f"{where}.name: expected a non-empty string, got {name!r}")
@@ -304,7 +306,8 @@ def spec_from_dict(data: dict[str, Any], where: str = "spec") -> SweepSpec:
         raise ValueError(f"{where}.scenes: expected a table (paths, builtin or build), got {scenes_raw!r}")
     unknown = sorted(set(scenes_raw) - set(_SCENE_KEYS))
     if unknown:
-        raise ValueError(f"{where}.scenes: unknown key(s) {unknown}; known: {sorted(_SCENE_KEYS)}")
+        raise ValueError(f"{where}.scenes: unknown key(s) {unknown}{did_you_mean(unknown[0], _SCENE_KEYS)}; "
+                         f"known: {sorted(_SCENE_KEYS)}")
     build = scenes_raw.get("build")
     if build is not None:
         build = from_dict(CorpusConfig, build, f"{where}.scenes.build")
@@ -377,7 +380,8 @@ def _set_dotted(data: dict[str, Any], key: str, value: Any, kind: str, where: st
             raise ValueError(f"{where}: {'.'.join(parts[:depth])} of {kind} is a value, not a table")
         if part not in node:
             known = sorted(node)
-            raise ValueError(f"{where}: {kind} has no key {'.'.join(parts[:depth + 1])!r}; known there: {known}")
+            raise ValueError(f"{where}: {kind} has no key {'.'.join(parts[:depth + 1])!r}"
+                             f"{did_you_mean(part, known)}; known there: {known}")
         if depth == len(parts) - 1:
             if isinstance(node[part], dict):
                 raise ValueError(f"{where}: {key} is a table of {kind} ({sorted(node[part])}); name one of its fields")
@@ -579,26 +583,28 @@ def stamp_row(row: dict[str, Any], task: SweepTask) -> dict[str, Any]:
 class _Scenes:
     refs: list[Any]
     hashes: dict[str, str]
+    steps: dict[str, int]
 
 
 def _read_scenes(paths: list[str], scene_spec: SceneSpec, report: Any) -> _Scenes:
     from scenarios.womd import iter_scenes_with_refs
-    from sim.engine.runner import scenario_hash
+    from sim.engine.runner import PreflightError, scenario_hash
 
     ids = list(scene_spec.scenario_ids) or None
-    refs, hashes = [], {}
+    refs, hashes, steps = [], {}, {}
     for ref, scenario in iter_scenes_with_refs(paths, scenario_ids=ids, on_error="skip", report=report):
         if scenario.scenario_id in hashes:
-            raise ValueError(f"scenario id {scenario.scenario_id!r} occurs more than once in {' '.join(paths)}")
+            raise PreflightError(f"scenario id {scenario.scenario_id!r} occurs more than once in {' '.join(paths)}")
         refs.append(ref)
         hashes[scenario.scenario_id] = scenario_hash(scenario)
+        steps[scenario.scenario_id] = scenario.num_steps
         if scene_spec.limit and len(refs) >= scene_spec.limit:
             break
     if ids:
         missing = sorted(set(ids) - set(hashes))
         if missing:
-            raise ValueError(f"scenes.scenario_ids: not found in {' '.join(paths)}: {missing[:5]}")
-    return _Scenes(refs, hashes)
+            raise PreflightError(f"scenes.scenario_ids: not found in {' '.join(paths)}: {missing[:5]}")
+    return _Scenes(refs, hashes, steps)
 
 
 def _scene_paths(spec: SweepSpec, point: SweepPoint, out_dir: Path, progress: bool) -> list[str]:
@@ -641,7 +647,7 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
                   report: Any = None) -> list[tuple[SweepPoint, list[SweepTask]]]:
     """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs)."""
     from scenarios.womd import ReadReport
-    from sim.engine.runner import EpisodeTask
+    from sim.engine.runner import EpisodeTask, check_scene_lengths
     from sim.planning.methods import PLANNERS
 
     out_dir = Path(out_dir)
@@ -656,6 +662,7 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
         if scenes is None:
             scenes = cache[tuple(paths)] = _read_scenes(paths, spec.scenes, report)
         config = point.config
+        check_scene_lengths(config, scenes.steps)  # a start_step past a scene's end: refused before any episode
         run_dir = out_dir / POINTS_DIR / point.point_id
         tasks = []
         for protocol in config.protocols:
@@ -734,7 +741,9 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     out_dir = Path(out_dir)
     problems = check_methods(points(spec))
     if problems:
-        raise ValueError(f"{spec.source}: refused before running:\n  " + "\n  ".join(problems))
+        from sim.engine.runner import PreflightError
+
+        raise PreflightError(f"{spec.source}: refused before running:\n  " + "\n  ".join(problems))
     planned = plan_episodes(spec, out_dir, progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     result = SweepResult(out_dir, [p for p, _ in planned], engine)

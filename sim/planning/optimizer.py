@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from scenarios.bounds import bounded, check_bounds
+
 __all__ = ["PRESETS", "STATUSES", "OptimizerConfig", "QpData", "SpeedOptimizer", "SpeedProblem",
            "SpeedSolution", "braking_speeds"]
 
@@ -67,6 +69,9 @@ _INF = 1.0e30  # OSQP_INFTY
 _BRAKE_SLACK_M = 1.0e-3  # [m] room left past the hard-braking position when a bound is relaxed to it
 RISK_COSTS = ("speed", "presence")  # OptimizerConfig.risk_cost: the paper's sum R v^2, or sum R (being there)
 RISK_SLOPE_HALF_WIDTH_M = 0.5  # [m] half the span of the central difference dR/ds (risk grids are ~1 m)
+
+
+_ACCEL_WHY = "a car brakes at about 1 g (9.8 m/s^2) on dry asphalt; 15 leaves room and refuses a sign or unit slip"
 
 
 @dataclass(frozen=True)
@@ -144,63 +149,54 @@ class OptimizerConfig:
         warm_start: start each solve from the previous plan shifted by one step [-].
     """
 
-    horizon_steps: int = 40
-    dt_s: float = 0.1
-    v_max_mps: float = 25.0
-    a_min_mps2: float = -6.0
-    a_max_mps2: float = 2.5
-    a_comfort_mps2: float = -3.0
-    reach_accel_mps2: float = 1.5
-    reach_decel_mps2: float = -2.0
-    w_smooth: float = 50.0
-    w_reach: float = 0.1
-    w_risk: float = 2.0
+    horizon_steps: int = bounded(40, low=1, high=400, why="at most 40 s at 0.1 s, 10x the default: the QP's "
+                                 "matrices grow with K^2 and each step's risk query with K (100000 reached 2.2 GB "
+                                 "without finishing a step)")
+    dt_s: float = bounded(0.1, low=0.0, high=1.0, low_open=True, why="a step of the plan; above 1 s a QP step skips "
+                          "whole conflicts at urban speeds")
+    v_max_mps: float = bounded(25.0, low=0.0, high=70.0, low_open=True, why="70 m/s = 252 km/h, above any road's limit")
+    a_min_mps2: float = bounded(-6.0, low=-15.0, high=0.0, high_open=True, why=_ACCEL_WHY)
+    a_max_mps2: float = bounded(2.5, low=0.0, high=15.0, low_open=True, why=_ACCEL_WHY)
+    a_comfort_mps2: float = bounded(-3.0, low=-15.0, high=0.0, high_open=True, why=_ACCEL_WHY)
+    reach_accel_mps2: float = bounded(1.5, low=0.0, high=15.0, low_open=True, why=_ACCEL_WHY)
+    reach_decel_mps2: float = bounded(-2.0, low=-15.0, high=0.0, high_open=True, why=_ACCEL_WHY)
+    w_smooth: float = bounded(50.0, low=0.0, high=1e6, why="a cost weight; above 1e6 the QP is badly scaled at "
+                              "OSQP's 1e-4 tolerances")
+    w_reach: float = bounded(0.1, low=0.0, high=1e6, why="a cost weight; above 1e6 the QP is badly scaled")
+    w_risk: float = bounded(2.0, low=0.0, high=1e6, why="a cost weight; above 1e6 the QP is badly scaled")
     risk_cost: str = "speed"
-    w_collision: float = 50.0
-    collision_scale_m: float = 1.0
-    collision_exponent_max: float = 5.0
-    safety_margin_m: float = 2.0
-    sqp_iterations: int = 3
-    sqp_iterations_cold: int = 10
-    sqp_tol_m: float = 1e-3
-    sqp_cost_rtol: float = 1e-4
-    trust_region_m: float = 10.0
-    trust_region_shrink: float = 0.25
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-4
-    max_iter: int = 4000
-    adaptive_rho_interval: int = 25
+    w_collision: float = bounded(50.0, low=0.0, high=1e6, why="a cost weight; above 1e6 the QP is badly scaled")
+    collision_scale_m: float = bounded(1.0, low=0.0, high=100.0, low_open=True, why="a length of the "
+                                       "collision term; beyond 100 m every obstacle costs the same")
+    collision_exponent_max: float = bounded(5.0, low=0.0, high=700.0, why="exp(700) is near float64's "
+                                            "largest number (exp(709.8))")
+    safety_margin_m: float = bounded(2.0, low=0.0, high=50.0, why="a gap kept to obstacles; 50 m is beyond any "
+                                     "urban headway")
+    sqp_iterations: int = bounded(3, low=1, high=100, why="QPs per warm solve; each is a full OSQP solve")
+    sqp_iterations_cold: int = bounded(10, low=1, high=200, why="QPs per cold solve; each is a full OSQP solve")
+    sqp_tol_m: float = bounded(1e-3, low=0.0, high=10.0, low_open=True, why="a position tolerance, below a car")
+    sqp_cost_rtol: float = bounded(1e-4, low=0.0, high=1.0, low_open=True, why="a relative tolerance")
+    trust_region_m: float = bounded(10.0, low=0.0, high=1000.0, low_open=True, why="a radius on arc length; "
+                                    "1 km is beyond any 40 s plan at urban speeds")
+    trust_region_shrink: float = bounded(0.25, low=0.0, high=1.0, low_open=True, high_open=True,
+                                         why="a shrink factor")
+    eps_abs: float = bounded(1e-4, low=0.0, high=1.0, low_open=True, why="an OSQP tolerance")
+    eps_rel: float = bounded(1e-4, low=0.0, high=1.0, low_open=True, why="an OSQP tolerance")
+    max_iter: int = bounded(4000, low=1, high=1_000_000, why="OSQP iterations per QP; 1e6 already takes seconds "
+                            "per step")
+    adaptive_rho_interval: int = bounded(25, low=1, high=1_000_000, why="OSQP iterations, at most max_iter's bound")
     check_dualgap: bool = False
-    bound_tol_mps: float = 0.05
-    bound_tol_mps2: float = 0.2
-    bound_tol_m: float = 0.05
+    bound_tol_mps: float = bounded(0.05, low=0.0, high=10.0, low_open=True, why="a tolerance, below the bounds' "
+                                   "own scale")
+    bound_tol_mps2: float = bounded(0.2, low=0.0, high=10.0, low_open=True, why="a tolerance, below the bounds' "
+                                    "own scale")
+    bound_tol_m: float = bounded(0.05, low=0.0, high=10.0, low_open=True, why="a tolerance, below a car")
     warm_start: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("horizon_steps", "sqp_iterations", "sqp_iterations_cold", "max_iter",
-                     "adaptive_rho_interval"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"OptimizerConfig.{name}: must be an integer >= 1, got {value!r}")
-        positive = ("dt_s", "v_max_mps", "a_max_mps2", "reach_accel_mps2", "collision_scale_m", "sqp_tol_m",
-                    "sqp_cost_rtol", "trust_region_m", "eps_abs", "eps_rel", "bound_tol_mps", "bound_tol_mps2",
-                    "bound_tol_m")
-        non_negative = ("w_smooth", "w_reach", "w_risk", "w_collision", "safety_margin_m",
-                        "collision_exponent_max")
-        negative = ("a_min_mps2", "a_comfort_mps2", "reach_decel_mps2")
-        checks = ((positive, lambda x: x > 0, "> 0"), (non_negative, lambda x: x >= 0, ">= 0"),
-                  (negative, lambda x: x < 0, "< 0"))
-        for names, test, wanted in checks:
-            for name in names:
-                value = getattr(self, name)
-                number = isinstance(value, int | float | np.number) and not isinstance(value, bool)
-                if not number or not np.isfinite(value) or not test(value):
-                    raise ValueError(f"OptimizerConfig.{name}: must be finite and {wanted}, got {value!r}")
+        check_bounds(self)
         if self.risk_cost not in RISK_COSTS:
             raise ValueError(f"OptimizerConfig.risk_cost: expected one of {RISK_COSTS}, got {self.risk_cost!r}")
-        if not 0 < self.trust_region_shrink < 1:
-            raise ValueError(f"OptimizerConfig.trust_region_shrink: must be in (0, 1), got "
-                             f"{self.trust_region_shrink!r}")
         if self.a_comfort_mps2 < self.a_min_mps2:
             raise ValueError(f"OptimizerConfig.a_comfort_mps2 ({self.a_comfort_mps2}) is harder than "
                              f"a_min_mps2 ({self.a_min_mps2})")

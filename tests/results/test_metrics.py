@@ -366,7 +366,7 @@ def test_registry_refuses_duplicates_and_unknown_names():
     with pytest.raises(ValueError, match="ttc_min_s"):
         register_metric("ttc_min_s", unit="s", higher_is_better=True)(lambda ctx: 0.0)
     assert before == METRICS
-    with pytest.raises(KeyError, match=r"unknown metric .ttc_minimum.; known: .*ttc_min_s"):
+    with pytest.raises(KeyError, match=r"unknown metric .ttc_minimum. \(did you mean .ttc_min_s.*; known: .*ttc_min_s"):
         metric("ttc_minimum")
     with pytest.raises(KeyError, match="ttc_minimum"):
         compute_metrics(make_log(), ["ttc_min_s", "ttc_minimum"])

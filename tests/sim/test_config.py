@@ -38,7 +38,8 @@ def test_nested_tables_build_nested_dataclasses() -> None:
 
 
 def test_unknown_keys_are_refused_with_where_and_the_known_ones() -> None:
-    with pytest.raises(ValueError, match=r"cfg\.inner: unknown key\(s\) \['gian'\]; known: \['gain', 'steps'\]"):
+    with pytest.raises(ValueError, match=r"cfg\.inner: unknown key\(s\) \['gian'\] \(did you mean 'gain'\?\); "
+                                         r"known: \['gain', 'steps'\]"):
         from_dict(Outer, {"inner": {"gian": 2.0}}, "cfg")
     with pytest.raises(ValueError, match=r"cfg: unknown key\(s\) \['extra'\]"):
         from_dict(Outer, {"extra": 1}, "cfg")
@@ -153,3 +154,129 @@ def test_a_checkpoint_is_refused_for_a_generator_without_one(tmp_path) -> None:
         RunConfig(hidden=run_hidden(generator="rule", checkpoint=str(tmp_path / "x.pt")))
     with pytest.raises(ValueError, match="no such file"):
         RunConfig(hidden=run_hidden(generator="diffusion", checkpoint=str(tmp_path / "x.pt")))
+
+
+# --------------------------------------------------------------------------------------------
+# every number has a stated range (issue 30 item 8)
+# --------------------------------------------------------------------------------------------
+
+
+def _config_classes() -> list[type]:
+    """RunConfig and every config dataclass it nests, method configs included."""
+    import typing
+
+    from sim.planning.methods import PLANNERS
+
+    seen: list[type] = []
+
+    def walk(cls: type) -> None:
+        if cls in seen:
+            return
+        seen.append(cls)
+        hints = typing.get_type_hints(cls)
+        for spec in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[spec.name]):
+                walk(hints[spec.name])
+
+    walk(RunConfig)
+    for planner in PLANNERS.values():
+        if planner.config_class is not None:
+            walk(planner.config_class)
+    return seen
+
+
+def _is_number_hint(hint) -> bool:
+    import types
+    import typing
+
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_is_number_hint(m) for m in typing.get_args(hint) if m is not type(None))
+    if origin is tuple:
+        return _is_number_hint(typing.get_args(hint)[0])
+    return hint in (int, float)
+
+
+def test_every_numeric_field_of_the_run_config_has_a_stated_range() -> None:
+    import typing
+
+    from scenarios.bounds import field_bound
+
+    classes = _config_classes()
+    assert len(classes) >= 12  # RunConfig, fov, open loop, selection, labels, field, futures, optimizer, ...
+    unbounded = []
+    for cls in classes:
+        hints = typing.get_type_hints(cls)
+        for spec in dataclasses.fields(cls):
+            if _is_number_hint(hints[spec.name]) and field_bound(spec) is None:
+                unbounded.append(f"{cls.__name__}.{spec.name}")
+            bound = field_bound(spec)
+            if bound is not None:
+                assert bound.why and bound.low < bound.high, f"{cls.__name__}.{spec.name}"
+    assert not unbounded, unbounded
+    for cls in classes:  # every default lies in its range
+        cls()
+
+
+@pytest.mark.parametrize("toml, message", [
+    ("[optimizer]\nhorizon_steps = 100000000\n",
+     r"\.optimizer: OptimizerConfig\.horizon_steps = 100000000 is outside its range \[1, 400\] \(.*2\.2 GB"),
+    ("[fov]\nnum_rays = 1000000000\n", r"\.fov: FovConfig\.num_rays = 1000000000 is outside its range \[1, 7200\]"),
+    ("[closed_loop]\nmax_steps = 100000000\n", r"ClosedLoopConfig\.max_steps = 100000000 is outside its range"),
+    ("[hidden]\nnum_agents = 100000\n", r"HiddenAgentConfig\.num_agents = 100000 is outside its range \[0, 100\]"),
+    ("[open_loop]\nplan_steps = 100000000\n", r"OpenLoopConfig\.plan_steps = 100000000 is outside its range"),
+    ("[open_loop.risk]\nresolution_m = 0.001\n",
+     r"LabelConfig\.resolution_m = 0\.001 is outside its range \[0\.05, 10\]"),
+    ("[optimizer]\nw_risk = -1\n", r"OptimizerConfig\.w_risk = -1\.0 is outside its range \[0, 1e\+06\]"),
+    ("seeds = [0, 10000000000]\n", r"RunConfig\.seeds\[1\] = 10000000000 is outside its range"),
+    ("[closed_loop.demand]\nflow_vph_per_lane = [500, 100000]\n", r"DemandConfig\.flow_vph_per_lane\[1\] = 100000\.0"),
+])
+def test_a_number_outside_its_range_is_refused_naming_key_value_and_range(tmp_path, toml: str, message: str) -> None:
+    """``horizon_steps = 100000000`` was accepted and the process OOM-killed (17.4 GB): refused at load now."""
+    path = tmp_path / "run.toml"
+    path.write_text(toml)
+    with pytest.raises(ValueError, match=message):
+        load_config(RunConfig, path)
+
+
+def test_a_number_out_of_range_is_a_usage_error_before_anything_runs(tmp_path, capsys) -> None:
+    from sim.cli import EXIT_USAGE, main
+
+    path = tmp_path / "run.toml"
+    path.write_text("[optimizer]\nhorizon_steps = 100000000\n")
+    assert main(["run", "--quiet", "--config", str(path), "--out", str(tmp_path / "run")]) == EXIT_USAGE
+    assert "horizon_steps = 100000000 is outside its range [1, 400]" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_config_show_states_each_range(capsys) -> None:
+    from sim.cli import main
+
+    assert main(["config", "show", "--defaults"]) == 0
+    out = capsys.readouterr().out
+    assert "horizon_steps = 40" in out and "#   range [1, 400]: " in out
+    assert "#   range (0, 500]: " in out  # fov.range_m
+
+
+def test_an_explicit_default_gives_the_hash_of_the_implicit_one(tmp_path) -> None:
+    """``[optimizer] w_risk = 2`` (the default) with ``--method noap`` hashed apart from a plain ``--method noap``:
+    the hash took the configs of methods that do not run (the CLI's five-method default kept them). It now
+    depends on the effective values only; the defaults' hashes stay where they were."""
+    from sim.planning.methods import PAPER_METHODS, TABLE_METHODS
+    from sim.planning.optimizer import OptimizerConfig
+
+    path = tmp_path / "run.toml"
+    path.write_text("[optimizer]\nw_risk = 2\n")
+    plain = dataclasses.replace(RunConfig(methods=TABLE_METHODS), methods=("noap",))  # riskmap run --method noap
+    explicit = dataclasses.replace(load_config(RunConfig, path), methods=("noap",))  # ... --config run.toml
+    assert plain.hash == explicit.hash == RunConfig().hash
+    assert RunConfig(optimizer=OptimizerConfig(w_risk=2)).hash == RunConfig().hash  # an int where a float is meant
+    assert RunConfig(methods=("noap", "srq-p")).hash == RunConfig(
+        methods=("noap", "srq-p"), method_configs={"opbp": {}, "srq-p": {}}).hash
+    # a method that runs keeps its parameters in the hash
+    moved = RunConfig(methods=("noap", "srq-p"), method_configs={"srq-p": {"horizon_s": 3.0}})
+    assert moved.hash != RunConfig(methods=("noap", "srq-p")).hash
+    # the default configs' hashes did not move
+    assert RunConfig().hash == "d2711a58356ac0b1"
+    assert RunConfig(methods=PAPER_METHODS).hash == "78636d7ac183407e"
+    assert RunConfig(methods=TABLE_METHODS).hash == "793a448ca42f4fc1"

@@ -172,3 +172,97 @@ def test_a_corrupt_hidden_agent_checkpoint_is_refused_before_the_first_episode(t
     err = capsys.readouterr().err
     assert code == EXIT_USAGE and not (tmp_path / "run").exists()
     assert "hidden agents (diffusion): cannot load" in err and str(checkpoint) in err and "Traceback" not in err
+
+
+# --------------------------------------------------------------------------------------------
+# one exit-code rule (issue 30 item 11): 2 for anything refused before an episode runs
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_missing_scenes_file_is_a_usage_error(tmp_path, shard, capsys) -> None:
+    missing = tmp_path / "nope.tfrecord"
+    code = _run(tmp_path, "--method", "noap", "--scenes", str(shard), str(missing), "--config", _config(tmp_path, ""))
+    assert code == EXIT_USAGE  # was 1, as a skipped input
+    assert f"--scenes: {missing}: no such file or directory" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_start_step_past_the_scene_is_refused_naming_field_value_protocol_and_length(tmp_path, shard,
+                                                                                       capsys) -> None:
+    """``start_step = 95`` on 91-step scenes put a raw IndexError in every row; now refused before any episode."""
+    code = _run(tmp_path, "--method", "noap", "--scenes", str(shard), "--config",
+                _config(tmp_path, "start_step = 95\n"))
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE
+    assert "[open_loop] start_step = 95" in err and "open_loop" in err and "'ok' has 91 steps" in err
+    assert "at most 89" in err
+    assert not (tmp_path / "run").exists()
+    assert _run(tmp_path, "--method", "noap", "--scenes", str(shard), "--config",
+                _config(tmp_path, "start_step = 89\n")) == EXIT_OK  # the last step that leaves one to plan
+
+
+def _spec(tmp_path, shard, text: str = 'methods = ["noap"]\n', open_loop: str = ""):
+    path = tmp_path / "spec.toml"
+    path.write_text(f'name = "t"\n{text}[scenes]\npaths = ["{shard}"]\n[config.open_loop]\nplan_steps = 5\n{open_loop}')
+    return str(path)
+
+
+def test_a_missing_or_wrongly_typed_sweep_spec_is_a_usage_error(tmp_path, shard, capsys) -> None:
+    sweep = ["sweep", "--quiet", "--no-report", "--out", str(tmp_path / "sweep")]
+    assert main([*sweep[:1], str(tmp_path / "nope.toml"), *sweep[1:]]) == EXIT_USAGE  # was 1
+    assert "cannot read sweep spec" in capsys.readouterr().err
+    assert main([*sweep[:1], _spec(tmp_path, shard, 'methods = "noap"\n'), *sweep[1:]]) == EXIT_USAGE  # was 1
+    assert "methods: expected a list, got str" in capsys.readouterr().err
+    assert main([*sweep[:1], _spec(tmp_path, tmp_path / "nope.tfrecord"), *sweep[1:]]) == EXIT_USAGE
+    assert "no such file or directory" in capsys.readouterr().err
+    assert not (tmp_path / "sweep").exists()
+    # a start_step past the scenes' end: refused before the first episode of the sweep too
+    assert main([*sweep[:1], _spec(tmp_path, shard, open_loop="start_step = 95\n"), *sweep[1:]]) == EXIT_USAGE
+    assert "[open_loop] start_step = 95" in capsys.readouterr().err
+
+
+LOCK_HOLDER = """
+import sys, time
+from results.store import ResultStore, RunManifest
+ResultStore(sys.argv[1]).open(RunManifest.create({}, {}, (0,)))
+print("locked", flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_locked_out_is_a_usage_error(tmp_path, shard, capsys) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", LOCK_HOLDER, str(out)], cwd=root, stdout=subprocess.PIPE,
+                              text=True, env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"})
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        code = _run(tmp_path, "--method", "noap", "--scenes", str(shard), "--config", _config(tmp_path, ""))
+    finally:
+        holder.kill()
+        holder.wait()
+    assert code == EXIT_USAGE  # was 1
+    assert "is being written by another run" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, hint", [
+    (["--method", "nopa"], "unknown method(s) ['nopa'] (did you mean 'noap'?)"),
+    (["--method", "noap", "--protocol", "opne"], "unknown protocol 'opne' (did you mean 'open'?)"),
+])
+def test_typos_of_a_method_or_protocol_get_a_hint(tmp_path, shard, capsys, argv, hint) -> None:
+    assert _run(tmp_path, "--scenes", str(shard), *argv) == EXIT_USAGE
+    assert hint in capsys.readouterr().err
+
+
+def test_a_typo_of_a_config_key_gets_a_hint(tmp_path, shard, capsys) -> None:
+    config = tmp_path / "typo.toml"
+    config.write_text("[optimizer]\nw_rsik = 1.0\n")
+    assert _run(tmp_path, "--method", "noap", "--scenes", str(shard), "--config", str(config)) == EXIT_USAGE
+    assert "unknown key(s) ['w_rsik'] (did you mean 'w_risk'?)" in capsys.readouterr().err
+    assert main(["sweep", _spec(tmp_path, shard, 'methods = ["noap"]\n[grid]\n"optimizer.w_rsik" = [1.0]\n'),
+                 "--dry-run"]) == EXIT_USAGE
+    assert "(did you mean 'w_risk'?)" in capsys.readouterr().err

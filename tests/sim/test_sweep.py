@@ -45,7 +45,7 @@ def test_unknown_keys_and_wrong_types_are_refused_by_name(tmp_path) -> None:
         sweep.spec_from_dict(_spec(shard, grid={"fov": {"rang_m": [30.0]}}))
     with pytest.raises(ValueError, match=r"fov.range_m.*expected a number, got str"):
         sweep.spec_from_dict(_spec(shard, grid={"fov.range_m": ["far"]}))
-    with pytest.raises(ValueError, match=r"FovConfig.range_m must be finite and > 0"):
+    with pytest.raises(ValueError, match=r"FovConfig.range_m = -?[0-9.]+ is outside its range"):
         sweep.spec_from_dict(_spec(shard, grid={"fov.range_m": [-1.0]}))
     with pytest.raises(ValueError, match=r"methods is a list of the spec"):
         sweep.spec_from_dict(_spec(shard, grid={"methods": [["noap"]]}))

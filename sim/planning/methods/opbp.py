@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from risk.occlusion_data import AgentHistory, Region, anchor_to_ego_frame, find_region, scene_features
+from scenarios.bounds import bounded, check_bounds
 from sim.planning.methods.base import (
     Planner,
     PlannerInput,
@@ -69,14 +70,15 @@ class OpbpConfig:
     """
 
     checkpoint: str = ""
-    occupancy_threshold: float = 0.5
-    min_weight: float = 0.01
-    agent_length_m: float = 4.77
-    agent_width_m: float = 1.86
-    region_refresh_m: float = 5.0
-    torch_threads: int = 1
+    occupancy_threshold: float = bounded(0.5, low=0.0, high=1.0, why="a probability")
+    min_weight: float = bounded(0.01, low=0.0, high=1.0, low_open=True, why="a probability")
+    agent_length_m: float = bounded(4.77, low=0.0, high=30.0, low_open=True, why="a road vehicle's length")
+    agent_width_m: float = bounded(1.86, low=0.0, high=5.0, low_open=True, why="a road vehicle's width")
+    region_refresh_m: float = bounded(5.0, low=0.0, high=1000.0, low_open=True, why="a distance along the path")
+    torch_threads: int = bounded(1, low=1, high=256, why="threads of one process")
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if not 0.0 <= self.occupancy_threshold <= 1.0:
             raise ValueError(f"OpbpConfig.occupancy_threshold must be in [0, 1], got {self.occupancy_threshold}")
         if not 0.0 < self.min_weight <= 1.0:

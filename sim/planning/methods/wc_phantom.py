@@ -60,6 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scenarios.bounds import bounded, check_bounds
 from scenarios.conflicts import corridor_entries
 from scenarios.geometry import arc_length_m
 from scenarios.model import Lane, RoadMap
@@ -95,35 +96,27 @@ class WcPhantomConfig:
         brake_mps2: step 5, deceleration of the dynamic speed limit, < 0 [m/s^2].
     """
 
-    conflict_distance_m: float = 2.5
-    min_conflict_angle_rad: float = math.radians(20.0)
-    max_upstream_m: float = 60.0
-    lane_half_width_m: float = 1.75
-    lookahead_m: float = 60.0
+    conflict_distance_m: float = bounded(2.5, low=0.0, high=50.0, low_open=True, why="a gap between paths")
+    min_conflict_angle_rad: float = bounded(math.radians(20.0), low=0.0, high=math.pi / 2, high_open=True,
+                                            why="an angle below a right angle")
+    max_upstream_m: float = bounded(60.0, low=0.0, high=1000.0, low_open=True, why="a distance along a lane")
+    lane_half_width_m: float = bounded(1.75, low=0.0, high=5.0, low_open=True, why="half a lane's width")
+    lookahead_m: float = bounded(60.0, low=0.0, high=1000.0, low_open=True, why="a distance along the path")
     phantoms_out_of_view: bool = False
-    phantom_speed_mps: float = 11.2  # [m/s] 25 mph
+    phantom_speed_mps: float = bounded(11.2, low=0.0, high=70.0, low_open=True,
+                                       why="a road speed")  # [m/s] 25 mph
     use_lane_speed_limit: bool = True
-    phantom_max_speed_mps: float = 13.4  # [m/s] 30 mph
-    phantom_accel_mps2: float = 2.0
-    phantom_length_m: float = 4.5
-    zone_half_length_m: float = 2.5
-    time_gap_s: float = 1.0
-    brake_mps2: float = -3.0
+    phantom_max_speed_mps: float = bounded(13.4, low=0.0, high=70.0, low_open=True,
+                                           why="a road speed")  # [m/s] 30 mph
+    phantom_accel_mps2: float = bounded(2.0, low=0.0, high=15.0, why="a car's acceleration (1 g is 9.8 m/s^2)")
+    phantom_length_m: float = bounded(4.5, low=0.0, high=30.0, why="a road vehicle's length")
+    zone_half_length_m: float = bounded(2.5, low=0.0, high=100.0, why="half a conflict zone's length")
+    time_gap_s: float = bounded(1.0, low=0.0, high=60.0, why="a time gap within a scene")
+    brake_mps2: float = bounded(-3.0, low=-15.0, high=0.0, high_open=True, why="a car's braking (1 g is 9.8 "
+                                "m/s^2)")
 
     def __post_init__(self) -> None:
-        positive = ("conflict_distance_m", "max_upstream_m", "lane_half_width_m", "lookahead_m", "phantom_speed_mps",
-                    "phantom_max_speed_mps")
-        non_negative = ("phantom_accel_mps2", "phantom_length_m", "zone_half_length_m", "time_gap_s")
-        for names, test, wanted in ((positive, lambda x: x > 0, "> 0"), (non_negative, lambda x: x >= 0, ">= 0"),
-                                    (("brake_mps2",), lambda x: x < 0, "< 0")):
-            for name in names:
-                value = getattr(self, name)
-                number = isinstance(value, int | float | np.number) and not isinstance(value, bool)
-                if not number or not math.isfinite(value) or not test(value):
-                    raise ValueError(f"WcPhantomConfig.{name}: must be finite and {wanted}, got {value!r}")
-        angle = self.min_conflict_angle_rad
-        if isinstance(angle, bool) or not isinstance(angle, int | float | np.number) or not 0 <= angle < math.pi / 2:
-            raise ValueError(f"WcPhantomConfig.min_conflict_angle_rad: must be in [0, pi/2), got {angle!r}")
+        check_bounds(self)
 
 
 @dataclass(frozen=True, eq=False)
