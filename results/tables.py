@@ -419,8 +419,9 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
 
     The minimum TTCs (``FINITE_PAIR_COLUMNS``) are also paired by DESIGN.md's TTC_min rule, averaged over
     episodes with a finite TTC and the rest counted, in ``FINITE_PAIR_FIELDS``: the mean difference and its
-    CI over the scenes where both methods have a finite TTC (per scene, the mean over the seeds that have one;
-    no cap enters), and the scenes where only the method, only the baseline, or both have none in any seed.
+    CI over the scenes where both methods have a finite TTC (per scene, the mean over the seeds that have one,
+    each finite TTC above the cap at the cap), and the scenes where only the method, only the baseline, or both
+    have none in any seed.
     Where one side of a few scenes never meets anyone, the capped mean swings with the cap and these show by
     how much; other columns get NaN there.
     """
@@ -446,7 +447,8 @@ def paired_differences(episodes: Any, pairs: list[tuple[str, str]], ttc_cap_s: f
                 diff = (both["a"] - both["b"]).to_numpy(np.float64)
                 low, high = bootstrap_ci(diff)
                 median_low, median_high = bootstrap_ci(diff, statistic="median")
-                finite = _finite_pairs(part[part["method"] == method], part[part["method"] == baseline], column)
+                finite = _finite_pairs(part[part["method"] == method], part[part["method"] == baseline], column,
+                                       ttc_cap_s)
                 rows.append({"protocol": protocol, "method": method, "baseline": baseline, "metric": column,
                              "scenes": int(diff.size), "mean_diff": float(diff.mean()) if diff.size else np.nan,
                              "ci_low": low, "ci_high": high,
@@ -478,13 +480,14 @@ def _json_value(value: Any, as_int: bool) -> Any:
     return int(value) if as_int else value
 
 
-def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> dict[str, float]:
+def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str, ttc_cap_s: float) -> dict[str, float]:
     """``FINITE_PAIR_FIELDS`` of one pair and column (``paired_differences``); NaN for other columns."""
     import pandas as pd
 
     if column not in FINITE_PAIR_COLUMNS:
         return dict.fromkeys(FINITE_PAIR_FIELDS, np.nan)
-    both = pd.concat([_finite_scene_means(method_episodes, column), _finite_scene_means(baseline_episodes, column)],
+    both = pd.concat([_finite_scene_means(method_episodes, column, ttc_cap_s),
+                      _finite_scene_means(baseline_episodes, column, ttc_cap_s)],
                      axis=1, keys=["a", "b"]).dropna()  # scenes where both methods have a value (inf or finite)
     finite_a, finite_b = np.isfinite(both["a"].to_numpy()), np.isfinite(both["b"].to_numpy())
     diff = (both["a"] - both["b"]).to_numpy(np.float64)[finite_a & finite_b]
@@ -495,13 +498,14 @@ def _finite_pairs(method_episodes: Any, baseline_episodes: Any, column: str) -> 
             "no_finite_both": int(np.sum(~finite_a & ~finite_b))}
 
 
-def _finite_scene_means(episodes: Any, column: str) -> Any:
-    """Per scenario id, the mean of ``column`` over the seeds with a finite value, no cap (DESIGN.md's TTC_min
-    rule); ``inf`` where every seed with a value has none finite (the ego met no one), NaN where no seed has one."""
+def _finite_scene_means(episodes: Any, column: str, ttc_cap_s: float) -> Any:
+    """Per scenario id, the mean of ``column`` over the seeds with a finite value, each at most ``ttc_cap_s``
+    (DESIGN.md's TTC_min rule; no TTC escapes the cap); ``inf`` where every seed with a value has none finite
+    (the ego met no one), NaN where no seed has one."""
     import pandas as pd
 
     values = episodes[column].to_numpy(np.float64) if column in episodes else np.full(len(episodes), np.nan)
-    finite = pd.Series(np.where(np.isfinite(values), values, np.nan), index=episodes.index)
+    finite = pd.Series(np.where(np.isfinite(values), np.minimum(values, ttc_cap_s), np.nan), index=episodes.index)
     present = pd.Series(~np.isnan(values), index=episodes.index)
     groups = episodes["scenario_id"]
     means = finite.groupby(groups, sort=True).mean()
@@ -652,7 +656,7 @@ def format_paired(table: Any, ttc_cap_s: float) -> str:
                      f"n={r['scenes']:<3} "
                      f"{r['higher']}/{r['equal']}/{r['lower']}")
         if r["metric"] in FINITE_PAIR_COLUMNS:
-            lines.append(f"{'':<6} {'':>{wm}}   {'':<{wb}} {'  finite pairs, no cap':<26} "
+            lines.append(f"{'':<6} {'':>{wm}}   {'':<{wb}} {'  finite pairs':<26} "
                          f"{r['finite_mean_diff']:+9.3f} [{r['finite_ci_low']:+8.3f}, {r['finite_ci_high']:+8.3f}]  "
                          f"n={int(r['finite_scenes'])}; no finite TTC: "
                          f"{r['method']} only {int(r['no_finite_method'])}, "
