@@ -8,21 +8,41 @@ a segfault in libsumo) is rerun by Ray up to ``max_retries`` times; after that i
 ``TaskFailure`` with ``worker_died``. An exception inside ``fn`` is not retried: ``call_task`` has
 already turned it into a ``TaskFailure`` value, as on the local pool.
 
-With no address, ``ray.init`` starts a local cluster of ``workers`` CPUs (2-3 s) whose workers see
-this checkout first on their path; with ``auto`` or ``ray://host:port`` it joins a cluster, whose
-nodes must have the project installed at the same version (the episode rows record the version).
+With no address, a local Ray of ``workers`` CPUs is started for this process (``LocalRay``: ``ray start --head
+--block`` in a temporary directory of its own, under a guard, ``sim.engine.guard``) and joined; its workers see
+this checkout first on their path. Every process of that Ray dies with the driver, whatever kills it: the guard
+watches the driver and kills the whole tree (SIGKILL of the driver: nothing is left a second later), and
+``close`` stops it in order. With ``auto`` or ``ray://host:port`` it joins a cluster that it never stops,
+whose nodes must have the project installed at the same version (the episode rows record the version).
+
+``ray.init`` replaces the driver's SIGTERM handler with one that calls ``sys.exit``; the handler in force
+before (the CLI's, which unwinds like Ctrl-C and keeps finished work) is put back.
 """
 
 from __future__ import annotations
 
 import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
 from collections.abc import Callable, Hashable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from sim.engine.executor import BACKENDS, Executor, TaskFailure, TaskFeed, _as_feed, call_task
+from sim.engine.guard import LOG_NAME
 
 _PROJECT_ROOT = str(Path(__file__).resolve().parents[2])
+
+
+def _initialized() -> bool:
+    return "ray" in sys.modules and bool(sys.modules["ray"].is_initialized())
 
 
 def _ray() -> Any:
@@ -31,6 +51,100 @@ def _ray() -> Any:
     except ImportError:
         raise ValueError('the ray engine needs Ray: pip install -e ".[ray]"') from None
     return ray
+
+
+START_TIMEOUT_S = 120.0  # [s] for a local Ray to come up (2-3 s on an idle machine, far more on a loaded one)
+_STARTED = "Ray runtime started"  # what `ray start` prints once the head node is up
+
+
+def _unwrapped(call: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``call(*args)``, where an exception that a signal handler raised inside Ray's C code (the CLI's
+    ``Terminated`` on SIGTERM) comes out as itself: Ray turns all but KeyboardInterrupt into a SystemError."""
+    try:
+        return call(*args, **kwargs)
+    except SystemError as error:
+        cause = error.__cause__
+        if isinstance(cause, BaseException) and not isinstance(cause, Exception):
+            raise cause from None
+        raise
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def _use_token() -> None:
+    """Token authentication with a token of this process (or the user's ``RAY_AUTH_TOKEN``), set in its
+    environment, where the local Ray started here and this driver both read it."""
+    if os.environ.get("RAY_AUTH_MODE") == "token" and os.environ.get("RAY_AUTH_TOKEN"):
+        return
+    os.environ["RAY_AUTH_MODE"] = "token"
+    os.environ.setdefault("RAY_AUTH_TOKEN", secrets.token_hex(32))
+    os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+    if "ray._raylet" in sys.modules:  # Ray read its config at import: make it read the environment again
+        from ray._raylet import AuthenticationTokenLoader, Config
+
+        Config.initialize("")
+        AuthenticationTokenLoader.instance().reset_cache()
+
+
+class LocalRay:
+    """A Ray head node on this machine that dies with the process that started it.
+
+    ``ray start --head --block`` runs under ``sim.engine.guard`` in a session and a temporary directory of its
+    own (its sockets, logs and spill files), on free ports, without the dashboard. The guard kills every
+    process of it as soon as this process is gone; ``stop`` ends it in order and removes the directory.
+    """
+
+    def __init__(self, cpus: int) -> None:
+        self.temp_dir = tempfile.mkdtemp(prefix="riskmap-ray-")  # short: Ray's socket paths must fit 107 bytes
+        self.log = os.path.join(self.temp_dir, LOG_NAME)
+        port = _free_port()
+        self.address = f"127.0.0.1:{port}"
+        command = [sys.executable, "-c", "import sys; from ray.scripts.scripts import main; sys.exit(main())",
+                   "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+                   f"--num-cpus={cpus}", "--include-dashboard=false", "--disable-usage-stats",
+                   f"--temp-dir={self.temp_dir}",
+                   f"--dashboard-agent-listen-port={_free_port()}", f"--metrics-export-port={_free_port()}"]
+        env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+        env.pop("RAY_ADDRESS", None)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (_PROJECT_ROOT, os.environ.get("PYTHONPATH", "")) if p)
+        self.guard = subprocess.Popen([sys.executable, "-m", "sim.engine.guard", str(os.getpid()), self.temp_dir, "--",
+                                       *command], cwd=_PROJECT_ROOT, env=env, start_new_session=True,
+                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            self._wait_until_up()
+        except BaseException:
+            self.stop()
+            raise
+
+    def _log_text(self) -> str:
+        try:
+            return Path(self.log).read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def _wait_until_up(self) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while _STARTED not in self._log_text():
+            if self.guard.poll() is not None or time.monotonic() > deadline:
+                tail = " | ".join(self._log_text().strip().splitlines()[-5:])
+                why = "did not start" if self.guard.returncode is not None else f"not up after {START_TIMEOUT_S:.0f} s"
+                raise ConnectionError(f"the local Ray {why}: {tail or 'no output'}")
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        """Stop every process of this Ray (SIGTERM, then SIGKILL after the guard's grace) and remove its directory."""
+        if self.guard.poll() is None:
+            self.guard.terminate()
+            try:
+                self.guard.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.guard.kill()
+                self.guard.wait()
+        shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
 class RayExecutor(Executor):
@@ -54,26 +168,44 @@ class RayExecutor(Executor):
         self.max_retries = max_retries
         self.max_in_flight = max_in_flight
         self.started_here = False
+        self.local: LocalRay | None = None
         self.workers_died = 0
 
     def start(self) -> Any:
         """Ray, initialised (a local cluster started here when none is and no address is given)."""
+        if self.address is None and not _initialized():
+            _use_token()  # before Ray is imported, where it can be
         ray = _ray()
         if not ray.is_initialized():
             options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                        "configure_logging": False}
-            if self.address is None:
-                options["num_cpus"] = max(self.workers, 1)
-                path = os.pathsep.join(p for p in (_PROJECT_ROOT, os.environ.get("PYTHONPATH", "")) if p)
-                options["runtime_env"] = {"env_vars": {"PYTHONPATH": path}}
-            else:
-                options["address"] = self.address
+            main_thread = threading.current_thread() is threading.main_thread()
+            sigterm = signal.getsignal(signal.SIGTERM) if main_thread else None
             try:
+                if self.address is None:
+                    self.local = LocalRay(max(self.workers, 1))
+                    path = os.pathsep.join(p for p in (_PROJECT_ROOT, os.environ.get("PYTHONPATH", "")) if p)
+                    options.update(address=self.local.address, _node_ip_address="127.0.0.1",
+                                   runtime_env={"env_vars": {"PYTHONPATH": path}})
+                else:
+                    options["address"] = self.address
                 ray.init(**options)
             except (ConnectionError, RuntimeError) as error:
+                self._stop_local()
                 raise ValueError(f"cannot start or reach Ray at {self.address or 'a local cluster'}: {error}") from None
+            except BaseException:
+                self._stop_local()
+                raise
+            finally:
+                if sigterm is not None:
+                    signal.signal(signal.SIGTERM, sigterm)  # ray.init put a sys.exit handler in its place
             self.started_here = True
         return ray
+
+    def _stop_local(self) -> None:
+        if self.local is not None:
+            self.local.stop()
+            self.local = None
 
     def _in_flight_limit(self, ray: Any) -> int:
         if self.max_in_flight:
@@ -94,14 +226,14 @@ class RayExecutor(Executor):
             while True:
                 while len(in_flight) < limit and (item := feed()) is not None:
                     key, task = item
-                    in_flight[remote.remote(fn, key, task)] = key
+                    in_flight[_unwrapped(remote.remote, fn, key, task)] = key
                 if not in_flight:
                     return
-                ready, _ = ray.wait(list(in_flight), num_returns=1)
+                ready, _ = _unwrapped(ray.wait, list(in_flight), num_returns=1)
                 for ref in ready:
                     key = in_flight.pop(ref)
                     try:
-                        yield ray.get(ref)
+                        yield _unwrapped(ray.get, ref)
                     except (WorkerCrashedError, NodeDiedError) as error:
                         self.workers_died += 1
                         yield key, TaskFailure(key, f"the Ray worker died running this task {self.max_retries + 1} "
@@ -114,10 +246,13 @@ class RayExecutor(Executor):
                 ray.cancel(ref, force=True)
 
     def close(self) -> None:
-        """Shut down the Ray this executor started (a Ray initialised elsewhere is left running)."""
+        """Disconnect from Ray and stop the local Ray started here (a cluster at an address is left running)."""
         if self.started_here:
-            _ray().shutdown()
-            self.started_here = False
+            try:
+                _ray().shutdown()
+            finally:
+                self.started_here = False
+                self._stop_local()
 
 
 def _ray_executor(workers: int, preload: tuple[str, ...], isolate: bool, address: str | None,

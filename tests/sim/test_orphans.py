@@ -1,5 +1,6 @@
 """No orphans: when a run's parent process dies by any signal, its workers, the forkserver and the resource
-tracker exit within 2 s and none writes after the parent is gone; SIGTERM behaves like SIGINT."""
+tracker exit within 2 s and none writes after the parent is gone; SIGTERM behaves like SIGINT. The same holds for
+the local Ray a sweep on ``--engine ray`` starts: every process of it dies with the sweep's driver."""
 
 from __future__ import annotations
 
@@ -141,3 +142,98 @@ def test_sigterm_keeps_finished_episodes_with_one_line_and_exit_143(tmp_path) ->
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+# --------------------------------------------------------------------------------------------
+# Ray: the local Ray a sweep starts dies with the sweep's driver
+# --------------------------------------------------------------------------------------------
+
+RAY_DRIVER = """
+import sys
+import tests.sim.sweep_helpers  # registers test-slow
+from sim.cli.main import main
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _ray_sweep(tmp_path) -> tuple[subprocess.Popen, set[int], dict[int, str]]:
+    """A ``riskmap sweep --engine ray`` of 6 slow episodes, once it has written one; its processes by pid."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        if os.environ.get("RISKMAP_CI"):
+            pytest.fail("Ray is not installed, but CI installs the ray extra")
+        pytest.skip('Ray is not installed (pip install -e ".[ray]")')
+    from tests.sim.sweep_helpers import hand_shard
+
+    shard = hand_shard(tmp_path / "s.tfrecord", n=3)
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f'name = "orphans"\nmethods = ["test-slow"]\n[scenes]\npaths = ["{shard}"]\n'
+                    '[config.open_loop]\nplan_steps = 40\n[grid]\n"optimizer.w_risk" = [0.5, 2.0]\n')
+    driver = tmp_path / "driver.py"
+    driver.write_text(RAY_DRIVER)
+    out = tmp_path / "out"
+    parent = subprocess.Popen([sys.executable, str(driver), "sweep", str(spec), "--engine", "ray", "--workers", "2",
+                               "--quiet", "--no-report", "--out", str(out)], cwd=ROOT, env=_env(), text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    family: set[int] = set()
+    names: dict[int, str] = {}
+
+    def one_episode_done() -> bool:
+        family.update(_descendants(parent.pid))
+        names.update({pid: name for pid in family if (name := _cmdline(pid))})  # Ray renames its processes
+        if parent.poll() is not None:
+            raise AssertionError(f"the sweep ended early ({parent.returncode}): {parent.stderr.read()[-2000:]}")
+        return any(out.glob("points/*/episodes/*.parquet"))
+    try:
+        _wait_for(one_episode_done, 240, "a finished episode")
+        one_episode_done()
+    except BaseException:
+        parent.kill()
+        raise
+    assert any("raylet" in n for n in names.values()) and any("ray::" in n for n in names.values()), names
+    return parent, family, names
+
+
+def _guard_dirs(names: dict[int, str]) -> list[Path]:
+    """The working directory of each guard (``sim.engine.guard``) among ``names``."""
+    return [Path(n.split("sim.engine.guard", 1)[1].split()[1]) for n in names.values() if "sim.engine.guard" in n]
+
+
+@pytest.mark.ray
+def test_after_sigkill_of_a_ray_sweeps_driver_no_ray_process_it_started_is_alive_10_s_later(tmp_path) -> None:
+    parent, family, names = _ray_sweep(tmp_path)
+    parent.kill()
+    parent.wait(timeout=10)
+    try:
+        _wait_for(lambda: not _alive(family), 10.0, "no survivor")
+    except AssertionError:
+        raise AssertionError(f"alive 10 s after the driver: {[names[p][:60] for p in _alive(family)]}") from None
+    (workdir,) = _guard_dirs(names)  # the local Ray ran under one guard, whose directory went with it
+    assert workdir.name.startswith("riskmap-ray-") and not workdir.exists()
+
+
+@pytest.mark.ray
+def test_sigterm_of_a_ray_sweep_exits_143_keeping_finished_episodes_and_no_ray_process(tmp_path) -> None:
+    parent, family, names = _ray_sweep(tmp_path)
+    try:
+        parent.terminate()
+        _, err = parent.communicate(timeout=60)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    assert parent.returncode == 143, err[-3000:]
+    assert err.strip().splitlines()[-1].startswith("riskmap: terminated (SIGTERM); finished work is kept"), err[-3000:]
+    _wait_for(lambda: not _alive(family), 2.0, "no survivor")
+    assert not any(d.exists() for d in _guard_dirs(names))
+    kept = results.load_sweep(tmp_path / "out")
+    assert 1 <= len(kept) < 6 and (kept["status"] == "ok").all()
