@@ -9,10 +9,14 @@ Layout of a run directory::
 Files are written under a name starting with "." and renamed when complete, so a killed writer
 never leaves a half file that a directory read would trip over (pyarrow skips dot-files), and a
 resumed run knows exactly which episodes are done: those with an episode file. Such temporaries
-are removed when the run is resumed. While a process writes a run directory it holds
-``RUN_DIR/.lock`` (flock; the kernel releases it when the process dies), which names it: a second
-run on the same directory is refused (``RunLockedError``). A write that fails (a full disk) raises
-an OSError naming the file.
+are removed when the run is resumed. A write that fails (a full disk) raises an OSError naming the file.
+
+One lock rule for runs and sweeps: while a process writes a run or a sweep directory it holds ``DIR/.lock``
+(flock; the kernel releases it when the process dies), which names it (command, pid, host, start time, command
+line); any other writer of that directory, run or sweep, is refused naming it (``RunLockedError``). A sweep holds
+its top directory and each point's. A run into a directory that holds a sweep's results, or a sweep into one
+that holds a run's, is refused too, naming what is there (``MixedLayoutError``). Both are ``OutputRefusedError``:
+refused before any episode runs.
 """
 
 from __future__ import annotations
@@ -104,60 +108,149 @@ def episode_key(scenario_id: str, method: str, protocol: str, seed: int) -> str:
     return f"{safe}__{hashlib.sha1(raw.encode()).hexdigest()[:8]}"  # two ids that differ only in unsafe characters
 
 
-LOCK_NAME = ".lock"  # held (flock) by the process writing a run directory; names it
+LOCK_NAME = ".lock"  # held (flock) by the process writing a run or sweep directory; names it
 
 
 def _write_parquet_atomic(frame: Any, path: Path) -> None:
     atomic_write(path, lambda temporary: frame.to_parquet(temporary, index=False))
 
 
-class RunLockedError(OSError):
-    """Another process is writing the run directory (the message names it)."""
+class OutputRefusedError(Exception):
+    """An output directory this command may not write: held by another command, or holding the other layout.
+    Raised before any episode runs (the CLI's exit status 2)."""
 
 
-_HELD_LOCKS: dict[Path, tuple[int, int]] = {}  # run dir -> (lock file descriptor, open stores in this process)
+class RunLockedError(OutputRefusedError, OSError):
+    """Another process (or command) is writing the directory (the message names it: command, pid, start time)."""
 
 
-def _acquire_lock(run_dir: Path) -> None:
-    """Hold ``run_dir/.lock`` (flock, released by the kernel when the process dies) or raise RunLockedError."""
-    import fcntl
+class MixedLayoutError(OutputRefusedError, ValueError):
+    """A run into a sweep's directory, or a sweep into a run's (the message names what is there)."""
+
+
+COMMANDS = ("run", "sweep")
+"""The two writers of an output directory, each with its layout: a run's ``manifest.json`` and ``episodes/``, a
+sweep's ``sweep.json`` and ``points/`` (one run directory per point, written by the sweep alone)."""
+
+_HELD_LOCKS: dict[Path, tuple[int, int, str]] = {}  # dir -> (lock file descriptor, holds in this process, command)
+
+
+def _holder_text(command: str) -> str:
     import socket
     import sys
 
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    return (f"riskmap {command}, pid {os.getpid()} on {socket.gethostname()}, started {started}; command line: "
+            + " ".join(sys.argv)[:300])
+
+
+def _acquire_lock(run_dir: Path, command: str = "run") -> None:
+    """Hold ``run_dir/.lock`` (flock, released by the kernel when the process dies) for ``command``, or raise
+    RunLockedError naming the holder. One rule for runs and sweeps: whoever holds a directory's lock, of either
+    command, keeps every other writer out of it."""
+    import fcntl
+
+    if command not in COMMANDS:
+        raise ValueError(f"unknown writer {command!r}; known: {', '.join(COMMANDS)}")
     key = run_dir.resolve()
     if key in _HELD_LOCKS:
-        fd, count = _HELD_LOCKS[key]
-        _HELD_LOCKS[key] = (fd, count + 1)
+        fd, count, holder = _HELD_LOCKS[key]
+        if holder != command:
+            raise RunLockedError(f"{run_dir} is in use by riskmap {holder} in this process (pid {os.getpid()}); "
+                                 f"a {command} needs another --out")
+        _HELD_LOCKS[key] = (fd, count + 1, holder)
         return
     path = run_dir / LOCK_NAME
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as error:
-        raise OSError(error.errno, f"cannot open the run lock {path}: {error.strerror}") from None
+        raise OSError(error.errno, f"cannot open the lock {path}: {error.strerror}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         holder = os.pread(fd, 4096, 0).decode("utf-8", errors="replace").strip() or "an unknown process"
         os.close(fd)
-        raise RunLockedError(f"{run_dir} is being written by another run ({holder}); wait for it to end or "
-                             "use another --out") from None
-    holder = (f"pid {os.getpid()} on {socket.gethostname()} since {datetime.now(UTC).isoformat(timespec='seconds')}: "
-              + " ".join(sys.argv)[:300])
+        raise RunLockedError(f"{run_dir} is in use by {holder}; wait for it to end or use another --out") from None
     os.ftruncate(fd, 0)
-    os.pwrite(fd, holder.encode(), 0)
-    _HELD_LOCKS[key] = (fd, 1)
+    os.pwrite(fd, _holder_text(command).encode(), 0)
+    _HELD_LOCKS[key] = (fd, 1, command)
 
 
 def _release_lock(run_dir: Path) -> None:
     key = run_dir.resolve()
     if key not in _HELD_LOCKS:
         return
-    fd, count = _HELD_LOCKS.pop(key)
+    fd, count, command = _HELD_LOCKS.pop(key)
     if count > 1:
-        _HELD_LOCKS[key] = (fd, count - 1)
+        _HELD_LOCKS[key] = (fd, count - 1, command)
         return
     os.ftruncate(fd, 0)
     os.close(fd)  # releases the flock
+
+
+def _count(folder: Path, pattern: str) -> int:
+    return sum(1 for p in folder.glob(pattern) if not p.name.startswith((".", "_"))) if folder.is_dir() else 0
+
+
+def refuse_other_layout(out_dir: str | os.PathLike[str], command: str) -> None:
+    """Raise MixedLayoutError when ``out_dir`` holds the other command's results (a run's in a sweep's place or
+    the other way round), naming what is there."""
+    out_dir = Path(out_dir)
+    if command == "run" and (is_sweep(out_dir) or (out_dir / POINTS_DIR).is_dir()):
+        raise MixedLayoutError(f"{out_dir} holds a sweep ({SWEEP_FILE}, {_count(out_dir / POINTS_DIR, '*')} point "
+                               "folder(s)); a run needs another --out (the sweep resumes there)")
+    if command == "sweep" and ((out_dir / MANIFEST_NAME).is_file() or (out_dir / "episodes").is_dir()):
+        raise MixedLayoutError(f"{out_dir} holds a run ({MANIFEST_NAME}, "
+                               f"{_count(out_dir / 'episodes', '*.parquet')} episode file(s)); a sweep needs another "
+                               "--out (the run resumes there)")
+
+
+def check_output(out_dir: str | os.PathLike[str], command: str) -> None:
+    """Raise what ``OutputLock(out_dir, command)`` would (held by another writer, the other layout) without
+    keeping the lock: a check before work that comes ahead of the lock (building a corpus)."""
+    if Path(out_dir).is_dir():
+        with OutputLock(out_dir, command):
+            pass
+
+
+class OutputLock:
+    """``with OutputLock(out_dir, command):`` holds ``out_dir`` for ``command`` (``run`` or ``sweep``): its lock,
+    then the check that it holds no results of the other layout (``refuse_other_layout``). A directory made here
+    that is left with nothing but the lock, because what ran in it failed, is removed on the way out."""
+
+    def __init__(self, out_dir: str | os.PathLike[str], command: str) -> None:
+        self.out_dir = Path(out_dir)
+        self.command = command
+        self._made = False
+
+    def __enter__(self) -> OutputLock:
+        self._made = not self.out_dir.exists()
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise OSError(error.errno, f"cannot make the directory {self.out_dir}: {error.strerror}") from None
+        try:
+            _acquire_lock(self.out_dir, self.command)
+        except BaseException:
+            self._remove_if_empty()
+            raise
+        try:
+            refuse_other_layout(self.out_dir, self.command)
+        except BaseException:
+            _release_lock(self.out_dir)
+            self._remove_if_empty()
+            raise
+        return self
+
+    def __exit__(self, kind: object, *_: object) -> None:
+        _release_lock(self.out_dir)
+        if kind is not None:
+            self._remove_if_empty()
+
+    def _remove_if_empty(self) -> None:
+        if self._made and self.out_dir.is_dir() and {p.name for p in self.out_dir.iterdir()} <= {LOCK_NAME}:
+            (self.out_dir / LOCK_NAME).unlink(missing_ok=True)
+            self.out_dir.rmdir()
 
 
 def _scalar(value: Any) -> Any:
@@ -169,8 +262,9 @@ def _scalar(value: Any) -> Any:
 class ResultStore:
     """Append-only store of episode results under one run directory."""
 
-    def __init__(self, run_dir: str | os.PathLike[str]) -> None:
+    def __init__(self, run_dir: str | os.PathLike[str], command: str = "run") -> None:
         self.run_dir = Path(run_dir)
+        self.command = command  # who writes it: a run, or a sweep (one of its points)
         self._locked = False
 
     @property
@@ -188,8 +282,13 @@ class ResultStore:
         except OSError as error:
             raise OSError(error.errno, f"cannot make the run directory {self.run_dir}: {error.strerror}") from None
         if not self._locked:
-            _acquire_lock(self.run_dir)
+            _acquire_lock(self.run_dir, self.command)
             self._locked = True
+        try:
+            refuse_other_layout(self.run_dir, "run")  # a sweep's point is a run directory too
+        except MixedLayoutError:
+            self.close()
+            raise
         self.remove_stale_temporaries()
         if self.manifest_path.exists():
             existing = RunManifest.from_json(self.manifest_path.read_text())

@@ -15,7 +15,8 @@ EXIT_STATUS_HELP = """exit status:
   0    all done
   1    some episodes failed or some inputs were skipped (the summary lists them), or an error while running
   2    usage error: bad arguments, config, seeds, workers, a missing or corrupt checkpoint, a sensor the
-       checkpoint was not trained for, an output that cannot be written (checked before the first episode)
+       checkpoint was not trained for, an output that cannot be written, an --out in use by another run or
+       sweep or holding the other's results (checked before the first episode)
   130  interrupted (SIGINT), 143 terminated (SIGTERM): finished episodes are kept; run again to resume"""
 
 

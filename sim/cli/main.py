@@ -102,13 +102,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except (CliError, ValueError, OSError) as error:
         sys.stderr.write(f"riskmap: error: {error}\n")
-        return EXIT_ERROR
+        return EXIT_USAGE if _refused_output(error) else EXIT_ERROR
     except KeyError as error:  # registries name the known entries in their KeyError
         sys.stderr.write(f"riskmap: error: {error.args[0] if error.args else error}\n")
         return EXIT_ERROR
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _refused_output(error: BaseException) -> bool:
+    """An output directory refused before any episode ran (``results.store.OutputRefusedError``: in use by
+    another run or sweep, or holding the other's results)."""
+    if "results.store" not in sys.modules:  # nothing that raises one has run
+        return False
+    from results.store import OutputRefusedError
+
+    return isinstance(error, OutputRefusedError)
 
 
 def _main_thread() -> bool:

@@ -21,7 +21,7 @@ import numpy as np
 
 from results.hazard import hazard_step_columns
 from results.metrics import MetricContext, compute_metrics, step_table
-from results.store import ResultStore, RunManifest, episode_key
+from results.store import OutputRefusedError, ResultStore, RunManifest, check_output, episode_key
 from scenarios.identity import scenario_hash  # a row's scene: one canonical hash, re-exported here
 from scenarios.model import Scenario
 from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
@@ -180,6 +180,10 @@ def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
     if config.hidden.generates:
         _check_hidden_generator(config)
     _check_writable(Path(out_dir))
+    try:
+        check_output(out_dir, "run")  # not a directory another run or a sweep is writing, nor a sweep's
+    except OutputRefusedError as error:
+        raise PreflightError(str(error)) from None
 
 
 EXTRAS = {"torch": "ml", "libsumo": "sim", "casadi": "sim", "osqp": "sim", "ray": "ray"}

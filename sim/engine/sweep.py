@@ -34,6 +34,7 @@ import numpy as np
 from results.store import (
     POINTS_DIR,
     SWEEP_FILE,
+    OutputLock,
     ResultStore,
     RunManifest,
     canonical_json,
@@ -723,27 +724,40 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
 
     Raises:
         ValueError: a method cannot take a point's knob values (nothing has run then).
+        results.store.OutputRefusedError: ``out_dir`` is in use by another run or sweep, or holds a run's
+            results (nothing has run then).
     """
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    problems = check_methods(points(spec))
+    if problems:
+        raise ValueError(f"{spec.source}: refused before running:\n  " + "\n  ".join(problems))
+    stores: dict[str, ResultStore] = {}
+    with OutputLock(out_dir, "sweep"):  # the lock rule of runs and sweeps (results.store), before any work
+        try:
+            return _run_sweep(spec, out_dir, engine, workers, address, progress, retry_failed, executor,
+                              log or (lambda _line: None), start, stores)
+        finally:
+            for store in stores.values():
+                store.close()
+
+
+def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
+               retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
+               stores: dict[str, ResultStore]) -> SweepResult:
+    """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store."""
     from scenarios.womd import encode_scenario, load_scene
     from sim.engine.executor import TaskFailure
     from sim.engine.overlap import model_overlap, run_checkpoints
     from sim.engine.runner import _failure_row
 
-    start = time.perf_counter()
-    say = log or (lambda _line: None)
-    out_dir = Path(out_dir)
-    problems = check_methods(points(spec))
-    if problems:
-        raise ValueError(f"{spec.source}: refused before running:\n  " + "\n  ".join(problems))
     planned = plan_episodes(spec, out_dir, progress)
-    out_dir.mkdir(parents=True, exist_ok=True)
     result = SweepResult(out_dir, [p for p, _ in planned], engine)
-    stores: dict[str, ResultStore] = {}
     todo: dict[str, SweepTask] = {}
     earlier_failures: list[tuple[str, str, str]] = []
     for point, tasks in planned:
         run_dir = out_dir / POINTS_DIR / point.point_id
-        store = stores[point.point_id] = ResultStore(run_dir)
+        store = stores[point.point_id] = ResultStore(run_dir, command="sweep")
         hashes = {t.episode.scene.scenario_id: t.episode.scene_hash for t in tasks}
         store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds,
                                       model_overlap(hashes, run_checkpoints(point.config))))

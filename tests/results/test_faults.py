@@ -3,6 +3,7 @@ a run that reads no scene leaves no directory, and a run directory is locked whi
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import uuid
@@ -64,7 +65,7 @@ def test_a_second_run_on_a_locked_directory_is_refused_naming_the_holder(tmp_pat
                               text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     try:
         assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(RunLockedError, match=rf"{out} is being written by another run \(pid {holder.pid} on "):
+        with pytest.raises(RunLockedError, match=rf"{out} is in use by riskmap run, pid {holder.pid} on \S+, started "):
             ResultStore(out).open(RunManifest.create({}, {}, (0,)))
     finally:
         holder.kill()
@@ -79,7 +80,7 @@ def test_the_lock_is_held_during_a_run_and_released_after(tmp_path) -> None:
     run([str(shard)], out, CONFIG, progress=False)
     with ResultStore(out) as store:  # released: a new writer may open it
         store.open(RunManifest.create(CONFIG.to_dict(), {}, (0,)))
-        assert (out / ".lock").read_text().startswith("pid ")
+        assert (out / ".lock").read_text().startswith(f"riskmap run, pid {os.getpid()} ")
 
 
 @pytest.fixture()
