@@ -242,8 +242,12 @@ class RayExecutor(Executor):
                         yield key, TaskFailure(key, f"{type(error).__name__}: {str(error).splitlines()[0]}",
                                                str(error))
         finally:
-            for ref in in_flight:
-                ray.cancel(ref, force=True)
+            # Left early (SIGTERM, Ctrl-C, the caller): a local Ray started here goes with ``close``, whose guard kills
+            # its workers; cancelling them first races with their replies (Ray 2.60's driver then fails a check in
+            # task_manager.cc and exits 1). On a cluster, what is still running there is cancelled.
+            if self.local is None:
+                for ref in in_flight:
+                    ray.cancel(ref, force=True)
 
     def close(self) -> None:
         """Disconnect from Ray and stop the local Ray started here (a cluster at an address is left running)."""
