@@ -17,7 +17,7 @@ EXIT_STATUS_HELP = """exit status:
   2    usage error, refused before the first episode: bad arguments, a missing file (--scenes, --config, a
        sweep spec), a bad config or spec (an unknown or wrongly typed key, a number outside its range),
        seeds, workers, a missing or corrupt checkpoint, a sensor the checkpoint was not trained for, an
-       output that cannot be written or that another riskmap process holds (--out locked)
+       output that cannot be written, an --out in use by another run or sweep or holding the other's results
   130  interrupted (SIGINT), 143 terminated (SIGTERM): finished episodes are kept; run again to resume"""
 
 
