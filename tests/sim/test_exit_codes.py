@@ -246,7 +246,7 @@ def test_a_locked_out_is_a_usage_error(tmp_path, shard, capsys) -> None:
         holder.kill()
         holder.wait()
     assert code == EXIT_USAGE  # was 1
-    assert "is being written by another run" in capsys.readouterr().err
+    assert "is in use by riskmap run" in capsys.readouterr().err  # the lock rule names the holder
 
 
 @pytest.mark.parametrize("argv, hint", [
