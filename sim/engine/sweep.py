@@ -88,9 +88,10 @@ def builtin_corpus(name: str, progress: bool = True) -> Path:
 
 BUILTIN_SPEC = '''# The main job (`riskmap sweep` with no spec): the paper's five methods and the full-observability
 # bound, both protocols, on 12 occlusion-critical scenes (built for the sweep: the first 12 of the built-in
-# corpus's slots), over two knobs that move the outcome: when the hidden interactor reaches the conflict
-# after the ego's nominal arrival (0 s: together; 2.5 s: the nominal ego is through first) and the learned
-# maps' risk weight.
+# corpus's slots), over the knob that decides the hazard: when the hidden interactor reaches the conflict
+# after the ego's nominal arrival (0 s: together; 2.5 s: the nominal ego is through first). The learned maps'
+# risk weight is what `riskmap frontier` sweeps (safety against progress); a grid over it here would double
+# the sweep's 10 minutes.
 name = "builtin"
 methods = ["noap", "full-obs", "o-risk", "srq-p", "opbp", "ours"]
 protocols = ["open_loop", "closed_loop"]
@@ -104,7 +105,6 @@ scenes_per_map = 1
 
 [grid]
 "corpus.knobs.interactor_delay_s" = [0.0, 2.5]
-"optimizer.w_risk" = [1.0, 4.0]
 '''
 
 

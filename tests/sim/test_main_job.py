@@ -26,9 +26,8 @@ def test_the_main_job_s_arrival_offset_moves_noap_beyond_its_ci(tmp_path):
     spec = load_spec(None)
     assert {"noap", "full-obs", "ours", "o-risk", "srq-p", "opbp"} <= set(spec.base.methods)
     assert spec.scenes.build is not None and spec.scenes.build.n >= 12  # builds only the scenes it uses
-    keys = [k.key for k in spec.knobs]
-    assert "optimizer.w_risk" in keys and "corpus.knobs.interactor_delay_s" in keys
-    # the same scenes and offset knob, NOAP in the open loop only (w_risk does not move NOAP): 24 episodes
+    assert [k.key for k in spec.knobs] == ["corpus.knobs.interactor_delay_s"]
+    # the same scenes and knob, NOAP in the open loop only: 24 episodes
     delay = next(k for k in spec.knobs if k.key == "corpus.knobs.interactor_delay_s")
     small = dataclasses.replace(spec, base=dataclasses.replace(spec.base, methods=("noap",), protocols=("open_loop",)),
                                 knobs=(delay,))
