@@ -21,13 +21,16 @@ uniform distribution ... within occluded lane segments". Here, from the ego's po
    of ``visibility_from_pose``: centre, corners and edge midpoints). At most ``max_attempts_per_agent``
    draws per wanted agent; a scene with fewer blind zones gives fewer agents.
 
-Every ``InitialState`` records its lane, its segment and why it was kept (``reason``).
+Every ``InitialState`` records its lane, its segment and why it was kept (``reason``);
+``sample_initial_states_report`` also says how each stage went (``SamplingReport``), so that a caller that got
+fewer agents than it asked for can say why (``sim.protocols.hidden_agents``).
 
 Dimension letters (DESIGN.md section 3): S samples (futures), T time steps, N points.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -100,6 +103,10 @@ class HiddenAgentConfig:
         min_conflict_heading_rad: [rad] ... when its direction differs by at least this (0.35 rad, as
             ``SelectionConfig.min_heading_difference_rad``: crossing or merging, not car following).
         max_attempts_per_agent: draws per wanted agent before giving up (rejection sampling).
+        min_placed: the fewest generated agents an episode must place (sampled hidden, and in the closed loop
+            held by SUMO on their pose) for an ``ok`` row; fewer fails the row, naming each missing agent's
+            reason. None (default): every requested one, since a row with fewer measures another condition
+            than its config names (a sweep over ``num_agents`` would mix them). Labels ignore it.
     """
 
     generator: str = "rule"
@@ -114,6 +121,7 @@ class HiddenAgentConfig:
     conflict_distance_m: float = 2.5
     min_conflict_heading_rad: float = 0.35
     max_attempts_per_agent: int = 30
+    min_placed: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.generator, str) or not self.generator:
@@ -124,6 +132,11 @@ class HiddenAgentConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
                 raise ValueError(f"HiddenAgentConfig.{name}: expected an int >= {least}, got {value!r}")
+        least_placed = self.min_placed
+        if least_placed is not None and (isinstance(least_placed, bool)
+                                         or not isinstance(least_placed, int | np.integer) or least_placed < 0):
+            raise ValueError(f"HiddenAgentConfig.min_placed: expected an int >= 0 or None (every requested agent), "
+                             f"got {self.min_placed!r}")
         speeds = self.speed_range_mps
         if (not isinstance(speeds, tuple) or len(speeds) != 2
                 or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in speeds)
@@ -141,6 +154,12 @@ class HiddenAgentConfig:
     def generates(self) -> bool:
         """Whether the agents are generated (not ``LOGGED_ONLY``)."""
         return self.generator not in LOGGED_ONLY
+
+    @property
+    def required(self) -> int:
+        """Agents an episode must place: ``min(min_placed, num_agents)``, every requested one by default."""
+        wanted = self.num_agents if self.generates else 0
+        return wanted if self.min_placed is None else min(int(self.min_placed), wanted)
 
     def sampling_horizon_s(self) -> float:
         """[s] the horizon the sampler reaches the conflict within (refused where the caller must give it)."""
@@ -366,6 +385,54 @@ def _hits_occluder(box: np.ndarray, road_map: RoadMap) -> bool:
     return False
 
 
+@dataclass(frozen=True)
+class SamplingReport:
+    """What one ``sample_initial_states`` call found, stage by stage (module docstring), so that a shortfall
+    can say why.
+
+    Attributes:
+        step: scenario step sampled at.
+        wanted: agents asked for.
+        found: agents kept.
+        blind_segments: occluded vehicle-lane runs at least ``min_segment_m`` long.
+        min_segment_m: [m] that length.
+        reachable_segments: those from which the ego's path is within ``reach_m`` along the lanes.
+        reach_m: [m] v_max * horizon, the farthest an agent can drive to the ego's path.
+        horizon_s: [s] the horizon it must reach the path within.
+        draws: rejection draws made.
+        too_far: draws rejected by (a), the path not reached in time at the drawn speed.
+        overlapping: draws rejected by (b), the box overlaps a vehicle, an occluder or an earlier sample.
+        visible: draws rejected by (c), a point of the box visible.
+    """
+
+    step: int
+    wanted: int
+    found: int = 0
+    blind_segments: int = 0
+    min_segment_m: float = 0.0
+    reachable_segments: int = 0
+    reach_m: float = 0.0
+    horizon_s: float = 0.0
+    draws: int = 0
+    too_far: int = 0
+    overlapping: int = 0
+    visible: int = 0
+
+    def reason(self, range_m: float) -> str:
+        """Why fewer than ``wanted`` were found, in words (``range_m``: [m] the sensor's range)."""
+        if self.blind_segments == 0:
+            return (f"no blind zone at step {self.step}: no vehicle lane within the sensor's {range_m:g} m is hidden "
+                    f"behind a vehicle or an occluder over {self.min_segment_m:g} m or more")
+        if self.reachable_segments == 0:
+            return (f"no blind zone reaches the ego's path within {self.reach_m:.0f} m at step {self.step} "
+                    f"({self.blind_segments} blind lane run(s), none within v_max x {self.horizon_s:.1f} s of a "
+                    "conflict with the path)")
+        return (f"{self.found} of {self.wanted} found at step {self.step} in {self.draws} draws over "
+                f"{self.reachable_segments} blind lane run(s) reaching the ego's path: {self.too_far} too far "
+                f"to reach it in {self.horizon_s:.1f} s at the drawn speed, {self.overlapping} overlapping a "
+                f"vehicle or an earlier sample, {self.visible} visible")
+
+
 def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config: HiddenAgentConfig,
                           rng: np.random.Generator, fov: FovConfig | None = None,
                           ego_xy_m: np.ndarray | None = None, ego_yaw_rad: float | None = None,
@@ -386,6 +453,22 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
     Returns:
         Up to ``config.num_agents`` initial states, in the order drawn.
     """
+    return sample_initial_states_report(scenario, ego_index, step, config, rng, fov, ego_xy_m, ego_yaw_rad,
+                                        ego_path_xy_m)[0]
+
+
+def sample_initial_states_report(scenario: Scenario, ego_index: int, step: int, config: HiddenAgentConfig,
+                                 rng: np.random.Generator, fov: FovConfig | None = None,
+                                 ego_xy_m: np.ndarray | None = None, ego_yaw_rad: float | None = None,
+                                 ego_path_xy_m: np.ndarray | None = None, avoid_boxes: np.ndarray | None = None,
+                                 max_draws: int | None = None) -> tuple[tuple[InitialState, ...], SamplingReport]:
+    """``sample_initial_states`` and its ``SamplingReport``; with the defaults the same draws from ``rng``.
+
+    Args:
+        avoid_boxes: (M, 5) [x_m, y_m, yaw_rad, length_m, width_m] boxes a sample must not overlap besides
+            the scene's vehicles (agents placed already, at this step).
+        max_draws: rejection draws in all (default ``num_agents * max_attempts_per_agent``).
+    """
     if not isinstance(config, HiddenAgentConfig):
         raise ValueError(f"config: expected a HiddenAgentConfig, got {type(config).__name__}")
     if not isinstance(rng, np.random.Generator):
@@ -400,21 +483,25 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
     valid = tracks.valid[:, step].copy()
     valid[ego_index] = False
     blockers = boxes[valid]  # (N, 5)
+    reach_m = config.speed_range_mps[1] * horizon_s
+    report = SamplingReport(step=int(step), wanted=int(config.num_agents), min_segment_m=config.min_segment_m,
+                            reach_m=reach_m, horizon_s=horizon_s)
 
     # 1. Blind zones on vehicle lanes.
     segments = [seg for seg in occluded_lane_segments(road_map, origin, heading, blockers, fov)
                 if seg.length_m >= config.min_segment_m
                 and road_map.lane_by_id[seg.lane_id].lane_type != LaneType.BIKE_LANE]
+    report = dataclasses.replace(report, blind_segments=len(segments))
     if not segments or config.num_agents == 0 or path.shape[0] == 0:
-        return ()
+        return (), report
     # 2. Conflicts of every lane with the ego's path.
-    reach_m = config.speed_range_mps[1] * horizon_s
     conflicts = lane_conflicts(road_map, path, config.conflict_distance_m, config.min_conflict_heading_rad, reach_m)
     segments = [seg for seg in segments
                 if distance_to_conflict(conflicts, seg.lane_id, road_map.lane_by_id[seg.lane_id].length_m,
                                          seg.end_s_m)[0] <= reach_m + seg.length_m]
+    report = dataclasses.replace(report, reachable_segments=len(segments))
     if not segments:
-        return ()
+        return (), report
     lengths = np.array([seg.length_m for seg in segments])
     probability = lengths / lengths.sum()
     lane_arc = {seg.lane_id: arc_length_m(road_map.lane_by_id[seg.lane_id].xy_m) for seg in segments}
@@ -422,11 +509,13 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
 
     # 3. Rejection sampling.
     placed: list[InitialState] = []
-    placed_boxes = np.zeros((0, 5))
+    placed_boxes = np.zeros((0, 5)) if avoid_boxes is None else np.asarray(avoid_boxes, np.float64).reshape(-1, 5)
     v_min, v_max = config.speed_range_mps
-    for _ in range(config.num_agents * config.max_attempts_per_agent):
+    draws = too_far = overlapping = visible = 0
+    for _ in range(config.num_agents * config.max_attempts_per_agent if max_draws is None else max_draws):
         if len(placed) == config.num_agents:
             break
+        draws += 1
         k = int(rng.choice(len(segments), p=probability))
         seg = segments[k]
         s_m = float(rng.uniform(seg.start_s_m, seg.end_s_m))
@@ -438,13 +527,16 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
         yaw = float(lane_heading[seg.lane_id][index])
         distance, conflict_lane = distance_to_conflict(conflicts, seg.lane_id, lane.length_m, s_m)
         if not distance <= speed * horizon_s:  # (a) reaches the conflict within the horizon
+            too_far += 1
             continue
         box = np.array([position[0], position[1], yaw, config.length_m, config.width_m])
         if _boxes_overlap(box, blockers).any() or _boxes_overlap(box, placed_boxes).any() \
                 or _hits_occluder(box, road_map):  # (b) free space
+            overlapping += 1
             continue
         codes = point_visibility(origin, heading, box_sample_points(box[None])[0], blockers, road_map.occluders, fov)
         if np.any(codes == POINT_VISIBLE):  # (c) hidden
+            visible += 1
             continue
         reason = (f"occluded run {seg.start_s_m:.1f}-{seg.end_s_m:.1f} m of lane {seg.lane_id} "
                   f"(points {seg.start_index}-{seg.end_index}) seen from the ego at step {step}; reaches the "
@@ -455,7 +547,8 @@ def sample_initial_states(scenario: Scenario, ego_index: int, step: int, config:
                                    speed_mps=speed, length_m=config.length_m, width_m=config.width_m, step=int(step),
                                    reason=reason, distance_to_conflict_m=distance, conflict_lane_id=conflict_lane))
         placed_boxes = np.concatenate([placed_boxes, box[None]])
-    return tuple(placed)
+    return tuple(placed), dataclasses.replace(report, found=len(placed), draws=draws, too_far=too_far,
+                                              overlapping=overlapping, visible=visible)
 
 
 def first_visible_steps(scenario: Scenario, ego_index: int, start_step: int, xy_m: np.ndarray, yaw_rad: np.ndarray,

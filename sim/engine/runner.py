@@ -30,6 +30,7 @@ from sim.corpora import resolve_scene_paths
 from sim.engine.executor import TaskFailure, run_tasks
 from sim.planning.methods import PLANNERS, make_planner
 from sim.protocols import get_protocol
+from sim.protocols.hidden_agents import check_placed
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
@@ -64,6 +65,7 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
                    hidden_agents=len(ego.hidden_indices), num_steps=int(log.t_s.shape[0]))
         if extra:
             row.update(extra[0])  # the protocol's own columns (hidden agents, SUMO collisions, ...)
+        check_placed(row, config.hidden)  # too few hidden agents placed: a failed row that keeps their columns
         context = MetricContext(log, ttc_cap_s=config.ttc_cap_s)  # pairwise TTC once, for both
         row.update(compute_metrics(log, context=context))
         steps = step_table(log, context=context)

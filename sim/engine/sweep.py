@@ -97,6 +97,7 @@ limit = 4            # its first scenes, so the whole sweep takes minutes on 2 c
 
 [config.hidden]
 generator = "rule"
+min_placed = 0  # a slow agent cannot reach the ego's path in time from every scene's blind zones: rows say so
 
 [grid]
 "hidden.num_agents" = [1, 3]
@@ -630,6 +631,7 @@ class SweepResult:
     failures: list[tuple[str, str, str]] = field(default_factory=list)
     wall_time_s: float = 0.0
     worker_restarts: int = 0
+    placement_warnings: list[str] = field(default_factory=list)
 
     @property
     def episodes_failed(self) -> int:
@@ -798,9 +800,33 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
                     close()
         result.done, result.failed = counts["ok"], counts["failed"]
         result.worker_restarts = int(getattr(executor, "pool_restarts", 0) or getattr(executor, "workers_died", 0))
+    result.placement_warnings = placement_warnings(out_dir, result.points)  # format_summary prints them
     result.wall_time_s = time.perf_counter() - start
     _write_sweep_file(out_dir, spec, result, engine, workers, address)
     return result
+
+
+def placement_warnings(out_dir: str | Path, sweep_points: list[SweepPoint]) -> list[str]:
+    """One warning per point whose episodes requested generated hidden agents and placed none (its rows,
+    failed ones included: they keep ``hidden_agents_requested`` and ``hidden_agents_placed``), since such a
+    point measures the scenes without the hidden agents its knobs name; a note per point that placed some."""
+    import results
+
+    lines = []
+    for point in sweep_points:
+        run_dir = Path(out_dir) / POINTS_DIR / point.point_id
+        rows = results.load(run_dir) if (run_dir / "manifest.json").is_file() else None
+        if rows is None or not len(rows) or "hidden_agents_requested" not in rows:
+            continue
+        requested = int(rows["hidden_agents_requested"].fillna(0).sum())
+        placed = int(rows["hidden_agents_placed"].fillna(0).sum())
+        if requested > 0 and placed == 0:
+            lines.append(f"warning: point {point.point_id} ({point.label()}) placed none of the {requested} hidden "
+                         f"agents its {len(rows)} episode(s) requested (each row's hidden_agents_json says why)")
+        elif placed < requested:
+            lines.append(f"note: point {point.point_id} ({point.label()}) placed {placed} of the {requested} hidden "
+                         f"agents its episodes requested ({100.0 * placed / requested:.0f} %)")
+    return lines
 
 
 def _episode_key(task: SweepTask) -> str:
@@ -848,6 +874,7 @@ def format_summary(result: SweepResult) -> str:
         for pid, key, error in result.failures:
             first = error.splitlines()[0] if error else ""
             lines.append(f"  {pid} ({labels.get(pid, '?')}) {key}: {first}")
+    lines += result.placement_warnings
     return "\n".join(lines)
 
 

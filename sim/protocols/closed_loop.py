@@ -22,7 +22,17 @@ One episode (``run_closed_loop``), DESIGN.md section 5:
    or is handed to SUMO (``ClosedLoopConfig.hidden_motion``).
 6. Every inserted vehicle's lane and heading are checked after the step that places it
    (``moveToXY`` may pick a wrong internal lane, sumo issue 15282): a vehicle off its pose is
-   re-placed once, then removed, and the outcome recorded.
+   re-placed once, then removed, and the outcome recorded. Off means more than
+   ``ClosedLoopConfig.placement_tolerance_m`` (1.5 m: under half a 3.5 m lane, so the box is still on the lane
+   it was generated on and conflicts where it was meant to) or ``heading_tolerance_deg`` (30 deg) from its pose.
+   A generated hidden agent SUMO put off its pose is kept out of perception and the record for that step
+   (``staging``) and re-placed on its trajectory's next pose; it counts as placed only once SUMO holds it there,
+   so no step of the record shows it where it was not generated. A generated agent that is not placed (SUMO has
+   no lane under its trajectory, or the reactive world shows it at every pose: a queue SUMO drove off no longer
+   hides it) is stood in for by a spare, drawn on the first such failure by continuing the episode's draw
+   (``choose_hidden_agents(spares=...)``, ``SPARES_PER_AGENT``). Every requested agent gets an entry in
+   ``hidden_agents_json``, those never sampled (``HiddenChoice.missing``) and never inserted included, each with
+   its reason; a spare's names the agent it stands in for.
 7. The loop: ``sim.protocols.episode.run_episode`` over ``SumoWorld`` (observe, saw, end_reason, act, advance;
    then ``SumoWorld.finish`` builds the log): observe -> estimate risk -> plan -> act -> step -> record, until the ego
    collides (SUMO's report or box overlap), reaches its goal, leaves its route or the time limit.
@@ -40,6 +50,7 @@ import shutil
 import tempfile
 import time
 import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -85,8 +96,23 @@ DEMAND_ID_BASE = 1_000_000
 """Demand vehicle k gets agent id ``DEMAND_ID_BASE + k`` in the log."""
 
 STATIONARY_M = 0.5  # [m] a logged vehicle moving less than this over the window is held still
+MAX_ENTRY_DELAY_S = 2.0
+"""[s] a generated agent the closed-loop ego sees at every pose of its trajectory for this long from when it was
+to enter is not placed (a spare stands in): that episode has not the occlusion it was generated in."""
 INSERTED = ("placed", "replaced", "released")
 """Statuses of a vehicle that is (or was) in the simulation."""
+
+
+SPARES_PER_AGENT = 2
+"""Spare hidden agents drawn per requested one (``choose_hidden_agents(spares=...)``), at least ``MIN_SPARES``:
+SUMO refuses some placements (no lane under a generated trajectory) and the reactive world shows some agents
+the log hid (a queue SUMO drives off no longer hides what was behind it)."""
+MIN_SPARES = 3
+
+
+def spare_agents(config: Any) -> int:
+    """Spares an episode of hidden-agent config ``config`` draws (0 where none is generated)."""
+    return max(SPARES_PER_AGENT * config.num_agents, MIN_SPARES) if config.generates else 0
 
 
 def sumo_seed(scenario_id: str, seed: int) -> int:
@@ -223,12 +249,14 @@ class _Vehicle:
     length_m: float
     width_m: float
     insert_step: int = -1
-    status: str = "pending"  # pending | placed | replaced | rejected | static | inserted (demand)
+    status: str = "pending"  # pending | staging | placed | replaced | rejected | static | inserted (demand)
     reason: str = ""
     trajectory: HiddenAgent | None = None  # a generated agent's one realised future on the window
     target: tuple[np.ndarray, float] | None = None  # the pose it was placed at
     hidden: bool = False
     stationary: bool = False  # logged, and it does not move over the window
+    spare_for: int = -1  # a spare hidden agent: the agent id it stands in for (-1: a requested one)
+    entry_from: int = -1  # a generated agent: the window step its insertion was first tried at
 
 
 @dataclass(frozen=True)
@@ -299,6 +327,10 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     first = config.open_loop.start_step
     num_steps = closed.max_steps + 1
     choice = choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first, num_steps)
+
+    def draw_spares() -> tuple[HiddenAgent, ...]:  # the same draw continued, only when a requested agent fails
+        return choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first, num_steps,
+                                    spares=spare_agents(config.hidden)).spares
     work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="riskmap-closed-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
@@ -321,7 +353,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
 
             signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
             world = SumoWorld(sim, scenario, config, ego, choice, first, num_steps, warmup_steps, rng,
-                              VehicleTypeSpec, SumoError)
+                              VehicleTypeSpec, SumoError, spares=draw_spares)
             log, extras = world.finish(run_episode(world, planner, world.task, config.fov), planner.name, seed)
         extras["signals"] = json.dumps(signal_info, sort_keys=True)
         extras.update(network_columns(net))
@@ -345,10 +377,12 @@ class SumoWorld(World):
 
     def __init__(self, sim: SumoSimulation, scenario: Scenario, config: RunConfig, ego: EgoSetup,
                  choice: HiddenChoice, first: int, num_steps: int, warmup_steps: int, rng: np.random.Generator,
-                 vehicle_type: Any, sumo_error: type[Exception]) -> None:
+                 vehicle_type: Any, sumo_error: type[Exception],
+                 spares: Callable[[], tuple[HiddenAgent, ...]] | None = None) -> None:
         closed: ClosedLoopConfig = config.closed_loop
         self.sim, self.scenario, self.config, self.closed = sim, scenario, config, closed
         self.choice = choice
+        self.spares = spares  # drawn on the first failed generated agent (_load_spares), else never
         self.first, self.num_steps, self.sumo_error = first, num_steps, sumo_error
         tracks = scenario.tracks
         self.matcher = _RouteMatcher(sim, math.radians(60.0))
@@ -394,6 +428,8 @@ class SumoWorld(World):
             vid = f"h{agent.agent_id - HIDDEN_ID_BASE}"
             vehicles[vid] = _Vehicle(vid, agent.agent_id, "hidden", agent.length_m, agent.width_m,
                                      insert_step=agent.first_valid_index, trajectory=agent, hidden=True)
+        self.order: list[str] = []  # agent rows of the log (set below; spares drawn later append theirs)
+        self.stand_ins = {m.agent_id: self._stand_in(m.agent_id, 0) for m in choice.missing}
 
         # 2. The ego at its logged start state, on the route of its reference path.
         ego_xy0, ego_yaw0 = ego.path.pose_at(0.0)
@@ -455,7 +491,8 @@ class SumoWorld(World):
             return None
         e = index[EGO_ID]
         self.ego_vel[i] = states["vel_mps"][e]
-        others = [vid for vid in states["ids"] if vid in row_of]
+        others = [vid for vid in states["ids"] if vid in row_of and not (  # a generated agent off its pose: unseen
+            vehicles[vid].kind == "hidden" and vehicles[vid].status in ("staging", "rejected"))]
         rows = np.array([row_of[v] for v in others], np.int64)
         cols = np.array([index[v] for v in others], np.int64)
         self.xy[rows, i], self.yaw[rows, i] = states["xy_m"][cols], states["yaw_rad"][cols]
@@ -508,7 +545,7 @@ class SumoWorld(World):
         """The ego's speed for the next step; hidden agents and logged arrivals enter unseen."""
         self.sim.set_speed(EGO_ID, float(max(plan.v_mps[0], 0.0)))
         ego_pose = (observation.ego.xy_m, float(observation.ego.yaw_rad))
-        for vehicle in self.vehicles.values():
+        for vehicle in _growing(self.vehicles):  # spares drawn on the way are visited too
             if vehicle.status != "pending" or vehicle.insert_step > i + 1:
                 continue
             if vehicle.kind == "log":
@@ -531,14 +568,16 @@ class SumoWorld(World):
 
     def finish(self, record: EpisodeRecord, method: str, seed: int) -> tuple[EpisodeLog, dict[str, Any]]:
         """The episode's log and the row's closed-loop columns."""
-        scenario, vehicles, order, closed = self.scenario, self.vehicles, self.order, self.closed
+        scenario, vehicles, closed = self.scenario, self.vehicles, self.closed
         t = max(record.steps, 2)
         sl = slice(0, t)
+        rows = np.array([r for r, v in enumerate(self.order) if vehicles[v].status != "spare"], np.int64)
+        order = [self.order[r] for r in rows]  # spares never used leave no row
         ego_xy, ego_yaw = record.ego_xy_m[sl], record.ego_yaw_rad[sl]
         hidden_rows = np.array([vehicles[v].hidden for v in order], bool)
         sizes = np.array([[vehicles[v].length_m, vehicles[v].width_m] for v in order]).reshape(-1, 2)
         ids = np.array([vehicles[v].agent_id for v in order], np.int64)
-        xy, yaw, vel, valid = self.xy[:, sl], self.yaw[:, sl], self.vel[:, sl], self.valid[:, sl]
+        xy, yaw, vel, valid = self.xy[rows, sl], self.yaw[rows, sl], self.vel[rows, sl], self.valid[rows, sl]
         recorded = _recorded_scene(scenario, self.first, t, ego_xy, ego_yaw, self.ego_vel[sl],
                                    np.array([self.ego_length_m, self.ego_width_m]),
                                    ids, xy, yaw, vel, sizes[:, 0], sizes[:, 1], valid)
@@ -550,7 +589,7 @@ class SumoWorld(World):
             ego_length_m=self.ego_length_m, ego_width_m=self.ego_width_m, goal_s_m=self.task.goal_s_m, agent_ids=ids,
             agent_xy_m=np.where(valid[..., None], xy, 0.0), agent_yaw_rad=yaw, agent_vel_mps=vel,
             agent_length_m=sizes[:, 0], agent_width_m=sizes[:, 1], agent_valid=valid,
-            agent_visible=self.visible[:, sl], agent_hidden=hidden_rows, planner_ok=record.planner_ok[sl],
+            agent_visible=self.visible[rows, sl], agent_hidden=hidden_rows, planner_ok=record.planner_ok[sl],
             solve_time_s=record.solve_time_s[sl], risk_at_ego=truth.risk_at(ego_xy, elapsed),
             risk_static_at_ego=truth.static_at(ego_xy))
         first_visible = first_visible_s(log)
@@ -558,15 +597,40 @@ class SumoWorld(World):
         ego_collisions = [c for c in collisions if EGO_ID in (c["collider"], c["victim"])]
         placements = [{"id": v.agent_id, "kind": v.kind, "status": v.status, "reason": v.reason,
                        "insert_step": v.insert_step} for v in vehicles.values()
-                      if v.status not in ("pending", "inserted")]
+                      if v.status not in ("pending", "inserted", "spare")]
+        ended_s = round((t - 1) * DT_S, 3)
+        for vehicle in vehicles.values():  # generated agents the episode ended before inserting (or checking)
+            if vehicle.kind == "hidden" and vehicle.status in ("pending", "staging"):
+                vehicle.reason = "; ".join(filter(None, [vehicle.reason, (
+                    f"not inserted: the episode ended ({record.end_reason}) at {ended_s:g} s, before its time "
+                    f"{vehicle.insert_step * DT_S:g} s" if vehicle.status == "pending" else
+                    f"not placed: the episode ended ({record.end_reason}) at {ended_s:g} s while it was re-placed")]))
+                vehicle.status = "not_inserted"
+        off_m = {}  # [m] per recorded generated agent: how far SUMO held it from its trajectory, first and at most
+        for r, vid in enumerate(order):
+            agent = vehicles[vid].trajectory
+            steps = np.flatnonzero(valid[r] & agent.valid[0, :t]) if agent is not None else np.zeros(0, np.int64)
+            if steps.size:
+                gap = np.linalg.norm(xy[r, steps] - agent.xy_m[0, steps], axis=1)  # (n,)
+                off_m[vid] = {"entry_off_m": round(float(gap[0]), 2), "max_off_m": round(float(gap.max()), 2)}
+        generated = [v for v in vehicles.values() if v.kind == "hidden"]
+        placed = int(sum(v.status in INSERTED for v in generated))
+        entries = [{"id": v.agent_id, "kind": v.kind, "status": v.status, "insert_t_s": round(v.insert_step * DT_S, 3),
+                    "reason": v.reason, **({"placed": v.status in INSERTED} if v.kind == "hidden" else {}),
+                    **({"spare_for": v.spare_for} if v.spare_for >= 0 else {}),
+                    **off_m.get(v.sumo_id, {})}
+                   for v in vehicles.values() if v.hidden and v.status != "spare"]
+        entries += [{"id": m.agent_id, "kind": "hidden", "status": "not_sampled", "insert_t_s": None,
+                     "reason": m.reason + (f"; spare {self.stand_ins[m.agent_id]} stands in for it"
+                                           if self.stand_ins.get(m.agent_id, -1) >= 0 else ""), "placed": False}
+                    for m in self.choice.missing]
         extras = {
             "end_reason": record.end_reason, "sumo_seed": sumo_seed(scenario.scenario_id, seed),
             "traffic": closed.traffic, "risk_field": self.config.open_loop.risk.field_kind,
             "hidden_generator": self.choice.generator,
-            "hidden_agents_inserted": int(sum(v.hidden and v.status in INSERTED for v in vehicles.values())),
-            "hidden_agents_json": json.dumps([{"id": v.agent_id, "kind": v.kind, "status": v.status,
-                                               "insert_t_s": round(v.insert_step * DT_S, 3), "reason": v.reason}
-                                              for v in vehicles.values() if v.hidden]),
+            "hidden_agents_requested": int(self.choice.requested), "hidden_agents_placed": placed,
+            "hidden_agents_inserted": placed,
+            "hidden_agents_json": json.dumps(entries),
             "hidden_first_visible_json": json.dumps(first_visible, sort_keys=True),
             "sumo_collisions": len(ego_collisions), "sumo_collisions_all": len(collisions),
             "sumo_collisions_json": json.dumps(ego_collisions), "teleports": len(self.teleports),
@@ -615,12 +679,16 @@ class SumoWorld(World):
 
     def _insert_hidden(self, vehicle: _Vehicle, window_step: int, ego_pose: tuple[np.ndarray, float],
                        world: WorldState) -> None:
-        """Place a hidden agent at the first step from ``window_step`` on where the ego cannot see it."""
+        """Place a hidden agent at the first step from ``window_step`` on where the ego cannot see it: now, or
+        (``insert_step``) when its trajectory gets to that pose, checked again then."""
         agent = vehicle.trajectory
         if agent is None:
             return
         xy, yaw, vel, valid = agent.xy_m[0], agent.yaw_rad[0], agent.vel_mps[0], agent.valid[0]
-        for k in range(window_step, agent.num_steps):
+        if vehicle.entry_from < 0:
+            vehicle.entry_from = window_step
+        last = min(agent.num_steps, vehicle.entry_from + round(MAX_ENTRY_DELAY_S / DT_S) + 1)
+        for k in range(window_step, last):
             if not valid[k]:
                 continue
             box = np.array([[*xy[k], yaw[k], agent.length_m, agent.width_m]])
@@ -629,9 +697,13 @@ class SumoWorld(World):
                                         self.scenario.road_map.occluders, self.config.fov)
             if seen.visible[-1]:
                 continue
+            if k > window_step:  # first unseen at a later pose: insert it then (placed now, SUMO would drive it
+                vehicle.insert_step = k  # off that pose until its trajectory got there: 30 m off on a real scene)
+                return
             route = self.matcher.route(xy[k:][valid[k:]], yaw[k:][valid[k:]], agent.length_m)
             if not route:
                 vehicle.status, vehicle.reason = "rejected", "no lane under its trajectory along its heading"
+                self._replace_failed(vehicle, window_step)
                 return
             speed = float(np.linalg.norm(vel[k]))
             try:
@@ -640,11 +712,63 @@ class SumoWorld(World):
                                        external_control=self.closed.hidden_motion == "trajectory")
             except self.sumo_error as error:
                 vehicle.status, vehicle.reason = "rejected", str(error)
+                self._replace_failed(vehicle, window_step)
                 return
             vehicle.status, vehicle.insert_step = "placed", k
             vehicle.target = (xy[k].copy(), float(yaw[k]))
+            if k > vehicle.entry_from:
+                vehicle.reason = "; ".join(filter(None, [vehicle.reason, (
+                    f"entered at {k * DT_S:g} s on its trajectory (due at {vehicle.entry_from * DT_S:g} s), its "
+                    "first pose the closed-loop ego could not see")]))
             return
-        vehicle.status, vehicle.reason = "rejected", "visible from the ego at every step of its trajectory"
+        vehicle.status, vehicle.reason = "rejected", (
+            f"visible from the ego at every pose of its trajectory from {vehicle.entry_from * DT_S:g} s to "
+            f"{(last - 1) * DT_S:g} s (at most {MAX_ENTRY_DELAY_S:g} s late)")
+        self._replace_failed(vehicle, window_step)
+
+    def _replace_failed(self, vehicle: _Vehicle, window_step: int) -> None:
+        """A generated agent that was not placed: the next spare stands in for it (noted in its reason)."""
+        failed = vehicle.spare_for if vehicle.spare_for >= 0 else vehicle.agent_id
+        spare = self._stand_in(failed, window_step)
+        if spare >= 0:
+            vehicle.reason += f"; spare {spare} stands in for it"
+
+    def _load_spares(self) -> None:
+        """Draw the spares (``choose_hidden_agents(spares=...)``, the episode's draw continued) as unused
+        vehicles after every other, with their rows in the record (dropped at the end unless used)."""
+        source, self.spares = self.spares, None
+        added = []
+        for agent in source() if source is not None else ():
+            vid = f"h{agent.agent_id - HIDDEN_ID_BASE}"
+            self.vehicles[vid] = _Vehicle(vid, agent.agent_id, "hidden", agent.length_m, agent.width_m,
+                                          status="spare", insert_step=agent.first_valid_index, trajectory=agent,
+                                          hidden=True)
+            added.append(vid)
+        if not added or not self.order:  # still building: __init__ lays out the rows of every vehicle
+            return
+        self.row_of.update({vid: len(self.order) + k for k, vid in enumerate(added)})
+        self.order += added
+        for name in ("xy", "yaw", "vel", "valid", "visible"):
+            array = getattr(self, name)
+            setattr(self, name, np.concatenate([array, np.zeros((len(added), *array.shape[1:]), array.dtype)]))
+
+    def _stand_in(self, failed_id: int, window_step: int) -> int:
+        """Make the first unused spare whose trajectory lasts past ``window_step`` (+ 1 s) pending, for agent
+        ``failed_id``; returns its id (-1: none left)."""
+        if self.spares is not None:
+            self._load_spares()
+        for vehicle in self.vehicles.values():
+            agent = vehicle.trajectory
+            if vehicle.status != "spare" or agent is None:
+                continue
+            last = int(np.flatnonzero(agent.valid[0])[-1])
+            if last < window_step + round(1.0 / DT_S):
+                continue
+            vehicle.status, vehicle.spare_for = "pending", failed_id
+            vehicle.insert_step = max(vehicle.insert_step, window_step)
+            vehicle.reason = f"spare for agent {failed_id}"
+            return vehicle.agent_id
+        return -1
 
     def _check_placements(self, step: int, states: dict[str, np.ndarray], index: dict[str, int]) -> bool:
         """Step 6: a vehicle placed this step is on its pose, else re-placed once, else removed.
@@ -652,14 +776,21 @@ class SumoWorld(World):
         Returns whether it moved or removed a vehicle (the states read before are then out of date)."""
         sim, closed = self.sim, self.closed
         touched = False
-        for vehicle in self.vehicles.values():
-            if vehicle.insert_step != step or vehicle.status not in ("placed", "replaced") or vehicle.target is None:
+        for vehicle in list(self.vehicles.values()):  # spares may be drawn on the way
+            if vehicle.insert_step != step or vehicle.status not in ("placed", "replaced", "staging") \
+                    or vehicle.target is None:
                 continue
             error = _placement_error(sim, states, index, vehicle.sumo_id, *vehicle.target)
             if error is not None and error[0] <= closed.placement_tolerance_m and error[1] <= self.tolerance_rad:
+                if vehicle.status == "staging":  # re-placed on its pose: it enters the record now
+                    vehicle.status = "replaced"
+                    vehicle.reason += f"; re-placed on its pose at {step * DT_S:g} s ({error[0]:.2f} m off)"
                 continue
             what = "not inserted" if error is None else f"{error[0]:.2f} m, {math.degrees(error[1]):.0f} deg off"
             touched = True
+            if vehicle.kind == "hidden":
+                self._restage_hidden(vehicle, step, error)
+                continue
             if vehicle.status == "placed" and error is not None:
                 sim.move_vehicle(vehicle.sumo_id, vehicle.target[0], vehicle.target[1], vehicle.length_m,
                                  float(states["speed_mps"][index[vehicle.sumo_id]]))
@@ -669,6 +800,41 @@ class SumoWorld(World):
                 sim.remove_vehicle(vehicle.sumo_id)  # from the network, or from SUMO's insertion queue
             vehicle.status, vehicle.reason = self._unplaced_status(vehicle), f"{vehicle.reason}; {what}".lstrip("; ")
         return touched
+
+
+    def _restage_hidden(self, vehicle: _Vehicle, step: int, error: tuple[float, float] | None) -> None:
+        """A generated agent SUMO put off its pose (module docstring, step 6): the first time, keep it out of the
+        record and move it onto its trajectory's pose of the next step; the second time, remove it (not placed)."""
+        closed, agent = self.closed, vehicle.trajectory
+        tolerance = f"tolerance {closed.placement_tolerance_m:g} m, {closed.heading_tolerance_deg:g} deg"
+        what = ("SUMO did not insert it" if error is None else
+                f"SUMO put it {error[0]:.2f} m, {math.degrees(error[1]):.0f} deg off its pose ({tolerance})")
+        k = step + 1
+        if vehicle.status == "placed" and error is not None and agent is not None and k < agent.num_steps \
+                and agent.valid[0, k]:
+            xy, yaw = agent.xy_m[0, k], float(agent.yaw_rad[0, k])
+            speed = float(np.linalg.norm(agent.vel_mps[0, k]))
+            self.sim.move_vehicle(vehicle.sumo_id, xy, yaw, vehicle.length_m, speed)
+            vehicle.status, vehicle.insert_step, vehicle.target = "staging", k, (xy.copy(), yaw)
+            vehicle.reason = f"{what} at {step * DT_S:g} s, kept out of the record"
+            return
+        with contextlib.suppress(self.sumo_error):  # it may have left already
+            self.sim.remove_vehicle(vehicle.sumo_id)
+        first = vehicle.reason if vehicle.status == "staging" else ""
+        vehicle.status = "rejected"
+        vehicle.reason = "; ".join(filter(None, [first, f"{what} at {step * DT_S:g} s: not placed"]))
+        self._replace_failed(vehicle, step + 1)
+
+
+def _growing(vehicles: dict[str, _Vehicle]) -> Iterator[_Vehicle]:
+    """The vehicles in order, including those appended while the caller iterates (spares drawn on the way)."""
+    keys = list(vehicles)
+    k = 0
+    while k < len(keys):
+        yield vehicles[keys[k]]
+        k += 1
+        if len(vehicles) != len(keys):
+            keys = list(vehicles)
 
 
 def _states(sim: SumoSimulation) -> tuple[dict[str, np.ndarray], dict[str, int]]:

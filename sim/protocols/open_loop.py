@@ -153,10 +153,14 @@ def open_loop_episode(scenario: Scenario, planner: Planner, seed: int, config: R
     added = tuple(range(scenario.tracks.num_agents, scene.tracks.num_agents))
     ego = dataclasses.replace(ego, hidden_indices=ego.hidden_indices + added)
     log, ego = run_open_loop(scene, planner, seed=seed, config=config.open_loop, fov=config.fov, ego=ego)
+    entries = [{"id": int(scene.tracks.ids[a]), "kind": "hidden" if a in added else "log", "status": "replayed",
+                **({"placed": True} if a in added else {})} for a in ego.hidden_indices]
+    entries += [{"id": m.agent_id, "kind": "hidden", "status": "not_sampled", "reason": m.reason, "placed": False}
+                for m in choice.missing]
     extras = {"end_reason": "time_limit", "hidden_generator": choice.generator,
               "risk_field": config.open_loop.risk.field_kind,
+              "hidden_agents_requested": choice.requested, "hidden_agents_placed": len(added),
               "hidden_agents_inserted": len(added),
-              "hidden_agents_json": json.dumps([{"id": int(scene.tracks.ids[a]), "kind": "hidden" if a in added
-                                                 else "log", "status": "replayed"} for a in ego.hidden_indices]),
+              "hidden_agents_json": json.dumps(entries),
               "hidden_first_visible_json": json.dumps(first_visible_s(log), sort_keys=True)}
     return log, ego, extras

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from scenarios.generators import GENERATORS, Generator, make_generator, register_generator
-from scenarios.hidden import HiddenAgent, HiddenAgentConfig, sample_initial_states
+from scenarios.hidden import HiddenAgent, HiddenAgentConfig, sample_initial_states, sample_initial_states_report
 from scenarios.selection import stored_choice
 from scenarios.visibility import agent_boxes, visibility_from_pose
 from tests.scenarios.crossroads import CROSS_LANE, crossroads_scenario
@@ -66,6 +66,27 @@ def test_sampling_is_seeded() -> None:
     c = sample_initial_states(scenario, 0, 0, config, np.random.default_rng(8))
     assert [s.box.tolist() + [s.speed_mps] for s in a] == [s.box.tolist() + [s.speed_mps] for s in b]
     assert [s.speed_mps for s in a] != [s.speed_mps for s in c]
+
+
+def test_the_report_says_how_many_were_found_and_why_not_more() -> None:
+    scenario = crossroads_scenario(with_hidden_car=False)
+    config = HiddenAgentConfig(num_agents=40, max_attempts_per_agent=2)
+    plain = sample_initial_states(scenario, 0, 10, config, np.random.default_rng(3))
+    states, report = sample_initial_states_report(scenario, 0, 10, config, np.random.default_rng(3))
+    assert [s.box.tolist() for s in states] == [s.box.tolist() for s in plain]  # the same draws
+    assert report.found == len(states) < 40 and report.draws == 80
+    assert report.too_far + report.overlapping + report.visible == report.draws - report.found
+    assert report.blind_segments >= report.reachable_segments >= 1
+    assert f"{report.found} of 40 found at step 10 in 80 draws" in report.reason(50.0)
+    # Boxes to avoid (agents found before) take their room: none lands on them.
+    _, avoiding = sample_initial_states_report(scenario, 0, 10, config, np.random.default_rng(3),
+                                               avoid_boxes=np.stack([s.box for s in states]))
+    assert avoiding.found < report.found
+    # A path that never meets a hidden lane: the blind zones are there, none reaches it.
+    path = np.column_stack([np.linspace(-20.0, -15.0, 6), np.zeros(6)])
+    none, report = sample_initial_states_report(scenario, 0, 10, config, np.random.default_rng(3), ego_path_xy_m=path)
+    assert none == () and report.reachable_segments == 0 < report.blind_segments
+    assert report.reason(50.0).startswith("no blind zone reaches the ego's path within")
 
 
 def test_a_replanned_pose_and_a_short_path_are_used() -> None:

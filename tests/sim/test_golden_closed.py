@@ -45,6 +45,7 @@ def test_closed_loop_episode_rows_are_unchanged(golden_run) -> None:
     actual = _episodes(golden_run)
     assert (actual["status"] == "ok").all() and len(actual) == 2 * NUM_SCENES
     assert actual["hidden_agents_inserted"].sum() > 0  # the insertion path is exercised
+    assert (actual["hidden_agents_placed"] == actual["hidden_agents_requested"]).all()  # every one asked for
     problems = column_differences(actual, pd.read_csv(EPISODES))
     assert not problems, "closed-loop episode rows differ from the golden file:\n" + "\n".join(problems)
 

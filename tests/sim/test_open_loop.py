@@ -98,7 +98,7 @@ def test_real_record_open_loop_episode(womd_scenario) -> None:
 
 def test_an_episodes_hidden_agents_start_hidden_from_the_runs_own_sensor() -> None:
     """``choose_hidden_agents`` hides the agents from ``RunConfig.fov``, not from a default sensor: from an 80 m
-    sensor every agent is out of sight at the first step, and some stand beyond the default 50 m, where no blind
+    sensor every agent is out of sight at the step it enters, and some stand beyond the default 50 m, where no blind
     zone of the default sensor lies (out of range is not occluded)."""
     from scenarios.visibility import POINT_VISIBLE, FovConfig, agent_boxes, box_sample_points, point_visibility
     from sim.config import run_hidden
@@ -108,16 +108,19 @@ def test_an_episodes_hidden_agents_start_hidden_from_the_runs_own_sensor() -> No
 
     scene = crossroads_scenario(with_hidden_car=False)
     ego = setup_ego(scene, OpenLoopConfig())
-    origin, heading = scene.tracks.xy_m[ego.ego_index, 0], float(scene.tracks.yaw_rad[ego.ego_index, 0])
-    blockers = np.delete(agent_boxes(scene, 0), ego.ego_index, axis=0)
     farthest = {}
     for fov in (FovConfig(), FovConfig(range_m=80.0)):
         choice = choose_hidden_agents(scene, ego, 3, run_hidden(generator="rule", num_agents=6), fov, 0, 81)
         assert choice.agents
-        boxes = np.array([[*agent.xy_m[0, 0], agent.yaw_rad[0, 0], agent.length_m, agent.width_m]
-                          for agent in choice.agents])
-        codes = point_visibility(origin, heading, box_sample_points(boxes).reshape(-1, 2), blockers,
-                                 scene.road_map.occluders, fov)
-        assert not np.any(codes == POINT_VISIBLE)
-        farthest[fov.range_m] = float(np.hypot(*(boxes[:, :2] - origin).T).max())
+        for agent in choice.agents:  # each hidden at the step it enters (the first step, or a later fill step)
+            k = agent.first_valid_index
+            origin, heading = scene.tracks.xy_m[ego.ego_index, k], float(scene.tracks.yaw_rad[ego.ego_index, k])
+            blockers = np.delete(agent_boxes(scene, k), ego.ego_index, axis=0)
+            box = np.array([[*agent.xy_m[0, k], agent.yaw_rad[0, k], agent.length_m, agent.width_m]])
+            codes = point_visibility(origin, heading, box_sample_points(box).reshape(-1, 2), blockers,
+                                     scene.road_map.occluders, fov)
+            assert not np.any(codes == POINT_VISIBLE)
+        origin = scene.tracks.xy_m[ego.ego_index, 0]
+        farthest[fov.range_m] = max(float(np.hypot(*(agent.xy_m[0, 0] - origin))) for agent in choice.agents
+                                    if agent.first_valid_index == 0)
     assert farthest[50.0] <= 50.0 < farthest[80.0]

@@ -26,7 +26,7 @@ def _shard(tmp_path):
 def test_every_episode_is_a_traceable_row_and_failures_do_not_stop_the_run(tmp_path) -> None:
     path, scenes = _shard(tmp_path)
     config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=20),
-                       hidden=run_hidden(generator="rule"))
+                       hidden=run_hidden(generator="rule", min_placed=0))  # hand scenes hide no lane
     frame = run([str(path)], tmp_path / "run", config, progress=False)
     assert len(frame) == 8
     failed = frame[frame["status"] == "failed"]
@@ -75,7 +75,7 @@ def test_retry_failed_reruns_only_the_failed_rows(tmp_path) -> None:
 def test_worker_processes_give_the_same_rows_as_one_process(tmp_path) -> None:
     path, _ = _shard(tmp_path)
     config = RunConfig(seeds=(0, 1), open_loop=OpenLoopConfig(plan_steps=15),
-                       hidden=run_hidden(generator="rule"))  # the seed draws hidden agents
+                       hidden=run_hidden(generator="rule", min_placed=0))  # the seed draws hidden agents
     alone = run([str(path)], tmp_path / "one", config, progress=False, workers=1)
     pooled = run([str(path)], tmp_path / "two", config, progress=False, workers=2)
     columns = [c for c in alone.columns if c not in ("wall_time_s", "solve_time_median_ms", "traceback")]

@@ -230,7 +230,8 @@ def ray_session():
 def test_ray_and_the_local_pool_give_the_same_rows(tmp_path, ray_session) -> None:
     shard = hand_shard(tmp_path / "s.tfrecord", n=2)
     spec = sweep.spec_from_dict(_spec(shard, config={"open_loop": {"plan_steps": 15},
-                                                     "hidden": {"generator": "rule"}}, seeds=[0]), "equality")
+                                                     "hidden": {"generator": "rule", "min_placed": 0}}, seeds=[0]),
+                                "equality")
     local = sweep.run_sweep(spec, tmp_path / "local", engine="local", workers=2, progress=False)
     on_ray = sweep.run_sweep(spec, tmp_path / "ray", engine="ray", workers=2, progress=False, executor=ray_session)
     assert local.done == on_ray.done == 4 and local.failed == on_ray.failed == 0
