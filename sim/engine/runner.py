@@ -32,6 +32,7 @@ from sim.corpora import resolve_scene_paths
 from sim.engine.executor import TaskFailure, run_tasks
 from sim.planning.methods import PLANNERS, make_planner
 from sim.protocols import get_protocol
+from sim.protocols.hidden_agents import check_placed
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,
@@ -67,6 +68,7 @@ def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, c
                    scene_hazard=scene_hazard(scenario))
         if extra:
             row.update(extra[0])  # the protocol's own columns (hidden agents, SUMO collisions, ...)
+        check_placed(row, config.hidden)  # too few hidden agents placed: a failed row that keeps their columns
         reference = EgoReference(ego.path.xy_m, ego.path.s_m, ego.desired_speed_mps)  # the stuck metrics' yardstick
         context = MetricContext(log, ttc_cap_s=config.ttc_cap_s, reference=reference)  # pairwise TTC once, for both
         row.update(compute_metrics(log, context=context))
