@@ -98,10 +98,11 @@ def format_hazard(measures: dict[str, dict[str, float]], method: str = "noap") -
     lines = []
     for protocol, m in measures.items():
         unseen = (f"in {m['episodes_unseen_critical']}/{m['episodes']} episodes "
-                  f"({100 * m['unseen_critical_share']:.0f} %, want >= 70 %)" if m["episodes"] else ": no episodes")
+                  f"({100 * m['unseen_critical_share']:.0f} %, want >= {100 * HAZARD_TARGET:.0f} %)"
+                  if m["episodes"] else ": no episodes")
         lowest = (f"in {m['hidden_lowest_steps']}/{m['critical_ahead_steps']} critical steps ahead "
                   f"({100 * m['hidden_lowest_share']:.0f} %, want >= 50 %)" if m["critical_ahead_steps"]
                   else f": no critical steps (no agent ahead came within TTC {CRITICAL_TTC_S:g} s)")
-        lines.append(f"hazard ({method}, {protocol}): hidden agent within TTC {CRITICAL_TTC_S:g} s while unseen "
-                     f"the second before {unseen}; hidden agent lowest-TTC {lowest}")
+        lines.append(f"hazard ({method}, {protocol}): hidden agent within TTC {CRITICAL_TTC_S:g} s unseen or first "
+                     f"seen under {UNSEEN_WINDOW_S:g} s before {unseen}; hidden agent lowest-TTC {lowest}")
     return "".join(line + "\n" for line in lines)

@@ -420,3 +420,14 @@ def load_sweep(out_dir: str | os.PathLike[str]) -> Any:
         return pd.DataFrame()
     frame = pd.concat(frames, ignore_index=True)
     return frame.sort_values(["point_id", *EPISODE_KEY_COLUMNS], kind="stable").reset_index(drop=True)
+
+
+def json_ready(value: object) -> object:
+    """NaN and infinities become null: JSON files and stdout must stay strict JSON for other tools."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    return value

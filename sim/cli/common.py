@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from results.store import json_ready
+
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
 EXIT_STATUS_HELP = """exit status:
@@ -49,15 +51,6 @@ def seed_arg(text: str) -> int:
     return _int_at_least(text, 0, "seeds must be >= 0")
 
 
-def json_ready(value: object) -> object:
-    """NaN and infinities become null: stdout must stay strict JSON for other tools."""
-    if isinstance(value, float):
-        return value if value == value and abs(value) != float("inf") else None
-    if isinstance(value, dict):
-        return {k: json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_ready(v) for v in value]
-    return value
 
 
 def given(args: argparse.Namespace, **fields: str) -> dict[str, Any]:

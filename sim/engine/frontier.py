@@ -156,7 +156,7 @@ def write_frontier(spec: FrontierSpec, out_dir: str | Path) -> dict[str, Any]:
     import json
 
     from results.frontier import format_frontier, frontier_analysis, plot_frontier
-    from sim.cli.common import json_ready
+    from results.store import json_ready
 
     out = Path(out_dir)
     analysis = frontier_analysis(frontier_rows(spec, out), spec.methods, spec.baseline_methods, spec.fractions,

@@ -118,9 +118,10 @@ def test_scenes_build_then_run_on_the_corpus(tmp_path, capsys) -> None:
 @pytest.mark.sumo
 def test_scenes_build_of_the_critical_family_checks_the_hazard_with_every_option_at_its_default(tmp_path, capsys):
     # no --workers, --pool or --hazard: each falls to CorpusConfig's default, and the critical family's NOAP check runs
+    # (one scene cannot be sure to meet the 70 % hazard target: --accept-low-hazard keeps it either way)
     out = tmp_path / "crit"
     assert main(["scenes", "build", "--family", "critical", "--n", "1", "--seed", "5", "--scenes-per-map", "1",
-                 "--out", str(out), "--quiet", "--cache-dir", str(tmp_path / "cache")]) == 0
+                 "--out", str(out), "--quiet", "--cache-dir", str(tmp_path / "cache"), "--accept-low-hazard"]) == 0
     text = capsys.readouterr().out
     assert "1 scene(s) in 1 shard(s)" in text and "hazard (noap, open_loop):" in text
     assert (out / "hazard-noap" / "manifest.json").is_file()

@@ -124,8 +124,9 @@ def test_dry_run_prints_every_point_and_the_episode_count(tmp_path, capsys) -> N
 
 def test_the_builtin_spec_and_the_example_spec_parse() -> None:
     spec = sweep.load_spec(None)
-    assert spec.scenes.builtin == "default" and set(spec.base.protocols) == {"open_loop", "closed_loop"}
-    assert len(spec.knobs) == 2 and len(spec.base.methods) == 5
+    assert spec.scenes.build is not None and spec.scenes.build.n == 12  # it builds only the scenes it uses
+    assert set(spec.base.protocols) == {"open_loop", "closed_loop"}
+    assert len(spec.knobs) == 1 and len(spec.base.methods) == 6 and "full-obs" in spec.base.methods
     example = sweep.load_spec(ROOT / "examples" / "sweep.toml")
     assert example.knobs
 
