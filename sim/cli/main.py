@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.cli.frontier import add_commands as add_frontier_commands
 
     add_frontier_commands(commands, report_commands)  # frontier, report frontier
+    from sim.cli.falsify import add_commands as add_falsify_commands
+
+    add_falsify_commands(commands, report_commands)  # falsify, report falsify
     add_learning_reports(report_commands)
     add_report_commands(report_commands)
     return parser

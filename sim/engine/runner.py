@@ -186,7 +186,8 @@ def preflight(config: RunConfig, out_dir: str | Path, workers: int = 1) -> None:
     _check_writable(Path(out_dir))
 
 
-EXTRAS = {"torch": "ml", "libsumo": "sim", "casadi": "sim", "osqp": "sim", "ray": "ray"}
+EXTRAS = {"torch": "ml", "libsumo": "sim", "casadi": "sim", "osqp": "sim", "ray": "ray", "optuna": "falsify",
+          "cma": "falsify"}
 """Third-party package -> the extra of ``pyproject.toml`` that installs it."""
 
 

@@ -1,0 +1,307 @@
+"""Falsification results: failure rates, the sampler comparison, failure-region volumes and boundary plots.
+
+Input: the simulation table of ``riskmap falsify`` (``sim.engine.falsify.load_tables``: one row per
+simulation with ``search``, ``method``, ``sampler``, ``search_seed``, ``index``, ``robustness``, ``failure``,
+``u.<dim>`` unit coordinates and ``knob.<name>`` values, NaN where a knob does not act on the scene) and the
+search dimensions (the spec's ``dims``).
+
+Numbers, each with the rule it follows:
+
+1. Failure rate of a search: k failures of n simulations, with the exact (Clopper-Pearson) 95 % interval
+   (``scipy.stats.binomtest(k, n).proportion_ci(method="exact")``).
+2. Distinct failure regions: single-linkage clusters (``scipy.cluster.hierarchy``) of the failures' unit
+   coordinates, cut at distance ``eps`` (Euclidean in the unit cube over the float knobs; failures in different
+   cells of a choice dimension, e.g. another base scene or twin, never join; a knob that does not act on a scene
+   sits at the cube's centre). A DBSCAN with min_samples 1 gives the same clusters.
+3. Sampler comparison, per method and sampler over its search seeds: failures per 100 simulations, simulations to
+   the first failure (a search with none counts as budget + 1 and is counted apart), distinct regions; each a mean
+   over seeds with a Student-t 95 % interval over seeds, and its ratio to random's mean.
+4. Failure-region volume of a method: the share of the searched space (the product of the knob ranges, uniform,
+   times the base scenes) that fails, estimated by the random sampler's failure rate pooled over its seeds (a
+   uniform draw fails with probability equal to that share), with the Clopper-Pearson interval. What drives it:
+   per float knob the Spearman correlation of the knob with robustness over the random draws where it acts, and
+   the failure rates of its lower and upper half; per choice the failure rate of each choice.
+"""
+
+from __future__ import annotations
+
+import html
+import itertools
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONFIDENCE = 0.95
+SCENE_DIM = "scene"
+
+
+def clopper_pearson(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Exact binomial interval of k successes in n trials ((nan, nan) when n is 0)."""
+    if n == 0:
+        return math.nan, math.nan
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="exact")
+    return float(ci.low), float(ci.high)
+
+
+def _t_ci(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """(mean, low, high): Student-t interval of the mean over seeds (the bounds are the mean for one seed)."""
+    values = np.asarray(values, np.float64)
+    mean = float(values.mean()) if len(values) else math.nan
+    if len(values) < 2:
+        return mean, mean, mean
+    from scipy.stats import t
+
+    half = float(t.ppf(0.5 + confidence / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
+    return mean, mean - half, mean + half
+
+
+def _region_coords(table: Any, dims: list[dict[str, Any]]) -> np.ndarray:
+    """(n, F + C) coordinates for clustering: float knobs' unit coordinates (0.5 where the knob does not act),
+    then each choice's cell index times a large offset, so that cells never join."""
+    columns = []
+    for dim in dims:
+        u = table[f"u.{dim['name']}"].to_numpy(np.float64)
+        if dim["kind"] == "float":
+            acts = table[f"knob.{dim['name']}"].notna().to_numpy()
+            columns.append(np.where(acts, u, 0.5))
+        else:
+            n = len(dim["choices"])
+            cell = np.minimum(np.floor(u * n), n - 1)
+            if dim["name"] != SCENE_DIM:
+                cell = np.where(table[f"knob.{dim['name']}"].notna().to_numpy(), cell, -1)
+            columns.append(cell * 1e3)
+    return np.stack(columns, axis=1) if columns else np.zeros((len(table), 0))  # (n, D)
+
+
+def failure_regions(table: Any, dims: list[dict[str, Any]], eps: float) -> np.ndarray:
+    """Region labels (1..R) of ``table``'s failures (rule 2); (0,) when there are none."""
+    failures = table[table["failure"].astype(bool)]
+    if not len(failures):
+        return np.zeros(0, np.int64)
+    if len(failures) == 1:
+        return np.ones(1, np.int64)
+    from scipy.cluster.hierarchy import fcluster, linkage
+
+    tree = linkage(_region_coords(failures, dims), method="single")
+    return fcluster(tree, t=eps, criterion="distance").astype(np.int64)
+
+
+def search_summary(rows: Any, dims: list[dict[str, Any]], eps: float) -> dict[str, Any]:
+    """One search's numbers (rules 1 and 2)."""
+    rows = rows.sort_values("index", kind="stable")
+    n = len(rows)
+    failed = rows["failure"].astype(bool).to_numpy()
+    k = int(failed.sum())
+    low, high = clopper_pearson(k, n)
+    first = int(rows["index"].to_numpy()[failed][0]) + 1 if k else None
+    first_row = rows.iloc[0]
+    return {"search": str(first_row["search"]), "method": str(first_row["method"]),
+            "sampler": str(first_row["sampler"]), "search_seed": int(first_row["search_seed"]), "simulations": n,
+            "failures": k, "failure_rate": k / n if n else math.nan, "failure_rate_ci": [low, high],
+            "failures_per_100": 100.0 * k / n if n else math.nan, "sims_to_first_failure": first,
+            "regions": len(set(failure_regions(rows, dims, eps).tolist())),
+            "errors": int((rows["status"] != "ok").sum()),
+            "collisions": int((rows["failure_kind"] == "collision").sum()),
+            "wall_time_s_per_sim": float(rows["wall_time_s"].mean())}
+
+
+def compare_samplers(searches: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (method, sampler) over seeds (rule 3), with ratios to random's means."""
+    out = []
+    keys = sorted({(s["method"], s["sampler"]) for s in searches}, key=lambda k: (k[0], k[1] != "random", k[1]))
+    for method, sampler in keys:
+        group = [s for s in searches if s["method"] == method and s["sampler"] == sampler]
+        budget = max(s["simulations"] for s in group)
+        firsts = np.array([s["sims_to_first_failure"] or budget + 1 for s in group], np.float64)
+        entry = {"method": method, "sampler": sampler, "seeds": len(group), "budget": budget,
+                 "failures_per_100": _t_ci(np.array([s["failures_per_100"] for s in group])),
+                 "sims_to_first_failure": _t_ci(firsts),
+                 "searches_without_failure": sum(s["sims_to_first_failure"] is None for s in group),
+                 "regions": _t_ci(np.array([s["regions"] for s in group], np.float64))}
+        out.append(entry)
+    for entry in out:
+        base = next((e for e in out if e["method"] == entry["method"] and e["sampler"] == "random"), None)
+        for name in ("failures_per_100", "regions"):
+            ref = base[name][0] if base else math.nan
+            entry[f"{name}_vs_random"] = entry[name][0] / ref if ref and ref > 0 else math.nan
+    return out
+
+
+def failure_volume(table: Any, dims: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per method, the failing share of the space from its random draws, with what drives it (rule 4)."""
+    from scipy.stats import spearmanr
+
+    out = []
+    for method in sorted(table["method"].unique()):
+        draws = table[(table["method"] == method) & (table["sampler"] == "random") & (table["status"] == "ok")]
+        n, k = len(draws), int(draws["failure"].sum()) if len(draws) else 0
+        entry: dict[str, Any] = {"method": method, "protocol": str(draws["protocol"].iloc[0]) if n else "",
+                                 "draws": n, "failures": k, "volume": k / n if n else math.nan,
+                                 "volume_ci": list(clopper_pearson(k, n)), "drivers": []}
+        for dim in dims:
+            name = dim["name"]
+            column = "scene" if name == SCENE_DIM else f"knob.{name}"
+            acting = draws[draws[column].notna()]
+            if dim["kind"] == "float":
+                if len(acting) < 3 or acting[column].nunique() < 2 or acting["robustness"].nunique() < 2:
+                    continue
+                rho, p = spearmanr(acting[column], acting["robustness"])
+                middle = 0.5 * (dim["low"] + dim["high"])
+                halves = {}
+                below = acting[column] < middle
+                for label, part in (("low", acting[below]), ("high", acting[~below])):
+                    halves[label] = part["failure"].mean() if len(part) else math.nan
+                entry["drivers"].append({"knob": name, "kind": "float", "spearman_rho": float(rho), "p": float(p),
+                                         "failure_rate_low_half": float(halves["low"]),
+                                         "failure_rate_high_half": float(halves["high"]), "n": len(acting)})
+            else:
+                rates = {}
+                for choice in dim["choices"]:
+                    part = acting[acting[column] == choice]
+                    rates[choice] = {"n": len(part), "failure_rate": float(part["failure"].mean()) if len(part)
+                                     else math.nan,
+                                     "ci": list(clopper_pearson(int(part["failure"].sum()), len(part)))}
+                entry["drivers"].append({"knob": name, "kind": "choice", "rates": rates})
+        entry["drivers"].sort(key=lambda d: -abs(d.get("spearman_rho", 0.0)) if d["kind"] == "float" else 1.0)
+        out.append(entry)
+    return out
+
+
+def falsify_analysis(table: Any, spec: dict[str, Any]) -> dict[str, Any]:
+    """Every number of the report (rules 1-4) from the simulation table and the spec (``FalsifySpec.to_dict``)."""
+    dims, eps = spec["dims"], float(spec["region_eps"])
+    searches = [search_summary(rows, dims, eps) for _, rows in table.groupby("search", sort=True)]
+    pooled = []
+    for (method, sampler), rows in table.groupby(["method", "sampler"], sort=True):
+        k, n = int(rows["failure"].sum()), len(rows)
+        pooled.append({"method": method, "sampler": sampler, "simulations": n, "failures": k,
+                       "failure_rate": k / n, "failure_rate_ci": list(clopper_pearson(k, n))})
+    several_seeds = any(len({s["search_seed"] for s in searches if s["method"] == m and s["sampler"] == sm}) > 1
+                        for m, sm in {(s["method"], s["sampler"]) for s in searches})
+    return {"name": spec["name"], "protocol": spec["protocol"], "objective": spec["objective"],
+            "region_eps": eps, "dims": dims, "scenes": spec["scenes"], "searches": searches, "pooled": pooled,
+            "comparison": compare_samplers(searches) if several_seeds or
+            len({s["sampler"] for s in searches}) > 1 else [],
+            "volume": failure_volume(table, dims) if (table["sampler"] == "random").any() else [],
+            "wall_time_s_per_sim": float(table["wall_time_s"].mean())}
+
+
+def _ci(values: Any, digits: int = 1) -> str:
+    mean, low, high = values
+    if low == high:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def format_falsify(analysis: dict[str, Any]) -> str:
+    """The analysis as text: the searches, the sampler comparison, the failure-region volumes."""
+    objective = analysis["objective"]
+    lines = [f"falsification {analysis['name']} ({analysis['protocol']}): robustness = min(TTC_min at fault, "
+             f"{objective['cap_s']:g} s) - {objective['threshold_s']:g} s, -{objective['threshold_s']:g} s at an "
+             "at-fault collision; failure: robustness < 0",
+             f"space: {', '.join(_describe_dim(d) for d in analysis['dims'])}",
+             f"episode wall time: {analysis['wall_time_s_per_sim']:.2f} s per simulation (mean, one worker)", "",
+             "searches (failure rate with its Clopper-Pearson 95 % interval; regions: single-linkage clusters at "
+             f"eps {analysis['region_eps']:g})",
+             f"{'search':<28}{'sims':>6}{'fail':>6}  {'rate [95% CI]':<22}{'first':>7}{'regions':>9}{'errors':>8}"]
+    for s in analysis["searches"]:
+        low, high = s["failure_rate_ci"]
+        rate = f"{s['failure_rate']:.3f} [{low:.3f}, {high:.3f}]"
+        first = s["sims_to_first_failure"] or "-"
+        lines.append(f"{s['search']:<28}{s['simulations']:>6}{s['failures']:>6}  {rate:<22}{first!s:>7}"
+                     f"{s['regions']:>9}{s['errors']:>8}")
+    if analysis["comparison"]:
+        lines += ["", "samplers against random (mean over search seeds, Student-t 95 % CI over seeds; first: a search "
+                      "without failure counts as budget + 1)",
+                  f"{'method':<10}{'sampler':<9}{'seeds':>6}  {'failures/100':<24}{'sims to first':<24}"
+                  f"{'regions':<22}{'x random (fail, regions)':<24}"]
+        for c in analysis["comparison"]:
+            ratios = f"{c['failures_per_100_vs_random']:.2f}, {c['regions_vs_random']:.2f}"
+            none = f" ({c['searches_without_failure']} none)" if c["searches_without_failure"] else ""
+            lines.append(f"{c['method']:<10}{c['sampler']:<9}{c['seeds']:>6}  {_ci(c['failures_per_100']):<24}"
+                         f"{_ci(c['sims_to_first_failure']) + none:<24}{_ci(c['regions']):<22}{ratios:<24}")
+    for v in analysis["volume"]:
+        low, high = v["volume_ci"]
+        lines += ["", f"failure-region volume of {v['method']} ({v['protocol']}): {v['volume']:.3f} "
+                      f"[{low:.3f}, {high:.3f}] of the space ({v['failures']} of {v['draws']} uniform draws fail)"]
+        for d in v["drivers"]:
+            if d["kind"] == "float":
+                lines.append(f"  {d['knob']:<26} spearman(knob, robustness) {d['spearman_rho']:+.2f} (p {d['p']:.3g});"
+                             f" failure rate low half {d['failure_rate_low_half']:.2f}, high half "
+                             f"{d['failure_rate_high_half']:.2f}")
+            else:
+                rates = ", ".join(f"{c} {r['failure_rate']:.2f} (n {r['n']})" for c, r in d["rates"].items())
+                lines.append(f"  {d['knob']:<26} failure rate by choice: {rates}")
+    return "\n".join(lines) + "\n"
+
+
+def _describe_dim(dim: dict[str, Any]) -> str:
+    if dim["kind"] == "float":
+        return f"{dim['name']} [{dim['low']:g}, {dim['high']:g}] {dim['unit']}".rstrip()
+    return f"{dim['name']} {{{', '.join(dim['choices'])}}}"
+
+
+def plot_boundaries(table: Any, dims: list[dict[str, Any]], method: str, path: str | Path) -> Path | None:
+    """Failure boundary of ``method`` per pair of float knobs: every simulation (all samplers) in the pair's plane,
+    coloured by robustness (red below zero), failures as crosses, over the failing share of the simulations in
+    each cell of a 8 x 8 grid (the other knobs marginalised as the searches sampled them). None with < 2 knobs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import TwoSlopeNorm
+
+    floats = [d for d in dims if d["kind"] == "float"]
+    rows = table[(table["method"] == method) & (table["status"] == "ok")]
+    pairs = list(itertools.combinations(floats, 2))
+    if not pairs or not len(rows):
+        return None
+    cols = min(3, len(pairs))
+    nrows = math.ceil(len(pairs) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 4.0 * nrows), squeeze=False)
+    lo = float(rows["robustness"].min())
+    hi = float(rows["robustness"].max())
+    norm = TwoSlopeNorm(vcenter=0.0, vmin=min(lo, -1e-3), vmax=max(hi, 1e-3))
+    scatter = None
+    for ax, (a, b) in zip(axes.flat, pairs, strict=False):
+        part = rows[rows[f"knob.{a['name']}"].notna() & rows[f"knob.{b['name']}"].notna()]
+        x, y = part[f"knob.{a['name']}"].to_numpy(float), part[f"knob.{b['name']}"].to_numpy(float)
+        failed = part["failure"].to_numpy(bool)
+        edges_x, edges_y = np.linspace(a["low"], a["high"], 9), np.linspace(b["low"], b["high"], 9)
+        total, _, _ = np.histogram2d(x, y, bins=(edges_x, edges_y))  # (8, 8)
+        fails, _, _ = np.histogram2d(x[failed], y[failed], bins=(edges_x, edges_y))  # (8, 8)
+        share = np.where(total > 0, fails / np.maximum(total, 1), np.nan)
+        ax.pcolormesh(edges_x, edges_y, share.T, cmap="Greys", vmin=0, vmax=1, alpha=0.45, shading="flat")
+        scatter = ax.scatter(x[~failed], y[~failed], c=part["robustness"].to_numpy(float)[~failed], cmap="RdBu",
+                             norm=norm, s=14, edgecolors="none")
+        ax.scatter(x[failed], y[failed], c=part["robustness"].to_numpy(float)[failed], cmap="RdBu", norm=norm,
+                   s=30, marker="X", edgecolors="black", linewidths=0.4)
+        ax.set_xlim(a["low"], a["high"])
+        ax.set_ylim(b["low"], b["high"])
+        ax.set_xlabel(f"{a['name']} [{a['unit']}]")
+        ax.set_ylabel(f"{b['name']} [{b['unit']}]")
+        ax.set_title(f"{len(part)} sims, {int(failed.sum())} failures", fontsize=9)
+    for ax in list(axes.flat)[len(pairs):]:
+        ax.axis("off")
+    if scatter is not None:
+        fig.colorbar(scatter, ax=axes, shrink=0.8, label="robustness [s] (< 0: failure)")
+    fig.suptitle(f"{method}: failure boundary per knob pair (grey: failing share per cell; X: failure)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_html(path: str | Path, text: str, figures: list[Path]) -> Path:
+    """The report page: the text, then each boundary figure (relative links)."""
+    path = Path(path)
+    images = "\n".join(f'<h2>{html.escape(f.stem)}</h2>\n<img src="{html.escape(f.name)}" '
+                       f'alt="{html.escape(f.stem)}" style="max-width:100%">' for f in figures)
+    path.write_text("<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>riskmap falsify</title></head>\n"
+                    f"<body>\n<h1>Falsification</h1>\n<pre>{html.escape(text)}</pre>\n{images}\n</body></html>\n")
+    return path
