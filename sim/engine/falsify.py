@@ -83,12 +83,16 @@ COUNTEREXAMPLES_SHARD = "counterexamples.tfrecord"
 ERROR_TABLE = "error_table.parquet"
 SAFE_TABLE = "safe_table.parquet"
 KNOB_DECIMALS = 4  # decoded knob values are rounded to 1e-4 of their unit (0.1 ms, 0.1 mm): a value prints exactly
+DEFAULT_REGION_EPS = 0.3  # failures closer than this in the unit cube are one region (results.falsify rule 2)
 SCENE_DIM = "scene"  # the search dimension that picks the base scene (a choice over the spec's slots)
 DEFAULT_THRESHOLD_S = 1.5  # [s] a driver's perception-reaction time (module docstring)
 DEFAULT_CAP_S = 10.0  # [s] TTC beyond this is as safe as never meeting, for the objective
 METRIC_COLUMNS = ("ttc_min_at_fault_s", "collision_at_fault", "critical_moments_at_fault", "progress_m", "stuck",
                   "ttc_min_s", "collision", "min_distance_m")
 """Episode metrics copied into every simulation's row."""
+LEAD_COLUMNS = ("sim_key", "search", "method", "protocol", "sampler", "search_seed", "index", "batch", "scene",
+                "family", "scenario_id", "episode_key", "robustness", "failure", "failure_kind", "status", "error")
+"""The first columns of the error and safe tables (knobs, unit coordinates and metrics follow, by name)."""
 SPEC_KEYS = ("name", "methods", "protocol", "sampler", "budget", "batch_size", "seed", "episode_seed", "scenes",
              "space", "objective", "compare", "regions", "config")
 
@@ -409,7 +413,9 @@ def falsify_from_dict(data: dict[str, Any], where: str = "falsify spec",
     unknown = sorted(set(compare) - {"samplers", "seeds"})
     if unknown:
         raise ValueError(f"{where}.compare: unknown key(s) {unknown}; known: samplers, seeds")
-    samplers = compare.get("samplers", list(SAMPLERS))
+    samplers = compare.get("samplers")
+    if samplers is None:  # every sampler that can search the space
+        samplers = [s for s in SAMPLERS if _can_search(s, dims, batch_size)]
     bad = [s for s in samplers if s not in SAMPLERS]
     if bad:
         raise ValueError(f"{where}.compare.samplers: unknown sampler(s) {bad}; known: {', '.join(SAMPLERS)}")
@@ -421,7 +427,7 @@ def falsify_from_dict(data: dict[str, Any], where: str = "falsify spec",
     unknown = sorted(set(regions) - {"eps"})
     if unknown:
         raise ValueError(f"{where}.regions: unknown key(s) {unknown}; known: eps")
-    eps = regions.get("eps", 0.2)
+    eps = regions.get("eps", DEFAULT_REGION_EPS)
     if isinstance(eps, bool) or not isinstance(eps, int | float) or not 0 < eps <= 1:
         raise ValueError(f"{where}.regions.eps: expected a number in (0, 1], got {eps!r}")
     spec = FalsifySpec(str(data.get("name", "falsify")), config.methods, protocol, sampler, budget, batch_size, seed,
@@ -430,6 +436,10 @@ def falsify_from_dict(data: dict[str, Any], where: str = "falsify spec",
     for name in (sampler, *samplers):
         SAMPLERS[name].check(spec)
     return spec
+
+
+def _can_search(sampler: str, dims: list[Dimension], batch_size: int) -> bool:
+    return sampler != "cmaes" or (len(dims) >= 2 and batch_size >= 2)
 
 
 def load_falsify_spec(path: str | Path, scenes: tuple[BaseScene, ...] | None = None) -> FalsifySpec:
@@ -526,7 +536,7 @@ class TpeSampler(Sampler):
         except ImportError:
             raise _missing("optuna") from None
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        startup = max(2 * spec.batch_size, min(10, spec.budget // 4))
+        startup = max(spec.batch_size, min(10, spec.budget // 4))  # random trials before the model
         sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=startup, multivariate=True,
                                              constant_liar=True)
         self.study = optuna.create_study(direction="minimize", sampler=sampler)
@@ -910,6 +920,8 @@ def write_tables(spec: FalsifySpec, out_dir: Path, results: list[SearchResult]) 
     table = pd.DataFrame(rows)
     if not len(table):
         return
+    lead = [c for c in LEAD_COLUMNS if c in table]
+    table = table[lead + sorted(c for c in table if c not in lead)]  # one order, rows stored or run now
     for name, part in ((ERROR_TABLE, table[table["failure"]]), (SAFE_TABLE, table[~table["failure"]])):
         atomic_write(out_dir / name, lambda tmp, part=part: part.reset_index(drop=True).to_parquet(tmp, index=False))
 

@@ -1,0 +1,111 @@
+"""Falsification numbers by hand from small tables: exact intervals, failure regions, the sampler comparison,
+the failure-region volume and its drivers, the text and the boundary figure."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from results.falsify import (
+    clopper_pearson,
+    compare_samplers,
+    failure_regions,
+    failure_volume,
+    falsify_analysis,
+    format_falsify,
+    plot_boundaries,
+    search_summary,
+)
+
+DIMS = [{"name": "a_s", "kind": "float", "low": 0.0, "high": 10.0, "choices": [], "unit": "s"},
+        {"name": "b_m", "kind": "float", "low": 0.0, "high": 1.0, "choices": [], "unit": "m"},
+        {"name": "scene", "kind": "choice", "low": 0.0, "high": 1.0, "choices": ["s1", "s2"], "unit": ""}]
+
+
+def _rows(points, failures, search="noap-random-s0", sampler="random", seed=0, method="noap"):
+    """points: (u_a, u_b, scene index) per simulation."""
+    rows = []
+    for i, ((ua, ub, scene), failed) in enumerate(zip(points, failures, strict=True)):
+        rows.append({"search": search, "method": method, "sampler": sampler, "search_seed": seed, "index": i,
+                     "protocol": "open_loop", "status": "ok", "failure": failed,
+                     "failure_kind": "ttc" if failed else "", "robustness": -0.5 if failed else 2.0 + ua,
+                     "u.a_s": ua, "u.b_m": ub, "u.scene": (scene + 0.5) / 2, "knob.a_s": 10 * ua, "knob.b_m": ub,
+                     "scene": ["s1", "s2"][scene], "wall_time_s": 1.0})
+    return pd.DataFrame(rows)
+
+
+def test_clopper_pearson_is_the_exact_binomial_interval():
+    low, high = clopper_pearson(0, 10)
+    assert low == 0.0 and high == pytest.approx(1 - 0.025 ** (1 / 10))  # (alpha/2)^(1/n) at k = 0
+    low, high = clopper_pearson(10, 10)
+    assert high == 1.0 and low == pytest.approx(0.025 ** (1 / 10))
+    assert all(math.isnan(v) for v in clopper_pearson(0, 0))
+
+
+def test_failures_close_in_the_cube_are_one_region_and_other_scenes_never_join():
+    points = [(0.10, 0.10, 0), (0.15, 0.12, 0), (0.20, 0.15, 0),  # one region (steps of ~0.06)
+              (0.80, 0.80, 0),  # far: its own
+              (0.12, 0.11, 1),  # close in the floats, but another scene
+              (0.50, 0.50, 0)]  # a safe simulation between them
+    table = _rows(points, [True, True, True, True, True, False])
+    labels = failure_regions(table, DIMS, eps=0.2)
+    assert len(set(labels.tolist())) == 3 and len(set(labels[:3].tolist())) == 1
+    assert len(set(failure_regions(table, DIMS, eps=2.0).tolist())) == 2  # only the scene keeps them apart
+
+
+def test_search_summary_counts_first_failure_and_regions():
+    table = _rows([(0.5, 0.5, 0), (0.1, 0.1, 0), (0.9, 0.9, 0), (0.12, 0.1, 0)], [False, True, True, True])
+    s = search_summary(table, DIMS, eps=0.2)
+    assert (s["simulations"], s["failures"], s["sims_to_first_failure"], s["regions"]) == (4, 3, 2, 2)
+    assert s["failures_per_100"] == 75.0
+    np.testing.assert_allclose(s["failure_rate_ci"], clopper_pearson(3, 4))
+
+
+def test_comparison_is_the_mean_over_seeds_with_a_t_interval_and_a_ratio_to_random():
+    searches = [{"method": "noap", "sampler": "random", "simulations": 10, "failures_per_100": f,
+                 "sims_to_first_failure": first, "regions": r, "search_seed": i}
+                for i, (f, first, r) in enumerate([(10, 4, 1), (20, None, 2)])]
+    searches += [{"method": "noap", "sampler": "tpe", "simulations": 10, "failures_per_100": f,
+                  "sims_to_first_failure": first, "regions": r, "search_seed": i}
+                 for i, (f, first, r) in enumerate([(40, 2, 3), (20, 3, 3)])]
+    random, tpe = compare_samplers(searches)
+    assert random["sampler"] == "random" and random["searches_without_failure"] == 1
+    assert random["sims_to_first_failure"][0] == pytest.approx((4 + 11) / 2)  # none: budget + 1
+    mean, low, high = tpe["failures_per_100"]
+    half = 12.706204736174703 * np.std([40, 20], ddof=1) / math.sqrt(2)  # t(0.975, 1 dof)
+    assert mean == 30 and low == pytest.approx(30 - half) and high == pytest.approx(30 + half)
+    assert tpe["failures_per_100_vs_random"] == pytest.approx(30 / 15)
+    assert tpe["regions_vs_random"] == pytest.approx(3 / 1.5)
+
+
+def test_volume_is_the_random_failure_rate_and_names_the_knob_that_drives_it():
+    rng = np.random.default_rng(0)
+    u = rng.random((40, 2))
+    points = [(a, b, 0) for a, b in u]
+    failed = (u[:, 0] < 0.3).tolist()  # fails where a_s < 3 s
+    table = _rows(points, failed)
+    table.loc[~table["failure"], "robustness"] = 10 * table.loc[~table["failure"], "u.a_s"]
+    (volume,) = failure_volume(table, DIMS)
+    k = int(np.sum(u[:, 0] < 0.3))
+    assert (volume["failures"], volume["draws"]) == (k, 40) and volume["volume"] == k / 40
+    np.testing.assert_allclose(volume["volume_ci"], clopper_pearson(k, 40))
+    top = volume["drivers"][0]
+    assert top["knob"] == "a_s" and top["spearman_rho"] > 0.8 and top["failure_rate_high_half"] == 0.0
+
+
+def test_analysis_text_and_boundary_figure(tmp_path):
+    rng = np.random.default_rng(1)
+    u = rng.random((12, 2))
+    table = pd.concat([_rows([(a, b, 0) for a, b in u], (u[:, 0] < 0.4).tolist()),
+                       _rows([(a, b, 1) for a, b in u], (u[:, 1] < 0.2).tolist(), search="noap-tpe-s0",
+                             sampler="tpe")], ignore_index=True)
+    spec = {"name": "t", "protocol": "open_loop", "objective": {"threshold_s": 1.5, "cap_s": 10.0},
+            "region_eps": 0.3, "dims": DIMS, "scenes": ["s1", "s2"]}
+    analysis = falsify_analysis(table, spec)
+    text = format_falsify(analysis)
+    assert "noap-tpe-s0" in text and "failure-region volume of noap" in text and "Clopper-Pearson" in text
+    path = plot_boundaries(table, DIMS, "noap", tmp_path / "b.png")
+    assert path is not None and path.stat().st_size > 10_000

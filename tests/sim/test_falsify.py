@@ -1,0 +1,194 @@
+"""``riskmap falsify`` on a tiny budget: spec checks, samplers' ask/tell determinism, a search's table the same
+whatever order its episodes finish in and after a kill and resume, on Ray too, and counterexamples that replay
+bit for bit (open loop, NOAP, one left-turn scene, 4 simulations per search)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sim.engine.executor import InlineExecutor
+from sim.engine.falsify import (
+    SAMPLERS,
+    BaseScene,
+    falsify_from_dict,
+    load_tables,
+    run_falsify,
+    write_report,
+)
+
+SCENE = BaseScene("critical_left_turn", 0, 0, 0)  # the first kept slot of the family (find_base_scenes)
+TIMING = ("wall_time_s", "solve_time_median_ms", "traceback")
+
+
+def _data(**changes):
+    data = {"name": "tiny", "methods": ["noap"], "protocol": "open_loop", "sampler": "tpe", "budget": 4,
+            "batch_size": 2, "seed": 0, "scenes": {"families": ["critical_left_turn"], "maps": 1},
+            "space": {"interactor_delay_s": [-1.5, 3.5], "occluder_setback_m": [1.0, 8.0]}}
+    data.update(changes)
+    return data
+
+
+def _spec(**changes):
+    return falsify_from_dict(_data(**changes), scenes=(SCENE,))
+
+
+# ------------------------------------------------------------------ spec checks (no simulation)
+
+
+def test_spec_refuses_an_unknown_knob_by_name_with_a_hint():
+    with pytest.raises(ValueError, match=r"'interactor_dely_s'.*did you mean 'interactor_delay_s'"):
+        _spec(space={"interactor_dely_s": [0.0, 1.0]})
+
+
+@pytest.mark.parametrize(("space", "message"), [
+    ({"interactor_delay_s": [-9.0, 1.0]}, r"interactor_delay_s = -9.0 is outside \[-4, 4\] s"),
+    ({"interactor_delay_s": ["early", 1.0]}, r"expected a number"),
+    ({"interactor_delay_s": [1.0, 0.0]}, r"needs low < high"),
+    ({"interactor_delay_s": [0.0]}, r"takes \[low, high\]"),
+    ({"twin": ["critical", "twisted"]}, r"'twisted' is not one of"),
+    ({"interactor_delay_s": 0.5}, r"expected a list"),
+])
+def test_spec_refuses_values_outside_a_knobs_domain_or_of_the_wrong_type(space, message):
+    with pytest.raises(ValueError, match=message):
+        _spec(space=space)
+
+
+def test_spec_refuses_unknown_keys_samplers_and_spaces_a_sampler_cannot_search():
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['budgett'\]"):
+        _spec(budgett=3)
+    with pytest.raises(ValueError, match=r"unknown sampler 'bayes'"):
+        _spec(sampler="bayes")
+    with pytest.raises(ValueError, match=r"CMA-ES needs a space of at least 2"):
+        _spec(sampler="cmaes", space={"interactor_delay_s": [0.0, 1.0]})
+    with pytest.raises(ValueError, match=r"applies to critical_left_turn only"):
+        falsify_from_dict(_data(scenes={"families": ["critical_t_junction"]}, space={"occluder_length_m": [5, 9]}),
+                          scenes=(BaseScene("critical_t_junction", 0, 1, 0),))
+    with pytest.raises(ValueError, match=r"objective.cap_s"):
+        _spec(objective={"threshold_s": 1.5, "cap_s": 1.0})
+    with pytest.raises(ValueError, match=r"config.methods: set at the top"):
+        _spec(config={"methods": ["ours"]})
+
+
+def test_the_space_decodes_to_declared_knob_values_and_leaves_out_what_does_not_act():
+    spec = _spec(space={"interactor_delay_s": [-1.0, 1.0], "twin": ["critical", "shifted"]})
+    scene, values = spec.decode(np.array([0.25, 0.9]))
+    assert scene == SCENE and values == {"interactor_delay_s": -0.5, "twin": "shifted"}
+    from sim.engine.falsify import applied_knobs
+
+    assert applied_knobs(scene.family, values) == {"twin": "shifted"}  # a twin sets its own arrival
+
+
+def test_the_cli_refuses_an_unknown_knob_before_any_work(tmp_path, capsys):
+    from sim.cli.main import main
+
+    spec = tmp_path / "typo.toml"
+    spec.write_text('methods = ["noap"]\n[space]\noccluder_setback = [1.0, 5.0]\n')
+    assert main(["falsify", str(spec), "--out", str(tmp_path / "out")]) == 1
+    assert "did you mean 'occluder_setback_m'" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLERS))
+def test_every_sampler_asks_the_same_batches_for_the_same_seed_and_tells(name):
+    spec = _spec(space={"interactor_delay_s": [-1.0, 1.0], "occluder_setback_m": [1.0, 8.0],
+                        "twin": ["critical", "removed"]}, batch_size=4, budget=12)
+
+    def run(seed):
+        sampler = SAMPLERS[name](spec, seed)
+        asked = []
+        for _ in range(3):
+            u = sampler.ask(4)
+            assert u.shape == (4, 3) and np.all((u >= 0) & (u <= 1))
+            sampler.tell(u, np.sum((u - 0.3) ** 2, axis=1) - 0.05)  # a toy robustness
+            asked.append(u)
+        return np.concatenate(asked)
+
+    np.testing.assert_array_equal(run(0), run(0))
+    assert not np.array_equal(run(0), run(1))
+
+
+# ------------------------------------------------------------------ searches (real episodes, open loop)
+
+
+class _Reversed(InlineExecutor):
+    """Runs a batch's tasks last first: the completion order of a pool where the last task is the quickest."""
+
+    def imap(self, fn, tasks):
+        yield from reversed(list(super().imap(fn, list(tasks))))
+
+
+def _table(out):
+    table = load_tables(out)
+    return table.drop(columns=["wall_time_s"])
+
+
+@pytest.fixture(scope="module")
+def forward(tmp_path_factory):
+    out = tmp_path_factory.mktemp("falsify") / "forward"
+    run_falsify(_spec(), out, executor=InlineExecutor())
+    return out
+
+
+def test_a_search_is_the_same_whatever_order_episodes_finish_and_after_a_kill_and_resume(forward, tmp_path):
+    out = tmp_path / "killed"
+    first = run_falsify(_spec(), out, executor=_Reversed(), stop_after=3)  # killed after 3 of 4 simulations
+    assert first[0].ran == 3 and len(list((out / "searches" / "noap-tpe-s0" / "sims").glob("*.json"))) == 3
+    again = run_falsify(_spec(), out, executor=InlineExecutor())
+    assert again[0].ran == 1 and again[0].resumed == 3  # nothing re-run, nothing duplicated
+    resumed, reference = _table(out), _table(forward)
+    assert len(resumed) == 4
+    np.testing.assert_array_equal(resumed["robustness"], reference["robustness"])
+    assert resumed.equals(reference)
+    assert reference["failure"].any() and (reference["robustness"] < 0).eq(reference["failure"]).all()
+
+
+def test_a_directory_of_another_spec_is_refused(forward):
+    with pytest.raises(ValueError, match="another falsification spec"):
+        run_falsify(_spec(space={"interactor_delay_s": [-1.0, 1.0]}), forward, executor=InlineExecutor())
+
+
+def test_report_holds_the_failure_rate_with_its_exact_interval_and_a_boundary_plot(forward):
+    analysis = write_report(forward)
+    search = analysis["searches"][0]
+    table = load_tables(forward)
+    k, n = int(table["failure"].sum()), len(table)
+    from scipy.stats import binomtest
+
+    ci = binomtest(k, n).proportion_ci(method="exact")
+    assert (search["failures"], search["simulations"]) == (k, n)
+    np.testing.assert_allclose(search["failure_rate_ci"], [ci.low, ci.high])
+    assert (forward / "boundary-noap.png").is_file() and "boundary-noap.png" in (forward / "falsify.html").read_text()
+    assert json.loads((forward / "analysis.json").read_text())["searches"][0]["failures"] == k
+
+
+def test_counterexamples_replay_bit_for_bit(forward, tmp_path):
+    from sim.config import RunConfig
+    from sim.engine import runner
+
+    index = [json.loads(line) for line in (forward / "counterexamples" / "index.jsonl").read_text().splitlines()]
+    assert index and {r["scenario_id"] for r in index} == set(load_tables(forward).query("failure")["scenario_id"])
+    replay = runner.run([str(forward / "counterexamples")], tmp_path / "replay", RunConfig(methods=("noap",)),
+                        progress=False).set_index("scenario_id")
+    stored = {}
+    for path in (forward / "searches" / "noap-tpe-s0" / "sims").glob("*.json"):
+        record = json.loads(path.read_text())
+        stored[record["episode"]["scenario_id"]] = record["episode"]
+    for row in index:
+        episode, again = stored[row["scenario_id"]], replay.loc[row["scenario_id"]]
+        compared = [c for c, v in episode.items() if isinstance(v, float) and c not in TIMING and c in again]
+        assert len(compared) > 20
+        for column in compared:
+            a, b = episode[column], float(again[column])
+            assert a == b or (math.isnan(a) and math.isnan(b)), (row["scenario_id"], column, a, b)
+        assert episode["scenario_hash"] == again["scenario_hash"]
+
+
+@pytest.mark.ray
+@pytest.mark.slow  # a fresh Ray's workers import the stack again: ~40 s alone, ~100 s beside a busy machine
+def test_ray_gives_the_same_table_as_the_local_run(forward, tmp_path):
+    out = tmp_path / "ray"
+    run_falsify(_spec(), out, engine="ray", workers=2)
+    assert _table(out).equals(_table(forward))
