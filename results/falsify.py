@@ -262,7 +262,7 @@ def plot_boundaries(table: Any, dims: list[dict[str, Any]], method: str, path: s
         return None
     cols = min(3, len(pairs))
     nrows = math.ceil(len(pairs) / cols)
-    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 4.0 * nrows), squeeze=False)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 4.0 * nrows), squeeze=False, layout="constrained")
     lo = float(rows["robustness"].min())
     hi = float(rows["robustness"].max())
     norm = TwoSlopeNorm(vcenter=0.0, vmin=min(lo, -1e-3), vmax=max(hi, 1e-3))
@@ -277,7 +277,7 @@ def plot_boundaries(table: Any, dims: list[dict[str, Any]], method: str, path: s
         share = np.where(total > 0, fails / np.maximum(total, 1), np.nan)
         ax.pcolormesh(edges_x, edges_y, share.T, cmap="Greys", vmin=0, vmax=1, alpha=0.45, shading="flat")
         scatter = ax.scatter(x[~failed], y[~failed], c=part["robustness"].to_numpy(float)[~failed], cmap="RdBu",
-                             norm=norm, s=14, edgecolors="none")
+                             norm=norm, s=16, edgecolors="0.4", linewidths=0.3)
         ax.scatter(x[failed], y[failed], c=part["robustness"].to_numpy(float)[failed], cmap="RdBu", norm=norm,
                    s=30, marker="X", edgecolors="black", linewidths=0.4)
         ax.set_xlim(a["low"], a["high"])
