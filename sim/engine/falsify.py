@@ -829,6 +829,14 @@ class _Counterexamples:
         self.dir = out_dir / COUNTEREXAMPLES_DIR
         self.pending: dict[str, bytes] = {}
         self.index: list[dict[str, Any]] = []
+        shard, index = self.dir / COUNTEREXAMPLES_SHARD, self.dir / "index.jsonl"
+        if shard.is_file() and index.is_file():  # the scenes written before (the shard holds the sorted ids)
+            from scenarios import tfrecord
+
+            ids = sorted({json.loads(line)["scenario_id"] for line in index.read_text().splitlines() if line})
+            records = [bytes(r.data) for r in tfrecord.iter_records(shard)]
+            if len(records) == len(ids):
+                self.pending.update(zip(ids, records, strict=True))
 
     def add(self, row: dict[str, Any], data: bytes) -> None:
         self.pending.setdefault(row["scenario_id"], data)
@@ -906,17 +914,25 @@ def run_falsify(spec: FalsifySpec, out_dir: str | Path, compare: bool = False, e
         close = getattr(executor, "close", None)
         if owned and close is not None:
             close()
-    write_tables(spec, out_dir, results)
-    counterexamples.collect([r for res in results for r in res.rows], out_dir)
+    rows = all_rows(out_dir)
+    write_tables(out_dir, rows)
+    counterexamples.collect(rows, out_dir)
     counterexamples.write()
     return results
 
 
-def write_tables(spec: FalsifySpec, out_dir: Path, results: list[SearchResult]) -> None:
+def all_rows(out_dir: Path) -> list[dict[str, Any]]:
+    """Every simulation written in ``out_dir`` (every search of every run of the spec there), by search and index."""
+    rows = []
+    for search_dir in sorted((out_dir / SEARCHES_DIR).glob("*")):
+        rows += [record["row"] for _, record in sorted(_stored(out_dir, search_dir.name).items())]
+    return rows
+
+
+def write_tables(out_dir: Path, rows: list[dict[str, Any]]) -> None:
     """``error_table.parquet`` (failures) and ``safe_table.parquet`` (the rest), one row per simulation."""
     import pandas as pd
 
-    rows = [r for res in results for r in res.rows]
     table = pd.DataFrame(rows)
     if not len(table):
         return
