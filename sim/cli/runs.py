@@ -219,6 +219,15 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
         entries = {name: "" for name in FAMILIES}
         entries.update({name: f"(occlusion-critical, on {base} maps)" for name, base in CRITICAL_FAMILIES.items()})
+    elif args.what == "samplers":
+        from sim.engine.falsify import SAMPLERS
+
+        entries = {name: cls.description for name, cls in SAMPLERS.items()}
+    elif args.what == "knobs":
+        from scenarios.critical_scenes import CRITICAL_KNOBS
+
+        width = 24
+        entries = {name: knob.describe().split(": ", 1)[1] for name, knob in CRITICAL_KNOBS.items()}
     else:
         entries = {name: module for name, module in bench_scripts().items()}
     if getattr(args, "json", False):
@@ -271,8 +280,10 @@ def add_commands(commands: Any) -> None:
     animate.set_defaults(handler=_cmd_animate)
 
     listing = commands.add_parser("list", help="what the registries hold: methods, protocols, risk models, metrics, "
-                                               "families, benchmarks")
-    listing.add_argument("what", choices=("methods", "protocols", "risk-models", "metrics", "families", "benchmarks"))
+                                               "families, benchmarks, samplers (riskmap falsify), knobs (the critical "
+                                               "families' scene knobs)")
+    listing.add_argument("what", choices=("methods", "protocols", "risk-models", "metrics", "families", "benchmarks",
+                                         "samplers", "knobs"))
     listing.add_argument("--json", action="store_true", help="print {name: description} as JSON")
     listing.set_defaults(handler=_cmd_list)
 

@@ -295,6 +295,7 @@ class FalsifySpec:
     def hash(self) -> str:
         """What fixes every simulation's outcome (not the sampler, budget or seeds: they name searches)."""
         data = self.to_dict()
+        data["config"].pop("methods")  # a method names its searches; the rest of the config fixes their outcome
         for name in ("name", "sampler", "budget", "seed", "compare_samplers", "compare_seeds", "region_eps",
                      "methods", "scene_request"):
             data.pop(name)
