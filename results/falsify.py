@@ -12,7 +12,9 @@ Numbers, each with the rule it follows:
 2. Distinct failure regions: single-linkage clusters (``scipy.cluster.hierarchy``) of the failures' unit
    coordinates, cut at distance ``eps`` (Euclidean in the unit cube over the float knobs; failures in different
    cells of a choice dimension, e.g. another base scene or twin, never join; a knob that does not act on a scene
-   sits at the cube's centre). A DBSCAN with min_samples 1 gives the same clusters.
+   sits at the cube's centre). A DBSCAN with min_samples 1 gives the same clusters. Beside them (2b), the distinct
+   failure cells of a grid of 3 bins per float knob times the choices (``failure_cells``), which do not reward a
+   sampler for spreading a few failures thinly.
 3. Sampler comparison, per method and sampler over its search seeds: failures per 100 simulations, simulations to
    the first failure (a search with none counts as budget + 1 and is counted apart), distinct regions; each a mean
    over seeds with a Student-t 95 % interval over seeds, and its ratio to random's mean.
@@ -90,6 +92,24 @@ def failure_regions(table: Any, dims: list[dict[str, Any]], eps: float) -> np.nd
     return fcluster(tree, t=eps, criterion="distance").astype(np.int64)
 
 
+def failure_cells(table: Any, dims: list[dict[str, Any]], bins: int = 3) -> int:
+    """Distinct failure cells (rule 2b): failures' cells of a grid of ``bins`` equal bins per float knob times
+    every choice's cells (a knob that does not act on a scene is a cell of its own). Unlike the regions, the
+    count does not grow with how thinly a sampler spreads its failures, only with how many parts it reaches."""
+    failures = table[table["failure"].astype(bool)]
+    if not len(failures):
+        return 0
+    columns = []
+    for dim in dims:
+        u = failures[f"u.{dim['name']}"].to_numpy(np.float64)
+        n = bins if dim["kind"] == "float" else len(dim["choices"])
+        cell = np.minimum(np.floor(u * n), n - 1)
+        if dim["name"] != SCENE_DIM:
+            cell = np.where(failures[f"knob.{dim['name']}"].notna().to_numpy(), cell, -1)
+        columns.append(cell)
+    return len({tuple(row) for row in np.stack(columns, axis=1).tolist()})
+
+
 def search_summary(rows: Any, dims: list[dict[str, Any]], eps: float) -> dict[str, Any]:
     """One search's numbers (rules 1 and 2)."""
     rows = rows.sort_values("index", kind="stable")
@@ -103,7 +123,7 @@ def search_summary(rows: Any, dims: list[dict[str, Any]], eps: float) -> dict[st
             "sampler": str(first_row["sampler"]), "search_seed": int(first_row["search_seed"]), "simulations": n,
             "failures": k, "failure_rate": k / n if n else math.nan, "failure_rate_ci": [low, high],
             "failures_per_100": 100.0 * k / n if n else math.nan, "sims_to_first_failure": first,
-            "regions": len(set(failure_regions(rows, dims, eps).tolist())),
+            "regions": len(set(failure_regions(rows, dims, eps).tolist())), "cells": failure_cells(rows, dims),
             "errors": int((rows["status"] != "ok").sum()),
             "collisions": int((rows["failure_kind"] == "collision").sum()),
             "wall_time_s_per_sim": float(rows["wall_time_s"].mean())}
@@ -121,11 +141,12 @@ def compare_samplers(searches: list[dict[str, Any]]) -> list[dict[str, Any]]:
                  "failures_per_100": _t_ci(np.array([s["failures_per_100"] for s in group])),
                  "sims_to_first_failure": _t_ci(firsts),
                  "searches_without_failure": sum(s["sims_to_first_failure"] is None for s in group),
-                 "regions": _t_ci(np.array([s["regions"] for s in group], np.float64))}
+                 "regions": _t_ci(np.array([s["regions"] for s in group], np.float64)),
+                 "cells": _t_ci(np.array([s.get("cells", 0) for s in group], np.float64))}
         out.append(entry)
     for entry in out:
         base = next((e for e in out if e["method"] == entry["method"] and e["sampler"] == "random"), None)
-        for name in ("failures_per_100", "regions"):
+        for name in ("failures_per_100", "regions", "cells"):
             ref = base[name][0] if base else math.nan
             entry[f"{name}_vs_random"] = entry[name][0] / ref if ref and ref > 0 else math.nan
     return out
@@ -206,24 +227,27 @@ def format_falsify(analysis: dict[str, Any]) -> str:
              f"space: {', '.join(_describe_dim(d) for d in analysis['dims'])}",
              f"episode wall time: {analysis['wall_time_s_per_sim']:.2f} s per simulation (mean, one worker)", "",
              "searches (failure rate with its Clopper-Pearson 95 % interval; regions: single-linkage clusters at "
-             f"eps {analysis['region_eps']:g})",
-             f"{'search':<28}{'sims':>6}{'fail':>6}  {'rate [95% CI]':<22}{'first':>7}{'regions':>9}{'errors':>8}"]
+             f"eps {analysis['region_eps']:g}; cells: failure cells of 3 bins per float knob x the choices)",
+             f"{'search':<28}{'sims':>6}{'fail':>6}  {'rate [95% CI]':<22}{'first':>7}{'regions':>9}{'cells':>7}"
+             f"{'errors':>8}"]
     for s in analysis["searches"]:
         low, high = s["failure_rate_ci"]
         rate = f"{s['failure_rate']:.3f} [{low:.3f}, {high:.3f}]"
         first = s["sims_to_first_failure"] or "-"
         lines.append(f"{s['search']:<28}{s['simulations']:>6}{s['failures']:>6}  {rate:<22}{first!s:>7}"
-                     f"{s['regions']:>9}{s['errors']:>8}")
+                     f"{s['regions']:>9}{s['cells']:>7}{s['errors']:>8}")
     if analysis["comparison"]:
         lines += ["", "samplers against random (mean over search seeds, Student-t 95 % CI over seeds; first: a search "
                       "without failure counts as budget + 1)",
                   f"{'method':<10}{'sampler':<9}{'seeds':>6}  {'failures/100':<24}{'sims to first':<24}"
-                  f"{'regions':<22}{'x random (fail, regions)':<24}"]
+                  f"{'regions':<22}{'cells':<22}{'x random (fail, regions, cells)':<24}"]
         for c in analysis["comparison"]:
-            ratios = f"{c['failures_per_100_vs_random']:.2f}, {c['regions_vs_random']:.2f}"
+            ratios = (f"{c['failures_per_100_vs_random']:.2f}, {c['regions_vs_random']:.2f}, "
+                      f"{c['cells_vs_random']:.2f}")
             none = f" ({c['searches_without_failure']} none)" if c["searches_without_failure"] else ""
             lines.append(f"{c['method']:<10}{c['sampler']:<9}{c['seeds']:>6}  {_ci(c['failures_per_100']):<24}"
-                         f"{_ci(c['sims_to_first_failure']) + none:<24}{_ci(c['regions']):<22}{ratios:<24}")
+                         f"{_ci(c['sims_to_first_failure']) + none:<24}{_ci(c['regions']):<22}"
+                         f"{_ci(c['cells']):<22}{ratios}")
     for v in analysis["volume"]:
         low, high = v["volume_ci"]
         lines += ["", f"failure-region volume of {v['method']} ({v['protocol']}): {v['volume']:.3f} "

@@ -12,6 +12,7 @@ import pytest
 from results.falsify import (
     clopper_pearson,
     compare_samplers,
+    failure_cells,
     failure_regions,
     failure_volume,
     falsify_analysis,
@@ -54,6 +55,7 @@ def test_failures_close_in_the_cube_are_one_region_and_other_scenes_never_join()
     labels = failure_regions(table, DIMS, eps=0.2)
     assert len(set(labels.tolist())) == 3 and len(set(labels[:3].tolist())) == 1
     assert len(set(failure_regions(table, DIMS, eps=2.0).tolist())) == 2  # only the scene keeps them apart
+    assert failure_cells(table, DIMS) == 3  # (0, 0, s1) x 3, (2, 2, s1), (0, 0, s2)
 
 
 def test_search_summary_counts_first_failure_and_regions():
@@ -65,10 +67,10 @@ def test_search_summary_counts_first_failure_and_regions():
 
 
 def test_comparison_is_the_mean_over_seeds_with_a_t_interval_and_a_ratio_to_random():
-    searches = [{"method": "noap", "sampler": "random", "simulations": 10, "failures_per_100": f,
+    searches = [{"method": "noap", "sampler": "random", "simulations": 10, "failures_per_100": f, "cells": r,
                  "sims_to_first_failure": first, "regions": r, "search_seed": i}
                 for i, (f, first, r) in enumerate([(10, 4, 1), (20, None, 2)])]
-    searches += [{"method": "noap", "sampler": "tpe", "simulations": 10, "failures_per_100": f,
+    searches += [{"method": "noap", "sampler": "tpe", "simulations": 10, "failures_per_100": f, "cells": 2 * r,
                   "sims_to_first_failure": first, "regions": r, "search_seed": i}
                  for i, (f, first, r) in enumerate([(40, 2, 3), (20, 3, 3)])]
     random, tpe = compare_samplers(searches)
@@ -78,7 +80,7 @@ def test_comparison_is_the_mean_over_seeds_with_a_t_interval_and_a_ratio_to_rand
     half = 12.706204736174703 * np.std([40, 20], ddof=1) / math.sqrt(2)  # t(0.975, 1 dof)
     assert mean == 30 and low == pytest.approx(30 - half) and high == pytest.approx(30 + half)
     assert tpe["failures_per_100_vs_random"] == pytest.approx(30 / 15)
-    assert tpe["regions_vs_random"] == pytest.approx(3 / 1.5)
+    assert tpe["regions_vs_random"] == pytest.approx(3 / 1.5) and tpe["cells_vs_random"] == pytest.approx(6 / 1.5)
 
 
 def test_volume_is_the_random_failure_rate_and_names_the_knob_that_drives_it():
