@@ -221,9 +221,13 @@ def _ci(values: Any, digits: int = 1) -> str:
 def format_falsify(analysis: dict[str, Any]) -> str:
     """The analysis as text: the searches, the sampler comparison, the failure-region volumes."""
     objective = analysis["objective"]
-    lines = [f"falsification {analysis['name']} ({analysis['protocol']}): robustness = min(TTC_min at fault, "
-             f"{objective['cap_s']:g} s) - {objective['threshold_s']:g} s, -{objective['threshold_s']:g} s at an "
-             "at-fault collision; failure: robustness < 0",
+    if objective.get("agents", "at_fault") == "hidden":
+        rule = (f"robustness = min(TTC_min with the hidden interactor, {objective['cap_s']:g} s) - "
+                f"{objective['threshold_s']:g} s (none in the scene: the cap)")
+    else:
+        rule = (f"robustness = min(TTC_min at fault, {objective['cap_s']:g} s) - {objective['threshold_s']:g} s, "
+                f"-{objective['threshold_s']:g} s at an at-fault collision")
+    lines = [f"falsification {analysis['name']} ({analysis['protocol']}): {rule}; failure: robustness < 0",
              f"space: {', '.join(_describe_dim(d) for d in analysis['dims'])}",
              f"episode wall time: {analysis['wall_time_s_per_sim']:.2f} s per simulation (mean, one worker)", "",
              "searches (failure rate with its Clopper-Pearson 95 % interval; regions: single-linkage clusters at "

@@ -86,9 +86,10 @@ KNOB_DECIMALS = 4  # decoded knob values are rounded to 1e-4 of their unit (0.1 
 DEFAULT_REGION_EPS = 0.3  # failures closer than this in the unit cube are one region (results.falsify rule 2)
 SCENE_DIM = "scene"  # the search dimension that picks the base scene (a choice over the spec's slots)
 DEFAULT_THRESHOLD_S = 1.5  # [s] a driver's perception-reaction time (module docstring)
+OBJECTIVE_AGENTS = ("at_fault", "hidden")
 DEFAULT_CAP_S = 10.0  # [s] TTC beyond this is as safe as never meeting, for the objective
-METRIC_COLUMNS = ("ttc_min_at_fault_s", "collision_at_fault", "critical_moments_at_fault", "progress_m", "stuck",
-                  "ttc_min_s", "collision", "min_distance_m")
+METRIC_COLUMNS = ("ttc_min_at_fault_s", "collision_at_fault", "hidden_ttc_min_s", "critical_moments_at_fault",
+                  "progress_m", "stuck", "ttc_min_s", "collision", "min_distance_m")
 """Episode metrics copied into every simulation's row."""
 LEAD_COLUMNS = ("sim_key", "search", "method", "protocol", "sampler", "search_seed", "index", "batch", "scene",
                 "family", "scenario_id", "episode_key", "robustness", "failure", "failure_kind", "status", "error")
@@ -199,12 +200,19 @@ class Objective:
     Attributes:
         threshold_s: [s] failure below this at-fault TTC_min (or at an at-fault collision).
         cap_s: [s] at-fault TTC_min above this counts as the cap (never meeting is the cap too).
+        agents: ``at_fault`` (the default: every pair that counts against the ego, ``ttc_min_at_fault_s`` and
+            ``collision_at_fault``) or ``hidden`` (the scene's occluded interactor(s) only, ``hidden_ttc_min_s``,
+            raw TTC, 0 at contact; a scene without one, such as a removed twin, is at the cap): what a study of
+            the occlusion hazard alone searches, where other agents' conflicts would hide it.
     """
 
     threshold_s: float = DEFAULT_THRESHOLD_S
     cap_s: float = DEFAULT_CAP_S
+    agents: str = "at_fault"
 
     def __post_init__(self) -> None:
+        if self.agents not in OBJECTIVE_AGENTS:
+            raise ValueError(f"objective.agents: {self.agents!r} is not one of {', '.join(OBJECTIVE_AGENTS)}")
         for name in ("threshold_s", "cap_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
@@ -224,6 +232,11 @@ def robustness(row: dict[str, Any], objective: Objective) -> tuple[float, str]:
     episode (no metrics) is NaN with kind ``error``."""
     if row.get("status") != "ok":
         return math.nan, "error"
+    if objective.agents == "hidden":
+        ttc = float(row.get("hidden_ttc_min_s", math.nan))
+        ttc = objective.cap_s if math.isnan(ttc) else ttc
+        value = min(ttc, objective.cap_s) - objective.threshold_s
+        return value, ("hidden_ttc" if value < 0 else "")
     if float(row.get("collision_at_fault", 0.0) or 0.0) > 0:
         return -objective.threshold_s, "collision"
     ttc = float(row["ttc_min_at_fault_s"])
@@ -296,6 +309,8 @@ class FalsifySpec:
         """What fixes every simulation's outcome (not the sampler, budget or seeds: they name searches)."""
         data = self.to_dict()
         data["config"].pop("methods")  # a method names its searches; the rest of the config fixes their outcome
+        if data["objective"]["agents"] == "at_fault":  # the default hashes as before the option existed
+            data["objective"].pop("agents")
         for name in ("name", "sampler", "budget", "seed", "compare_samplers", "compare_seeds", "region_eps",
                      "methods", "scene_request"):
             data.pop(name)
@@ -403,9 +418,9 @@ def falsify_from_dict(data: dict[str, Any], where: str = "falsify spec",
     if len(scenes) > 1:
         dims.append(Dimension(SCENE_DIM, "choice", choices=tuple(s.label for s in scenes)))
     objective_table = data.get("objective", {})
-    unknown = sorted(set(objective_table) - {"threshold_s", "cap_s"})
+    unknown = sorted(set(objective_table) - {"threshold_s", "cap_s", "agents"})
     if unknown:
-        raise ValueError(f"{where}.objective: unknown key(s) {unknown}; known: threshold_s, cap_s")
+        raise ValueError(f"{where}.objective: unknown key(s) {unknown}; known: threshold_s, cap_s, agents")
     try:
         objective = Objective(**objective_table)
     except ValueError as error:

@@ -91,6 +91,20 @@ def test_the_cli_refuses_an_unknown_knob_before_any_work(tmp_path, capsys):
     assert "did you mean 'occluder_setback_m'" in capsys.readouterr().err and not (tmp_path / "out").exists()
 
 
+def test_robustness_is_the_at_fault_margin_or_the_hidden_interactors():
+    from sim.engine.falsify import Objective, robustness
+
+    row = {"status": "ok", "collision_at_fault": 0.0, "ttc_min_at_fault_s": 0.9, "hidden_ttc_min_s": 2.5}
+    assert robustness(row, Objective()) == (pytest.approx(0.9 - 1.5), "ttc")
+    assert robustness({**row, "ttc_min_at_fault_s": math.inf}, Objective()) == (10.0 - 1.5, "")
+    assert robustness({**row, "collision_at_fault": 1.0}, Objective()) == (-1.5, "collision")
+    assert robustness(row, Objective(agents="hidden")) == (pytest.approx(1.0), "")
+    assert robustness({**row, "hidden_ttc_min_s": math.nan}, Objective(agents="hidden")) == (8.5, "")
+    assert math.isnan(robustness({"status": "failed"}, Objective())[0])
+    with pytest.raises(ValueError, match=r"objective\.agents"):
+        _spec(objective={"agents": "everyone"})
+
+
 @pytest.mark.parametrize("name", sorted(SAMPLERS))
 def test_every_sampler_asks_the_same_batches_for_the_same_seed_and_tells(name):
     spec = _spec(space={"interactor_delay_s": [-1.0, 1.0], "occluder_setback_m": [1.0, 8.0],
