@@ -192,6 +192,32 @@ def failure_volume(table: Any, dims: list[dict[str, Any]]) -> list[dict[str, Any
     return out
 
 
+def paired_volumes(table: Any) -> list[dict[str, Any]]:
+    """Methods whose random draws are the same points (same search seeds and indices: the random sampler learns
+    nothing) compared on them: b draws fail for the first method only, c for the second only; the difference of
+    their volumes is (b - c) / n, with the exact McNemar p-value (binomial test of b in b + c at 1/2)."""
+    from scipy.stats import binomtest
+
+    draws = table[(table["sampler"] == "random") & (table["status"] == "ok")]
+    u_columns = sorted(c for c in draws if c.startswith("u."))
+    out = []
+    for a, b in itertools.combinations(sorted(draws["method"].unique()), 2):
+        left = draws[draws["method"] == a].set_index(["search_seed", "index"])
+        right = draws[draws["method"] == b].set_index(["search_seed", "index"])
+        common = left.index.intersection(right.index)
+        same = np.all(left.loc[common, u_columns].to_numpy() == right.loc[common, u_columns].to_numpy(), axis=1)
+        common = common[same]
+        if not len(common):
+            continue
+        fa, fb = left.loc[common, "failure"].to_numpy(bool), right.loc[common, "failure"].to_numpy(bool)
+        only_a, only_b = int(np.sum(fa & ~fb)), int(np.sum(~fa & fb))
+        p = binomtest(only_a, only_a + only_b, 0.5).pvalue if only_a + only_b else 1.0
+        out.append({"methods": [a, b], "draws": len(common), "volume": [float(fa.mean()), float(fb.mean())],
+                    "only_first": only_a, "only_second": only_b, "difference": (only_a - only_b) / len(common),
+                    "mcnemar_p": float(p)})
+    return out
+
+
 def falsify_analysis(table: Any, spec: dict[str, Any]) -> dict[str, Any]:
     """Every number of the report (rules 1-4) from the simulation table and the spec (``FalsifySpec.to_dict``)."""
     dims, eps = spec["dims"], float(spec["region_eps"])
@@ -208,6 +234,7 @@ def falsify_analysis(table: Any, spec: dict[str, Any]) -> dict[str, Any]:
             "comparison": compare_samplers(searches) if several_seeds or
             len({s["sampler"] for s in searches}) > 1 else [],
             "volume": failure_volume(table, dims) if (table["sampler"] == "random").any() else [],
+            "paired_volumes": paired_volumes(table),
             "wall_time_s_per_sim": float(table["wall_time_s"].mean())}
 
 
@@ -264,6 +291,11 @@ def format_falsify(analysis: dict[str, Any]) -> str:
             else:
                 rates = ", ".join(f"{c} {r['failure_rate']:.2f} (n {r['n']})" for c, r in d["rates"].items())
                 lines.append(f"  {d['knob']:<26} failure rate by choice: {rates}")
+    for pair in analysis.get("paired_volumes", []):
+        a, b = pair["methods"]
+        lines += ["", f"{a} against {b} on the same {pair['draws']} uniform draws: volume {pair['volume'][0]:.3f} vs "
+                      f"{pair['volume'][1]:.3f}; {pair['only_first']} draws fail for {a} only, {pair['only_second']} "
+                      f"for {b} only (exact McNemar p {pair['mcnemar_p']:.3g})"]
     return "\n".join(lines) + "\n"
 
 

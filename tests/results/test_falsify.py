@@ -17,6 +17,7 @@ from results.falsify import (
     failure_volume,
     falsify_analysis,
     format_falsify,
+    paired_volumes,
     plot_boundaries,
     search_summary,
 )
@@ -111,3 +112,12 @@ def test_analysis_text_and_boundary_figure(tmp_path):
     assert "noap-tpe-s0" in text and "failure-region volume of noap" in text and "Clopper-Pearson" in text
     path = plot_boundaries(table, DIMS, "noap", tmp_path / "b.png")
     assert path is not None and path.stat().st_size > 10_000
+
+
+def test_methods_on_the_same_random_draws_are_compared_pairwise_with_mcnemar():
+    u = [(0.1 * i, 0.05 * i, 0) for i in range(10)]
+    noap = _rows(u, [True] * 6 + [False] * 4)
+    ours = _rows(u, [True] * 2 + [False] * 7 + [True], method="ours", search="ours-random-s0")
+    (pair,) = paired_volumes(pd.concat([noap, ours], ignore_index=True))
+    assert pair["methods"] == ["noap", "ours"] and (pair["only_first"], pair["only_second"]) == (4, 1)
+    assert pair["difference"] == pytest.approx(0.3) and pair["mcnemar_p"] == pytest.approx(0.375)  # 2 * P(X<=1), n 5
