@@ -49,8 +49,9 @@ def clopper_pearson(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[flo
     return float(ci.low), float(ci.high)
 
 
-def _t_ci(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
-    """(mean, low, high): Student-t interval of the mean over seeds (the bounds are the mean for one seed)."""
+def _t_ci(values: np.ndarray, confidence: float = CONFIDENCE, low: float = -math.inf) -> tuple[float, float, float]:
+    """(mean, low, high): Student-t interval of the mean over seeds (the bounds are the mean for one seed), its
+    lower bound clipped at ``low``, the least value the quantity takes (0 failures, 1 simulation)."""
     values = np.asarray(values, np.float64)
     mean = float(values.mean()) if len(values) else math.nan
     if len(values) < 2:
@@ -58,7 +59,7 @@ def _t_ci(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, fl
     from scipy.stats import t
 
     half = float(t.ppf(0.5 + confidence / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
-    return mean, mean - half, mean + half
+    return mean, max(mean - half, low), mean + half
 
 
 def _region_coords(table: Any, dims: list[dict[str, Any]]) -> np.ndarray:
@@ -138,11 +139,11 @@ def compare_samplers(searches: list[dict[str, Any]]) -> list[dict[str, Any]]:
         budget = max(s["simulations"] for s in group)
         firsts = np.array([s["sims_to_first_failure"] or budget + 1 for s in group], np.float64)
         entry = {"method": method, "sampler": sampler, "seeds": len(group), "budget": budget,
-                 "failures_per_100": _t_ci(np.array([s["failures_per_100"] for s in group])),
-                 "sims_to_first_failure": _t_ci(firsts),
+                 "failures_per_100": _t_ci(np.array([s["failures_per_100"] for s in group]), low=0.0),
+                 "sims_to_first_failure": _t_ci(firsts, low=1.0),
                  "searches_without_failure": sum(s["sims_to_first_failure"] is None for s in group),
-                 "regions": _t_ci(np.array([s["regions"] for s in group], np.float64)),
-                 "cells": _t_ci(np.array([s.get("cells", 0) for s in group], np.float64))}
+                 "regions": _t_ci(np.array([s["regions"] for s in group], np.float64), low=0.0),
+                 "cells": _t_ci(np.array([s.get("cells", 0) for s in group], np.float64), low=0.0)}
         out.append(entry)
     for entry in out:
         base = next((e for e in out if e["method"] == entry["method"] and e["sampler"] == "random"), None)
@@ -270,14 +271,14 @@ def format_falsify(analysis: dict[str, Any]) -> str:
     if analysis["comparison"]:
         lines += ["", "samplers against random (mean over search seeds, Student-t 95 % CI over seeds; first: a search "
                       "without failure counts as budget + 1)",
-                  f"{'method':<10}{'sampler':<9}{'seeds':>6}  {'failures/100':<24}{'sims to first':<24}"
+                  f"{'method':<10}{'sampler':<9}{'seeds':>6}  {'failures/100':<24}{'sims to first':<28}"
                   f"{'regions':<22}{'cells':<22}{'x random (fail, regions, cells)':<24}"]
         for c in analysis["comparison"]:
             ratios = (f"{c['failures_per_100_vs_random']:.2f}, {c['regions_vs_random']:.2f}, "
                       f"{c['cells_vs_random']:.2f}")
             none = f" ({c['searches_without_failure']} none)" if c["searches_without_failure"] else ""
             lines.append(f"{c['method']:<10}{c['sampler']:<9}{c['seeds']:>6}  {_ci(c['failures_per_100']):<24}"
-                         f"{_ci(c['sims_to_first_failure']) + none:<24}{_ci(c['regions']):<22}"
+                         f"{_ci(c['sims_to_first_failure']) + none:<28}{_ci(c['regions']):<22}"
                          f"{_ci(c['cells']):<22}{ratios}")
     for v in analysis["volume"]:
         low, high = v["volume_ci"]

@@ -79,7 +79,7 @@ def test_comparison_is_the_mean_over_seeds_with_a_t_interval_and_a_ratio_to_rand
     assert random["sims_to_first_failure"][0] == pytest.approx((4 + 11) / 2)  # none: budget + 1
     mean, low, high = tpe["failures_per_100"]
     half = 12.706204736174703 * np.std([40, 20], ddof=1) / math.sqrt(2)  # t(0.975, 1 dof)
-    assert mean == 30 and low == pytest.approx(30 - half) and high == pytest.approx(30 + half)
+    assert mean == 30 and low == 0.0 and high == pytest.approx(30 + half)  # 30 - half < 0: clipped at 0 failures
     assert tpe["failures_per_100_vs_random"] == pytest.approx(30 / 15)
     assert tpe["regions_vs_random"] == pytest.approx(3 / 1.5) and tpe["cells_vs_random"] == pytest.approx(6 / 1.5)
 
