@@ -21,7 +21,7 @@ from sim.engine.falsify import (
 )
 
 SCENE = BaseScene("critical_left_turn", 0, 0, 0)  # the first kept slot of the family (find_base_scenes)
-TIMING = ("wall_time_s", "solve_time_median_ms", "traceback")
+TIMING = ("wall_time_s", "solve_time_median_ms", "step_median_ms", "traceback")  # machine time, not outcome
 
 
 def _data(**changes):
