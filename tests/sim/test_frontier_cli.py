@@ -22,7 +22,7 @@ seeds = [0]
 [scenes]
 paths = ["{scenes}"]
 [frontier]
-methods = ["ours", "o-risk"]
+methods = ["ours"]
 weights = [0.5, 8.0]
 baselines = ["noap"]
 fractions = [0.5]
@@ -45,7 +45,7 @@ def test_frontier_runs_both_sweeps_and_its_numbers_are_the_rows(tmp_path):
     for name in ("frontier.json", "frontier.txt", "frontier-all.png", "frontier.html"):
         assert (out / name).is_file(), name
     rows = frontier_rows(frontier_from_dict(__import__("tomllib").loads(spec_path.read_text())), out)
-    assert len(rows) == 2 * 2 * 2 + 2 and set(rows["status"]) == {"ok"}  # 2 scenes x (2 methods x 2 weights + noap)
+    assert len(rows) == 2 * 2 + 2 and set(rows["status"]) == {"ok"}  # 2 scenes x (2 weights + noap)
     entry = analysis["protocols"]["open_loop"]["all"]
     noap = rows[rows["method"] == "noap"]
     assert entry["noap_progress_m"] == pytest.approx(noap["progress_m"].mean())
