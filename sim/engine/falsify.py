@@ -61,7 +61,6 @@ import hashlib
 import json
 import math
 import time
-import tomllib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -460,12 +459,9 @@ def _can_search(sampler: str, dims: list[Dimension], batch_size: int) -> bool:
 
 def load_falsify_spec(path: str | Path, scenes: tuple[BaseScene, ...] | None = None) -> FalsifySpec:
     """Read a falsification spec (TOML); ``ValueError`` names the file and the bad key."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise ValueError(f"{path}: cannot read the falsification spec: {error}") from None
-    return falsify_from_dict(data, str(path), scenes)
+    from sim.engine.sweep import read_toml
+
+    return falsify_from_dict(read_toml(path, "the falsification spec"), str(path), scenes)
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from results.frontier import DEFAULT_FRACTIONS, DEFAULT_SAFETY
-from sim.engine.sweep import SweepSpec, knob_column, spec_from_dict
+from sim.engine.sweep import SweepSpec, knob_column, read_toml, spec_from_dict
 
 FRONTIER_KEYS = ("methods", "weight", "weights", "baselines", "fractions", "safety")
 
@@ -118,12 +118,7 @@ def load_frontier_spec(path: str | Path | None) -> FrontierSpec:
     """The frontier of TOML file ``path`` (None: ``BUILTIN_FRONTIER``)."""
     if path is None:
         return frontier_from_dict(tomllib.loads(BUILTIN_FRONTIER), "builtin frontier")
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise ValueError(f"{path}: cannot read frontier spec: {error}") from None
-    return frontier_from_dict(data, str(path))
+    return frontier_from_dict(read_toml(path, "frontier spec"), str(path))
 
 
 def run_frontier(spec: FrontierSpec, out_dir: str | Path, **sweep_options: Any) -> list[Any]:

@@ -358,16 +358,19 @@ def spec_from_dict(data: dict[str, Any], where: str = "spec") -> SweepSpec:
     return spec
 
 
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """The parsed TOML file ``path``; ``ValueError`` naming the file and ``what`` it should be when unreadable."""
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise ValueError(f"{path}: cannot read {what}: {error}") from None
+
+
 def load_spec(path: str | Path | None) -> SweepSpec:
     """The spec of TOML file ``path`` (None: the built-in spec, ``BUILTIN_SPEC``)."""
     if path is None:
         return spec_from_dict(tomllib.loads(BUILTIN_SPEC), "builtin spec")
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise ValueError(f"{path}: cannot read sweep spec: {error}") from None
-    return spec_from_dict(data, str(path))
+    return spec_from_dict(read_toml(path, "sweep spec"), str(path))
 
 
 # --------------------------------------------------------------------------------------------
