@@ -249,6 +249,20 @@ class MetricContext:
     reference: EgoReference | None = None  # the ego's path and desired speed (the stuck metrics)
 
     @cached_property
+    def standing_clear_s(self) -> float:
+        """[s] the longest time the ego stood with a clear way (``results.stuck``; NaN without a reference)."""
+        if self.reference is None:
+            return float("nan")
+        return longest_run_s(standing_clear(self.log, self.reference), self.log.dt_s)
+
+    @cached_property
+    def nominal_progress_m(self) -> float:
+        """[m] the risk-ignorant driver's progress over the episode's time (NaN without a reference)."""
+        if self.reference is None:
+            return float("nan")
+        return episode_nominal_progress_m(self.log, self.reference)
+
+    @cached_property
     def pairs(self) -> PairwiseTTC:
         return pairwise_ttc(self.log, horizon_s=self.horizon_s)
 
@@ -683,23 +697,19 @@ def step_table(log: EpisodeLog, horizon_s: float = np.inf,
 @register_metric("stuck_standing_clear_s", unit="s", higher_is_better=False)
 def _stuck_standing_clear_s(ctx: MetricContext) -> float:
     """Longest time the ego stood (< 0.3 m/s) while no agent it saw was in or entering its path (NaN: no reference)."""
-    if ctx.reference is None:
-        return float("nan")
-    return longest_run_s(standing_clear(ctx.log, ctx.reference), ctx.log.dt_s)
+    return ctx.standing_clear_s
 
 
 @register_metric("nominal_progress_m", unit="m", higher_is_better=None)
 def _nominal_progress_m(ctx: MetricContext) -> float:
     """Progress of the risk-ignorant driver over the episode's time, capped at the goal (NaN: no reference)."""
-    if ctx.reference is None:
-        return float("nan")
-    return episode_nominal_progress_m(ctx.log, ctx.reference)
+    return ctx.nominal_progress_m
 
 
 @register_metric("progress_share_nominal", unit="-", higher_is_better=True)
 def _progress_share_nominal(ctx: MetricContext) -> float:
     """Progress as a share of the nominal progress (NaN: no reference, or a nominal of 0)."""
-    nominal = _nominal_progress_m(ctx)
+    nominal = ctx.nominal_progress_m
     if not nominal > 0:
         return float("nan")
     return float((ctx.log.ego_s_m[-1] - ctx.log.ego_s_m[0]) / nominal)
@@ -711,4 +721,4 @@ def _stuck(ctx: MetricContext) -> float:
     if ctx.reference is None:
         return float("nan")
     short = _progress_share_nominal(ctx) < SHORT_SHARE
-    return float(_stuck_standing_clear_s(ctx) >= STUCK_STAND_S - 1e-9 or short)
+    return float(ctx.standing_clear_s >= STUCK_STAND_S - 1e-9 or short)

@@ -141,3 +141,14 @@ def read_report_line(report) -> None:  # type: ignore[no-untyped-def]
         sys.stderr.write(f"riskmap: {report.summary()}\n")
         for error in report.skipped:
             sys.stderr.write(f"  skipped {error}\n")
+
+
+def add_engine_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--engine``, ``--address`` and ``--workers``: where a sweep-like command runs its episodes."""
+    import os
+
+    parser.add_argument("--engine", choices=("local", "ray"), default="local",
+                        help="local: this machine's worker processes (default); ray: a Ray cluster")
+    parser.add_argument("--address", help="Ray cluster address (auto, ray://host:port); default: a local Ray")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                        help="parallel episodes (local: processes; ray: CPUs of a local Ray)")

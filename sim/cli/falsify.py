@@ -6,11 +6,10 @@ Registered by ``sim.cli.main``.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-from sim.cli.common import CliError
+from sim.cli.common import CliError, add_engine_arguments
 
 EXIT_OK, EXIT_ERROR = 0, 1
 
@@ -65,9 +64,7 @@ def add_commands(commands: argparse._SubParsersAction, report_commands: argparse
     falsify.add_argument("--compare", action="store_true",
                          help="run every [compare] sampler at every [compare] seed and compare each against random")
     falsify.add_argument("--budget", type=int, help="simulations per search (default: the spec's budget)")
-    falsify.add_argument("--engine", choices=("local", "ray"), default="local")
-    falsify.add_argument("--address", help="Ray cluster address (auto, ray://host:port); default: a local Ray")
-    falsify.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel episodes")
+    add_engine_arguments(falsify)
     falsify.add_argument("--json", action="store_true", help="print the analysis as JSON")
     falsify.add_argument("--quiet", action="store_true", help="no progress lines")
     falsify.set_defaults(handler=_cmd_falsify)

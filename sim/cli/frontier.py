@@ -7,11 +7,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-from sim.cli.common import CliError, json_ready
+from sim.cli.common import CliError, add_engine_arguments, json_ready
 
 EXIT_OK, EXIT_ERROR = 0, 1
 
@@ -79,9 +78,7 @@ def add_commands(commands: argparse._SubParsersAction, report_commands: argparse
                                "see examples/frontier.toml)")
     frontier.add_argument("--out", metavar="DIR", help="frontier directory, resumed if it exists")
     frontier.add_argument("--dry-run", action="store_true", help="print both sweeps' points; run nothing")
-    frontier.add_argument("--engine", choices=("local", "ray"), default="local")
-    frontier.add_argument("--address", help="Ray cluster address (auto, ray://host:port); default: a local Ray")
-    frontier.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel episodes")
+    add_engine_arguments(frontier)
     frontier.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
     frontier.add_argument("--json", action="store_true", help="print the analysis as JSON")
     frontier.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -8,14 +8,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import re
 import sys
 import typing
 from pathlib import Path
 from typing import Any
 
-from sim.cli.common import EXIT_ERROR, EXIT_OK, EXIT_USAGE, UsageError, check_scene_paths, scene_lookup
+from sim.cli.common import (
+    EXIT_ERROR,
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    add_engine_arguments,
+    check_scene_paths,
+    scene_lookup,
+)
 
 # --------------------------------------------------------------------------------------------
 # sweep
@@ -238,11 +245,7 @@ def add_commands(commands: Any, report_commands: Any) -> None:
     sweep.add_argument("--out", metavar="DIR", help="sweep directory, resumed if it exists "
                                                     "(default runs/sweep-<name>-<spec hash>)")
     sweep.add_argument("--dry-run", action="store_true", help="print the points and the episode count; run nothing")
-    sweep.add_argument("--engine", choices=("local", "ray"), default="local",
-                       help="local: this machine's worker processes (default); ray: a Ray cluster")
-    sweep.add_argument("--address", help="Ray cluster address (auto, ray://host:port); default: a local Ray")
-    sweep.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                       help="parallel episodes (local: processes; ray: CPUs of a local Ray)")
+    add_engine_arguments(sweep)
     sweep.add_argument("--retry-failed", action="store_true", help="re-run episodes whose row says failed")
     sweep.add_argument("--no-report", action="store_true", help="do not write report.html")
     sweep.add_argument("--no-animations", action="store_true", help="report without the episode animations")
