@@ -85,10 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from sim.cli.sweep import route_report_dir
+    from sim.cli.sweep import report_subcommands, route_report_dir
 
     parser = build_parser()
-    args = parser.parse_args(route_report_dir(list(sys.argv[1:] if argv is None else argv)))
+    args = parser.parse_args(route_report_dir(list(sys.argv[1:] if argv is None else argv),
+                                               report_subcommands(parser)))
     if getattr(args, "handler", None) is None:
         parser.print_help()
         return EXIT_USAGE

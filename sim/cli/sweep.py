@@ -11,6 +11,7 @@ import math
 import re
 import sys
 import typing
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -273,13 +274,16 @@ def add_commands(commands: Any, report_commands: Any) -> None:
     show.set_defaults(handler=_cmd_config_show)
 
 
-# every `report_commands` parser
-REPORT_SUBCOMMANDS = ("generation", "risk-model", "approach", "paired", "path-risk", "html", "frontier", "falsify")
+def report_subcommands(parser: argparse.ArgumentParser) -> tuple[str, ...]:
+    """The names of ``riskmap report``'s tables, read from the parser (no list to keep by hand)."""
+    top = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    report = top.choices["report"]
+    return tuple(next(a for a in report._actions if isinstance(a, argparse._SubParsersAction)).choices)
 
 
-def route_report_dir(argv: list[str]) -> list[str]:
+def route_report_dir(argv: list[str], subcommands: Sequence[str]) -> list[str]:
     """``riskmap report DIR ...`` -> ``riskmap report html DIR ...`` (a directory is not a table's name)."""
-    if len(argv) >= 2 and argv[0] == "report" and argv[1] not in REPORT_SUBCOMMANDS \
+    if len(argv) >= 2 and argv[0] == "report" and argv[1] not in subcommands \
             and not argv[1].startswith("-"):
         return ["report", "html", *argv[1:]]
     return argv

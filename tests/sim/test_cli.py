@@ -185,16 +185,11 @@ def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_pa
 
 
 def test_every_report_subcommand_is_routed_as_itself_not_as_a_report_directory():
-    import argparse
-
     from sim.cli import build_parser
-    from sim.cli.sweep import REPORT_SUBCOMMANDS, route_report_dir
+    from sim.cli.sweep import report_subcommands, route_report_dir
 
-    parser = build_parser()
-    top = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    report = top.choices["report"]
-    names = set(next(a for a in report._actions if isinstance(a, argparse._SubParsersAction)).choices)
-    assert names == set(REPORT_SUBCOMMANDS)
+    names = report_subcommands(build_parser())
+    assert {"paired", "html", "frontier", "falsify"} <= set(names)
     for name in names:
-        assert route_report_dir(["report", name, "runs/x"]) == ["report", name, "runs/x"]
-    assert route_report_dir(["report", "runs/x"]) == ["report", "html", "runs/x"]
+        assert route_report_dir(["report", name, "runs/x"], names) == ["report", name, "runs/x"]
+    assert route_report_dir(["report", "runs/x"], names) == ["report", "html", "runs/x"]
