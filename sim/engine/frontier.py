@@ -126,8 +126,13 @@ def run_frontier(spec: FrontierSpec, out_dir: str | Path, **sweep_options: Any) 
     from sim.engine.sweep import run_sweep
 
     out = Path(out_dir)
-    return [run_sweep(spec.risk, out / "risk", **sweep_options),
-            run_sweep(spec.baselines, out / "baselines", **sweep_options)]
+    return [run_sweep(spec.risk, out / "risk", corpora_dir=corpora_dir(out), **sweep_options),
+            run_sweep(spec.baselines, out / "baselines", corpora_dir=corpora_dir(out), **sweep_options)]
+
+
+def corpora_dir(out_dir: str | Path) -> Path:
+    """Where both sweeps of a frontier find a ``[scenes.build]`` corpus: built once, in the risk sweep's."""
+    return Path(out_dir) / "risk" / "corpora"
 
 
 def frontier_rows(spec: FrontierSpec, out_dir: str | Path) -> Any:

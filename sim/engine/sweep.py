@@ -613,7 +613,7 @@ def _read_scenes(paths: list[str], scene_spec: SceneSpec, report: Any) -> _Scene
     return _Scenes(refs, hashes, steps)
 
 
-def _scene_paths(spec: SweepSpec, point: SweepPoint, out_dir: Path, progress: bool) -> list[str]:
+def _scene_paths(spec: SweepSpec, point: SweepPoint, corpora_dir: Path, progress: bool) -> list[str]:
     if spec.scenes.paths:
         return list(spec.scenes.paths)
     if spec.scenes.builtin:
@@ -622,7 +622,7 @@ def _scene_paths(spec: SweepSpec, point: SweepPoint, out_dir: Path, progress: bo
     from sim.corpus import build_corpus
 
     corpus = point.corpus
-    where = out_dir / "corpora" / config_hash(corpus.to_dict())
+    where = corpora_dir / config_hash(corpus.to_dict())
     if not (where / "manifest.json").is_file():
         build_corpus(corpus, where, progress=progress)
     return [str(where)]
@@ -652,8 +652,13 @@ class SweepResult:
 
 
 def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
-                  report: Any = None) -> list[tuple[SweepPoint, list[SweepTask]]]:
-    """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs)."""
+                  report: Any = None, corpora_dir: str | Path | None = None,
+                  ) -> list[tuple[SweepPoint, list[SweepTask]]]:
+    """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs).
+
+    ``corpora_dir``: where corpora of ``[scenes.build]`` are built and found (default ``out_dir/corpora``;
+    sweeps on the same corpus, such as a frontier's two, share one).
+    """
     from scenarios.womd import ReadReport
     from sim.engine.runner import EpisodeTask, check_scene_lengths
     from sim.planning.methods import PLANNERS
@@ -665,7 +670,7 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
     cache: dict[tuple[str, ...], _Scenes] = {}
     planned = []
     for point in points(spec):
-        paths = _scene_paths(spec, point, out_dir, progress)
+        paths = _scene_paths(spec, point, Path(corpora_dir) if corpora_dir else out_dir / "corpora", progress)
         scenes = cache.get(tuple(paths))
         if scenes is None:
             scenes = cache[tuple(paths)] = _read_scenes(paths, spec.scenes, report)
@@ -724,7 +729,8 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", workers: int = 2,
               address: str | None = None, progress: bool = True, retry_failed: bool = False,
-              executor: Any = None, log: Callable[[str], None] | None = None) -> SweepResult:
+              executor: Any = None, log: Callable[[str], None] | None = None,
+              corpora_dir: str | Path | None = None) -> SweepResult:
     """Run every episode of ``spec`` not yet in ``out_dir``; returns what was done (rows: ``load_sweep``).
 
     Args:
@@ -735,6 +741,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
         retry_failed: run the failed episodes again (their rows are replaced).
         executor: an ``sim.engine.executor.Executor`` to use instead of building one for ``engine``.
         log: receives one line per message (default: nothing).
+        corpora_dir: where ``[scenes.build]`` corpora live (``plan_episodes``; default ``out_dir/corpora``).
 
     Raises:
         ValueError: a method cannot take a point's knob values (nothing has run then).
@@ -752,7 +759,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     with OutputLock(out_dir, "sweep"):  # the lock rule of runs and sweeps (results.store), before any work
         try:
             return _run_sweep(spec, out_dir, engine, workers, address, progress, retry_failed, executor,
-                              log or (lambda _line: None), start, stores)
+                              log or (lambda _line: None), start, stores, corpora_dir)
         finally:
             for store in stores.values():
                 store.close()
@@ -760,14 +767,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
 
 def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
                retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
-               stores: dict[str, ResultStore]) -> SweepResult:
+               stores: dict[str, ResultStore], corpora_dir: str | Path | None = None) -> SweepResult:
     """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store."""
     from scenarios.womd import encode_scenario, load_scene
     from sim.engine.executor import TaskFailure
     from sim.engine.overlap import model_overlap, run_checkpoints
     from sim.engine.runner import _failure_row
 
-    planned = plan_episodes(spec, out_dir, progress)
+    planned = plan_episodes(spec, out_dir, progress, corpora_dir=corpora_dir)
     result = SweepResult(out_dir, [p for p, _ in planned], engine)
     todo: dict[str, SweepTask] = {}
     earlier_failures: list[tuple[str, str, str]] = []

@@ -15,12 +15,16 @@ pytestmark = [pytest.mark.sumo, pytest.mark.torch]
 ROOT = Path(__file__).parents[2]
 
 
-def _spec(scenes: Path) -> str:
-    return f'''name = "tiny"
+# the corpus is built by the frontier itself, once for both of its sweeps
+SPEC = '''name = "tiny"
 protocols = ["open_loop"]
 seeds = [0]
-[scenes]
-paths = ["{scenes}"]
+[scenes.build]
+family = "critical"
+n = 2
+seed = 13
+scenes_per_map = 1
+workers = 0
 [frontier]
 methods = ["ours"]
 weights = [0.5, 8.0]
@@ -30,13 +34,8 @@ fractions = [0.5]
 
 
 def test_frontier_runs_both_sweeps_and_its_numbers_are_the_rows(tmp_path):
-    scenes = tmp_path / "scenes"
-    build = subprocess.run([sys.executable, "-m", "sim.cli", "scenes", "build", "--family", "critical", "--n", "2",
-                            "--seed", "13", "--scenes-per-map", "1", "--workers", "0", "--hazard", "--quiet",
-                            "--out", str(scenes)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert build.returncode == 0, build.stderr
     spec_path = tmp_path / "frontier.toml"
-    spec_path.write_text(_spec(scenes))
+    spec_path.write_text(SPEC)
     out = tmp_path / "fr"
     command = [sys.executable, "-m", "sim.cli", "frontier", str(spec_path), "--out", str(out), "--quiet", "--json"]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -44,6 +43,8 @@ def test_frontier_runs_both_sweeps_and_its_numbers_are_the_rows(tmp_path):
     analysis = json.loads(done.stdout)
     for name in ("frontier.json", "frontier.txt", "frontier-all.png", "frontier.html"):
         assert (out / name).is_file(), name
+    assert len(list((out / "risk" / "corpora").glob("*/manifest.json"))) == 1
+    assert not (out / "baselines" / "corpora").exists()  # built once, for both sweeps
     rows = frontier_rows(frontier_from_dict(__import__("tomllib").loads(spec_path.read_text())), out)
     assert len(rows) == 2 * 2 + 2 and set(rows["status"]) == {"ok"}  # 2 scenes x (2 weights + noap)
     entry = analysis["protocols"]["open_loop"]["all"]
