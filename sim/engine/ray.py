@@ -3,10 +3,12 @@
 The only module that imports Ray, lazily (``pip install -e ".[ray]"``). ``RayExecutor.imap`` runs
 ``fn`` over keyed tasks like the local pool does and yields ``(key, result or TaskFailure)`` in
 completion order: results travel back to the driver through Ray's object store, so the driver
-alone writes them and the workers need no shared disk. A task whose worker process dies (SIGKILL,
-a segfault in libsumo) is rerun by Ray up to ``max_retries`` times; after that it is a
-``TaskFailure`` with ``worker_died``. An exception inside ``fn`` is not retried: ``call_task`` has
-already turned it into a ``TaskFailure`` value, as on the local pool.
+alone writes them and the workers need no shared disk. A task lost with its worker process (SIGKILL,
+a segfault in libsumo) or with its node (the node died or left the cluster, taking the task or its
+result) is rerun by Ray up to ``max_retries`` times, on whichever node has a free CPU; after that it
+is a ``TaskFailure`` with ``worker_died``, a failed row that ``--retry-failed`` runs again. An
+exception inside ``fn`` is not retried (``retry_exceptions=False``): ``call_task`` has already turned
+it into a ``TaskFailure`` value, as on the local pool.
 
 With no address, a local Ray of ``workers`` CPUs is started for this process (``LocalRay``: ``ray start --head
 --block`` in a temporary directory of its own, under a guard, ``sim.engine.guard``) and joined; its workers see
@@ -147,6 +149,31 @@ class LocalRay:
         shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
+def _lost_errors() -> tuple[type[BaseException], ...]:
+    """Ray's errors for a task lost with its process or node, not failed by its own code: a worker that died
+    (SIGKILL, the OOM killer, a segfault in libsumo), its node that died or left (``NodeDiedError``), and a
+    finished task's result lost with the node whose object store held it and not rebuilt (``ObjectLostError``:
+    Ray reruns the task to rebuild it, within the same ``max_retries``). An actor's death is there for engines
+    that keep state in actors."""
+    from ray.exceptions import NodeDiedError, ObjectLostError, RayActorError, WorkerCrashedError
+
+    return WorkerCrashedError, NodeDiedError, ObjectLostError, RayActorError
+
+
+def _lost_why(error: BaseException, max_retries: int) -> str:
+    """A failed row's error for a task that ``_lost_errors`` names, once its ``max_retries`` reruns are spent."""
+    from ray.exceptions import NodeDiedError, ObjectLostError, WorkerCrashedError
+
+    tries = f"{max_retries + 1} time(s)"
+    if isinstance(error, NodeDiedError):
+        return f"the Ray node running this task died or left, {tries} (NodeDiedError)"
+    if isinstance(error, ObjectLostError):
+        return f"the Ray node holding this task's result died and it could not be rebuilt ({type(error).__name__})"
+    if isinstance(error, WorkerCrashedError):
+        return f"the Ray worker died running this task {tries} (WorkerCrashedError)"
+    return f"the Ray actor running this task died ({type(error).__name__})"
+
+
 class RayExecutor(Executor):
     """Tasks as Ray tasks, at most ``max_in_flight`` submitted at a time.
 
@@ -216,8 +243,9 @@ class RayExecutor(Executor):
     def imap(self, fn: Callable[[Any], Any],
              tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> Iterator[tuple[Any, Any]]:
         ray = self.start()
-        from ray.exceptions import NodeDiedError, RayError, WorkerCrashedError
+        from ray.exceptions import RayError
 
+        lost = _lost_errors()
         remote = ray.remote(call_task).options(max_retries=self.max_retries, retry_exceptions=False, num_cpus=1)
         feed = _as_feed(tasks)
         limit = self._in_flight_limit(ray)
@@ -234,10 +262,9 @@ class RayExecutor(Executor):
                     key = in_flight.pop(ref)
                     try:
                         yield _unwrapped(ray.get, ref)
-                    except (WorkerCrashedError, NodeDiedError) as error:
+                    except lost as error:
                         self.workers_died += 1
-                        yield key, TaskFailure(key, f"the Ray worker died running this task {self.max_retries + 1} "
-                                               f"time(s) ({type(error).__name__})", str(error), worker_died=True)
+                        yield key, TaskFailure(key, _lost_why(error, self.max_retries), str(error), worker_died=True)
                     except RayError as error:
                         yield key, TaskFailure(key, f"{type(error).__name__}: {str(error).splitlines()[0]}",
                                                str(error))
