@@ -85,11 +85,11 @@ def spec_file(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def local_rows(spec_file, tmp_path_factory):
-    """The local pool's rows of the spec (2 workers)."""
+    """The local pool's rows of the spec (one worker process: the cheapest reference on a busy machine)."""
     import tests.sim.sweep_helpers  # noqa: F401 (registers test-slow)
 
     out = tmp_path_factory.mktemp("cluster-local") / "local"
-    done = sweep.run_sweep(sweep.load_spec(spec_file), out, engine="local", workers=2, progress=False)
+    done = sweep.run_sweep(sweep.load_spec(spec_file), out, engine="local", workers=1, progress=False)
     assert done.done == 6 and done.failed == 0
     return _sorted(results.load_sweep(out))
 
