@@ -197,7 +197,8 @@ def test_a_node_killed_mid_sweep_costs_no_row_with_retries_and_a_failed_row_with
         rows = results.load_sweep(tmp_path / "failed")
         lost = rows[rows["status"] == "failed"]
         assert failed.failed == len(lost) >= 1 and failed.done == 6 - len(lost)
-        assert lost["error"].str.contains("the Ray node").all(), lost["error"].tolist()
+        # NodeDiedError, or WorkerCrashedError where the node's death was not yet known when its worker's was
+        assert lost["error"].str.contains("the Ray (?:node|worker)").all(), lost["error"].tolist()
 
         # ... and --retry-failed, on the head node left, completes the sweep with the local pool's rows
         again = run(tmp_path / "failed", retrying, kill=False, retry_failed=True)
