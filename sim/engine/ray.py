@@ -180,8 +180,8 @@ class RayExecutor(Executor):
     Args:
         workers: CPUs of a local Ray started here, and (times 2) tasks in flight; on a cluster, the
             tasks in flight are twice the cluster's CPUs when ``workers`` is 0.
-        address: None (a local Ray), ``auto`` or ``ray://host:port``.
-        max_retries: reruns of a task whose worker died, before it becomes a failure.
+        address: None (a local Ray), ``host:port`` (a cluster's head), ``auto`` or ``ray://host:port``.
+        max_retries: reruns of a task lost with its worker or its node, before it becomes a failure.
     """
 
     def __init__(self, workers: int = 1, address: str | None = None, max_retries: int = 3,
