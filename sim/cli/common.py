@@ -149,7 +149,8 @@ def add_engine_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--engine", choices=("local", "ray"), default="local",
                         help="local: this machine's worker processes (default); ray: a Ray cluster")
-    parser.add_argument("--address", help="Ray cluster address (HOST:PORT, auto, ray://HOST:10001); default: a local Ray")
+    parser.add_argument("--address",
+                        help="Ray cluster address (HOST:PORT, auto, ray://HOST:10001); default: a local Ray")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="parallel episodes (local: processes; ray: CPUs of a local Ray; with --address, "
                              "2x this many in flight, 0: 2x the cluster's CPUs)")
