@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+import sim.timing as timing
 from networks.convert import SumoNet
 from networks.frames import NetFrame, sumo_velocity_to_womd
 from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_UTURN, classify_turn, wrap_angle_rad
@@ -220,6 +221,7 @@ class SumoSimulation:
             libsumo.simulationStep()
         except libsumo.TraCIException as error:
             raise SumoError(f"SUMO failed a step at {libsumo.simulation.getTime():.1f} s: {error}") from error
+        timing.lap("sumo_step")
         if self._subscribing:
             for vehicle_id in libsumo.simulation.getDepartedIDList():
                 libsumo.vehicle.subscribe(vehicle_id, list(_state_vars(libsumo).values()))

@@ -25,7 +25,7 @@ ALLOWED = {
 # planning; the run's config and the protocols with their one episode loop; the engine and the scene corpora;
 # the command line, the benchmarks and the animations.
 SIM_LAYERS = (
-    ("sim.sumo", "sim.traffic", "sim.planning"),
+    ("sim.sumo", "sim.traffic", "sim.planning", "sim.timing"),
     ("sim.config", "sim.protocols"),
     ("sim.engine", "sim.corpus", "sim.corpora"),
     ("sim.cli", "sim.bench", "sim.animate", "sim"),

@@ -6,10 +6,23 @@ move hidden agents, step SUMO, read its collisions and check new placements. The
 conversion, SUMO's start, the traffic set-up and the ground-truth labels are outside it.
 
 Prints ``{"step_median_ms", "real_time_factor", "with_model", ...}``; ``real_time_factor`` is simulated
-time per wall time over the loop (> 1: faster than real time). ``with_model`` is true when the method
-runs a learned risk model every step (``--with-model``: Ours, ``learned-augmented``, by default; O-Risk
-is ``--method orisk``), on one torch thread (``LearnedConfig.threads``). Targets (issue 12): at most
-2 ms per step median without a learned model, 10 ms with it, one core each.
+time per wall time over the loop (> 1: faster than real time). The same episodes are then run again with the
+lap timers of ``sim.timing`` on, for where the time goes:
+
+- ``split_ms``: per phase (``sim.timing.PHASES``: SUMO's step, the other libsumo calls, perception, the risk
+  model, the obstacles on the path, the QP's set-up and OSQP's solve, the glue), the mean milliseconds per step.
+  The phases sum to ``split_step_mean_ms``, the mean step of the timed episodes (timers included, a few
+  microseconds a step); means, so that they add up, where ``step_median_ms`` is a median of untimed steps.
+- ``split_median_ms``: the same phases' medians per step (they do not add up).
+- ``planning_step_mean_ms``: the ego's own software per step, perception + risk + obstacles + QP set-up +
+  solve, without the simulator and the loop's glue.
+- ``setup_ms``: per episode phase (``sim.timing.EPISODE_PHASES``), the mean milliseconds per episode
+  (``loop`` is the stepping itself), and ``setup_share``: the episode's time outside its loop over its whole.
+
+``with_model`` is true when the method runs a learned risk model every step (``--with-model``: Ours,
+``learned-augmented``, by default; O-Risk is ``--method orisk``), on one torch thread (``LearnedConfig.threads``).
+Targets (issue 32): at most 1 ms per step median without a learned model, 3 ms for the planning step with it, one
+core each.
 """
 
 from __future__ import annotations
@@ -29,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from networks.convert import convert_scenario
     from risk.learned import LearnedRiskModel
     from scenarios.synthetic import build_map
+    from sim import timing
     from sim.config import RunConfig
     from sim.corpora import DEFAULT_CORPUS_SCENES
     from sim.corpus import CorpusConfig, build_scene
@@ -58,9 +72,25 @@ def main(argv: list[str] | None = None) -> int:
         _, _, result = run_closed_loop(scene, make_planner(method), seed, config)
         steps.append(result.row["_step_wall_s"])
     wall = np.concatenate(steps)
+    timing.enable()
+    try:
+        for seed in range(args.repeats):
+            run_closed_loop(scene, make_planner(method), seed, config)
+    finally:
+        split, episodes = timing.disable()
+    per_step = {phase: 1e3 * np.array([step[phase] for step in split]) for phase in timing.PHASES}  # [ms] (N,)
+    per_episode = {phase: 1e3 * np.array([e[phase] for e in episodes]) for phase in timing.EPISODE_PHASES}
+    planning = ("perception", "risk", "obstacles", "qp_setup", "qp_solve")
+    episode_ms = sum(per_episode.values())  # (E,)
     print(json.dumps({"step_median_ms": round(float(np.median(wall)) * 1e3, 3),
                       "step_p90_ms": round(float(np.percentile(wall, 90)) * 1e3, 3),
                       "real_time_factor": round(DT_S * wall.size / float(wall.sum()), 2),
+                      "split_ms": {phase: round(float(v.mean()), 4) for phase, v in per_step.items()},
+                      "split_median_ms": {phase: round(float(np.median(v)), 4) for phase, v in per_step.items()},
+                      "split_step_mean_ms": round(float(sum(per_step.values()).mean()), 4),
+                      "planning_step_mean_ms": round(float(sum(per_step[p] for p in planning).mean()), 4),
+                      "setup_ms": {phase: round(float(v.mean()), 3) for phase, v in per_episode.items()},
+                      "setup_share": round(float(np.mean(1 - per_episode["loop"] / episode_ms)), 4),
                       "with_model": with_model, "method": method, "steps": int(wall.size),
                       "vehicles": int(scene.tracks.num_agents), "scene": scene.scenario_id}))
     return 0

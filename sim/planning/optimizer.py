@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+import sim.timing as timing
 from scenarios.bounds import bounded, check_bounds
 
 __all__ = ["PRESETS", "STATUSES", "OptimizerConfig", "QpData", "SpeedOptimizer", "SpeedProblem",
@@ -699,6 +700,7 @@ class SpeedOptimizer:
             # P changes only with R and the collision expansion; without either it is the same as after the
             # last such update, and OSQP need not refactorise.
             p_static = not (risk or collision)
+            timing.lap("qp_setup")
             if self._p_dynamic and not (p_static and self._p_static_loaded):
                 solver.update(Px=self._px, q=self._q, l=self._l, u=self._u)
                 self._p_static_loaded = p_static
@@ -707,6 +709,7 @@ class SpeedOptimizer:
             if it == 0:
                 solver.warm_start(x=x_ws, y=y_ws)
             result = solver.solve(raise_error=False)
+            timing.lap("qp_solve")
             self._rho_adapted = True
             info = result.info
             admm_iterations += info.iter
@@ -782,12 +785,14 @@ class SpeedOptimizer:
                     self._evaluate_profile()
             profile = profile_buf.copy()  # (3K + 3,): v, s, a, finite, within, cost
         profile.setflags(write=False)
-        return SpeedSolution(t_s=self._t_s, s_m=profile[k:2 * k], v_mps=profile[:k],
-                             a_mps2=profile[2 * k:3 * k], status=status, ok=ok,
-                             solve_time_s=time.perf_counter() - start, iterations=iterations,
-                             admm_iterations=int(admm_iterations), cost=float(profile[-1]),
-                             iterate_costs=np.array(costs), best_iteration=best_iteration,
-                             rejected_iterations=rejected, trust_region_m=float(radius))
+        solution = SpeedSolution(t_s=self._t_s, s_m=profile[k:2 * k], v_mps=profile[:k],
+                                 a_mps2=profile[2 * k:3 * k], status=status, ok=ok,
+                                 solve_time_s=time.perf_counter() - start, iterations=iterations,
+                                 admm_iterations=int(admm_iterations), cost=float(profile[-1]),
+                                 iterate_costs=np.array(costs), best_iteration=best_iteration,
+                                 rejected_iterations=rejected, trust_region_m=float(radius))
+        timing.lap("qp_setup")
+        return solution
 
     def _set_risk(self, problem: SpeedProblem, s_m: np.ndarray) -> None:
         """R(s_k, t_k) at absolute positions ``s_m`` (K,), and for risk_cost "presence" its slope there."""

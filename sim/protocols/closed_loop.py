@@ -57,6 +57,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+import sim.timing as timing
 from networks.convert import ConvertOptions, SumoNet, convert_scenario
 from results.episode import EpisodeLog
 from risk.labels import ground_truth_risk
@@ -323,10 +324,12 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
                          "of the logged scene; it runs under the open loop only")
     if abs(planner.optimizer.config.dt_s - DT_S) > 1e-9:
         raise ValueError(f"the closed loop steps {DT_S} s, the planner {planner.optimizer.config.dt_s} s")
+    timing.start_episode()
     ego = setup_ego(scenario, config.open_loop)
     first = config.open_loop.start_step
     num_steps = closed.max_steps + 1
     choice = choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first, num_steps)
+    timing.episode_lap("hidden_agents")
 
     def draw_spares() -> tuple[HiddenAgent, ...]:  # the same draw continued, only when a requested agent fails
         return choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first, num_steps,
@@ -336,6 +339,7 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     try:
         net, map_scenario, offsets = scene_network(scenario, work / "net",
                                                    accept_rejected=closed.accept_rejected_networks)
+        timing.episode_lap("network")
         rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 1])
         warmup_steps = round(closed.demand_warmup_s / DT_S) if closed.traffic == "demand" else 0
         # The lights show at episode step i what they showed at scene step first + i (recorded_signal_map).
@@ -351,10 +355,18 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
                             extra_args=args) as sim:
             from sim.traffic import install_signal_programs
 
+            timing.episode_lap("sumo_start")
             signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
+            timing.episode_lap("signals")
             world = SumoWorld(sim, scenario, config, ego, choice, first, num_steps, warmup_steps, rng,
                               VehicleTypeSpec, SumoError, spares=draw_spares)
-            log, extras = world.finish(run_episode(world, planner, world.task, config.fov), planner.name, seed)
+            timing.episode_lap("traffic")
+            record = run_episode(world, planner, world.task, config.fov)
+            timing.episode_lap("loop")
+            log, extras = world.finish(record, planner.name, seed)
+            timing.episode_lap("log")
+        timing.episode_lap("sumo_close")
+        timing.end_episode()
         extras["signals"] = json.dumps(signal_info, sort_keys=True)
         extras.update(network_columns(net))
         if closed.write_outputs and out_dir is not None:
@@ -483,8 +495,14 @@ class SumoWorld(World):
         """Every vehicle's box from SUMO (front bumper -> centre in sim.sumo): the read after the last step,
         unless a placement check moved or removed a vehicle since."""
         self._tick = time.perf_counter()
+        timing.start_step(self._tick)
         vehicles, row_of = self.vehicles, self.row_of
-        states, index = self.read if self.fresh else _states(self.sim)
+        if self.fresh:
+            states, index = self.read
+        else:
+            timing.lap("glue")
+            states, index = _states(self.sim)
+            timing.lap("libsumo")
         if EGO_ID not in index:
             if i == 0:
                 raise ValueError(f"scenario {self.scenario.scenario_id!r}: SUMO did not insert the ego")
@@ -515,8 +533,11 @@ class SumoWorld(World):
         self._index, self._rows, self._boxes = index, rows, boxes
         world = WorldState(step=i, t_s=i * DT_S, agent_ids=np.array([vehicles[v].agent_id for v in others], np.int64),
                            boxes=boxes, vel_mps=moving, valid=np.ones(len(others), bool))
+        timing.lap("glue")
+        odometer_m = self.sim.odometer_m(EGO_ID)
+        timing.lap("libsumo")
         state = EgoState(xy_m=states["xy_m"][e], yaw_rad=float(states["yaw_rad"][e]),
-                         s_m=float(self.sim.odometer_m(EGO_ID) - self.odometer0),
+                         s_m=float(odometer_m - self.odometer0),
                          speed_mps=float(states["speed_mps"][e]), length_m=self.ego_length_m, width_m=self.ego_width_m)
         return Observation(world, state)
 
@@ -543,7 +564,9 @@ class SumoWorld(World):
 
     def act(self, i: int, plan: SpeedPlan, observation: Observation) -> None:
         """The ego's speed for the next step; hidden agents and logged arrivals enter unseen."""
+        timing.lap("glue")
         self.sim.set_speed(EGO_ID, float(max(plan.v_mps[0], 0.0)))
+        timing.lap("libsumo")
         ego_pose = (observation.ego.xy_m, float(observation.ego.yaw_rad))
         for vehicle in _growing(self.vehicles):  # spares drawn on the way are visited too
             if vehicle.status != "pending" or vehicle.insert_step > i + 1:
@@ -557,12 +580,17 @@ class SumoWorld(World):
     def advance(self, i: int) -> None:
         """Step SUMO; record what it reports about the step; check what it placed."""
         sim = self.sim
+        timing.lap("glue")
         sim.step()
-        self.sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in sim.collisions()]
-        self.teleports += list(sim.teleported_ids())
+        collisions, teleported = sim.collisions(), sim.teleported_ids()
         self.read = _states(sim)
+        timing.lap("libsumo")
+        self.sumo_collisions += [{"step": i + 1, "collider": c, "victim": v, "type": k} for c, v, k in collisions]
+        self.teleports += list(teleported)
         self.fresh = not self._check_placements(i + 1, *self.read)
-        self.step_wall_s.append(time.perf_counter() - self._tick)
+        end = time.perf_counter()
+        self.step_wall_s.append(end - self._tick)
+        timing.end_step(end)
 
     # -- after the loop ---------------------------------------------------------------------------
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import sim.timing as timing
 from scenarios.model import Scenario
 from scenarios.selection import choose_ego, occluded_interactions, stored_choice
 from scenarios.visibility import FovConfig, Visibility
@@ -178,8 +179,10 @@ def run_episode(world: World, planner: Planner, task: EgoTask, fov: FovConfig) -
             break
         ego = observation.ego
         ego_xy[i], ego_yaw[i], ego_s[i], ego_speed[i] = ego.xy_m, ego.yaw_rad, ego.s_m, ego.speed_mps
+        timing.lap("glue")
         planner_input, seen = perceive(observation.world, ego, task, fov, planner.horizon_steps, world.dt_s,
                                        sees_all=planner.sees_all_agents)
+        timing.lap("perception")
         world.saw(i, observation, seen)
         reason = world.end_reason(i, observation)
         if reason is not None:
@@ -188,7 +191,10 @@ def run_episode(world: World, planner: Planner, task: EgoTask, fov: FovConfig) -
         if i == n - 1:
             break
         # estimate risk, then plan.
-        plan = planner.plan(planner.estimate_risk(planner_input))
+        timing.lap("glue")
+        planner_input = planner.estimate_risk(planner_input)
+        timing.lap("risk")
+        plan = planner.plan(planner_input)
         planner_ok[i], solve_time_s[i] = plan.ok, plan.solve_time_s
         # act, then step.
         world.act(i, plan, observation)

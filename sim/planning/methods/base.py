@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+import sim.timing as timing
 from risk.models import PathRisk, RiskModel, RiskQuery, make_risk_model
 from scenarios.geometry import box_corners, to_frame
 from scenarios.model import RoadMap
@@ -453,8 +454,10 @@ class Planner(ABC):
     def base_problem(self, planner_input: PlannerInput, **changes: Any) -> SpeedProblem:
         """The shared problem: reach the desired speed, keep off visible agents, stay on the path, and
         weigh the risk model's ``R(s, t)`` where there is one."""
+        timing.lap("glue")
         obstacles = path_occupancy_s(planner_input.path, planner_input.predicted, planner_input.s_m,
                                      planner_input.ego_length_m, planner_input.ego_width_m)
+        timing.lap("obstacles")
         fields: dict[str, Any] = dict(
             s0_m=planner_input.s_m, v0_mps=max(planner_input.speed_mps, 0.0),
             path_length_m=planner_input.path.length_m, desired_speed_mps=planner_input.speed_limit_mps,
@@ -463,7 +466,9 @@ class Planner(ABC):
         if planner_input.risk is not None:
             fields.update(risk_s_m=planner_input.risk.s_m, risk_values=planner_input.risk.values)
         fields.update(changes)
-        return SpeedProblem(**fields)
+        problem = SpeedProblem(**fields)
+        timing.lap("qp_setup")
+        return problem
 
 
 PLANNERS: Registry[Callable[..., Planner]] = Registry("method", casefold=True)
