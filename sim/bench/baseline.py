@@ -17,7 +17,7 @@ Interface (small on purpose, so another bench or a CLI can reuse it):
   fields the baseline tree does not print: reported absent, never as zero), ``other`` (non-numeric fields
   of the last current run), ``baseline_ref`` / ``baseline_commit`` / ``current_commit``, ``rounds``, and
   ``loadavg_before`` / ``loadavg_after`` (1-minute load average), since the figures are only as quiet as the
-  machine.
+  machine. Every run also reports ``process_wall_s`` and ``process_cpu_s`` (``run_once``).
 """
 
 from __future__ import annotations
@@ -25,9 +25,11 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -86,15 +88,22 @@ def baseline_tree(ref: str) -> tuple[Path, str]:
 
 
 def run_once(tree: Path, name: str, argv: Sequence[str]) -> dict[str, Any]:
-    """One run of ``riskmap bench NAME ARGV --json`` on the code of ``tree``: its JSON object, flattened."""
+    """One run of ``riskmap bench NAME ARGV --json`` on the code of ``tree``: its JSON object, flattened, plus
+    ``process_wall_s`` and ``process_cpu_s`` (user + system CPU of the run and of the processes it waited for:
+    a figure every tree has, and one that a busy machine disturbs less than wall time)."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     args = list(argv) if "--json" in argv else [*argv, "--json"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
     done = subprocess.run([sys.executable, "-m", "sim.cli", "bench", name, *args], cwd=tree, env=env,
                           capture_output=True, text=True)
+    wall_s = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
     if done.returncode != 0 or not lines:
         raise RuntimeError(f"bench {name} in {tree} exited {done.returncode}:\n{done.stderr[-3000:]}")
-    return flatten(json.loads(lines[-1]))
+    cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {**flatten(json.loads(lines[-1])), "process_wall_s": wall_s, "process_cpu_s": cpu_s}
 
 
 def flatten(report: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -41,3 +41,4 @@ def test_compare_runs_a_real_bench_on_both_trees(tmp_path, monkeypatch) -> None:
     assert report["current"]["solves"] == report["baseline"]["solves"] == 5
     assert report["ratio"]["horizon_steps"] == 1.0
     assert report["ratio"]["median_us"] > 0
+    assert report["current"]["process_cpu_s"] > 0 and report["baseline"]["process_cpu_s"] > 0
