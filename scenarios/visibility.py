@@ -236,10 +236,12 @@ def box_sample_points(boxes: np.ndarray) -> np.ndarray:
         (N, 9, 2) float64 [m]: centre, the 4 corners (as ``box_corners``), then the midpoints of the
         front, left, rear and right edges.
     """
-    boxes = _check_boxes(boxes)
-    local = np.array([[0.0, 0.0], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5],
-                      [0.5, 0.0], [0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]])  # (9, 2) of (l, w)
-    return _box_points(boxes, local)
+    return _box_points(_check_boxes(boxes), _SAMPLE_LOCAL)
+
+
+_SAMPLE_LOCAL = np.array([[0.0, 0.0], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5],
+                          [0.5, 0.0], [0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]])  # (9, 2) of (l, w): box_sample_points
+_SAMPLE_LOCAL.setflags(write=False)
 
 
 def _box_points(boxes: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -315,6 +317,14 @@ def _pack_occluders(occluders: Sequence[Occluder], min_height_m: float) -> tuple
     index = np.asarray(keep, dtype=np.int64)
     index.setflags(write=False)
     return packed, index
+
+
+@lru_cache(maxsize=16)
+def _ray_offsets_rad(num_rays: int, fov_rad: float) -> np.ndarray:
+    """``FovConfig.ray_offsets_rad`` once per sensor (read-only): every step of an episode casts the same fan."""
+    offsets = FovConfig(num_rays=num_rays, fov_rad=fov_rad).ray_offsets_rad()
+    offsets.setflags(write=False)
+    return offsets
 
 
 # --------------------------------------------------------------------------------------------
@@ -541,7 +551,7 @@ def _cast_rays(origin: np.ndarray, heading: float, boxes: np.ndarray, segments: 
     if valid is not None:
         usable &= valid
     box_index = np.flatnonzero(usable)  # (N',)
-    angles = heading + config.ray_offsets_rad()  # (R,)
+    angles = heading + _ray_offsets_rad(config.num_rays, config.fov_rad)  # (R,)
     ray_cos, ray_sin = np.cos(angles), np.sin(angles)  # (R,)
     distance = np.full(config.num_rays, np.inf)
     hit = np.full(config.num_rays, NO_HIT, np.int64)
@@ -736,7 +746,7 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
     ray_hit[on_occluder] = num_agents + occluder_index[ray_hit[on_occluder] - num_agents]
 
     # Sample points of the valid agents in view, then one exact line-of-sight test for all of them.
-    points = box_sample_points(boxes).reshape(-1, 2)  # (A * 9, 2)
+    points = _box_points(boxes, _SAMPLE_LOCAL).reshape(-1, 2)  # (A * 9, 2), box_sample_points of the checked boxes
     point_in_view = _in_view(origin, heading, points, config) & np.repeat(valid, SAMPLE_POINTS_PER_BOX)
     candidates = np.flatnonzero(point_in_view)  # (S,)
     blocker_ids = np.flatnonzero(valid & _boxes_within(origin, boxes, config.range_m))  # (N,)

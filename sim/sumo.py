@@ -171,6 +171,7 @@ class SumoSimulation:
         self._open = False
         self._subscribing = False
         self._internal_links: dict[str, tuple[str, str]] | None = None
+        self._lane_geometry: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # lane id -> (segments, arc length)
         self.start()
 
     def start(self) -> None:
@@ -476,9 +477,13 @@ class SumoSimulation:
     def lane_heading_rad(self, lane_id: str, pos_m: float) -> float:
         """[rad] CCW from +x: the heading of SUMO lane ``lane_id`` at position ``pos_m`` along it."""
         libsumo = self._check_open()
-        shape = np.asarray(libsumo.lane.getShape(lane_id), np.float64).reshape(-1, 2)  # (P, 2)
-        seg = np.diff(shape, axis=0)
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+        geometry = self._lane_geometry.get(lane_id)
+        if geometry is None:  # a lane's shape is fixed: read and measure it once (route matching probes it often)
+            shape = np.asarray(libsumo.lane.getShape(lane_id), np.float64).reshape(-1, 2)  # (P, 2)
+            seg = np.diff(shape, axis=0)
+            geometry = self._lane_geometry[lane_id] = (seg, np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg,
+                                                                                                             axis=1))]))
+        seg, cum = geometry
         k = int(np.clip(np.searchsorted(cum, pos_m, side="right") - 1, 0, len(seg) - 1))
         return float(math.atan2(seg[k, 1], seg[k, 0]))
 

@@ -2,8 +2,10 @@
 
 The step's code calls ``lap(phase)`` at the end of each piece of work: the time since the previous lap (or since
 ``start_step``) is charged to ``phase``. ``end_step`` charges the rest to ``glue`` and keeps the step's split, so
-a step's phases sum to its wall time exactly (the timers' own cost included, a few microseconds a step). Off (the
-default) ``lap`` returns at once: one call and one test per lap, nothing recorded.
+a step's phases sum to its wall time exactly (the timers' own cost included, some microseconds a step). Each lap
+also charges this thread's CPU time (``time.thread_time``: SUMO and a one-thread torch run in it) to the phase,
+under ``cpu:<phase>``: on a busy machine the wall time holds the waits for a core, the CPU time does not. Off
+(the default) ``lap`` returns at once: one call and one test per lap, nothing recorded.
 
 Phases (``PHASES``):
 
@@ -35,6 +37,7 @@ EPISODE_PHASES = ("hidden_agents", "network", "sumo_start", "signals", "traffic"
 
 _on = False
 _last = 0.0
+_last_cpu = 0.0
 _current: dict[str, float] = {}
 _steps: list[dict[str, float]] = []
 _episode_last = 0.0
@@ -51,7 +54,8 @@ def enable() -> None:
 
 
 def disable() -> tuple[list[dict[str, float]], list[dict[str, float]]]:
-    """Turn the timers off; the recorded splits ([s] per phase): one dict per step, one per episode."""
+    """Turn the timers off; the recorded splits ([s] per phase, and ``cpu:<phase>`` for a step's CPU time):
+    one dict per step, one per episode."""
     global _on
     _on = False
     steps, episodes = list(_steps), list(_episodes)
@@ -62,26 +66,29 @@ def disable() -> tuple[list[dict[str, float]], list[dict[str, float]]]:
 
 def start_step(now: float) -> None:
     """A step starts at ``now`` (``time.perf_counter()``, the same reading as the step's own clock)."""
-    global _last
+    global _last, _last_cpu
     if _on:
         _current.clear()
-        _last = now
+        _last, _last_cpu = now, time.thread_time()
 
 
 def lap(phase: str) -> None:
     """Charge the time since the previous lap to ``phase``."""
-    global _last
+    global _last, _last_cpu
     if _on:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.thread_time()
         _current[phase] = _current.get(phase, 0.0) + now - _last
-        _last = now
+        key = "cpu:" + phase
+        _current[key] = _current.get(key, 0.0) + cpu - _last_cpu
+        _last, _last_cpu = now, cpu
 
 
 def end_step(now: float) -> None:
     """The step ends at ``now``: the rest since the last lap is glue; keep the step's split."""
     if _on:
         _current["glue"] = _current.get("glue", 0.0) + now - _last
-        _steps.append({phase: _current.get(phase, 0.0) for phase in PHASES})
+        _current["cpu:glue"] = _current.get("cpu:glue", 0.0) + time.thread_time() - _last_cpu
+        _steps.append({key: _current.get(key, 0.0) for phase in PHASES for key in (phase, "cpu:" + phase)})
 
 
 def start_episode() -> None:

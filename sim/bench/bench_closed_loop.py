@@ -16,6 +16,9 @@ lap timers of ``sim.timing`` on, for where the time goes:
 - ``split_median_ms``: the same phases' medians per step (they do not add up).
 - ``planning_step_mean_ms``: the ego's own software per step, perception + risk + obstacles + QP set-up +
   solve, without the simulator and the loop's glue.
+- ``split_cpu_ms``, ``split_step_cpu_mean_ms``, ``step_cpu_median_ms``, ``planning_step_cpu_median_ms``: the same
+  from this thread's CPU time (SUMO and the one-thread torch run in it), which leaves out the waits for a core
+  that a busy machine adds to the wall times. On a quiet machine the two agree.
 - ``setup_ms``: per episode phase (``sim.timing.EPISODE_PHASES``), the mean milliseconds per episode
   (``loop`` is the stepping itself), and ``setup_share``: the episode's time outside its loop over its whole.
 
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         split, episodes = timing.disable()
     per_step = {phase: 1e3 * np.array([step[phase] for step in split]) for phase in timing.PHASES}  # [ms] (N,)
+    per_step_cpu = {phase: 1e3 * np.array([step["cpu:" + phase] for step in split]) for phase in timing.PHASES}
     per_episode = {phase: 1e3 * np.array([e[phase] for e in episodes]) for phase in timing.EPISODE_PHASES}
     planning = ("perception", "risk", "obstacles", "qp_setup", "qp_solve")
     episode_ms = sum(per_episode.values())  # (E,)
@@ -89,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
                       "split_median_ms": {phase: round(float(np.median(v)), 4) for phase, v in per_step.items()},
                       "split_step_mean_ms": round(float(sum(per_step.values()).mean()), 4),
                       "planning_step_mean_ms": round(float(sum(per_step[p] for p in planning).mean()), 4),
+                      "split_cpu_ms": {phase: round(float(v.mean()), 4) for phase, v in per_step_cpu.items()},
+                      "step_cpu_median_ms": round(float(np.median(sum(per_step_cpu.values()))), 4),
+                      "split_step_cpu_mean_ms": round(float(sum(per_step_cpu.values()).mean()), 4),
+                      "planning_step_cpu_median_ms": round(float(np.median(sum(per_step_cpu[p] for p in planning))),
+                                                           4),
                       "setup_ms": {phase: round(float(v.mean()), 3) for phase, v in per_episode.items()},
                       "setup_share": round(float(np.mean(1 - per_episode["loop"] / episode_ms)), 4),
                       "with_model": with_model, "method": method, "steps": int(wall.size),

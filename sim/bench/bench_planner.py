@@ -4,9 +4,10 @@ A representative closed-loop drive (risk bumps ahead, obstacles crossing the pat
 planned step by step; every step's QP is recorded. The baseline sets one ``osqp.OSQP`` up once with the
 same settings and setup data and, per step, only updates the recorded numbers, warm-starts from its
 previous solution shifted by one step (as the optimizer does) and solves. Both run in this process,
-interleaved over several rounds; medians are over all rounds. The full SQP solve is also timed on the
-same problems without their risk (obstacles and speed limit only, as the methods without a risk term
-plan), where the loop is plain SQP with no trust region.
+interleaved over several rounds; medians are over all rounds. ``ratio`` is of wall-time medians; ``cpu_ratio``
+of this thread's CPU-time medians (``time.thread_time``), which a busy machine disturbs less. The full SQP
+solve is also timed on the same problems without their risk (obstacles and speed limit only, as the methods
+without a risk term plan), where the loop is plain SQP with no trust region.
 
     riskmap bench planner [--json] [--steps 300] [--rounds 3] [--horizons 40 80]
 """
@@ -60,14 +61,19 @@ def drive(optimizer: SpeedOptimizer, steps: int) -> tuple[list[SpeedProblem], li
     return problems, qps
 
 
-def time_optimizer(optimizer: SpeedOptimizer, problems: list[SpeedProblem]) -> tuple[list[float], list[int]]:
-    """Per-solve wall time [s] and OSQP iterations of ``optimizer.solve`` over the recorded problems."""
+def time_optimizer(optimizer: SpeedOptimizer, problems: list[SpeedProblem],
+                   cpu: list[float] | None = None) -> tuple[list[float], list[int]]:
+    """Per-solve wall time [s] and OSQP iterations of ``optimizer.solve`` over the recorded problems; the
+    per-solve CPU time of this thread [s] is appended to ``cpu`` where given."""
     optimizer.reset()
     times, iterations = [], []
     for problem in problems:
+        cpu_start = time.thread_time()
         start = time.perf_counter()
         solution = optimizer.solve(problem)
         times.append(time.perf_counter() - start)
+        if cpu is not None:
+            cpu.append(time.thread_time() - cpu_start)
         iterations.append(solution.admm_iterations)
     return times, iterations
 
@@ -90,13 +96,15 @@ class DirectOsqp:
         self.shift_x = np.concatenate([base, base + k])
         self.shift_y = np.concatenate([base + j * k for j in range(4)])
 
-    def run(self, qps: list[QpData], problems: list[SpeedProblem]) -> tuple[list[float], list[int]]:
+    def run(self, qps: list[QpData], problems: list[SpeedProblem],
+            cpu: list[float] | None = None) -> tuple[list[float], list[int]]:
         k = self.k
         x_prev = y_prev = None
         s0_prev = 0.0
         times, iterations = [], []
         for qp, problem in zip(qps, problems, strict=True):
             px = qp.P.data
+            cpu_start = time.thread_time()
             start = time.perf_counter()
             self.solver.update(Px=px, q=qp.q, l=qp.l, u=qp.u)  # A is constant, as in the optimizer
             if x_prev is None:
@@ -109,6 +117,8 @@ class DirectOsqp:
             result = self.solver.solve(raise_error=False)
             x_prev, y_prev = np.array(result.x), np.array(result.y)
             times.append(time.perf_counter() - start)
+            if cpu is not None:
+                cpu.append(time.thread_time() - cpu_start)
             iterations.append(int(result.info.iter))
             s0_prev = problem.s0_m
         return times, iterations
@@ -126,15 +136,16 @@ def bench_horizon(horizon_steps: int, steps: int, rounds: int) -> dict[str, floa
                                   sqp_iterations_cold=default.sqp_iterations_cold))
     no_risk = [replace(problem, risk_s_m=np.zeros(0), risk_values=np.zeros(0)) for problem in problems]
     ours, theirs, full_times, no_risk_times = [], [], [], []
+    ours_cpu, theirs_cpu = [], []
     ours_iter, theirs_iter = [], []
     gc.collect()
     gc.disable()
     try:
         for _ in range(rounds):
-            times, iterations = time_optimizer(optimizer, problems)
+            times, iterations = time_optimizer(optimizer, problems, ours_cpu)
             ours += times
             ours_iter += iterations
-            times, iterations = baseline.run(qps, problems)
+            times, iterations = baseline.run(qps, problems, theirs_cpu)
             theirs += times
             theirs_iter += iterations
             full_times += time_optimizer(full, problems)[0]
@@ -147,6 +158,9 @@ def bench_horizon(horizon_steps: int, steps: int, rounds: int) -> dict[str, floa
         "median_us": median_us,
         "baseline_median_us": baseline_us,
         "ratio": median_us / baseline_us,
+        "cpu_median_us": 1e6 * float(np.median(ours_cpu)),
+        "baseline_cpu_median_us": 1e6 * float(np.median(theirs_cpu)),
+        "cpu_ratio": float(np.median(ours_cpu) / np.median(theirs_cpu)),
         "p90_us": 1e6 * float(np.percentile(ours, 90)),
         "baseline_p90_us": 1e6 * float(np.percentile(theirs, 90)),
         "sqp_median_us": 1e6 * float(np.median(full_times)),

@@ -537,6 +537,9 @@ class SpeedOptimizer:
                       + cfg.w_risk * exact_risk
                       + cfg.w_collision * ca.sum1(ca.exp(ca.fmin(s_out / scale - obstacle, 600))))
         profile_out = ca.vertcat(v_out, s0 + s_out, a_out, finite, within, exact_cost)
+        # The profile's positions alone (the same expressions, so the same numbers): where R is read before the
+        # profile's cost is evaluated with it.
+        positions_out = s0 + s_out
 
         # Functions writing into preallocated buffers (no allocation or conversion per solve).
         self._p_buf = np.zeros(p.shape[0])
@@ -545,10 +548,13 @@ class SpeedOptimizer:
         self._v_in = np.zeros(k)
         self._clip_in = np.ones(1)
         self._profile_buf = np.zeros(profile_out.shape[0])
+        self._positions_buf = np.zeros(k)
         functions = (("speed_problem", [p], problem_out, [self._p_buf], self._derived_buf),
                      ("speed_qp", [p, derived], qp_out, [self._p_buf, self._derived_buf], self._qp_buf),
                      ("speed_profile", [v, clip, p, derived], profile_out,
-                      [self._v_in, self._clip_in, self._p_buf, self._derived_buf], self._profile_buf))
+                      [self._v_in, self._clip_in, self._p_buf, self._derived_buf], self._profile_buf),
+                     ("speed_positions", [v, clip, p], positions_out, [self._v_in, self._clip_in, self._p_buf],
+                      self._positions_buf))
         self._functions, self._buffers, evaluators = {}, [], []
         for name, inputs, output, arrays, result in functions:
             function = ca.Function(name, inputs, [ca.cse(output)])  # common subexpressions once
@@ -559,7 +565,7 @@ class SpeedOptimizer:
             self._functions[name] = function
             self._buffers.append(buffer)  # keeps the buffer (and its memory views) alive
             evaluators.append(evaluate)
-        self._evaluate_problem, self._evaluate_qp, self._evaluate_profile = evaluators
+        self._evaluate_problem, self._evaluate_qp, self._evaluate_profile, self._evaluate_positions = evaluators
 
         # Views into the buffers.
         buf = self._p_buf
@@ -591,6 +597,7 @@ class SpeedOptimizer:
         cfg, k = self.config, self.config.horizon_steps
         self._t_s = cfg.dt_s * np.arange(1, k + 1)  # (K,) [s]
         self._t_s.setflags(write=False)
+        self._comfort_ramp = cfg.a_comfort_mps2 * self._t_s  # (K,) [m/s] the speed bound's ramp from v0
         # OSQP scales the data once, at setup: set it up on a typical problem (cruising at half the speed
         # cap, no risk, no obstacle). Structural nonzeros stay in the pattern even where they are 0 here.
         self._p_buf[:] = 0.0
@@ -613,6 +620,11 @@ class SpeedOptimizer:
             int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE): FALLBACK_INFEASIBLE,
         }
         self._rho0 = float(self._osqp.settings.rho)
+        # Per solve the optimizer talks to OSQP's extension object itself: the Python wrapper's update and solve
+        # copy the bounds and build namespaces of every field per call (about 20 us of a 90 us solve at K = 40).
+        # The numbers reaching OSQP are the same: the wrapper's only change, clipping l and u to +-OSQP_INFTY,
+        # is done here in place (_INF is OSQP_INFTY).
+        self._ext = self._osqp._solver
         self._p_static_loaded = False  # whether OSQP holds the P of a problem without risk or obstacles
         self._rho_adapted = False
         self._zeros_x = np.zeros(2 * k)
@@ -645,7 +657,7 @@ class SpeedOptimizer:
         s0 = problem.s0_m
         collision = self._prepare(problem)
         risk = problem.risk_values.size > 0 and cfg.w_risk > 0
-        solver, p_risk, profile_buf = self._osqp, self._p_risk_both, self._profile_buf
+        solver, ext, p_risk, profile_buf = self._osqp, self._ext, self._p_risk_both, self._profile_buf
         set_risk = self._set_risk
 
         # Step 1: the first linearisation point: the previous plan shifted by one step, or constant speed.
@@ -700,31 +712,33 @@ class SpeedOptimizer:
             # P changes only with R and the collision expansion; without either it is the same as after the
             # last such update, and OSQP need not refactorise.
             p_static = not (risk or collision)
+            np.maximum(self._l, -_INF, out=self._l)
+            np.minimum(self._u, _INF, out=self._u)
             timing.lap("qp_setup")
+            ext.update_data_vec(self._q, self._l, self._u)
             if self._p_dynamic and not (p_static and self._p_static_loaded):
-                solver.update(Px=self._px, q=self._q, l=self._l, u=self._u)
+                ext.update_data_mat(self._px, None, None, None)
                 self._p_static_loaded = p_static
-            else:
-                solver.update(q=self._q, l=self._l, u=self._u)
             if it == 0:
-                solver.warm_start(x=x_ws, y=y_ws)
-            result = solver.solve(raise_error=False)
+                ext.warm_start(x_ws, y_ws)
+            ext.solve()
             timing.lap("qp_solve")
             self._rho_adapted = True
-            info = result.info
+            info = ext.info
             admm_iterations += info.iter
-            status = self._status_map.get(int(info.status_val), FALLBACK_FAILED)
+            status = self._status_map.get(info.status_val, FALLBACK_FAILED)
             if status not in (SOLVED, SOLVED_INACCURATE):
                 failure = status
                 break
             # Step 3: R at the new iterate (its cost now, the next linearisation); accept the iterate only
             # if its profile is finite and within every bound.
+            result = ext.solution
             x = np.array(result.x)
             s_new = x[k:]
             self._v_in[:] = x[:k]
             if risk:  # R at the profile's own positions, so that the cost below is exact
-                self._evaluate_profile()
-                set_risk(problem, profile_buf[k:2 * k])
+                self._evaluate_positions()
+                set_risk(problem, self._positions_buf)
             self._evaluate_profile()
             profile_is_best = False
             if profile_buf[3 * k] != 1.0:
@@ -809,8 +823,8 @@ class SpeedOptimizer:
         """
         k = self.config.horizon_steps
         self._v_in[:] = x_ws[:k]
-        self._evaluate_profile()
-        self._set_risk(problem, self._profile_buf[k:2 * k])
+        self._evaluate_positions()
+        self._set_risk(problem, self._positions_buf)
         self._evaluate_profile()
         if self._profile_buf[3 * k] != 1.0 or self._profile_buf[3 * k + 1] != 1.0:
             return None
@@ -831,7 +845,7 @@ class SpeedOptimizer:
         np.minimum(problem.speed_limit_mps, cfg.v_max_mps, out=self._p_v_up)
         # An ego above the limit gets under it at comfortable braking, not at once (which no bound on
         # the deceleration allows): the bound ramps down from the current speed.
-        np.maximum(self._p_v_up, problem.v0_mps + cfg.a_comfort_mps2 * self._t_s, out=self._p_v_up)
+        np.maximum(self._p_v_up, problem.v0_mps + self._comfort_ramp, out=self._p_v_up)
         self._p_s_up.fill(problem.path_length_m - s0)
         if problem.stop_s_m is not None:
             np.fmin(self._p_s_up, problem.stop_s_m - s0, out=self._p_s_up)  # fmin skips NaN (no line)

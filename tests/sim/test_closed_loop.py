@@ -325,3 +325,27 @@ def test_a_logged_car_cruises_at_its_logged_speed_whatever_factor_sumo_draws() -
     limited = [cruise("limit", seed) for seed in range(4)]
     assert max(logged) - min(logged) < 0.05 and min(logged) > 5.5
     assert max(limited) - min(limited) > 0.2
+
+
+def test_the_step_split_adds_up_to_each_step_and_costs_nothing_when_off(junction_scene) -> None:
+    from sim import timing
+
+    config = RunConfig(protocols=("closed",), closed_loop=ClosedLoopConfig(max_steps=30))
+    plain_log, _, _ = run_closed_loop(junction_scene, make_planner("noap"), 0, config)
+    timing.enable()
+    try:
+        log, _, timed = run_closed_loop(junction_scene, make_planner("noap"), 0, config)
+    finally:
+        steps, episodes = timing.disable()
+    wall = timed.row["_step_wall_s"]
+    assert len(steps) == wall.size and len(episodes) == 1
+    np.testing.assert_allclose([sum(step[p] for p in timing.PHASES) for step in steps], wall, rtol=1e-9, atol=1e-12)
+    for phase in ("sumo_step", "libsumo", "perception", "obstacles", "qp_setup", "qp_solve", "glue"):
+        assert all(step[phase] > 0 for step in steps), phase  # every step does each of these
+    assert all(0 < sum(step["cpu:" + p] for p in timing.PHASES) <= 1.05 * sum(step[p] for p in timing.PHASES) + 1e-4
+               for step in steps)  # a step's CPU time is at most its wall time (with the clocks' resolution)
+    assert episodes[0]["loop"] == pytest.approx(wall.sum(), rel=0.2)  # the loop is its steps, plus its last read
+    assert episodes[0]["log"] > 0 and episodes[0]["traffic"] > 0
+    assert timing.disable() == ([], [])  # off: nothing recorded
+    np.testing.assert_array_equal(log.ego_xy_m, plain_log.ego_xy_m)  # the timers change no number
+    np.testing.assert_array_equal(log.agent_xy_m, plain_log.agent_xy_m)
