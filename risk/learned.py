@@ -212,15 +212,14 @@ class LearnedRiskModel(RiskModel):
                                self.features)
         import torch
 
-        previous = torch.get_num_threads()
-        torch.set_num_threads(self.config.threads)
-        try:
-            inputs = tuple(torch.from_numpy(a)[None] for a in (sample.fov, sample.polylines, sample.polyline_kind,
-                                                               sample.polyline_mask, sample.anchors))
-            with torch.inference_mode():
-                risk = self._forward(inputs)  # (1, N, F)
-        finally:
-            torch.set_num_threads(previous)
+        # The process's torch then runs on the model's threads, as OPBP's predictor leaves it: setting the count and
+        # restoring it around every forward cost about 0.1 ms of wall time a step (the thread pool is rebuilt).
+        if torch.get_num_threads() != self.config.threads:
+            torch.set_num_threads(self.config.threads)
+        inputs = tuple(torch.from_numpy(a)[None] for a in (sample.fov, sample.polylines, sample.polyline_kind,
+                                                           sample.polyline_mask, sample.anchors))
+        with torch.inference_mode():
+            risk = self._forward(inputs)  # (1, N, F)
         return risk[0].numpy().astype(np.float64).T, sample  # (F, N)
 
     def predict(self, query: RiskQuery) -> PathRisk:

@@ -622,8 +622,8 @@ class SpeedOptimizer:
         self._rho0 = float(self._osqp.settings.rho)
         # Per solve the optimizer talks to OSQP's extension object itself: the Python wrapper's update and solve
         # copy the bounds and build namespaces of every field per call (about 20 us of a 90 us solve at K = 40).
-        # The numbers reaching OSQP are the same: the wrapper's only change, clipping l and u to +-OSQP_INFTY,
-        # is done here in place (_INF is OSQP_INFTY).
+        # The numbers reaching OSQP are the same: the wrapper's only change to them, clipping l and u to
+        # +-OSQP_INFTY, changes nothing here (the open bounds are exactly -_INF = -OSQP_INFTY, the others finite).
         self._ext = self._osqp._solver
         self._p_static_loaded = False  # whether OSQP holds the P of a problem without risk or obstacles
         self._rho_adapted = False
@@ -712,8 +712,6 @@ class SpeedOptimizer:
             # P changes only with R and the collision expansion; without either it is the same as after the
             # last such update, and OSQP need not refactorise.
             p_static = not (risk or collision)
-            np.maximum(self._l, -_INF, out=self._l)
-            np.minimum(self._u, _INF, out=self._u)
             timing.lap("qp_setup")
             ext.update_data_vec(self._q, self._l, self._u)
             if self._p_dynamic and not (p_static and self._p_static_loaded):
