@@ -30,6 +30,7 @@ def test_summary_reports_a_field_the_baseline_lacks_as_absent_not_zero() -> None
     assert summary["other"] == {"scene": "t14"}
 
 
+@pytest.mark.skipif(not (baseline.REPO_ROOT / ".git").exists(), reason="needs a git checkout (a worktree of HEAD)")
 def test_compare_runs_a_real_bench_on_both_trees(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("RISKMAP_CACHE_DIR", str(tmp_path))
     try:
