@@ -15,14 +15,20 @@ EXIT_OK, EXIT_ERROR = 0, 1
 
 
 def _cmd_falsify(args: argparse.Namespace) -> int:
-    from sim.engine.falsify import load_falsify_spec, run_falsify, write_report
+    from sim.engine.falsify import falsify_from_dict, run_falsify, write_report
+    from sim.engine.sweep import read_toml
 
     try:
-        spec = load_falsify_spec(args.spec)
-        if args.budget is not None:
-            import dataclasses
-
-            spec = dataclasses.replace(spec, budget=args.budget)
+        data = read_toml(args.spec, "the falsification spec")
+        # --budget, --methods, --samplers and --seeds name searches only (the spec's hash stays the same, so
+        # runs of one spec with different ones can share a directory); --protocol is another spec
+        for key, value in (("budget", args.budget), ("methods", args.methods), ("protocol", args.protocol)):
+            if value is not None:
+                data[key] = value
+        for key, value in (("samplers", args.samplers), ("seeds", args.seeds)):
+            if value is not None:
+                data.setdefault("compare", {})[key] = value
+        spec = falsify_from_dict(data, str(args.spec))
         out = Path(args.out or Path("runs") / f"{spec.name}-{spec.hash[:10]}")
         run_falsify(spec, out, compare=args.compare, engine=args.engine, workers=args.workers, address=args.address,
                     log=None if args.quiet else lambda line: sys.stderr.write(f"riskmap: {line}\n"))
@@ -64,6 +70,13 @@ def add_commands(commands: argparse._SubParsersAction, report_commands: argparse
     falsify.add_argument("--compare", action="store_true",
                          help="run every [compare] sampler at every [compare] seed and compare each against random")
     falsify.add_argument("--budget", type=int, help="simulations per search (default: the spec's budget)")
+    falsify.add_argument("--methods", nargs="+", metavar="METHOD", help="the methods searched (default: the spec's)")
+    falsify.add_argument("--protocol", help="the protocol (default: the spec's)")
+    falsify.add_argument("--samplers", nargs="+", metavar="SAMPLER",
+                         help="with --compare: the samplers (default: the spec's [compare] samplers; random is "
+                              "always one)")
+    falsify.add_argument("--seeds", nargs="+", type=int, metavar="SEED",
+                         help="with --compare: the search seeds (default: the spec's [compare] seeds)")
     add_engine_arguments(falsify)
     falsify.add_argument("--json", action="store_true", help="print the analysis as JSON")
     falsify.add_argument("--quiet", action="store_true", help="no progress lines")
