@@ -21,8 +21,22 @@ Numbers, each with the rule it follows:
 4. Failure-region volume of a method: the share of the searched space (the product of the knob ranges, uniform,
    times the base scenes) that fails, estimated by the random sampler's failure rate pooled over its seeds (a
    uniform draw fails with probability equal to that share), with the Clopper-Pearson interval. What drives it:
-   per float knob the Spearman correlation of the knob with robustness over the random draws where it acts, and
-   the failure rates of its lower and upper half; per choice the failure rate of each choice.
+   per float knob the Spearman correlation of the knob with robustness over the random draws where it acts, the
+   failure rates of its lower and upper half and of its thirds (the grid of rule 2b: a per-knob partial
+   dependence over uniform draws); per choice the failure rate of each choice. The volume is given under the
+   spec's objective and under the other one (``agents`` at fault / hidden), from the same rows
+   (``failure_under``: every row holds both TTCs).
+5. Shared volumes: the draws that are the same point for every method of the table (random searches of the same
+   seed and index), every method's volume on them under both objectives, with Clopper-Pearson intervals.
+6. Importance-weighted volume of a search whose sampler knows its proposal density ``q`` (``proposal_density``;
+   ``ceis``): the nominal density is 1 on the cube, so a draw's weight is ``w = 1 / q``; the self-normalised
+   estimate ``sum(w f) / sum(w)`` (Owen 2013, "Monte Carlo theory, methods and examples", ch. 9, eq. 9.6) with its
+   delta-method standard error ``sqrt(sum(w^2 (f - est)^2)) / sum(w)`` (eq. 9.9) and a normal 95 % interval
+   clipped to [0, 1], the unbiased plain estimate ``mean(w f)`` beside it, and the effective sample size
+   ``sum(w)^2 / sum(w^2)``. Each draw is weighted by the proposal it was drawn from (an adaptive proposal keeps
+   the plain estimate unbiased). Pooled over the seeds of a method and sampler.
+7. Ratios to random (rule 3) carry a percentile bootstrap 95 % interval: the seeds of each sampler resampled with
+   replacement, apart (the searches are not paired), 4000 times with a fixed generator.
 """
 
 from __future__ import annotations
@@ -130,6 +144,22 @@ def search_summary(rows: Any, dims: list[dict[str, Any]], eps: float) -> dict[st
             "wall_time_s_per_sim": float(rows["wall_time_s"].mean())}
 
 
+BOOTSTRAP_DRAWS = 4000
+
+
+def _ratio_ci(values: np.ndarray, reference: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Percentile bootstrap interval of mean(values) / mean(reference), each resampled apart (rule 7)."""
+    values, reference = np.asarray(values, np.float64), np.asarray(reference, np.float64)
+    if len(values) < 2 or len(reference) < 2:
+        return math.nan, math.nan
+    rng = np.random.default_rng(31)
+    top = values[rng.integers(0, len(values), (BOOTSTRAP_DRAWS, len(values)))].mean(axis=1)
+    bottom = reference[rng.integers(0, len(reference), (BOOTSTRAP_DRAWS, len(reference)))].mean(axis=1)
+    ratios = np.where(bottom > 0, top / np.where(bottom > 0, bottom, 1.0), np.inf)
+    low, high = np.quantile(ratios, [0.5 - confidence / 2, 0.5 + confidence / 2])
+    return float(low), float(high)
+
+
 def compare_samplers(searches: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (method, sampler) over seeds (rule 3), with ratios to random's means."""
     out = []
@@ -147,23 +177,119 @@ def compare_samplers(searches: list[dict[str, Any]]) -> list[dict[str, Any]]:
         out.append(entry)
     for entry in out:
         base = next((e for e in out if e["method"] == entry["method"] and e["sampler"] == "random"), None)
+        group = [s for s in searches if s["method"] == entry["method"] and s["sampler"] == entry["sampler"]]
+        reference = [s for s in searches if s["method"] == entry["method"] and s["sampler"] == "random"]
         for name in ("failures_per_100", "regions", "cells"):
             ref = base[name][0] if base else math.nan
             entry[f"{name}_vs_random"] = entry[name][0] / ref if ref and ref > 0 else math.nan
+            entry[f"{name}_vs_random_ci"] = list(_ratio_ci(np.array([s.get(name, 0) for s in group], np.float64),
+                                                           np.array([s.get(name, 0) for s in reference], np.float64)))
     return out
 
 
-def failure_volume(table: Any, dims: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def failure_under(table: Any, agents: str, threshold_s: float, cap_s: float) -> np.ndarray:
+    """(n,) bool: each row's failure under an objective (``sim.engine.falsify.robustness``, vectorised over the
+    metric columns every row holds): hidden, ``min(hidden TTC or the cap, cap) < threshold``; at fault, an at-fault
+    collision or ``min(at-fault TTC, cap) < threshold``. A row whose episode failed (not ``ok``) is no failure."""
+    ok = (table["status"] == "ok").to_numpy()
+    if agents == "hidden":
+        ttc = table["hidden_ttc_min_s"].to_numpy(np.float64)
+        ttc = np.where(np.isnan(ttc), cap_s, ttc)
+        return ok & (np.minimum(ttc, cap_s) - threshold_s < 0)
+    collision = np.nan_to_num(table["collision_at_fault"].to_numpy(np.float64), nan=0.0) > 0
+    ttc = table["ttc_min_at_fault_s"].to_numpy(np.float64)
+    return ok & (collision | (np.minimum(ttc, cap_s) - threshold_s < 0))
+
+
+METRICS_OF = {"hidden": ("hidden_ttc_min_s",), "at_fault": ("collision_at_fault", "ttc_min_at_fault_s")}
+
+
+def _objectives(objective: dict[str, Any], table: Any) -> list[str]:
+    """The spec's objective first, then the other where the table holds its metrics."""
+    first = objective.get("agents", "at_fault")
+    return [first, *[a for a in ("at_fault", "hidden") if a != first and all(c in table for c in METRICS_OF[a])]]
+
+
+def _failed(rows: Any, agents: str, objective: dict[str, Any]) -> np.ndarray:
+    """The rows' failures under ``agents``: the table's own flag for the spec's objective, else recomputed."""
+    if agents == objective.get("agents", "at_fault"):
+        return rows["failure"].to_numpy(bool) & (rows["status"] == "ok").to_numpy()
+    return failure_under(rows, agents, float(objective["threshold_s"]), float(objective["cap_s"]))
+
+
+def shared_volumes(table: Any, objective: dict[str, Any]) -> dict[str, Any]:
+    """Every method's volume on the draws that are the same point for all of them (rule 5)."""
+    draws = table[(table["sampler"] == "random") & (table["status"] == "ok")]
+    methods = sorted(draws["method"].unique())
+    if len(methods) < 2:
+        return {}
+    u_columns = sorted(c for c in draws if c.startswith("u."))
+    parts = {m: draws[draws["method"] == m].set_index(["search_seed", "index"]).sort_index() for m in methods}
+    common = parts[methods[0]].index
+    for m in methods[1:]:
+        common = common.intersection(parts[m].index)
+    reference = parts[methods[0]].loc[common, u_columns].to_numpy()
+    for m in methods[1:]:
+        common = common[np.all(parts[m].loc[common, u_columns].to_numpy() == reference, axis=1)]
+        reference = parts[methods[0]].loc[common, u_columns].to_numpy()
+    out: dict[str, Any] = {"draws": len(common), "methods": []}
+    if not len(common):
+        return out
+    for m in methods:
+        rows = parts[m].loc[common]
+        entry: dict[str, Any] = {"method": m}
+        for agents in _objectives(objective, rows):
+            failed = _failed(rows, agents, objective)
+            k = int(failed.sum())
+            entry[agents] = {"failures": k, "volume": k / len(rows), "ci": list(clopper_pearson(k, len(rows)))}
+        out["methods"].append(entry)
+    return out
+
+
+def importance_volume(table: Any) -> list[dict[str, Any]]:
+    """Per method and sampler whose every row has a finite proposal density, other than random: the
+    importance-weighted volume (rule 6)."""
+    out = []
+    if "proposal_density" not in table:
+        return out
+    for (method, sampler), rows in table.groupby(["method", "sampler"], sort=True):
+        q = rows["proposal_density"].to_numpy(np.float64)
+        if sampler == "random" or not len(q) or not np.all(np.isfinite(q) & (q > 0)):
+            continue
+        w = 1.0 / q
+        f = rows["failure"].to_numpy(bool) & (rows["status"] == "ok").to_numpy()
+        estimate = float(np.sum(w * f) / np.sum(w))
+        se = float(np.sqrt(np.sum(w ** 2 * (f - estimate) ** 2)) / np.sum(w))
+        from scipy.stats import norm
+
+        z = float(norm.ppf(0.5 + CONFIDENCE / 2))
+        out.append({"method": method, "sampler": sampler, "seeds": int(rows["search_seed"].nunique()),
+                    "simulations": len(rows), "failures": int(f.sum()), "volume": estimate, "se": se,
+                    "volume_ci": [max(estimate - z * se, 0.0), min(estimate + z * se, 1.0)],
+                    "volume_plain": float(np.mean(w * f)), "ess": float(np.sum(w) ** 2 / np.sum(w ** 2)),
+                    "max_weight": float(w.max())})
+    return out
+
+
+def failure_volume(table: Any, dims: list[dict[str, Any]], objective: dict[str, Any] | None = None
+                   ) -> list[dict[str, Any]]:
     """Per method, the failing share of the space from its random draws, with what drives it (rule 4)."""
     from scipy.stats import spearmanr
 
     out = []
     for method in sorted(table["method"].unique()):
         draws = table[(table["method"] == method) & (table["sampler"] == "random") & (table["status"] == "ok")]
-        n, k = len(draws), int(draws["failure"].sum()) if len(draws) else 0
-        entry: dict[str, Any] = {"method": method, "protocol": str(draws["protocol"].iloc[0]) if n else "",
-                                 "draws": n, "failures": k, "volume": k / n if n else math.nan,
+        if not len(draws):
+            continue
+        n, k = len(draws), int(draws["failure"].sum())
+        entry: dict[str, Any] = {"method": method, "protocol": str(draws["protocol"].iloc[0]),
+                                 "draws": n, "failures": k, "volume": k / n,
                                  "volume_ci": list(clopper_pearson(k, n)), "drivers": []}
+        if objective is not None and len(_objectives(objective, draws)) > 1:
+            other = _objectives(objective, draws)[1]
+            failed = _failed(draws, other, objective)
+            entry["other_objective"] = {"agents": other, "failures": int(failed.sum()), "volume": float(failed.mean()),
+                                        "volume_ci": list(clopper_pearson(int(failed.sum()), n))}
         for dim in dims:
             name = dim["name"]
             column = "scene" if name == SCENE_DIM else f"knob.{name}"
@@ -177,9 +303,14 @@ def failure_volume(table: Any, dims: list[dict[str, Any]]) -> list[dict[str, Any
                 below = acting[column] < middle
                 for label, part in (("low", acting[below]), ("high", acting[~below])):
                     halves[label] = part["failure"].mean() if len(part) else math.nan
+                third = np.minimum(np.floor(3 * (acting[column].to_numpy(np.float64) - dim["low"])
+                                            / (dim["high"] - dim["low"])), 2)
+                thirds = [float(acting["failure"].to_numpy(bool)[third == i].mean()) if np.any(third == i)
+                          else math.nan for i in range(3)]
                 entry["drivers"].append({"knob": name, "kind": "float", "spearman_rho": float(rho), "p": float(p),
                                          "failure_rate_low_half": float(halves["low"]),
-                                         "failure_rate_high_half": float(halves["high"]), "n": len(acting)})
+                                         "failure_rate_high_half": float(halves["high"]),
+                                         "failure_rate_thirds": thirds, "n": len(acting)})
             else:
                 rates = {}
                 for choice in dim["choices"]:
@@ -234,8 +365,10 @@ def falsify_analysis(table: Any, spec: dict[str, Any]) -> dict[str, Any]:
             "region_eps": eps, "dims": dims, "scenes": spec["scenes"], "searches": searches, "pooled": pooled,
             "comparison": compare_samplers(searches) if several_seeds or
             len({s["sampler"] for s in searches}) > 1 else [],
-            "volume": failure_volume(table, dims) if (table["sampler"] == "random").any() else [],
+            "volume": failure_volume(table, dims, spec["objective"]) if (table["sampler"] == "random").any() else [],
             "paired_volumes": paired_volumes(table),
+            "shared_volumes": shared_volumes(table, spec["objective"]),
+            "importance_volume": importance_volume(table),
             "wall_time_s_per_sim": float(table["wall_time_s"].mean())}
 
 
@@ -274,8 +407,8 @@ def format_falsify(analysis: dict[str, Any]) -> str:
                   f"{'method':<10}{'sampler':<9}{'seeds':>6}  {'failures/100':<24}{'sims to first':<28}"
                   f"{'regions':<22}{'cells':<22}{'x random (fail, regions, cells)':<24}"]
         for c in analysis["comparison"]:
-            ratios = (f"{c['failures_per_100_vs_random']:.2f}, {c['regions_vs_random']:.2f}, "
-                      f"{c['cells_vs_random']:.2f}")
+            ratios = ", ".join(f"{c[f'{n}_vs_random']:.2f}" + _ratio_text(c.get(f"{n}_vs_random_ci"))
+                               for n in ("failures_per_100", "regions", "cells"))
             none = f" ({c['searches_without_failure']} none)" if c["searches_without_failure"] else ""
             lines.append(f"{c['method']:<10}{c['sampler']:<9}{c['seeds']:>6}  {_ci(c['failures_per_100']):<24}"
                          f"{_ci(c['sims_to_first_failure']) + none:<28}{_ci(c['regions']):<22}"
@@ -284,11 +417,15 @@ def format_falsify(analysis: dict[str, Any]) -> str:
         low, high = v["volume_ci"]
         lines += ["", f"failure-region volume of {v['method']} ({v['protocol']}): {v['volume']:.3f} "
                       f"[{low:.3f}, {high:.3f}] of the space ({v['failures']} of {v['draws']} uniform draws fail)"]
+        if "other_objective" in v:
+            o = v["other_objective"]
+            lines.append(f"  under the {o['agents']} objective, the same draws: {o['volume']:.3f} "
+                         f"[{o['volume_ci'][0]:.3f}, {o['volume_ci'][1]:.3f}] ({o['failures']} fail)")
         for d in v["drivers"]:
             if d["kind"] == "float":
+                thirds = " / ".join(f"{r:.2f}" for r in d.get("failure_rate_thirds", []))
                 lines.append(f"  {d['knob']:<26} spearman(knob, robustness) {d['spearman_rho']:+.2f} (p {d['p']:.3g});"
-                             f" failure rate low half {d['failure_rate_low_half']:.2f}, high half "
-                             f"{d['failure_rate_high_half']:.2f}")
+                             f" failure rate by third {thirds}")
             else:
                 rates = ", ".join(f"{c} {r['failure_rate']:.2f} (n {r['n']})" for c, r in d["rates"].items())
                 lines.append(f"  {d['knob']:<26} failure rate by choice: {rates}")
@@ -297,7 +434,31 @@ def format_falsify(analysis: dict[str, Any]) -> str:
         lines += ["", f"{a} against {b} on the same {pair['draws']} uniform draws: volume {pair['volume'][0]:.3f} vs "
                       f"{pair['volume'][1]:.3f}; {pair['only_first']} draws fail for {a} only, {pair['only_second']} "
                       f"for {b} only (exact McNemar p {pair['mcnemar_p']:.3g})"]
+    shared = analysis.get("shared_volumes") or {}
+    if shared.get("methods"):
+        agents = [a for a in shared["methods"][0] if a != "method"]
+        lines += ["", f"volumes on the {shared['draws']} uniform draws every method shares (Clopper-Pearson 95 %)",
+                  f"{'method':<12}" + "".join(f"{a + ' objective':<30}" for a in agents)]
+        for entry in shared["methods"]:
+            cells = "".join(f"{_volume_text(entry[a]):<30}" for a in agents)
+            lines.append(f"{entry['method']:<12}{cells}")
+    for v in analysis.get("importance_volume", []):
+        low, high = v["volume_ci"]
+        lines += ["", f"importance-weighted volume of {v['method']} from {v['sampler']} ({v['seeds']} seed(s), "
+                      f"{v['simulations']} sims, {v['failures']} failures): {v['volume']:.3f} [{low:.3f}, {high:.3f}] "
+                      f"(self-normalised, delta-method 95 %); plain {v['volume_plain']:.3f}; effective sample size "
+                      f"{v['ess']:.1f}"]
     return "\n".join(lines) + "\n"
+
+
+def _ratio_text(ci: list[float] | None) -> str:
+    if not ci or not all(math.isfinite(x) for x in ci):
+        return ""
+    return f" [{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+def _volume_text(v: dict[str, Any]) -> str:
+    return f"{v['volume']:.3f} [{v['ci'][0]:.3f}, {v['ci'][1]:.3f}] ({v['failures']})"
 
 
 def _describe_dim(dim: dict[str, Any]) -> str:

@@ -8,27 +8,38 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sim.cli.common import CliError, add_engine_arguments
+
+if TYPE_CHECKING:
+    from sim.engine.falsify import BaseScene, FalsifySpec
 
 EXIT_OK, EXIT_ERROR = 0, 1
 
 
-def _cmd_falsify(args: argparse.Namespace) -> int:
-    from sim.engine.falsify import falsify_from_dict, run_falsify, write_report
+def spec_from_args(args: argparse.Namespace, scenes: tuple[BaseScene, ...] | None = None) -> FalsifySpec:
+    """The spec of ``args.spec`` with the command line's overrides. --budget, --methods, --samplers and --seeds
+    name searches only (the spec's hash stays the same, so runs of one spec with different ones can share a
+    directory); --protocol makes another spec."""
+    from sim.engine.falsify import falsify_from_dict
     from sim.engine.sweep import read_toml
 
+    data = read_toml(args.spec, "the falsification spec")
+    for key, value in (("budget", args.budget), ("methods", args.methods), ("protocol", args.protocol)):
+        if value is not None:
+            data[key] = value
+    for key, value in (("samplers", args.samplers), ("seeds", args.seeds)):
+        if value is not None:
+            data.setdefault("compare", {})[key] = value
+    return falsify_from_dict(data, str(args.spec), scenes)
+
+
+def _cmd_falsify(args: argparse.Namespace) -> int:
+    from sim.engine.falsify import run_falsify, write_report
+
     try:
-        data = read_toml(args.spec, "the falsification spec")
-        # --budget, --methods, --samplers and --seeds name searches only (the spec's hash stays the same, so
-        # runs of one spec with different ones can share a directory); --protocol is another spec
-        for key, value in (("budget", args.budget), ("methods", args.methods), ("protocol", args.protocol)):
-            if value is not None:
-                data[key] = value
-        for key, value in (("samplers", args.samplers), ("seeds", args.seeds)):
-            if value is not None:
-                data.setdefault("compare", {})[key] = value
-        spec = falsify_from_dict(data, str(args.spec))
+        spec = spec_from_args(args)
         out = Path(args.out or Path("runs") / f"{spec.name}-{spec.hash[:10]}")
         run_falsify(spec, out, compare=args.compare, engine=args.engine, workers=args.workers, address=args.address,
                     log=None if args.quiet else lambda line: sys.stderr.write(f"riskmap: {line}\n"))

@@ -483,6 +483,7 @@ class Sampler:
         self.spec = spec
         self.dims = spec.dims
         self.seed = seed
+        self.last_density: np.ndarray | None = None  # (n,) the proposal's density at the last asked vectors, if known
 
     @classmethod
     def check(cls, spec: FalsifySpec) -> None:
@@ -513,6 +514,7 @@ class RandomSampler(Sampler):
         self.rng = np.random.default_rng([seed, 31])  # 31: this issue's stream
 
     def ask(self, n: int) -> np.ndarray:
+        self.last_density = np.ones(n)  # uniform over the unit cube
         return self.rng.random((n, len(self.dims)))  # (n, D)
 
 
@@ -528,6 +530,7 @@ class HaltonSampler(Sampler):
         self.engine = qmc.Halton(d=len(self.dims), scramble=True, seed=np.random.default_rng([seed, 32]))
 
     def ask(self, n: int) -> np.ndarray:
+        self.last_density = np.ones(n)  # a scrambled Halton point is uniform over the cube
         return self.engine.random(n)  # (n, D)
 
 
@@ -637,6 +640,74 @@ class CrossEntropySampler(Sampler):
         self.std = np.maximum(a * elite.std(axis=0) + (1 - a) * self.std, self.MIN_STD)
 
 
+@_register
+class CrossEntropyIsSampler(Sampler):
+    """Cross-entropy importance sampling of the failure set, with a proposal whose density is known, so that a
+    search also estimates the failure-region volume (``results.falsify.importance_volume``).
+
+    The proposal of a batch is the defensive mixture (Hesterberg 1995, "Weighted average importance sampling and
+    defensive mixture distributions") ``q(u) = a + (1 - a) prod_d TN(u_d; mean_d, std_d, [0, 1])``: a share ``a``
+    of uniform draws, the rest from a diagonal Gaussian truncated (not clipped: clipping puts mass on the cube's
+    faces, where no density exists) to the cube, so ``1 / q <= 1 / a``. Its update is the rare-event CE with
+    likelihood ratios (de Boer, Kroese, Mannor and Rubinstein 2005, Algorithm 3.1; the nominal density is 1 on the
+    cube): the level is the ``RHO`` quantile of the batch's robustness, or 0 (the failure set) once that quantile is
+    below it; the new mean and std are the ``1 / q``-weighted mean and std of the draws at or below the level,
+    smoothed (section 3.2), the std floored at ``MIN_STD``. Weighting by ``1 / q`` aims the proposal at the failure
+    set spread as the uniform measure spreads it, not at its worst point, which is what a volume and distinct
+    failures need.
+    """
+
+    name = "ceis"
+    description = ("cross-entropy importance sampling: a defensive mixture (30 % uniform) of a truncated diagonal "
+                   "Gaussian, rare-event CE update with likelihood ratios (de Boer et al. 2005), own code; its "
+                   "proposal density is known, so it gives an importance-weighted volume")
+    RHO = 0.2  # elite share while the failure set is not yet reached
+    SMOOTHING = 0.7
+    MIN_STD = 0.1  # 0.05 (ce's) shrank the proposal inside a toy box of volume 0.06 and doubled the weights' spread
+    DEFENSIVE = 0.3  # uniform share of the proposal: the weights 1 / q stay below 1 / 0.3
+
+    def __init__(self, spec: FalsifySpec, seed: int) -> None:
+        super().__init__(spec, seed)
+        self.rng = np.random.default_rng([seed, 34])
+        self.mean = np.full(len(self.dims), 0.5)  # (D,)
+        self.std = np.full(len(self.dims), 0.3)  # (D,)
+
+    def density(self, u: np.ndarray) -> np.ndarray:
+        """The current proposal's density at ``u`` (n, D) -> (n,) (the nominal, uniform, density is 1)."""
+        from scipy.stats import truncnorm
+
+        low, high = (0.0 - self.mean) / self.std, (1.0 - self.mean) / self.std
+        gauss = np.prod(truncnorm.pdf(u, low, high, loc=self.mean, scale=self.std), axis=1)
+        return self.DEFENSIVE + (1.0 - self.DEFENSIVE) * gauss
+
+    def ask(self, n: int) -> np.ndarray:
+        from scipy.stats import truncnorm
+
+        d = len(self.dims)
+        uniform = self.rng.random(n) < self.DEFENSIVE  # (n,) which draws come from the uniform share
+        low, high = (0.0 - self.mean) / self.std, (1.0 - self.mean) / self.std
+        gauss = truncnorm.rvs(low, high, loc=self.mean, scale=self.std, size=(n, d), random_state=self.rng)
+        u = np.where(uniform[:, None], self.rng.random((n, d)), np.clip(gauss, 0.0, 1.0))  # clip: rounding only
+        self.last_density = self.density(u)
+        return u
+
+    def tell(self, u: np.ndarray, values: np.ndarray) -> None:
+        if len(values) < 2:
+            return
+        weights = 1.0 / self.density(u)  # likelihood ratios under the proposal the batch was drawn from
+        level = max(float(np.quantile(values, self.RHO)), 0.0)
+        elite = values <= level if level > 0 else values < 0
+        if elite.sum() < 2:
+            elite = np.zeros(len(values), bool)
+            elite[np.argsort(values, kind="stable")[:2]] = True
+        w = weights[elite] / weights[elite].sum()
+        mean = w @ u[elite]
+        std = np.sqrt(w @ (u[elite] - mean) ** 2)
+        a = self.SMOOTHING
+        self.mean = a * mean + (1 - a) * self.mean
+        self.std = np.maximum(a * std + (1 - a) * self.std, self.MIN_STD)
+
+
 # --------------------------------------------------------------------------------------------
 # one simulation (runs in a worker)
 # --------------------------------------------------------------------------------------------
@@ -705,9 +776,10 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def sim_row(spec: FalsifySpec, method: str, sampler: str, seed: int, index: int, u: np.ndarray,
-            episode: dict[str, Any], wall_time_s: float) -> dict[str, Any]:
+            episode: dict[str, Any], wall_time_s: float, proposal_density: float = math.nan) -> dict[str, Any]:
     """One simulation's table row: search identity, knobs (NaN / None where a knob does not act on the scene),
-    unit coordinates, robustness, failure, the episode's key and metrics."""
+    unit coordinates, robustness, failure, the episode's key and metrics, and the density of the proposal it was
+    drawn from (NaN where the sampler does not know it, as TPE and CMA-ES)."""
     scene, values = spec.decode(u)
     applied = applied_knobs(scene.family, values)
     value, kind = robustness(episode, spec.objective)
@@ -721,7 +793,8 @@ def sim_row(spec: FalsifySpec, method: str, sampler: str, seed: int, index: int,
         "status": episode.get("status", "failed"), "error": episode.get("error"),
         "episode_key": (episode_key(episode["scenario_id"], method, spec.protocol, spec.episode_seed)
                         if episode.get("scenario_id") else ""),
-        "knobs_applied": canonical_json(applied), "wall_time_s": wall_time_s}
+        "knobs_applied": canonical_json(applied), "wall_time_s": wall_time_s,
+        "proposal_density": float(proposal_density)}
     for dim, x in zip(spec.dims, u, strict=True):
         row[f"u.{dim.name}"] = float(x)
     for dim in spec.knob_dims:
@@ -777,6 +850,7 @@ def run_search(spec: FalsifySpec, out_dir: str | Path, method: str, sampler: str
     while index < spec.budget:
         n = min(spec.batch_size, spec.budget - index)
         u = asker.ask(n)  # (n, D)
+        density = asker.last_density if asker.last_density is not None else np.full(n, math.nan)  # (n,)
         for i in range(n):
             if index + i in stored and not np.array_equal(np.asarray(stored[index + i]["u"]), u[i]):
                 raise ValueError(f"{search}: simulation {index + i} was asked as {stored[index + i]['u']} and is now "
@@ -795,7 +869,7 @@ def run_search(spec: FalsifySpec, out_dir: str | Path, method: str, sampler: str
         for key, outcome in _run_batch(executor, todo):
             episode, data = outcome
             row = sim_row(spec, method, sampler, seed, key, u[key - index], episode,
-                          float(episode.get("wall_time_s", math.nan)))
+                          float(episode.get("wall_time_s", math.nan)), float(density[key - index]))
             record = {"u": u[key - index].tolist(), "row": row, "episode": episode}
             _write_json(_sims_dir(out_dir, search) / f"{key:05d}.json", record)
             stored[key] = json.loads(json.dumps(_plain(record)))

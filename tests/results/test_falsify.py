@@ -14,12 +14,15 @@ from results.falsify import (
     compare_samplers,
     failure_cells,
     failure_regions,
+    failure_under,
     failure_volume,
     falsify_analysis,
     format_falsify,
+    importance_volume,
     paired_volumes,
     plot_boundaries,
     search_summary,
+    shared_volumes,
 )
 
 DIMS = [{"name": "a_s", "kind": "float", "low": 0.0, "high": 10.0, "choices": [], "unit": "s"},
@@ -121,3 +124,96 @@ def test_methods_on_the_same_random_draws_are_compared_pairwise_with_mcnemar():
     (pair,) = paired_volumes(pd.concat([noap, ours], ignore_index=True))
     assert pair["methods"] == ["noap", "ours"] and (pair["only_first"], pair["only_second"]) == (4, 1)
     assert pair["difference"] == pytest.approx(0.3) and pair["mcnemar_p"] == pytest.approx(0.375)  # 2 * P(X<=1), n 5
+
+
+def test_ratios_to_random_carry_a_bootstrap_interval_around_the_ratio_of_means():
+    searches = [{"method": "noap", "sampler": sampler, "simulations": 10, "failures_per_100": f, "cells": c,
+                 "sims_to_first_failure": 1, "regions": c, "search_seed": i}
+                for sampler, values in (("random", [(10, 1), (20, 2), (30, 3)]), ("tpe", [(40, 4), (50, 6), (60, 5)]))
+                for i, (f, c) in enumerate(values)]
+    _, tpe = compare_samplers(searches)
+    low, high = tpe["cells_vs_random_ci"]
+    assert tpe["cells_vs_random"] == pytest.approx(2.5) and low < 2.5 < high
+    assert low >= 4 / 3 and high <= 6 / 1  # the extremes a resample can reach: min(tpe) / max(random), max / min
+    assert compare_samplers(searches)[1]["cells_vs_random_ci"] == [low, high]  # a fixed generator
+
+
+def test_failure_under_either_objective_is_the_engines_robustness_rule():
+    from sim.engine.falsify import Objective, robustness
+
+    rows = pd.DataFrame([
+        {"status": "ok", "collision_at_fault": 0.0, "ttc_min_at_fault_s": 0.9, "hidden_ttc_min_s": 2.5},
+        {"status": "ok", "collision_at_fault": 1.0, "ttc_min_at_fault_s": 4.0, "hidden_ttc_min_s": 1.2},
+        {"status": "ok", "collision_at_fault": 0.0, "ttc_min_at_fault_s": math.inf, "hidden_ttc_min_s": math.nan},
+        {"status": "ok", "collision_at_fault": 0.0, "ttc_min_at_fault_s": 1.5, "hidden_ttc_min_s": 0.0},
+        {"status": "failed", "collision_at_fault": math.nan, "ttc_min_at_fault_s": math.nan,
+         "hidden_ttc_min_s": math.nan}])
+    for agents in ("at_fault", "hidden"):
+        expected = [robustness(r, Objective(agents=agents))[0] < 0 for r in rows.to_dict("records")]
+        assert failure_under(rows, agents, 1.5, 10.0).tolist() == expected
+    assert failure_under(rows, "at_fault", 1.5, 10.0).tolist() == [True, True, False, False, False]
+
+
+def test_shared_volumes_use_only_the_points_every_method_drew_under_both_objectives():
+    u = [(0.1 * i, 0.05 * i, 0) for i in range(8)]
+    tables = []
+    for method, fails, n in (("noap", [1, 1, 0, 0, 1, 0, 0, 0], 8), ("ours", [1, 0, 0, 0], 4),
+                             ("srq-p", [0, 0, 0, 1, 1, 1], 6)):
+        t = _rows(u[:n], [bool(f) for f in fails], method=method, search=f"{method}-random-s0")
+        t["hidden_ttc_min_s"] = np.where(t["failure"], 0.5, 5.0)
+        t["collision_at_fault"] = 0.0
+        t["ttc_min_at_fault_s"] = np.where(np.arange(n) % 2 == 0, 1.0, 3.0)  # at fault: every even index fails
+        tables.append(t)
+    shared = shared_volumes(pd.concat(tables, ignore_index=True), {"agents": "hidden", "threshold_s": 1.5,
+                                                                    "cap_s": 10.0})
+    assert shared["draws"] == 4  # ours drew 4 points
+    by = {e["method"]: e for e in shared["methods"]}
+    assert [by[m]["hidden"]["failures"] for m in ("noap", "ours", "srq-p")] == [2, 1, 1]
+    assert all(by[m]["at_fault"]["failures"] == 2 for m in by)  # indices 0 and 2
+    np.testing.assert_allclose(by["noap"]["hidden"]["ci"], clopper_pearson(2, 4))
+
+
+def test_importance_volume_recovers_a_known_volume_from_the_ce_proposal():
+    """ceis searches a toy robustness whose failure set is a box of volume 0.06; weighting every draw by 1 / q of
+    its proposal gives back the volume, while the search's own failure rate is far above it."""
+    from sim.engine.falsify import SAMPLERS, BaseScene, falsify_from_dict
+
+    spec = falsify_from_dict({"name": "toy", "methods": ["noap"], "budget": 60, "batch_size": 6,
+                              "scenes": {"families": ["critical_left_turn"]},
+                              "space": {"interactor_delay_s": [-1.0, 1.0], "occluder_setback_m": [1.0, 8.0],
+                                        "ego_arrival_s": [3.0, 7.0]}},
+                             scenes=(BaseScene("critical_left_turn", 0, 0, 0),))
+
+    def toy(u):  # negative inside [0.6, 0.8] x [0, 0.3] x [0, 1]
+        inside = (u[:, 0] > 0.6) & (u[:, 0] < 0.8) & (u[:, 1] < 0.3)
+        return np.where(inside, -1.0, np.abs(u[:, 0] - 0.7) + np.maximum(u[:, 1] - 0.3, 0.0))
+
+    rows = []
+    for seed in range(5):
+        sampler = SAMPLERS["ceis"](spec, seed)
+        for _ in range(10):
+            u = sampler.ask(6)
+            q = sampler.last_density
+            np.testing.assert_allclose(q, sampler.density(u))
+            values = toy(u)
+            sampler.tell(u, values)
+            rows += [{"method": "noap", "sampler": "ceis", "search_seed": seed, "status": "ok",
+                      "failure": bool(v < 0), "proposal_density": float(d)} for v, d in zip(values, q, strict=True)]
+    (entry,) = importance_volume(pd.DataFrame(rows))
+    assert entry["failures"] / entry["simulations"] > 0.15  # the search goes where the failures are
+    low, high = entry["volume_ci"]
+    assert low < 0.06 < high and abs(entry["volume"] - 0.06) < 0.03
+    assert entry["max_weight"] <= 1 / SAMPLERS["ceis"].DEFENSIVE + 1e-9 and entry["ess"] > 50
+
+
+def test_the_ce_proposal_density_is_a_density_on_the_cube():
+    from sim.engine.falsify import SAMPLERS, BaseScene, falsify_from_dict
+
+    spec = falsify_from_dict({"name": "toy", "methods": ["noap"], "budget": 6, "batch_size": 6,
+                              "scenes": {"families": ["critical_left_turn"]},
+                              "space": {"interactor_delay_s": [-1.0, 1.0], "occluder_setback_m": [1.0, 8.0]}},
+                             scenes=(BaseScene("critical_left_turn", 0, 0, 0),))
+    sampler = SAMPLERS["ceis"](spec, 0)
+    sampler.mean, sampler.std = np.array([0.9, 0.2]), np.array([0.1, 0.3])  # mass near a face
+    grid = (np.stack(np.meshgrid(*[np.arange(400) + 0.5] * 2, indexing="ij"), axis=-1).reshape(-1, 2)) / 400
+    assert sampler.density(grid).mean() == pytest.approx(1.0, abs=1e-3)  # the integral over the unit square

@@ -206,3 +206,41 @@ def test_ray_gives_the_same_table_as_the_local_run(forward, tmp_path):
     out = tmp_path / "ray"
     run_falsify(_spec(), out, engine="ray", workers=2)
     assert _table(out).equals(_table(forward))
+
+
+def test_command_line_overrides_name_searches_and_keep_the_specs_hash(tmp_path):
+    import tomllib
+
+    from sim.cli.falsify import spec_from_args
+    from sim.cli.main import build_parser
+
+    path = tmp_path / "spec.toml"
+    path.write_text('methods = ["noap"]\nbudget = 4\nbatch_size = 2\n[scenes]\nfamilies = ["critical_left_turn"]\n'
+                    '[space]\ninteractor_delay_s = [-1.5, 3.5]\noccluder_setback_m = [1.0, 8.0]\n')
+    assert tomllib.loads(path.read_text())["budget"] == 4
+    parse = build_parser().parse_args
+    base = spec_from_args(parse(["falsify", str(path)]), scenes=(SCENE,))
+    spec = spec_from_args(parse(["falsify", str(path), "--methods", "noap", "ours", "--budget", "9", "--samplers",
+                                 "tpe", "--seeds", "3", "4"]), scenes=(SCENE,))
+    assert (spec.methods, spec.budget, spec.compare_samplers, spec.compare_seeds) == (("noap", "ours"), 9,
+                                                                                      ("random", "tpe"), (3, 4))
+    assert spec.hash == base.hash  # one directory holds both runs' searches
+    other = spec_from_args(parse(["falsify", str(path), "--protocol", "closed_loop"]), scenes=(SCENE,))
+    assert other.protocol == "closed_loop" and other.hash != base.hash
+    with pytest.raises(ValueError, match="unknown sampler"):
+        spec_from_args(parse(["falsify", str(path), "--samplers", "bayes"]), scenes=(SCENE,))
+
+
+def test_a_ce_search_records_its_proposal_density_and_reports_an_importance_weighted_volume(tmp_path):
+    spec = _spec(sampler="ceis", budget=2)
+    run_falsify(spec, tmp_path / "ce", executor=InlineExecutor())
+    table = load_tables(tmp_path / "ce")
+    sampler = SAMPLERS["ceis"](spec, 0)
+    u = sampler.ask(2)
+    np.testing.assert_array_equal(table["proposal_density"].to_numpy(), sampler.last_density)
+    np.testing.assert_array_equal(table[["u.interactor_delay_s", "u.occluder_setback_m"]].to_numpy(), u)
+    analysis = write_report(tmp_path / "ce")
+    (entry,) = analysis["importance_volume"]
+    w = 1 / table["proposal_density"].to_numpy()
+    assert entry["volume"] == pytest.approx(np.sum(w * table["failure"]) / np.sum(w))
+    assert "importance-weighted volume of noap from ceis" in (tmp_path / "ce" / "falsify.txt").read_text()
