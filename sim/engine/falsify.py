@@ -308,6 +308,13 @@ class FalsifySpec:
         """What fixes every simulation's outcome (not the sampler, budget or seeds: they name searches)."""
         data = self.to_dict()
         data["config"].pop("methods")  # a method names its searches; the rest of the config fixes their outcome
+        # a method's own config, as RunConfig fills it by default (OPBP's, SRQ-P's), is no choice of the spec: one
+        # directory holds every method's searches of the same space; a config set in the spec still counts
+        defaults = RunConfig(methods=self.config.methods).to_dict().get("method_configs", {})
+        own = {name: table for name, table in data["config"].pop("method_configs", {}).items()
+               if table != defaults.get(name)}
+        if own:
+            data["config"]["method_configs"] = own
         if data["objective"]["agents"] == "at_fault":  # the default hashes as before the option existed
             data["objective"].pop("agents")
         for name in ("name", "sampler", "budget", "seed", "compare_samplers", "compare_seeds", "region_eps",

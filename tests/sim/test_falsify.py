@@ -244,3 +244,9 @@ def test_a_ce_search_records_its_proposal_density_and_reports_an_importance_weig
     w = 1 / table["proposal_density"].to_numpy()
     assert entry["volume"] == pytest.approx(np.sum(w * table["failure"]) / np.sum(w))
     assert "importance-weighted volume of noap from ceis" in (tmp_path / "ce" / "falsify.txt").read_text()
+
+
+def test_methods_with_their_own_default_config_share_a_directory_and_a_set_config_does_not():
+    base = _spec()
+    assert _spec(methods=["opbp", "srq-p"]).hash == base.hash  # their configs, filled by default, change nothing
+    assert _spec(methods=["opbp"], config={"method_configs": {"opbp": {"torch_threads": 2}}}).hash != base.hash
