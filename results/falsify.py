@@ -238,6 +238,10 @@ def shared_volumes(table: Any, objective: dict[str, Any]) -> dict[str, Any]:
     for m in methods:
         rows = parts[m].loc[common]
         entry: dict[str, Any] = {"method": m}
+        # a planner that does not go does not fail: its progress and stuck share stand beside its volume
+        for name in ("progress_m", "stuck"):
+            if name in rows:
+                entry[name] = float(np.nanmean(rows[name].to_numpy(np.float64)))
         for agents in _objectives(objective, rows):
             failed = _failed(rows, agents, objective)
             k = int(failed.sum())
@@ -436,12 +440,14 @@ def format_falsify(analysis: dict[str, Any]) -> str:
                       f"for {b} only (exact McNemar p {pair['mcnemar_p']:.3g})"]
     shared = analysis.get("shared_volumes") or {}
     if shared.get("methods"):
-        agents = [a for a in shared["methods"][0] if a != "method"]
-        lines += ["", f"volumes on the {shared['draws']} uniform draws every method shares (Clopper-Pearson 95 %)",
-                  f"{'method':<12}" + "".join(f"{a + ' objective':<30}" for a in agents)]
+        agents = [a for a in ("hidden", "at_fault") if a in shared["methods"][0]]
+        lines += ["", f"volumes on the {shared['draws']} uniform draws every method shares (Clopper-Pearson 95 %; "
+                      "progress: mean metres; stuck: share of episodes)",
+                  f"{'method':<12}" + "".join(f"{a + ' objective':<30}" for a in agents) + "progress  stuck"]
         for entry in shared["methods"]:
             cells = "".join(f"{_volume_text(entry[a]):<30}" for a in agents)
-            lines.append(f"{entry['method']:<12}{cells}")
+            lines.append(f"{entry['method']:<12}{cells}{entry.get('progress_m', math.nan):>8.1f}"
+                         f"{entry.get('stuck', math.nan):>7.2f}")
     for v in analysis.get("importance_volume", []):
         low, high = v["volume_ci"]
         lines += ["", f"importance-weighted volume of {v['method']} from {v['sampler']} ({v['seeds']} seed(s), "

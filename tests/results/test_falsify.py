@@ -163,6 +163,7 @@ def test_shared_volumes_use_only_the_points_every_method_drew_under_both_objecti
         t["hidden_ttc_min_s"] = np.where(t["failure"], 0.5, 5.0)
         t["collision_at_fault"] = 0.0
         t["ttc_min_at_fault_s"] = np.where(np.arange(n) % 2 == 0, 1.0, 3.0)  # at fault: every even index fails
+        t["progress_m"], t["stuck"] = 10.0 * np.arange(n), 0.0
         tables.append(t)
     shared = shared_volumes(pd.concat(tables, ignore_index=True), {"agents": "hidden", "threshold_s": 1.5,
                                                                     "cap_s": 10.0})
@@ -171,6 +172,7 @@ def test_shared_volumes_use_only_the_points_every_method_drew_under_both_objecti
     assert [by[m]["hidden"]["failures"] for m in ("noap", "ours", "srq-p")] == [2, 1, 1]
     assert all(by[m]["at_fault"]["failures"] == 2 for m in by)  # indices 0 and 2
     np.testing.assert_allclose(by["noap"]["hidden"]["ci"], clopper_pearson(2, 4))
+    assert by["srq-p"]["progress_m"] == pytest.approx(15.0) and by["srq-p"]["stuck"] == 0.0  # shared points only
 
 
 def test_importance_volume_recovers_a_known_volume_from_the_ce_proposal():
