@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from typing import Any
 
 from sim.cli.common import (
@@ -25,10 +26,23 @@ def bench_scripts() -> dict[str, str]:
 def _cmd_bench(args: argparse.Namespace) -> int:
     import importlib
 
+    from sim.bench import baseline
+
     scripts = bench_scripts()
     if args.name not in scripts:
         raise CliError(f"unknown benchmark {args.name!r}; known: {', '.join(scripts) or 'none'}")
-    result = importlib.import_module(scripts[args.name]).main(list(args.bench_args))
+    try:
+        bench_args, ref, rounds = baseline.split_baseline_args(args.bench_args)
+    except ValueError as error:
+        raise CliError(str(error)) from error
+    if ref is not None:  # the same bench on REF's code, interleaved with this tree's: medians and ratios
+        try:
+            report = baseline.compare(args.name, bench_args, ref, rounds)
+        except (ValueError, RuntimeError) as error:
+            raise CliError(str(error)) from error
+        print(json.dumps(report))
+        return EXIT_OK
+    result = importlib.import_module(scripts[args.name]).main(bench_args)
     return result if isinstance(result, int) else EXIT_OK
 
 
@@ -36,5 +50,8 @@ def add_commands(commands: Any) -> None:
     """bench."""
     bench = commands.add_parser("bench", help="run a benchmark (medians, ratio to a baseline in the same process)")
     bench.add_argument("name", help="benchmark name: " + ", ".join(bench_scripts()))
-    bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
+    bench.add_argument("bench_args", nargs=argparse.REMAINDER,
+                       help="arguments for the benchmark; --baseline REF [--baseline-rounds N] runs it also on git "
+                            "ref REF's code (a cached worktree), alternating rounds, and prints both medians and "
+                            "their ratios (sim.bench.baseline)")
     bench.set_defaults(handler=_cmd_bench)
