@@ -343,22 +343,59 @@ class ResultStore:
 
     def write_episode(self, row: Mapping[str, Any], steps: Mapping[str, np.ndarray] | None = None) -> str:
         """Write one episode row (and its step rows); returns the episode key. Idempotent per key."""
-        import pandas as pd
+        return self.write_encoded(encode_episode(row, steps))
 
-        missing = [c for c in EPISODE_KEY_COLUMNS if c not in row]
-        if missing:
-            raise ValueError(f"episode row lacks key column(s) {missing}")
-        key = episode_key(*(row[c] for c in EPISODE_KEY_COLUMNS))
-        if steps is not None:
-            step_frame = pd.DataFrame({k: np.asarray(v) for k, v in steps.items()})
-            for position, column in enumerate(EPISODE_KEY_COLUMNS):
-                if column not in step_frame:
-                    step_frame.insert(position, column, row[column])
-            _write_parquet_atomic(step_frame, self.run_dir / "steps" / f"{key}.parquet")
+    def write_encoded(self, encoded: EncodedEpisode) -> str:
+        """Write an episode ``encode_episode`` made (maybe in a worker process): its files' bytes as they are."""
+        if encoded.steps is not None:
+            atomic_write(self.run_dir / "steps" / f"{encoded.key}.parquet",
+                         lambda temporary: temporary.write_bytes(encoded.steps))
         # The episode file is written last: its presence means the episode is complete.
-        _write_parquet_atomic(pd.DataFrame([{k: _scalar(v) for k, v in row.items()}]),
-                              self.run_dir / "episodes" / f"{key}.parquet")
-        return key
+        atomic_write(self.run_dir / "episodes" / f"{encoded.key}.parquet",
+                     lambda temporary: temporary.write_bytes(encoded.episode))
+        return encoded.key
+
+
+@dataclass(frozen=True)
+class EncodedEpisode:
+    """An episode's two Parquet files as bytes (``encode_episode``), for ``ResultStore.write_encoded``.
+
+    Attributes:
+        key: the episode key (its files' names).
+        episode: the episode row's file.
+        steps: the step rows' file (None: the episode has none).
+    """
+
+    key: str
+    episode: bytes
+    steps: bytes | None
+
+
+def _parquet_bytes(frame: Any) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    frame.to_parquet(buffer, index=False)
+    return buffer.getvalue()
+
+
+def encode_episode(row: Mapping[str, Any], steps: Mapping[str, np.ndarray] | None = None) -> EncodedEpisode:
+    """The files ``ResultStore.write_episode`` writes for ``row`` and ``steps``, as bytes: a worker encodes its
+    episodes, so that the process writing them (a sweep's driver) only puts bytes on disk."""
+    import pandas as pd
+
+    missing = [c for c in EPISODE_KEY_COLUMNS if c not in row]
+    if missing:
+        raise ValueError(f"episode row lacks key column(s) {missing}")
+    key = episode_key(*(row[c] for c in EPISODE_KEY_COLUMNS))
+    step_bytes = None
+    if steps is not None:
+        step_frame = pd.DataFrame({k: np.asarray(v) for k, v in steps.items()})
+        for position, column in enumerate(EPISODE_KEY_COLUMNS):
+            if column not in step_frame:
+                step_frame.insert(position, column, row[column])
+        step_bytes = _parquet_bytes(step_frame)
+    return EncodedEpisode(key, _parquet_bytes(pd.DataFrame([{k: _scalar(v) for k, v in row.items()}])), step_bytes)
 
 
 def _read_folder(folder: Path) -> Any:

@@ -24,7 +24,9 @@ N hidden agents, P polyline points.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -586,24 +588,31 @@ class GroundTruthRisk:
     """A scene's ground-truth risk labels from the ego's point of view.
 
     Attributes:
-        time_indexed: (K, H, W) field, one slice per step of the window; ``times_s`` are the steps'
-            times since the window's first step.
         static: (H, W) field of the same futures (``LabelConfig.static_futures``) summed over the
-            window, on the same grid.
+            window, on the grid of ``time_indexed``.
         kind: the label's kind (``LabelConfig.field_kind``): which of the two ``risk_at`` reads.
+        make_time_indexed: builds ``time_indexed`` (the (K, H, W) field, one slice per step of the window; ``times_s``
+            the steps' times since the window's first step), on first use: most episodes read the static field alone,
+            and the time-indexed one costs the labels' most.
     """
 
-    time_indexed: RiskField
     static: RiskField
     kind: str = "static"
+    make_time_indexed: Callable[[], RiskField] = dataclasses.field(default=lambda: None, repr=False)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.time_indexed, RiskField) and self.time_indexed.per_time):
-            raise ValueError("GroundTruthRisk.time_indexed: expected a per-time RiskField")
         if not (isinstance(self.static, RiskField) and not self.static.per_time):
             raise ValueError("GroundTruthRisk.static: expected a static RiskField")
         if self.kind not in FIELD_KINDS:
             raise ValueError(f"GroundTruthRisk.kind: expected one of {FIELD_KINDS}, got {self.kind!r}")
+
+    @functools.cached_property
+    def time_indexed(self) -> RiskField:
+        """(K, H, W) field, one slice per step of the window (built on first use)."""
+        field = self.make_time_indexed()
+        if not (isinstance(field, RiskField) and field.per_time):
+            raise ValueError("GroundTruthRisk.time_indexed: expected a per-time RiskField")
+        return field
 
     @property
     def field(self) -> RiskField:
@@ -648,7 +657,8 @@ def _with_hidden(futures: WeightedFutures, hidden: HiddenAgentBatch | None, num_
 
 
 def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = None,
-                      config: LabelConfig | None = None, hidden: HiddenAgentBatch | None = None) -> GroundTruthRisk:
+                      config: LabelConfig | None = None, hidden: HiddenAgentBatch | None = None,
+                      lazy: bool = False) -> GroundTruthRisk:
     """The paper's labels of a scene (Implementation Details, Risk Field Modeling), static and time-indexed.
 
     1. Futures: every agent but the ego gets ``scene_futures`` (``config.futures``); ``hidden`` adds
@@ -660,6 +670,8 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
        planned path"). Max-normalised over all slices to [0, 1].
     4. Static field (H, W): the same futures (or those of ``config.static_modes``) summed over the window.
     5. ``kind`` = ``config.field_kind``: which of the two ``risk_at`` (the Risk Score) reads.
+
+    ``lazy`` leaves the time-indexed field to be built on first use (``GroundTruthRisk.time_indexed``).
     """
     config = config or LabelConfig()
     steps = steps if steps is not None else slice(0, scenario.num_steps)
@@ -671,11 +683,17 @@ def ground_truth_risk(scenario: Scenario, ego_index: int, steps: slice | None = 
     grid = GridSpec.around(ego_xy[ego_valid], margin_m=config.grid_margin_m + config.path_extension_m,
                            resolution_m=config.resolution_m)
     futures = _with_hidden(scene_futures(scenario, others, steps, config.futures), hidden, k)
-    time_indexed = label_field(futures, elapsed, ego_xy, grid, config.field, per_time=True, ego_valid=ego_valid)
+
+    def time_indexed() -> RiskField:  # the same numbers whenever it is built (a pure function of the futures)
+        return label_field(futures, elapsed, ego_xy, grid, config.field, per_time=True, ego_valid=ego_valid)
+
     static_futures = futures if config.static_modes is None else _with_hidden(
         scene_futures(scenario, others, steps, config.static_futures), hidden, k)
     static = label_field(static_futures, elapsed, ego_xy, grid, config.field, per_time=False, ego_valid=ego_valid)
-    return GroundTruthRisk(time_indexed=time_indexed, static=static, kind=config.field_kind)
+    truth = GroundTruthRisk(static=static, kind=config.field_kind, make_time_indexed=time_indexed)
+    if not lazy:
+        truth.time_indexed  # noqa: B018 (built now)
+    return truth
 
 
 def window_label_field(scenario: Scenario, ego_index: int, steps: slice, config: LabelConfig | None = None,

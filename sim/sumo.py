@@ -8,6 +8,7 @@ forkserver workers, never threads). Positions and headings cross the boundary th
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import os
@@ -23,6 +24,10 @@ from networks.frames import NetFrame, sumo_velocity_to_womd
 from scenarios.geometry import TURN_LEFT, TURN_RIGHT, TURN_UTURN, classify_turn, wrap_angle_rad
 
 _RUNNING: list[SumoSimulation] = []
+_KEPT: list[bool] = []
+"""Holds True while libsumo is started but idle: the last simulation of this process closed with ``keep_open``, and
+the next one loads into it (``simulation.load``) instead of starting libsumo again (``close_kept`` ends it)."""
+_STARTS = {"fresh": 0, "reloaded": 0}  # how this process's simulations began (``start_counts``)
 
 
 class SumoError(RuntimeError):
@@ -39,6 +44,20 @@ def _libsumo() -> Any:
 def sumo_version() -> str:
     """The version string of the libsumo in use, e.g. ``SUMO 1.28.0``."""
     return str(_libsumo().getVersion()[1])
+
+
+def start_counts() -> dict[str, int]:
+    """How many simulations of this process started libsumo afresh and how many reloaded a kept one."""
+    return dict(_STARTS)
+
+
+def close_kept(started: bool = False) -> None:
+    """End the libsumo a ``keep_open`` simulation left idle, if any (``started``: libsumo is up, kept or not)."""
+    if not (_KEPT or started) or _RUNNING:
+        return
+    _KEPT.clear()
+    with contextlib.suppress(Exception):  # a libsumo that failed half-way may refuse to close: it is gone anyway
+        _libsumo().close()
 
 
 def libsumo_errors() -> tuple[type[BaseException], ...]:
@@ -148,6 +167,11 @@ class SumoSimulation:
         step_length_s: [s] simulation step.
         seed: SUMO's random seed.
         extra_args: further SUMO command-line options.
+        keep_open: on a clean ``close``, leave libsumo running (idle) for the next simulation of this process, which
+            then reloads it with its own options (``simulation.load``: every vehicle, route, type, program, RNG and
+            subscription reset as at a start) instead of starting it again. A simulation that writes output files
+            (FCD) must not keep it open: SUMO completes them only when it closes. A close after an error always
+            ends libsumo, so that the next simulation starts a fresh one.
 
     Raises:
         SumoError: a simulation is already running in this process, the network has no file, or
@@ -155,7 +179,7 @@ class SumoSimulation:
     """
 
     def __init__(self, net: SumoNet, step_length_s: float = 0.1, seed: int = 0,
-                 extra_args: Sequence[str] = ()) -> None:
+                 extra_args: Sequence[str] = (), keep_open: bool = False) -> None:
         if net.net_path is None:
             raise SumoError(f"scenario {net.scenario_id}: the conversion built no network "
                             f"({'; '.join(net.report.reasons)})")
@@ -170,6 +194,8 @@ class SumoSimulation:
         self._open = False
         self._subscribing = False
         self._internal_links: dict[str, tuple[str, str]] | None = None
+        self.keep_open = keep_open
+        self.reloaded = False  # whether start loaded into a kept libsumo (not a fresh start)
         self.start()
 
     def start(self) -> None:
@@ -179,11 +205,21 @@ class SumoSimulation:
             raise SumoError("a libsumo simulation is already running in this process "
                             "(libsumo runs one per process): close it first or use another process")
         libsumo = _libsumo()
-        try:
-            libsumo.start(self._args)
-        except libsumo.TraCIException as error:
-            raise SumoError(f"SUMO did not start on {self.net.net_path}: {error}") from error
+        self.reloaded = False
+        if _KEPT:
+            _KEPT.clear()
+            try:
+                libsumo.simulation.load(self._args[1:])  # the network and every state read afresh, libsumo kept
+                self.reloaded = True
+            except Exception:  # a kept libsumo that cannot reload: end it and start a fresh one
+                close_kept(started=True)
+        if not self.reloaded:
+            try:
+                libsumo.start(self._args)
+            except libsumo.TraCIException as error:
+                raise SumoError(f"SUMO did not start on {self.net.net_path}: {error}") from error
         self._open = True
+        _STARTS["reloaded" if self.reloaded else "fresh"] += 1
         _RUNNING.append(self)
 
     def __enter__(self) -> SumoSimulation:
@@ -191,17 +227,21 @@ class SumoSimulation:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.close()
+        self.close(failed=exc_type is not None)
 
-    def close(self) -> None:
-        """End the simulation (idempotent)."""
+    def close(self, failed: bool = False) -> None:
+        """End the simulation (idempotent); with ``keep_open`` and no failure, libsumo stays up for the next one."""
         if not self._open:
             return
+        keep = self.keep_open and not failed
         try:
-            _libsumo().close()
+            if not keep:
+                _libsumo().close()
         finally:
             self._open = False
             _RUNNING.remove(self)
+            if keep:
+                _KEPT.append(True)
 
     def _check_open(self) -> Any:
         if not self._open:

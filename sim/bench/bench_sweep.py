@@ -8,9 +8,13 @@ per protocol: the difference is the stepping, the rest is the per-episode fixed 
 SUMO's start and the network load, the ground-truth labels); the model load is ``make_planner("ours")``.
 
 Prints one JSON object: ``episodes_per_core_minute`` per protocol (1 worker: busy time of the worker
-per episode), ``speedup_1_to_2_workers`` (target >= 1.8), ``ray_overhead`` (Ray's wall time over the
-pool's on the same sweep, minus 1, without and with ``ray.init``; target <= 0.15), ``fixed_cost_s``
-and ``step_ms`` per protocol, ``model_load_s``, and the closed loop's ``closed_step_median_ms``
+per episode), ``speedup_1_to_2_workers`` (target >= 1.85), ``driver_cpu_share`` (the driver's CPU time
+while the episodes ran, over the wall time: the share of one core that writing the rows takes),
+``ray_overhead`` (Ray's wall time over the pool's on the same sweep, minus 1, without and with
+``ray.init``; target <= 0.10), ``fixed_cost_s`` (an episode after the first of its scene in a worker,
+which keeps its planner, network and libsumo; ``fixed_cost_cpu_s`` the same in CPU time, which a busy machine
+moves less) and ``fixed_cost_first_episode_s`` (nothing kept yet),
+``step_ms`` per protocol, ``model_load_s``, and the closed loop's ``closed_step_median_ms``
 without a model (target <= 2 ms on a quiet machine). The numbers are only as quiet as the machine:
 the load average before and after is printed beside them.
 """
@@ -36,6 +40,11 @@ def _timed_sweep(spec, out: Path, **options) -> tuple[float, object]:
     start = time.perf_counter()
     result = sweep.run_sweep(spec, out, progress=False, **options)
     return time.perf_counter() - start, result
+
+
+def _driver_share(result, wall_s: float) -> float:
+    """The driver's CPU time while the episodes ran, as a share of one core over the sweep's wall time."""
+    return round(float(getattr(result, "driver_cpu_s", float("nan"))) / wall_s, 4)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     out["failed"] = one.failed + two.failed
     out["wall_s"] = {"local_1_worker": round(wall_1, 2), "local_2_workers": round(wall_2, 2)}
     out["speedup_1_to_2_workers"] = round(wall_1 / wall_2, 3)
+    out["driver_cpu_share"] = {"local_1_worker": _driver_share(one, wall_1),
+                               "local_2_workers": _driver_share(two, wall_2)}
     rows = results.load_sweep(root / "local-1")
     out["episodes_per_core_minute"] = {
         protocol: round(60.0 * len(group) / float(group["wall_time_s"].sum()), 2)
@@ -86,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             executor.close()
         out["failed"] = int(out["failed"]) + on_ray.failed
         out["wall_s"] |= {"ray_2_workers": round(wall_ray, 2), "ray_init": round(init_s, 2)}
+        out["driver_cpu_share"]["ray_2_workers"] = _driver_share(on_ray, wall_ray)
         out["ray_overhead"] = {"without_init": round(wall_ray / wall_2 - 1.0, 3),
                                "with_init": round((wall_ray + init_s) / wall_2 - 1.0, 3)}
         a, b = results.load_sweep(root / "local-2"), results.load_sweep(root / "ray-2")
@@ -100,29 +112,48 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     make_planner("ours")
     out["model_load_s"] = round(time.perf_counter() - start, 3)
-    fixed, step = {}, {}
+    fixed, fresh, step, fixed_cpu = {}, {}, {}, {}
     for protocol in ("open_loop", "closed_loop"):
-        walls = {}
+        walls, walls_fresh, cpus = {}, {}, {}
         for steps in (1, 80):
             config = RunConfig(protocols=(protocol,), open_loop=_open(steps),
                                closed_loop=_closed(steps))
-            best = np.inf
+            best = best_fresh = best_cpu = np.inf
             for _ in range(2):
+                _forget()  # the first episode of a worker: nothing kept yet
                 row, _ = run_episode(scene, "noap", 0, config, protocol=protocol)
-                best = min(best, row["wall_time_s"])
-            walls[steps] = (best, row["num_steps"])
+                best_fresh = min(best_fresh, row["wall_time_s"])
+                for _ in range(2):  # the episodes after it, in the same worker (planner, network, libsumo kept)
+                    cpu = time.process_time()
+                    row, _ = run_episode(scene, "noap", 0, config, protocol=protocol)
+                    best_cpu = min(best_cpu, time.process_time() - cpu)  # CPU time: less at the mercy of the load
+                    best = min(best, row["wall_time_s"])
+            walls[steps], walls_fresh[steps] = (best, row["num_steps"]), (best_fresh, row["num_steps"])
+            cpus[steps] = best_cpu
         (w1, n1), (w80, n80) = walls[1], walls[80]
         per_step = (w80 - w1) / max(n80 - n1, 1)
         step[protocol] = round(per_step * 1e3, 2)
         fixed[protocol] = round(w1 - per_step * n1, 3)
+        fresh[protocol] = round(walls_fresh[1][0] - per_step * walls_fresh[1][1], 3)
+        fixed_cpu[protocol] = round(cpus[1] - (cpus[80] - cpus[1]) / max(n80 - n1, 1) * n1, 4)
         if protocol == "closed_loop":
             out["closed_step_median_ms"] = round(float(row.get("step_median_ms", np.nan)), 3)
-    out["fixed_cost_s"] = fixed
+    out["fixed_cost_s"] = fixed  # what a worker pays per episode once it has run one of the scene
+    out["fixed_cost_first_episode_s"] = fresh  # a worker's first episode (nothing kept)
+    out["fixed_cost_cpu_s"] = fixed_cpu  # the same as fixed_cost_s, in CPU time of this process (libsumo included)
     out["step_ms"] = step
     out["fixed_share_of_episode"] = {p: round(fixed[p] / (fixed[p] + step[p] * 80e-3), 3) for p in fixed}
     out["load_average_1min_after"] = round(os.getloadavg()[0], 2)  # a load above the CPUs: the figures are noise
     print(json.dumps(out))
     return 0
+
+
+def _forget() -> None:
+    from sim.engine import runner
+
+    forget = getattr(runner, "forget_reused", None)  # absent from code that keeps nothing between episodes
+    if forget is not None:
+        forget()
 
 
 def _open(steps: int):

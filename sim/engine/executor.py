@@ -118,8 +118,23 @@ def _as_feed(tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> TaskFeed:
     return lambda: next(iterator, None)
 
 
+@dataclass(frozen=True)
+class Shared:
+    """A value that many tasks read, made by ``Executor.share``; a task calls ``get()`` for it."""
+
+    value: Any
+
+    def get(self) -> Any:
+        return self.value
+
+
 class Executor(ABC):
     """Runs ``fn`` over keyed tasks; results in completion order."""
+
+    def share(self, value: Any) -> Any:
+        """A handle to ``value`` for tasks to carry and ``get()`` in their worker: here the value itself travels
+        with each task; Ray puts it in its object store once (``sim.engine.ray``)."""
+        return Shared(value)
 
     @abstractmethod
     def imap(self, fn: Callable[[Any], Any],

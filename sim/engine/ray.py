@@ -147,6 +147,17 @@ class LocalRay:
         shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
+class RayShared:
+    """A value in Ray's object store (``RayExecutor.share``): a task carries the reference, its worker reads the
+    value once per process (from the node's object store, fetched there once per node)."""
+
+    def __init__(self, ref: Any) -> None:
+        self.ref = ref
+
+    def get(self) -> Any:
+        return _ray().get(self.ref)
+
+
 class RayExecutor(Executor):
     """Tasks as Ray tasks, at most ``max_in_flight`` submitted at a time.
 
@@ -206,6 +217,10 @@ class RayExecutor(Executor):
         if self.local is not None:
             self.local.stop()
             self.local = None
+
+    def share(self, value: Any) -> RayShared:
+        """``value`` put in Ray's object store once; the tasks carry a reference (``RayShared``)."""
+        return RayShared(self.start().put(value))
 
     def _in_flight_limit(self, ray: Any) -> int:
         if self.max_in_flight:

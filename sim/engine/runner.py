@@ -30,7 +30,7 @@ from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_sce
 from sim.config import RunConfig
 from sim.corpora import resolve_scene_paths
 from sim.engine.executor import TaskFailure, run_tasks
-from sim.planning.methods import PLANNERS, make_planner
+from sim.planning.methods import PLANNERS, Planner, make_planner
 from sim.protocols import get_protocol
 from sim.protocols.hidden_agents import check_placed
 
@@ -42,21 +42,76 @@ def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: R
             "scenario_hash": scene_hash, "ttc_cap_s": config.ttc_cap_s}
 
 
+_PLANNERS: dict[tuple[Any, ...], Planner] = {}  # this process's planners, with their models loaded (kept_planner)
+_KEPT_PLANNERS = 32  # planners a process keeps: methods x optimizer and method configs (a sweep's points)
+
+
+def kept_planner(method: str, config: RunConfig) -> Planner:
+    """The planner of ``method`` under ``config``, built once per process and reused by the episodes after.
+
+    A planner forgets its episode at the next one's start (``Planner.reset``, called by the episode loop), so a
+    kept one plans as a new one would; it keeps what depends on no episode: its loaded models (risk model,
+    predictor checkpoints), a traced network, the optimizer's problem structure. The key is the planner class and
+    every field of both configs (their reprs), so another config or a method registered anew gets its own.
+    """
+    method_config = config.method_config(method)
+    key = (PLANNERS.lookup(method), repr(config.optimizer), repr(method_config))
+    planner = _PLANNERS.get(key)
+    if planner is None:
+        planner = make_planner(method, config.optimizer, method_config)
+        while len(_PLANNERS) >= _KEPT_PLANNERS:
+            _PLANNERS.pop(next(iter(_PLANNERS)))
+        _PLANNERS[key] = planner
+    return planner
+
+
+def forget_reused() -> None:
+    """Drop everything this process keeps between episodes: planners and their models, converted networks, the idle
+    libsumo (the next episode starts as the first of a fresh process does)."""
+    from sim.protocols.closed_loop import forget_networks
+    from sim.protocols.hidden_agents import forget_generators
+    from sim.protocols.open_loop import forget_truths
+    from sim.sumo import close_kept
+
+    _PLANNERS.clear()
+    _HASHES.clear()
+    forget_networks()
+    forget_generators()
+    forget_truths()
+    close_kept()
+
+
+_HASHES: dict[int, tuple[Scenario, str]] = {}  # this process's scene hashes, by scene object (``_scene_hash``)
+
+
+def _scene_hash(scenario: Scenario) -> str:
+    """``scenario_hash``, once per scene object (an episode without its scene's hash, e.g. from a notebook)."""
+    entry = _HASHES.get(id(scenario))
+    if entry is None or entry[0] is not scenario:
+        while len(_HASHES) >= _WORKER_SCENES:
+            _HASHES.pop(next(iter(_HASHES)))
+        entry = _HASHES[id(scenario)] = (scenario, scenario_hash(scenario))
+    return entry[1]
+
+
 def run_episode(scenario: Scenario, method: str, seed: int, config: RunConfig, code_version: str = "",
                 scene_hash: str = "", protocol: str | None = None, out_dir: str | Path | None = None,
-                ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+                reuse: bool = True) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """One episode as (row, steps); an error becomes ``status="failed"`` with the error and traceback.
 
     ``protocol`` defaults to the config's first; ``out_dir`` receives the files of a protocol that
-    writes some (``Protocol.writes_outputs``).
+    writes some (``Protocol.writes_outputs``). ``reuse`` takes the process's kept planner, network and libsumo
+    (``kept_planner``; the rows are the same as from fresh ones, which ``forget_reused`` forces); False builds the
+    planner anew.
     """
     protocol_name = get_protocol(protocol or config.protocols[0]).name
     row = _identity(scenario.scenario_id, protocol_name, method, seed, config, code_version,
-                    scene_hash or scenario_hash(scenario))
+                    scene_hash or (_scene_hash(scenario) if reuse else scenario_hash(scenario)))
     start = time.perf_counter()
     steps = None
     try:
-        planner = make_planner(method, config.optimizer, config.method_config(method))
+        planner = kept_planner(method, config) if reuse else make_planner(method, config.optimizer,
+                                                                           config.method_config(method))
         spec = get_protocol(protocol_name)
         if spec.writes_outputs and out_dir is not None:
             result = spec.run(scenario, planner, seed, config, out_dir=out_dir)

@@ -17,13 +17,15 @@ pool, or Ray through ``sim.engine.ray``) needs no shared disk for results.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import itertools
 import math
 import tempfile
 import time
 import tomllib
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -550,23 +552,64 @@ def knob_column(key: str) -> str:
     return f"knob.{key}"
 
 
-def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], dict[str, np.ndarray] | None, dict[str, bytes] | None]:
-    """The engines' unit: one episode, its row stamped with the point, its knob values and its key; with
+def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], Any, dict[str, bytes] | None]:
+    """One episode: its row stamped with the point, its knob values and its key; the row and its steps encoded as
+    the store's files (``results.store.encode_episode``: the worker, not the driver, spends the CPU); with
     ``ship_outputs``, also the protocol's files (path relative to the run directory -> bytes), else None."""
+    from results.store import encode_episode
     from sim.engine import runner
 
     if task.scene_bytes is not None and task.episode.scene not in runner._SCENES:
         from scenarios.womd import decode_scenario
 
-        runner._SCENES[task.episode.scene] = decode_scenario(task.scene_bytes)
+        data = task.scene_bytes.get() if hasattr(task.scene_bytes, "get") else task.scene_bytes  # a Shared handle
+        runner._SCENES[task.episode.scene] = decode_scenario(data)
     if not (task.ship_outputs and task.episode.run_dir):
         row, steps = runner.episode_task(task.episode)
-        return stamp_row(row, task), steps, None
+        row = stamp_row(row, task)
+        return row, encode_episode(row, steps), None
     with tempfile.TemporaryDirectory(prefix="riskmap-outputs-") as local:
         row, steps = runner.episode_task(dataclasses.replace(task.episode, run_dir=local))
         outputs = {path.relative_to(local).as_posix(): path.read_bytes()
                    for path in sorted(Path(local).rglob("*")) if path.is_file()}
-    return stamp_row(row, task), steps, outputs
+    row = stamp_row(row, task)
+    return row, encode_episode(row, steps), outputs
+
+
+@dataclass(frozen=True)
+class SweepChunk:
+    """Consecutive episodes of one scene that one worker runs one after another (its kept planners, network and
+    libsumo serve them all) and returns together: one dispatch and one reply for several episodes."""
+
+    tasks: tuple[SweepTask, ...]
+
+
+def sweep_chunk(chunk: SweepChunk) -> list[tuple[str, Any]]:
+    """The engines' unit: every episode of ``chunk`` as ``(key, sweep_episode's result or TaskFailure)``."""
+    from sim.engine.executor import call_task
+
+    return [call_task(sweep_episode, task.key, task) for task in chunk.tasks]
+
+
+CHUNK_MAX = 8  # episodes per chunk at most: a chunk's rows reach the disk together, when it ends
+CHUNKS_PER_WORKER = 3  # at least this many chunks per worker where the episodes allow: an even tail
+
+
+def chunk_episodes(tasks: Iterable[SweepTask], workers: int) -> list[SweepChunk]:
+    """The episodes scene after scene (in the order the scenes first appear; each scene's in their own order) cut
+    into chunks of one scene, at most ``CHUNK_MAX`` long and small enough that each of ``workers`` gets
+    ``CHUNKS_PER_WORKER`` of them. The order changes nothing in a row: each episode is a function of its task."""
+    groups: dict[Any, list[SweepTask]] = {}
+    for task in tasks:
+        groups.setdefault(task.episode.scene, []).append(task)
+    total = sum(len(group) for group in groups.values())
+    size = max(1, min(CHUNK_MAX, math.ceil(total / (max(workers, 1) * CHUNKS_PER_WORKER))))
+    chunks = []
+    for group in groups.values():
+        pieces = math.ceil(len(group) / size)
+        bounds = np.linspace(0, len(group), pieces + 1).round().astype(int)  # near-equal pieces
+        chunks += [SweepChunk(tuple(group[a:b])) for a, b in itertools.pairwise(bounds)]
+    return chunks
 
 
 def _write_outputs(run_dir: Path, outputs: dict[str, bytes]) -> None:
@@ -642,6 +685,7 @@ class SweepResult:
     failures: list[tuple[str, str, str]] = field(default_factory=list)
     wall_time_s: float = 0.0
     worker_restarts: int = 0
+    driver_cpu_s: float = 0.0  # [s] CPU time of this process while the episodes ran (writing their rows)
     scenes: dict[str, int] = field(default_factory=dict)  # point id -> scenes it runs on
     placement_warnings: list[str] = field(default_factory=list)
 
@@ -709,8 +753,13 @@ def _row_key(row: Any) -> str:
     return episode_key(row.scenario_id, row.method, row.protocol, row.seed)
 
 
-def make_engine(engine: str, workers: int, address: str | None = None, max_retries: int = 3) -> Any:
-    """The executor of ``engine``: the local process pool (every episode in a worker process) or Ray."""
+def make_engine(engine: str, workers: int, address: str | None = None, max_retries: int = 3,
+                methods: Iterable[str] = ()) -> Any:
+    """The executor of ``engine``: the local process pool (every episode in a worker process) or Ray.
+
+    The pool's workers start with the sweep's modules imported (``preload``: once, in the forkserver they fork
+    from), torch too when one of ``methods`` runs a learned model, so that no worker pays for the import itself.
+    """
     from sim.engine.executor import make_executor
 
     if engine not in ENGINES:
@@ -719,7 +768,27 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
         return make_executor(workers, backend="ray", address=address, max_retries=max_retries)
     if address:
         raise ValueError("--address names a Ray cluster; it needs --engine ray")
-    return make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep"), isolate=True)
+    return make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep", *_torch_modules(methods)),
+                         isolate=True)
+
+
+def _methods(planned: list[tuple[SweepPoint, list[SweepTask]]]) -> list[str]:
+    return sorted({task.episode.method for _, tasks in planned for task in tasks})
+
+
+def _torch_modules(methods: Iterable[str]) -> tuple[str, ...]:
+    """``("torch",)`` when a method of ``methods`` has a learned risk model and torch is installed, else ()."""
+    import importlib.util
+
+    from risk.models import RISK_MODELS
+    from sim.planning.methods import PLANNERS
+
+    learned = False
+    for method in methods:
+        with contextlib.suppress(KeyError):
+            model = RISK_MODELS.lookup(PLANNERS.lookup(method).risk_model_name)
+            learned = learned or getattr(model, "checkpoint_name", "") != ""
+    return ("torch",) if learned and importlib.util.find_spec("torch") is not None else ()
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", workers: int = 2,
@@ -792,38 +861,63 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
     rerun = {(t.point_id, _episode_key(t)) for t in todo.values()}  # failed rows of older versions run again
     result.failures = [f for f in earlier_failures if (f[0], f[1]) not in rerun]
     if todo:
+        owned = executor is None
+        executor = executor or make_engine(engine, workers, address, methods=_methods(planned))
         if engine == "ray":  # workers need not share the driver's disk: scenes go out and protocol files come back
-            scene_bytes: dict[Any, bytes] = {}
+            share = getattr(executor, "share", lambda value: value)  # each scene once into Ray's object store
+            scene_bytes: dict[Any, Any] = {}
             for key, task in todo.items():
                 ref = task.episode.scene
                 if ref not in scene_bytes:
-                    scene_bytes[ref] = encode_scenario(load_scene(ref))
+                    scene_bytes[ref] = share(encode_scenario(load_scene(ref)))
                 todo[key] = dataclasses.replace(task, scene_bytes=scene_bytes[ref], ship_outputs=True)
-        owned = executor is None
-        executor = executor or make_engine(engine, workers, address)
         from tqdm import tqdm
 
         counts = Counter()
+        queue = deque(enumerate(chunk_episodes(todo.values(), workers)))  # scene by scene, a chunk per dispatch
+        chunks = dict(queue)
+        alone = itertools.count(len(chunks))
+
+        def feed() -> tuple[int, SweepChunk] | None:
+            return queue.popleft() if queue else None
+
+        def write(task: SweepTask, outcome: Any) -> None:
+            store = stores[task.point_id]
+            if isinstance(outcome, TaskFailure):
+                row = stamp_row(_failure_row(task.episode, outcome), task)
+                store.write_episode(row, None)
+            else:
+                row, encoded, outputs = outcome
+                if outputs:  # the files first: a row on disk always has its files
+                    _write_outputs(Path(task.episode.run_dir), outputs)
+                store.write_encoded(encoded)  # bytes the worker encoded
+            counts["failed" if row["status"] != "ok" else "ok"] += 1
+            if row["status"] != "ok":
+                result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
+
+        cpu_start = time.process_time()
         with tqdm(total=len(todo), desc=f"sweep [{engine}]", unit="ep", disable=not progress,
                   dynamic_ncols=True) as bar:
             try:
-                for key, outcome in executor.imap(sweep_episode, list(todo.items())):
-                    task = todo[key]
-                    store = stores[task.point_id]
+                for chunk_id, outcome in executor.imap(sweep_chunk, feed):
+                    chunk = chunks.pop(chunk_id)
                     if isinstance(outcome, TaskFailure):
-                        row, steps = stamp_row(_failure_row(task.episode, outcome), task), None
-                    else:
-                        row, steps, outputs = outcome
-                        if outputs:  # the files first: a row on disk always has its files
-                            _write_outputs(Path(task.episode.run_dir), outputs)
-                    store.write_episode(row, steps)
-                    counts["failed" if row["status"] != "ok" else "ok"] += 1
-                    if row["status"] != "ok":
-                        result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
-                    bar.update(1)
+                        if outcome.worker_died and len(chunk.tasks) > 1:
+                            # which episode took its worker down is unknown: each runs again as a chunk of its own
+                            for task in reversed(chunk.tasks):
+                                single = next(alone)
+                                chunks[single] = SweepChunk((task,))
+                                queue.appendleft((single, chunks[single]))
+                            continue
+                        outcome = [(task.key, TaskFailure(task.key, outcome.error, outcome.traceback,
+                                                          outcome.worker_died)) for task in chunk.tasks]
+                    for task, (_, episode) in zip(chunk.tasks, outcome, strict=True):
+                        write(task, episode)
+                        bar.update(1)
                     bar.set_postfix_str(f"done {counts['ok']} failed {counts['failed']} "
                                         f"remaining {len(todo) - counts.total()}")
             finally:
+                result.driver_cpu_s = time.process_time() - cpu_start
                 close = getattr(executor, "close", None)
                 if owned and close is not None:
                     close()

@@ -403,6 +403,19 @@ class QpData:
     u: np.ndarray
 
 
+_OSQP_ALGEBRA: list[str] = []
+
+
+def _osqp_algebra() -> str:
+    """OSQP's default linear-algebra backend, found once per process: ``osqp.OSQP()`` looks for it on every call,
+    trying to import the backends it lacks (CUDA, MKL) each time, a few ms per solver set up."""
+    if not _OSQP_ALGEBRA:
+        from osqp.interface import default_algebra
+
+        _OSQP_ALGEBRA.append(default_algebra())
+    return _OSQP_ALGEBRA[0]
+
+
 class SpeedOptimizer:
     """The paper's risk-aware speed QP: structure built once with CasADi, solved with one OSQP object.
 
@@ -426,6 +439,14 @@ class SpeedOptimizer:
     def osqp_setups(self) -> int:
         """How many times an OSQP solver was set up (1 for the optimizer's lifetime)."""
         return self._osqp_setups
+
+    def start_over(self) -> None:
+        """Forget every problem solved before, as at construction: the previous solution and the OSQP solver's own
+        state (its iterates, adapted step size and loaded matrices carry into the next solve otherwise), so that an
+        optimizer kept across episodes solves the next one as a new optimizer would. The CasADi structure stays."""
+        if self._rho_adapted or self._p_static_loaded:  # OSQP has solved since its set-up: set it up again
+            self._setup_osqp()
+        self.reset()
 
     def reset(self) -> None:
         """Forget the previous solution: the next solve starts cold."""
@@ -599,7 +620,7 @@ class SpeedOptimizer:
         self._p_obstacle[:] = _FAR_M
         self._evaluate_problem()
         self._evaluate_qp()
-        self._osqp = osqp.OSQP()
+        self._osqp = osqp.OSQP(algebra=_osqp_algebra())
         self._osqp.setup(self._csc(self._px, self._p_pattern), self._q.copy(),
                          self._csc(self._ax, self._a_pattern), self._l.copy(), self._u.copy(),
                          eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,

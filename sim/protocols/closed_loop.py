@@ -44,6 +44,7 @@ sumo-gui (SUMO's ``fcd-replay`` device) and ``episode.npz`` for ``riskmap animat
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import shutil
@@ -143,6 +144,65 @@ def scene_network(scenario: Scenario, work_dir: Path, cache_dir: str | None = No
         raise ValueError(f"scenario {scenario.scenario_id!r}: netconvert/fidelity rejected the network: "
                          + "; ".join(net.report.reasons) + hint)
     return net, map_scenario, offsets
+
+
+_NETWORK_SCENES = 16  # networks a process keeps (a worker gets a scene's episodes one after another)
+_NETWORKS: dict[tuple[int, bool], tuple[Scenario, Path, tuple[SumoNet, Scenario, dict[str, float]]]] = {}
+"""This process's converted networks: (id of the scene, accept_rejected) -> (the scene, its directory, what
+``scene_network`` returned), so that the episodes of one scene convert (and measure) its network once."""
+
+
+def _networks_dir() -> Path:
+    """This process's directory of kept networks (removed when the process exits, worker processes included)."""
+    global _NETWORKS_DIR
+    if _NETWORKS_DIR is None:
+        from multiprocessing import util
+
+        _NETWORKS_DIR = Path(tempfile.mkdtemp(prefix="riskmap-nets-"))
+        util.Finalize(None, shutil.rmtree, args=(str(_NETWORKS_DIR), True), exitpriority=0)
+    return _NETWORKS_DIR
+
+
+_NETWORKS_DIR: Path | None = None
+
+
+def kept_scene_network(scenario: Scenario, work_dir: Path | None, accept_rejected: bool = False
+                       ) -> tuple[SumoNet, Scenario, dict[str, float]]:
+    """``scene_network`` once per scene and process: the episodes after the first reuse its conversion.
+
+    ``work_dir``, where given, receives a copy of the network's files (the episode's outputs replay from there) and
+    the returned network points there, as a fresh conversion into it would; None: the kept copy is used in place.
+    A conversion that raised is not kept (the next episode tries again and fails the same way).
+    """
+    key = (id(scenario), bool(accept_rejected))
+    entry = _NETWORKS.get(key)
+    if entry is None or entry[0] is not scenario:
+        while len(_NETWORKS) >= _NETWORK_SCENES:
+            _, old_dir, _ = _NETWORKS.pop(next(iter(_NETWORKS)))
+            shutil.rmtree(old_dir, ignore_errors=True)
+        where = Path(tempfile.mkdtemp(prefix="net-", dir=_networks_dir()))
+        try:
+            converted = scene_network(scenario, where, accept_rejected=accept_rejected)
+        except BaseException:
+            shutil.rmtree(where, ignore_errors=True)
+            raise
+        entry = _NETWORKS[key] = (scenario, where, converted)
+    _, where, (net, map_scenario, offsets) = entry
+    if work_dir is not None:
+        work_dir.mkdir(parents=True, exist_ok=True)
+        for item in where.iterdir():
+            if item.is_file():
+                shutil.copyfile(item, work_dir / item.name)
+        net = dataclasses.replace(net, net_path=None if net.net_path is None else work_dir / net.net_path.name,
+                                  sumocfg_path=None if net.sumocfg_path is None else work_dir / net.sumocfg_path.name)
+    return net, map_scenario, dict(offsets)
+
+
+def forget_networks() -> None:
+    """Drop this process's kept networks (the next episode of every scene converts afresh)."""
+    while _NETWORKS:
+        _, where, _ = _NETWORKS.pop(next(iter(_NETWORKS)))
+        shutil.rmtree(where, ignore_errors=True)
 
 
 FIDELITY_SUMMARY_FIELDS = ("accepted", "reasons", "lane_shape_dev_mean_m", "lane_shape_dev_max_m",
@@ -331,37 +391,36 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     def draw_spares() -> tuple[HiddenAgent, ...]:  # the same draw continued, only when a requested agent fails
         return choose_hidden_agents(scenario, ego, seed, config.hidden, config.fov, first, num_steps,
                                     spares=spare_agents(config.hidden)).spares
-    work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="riskmap-closed-"))
-    work.mkdir(parents=True, exist_ok=True)
-    try:
-        net, map_scenario, offsets = scene_network(scenario, work / "net",
-                                                   accept_rejected=closed.accept_rejected_networks)
-        rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 1])
-        warmup_steps = round(closed.demand_warmup_s / DT_S) if closed.traffic == "demand" else 0
-        # The lights show at episode step i what they showed at scene step first + i (recorded_signal_map).
-        shift_s = first * DT_S - warmup_steps * DT_S
-        offsets = {tl: v + shift_s for tl, v in offsets.items()}
+    work = Path(out_dir) if out_dir is not None else None  # the episode's files (none without a directory)
+    if work is not None:
+        work.mkdir(parents=True, exist_ok=True)
+    writes = closed.write_outputs and work is not None
+    net, map_scenario, offsets = kept_scene_network(scenario, work / "net" if work is not None else None,
+                                                    accept_rejected=closed.accept_rejected_networks)
+    rng = np.random.default_rng([int(seed), zlib.crc32(scenario.scenario_id.encode()), 1])
+    warmup_steps = round(closed.demand_warmup_s / DT_S) if closed.traffic == "demand" else 0
+    # The lights show at episode step i what they showed at scene step first + i (recorded_signal_map).
+    shift_s = first * DT_S - warmup_steps * DT_S
+    offsets = {tl: v + shift_s for tl, v in offsets.items()}
+    args = ["--collision.check-junctions", "true", "--collision.mingap-factor", "0"]
+    if closed.traffic == "log":  # logged queues stand closer than SUMO's insertion gaps
+        args += ["--insertion-checks", "none"]
+    if writes:
         fcd = work / "fcd.xml"
-        args = ["--collision.check-junctions", "true", "--collision.mingap-factor", "0"]
-        if closed.traffic == "log":  # logged queues stand closer than SUMO's insertion gaps
-            args += ["--insertion-checks", "none"]
-        if closed.write_outputs and out_dir is not None:
-            args += ["--fcd-output", str(fcd), "--fcd-output.geo", "false"]
-        with SumoSimulation(net, step_length_s=DT_S, seed=sumo_seed(scenario.scenario_id, seed),
-                            extra_args=args) as sim:
-            from sim.traffic import install_signal_programs
+        args += ["--fcd-output", str(fcd), "--fcd-output.geo", "false"]
+    # libsumo stays up for the next episode unless SUMO writes files (it completes them when it closes)
+    with SumoSimulation(net, step_length_s=DT_S, seed=sumo_seed(scenario.scenario_id, seed),
+                        extra_args=args, keep_open=not writes) as sim:
+        from sim.traffic import install_signal_programs
 
-            signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
-            world = SumoWorld(sim, scenario, config, ego, choice, first, num_steps, warmup_steps, rng,
-                              VehicleTypeSpec, SumoError, spares=draw_spares)
-            log, extras = world.finish(run_episode(world, planner, world.task, config.fov), planner.name, seed)
-        extras["signals"] = json.dumps(signal_info, sort_keys=True)
-        extras.update(network_columns(net))
-        if closed.write_outputs and out_dir is not None:
-            _write_replay(work, net, fcd, num_steps + warmup_steps, extras["_sizes"])
-    finally:
-        if out_dir is None:
-            shutil.rmtree(work, ignore_errors=True)
+        signal_info = install_signal_programs(sim, net, map_scenario, rng, offsets)
+        world = SumoWorld(sim, scenario, config, ego, choice, first, num_steps, warmup_steps, rng,
+                          VehicleTypeSpec, SumoError, spares=draw_spares)
+        log, extras = world.finish(run_episode(world, planner, world.task, config.fov), planner.name, seed)
+    extras["signals"] = json.dumps(signal_info, sort_keys=True)
+    extras.update(network_columns(net))
+    if writes:
+        _write_replay(work, net, fcd, num_steps + warmup_steps, extras["_sizes"])
     return log, ego, ClosedLoopResult(extras)
 
 
@@ -581,7 +640,7 @@ class SumoWorld(World):
         recorded = _recorded_scene(scenario, self.first, t, ego_xy, ego_yaw, self.ego_vel[sl],
                                    np.array([self.ego_length_m, self.ego_width_m]),
                                    ids, xy, yaw, vel, sizes[:, 0], sizes[:, 1], valid)
-        truth = ground_truth_risk(recorded, 0, None, self.config.open_loop.risk)
+        truth = ground_truth_risk(recorded, 0, None, self.config.open_loop.risk, lazy=True)  # built if read
         elapsed = DT_S * np.arange(t)
         log = EpisodeLog(
             scenario_id=scenario.scenario_id, method=method, protocol=PROTOCOL, seed=seed, t_s=elapsed,

@@ -75,6 +75,30 @@ def seed_drives(config: HiddenAgentConfig) -> tuple[str, ...]:
     return (f"hidden-agent samples ({config.generator})",) if config.generates else ()
 
 
+_GENERATORS: dict[tuple[Any, ...], Any] = {}  # this process's generators, models loaded (``_kept_generator``)
+_KEPT_GENERATORS = 8
+
+
+def _kept_generator(name: str, fov: FovConfig, checkpoint: str, horizon_s: float) -> Any:
+    """``make_hidden_generator`` once per process and arguments: a generator draws from the rng it is handed and
+    keeps nothing of a draw, so the episodes after the first reuse it (and its loaded checkpoint)."""
+    from scenarios.generators import make_hidden_generator
+
+    key = (name, repr(fov), checkpoint, float(horizon_s))
+    generator = _GENERATORS.get(key)
+    if generator is None:
+        generator = make_hidden_generator(name, fov, checkpoint, horizon_s=horizon_s)
+        while len(_GENERATORS) >= _KEPT_GENERATORS:
+            _GENERATORS.pop(next(iter(_GENERATORS)))
+        _GENERATORS[key] = generator
+    return generator
+
+
+def forget_generators() -> None:
+    """Drop this process's kept generators."""
+    _GENERATORS.clear()
+
+
 def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: HiddenAgentConfig, fov: FovConfig,
                          first_step: int, num_steps: int, spares: int = 0) -> HiddenChoice:
     """The episode's generated hidden agents, drawn from ``seed`` (the same in every protocol).
@@ -93,7 +117,6 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
     """
     if not config.generates:
         return HiddenChoice(config.generator, int(seed))
-    from scenarios.generators import make_hidden_generator
     from scenarios.hidden import sample_initial_states_report
 
     # 1. Initial states in the ego's blind zones at the window's first step (its logged pose and path).
@@ -103,7 +126,7 @@ def choose_hidden_agents(scenario: Scenario, ego: EgoSetup, seed: int, config: H
         config = dataclasses.replace(config, horizon_s=window_s)
     states, report = sample_initial_states_report(scenario, ego.ego_index, first_step, config, rng, fov=fov)
     # 2. Their futures from the generator over the window; one future per agent, drawn by the futures' weights.
-    generator = make_hidden_generator(config.generator, fov, config.checkpoint, horizon_s=window_s)
+    generator = _kept_generator(config.generator, fov, config.checkpoint, window_s)
     found: list[HiddenAgent] = []  # the requested agents, then the spares
     lost = 0  # generated futures that miss the window (their ids stay unused)
 

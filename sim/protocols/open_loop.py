@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from results.episode import EpisodeLog
-from risk.labels import ground_truth_risk
+from risk.labels import GroundTruthRisk, ground_truth_risk
 from scenarios.model import Scenario
 from scenarios.visibility import FovConfig, Visibility, agent_boxes
 from sim.config import OpenLoopConfig, RunConfig
@@ -87,6 +87,29 @@ def logged_planner_input(scenario: Scenario, ego: EgoSetup, step: int, fov: FovC
     return planner_input
 
 
+_TRUTHS: dict[tuple[Any, ...], tuple[Scenario, GroundTruthRisk]] = {}
+_KEPT_TRUTHS = 16  # scenes whose labels a process keeps (a worker gets a scene's episodes one after another)
+
+
+def _kept_truth(scenario: Scenario, ego_index: int, first: int, last: int, config: OpenLoopConfig) -> GroundTruthRisk:
+    """The ground-truth labels of the episode's window, computed once per scene object and window: they depend on
+    the logged scene alone (a scene with generated hidden agents is a new object per episode, so those are not
+    shared), never on the method."""
+    key = (id(scenario), ego_index, first, last, repr(config.risk))
+    entry = _TRUTHS.get(key)
+    if entry is None or entry[0] is not scenario:
+        while len(_TRUTHS) >= _KEPT_TRUTHS:
+            _TRUTHS.pop(next(iter(_TRUTHS)))
+        entry = _TRUTHS[key] = (scenario, ground_truth_risk(scenario, ego_index, slice(first, last + 1), config.risk,
+                                                                      lazy=True))
+    return entry[1]
+
+
+def forget_truths() -> None:
+    """Drop this process's kept labels."""
+    _TRUTHS.clear()
+
+
 def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: OpenLoopConfig | None = None,
                   ego_index: int | None = None, fov: FovConfig | None = None,
                   ego: EgoSetup | None = None) -> tuple[EpisodeLog, EgoSetup]:
@@ -106,7 +129,7 @@ def run_open_loop(scenario: Scenario, planner: Planner, seed: int = 0, config: O
     if abs(planner.optimizer.config.dt_s - dt_s) > 0.01 * dt_s:  # real logs jitter by ~50 us
         raise ValueError(f"scenario {scenario.scenario_id!r}: the planner steps {planner.optimizer.config.dt_s} s, "
                          f"the scene {dt_s:.3f} s; the open loop replans once per scene step")
-    truth = ground_truth_risk(scenario, ego.ego_index, slice(first, last + 1), config.risk)
+    truth = _kept_truth(scenario, ego.ego_index, first, last, config)
     task = EgoTask(scenario_id=scenario.scenario_id, path=ego.path, desired_speed_mps=ego.desired_speed_mps,
                    goal_s_m=ego.path.length_m, road_map=scenario.road_map)
     world = LogReplayWorld(scenario, ego, first, last, seed, fov)

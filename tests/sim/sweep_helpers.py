@@ -1,7 +1,8 @@
 """Planners and scenes for the sweep tests; a module of its own so that worker processes (local or Ray) import it.
 
 ``test-dies-once`` kills its own process (SIGKILL, as the OOM killer or a libsumo segfault would) the first
-time it plans for a given marker file, and plans as NOAP afterwards; ``test-slow`` is NOAP that sleeps at
+time it plans for a given marker file, and plans as NOAP afterwards; ``test-kills-scene`` kills it at every episode
+of one scene; ``test-slow`` is NOAP that sleeps at
 every step, so that a sweep is still running when a test kills it.
 """
 
@@ -41,6 +42,26 @@ class _DiesOnce(NoapPlanner):
         return super()._plan(planner_input)
 
 
+@dataclass(frozen=True)
+class KillsSceneConfig:
+    """Attributes:
+        scene: the scenario id whose every episode kills its worker process (SIGKILL at its first plan).
+    """
+
+    scene: str = ""
+
+
+class _KillsScene(NoapPlanner):
+    """NOAP, except that it kills its process with SIGKILL whenever it plans for scene ``config.scene``."""
+
+    config_class = KillsSceneConfig
+
+    def _plan(self, planner_input):
+        if planner_input.scenario_id == self.config.scene:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super()._plan(planner_input)
+
+
 class _Slow(NoapPlanner):
     """NOAP that takes 50 ms more per step."""
 
@@ -51,6 +72,8 @@ class _Slow(NoapPlanner):
 
 if "test-dies-once" not in PLANNERS:
     register_planner("test-dies-once")(_DiesOnce)
+if "test-kills-scene" not in PLANNERS:
+    register_planner("test-kills-scene")(_KillsScene)
 if "test-slow" not in PLANNERS:
     register_planner("test-slow")(_Slow)
 

@@ -205,6 +205,25 @@ def test_a_sweep_killed_with_sigkill_resumes_without_losing_or_duplicating_rows(
     assert steps == [2 * 13, 2 * 13]  # every episode's steps once (12 plans + the start)
 
 
+def test_an_episode_that_kills_its_worker_costs_its_own_row_not_its_chunks(tmp_path) -> None:
+    """Episodes travel in chunks of one scene; when one kills its worker every time, the chunk runs again episode by
+    episode, and only that episode becomes a failed row."""
+    import tests.sim.sweep_helpers  # noqa: F401 (registers test-kills-scene)
+
+    shard = hand_shard(tmp_path / "s.tfrecord", n=2)
+    spec = sweep.spec_from_dict(_spec(shard, methods=["noap", "test-kills-scene"], grid={}, config={
+        "open_loop": {"plan_steps": 5}, "method_configs": {"test-kills-scene": {"scene": "hand-1"}}}), "kills")
+    tasks = [t for _, point in sweep.plan_episodes(spec, tmp_path / "out") for t in point]
+    chunks = sweep.chunk_episodes(tasks, 1)
+    assert [[(t.episode.scene.scenario_id, t.episode.method) for t in c.tasks] for c in chunks] == [
+        [("hand-0", "noap"), ("hand-0", "test-kills-scene")], [("hand-1", "noap"), ("hand-1", "test-kills-scene")]]
+    result = sweep.run_sweep(spec, tmp_path / "out", workers=1, progress=False)
+    rows = results.load_sweep(tmp_path / "out")
+    assert result.done == 3 and result.failed == 1 and len(rows) == 4 and rows["sweep_key"].is_unique
+    (failed,) = rows[rows["status"] != "ok"].itertuples()
+    assert (failed.scenario_id, failed.method) == ("hand-1", "test-kills-scene") and "died" in failed.error
+
+
 # --------------------------------------------------------------------------------------------
 # Ray
 # --------------------------------------------------------------------------------------------

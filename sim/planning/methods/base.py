@@ -423,8 +423,9 @@ class Planner(ABC):
         self.risk_model.check_run_config(run_config)
 
     def reset(self) -> None:
-        """Forget the previous episode (warm starts, internal state)."""
-        self.optimizer.reset()
+        """Forget the previous episode (warm starts, the solver's state, internal state): a planner kept across
+        episodes plans the next as a new one would."""
+        self.optimizer.start_over()
         self.risk_model.reset()
 
     def estimate_risk(self, planner_input: PlannerInput) -> PlannerInput:
