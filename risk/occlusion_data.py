@@ -334,7 +334,7 @@ class OcclusionDatasetConfig:
 
     features: OcclusionFeatureConfig = field(default_factory=OcclusionFeatureConfig)
     fov: FovConfig = field(default_factory=FovConfig)
-    current_steps: tuple[int, ...] = (10, 20, 30, 40, 50)
+    current_steps: tuple[int, ...] = tuple(range(10, 51, 5))
     egos_per_scene: int = 4
     min_path_m: float = 10.0
     val_fraction: float = 0.2

@@ -91,9 +91,12 @@ class PredictorTrainConfig:
         seed: initialisation and batch order.
         history_dropout: probability of truncating a sample's history to a random length (the planner
             only knows what it has observed since the episode began).
+        occupancy_pos_weight: weight of the occupied anchors in the occupancy cross-entropy. Scene Informer
+            balances occupied and free occlusions by sampling them with a set probability; a weight does
+            the same for every anchor of every sample (1: the unweighted loss of the first checkpoint).
     """
 
-    epochs: int = 60
+    epochs: int = 14
     batch_size: int = 16
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -101,6 +104,7 @@ class PredictorTrainConfig:
     w_mode: float = 0.5
     seed: int = 0
     history_dropout: float = 0.5
+    occupancy_pos_weight: float = 8.0
 
 
 @functools.cache
@@ -190,15 +194,16 @@ def _tensors(arrays: dict[str, np.ndarray], index: np.ndarray | slice | None = N
     return {k: torch.as_tensor(np.ascontiguousarray(v[index])) for k, v in arrays.items()}
 
 
-def loss_terms(outputs: tuple[Any, Any, Any], batch: dict[str, Any]) -> dict[str, Any]:
-    """Step 4: the three loss terms (tensors) of a batch."""
+def loss_terms(outputs: tuple[Any, Any, Any], batch: dict[str, Any], pos_weight: float = 1.0) -> dict[str, Any]:
+    """Step 4: the three loss terms (tensors) of a batch (``pos_weight``: the occupied anchors' weight)."""
     import torch
     import torch.nn.functional as F
 
     occ, modes, traj = outputs
     anchor_mask, occupied = batch["anchor_mask"], batch["occupied"]
-    occ_loss = F.binary_cross_entropy_with_logits(occ[anchor_mask], occupied[anchor_mask].float()) \
-        if anchor_mask.any() else occ.sum() * 0
+    weight = torch.tensor(pos_weight, dtype=occ.dtype)
+    occ_loss = F.binary_cross_entropy_with_logits(occ[anchor_mask], occupied[anchor_mask].float(),
+                                                  pos_weight=weight) if anchor_mask.any() else occ.sum() * 0
     positive = occupied & anchor_mask  # (B, N)
     if not positive.any():
         zero = traj.sum() * 0
@@ -330,7 +335,7 @@ def train_predictor(dataset: Dataset, model_config: ModelConfig | None = None,
             arrays = {k: v[index] for k, v in train_set.arrays.items()}
             arrays["agents"] = _truncate_history(arrays["agents"], rng, train_config.history_dropout)
             batch = _tensors(arrays)
-            terms = loss_terms(model(*(batch[k] for k in inputs)), batch)
+            terms = loss_terms(model(*(batch[k] for k in inputs)), batch, train_config.occupancy_pos_weight)
             loss = terms["occupancy"] + train_config.w_reg * terms["regression"] + train_config.w_mode * terms["mode"]
             optimizer.zero_grad()
             loss.backward()

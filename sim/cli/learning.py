@@ -1,5 +1,5 @@
-"""``riskmap dataset risk | train risk | train opbp | report risk-model``: the learned models' data, training
-and calibration."""
+"""``riskmap dataset risk | train risk | train opbp | report risk-model | report opbp``: the learned models'
+data, training and calibration."""
 
 from __future__ import annotations
 
@@ -253,6 +253,51 @@ def _cmd_train_opbp(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_report_opbp(args: argparse.Namespace) -> int:
+    import torch
+
+    from risk.occlusion_eval import ApproachConfig, validate_opbp
+    from risk.scene_informer import load_checkpoint
+    from scenarios.provenance import cache_path, seen_scene_hashes
+    from scenarios.womd import read_scenarios
+    from sim.engine.overlap import scene_hash
+    from sim.planning.methods.opbp import OpbpConfig
+
+    torch.set_num_threads(1)
+    scenes = read_scenarios(args.scenes)
+    if not scenes:
+        raise CliError(f"no scenario in {' '.join(args.scenes)}")
+    predictor = load_checkpoint(args.checkpoint)
+    seen = seen_scene_hashes(predictor.provenance.get("scene_hashes")) or {}
+    trained_on = sorted(s.scenario_id for s in scenes if scene_hash(s) in seen)
+    planner = OpbpConfig()
+    result, _ = validate_opbp(scenes, predictor, planner.occupancy_threshold, planner.min_weight,
+                                      approach=ApproachConfig(), cache_dir=args.cache_dir or
+                                      str(cache_path("occlusion_data")))
+    report = {"checkpoint": str(predictor.path), "scenes": len(scenes), "training_scenes_among_them": len(trained_on),
+              **result.to_dict()}
+    if args.json:
+        print_json(report)
+        return EXIT_OK
+    if trained_on:
+        sys.stderr.write(f"riskmap: warning: {len(trained_on)} of these scenes trained the predictor: "
+                         f"{', '.join(trained_on[:5])}{' ...' if len(trained_on) > 5 else ''}\n")
+    r = result
+    sys.stdout.write(
+        f"OPBP predictor {predictor.path.name} on {len(scenes)} scene(s) ({len(trained_on)} of them training "
+        f"scenes)\n"
+        f"  occupancy AUROC at anchors with a hidden agent: {r.auroc:.3f} (base rate {r.positive_rate:.3f}, "
+        f"{r.num_occupied} occupied of {r.num_anchors} anchors, {r.num_samples} samples)\n"
+        f"  occluded agents' modes: minADE {r.min_ade_m:.2f} m, minFDE {r.min_fde_m:.2f} m\n"
+        f"  approach decisions (hidden interactor first seen within 2 s): {r.approach_decisions} in "
+        f"{r.approach_scenes} scene(s)\n"
+        f"    a kept mode within 2 m of the path in the horizon: {100 * r.approach_reached:.1f} %\n"
+        f"    an anchor at the hidden interactor: {100 * r.approach_covered:.1f} %, a kept one: "
+        f"{100 * r.approach_flagged:.1f} %, any kept mode: {100 * r.approach_any_kept:.1f} %, nearest kept mode "
+        f"to the path (median): {r.nearest_mode_median_m:.1f} m\n")
+    return EXIT_OK
+
+
 def risk_data_arguments(sub: argparse.ArgumentParser) -> None:
     """The data arguments of every command that builds or reads risk training data."""
     sub.add_argument("--data", choices=("raw", "augmented"), required=True,
@@ -337,3 +382,12 @@ def add_report_commands(report_commands: Any) -> None:
     risk_report.add_argument("--out", metavar="DIR", help="writes calibration.json and reliability.png")
     risk_report.add_argument("--json", action="store_true")
     risk_report.set_defaults(handler=_cmd_report_risk_model)
+    opbp_report = report_commands.add_parser(
+        "opbp", help="OPBP's occluded-agent predictor on held-out scenes: occupancy AUROC, minADE/minFDE, and the "
+                     "share of approach decisions where a kept mode reaches the ego's path")
+    opbp_report.add_argument("--scenes", nargs="+", metavar="PATH", required=True,
+                             help="validation scenes (WOMD shards; none should be a training scene)")
+    opbp_report.add_argument("--checkpoint", help="predictor (default: the shipped risk/checkpoints/scene_informer.pt)")
+    opbp_report.add_argument("--cache-dir", help="dataset cache (default $RISKMAP_CACHE_DIR/occlusion_data)")
+    opbp_report.add_argument("--json", action="store_true")
+    opbp_report.set_defaults(handler=_cmd_report_opbp)

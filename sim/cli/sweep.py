@@ -274,7 +274,8 @@ def add_commands(commands: Any, report_commands: Any) -> None:
 
 
 # every `report_commands` parser
-REPORT_SUBCOMMANDS = ("generation", "risk-model", "approach", "paired", "path-risk", "html", "frontier", "falsify")
+REPORT_SUBCOMMANDS = ("generation", "risk-model", "opbp", "approach", "paired", "path-risk", "html", "frontier",
+                      "falsify")
 
 
 def route_report_dir(argv: list[str]) -> list[str]:

@@ -318,9 +318,9 @@ def run_closed_loop(scenario: Scenario, planner: Planner, seed: int, config: Run
     from sim.sumo import SumoError, SumoSimulation, VehicleTypeSpec
 
     closed: ClosedLoopConfig = config.closed_loop
-    if getattr(planner.risk_model, "privileged", False):
-        raise ValueError(f"planner {planner.name}: its risk model {planner.risk_model.name} is a privileged oracle "
-                         "of the logged scene; it runs under the open loop only")
+    if planner.privileged:
+        raise ValueError(f"planner {planner.name}: it (or its risk model {planner.risk_model.name}) is a privileged "
+                         "oracle of the logged scene; it runs under the open loop only")
     if abs(planner.optimizer.config.dt_s - DT_S) > 1e-9:
         raise ValueError(f"the closed loop steps {DT_S} s, the planner {planner.optimizer.config.dt_s} s")
     ego = setup_ego(scenario, config.open_loop)

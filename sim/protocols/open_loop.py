@@ -53,8 +53,8 @@ class LogReplayWorld(World):
         self.visible = np.zeros((len(self.others), self.num_steps), bool)
 
     def prepare(self, planner: Planner) -> None:
-        if getattr(planner.risk_model, "privileged", False):  # a diagnostic oracle of this logged scene
-            planner.risk_model.bind_episode(self.scenario, self.ego.ego_index, self.seed, self.fov)
+        if planner.privileged:  # a diagnostic oracle of this logged scene
+            planner.bind_episode(self.scenario, self.ego.ego_index, self.seed, self.fov)
 
     def observe(self, i: int) -> Observation:
         """The ego's pose on its path; everyone else's logged box at this step."""

@@ -29,6 +29,7 @@ ALLOWED_CHANGES = {
     "srq-p": {"speed_limit_mps"},  # the dynamic speed limit (hard bound)
     "wc-phantom": {"speed_limit_mps", "stop_s_m"},  # phantom speed limit and stop line
     "opbp": {"obstacle_s_m"},  # predicted occluded agents join the collision term, after the visible rows
+    "oracle-opbp": {"obstacle_s_m"},  # OPBP's term on the hidden agents' logged futures
     "full-obs": set(),  # NOAP's problem from what it perceives: every agent (test_full_obs_differs_only_in_...)
 }
 RISK_FIELDS = {"risk_s_m", "risk_values"}
@@ -117,8 +118,8 @@ def test_every_method_hands_the_optimizer_noaps_problem_plus_only_its_own_term()
         np.testing.assert_array_equal(noap_problem.obstacle_s_m, expected)
         for method in _methods():
             inspected = Inspected(make_planner(method, config.optimizer, config.method_config(method)))
-            if getattr(inspected.planner.risk_model, "privileged", False):  # an oracle: bound as the open loop does
-                inspected.planner.risk_model.bind_episode(scene, setup_ego(scene, config.open_loop).ego_index, 0,
+            if inspected.planner.privileged:  # an oracle: bound as the open loop does
+                inspected.planner.bind_episode(scene, setup_ego(scene, config.open_loop).ego_index, 0,
                                                           config.fov)
             inspected.planner.plan(inspected.planner.estimate_risk(planner_input))
             problem = inspected.problems[0]

@@ -92,3 +92,43 @@ def test_opbp_slows_for_a_predicted_hidden_car_that_noap_ignores(fitted_checkpoi
     gap = noap_log.ego_s_m - opbp_log.ego_s_m  # (T,) how far NOAP is ahead
     assert gap.max() > 1.0 and gap.min() > -0.05  # OPBP never ahead, and over a metre behind at some point
 
+
+
+def test_oracle_opbp_puts_the_hidden_cars_logged_future_on_the_path_and_runs_in_the_open_loop_only() -> None:
+    from sim.planning.methods.opbp import OracleOpbpPlanner
+
+    scene = hidden_crossing()
+    oracle = make_planner("oracle-opbp")
+    assert isinstance(oracle, OracleOpbpPlanner) and oracle.privileged and OracleOpbpPlanner.protocols == ("open_loop",)
+    config = OpenLoopConfig(plan_steps=40)
+    noap_log, _ = run_open_loop(scene, make_planner("noap"), ego_index=0, fov=FOV, config=config)
+    oracle_log, _ = run_open_loop(scene, oracle, ego_index=0, fov=FOV, config=config)
+    assert oracle_log.planner_ok[:-1].all()
+    gap = noap_log.ego_s_m - oracle_log.ego_s_m
+    assert gap.max() > 1.0 and gap.min() > -0.05  # it yields to the car NOAP cannot see
+    with pytest.raises(ValueError, match="oracle-opbp under closed_loop"):
+        RunConfig(protocols=("open", "closed"), methods=("noap", "oracle-opbp"))
+    with pytest.raises(ValueError, match="open loop only"):
+        PROTOCOLS["closed_loop"].run(scene, make_planner("oracle-opbp"), 0, RunConfig(
+            protocols=("closed",), methods=("noap",), fov=FOV, closed_loop=ClosedLoopConfig(max_steps=5,
+                                                                                           write_outputs=False)))
+
+
+def test_validation_counts_the_approach_decisions_and_a_fitted_predictor_reaches_the_path(
+        fitted_checkpoint: str) -> None:
+    import dataclasses
+    import json
+
+    from risk.occlusion_eval import approach_decisions, interactor_ids
+    from risk.scene_informer import load_checkpoint
+
+    scene = hidden_crossing()
+    car = int(scene.tracks.ids[-1])
+    scene = dataclasses.replace(scene, metadata_json=json.dumps({**scene.metadata, "selection": {
+        "ego_id": int(scene.tracks.ids[0]), "interactions": [{"other_id": car}]}}))
+    assert interactor_ids(scene) == {car}
+    decisions = approach_decisions(scene, load_checkpoint(fitted_checkpoint), 0.5, 0.01, FOV)
+    assert decisions and all(d.agent_index == scene.tracks.num_agents - 1 for d in decisions)
+    assert all(d.covered for d in decisions)  # an anchor sits at the hidden car
+    assert any(d.reached for d in decisions)  # the fitted predictor's kept modes cross the path
+    assert all(d.reached == (d.nearest_m <= 2.0) for d in decisions)

@@ -416,6 +416,17 @@ class Planner(ABC):
         """(K,) float64 [s] times of the horizon steps after now."""
         return self.optimizer.config.dt_s * np.arange(1, self.horizon_steps + 1)
 
+    @property
+    def privileged(self) -> bool:
+        """A diagnostic oracle that reads the logged scene (future tracks, hidden agents): only the open loop runs
+        it, after ``bind_episode``. Default: its risk model's flag (``risk.oracle``)."""
+        return bool(getattr(self.risk_model, "privileged", False))
+
+    def bind_episode(self, scenario: Any, ego_index: int, seed: int, fov: Any) -> None:
+        """Hand a privileged planner its episode's logged scene (the open loop calls it before the first step).
+        Default: bind its risk model."""
+        self.risk_model.bind_episode(scenario, ego_index, seed, fov)
+
     def check_run_config(self, run_config: Any) -> None:
         """Raise ValueError (naming the file or field) when this method cannot run under ``run_config``
         (``sim.config.RunConfig``); ``riskmap run`` and every sweep point ask it before any episode runs.

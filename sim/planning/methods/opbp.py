@@ -258,3 +258,79 @@ class OpbpPlanner(Planner):
         visible = problem.obstacle_s_m if problem.obstacle_s_m is not None else np.zeros((0, self.horizon_steps))
         return self.optimizer.solve(self.base_problem(
             planner_input, obstacle_s_m=np.concatenate([visible, prediction.obstacle_s_m], axis=0)))
+
+
+@register_planner("oracle-opbp")
+class OracleOpbpPlanner(OpbpPlanner):
+    """Diagnostic, open loop only: OPBP with a perfect predictor, fed the logged futures of the agents hidden now.
+
+    Not a method of the paper. At each step every agent that is valid, not seen and inside a shadow of the
+    ego's sensor (``risk.occlusion_data`` step 5's hidden agents, from the planner's own rays) enters OPBP's
+    collision term with weight 1 along its logged future (its box, its track, linear between logged
+    steps). Nothing else differs from OPBP. Where it beats NOAP and OPBP does not, OPBP's shortfall lies in
+    the prediction; where it does not either, in the cost (the collision term's reach) or the scenes.
+    """
+
+    protocols = ("open_loop",)
+    privileged = True
+
+    def __init__(self, optimizer_config: OptimizerConfig | None = None, config: OpbpConfig | None = None) -> None:
+        super().__init__(optimizer_config, config)
+        self._scenario = None
+
+    def bind_episode(self, scenario: Any, ego_index: int, seed: int, fov: Any) -> None:
+        self._scenario, self._ego_index = scenario, ego_index
+
+    def check_run_config(self, run_config: Any) -> None:
+        Planner.check_run_config(self, run_config)  # it reads no checkpoint
+
+    def predict(self, planner_input: PlannerInput) -> OpbpPrediction:
+        from scenarios.visibility import in_shadow
+
+        scenario = self._scenario
+        k = self.horizon_steps
+        empty = OpbpPrediction(np.zeros((0, 2)), np.zeros(0), np.zeros((0, 1)), np.zeros((0, 1, 0, 2)),
+                               np.zeros(0), np.zeros((0, k)))
+        if scenario is None or scenario.scenario_id != planner_input.scenario_id:
+            raise ValueError(f"planner {self.name}: privileged oracle not bound to scenario "
+                             f"{planner_input.scenario_id!r} (only the open loop binds oracles to their logged scene)")
+        tracks = scenario.tracks
+        t0 = float(scenario.timestamps_s[0])
+        step = int(np.clip(round((planner_input.t_s - t0) / scenario.dt_s), 0, tracks.num_steps - 1))
+        seen = set(planner_input.visible.ids.tolist())
+        rows = [a for a in range(tracks.num_agents) if a != self._ego_index and tracks.valid[a, step]
+                and int(tracks.ids[a]) not in seen]
+        if not rows:
+            return empty
+        fov = planner_input.fov
+        shadow, _ = in_shadow(tracks.xy_m[rows, step], planner_input.ego_xy_m, planner_input.ego_yaw_rad,
+                              fov.angles_rad, fov.distance_m, fov.config, 0.0)
+        rows = [r for r, s in zip(rows, shadow, strict=True) if s]
+        if not rows:
+            return empty
+        times = scenario.timestamps_s[step] + self.horizon_t_s  # (K,)
+        logged_t = scenario.timestamps_s
+        xy = np.zeros((len(rows), k, 2))
+        yaw = np.zeros((len(rows), k))
+        keep = np.ones(len(rows), bool)
+        for i, r in enumerate(rows):
+            valid = tracks.valid[r] & (np.arange(tracks.num_steps) >= step)
+            if valid.sum() < 2:
+                keep[i] = False
+                continue
+            # Held at the last logged state past the log's end (the agent stays where it was last seen).
+            xy[i, :, 0] = np.interp(times, logged_t[valid], tracks.xy_m[r, valid, 0])
+            xy[i, :, 1] = np.interp(times, logged_t[valid], tracks.xy_m[r, valid, 1])
+            yaw[i] = np.interp(times, logged_t[valid], np.unwrap(tracks.yaw_rad[r, valid]))
+        if not keep.any():
+            return empty
+        rows = [r for r, ok in zip(rows, keep, strict=True) if ok]
+        size = tracks.box_size_m(step)[rows]  # (O, 2)
+        agents = PredictedAgents(ids=tracks.ids[rows].astype(np.int64), xy_m=xy[keep], yaw_rad=yaw[keep],
+                                 length_m=size[:, 0], width_m=size[:, 1])
+        arc = path_occupancy_s(planner_input.path, agents, planner_input.s_m, planner_input.ego_length_m,
+                               planner_input.ego_width_m)  # (O, K); weight 1: no shift
+        on_path = np.isfinite(arc).any(axis=1)
+        current = tracks.xy_m[rows, step]
+        return OpbpPrediction(current, np.ones(len(rows)), np.ones((len(rows), 1)), xy[keep][:, None],
+                              np.ones(int(on_path.sum())), arc[on_path])
