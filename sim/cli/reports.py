@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 from sim.cli.common import (
@@ -40,17 +41,60 @@ def _cmd_report_path_risk(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+SAME_EPISODE_COLUMNS = ("status", "scenario_hash", "ttc_min_s", "critical_moments", "progress_m")
+"""Columns an episode run twice (in two runs of one ``report paired``) must agree on."""
+
+
+def _load_runs(run_dirs: list[str]) -> Any:
+    """The episodes of one or more runs as one table. Runs that differ in more than their methods (and those
+    methods' configs) are refused, and so is an episode that two runs hold with different outcomes; one both
+    hold alike (NOAP in each, say) is kept once."""
+    import json
+
+    import pandas as pd
+
+    import results
+    from results.store import EPISODE_KEY_COLUMNS, MANIFEST_NAME
+
+    frames, configs = [], []
+    for run_dir in run_dirs:
+        frame = results.load(run_dir)
+        if len(run_dirs) > 1:
+            config = dict(json.loads((Path(run_dir) / MANIFEST_NAME).read_text())["config"])
+            config.pop("methods", None)
+            config.pop("method_configs", None)
+            configs.append(config)
+        frames.append(frame)
+    if len(frames) == 1:
+        return frames[0]
+    if any(c != configs[0] for c in configs[1:]):
+        differ = sorted({k for c in configs[1:] for k in set(c) | set(configs[0]) if c.get(k) != configs[0].get(k)})
+        raise CliError(f"runs {' '.join(run_dirs)} differ in more than their methods: {', '.join(differ)}")
+    episodes = pd.concat([f for f in frames if len(f)], ignore_index=True)
+    if not len(episodes):
+        return episodes
+    keys = list(EPISODE_KEY_COLUMNS)
+    twice = episodes[episodes.duplicated(keys, keep=False)]
+    columns = [c for c in SAME_EPISODE_COLUMNS if c in episodes]
+    if len(twice):
+        spread = twice.groupby(keys)[columns].nunique(dropna=False)
+        if (spread > 1).any(axis=None):
+            bad = spread[(spread > 1).any(axis=1)].index[0]
+            raise CliError(f"episode {bad} differs between the runs {' '.join(run_dirs)}")
+    return episodes.drop_duplicates(keys, keep="first").sort_values(keys, kind="stable").reset_index(drop=True)
+
+
 def _cmd_report_paired(args: argparse.Namespace) -> int:
     """Per-scene paired differences of a run's methods, per protocol (``results.tables.paired_differences``).
 
     Exit status 0 with the table; 1 (``EXIT_ERROR``) with a message naming the baselines when
     ``--hidden-critical`` leaves no scene under any protocol, or when a method has no finished episode.
     """
-    import results
     from results.tables import format_gap_closed, format_paired, gap_closed, paired_differences, paired_records
     from sim.planning.methods import TABLE_METHODS
 
-    episodes = results.load(args.run)
+    episodes = _load_runs(args.run)
+    args.run = " + ".join(args.run)
     if len(episodes) == 0:  # a run killed before its first episode: a manifest and nothing else
         raise CliError(f"{args.run}: the run has no episode yet")
     if "protocol" not in episodes:
@@ -118,7 +162,9 @@ def add_commands(report_commands: Any) -> None:
                                         "per protocol; and each method's share of the noap -> full-obs gap",
                                         epilog="exit status: 0 table printed; 1 no finished episode of a named "
                                         "method, or --hidden-critical left no scene; 2 usage")
-    paired.add_argument("run", metavar="RUN_DIR", help="a riskmap run directory")
+    paired.add_argument("run", metavar="RUN_DIR", nargs="+",
+                        help="a riskmap run directory; several: runs of one config with different methods (an "
+                             "episode they share, NOAP's say, must agree and counts once)")
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
                         help="pairs to compare (default: every method of the run against noap, and ours:o-risk)")
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")
