@@ -227,7 +227,7 @@ def _cmd_train_opbp(args: argparse.Namespace) -> int:
     scenarios = list(iter_scenarios(scenes))
     refuse_evaluation_scenes(scenarios, args.quiet)
     train_config = PredictorTrainConfig(**given(args, epochs="epochs", seed="seed"))
-    dataset_config = OcclusionDatasetConfig()
+    dataset_config = OcclusionDatasetConfig(**given(args, val_fraction="val_fraction"))
     from scenarios.provenance import cache_path
 
     cache = args.cache_dir or str(cache_path("occlusion_data"))
@@ -354,6 +354,9 @@ def add_commands(commands: Any) -> Any:
     train_opbp.add_argument("--out", help="checkpoint path (default: the shipped risk/checkpoints/scene_informer.pt)")
     train_opbp.add_argument("--epochs", type=int, help="training epochs (default: PredictorTrainConfig's)")
     train_opbp.add_argument("--seed", type=int, help="seed (default: PredictorTrainConfig's)")
+    train_opbp.add_argument("--val-fraction", type=float, help="share of the scenes held out, by a hash of their id "
+                                                               "(default: OcclusionDatasetConfig's; 0: train on every "
+                                                               "scene and validate with riskmap report opbp)")
     train_opbp.add_argument("--cache-dir", help="dataset cache (default $RISKMAP_CACHE_DIR/occlusion_data)")
     train_opbp.add_argument("--json", action="store_true", help="print the evaluation as JSON")
     train_opbp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -11,6 +11,7 @@ from typing import Any
 from sim.cli.common import (
     EXIT_OK,
     CliError,
+    UsageError,
     print_json,
 )
 
@@ -69,7 +70,7 @@ def _load_runs(run_dirs: list[str]) -> Any:
         return frames[0]
     if any(c != configs[0] for c in configs[1:]):
         differ = sorted({k for c in configs[1:] for k in set(c) | set(configs[0]) if c.get(k) != configs[0].get(k)})
-        raise CliError(f"runs {' '.join(run_dirs)} differ in more than their methods: {', '.join(differ)}")
+        raise UsageError(f"runs {' '.join(run_dirs)} differ in more than their methods: {', '.join(differ)}")
     episodes = pd.concat([f for f in frames if len(f)], ignore_index=True)
     if not len(episodes):
         return episodes
@@ -80,7 +81,7 @@ def _load_runs(run_dirs: list[str]) -> Any:
         spread = twice.groupby(keys)[columns].nunique(dropna=False)
         if (spread > 1).any(axis=None):
             bad = spread[(spread > 1).any(axis=1)].index[0]
-            raise CliError(f"episode {bad} differs between the runs {' '.join(run_dirs)}")
+            raise UsageError(f"episode {tuple(str(k) for k in bad)} differs between the runs {' '.join(run_dirs)}")
     return episodes.drop_duplicates(keys, keep="first").sort_values(keys, kind="stable").reset_index(drop=True)
 
 
@@ -161,7 +162,8 @@ def add_commands(report_commands: Any) -> None:
     paired = report_commands.add_parser("paired", help="per-scene paired differences of a run's methods, with CIs, "
                                         "per protocol; and each method's share of the noap -> full-obs gap",
                                         epilog="exit status: 0 table printed; 1 no finished episode of a named "
-                                        "method, or --hidden-critical left no scene; 2 usage")
+                                        "method, or --hidden-critical left no scene; 2 usage (also: runs that differ "
+                                        "in more than their methods, or in a shared episode)")
     paired.add_argument("run", metavar="RUN_DIR", nargs="+",
                         help="a riskmap run directory; several: runs of one config with different methods (an "
                              "episode they share, NOAP's say, must agree and counts once)")

@@ -170,6 +170,35 @@ def test_report_paired_cli_pairs_per_protocol_and_says_when_hidden_critical_is_e
     assert "no scene" in err and "noap" in err and "nothing to pair" in err
 
 
+def test_report_paired_joins_runs_of_one_config_and_refuses_a_shared_episode_that_differs(tmp_path, capsys):
+    import json
+
+    from results.store import MANIFEST_NAME
+    from sim.cli import main
+    from tests.results.test_paired import _two_protocols
+
+    episodes = _two_protocols().assign(ttc_cap_s=10.0)
+    runs = []
+    for name, methods in (("a", ["noap", "ours"]), ("b", ["noap"])):
+        run = tmp_path / name
+        (run / "episodes").mkdir(parents=True)
+        (run / MANIFEST_NAME).write_text(json.dumps({"config": {"methods": methods, "seeds": [0]}}))
+        episodes[episodes["method"].isin(methods)].to_parquet(run / "episodes" / "all.parquet", index=False)
+        runs.append(str(run))
+    # NOAP in both runs, alike: counted once, the same table as one run's.
+    assert main(["report", "paired", runs[0], "--pairs", "ours:noap"]) == 0
+    one = capsys.readouterr().out
+    assert main(["report", "paired", *runs, "--pairs", "ours:noap"]) == 0
+    assert capsys.readouterr().out == one
+    changed = episodes[episodes["method"] == "noap"].assign(ttc_min_s=lambda f: f["ttc_min_s"] + 1.0)
+    changed.to_parquet(tmp_path / "b" / "episodes" / "all.parquet", index=False)
+    assert main(["report", "paired", *runs, "--pairs", "ours:noap"]) == 2
+    assert "differs between the runs" in capsys.readouterr().err
+    (tmp_path / "b" / MANIFEST_NAME).write_text(json.dumps({"config": {"methods": ["noap"], "seeds": [1]}}))
+    assert main(["report", "paired", *runs, "--pairs", "ours:noap"]) == 2
+    assert "differ in more than their methods: seeds" in capsys.readouterr().err
+
+
 @pytest.mark.sumo
 def test_training_on_builtin_evaluation_scenes_is_refused(builtin_corpus, tmp_path, capsys, monkeypatch) -> None:
     from sim import corpora
