@@ -48,8 +48,8 @@ SAME_EPISODE_COLUMNS = ("status", "scenario_hash", "ttc_min_s", "critical_moment
 
 def _load_runs(run_dirs: list[str]) -> Any:
     """The episodes of one or more runs as one table. Runs that differ in more than their methods (and those
-    methods' configs) are refused, and so is an episode that two runs hold with different outcomes; one both
-    hold alike (NOAP in each, say) is kept once."""
+    methods' configs) and protocols are refused, and so is an episode that two runs hold with different
+    outcomes; one both hold alike (NOAP in each, say) is kept once."""
     import json
 
     import pandas as pd
@@ -62,15 +62,16 @@ def _load_runs(run_dirs: list[str]) -> Any:
         frame = results.load(run_dir)
         if len(run_dirs) > 1:
             config = dict(json.loads((Path(run_dir) / MANIFEST_NAME).read_text())["config"])
-            config.pop("methods", None)
-            config.pop("method_configs", None)
+            for key in ("methods", "method_configs", "protocols"):  # each row names its method and protocol
+                config.pop(key, None)
             configs.append(config)
         frames.append(frame)
     if len(frames) == 1:
         return frames[0]
     if any(c != configs[0] for c in configs[1:]):
         differ = sorted({k for c in configs[1:] for k in set(c) | set(configs[0]) if c.get(k) != configs[0].get(k)})
-        raise UsageError(f"runs {' '.join(run_dirs)} differ in more than their methods: {', '.join(differ)}")
+        raise UsageError(f"runs {' '.join(run_dirs)} differ in more than their methods and protocols: "
+                         f"{', '.join(differ)}")
     episodes = pd.concat([f for f in frames if len(f)], ignore_index=True)
     if not len(episodes):
         return episodes
@@ -165,8 +166,8 @@ def add_commands(report_commands: Any) -> None:
                                         "method, or --hidden-critical left no scene; 2 usage (also: runs that differ "
                                         "in more than their methods, or in a shared episode)")
     paired.add_argument("run", metavar="RUN_DIR", nargs="+",
-                        help="a riskmap run directory; several: runs of one config with different methods (an "
-                             "episode they share, NOAP's say, must agree and counts once)")
+                        help="a riskmap run directory; several: runs of one config with different methods or "
+                             "protocols (an episode they share, NOAP's say, must agree and counts once)")
     paired.add_argument("--pairs", nargs="+", metavar="METHOD:BASELINE",
                         help="pairs to compare (default: every method of the run against noap, and ours:o-risk)")
     paired.add_argument("--ttc-cap", type=float, help="[s] TTC cap (default: the run's)")

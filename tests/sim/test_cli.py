@@ -196,7 +196,7 @@ def test_report_paired_joins_runs_of_one_config_and_refuses_a_shared_episode_tha
     assert "differs between the runs" in capsys.readouterr().err
     (tmp_path / "b" / MANIFEST_NAME).write_text(json.dumps({"config": {"methods": ["noap"], "seeds": [1]}}))
     assert main(["report", "paired", *runs, "--pairs", "ours:noap"]) == 2
-    assert "differ in more than their methods: seeds" in capsys.readouterr().err
+    assert "differ in more than their methods and protocols: seeds" in capsys.readouterr().err
 
 
 @pytest.mark.sumo
