@@ -96,7 +96,7 @@ class PredictorTrainConfig:
             the same for every anchor of every sample (1: the unweighted loss of the first checkpoint).
     """
 
-    epochs: int = 14
+    epochs: int = 12
     batch_size: int = 16
     lr: float = 2e-3
     weight_decay: float = 1e-4
