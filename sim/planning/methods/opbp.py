@@ -4,9 +4,10 @@ The paper: "Trajectory planning based on the state-of-the-art occlusion trajecto
 Scene Informer [Lange et al., ICRA 2024]. This method considers potential risks in occluded areas by
 reasoning about blind zones and outputting predicted trajectories of occluded agents, then evaluates
 these predicted trajectories using the collision cost term C_collision." The predictor is
-``risk.scene_informer`` (inputs and anchors ``risk.occlusion_data``), trained on the corpus by
-``riskmap train opbp``. Nothing else differs from NOAP: the same optimizer, weights, visible-agent
-collision rows (first, unchanged), sensor and replanning.
+``risk.scene_informer`` (inputs and anchors ``risk.occlusion_data``), trained by ``riskmap train opbp`` on
+scenes no evaluation corpus holds (docs/methods.md, "OPBP"); ``oracle-opbp`` below is its diagnostic
+twin. Nothing else differs from NOAP: the same optimizer, weights, visible-agent collision rows (first,
+unchanged), sensor and replanning.
 
 Per decision (numbered as in the code):
 
@@ -54,8 +55,8 @@ class OpbpConfig:
     """OPBP's free parameters, each with its source.
 
     Attributes:
-        checkpoint: predictor file ("" = the shipped ``risk/checkpoints/scene_informer.pt``, trained on
-            the built-in corpus by ``riskmap train opbp``; its provenance is in the file).
+        checkpoint: predictor file ("" = the shipped ``risk/checkpoints/scene_informer.pt``, trained by
+            ``riskmap train opbp`` on scenes disjoint from every evaluation corpus; its provenance is in the file).
         occupancy_threshold: anchors at or above this occupancy probability are planned around. 0.5:
             the decision threshold of a probability trained with cross-entropy; MatchInformer
             (Rothenhäusler et al., 2026), building on Scene Informer, draws the trajectories of anchors
