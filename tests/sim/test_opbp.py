@@ -132,3 +132,22 @@ def test_validation_counts_the_approach_decisions_and_a_fitted_predictor_reaches
     assert all(d.covered for d in decisions)  # an anchor sits at the hidden car
     assert any(d.reached for d in decisions)  # the fitted predictor's kept modes cross the path
     assert all(d.reached == (d.nearest_m <= 2.0) for d in decisions)
+
+
+def test_report_opbp_prints_the_three_measures_on_held_out_scenes(fitted_checkpoint: str, tmp_path, capsys) -> None:
+    import dataclasses
+    import json
+
+    from scenarios.womd import write_scenarios
+    from sim.cli import main
+
+    scene = hidden_crossing()
+    scene = dataclasses.replace(scene, metadata_json=json.dumps({**scene.metadata, "selection": {
+        "ego_id": int(scene.tracks.ids[0]), "interactions": [{"other_id": int(scene.tracks.ids[-1])}]}}))
+    shard = tmp_path / "val.tfrecord"
+    write_scenarios(shard, [scene])
+    assert main(["report", "opbp", "--scenes", str(shard), "--checkpoint", fitted_checkpoint, "--cache-dir",
+                 str(tmp_path / "cache"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["scenes"] == 1 and report["approach_decisions"] > 0 and 0 <= report["approach_reached"] <= 1
+    assert 0.5 < report["auroc"] <= 1 and report["min_ade_m"] >= 0  # it was fitted on this very scene
