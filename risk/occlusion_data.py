@@ -312,6 +312,18 @@ def anchor_to_ego_frame(features: SceneFeatures, anchor_frame_xy_m: np.ndarray) 
     return np.stack([c * x - s * y, s * x + c * y], axis=-1) + base
 
 
+def interpolation_matrix(times_s: np.ndarray, knots_s: np.ndarray) -> np.ndarray:
+    """(K, F) weights W with ``W @ y(knots)`` = y linearly interpolated at ``times_s`` (held past the ends)."""
+    t = np.clip(np.asarray(times_s, np.float64), knots_s[0], knots_s[-1])
+    right = np.clip(np.searchsorted(knots_s, t, side="right"), 1, len(knots_s) - 1)  # (K,)
+    left = right - 1
+    frac = (t - knots_s[left]) / (knots_s[right] - knots_s[left])
+    w = np.zeros((t.shape[0], knots_s.shape[0]))
+    w[np.arange(t.shape[0]), left] = 1 - frac
+    w[np.arange(t.shape[0]), right] += frac
+    return w
+
+
 # --------------------------------------------------------------------------------------------
 # Dataset from logged scenes
 # --------------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from risk.occlusion_data import (
     anchor_to_ego_frame,
     build_dataset,
     find_region,
+    interpolation_matrix,
     scene_features,
 )
 from scenarios.geometry import resample_every, to_frame
@@ -174,8 +175,6 @@ def approach_decisions(scenario: Scenario, predictor, occupancy_threshold: float
     window = max(round(config.approach_window_s / scenario.dt_s), 1)
     h = fcfg.history_steps
     interp_t = np.arange(0.0, fcfg.horizon_s + 1e-9, config.trajectory_step_s)
-    from sim.planning.methods.opbp import interpolation_matrix
-
     interp = interpolation_matrix(interp_t, fcfg.future_times_s)  # (T', F)
     out = []
     for t in range(h - 1, t_count - 1):

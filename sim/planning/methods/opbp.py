@@ -35,7 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from risk.occlusion_data import AgentHistory, Region, anchor_to_ego_frame, find_region, scene_features
+from risk.occlusion_data import (
+    AgentHistory,
+    Region,
+    anchor_to_ego_frame,
+    find_region,
+    interpolation_matrix,
+    scene_features,
+)
 from scenarios.bounds import bounded, check_bounds
 from sim.planning.methods.base import (
     Planner,
@@ -47,7 +54,7 @@ from sim.planning.methods.base import (
 )
 from sim.planning.optimizer import OptimizerConfig
 
-__all__ = ["OpbpConfig", "OpbpPlanner", "OpbpPrediction"]
+__all__ = ["OpbpConfig", "OpbpPlanner", "OpbpPrediction", "OracleOpbpPlanner", "interpolation_matrix"]
 
 
 @dataclass(frozen=True)
@@ -117,18 +124,6 @@ def _predictor(path: str):  # type: ignore[no-untyped-def]
     from risk.scene_informer import load_checkpoint
 
     return load_checkpoint(path or None)
-
-
-def interpolation_matrix(times_s: np.ndarray, knots_s: np.ndarray) -> np.ndarray:
-    """(K, F) weights W with ``W @ y(knots)`` = y linearly interpolated at ``times_s`` (held past the ends)."""
-    t = np.clip(np.asarray(times_s, np.float64), knots_s[0], knots_s[-1])
-    right = np.clip(np.searchsorted(knots_s, t, side="right"), 1, len(knots_s) - 1)  # (K,)
-    left = right - 1
-    frac = (t - knots_s[left]) / (knots_s[right] - knots_s[left])
-    w = np.zeros((t.shape[0], knots_s.shape[0]))
-    w[np.arange(t.shape[0]), left] = 1 - frac
-    w[np.arange(t.shape[0]), right] += frac
-    return w
 
 
 @register_planner("opbp")
