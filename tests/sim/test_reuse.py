@@ -90,4 +90,4 @@ def test_reused_planners_networks_and_libsumo_give_a_fresh_starts_rows(tmp_path)
 
 @pytest.mark.torch
 def test_a_kept_learned_model_gives_a_fresh_starts_rows(tmp_path) -> None:
-    _check(("ours",), tmp_path)
+    _check(("ours", "opbp"), tmp_path)  # a kept risk model and a kept predictor
