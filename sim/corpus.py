@@ -148,9 +148,12 @@ class CorpusConfig:
         benign_twin: the twin of a mixed corpus's benign slots: ``removed``, ``shifted`` or ``any`` (each
             slot draws one of the two).
         interaction_share: None (a pool's logged occluded interactions are as rare as the traffic makes them),
-            or, for a ``view_uncertainty`` pool, the share of its scenes that hold one: each slot draws (seeded
-            by seed, map and slot) whether it wants a scene with one, and only such a traffic draw fills it (the
-            same view-uncertainty rule otherwise). Tests the paper's premise that logs rarely hold the event.
+            or, for a ``view_uncertainty`` pool, the share of its scenes that hold one, exactly: the pool holds
+            ``interaction_quota`` (``share * n``, rounded half up) such scenes and ``n`` minus that without one.
+            Each slot draws (seeded by seed, map and slot, probability ``share``) whether it wants a scene with
+            one, and only such a traffic draw fills it (the same view-uncertainty rule otherwise); the writer
+            keeps the first accepted scenes of each kind in (map, slot) order until its quota is full, and
+            records a later one as a rejected slot. Tests the paper's premise that logs rarely hold the event.
     """
 
     family: str = "all"
@@ -250,6 +253,13 @@ class CorpusConfig:
             if data[name] == default:
                 data.pop(name)
         return data
+
+    @property
+    def interaction_quota(self) -> int | None:
+        """Scenes with a logged occluded interaction that the pool holds (None: as many as the traffic gives)."""
+        if self.interaction_share is None:
+            return None
+        return math.floor(self.interaction_share * self.n + 0.5)
 
     def slot_wants_interaction(self, map_index: int, slot: int) -> bool | None:
         """Whether slot ``slot`` of map ``map_index`` must hold a logged occluded interaction (None: either)."""
@@ -712,6 +722,9 @@ class _Writer:
         self.shards: list[Path] = []
         self.shard_counts: list[int] = []
         self.num_scenes = 0
+        quota = config.interaction_quota  # scenes with / without a logged occluded interaction, when fixed
+        self.quota: dict[bool, int] | None = None if quota is None else {True: quota, False: config.n - quota}
+        self.kept = {True: 0, False: 0}
 
     @property
     def done(self) -> bool:
@@ -724,6 +737,12 @@ class _Writer:
                 if self.done:
                     break
                 row = dict(result.row)
+                if result.data is not None and self.quota is not None:
+                    has = _holds_interaction(row)
+                    if self.kept[has] >= self.quota[has]:
+                        self.rows.append(_quota_full_row(row, has, self.quota[has], self.config))
+                        continue
+                    self.kept[has] += 1
                 if result.data is not None:
                     row["shard"] = self._shard_name(len(self.shards))
                     row["shard_record"] = len(self.buffer)
@@ -738,6 +757,11 @@ class _Writer:
 
     def accepted_so_far(self) -> int:
         return self.num_scenes + sum(r.data is not None for rs in self.pending.values() for r in rs)
+
+    def accepted_of_kind(self, has: bool) -> int:
+        """Scenes with (``has``) or without a logged occluded interaction written or waiting to be, quota aside."""
+        return self.kept[has] + sum(r.data is not None and _holds_interaction(r.row) == has
+                                    for rs in self.pending.values() for r in rs)
 
     def _shard_name(self, k: int) -> str:
         return f"{SHARD_STEM}-{k:05d}.tfrecord" + (".gz" if self.config.compress else "")
@@ -763,6 +787,22 @@ class _Writer:
                                                                              strict=True)]}
         (self.out_dir / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
         return index
+
+
+def _holds_interaction(row: dict[str, Any]) -> bool:
+    return bool(row["num_interactions"])
+
+
+def _quota_full_row(row: dict[str, Any], has: bool, quota: int, config: CorpusConfig) -> dict[str, Any]:
+    """The index row of an accepted scene the pool does not keep: its kind's quota is already full."""
+    kind = "with" if has else "without"
+    reason = (f"the pool already holds its {quota} scene(s) {kind} a logged occluded interaction "
+              f"(interaction_share {config.interaction_share:g} of {config.n})")
+    attempts = [*row["attempts"], Rejection(row["scenario_id"], row["traffic_seed"], SHARE_MISMATCH,
+                                            reason).to_dict()]
+    return {"family": row["family"], "seed": row["seed"], "map_index": row["map_index"], "map_id": row["map_id"],
+            "slot": row["slot"], "traffic_seed": row["traffic_seed"], "attempts": attempts, "status": "rejected",
+            "scenario_id": row["scenario_id"], "kind": SHARE_MISMATCH, "reason": reason}
 
 
 def _clear_outputs(out_dir: Path) -> None:
@@ -855,9 +895,15 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
             return False
         in_flight = next_map - stats["maps_built"]
         done_slots = stats["maps_built"] * config.scenes_per_map
-        rate = writer.accepted_so_far() / done_slots if done_slots else 1.0
-        expected = writer.accepted_so_far() + in_flight * config.scenes_per_map * max(rate, 0.05)
-        return expected < config.n
+
+        def short(accepted: int, wanted: int) -> bool:  # the maps in flight are not expected to give enough
+            rate = accepted / done_slots if done_slots else 1.0
+            return accepted + in_flight * config.scenes_per_map * max(rate, 0.05) < wanted
+
+        if writer.quota is not None:  # each kind of scene fills its own quota
+            return any(short(writer.accepted_of_kind(has), wanted) for has, wanted in writer.quota.items()
+                       if writer.kept[has] < wanted)
+        return short(writer.accepted_so_far(), config.n)
 
     cache = None if cache_dir is None else os.fspath(cache_dir)
     results = _map_results(config, cache, map_builder, want_more, stats)

@@ -72,3 +72,22 @@ def test_a_pool_at_interaction_share_zero_holds_no_logged_occluded_interaction(t
     assert config.to_dict()["interaction_share"] == 0.0
     with pytest.raises(ValueError, match="view_uncertainty pool only"):
         CorpusConfig(family="t_junction", interaction_share=0.1)
+
+
+def test_a_pool_at_an_interaction_share_holds_exactly_its_quota_of_logged_occluded_interactions(tmp_path):
+    # a per-slot draw alone gives a binomial count (200 slots at 0.05 gave 6); the writer keeps round(P n) exactly
+    config = CorpusConfig(family="narrow_road", n=5, seed=SEED, scenes_per_map=5, workers=0, pool="view_uncertainty",
+                          interaction_share=0.25, max_attempts=8, preferred_attempts=1)
+    assert config.interaction_quota == 1  # 1.25 rounded; the first map's slots draw 2 that want one
+    summary = build_corpus(config, tmp_path / "pool", progress=False)
+    assert summary.num_scenes == 5
+    scenes = list(iter_scenarios([str(tmp_path / "pool")]))
+    assert sum(bool(s.metadata["selection"]["interactions"]) for s in scenes) == 1
+    rows = [json.loads(line) for line in (tmp_path / "pool" / "index.jsonl").read_text().splitlines()]
+    assert sum(r["status"] == "ok" and r["num_interactions"] > 0 for r in rows) == 1
+    for row in rows:  # a slot that wanted the other kind, or came after its kind's quota filled, says so
+        assert row["status"] == "ok" or row["kind"] == "interaction_share", row
+    again = build_corpus(config, tmp_path / "again", progress=False)
+    assert [scenario_hash(s) for s in iter_scenarios([str(again.out_dir)])] == [scenario_hash(s) for s in scenes]
+    assert CorpusConfig(n=100, pool="view_uncertainty", interaction_share=0.05).interaction_quota == 5
+    assert CorpusConfig(n=100, pool="view_uncertainty").interaction_quota is None
