@@ -55,3 +55,13 @@ def test_frontier_runs_both_sweeps_and_its_numbers_are_the_rows(tmp_path):
         assert curve["stuck"]["mean"] == pytest.approx(mine["stuck"].mean())
     again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0 and json.loads(again.stdout) == analysis  # resumed: nothing re-run, same numbers
+
+
+def test_the_pool_rate_example_spec_is_the_open_loop_frontier_on_seed_4242s_mixed_corpus():
+    from sim.engine.frontier import load_frontier_spec
+
+    spec = load_frontier_spec(ROOT / "examples" / "pool_rate.toml")
+    build = spec.risk.scenes.build
+    assert (build.family, build.n, build.seed, build.hazard_prevalence) == ("critical", 40, 4242, 0.5)
+    assert spec.methods == ("ours", "o-risk") and spec.baseline_methods == ("noap",)
+    assert tuple(spec.fractions) == (0.90, 0.95) and spec.risk.base.protocols == ("open_loop",)
