@@ -63,5 +63,6 @@ def test_the_pool_rate_example_spec_is_the_open_loop_frontier_on_seed_4242s_mixe
     spec = load_frontier_spec(ROOT / "examples" / "pool_rate.toml")
     build = spec.risk.scenes.build
     assert (build.family, build.n, build.seed, build.hazard_prevalence) == ("critical", 40, 4242, 0.5)
+    assert spec.risk.scenes.limit == 20
     assert spec.methods == ("ours", "o-risk") and spec.baseline_methods == ("noap",)
     assert tuple(spec.fractions) == (0.90, 0.95) and spec.risk.base.protocols == ("open_loop",)
