@@ -40,8 +40,10 @@ def row(out: Path, tag: str, frontier_dir: Path, tune_dir: Path, models: Path) -
         summary = json.loads((models / kind / "summary.json").read_text())
         entry[f"{name}_val_mse"] = summary["val_mse"]
         entry[f"{name}_val_mse_zero"] = summary["val_mse_zero_predictor"]
-    rows = load_sweep(tune_dir)
-    chosen = {m: select_weight(rows, m, methods=("ours", "o-risk")).chosen_w_risk for m in ("ours", "o-risk")}
+    chosen: dict = {"ours": None, "o-risk": None}  # no tuning yet: nothing chosen
+    if (tune_dir / "selection.json").is_file():
+        rows = load_sweep(tune_dir)
+        chosen = {m: select_weight(rows, m, methods=("ours", "o-risk")).chosen_w_risk for m in chosen}
     entry["chosen"] = chosen
     analysis = json.loads((frontier_dir / "frontier.json").read_text())
     for c in analysis["comparisons"]:
