@@ -99,6 +99,12 @@ SUMO_ERROR = "sumo_error"
 ERROR = "error"
 WORKER_DIED = "worker_died"
 
+
+class CorpusBuildError(ValueError):
+    """A corpus build that gave no scene at all (every worker died, or every slot was rejected); a ValueError,
+    so the command line reports it as an error of the build it was given."""
+
+
 CRITICAL = "critical"
 """``CorpusConfig.family`` of the occlusion-critical corpus: map m is ``CRITICAL_FAMILIES`` m mod 4."""
 CRITICAL_SELECTION = CriticalConfig()
@@ -920,6 +926,12 @@ def build_corpus(config: CorpusConfig, out_dir: str | os.PathLike[str], progress
                     break  # maps still running are not needed
     finally:
         results.close()  # shuts the pool down, cancelling maps not yet started
+    if writer.num_scenes == 0:  # no manifest: a cache or a later call must not take this for a built corpus
+        kinds = sorted({r["kind"] for r in writer.rows})
+        first = next((r["reason"] for r in writer.rows if r["status"] != "ok"), "no map was built")
+        raise CorpusBuildError(f"{out}: built no scene from {stats['maps_built']} map(s) (rejections: "
+                               f"{', '.join(kinds) or 'none'}; first: {first}); no manifest.json was written, "
+                               "so the next build starts again")
     index = writer.finish(_sumo_package_version())
     wall = time.perf_counter() - start
     rejected = [r for r in writer.rows if r["status"] != "ok"]

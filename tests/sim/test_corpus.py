@@ -25,6 +25,7 @@ from sim.corpus import (
     NUM_STEPS,
     SUMO_ERROR,
     WORKER_DIED,
+    CorpusBuildError,
     CorpusConfig,
     Rejection,
     build_corpus,
@@ -313,6 +314,20 @@ def test_a_map_that_always_kills_its_worker_is_a_rejection_row(tmp_path, cache_d
     rows = read_index(tmp_path)
     assert [(r["map_index"], r["status"]) for r in rows] == [(0, "ok"), (1, "rejected"), (2, "ok")]
     assert summary.pool_restarts >= 2  # once with others in flight, once alone
+
+
+def _every_map_kills_its_worker(config: CorpusConfig, map_index: int) -> Scenario:
+    """Every map SIGKILLs its worker (as a script that re-runs its own work in each worker would)."""
+    if multiprocessing.parent_process() is not None:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return synthetic_map(config, map_index)
+
+
+def test_a_build_whose_every_worker_dies_raises_and_leaves_no_manifest_to_trust(tmp_path, cache_dir):
+    config = CorpusConfig(family="narrow_road", n=1, scenes_per_map=1, warmup_s=20.0, workers=1, max_maps=1)
+    with pytest.raises(CorpusBuildError, match=r"built no scene from 1 map\(s\).*worker_died"):
+        build_corpus(config, tmp_path, progress=False, cache_dir=cache_dir, map_builder=_every_map_kills_its_worker)
+    assert not (tmp_path / "manifest.json").exists()  # a later call builds again, instead of reading 0 scenes
 
 
 def test_config_rejects_bad_values():
