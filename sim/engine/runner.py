@@ -191,7 +191,7 @@ def _failure_row(task: EpisodeTask, failure: TaskFailure) -> dict[str, Any]:
                     task.code_version, task.scene_hash)
     error = failure.error
     if failure.worker_died:
-        error = f"the worker process died running this episode alone ({failure.error})"
+        error = f"the worker process died running this episode ({failure.error})"  # what, in failure.error
     row.update(status="failed", error=error, traceback=failure.traceback)
     return row
 
