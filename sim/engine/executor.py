@@ -161,15 +161,26 @@ class ProcessExecutor(Executor):
         workers: number of worker processes (>= 1).
         preload: modules the forkserver imports once, so each worker starts with them loaded.
         max_in_flight: tasks submitted ahead of results (default ``2 * workers``).
+        keep_pool: keep the workers between ``imap`` calls (a search's batches), with what they keep loaded
+            (``sim.engine.runner.kept_planner``), until ``close``; the owner must call ``close``.
     """
 
-    def __init__(self, workers: int, preload: Sequence[str] = (), max_in_flight: int | None = None) -> None:
+    def __init__(self, workers: int, preload: Sequence[str] = (), max_in_flight: int | None = None,
+                 keep_pool: bool = False) -> None:
         if workers < 1:
             raise ValueError(f"ProcessExecutor: workers must be >= 1, got {workers}")
         self.workers = workers
         self.preload = tuple(preload)
         self.max_in_flight = max_in_flight or 2 * workers
         self.pool_restarts = 0
+        self.keep_pool = keep_pool
+        self._kept_pool: Any = None
+
+    def close(self) -> None:
+        """Shut down the kept pool (``keep_pool``), if any."""
+        pool, self._kept_pool = self._kept_pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def _pool(self, workers: int) -> Any:
         import multiprocessing
@@ -207,7 +218,7 @@ class ProcessExecutor(Executor):
         from concurrent.futures.process import BrokenProcessPool
 
         feed = _as_feed(tasks)
-        pool = self._pool(self.workers)
+        pool, self._kept_pool = self._kept_pool or self._pool(self.workers), None
         in_flight: dict[Any, tuple[Any, Any]] = {}  # future -> (key, task)
         finished_all = False
         try:
@@ -238,7 +249,10 @@ class ProcessExecutor(Executor):
         finally:
             if not finished_all:  # left early: nobody will take the running tasks' results
                 _terminate_workers(pool)
-            pool.shutdown(wait=True, cancel_futures=True)
+            if finished_all and self.keep_pool:
+                self._kept_pool = pool  # idle now: the next imap call starts on it
+            else:
+                pool.shutdown(wait=True, cancel_futures=True)
 
 
 ExecutorFactory = Callable[..., "Executor"]  # (workers, preload, isolate, address, max_retries) -> Executor

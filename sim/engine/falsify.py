@@ -994,7 +994,7 @@ def run_falsify(spec: FalsifySpec, out_dir: str | Path, compare: bool = False, e
                                          "searches": [spec.search_id(*s) for s in searches], "engine": engine,
                                          "workers": workers})
     owned = executor is None
-    executor = executor or make_engine(engine, workers, address)
+    executor = executor or make_engine(engine, workers, address, methods=[m for m, _, _ in searches])
     results = []
     counterexamples = _Counterexamples(out_dir)
     try:

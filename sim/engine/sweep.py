@@ -765,7 +765,7 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
     The pool's workers start with the sweep's modules imported (``preload``: once, in the forkserver they fork
     from), torch too when one of ``methods`` runs a learned model, so that no worker pays for the import itself.
     """
-    from sim.engine.executor import make_executor
+    from sim.engine.executor import ProcessExecutor, make_executor
 
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
@@ -773,8 +773,11 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
         return make_executor(workers, backend="ray", address=address, max_retries=max_retries)
     if address:
         raise ValueError("--address names a Ray cluster; it needs --engine ray")
-    return make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep", *_torch_modules(methods)),
-                         isolate=True)
+    executor = make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep", *_torch_modules(methods)),
+                             isolate=True)
+    if isinstance(executor, ProcessExecutor):  # its owner closes it: a search's batches share one pool
+        executor.keep_pool = True
+    return executor
 
 
 def _methods(planned: list[tuple[SweepPoint, list[SweepTask]]]) -> list[str]:

@@ -70,3 +70,19 @@ def test_unknown_backend_is_refused() -> None:
     with pytest.raises(ValueError, match="known: local"):
         make_executor(2, backend="mars")
     assert isinstance(make_executor(1), InlineExecutor)
+
+
+def _pid(task: int) -> int:  # runs in a worker process
+    return os.getpid()
+
+
+def test_a_kept_pool_serves_every_batch_until_closed_and_a_plain_one_does_not() -> None:
+    kept = ProcessExecutor(1, keep_pool=True)
+    try:
+        first = {pid for _, pid in kept.imap(_pid, [(0, 0)])}
+        second = {pid for _, pid in kept.imap(_pid, [(1, 1)])}
+        assert first == second  # the same worker: what it loaded stays loaded
+    finally:
+        kept.close()
+    plain = ProcessExecutor(1)
+    assert {pid for _, pid in plain.imap(_pid, [(0, 0)])} != {pid for _, pid in plain.imap(_pid, [(1, 1)])}
