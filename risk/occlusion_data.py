@@ -191,6 +191,50 @@ def find_region(path_xy_m: np.ndarray, road_map: RoadMap, config: OcclusionFeatu
     return upstream_region(path_xy_m, road_map, config.region_spacing_m, config.path_corridor_m, config.upstream_m)
 
 
+@dataclass(frozen=True)
+class LaneChunks:
+    """A map's lanes cut into the predictor's polylines (world frame), padded.
+
+    Attributes:
+        xy_m: (C, P, 2) float64 [m] points, NaN past a chunk's length.
+        lengths: (C,) int points of each chunk (2..P), in map order.
+    """
+
+    xy_m: np.ndarray
+    lengths: np.ndarray
+
+
+_LANE_CHUNKS: dict[tuple[int, float, int], tuple[RoadMap, LaneChunks]] = {}
+_LANE_CHUNKS_KEPT = 8  # maps: an episode plans on one; a dataset build walks them one by one
+
+
+def lane_chunks(road_map: RoadMap, config: OcclusionFeatureConfig) -> LaneChunks:
+    """Step 4b's lane pieces: each lane resampled every ``polyline_spacing_m`` and cut into pieces of at most
+    ``polyline_points`` points that share their end points. They depend on the map alone, so they are kept for the
+    last few maps (by identity; the entry holds the map, so its id is not reused while kept)."""
+    key = (id(road_map), float(config.polyline_spacing_m), int(config.polyline_points))
+    kept = _LANE_CHUNKS.get(key)
+    if kept is not None and kept[0] is road_map:
+        return kept[1]
+    pieces = []
+    for lane in road_map.lanes:
+        if lane.xy_m.shape[0] < 2:
+            continue
+        dense = resample_every(lane.xy_m[:, :2], config.polyline_spacing_m)
+        for lo in range(0, max(dense.shape[0] - 1, 1), config.polyline_points - 1):
+            piece = dense[lo: lo + config.polyline_points]
+            if piece.shape[0] >= 2:
+                pieces.append(piece)
+    xy = np.full((len(pieces), config.polyline_points, 2), np.nan)
+    for i, piece in enumerate(pieces):
+        xy[i, : piece.shape[0]] = piece
+    chunks = LaneChunks(xy, np.array([p.shape[0] for p in pieces], np.int64))
+    if len(_LANE_CHUNKS) >= _LANE_CHUNKS_KEPT:
+        _LANE_CHUNKS.pop(next(iter(_LANE_CHUNKS)))
+    _LANE_CHUNKS[key] = (road_map, chunks)
+    return chunks
+
+
 def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHistory, road_map: RoadMap,
                    region: Region, angles_rad: np.ndarray, distance_m: np.ndarray, fov: FovConfig,
                    config: OcclusionFeatureConfig) -> SceneFeatures:
@@ -218,28 +262,25 @@ def scene_features(origin_xy_m: np.ndarray, heading_rad: float, history: AgentHi
     agent_mask = np.zeros(a_max, bool)
     agent_mask[: len(order)] = True
 
-    # Step 4b: lane chunks with their shadow flags, the nearest first.
-    chunks = []
-    for lane in road_map.lanes:
-        if lane.xy_m.shape[0] < 2:
-            continue
-        dense = resample_every(lane.xy_m[:, :2], config.polyline_spacing_m)
-        for lo in range(0, max(dense.shape[0] - 1, 1), config.polyline_points - 1):
-            piece = dense[lo: lo + config.polyline_points]
-            if piece.shape[0] >= 2:
-                chunks.append(piece)
-    near = [(float(np.min(np.hypot(*(p - origin).T))), i) for i, p in enumerate(chunks)]
-    near = sorted(d_i for d_i in near if d_i[0] <= fov.range_m + config.polyline_points * config.polyline_spacing_m)
+    # Step 4b: lane chunks with their shadow flags, the nearest first (ties: map order).
+    chunks = lane_chunks(road_map, config)
+    gap = np.hypot(chunks.xy_m[..., 0] - origin[0], chunks.xy_m[..., 1] - origin[1])  # (C, P) NaN past a chunk
+    nearest_m = np.nanmin(gap, axis=1) if len(chunks.lengths) else np.zeros(0)  # (C,)
+    reach = np.flatnonzero(nearest_m <= fov.range_m + config.polyline_points * config.polyline_spacing_m)
+    chosen = reach[np.argsort(nearest_m[reach], kind="stable")][: config.max_polylines]
     polylines = np.zeros((config.max_polylines, config.polyline_points, POLYLINE_FEATURES), np.float32)
     polyline_mask = np.zeros(config.max_polylines, bool)
-    for row, (_, i) in enumerate(near[: config.max_polylines]):
-        piece = chunks[i]
-        shadow, _ = in_shadow(piece, origin, heading_rad, angles_rad, distance_m, fov, config.shadow_margin_m)
-        local = to_frame(piece, origin, heading_rad)  # (P', 2)
-        direction = np.diff(local, axis=0, append=local[-1:] + (local[-1:] - local[-2:-1]))
-        direction /= np.maximum(np.hypot(*direction.T), 1e-9)[:, None]
-        polylines[row, : piece.shape[0]] = np.column_stack([local / scale, direction, shadow])
-        polyline_mask[row] = True
+    if chosen.shape[0]:
+        lengths = chunks.lengths[chosen]
+        points = np.concatenate([chunks.xy_m[i, :m] for i, m in zip(chosen, lengths, strict=True)])  # (sum P', 2)
+        shadow_all, _ = in_shadow(points, origin, heading_rad, angles_rad, distance_m, fov, config.shadow_margin_m)
+        local_all = to_frame(points, origin, heading_rad)  # elementwise, so one call equals one per chunk
+        for row, (lo, m) in enumerate(zip(np.cumsum(lengths) - lengths, lengths, strict=True)):
+            local, shadow = local_all[lo: lo + m], shadow_all[lo: lo + m]  # (P', 2), (P',)
+            direction = np.diff(local, axis=0, append=local[-1:] + (local[-1:] - local[-2:-1]))
+            direction /= np.maximum(np.hypot(*direction.T), 1e-9)[:, None]
+            polylines[row, :m] = np.column_stack([local / scale, direction, shadow])
+        polyline_mask[: chosen.shape[0]] = True
 
     # Steps 2-3: anchors in the shadowed part of the region.
     n = config.max_anchors

@@ -129,3 +129,32 @@ def test_shipped_checkpoint_is_small_and_carries_its_provenance() -> None:
     for key in ("data_hash", "seed", "epochs", "code_version", "train_scenes", "val_scenes", "val"):
         assert key in loaded.provenance, key
     assert not set(loaded.provenance["train_scenes"]) & set(loaded.provenance["val_scenes"])  # split by scene
+
+
+def test_polylines_are_the_lane_pieces_in_reach_nearest_first_with_their_shadow_flags() -> None:
+    from risk.occlusion_data import lane_chunks
+
+    scene = hidden_crossing()
+    step = 10
+    boxes = agent_boxes(scene, step)
+    origin = boxes[0, :2]
+    seen = visibility_from_pose(origin, float(boxes[0, 2]), boxes, scene.tracks.valid[:, step],
+                                scene.road_map.occluders, FOV, ego_index=0)
+    features, _ = scene_samples(scene, CONFIG)[0]
+    fcfg = CONFIG.features
+    chunks = lane_chunks(scene.road_map, fcfg)
+    assert lane_chunks(scene.road_map, fcfg) is chunks  # kept for the map
+    pieces = [chunks.xy_m[i, :m] for i, m in enumerate(chunks.lengths)]
+    rows = np.flatnonzero(features.polyline_mask)
+    assert 0 < rows.size <= min(len(pieces), fcfg.max_polylines) and rows.tolist() == list(range(rows.size))
+    nearest = []
+    for row in rows:
+        points = features.polylines[row]
+        used = np.any(points != 0.0, axis=1)
+        world = origin + points[used, :2].astype(np.float64) * fcfg.position_scale_m  # heading 0: a shift
+        match = [p for p in pieces if p.shape[0] == world.shape[0] and np.allclose(p, world, atol=1e-3)]
+        assert match, f"row {row} is no lane piece"
+        nearest.append(float(np.min(np.hypot(*(match[0] - origin).T))))
+        shadow, _ = in_shadow(match[0], origin, 0.0, seen.angles_rad, seen.ray_distance_m, FOV, fcfg.shadow_margin_m)
+        np.testing.assert_array_equal(points[used, 4], shadow.astype(np.float32))
+    assert nearest == sorted(nearest)
