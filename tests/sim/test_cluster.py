@@ -192,11 +192,13 @@ def test_a_node_killed_mid_sweep_costs_no_row_with_retries_and_a_failed_row_with
         _same_rows(results.load_sweep(tmp_path / "retried"), local_rows)
         _one_row_and_one_step_set_per_episode(tmp_path / "retried")
 
-        # no retries: the killed node's episode is a failed row naming the lost node; the others are ok
+        # no retries: the killed node's episode is a failed row naming the lost node; the others are ok. (An
+        # episode whose result had reached the driver just before the kill is not lost: kept state makes episodes
+        # short, so the kill can land between them, and then no row fails; nothing may be lost or doubled.)
         failed = run(tmp_path / "failed", RayExecutor(0, address=cluster.address, max_retries=0))  # joins
         rows = results.load_sweep(tmp_path / "failed")
         lost = rows[rows["status"] == "failed"]
-        assert failed.failed == len(lost) >= 1 and failed.done == 6 - len(lost)
+        assert len(rows) == 6 and failed.failed == len(lost) and failed.done == 6 - len(lost)
         # NodeDiedError, or WorkerCrashedError where the node's death was not yet known when its worker's was
         assert lost["error"].str.contains("the Ray (?:node|worker)").all(), lost["error"].tolist()
 
