@@ -255,32 +255,34 @@ class ProcessExecutor(Executor):
                 pool.shutdown(wait=True, cancel_futures=True)
 
 
-ExecutorFactory = Callable[..., "Executor"]  # (workers, preload, isolate, address, max_retries) -> Executor
+ExecutorFactory = Callable[..., "Executor"]  # (workers, preload, isolate, address, max_retries, keep_pool)
 BACKENDS: Registry[ExecutorFactory] = Registry("executor backend", lazy={"ray": "sim.engine.ray"})
 """Where workers run: ``local`` (this machine's processes) and ``ray`` (``sim.engine.ray`` registers it, and
 imports Ray, when first asked for)."""
 
 
 def _local_executor(workers: int, preload: Sequence[str], isolate: bool, address: str | None,
-                    max_retries: int) -> Executor:
+                    max_retries: int, keep_pool: bool) -> Executor:
     if workers <= 1 and not isolate:
         return InlineExecutor()
-    return ProcessExecutor(max(workers, 1), preload)
+    return ProcessExecutor(max(workers, 1), preload, keep_pool=keep_pool)
 
 
 BACKENDS.add("local", _local_executor)
 
 
 def make_executor(workers: int = 1, backend: str = "local", preload: Sequence[str] = (),
-                  isolate: bool = False, address: str | None = None, max_retries: int = 3) -> Executor:
+                  isolate: bool = False, address: str | None = None, max_retries: int = 3,
+                  keep_pool: bool = False) -> Executor:
     """The executor for ``workers``: in-process for 1, forkserver processes for more.
 
     ``isolate`` runs even one worker in its own process, so that a task whose native code crashes the
     process (libsumo can segfault where SUMO over TraCI would only fail) costs that task alone.
     ``backend`` names where the workers run: ``local`` (this machine), or ``ray`` (a Ray cluster at
-    ``address``, a local one when None; ``max_retries`` reruns of a task whose worker died).
+    ``address``, a local one when None; ``max_retries`` reruns of a task whose worker died). ``keep_pool``: the
+    workers serve every ``imap`` call until ``close`` (``ProcessExecutor``; Ray keeps its workers anyway).
     """
-    return BACKENDS.lookup(backend)(workers, preload, isolate, address, max_retries)
+    return BACKENDS.lookup(backend)(workers, preload, isolate, address, max_retries, keep_pool)
 
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Mapping[Hashable, Any] | Iterable[tuple[Hashable, Any]], *,

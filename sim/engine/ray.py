@@ -302,8 +302,8 @@ class RayExecutor(Executor):
 
 
 def _ray_executor(workers: int, preload: tuple[str, ...], isolate: bool, address: str | None,
-                  max_retries: int) -> RayExecutor:
-    return RayExecutor(workers, address=address, max_retries=max_retries)  # Ray isolates every task
+                  max_retries: int, keep_pool: bool) -> RayExecutor:
+    return RayExecutor(workers, address=address, max_retries=max_retries)  # Ray isolates every task, keeps workers
 
 
 BACKENDS.add("ray", _ray_executor)

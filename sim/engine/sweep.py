@@ -531,8 +531,8 @@ class SweepTask:
         point_id: the point.
         knobs: the point's ``(key, value)`` pairs, copied into the row as ``knob.<key>`` columns.
         key: the episode's ``sweep_key``.
-        scene_bytes: the encoded scene, for engines whose workers may not see the scene file (Ray);
-            None: the worker reads ``episode.scene``.
+        scene_bytes: the encoded scene as a handle of ``Executor.share`` (its ``get()``), for engines whose
+            workers may not see the scene file (Ray); None: the worker reads ``episode.scene``.
         ship_outputs: the worker writes the protocol's files (the closed loop's FCD, replay config,
             network) in a directory of its own and returns them, and the driver writes them into the
             point's run directory: for engines whose workers may not share its disk (Ray). False: the
@@ -543,7 +543,7 @@ class SweepTask:
     point_id: str
     knobs: tuple[tuple[str, Any], ...]
     key: str
-    scene_bytes: bytes | None = None
+    scene_bytes: Any = None
     ship_outputs: bool = False
 
 
@@ -562,8 +562,7 @@ def sweep_episode(task: SweepTask) -> tuple[dict[str, Any], Any, dict[str, bytes
     if task.scene_bytes is not None and task.episode.scene not in runner._SCENES:
         from scenarios.womd import decode_scenario
 
-        data = task.scene_bytes.get() if hasattr(task.scene_bytes, "get") else task.scene_bytes  # a Shared handle
-        runner._SCENES[task.episode.scene] = decode_scenario(data)
+        runner._SCENES[task.episode.scene] = decode_scenario(task.scene_bytes.get())
     if not (task.ship_outputs and task.episode.run_dir):
         row, steps = runner.episode_task(task.episode)
         row = stamp_row(row, task)
@@ -765,7 +764,7 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
     The pool's workers start with the sweep's modules imported (``preload``: once, in the forkserver they fork
     from), torch too when one of ``methods`` runs a learned model, so that no worker pays for the import itself.
     """
-    from sim.engine.executor import ProcessExecutor, make_executor
+    from sim.engine.executor import make_executor
 
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
@@ -773,11 +772,9 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
         return make_executor(workers, backend="ray", address=address, max_retries=max_retries)
     if address:
         raise ValueError("--address names a Ray cluster; it needs --engine ray")
-    executor = make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep", *_torch_modules(methods)),
-                             isolate=True)
-    if isinstance(executor, ProcessExecutor):  # its owner closes it: a search's batches share one pool
-        executor.keep_pool = True
-    return executor
+    # its owner closes it (run_sweep, run_falsify), so a search's batches share one pool
+    return make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep", *_torch_modules(methods)),
+                         isolate=True, keep_pool=True)
 
 
 def _methods(planned: list[tuple[SweepPoint, list[SweepTask]]]) -> list[str]:
@@ -874,12 +871,11 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
         owned = executor is None
         executor = executor or make_engine(engine, workers, address, methods=_methods(planned))
         if engine == "ray":  # workers need not share the driver's disk: scenes go out and protocol files come back
-            share = getattr(executor, "share", lambda value: value)  # each scene once into Ray's object store
-            scene_bytes: dict[Any, Any] = {}
+            scene_bytes: dict[Any, Any] = {}  # each scene once (into Ray's object store: ``Executor.share``)
             for key, task in todo.items():
                 ref = task.episode.scene
                 if ref not in scene_bytes:
-                    scene_bytes[ref] = share(encode_scenario(load_scene(ref)))
+                    scene_bytes[ref] = executor.share(encode_scenario(load_scene(ref)))
                 todo[key] = dataclasses.replace(task, scene_bytes=scene_bytes[ref], ship_outputs=True)
         from tqdm import tqdm
 
