@@ -267,6 +267,23 @@ SAFETY_LABELS = {"critical_moments_at_fault": "at-fault critical moments [steps]
                  "collision_at_fault": "at-fault collision rate [-]", "stuck": "stuck rate [-]"}
 
 
+def _label_points(ax: Any, labels: list[tuple[str, float, float, Any]], height_pt: float = 9.0,
+                  width_pt: float = 26.0) -> None:
+    """Write each (text, x, y, colour) label beside its point, moved up in steps of a line's height while it
+    would overlap one already written (the weights of two methods bunch where their curves meet NOAP's progress)."""
+    ax.figure.canvas.draw()  # the axes' data-to-display transform is final once limits are set
+    to_points = 72.0 / ax.figure.dpi
+    placed: list[tuple[float, float]] = []  # label anchors in points
+    for text, x, y, colour in sorted(labels, key=lambda item: (item[1], item[2])):
+        px, py = (ax.transData.transform((x, y)) * to_points).tolist()
+        lift = 4.0
+        while any(abs(px - qx) < width_pt and abs(py + lift - qy) < height_pt for qx, qy in placed):
+            lift += height_pt
+        placed.append((px, py + lift))
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, lift), fontsize=7, color=colour,
+                    arrowprops=None if lift == 4.0 else {"arrowstyle": "-", "color": colour, "lw": 0.5})
+
+
 def plot_frontier(analysis: dict[str, Any], path: Any, subset: str = "all") -> Any:
     """Safety against progress, one row per protocol, one column per safety metric: a line per risk-aware method
     through its weights (labelled), 95 % CI bars over scenes on both axes, the baselines as points, and the
@@ -288,6 +305,7 @@ def plot_frontier(analysis: dict[str, Any], path: Any, subset: str = "all") -> A
         entry = analysis["protocols"][protocol][subset]
         for col, metric in enumerate(safety):
             ax = axes[row][col]
+            labels: list[tuple[str, float, float, Any]] = []
             for k, method in enumerate(methods):
                 points = [c for c in entry["curves"] + entry["baselines"] if c["method"] == method]
                 if not points:
@@ -299,15 +317,14 @@ def plot_frontier(analysis: dict[str, Any], path: Any, subset: str = "all") -> A
                 baseline = method in analysis["baselines"]
                 ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="s" if baseline else "o-", color=colours(k % 10),
                             capsize=3, markersize=7 if baseline else 5, label=method, alpha=0.9)
-                for c, xi, yi in zip(points, x, y, strict=True):
-                    if c["weight"] is not None:
-                        ax.annotate(f"w={c['weight']:g}", (xi, yi), textcoords="offset points", xytext=(4, 4),
-                                    fontsize=7, color=colours(k % 10))
+                labels += [(f"w={c['weight']:g}", xi, yi, colours(k % 10))
+                           for c, xi, yi in zip(points, x, y, strict=True) if c["weight"] is not None]
             for fraction in analysis["fractions"]:
                 ax.axvline(fraction * entry["noap_progress_m"], color="grey", linestyle=":", linewidth=1)
                 ax.annotate(f"{fraction:.2f} x NOAP", (fraction * entry["noap_progress_m"], 1.0),
                             xycoords=("data", "axes fraction"), rotation=90, va="top", ha="right", fontsize=7,
                             color="grey")
+            _label_points(ax, labels)
             ax.set_xlabel("progress [m] (mean over scenes, 95 % CI)")
             ax.set_ylabel(SAFETY_LABELS.get(metric, metric))
             ax.set_title(f"{protocol}, {subset} scenes (n = {entry['scenes']})", fontsize=10)

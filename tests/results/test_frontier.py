@@ -64,3 +64,25 @@ def test_a_target_outside_a_method_s_grid_is_not_compared():
 def test_holm_scales_the_kth_smallest_p_and_stays_monotone():
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
+
+
+def test_weight_labels_of_bunched_points_do_not_overlap():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.text import Text
+
+    from results.frontier import _label_points
+
+    fig, ax = plt.subplots(figsize=(4, 3))
+    ax.plot([60, 80], [0, 1])
+    # Two methods' weights at nearly the same points, as where curves meet NOAP's progress.
+    labels = [(f"w={w}", 70.0 + 0.05 * k, 0.5, "C0" if k % 2 else "C1") for k, w in enumerate((1, 1, 2, 2, 4))]
+    _label_points(ax, labels)
+    fig.canvas.draw()
+    boxes = [Text.get_window_extent(t) for t in ax.texts]  # the text alone, not its leader line
+    assert len(boxes) == 5
+    overlaps = [(i, j) for i in range(5) for j in range(i + 1, 5) if boxes[i].overlaps(boxes[j])]
+    plt.close(fig)
+    assert not overlaps, overlaps
