@@ -147,6 +147,9 @@ def run_simulation(net: Path, routes: Path, ssm_file: Path) -> dict[int, dict[st
     os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
     import libsumo
 
+    from sim.sumo import close_kept
+
+    close_kept()  # a libsumo an earlier episode of this process kept idle (sim.sumo, keep_open) would refuse a start
     libsumo.start([os.path.join(sumo.SUMO_HOME, "bin", "sumo"), "-n", str(net), "-r", str(routes),
                    "--step-length", str(STEP_S), "--end", str(END_S), "--no-step-log", "true",
                    "--no-warnings", "true", "--collision.check-junctions", "true",
