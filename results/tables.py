@@ -65,30 +65,27 @@ GAP_BASELINE, GAP_BOUND = "noap", "full-obs"
 
 def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 2000,
                  seed: int = 0, statistic: str = "mean") -> tuple[float, float]:
-    """Percentile bootstrap confidence interval of the mean (seeded, so tables are reproducible).
+    """Percentile bootstrap confidence interval of the mean (seeded, so tables are reproducible):
+    ``scipy.stats.bootstrap(..., method="percentile")`` with ``rng = np.random.default_rng(seed)``.
 
     ``statistic = "median"`` gives the same interval of the median (same draws), for heavy-tailed
     values such as capped TTCs, where a few scenes at the cap move the mean by tens of seconds.
 
-    Non-finite values are dropped first. Draws ``resamples`` resamples of the n values with
-    ``np.random.default_rng(seed).integers(0, n, (resamples, n))`` and returns the ``(1 - level) / 2``
-    and ``(1 + level) / 2`` quantiles (linear interpolation) of their means: the same draws and
-    quantiles as ``scipy.stats.bootstrap(..., method="percentile", rng=default_rng(seed))``.
-    One value gives a zero-width interval, none gives (NaN, NaN).
+    Non-finite values are dropped first. One value gives a zero-width interval, none gives (NaN, NaN).
     """
+    from scipy import stats
+
     if statistic not in ("mean", "median"):
         raise ValueError(f"bootstrap_ci: statistic must be 'mean' or 'median', got {statistic!r}")
     values = np.asarray(values, np.float64)
     values = values[np.isfinite(values)]
     if values.size == 0:
         return (np.nan, np.nan)
-    if values.size == 1:
+    if values.size == 1 or np.all(values == values[0]):  # no spread: scipy would warn of degenerate data
         return (float(values[0]), float(values[0]))
-    rng = np.random.default_rng(seed)
-    draws = values[rng.integers(0, values.size, (resamples, values.size))]  # (resamples, n)
-    stats = draws.mean(axis=1) if statistic == "mean" else np.median(draws, axis=1)  # (resamples,)
-    tail = (1 - level) / 2
-    return float(np.quantile(stats, tail)), float(np.quantile(stats, 1 - tail))
+    result = stats.bootstrap((values,), np.mean if statistic == "mean" else np.median, n_resamples=resamples,
+                             confidence_level=level, method="percentile", rng=np.random.default_rng(seed))
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
 def episode_values(episodes: Any, column: str, ttc_cap_s: float) -> np.ndarray:
