@@ -30,7 +30,7 @@ import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -108,6 +108,16 @@ class PackedSegments:
     @property
     def num_segments(self) -> int:
         return int(self.start_m.shape[0])
+
+    @cached_property
+    def edge_m(self) -> np.ndarray:
+        """(M, 2) float64 [m], edge vectors ``end_m - start_m`` (a map's packing is cached: once per map)."""
+        return self.end_m - self.start_m
+
+    @cached_property
+    def length2_m2(self) -> np.ndarray:
+        """(M,) float64 [m^2], squared edge lengths."""
+        return np.einsum("md,md->m", self.edge_m, self.edge_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -397,9 +407,10 @@ class _EdgeFrames(NamedTuple):
     w_cross_e: np.ndarray
 
 
-def _edge_frames(origin: np.ndarray, segments: PackedSegments) -> _EdgeFrames:
-    edge = segments.end_m - segments.start_m  # (M, 2)
-    w = segments.start_m - origin  # (M, 2)
+def _edge_frames(origin: np.ndarray, segments: PackedSegments, index: np.ndarray | None = None) -> _EdgeFrames:
+    """The frames of every edge of ``segments``, or of the edges ``index`` (M',) picks."""
+    edge = segments.edge_m if index is None else segments.edge_m[index]  # (M, 2)
+    w = (segments.start_m if index is None else segments.start_m[index]) - origin  # (M, 2)
     return _EdgeFrames(edge_x=edge[:, 0], edge_y=edge[:, 1], w_x=w[:, 0], w_y=w[:, 1],
                        w_cross_e=w[:, 0] * edge[:, 1] - w[:, 1] * edge[:, 0])
 
@@ -465,15 +476,14 @@ def _first_edge_crossings(frames: _EdgeFrames, angles: np.ndarray, dir_x: np.nda
         u -= d_x * frames.w_y[edge]
         u /= denom
     crossed = (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-    t = np.where(crossed, t, np.inf)
-    # 4. Per ray: smallest t, ties to the first edge.
-    order = np.lexsort((edge, t, ray))
-    ray, t, edge = ray[order], t[order], edge[order]
-    head = np.flatnonzero(np.concatenate([[True], ray[1:] != ray[:-1]])) if ray.size else np.zeros(0, np.int64)
+    # 4. Per ray: smallest t, ties to the first edge (two scatters of the crossing pairs, no sort of them all).
+    ray, t, edge = ray[crossed], t[crossed], edge[crossed]
     distance = np.full(r, np.inf)
-    first_edge = np.full(r, -1, np.int64)
-    hit = np.isfinite(t[head])
-    distance[ray[head[hit]]], first_edge[ray[head[hit]]] = t[head[hit]], edge[head[hit]]
+    np.minimum.at(distance, ray, t)
+    first = t == distance[ray]  # (P',) the pairs that reach their ray's smallest t
+    first_edge = np.full(r, m, np.int64)
+    np.minimum.at(first_edge, ray[first], edge[first])
+    first_edge[first_edge == m] = -1
     return distance, first_edge
 
 
@@ -485,9 +495,8 @@ def _boxes_within(origin: np.ndarray, boxes: np.ndarray, range_m: float) -> np.n
 
 def _segments_within(origin: np.ndarray, segments: PackedSegments, range_m: float) -> np.ndarray:
     """(M,) bool, edges whose closest point lies within ``range_m`` of the origin."""
-    edge = segments.end_m - segments.start_m  # (M, 2)
+    edge, length2 = segments.edge_m, segments.length2_m2  # (M, 2), (M,)
     to_origin = origin - segments.start_m  # (M, 2)
-    length2 = np.einsum("md,md->m", edge, edge)  # (M,)
     u = np.clip(np.einsum("md,md->m", to_origin, edge) / np.maximum(length2, 1e-300), 0.0, 1.0)
     closest = segments.start_m + u[:, None] * edge  # (M, 2)
     return np.hypot(closest[:, 0] - origin[0], closest[:, 1] - origin[1]) <= range_m
@@ -546,46 +555,85 @@ def _near_edges(origin: np.ndarray, segments: PackedSegments, range_m: float) ->
 def _cast_rays(origin: np.ndarray, heading: float, boxes: np.ndarray, segments: PackedSegments, config: FovConfig,
                valid: np.ndarray | None, near_edges: np.ndarray) -> RayCast:
     """``cast_rays`` on checked inputs, with the edges within range (``_near_edges``) given."""
-    num_boxes = boxes.shape[0]
     usable = _boxes_within(origin, boxes, config.range_m)
     if valid is not None:
         usable &= valid
-    box_index = np.flatnonzero(usable)  # (N',)
-    angles = heading + _ray_offsets_rad(config.num_rays, config.fov_rad)  # (R,)
-    ray_cos, ray_sin = np.cos(angles), np.sin(angles)  # (R,)
-    distance = np.full(config.num_rays, np.inf)
-    hit = np.full(config.num_rays, NO_HIT, np.int64)
+    return _rays_and_sight(origin, heading, boxes, np.flatnonzero(usable), segments, near_edges, config)[0]
 
-    # Blockers within range only: boxes by a slab test in each box frame (unit directions, so t is
-    # in metres), polygon edges by ray/segment intersection; the nearer first hit wins per ray.
-    box_frames = _box_frames(origin, boxes[box_index]) if box_index.size else None
-    edge_frames = _edge_frames(origin, _subset(segments, near_edges)) if near_edges.size else None
-    rows = _chunk_rows(max(box_index.size, near_edges.size))
-    for lo in range(0, config.num_rays, rows):
-        part = slice(lo, lo + rows)
-        index = np.arange(ray_cos[part].shape[0])
-        if box_frames is not None:
-            t = _box_entry(box_frames, ray_cos[part], ray_sin[part])  # (R', N')
-            first = np.argmin(t, axis=1)  # (R',)
-            distance[part] = t[index, first]
-            hit[part] = np.where(np.isfinite(distance[part]), box_index[first], NO_HIT)
-        if edge_frames is not None and not config.full_circle:
-            t = _edge_crossing(edge_frames, ray_cos[part], ray_sin[part])  # (R', M')
-            first = np.argmin(t, axis=1)  # (R',)
-            edge_distance = t[index, first]
-            closer = edge_distance < distance[part]
-            distance[part] = np.where(closer, edge_distance, distance[part])
-            hit[part] = np.where(closer, num_boxes + segments.owner[near_edges[first]], hit[part])
-    if edge_frames is not None and config.full_circle:
-        edge_distance, first = _first_edge_crossings(edge_frames, angles, ray_cos, ray_sin)  # (R,) each
-        closer = edge_distance < distance
-        distance = np.where(closer, edge_distance, distance)
-        hit = np.where(closer, num_boxes + segments.owner[near_edges[np.maximum(first, 0)]], hit)
+
+def _rays_and_sight(origin: np.ndarray, heading: float, boxes: np.ndarray, box_index: np.ndarray,
+                    segments: PackedSegments, near_edges: np.ndarray, config: FovConfig,
+                    targets: np.ndarray | None = None,
+                    target_owner: np.ndarray | None = None) -> tuple[RayCast, np.ndarray]:
+    """The rays of ``cast_rays`` against the boxes ``box_index`` (N',) and the edges ``near_edges`` (M',), and
+    ``_line_of_sight_blocked`` of ``targets`` (S, 2) against the same blockers (a target's own box, by
+    ``target_owner`` (S,), left out): (RayCast, (S,) bool blocked).
+
+    One pass over the blockers for both: the box slab test runs on the ray directions and the sight lines
+    together, each blocker's frame is built once. Every (line, blocker) number is the one the separate calls
+    compute (the same elementwise arithmetic), so the answers are theirs.
+    """
+    num_boxes, r = boxes.shape[0], config.num_rays
+    s = 0 if targets is None else targets.shape[0]
+    angles = heading + _ray_offsets_rad(r, config.fov_rad)  # (R,)
+    ray_cos, ray_sin = np.cos(angles), np.sin(angles)  # (R,)
+    distance = np.full(r, np.inf)
+    hit = np.full(r, NO_HIT, np.int64)
+    blocked = np.zeros(s, bool)
+
+    # Blockers within range only: boxes by a slab test in each box frame (unit ray directions, so t is
+    # in metres; sight lines not normalised, t = 1 at the target), polygon edges by ray/segment
+    # intersection; the nearer first hit wins per ray.
+    if box_index.size:
+        frames = _box_frames(origin, boxes[box_index])
+        if s:
+            dir_x = np.concatenate([ray_cos, targets[:, 0] - origin[0]])  # (R + S,)
+            dir_y = np.concatenate([ray_sin, targets[:, 1] - origin[1]])
+        else:
+            dir_x, dir_y = ray_cos, ray_sin
+        rows = _chunk_rows(box_index.size)
+        for lo in range(0, r + s, rows):
+            hi = min(lo + rows, r + s)
+            t = _box_entry(frames, dir_x[lo:hi], dir_y[lo:hi])  # (L', N')
+            if lo < r:  # rays lo .. min(hi, r)
+                ray_t = t[:min(hi, r) - lo]
+                first = np.argmin(ray_t, axis=1)  # (R',)
+                distance[lo:lo + first.shape[0]] = ray_t[np.arange(first.shape[0]), first]
+                hit[lo:lo + first.shape[0]] = np.where(np.isfinite(distance[lo:lo + first.shape[0]]),
+                                                       box_index[first], NO_HIT)
+            if hi > r:  # sight lines max(lo, r) - r .. hi - r
+                own = max(lo, r)
+                hits = t[own - lo:] < 1.0  # (S', N')
+                if target_owner is not None:
+                    hits &= target_owner[own - r:hi - r, None] != box_index[None, :]
+                blocked[own - r:hi - r] |= hits.any(axis=1)
+    if near_edges.size:
+        edge_frames = _edge_frames(origin, segments, near_edges)
+        if config.full_circle:
+            edge_distance, first = _first_edge_crossings(edge_frames, angles, ray_cos, ray_sin)  # (R,) each
+            closer = edge_distance < distance
+            distance = np.where(closer, edge_distance, distance)
+            hit = np.where(closer, num_boxes + segments.owner[near_edges[np.maximum(first, 0)]], hit)
+        else:
+            rows = _chunk_rows(near_edges.size)
+            for lo in range(0, r, rows):
+                part = slice(lo, lo + rows)
+                t = _edge_crossing(edge_frames, ray_cos[part], ray_sin[part])  # (R', M')
+                first = np.argmin(t, axis=1)  # (R',)
+                edge_distance = t[np.arange(first.shape[0]), first]
+                closer = edge_distance < distance[part]
+                distance[part] = np.where(closer, edge_distance, distance[part])
+                hit[part] = np.where(closer, num_boxes + segments.owner[near_edges[first]], hit[part])
+        if s:
+            rows = _chunk_rows(near_edges.size)
+            for lo in range(0, s, rows):
+                d = targets[lo:lo + rows] - origin  # (S', 2)
+                blocked[lo:lo + rows] |= (_edge_crossing(edge_frames, d[:, 0], d[:, 1]) < 1.0).any(axis=1)
 
     beyond = distance > config.range_m
     distance[beyond] = config.range_m
     hit[beyond] = NO_HIT
-    return RayCast(origin_xy_m=origin, heading_rad=heading, angles_rad=angles, distance_m=distance, hit=hit)
+    return RayCast(origin_xy_m=origin, heading_rad=heading, angles_rad=angles, distance_m=distance, hit=hit), blocked
 
 
 def _in_view(origin: np.ndarray, heading: float, points: np.ndarray, config: FovConfig) -> np.ndarray:
@@ -740,19 +788,18 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
     segments, occluder_index = _blocking_occluders(occluders, config)
 
     near_edges = _near_edges(origin, segments, config.range_m)  # (M',) edges within range
-    rays = _cast_rays(origin, heading, boxes, segments, config, valid, near_edges)
-    ray_hit = rays.hit.copy()
-    on_occluder = ray_hit >= num_agents
-    ray_hit[on_occluder] = num_agents + occluder_index[ray_hit[on_occluder] - num_agents]
+    blocker_ids = np.flatnonzero(valid & _boxes_within(origin, boxes, config.range_m))  # (N,) boxes within range
 
-    # Sample points of the valid agents in view, then one exact line-of-sight test for all of them.
+    # Sample points of the valid agents in view; the rays and one exact line-of-sight test for all of them,
+    # against the same blockers (those within range).
     points = _box_points(boxes, _SAMPLE_LOCAL).reshape(-1, 2)  # (A * 9, 2), box_sample_points of the checked boxes
     point_in_view = _in_view(origin, heading, points, config) & np.repeat(valid, SAMPLE_POINTS_PER_BOX)
     candidates = np.flatnonzero(point_in_view)  # (S,)
-    blocker_ids = np.flatnonzero(valid & _boxes_within(origin, boxes, config.range_m))  # (N,)
-    blocked = _line_of_sight_blocked(origin, points[candidates], boxes[blocker_ids],
-                                     _subset(segments, near_edges),
-                                     target_owner=candidates // SAMPLE_POINTS_PER_BOX, box_ids=blocker_ids)
+    rays, blocked = _rays_and_sight(origin, heading, boxes, blocker_ids, segments, near_edges, config,
+                                    points[candidates], candidates // SAMPLE_POINTS_PER_BOX)
+    ray_hit = rays.hit.copy()
+    on_occluder = ray_hit >= num_agents
+    ray_hit[on_occluder] = num_agents + occluder_index[ray_hit[on_occluder] - num_agents]
     point_visible = np.zeros(points.shape[0], bool)
     point_visible[candidates] = ~blocked
     return Visibility(
