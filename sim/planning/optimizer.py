@@ -376,9 +376,9 @@ class SpeedSolution:
     trust_region_m: float = np.inf
 
     def __post_init__(self) -> None:
-        shape = np.shape(self.t_s)
+        shape = _shape(self.t_s)  # the optimizer builds one per step: checks without np.shape's overhead
         for name in ("s_m", "v_mps", "a_mps2"):
-            if np.shape(getattr(self, name)) != shape:
+            if _shape(getattr(self, name)) != shape:
                 raise ValueError(f"SpeedSolution.{name}: shape {np.shape(getattr(self, name))} differs from "
                                  f"t_s shape {shape}")
         if self.status not in STATUSES:
@@ -598,6 +598,7 @@ class SpeedOptimizer:
         bounds = np.cumsum([0, n_p, n_x, n_g, n_g])
         self._px, self._q, self._l, self._u = (self._qp_buf[a:b] for a, b in itertools.pairwise(bounds))
         self._p_dynamic = bool(ca.depends_on(p_nz, ca.vertcat(p, derived)))
+        self._presence = cfg.risk_cost == "presence"
 
         p_colind, p_row = p_upper.sparsity().get_ccs()
         a_colind, a_row = a_mat.sparsity().get_ccs()
@@ -695,7 +696,7 @@ class SpeedOptimizer:
             if self._rho_adapted:  # OSQP adapts its step size rho: a cold solve starts from the initial one
                 solver.update_settings(rho=self._rho0)
                 self._rho_adapted = False
-        if risk:
+        if risk and not warm:  # a warm solve's first R is the shifted plan's (set by _shifted_plan below)
             set_risk(problem, s_bar + s0)
 
         best: tuple[np.ndarray, np.ndarray, str] | None = None
@@ -829,8 +830,11 @@ class SpeedOptimizer:
 
     def _set_risk(self, problem: SpeedProblem, s_m: np.ndarray) -> None:
         """R(s_k, t_k) at absolute positions ``s_m`` (K,), and for risk_cost "presence" its slope there."""
-        self._p_risk[:] = problem.risk_at(s_m)
-        if self.config.risk_cost == "presence":
+        if problem.risk_values.ndim == 1:  # R(s): np.interp straight into the buffer (risk_at's numbers)
+            self._p_risk[:] = np.interp(s_m, problem.risk_s_m, problem.risk_values)
+        else:
+            self._p_risk[:] = problem.risk_at(s_m)
+        if self._presence:
             self._p_risk_slope[:] = problem.risk_slope_at(s_m)
 
     def _shifted_plan(self, problem: SpeedProblem, x_ws: np.ndarray,
@@ -861,7 +865,11 @@ class SpeedOptimizer:
         s0 = problem.s0_m
         self._p_v0[0] = problem.v0_mps
         self._p_s0[0] = s0
-        np.minimum(problem.speed_limit_mps, cfg.v_max_mps, out=self._p_v_up)
+        limit = problem.speed_limit_mps
+        if limit.ndim == 0:  # one limit for every step (the usual problem): the same minimum, one fill
+            self._p_v_up.fill(min(float(limit), cfg.v_max_mps))
+        else:
+            np.minimum(limit, cfg.v_max_mps, out=self._p_v_up)
         # An ego above the limit gets under it at comfortable braking, not at once (which no bound on
         # the deceleration allows): the bound ramps down from the current speed.
         np.maximum(self._p_v_up, problem.v0_mps + self._comfort_ramp, out=self._p_v_up)
@@ -880,7 +888,7 @@ class SpeedOptimizer:
         collision = obstacles is not None and obstacles.size > 0 and cfg.w_collision > 0
         if collision:
             nearest = obstacles.min(axis=0, initial=_FAR_M, where=obstacles >= s0)  # (K,); NaN >= s0: False
-            collision = bool((nearest < _FAR_M).any())
+            collision = bool(nearest.min() < _FAR_M)
         if collision:
             np.subtract(nearest, s0 + cfg.safety_margin_m, out=self._p_obstacle)
             self._p_obstacle /= cfg.collision_scale_m
@@ -915,6 +923,11 @@ def braking_speeds(problem: SpeedProblem, config: OptimizerConfig) -> np.ndarray
     return np.maximum(v0 - decel * t, 0.0)
 
 
+
+
+def _shape(value: Any) -> tuple[int, ...]:
+    """``np.shape(value)``, read straight off an array."""
+    return value.shape if isinstance(value, np.ndarray) else np.shape(value)
 
 
 def _scalar(value: Any, where: str) -> float:

@@ -10,6 +10,7 @@ protocols never need to.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from abc import ABC, abstractmethod
@@ -458,7 +459,9 @@ class Planner(ABC):
         if np.shape(plan.v_mps) != (k,) or not np.all(np.isfinite(plan.v_mps)) or np.any(plan.v_mps < -1e-6):
             raise ValueError(f"planner {self.name}: invalid plan at step {planner_input.step} of "
                              f"{planner_input.scenario_id} (shape {np.shape(plan.v_mps)}, K={k})")
-        return dataclasses.replace(plan, solve_time_s=elapsed)  # the whole method's time, not the solver's
+        timed = copy.copy(plan)  # the whole method's time, not the solver's (``replace`` without re-checking the
+        object.__setattr__(timed, "solve_time_s", elapsed)  # plan's fields: a few us of every step)
+        return timed
 
     @abstractmethod
     def _plan(self, planner_input: PlannerInput) -> SpeedPlan: ...
