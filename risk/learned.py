@@ -65,6 +65,24 @@ class LearnedConfig:
     trace: bool = True
 
 
+@dataclass
+class _Loaded:
+    """A checkpoint as this process loaded it: the network, its metadata and (after a first step) its trace."""
+
+    model: Any
+    meta: dict[str, Any]
+    traced: Any = None
+
+
+_LOADED: dict[tuple[Any, ...], _Loaded] = {}  # this process's loaded checkpoints, by file identity
+_KEPT_CHECKPOINTS = 4
+
+
+def forget_loaded() -> None:
+    """Drop this process's loaded checkpoints (the next learned model loads and traces its own)."""
+    _LOADED.clear()
+
+
 def checkpoint_path(name: str) -> Path:
     """``$RISKMAP_RISK_CHECKPOINT_DIR/<name>.pt`` when that exists, else the shipped ``risk/checkpoints/<name>.pt``."""
     override = os.environ.get(CHECKPOINT_ENV)
@@ -132,11 +150,22 @@ class LearnedRiskModel(RiskModel):
         if not path.is_file():
             raise ValueError(f"risk model {self.name or self.checkpoint_name}: no checkpoint at {path} (train one "
                              f"with `riskmap train risk --data {self.data_kind}`)")
-        self.model, self.meta = load_checkpoint(path, expect_kind=self.data_kind or None)
+        # A checkpoint file is loaded (and its network traced) once per process: every planner built on it after
+        # the first shares the network, which no step changes (eval mode, inference only). The key holds the file's
+        # identity and modification, so a checkpoint written anew at the same path is loaded anew.
+        stat = path.resolve().stat()
+        key = (str(path.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns, self.data_kind)
+        shared = _LOADED.get(key)
+        if shared is None:
+            while len(_LOADED) >= _KEPT_CHECKPOINTS:
+                _LOADED.pop(next(iter(_LOADED)))
+            shared = _LOADED[key] = _Loaded(*load_checkpoint(path, expect_kind=self.data_kind or None))
+        self.model, self.meta = shared.model, dict(shared.meta)
         self.features: FeatureConfig = self.model.features
         self.checkpoint = path
         self._chunks: tuple[RoadMap, MapChunks] | None = None
         self._network: Any = None
+        self._shared: _Loaded | None = shared
 
     @classmethod
     def from_predictor(cls, predictor: Any, meta: dict[str, Any] | None = None,
@@ -149,6 +178,7 @@ class LearnedRiskModel(RiskModel):
         model.checkpoint = None
         model._chunks = None
         model._network = None
+        model._shared = None
         return model
 
     def reset(self) -> None:
@@ -159,6 +189,8 @@ class LearnedRiskModel(RiskModel):
         """The network on batch-1 tensors: traced (``LearnedConfig.trace``) or eager; (1, N, F)."""
         import torch
 
+        if self._network is None and self._shared is not None and self.config.trace:
+            self._network = self._shared.traced  # traced by an earlier planner on this checkpoint, or None
         if self._network is None:
             self._network = self.model
             if self.config.trace:
@@ -172,6 +204,8 @@ class LearnedRiskModel(RiskModel):
                         self._network = traced
                 except (RuntimeError, torch.jit.Error):  # an op torch cannot trace: stay eager
                     self._network = self.model
+                if self._shared is not None:
+                    self._shared.traced = self._network
         return self._network(*inputs)
 
     def _map_chunks(self, road_map: RoadMap) -> MapChunks:

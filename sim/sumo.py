@@ -35,10 +35,16 @@ class SumoError(RuntimeError):
     """libsumo could not do what was asked (start, insert a vehicle, ...)."""
 
 
+_LIBSUMO: list[Any] = []  # the module, once imported (every libsumo call of a step goes through _libsumo)
+
+
 def _libsumo() -> Any:
+    if _LIBSUMO:
+        return _LIBSUMO[0]
     os.environ.setdefault("SUMO_HOME", _sumo_home())
     import libsumo
 
+    _LIBSUMO.append(libsumo)
     return libsumo
 
 

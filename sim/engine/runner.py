@@ -68,6 +68,7 @@ def kept_planner(method: str, config: RunConfig) -> Planner:
 def forget_reused() -> None:
     """Drop everything this process keeps between episodes: planners and their models, converted networks, the idle
     libsumo (the next episode starts as the first of a fresh process does)."""
+    from risk.learned import forget_loaded
     from sim.protocols.closed_loop import forget_networks
     from sim.protocols.hidden_agents import forget_generators
     from sim.protocols.open_loop import forget_truths
@@ -78,6 +79,7 @@ def forget_reused() -> None:
     forget_networks()
     forget_generators()
     forget_truths()
+    forget_loaded()
     close_kept()
 
 

@@ -635,6 +635,7 @@ class SumoWorld(World):
             elif vehicle.kind == "hidden":
                 self._insert_hidden(vehicle, i + 1, ego_pose, observation.world)
         _follow_trajectories(self.sim, self.vehicles, self._index, i + 1, self.closed.hidden_motion)
+        timing.lap("libsumo")  # placements: route matching (SUMO's convertRoad) and libsumo's add and move
 
     def advance(self, i: int) -> None:
         """Step SUMO; record what it reports about the step; check what it placed."""
