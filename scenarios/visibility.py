@@ -215,6 +215,8 @@ def _check_boxes(boxes: np.ndarray, where: str = "boxes", rows: np.ndarray | Non
         if rows.shape != (array.shape[0],):
             raise ValueError(f"{where}: validity mask of shape {rows.shape} for {array.shape[0]} boxes")
         array = np.where(rows[:, None], array, 0.0)
+    if np.isfinite(array).all() and not (array[:, 3:] < 0).any():  # the usual case: two reductions
+        return array
     bad = ~np.all(np.isfinite(array), axis=1) | np.any(array[:, 3:] < 0, axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
