@@ -7,7 +7,7 @@ the knobs are applied to), the objective, the sampler, the budget, the batch siz
     name = "falsify-example"
     methods = ["noap", "ours"]
     protocol = "open_loop"
-    sampler = "tpe"              # random, halton, tpe, cmaes, ce (SAMPLERS)
+    sampler = "tpe"              # random, halton, tpe, cmaes, ce, ceis, cma-me (SAMPLERS)
     budget = 200                 # simulations per method and search
     batch_size = 10              # asked together, run in parallel, told back in ask order
     seed = 0
@@ -436,8 +436,9 @@ def falsify_from_dict(data: dict[str, Any], where: str = "falsify spec",
     if unknown:
         raise ValueError(f"{where}.compare: unknown key(s) {unknown}; known: samplers, seeds")
     samplers = compare.get("samplers")
-    if samplers is None:  # every sampler that can search the space
-        samplers = [s for s in SAMPLERS if _can_search(s, dims, batch_size)]
+    every = samplers is None  # then every sampler that can search the space (filtered below, by its own check)
+    if every:
+        samplers = list(SAMPLERS)
     bad = [s for s in samplers if s not in SAMPLERS]
     if bad:
         raise ValueError(f"{where}.compare.samplers: unknown sampler(s) {bad}; known: {', '.join(SAMPLERS)}")
@@ -455,13 +456,19 @@ def falsify_from_dict(data: dict[str, Any], where: str = "falsify spec",
     spec = FalsifySpec(str(data.get("name", "falsify")), config.methods, protocol, sampler, budget, batch_size, seed,
                        episode_seed, tuple(scenes), tuple(dims), objective, tuple(samplers), tuple(seeds), float(eps),
                        config, where, scene_request)
-    for name in (sampler, *samplers):
+    if every:
+        spec = dataclasses.replace(spec, compare_samplers=tuple(s for s in samplers if _can_search(s, spec)))
+    for name in (sampler, *spec.compare_samplers):
         SAMPLERS[name].check(spec)
     return spec
 
 
-def _can_search(sampler: str, dims: list[Dimension], batch_size: int) -> bool:
-    return sampler != "cmaes" or (len(dims) >= 2 and batch_size >= 2)
+def _can_search(sampler: str, spec: FalsifySpec) -> bool:
+    try:
+        SAMPLERS[sampler].check(spec)
+    except ValueError:
+        return False
+    return True
 
 
 def load_falsify_spec(path: str | Path, scenes: tuple[BaseScene, ...] | None = None) -> FalsifySpec:
@@ -713,6 +720,113 @@ class CrossEntropyIsSampler(Sampler):
         a = self.SMOOTHING
         self.mean = a * mean + (1 - a) * self.mean
         self.std = np.maximum(a * std + (1 - a) * self.std, self.MIN_STD)
+
+
+@_register
+class CmaMeSampler(Sampler):
+    """CMA-ME, quality diversity over the knob space (Fontaine, Togelius, Nikolaidis and Hoover 2020, "Covariance
+    Matrix Adaptation for the Rapid Illumination of Behavior Space"; MAP-Elites' archive, Mouret and Clune 2015),
+    with pyribs: a ``GridArchive``, ``EMITTERS`` ``EvolutionStrategyEmitter``s with the two-stage improvement
+    ranker (``2imp``: a solution that fills a new archive cell ranks above one that improves a cell's elite, and
+    that one above one the archive rejects) and a ``Scheduler``.
+
+    - Solutions: the unit vectors ``u``, bounded to the cube (pyribs resamples a draw outside it).
+    - Objective (higher is better): ``-max(robustness, 0)``, saturated at failure. A cell's failure is as good as
+      a failure gets, so a second failure in a cell it already broke is rejected (status 0) and ranks last: the
+      emitters are pushed off the cells they broke, to cells they have not reached.
+    - Measures: where the simulated scene lies: each knob's unit coordinate, or the extra cell ``NOT_ACTING``
+      below 0 where the knob does not act on the scene (``applied_knobs``: the same scene whatever its value), and
+      the base scene's coordinate. Archive: ``BINS`` equal bins per knob, one per choice (a choice's bins are its
+      cells), plus the not-acting cell per knob; the scene dimension is its choices.
+    - Batch: one ask is every emitter's batch, ``batch_size / EMITTERS`` each. The first batch is uniform
+      (numpy ``Generator``); it fills the archive, and emitter ``i`` starts at its ``i``-th lowest robustness.
+      An emitter restarts (pyribs' ``no_improvement`` rule and CMA-ES's stops) from an elite the archive draws.
+    - Seeds: every pyribs generator (archive, emitters) is seeded from the search seed.
+
+    Design (fixed before any NOAP or Ours result; docs/falsification.md, "cma-me"): ``BINS`` 4 is finer than the
+    failure cells' 3 bins (the cells do not nest) and gives a few hundred cells, about the budget, so that cells
+    fill and the ranker's improvement stage acts within it; ``SIGMA0`` is one archive bin; ``EMITTERS`` 2 is the
+    most a batch of 6 holds with 3 draws per emitter.
+    """
+
+    name = "cma-me"
+    description = ("CMA-ME quality diversity (pyribs: GridArchive over the knobs' unit coordinates, 4 bins each, 2 "
+                   "EvolutionStrategyEmitters with the two-stage improvement ranker, Scheduler); objective "
+                   "-robustness saturated at failure, so broken cells stop paying and the search spreads")
+    EMITTERS = 2
+    BINS = 4  # archive bins per knob, over its unit range
+    SIGMA0 = 0.25  # the emitters' initial step: one archive bin
+    NOT_ACTING = -0.5 / BINS  # the measure of a knob that does not act on the scene: a cell of its own, below 0
+
+    def __init__(self, spec: FalsifySpec, seed: int) -> None:
+        super().__init__(spec, seed)
+        try:
+            from ribs.archives import GridArchive
+        except ImportError:
+            raise _missing("ribs (pyribs)") from None
+        self.check(spec)
+        streams = np.random.SeedSequence([seed, 35]).spawn(2 + self.EMITTERS)  # start, archive, each emitter
+        self.rng = np.random.default_rng(streams[0])
+        self.emitter_seeds = streams[2:]
+        dims, ranges = [], []
+        for dim in self.dims:
+            if dim.name == SCENE_DIM:
+                dims.append(len(dim.choices))
+                ranges.append((0.0, 1.0))
+            else:
+                bins = self.BINS if dim.kind == "float" else len(dim.choices)
+                dims.append(bins + 1)  # + the not-acting cell, [-1 / bins, 0)
+                ranges.append((-1.0 / bins, 1.0))
+        archive_seed = int(np.random.default_rng(streams[1]).integers(2**31))
+        self.archive = GridArchive(solution_dim=len(self.dims), dims=dims, ranges=ranges, seed=archive_seed)
+        self.scheduler: Any = None  # built after the uniform first batch
+        self.asked: np.ndarray | None = None  # (batch_size, D) the whole last batch
+
+    @classmethod
+    def check(cls, spec: FalsifySpec) -> None:
+        per, left = divmod(spec.batch_size, cls.EMITTERS)
+        if left or per < 2:
+            raise ValueError(f"sampler cma-me: batch_size {spec.batch_size} does not split into {cls.EMITTERS} "
+                             f"emitters of >= 2 draws each (one ask is every emitter's batch): use an even "
+                             f"batch_size >= {2 * cls.EMITTERS}")
+
+    def measures(self, u: np.ndarray) -> np.ndarray:
+        """(n, D) -> (n, D): each knob's unit coordinate, or ``NOT_ACTING`` where it does not act on the scene."""
+        out = np.array(u, np.float64)
+        for row, x in zip(out, u, strict=True):
+            scene, values = self.spec.decode(x)
+            applied = applied_knobs(scene.family, values)
+            for j, dim in enumerate(self.dims):
+                if dim.name != SCENE_DIM and dim.name not in applied:
+                    row[j] = self.NOT_ACTING
+        return out
+
+    def ask(self, n: int) -> np.ndarray:
+        if self.scheduler is None:
+            self.asked = self.rng.random((self.spec.batch_size, len(self.dims)))  # the uniform first batch
+        else:
+            self.asked = np.array(self.scheduler.ask(), np.float64)  # (batch_size, D), inside the cube
+        return self.asked[:n].copy()
+
+    def tell(self, u: np.ndarray, values: np.ndarray) -> None:
+        if len(values) < self.spec.batch_size:  # a last, partial batch ends the search: nothing to learn from it
+            return
+        objective = -np.maximum(np.asarray(values, np.float64), 0.0)  # (n,) higher is closer to failing
+        measures = self.measures(u)
+        if self.scheduler is not None:
+            self.scheduler.tell(objective, measures)
+            return
+        from ribs.emitters import EvolutionStrategyEmitter
+        from ribs.schedulers import Scheduler
+
+        self.archive.add(solution=u, objective=objective, measures=measures)
+        starts = u[np.argsort(values, kind="stable")]
+        per = self.spec.batch_size // self.EMITTERS
+        emitters = [EvolutionStrategyEmitter(self.archive, x0=starts[i % len(starts)], sigma0=self.SIGMA0,
+                                             ranker="2imp", bounds=[(0.0, 1.0)] * len(self.dims), batch_size=per,
+                                             seed=self.emitter_seeds[i])
+                    for i in range(self.EMITTERS)]
+        self.scheduler = Scheduler(self.archive, emitters)
 
 
 # --------------------------------------------------------------------------------------------

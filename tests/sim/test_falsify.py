@@ -4,6 +4,7 @@ bit for bit (open loop, NOAP, one left-turn scene, 4 simulations per search)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -250,3 +251,52 @@ def test_methods_with_their_own_default_config_share_a_directory_and_a_set_confi
     base = _spec()
     assert _spec(methods=["opbp", "srq-p"]).hash == base.hash  # their configs, filled by default, change nothing
     assert _spec(methods=["opbp"], config={"method_configs": {"opbp": {"torch_threads": 2}}}).hash != base.hash
+
+
+# ------------------------------------------------------------------ cma-me (pyribs quality diversity)
+
+
+def test_cma_me_refuses_a_batch_size_its_emitters_cannot_split_by_name():
+    for batch_size in (3, 2):
+        with pytest.raises(ValueError, match=rf"sampler cma-me: batch_size {batch_size} does not split into 2"):
+            _spec(sampler="cma-me", batch_size=batch_size)
+    with pytest.raises(ValueError, match=r"sampler cma-me: batch_size 5"):  # a --compare sampler is checked too
+        _spec(batch_size=5, compare={"samplers": ["cma-me"]})
+    assert "cma-me" not in _spec().compare_samplers  # by default, the samplers that can search the spec
+    assert "cma-me" in _spec(batch_size=4).compare_samplers
+
+
+def test_cma_me_is_deterministic_for_a_seed_and_batch_size_and_saturates_at_failure():
+    spec = _spec(sampler="cma-me", batch_size=4, budget=16,
+                 space={"interactor_delay_s": [-1.0, 1.0], "occluder_setback_m": [1.0, 8.0],
+                        "twin": ["critical", "shifted"]})
+
+    def run(seed, batch_size=4):
+        sampler = SAMPLERS["cma-me"](dataclasses.replace(spec, batch_size=batch_size), seed)
+        asked = []
+        for _ in range(16 // batch_size):
+            u = sampler.ask(batch_size)
+            sampler.tell(u, np.abs(u[:, 0] - 0.6) - 0.1)  # a toy robustness: fails in a band of the delay
+            asked.append(u)
+        return sampler, np.concatenate(asked)
+
+    sampler, asked = run(0)
+    np.testing.assert_array_equal(asked, run(0)[1])
+    assert not np.array_equal(asked, run(1)[1]) and not np.array_equal(asked, run(0, batch_size=8)[1])
+    assert np.all((asked >= 0) & (asked <= 1)) and len(np.unique(asked, axis=0)) == 16
+    elites = sampler.archive.data()
+    assert np.all(elites["objective"] <= 0) and np.any(elites["objective"] == 0)  # -max(robustness, 0)
+    # where the twin is shifted, the delay does not act (the twin sets its own): one cell, not four
+    measures = sampler.measures(np.array([[0.1, 0.5, 0.9], [0.8, 0.5, 0.9], [0.1, 0.5, 0.1]]))
+    assert measures[0, 0] == measures[1, 0] == sampler.NOT_ACTING and measures[2, 0] == 0.1
+
+
+def test_a_cma_me_search_killed_mid_batch_resumes_to_the_same_table(tmp_path):
+    spec = _spec(sampler="cma-me", batch_size=4, budget=8)  # the uniform first batch, then one of the emitters'
+    run_falsify(spec, tmp_path / "whole", executor=InlineExecutor())
+    first = run_falsify(spec, tmp_path / "killed", executor=_Reversed(), stop_after=6)
+    assert first[0].ran == 6
+    again = run_falsify(spec, tmp_path / "killed", executor=InlineExecutor())
+    assert (again[0].ran, again[0].resumed) == (2, 6)
+    resumed, reference = _table(tmp_path / "killed"), _table(tmp_path / "whole")
+    assert len(resumed) == 8 and resumed.equals(reference)
