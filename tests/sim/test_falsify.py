@@ -264,6 +264,8 @@ def test_cma_me_refuses_a_batch_size_its_emitters_cannot_split_by_name():
         _spec(batch_size=5, compare={"samplers": ["cma-me"]})
     assert "cma-me" not in _spec().compare_samplers  # by default, the samplers that can search the spec
     assert "cma-me" in _spec(batch_size=4).compare_samplers
+    # a new sampler names searches only: the spec of a directory holding the others' searches is the same
+    assert _spec(batch_size=4, compare={"samplers": ["tpe", "cma-me"]}).hash == _spec(batch_size=4).hash
 
 
 def test_cma_me_is_deterministic_for_a_seed_and_batch_size_and_saturates_at_failure():
