@@ -148,16 +148,24 @@ BOOTSTRAP_DRAWS = 4000
 
 
 def _ratio_ci(values: np.ndarray, reference: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Percentile bootstrap interval of mean(values) / mean(reference), each resampled apart (rule 7)."""
+    """Percentile bootstrap interval of mean(values) / mean(reference), each resampled apart (rule 7):
+    ``scipy.stats.bootstrap`` over the two samples, unpaired. A resample whose reference mean is 0 gives an
+    infinite ratio (the interval's top is then inf); a reference of zeros alone gives no interval (NaN, NaN)."""
+    from scipy import stats
+
     values, reference = np.asarray(values, np.float64), np.asarray(reference, np.float64)
-    if len(values) < 2 or len(reference) < 2:
+    if len(values) < 2 or len(reference) < 2 or not np.any(reference > 0):
         return math.nan, math.nan
-    rng = np.random.default_rng(31)
-    top = values[rng.integers(0, len(values), (BOOTSTRAP_DRAWS, len(values)))].mean(axis=1)
-    bottom = reference[rng.integers(0, len(reference), (BOOTSTRAP_DRAWS, len(reference)))].mean(axis=1)
-    ratios = np.where(bottom > 0, top / np.where(bottom > 0, bottom, 1.0), np.inf)
-    low, high = np.quantile(ratios, [0.5 - confidence / 2, 0.5 + confidence / 2])
-    return float(low), float(high)
+
+    def ratio(top: np.ndarray, bottom: np.ndarray, axis: int = -1) -> np.ndarray:
+        top, bottom = np.mean(top, axis=axis), np.mean(bottom, axis=axis)
+        return np.where(bottom > 0, top / np.where(bottom > 0, bottom, 1.0), np.inf)
+
+    with np.errstate(invalid="ignore"):  # inf - inf between two infinite resamples: the top stays inf
+        interval = stats.bootstrap((values, reference), ratio, n_resamples=BOOTSTRAP_DRAWS, confidence_level=confidence,
+                                   method="percentile", rng=np.random.default_rng(31)).confidence_interval
+    high = float(interval.high)
+    return float(interval.low), math.inf if math.isnan(high) else high
 
 
 def compare_samplers(searches: list[dict[str, Any]]) -> list[dict[str, Any]]:
