@@ -10,12 +10,45 @@ dimension letters of DESIGN.md (P polyline points, N points, B boxes).
 from __future__ import annotations
 
 import math
+import os
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 
 STRAIGHT_LIMIT_RAD = math.radians(40.0)  # [rad] |heading change| below this is a straight movement
 TURN_STRAIGHT, TURN_LEFT, TURN_RIGHT, TURN_UTURN = "straight", "left", "right", "uturn"
 UTURN_LIMIT_RAD = math.radians(150.0)  # [rad] |heading change| above this is a U-turn
+
+KERNELS_ENV = "RISKMAP_KERNELS"  # "numpy": the reference code only, never the compiled kernels
+_KERNELS: dict[str, Any] = {}  # "module": scenarios.kernels, or None where numba is missing or not wanted
+
+
+def compiled_kernels() -> ModuleType | None:
+    """``scenarios.kernels`` (numba loops bitwise equal to the numpy code here and in ``scenarios.visibility``),
+    imported on first use; None where numba is missing or ``RISKMAP_KERNELS=numpy`` (read once per process)."""
+    try:
+        return _KERNELS["module"]
+    except KeyError:
+        wanted = os.environ.get(KERNELS_ENV, "").strip().lower() != "numpy"
+        _KERNELS["module"] = _import_kernels() if wanted else None
+        return _KERNELS["module"]
+
+
+def _import_kernels() -> ModuleType | None:
+    try:
+        from scenarios import kernels
+    except ImportError:  # numba is optional (the sim extra): the numpy code is the reference
+        return None
+    return kernels
+
+
+def use_kernels(enabled: bool) -> ModuleType | None:
+    """Switch the compiled kernels on (where numba imports) or off in this process, whatever ``RISKMAP_KERNELS``
+    says (tests compare the two paths); returns the kernels module now in use, or None."""
+    _KERNELS["module"] = _import_kernels() if enabled else None
+    return _KERNELS["module"]
+
 
 _BOX_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (4, 2) CCW from front-left
 
@@ -340,6 +373,12 @@ def project_on_vertex_segments(points_xy_m: np.ndarray, s_m: np.ndarray, segment
             not matched on its far part); a point with no candidate in it gets s NaN, lateral inf.
     """
     points = points_xy_m
+    kernels = compiled_kernels()
+    if kernels is not None:
+        window = (0.0, 0.0) if s_window_m is None else s_window_m
+        return kernels.project_on_vertex_segments(
+            np.ascontiguousarray(points, np.float64), s_m, *segments, np.ascontiguousarray(vertex, np.int64),
+            float(window[0]), float(window[1]), s_window_m is not None)
     fallback = None
     if s_window_m is not None:
         s_vertex = s_m[vertex]

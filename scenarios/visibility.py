@@ -563,6 +563,9 @@ def _cast_rays(origin: np.ndarray, heading: float, boxes: np.ndarray, segments: 
     return _rays_and_sight(origin, heading, boxes, np.flatnonzero(usable), segments, near_edges, config)[0]
 
 
+_NO_TARGETS = np.zeros((0, 2))
+
+
 def _rays_and_sight(origin: np.ndarray, heading: float, boxes: np.ndarray, box_index: np.ndarray,
                     segments: PackedSegments, near_edges: np.ndarray, config: FovConfig,
                     targets: np.ndarray | None = None,
@@ -579,6 +582,17 @@ def _rays_and_sight(origin: np.ndarray, heading: float, boxes: np.ndarray, box_i
     s = 0 if targets is None else targets.shape[0]
     angles = heading + _ray_offsets_rad(r, config.fov_rad)  # (R,)
     ray_cos, ray_sin = np.cos(angles), np.sin(angles)  # (R,)
+    kernels = geometry.compiled_kernels()
+    if kernels is not None:  # the same numbers from compiled loops (scenarios.kernels), the cosines numpy's
+        picked = boxes[box_index]  # (N', 5)
+        distance, hit, blocked = kernels.rays_and_sight(
+            origin, ray_cos, ray_sin, picked, np.cos(picked[:, 2]), np.sin(picked[:, 2]), box_index,
+            segments.start_m[near_edges], segments.edge_m[near_edges], num_boxes + segments.owner[near_edges],
+            _NO_TARGETS if targets is None else np.ascontiguousarray(targets),
+            np.full(s, NO_HIT, np.int64) if target_owner is None else target_owner.astype(np.int64, copy=False),
+            num_boxes, float(config.range_m))
+        return RayCast(origin_xy_m=origin, heading_rad=heading, angles_rad=angles, distance_m=distance,
+                       hit=hit), blocked
     distance = np.full(r, np.inf)
     hit = np.full(r, NO_HIT, np.int64)
     blocked = np.zeros(s, bool)

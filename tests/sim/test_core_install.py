@@ -1,5 +1,5 @@
 """What a user who installs only the core (``pip install -e .``, no ``sim`` or ``ml`` extra) can do: read,
-make, inspect, draw and convert scenes. Run with torch, libsumo, CasADi, OSQP and Ray made unimportable."""
+make, inspect, draw and convert scenes. Run with torch, libsumo, CasADi, OSQP, numba and Ray made unimportable."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ BLOCKER = """
 import importlib.abc, sys
 class Blocked(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "libsumo", "casadi", "osqp", "ray"):
+        if name.split(".")[0] in ("torch", "libsumo", "casadi", "osqp", "ray", "numba"):
             raise ImportError(f"{name} is not installed (an extra)")
 sys.meta_path.insert(0, Blocked())
 from sim.cli import main

@@ -1,0 +1,221 @@
+"""Compiled (numba) kernels for the per-step geometry: the rays and sight lines of ``scenarios.visibility`` and
+the polyline projection of ``scenarios.geometry``.
+
+The numpy code in those modules is the reference: these loops do its arithmetic, operation for operation in
+the same order, without fastmath (no reassociation, no fused multiply-adds), so their outputs are bitwise
+equal to it (tests/scenarios/test_kernels.py). What they save is numpy's per-call overhead (a step makes
+hundreds of small array calls) and its (lines x blockers) buffers, not flops. Transcendental functions (cos,
+sin, arctan2, hypot) stay in numpy, in the callers: numba's libm calls could round differently.
+
+numpy semantics kept on purpose:
+
+* ``np.minimum``/``np.maximum`` propagate NaN and return the second operand on ties (``_min``, ``_max``);
+* ``np.argmin`` returns the first minimum, and the first NaN if there is one;
+* ``np.sign(-0.0)`` is +0.0; a float division by zero gives inf or NaN (``error_model="numpy"``).
+
+This module imports numba; ``scenarios.geometry.compiled_kernels`` imports it lazily (or not at all under
+``RISKMAP_KERNELS=numpy``, or where numba is missing). ``cache=True`` keeps the machine code under
+``__pycache__``: the first process compiles (a few seconds), later ones load it; ``warm_up`` compiles or loads
+every kernel once (a forkserver that runs it hands its workers the loaded code).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "error_model": "numpy", "nogil": True}
+
+
+@numba.njit(inline="always")
+def _min(a: float, b: float) -> float:
+    """``np.minimum``: NaN if either is NaN, else the smaller, the second on a tie."""
+    return a if (a < b or a != a) else b
+
+
+@numba.njit(inline="always")
+def _max(a: float, b: float) -> float:
+    """``np.maximum``: NaN if either is NaN, else the larger, the second on a tie."""
+    return a if (a > b or a != a) else b
+
+
+@numba.njit(inline="always")
+def _box_entry(dir_x: float, dir_y: float, cos: float, sin: float, origin_x: float, origin_y: float,
+               half_length: float, half_width: float) -> float:
+    """``visibility._box_entry`` of one (line, box) pair: the t at which ``o + t d`` enters the box, inf if none."""
+    # 1. d' = R(yaw)^T d.
+    local_x = dir_x * cos + dir_y * sin
+    local_y = dir_y * cos - dir_x * sin
+    # 2. Slab bounds along x, 3. along y, then the intersection of the two intervals.
+    inv_x = 1.0 / local_x
+    inv_y = 1.0 / local_y
+    low = (-half_length - origin_x) * inv_x
+    high = (half_length - origin_x) * inv_x
+    t_near = _min(low, high)
+    t_far = _max(low, high)
+    low = (-half_width - origin_y) * inv_y
+    high = (half_width - origin_y) * inv_y
+    t_near = _max(t_near, _min(low, high))
+    t_far = _min(t_far, _max(low, high))
+    # 4. A hit enters at t >= 0 and leaves after entering.
+    if t_near >= 0.0 and t_near <= t_far:
+        return t_near
+    return math.inf
+
+
+@numba.njit(inline="always")
+def _edge_crossing(dir_x: float, dir_y: float, edge_x: float, edge_y: float, w_x: float, w_y: float,
+                   w_cross_e: float) -> float:
+    """``visibility._edge_crossing`` of one (line, edge) pair: t = (w x e) / (d x e) where u in [0, 1], else inf."""
+    denom = dir_x * edge_y - dir_y * edge_x
+    t = w_cross_e / denom
+    u = (dir_y * w_x - dir_x * w_y) / denom
+    if t >= 0.0 and u >= 0.0 and u <= 1.0:
+        return t
+    return math.inf
+
+
+@numba.njit(**_JIT)
+def rays_and_sight(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray, boxes: np.ndarray,
+                   box_cos: np.ndarray, box_sin: np.ndarray, box_index: np.ndarray, edge_start: np.ndarray,
+                   edge: np.ndarray, edge_code: np.ndarray, targets: np.ndarray, target_owner: np.ndarray,
+                   num_boxes: int, range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``visibility._rays_and_sight``'s numbers: (R,) first-hit distance [m] and hit code per ray, (S,) blocked.
+
+    Args:
+        origin: (2,) sensor origin [m]; ``ray_cos``, ``ray_sin`` (R,) unit ray directions.
+        boxes: (N', 5) the blocker boxes (already picked by ``box_index`` (N',), their agent indices),
+            ``box_cos``, ``box_sin`` (N',) their yaw's cosine and sine (numpy's).
+        edge_start, edge: (M', 2) the blocking edges' start points and vectors [m]; ``edge_code`` (M',) the hit
+            code of each (``num_boxes`` + its polygon).
+        targets: (S, 2) sight-line targets [m]; ``target_owner`` (S,) the box each belongs to (not a blocker of it).
+        range_m: [m] distances beyond it become ``range_m``, with no hit.
+    """
+    r, n, m, s = ray_cos.shape[0], boxes.shape[0], edge.shape[0], targets.shape[0]
+    ox, oy = origin[0], origin[1]
+    # Box frames: R(yaw)^T (origin - centre), half extents (as visibility._box_frames).
+    frame_x = np.empty(n)
+    frame_y = np.empty(n)
+    half_length = np.empty(n)
+    half_width = np.empty(n)
+    for j in range(n):
+        rel_x, rel_y = ox - boxes[j, 0], oy - boxes[j, 1]
+        frame_x[j] = rel_x * box_cos[j] + rel_y * box_sin[j]
+        frame_y[j] = -rel_x * box_sin[j] + rel_y * box_cos[j]
+        half_length[j] = 0.5 * boxes[j, 3]
+        half_width[j] = 0.5 * boxes[j, 4]
+    # Edge frames: w = start - origin and w x e (as visibility._edge_frames).
+    w_x = np.empty(m)
+    w_y = np.empty(m)
+    w_cross_e = np.empty(m)
+    for j in range(m):
+        w_x[j], w_y[j] = edge_start[j, 0] - ox, edge_start[j, 1] - oy
+        w_cross_e[j] = w_x[j] * edge[j, 1] - w_y[j] * edge[j, 0]
+    distance = np.full(r, math.inf)
+    hit = np.full(r, -1, np.int64)
+    # 1. Rays: the first box entered (first in order on a tie), then a nearer edge crossing replaces it.
+    for i in range(r):
+        dx, dy = ray_cos[i], ray_sin[i]
+        if n:
+            best, first = math.inf, 0
+            for j in range(n):
+                t = _box_entry(dx, dy, box_cos[j], box_sin[j], frame_x[j], frame_y[j], half_length[j],
+                               half_width[j])
+                if t < best:
+                    best, first = t, j
+            distance[i] = best
+            if math.isfinite(best):
+                hit[i] = box_index[first]
+        if m:
+            best, first = math.inf, 0
+            for j in range(m):
+                t = _edge_crossing(dx, dy, edge[j, 0], edge[j, 1], w_x[j], w_y[j], w_cross_e[j])
+                if t < best:
+                    best, first = t, j
+            if best < distance[i]:
+                distance[i] = best
+                hit[i] = edge_code[first]
+        if distance[i] > range_m:
+            distance[i] = range_m
+            hit[i] = -1
+    # 2. Sight lines (not normalised: t = 1 at the target): blocked by a box (not its own) or an edge before it.
+    blocked = np.zeros(s, np.bool_)
+    for i in range(s):
+        dx, dy = targets[i, 0] - ox, targets[i, 1] - oy
+        for j in range(n):
+            if target_owner[i] != box_index[j] and _box_entry(
+                    dx, dy, box_cos[j], box_sin[j], frame_x[j], frame_y[j], half_length[j], half_width[j]) < 1.0:
+                blocked[i] = True
+                break
+        if blocked[i]:
+            continue
+        for j in range(m):
+            if _edge_crossing(dx, dy, edge[j, 0], edge[j, 1], w_x[j], w_y[j], w_cross_e[j]) < 1.0:
+                blocked[i] = True
+                break
+    return distance, hit, blocked
+
+
+@numba.njit(**_JIT)
+def project_on_vertex_segments(points: np.ndarray, s_m: np.ndarray, start_x: np.ndarray, start_y: np.ndarray,
+                               delta_x: np.ndarray, delta_y: np.ndarray, length2: np.ndarray, vertex: np.ndarray,
+                               window_low: float, window_high: float, windowed: bool
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """``geometry.project_on_vertex_segments``'s numbers: (N,) arc length and signed lateral offset [m].
+
+    Candidates per point, in the reference's order: the segment starting at each vertex of ``vertex`` (N, k),
+    then the one ending there; a vertex outside ``[window_low, window_high]`` (when ``windowed``) gives none.
+    """
+    n, k = vertex.shape
+    last_segment = s_m.shape[0] - 2
+    s_out = np.empty(n)
+    lateral_out = np.empty(n)
+    for i in range(n):
+        px, py = points[i, 0], points[i, 1]
+        fallback = windowed
+        best_d2, best_seg, best_t = math.inf, -1, 0.0
+        best_dx = best_dy = best_rx = best_ry = best_l2 = 0.0
+        found_nan = False
+        for c in range(2 * k):
+            v = vertex[i, c % k]
+            if windowed and not (s_m[v] >= window_low and s_m[v] <= window_high):
+                v = -1
+            elif windowed:
+                fallback = False
+            seg = v if c < k else v - 1
+            usable = seg >= 0 and seg <= last_segment
+            if not usable:
+                seg = 0
+            dx, dy, l2 = delta_x[seg], delta_y[seg], length2[seg]
+            rx, ry = px - start_x[seg], py - start_y[seg]
+            t = _min(_max((rx * dx + ry * dy) / l2, 0.0), 1.0)
+            off_x, off_y = rx - t * dx, ry - t * dy
+            d2 = off_x * off_x + off_y * off_y if usable else math.inf
+            # np.argmin: the first minimum, or the first NaN.
+            if not found_nan and (c == 0 or d2 < best_d2 or d2 != d2):
+                best_d2, best_seg, best_t = d2, seg, t
+                best_dx, best_dy, best_rx, best_ry, best_l2 = dx, dy, rx, ry, l2
+                found_nan = d2 != d2
+        if fallback:
+            s_out[i], lateral_out[i] = math.nan, math.inf
+            continue
+        s_out[i] = s_m[best_seg] + best_t * math.sqrt(best_l2)
+        cross = best_dx * best_ry - best_dy * best_rx
+        sign = 1.0 if cross > 0.0 else (-1.0 if cross < 0.0 else (0.0 if cross == 0.0 else cross))
+        lateral_out[i] = sign * math.sqrt(best_d2)
+    return s_out, lateral_out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the argument types the callers pass."""
+    origin = np.zeros(2)
+    ray = np.ones(1)
+    boxes = np.zeros((1, 5))
+    index = np.zeros(1, np.int64)
+    rays_and_sight(origin, ray, ray, boxes, ray, ray, index, np.zeros((1, 2)), np.ones((1, 2)), index,
+                   np.ones((1, 2)), index, 1, 1.0)
+    xy = np.array([[0.0, 0.0], [1.0, 0.0]])
+    project_on_vertex_segments(np.zeros((1, 2)), np.array([0.0, 1.0]), xy[:1, 0].copy(), xy[:1, 1].copy(),
+                               np.ones(1), np.zeros(1), np.ones(1), np.zeros((1, 1), np.int64), 0.0, 1.0, True)
