@@ -77,6 +77,31 @@ def _edge_crossing(dir_x: float, dir_y: float, edge_x: float, edge_y: float, w_x
     return math.inf
 
 
+# Relative slack of the pre-tests: 1e-9 of the numbers' magnitudes, millions of times the rounding of the exact
+# tests (~1e-16 relative), so a pair the pre-test skips is one the exact test would find no hit in.
+_SLACK = 1e-9
+
+
+@numba.njit(inline="always")
+def _box_out_of_reach(dir_x: float, dir_y: float, centre_x: float, centre_y: float, reach: float) -> bool:
+    """The line ``o + t d`` (t >= 0) passes farther than ``reach`` (>= the box's half diagonal, with slack) from
+    the centre: it cannot enter the box. |d x c| > reach |d|_1, or c behind the origin by more than that."""
+    norm = abs(dir_x) + abs(dir_y)
+    return (abs(dir_x * centre_y - dir_y * centre_x) > reach * norm
+            or dir_x * centre_x + dir_y * centre_y < -reach * norm)
+
+
+@numba.njit(inline="always")
+def _edge_on_one_side(dir_x: float, dir_y: float, w_x: float, w_y: float, end_x: float, end_y: float,
+                      scale: float) -> bool:
+    """Both ends of the edge (w and w + e from the origin) lie clearly on one side of the line along d: u is
+    outside [0, 1] by far more than rounding (u = a / (a - b) for a = d x w, b = d x (w + e))."""
+    a = dir_x * w_y - dir_y * w_x
+    b = dir_x * end_y - dir_y * end_x
+    margin = scale * (abs(dir_x) + abs(dir_y))
+    return (a > margin and b > margin) or (a < -margin and b < -margin)
+
+
 @numba.njit(**_JIT)
 def rays_and_sight(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray, boxes: np.ndarray,
                    box_cos: np.ndarray, box_sin: np.ndarray, box_index: np.ndarray, edge_start: np.ndarray,
@@ -95,24 +120,35 @@ def rays_and_sight(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray,
     """
     r, n, m, s = ray_cos.shape[0], boxes.shape[0], edge.shape[0], targets.shape[0]
     ox, oy = origin[0], origin[1]
-    # Box frames: R(yaw)^T (origin - centre), half extents (as visibility._box_frames).
+    # Box frames: R(yaw)^T (origin - centre), half extents (as visibility._box_frames); and for the cheap
+    # pre-test below, the centre from the origin and a radius holding the box.
     frame_x = np.empty(n)
     frame_y = np.empty(n)
     half_length = np.empty(n)
     half_width = np.empty(n)
+    centre_x = np.empty(n)
+    centre_y = np.empty(n)
+    reach = np.empty(n)
     for j in range(n):
         rel_x, rel_y = ox - boxes[j, 0], oy - boxes[j, 1]
         frame_x[j] = rel_x * box_cos[j] + rel_y * box_sin[j]
         frame_y[j] = -rel_x * box_sin[j] + rel_y * box_cos[j]
         half_length[j] = 0.5 * boxes[j, 3]
         half_width[j] = 0.5 * boxes[j, 4]
-    # Edge frames: w = start - origin and w x e (as visibility._edge_frames).
+        centre_x[j], centre_y[j] = -rel_x, -rel_y
+        reach[j] = (half_length[j] + half_width[j]) * (1.0 + _SLACK) + _SLACK * (abs(rel_x) + abs(rel_y))
+    # Edge frames: w = start - origin and w x e (as visibility._edge_frames); the end from the origin.
     w_x = np.empty(m)
     w_y = np.empty(m)
     w_cross_e = np.empty(m)
+    end_x = np.empty(m)
+    end_y = np.empty(m)
+    scale = np.empty(m)
     for j in range(m):
         w_x[j], w_y[j] = edge_start[j, 0] - ox, edge_start[j, 1] - oy
         w_cross_e[j] = w_x[j] * edge[j, 1] - w_y[j] * edge[j, 0]
+        end_x[j], end_y[j] = w_x[j] + edge[j, 0], w_y[j] + edge[j, 1]
+        scale[j] = _SLACK * (abs(w_x[j]) + abs(w_y[j]) + abs(end_x[j]) + abs(end_y[j]))
     distance = np.full(r, math.inf)
     hit = np.full(r, -1, np.int64)
     # 1. Rays: the first box entered (first in order on a tie), then a nearer edge crossing replaces it.
@@ -121,6 +157,8 @@ def rays_and_sight(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray,
         if n:
             best, first = math.inf, 0
             for j in range(n):
+                if _box_out_of_reach(dx, dy, centre_x[j], centre_y[j], reach[j]):
+                    continue
                 t = _box_entry(dx, dy, box_cos[j], box_sin[j], frame_x[j], frame_y[j], half_length[j],
                                half_width[j])
                 if t < best:
@@ -131,6 +169,8 @@ def rays_and_sight(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray,
         if m:
             best, first = math.inf, 0
             for j in range(m):
+                if _edge_on_one_side(dx, dy, w_x[j], w_y[j], end_x[j], end_y[j], scale[j]):
+                    continue
                 t = _edge_crossing(dx, dy, edge[j, 0], edge[j, 1], w_x[j], w_y[j], w_cross_e[j])
                 if t < best:
                     best, first = t, j
@@ -145,17 +185,91 @@ def rays_and_sight(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray,
     for i in range(s):
         dx, dy = targets[i, 0] - ox, targets[i, 1] - oy
         for j in range(n):
-            if target_owner[i] != box_index[j] and _box_entry(
+            if target_owner[i] != box_index[j] and not _box_out_of_reach(
+                    dx, dy, centre_x[j], centre_y[j], reach[j]) and _box_entry(
                     dx, dy, box_cos[j], box_sin[j], frame_x[j], frame_y[j], half_length[j], half_width[j]) < 1.0:
                 blocked[i] = True
                 break
         if blocked[i]:
             continue
         for j in range(m):
-            if _edge_crossing(dx, dy, edge[j, 0], edge[j, 1], w_x[j], w_y[j], w_cross_e[j]) < 1.0:
+            if not _edge_on_one_side(dx, dy, w_x[j], w_y[j], end_x[j], end_y[j], scale[j]) and _edge_crossing(
+                    dx, dy, edge[j, 0], edge[j, 1], w_x[j], w_y[j], w_cross_e[j]) < 1.0:
                 blocked[i] = True
                 break
     return distance, hit, blocked
+
+
+_SAMPLE_LOCAL = np.array([[0.0, 0.0], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5],
+                          [0.5, 0.0], [0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]])  # visibility._SAMPLE_LOCAL
+
+
+@numba.njit(**_JIT)
+def visibility_full_circle(origin: np.ndarray, ray_cos: np.ndarray, ray_sin: np.ndarray, boxes: np.ndarray,
+                           box_cos: np.ndarray, box_sin: np.ndarray, valid: np.ndarray, edge_start: np.ndarray,
+                           edge: np.ndarray, length2: np.ndarray, edge_code: np.ndarray, range_m: float
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``visibility.visibility_from_pose``'s numbers for a full-circle sensor, from the checked inputs.
+
+    Args:
+        origin: (2,) sensor origin [m]; ``ray_cos``, ``ray_sin`` (R,) unit ray directions.
+        boxes: (A, 5) agent boxes (invalid rows zeroed), ``box_cos``, ``box_sin`` (A,) their yaw's cosine and
+            sine (numpy's); ``valid`` (A,) the agents that block and may be seen (the ego left out).
+        edge_start, edge: (M, 2) every blocking occluder edge's start and vector [m], ``length2`` (M,) its
+            squared length, ``edge_code`` (M,) its ray-hit code (A + the occluder's index).
+        range_m: [m] sensor range.
+
+    Returns:
+        (R,) ray distance [m], (R,) ray hit code, (A,) in view, (A,) visible.
+    """
+    ox, oy = origin[0], origin[1]
+    a = boxes.shape[0]
+    # 1. Edges within range (visibility._segments_within), in order.
+    near = np.empty(edge.shape[0], np.int64)
+    m = 0
+    for j in range(edge.shape[0]):
+        to_x, to_y = ox - edge_start[j, 0], oy - edge_start[j, 1]
+        u = (to_x * edge[j, 0] + to_y * edge[j, 1]) / _max(length2[j], 1e-300)
+        u = _min(_max(u, 0.0), 1.0)
+        closest_x, closest_y = edge_start[j, 0] + u * edge[j, 0], edge_start[j, 1] + u * edge[j, 1]
+        if math.hypot(closest_x - ox, closest_y - oy) <= range_m:
+            near[m] = j
+            m += 1
+    near = near[:m]
+    # 2. Blockers: valid boxes whose circumscribed circle reaches within range (visibility._boxes_within).
+    blocker = np.empty(a, np.int64)
+    n = 0
+    for j in range(a):
+        if valid[j] and (math.hypot(boxes[j, 0] - ox, boxes[j, 1] - oy)
+                         - 0.5 * math.hypot(boxes[j, 3], boxes[j, 4]) <= range_m):
+            blocker[n] = j
+            n += 1
+    blocker = blocker[:n]
+    # 3. Sample points of the valid agents (visibility._box_points) within range: the sight-line targets.
+    targets = np.empty((a * 9, 2))
+    owner = np.empty(a * 9, np.int64)
+    s = 0
+    in_view = np.zeros(a, np.bool_)
+    for j in range(a):
+        if not valid[j]:
+            continue
+        for q in range(9):
+            along, across = _SAMPLE_LOCAL[q, 0] * boxes[j, 3], _SAMPLE_LOCAL[q, 1] * boxes[j, 4]
+            x = boxes[j, 0] + along * box_cos[j] - across * box_sin[j]
+            y = boxes[j, 1] + along * box_sin[j] + across * box_cos[j]
+            if math.hypot(x - ox, y - oy) <= range_m:
+                targets[s, 0], targets[s, 1], owner[s] = x, y, j
+                s += 1
+                in_view[j] = True
+    # 4. The rays and sight lines against those blockers.
+    distance, hit, blocked = rays_and_sight(
+        origin, ray_cos, ray_sin, boxes[blocker], box_cos[blocker], box_sin[blocker], blocker, edge_start[near],
+        edge[near], edge_code[near], targets[:s], owner[:s], a, range_m)
+    visible = np.zeros(a, np.bool_)
+    for i in range(s):
+        if not blocked[i]:
+            visible[owner[i]] = True
+    return distance, hit, in_view, visible
 
 
 @numba.njit(**_JIT)
@@ -216,6 +330,8 @@ def warm_up() -> None:
     index = np.zeros(1, np.int64)
     rays_and_sight(origin, ray, ray, boxes, ray, ray, index, np.zeros((1, 2)), np.ones((1, 2)), index,
                    np.ones((1, 2)), index, 1, 1.0)
+    visibility_full_circle(origin, ray, ray, boxes, ray, ray, np.ones(1, np.bool_), np.zeros((1, 2)),
+                           np.ones((1, 2)), np.ones(1), index, 1.0)
     xy = np.array([[0.0, 0.0], [1.0, 0.0]])
     project_on_vertex_segments(np.zeros((1, 2)), np.array([0.0, 1.0]), xy[:1, 0].copy(), xy[:1, 1].copy(),
                                np.ones(1), np.zeros(1), np.ones(1), np.zeros((1, 1), np.int64), 0.0, 1.0, True)

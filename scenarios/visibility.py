@@ -802,6 +802,15 @@ def visibility_from_pose(origin_xy_m: np.ndarray, heading_rad: float, agent_boxe
             raise ValueError(f"ego_index {ego_index} outside the {num_agents} agents")
         valid[ego_index] = False
     segments, occluder_index = _blocking_occluders(occluders, config)
+    kernels = geometry.compiled_kernels()
+    if kernels is not None and config.full_circle:  # the same numbers from compiled loops (scenarios.kernels)
+        angles = heading + _ray_offsets_rad(config.num_rays, config.fov_rad)  # (R,)
+        distance, ray_hit, in_view, visible = kernels.visibility_full_circle(
+            origin, np.cos(angles), np.sin(angles), boxes, np.cos(boxes[:, 2]), np.sin(boxes[:, 2]), valid,
+            segments.start_m, segments.edge_m, segments.length2_m2, num_agents + occluder_index[segments.owner],
+            float(config.range_m))
+        return Visibility(origin_xy_m=origin, heading_rad=heading, angles_rad=angles, ray_distance_m=distance,
+                          ray_hit=ray_hit, in_view=in_view, visible=visible)
 
     near_edges = _near_edges(origin, segments, config.range_m)  # (M',) edges within range
     blocker_ids = np.flatnonzero(valid & _boxes_within(origin, boxes, config.range_m))  # (N,) boxes within range
