@@ -322,6 +322,132 @@ def project_on_vertex_segments(points: np.ndarray, s_m: np.ndarray, start_x: np.
     return s_out, lateral_out
 
 
+_CORNER_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # geometry._BOX_SIGNS
+
+
+@numba.njit(**_JIT)
+def occupancy_candidates(xy: np.ndarray, yaw: np.ndarray, yaw_cos: np.ndarray, yaw_sin: np.ndarray,
+                         length: np.ndarray, width: np.ndarray, follower: np.ndarray, reach: float, s_m: np.ndarray,
+                         segment_low: np.ndarray, segment_high: np.ndarray, window_low: float, window_high: float,
+                         run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Steps 1-2 of ``sim.planning.methods.base.path_occupancy_s`` up to the KD-tree query: which predicted boxes
+    are projected, and the points to project.
+
+    Args:
+        xy: (O, K, 2) predicted centres [m]; ``yaw``, ``yaw_cos``, ``yaw_sin`` (O, K) their yaw and its cosine,
+            sine (numpy's); ``length``, ``width`` (O,) [m]; ``follower`` (O,) agents not yielded to.
+        reach: [m] half the ego's width plus the margin.
+        s_m: (P,) the path's arc length; ``segment_low``, ``segment_high`` (P - 1, 2) its segments' bounding boxes.
+        window_low, window_high: [m] the arc-length window; ``run``: segments per bounding box of the pruning.
+
+    Returns:
+        (C,) flat (O, K) indices of the boxes kept (``_may_reach_path``), (5 C, 2) their centres then their
+        corners (``box_corners`` order), (C,) each one's centre reach [m], and (O,) stationary agents.
+    """
+    o, k = yaw.shape
+    stationary = np.zeros(o, np.bool_)
+    for i in range(o):
+        same = True
+        for j in range(k):
+            if xy[i, j, 0] != xy[i, 0, 0] or xy[i, j, 1] != xy[i, 0, 1] or yaw[i, j] != yaw[i, 0]:
+                same = False
+                break
+        stationary[i] = same
+    # The window's segments (those that start or end at a vertex inside it), as runs of ``run`` bounding boxes.
+    inside_first, inside_last = -1, -1
+    for v in range(s_m.shape[0]):
+        if s_m[v] >= window_low and s_m[v] <= window_high:
+            if inside_first < 0:
+                inside_first = v
+            inside_last = v
+    rows = np.empty(o * k, np.int64)
+    centre_reach = np.empty(o * k)
+    c = 0
+    if inside_first >= 0:
+        first, last = max(inside_first - 1, 0), min(inside_last, s_m.shape[0] - 2)
+        num_runs = (last - first) // run + 1
+        low = np.empty((num_runs, 2))
+        high = np.empty((num_runs, 2))
+        for b in range(num_runs):
+            lo, hi = first + b * run, min(first + (b + 1) * run, last + 1)
+            for d in range(2):
+                low[b, d], high[b, d] = segment_low[lo, d], segment_high[lo, d]
+                for q in range(lo + 1, hi):
+                    low[b, d] = _min(low[b, d], segment_low[q, d])
+                    high[b, d] = _max(high[b, d], segment_high[q, d])
+        for i in range(o):
+            if follower[i]:
+                continue
+            own_reach = reach + math.hypot(length[i] / 2, width[i] / 2)
+            for j in range(1 if stationary[i] else k):
+                px, py = xy[i, j, 0], xy[i, j, 1]
+                nearest2 = math.inf
+                for b in range(num_runs):
+                    gx = _max(_max(low[b, 0] - px, px - high[b, 0]), 0.0)
+                    gy = _max(_max(low[b, 1] - py, py - high[b, 1]), 0.0)
+                    nearest2 = _min(nearest2, gx * gx + gy * gy)
+                if math.sqrt(nearest2) <= own_reach + 1e-6:
+                    rows[c], centre_reach[c] = i * k + j, own_reach
+                    c += 1
+    points = np.empty((5 * c, 2))
+    for q in range(c):
+        i, j = rows[q] // k, rows[q] % k
+        cx, cy, cos, sin = xy[i, j, 0], xy[i, j, 1], yaw_cos[i, j], yaw_sin[i, j]
+        half_length, half_width = length[i] / 2, width[i] / 2
+        points[q, 0], points[q, 1] = cx, cy
+        for corner in range(4):
+            local_x, local_y = _CORNER_SIGNS[corner, 0] * half_length, _CORNER_SIGNS[corner, 1] * half_width
+            points[c + 4 * q + corner, 0] = cx + cos * local_x - sin * local_y
+            points[c + 4 * q + corner, 1] = cy + sin * local_x + cos * local_y
+    return rows[:c], points, centre_reach[:c], stationary
+
+
+@numba.njit(**_JIT)
+def occupancy_from_projection(points: np.ndarray, vertex: np.ndarray, s_m: np.ndarray, start_x: np.ndarray,
+                              start_y: np.ndarray, delta_x: np.ndarray, delta_y: np.ndarray, length2: np.ndarray,
+                              window_low: float, window_high: float, rows: np.ndarray, centre_reach: np.ndarray,
+                              stationary: np.ndarray, length: np.ndarray, width: np.ndarray, k: int, reach: float,
+                              s_now_m: float, ego_length_m: float) -> np.ndarray:
+    """Steps 3-4 of ``path_occupancy_s`` from the candidates of ``occupancy_candidates`` and the KD-tree's
+    ``vertex`` (5 C, neighbours): the (O, K) occupancy [m], NaN where none."""
+    o, c = stationary.shape[0], rows.shape[0]
+    s_all, lateral_all = project_on_vertex_segments(points, s_m, start_x, start_y, delta_x, delta_y, length2,
+                                                    vertex, window_low, window_high, True)
+    max_half = -math.inf
+    for i in range(o):
+        max_half = _max(_max(max_half, length[i] / 2), width[i] / 2)
+    bumper = s_now_m + ego_length_m / 2
+    occupancy = np.full(o * k, math.nan)
+    for q in range(c):
+        if not abs(lateral_all[q]) <= centre_reach[q]:
+            continue  # the centre does not pass within reach of the path
+        lateral = lateral_all[c + 4 * q:c + 4 * q + 4]
+        s = s_all[c + 4 * q:c + 4 * q + 4]
+        # 3. Occupied where a corner comes within reach or the corners straddle the path.
+        high, low, closest = lateral[0], lateral[0], abs(lateral[0])
+        for corner in range(1, 4):
+            high, low = _max(high, lateral[corner]), _min(low, lateral[corner])
+            closest = _min(closest, abs(lateral[corner]))
+        straddles = high > 0 and low < 0 and closest <= reach + max_half
+        occupied = straddles
+        nearest, farthest = math.inf, -math.inf
+        for corner in range(4):
+            near = abs(lateral[corner]) <= reach
+            occupied = occupied or near
+            if near or straddles:
+                nearest = _min(nearest, s[corner])
+                if math.isfinite(s[corner]):
+                    farthest = _max(farthest, s[corner])
+        # 4. Only what reaches beyond the ego's front bumper is yielded to.
+        if occupied and math.isfinite(nearest) and farthest > bumper:
+            occupancy[rows[q]] = _max(nearest - ego_length_m / 2, s_now_m)
+    occupancy = occupancy.reshape((o, k))
+    for i in range(o):
+        if stationary[i]:
+            occupancy[i, 1:] = occupancy[i, 0]
+    return occupancy
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the callers pass."""
     origin = np.zeros(2)
@@ -332,6 +458,11 @@ def warm_up() -> None:
                    np.ones((1, 2)), index, 1, 1.0)
     visibility_full_circle(origin, ray, ray, boxes, ray, ray, np.ones(1, np.bool_), np.zeros((1, 2)),
                            np.ones((1, 2)), np.ones(1), index, 1.0)
-    xy = np.array([[0.0, 0.0], [1.0, 0.0]])
-    project_on_vertex_segments(np.zeros((1, 2)), np.array([0.0, 1.0]), xy[:1, 0].copy(), xy[:1, 1].copy(),
-                               np.ones(1), np.zeros(1), np.ones(1), np.zeros((1, 1), np.int64), 0.0, 1.0, True)
+    s_m, one, zero = np.array([0.0, 1.0]), np.ones(1), np.zeros(1)
+    project_on_vertex_segments(np.zeros((1, 2)), s_m, zero, zero, one, zero, one, np.zeros((1, 1), np.int64),
+                               0.0, 1.0, True)
+    rows, points, centre_reach, stationary = occupancy_candidates(
+        np.zeros((1, 1, 2)), np.zeros((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), one, one,
+        np.zeros(1, np.bool_), 1.0, s_m, np.zeros((1, 2)), np.ones((1, 2)), 0.0, 1.0, 8)
+    occupancy_from_projection(points, np.zeros((points.shape[0], 1), np.int64), s_m, zero, zero, one, zero, one,
+                              0.0, 1.0, rows, centre_reach, stationary, one, one, 1, 1.0, 0.0, 1.0)

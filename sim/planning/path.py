@@ -90,7 +90,17 @@ class ReferencePath:
         points = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
         if points.shape[0] == 0:
             return np.zeros(0), np.zeros(0)
+        return project_on_vertex_segments(points, self.s_m, self._segments, self.nearest_vertices(points, neighbours),
+                                          s_window_m)
+
+    def nearest_vertices(self, points_xy_m: np.ndarray, neighbours: int = 12) -> np.ndarray:
+        """(N, k) int64: the ``k = min(neighbours, P)`` path vertices nearest to each of ``points_xy_m`` (N, 2) [m],
+        nearest first (a KD-tree query; what ``project`` projects onto)."""
         k = min(neighbours, len(self.s_m))
-        _, vertex = self._vertex_tree.query(points, k=k)  # (N, k)
-        vertex = vertex.reshape(points.shape[0], k)
-        return project_on_vertex_segments(points, self.s_m, self._segments, vertex, s_window_m)
+        _, vertex = self._vertex_tree.query(points_xy_m, k=k)  # (N, k)
+        return vertex.reshape(points_xy_m.shape[0], k)
+
+    @property
+    def vertex_segments(self) -> tuple[np.ndarray, ...]:
+        """``geometry.polyline_segments`` of the path (cached): what ``project`` reads."""
+        return self._segments

@@ -129,3 +129,26 @@ def test_reference_path_is_forced_by_the_environment() -> None:
     env = {**os.environ, geometry.KERNELS_ENV: "numpy"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+def test_path_occupancy(both_paths) -> None:
+    from sim.planning.methods.base import PredictedAgents, path_occupancy_s
+
+    rng = np.random.default_rng(2)
+    s = np.linspace(0.0, 0.8 * math.pi, 80)
+    path = ReferencePath.from_points(np.column_stack([40.0 * np.sin(s), 40.0 * (1.0 - np.cos(s))]))
+    o = 30
+    on_path = path.xy_m[rng.integers(0, path.xy_m.shape[0], o)] + rng.normal(0.0, 1.5, (o, 2))
+    xy = np.where(rng.random((o, 1)) < 0.7, on_path, rng.uniform(-60.0, 60.0, (o, 2)))
+    vel = rng.normal(0.0, 5.0, (o, 2)) * (rng.random((o, 1)) < 0.7)  # some stationary
+    yaw = rng.uniform(-math.pi, math.pi, o)
+    agents = PredictedAgents.constant_velocity(np.arange(o), xy, yaw, vel, rng.uniform(3.0, 6.0, o),
+                                               rng.uniform(1.5, 2.5, o), 40, 0.1)
+    occupied = 0
+    for s_now in (0.0, 10.0, 35.0, path.length_m - 1.0, path.length_m + 100.0):  # the last: no vertex in the window
+        reference, compiled = both_paths(path_occupancy_s, path, agents, s_now, 4.5, 1.8)
+        assert_bitwise([reference], [compiled])
+        occupied += np.isfinite(reference).sum()
+    assert occupied > 0
+    empty = PredictedAgents.empty(40)
+    assert_bitwise(*[[x] for x in both_paths(path_occupancy_s, path, empty, 0.0, 4.5, 1.8)])

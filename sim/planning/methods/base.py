@@ -23,7 +23,7 @@ import numpy as np
 
 import sim.timing as timing
 from risk.models import PathRisk, RiskModel, RiskQuery, make_risk_model
-from scenarios.geometry import box_corners, to_frame
+from scenarios.geometry import box_corners, compiled_kernels, to_frame
 from scenarios.model import RoadMap
 from scenarios.registry import Registry
 from scenarios.visibility import FovConfig
@@ -273,6 +273,10 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
     o, k = agents.num_agents, agents.xy_m.shape[1] if agents.num_agents else 0
     if o == 0:
         return np.zeros((0, agents.xy_m.shape[1]))
+    kernels = compiled_kernels()
+    if kernels is not None:
+        return _path_occupancy_compiled(kernels, path, agents, s_now_m, ego_length_m, ego_width_m, lateral_margin_m,
+                                        lookahead_m)
     half = np.stack([agents.length_m, agents.width_m], axis=1) / 2  # (O, 2)
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
     # 1. A follower (behind the ego now, heading the same way) would have to drive through the ego to
@@ -313,6 +317,32 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
         occupancy.reshape(-1)[rows[ahead]] = front[ahead]
     occupancy[stationary] = occupancy[stationary, :1]
     return occupancy
+
+
+def _path_occupancy_compiled(kernels: Any, path: ReferencePath, agents: PredictedAgents, s_now_m: float,
+                             ego_length_m: float, ego_width_m: float, lateral_margin_m: float,
+                             lookahead_m: float) -> np.ndarray:
+    """``path_occupancy_s``'s numbers from the compiled kernels (scenarios.kernels): its steps 1-4 in two calls
+    around the KD-tree query; the cosines, the follower test and the query stay numpy's."""
+    o, k = agents.xy_m.shape[:2]
+    window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
+    ego_xy, ego_yaw = path.pose_at(s_now_m)
+    heading = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
+    behind = (agents.xy_m[:, 0] - ego_xy) @ heading < 0  # (O,)
+    follower = behind & (np.cos(agents.yaw_rad[:, 0] - ego_yaw) > np.cos(np.pi / 3))
+    reach = ego_width_m / 2 + lateral_margin_m
+    xy, yaw = np.ascontiguousarray(agents.xy_m, np.float64), np.ascontiguousarray(agents.yaw_rad, np.float64)
+    length, width = np.ascontiguousarray(agents.length_m), np.ascontiguousarray(agents.width_m)
+    seg_min, seg_max = path.segment_bounds_m
+    rows, points, centre_reach, stationary = kernels.occupancy_candidates(
+        xy, yaw, np.cos(yaw), np.sin(yaw), length, width, follower, reach, path.s_m, seg_min, seg_max,
+        float(window[0]), float(window[1]), 8)
+    if rows.size == 0:
+        return np.full((o, k), np.nan)
+    return kernels.occupancy_from_projection(
+        points, path.nearest_vertices(points).astype(np.int64, copy=False), path.s_m, *path.vertex_segments,
+        float(window[0]), float(window[1]), rows, centre_reach, stationary, length, width, k, reach,
+        float(s_now_m), float(ego_length_m))
 
 
 def _corners_on_path(path: ReferencePath, s_window_m: tuple[float, float], agents: PredictedAgents,
