@@ -40,6 +40,7 @@ def _import_kernels() -> ModuleType | None:
         from scenarios import kernels
     except ImportError:  # numba is optional (the sim extra): the numpy code is the reference
         return None
+    kernels.warm_up()  # every kernel compiled or loaded from numba's cache now, not at some step's first call
     return kernels
 
 
