@@ -56,6 +56,61 @@ from scenarios.bounds import bounded, check_bounds
 __all__ = ["PRESETS", "STATUSES", "OptimizerConfig", "QpData", "SpeedOptimizer", "SpeedProblem",
            "SpeedSolution", "braking_speeds"]
 
+CASADI_COMPILE_ENV = "RISKMAP_CASADI_COMPILE"  # "1": the QP's CasADi Functions as gcc-compiled code (cached)
+_COMPILE_FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")  # no fused multiply-adds: the interpreter's numbers
+
+
+def compiled_function(function: Any) -> Any:
+    """``function`` (a CasADi Function) as C compiled by gcc, or itself.
+
+    Under ``RISKMAP_CASADI_COMPILE=1`` where a C compiler is on the PATH: the generated C source, compiled with
+    ``_COMPILE_FLAGS`` into ``$RISKMAP_CACHE_DIR/casadi/<sha256 of source, flags, compiler>.so`` once (about 3 s per
+    Function, 11 s for a SpeedOptimizer's four) and loaded from there later. Its outputs are bitwise those of
+    CasADi's interpreter (IEEE operations in the same order, none fused: tests/sim/test_optimizer_compiled.py);
+    what it saves is the interpreter's dispatch, about 35 us of a K = 80 solve. Off by default: a cold cache
+    costs seconds per optimizer configuration.
+    """
+    import os
+    import shutil
+
+    if os.environ.get(CASADI_COMPILE_ENV, "").strip() != "1":
+        return function
+    compiler = shutil.which("gcc") or shutil.which("cc")
+    if compiler is None:
+        return function
+    return _load_compiled(function, compiler)
+
+
+def _load_compiled(function: Any, compiler: str) -> Any:
+    import hashlib
+    import os
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    import casadi as ca
+
+    from scenarios.provenance import cache_path
+
+    name = function.name()
+    generator = ca.CodeGenerator(name + ".c")
+    generator.add(function)
+    source = generator.dump()
+    key = hashlib.sha256("\0".join([source, *_COMPILE_FLAGS, compiler, ca.__version__]).encode()).hexdigest()[:32]
+    library = cache_path("casadi") / f"{name}-{key}.so"
+    if not library.exists():
+        library.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=library.parent) as scratch:
+            c_file, built = Path(scratch) / f"{name}.c", Path(scratch) / library.name
+            c_file.write_text(source)
+            done = subprocess.run([compiler, *_COMPILE_FLAGS, str(c_file), "-o", str(built), "-lm"],
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                return function  # a compiler that fails here: the interpreter gives the same numbers
+            os.replace(built, library)  # whole or absent: workers compiling the same source race harmlessly
+    return ca.external(name, str(library))
+
+
 SOLVED = "solved"
 SOLVED_INACCURATE = "solved_inaccurate"
 FALLBACK_INFEASIBLE = "fallback_infeasible"
@@ -578,7 +633,7 @@ class SpeedOptimizer:
                       self._positions_buf))
         self._functions, self._buffers, evaluators = {}, [], []
         for name, inputs, output, arrays, result in functions:
-            function = ca.Function(name, inputs, [ca.cse(output)])  # common subexpressions once
+            function = compiled_function(ca.Function(name, inputs, [ca.cse(output)]))  # common subexpressions once
             buffer, evaluate = function.buffer()
             for index, array in enumerate(arrays):
                 buffer.set_arg(index, memoryview(array))
