@@ -322,6 +322,69 @@ def project_on_vertex_segments(points: np.ndarray, s_m: np.ndarray, start_x: np.
     return s_out, lateral_out
 
 
+@numba.njit(**_JIT)
+def nearest_vertices(points: np.ndarray, vertices: np.ndarray, order: np.ndarray, k: int
+                     ) -> tuple[np.ndarray, bool]:
+    """The ``k`` vertices (V, 2) nearest to each of ``points`` (N, 2), nearest first: (N, k) int64, and whether
+    every answer is unique.
+
+    ``order`` (V,) sorts the vertices by their first coordinate (an x sweep): from a point's place in it the
+    search walks outwards and stops on each side at the first vertex whose x gap alone exceeds the (k + 1)-th
+    distance so far, so it reads the vertices near the point, not all. Squared distances as scipy's cKDTree
+    computes them: where no two of a point's k + 1 nearest vertices are at exactly the same distance, its exact
+    query gives these same indices in this same order; where two are (a tie, whose order the tree's traversal
+    decides), the caller asks the tree instead.
+    """
+    n, v = points.shape[0], vertices.shape[0]
+    keep = min(k + 1, v)  # one more than asked: a tie at the k-th place changes the set
+    out = np.empty((n, k), np.int64)
+    best_d = np.empty(keep)
+    best_i = np.empty(keep, np.int64)
+    for i in range(n):
+        px, py = points[i, 0], points[i, 1]
+        # First vertex (in x order) at or right of the point.
+        lo, hi = 0, v
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if vertices[order[mid], 0] < px:
+                lo = mid + 1
+            else:
+                hi = mid
+        left, right = lo - 1, lo
+        filled = 0
+        while left >= 0 or right < v:
+            # The side whose next vertex is nearer in x.
+            gap_left = px - vertices[order[left], 0] if left >= 0 else math.inf
+            gap_right = vertices[order[right], 0] - px if right < v else math.inf
+            if gap_left <= gap_right:
+                j, gap = order[left], gap_left
+                left -= 1
+            else:
+                j, gap = order[right], gap_right
+                right += 1
+            if filled == keep and gap * gap > best_d[keep - 1]:
+                break  # every vertex left on either side is farther in x alone: not among the k + 1 nearest
+            dx, dy = px - vertices[j, 0], py - vertices[j, 1]
+            d = dx * dx + dy * dy
+            if filled == keep and not d <= best_d[keep - 1]:
+                continue
+            # Insert after every entry <= d. The sorted values are the k + 1 smallest distances whichever of two
+            # equal ones is kept, so the check below sees every tie that matters.
+            slot = filled if filled < keep else keep - 1
+            while slot > 0 and best_d[slot - 1] > d:
+                best_d[slot], best_i[slot] = best_d[slot - 1], best_i[slot - 1]
+                slot -= 1
+            best_d[slot], best_i[slot] = d, j
+            if filled < keep:
+                filled += 1
+        for q in range(keep - 1):
+            if best_d[q] == best_d[q + 1]:
+                return out, False
+        for q in range(k):
+            out[i, q] = best_i[q]
+    return out, True
+
+
 _CORNER_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # geometry._BOX_SIGNS
 
 
@@ -464,5 +527,6 @@ def warm_up() -> None:
     rows, points, centre_reach, stationary = occupancy_candidates(
         np.zeros((1, 1, 2)), np.zeros((1, 1)), np.ones((1, 1)), np.zeros((1, 1)), one, one,
         np.zeros(1, np.bool_), 1.0, s_m, np.zeros((1, 2)), np.ones((1, 2)), 0.0, 1.0, 8)
+    nearest_vertices(np.zeros((1, 2)), np.zeros((2, 2)), np.arange(2), 1)
     occupancy_from_projection(points, np.zeros((points.shape[0], 1), np.int64), s_m, zero, zero, one, zero, one,
                               0.0, 1.0, rows, centre_reach, stationary, one, one, 1, 1.0, 0.0, 1.0)

@@ -100,6 +100,11 @@ class ReferencePath:
         _, vertex = self._vertex_tree.query(points_xy_m, k=k)  # (N, k)
         return vertex.reshape(points_xy_m.shape[0], k)
 
+    @cached_property
+    def vertex_x_order(self) -> np.ndarray:
+        """(P,) int64: the vertices sorted by x (what ``scenarios.kernels.nearest_vertices`` sweeps)."""
+        return np.argsort(self.xy_m[:, 0], kind="stable").astype(np.int64)
+
     @property
     def vertex_segments(self) -> tuple[np.ndarray, ...]:
         """``geometry.polyline_segments`` of the path (cached): what ``project`` reads."""

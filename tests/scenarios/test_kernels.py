@@ -152,3 +152,40 @@ def test_path_occupancy(both_paths) -> None:
     assert occupied > 0
     empty = PredictedAgents.empty(40)
     assert_bitwise(*[[x] for x in both_paths(path_occupancy_s, path, empty, 0.0, 4.5, 1.8)])
+
+
+def test_nearest_vertices_are_the_kd_tree_s_or_say_there_is_a_tie() -> None:
+    from scipy.spatial import cKDTree
+
+    from scenarios import kernels
+
+    rng = np.random.default_rng(3)
+    s = np.linspace(0.0, 2.0 * math.pi, 90)
+    curve = np.column_stack([30.0 * np.cos(s) + s, 20.0 * np.sin(2.0 * s)])  # loops: far parts of the path come near
+    grid = np.column_stack([np.arange(40.0), np.zeros(40)])  # integer vertices: half-integer points tie
+    for vertices in (curve, grid, curve[:5]):
+        order = np.argsort(vertices[:, 0], kind="stable").astype(np.int64)
+        k = min(12, vertices.shape[0])
+        tree = cKDTree(vertices)
+        points = rng.uniform(vertices.min(axis=0) - 5.0, vertices.max(axis=0) + 5.0, (300, 2))
+        for batch in (points, np.column_stack([np.arange(0.5, 30.0), np.full(30, 2.0)])):
+            found, unique = kernels.nearest_vertices(batch, vertices, order, k)
+            distance, expected = tree.query(batch, k=min(k + 1, vertices.shape[0]))
+            distance = distance.reshape(batch.shape[0], -1)
+            assert unique or (np.diff(distance, axis=1) == 0).any()  # it gives up only where there is a tie
+            if unique:
+                np.testing.assert_array_equal(found, expected.reshape(batch.shape[0], -1)[:, :k])
+    assert not kernels.nearest_vertices(np.array([[0.5, 2.0]]), grid, np.arange(40), 12)[1]  # a tie is seen
+
+
+def test_path_occupancy_where_vertices_tie(both_paths) -> None:
+    from sim.planning.methods.base import PredictedAgents, path_occupancy_s
+
+    path = ReferencePath.from_points(np.column_stack([np.arange(0.0, 60.0), np.zeros(60)]))  # 1 m apart
+    xy = np.array([[10.5, 0.0], [20.0, 1.5], [30.5, -0.5]])  # centres between two vertices: tied distances
+    agents = PredictedAgents.constant_velocity(np.arange(3), xy, np.zeros(3), np.array([[1.0, 0.0], [0.0, 0.0],
+                                                                                        [-1.0, 0.0]]),
+                                               np.full(3, 4.0), np.full(3, 2.0), 20, 0.1)
+    reference, compiled = both_paths(path_occupancy_s, path, agents, 2.0, 4.5, 1.8)
+    assert_bitwise([reference], [compiled])
+    assert np.isfinite(reference).any()

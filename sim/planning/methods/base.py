@@ -322,8 +322,9 @@ def path_occupancy_s(path: ReferencePath, agents: PredictedAgents, s_now_m: floa
 def _path_occupancy_compiled(kernels: Any, path: ReferencePath, agents: PredictedAgents, s_now_m: float,
                              ego_length_m: float, ego_width_m: float, lateral_margin_m: float,
                              lookahead_m: float) -> np.ndarray:
-    """``path_occupancy_s``'s numbers from the compiled kernels (scenarios.kernels): its steps 1-4 in two calls
-    around the KD-tree query; the cosines, the follower test and the query stay numpy's."""
+    """``path_occupancy_s``'s numbers from the compiled kernels (scenarios.kernels): its steps 1-4 in three calls
+    (candidates, their nearest path vertices, the projection and occupancy); the cosines and the follower test
+    stay numpy's, and where two vertices tie for nearest the KD-tree of ``ReferencePath.project`` answers."""
     o, k = agents.xy_m.shape[:2]
     window = (s_now_m - ego_length_m, s_now_m + lookahead_m)
     ego_xy, ego_yaw = path.pose_at(s_now_m)
@@ -339,8 +340,12 @@ def _path_occupancy_compiled(kernels: Any, path: ReferencePath, agents: Predicte
         float(window[0]), float(window[1]), 8)
     if rows.size == 0:
         return np.full((o, k), np.nan)
+    # ``project``'s KD-tree query, by an x sweep (the same answer where no two vertices tie).
+    vertex, unique = kernels.nearest_vertices(points, path.xy_m, path.vertex_x_order, min(12, len(path.s_m)))
+    if not unique:  # two vertices at exactly the same distance: the KD-tree's order decides, as in ``project``
+        vertex = path.nearest_vertices(points).astype(np.int64, copy=False)
     return kernels.occupancy_from_projection(
-        points, path.nearest_vertices(points).astype(np.int64, copy=False), path.s_m, *path.vertex_segments,
+        points, vertex, path.s_m, *path.vertex_segments,
         float(window[0]), float(window[1]), rows, centre_reach, stationary, length, width, k, reach,
         float(s_now_m), float(ego_length_m))
 
