@@ -136,6 +136,16 @@ class Executor(ABC):
         with each task; Ray puts it in its object store once (``sim.engine.ray``)."""
         return Shared(value)
 
+    def warm_up(self, fn: Callable[[Any], Any], task: Any, wait: bool = False) -> None:
+        """Start the workers now and run ``fn(task)`` once on each, so that their start-up (imports, models) overlaps
+        what the caller does before its first ``imap`` (``wait``: return once every worker has run it, for a
+        benchmark that times what comes after); its result and any error are dropped. Here: nothing (no worker)."""
+        return None
+
+    def close(self) -> None:
+        """Release the workers (nothing here)."""
+        return None
+
     @abstractmethod
     def imap(self, fn: Callable[[Any], Any],
              tasks: Iterable[tuple[Hashable, Any]] | TaskFeed) -> Iterator[tuple[Any, Any]]:
@@ -175,20 +185,38 @@ class ProcessExecutor(Executor):
         self.pool_restarts = 0
         self.keep_pool = keep_pool
         self._kept_pool: Any = None
+        self._warming: list[Any] = []  # warm_up's futures
 
     def close(self) -> None:
-        """Shut down the kept pool (``keep_pool``), if any."""
+        """Shut down the kept pool (``keep_pool``, or started by ``warm_up``), if any; a warm-up still running is
+        not waited for."""
         pool, self._kept_pool = self._kept_pool, None
+        warming, self._warming = self._warming, []
         if pool is not None:
+            if not all(future.done() for future in warming):
+                _terminate_workers(pool)
             pool.shutdown(wait=True, cancel_futures=True)
+
+    def warm_up(self, fn: Callable[[Any], Any], task: Any, wait: bool = False) -> None:
+        """The pool started now (the forkserver, its preload, ``workers`` processes), each worker given ``fn(task)``;
+        the next ``imap`` runs on this pool."""
+        from concurrent.futures import wait as wait_for
+
+        if self._kept_pool is None:
+            self._kept_pool = self._pool(self.workers)
+        # one call per worker: a pool spawns a process per submitted task while it has fewer than ``workers``
+        self._warming = [self._kept_pool.submit(call_task, fn, None, task) for _ in range(self.workers)]
+        if wait:
+            wait_for(self._warming)
 
     def _pool(self, workers: int) -> Any:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         context = multiprocessing.get_context("forkserver")
-        if self.preload:
-            context.set_forkserver_preload(list(self.preload))
+        # one thread per worker, set before the forkserver imports numpy or torch (takes effect when it starts: it is
+        # one per process, shared by every pool)
+        context.set_forkserver_preload(["sim.engine.one_thread", *self.preload])
         return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_watch_parent,
                                    initargs=(os.getpid(),))
 

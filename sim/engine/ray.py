@@ -208,6 +208,7 @@ class RayExecutor(Executor):
         self.started_here = False
         self.local: LocalRay | None = None
         self.workers_died = 0
+        self._warming: list[Any] = []  # warm_up's tasks (their references, kept until close)
 
     def start(self) -> Any:
         """Ray, initialised (a local cluster started here when none is and no address is given)."""
@@ -223,8 +224,11 @@ class RayExecutor(Executor):
                 if self.address is None:
                     self.local = LocalRay(max(self.workers, 1))
                     path = os.pathsep.join(p for p in (_PROJECT_ROOT, os.environ.get("PYTHONPATH", "")) if p)
+                    from sim.engine.one_thread import THREAD_VARIABLES
+
+                    threads = {name: os.environ.get(name, "1") for name in THREAD_VARIABLES}  # one per worker
                     options.update(address=self.local.address, _node_ip_address="127.0.0.1",
-                                   runtime_env={"env_vars": {"PYTHONPATH": path}})
+                                   runtime_env={"env_vars": {"PYTHONPATH": path, **threads}})
                 else:
                     options["address"] = self.address
                 ray.init(**options)
@@ -248,6 +252,17 @@ class RayExecutor(Executor):
     def share(self, value: Any) -> RayShared:
         """``value`` put in Ray's object store once; the tasks carry a reference (``RayShared``)."""
         return RayShared(self.start().put(value))
+
+    def warm_up(self, fn: Callable[[Any], Any], task: Any, wait: bool = False) -> None:
+        """Ray started (``start``) and ``fn(task)`` sent as one task per CPU (``workers``, or the cluster's CPUs), not
+        waited for: Ray's workers, which it keeps for the tasks after, import the sweep's modules and load its models
+        now instead of in their first chunk."""
+        ray = self.start()
+        remote = ray.remote(call_task).options(max_retries=0, retry_exceptions=False, num_cpus=1)
+        cpus = self.workers or int(ray.cluster_resources().get("CPU", 1))
+        self._warming = [_unwrapped(remote.remote, fn, None, task) for _ in range(max(cpus, 1))]
+        if wait:
+            _unwrapped(ray.wait, self._warming, num_returns=len(self._warming))
 
     def _in_flight_limit(self, ray: Any) -> int:
         if self.max_in_flight:
@@ -293,6 +308,7 @@ class RayExecutor(Executor):
 
     def close(self) -> None:
         """Disconnect from Ray and stop the local Ray started here (a cluster at an address is left running)."""
+        self._warming = []
         if self.started_here:
             try:
                 _ray().shutdown()

@@ -583,11 +583,46 @@ class SweepChunk:
     tasks: tuple[SweepTask, ...]
 
 
-def sweep_chunk(chunk: SweepChunk) -> list[tuple[str, Any]]:
-    """The engines' unit: every episode of ``chunk`` as ``(key, sweep_episode's result or TaskFailure)``."""
+@dataclass(frozen=True)
+class ChunkDone:
+    """What a worker returns for a chunk: each episode as ``(key, sweep_episode's result or TaskFailure)``, and
+    which worker ran it when (``worker``: host and process id; ``started`` / ``finished``: its ``time.time()``
+    [s]; ``cpu_s``: the CPU time it took, libsumo's included), from which ``SweepResult.chunk_log`` tells a
+    worker's start-up from its steady state."""
+
+    episodes: list[tuple[str, Any]]
+    worker: str
+    started: float
+    finished: float
+    cpu_s: float
+
+
+def sweep_chunk(chunk: SweepChunk) -> ChunkDone:
+    """The engines' unit: every episode of ``chunk``, run one after another in this worker."""
+    import os
+    import socket
+
     from sim.engine.executor import call_task
 
-    return [call_task(sweep_episode, task.key, task) for task in chunk.tasks]
+    started, cpu = time.time(), time.process_time()
+    episodes = [call_task(sweep_episode, task.key, task) for task in chunk.tasks]
+    return ChunkDone(episodes, f"{socket.gethostname()}:{os.getpid()}", started, time.time(),
+                     time.process_time() - cpu)
+
+
+@dataclass(frozen=True)
+class ChunkTiming:
+    """One chunk of a sweep as the driver saw it: its worker, its episodes, and its start and end in the worker and
+    its arrival in the driver, in seconds since the driver began dispatching (``time.time()`` on both sides: on a
+    cluster the nodes' clocks must agree for ``started_s`` / ``finished_s`` to mean anything; ``arrived_s`` is the
+    driver's own; ``cpu_s``: the worker's CPU time for it)."""
+
+    worker: str
+    episodes: int
+    started_s: float
+    finished_s: float
+    arrived_s: float
+    cpu_s: float
 
 
 CHUNK_MAX = 8  # episodes per chunk at most: a chunk's rows reach the disk together, when it ends
@@ -597,7 +632,10 @@ CHUNKS_PER_WORKER = 3  # at least this many chunks per worker where the episodes
 def chunk_episodes(tasks: Iterable[SweepTask], workers: int) -> list[SweepChunk]:
     """The episodes scene after scene (in the order the scenes first appear; each scene's in their own order) cut
     into chunks of one scene, at most ``CHUNK_MAX`` long and small enough that each of ``workers`` gets
-    ``CHUNKS_PER_WORKER`` of them. The order changes nothing in a row: each episode is a function of its task."""
+    ``CHUNKS_PER_WORKER`` of them. With more than one worker the last ``workers`` chunks go out as single
+    episodes, closed-loop ones first (the longer): a worker that finishes early takes the next one instead of
+    idling while another runs a whole chunk, so the workers end within about an episode of each other. The order
+    changes nothing in a row: each episode is a function of its task."""
     groups: dict[Any, list[SweepTask]] = {}
     for task in tasks:
         groups.setdefault(task.episode.scene, []).append(task)
@@ -608,7 +646,53 @@ def chunk_episodes(tasks: Iterable[SweepTask], workers: int) -> list[SweepChunk]
         pieces = math.ceil(len(group) / size)
         bounds = np.linspace(0, len(group), pieces + 1).round().astype(int)  # near-equal pieces
         chunks += [SweepChunk(tuple(group[a:b])) for a, b in itertools.pairwise(bounds)]
+    if workers > 1 and len(chunks) > workers:
+        tail = [task for chunk in chunks[-workers:] for task in chunk.tasks]
+        tail.sort(key=lambda task: task.episode.protocol != "closed_loop")  # stable: scene order kept within
+        chunks = chunks[:-workers] + [SweepChunk((task,)) for task in tail]
     return chunks
+
+
+@dataclass(frozen=True)
+class WarmUp:
+    """What a worker gets ready before its first chunk (``warm_worker``).
+
+    Attributes:
+        modules: imported beyond ``sim.engine.worker_modules`` (a learned model's torch modules).
+        planners: (method, the point's config) of each planner to build and keep, one per ``kept_planner`` key.
+    """
+
+    modules: tuple[str, ...] = ()
+    planners: tuple[tuple[str, RunConfig], ...] = ()
+
+
+def warm_worker(warm: WarmUp) -> None:
+    """Get a worker ready before its first chunk: the sweep's modules imported (``sim.engine.worker_modules``: a
+    no-op in a forkserver worker, which has them already) and its planners built and kept
+    (``sim.engine.runner.kept_planner``: their models loaded), so that this happens while the driver still plans
+    the sweep. The rows are the same with or without it (a kept planner plans as a new one would)."""
+    from sim.engine import runner, worker_modules
+
+    worker_modules.load(warm.modules)
+    for method, config in warm.planners:
+        with contextlib.suppress(Exception):  # a planner that cannot be built fails its episodes, with its error
+            runner.kept_planner(method, config)
+
+
+WARM_PLANNERS = 8  # planners a worker builds before its first chunk at most (the first points' methods)
+
+
+def warm_up_for(spec: SweepSpec) -> WarmUp:
+    """The warm-up of ``spec``'s workers: torch's modules where a method runs a learned model, and the (method,
+    config) of the first points' planners, one per planner a worker would keep (``kept_planner``'s key)."""
+    out, keys = [], set()
+    for point in points(spec):
+        for method in point.config.methods:
+            key = (method, repr(point.config.optimizer), repr(point.config.method_config(method)))
+            if key not in keys and len(out) < WARM_PLANNERS:
+                keys.add(key)
+                out.append((method, point.config))
+    return WarmUp(_torch_modules(spec.base.methods), tuple(out))
 
 
 def _write_outputs(run_dir: Path, outputs: dict[str, bytes]) -> None:
@@ -685,6 +769,8 @@ class SweepResult:
     wall_time_s: float = 0.0
     worker_restarts: int = 0
     driver_cpu_s: float = 0.0  # [s] CPU time of this process while the episodes ran (writing their rows)
+    chunk_log: list[ChunkTiming] = field(default_factory=list)  # every chunk that came back, in arrival order
+    dispatch_s: float = 0.0  # [s] from the sweep's start to its first dispatch (the driver's planning)
     scenes: dict[str, int] = field(default_factory=dict)  # point id -> scenes it runs on
     placement_warnings: list[str] = field(default_factory=list)
 
@@ -762,7 +848,8 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
     """The executor of ``engine``: the local process pool (every episode in a worker process) or Ray.
 
     The pool's workers start with the sweep's modules imported (``preload``: once, in the forkserver they fork
-    from), torch too when one of ``methods`` runs a learned model, so that no worker pays for the import itself.
+    from; ``sim.engine.worker_modules``), torch too when one of ``methods`` runs a learned model, so that no worker
+    pays for the import itself; Ray's workers import the same in their warm-up (``warm_worker``).
     """
     from sim.engine.executor import make_executor
 
@@ -773,12 +860,8 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
     if address:
         raise ValueError("--address names a Ray cluster; it needs --engine ray")
     # its owner closes it (run_sweep, run_falsify), so a search's batches share one pool
-    return make_executor(workers, preload=("sim.engine.runner", "sim.engine.sweep", *_torch_modules(methods)),
+    return make_executor(workers, preload=("sim.engine.worker_modules", *_torch_modules(methods)),
                          isolate=True, keep_pool=True)
-
-
-def _methods(planned: list[tuple[SweepPoint, list[SweepTask]]]) -> list[str]:
-    return sorted({task.episode.method for _, tasks in planned for task in tasks})
 
 
 def _torch_modules(methods: Iterable[str]) -> tuple[str, ...]:
@@ -793,7 +876,11 @@ def _torch_modules(methods: Iterable[str]) -> tuple[str, ...]:
         with contextlib.suppress(KeyError):
             model = RISK_MODELS.lookup(PLANNERS.lookup(method).risk_model_name)
             learned = learned or getattr(model, "checkpoint_name", "") != ""
-    return ("torch",) if learned and importlib.util.find_spec("torch") is not None else ()
+    if not (learned and importlib.util.find_spec("torch") is not None):
+        return ()
+    from sim.engine.worker_modules import TORCH_MODULES
+
+    return TORCH_MODULES
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", workers: int = 2,
@@ -838,6 +925,22 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
                retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
                stores: dict[str, ResultStore], corpora_dir: str | Path | None = None) -> SweepResult:
     """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store."""
+    owned = executor is None
+    executor = executor or make_engine(engine, workers, address, methods=spec.base.methods)
+    try:
+        # the workers start, import and load their models while this process reads and hashes the scenes
+        executor.warm_up(warm_worker, warm_up_for(spec))
+        return _dispatch(spec, out_dir, engine, workers, address, progress, retry_failed, executor, say, start,
+                         stores, corpora_dir)
+    finally:
+        if owned:
+            executor.close()
+
+
+def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
+              retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
+              stores: dict[str, ResultStore], corpora_dir: str | Path | None) -> SweepResult:
+    """Plan the sweep, then run what is left to do on ``executor`` (warming up meanwhile), writing each row."""
     from scenarios.womd import encode_scenario, load_scene
     from sim.engine.executor import TaskFailure
     from sim.engine.overlap import model_overlap, run_checkpoints
@@ -868,8 +971,6 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
     rerun = {(t.point_id, _episode_key(t)) for t in todo.values()}  # failed rows of older versions run again
     result.failures = [f for f in earlier_failures if (f[0], f[1]) not in rerun]
     if todo:
-        owned = executor is None
-        executor = executor or make_engine(engine, workers, address, methods=_methods(planned))
         if engine == "ray":  # workers need not share the driver's disk: scenes go out and protocol files come back
             scene_bytes: dict[Any, Any] = {}  # each scene once (into Ray's object store: ``Executor.share``)
             for key, task in todo.items():
@@ -901,12 +1002,19 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
             if row["status"] != "ok":
                 result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
 
-        cpu_start = time.process_time()
+        cpu_start, dispatched = time.process_time(), time.time()
+        result.dispatch_s = time.perf_counter() - start
         with tqdm(total=len(todo), desc=f"sweep [{engine}]", unit="ep", disable=not progress,
                   dynamic_ncols=True) as bar:
             try:
                 for chunk_id, outcome in executor.imap(sweep_chunk, feed):
                     chunk = chunks.pop(chunk_id)
+                    if isinstance(outcome, ChunkDone):
+                        result.chunk_log.append(ChunkTiming(outcome.worker, len(chunk.tasks),
+                                                            outcome.started - dispatched,
+                                                            outcome.finished - dispatched, time.time() - dispatched,
+                                                            outcome.cpu_s))
+                        outcome = outcome.episodes
                     if isinstance(outcome, TaskFailure):
                         if outcome.worker_died and len(chunk.tasks) > 1:
                             # which episode took its worker down is unknown: each runs again as a chunk of its own
@@ -924,9 +1032,6 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
                                         f"remaining {len(todo) - counts.total()}")
             finally:
                 result.driver_cpu_s = time.process_time() - cpu_start
-                close = getattr(executor, "close", None)
-                if owned and close is not None:
-                    close()
         result.done, result.failed = counts["ok"], counts["failed"]
         result.worker_restarts = int(getattr(executor, "pool_restarts", 0) or getattr(executor, "workers_died", 0))
     result.placement_warnings = placement_warnings(out_dir, result.points)  # format_summary prints them

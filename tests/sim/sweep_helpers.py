@@ -86,3 +86,11 @@ def hand_shard(path: Path, n: int = 2, parked: bool = False) -> Path:
         scenes.append(_scene([_track(0.0, 0.0, 0.0, 0.0)], scenario_id="hand-parked"))
     write_scenarios(path, scenes)
     return path
+
+
+def worker_state(_task) -> dict:
+    """What a worker process holds (for the warm-up test): its kept planners' methods and its thread settings."""
+    from sim.engine import runner
+
+    return {"planners": sorted(planner.name for planner in runner._PLANNERS.values()),
+            "threads": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}

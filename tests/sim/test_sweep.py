@@ -224,6 +224,46 @@ def test_an_episode_that_kills_its_worker_costs_its_own_row_not_its_chunks(tmp_p
     assert (failed.scenario_id, failed.method) == ("hand-1", "test-kills-scene") and "died" in failed.error
 
 
+def test_with_two_workers_the_last_chunks_go_out_episode_by_episode_closed_loop_first(tmp_path) -> None:
+    """The tail of a sweep: a worker that finishes early takes a single episode instead of idling while the other
+    runs a whole chunk; every episode goes out once, the earlier chunks unchanged."""
+    shard = hand_shard(tmp_path / "s.tfrecord", n=4)
+    spec = sweep.spec_from_dict(_spec(shard, methods=["noap", "full-obs"], grid={},
+                                      protocols=["open_loop", "closed_loop"]), "tail")
+    tasks = [t for _, point in sweep.plan_episodes(spec, tmp_path / "out") for t in point]
+    one, two = sweep.chunk_episodes(tasks, 1), sweep.chunk_episodes(tasks, 2)
+    assert [len(c.tasks) for c in one] == [4, 4, 4, 4]  # one worker: a chunk per scene, nothing to balance
+    assert [len(c.tasks) for c in two] == [2] * 6 + [1] * 4  # 3 chunks per worker, then the last two split
+    assert [t for c in two[:6] for t in c.tasks] == [t for c in one[:3] for t in c.tasks]
+    tail = [c.tasks[0] for c in two[6:]]
+    assert sorted(t.key for t in tail) == sorted(t.key for t in one[3].tasks)  # every episode once
+    assert [(t.episode.protocol, t.episode.method) for t in tail] == [
+        ("closed_loop", "noap"), ("closed_loop", "full-obs"), ("open_loop", "noap"), ("open_loop", "full-obs")]
+
+
+def test_a_warmed_up_worker_holds_the_sweeps_planners_and_one_thread_before_its_first_task(tmp_path) -> None:
+    """``warm_up`` builds the sweep's planners in the worker while the driver plans; the pool's workers run their
+    numerical libraries on one thread each."""
+    from sim.engine.executor import ProcessExecutor
+    from tests.sim.sweep_helpers import worker_state
+
+    spec = sweep.spec_from_dict(_spec(hand_shard(tmp_path / "s.tfrecord", n=1), methods=["noap", "full-obs"],
+                                      grid={"optimizer.w_risk": [1.0, 2.0]}), "warm")
+    warm = sweep.warm_up_for(spec)
+    assert warm.modules == ()  # no learned model: no torch
+    assert [(method, config.optimizer.w_risk) for method, config in warm.planners] == [
+        ("noap", 1.0), ("full-obs", 1.0), ("noap", 2.0), ("full-obs", 2.0)]  # one per planner a worker keeps
+    executor = ProcessExecutor(1)
+    try:
+        executor.warm_up(sweep.warm_worker, warm)
+        ((_, state),) = list(executor.imap(worker_state, [(0, None)]))
+    finally:
+        executor.close()
+    assert state["planners"] == sorted(["noap", "full-obs"] * 2)
+    if "OMP_NUM_THREADS" not in os.environ and "OPENBLAS_NUM_THREADS" not in os.environ:
+        assert state["threads"] == {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
 # --------------------------------------------------------------------------------------------
 # Ray
 # --------------------------------------------------------------------------------------------
