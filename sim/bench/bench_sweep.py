@@ -14,7 +14,8 @@ Prints one JSON object:
 - ``wall_s`` per run, ``speedup_1_to_2_workers`` (wall over wall; target >= 1.85) and ``ray_overhead`` (Ray's
   wall over the pool's on the same sweep, minus 1, without and with ``ray.init``; target <= 0.10). The pool's
   forkserver has imported the sweep's modules since the warm-up sweep, so Ray's workers import them before the
-  timed part too (``ray_worker_warm_up``, counted with ``ray_init``);
+  timed part too (``ray_worker_warm_up``, counted with ``ray_init``); ``ray_system_cpu_share``: the CPU that Ray's
+  own processes (raylet, GCS, agents) took during its sweep, as a share of one core;
 - ``phases`` per run, from the chunks' start and end in their workers (``SweepResult.chunk_log``): ``plan_s``
   (the driver's planning before the first dispatch), ``startup_s`` (dispatch to a worker's first chunk: its start,
   imports and warm-up; mean over workers), ``first_chunk_s`` (that chunk's length, which pays the first
@@ -152,7 +153,10 @@ def main(argv: list[str] | None = None) -> int:
             start = time.perf_counter()
             executor.warm_up(sweep.warm_worker, sweep.warm_up_for(spec), wait=True)
             warm_s = time.perf_counter() - start
+            guard = executor.local.guard.pid
+            before = _tree_cpu_s(guard)
             wall_ray, on_ray = _timed_sweep(spec, root / "ray_2_workers", engine="ray", workers=2, executor=executor)
+            after = _tree_cpu_s(guard)
         finally:
             executor.close()
         out["failed"] = int(out["failed"]) + on_ray.failed
@@ -160,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
                           "ray_worker_warm_up": round(warm_s, 2)}
         out["phases"]["ray_2_workers"] = phases(on_ray)
         out["driver_cpu_share"]["ray_2_workers"] = _driver_share(on_ray, wall_ray)
+        # Ray's own processes (raylet, GCS, agents) during the sweep, as a share of one core: what they take from the
+        # workers on a machine with as many cores as workers
+        out["ray_system_cpu_share"] = round((after[0] - before[0]) / wall_ray, 4)
+        out["ray_workers_cpu_s"] = round(after[1] - before[1], 2)
         out["ray_overhead"] = {"without_init": round(wall_ray / wall_2 - 1.0, 3),
                                "with_init": round((wall_ray + init_s + warm_s) / wall_2 - 1.0, 3),
                                "steady_state": round(out["phases"]["local_2_workers"]["steady_episodes_per_s"]
@@ -207,6 +215,35 @@ def main(argv: list[str] | None = None) -> int:
     out["load_average_1min_after"] = round(os.getloadavg()[0], 2)  # a load above the CPUs: the figures are noise
     print(json.dumps(out))
     return 0
+
+
+def _tree_cpu_s(root_pid: int) -> tuple[float, float]:
+    """CPU time [s] of the processes under ``root_pid`` (Linux ``/proc``): Ray's own (raylet, GCS, its agents) and its
+    workers' (``ray::`` processes), the ones alive now."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+    parents, cpu, worker = {}, {}, {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                fields = stat.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
+                worker[int(entry)] = cmdline.read().startswith(b"ray::")
+        except OSError:
+            continue
+        parents[int(entry)] = int(fields[1])
+        cpu[int(entry)] = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+    def under(pid: int) -> bool:
+        while pid > 1:
+            if pid == root_pid:
+                return True
+            pid = parents.get(pid, 0)
+        return False
+    mine = [pid for pid in cpu if under(pid)]
+    return (sum(cpu[pid] for pid in mine if not worker[pid]), sum(cpu[pid] for pid in mine if worker[pid]))
 
 
 def _same_rows(a: Path, b: Path) -> bool:
