@@ -377,7 +377,10 @@ def _run_tasks(store: ResultStore, manifest: RunManifest, refs: list[SceneRef], 
     isolated = {key for key, task in todo.items() if get_protocol(task.protocol).isolated}
     groups = [(todo, False)] if workers > 1 else [({k: t for k, t in todo.items() if k not in isolated}, False),
                                                  ({k: t for k, t in todo.items() if k in isolated}, True)]
+    from sim.engine.worker_modules import learned_modules
+
+    preload = ("sim.engine.preload", *learned_modules(config.methods))  # what every episode imports, once
     for group, isolate in groups:
         if group:
             run_tasks(episode_task, group, workers=workers, progress=progress, desc="episodes", unit="ep",
-                      on_result=write, postfix=postfix, preload=("sim.engine.runner",), keep=False, isolate=isolate)
+                      on_result=write, postfix=postfix, preload=preload, keep=False, isolate=isolate)

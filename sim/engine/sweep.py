@@ -860,27 +860,14 @@ def make_engine(engine: str, workers: int, address: str | None = None, max_retri
     if address:
         raise ValueError("--address names a Ray cluster; it needs --engine ray")
     # its owner closes it (run_sweep, run_falsify), so a search's batches share one pool
-    return make_executor(workers, preload=("sim.engine.worker_modules", *_torch_modules(methods)),
+    return make_executor(workers, preload=("sim.engine.preload", *_torch_modules(methods)),
                          isolate=True, keep_pool=True)
 
 
 def _torch_modules(methods: Iterable[str]) -> tuple[str, ...]:
-    """``("torch",)`` when a method of ``methods`` has a learned risk model and torch is installed, else ()."""
-    import importlib.util
+    from sim.engine.worker_modules import learned_modules
 
-    from risk.models import RISK_MODELS
-    from sim.planning.methods import PLANNERS
-
-    learned = False
-    for method in methods:
-        with contextlib.suppress(KeyError):
-            model = RISK_MODELS.lookup(PLANNERS.lookup(method).risk_model_name)
-            learned = learned or getattr(model, "checkpoint_name", "") != ""
-    if not (learned and importlib.util.find_spec("torch") is not None):
-        return ()
-    from sim.engine.worker_modules import TORCH_MODULES
-
-    return TORCH_MODULES
+    return learned_modules(methods)
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", workers: int = 2,

@@ -1,12 +1,13 @@
-"""What a sweep's worker imports before its first episode, so that no worker pays for it inside one.
+"""What an episode's worker imports before its first episode, so that no worker pays for it inside one.
 
-The local pool's forkserver imports this module (``sim.engine.sweep.make_engine``'s preload: once, and every worker
-forks with it loaded); a Ray worker imports it in its warm-up task (``sim.engine.sweep.warm_worker``). Importing it
-imports ``MODULES`` (the runner, both protocols, the network converter: 0.5-1 s on the project's machine) and libsumo
-(0.4 s; ``sim.sumo`` imports it on first use, after setting ``SUMO_HOME``); ``TORCH_MODULES`` are what a learned
-model's first forward pass would import (torch, and the sympy that ``torch.nn.functional`` pulls in through
-``torch.fx``: 0.8 s), loaded by ``load`` where a sweep runs a learned model. A module that is not installed is
-skipped: its episodes fail with the import error, as they would without this.
+The local pool's forkserver imports ``sim.engine.preload``, which calls ``load`` (``sim.engine.sweep.make_engine``'s
+and ``riskmap run``'s preload: once, and every worker forks with it loaded); a Ray worker calls ``load`` in its
+warm-up task (``sim.engine.sweep.warm_worker``). ``load`` imports ``MODULES`` (the runner, both protocols, the
+network converter: 0.5-1 s on the project's machine) and libsumo (0.4 s; ``sim.sumo`` imports it on first use,
+after setting ``SUMO_HOME``); ``TORCH_MODULES`` (``learned_modules``, where a method runs a learned model) are what
+a learned model's first forward pass would import: torch, and the sympy that ``torch.nn.functional`` pulls in
+through ``torch.fx`` (0.8 s). A module that is not installed is skipped: its episodes fail with the import error,
+as they would without this. This module imports nothing heavy itself: the driver reads its lists.
 """
 
 from __future__ import annotations
@@ -20,6 +21,21 @@ MODULES = ("sim.engine.runner", "sim.engine.sweep", "sim.protocols.open_loop", "
 TORCH_MODULES = ("torch", "torch.fx.experimental.symbolic_shapes", "risk.learned")
 
 
+def learned_modules(methods: Iterable[str]) -> tuple[str, ...]:
+    """``TORCH_MODULES`` when a method of ``methods`` has a learned risk model and torch is installed, else ()."""
+    import importlib.util
+
+    from risk.models import RISK_MODELS
+    from sim.planning.methods import PLANNERS
+
+    learned = False
+    for method in methods:
+        with contextlib.suppress(KeyError):
+            model = RISK_MODELS.lookup(PLANNERS.lookup(method).risk_model_name)
+            learned = learned or getattr(model, "checkpoint_name", "") != ""
+    return TORCH_MODULES if learned and importlib.util.find_spec("torch") is not None else ()
+
+
 def load(modules: Iterable[str] = ()) -> None:
     """Import ``MODULES``, libsumo and ``modules`` (each one that is installed)."""
     for name in (*MODULES, *modules):
@@ -30,5 +46,3 @@ def load(modules: Iterable[str] = ()) -> None:
 
         _libsumo()
 
-
-load()
