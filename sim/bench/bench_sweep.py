@@ -213,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     out["step_ms"] = step
     out["fixed_share_of_episode"] = {p: round(fixed[p] / (fixed[p] + step[p] * 80e-3), 3) for p in fixed}
     out["load_average_1min_after"] = round(os.getloadavg()[0], 2)  # a load above the CPUs: the figures are noise
+    import shutil
+
+    shutil.rmtree(root, ignore_errors=True)  # 120 episodes x 4 sweeps: tens of MB
     print(json.dumps(out))
     return 0
 

@@ -24,6 +24,7 @@ callers use ``make_executor`` / ``run_tasks`` and never see which backend runs t
 
 from __future__ import annotations
 
+import contextlib
 import os
 import traceback
 from abc import ABC, abstractmethod
@@ -186,11 +187,14 @@ class ProcessExecutor(Executor):
         self.keep_pool = keep_pool
         self._kept_pool: Any = None
         self._warming: list[Any] = []  # warm_up's futures
+        self._spawning: Any = None  # warm_up's thread, spawning the workers
 
     def close(self) -> None:
         """Shut down the kept pool (``keep_pool``, or started by ``warm_up``), if any; a warm-up still running is
         not waited for."""
-        pool, self._kept_pool = self._kept_pool, None
+        if self._spawning is not None:
+            self._spawning.join()
+        pool, self._kept_pool, self._spawning = self._kept_pool, None, None
         warming, self._warming = self._warming, []
         if pool is not None:
             if not all(future.done() for future in warming):
@@ -199,14 +203,24 @@ class ProcessExecutor(Executor):
 
     def warm_up(self, fn: Callable[[Any], Any], task: Any, wait: bool = False) -> None:
         """The pool started now (the forkserver, its preload, ``workers`` processes), each worker given ``fn(task)``;
-        the next ``imap`` runs on this pool."""
+        the next ``imap`` runs on this pool. The processes are spawned on a thread: the first spawn of a process
+        waits for its forkserver's preload (seconds), which this process need not wait for."""
+        import threading
         from concurrent.futures import wait as wait_for
 
         if self._kept_pool is None:
             self._kept_pool = self._pool(self.workers)
-        # one call per worker: a pool spawns a process per submitted task while it has fewer than ``workers``
-        self._warming = [self._kept_pool.submit(call_task, fn, None, task) for _ in range(self.workers)]
+        pool = self._kept_pool
+
+        def spawn() -> None:
+            # one call per worker: a pool spawns a process per submitted task while it has fewer than ``workers``
+            with contextlib.suppress(Exception):  # a pool that cannot start fails the tasks that follow, visibly
+                self._warming = [pool.submit(call_task, fn, None, task) for _ in range(self.workers)]
+
+        self._spawning = threading.Thread(target=spawn, name="riskmap-warm-up", daemon=True)
+        self._spawning.start()
         if wait:
+            self._spawning.join()
             wait_for(self._warming)
 
     def _pool(self, workers: int) -> Any:

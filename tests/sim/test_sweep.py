@@ -255,7 +255,7 @@ def test_a_warmed_up_worker_holds_the_sweeps_planners_and_one_thread_before_its_
         ("noap", 1.0), ("full-obs", 1.0), ("noap", 2.0), ("full-obs", 2.0)]  # one per planner a worker keeps
     executor = ProcessExecutor(1)
     try:
-        executor.warm_up(sweep.warm_worker, warm)
+        executor.warm_up(sweep.warm_worker, warm, wait=True)
         ((_, state),) = list(executor.imap(worker_state, [(0, None)]))
     finally:
         executor.close()
