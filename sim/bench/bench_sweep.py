@@ -1,7 +1,7 @@
 """Speed of a sweep: episodes per core-minute, 1 -> 2 workers, Ray against the local pool, fixed cost vs stepping.
 
-One sweep (the built-in corpus's first ``--scenes`` scenes, default 30: NOAP and Ours, both protocols, one
-point, 120 episodes, 20-30 s on one worker of the project's quiet machine, so that start-up is a small share)
+One sweep (the built-in corpus's first ``--scenes`` scenes, default 16: NOAP and Ours, both protocols, one
+point, 64 episodes, about 27 s on one worker of the project's quiet machine, so that start-up is a small share)
 runs side by side in this process: once on the local pool with 1 worker, once with 2, once on a local Ray with 2
 CPUs. A warm-up sweep first (the closed loop, 2 steps per episode) fills the network cache, so that no run pays
 for conversions, and starts the pool's forkserver with the same preload. Then one scene's episode is run in
@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_SCENES = 30  # 120 episodes: 20-30 s on one worker of the project's machine, start-up a few per cent
+DEFAULT_SCENES = 16  # 64 episodes: about 27 s on one worker of the project's quiet machine, start-up a few per cent
 
 
 def _spec(corpus: Path, scenes: int, methods: list[str], protocols: tuple[str, ...] = ("open_loop", "closed_loop"),
