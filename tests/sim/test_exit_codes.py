@@ -140,8 +140,15 @@ def test_a_method_whose_extra_is_not_installed_is_a_usage_error_naming_it(tmp_pa
     import sys
     from pathlib import Path
 
-    blocked = ("import sys; sys.modules['torch'] = None; from sim.cli import main; "
-               "sys.exit(main(sys.argv[1:]))")
+    # torch not found by the import system, as where it is not installed (a None in sys.modules instead trips
+    # scipy's array-API probes, which look torch up there)
+    blocked = ("import importlib.abc, sys\n"
+               "class NoTorch(importlib.abc.MetaPathFinder):\n"
+               "    def find_spec(self, name, path=None, target=None):\n"
+               "        if name == 'torch' or name.startswith('torch.'):\n"
+               "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
+               "sys.meta_path.insert(0, NoTorch())\n"
+               "from sim.cli import main; sys.exit(main(sys.argv[1:]))")
     argv = [sys.executable, "-c", blocked, "run", "--quiet", "--workers", "1", "--scenes", str(shard),
             "--protocol", "open"]
     root = Path(__file__).resolve().parents[2]
