@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import math
 import shutil
@@ -204,6 +205,8 @@ def forget_networks() -> None:
     while _NETWORKS:
         _, where, _ = _NETWORKS.pop(next(iter(_NETWORKS)))
         shutil.rmtree(where, ignore_errors=True)
+    _EDGES_UNDER.clear()
+    _NETWORK_DIGESTS.clear()
 
 
 FIDELITY_SUMMARY_FIELDS = ("accepted", "reasons", "lane_shape_dev_mean_m", "lane_shape_dev_max_m",
@@ -223,6 +226,27 @@ def network_columns(net: SumoNet) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
+_EDGES_UNDER: dict[tuple[Any, ...], tuple[str, ...]] = {}
+"""``_RouteMatcher.edges_under`` per (network content, trajectory, length, tolerance) in this process: it reads only
+the network's lanes (SUMO's ``convertRoad`` and lane shapes), so a scene's logged vehicles match once, not once per
+episode (their matching was two thirds of a closed-loop episode's set-up)."""
+_EDGES_UNDER_MAX = 20_000
+_NETWORK_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _network_digest(path: Path) -> str:
+    """SHA-1 of a network file's bytes (kept per path, size and modification time): the same network copied into
+    every episode's directory is one network."""
+    stat = path.stat()
+    key = (str(path), stat.st_size, stat.st_mtime_ns)
+    digest = _NETWORK_DIGESTS.get(key)
+    if digest is None:
+        if len(_NETWORK_DIGESTS) >= _EDGES_UNDER_MAX:
+            _NETWORK_DIGESTS.clear()
+        digest = _NETWORK_DIGESTS[key] = hashlib.sha1(path.read_bytes()).hexdigest()
+    return digest
+
+
 @dataclass
 class _RouteMatcher:
     """Matches a WOMD trajectory to a SUMO route: the normal edges under it, extended to a sink."""
@@ -233,8 +257,24 @@ class _RouteMatcher:
     def __post_init__(self) -> None:
         self.internal = self.sim.internal_lane_links()
         self.full_routes = [r.edges for r in self.sim.enumerate_routes()]
+        net_path = self.sim.net.net_path
+        self.network_key = None if net_path is None else _network_digest(Path(net_path))
 
     def edges_under(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> list[str]:
+        """Normal edges along a trajectory ((N, 2) centres, (N,) yaw), in order, heading-checked; kept per network
+        and trajectory (``_EDGES_UNDER``)."""
+        if self.network_key is None:
+            return self._edges_under(xy, yaw, length_m)
+        key = (self.network_key, xy.shape, xy.dtype.str, np.ascontiguousarray(xy).tobytes(),
+               np.ascontiguousarray(yaw).tobytes(), yaw.dtype.str, float(length_m), self.heading_tolerance_rad)
+        edges = _EDGES_UNDER.get(key)
+        if edges is None:
+            if len(_EDGES_UNDER) >= _EDGES_UNDER_MAX:
+                _EDGES_UNDER.clear()
+            edges = _EDGES_UNDER[key] = tuple(self._edges_under(xy, yaw, length_m))
+        return list(edges)
+
+    def _edges_under(self, xy: np.ndarray, yaw: np.ndarray, length_m: float) -> list[str]:
         """Normal edges along a trajectory ((N, 2) centres, (N,) yaw), in order, heading-checked.
 
         A junction's internal lanes overlap near its entries and exits (a straight and a right-turn

@@ -57,7 +57,16 @@ def _episodes(methods: tuple[str, ...]) -> list:
             for method in methods]
 
 
-def _check(methods: tuple[str, ...], tmp_path) -> None:
+def _check(methods: tuple[str, ...], tmp_path, monkeypatch) -> None:
+    from sim.sumo import SumoSimulation
+
+    road_at, lookups = SumoSimulation.road_at, []
+
+    def counted_road_at(self, *args, **kwargs):  # SUMO's convertRoad: route matching's cost
+        lookups.append(1)
+        return road_at(self, *args, **kwargs)
+
+    monkeypatch.setattr(SumoSimulation, "road_at", counted_road_at)
     episodes = _episodes(methods)
     runner.forget_reused()
     fresh = []
@@ -66,12 +75,14 @@ def _check(methods: tuple[str, ...], tmp_path) -> None:
         fresh.append(runner.run_episode(scene, method, seed, config, protocol=protocol, out_dir=tmp_path / f"f{k}"))
     from sim.sumo import start_counts
 
-    before = start_counts()
+    before, fresh_lookups = start_counts(), len(lookups)
     reused = [runner.run_episode(scene, method, seed, config, protocol=protocol,
                                  out_dir=tmp_path / f"r{k}" if k % 3 == 0 else None)  # some write SUMO's files
               for k, (scene, method, seed, config, protocol) in enumerate(episodes)]
     after = start_counts()
     assert after["reloaded"] - before["reloaded"] >= 2, (before, after)  # libsumo was kept
+    # the logged vehicles' routes were matched once per scene and network, not once per episode
+    assert 0 < len(lookups) - fresh_lookups < fresh_lookups / 2, (fresh_lookups, len(lookups) - fresh_lookups)
     assert closed_loop._NETWORKS and runner._PLANNERS
     failed = [(row["scenario_id"], row["protocol"]) for row, _ in fresh if row["status"] != "ok"]
     assert failed == [("wrong-way", "closed_loop")] * len(methods), [row["error"] for row, _ in fresh]
@@ -84,10 +95,10 @@ def _check(methods: tuple[str, ...], tmp_path) -> None:
     runner.forget_reused()
 
 
-def test_reused_planners_networks_and_libsumo_give_a_fresh_starts_rows(tmp_path) -> None:
-    _check(("noap", "srq-p"), tmp_path)
+def test_reused_planners_networks_and_libsumo_give_a_fresh_starts_rows(tmp_path, monkeypatch) -> None:
+    _check(("noap", "srq-p"), tmp_path, monkeypatch)
 
 
 @pytest.mark.torch
-def test_a_kept_learned_model_gives_a_fresh_starts_rows(tmp_path) -> None:
-    _check(("ours", "opbp"), tmp_path)  # a kept risk model and a kept predictor
+def test_a_kept_learned_model_gives_a_fresh_starts_rows(tmp_path, monkeypatch) -> None:
+    _check(("ours", "opbp"), tmp_path, monkeypatch)  # a kept risk model and a kept predictor
