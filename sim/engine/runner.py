@@ -24,7 +24,6 @@ from results.metrics import MetricContext, compute_metrics, step_table
 from results.store import OutputRefusedError, ResultStore, RunManifest, check_output, episode_key
 from results.stuck import EgoReference
 from scenarios.critical_scenes import scene_hazard
-from scenarios.geometry import compiled_kernels
 from scenarios.identity import scenario_hash  # a row's scene: one canonical hash, re-exported here
 from scenarios.model import Scenario
 from scenarios.womd import ReadReport, SceneRef, iter_scenes_with_refs, load_scene
@@ -34,8 +33,6 @@ from sim.engine.executor import TaskFailure, run_tasks
 from sim.planning.methods import PLANNERS, Planner, make_planner
 from sim.protocols import get_protocol
 from sim.protocols.hidden_agents import check_placed
-
-compiled_kernels()  # loaded once here: forkserver workers (preload "sim.engine.runner") inherit them, none compiles
 
 
 def _identity(scenario_id: str, protocol: str, method: str, seed: int, config: RunConfig, code_version: str,

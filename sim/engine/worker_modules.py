@@ -3,8 +3,10 @@
 The local pool's forkserver imports ``sim.engine.preload``, which calls ``load`` (``sim.engine.sweep.make_engine``'s
 and ``riskmap run``'s preload: once, and every worker forks with it loaded); a Ray worker calls ``load`` in its
 warm-up task (``sim.engine.sweep.warm_worker``). ``load`` imports ``MODULES`` (the runner, both protocols, the
-network converter: 0.5-1 s on the project's machine) and libsumo (0.4 s; ``sim.sumo`` imports it on first use,
-after setting ``SUMO_HOME``); ``TORCH_MODULES`` (``learned_modules``, where a method runs a learned model) are what
+network converter: 0.5-1 s on the project's machine), libsumo (0.4 s; ``sim.sumo`` imports it on first use,
+after setting ``SUMO_HOME``) and the step's compiled kernels (``scenarios.geometry.compiled_kernels``: 0.7-1.4 s
+from numba's cache; a process that runs episodes itself loads them at its first step); ``TORCH_MODULES``
+(``learned_modules``, where a method runs a learned model) are what
 a learned model's first forward pass would import: torch, and the sympy that ``torch.nn.functional`` pulls in
 through ``torch.fx`` (0.8 s). A module that is not installed is skipped: its episodes fail with the import error,
 as they would without this. This module imports nothing heavy itself: the driver reads its lists.
@@ -45,4 +47,7 @@ def load(modules: Iterable[str] = ()) -> None:
         from sim.sumo import _libsumo
 
         _libsumo()
+    from scenarios.geometry import compiled_kernels
+
+    compiled_kernels()  # the step's numba kernels compiled or loaded from their cache once, before any fork
 
