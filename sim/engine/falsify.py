@@ -7,7 +7,7 @@ the knobs are applied to), the objective, the sampler, the budget, the batch siz
     name = "falsify-example"
     methods = ["noap", "ours"]
     protocol = "open_loop"
-    sampler = "tpe"              # random, halton, tpe, cmaes, ce, ceis, cma-me (SAMPLERS)
+    sampler = "tpe"              # random, halton, tpe, cmaes, ce, ceis, ceis-mix, cma-me (SAMPLERS)
     budget = 200                 # simulations per method and search
     batch_size = 10              # asked together, run in parallel, told back in ask order
     seed = 0
@@ -720,6 +720,129 @@ class CrossEntropyIsSampler(Sampler):
         a = self.SMOOTHING
         self.mean = a * mean + (1 - a) * self.mean
         self.std = np.maximum(a * std + (1 - a) * self.std, self.MIN_STD)
+
+
+@_register
+class CrossEntropyMixtureSampler(Sampler):
+    """Cross-entropy importance sampling over the space as it is typed: a categorical over the cells of the
+    choice dimensions (base scene x twin x ...), in each cell a truncated diagonal Gaussian over the float
+    coordinates, fitted to every draw so far, inside a defensive mixture. Its density is known, as ``ceis``'.
+
+    - Proposal: ``q(u) = a + (1 - a) pi_c(u) |C| prod_f TN(u_f; mean_c, std_c, [0, 1])``, ``c(u)`` the choice cell
+      ``u`` falls in, ``|C|`` the number of cells (a choice coordinate is uniform inside its cell, density
+      ``|C|`` over the choice coordinates), ``a`` the uniform share (Hesterberg 1995). Before the first tell it
+      is uniform.
+    - Update (de Boer, Kroese, Mannor and Rubinstein 2005, Algorithm 3.1, the CE for rare events with likelihood
+      ratios, on the sample of every draw so far): the level is the ``RHO`` quantile of all robustness so far, or 0
+      (the failure set) once that quantile is below it; the elite is every draw at or below the level (below 0 at
+      level 0), each weighted ``1 / q`` of the proposal it was drawn from (the nominal density is 1). ``pi`` is the
+      elite's weight per cell: the CE update of a categorical (de Boer et al. 2005, section 2.2's discrete case);
+      a cell the elite never reached keeps only the uniform share. A cell's Gaussian is the weighted mean and std
+      of its own elite (``MIN_CELL`` draws or more), else of the whole elite, the std floored at ``MIN_STD``.
+
+    Why this and not ``ceis`` (design fixed before its results; docs/falsification.md, "ceis-mix"): ``ceis`` fits
+    one Gaussian to the last batch's elite, over every coordinate alike. A choice coordinate is not continuous (a
+    Gaussian across base scenes or twins straddles cells that have nothing in common), a failure set that lies in
+    two base scenes is two sets with their own shapes (the left turn's occluder knobs do not act on the
+    T-junction), and a batch of 6 holds 1-2 elite draws, so each update is a fit to one or two points, smoothed.
+    A categorical per cell and a Gaussian per cell, fitted to the whole weighted elite so far, follow the failure
+    set as the uniform measure spreads it over every cell it reaches; the defensive share keeps every cell drawn.
+    """
+
+    name = "ceis-mix"
+    description = ("cross-entropy importance sampling over a mixture: a categorical over the choice cells and a "
+                   "truncated Gaussian per cell, fitted to every draw so far with likelihood ratios (de Boer et al. "
+                   "2005), 30 % uniform; own code; its proposal density is known")
+    RHO = 0.2  # elite share while the failure set is not yet reached (ceis')
+    MIN_STD = 0.1  # ceis'
+    DEFENSIVE = 0.3  # ceis'
+    MIN_CELL = 2  # elite draws a cell needs for a Gaussian of its own
+
+    def __init__(self, spec: FalsifySpec, seed: int) -> None:
+        super().__init__(spec, seed)
+        self.rng = np.random.default_rng([seed, 36])
+        self.choice = np.array([d.kind == "choice" for d in self.dims])  # (D,)
+        self.sizes = np.array([len(d.choices) for d in self.dims if d.kind == "choice"], np.int64)  # (J,)
+        self.cells = int(np.prod(self.sizes)) if self.sizes.size else 1  # |C|
+        self.weight = np.zeros(self.cells)  # (C,) pi before normalising; all zero: uniform
+        self.mean = np.full((self.cells, int((~self.choice).sum())), 0.5)  # (C, F)
+        self.std = np.full_like(self.mean, 0.3)  # (C, F)
+        self.history_u = np.zeros((0, len(self.dims)))  # (n, D) every draw told so far
+        self.history_r = np.zeros(0)  # (n,) their robustness
+        self.history_q = np.zeros(0)  # (n,) the density each was drawn with
+        self.pending_q = np.zeros(0)  # (n,) densities of the asked, not yet told draws
+
+    def cell_of(self, u: np.ndarray) -> np.ndarray:
+        """(n, D) -> (n,) the index of the choice cell each vector falls in (row-major over the choice dims)."""
+        index = np.zeros(len(u), np.int64)
+        for column, size in zip(u[:, self.choice].T, self.sizes, strict=True):
+            index = index * size + np.minimum((column * size).astype(np.int64), size - 1)
+        return index
+
+    def density(self, u: np.ndarray) -> np.ndarray:
+        """The current proposal's density at ``u`` (n, D) -> (n,)."""
+        from scipy.stats import truncnorm
+
+        total = self.weight.sum()
+        if total <= 0:
+            return np.ones(len(u))
+        cell = self.cell_of(u)
+        mean, std = self.mean[cell], self.std[cell]  # (n, F)
+        floats = u[:, ~self.choice]
+        gauss = np.prod(truncnorm.pdf(floats, -mean / std, (1.0 - mean) / std, loc=mean, scale=std), axis=1)
+        return self.DEFENSIVE + (1.0 - self.DEFENSIVE) * self.weight[cell] / total * self.cells * gauss
+
+    def ask(self, n: int) -> np.ndarray:
+        from scipy.stats import truncnorm
+
+        d = len(self.dims)
+        u = self.rng.random((n, d))  # the uniform share, and every draw before the first tell
+        total = self.weight.sum()
+        if total > 0:
+            mixed = self.rng.random(n) >= self.DEFENSIVE  # (n,) drawn from the cells' Gaussians
+            cell = self.rng.choice(self.cells, size=n, p=self.weight / total)  # (n,)
+            inside = self.rng.random((n, self.sizes.size))  # (n, J) where in its cell a choice coordinate lies
+            digits, rest = np.zeros((n, self.sizes.size)), cell.copy()
+            for j in range(self.sizes.size - 1, -1, -1):
+                rest, digits[:, j] = np.divmod(rest, self.sizes[j])
+            mean, std = self.mean[cell], self.std[cell]  # (n, F)
+            drawn = np.zeros((n, d))
+            drawn[:, self.choice] = (digits + inside) / self.sizes
+            if mean.shape[1]:
+                gauss = truncnorm.rvs(-mean / std, (1.0 - mean) / std, loc=mean, scale=std, random_state=self.rng)
+                drawn[:, ~self.choice] = np.clip(gauss, 0.0, 1.0)  # clip: rounding only
+            u = np.where(mixed[:, None], drawn, u)
+        self.last_density = self.density(u)
+        self.pending_q = np.concatenate([self.pending_q, self.last_density])
+        return u
+
+    def tell(self, u: np.ndarray, values: np.ndarray) -> None:
+        n = len(values)
+        self.history_u = np.concatenate([self.history_u, u])
+        self.history_r = np.concatenate([self.history_r, np.asarray(values, np.float64)])
+        self.history_q, self.pending_q = np.concatenate([self.history_q, self.pending_q[:n]]), self.pending_q[n:]
+        r = self.history_r
+        if len(r) < 2:
+            return
+        level = max(float(np.quantile(r, self.RHO)), 0.0)
+        elite = r <= level if level > 0 else r < 0
+        if elite.sum() < 2:
+            elite = np.zeros(len(r), bool)
+            elite[np.argsort(r, kind="stable")[:2]] = True
+        w = 1.0 / self.history_q[elite]  # likelihood ratios: nominal (1) over the proposal each was drawn from
+        floats = self.history_u[elite][:, ~self.choice]  # (E, F)
+        cell = self.cell_of(self.history_u[elite])  # (E,)
+        self.weight = np.bincount(cell, weights=w, minlength=self.cells)
+        pooled = self._fit(floats, w)
+        for c in range(self.cells):
+            mine = cell == c
+            self.mean[c], self.std[c] = self._fit(floats[mine], w[mine]) if mine.sum() >= self.MIN_CELL else pooled
+
+    def _fit(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The weighted mean and std (floored) of the rows of ``x`` (E, F) under weights ``w`` (E,)."""
+        w = w / w.sum()
+        mean = w @ x
+        return mean, np.maximum(np.sqrt(w @ (x - mean) ** 2), self.MIN_STD)
 
 
 @_register
