@@ -302,3 +302,35 @@ def test_a_cma_me_search_killed_mid_batch_resumes_to_the_same_table(tmp_path):
     assert (again[0].ran, again[0].resumed) == (2, 6)
     resumed, reference = _table(tmp_path / "killed"), _table(tmp_path / "whole")
     assert len(resumed) == 8 and resumed.equals(reference)
+
+
+# ------------------------------------------------------------------ ceis-mix (a mixture over the choice cells)
+
+
+def test_ceis_mix_learns_the_failing_cell_keeps_a_proper_density_and_weights_to_the_true_volume():
+    spec = _spec(sampler="ceis-mix", batch_size=6, budget=120,
+                 space={"interactor_delay_s": [-1.0, 1.0], "occluder_setback_m": [1.0, 8.0],
+                        "twin": ["critical", "shifted", "removed"]})
+    sampler = SAMPLERS["ceis-mix"](spec, 0)
+
+    def robustness(u):  # a toy failure set: a band of the delay, under the critical twin only (volume 0.16 / 3)
+        return np.abs(u[:, 0] - 0.6) - 0.08 + 0.5 * (np.floor(u[:, 2] * 3) > 0)
+
+    asked, densities = [], []
+    for _ in range(20):
+        u = sampler.ask(6)
+        densities.append(sampler.last_density)
+        np.testing.assert_array_equal(sampler.last_density, sampler.density(u))
+        sampler.tell(u, robustness(u))
+        asked.append(u)
+    u, q = np.concatenate(asked), np.concatenate(densities)
+    pi = sampler.weight / sampler.weight.sum()
+    assert pi[0] == 1.0  # every failure lies in the critical twin's cell: the categorical holds it alone
+    assert abs(sampler.mean[0, 0] - 0.6) < 0.05  # that cell's Gaussian sits on the band
+    uniform = np.random.default_rng(5).random((40000, 3))
+    assert np.mean(sampler.density(uniform)) == pytest.approx(1.0, abs=0.03)  # q integrates to 1 over the cube
+    later = np.arange(len(u)) >= 6  # after the uniform first batch the proposal aims at the failure set
+    failed = robustness(u) < 0
+    assert failed[later].mean() > 3 * (0.16 / 3)
+    w = 1.0 / q
+    assert np.sum(w * failed) / np.sum(w) == pytest.approx(0.16 / 3, abs=0.025)  # self-normalised IS estimate
