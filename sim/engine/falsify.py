@@ -728,31 +728,32 @@ class CrossEntropyMixtureSampler(Sampler):
     choice dimensions (base scene x twin x ...), in each cell a truncated diagonal Gaussian over the float
     coordinates, fitted to every draw so far, inside a defensive mixture. Its density is known, as ``ceis``'.
 
-    - Proposal: ``q(u) = a + (1 - a) pi_c(u) |C| prod_f TN(u_f; mean_c, std_c, [0, 1])``, ``c(u)`` the choice cell
-      ``u`` falls in, ``|C|`` the number of cells (a choice coordinate is uniform inside its cell, density
-      ``|C|`` over the choice coordinates), ``a`` the uniform share (Hesterberg 1995). Before the first tell it
-      is uniform.
+    - Proposal ``t``: ``q_t(u) = a + (1 - a) pi_c(u) |C| prod_f TN(u_f; mean_c, std_c, [0, 1])``, ``c(u)`` the
+      choice cell ``u`` falls in, ``|C|`` the number of cells (a choice coordinate is uniform inside its cell,
+      density ``|C|`` over the choice coordinates), ``a`` the uniform share (Hesterberg 1995). Before the first
+      tell it is uniform. Each row records the density of the proposal it was drawn from (``proposal_density``).
     - Update (de Boer, Kroese, Mannor and Rubinstein 2005, Algorithm 3.1, the CE for rare events with likelihood
       ratios, on the sample of every draw so far): the level is the ``RHO`` quantile of all robustness so far, or 0
       (the failure set) once that quantile is below it; the elite is every draw at or below the level (below 0 at
-      level 0), each weighted ``1 / q`` of the proposal it was drawn from (the nominal density is 1). ``pi`` is the
-      elite's weight per cell: the CE update of a categorical (de Boer et al. 2005, section 2.2's discrete case);
-      a cell the elite never reached keeps only the uniform share. A cell's Gaussian is the weighted mean and std
-      of its own elite (``MIN_CELL`` draws or more), else of the whole elite, the std floored at ``MIN_STD``.
+      level 0). Each is weighted by the deterministic-mixture (balance heuristic) ratio ``1 / mean_t n_t q_t(u)``
+      over every proposal so far (Veach and Guibas 1995; Owen and Zhou 2000; AMIS, Cornuet, Marin, Mira and Robert
+      2012), not by ``1 / q`` of its own proposal. ``pi`` is the elite's weight per cell (the CE update of a
+      categorical; a cell the elite never reached keeps only the uniform share); a cell's Gaussian is the
+      weighted mean and std of its own elite (``MIN_CELL`` draws or more), else of the whole elite, the std
+      floored at ``MIN_STD``.
 
-    Why this and not ``ceis`` (design fixed before its results; docs/falsification.md, "ceis-mix"): ``ceis`` fits
-    one Gaussian to the last batch's elite, over every coordinate alike. A choice coordinate is not continuous (a
-    Gaussian across base scenes or twins straddles cells that have nothing in common), a failure set that lies in
-    two base scenes is two sets with their own shapes (the left turn's occluder knobs do not act on the
-    T-junction), and a batch of 6 holds 1-2 elite draws, so each update is a fit to one or two points, smoothed.
-    A categorical per cell and a Gaussian per cell, fitted to the whole weighted elite so far, follow the failure
-    set as the uniform measure spreads it over every cell it reaches; the defensive share keeps every cell drawn.
+    Design (docs/falsification.md, "ceis-mix"): ``ceis`` fits one Gaussian over every coordinate alike, the choice
+    coordinates included, to the last batch's 1-2 elite draws; a categorical and a Gaussian per cell, fitted to
+    every draw so far, follow a failure set that lies in several base scenes as the uniform measure spreads it.
+    The mixture weights are the validation's one adjustment: with each draw's own ``1 / q``, a draw of a
+    concentrated proposal weighs 1/1000 of a uniform draw, so the fit stayed on the few failures the uniform share
+    had found first (O-Risk, seed 1: 68 failures in 10 cells).
     """
 
     name = "ceis-mix"
     description = ("cross-entropy importance sampling over a mixture: a categorical over the choice cells and a "
-                   "truncated Gaussian per cell, fitted to every draw so far with likelihood ratios (de Boer et al. "
-                   "2005), 30 % uniform; own code; its proposal density is known")
+                   "truncated Gaussian per cell, fitted to every draw so far with deterministic-mixture weights "
+                   "(de Boer et al. 2005; AMIS), 30 % uniform; own code; its proposal density is known")
     RHO = 0.2  # elite share while the failure set is not yet reached (ceis')
     MIN_STD = 0.1  # ceis'
     DEFENSIVE = 0.3  # ceis'
@@ -764,13 +765,14 @@ class CrossEntropyMixtureSampler(Sampler):
         self.choice = np.array([d.kind == "choice" for d in self.dims])  # (D,)
         self.sizes = np.array([len(d.choices) for d in self.dims if d.kind == "choice"], np.int64)  # (J,)
         self.cells = int(np.prod(self.sizes)) if self.sizes.size else 1  # |C|
-        self.weight = np.zeros(self.cells)  # (C,) pi before normalising; all zero: uniform
-        self.mean = np.full((self.cells, int((~self.choice).sum())), 0.5)  # (C, F)
+        floats = int((~self.choice).sum())
+        # the current proposal: pi before normalising (all zero: uniform), and each cell's Gaussian
+        self.weight = np.zeros(self.cells)  # (C,)
+        self.mean = np.full((self.cells, floats), 0.5)  # (C, F)
         self.std = np.full_like(self.mean, 0.3)  # (C, F)
+        self.proposals: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []  # (pi, mean, std, draws) so far
         self.history_u = np.zeros((0, len(self.dims)))  # (n, D) every draw told so far
         self.history_r = np.zeros(0)  # (n,) their robustness
-        self.history_q = np.zeros(0)  # (n,) the density each was drawn with
-        self.pending_q = np.zeros(0)  # (n,) densities of the asked, not yet told draws
 
     def cell_of(self, u: np.ndarray) -> np.ndarray:
         """(n, D) -> (n,) the index of the choice cell each vector falls in (row-major over the choice dims)."""
@@ -779,18 +781,22 @@ class CrossEntropyMixtureSampler(Sampler):
             index = index * size + np.minimum((column * size).astype(np.int64), size - 1)
         return index
 
-    def density(self, u: np.ndarray) -> np.ndarray:
-        """The current proposal's density at ``u`` (n, D) -> (n,)."""
+    def _density(self, u: np.ndarray, weight: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """A proposal's density at ``u`` (n, D) -> (n,)."""
         from scipy.stats import truncnorm
 
-        total = self.weight.sum()
+        total = weight.sum()
         if total <= 0:
             return np.ones(len(u))
         cell = self.cell_of(u)
-        mean, std = self.mean[cell], self.std[cell]  # (n, F)
-        floats = u[:, ~self.choice]
-        gauss = np.prod(truncnorm.pdf(floats, -mean / std, (1.0 - mean) / std, loc=mean, scale=std), axis=1)
-        return self.DEFENSIVE + (1.0 - self.DEFENSIVE) * self.weight[cell] / total * self.cells * gauss
+        mean, std = mean[cell], std[cell]  # (n, F)
+        gauss = np.prod(truncnorm.pdf(u[:, ~self.choice], -mean / std, (1.0 - mean) / std, loc=mean, scale=std),
+                        axis=1)
+        return self.DEFENSIVE + (1.0 - self.DEFENSIVE) * weight[cell] / total * self.cells * gauss
+
+    def density(self, u: np.ndarray) -> np.ndarray:
+        """The current proposal's density at ``u`` (n, D) -> (n,)."""
+        return self._density(u, self.weight, self.mean, self.std)
 
     def ask(self, n: int) -> np.ndarray:
         from scipy.stats import truncnorm
@@ -813,14 +819,12 @@ class CrossEntropyMixtureSampler(Sampler):
                 drawn[:, ~self.choice] = np.clip(gauss, 0.0, 1.0)  # clip: rounding only
             u = np.where(mixed[:, None], drawn, u)
         self.last_density = self.density(u)
-        self.pending_q = np.concatenate([self.pending_q, self.last_density])
         return u
 
     def tell(self, u: np.ndarray, values: np.ndarray) -> None:
-        n = len(values)
+        self.proposals.append((self.weight.copy(), self.mean.copy(), self.std.copy(), len(values)))
         self.history_u = np.concatenate([self.history_u, u])
         self.history_r = np.concatenate([self.history_r, np.asarray(values, np.float64)])
-        self.history_q, self.pending_q = np.concatenate([self.history_q, self.pending_q[:n]]), self.pending_q[n:]
         r = self.history_r
         if len(r) < 2:
             return
@@ -829,9 +833,10 @@ class CrossEntropyMixtureSampler(Sampler):
         if elite.sum() < 2:
             elite = np.zeros(len(r), bool)
             elite[np.argsort(r, kind="stable")[:2]] = True
-        w = 1.0 / self.history_q[elite]  # likelihood ratios: nominal (1) over the proposal each was drawn from
-        floats = self.history_u[elite][:, ~self.choice]  # (E, F)
-        cell = self.cell_of(self.history_u[elite])  # (E,)
+        x = self.history_u[elite]  # (E, D)
+        mixture = sum(draws * self._density(x, *params) for *params, draws in self.proposals) / len(r)  # (E,)
+        w = 1.0 / mixture  # the nominal density (1) over the mixture of every proposal so far
+        floats, cell = x[:, ~self.choice], self.cell_of(x)  # (E, F), (E,)
         self.weight = np.bincount(cell, weights=w, minlength=self.cells)
         pooled = self._fit(floats, w)
         for c in range(self.cells):
