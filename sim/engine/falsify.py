@@ -733,10 +733,11 @@ class CrossEntropyMixtureSampler(Sampler):
       density ``|C|`` over the choice coordinates), ``a`` the uniform share (Hesterberg 1995). Before the first
       tell it is uniform. Each row records the density of the proposal it was drawn from (``proposal_density``).
     - Update (de Boer, Kroese, Mannor and Rubinstein 2005, Algorithm 3.1, the CE for rare events with likelihood
-      ratios, on the sample of every draw so far): the level is the ``RHO`` quantile of all robustness so far, or 0
-      (the failure set) once that quantile is below it; the elite is every draw at or below the level (below 0 at
-      level 0). Each is weighted by the deterministic-mixture (balance heuristic) ratio ``1 / mean_t n_t q_t(u)``
-      over every proposal so far (Veach and Guibas 1995; Owen and Zhou 2000; AMIS, Cornuet, Marin, Mira and Robert
+      ratios, on the sample of every draw so far): the level is the ``RHO`` quantile of the last batch's
+      robustness (the current proposal's draws), or 0 (the failure set) once that quantile is below it; the elite
+      is every draw so far at or below the level (below 0 at level 0: every failure found so far). Each is
+      weighted by the deterministic-mixture (balance heuristic) ratio ``1 / mean_t n_t q_t(u)`` over every
+      proposal so far (Veach and Guibas 1995; Owen and Zhou 2000; AMIS, Cornuet, Marin, Mira and Robert
       2012), not by ``1 / q`` of its own proposal. ``pi`` is the elite's weight per cell (the CE update of a
       categorical; a cell the elite never reached keeps only the uniform share); a cell's Gaussian is the
       weighted mean and std of its own elite (``MIN_CELL`` draws or more), else of the whole elite, the std
@@ -745,9 +746,11 @@ class CrossEntropyMixtureSampler(Sampler):
     Design (docs/falsification.md, "ceis-mix"): ``ceis`` fits one Gaussian over every coordinate alike, the choice
     coordinates included, to the last batch's 1-2 elite draws; a categorical and a Gaussian per cell, fitted to
     every draw so far, follow a failure set that lies in several base scenes as the uniform measure spreads it.
-    The mixture weights are the validation's one adjustment: with each draw's own ``1 / q``, a draw of a
-    concentrated proposal weighs 1/1000 of a uniform draw, so the fit stayed on the few failures the uniform share
-    had found first (O-Risk, seed 1: 68 failures in 10 cells).
+    Two adjustments on the validation (O-Risk), both reported in the docs: the mixture weights (with each draw's
+    own ``1 / q``, a draw of a concentrated proposal weighs 1/1000 of a uniform draw, so the fit stayed on the
+    first failures the uniform share found), and the level from the last batch, as the CE defines it (a quantile
+    over every draw so far, most of them the early uniform ones, kept the level high: the elite held a fifth of
+    all draws, the benign twins' near misses among them, and the proposal stayed near uniform).
     """
 
     name = "ceis-mix"
@@ -828,7 +831,9 @@ class CrossEntropyMixtureSampler(Sampler):
         r = self.history_r
         if len(r) < 2:
             return
-        level = max(float(np.quantile(r, self.RHO)), 0.0)
+        # the level is the RHO quantile under the current proposal (its batch), as in the CE; the elite is every
+        # draw so far at or below it, so at level 0 it is every failure found so far
+        level = max(float(np.quantile(np.asarray(values, np.float64), self.RHO)), 0.0)
         elite = r <= level if level > 0 else r < 0
         if elite.sum() < 2:
             elite = np.zeros(len(r), bool)
