@@ -402,6 +402,8 @@ def format_falsify(analysis: dict[str, Any]) -> str:
                 f"-{objective['threshold_s']:g} s at an at-fault collision")
     lines = [f"falsification {analysis['name']} ({analysis['protocol']}): {rule}; failure: robustness < 0",
              f"space: {', '.join(_describe_dim(d) for d in analysis['dims'])}",
+             *([f"search seeds: {' '.join(map(str, analysis['search_seeds']))} (a report over these alone)"]
+               if analysis.get("search_seeds") is not None else []),
              f"episode wall time: {analysis['wall_time_s_per_sim']:.2f} s per simulation (mean, one worker)", "",
              "searches (failure rate with its Clopper-Pearson 95 % interval; regions: single-linkage clusters at "
              f"eps {analysis['region_eps']:g}; cells: failure cells of 3 bins per float knob x the choices)",

@@ -59,11 +59,11 @@ def _cmd_report_falsify(args: argparse.Namespace) -> int:
     from sim.engine.falsify import write_report
 
     try:
-        write_report(args.dir)
+        write_report(args.dir, tuple(args.seeds) if args.seeds else None, args.out)
     except ValueError as error:
         raise CliError(str(error)) from None
     name = "analysis.json" if args.json else "falsify.txt"
-    sys.stdout.write((Path(args.dir) / name).read_text() + ("\n" if args.json else ""))
+    sys.stdout.write((Path(args.out or args.dir) / name).read_text() + ("\n" if args.json else ""))
     return EXIT_OK
 
 
@@ -95,6 +95,10 @@ def add_commands(commands: argparse._SubParsersAction, report_commands: argparse
 
     page = report_commands.add_parser("falsify", help="the analysis of a falsification directory, again")
     page.add_argument("dir", metavar="DIR", help="a riskmap falsify directory")
+    page.add_argument("--seeds", nargs="+", type=int, metavar="SEED",
+                      help="only the searches of these search seeds (e.g. seeds a sampler's design never saw)")
+    page.add_argument("--out", metavar="REPORT_DIR",
+                      help="write the report here (default: DIR; give one with --seeds to keep DIR's whole report)")
     page.add_argument("--json", action="store_true", help="print the analysis as JSON")
     page.set_defaults(handler=_cmd_report_falsify)
 

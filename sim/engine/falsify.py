@@ -1301,14 +1301,31 @@ def read_spec_file(out_dir: str | Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
-def write_report(out_dir: str | Path) -> dict[str, Any]:
-    """``DIR/falsify.{txt,json,html}`` and ``DIR/boundary-<method>.png`` from the tables; returns the analysis."""
+def write_report(out_dir: str | Path, seeds: tuple[int, ...] | None = None,
+                 report_dir: str | Path | None = None) -> dict[str, Any]:
+    """``falsify.{txt,json,html}`` and ``boundary-<method>.png`` from ``out_dir``'s tables, in ``report_dir``
+    (default ``out_dir``); returns the analysis.
+
+    Args:
+        seeds: keep only the searches of these search seeds (e.g. seeds a sampler's design never saw).
+
+    Raises:
+        ValueError: no simulation of ``out_dir`` has one of ``seeds``.
+    """
     from results.falsify import falsify_analysis, format_falsify, plot_boundaries, write_html
 
     out_dir = Path(out_dir)
     spec = read_spec_file(out_dir)["spec"]
     table = load_tables(out_dir)
+    if seeds is not None:
+        table = table[table["search_seed"].isin(list(seeds))].reset_index(drop=True)
+        if not len(table):
+            raise ValueError(f"{out_dir}: no simulation has search seed {', '.join(map(str, seeds))}")
+    out_dir = Path(report_dir) if report_dir is not None else out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
     analysis = falsify_analysis(table, spec)
+    if seeds is not None:
+        analysis["search_seeds"] = sorted({int(s) for s in table["search_seed"].unique()})
     text = format_falsify(analysis)
     figures = [p for method in sorted(table["method"].unique())
                if (p := plot_boundaries(table, spec["dims"], method, out_dir / f"boundary-{method}.png")) is not None]

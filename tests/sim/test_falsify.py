@@ -334,3 +334,17 @@ def test_ceis_mix_learns_the_failing_cell_keeps_a_proper_density_and_weights_to_
     assert failed[later].mean() > 3 * (0.16 / 3)
     w = 1.0 / q
     assert np.sum(w * failed) / np.sum(w) == pytest.approx(0.16 / 3, abs=0.025)  # self-normalised IS estimate
+
+
+def test_a_report_over_some_search_seeds_leaves_the_whole_report_alone(tmp_path):
+    out = tmp_path / "two-seeds"
+    run_falsify(_spec(budget=2, compare={"samplers": ["random"], "seeds": [0, 1]}), out, compare=True,
+                executor=InlineExecutor())
+    whole = write_report(out)
+    assert sorted(s["search_seed"] for s in whole["searches"]) == [0, 1]
+    fresh = write_report(out, seeds=(1,), report_dir=tmp_path / "seed-1")
+    assert [s["search_seed"] for s in fresh["searches"]] == [1] and fresh["search_seeds"] == [1]
+    assert "search seeds: 1 (a report over these alone)" in (tmp_path / "seed-1" / "falsify.txt").read_text()
+    assert "search seeds:" not in (out / "falsify.txt").read_text()  # DIR's own report is untouched
+    with pytest.raises(ValueError, match=r"no simulation has search seed 7"):
+        write_report(out, seeds=(7,), report_dir=tmp_path / "none")
