@@ -16,13 +16,14 @@ F future (label) steps.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from scenarios.geometry import arc_length_m, to_frame
+from scenarios.geometry import arc_length_m, compiled_kernels, to_frame
 from scenarios.model import RoadMap
 
 FEATURES_VERSION = 2
@@ -228,6 +229,11 @@ def polyline_features(chunks: MapChunks, origin_xy_m: np.ndarray, heading_rad: f
         polylines (L, P, POINT_DIM) float32, kind (L,) int64, mask (L,) bool.
     """
     length, points = config.max_polylines, config.polyline_points
+    if chunks.xy_m.shape[0] and (kernels := compiled_kernels()) is not None:  # the same numbers, one call
+        return kernels.polyline_features(np.ascontiguousarray(chunks.xy_m), chunks.kind, *_origin(origin_xy_m),
+                                         math.cos(heading_rad), math.sin(heading_rad), float(config.map_radius_m),
+                                         length, float(config.position_scale_m),
+                                         config.position_scale_m / config.polyline_length_m, float(points - 1))
     polylines = np.zeros((length, points, POINT_DIM), np.float32)
     kind = np.zeros(length, np.int64)
     mask = np.zeros(length, bool)
@@ -245,6 +251,20 @@ def polyline_features(chunks: MapChunks, origin_xy_m: np.ndarray, heading_rad: f
     return polylines, kind, mask
 
 
+def _origin(origin_xy_m: np.ndarray) -> tuple[float, float]:
+    """The ego's (x, y) [m] as float64 numbers (what numpy subtracts from the float64 points)."""
+    origin = np.asarray(origin_xy_m, np.float64)
+    return float(origin[0]), float(origin[1])
+
+
+@functools.lru_cache(maxsize=8)
+def _anchor_offsets(span_m: float, num_anchors: int) -> np.ndarray:
+    """(N,) [m] the anchors' distances ahead, ``np.linspace(0, span_m, N)`` (computed once per config)."""
+    ahead = np.linspace(0.0, span_m, num_anchors)
+    ahead.flags.writeable = False
+    return ahead
+
+
 def anchor_features(path_xy_m: np.ndarray, path_s_m: np.ndarray, s_now_m: float, speed_mps: float,
                     origin_xy_m: np.ndarray, heading_rad: float,
                     config: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -255,7 +275,16 @@ def anchor_features(path_xy_m: np.ndarray, path_s_m: np.ndarray, s_now_m: float,
     """
     path_xy = np.asarray(path_xy_m, np.float64)
     path_s = np.asarray(path_s_m, np.float64)
-    ahead = np.linspace(0.0, config.anchor_span_m, config.num_anchors)  # (N,) [m]
+    ahead = _anchor_offsets(config.anchor_span_m, config.num_anchors)  # (N,) [m]
+    kernels = compiled_kernels()
+    if kernels is not None:  # the same numbers in two calls around numpy's arctan2, cos and sin
+        s, xy, delta = kernels.anchor_points(np.ascontiguousarray(path_xy[:, :2]), np.ascontiguousarray(path_s),
+                                             float(s_now_m), ahead)
+        relative = np.arctan2(delta[:, 1], delta[:, 0]) - heading_rad
+        anchors = kernels.anchor_rows(xy, s, float(s_now_m), np.cos(relative), np.sin(relative),
+                                      *_origin(origin_xy_m), math.cos(heading_rad), math.sin(heading_rad),
+                                      float(config.position_scale_m), speed_mps / config.speed_scale_mps)
+        return anchors, xy, s
     s = np.clip(s_now_m + ahead, 0.0, path_s[-1])  # (N,)
     x, y = np.interp(s, path_s, path_xy[:, 0]), np.interp(s, path_s, path_xy[:, 1])
     xy = np.stack([x, y], axis=1)  # (N, 2)

@@ -25,6 +25,7 @@ does for every planner) does not import torch: a learned model imports it when i
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from risk.features import FeatureConfig, MapChunks, map_chunks, step_features
 from risk.models import PathRisk, RiskModel, RiskQuery, register_risk_model
+from scenarios.geometry import compiled_kernels
 from scenarios.model import RoadMap
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -110,6 +112,33 @@ def _interp_matrix(x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
     return weights
 
 
+@functools.lru_cache(maxsize=16)
+def _time_matrix(future_t_s: bytes, horizon_t_s: bytes) -> np.ndarray:
+    """``_interp_matrix`` from the predicted steps' times onto the horizon's (float64 bytes of each): fixed by the
+    feature config and the planner, so computed once for both."""
+    weights = _interp_matrix(np.frombuffer(future_t_s), np.frombuffer(horizon_t_s))
+    weights.flags.writeable = False
+    return weights
+
+
+@functools.lru_cache(maxsize=16)
+def _gaussian_taps(sigma: float) -> np.ndarray:
+    """The weights ``gaussian_filter1d`` correlates with, by distance from the centre ((r + 1,), symmetric).
+
+    Read off the filter itself (its response to a unit impulse, zero outside): each output there is one weight
+    times 1 plus zeros, so exact, and scipy's own rounding of the kernel is what the compiled filter applies.
+    """
+    radius = int(4.0 * float(sigma) + 0.5)  # gaussian_filter1d's truncate=4.0
+    impulse = np.zeros(2 * radius + 1)
+    impulse[radius] = 1.0
+    taps = np.ascontiguousarray(gaussian_filter1d(impulse, sigma, mode="constant")[radius:])
+    taps.flags.writeable = False
+    return taps
+
+
+_NO_TAPS = np.ones(1)  # the weights of a filter not applied (the compiled filter's argument)
+
+
 def anchors_to_path_risk(risk_fn: np.ndarray, anchor_s_m: np.ndarray, future_t_s: np.ndarray, s_now_m: float,
                          horizon_t_s: np.ndarray, config: LearnedConfig) -> PathRisk:
     """Steps 3-4: (F, N) anchor risks at arc lengths (N,) and times (F,) -> ``PathRisk`` on the horizon.
@@ -126,14 +155,28 @@ def anchors_to_path_risk(risk_fn: np.ndarray, anchor_s_m: np.ndarray, future_t_s
     start = s_now_m - config.behind_m
     end = max(float(s_anchor[-1]), s_now_m + config.grid_step_m)
     s_grid = np.arange(start, end + 0.5 * config.grid_step_m, config.grid_step_m)  # (M,)
-    along = values @ _interp_matrix(s_anchor, s_grid).T  # (F, N') @ (N', M) -> (F, M)
-    in_time = _interp_matrix(np.asarray(future_t_s, np.float64), np.asarray(horizon_t_s, np.float64)) @ along  # (K, M)
-    if config.sigma_s_m > 0:
-        in_time = gaussian_filter1d(in_time, config.sigma_s_m / config.grid_step_m, axis=1, mode="nearest")
+    horizon = np.asarray(horizon_t_s, np.float64)
+    kernels = compiled_kernels()
+    if kernels is None:
+        along = values @ _interp_matrix(s_anchor, s_grid).T  # (F, N') @ (N', M) -> (F, M)
+    else:
+        along = values @ kernels.interp_weights(np.ascontiguousarray(s_anchor, np.float64), s_grid).T
+    times = np.ascontiguousarray(future_t_s, np.float64)
+    in_time = _time_matrix(times.tobytes(), np.ascontiguousarray(horizon).tobytes()) @ along  # (K, M)
+    sigma_s = config.sigma_s_m / config.grid_step_m
     dt = float(horizon_t_s[1] - horizon_t_s[0]) if horizon_t_s.size > 1 else 0.0
-    if config.sigma_t_s > 0 and dt > 0:
-        in_time = gaussian_filter1d(in_time, config.sigma_t_s / dt, axis=0, mode="nearest")
-    return PathRisk(s_m=s_grid, t_s=np.asarray(horizon_t_s, np.float64), values=np.clip(in_time, 0.0, None))
+    smooth_t = config.sigma_t_s > 0 and dt > 0
+    sigma_t = config.sigma_t_s / dt if smooth_t else 0.0
+    smooth_s = config.sigma_s_m > 0
+    if kernels is not None and (smooth_s or smooth_t):  # the two filters in one call, the same numbers
+        in_time = kernels.gaussian_nearest(in_time, _gaussian_taps(sigma_s) if smooth_s else _NO_TAPS,
+                                           _gaussian_taps(sigma_t) if smooth_t else _NO_TAPS, smooth_s, smooth_t)
+    else:
+        if smooth_s:
+            in_time = gaussian_filter1d(in_time, sigma_s, axis=1, mode="nearest")
+        if smooth_t:
+            in_time = gaussian_filter1d(in_time, sigma_t, axis=0, mode="nearest")
+    return PathRisk(s_m=s_grid, t_s=horizon, values=np.clip(in_time, 0.0, None))
 
 
 class LearnedRiskModel(RiskModel):

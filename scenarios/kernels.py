@@ -1,17 +1,22 @@
-"""Compiled (numba) kernels for the per-step geometry: the rays and sight lines of ``scenarios.visibility`` and
-the polyline projection of ``scenarios.geometry``.
+"""Compiled (numba) kernels for the per-step geometry: the rays and sight lines of ``scenarios.visibility``, the
+polyline projection of ``scenarios.geometry``, and the learned risk model's inputs and decoding (``risk.features``:
+map chunks and anchors in the ego frame; ``risk.learned``: interpolation weights and the Gaussian filters).
 
 The numpy code in those modules is the reference: these loops do its arithmetic, operation for operation in
 the same order, without fastmath (no reassociation, no fused multiply-adds), so their outputs are bitwise
-equal to it (tests/scenarios/test_kernels.py). What they save is numpy's per-call overhead (a step makes
-hundreds of small array calls) and its (lines x blockers) buffers, not flops. Transcendental functions (cos,
-sin, arctan2, hypot) stay in numpy, in the callers: numba's libm calls could round differently.
+equal to it (tests/scenarios/test_kernels.py, tests/risk/test_kernels.py). What they save is numpy's per-call
+overhead (a step makes hundreds of small array calls) and its (lines x blockers) buffers, not flops.
+Transcendental functions (cos, sin, arctan2, hypot) stay in numpy, in the callers: numba's libm calls could
+round differently (sqrt is correctly rounded everywhere).
 
 numpy semantics kept on purpose:
 
 * ``np.minimum``/``np.maximum`` propagate NaN and return the second operand on ties (``_min``, ``_max``);
 * ``np.argmin`` returns the first minimum, and the first NaN if there is one;
-* ``np.sign(-0.0)`` is +0.0; a float division by zero gives inf or NaN (``error_model="numpy"``).
+* ``np.sign(-0.0)`` is +0.0; a float division by zero gives inf or NaN (``error_model="numpy"``);
+* ``np.interp``, ``np.searchsorted`` and ``np.clip`` as numpy's C loops do them (its search from the previous
+  index, NaN last in the sort order, the bound on a tie), scipy.ndimage's ``correlate1d`` loop for symmetric
+  weights (the widest pair of taps first).
 
 This module imports numba; ``scenarios.geometry.compiled_kernels`` imports it lazily (or not at all under
 ``RISKMAP_KERNELS=numpy``, or where numba is missing). ``cache=True`` keeps the machine code under
@@ -511,6 +516,257 @@ def occupancy_from_projection(points: np.ndarray, vertex: np.ndarray, s_m: np.nd
     return occupancy
 
 
+@numba.njit(inline="always")
+def _interp_search(key: float, arr: np.ndarray, guess: int) -> int:
+    """numpy's ``binary_search_with_guess`` (numpy/_core/src/multiarray/compiled_base.c), branch for branch: the
+    i with arr[i] <= key < arr[i + 1] (-1 below, len above, len - 1 at the last value), starting near ``guess``."""
+    length = arr.shape[0]
+    imin, imax = 0, length
+    if key > arr[length - 1]:
+        return length
+    if key < arr[0]:
+        return -1
+    if length <= 4:
+        i = 1
+        while i < length and key >= arr[i]:
+            i += 1
+        return i - 1
+    guess = min(guess, length - 3)
+    guess = max(guess, 1)
+    if key < arr[guess]:
+        if key < arr[guess - 1]:
+            imax = guess - 1
+            if guess > 8 and key >= arr[guess - 8]:
+                imin = guess - 8
+        else:
+            return guess - 1
+    else:
+        if key < arr[guess + 1]:
+            return guess
+        if key < arr[guess + 2]:
+            return guess + 1
+        imin = guess + 2
+        if guess < length - 8 - 1 and key < arr[guess + 8]:
+            imax = guess + 8
+    while imin < imax:
+        mid = imin + ((imax - imin) >> 1)
+        if key >= arr[mid]:
+            imin = mid + 1
+        else:
+            imax = mid
+    return imin - 1
+
+
+@numba.njit(inline="always")
+def _interp(x: np.ndarray, xp: np.ndarray, fp: np.ndarray, out: np.ndarray) -> None:
+    """``out[:] = np.interp(x, xp, fp)`` (numpy's ``arr_interp``: ends held, NaN kept, the other side's formula
+    where one gives NaN); ``xp`` non-decreasing, at least one point."""
+    n, length = x.shape[0], xp.shape[0]
+    left, right = fp[0], fp[length - 1]
+    if length == 1:
+        for i in range(n):
+            out[i] = left if x[i] < xp[0] else (right if x[i] > xp[0] else fp[0])
+        return
+    j = 0
+    for i in range(n):
+        key = x[i]
+        if key != key:
+            out[i] = key
+            continue
+        j = _interp_search(key, xp, j)
+        if j == -1:
+            out[i] = left
+        elif j == length:
+            out[i] = right
+        elif j == length - 1 or xp[j] == key:
+            out[i] = fp[j]
+        else:
+            slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+            out[i] = slope * (key - xp[j]) + fp[j]
+            if out[i] != out[i]:
+                out[i] = slope * (key - xp[j + 1]) + fp[j + 1]
+                if out[i] != out[i] and fp[j] == fp[j + 1]:
+                    out[i] = fp[j]
+
+
+@numba.njit(inline="always")
+def _less(a: float, b: float) -> bool:
+    """numpy's sort order for floats (NaN last): ``a < b or (b is NaN and a is not)``."""
+    return a < b or (b != b and a == a)
+
+
+@numba.njit(inline="always")
+def _search_right(arr: np.ndarray, key: float) -> int:
+    """``np.searchsorted(arr, key, side="right")`` on a sorted ``arr``: the first i with key < arr[i] in numpy's
+    order."""
+    low, high = 0, arr.shape[0]
+    while low < high:
+        mid = low + ((high - low) >> 1)
+        if not _less(key, arr[mid]):
+            low = mid + 1
+        else:
+            high = mid
+    return low
+
+
+@numba.njit(inline="always")
+def _clip(x: float, low: float, high: float) -> float:
+    """``np.clip`` of one float: ``min(max(x, low), high)``, NaN kept, the bound on a tie."""
+    if x == x:
+        x = x if x > low else low
+    if x == x:
+        x = x if x < high else high
+    return x
+
+
+@numba.njit(**_JIT)
+def polyline_features(xy: np.ndarray, kind: np.ndarray, origin_x: float, origin_y: float, cos: float, sin: float,
+                      radius: float, length: int, scale: float, direction_scale: float, steps: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``risk.features.polyline_features``'s numbers: the ``length`` chunks (C, P, 2) nearest the origin within
+    ``radius``, in its frame (``cos``, ``sin`` of the heading, Python's), divided by ``scale``; the point steps
+    times ``direction_scale`` then ``steps``. Returns (L, P, 4) float32, (L,) int64, (L,) bool."""
+    c, p = xy.shape[0], xy.shape[1]
+    # 1. Each chunk's nearest point (np.linalg.norm: sqrt(dx^2 + dy^2); np.min over the points).
+    gap = np.empty(c)
+    for i in range(c):
+        for j in range(p):
+            dx, dy = xy[i, j, 0] - origin_x, xy[i, j, 1] - origin_y
+            d = math.sqrt(dx * dx + dy * dy)
+            gap[i] = d if j == 0 else _min(gap[i], d)
+    # 2. Those within the radius, nearest first (a stable sort: ties keep the chunks' order), at most ``length``.
+    near = np.empty(c, np.int64)
+    n = 0
+    for i in range(c):
+        if gap[i] <= radius:
+            near[n] = i
+            n += 1
+    near = near[:n][np.argsort(gap[near[:n]], kind="mergesort")][:length]
+    # 3. Ego frame (geometry.to_frame), then each point's step to the next (the last repeats the one before).
+    polylines = np.zeros((length, p, 4), np.float32)
+    kinds = np.zeros(length, np.int64)
+    mask = np.zeros(length, np.bool_)
+    local = np.empty((p, 2))
+    for q in range(near.shape[0]):
+        i = near[q]
+        for j in range(p):
+            rx, ry = xy[i, j, 0] - origin_x, xy[i, j, 1] - origin_y
+            local[j, 0] = (cos * rx + sin * ry) / scale
+            local[j, 1] = (-sin * rx + cos * ry) / scale
+        for j in range(p):
+            for d in range(2):
+                if j < p - 1:
+                    step = local[j + 1, d] - local[j, d]
+                else:
+                    step = (local[j, d] + (local[j, d] - local[j - 1, d])) - local[j, d]
+                polylines[q, j, d] = local[j, d]
+                polylines[q, j, 2 + d] = step * direction_scale * steps
+        kinds[q] = kind[i]
+        mask[q] = True
+    return polylines, kinds, mask
+
+
+@numba.njit(**_JIT)
+def anchor_points(path_xy: np.ndarray, path_s: np.ndarray, s_now: float, ahead: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``risk.features.anchor_features`` up to the path's heading: (N,) arc lengths ``s_now + ahead`` clipped to the
+    path, (N, 2) their points (np.interp along ``path_s``) and (N, 2) the vector of the segment each lies on."""
+    n, last = ahead.shape[0], path_s.shape[0] - 1
+    s = np.empty(n)
+    for i in range(n):
+        s[i] = _clip(s_now + ahead[i], 0.0, path_s[last])
+    x = np.empty(n)
+    y = np.empty(n)
+    _interp(s, path_s, np.ascontiguousarray(path_xy[:, 0]), x)
+    _interp(s, path_s, np.ascontiguousarray(path_xy[:, 1]), y)
+    xy = np.empty((n, 2))
+    delta = np.empty((n, 2))
+    for i in range(n):
+        xy[i, 0], xy[i, 1] = x[i], y[i]
+        segment = min(max(_search_right(path_s, s[i]) - 1, 0), last - 1)
+        delta[i, 0] = path_xy[segment + 1, 0] - path_xy[segment, 0]
+        delta[i, 1] = path_xy[segment + 1, 1] - path_xy[segment, 1]
+    return s, xy, delta
+
+
+@numba.njit(**_JIT)
+def anchor_rows(xy: np.ndarray, s: np.ndarray, s_now: float, cos_relative: np.ndarray, sin_relative: np.ndarray,
+                origin_x: float, origin_y: float, cos: float, sin: float, scale: float, speed: float) -> np.ndarray:
+    """``risk.features.anchor_features``'s (N, 6) float32 rows: the points in the ego frame over ``scale``, the
+    path's relative heading (its cosine and sine, numpy's), the arc length ahead over ``scale``, ``speed``."""
+    n = s.shape[0]
+    anchors = np.empty((n, 6), np.float32)
+    for i in range(n):
+        rx, ry = xy[i, 0] - origin_x, xy[i, 1] - origin_y
+        anchors[i, 0] = (cos * rx + sin * ry) / scale
+        anchors[i, 1] = (-sin * rx + cos * ry) / scale
+        anchors[i, 2] = cos_relative[i]
+        anchors[i, 3] = sin_relative[i]
+        anchors[i, 4] = (s[i] - s_now) / scale
+        anchors[i, 5] = speed
+    return anchors
+
+
+@numba.njit(**_JIT)
+def interp_weights(x: np.ndarray, x_new: np.ndarray) -> np.ndarray:
+    """``risk.learned._interp_matrix``: (Q, X) weights W with ``W @ y == np.interp(x_new, x, y)``, x increasing."""
+    q, size = x_new.shape[0], x.shape[0]
+    weights = np.zeros((q, size))
+    if size == 1:
+        weights[:, 0] = 1.0
+        return weights
+    for i in range(q):
+        clipped = _clip(x_new[i], x[0], x[size - 1])
+        right = min(max(_search_right(x, clipped), 1), size - 1)
+        left = right - 1
+        u = (clipped - x[left]) / (x[right] - x[left])
+        weights[i, left] = 1.0 - u
+        weights[i, right] += u
+    return weights
+
+
+@numba.njit(**_JIT)
+def gaussian_nearest(values: np.ndarray, half_s: np.ndarray, half_t: np.ndarray, along_s: bool,
+                     along_t: bool) -> np.ndarray:
+    """``risk.learned.anchors_to_path_risk``'s filters: (K, M) ``values`` correlated along M (``along_s``), then
+    along K (``along_t``), as scipy.ndimage's ``correlate1d`` does for ``gaussian_filter1d``, mode "nearest".
+
+    ``half_*`` (r + 1,): the symmetric weights by distance from the centre. scipy's loop for symmetric weights, per
+    output: x[l] half[0], then += (x[l - d] + x[l + d]) half[d] for d from r down to 1, x extended by its first and
+    last values. The same operations here, in the same order per output, with the loop over outputs innermost:
+    each output's sum is a chain of dependent adds, and neighbouring chains run side by side.
+    """
+    k, m = values.shape
+    out = values.copy()
+    if along_s:
+        size = half_s.shape[0] - 1
+        line = np.empty(m + 2 * size)  # one row, extended
+        row = np.empty(m)
+        for i in range(k):
+            for j in range(m + 2 * size):
+                line[j] = out[i, min(max(j - size, 0), m - 1)]
+            for j in range(m):
+                row[j] = line[size + j] * half_s[0]
+            for d in range(size, 0, -1):
+                weight, low, high = half_s[d], line[size - d:size - d + m], line[size + d:size + d + m]
+                for j in range(m):
+                    row[j] += (low[j] + high[j]) * weight
+            out[i] = row
+    if along_t:
+        size = half_t.shape[0] - 1
+        source = out.copy()
+        for i in range(k):
+            row = out[i]
+            centre = source[i]
+            for j in range(m):
+                row[j] = centre[j] * half_t[0]
+            for d in range(size, 0, -1):
+                weight, low, high = half_t[d], source[max(i - d, 0)], source[min(i + d, k - 1)]
+                for j in range(m):
+                    row[j] += (low[j] + high[j]) * weight
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the callers pass."""
     origin = np.zeros(2)
@@ -530,3 +786,9 @@ def warm_up() -> None:
     nearest_vertices(np.zeros((1, 2)), np.zeros((2, 2)), np.arange(2), 1)
     occupancy_from_projection(points, np.zeros((points.shape[0], 1), np.int64), s_m, zero, zero, one, zero, one,
                               0.0, 1.0, rows, centre_reach, stationary, one, one, 1, 1.0, 0.0, 1.0)
+    polyline_features(np.zeros((2, 2, 2)), np.zeros(2, np.int64), 0.0, 0.0, 1.0, 0.0, 1.0, 2, 1.0, 1.0, 1.0)
+    path = np.zeros((2, 2))
+    s, xy, _ = anchor_points(path, s_m, 0.0, s_m)
+    anchor_rows(xy, s, 0.0, s_m, s_m, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0)
+    interp_weights(s_m, s_m)
+    gaussian_nearest(np.zeros((2, 2)), s_m, s_m, True, True)
