@@ -249,7 +249,7 @@ class LearnedRiskModel(RiskModel):
                     self._network = self.model
                 if self._shared is not None:
                     self._shared.traced = self._network
-        return self._network(*inputs)
+        return self._network.forward(*inputs)  # no hooks to run: the module's __call__ would only cost time
 
     def _map_chunks(self, road_map: RoadMap) -> MapChunks:
         """The map cut into chunks once per map (the static map of an episode)."""
@@ -293,11 +293,12 @@ class LearnedRiskModel(RiskModel):
         # restoring it around every forward cost about 0.1 ms of wall time a step (the thread pool is rebuilt).
         if torch.get_num_threads() != self.config.threads:
             torch.set_num_threads(self.config.threads)
-        inputs = tuple(torch.from_numpy(a)[None] for a in (sample.fov, sample.polylines, sample.polyline_kind,
-                                                           sample.polyline_mask, sample.anchors))
+        # Batch-1 views made in numpy (a torch index costs several microseconds a tensor), the result read the same way.
+        inputs = tuple(torch.from_numpy(a.reshape((1, *a.shape))) for a in (
+            sample.fov, sample.polylines, sample.polyline_kind, sample.polyline_mask, sample.anchors))
         with torch.inference_mode():
             risk = self._forward(inputs)  # (1, N, F)
-        return risk[0].numpy().astype(np.float64).T, sample  # (F, N)
+        return risk.numpy()[0].astype(np.float64).T, sample  # (F, N)
 
     def predict(self, query: RiskQuery) -> PathRisk:
         risk_fn, sample = self.anchor_risk(query)

@@ -129,7 +129,10 @@ class RiskPredictor(nn.Module):
             polylines: (B, L, P, POINT_DIM); kind: (B, L) int64; mask: (B, L) bool (True = present).
         """
         points = self.point_mlp(polylines)  # (B, L, P, D)
-        pooled = points.max(dim=2).values  # (B, L, D)
+        # Without autograd (inference, and the trace the planner runs) the max is amax: the same maxima without their
+        # indices, about 15 % of the forward less on one thread. Training keeps max(dim), whose gradient goes to one
+        # point of a tie where amax would split it.
+        pooled = points.max(dim=2).values if torch.is_grad_enabled() else points.amax(dim=2)  # (B, L, D)
         one_hot = nn.functional.one_hot(kind, NUM_POLYLINE_KINDS).to(pooled.dtype)  # (B, L, K)
         f_map = pooled + self.kind_mlp(one_hot)  # (B, L, D)
         b = f_map.shape[0]
