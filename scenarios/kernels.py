@@ -1,6 +1,7 @@
 """Compiled (numba) kernels for the per-step geometry: the rays and sight lines of ``scenarios.visibility``, the
-polyline projection of ``scenarios.geometry``, and the learned risk model's inputs and decoding (``risk.features``:
-map chunks and anchors in the ego frame; ``risk.learned``: interpolation weights and the Gaussian filters).
+polyline projection of ``scenarios.geometry``, the learned risk model's inputs and decoding (``risk.features``: map
+chunks and anchors in the ego frame; ``risk.learned``: interpolation weights and the Gaussian filters), and the speed
+QP's reading of a time-indexed risk (``sim.planning.optimizer.SpeedProblem.risk_at``).
 
 The numpy code in those modules is the reference: these loops do its arithmetic, operation for operation in
 the same order, without fastmath (no reassociation, no fused multiply-adds), so their outputs are bitwise
@@ -767,6 +768,21 @@ def gaussian_nearest(values: np.ndarray, half_s: np.ndarray, half_t: np.ndarray,
     return out
 
 
+@numba.njit(**_JIT)
+def risk_rows(values: np.ndarray, grid: np.ndarray, s_m: np.ndarray) -> np.ndarray:
+    """``sim.planning.optimizer.SpeedProblem.risk_at`` for time-indexed risk (K, M) on ``grid`` (M,), M >= 2: row k
+    read at ``s_m[k]``, linear between the grid's nodes (the weight clipped to [0, 1]), held outside; (K,)."""
+    k, last = values.shape[0], grid.shape[0] - 2
+    out = np.empty(k)
+    for i in range(k):
+        j = min(max(_search_right(grid, s_m[i]) - 1, 0), last)
+        x_left = grid[j]
+        w = _clip((s_m[i] - x_left) / (grid[j + 1] - x_left), 0.0, 1.0)
+        left = values[i, j]
+        out[i] = left + w * (values[i, j + 1] - left)
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the callers pass."""
     origin = np.zeros(2)
@@ -792,3 +808,4 @@ def warm_up() -> None:
     anchor_rows(xy, s, 0.0, s_m, s_m, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0)
     interp_weights(s_m, s_m)
     gaussian_nearest(np.zeros((2, 2)), s_m, s_m, True, True)
+    risk_rows(np.zeros((2, 2)), s_m, s_m)

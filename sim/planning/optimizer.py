@@ -52,6 +52,7 @@ import numpy as np
 
 import sim.timing as timing
 from scenarios.bounds import bounded, check_bounds
+from scenarios.geometry import compiled_kernels
 
 __all__ = ["PRESETS", "STATUSES", "OptimizerConfig", "QpData", "SpeedOptimizer", "SpeedProblem",
            "SpeedSolution", "braking_speeds"]
@@ -375,6 +376,9 @@ class SpeedProblem:
                              f"{np.shape(s_m)}")
         if grid.size < 2:
             return values[:, 0].copy() if grid.size else np.zeros(values.shape[0])
+        kernels = compiled_kernels()
+        if kernels is not None:  # the same numbers in one call (each SQP iteration reads R once or twice)
+            return kernels.risk_rows(values, grid, np.ascontiguousarray(s_m, np.float64))
         # Linear interpolation per row, held constant outside the grid (as np.interp).
         j = np.clip(np.searchsorted(grid, s_m, side="right") - 1, 0, grid.size - 2)  # (K,) left node
         x_left = grid[j]

@@ -509,6 +509,28 @@ def test_time_indexed_risk_reads_one_row_per_step():
         problem.risk_at(np.zeros(3))
 
 
+def test_time_indexed_risk_reads_the_same_numbers_compiled():
+    """SpeedProblem.risk_at's compiled kernel (scenarios.kernels.risk_rows) against its numpy code, byte for byte."""
+    pytest.importorskip("numba")
+    from scenarios import geometry
+
+    rng = np.random.default_rng(4)
+    was = geometry.compiled_kernels() is not None
+    try:
+        for grid in (np.array([0.0, 10.0]), np.cumsum(rng.uniform(0.1, 2.0, 60)) - 5.0, RISK_S_M):
+            problem = SpeedProblem(s0_m=0.0, v0_mps=1.0, path_length_m=50.0, desired_speed_mps=5.0, risk_s_m=grid,
+                                   risk_values=rng.random((K, grid.size)))
+            s_m = rng.uniform(grid[0] - 5.0, grid[-1] + 5.0, K)  # beyond both ends too
+            s_m[:5] = grid[[0, -1, 1, 0, -1]]  # on nodes
+            s_m[5] = np.nan
+            geometry.use_kernels(False)
+            reference = problem.risk_at(s_m)
+            assert geometry.use_kernels(True) is not None
+            assert problem.risk_at(s_m).tobytes() == reference.tobytes()
+    finally:
+        geometry.use_kernels(was)
+
+
 def test_risk_shapes_are_validated():
     base = {"s0_m": 0.0, "v0_mps": 1.0, "path_length_m": 50.0, "desired_speed_mps": 5.0}
     grid = np.array([0.0, 1.0, 2.0])
