@@ -136,7 +136,8 @@ def _gaussian_taps(sigma: float) -> np.ndarray:
     return taps
 
 
-_NO_TAPS = np.ones(1)  # the weights of a filter not applied (the compiled filter's argument)
+_NO_TAPS = np.ones(1)  # the weights of a filter not applied (the compiled filter's argument), read-only as
+_NO_TAPS.flags.writeable = False  # the taps are (numba compiles one version per kind of array)
 
 
 def anchors_to_path_risk(risk_fn: np.ndarray, anchor_s_m: np.ndarray, future_t_s: np.ndarray, s_now_m: float,

@@ -783,6 +783,54 @@ def risk_rows(values: np.ndarray, grid: np.ndarray, s_m: np.ndarray) -> np.ndarr
     return out
 
 
+@numba.njit(**_JIT)
+def speed_parameters(buf: np.ndarray, k: int, v0: float, s0: float, limit: np.ndarray, v_max: float,
+                     comfort_ramp: np.ndarray, free_m: float, stop: np.ndarray, v_des: float, s_desired: np.ndarray,
+                     no_risk: bool, obstacles: np.ndarray, margin_s: float, scale: float, far: float) -> bool:
+    """``sim.planning.optimizer.SpeedOptimizer._prepare``'s numbers, written into its parameter buffer ``buf``
+    ([v0, v_des, explicit, s0, s_des, risk, risk_slope, s_bar, obstacle, v_up, s_up], K each after the first
+    four); returns whether a collision term is active.
+
+    ``limit`` (1,) or (K,) the speed limit; ``free_m`` the path's end from s0 (path length - s0); ``stop`` (K,) the
+    stop lines (NaN none) or (0,); ``s_desired`` (K,) the explicit reach target or (0,) (then ``v_des`` counts);
+    ``no_risk``: zero R and dR/ds; ``obstacles`` (O, K) (O = 0: no collision term); ``margin_s`` = s0 + margin.
+    """
+    buf[0], buf[3] = v0, s0
+    v_up, s_up, obstacle = 4 + 5 * k, 4 + 6 * k, 4 + 4 * k
+    for i in range(k):
+        cap = limit[0] if limit.shape[0] == 1 else limit[i]
+        cap = _min(cap, v_max) if limit.shape[0] > 1 else (v_max if v_max < cap else cap)  # np.minimum / min()
+        buf[v_up + i] = _max(cap, v0 + comfort_ramp[i])
+        buf[s_up + i] = free_m
+        if stop.shape[0]:
+            line = stop[i] - s0
+            buf[s_up + i] = line if buf[s_up + i] != buf[s_up + i] else (
+                buf[s_up + i] if line != line else _min(buf[s_up + i], line))  # np.fmin: NaN skipped
+    if s_desired.shape[0]:
+        buf[2] = 1.0
+        for i in range(k):
+            buf[4 + i] = s_desired[i] - s0
+    else:
+        buf[2], buf[1] = 0.0, v_des
+    if no_risk:
+        buf[4 + k:4 + 3 * k] = 0.0
+    collision = False
+    if obstacles.shape[0]:
+        # Per step the nearest obstacle at or ahead of s0 (np.min with initial=far, where=obstacles >= s0).
+        nearest = np.full(k, far)
+        for j in range(k):
+            for o in range(obstacles.shape[0]):
+                if obstacles[o, j] >= s0:
+                    nearest[j] = _min(nearest[j], obstacles[o, j])
+            collision = collision or nearest[j] < far
+        if collision:
+            for j in range(k):
+                buf[obstacle + j] = (nearest[j] - margin_s) / scale
+    if not collision:
+        buf[obstacle:obstacle + k] = far
+    return collision
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the callers pass."""
     origin = np.zeros(2)
@@ -802,10 +850,22 @@ def warm_up() -> None:
     nearest_vertices(np.zeros((1, 2)), np.zeros((2, 2)), np.arange(2), 1)
     occupancy_from_projection(points, np.zeros((points.shape[0], 1), np.int64), s_m, zero, zero, one, zero, one,
                               0.0, 1.0, rows, centre_reach, stationary, one, one, 1, 1.0, 0.0, 1.0)
+    # The risk model's and the speed QP's kernels, with the arrays read-only where their callers' are (a read-only
+    # array is another argument type: numba would compile or load that version at the first step otherwise).
+    ahead = _read_only(s_m)
     polyline_features(np.zeros((2, 2, 2)), np.zeros(2, np.int64), 0.0, 0.0, 1.0, 0.0, 1.0, 2, 1.0, 1.0, 1.0)
     path = np.zeros((2, 2))
-    s, xy, _ = anchor_points(path, s_m, 0.0, s_m)
+    for path_s in (s_m, ahead):
+        s, xy, _ = anchor_points(path, path_s, 0.0, ahead)
     anchor_rows(xy, s, 0.0, s_m, s_m, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0)
     interp_weights(s_m, s_m)
-    gaussian_nearest(np.zeros((2, 2)), s_m, s_m, True, True)
-    risk_rows(np.zeros((2, 2)), s_m, s_m)
+    gaussian_nearest(np.zeros((2, 2)), ahead, ahead, True, True)
+    risk_rows(_read_only(np.zeros((2, 2))), ahead, s_m)
+    speed_parameters(np.zeros(4 + 7 * 2), 2, 0.0, 0.0, _read_only(one), 1.0, s_m, 1.0, _read_only(zero[:0]), 1.0,
+                     _read_only(zero[:0]), True, _read_only(np.zeros((0, 2))), 0.0, 1.0, 1.0)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array = array.copy()
+    array.flags.writeable = False
+    return array

@@ -708,6 +708,9 @@ class SpeedOptimizer:
         self._ext = self._osqp._solver
         self._p_static_loaded = False  # whether OSQP holds the P of a problem without risk or obstacles
         self._rho_adapted = False
+        self._no_steps, self._no_obstacles = np.zeros(0), np.zeros((0, k))  # _prepare's "none" for the kernel,
+        self._no_steps.setflags(write=False)  # read-only as a problem's arrays are (one compiled version)
+        self._no_obstacles.setflags(write=False)
         self._zeros_x = np.zeros(2 * k)
         self._zeros_y = np.zeros(4 * k)
         # Shift by one step: index i takes i + 1, the last one repeats (per block of K rows).
@@ -922,6 +925,21 @@ class SpeedOptimizer:
         """
         cfg = self.config
         s0 = problem.s0_m
+        kernels = compiled_kernels()
+        if kernels is not None:  # the same numbers in one call (a dozen array operations below)
+            obstacles = problem.obstacle_s_m
+            if obstacles is None or obstacles.size == 0 or not cfg.w_collision > 0:
+                obstacles = self._no_obstacles
+            collision = kernels.speed_parameters(
+                self._p_buf, cfg.horizon_steps, problem.v0_mps, s0, problem.speed_limit_mps.reshape(-1),
+                cfg.v_max_mps, self._comfort_ramp, problem.path_length_m - s0,
+                self._no_steps if problem.stop_s_m is None else problem.stop_s_m,
+                0.0 if problem.desired_speed_mps is None else problem.desired_speed_mps,
+                self._no_steps if problem.s_desired_m is None else problem.s_desired_m,
+                problem.risk_values.size == 0 or cfg.w_risk == 0, obstacles, s0 + cfg.safety_margin_m,
+                cfg.collision_scale_m, _FAR_M)
+            self._evaluate_problem()
+            return collision
         self._p_v0[0] = problem.v0_mps
         self._p_s0[0] = s0
         limit = problem.speed_limit_mps

@@ -531,6 +531,60 @@ def test_time_indexed_risk_reads_the_same_numbers_compiled():
         geometry.use_kernels(was)
 
 
+def _varied_problems(rng: np.random.Generator) -> list[SpeedProblem]:
+    """Every kind of input ``_prepare`` reads: limits (one, per step, infinite), stop lines (NaN: none), explicit
+    reach targets, obstacles (behind the ego, off the path, several per step), time-indexed risk or none."""
+    problems = []
+    for case in range(24):
+        s0, v0 = float(rng.uniform(0.0, 50.0)), float(rng.uniform(0.0, 16.0))
+        fields = dict(s0_m=s0, v0_mps=v0, path_length_m=s0 + float(rng.uniform(5.0, 300.0)))
+        if case % 3 == 2:
+            fields["s_desired_m"] = s0 + np.cumsum(rng.uniform(0.0, 1.5, K))
+        else:
+            fields["desired_speed_mps"] = float(rng.uniform(0.0, 15.0))
+        fields["speed_limit_mps"] = (rng.uniform(3.0, 15.0, K) if case % 4 == 1 else
+                                     np.inf if case % 4 == 2 else float(rng.uniform(3.0, 15.0)))
+        if case % 2:
+            fields["stop_s_m"] = np.where(rng.random(K) < 0.5, np.nan, s0 + rng.uniform(-5.0, 60.0, K))
+        if case % 5:
+            obstacles = s0 + rng.uniform(-10.0, 80.0, (1 + case % 3, K))
+            obstacles[rng.random(obstacles.shape) < 0.4] = np.nan
+            obstacles[0, :2] = s0 if case % 5 == 1 else obstacles[0, :2]  # at the ego's own arc length: counted
+            fields["obstacle_s_m"] = obstacles
+        if case % 6 < 4:
+            fields.update(risk_s_m=RISK_S_M, risk_values=rng.random((K, RISK_S_M.size)) * 0.3)
+        problems.append(SpeedProblem(**fields))
+    return problems
+
+
+def test_parameters_and_plans_are_the_same_compiled():
+    """_prepare's kernel (scenarios.kernels.speed_parameters) fills the parameters byte for byte as its numpy code,
+    so the plans are the same; under each config that changes what it reads (no collision term, no risk)."""
+    pytest.importorskip("numba")
+    from scenarios import geometry
+
+    was = geometry.compiled_kernels() is not None
+    problems = _varied_problems(np.random.default_rng(5))
+    try:
+        for config in (CONFIG, replace(CONFIG, w_collision=0.0), replace(CONFIG, w_risk=0.0)):
+            runs = []
+            for enabled in (False, True):
+                geometry.use_kernels(enabled)
+                optimizer, out = SpeedOptimizer(config), []
+                for problem in problems:
+                    collision = optimizer._prepare(problem)
+                    out.append((collision, optimizer._p_buf.tobytes()))
+                    solution = optimizer.solve(problem)
+                    out.append((solution.status, solution.v_mps.tobytes(), solution.s_m.tobytes(),
+                                np.float64(solution.cost).tobytes(), solution.admm_iterations))
+                runs.append(out)
+            assert runs[0] == runs[1]
+            collisions = {item[0] for item in runs[0][::2]}
+            assert collisions == ({True, False} if config.w_collision > 0 else {False})
+    finally:
+        geometry.use_kernels(was)
+
+
 def test_risk_shapes_are_validated():
     base = {"s0_m": 0.0, "v0_mps": 1.0, "path_length_m": 50.0, "desired_speed_mps": 5.0}
     grid = np.array([0.0, 1.0, 2.0])
