@@ -855,8 +855,7 @@ def warm_up() -> None:
     ahead = _read_only(s_m)
     polyline_features(np.zeros((2, 2, 2)), np.zeros(2, np.int64), 0.0, 0.0, 1.0, 0.0, 1.0, 2, 1.0, 1.0, 1.0)
     path = np.zeros((2, 2))
-    for path_s in (s_m, ahead):
-        s, xy, _ = anchor_points(path, path_s, 0.0, ahead)
+    s, xy, _ = anchor_points(path, s_m, 0.0, ahead)
     anchor_rows(xy, s, 0.0, s_m, s_m, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0)
     interp_weights(s_m, s_m)
     gaussian_nearest(np.zeros((2, 2)), ahead, ahead, True, True)
