@@ -4,7 +4,8 @@ Each case runs the public function twice, with the kernels off (the numpy code o
 ``risk.learned``) and on, and compares every output array's bytes: the map chunks near the ego (cropped to
 the nearest ``max_polylines``, none in range, an empty map), the anchors along paths (clipped at either end,
 repeated points, two-point paths), and the anchor risks decoded into ``R(s, t)`` (static and time-indexed
-fields, each filter on or off), plus the two filters against scipy's ``gaussian_filter1d`` directly.
+fields, each filter on or off), plus the two filters against scipy's ``gaussian_filter1d`` directly, and the
+shipped checkpoints' whole prediction (features, traced network, decoding) along a scene's ego path.
 """
 
 from __future__ import annotations
@@ -123,3 +124,34 @@ def test_filters_match_scipy(sigma: float) -> None:
                 expected = gaussian_filter1d(expected, sigma, axis=0, mode="nearest")
             got = kernels.gaussian_nearest(values, taps, taps, along_s, along_t)
             assert got.tobytes() == expected.tobytes(), (shape, along_s, along_t)
+
+
+@pytest.mark.torch
+@pytest.mark.parametrize("model_name", ["learned-raw", "learned-augmented"])
+def test_shipped_models_predict_the_same_risk_compiled(both_paths, model_name: str) -> None:
+    """The whole planning-time path (features, the traced network, decoding) on the shipped checkpoints, along the
+    crossroads ego's path: the same anchor risks and R(s, t) bytes with the kernels off and on."""
+    pytest.importorskip("torch")
+    from risk.models import make_risk_model
+    from scenarios.visibility import FovConfig, agent_boxes
+    from sim.config import OpenLoopConfig
+    from sim.planning.perception import EgoState, EgoTask, WorldState, perceive
+    from sim.protocols.episode import setup_ego
+    from tests.scenarios.crossroads import crossroads_scenario
+
+    scene = crossroads_scenario()
+    model = make_risk_model(model_name)
+    ego = setup_ego(scene, OpenLoopConfig(), ego_index=0)
+    task = EgoTask(scene.scenario_id, ego.path, ego.desired_speed_mps, ego.path.length_m, scene.road_map)
+    horizon = 0.1 * np.arange(1, 41)
+    for step in range(0, 60, 6):
+        s_m = min(8.0 * 0.1 * step, ego.path.length_m - 1.0)  # the last steps' anchors run past the path's end
+        xy, yaw = ego.path.pose_at(s_m)
+        world = WorldState(step, 0.1 * step, scene.tracks.ids[1:], agent_boxes(scene, step)[1:],
+                           scene.tracks.vel_mps[1:, step], scene.tracks.valid[1:, step])
+        planner_input, _ = perceive(world, EgoState(xy, float(yaw), s_m, 8.0, 4.5, 2.0), task, FovConfig(), 40, 0.1)
+        query = planner_input.risk_query(horizon)
+        (risk, sample), (risk_compiled, sample_compiled) = both_paths(model.anchor_risk, query)
+        assert risk.tobytes() == risk_compiled.tobytes()
+        assert_bitwise(sample, sample_compiled)
+        assert_bitwise(*both_paths(model.predict, query))
