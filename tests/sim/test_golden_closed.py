@@ -1,6 +1,7 @@
 """The closed loop's rows and step tables on a few built-in scenes are the same as when the golden files were
 written (``tests/sim/golden/closed_loop_*``): SUMO traffic, the ego's route, insertions of generated hidden
-agents (``rule``, two per episode), collisions and end reasons, for NOAP and the worst-case phantom method.
+agents (``rule``, two per episode), collisions and end reasons, for NOAP, the worst-case phantom method and
+Ours (the learned risk map: its features, network and decoding, step by step).
 
 The open-loop goldens (``test_golden.py``) cannot see a change of the closed loop's mechanics; these can. A
 change that moves a number here is a change of results and must say so: ``python -m tests.sim.test_golden_closed``
@@ -22,7 +23,7 @@ from tests.sim.test_golden import FLOAT_FORMAT, GOLDEN, _episodes, _steps, colum
 EPISODES = GOLDEN / "closed_loop_episodes.csv"
 STEPS = GOLDEN / "closed_loop_steps.csv.gz"
 NUM_SCENES = 6
-CONFIG = RunConfig(protocols=("closed_loop",), methods=("noap", "wc-phantom"),
+CONFIG = RunConfig(protocols=("closed_loop",), methods=("noap", "wc-phantom", "ours"),
                    hidden=run_hidden(generator="rule", num_agents=2))
 TIMING = ("wall_time_s", "solve_time", "step_median_ms", "code_version", "traceback", "created")
 
@@ -43,7 +44,7 @@ def golden_run(tmp_path_factory, builtin_corpus):
 
 def test_closed_loop_episode_rows_are_unchanged(golden_run) -> None:
     actual = _episodes(golden_run)
-    assert (actual["status"] == "ok").all() and len(actual) == 2 * NUM_SCENES
+    assert (actual["status"] == "ok").all() and len(actual) == 3 * NUM_SCENES
     assert actual["hidden_agents_inserted"].sum() > 0  # the insertion path is exercised
     assert (actual["hidden_agents_placed"] == actual["hidden_agents_requested"]).all()  # every one asked for
     problems = column_differences(actual, pd.read_csv(EPISODES))
