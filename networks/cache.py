@@ -5,14 +5,21 @@ tracks, id and labels stripped; the signal log stays, since it shapes the progra
 network-relevant options and ``converter_fingerprint()`` (the SUMO release and the source of
 ``networks/``). Entries are written into a temporary
 directory beside the cache entry and renamed into place, so a reader never sees half an entry.
+
+A network's measurement (its lane map and fidelity report, ``networks.fidelity``) is kept beside it under
+``measured/``, keyed by the network's key, the scene's exact tracks and id, the thresholds and the source of the
+code that measures (``networks/`` and ``scenarios/geometry.py``, ``scenarios/model.py``): the episodes of a scene
+in another process, or another sweep, read it instead of measuring it again (about 30 ms a scene).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
 import os
+import pickle
 import shutil
 import uuid
 from importlib import metadata
@@ -94,3 +101,55 @@ def commit(staging: Path, cache_dir: Path, key: str) -> Path:
         if lookup(cache_dir, key) is None:
             raise
     return entry
+
+
+MEASURED_DIR = "measured"
+
+
+@functools.lru_cache(maxsize=1)
+def _measure_fingerprint() -> str:
+    """The converter's fingerprint and the source of what the measurement imports from ``scenarios/``."""
+    digest = hashlib.sha256(converter_fingerprint().encode())
+    scenarios_dir = Path(__file__).resolve().parent.parent / "scenarios"
+    for name in ("geometry.py", "model.py"):
+        digest.update(name.encode())
+        digest.update((scenarios_dir / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def measure_key(network_key: str, scenario: Scenario, thresholds: Any) -> str:
+    """The key of a network's measurement on ``scenario``: exact, not quantised (a report measured on other floats
+    is another report): the network's key (the map), the scene's id, ego and every track array's bytes, the
+    thresholds (a dataclass) and ``_measure_fingerprint()``."""
+    digest = hashlib.sha256()
+    digest.update(_measure_fingerprint().encode())
+    digest.update(network_key.encode())
+    digest.update(json.dumps([scenario.scenario_id, int(scenario.sdc_index), int(scenario.current_index),
+                              dataclasses.asdict(thresholds)], sort_keys=True, default=str).encode())
+    digest.update(np.ascontiguousarray(scenario.timestamps_s).tobytes())
+    for field in dataclasses.fields(scenario.tracks):
+        value = np.asarray(getattr(scenario.tracks, field.name))
+        digest.update(f"{field.name}:{value.dtype.str}:{value.shape}".encode())
+        digest.update(np.ascontiguousarray(value).tobytes())
+    return digest.hexdigest()[:32]
+
+
+def load_measured(cache_dir: Path, key: str) -> Any | None:
+    """The kept measurement for ``key`` (what ``store_measured`` was given), or None (absent or unreadable)."""
+    path = cache_dir / MEASURED_DIR / f"{key}.pkl"
+    try:
+        with path.open("rb") as stream:
+            return pickle.load(stream)
+    except FileNotFoundError:
+        return None
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+        return None  # a broken or outdated file: measured again and replaced
+
+
+def store_measured(cache_dir: Path, key: str, value: Any) -> None:
+    """Keep a measurement (written to a temporary file and renamed: a reader never sees half of one)."""
+    directory = cache_dir / MEASURED_DIR
+    directory.mkdir(parents=True, exist_ok=True)
+    staging = directory / f".{key}.{uuid.uuid4().hex[:8]}.tmp"
+    staging.write_bytes(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+    os.replace(staging, directory / f"{key}.pkl")

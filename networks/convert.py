@@ -309,13 +309,20 @@ def convert_scenario(scenario: Scenario, out_dir: str | os.PathLike[str],
     if record["has_network"]:
         net_path = out / f"{NET_STEM}.net.xml"
         sumocfg = _write_sumocfg(out, net_path.name, scenario.dt_s)
+        measured_key = cache.measure_key(key, scenario, options.thresholds) if use_cache else None
+        measured = cache.load_measured(root, measured_key) if measured_key is not None else None
         try:
             frame = NetFrame.from_net_file(net_path)
-            view = read_net(str(net_path), frame)
+            view = read_net(str(net_path), frame) if measured is None else None
         except Exception as error:  # sumolib raises assorted errors on broken files
             raise ConversionError(f"{net_path}: netconvert output unreadable: {error}") from error
-        lane_map = build_lane_map(scenario, record, view)
-        report = measure(scenario, record, view, lane_map, options.thresholds)
+        if measured is not None:  # measured before on this network and scene (networks.cache)
+            lane_map, report = measured
+        else:
+            lane_map = build_lane_map(scenario, record, view)
+            report = measure(scenario, record, view, lane_map, options.thresholds)
+            if measured_key is not None:
+                cache.store_measured(root, measured_key, (lane_map, report))
     else:
         net_path = sumocfg = None
         frame = NetFrame.identity()
