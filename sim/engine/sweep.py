@@ -667,13 +667,13 @@ class WarmUp:
 
 
 def warm_worker(warm: WarmUp) -> None:
-    """Get a worker ready before its first chunk: the sweep's modules imported (``sim.engine.worker_modules``: a
-    no-op in a forkserver worker, which has them already) and its planners built and kept
-    (``sim.engine.runner.kept_planner``: their models loaded), so that this happens while the driver still plans
-    the sweep. The rows are the same with or without it (a kept planner plans as a new one would)."""
+    """Get a worker ready before its first chunk: the sweep's modules imported (``sim.engine.worker_modules``: in a
+    forkserver worker only those the forkserver leaves out, the first row's pandas and pyarrow) and its planners
+    built and kept (``sim.engine.runner.kept_planner``: their models loaded), so that this happens while the driver
+    still plans the sweep. The rows are the same with or without it (a kept planner plans as a new one would)."""
     from sim.engine import runner, worker_modules
 
-    worker_modules.load(warm.modules)
+    worker_modules.load(warm.modules, after_fork=True)
     for method, config in warm.planners:
         with contextlib.suppress(Exception):  # a planner that cannot be built fails its episodes, with its error
             runner.kept_planner(method, config)
@@ -820,14 +820,21 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
     return planned
 
 
-def finished_keys(run_dir: Path, retry_failed: bool = False) -> tuple[set[str], list[tuple[str, str, str]]]:
-    """The sweep keys of a point's rows (failed ones left out with ``retry_failed``) and its failures."""
+def _point_rows(run_dir: Path) -> Any:
+    """A point's rows as ``results.load`` reads them; None where the point has no manifest yet."""
     import results
 
-    if not (run_dir / "manifest.json").is_file():
-        return set(), []
-    rows = results.load(run_dir)
-    if not len(rows) or "sweep_key" not in rows:
+    return results.load(run_dir) if (run_dir / "manifest.json").is_file() else None
+
+
+def finished_keys(run_dir: Path, retry_failed: bool = False) -> tuple[set[str], list[tuple[str, str, str]]]:
+    """The sweep keys of a point's rows (failed ones left out with ``retry_failed``) and its failures."""
+    return _finished(_point_rows(run_dir), retry_failed)
+
+
+def _finished(rows: Any, retry_failed: bool) -> tuple[set[str], list[tuple[str, str, str]]]:
+    """``finished_keys`` of a point's rows already read (``_point_rows``)."""
+    if rows is None or not len(rows) or "sweep_key" not in rows:
         return set(), []
     failed = rows[rows["status"] != "ok"]
     keys = set(rows["sweep_key"].dropna())
@@ -937,6 +944,7 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
     result = SweepResult(out_dir, [p for p, _ in planned], engine)
     todo: dict[str, SweepTask] = {}
     earlier_failures: list[tuple[str, str, str]] = []
+    tallies: dict[str, PlacementTally] = {}  # point id -> its rows' hidden agents, kept as rows are written
     for point, tasks in planned:
         run_dir = out_dir / POINTS_DIR / point.point_id
         store = stores[point.point_id] = ResultStore(run_dir, command="sweep")
@@ -944,7 +952,9 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
         result.scenes[point.point_id] = len(hashes)
         store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds,
                                       model_overlap(hashes, run_checkpoints(point.config))))
-        done, failures = finished_keys(run_dir, retry_failed)
+        rows = _point_rows(run_dir)
+        done, failures = _finished(rows, retry_failed)
+        tallies[point.point_id] = PlacementTally.of_rows(rows)
         earlier_failures += [f for f in failures if not retry_failed]
         result.total += len(tasks)
         for task in tasks:
@@ -979,12 +989,13 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
             store = stores[task.point_id]
             if isinstance(outcome, TaskFailure):
                 row = stamp_row(_failure_row(task.episode, outcome), task)
-                store.write_episode(row, None)
+                key = store.write_episode(row, None)
             else:
                 row, encoded, outputs = outcome
                 if outputs:  # the files first: a row on disk always has its files
                     _write_outputs(Path(task.episode.run_dir), outputs)
-                store.write_encoded(encoded)  # bytes the worker encoded
+                key = store.write_encoded(encoded)  # bytes the worker encoded
+            tallies[task.point_id].add(key, row)
             counts["failed" if row["status"] != "ok" else "ok"] += 1
             if row["status"] != "ok":
                 result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
@@ -1021,33 +1032,73 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
                 result.driver_cpu_s = time.process_time() - cpu_start
         result.done, result.failed = counts["ok"], counts["failed"]
         result.worker_restarts = int(getattr(executor, "pool_restarts", 0) or getattr(executor, "workers_died", 0))
-    result.placement_warnings = placement_warnings(out_dir, result.points)  # format_summary prints them
+    # format_summary prints them; from the rows as they were written, not read back
+    result.placement_warnings = placement_warnings(out_dir, result.points, tallies)
     result.wall_time_s = time.perf_counter() - start
     _write_sweep_file(out_dir, spec, result, engine, workers, address)
     return result
 
 
-def placement_warnings(out_dir: str | Path, sweep_points: list[SweepPoint]) -> list[str]:
+def placement_warnings(out_dir: str | Path, sweep_points: list[SweepPoint],
+                       tallies: dict[str, PlacementTally] | None = None) -> list[str]:
     """One warning per point whose episodes requested generated hidden agents and placed none (its rows,
     failed ones included: they keep ``hidden_agents_requested`` and ``hidden_agents_placed``), since such a
-    point measures the scenes without the hidden agents its knobs name; a note per point that placed some."""
-    import results
-
+    point measures the scenes without the hidden agents its knobs name; a note per point that placed some.
+    ``tallies``: each point's rows as the sweep tallied them (``PlacementTally``); None reads them from disk."""
     lines = []
     for point in sweep_points:
-        run_dir = Path(out_dir) / POINTS_DIR / point.point_id
-        rows = results.load(run_dir) if (run_dir / "manifest.json").is_file() else None
-        if rows is None or not len(rows) or "hidden_agents_requested" not in rows:
-            continue
-        requested = int(rows["hidden_agents_requested"].fillna(0).sum())
-        placed = int(rows["hidden_agents_placed"].fillna(0).sum())
+        if tallies is None:
+            run_dir = Path(out_dir) / POINTS_DIR / point.point_id
+            tally = PlacementTally.of_rows(_point_rows(run_dir))
+        else:
+            tally = tallies.get(point.point_id, PlacementTally())
+        requested, placed, rows = tally.totals()
         if requested > 0 and placed == 0:
             lines.append(f"warning: point {point.point_id} ({point.label()}) placed none of the {requested} hidden "
-                         f"agents its {len(rows)} episode(s) requested (each row's hidden_agents_json says why)")
+                         f"agents its {rows} episode(s) requested (each row's hidden_agents_json says why)")
         elif placed < requested:
             lines.append(f"note: point {point.point_id} ({point.label()}) placed {placed} of the {requested} hidden "
                          f"agents its episodes requested ({100.0 * placed / requested:.0f} %)")
     return lines
+
+
+def _agents(value: Any) -> float:
+    """A row's hidden-agent count, 0 where it has none (a missing column, None or NaN: pandas' ``fillna(0)``)."""
+    try:
+        value = float(value)
+    except TypeError:  # None, pandas' NA
+        return 0.0
+    return 0.0 if math.isnan(value) else value
+
+
+@dataclass
+class PlacementTally:
+    """The hidden agents each episode row of a point requested and placed, by the row's episode key (its file's
+    name, so a row written anew replaces its old count): the rows found at the sweep's start, then every row the
+    driver writes, so that ``placement_warnings`` at the end need not read the point's rows back (0.3-0.5 s and as
+    much of the driver's CPU for 64 rows on the project's machine)."""
+
+    requested: dict[str, float] = field(default_factory=dict)
+    placed: dict[str, float] = field(default_factory=dict)
+
+    def add(self, key: str, row: Any) -> None:
+        self.requested[key] = _agents(row.get("hidden_agents_requested"))
+        self.placed[key] = _agents(row.get("hidden_agents_placed"))
+
+    def totals(self) -> tuple[int, int, int]:
+        """(agents requested, agents placed, rows)."""
+        return int(sum(self.requested.values())), int(sum(self.placed.values())), len(self.requested)
+
+    @staticmethod
+    def of_rows(rows: Any) -> PlacementTally:
+        """The tally of a point's rows as ``results.load`` reads them (None or empty: nothing)."""
+        from results.store import episode_key
+
+        tally = PlacementTally()
+        if rows is not None and len(rows):
+            for row in rows.to_dict("records"):
+                tally.add(episode_key(row["scenario_id"], row["method"], row["protocol"], row["seed"]), row)
+        return tally
 
 
 def _episode_key(task: SweepTask) -> str:

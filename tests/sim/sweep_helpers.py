@@ -89,8 +89,15 @@ def hand_shard(path: Path, n: int = 2, parked: bool = False) -> Path:
 
 
 def worker_state(_task) -> dict:
-    """What a worker process holds (for the warm-up test): its kept planners' methods and its thread settings."""
-    from sim.engine import runner
+    """What a worker process holds (for the warm-up tests): its kept planners' methods, its thread settings, whether
+    it has imported pyarrow and what the first row needs (``AFTER_FORK_MODULES``), and its parent's (the forkserver's)
+    thread count."""
+    import sys
+
+    from sim.engine import runner, worker_modules
 
     return {"planners": sorted(planner.name for planner in runner._PLANNERS.values()),
-            "threads": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}
+            "threads": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+            "pyarrow": "pyarrow" in sys.modules,
+            "first_row_modules": all(name in sys.modules for name in worker_modules.AFTER_FORK_MODULES),
+            "parent_threads": len(os.listdir(f"/proc/{os.getppid()}/task"))}

@@ -135,6 +135,10 @@ def test_a_sweep_warns_of_a_point_that_placed_no_hidden_agent(tmp_path) -> None:
     assert result.failed == 0 and len(result.placement_warnings) == 2
     assert "placed none of the 2 hidden agents its 1 episode(s) requested" in result.placement_warnings[1]
     assert result.placement_warnings[0] in sweep.format_summary(result)
+    # tallied as the rows were written: the same as the rows read back, and as a resumed sweep's, which runs nothing
+    assert sweep.placement_warnings(tmp_path / "sweep", result.points) == result.placement_warnings
+    again = sweep.run_sweep(spec, tmp_path / "sweep", workers=1, progress=False)
+    assert again.skipped == again.total == 2 and again.placement_warnings == result.placement_warnings
 
 
 @pytest.mark.shared

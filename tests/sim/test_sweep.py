@@ -260,8 +260,23 @@ def test_a_warmed_up_worker_holds_the_sweeps_planners_and_one_thread_before_its_
     finally:
         executor.close()
     assert state["planners"] == sorted(["noap", "full-obs"] * 2)
+    assert state["first_row_modules"]  # the first row's Parquet encoding imports nothing inside the first chunk
     if "OMP_NUM_THREADS" not in os.environ and "OPENBLAS_NUM_THREADS" not in os.environ:
         assert state["threads"] == {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads in Linux's /proc")
+def test_the_forkserver_preloads_the_episode_modules_and_stays_one_thread() -> None:
+    """The sweep pool's forkserver imports what an episode needs but not pyarrow (pandas imports it), whose library
+    starts jemalloc's background thread: the process that forks every worker keeps a single thread."""
+    from tests.sim.sweep_helpers import worker_state
+
+    executor = sweep.make_engine("local", 1)
+    try:
+        ((_, state),) = list(executor.imap(worker_state, [(0, None)]))  # no warm-up: the worker as forked
+    finally:
+        executor.close()
+    assert not state["pyarrow"] and state["parent_threads"] == 1
 
 
 # --------------------------------------------------------------------------------------------
