@@ -82,11 +82,16 @@ class RunManifest:
 
     @staticmethod
     def create(config: Mapping[str, Any], scenario_hashes: Mapping[str, str],
-               seeds: Iterable[int], model_overlap: Mapping[str, Any] | None = None) -> RunManifest:
+               seeds: Iterable[int], model_overlap: Mapping[str, Any] | None = None,
+               code: str | None = None, libraries: Mapping[str, str] | None = None) -> RunManifest:
+        """A new run's manifest; ``code`` and ``libraries``: ``code_version()`` and ``library_versions()`` as the
+        caller read them (a sweep reads them once for all its points: two git commands and a dozen package
+        metadata reads each time), None reads them now."""
         return RunManifest(run_id=uuid.uuid4().hex[:12], created_utc=datetime.now(UTC).isoformat(),
-                           code_version=code_version(), config=dict(config),
+                           code_version=code if code is not None else code_version(), config=dict(config),
                            config_hash=config_hash(config), scenario_hashes=dict(scenario_hashes),
-                           seeds=tuple(int(s) for s in seeds), library_versions=library_versions(),
+                           seeds=tuple(int(s) for s in seeds),
+                           library_versions=dict(libraries if libraries is not None else library_versions()),
                            model_overlap=dict(model_overlap or {}))
 
     def to_json(self) -> str:

@@ -510,10 +510,28 @@ def check_methods(spec: SweepPoint | Iterable[SweepPoint]) -> list[str]:
 # --------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Versions:
+    """The code version (``code_version()``: two git commands) and the library versions (``library_versions()``:
+    a dozen package metadata reads), read once per sweep: 20-40 ms each time on the project's machine, and a sweep
+    needs them for its plan, every point's manifest and its index."""
+
+    code: str
+    libraries: dict[str, str]
+
+    @staticmethod
+    def now() -> Versions:
+        return Versions(code_version(), library_versions())
+
+    def stamp(self) -> str:
+        """Both as one short hash (part of each episode's key)."""
+        return hashlib.sha256(canonical_json({"code": self.code, "libraries": self.libraries}).encode()
+                              ).hexdigest()[:12]
+
+
 def versions_stamp() -> str:
     """The code version and every library version, as one short hash (part of each episode's key)."""
-    return hashlib.sha256(canonical_json({"code": code_version(), "libraries": library_versions()}).encode()
-                          ).hexdigest()[:12]
+    return Versions.now().stamp()
 
 
 def sweep_key(scene_hash: str, method: str, protocol: str, seed: int, pid: str, versions: str) -> str:
@@ -781,12 +799,13 @@ class SweepResult:
 
 
 def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
-                  report: Any = None, corpora_dir: str | Path | None = None,
+                  report: Any = None, corpora_dir: str | Path | None = None, versions: Versions | None = None,
                   ) -> list[tuple[SweepPoint, list[SweepTask]]]:
     """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs).
 
     ``corpora_dir``: where corpora of ``[scenes.build]`` are built and found (default ``out_dir/corpora``;
-    sweeps on the same corpus, such as a frontier's two, share one).
+    sweeps on the same corpus, such as a frontier's two, share one). ``versions``: the code and library versions
+    the episodes' keys and rows carry (None: read now).
     """
     from scenarios.womd import ReadReport
     from sim.engine.runner import EpisodeTask, check_scene_lengths
@@ -794,8 +813,8 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
 
     out_dir = Path(out_dir)
     report = report if report is not None else ReadReport()
-    versions = versions_stamp()
-    version = code_version()
+    versions = versions or Versions.now()
+    stamp, version = versions.stamp(), versions.code
     cache: dict[tuple[str, ...], _Scenes] = {}
     planned = []
     for point in points(spec):
@@ -814,7 +833,7 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
                     for seed in config.seeds:
                         episode = EpisodeTask(ref, protocol, method, seed, config, version, scene_hash,
                                               PLANNERS[method].__module__, str(run_dir))
-                        key = sweep_key(scene_hash, method, protocol, seed, point.point_id, versions)
+                        key = sweep_key(scene_hash, method, protocol, seed, point.point_id, stamp)
                         tasks.append(SweepTask(episode, point.point_id, point.knobs, key))
         planned.append((point, tasks))
     return planned
@@ -940,7 +959,8 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
     from sim.engine.overlap import model_overlap, run_checkpoints
     from sim.engine.runner import _failure_row
 
-    planned = plan_episodes(spec, out_dir, progress, corpora_dir=corpora_dir)
+    versions = Versions.now()  # once: the plan, every point's manifest and the index carry the same
+    planned = plan_episodes(spec, out_dir, progress, corpora_dir=corpora_dir, versions=versions)
     result = SweepResult(out_dir, [p for p, _ in planned], engine)
     todo: dict[str, SweepTask] = {}
     earlier_failures: list[tuple[str, str, str]] = []
@@ -951,7 +971,8 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
         hashes = {t.episode.scene.scenario_id: t.episode.scene_hash for t in tasks}
         result.scenes[point.point_id] = len(hashes)
         store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds,
-                                      model_overlap(hashes, run_checkpoints(point.config))))
+                                      model_overlap(hashes, run_checkpoints(point.config)), versions.code,
+                                      versions.libraries))
         rows = _point_rows(run_dir)
         done, failures = _finished(rows, retry_failed)
         tallies[point.point_id] = PlacementTally.of_rows(rows)
@@ -962,7 +983,7 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
                 result.skipped += 1
             else:
                 todo[task.key] = task
-    _write_sweep_file(out_dir, spec, result, engine, workers, address)
+    _write_sweep_file(out_dir, spec, result, engine, workers, address, versions.code)
     say(f"sweep {spec.name}: {len(planned)} point(s), {result.total} episode(s); {result.skipped} finished "
         f"earlier, {len(todo)} to run on {engine} ({workers} worker(s))")
     rerun = {(t.point_id, _episode_key(t)) for t in todo.values()}  # failed rows of older versions run again
@@ -1035,7 +1056,7 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
     # format_summary prints them; from the rows as they were written, not read back
     result.placement_warnings = placement_warnings(out_dir, result.points, tallies)
     result.wall_time_s = time.perf_counter() - start
-    _write_sweep_file(out_dir, spec, result, engine, workers, address)
+    _write_sweep_file(out_dir, spec, result, engine, workers, address, versions.code)
     return result
 
 
@@ -1109,7 +1130,7 @@ def _episode_key(task: SweepTask) -> str:
 
 
 def _write_sweep_file(out_dir: Path, spec: SweepSpec, result: SweepResult, engine: str, workers: int,
-                      address: str | None) -> None:
+                      address: str | None, code: str) -> None:
     import json
     import os
 
@@ -1122,7 +1143,7 @@ def _write_sweep_file(out_dir: Path, spec: SweepSpec, result: SweepResult, engin
             runs = []
     entry = {"engine": engine, "workers": workers, "address": address, "total": result.total,
              "skipped": result.skipped, "done": result.done, "failed": result.failed,
-             "wall_time_s": round(result.wall_time_s, 3), "code_version": code_version()}
+             "wall_time_s": round(result.wall_time_s, 3), "code_version": code}
     if runs and runs[-1].get("open"):
         runs[-1] = entry | {"open": result.wall_time_s == 0.0}
     else:
