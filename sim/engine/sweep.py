@@ -685,13 +685,13 @@ class WarmUp:
 
 
 def warm_worker(warm: WarmUp) -> None:
-    """Get a worker ready before its first chunk: the sweep's modules imported (``sim.engine.worker_modules``: in a
-    forkserver worker only those the forkserver leaves out, the first row's pandas and pyarrow) and its planners
-    built and kept (``sim.engine.runner.kept_planner``: their models loaded), so that this happens while the driver
-    still plans the sweep. The rows are the same with or without it (a kept planner plans as a new one would)."""
+    """Get a worker ready before its first chunk: the sweep's modules imported (``sim.engine.worker_modules``: a
+    no-op in a forkserver worker, which has them already) and its planners built and kept
+    (``sim.engine.runner.kept_planner``: their models loaded), so that this happens while the driver still plans
+    the sweep. The rows are the same with or without it (a kept planner plans as a new one would)."""
     from sim.engine import runner, worker_modules
 
-    worker_modules.load(warm.modules, after_fork=True)
+    worker_modules.load(warm.modules)
     for method, config in warm.planners:
         with contextlib.suppress(Exception):  # a planner that cannot be built fails its episodes, with its error
             runner.kept_planner(method, config)

@@ -90,14 +90,12 @@ def hand_shard(path: Path, n: int = 2, parked: bool = False) -> Path:
 
 def worker_state(_task) -> dict:
     """What a worker process holds (for the warm-up tests): its kept planners' methods, its thread settings, whether
-    it has imported pyarrow and what the first row needs (``AFTER_FORK_MODULES``), and its parent's (the forkserver's)
-    thread count."""
+    it has imported what the first row needs (``FIRST_ROW_MODULES``), and its parent's (the forkserver's) threads."""
     import sys
 
     from sim.engine import runner, worker_modules
 
     return {"planners": sorted(planner.name for planner in runner._PLANNERS.values()),
             "threads": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
-            "pyarrow": "pyarrow" in sys.modules,
-            "first_row_modules": all(name in sys.modules for name in worker_modules.AFTER_FORK_MODULES),
+            "first_row_modules": all(name in sys.modules for name in worker_modules.FIRST_ROW_MODULES),
             "parent_threads": len(os.listdir(f"/proc/{os.getppid()}/task"))}

@@ -266,17 +266,23 @@ def test_a_warmed_up_worker_holds_the_sweeps_planners_and_one_thread_before_its_
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads in Linux's /proc")
-def test_the_forkserver_preloads_the_episode_modules_and_stays_one_thread() -> None:
-    """The sweep pool's forkserver imports what an episode needs but not pyarrow (pandas imports it), whose library
-    starts jemalloc's background thread: the process that forks every worker keeps a single thread."""
-    from tests.sim.sweep_helpers import worker_state
-
-    executor = sweep.make_engine("local", 1)
-    try:
-        ((_, state),) = list(executor.imap(worker_state, [(0, None)]))  # no warm-up: the worker as forked
-    finally:
-        executor.close()
-    assert not state["pyarrow"] and state["parent_threads"] == 1
+def test_a_forked_worker_has_the_first_rows_modules_and_its_forkserver_one_thread() -> None:
+    """The sweep pool's forkserver imports what an episode and its row need, pandas and pyarrow included (their first
+    import cost a worker 0.4-0.6 s inside its first chunk), and stays one thread, since it forks every worker
+    (pyarrow's jemalloc starts none: ``sim.engine.one_thread``)."""
+    # a process of its own: this one's forkserver may have started with another preload (one per process)
+    code = ("import json\nfrom sim.engine import sweep\nfrom tests.sim.sweep_helpers import worker_state\n"
+            "if __name__ == '__main__':\n"
+            "    executor = sweep.make_engine('local', 1)\n"
+            "    ((_, state),) = list(executor.imap(worker_state, [(0, None)]))  # no warm-up: the worker as forked\n"
+            "    executor.close()\n"
+            "    print(json.dumps(state))\n")
+    env = {k: v for k, v in os.environ.items() if k != "JE_ARROW_MALLOC_CONF"}  # as one_thread finds it unset
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    state = json.loads(done.stdout.splitlines()[-1])
+    assert state["first_row_modules"] and state["parent_threads"] == 1
 
 
 # --------------------------------------------------------------------------------------------
