@@ -22,9 +22,11 @@ Prints one JSON object:
   episode's set-up of each planner and scene), ``steady_episodes_per_s`` (the sum over workers of their
   episodes after their first chunk over the time they took: the rate a long sweep runs at), ``tail_idle_s``
   (mean time a worker idled at the end waiting for the last one), ``end_s`` (dispatch to the last chunk's
-  end), and the workers' CPU time per episode in their first chunk and after it (``first_chunk_cpu_s_per_episode``,
-  ``steady_cpu_s_per_episode``: what a busy machine moves less); ``speedup_1_to_2_workers_steady`` and
-  ``ray_overhead.steady_state`` compare the steady rates;
+  end), ``after_last_s`` (the last chunk's end to ``run_sweep``'s return: the last rows, the sweep's index, the
+  pool's shutdown), the workers' CPU time per episode in their first chunk and after it
+  (``first_chunk_cpu_s_per_episode``, ``steady_cpu_s_per_episode``: what a busy machine moves less) and the
+  driver's CPU time in planning and after the last chunk (``plan_cpu_s``, ``after_last_cpu_s``);
+  ``speedup_1_to_2_workers_steady`` and ``ray_overhead.steady_state`` compare the steady rates;
 - ``episodes_per_core_minute`` per protocol (1 worker: busy time of the worker per episode),
   ``driver_cpu_share`` (the driver's CPU time while the episodes ran, over the wall time: the share of one core
   that writing the rows takes);
@@ -55,12 +57,13 @@ def _spec(corpus: Path, scenes: int, methods: list[str], protocols: tuple[str, .
             "scenes": {"paths": [str(corpus)], "limit": scenes}, "grid": {}, "config": config or {}}
 
 
-def _timed_sweep(spec, out: Path, **options) -> tuple[float, object]:
+def _timed_sweep(spec, out: Path, **options) -> tuple[float, float, object]:
+    """``run_sweep``'s wall time, this process's CPU time in it, and its result."""
     from sim.engine import sweep
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     result = sweep.run_sweep(spec, out, progress=False, **options)
-    return time.perf_counter() - start, result
+    return time.perf_counter() - start, time.process_time() - cpu, result
 
 
 def _driver_share(result, wall_s: float) -> float:
@@ -68,8 +71,9 @@ def _driver_share(result, wall_s: float) -> float:
     return round(float(result.driver_cpu_s) / wall_s, 4)
 
 
-def phases(result) -> dict[str, float]:
-    """Where a sweep's wall time went, from its chunks' start and end in their workers (the module's docstring)."""
+def phases(result, wall_s: float | None = None, cpu_s: float | None = None) -> dict[str, float]:
+    """Where a sweep's wall time went, from its chunks' start and end in their workers (the module's docstring);
+    with ``run_sweep``'s wall and CPU time (``_timed_sweep``), also what came after the last chunk's end."""
     chunks = defaultdict(list)
     for chunk in result.chunk_log:
         chunks[chunk.worker].append(chunk)
@@ -84,11 +88,18 @@ def phases(result) -> dict[str, float]:
             rate += sum(chunk.episodes for chunk in worker[1:]) / (worker[-1].finished_s - worker[0].finished_s)
             later_cpu += [chunk.cpu_s / chunk.episodes for chunk in worker[1:] for _ in range(chunk.episodes)]
         idle.append(end - worker[-1].finished_s)
-    return {"plan_s": round(result.dispatch_s, 3), "startup_s": round(float(np.mean(startup)), 3),
-            "first_chunk_s": round(float(np.mean(first)), 3), "steady_episodes_per_s": round(rate, 3),
-            "tail_idle_s": round(float(np.mean(idle)), 3), "end_s": round(end, 3), "workers_seen": len(chunks),
-            "first_chunk_cpu_s_per_episode": round(float(np.mean(first_cpu)), 4),
-            "steady_cpu_s_per_episode": round(float(np.mean(later_cpu)), 4) if later_cpu else float("nan")}
+    out = {"plan_s": round(result.dispatch_s, 3), "startup_s": round(float(np.mean(startup)), 3),
+           "first_chunk_s": round(float(np.mean(first)), 3), "steady_episodes_per_s": round(rate, 3),
+           "tail_idle_s": round(float(np.mean(idle)), 3), "end_s": round(end, 3), "workers_seen": len(chunks),
+           "first_chunk_cpu_s_per_episode": round(float(np.mean(first_cpu)), 4),
+           "steady_cpu_s_per_episode": round(float(np.mean(later_cpu)), 4) if later_cpu else float("nan"),
+           "plan_cpu_s": round(result.dispatch_cpu_s, 3)}
+    if wall_s is not None:
+        # the last chunk's end (a worker's clock) to run_sweep's return: the last rows written, the index, the pool shut
+        out["after_last_s"] = round(wall_s - result.dispatch_s - end, 3)
+    if cpu_s is not None:
+        out["after_last_cpu_s"] = round(cpu_s - result.dispatch_cpu_s - result.driver_cpu_s, 3)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,16 +131,16 @@ def main(argv: list[str] | None = None) -> int:
                                       {"closed_loop": {"max_steps": 2}}), "bench warm-up")
     _timed_sweep(warm, root / "warmup", workers=2)
     runs = {"local_1_worker": {"workers": 1}, "local_2_workers": {"workers": 2}}
-    results_of, walls = {}, {}
+    results_of, walls, cpus = {}, {}, {}
     for name, options in runs.items():
-        walls[name], results_of[name] = _timed_sweep(spec, root / name, **options)
+        walls[name], cpus[name], results_of[name] = _timed_sweep(spec, root / name, **options)
     one, two = results_of["local_1_worker"], results_of["local_2_workers"]
     wall_1, wall_2 = walls["local_1_worker"], walls["local_2_workers"]
     out["episodes"] = one.total
     out["failed"] = one.failed + two.failed
     out["wall_s"] = {"local_1_worker": round(wall_1, 2), "local_2_workers": round(wall_2, 2)}
     out["speedup_1_to_2_workers"] = round(wall_1 / wall_2, 3)
-    out["phases"] = {name: phases(result) for name, result in results_of.items()}
+    out["phases"] = {name: phases(result, walls[name], cpus[name]) for name, result in results_of.items()}
     out["speedup_1_to_2_workers_steady"] = round(out["phases"]["local_2_workers"]["steady_episodes_per_s"]
                                                  / out["phases"]["local_1_worker"]["steady_episodes_per_s"], 3)
     out["driver_cpu_share"] = {"local_1_worker": _driver_share(one, wall_1),
@@ -155,14 +166,15 @@ def main(argv: list[str] | None = None) -> int:
             warm_s = time.perf_counter() - start
             guard = executor.local.guard.pid
             before = _tree_cpu_s(guard)
-            wall_ray, on_ray = _timed_sweep(spec, root / "ray_2_workers", engine="ray", workers=2, executor=executor)
+            wall_ray, cpu_ray, on_ray = _timed_sweep(spec, root / "ray_2_workers", engine="ray", workers=2,
+                                                     executor=executor)
             after = _tree_cpu_s(guard)
         finally:
             executor.close()
         out["failed"] = int(out["failed"]) + on_ray.failed
         out["wall_s"] |= {"ray_2_workers": round(wall_ray, 2), "ray_init": round(init_s, 2),
                           "ray_worker_warm_up": round(warm_s, 2)}
-        out["phases"]["ray_2_workers"] = phases(on_ray)
+        out["phases"]["ray_2_workers"] = phases(on_ray, wall_ray, cpu_ray)
         out["driver_cpu_share"]["ray_2_workers"] = _driver_share(on_ray, wall_ray)
         # Ray's own processes (raylet, GCS, agents) during the sweep, as a share of one core: what they take from the
         # workers on a machine with as many cores as workers

@@ -789,6 +789,7 @@ class SweepResult:
     driver_cpu_s: float = 0.0  # [s] CPU time of this process while the episodes ran (writing their rows)
     chunk_log: list[ChunkTiming] = field(default_factory=list)  # every chunk that came back, in arrival order
     dispatch_s: float = 0.0  # [s] from the sweep's start to its first dispatch (the driver's planning)
+    dispatch_cpu_s: float = 0.0  # [s] CPU time of this process in that planning
     scenes: dict[str, int] = field(default_factory=dict)  # point id -> scenes it runs on
     placement_warnings: list[str] = field(default_factory=list)
 
@@ -917,7 +918,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
         results.store.OutputRefusedError: ``out_dir`` is in use by another run or sweep, or holds a run's
             results (nothing has run then).
     """
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     out_dir = Path(out_dir)
     problems = check_methods(points(spec))
     if problems:
@@ -928,16 +929,17 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     with OutputLock(out_dir, "sweep"):  # the lock rule of runs and sweeps (results.store), before any work
         try:
             return _run_sweep(spec, out_dir, engine, workers, address, progress, retry_failed, executor,
-                              log or (lambda _line: None), start, stores, corpora_dir)
+                              log or (lambda _line: None), (start, start_cpu), stores, corpora_dir)
         finally:
             for store in stores.values():
                 store.close()
 
 
 def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
-               retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
+               retry_failed: bool, executor: Any, say: Callable[[str], None], start: tuple[float, float],
                stores: dict[str, ResultStore], corpora_dir: str | Path | None = None) -> SweepResult:
-    """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store."""
+    """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store; ``start``: the
+    sweep's start (``perf_counter``, ``process_time``)."""
     owned = executor is None
     executor = executor or make_engine(engine, workers, address, methods=spec.base.methods)
     try:
@@ -951,7 +953,7 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
 
 
 def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
-              retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
+              retry_failed: bool, executor: Any, say: Callable[[str], None], start: tuple[float, float],
               stores: dict[str, ResultStore], corpora_dir: str | Path | None) -> SweepResult:
     """Plan the sweep, then run what is left to do on ``executor`` (warming up meanwhile), writing each row."""
     from scenarios.womd import encode_scenario, load_scene
@@ -1022,7 +1024,7 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
                 result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
 
         cpu_start, dispatched = time.process_time(), time.time()
-        result.dispatch_s = time.perf_counter() - start
+        result.dispatch_s, result.dispatch_cpu_s = time.perf_counter() - start[0], cpu_start - start[1]
         with tqdm(total=len(todo), desc=f"sweep [{engine}]", unit="ep", disable=not progress,
                   dynamic_ncols=True) as bar:
             try:
@@ -1055,7 +1057,7 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
         result.worker_restarts = int(getattr(executor, "pool_restarts", 0) or getattr(executor, "workers_died", 0))
     # format_summary prints them; from the rows as they were written, not read back
     result.placement_warnings = placement_warnings(out_dir, result.points, tallies)
-    result.wall_time_s = time.perf_counter() - start
+    result.wall_time_s = time.perf_counter() - start[0]
     _write_sweep_file(out_dir, spec, result, engine, workers, address, versions.code)
     return result
 
