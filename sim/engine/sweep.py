@@ -510,10 +510,28 @@ def check_methods(spec: SweepPoint | Iterable[SweepPoint]) -> list[str]:
 # --------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Versions:
+    """The code version (``code_version()``: two git commands) and the library versions (``library_versions()``:
+    a dozen package metadata reads), read once per sweep: 20-40 ms each time on the project's machine, and a sweep
+    needs them for its plan, every point's manifest and its index."""
+
+    code: str
+    libraries: dict[str, str]
+
+    @staticmethod
+    def now() -> Versions:
+        return Versions(code_version(), library_versions())
+
+    def stamp(self) -> str:
+        """Both as one short hash (part of each episode's key)."""
+        return hashlib.sha256(canonical_json({"code": self.code, "libraries": self.libraries}).encode()
+                              ).hexdigest()[:12]
+
+
 def versions_stamp() -> str:
     """The code version and every library version, as one short hash (part of each episode's key)."""
-    return hashlib.sha256(canonical_json({"code": code_version(), "libraries": library_versions()}).encode()
-                          ).hexdigest()[:12]
+    return Versions.now().stamp()
 
 
 def sweep_key(scene_hash: str, method: str, protocol: str, seed: int, pid: str, versions: str) -> str:
@@ -771,6 +789,7 @@ class SweepResult:
     driver_cpu_s: float = 0.0  # [s] CPU time of this process while the episodes ran (writing their rows)
     chunk_log: list[ChunkTiming] = field(default_factory=list)  # every chunk that came back, in arrival order
     dispatch_s: float = 0.0  # [s] from the sweep's start to its first dispatch (the driver's planning)
+    dispatch_cpu_s: float = 0.0  # [s] CPU time of this process in that planning
     scenes: dict[str, int] = field(default_factory=dict)  # point id -> scenes it runs on
     placement_warnings: list[str] = field(default_factory=list)
 
@@ -781,12 +800,13 @@ class SweepResult:
 
 
 def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
-                  report: Any = None, corpora_dir: str | Path | None = None,
+                  report: Any = None, corpora_dir: str | Path | None = None, versions: Versions | None = None,
                   ) -> list[tuple[SweepPoint, list[SweepTask]]]:
     """Every episode of the sweep, per point (scenes read, hashes taken; nothing runs).
 
     ``corpora_dir``: where corpora of ``[scenes.build]`` are built and found (default ``out_dir/corpora``;
-    sweeps on the same corpus, such as a frontier's two, share one).
+    sweeps on the same corpus, such as a frontier's two, share one). ``versions``: the code and library versions
+    the episodes' keys and rows carry (None: read now).
     """
     from scenarios.womd import ReadReport
     from sim.engine.runner import EpisodeTask, check_scene_lengths
@@ -794,8 +814,8 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
 
     out_dir = Path(out_dir)
     report = report if report is not None else ReadReport()
-    versions = versions_stamp()
-    version = code_version()
+    versions = versions or Versions.now()
+    stamp, version = versions.stamp(), versions.code
     cache: dict[tuple[str, ...], _Scenes] = {}
     planned = []
     for point in points(spec):
@@ -814,20 +834,27 @@ def plan_episodes(spec: SweepSpec, out_dir: str | Path, progress: bool = False,
                     for seed in config.seeds:
                         episode = EpisodeTask(ref, protocol, method, seed, config, version, scene_hash,
                                               PLANNERS[method].__module__, str(run_dir))
-                        key = sweep_key(scene_hash, method, protocol, seed, point.point_id, versions)
+                        key = sweep_key(scene_hash, method, protocol, seed, point.point_id, stamp)
                         tasks.append(SweepTask(episode, point.point_id, point.knobs, key))
         planned.append((point, tasks))
     return planned
 
 
-def finished_keys(run_dir: Path, retry_failed: bool = False) -> tuple[set[str], list[tuple[str, str, str]]]:
-    """The sweep keys of a point's rows (failed ones left out with ``retry_failed``) and its failures."""
+def _point_rows(run_dir: Path) -> Any:
+    """A point's rows as ``results.load`` reads them; None where the point has no manifest yet."""
     import results
 
-    if not (run_dir / "manifest.json").is_file():
-        return set(), []
-    rows = results.load(run_dir)
-    if not len(rows) or "sweep_key" not in rows:
+    return results.load(run_dir) if (run_dir / "manifest.json").is_file() else None
+
+
+def finished_keys(run_dir: Path, retry_failed: bool = False) -> tuple[set[str], list[tuple[str, str, str]]]:
+    """The sweep keys of a point's rows (failed ones left out with ``retry_failed``) and its failures."""
+    return _finished(_point_rows(run_dir), retry_failed)
+
+
+def _finished(rows: Any, retry_failed: bool) -> tuple[set[str], list[tuple[str, str, str]]]:
+    """``finished_keys`` of a point's rows already read (``_point_rows``)."""
+    if rows is None or not len(rows) or "sweep_key" not in rows:
         return set(), []
     failed = rows[rows["status"] != "ok"]
     keys = set(rows["sweep_key"].dropna())
@@ -891,7 +918,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
         results.store.OutputRefusedError: ``out_dir`` is in use by another run or sweep, or holds a run's
             results (nothing has run then).
     """
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     out_dir = Path(out_dir)
     problems = check_methods(points(spec))
     if problems:
@@ -902,16 +929,17 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, engine: str = "local", worke
     with OutputLock(out_dir, "sweep"):  # the lock rule of runs and sweeps (results.store), before any work
         try:
             return _run_sweep(spec, out_dir, engine, workers, address, progress, retry_failed, executor,
-                              log or (lambda _line: None), start, stores, corpora_dir)
+                              log or (lambda _line: None), (start, start_cpu), stores, corpora_dir)
         finally:
             for store in stores.values():
                 store.close()
 
 
 def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
-               retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
+               retry_failed: bool, executor: Any, say: Callable[[str], None], start: tuple[float, float],
                stores: dict[str, ResultStore], corpora_dir: str | Path | None = None) -> SweepResult:
-    """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store."""
+    """``run_sweep``'s body, under the sweep's lock; ``stores`` receives each point's open store; ``start``: the
+    sweep's start (``perf_counter``, ``process_time``)."""
     owned = executor is None
     executor = executor or make_engine(engine, workers, address, methods=spec.base.methods)
     try:
@@ -925,7 +953,7 @@ def _run_sweep(spec: SweepSpec, out_dir: Path, engine: str, workers: int, addres
 
 
 def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address: str | None, progress: bool,
-              retry_failed: bool, executor: Any, say: Callable[[str], None], start: float,
+              retry_failed: bool, executor: Any, say: Callable[[str], None], start: tuple[float, float],
               stores: dict[str, ResultStore], corpora_dir: str | Path | None) -> SweepResult:
     """Plan the sweep, then run what is left to do on ``executor`` (warming up meanwhile), writing each row."""
     from scenarios.womd import encode_scenario, load_scene
@@ -933,18 +961,23 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
     from sim.engine.overlap import model_overlap, run_checkpoints
     from sim.engine.runner import _failure_row
 
-    planned = plan_episodes(spec, out_dir, progress, corpora_dir=corpora_dir)
+    versions = Versions.now()  # once: the plan, every point's manifest and the index carry the same
+    planned = plan_episodes(spec, out_dir, progress, corpora_dir=corpora_dir, versions=versions)
     result = SweepResult(out_dir, [p for p, _ in planned], engine)
     todo: dict[str, SweepTask] = {}
     earlier_failures: list[tuple[str, str, str]] = []
+    tallies: dict[str, PlacementTally] = {}  # point id -> its rows' hidden agents, kept as rows are written
     for point, tasks in planned:
         run_dir = out_dir / POINTS_DIR / point.point_id
         store = stores[point.point_id] = ResultStore(run_dir, command="sweep")
         hashes = {t.episode.scene.scenario_id: t.episode.scene_hash for t in tasks}
         result.scenes[point.point_id] = len(hashes)
         store.open(RunManifest.create(point.config.to_dict(), hashes, point.config.seeds,
-                                      model_overlap(hashes, run_checkpoints(point.config))))
-        done, failures = finished_keys(run_dir, retry_failed)
+                                      model_overlap(hashes, run_checkpoints(point.config)), versions.code,
+                                      versions.libraries))
+        rows = _point_rows(run_dir)
+        done, failures = _finished(rows, retry_failed)
+        tallies[point.point_id] = PlacementTally.of_rows(rows)
         earlier_failures += [f for f in failures if not retry_failed]
         result.total += len(tasks)
         for task in tasks:
@@ -952,7 +985,7 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
                 result.skipped += 1
             else:
                 todo[task.key] = task
-    _write_sweep_file(out_dir, spec, result, engine, workers, address)
+    _write_sweep_file(out_dir, spec, result, engine, workers, address, versions.code)
     say(f"sweep {spec.name}: {len(planned)} point(s), {result.total} episode(s); {result.skipped} finished "
         f"earlier, {len(todo)} to run on {engine} ({workers} worker(s))")
     rerun = {(t.point_id, _episode_key(t)) for t in todo.values()}  # failed rows of older versions run again
@@ -979,18 +1012,19 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
             store = stores[task.point_id]
             if isinstance(outcome, TaskFailure):
                 row = stamp_row(_failure_row(task.episode, outcome), task)
-                store.write_episode(row, None)
+                key = store.write_episode(row, None)
             else:
                 row, encoded, outputs = outcome
                 if outputs:  # the files first: a row on disk always has its files
                     _write_outputs(Path(task.episode.run_dir), outputs)
-                store.write_encoded(encoded)  # bytes the worker encoded
+                key = store.write_encoded(encoded)  # bytes the worker encoded
+            tallies[task.point_id].add(key, row)
             counts["failed" if row["status"] != "ok" else "ok"] += 1
             if row["status"] != "ok":
                 result.failures.append((task.point_id, _episode_key(task), str(row["error"])))
 
         cpu_start, dispatched = time.process_time(), time.time()
-        result.dispatch_s = time.perf_counter() - start
+        result.dispatch_s, result.dispatch_cpu_s = time.perf_counter() - start[0], cpu_start - start[1]
         with tqdm(total=len(todo), desc=f"sweep [{engine}]", unit="ep", disable=not progress,
                   dynamic_ncols=True) as bar:
             try:
@@ -1021,33 +1055,73 @@ def _dispatch(spec: SweepSpec, out_dir: Path, engine: str, workers: int, address
                 result.driver_cpu_s = time.process_time() - cpu_start
         result.done, result.failed = counts["ok"], counts["failed"]
         result.worker_restarts = int(getattr(executor, "pool_restarts", 0) or getattr(executor, "workers_died", 0))
-    result.placement_warnings = placement_warnings(out_dir, result.points)  # format_summary prints them
-    result.wall_time_s = time.perf_counter() - start
-    _write_sweep_file(out_dir, spec, result, engine, workers, address)
+    # format_summary prints them; from the rows as they were written, not read back
+    result.placement_warnings = placement_warnings(out_dir, result.points, tallies)
+    result.wall_time_s = time.perf_counter() - start[0]
+    _write_sweep_file(out_dir, spec, result, engine, workers, address, versions.code)
     return result
 
 
-def placement_warnings(out_dir: str | Path, sweep_points: list[SweepPoint]) -> list[str]:
+def placement_warnings(out_dir: str | Path, sweep_points: list[SweepPoint],
+                       tallies: dict[str, PlacementTally] | None = None) -> list[str]:
     """One warning per point whose episodes requested generated hidden agents and placed none (its rows,
     failed ones included: they keep ``hidden_agents_requested`` and ``hidden_agents_placed``), since such a
-    point measures the scenes without the hidden agents its knobs name; a note per point that placed some."""
-    import results
-
+    point measures the scenes without the hidden agents its knobs name; a note per point that placed some.
+    ``tallies``: each point's rows as the sweep tallied them (``PlacementTally``); None reads them from disk."""
     lines = []
     for point in sweep_points:
-        run_dir = Path(out_dir) / POINTS_DIR / point.point_id
-        rows = results.load(run_dir) if (run_dir / "manifest.json").is_file() else None
-        if rows is None or not len(rows) or "hidden_agents_requested" not in rows:
-            continue
-        requested = int(rows["hidden_agents_requested"].fillna(0).sum())
-        placed = int(rows["hidden_agents_placed"].fillna(0).sum())
+        if tallies is None:
+            run_dir = Path(out_dir) / POINTS_DIR / point.point_id
+            tally = PlacementTally.of_rows(_point_rows(run_dir))
+        else:
+            tally = tallies.get(point.point_id, PlacementTally())
+        requested, placed, rows = tally.totals()
         if requested > 0 and placed == 0:
             lines.append(f"warning: point {point.point_id} ({point.label()}) placed none of the {requested} hidden "
-                         f"agents its {len(rows)} episode(s) requested (each row's hidden_agents_json says why)")
+                         f"agents its {rows} episode(s) requested (each row's hidden_agents_json says why)")
         elif placed < requested:
             lines.append(f"note: point {point.point_id} ({point.label()}) placed {placed} of the {requested} hidden "
                          f"agents its episodes requested ({100.0 * placed / requested:.0f} %)")
     return lines
+
+
+def _agents(value: Any) -> float:
+    """A row's hidden-agent count, 0 where it has none (a missing column, None or NaN: pandas' ``fillna(0)``)."""
+    try:
+        value = float(value)
+    except TypeError:  # None, pandas' NA
+        return 0.0
+    return 0.0 if math.isnan(value) else value
+
+
+@dataclass
+class PlacementTally:
+    """The hidden agents each episode row of a point requested and placed, by the row's episode key (its file's
+    name, so a row written anew replaces its old count): the rows found at the sweep's start, then every row the
+    driver writes, so that ``placement_warnings`` at the end need not read the point's rows back (0.3-0.5 s and as
+    much of the driver's CPU for 64 rows on the project's machine)."""
+
+    requested: dict[str, float] = field(default_factory=dict)
+    placed: dict[str, float] = field(default_factory=dict)
+
+    def add(self, key: str, row: Any) -> None:
+        self.requested[key] = _agents(row.get("hidden_agents_requested"))
+        self.placed[key] = _agents(row.get("hidden_agents_placed"))
+
+    def totals(self) -> tuple[int, int, int]:
+        """(agents requested, agents placed, rows)."""
+        return int(sum(self.requested.values())), int(sum(self.placed.values())), len(self.requested)
+
+    @staticmethod
+    def of_rows(rows: Any) -> PlacementTally:
+        """The tally of a point's rows as ``results.load`` reads them (None or empty: nothing)."""
+        from results.store import episode_key
+
+        tally = PlacementTally()
+        if rows is not None and len(rows):
+            for row in rows.to_dict("records"):
+                tally.add(episode_key(row["scenario_id"], row["method"], row["protocol"], row["seed"]), row)
+        return tally
 
 
 def _episode_key(task: SweepTask) -> str:
@@ -1058,7 +1132,7 @@ def _episode_key(task: SweepTask) -> str:
 
 
 def _write_sweep_file(out_dir: Path, spec: SweepSpec, result: SweepResult, engine: str, workers: int,
-                      address: str | None) -> None:
+                      address: str | None, code: str) -> None:
     import json
     import os
 
@@ -1071,7 +1145,7 @@ def _write_sweep_file(out_dir: Path, spec: SweepSpec, result: SweepResult, engin
             runs = []
     entry = {"engine": engine, "workers": workers, "address": address, "total": result.total,
              "skipped": result.skipped, "done": result.done, "failed": result.failed,
-             "wall_time_s": round(result.wall_time_s, 3), "code_version": code_version()}
+             "wall_time_s": round(result.wall_time_s, 3), "code_version": code}
     if runs and runs[-1].get("open"):
         runs[-1] = entry | {"open": result.wall_time_s == 0.0}
     else:
