@@ -2,10 +2,10 @@
 
 Reads ``RUN_DIR/sumo/<episode key>/episode.npz`` (written by the closed loop): the ego (blue), the
 traffic (grey; light where the ego cannot see it), hidden agents (red outline; filled once seen), the
-field of view (the rays' free-space polygon) and the ground-truth risk field's time slice underneath,
-with the risk at the ego in the title. Given the episode's scenario, it also draws the lanes, road
-edges and static occluders (buildings, parked cars), so a reader sees why an agent is hidden, and a
-legend.
+field of view (the rays' free-space polygon), with the risk at the ego in the title. Given the episode's
+scenario, it also draws the lanes, road edges and static occluders (buildings, parked cars), so a reader sees
+why an agent is hidden, and the ground-truth risk field's time slice underneath (rebuilt from the episode's
+arrays and the scene: ``sim.protocols.closed_loop.episode_risk_field``; arrays written before carry the field).
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ def animate_episode(run_dir: str | Path, key: str, out: str | Path, fps: int = 1
                     scenario: Any = None, dpi: int = 100, width_px: int = 720) -> Path:
     """Write the animation of episode ``key`` to ``out`` (``.gif`` through pillow, ``.mp4`` through ffmpeg).
 
-    ``scenario`` (the episode's ``scenarios.model.Scenario``) adds its lanes, road edges and occluders.
+    ``scenario`` (the episode's ``scenarios.model.Scenario``) adds its lanes, road edges and occluders, and the
+    ground-truth risk field.
     Each frame is ``width_px`` wide (at least 600) at ``dpi``: the map with a scale bar, the legend beside it.
     """
     import matplotlib.pyplot as plt
@@ -81,7 +82,13 @@ def _animation(run_dir: str | Path, key: str, scenario: Any, dpi: int, width_px:
     ego_size = data["ego_size_m"]
     rays = data["fov_distance_m"]  # (T, R)
     fov_rad, num_rays = float(data["fov_rad"]), int(data["fov_num_rays"])
-    field = data.get("risk_field_u8", None)
+    field, field_times, field_grid = data.get("risk_field_u8", None), data.get("risk_times_s"), data.get("risk_grid")
+    if field is None and scenario is not None:  # the episode keeps what rebuilds its ground-truth field
+        from sim.protocols.closed_loop import episode_risk_field
+
+        rebuilt = episode_risk_field(data, scenario)
+        if rebuilt is not None:
+            field, field_times, field_grid = rebuilt
     lo = ego_xy.min(axis=0) - 40.0
     hi = ego_xy.max(axis=0) + 40.0
 
@@ -131,7 +138,7 @@ def _animation(run_dir: str | Path, key: str, scenario: Any, dpi: int, width_px:
                                     size_vertical=span_x / 150, fontproperties={"size": 9}))
     image = None
     if field is not None:
-        gx, gy, res = data["risk_grid"]
+        gx, gy, res = field_grid
         h, w = field.shape[1:]
         image = axes.imshow(field[0] / 255.0, origin="lower", extent=(gx, gx + w * res, gy, gy + h * res),
                             cmap="Reds", vmin=0, vmax=1, alpha=0.6, zorder=0.5)
@@ -143,7 +150,7 @@ def _animation(run_dir: str | Path, key: str, scenario: Any, dpi: int, width_px:
         while dynamic:
             dynamic.pop().remove()
         if image is not None:
-            k = int(np.argmin(np.abs(data["risk_times_s"] - t_s[i])))
+            k = int(np.argmin(np.abs(field_times - t_s[i])))
             image.set_data(field[k] / 255.0)
         start = ego_yaw[i] - (0.0 if fov_rad >= 2 * np.pi - 1e-9 else fov_rad / 2)
         angles = start + np.linspace(0.0, fov_rad, num_rays, endpoint=fov_rad < 2 * np.pi - 1e-9)

@@ -112,7 +112,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     from sim.animate import animate_episode
 
     scenario = None
-    if args.scenes:  # roads and occluders under the episode
+    if args.scenes:  # roads, occluders and the ground-truth field under the episode
         from sim.cli.sweep import scene_lookup
 
         scenario = scene_lookup(Path(args.run_dir), args.scenes)(args.episode.split("__")[0])
@@ -282,8 +282,8 @@ def add_commands(commands: Any) -> None:
     animate.add_argument("--out", required=True, metavar="FILE", help=".gif (pillow) or .mp4 (ffmpeg)")
     animate.add_argument("--fps", type=int, default=10)
     animate.add_argument("--every", type=int, default=1, help="draw every n-th step")
-    animate.add_argument("--scenes", nargs="+", metavar="PATH", help="the run's scenes: draws the episode's roads "
-                                                                     "and occluders too")
+    animate.add_argument("--scenes", nargs="+", metavar="PATH", help="the run's scenes: draws the episode's roads, "
+                                                                     "occluders and ground-truth risk field too")
     animate.set_defaults(handler=_cmd_animate)
 
     listing = commands.add_parser("list", help="what the registries hold: methods, protocols, risk models, metrics, "

@@ -66,7 +66,7 @@ from risk.labels import ground_truth_risk
 from scenarios.geometry import boxes_overlap
 from scenarios.hidden import HiddenAgent
 from scenarios.model import ObjectType, Scenario, Tracks, TrafficSignals
-from scenarios.visibility import FovConfig, Visibility, visibility_from_pose
+from scenarios.visibility import Visibility, visibility_from_pose
 from sim.config import ClosedLoopConfig, RunConfig
 from sim.planning.methods.base import Planner, SpeedPlan
 from sim.planning.perception import EgoState, EgoTask, WorldState
@@ -766,7 +766,7 @@ class SumoWorld(World):
             "vehicles_static": int(sum(v.status == "static" for v in vehicles.values())),
             "vehicles_replaced": int(sum(v.status == "replaced" for v in vehicles.values())),
             "placements_json": json.dumps(placements), "ego_route": " ".join(self.ego_route),
-            "_fov_distance_m": self.fov_distance[sl], "_truth": truth, "_step_wall_s": np.array(step_wall_s),
+            "_fov_distance_m": self.fov_distance[sl], "_first_step": self.first, "_step_wall_s": np.array(step_wall_s),
             "step_median_ms": float(np.median(step_wall_s) * 1e3) if step_wall_s else float("nan"),
             "_sizes": {EGO_ID: (self.ego_length_m, self.ego_width_m),
                        **{v.sumo_id: (v.length_m, v.width_m) for v in vehicles.values()}},
@@ -1017,22 +1017,55 @@ def _write_replay(work: Path, net: SumoNet, fcd: Path, num_steps: int, sizes: di
         '    </fcd_replay_device>\n</configuration>\n')
 
 
-def write_episode_arrays(path: Path, log: EpisodeLog, extras: dict[str, Any], fov: FovConfig) -> None:
-    """``episode.npz``: the log, the FOV ray distances and the ground-truth field, for ``riskmap animate``."""
-    truth = extras.get("_truth")
+def write_episode_arrays(path: Path, log: EpisodeLog, extras: dict[str, Any], config: RunConfig) -> None:
+    """``episode.npz``: the log, the FOV ray distances, and what rebuilds the ground-truth field, for ``riskmap
+    animate``.
+
+    The time-indexed field itself (K, H, W) is not written: building it took about two thirds of a closed-loop
+    episode's CPU, for a picture few episodes are ever drawn in. ``episode_risk_field`` rebuilds the same field
+    from these arrays and the scene when an episode is animated: the velocities, the log's first step and the
+    label config are here for it.
+    """
+    fov = config.fov
     arrays: dict[str, Any] = {name: getattr(log, name) for name in (
-        "t_s", "ego_xy_m", "ego_yaw_rad", "ego_s_m", "agent_ids", "agent_xy_m", "agent_yaw_rad", "agent_length_m",
-        "agent_width_m", "agent_valid", "agent_visible", "agent_hidden", "risk_at_ego")}
+        "t_s", "ego_xy_m", "ego_yaw_rad", "ego_vel_mps", "ego_s_m", "agent_ids", "agent_xy_m", "agent_yaw_rad",
+        "agent_vel_mps", "agent_length_m", "agent_width_m", "agent_valid", "agent_visible", "agent_hidden",
+        "risk_at_ego")}
     arrays.update(ego_size_m=np.array([log.ego_length_m, log.ego_width_m]),
                   fov_distance_m=extras["_fov_distance_m"], fov_range_m=np.array(fov.range_m),
                   fov_rad=np.array(fov.fov_rad),
-                  fov_num_rays=np.array(fov.num_rays), protocol=np.array(log.protocol), method=np.array(log.method))
-    if truth is not None:
-        field = truth.time_indexed
-        arrays.update(risk_field_u8=np.round(np.clip(field.values, 0, 1) * 255).astype(np.uint8),
-                      risk_times_s=field.times_s,
-                      risk_grid=np.array([*field.grid.origin_xy_m, field.grid.resolution_m]))
+                  fov_num_rays=np.array(fov.num_rays), protocol=np.array(log.protocol), method=np.array(log.method),
+                  first_step=np.array(int(extras["_first_step"])),
+                  risk_config=np.array(json.dumps(dataclasses.asdict(config.open_loop.risk), sort_keys=True)))
     np.savez_compressed(path, **arrays)
+
+
+def episode_truth(data: Any, scenario: Scenario) -> Any:
+    """The ground-truth risk (``risk.labels.GroundTruthRisk``, its time-indexed field built when read) of an episode
+    written by ``write_episode_arrays`` (``data``: its ``episode.npz``), rebuilt on ``scenario`` from the same recorded
+    scene the episode labelled; None for arrays without what it needs (written before these fields)."""
+    if "risk_config" not in data or "agent_vel_mps" not in data:
+        return None
+    from risk.labels import LabelConfig
+    from sim.config import from_dict
+
+    label_config = from_dict(LabelConfig, json.loads(str(data["risk_config"])), "episode.npz risk_config")
+    recorded = _recorded_scene(scenario, int(data["first_step"]), int(data["t_s"].shape[0]), data["ego_xy_m"],
+                               data["ego_yaw_rad"], data["ego_vel_mps"], data["ego_size_m"], data["agent_ids"],
+                               data["agent_xy_m"], data["agent_yaw_rad"], data["agent_vel_mps"],
+                               data["agent_length_m"], data["agent_width_m"], data["agent_valid"])
+    return ground_truth_risk(recorded, 0, None, label_config, lazy=True)
+
+
+def episode_risk_field(data: Any, scenario: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``episode_truth``'s time-indexed field as ``riskmap animate`` draws it: (K, H, W) uint8 (risk x 255), its
+    times (K,) [s] and its grid (origin x, origin y, resolution) [m]; None where ``episode_truth`` is."""
+    truth = episode_truth(data, scenario)
+    if truth is None:
+        return None
+    field = truth.time_indexed
+    return (np.round(np.clip(field.values, 0, 1) * 255).astype(np.uint8), field.times_s,
+            np.array([*field.grid.origin_xy_m, field.grid.resolution_m]))
 
 
 def closed_loop_seed_drives(config: RunConfig) -> tuple[str, ...]:
@@ -1053,6 +1086,6 @@ def closed_loop_episode(scenario: Scenario, planner: Planner, seed: int, config:
     log, ego, result = run_closed_loop(scenario, planner, seed, config, out_dir)
     row = dict(result.row)
     if out_dir is not None and config.closed_loop.write_outputs:
-        write_episode_arrays(Path(out_dir) / "episode.npz", log, row, config.fov)
+        write_episode_arrays(Path(out_dir) / "episode.npz", log, row, config)
     return log, ego, {k: v for k, v in row.items() if not k.startswith("_")}
 

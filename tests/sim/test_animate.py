@@ -47,3 +47,25 @@ def test_the_gif_is_at_least_600_px_wide(closed_run, tmp_path):
     out = animate_episode(run_dir, key, tmp_path / "a.gif", every=20)
     with Image.open(out) as image:
         assert image.size[0] >= 600
+
+
+def test_the_ground_truth_field_is_rebuilt_from_the_episode_arrays_and_drawn_under_the_scene(closed_run):
+    import numpy as np
+    from matplotlib.image import AxesImage
+
+    from scenarios.womd import iter_scenarios
+    from sim.animate import animation_frame, episode_arrays_path
+    from sim.protocols.closed_loop import episode_truth
+
+    run_dir, key = closed_run
+    data = np.load(episode_arrays_path(run_dir, key), allow_pickle=False)
+    assert "risk_field_u8" not in data.files  # the episode no longer builds the (K, H, W) field itself
+    (scenario,) = list(iter_scenarios(str(run_dir.parent / "s.tfrecord")))
+    truth = episode_truth(data, scenario)
+    # the same recorded scene the episode labelled: its risk at the ego, bit for bit
+    np.testing.assert_array_equal(truth.risk_at(data["ego_xy_m"], data["t_s"]), data["risk_at_ego"])
+    assert truth.time_indexed.values.shape[0] == data["t_s"].shape[0]
+    with_scene = animation_frame(run_dir, key, step=5, scenario=scenario)
+    without = animation_frame(run_dir, key, step=5)
+    assert any(isinstance(a, AxesImage) for ax in with_scene.axes for a in ax.get_children())
+    assert not any(isinstance(a, AxesImage) for ax in without.axes for a in ax.get_children())
