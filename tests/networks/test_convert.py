@@ -8,6 +8,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from networks.cache import MEASURED_DIR
 from networks.convert import ConversionError, ConvertOptions, convert_scenario
 from networks.frames import read_net_offset
 from networks.lanemap import LaneMap
@@ -83,8 +84,9 @@ def test_lane_map_round_trip(womd_net):
 
 
 def test_cache_hit_skips_netconvert(womd_net, womd_scenario, network_cache_dir, tmp_path):
-    entries = [p for p in network_cache_dir.iterdir() if not p.name.startswith(".")]
+    entries = [p for p in network_cache_dir.iterdir() if not p.name.startswith(".") and p.name != MEASURED_DIR]
     assert len(entries) == 1
+    assert len(list((network_cache_dir / MEASURED_DIR).glob("*.pkl"))) == 1  # the network's measurement beside it
     cached_net = entries[0] / "net.net.xml"
     mtime = cached_net.stat().st_mtime_ns
     again = convert_scenario(womd_scenario, tmp_path, cache_dir=network_cache_dir)
