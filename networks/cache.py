@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from scenarios.model import Scenario, Tracks
-from scenarios.provenance import cache_path
+from scenarios.provenance import atomic_write, cache_path
 from scenarios.womd import encode_scenario
 
 CONVERTER_VERSION = "1"
@@ -148,8 +148,5 @@ def load_measured(cache_dir: Path, key: str) -> Any | None:
 
 def store_measured(cache_dir: Path, key: str, value: Any) -> None:
     """Keep a measurement (written to a temporary file and renamed: a reader never sees half of one)."""
-    directory = cache_dir / MEASURED_DIR
-    directory.mkdir(parents=True, exist_ok=True)
-    staging = directory / f".{key}.{uuid.uuid4().hex[:8]}.tmp"
-    staging.write_bytes(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
-    os.replace(staging, directory / f"{key}.pkl")
+    data = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+    atomic_write(cache_dir / MEASURED_DIR / f"{key}.pkl", lambda temporary: temporary.write_bytes(data))

@@ -779,10 +779,9 @@ class CrossEntropyMixtureSampler(Sampler):
 
     def cell_of(self, u: np.ndarray) -> np.ndarray:
         """(n, D) -> (n,) the index of the choice cell each vector falls in (row-major over the choice dims)."""
-        index = np.zeros(len(u), np.int64)
-        for column, size in zip(u[:, self.choice].T, self.sizes, strict=True):
-            index = index * size + np.minimum((column * size).astype(np.int64), size - 1)
-        return index
+        digits = np.minimum((u[:, self.choice] * self.sizes).astype(np.int64), self.sizes - 1)  # (n, J)
+        return np.ravel_multi_index(tuple(digits.T), tuple(self.sizes)) if self.sizes.size else np.zeros(len(u),
+                                                                                                           np.int64)
 
     def _density(self, u: np.ndarray, weight: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
         """A proposal's density at ``u`` (n, D) -> (n,)."""
@@ -811,9 +810,8 @@ class CrossEntropyMixtureSampler(Sampler):
             mixed = self.rng.random(n) >= self.DEFENSIVE  # (n,) drawn from the cells' Gaussians
             cell = self.rng.choice(self.cells, size=n, p=self.weight / total)  # (n,)
             inside = self.rng.random((n, self.sizes.size))  # (n, J) where in its cell a choice coordinate lies
-            digits, rest = np.zeros((n, self.sizes.size)), cell.copy()
-            for j in range(self.sizes.size - 1, -1, -1):
-                rest, digits[:, j] = np.divmod(rest, self.sizes[j])
+            digits = np.stack(np.unravel_index(cell, tuple(self.sizes)), axis=1) if self.sizes.size else \
+                np.zeros((n, 0))  # (n, J) each choice's cell
             mean, std = self.mean[cell], self.std[cell]  # (n, F)
             drawn = np.zeros((n, d))
             drawn[:, self.choice] = (digits + inside) / self.sizes
@@ -1317,23 +1315,25 @@ def write_report(out_dir: str | Path, seeds: tuple[int, ...] | None = None,
     out_dir = Path(out_dir)
     spec = read_spec_file(out_dir)["spec"]
     table = load_tables(out_dir)
+    kept: list[int] | None = None
     if seeds is not None:
         table = table[table["search_seed"].isin(list(seeds))].reset_index(drop=True)
         if not len(table):
             raise ValueError(f"{out_dir}: no simulation has search seed {', '.join(map(str, seeds))}")
-    out_dir = Path(report_dir) if report_dir is not None else out_dir
-    out_dir.mkdir(parents=True, exist_ok=True)
+        kept = sorted({int(s) for s in table["search_seed"].unique()})
+    report = Path(report_dir) if report_dir is not None else out_dir
+    report.mkdir(parents=True, exist_ok=True)
     analysis = falsify_analysis(table, spec)
-    if seeds is not None:
-        analysis["search_seeds"] = sorted({int(s) for s in table["search_seed"].unique()})
+    if kept is not None:
+        analysis["search_seeds"] = kept
     text = format_falsify(analysis)
     figures = [p for method in sorted(table["method"].unique())
-               if (p := plot_boundaries(table, spec["dims"], method, out_dir / f"boundary-{method}.png")) is not None]
+               if (p := plot_boundaries(table, spec["dims"], method, report / f"boundary-{method}.png")) is not None]
     analysis["figures"] = [p.name for p in figures]
-    atomic_write(out_dir / "falsify.txt", lambda tmp: tmp.write_text(text))
-    atomic_write(out_dir / "analysis.json",
+    atomic_write(report / "falsify.txt", lambda tmp: tmp.write_text(text))
+    atomic_write(report / "analysis.json",
                  lambda tmp: tmp.write_text(json.dumps(_json_ready(analysis), indent=2, allow_nan=False)))
-    write_html(out_dir / "falsify.html", text, figures)
+    write_html(report / "falsify.html", text, figures)
     return analysis
 
 

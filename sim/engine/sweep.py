@@ -529,11 +529,6 @@ class Versions:
                               ).hexdigest()[:12]
 
 
-def versions_stamp() -> str:
-    """The code version and every library version, as one short hash (part of each episode's key)."""
-    return Versions.now().stamp()
-
-
 def sweep_key(scene_hash: str, method: str, protocol: str, seed: int, pid: str, versions: str) -> str:
     """An episode's identity in a sweep: scene hash, method, protocol, seed, point, code and library versions."""
     raw = canonical_json([scene_hash, method, protocol, int(seed), pid, versions])
